@@ -1,0 +1,11 @@
+"""durablevs: calibration-free visual servoing by learning a structured generative model (DURableVS).
+
+joints q (T, n) -> Kinematics -> T_world_ee -> FeatureStructure -> p_world -> Cameras -> uv (T, c, m, 2)
+"""
+
+from .data import Dataset, load_dataset
+from .errors import DVSError
+from .model import Cameras, DVSModel, FeatureStructure, Kinematics
+
+__version__ = "0.1.0"
+__all__ = ["Dataset", "load_dataset", "DVSError", "DVSModel", "Kinematics", "FeatureStructure", "Cameras"]

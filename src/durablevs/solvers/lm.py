@@ -1,0 +1,238 @@
+"""Levenberg-Marquardt with exact forward-mode Jacobians and a Schur complement for per-sample variables.
+
+A problem has two kinds of variables:
+
+* *global* variables (model parameters shared by all samples), dense, P free tangent coordinates;
+* *block* variables with a leading sample axis T (end-effector poses, joints), k free coordinates each,
+  where the residuals of sample t depend only on block t.
+
+The residual function returns ``r (T, R)`` (one row per sample) and optionally a global residual
+``r_g (G,)`` (priors / gauge terms on the globals). Because sample t depends only on block t, the
+Jacobian with respect to *all* blocks is obtained by pushing the same k tangent directions through every
+sample at once ("compressed" Jacobian, as in graph-colouring AD), so one forward-mode pass of P + k
+directions gives everything, and the normal equations are reduced onto the globals by the Schur complement:
+cost and memory grow linearly with T.
+
+Manifold variables: ``kind="se3_right"`` is updated T <- T exp(delta) (perturbation in the body frame, for
+T_world_ee and T_world_base), ``kind="se3_left"`` T <- exp(delta) T (for T_cam_world: perturbation in the
+camera frame); each contributes 6 tangent columns ([translation, rotation]).
+Damping follows Marquardt (diagonal of J^T J with a floor) and Nielsen's update rule
+(Madsen, Nielsen & Tingleff, "Methods for non-linear least squares problems", 2004, sec. 3.2).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Callable
+
+import torch
+from torch.func import jacfwd
+
+from ..geometry import se3_exp
+from .robust import RobustKernel
+
+Tensor = torch.Tensor
+
+
+@dataclass
+class Var:
+    """A variable: its value, its manifold kind and a mask of free tangent coordinates.
+
+    euclid: tangent shape = value.shape. se3_*: value (..., 4, 4), tangent (..., 6).
+    For block variables the leading axis of ``value`` is the sample axis and ``free`` has the shape of
+    one sample's tangent (shared by all samples).
+    """
+
+    value: Tensor
+    kind: str = "euclid"
+    free: Tensor | None = None
+
+    def tangent_shape(self, block: bool = False) -> tuple:
+        shp = tuple(self.value.shape) if self.kind == "euclid" else tuple(self.value.shape[:-2]) + (6,)
+        return shp[1:] if block else shp
+
+    def selector(self, block: bool = False) -> Tensor:
+        """(N_tangent, N_free) 0/1 matrix mapping free coordinates into the full tangent."""
+        shp = self.tangent_shape(block)
+        N = math.prod(shp)
+        free = torch.ones(shp, dtype=torch.bool) if self.free is None else self.free.reshape(shp).bool()
+        idx = torch.nonzero(free.reshape(-1)).reshape(-1)
+        S = torch.zeros(N, idx.numel(), dtype=self.value.dtype)
+        S[idx, torch.arange(idx.numel())] = 1.0
+        return S
+
+    def retract(self, delta: Tensor) -> Tensor:
+        """delta has the tangent shape (broadcast over the sample axis for blocks)."""
+        if self.kind == "euclid":
+            return self.value + delta
+        E = se3_exp(delta)
+        if self.kind == "se3_right":
+            return self.value @ E
+        if self.kind == "se3_left":
+            return E @ self.value
+        raise ValueError(f"unknown variable kind {self.kind!r}")
+
+
+@dataclass
+class LMResult:
+    values: dict
+    cost: float  # final robust cost (sum of rho over 2-D residuals, plus |r_g|^2)
+    initial_cost: float
+    iterations: int
+    converged: bool
+    reason: str
+    history: list = field(default_factory=list)
+
+
+ResidualFn = Callable[[dict], tuple]
+
+
+def levenberg_marquardt(
+    residual_fn: ResidualFn,
+    globals_: dict[str, Var],
+    blocks: dict[str, Var] | None = None,
+    *,
+    robust: RobustKernel | None = None,
+    group: int = 2,
+    max_iter: int = 100,
+    ftol: float = 1e-10,
+    gtol: float = 1e-12,
+    xtol: float = 1e-12,
+    lam0: float = 1e-3,
+    min_diag: float = 1e-9,
+    callback: Callable | None = None,
+) -> LMResult:
+    """Minimise sum_t rho(|r_t|) + |r_g|^2 over the free coordinates of ``globals_`` and ``blocks``.
+
+    residual_fn(values: dict[name, Tensor]) -> (r (T, R), r_g (G,) or None); R must be a multiple of
+    ``group`` (the robust kernel acts on each consecutive ``group`` of residuals, one image point).
+    Returns the optimised values (the input Vars are updated in place too).
+    """
+    blocks = blocks or {}
+    robust = robust or RobustKernel("l2")
+    gsel = {k: v.selector(False) for k, v in globals_.items()}
+    bsel = {k: v.selector(True) for k, v in blocks.items()}
+    P = sum(S.shape[1] for S in gsel.values())
+    K = sum(S.shape[1] for S in bsel.values())
+    dtype = next(iter({**globals_, **blocks}.values())).value.dtype
+
+    def values_at(dg: Tensor, db: Tensor, batch_block: Tensor | None = None) -> dict:
+        vals, off = {}, 0
+        for k, var in globals_.items():
+            S = gsel[k]
+            d = (S @ dg[off: off + S.shape[1]]).reshape(var.tangent_shape())
+            off += S.shape[1]
+            vals[k] = var.retract(d)
+        off = 0
+        for k, var in blocks.items():
+            S = bsel[k]
+            if batch_block is None:  # one direction shared by all samples (Jacobian pass)
+                d = (S @ db[off: off + S.shape[1]]).reshape(var.tangent_shape(True))
+            else:  # a different step per sample: db (T, K)
+                d = (batch_block[:, off: off + S.shape[1]] @ S.T).reshape((-1,) + var.tangent_shape(True))
+            off += S.shape[1]
+            vals[k] = var.retract(d)
+        return vals
+
+    def evaluate(vals):
+        r, rg = residual_fn(vals)
+        if rg is None:
+            rg = torch.zeros(0, dtype=dtype)
+        return r, rg
+
+    def robust_cost(r, rg):
+        Tn, R = r.shape
+        e = r.reshape(Tn, R // group, group).norm(dim=-1)
+        return float(robust.rho(e).sum() + (rg * rg).sum()), e
+
+    zg = torch.zeros(P, dtype=dtype)
+    zb = torch.zeros(K, dtype=dtype)
+    r, rg = evaluate(values_at(zg, zb))
+    cost, e = robust_cost(r, rg)
+    initial_cost = cost
+    lam, nu = lam0, 2.0
+    history = [cost]
+    reason, converged, it = "max_iter", False, 0
+
+    def fun(dg, db):
+        return evaluate(values_at(dg, db))
+
+    for it in range(1, max_iter + 1):
+        (Jr_g, Jr_b), (Jg_g, _) = jacfwd(fun, argnums=(0, 1))(zg, zb)
+        Tn, R = r.shape
+        # IRLS weights per 2-D residual
+        w = robust.weight(e).repeat_interleave(group, dim=1).sqrt()  # (T, R)
+        rw = r * w
+        Jg = Jr_g * w[..., None]  # (T, R, P)
+        Jb = Jr_b * w[..., None]  # (T, R, K)
+        V = torch.einsum("tri,trj->ij", Jg, Jg) + Jg_g.T @ Jg_g
+        bg = torch.einsum("tri,tr->i", Jg, rw) + Jg_g.T @ rg
+        if K:
+            U = torch.einsum("tri,trj->tij", Jb, Jb)
+            W = torch.einsum("tri,trj->tij", Jb, Jg)
+            bb = torch.einsum("tri,tr->ti", Jb, rw)
+            gnorm = max(float(bg.abs().max()) if P else 0.0, float(bb.abs().max()))
+        else:
+            gnorm = float(bg.abs().max()) if P else 0.0
+        if gnorm < gtol:
+            reason, converged = "gradient", True
+            break
+        dV = torch.diagonal(V).clamp_min(min_diag * (float(torch.diagonal(V).max()) if P else 1.0) + 1e-30)
+        if K:
+            dU = torch.diagonal(U, dim1=-2, dim2=-1)
+            dU = dU.clamp_min(min_diag * float(dU.max()) + 1e-30)
+        accepted = False
+        for _ in range(30):
+            if K:
+                Ud = U + torch.diag_embed(lam * dU)
+                Lu = torch.linalg.cholesky(Ud)
+                if P:
+                    UiW = torch.cholesky_solve(W, Lu)  # (T, K, P)
+                    Uib = torch.cholesky_solve(bb[..., None], Lu)[..., 0]
+                    S = V + torch.diag(lam * dV) - torch.einsum("tkp,tkq->pq", W, UiW)
+                    rhs = -bg + torch.einsum("tkp,tk->p", W, Uib)
+                    dg = torch.linalg.solve(S, rhs)
+                    db = -(Uib + torch.einsum("tkp,p->tk", UiW, dg))
+                else:
+                    dg = zg
+                    db = -torch.cholesky_solve(bb[..., None], Lu)[..., 0]
+            else:
+                dg = torch.linalg.solve(V + torch.diag(lam * dV), -bg)
+                db = None
+            # predicted decrease of the (reweighted) quadratic model
+            Jd = Jg @ dg if P else torch.zeros_like(rw)
+            if K:
+                Jd = Jd + torch.einsum("trk,tk->tr", Jb, db)
+            Jgd = Jg_g @ dg
+            pred = -(2 * (rw * Jd).sum() + (Jd * Jd).sum() + 2 * (rg * Jgd).sum() + (Jgd * Jgd).sum())
+            new_vals = values_at(dg, zb, db if K else torch.zeros(Tn, 0, dtype=dtype)) if K else values_at(dg, zb)
+            r_new, rg_new = evaluate(new_vals)
+            cost_new, e_new = robust_cost(r_new, rg_new)
+            rho = (cost - cost_new) / float(pred) if float(pred) > 0 else -1.0
+            if math.isfinite(cost_new) and cost_new < cost and rho > 0:
+                step = float(torch.cat([dg, db.reshape(-1)]).norm()) if K else float(dg.norm())
+                for k, v in new_vals.items():
+                    (globals_.get(k) or blocks[k]).value = v.detach()
+                rel = (cost - cost_new) / max(cost, 1e-300)
+                r, rg, cost, e = r_new, rg_new, cost_new, e_new
+                lam *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
+                nu = 2.0
+                accepted = True
+                break
+            lam *= nu
+            nu *= 2.0
+        history.append(cost)
+        if callback is not None:
+            callback(it, cost)
+        if not accepted:
+            reason, converged = "no_decrease", True
+            break
+        if rel < ftol:
+            reason, converged = "ftol", True
+            break
+        if step < xtol:
+            reason, converged = "xtol", True
+            break
+    vals = {k: v.value for k, v in {**globals_, **blocks}.items()}
+    return LMResult(vals, cost, initial_cost, it, converged, reason, history)
