@@ -1,0 +1,779 @@
+"""PyBullet robot cells: rendered camera images, ArUco detection, and the true geometry behind them.
+
+Index letters: n joints, K markers, m = 4K features, c cameras, T samples, H x W images, s super-sampling.
+
+A cell is a robot arm (``ur5``, ``xarm6``, ``panda`` or any URDF) with K ArUco markers rigidly attached to
+its end-effector link, watched by c pinhole cameras. It satisfies ``durablevs.interfaces.Cell``:
+``command_joints(q)`` moves the arm (kinematically, instantly), ``read_joints()`` reads it back,
+``observe()`` renders every camera with PyBullet's software renderer (``ER_TINY_RENDERER``, headless,
+``p.DIRECT``) and runs the shared detector (``durablevs.markers.detect_markers``) -> (c, m, 2) pixels, NaN
+where a corner was not found.
+
+For evaluation the cell also exposes the *true* geometry: ``marker_corners_world()`` (m, 3) from the link
+state, ``true_intrinsics`` (c, 4) ``[fx, fy, cx, cy]`` and ``true_T_cam_world`` (c, 4, 4) (OpenCV camera
+frame: x right, y down, z forward), and ``true_pixels()``, the analytic projection of the true corners.
+``nominal_intrinsics`` are what a data sheet would give: focal lengths and principal point a few percent /
+pixels off (seeded), the values a dataset stores under ``intrinsics``.
+
+Pixel convention of the renderer (measured, see ``tinyrenderer_pixel_offset``): TinyRenderer samples the
+pixel in column i, row j at window coordinates (x, y_from_top) = (i, j + 1) of the OpenGL projection, not
+at the pixel centre (i + 1/2, j + 1/2). Its images are therefore shifted by (+1/2, -1/2) px against the
+usual OpenGL -> OpenCV conversion. The true camera built here accounts for that (and for the super-sampling
+that anti-aliases the images), so analytic projections and detections agree without bias.
+
+PyBullet is an optional dependency (``pip install durablevs[sim]``); it is imported only when a cell is made.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import tempfile
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+
+from ..errors import DVSError
+from ..geometry import look_at, np_T, np_inv
+from ..markers import CORNERS_PER_MARKER, DEFAULT_DICTIONARY, dictionary_bits, dictionary_size, make_detector, marker_image, detect_markers
+
+ASSETS = os.path.join(os.path.dirname(__file__), "assets")
+
+# OpenCV camera (x right, y down, z forward) -> OpenGL camera (x right, y up, z backward)
+_CV_TO_GL = np.diag([1.0, -1.0, -1.0, 1.0])
+
+
+def _pybullet():
+    try:
+        import pybullet
+        import pybullet_data
+    except ImportError:
+        raise DVSError("PyBullet cells need the simulator: install durablevs[sim] (pip install pybullet)") from None
+    return pybullet, pybullet_data
+
+
+# ---------------------------------------------------------------------------------------------------
+# camera conventions
+
+
+def tinyrenderer_pixel_offset(supersample: int = 1) -> tuple[float, float]:
+    """(dx, dy): OpenCV principal point = OpenGL window-coordinate principal point - (dx, dy), in px.
+
+    Measured (tests/sim/test_pybullet_cell.py::test_renderer_pixel_convention, and an edge sweep at 64x48,
+    320x240, 640x480, centred and off-centre principal points): TinyRenderer fills pixel (i, j) with the
+    surface seen at window coordinates (i, j + 1), where the OpenGL convention would be (i + 1/2, j + 1/2).
+    Rendering at s times the resolution and averaging s x s blocks (``cv2.INTER_AREA``) puts the low-res
+    pixel's sample centroid at (i + (s-1)/(2s), j + (s+1)/(2s)); s = 1 gives (0, 1), s -> inf gives (1/2, 1/2).
+    """
+    s = int(supersample)
+    return (s - 1) / (2.0 * s), (s + 1) / (2.0 * s)
+
+
+def projection_from_intrinsics(K4, width: int, height: int, supersample: int = 1, near: float = 0.02, far: float = 10.0) -> list:
+    """OpenGL projection matrix (16 floats, column-major, as PyBullet wants) whose rendered images have the
+    OpenCV intrinsics ``K4`` = [fx, fy, cx, cy] at ``width`` x ``height`` (after super-sampling by s)."""
+    fx, fy, cx, cy = (float(x) for x in K4)
+    dx, dy = tinyrenderer_pixel_offset(supersample)
+    cxw, cyw = cx + dx, cy + dy  # window coordinates (origin at the top-left image corner)
+    P = np.zeros((4, 4))
+    # x_ndc = P00 x/z - P02 and y_ndc = -P11 y/z - P12 for an OpenCV point (x, y, z); u_w = (x_ndc+1) W/2 and
+    # v_w = (1-y_ndc) H/2 give the four entries below.
+    P[0, 0] = 2.0 * fx / width
+    P[0, 2] = 1.0 - 2.0 * cxw / width
+    P[1, 1] = 2.0 * fy / height
+    P[1, 2] = 2.0 * cyw / height - 1.0
+    P[2, 2] = -(far + near) / (far - near)
+    P[2, 3] = -2.0 * far * near / (far - near)
+    P[3, 2] = -1.0
+    return P.T.reshape(-1).tolist()
+
+
+def intrinsics_from_projection(proj, width: int, height: int, supersample: int = 1) -> np.ndarray:
+    """Inverse of ``projection_from_intrinsics``: (16,) column-major OpenGL matrix -> [fx, fy, cx, cy] (4,)."""
+    P = np.asarray(proj, dtype=np.float64).reshape(4, 4).T
+    dx, dy = tinyrenderer_pixel_offset(supersample)
+    fx = P[0, 0] * width / 2.0
+    fy = P[1, 1] * height / 2.0
+    cx = (1.0 - P[0, 2]) * width / 2.0 - dx
+    cy = (1.0 + P[1, 2]) * height / 2.0 - dy
+    return np.array([fx, fy, cx, cy])
+
+
+def view_matrix(T_cam_world: np.ndarray) -> list:
+    """PyBullet view matrix (16 floats, column-major) of an OpenCV camera pose T_cam_world (4, 4)."""
+    return (_CV_TO_GL @ np.asarray(T_cam_world, dtype=np.float64)).T.reshape(-1).tolist()
+
+
+def project_points(K4: np.ndarray, T_cam_world: np.ndarray, p_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Analytic pinhole projection. K4 (c, 4), T_cam_world (c, 4, 4), p_world (m, 3) -> uv (c, m, 2), depth (c, m)."""
+    p_cam = np.einsum("cij,mj->cmi", T_cam_world[:, :3, :3], p_world) + T_cam_world[:, None, :3, 3]
+    z = p_cam[..., 2]
+    zs = np.where(z > 1e-9, z, np.nan)
+    u = K4[:, None, 0] * p_cam[..., 0] / zs + K4[:, None, 2]
+    v = K4[:, None, 1] * p_cam[..., 1] / zs + K4[:, None, 3]
+    return np.stack([u, v], -1), z
+
+
+@dataclass
+class CameraSpec:
+    """One camera: pose (OpenCV T_cam_world), resolution, and either intrinsics K4 or a vertical FOV.
+
+    With ``K4`` None the principal point is the centre of the image and fx = fy = (H/2) / tan(fov/2).
+    """
+
+    T_cam_world: np.ndarray
+    width: int = 640
+    height: int = 480
+    fov_deg: float = 45.0
+    K4: np.ndarray | None = None
+
+    @staticmethod
+    def looking_at(eye, target, up=(0.0, 0.0, 1.0), **kw) -> "CameraSpec":
+        return CameraSpec(look_at(np.asarray(eye, float), np.asarray(target, float), up), **kw)
+
+    def intrinsics(self) -> np.ndarray:
+        if self.K4 is not None:
+            return np.asarray(self.K4, dtype=np.float64).reshape(4)
+        f = 0.5 * self.height / np.tan(np.radians(self.fov_deg) / 2.0)
+        return np.array([f, f, (self.width - 1) / 2.0, (self.height - 1) / 2.0])
+
+
+# ---------------------------------------------------------------------------------------------------
+# robots and marker layouts
+
+
+@dataclass
+class RobotSpec:
+    """A robot model: URDF file, end-effector link, home joints, where the marker mount sits on the link."""
+
+    urdf: str
+    ee_link: str
+    home: Sequence[float] | None = None  # (n,); None = zeros clipped to the joint limits
+    mount_offset: float = 0.07  # distance of the marker cube's centre from the link origin along its z axis
+    spread: float | Sequence[float] = 0.3  # half-width (rad) of the random joint actions around home
+    description: str = ""
+
+
+def _robot_specs() -> dict:
+    return {
+        # UR5 from its published DH table (assets/ur5_dh.urdf); tool pointing down, arm along -x.
+        "ur5": RobotSpec(
+            os.path.join(ASSETS, "ur5_dh.urdf"), "tool0", [0.0, -1.5708, 1.5708, -1.5708, -1.5708, 0.0],
+            0.065, [0.35, 0.3, 0.3, 0.35, 0.35, 0.8], "UR5 (standard DH dimensions, own URDF)"),
+        "xarm6": RobotSpec(
+            "xarm/xarm6_robot.urdf", "link6", [0.0, -0.3, -0.9, 0.0, 1.2, 0.0],
+            0.065, [0.35, 0.25, 0.25, 0.35, 0.35, 0.8], "UFactory xArm6 (pybullet_data)"),
+        # the cube hangs below the fingertips of the hand (panda_hand frame); the fingers are not joints here
+        "panda": RobotSpec(
+            "franka_panda/panda.urdf", "panda_hand", [0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785],
+            0.165, [0.35, 0.25, 0.35, 0.3, 0.35, 0.3, 0.8], "Franka Emika Panda (pybullet_data), 7 arm joints"),
+    }
+
+
+ROBOTS = tuple(_robot_specs())
+
+def cube_layout(n_markers: int, cube_side: float, offset: float, front=(0.0, 1.0, 0.0)) -> np.ndarray:
+    """T_ee_marker (K, 4, 4) for K <= 5 markers on the faces of a cube centred at (0, 0, offset) in the ee frame.
+
+    ``front`` (3,) is a direction in the ee frame (made perpendicular to the tool axis z): the face the cameras
+    look at. Faces in order: left of front, front, right of front, back (the sides, with the printed image's
+    "down" along the tool axis), and the far end (+z). So with K = 3 a camera anywhere within +-90 deg of the
+    front sees one marker within 45 deg of face-on and usually a second one.
+    Marker frame: origin at the marker centre, x right and y down in the printed image, z into the surface
+    (the OpenCV camera frame of a camera looking straight at it), so the outward normal is -z.
+    """
+    if not 1 <= n_markers <= 5:
+        raise DVSError(f"the cube layout holds 1 to 5 markers, asked for {n_markers}; pass layout=(K, 4, 4) for more")
+    R_ee_cube = cube_axes(front)
+    f, left, tool = R_ee_cube.T
+    faces = ((left, tool), (f, tool), (-left, tool), (-f, tool), (tool, f))
+    out = []
+    centre = np.array([0.0, 0.0, offset])
+    for nrm, y in faces[:n_markers]:
+        z = -nrm
+        x = np.cross(y, z)
+        out.append(np_T(np.stack([x, y, z], 1), centre + nrm * (cube_side / 2.0 + 5e-4)))
+    return np.stack(out)
+
+
+def cube_axes(front) -> np.ndarray:
+    """R_ee_cube (3, 3): columns front (made perpendicular to the tool axis z), left (front turned +90 deg
+    about z) and z. A front along z falls back to x."""
+    f = np.asarray(front, dtype=np.float64).copy()
+    f[2] = 0.0
+    if np.linalg.norm(f) < 1e-6:
+        f = np.array([1.0, 0.0, 0.0])
+    f /= np.linalg.norm(f)
+    tool = np.array([0.0, 0.0, 1.0])
+    return np.stack([f, np.cross(tool, f), tool], 1)
+
+
+def marker_corners_local(marker_size: float) -> np.ndarray:
+    """(4, 3) corners of the black square in the marker frame, OpenCV order TL, TR, BR, BL."""
+    h = marker_size / 2.0
+    return np.array([[-h, -h, 0.0], [h, -h, 0.0], [h, h, 0.0], [-h, h, 0.0]])
+
+
+# ---------------------------------------------------------------------------------------------------
+# the cell
+
+
+def _quat_xyzw_to_R(q) -> np.ndarray:
+    x, y, z, w = q
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+def _R_to_quat_xyzw(R) -> list:
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_matrix(R).as_quat().tolist()  # SciPy order is [x, y, z, w], as PyBullet's
+
+
+@dataclass
+class _Render:
+    images: np.ndarray  # (c, H, W, 3) uint8 RGB
+    segmentation: list  # c arrays (sH, sW) int32 object ids
+    q: np.ndarray  # (n,) joints at which it was rendered
+
+
+class PyBulletCell:
+    """A simulated robot cell. See the module docstring; all arrays are float64.
+
+    Parameters
+    ----------
+    env: "ur5", "xarm6" or "panda" (ignored when ``urdf`` is given).
+    urdf, ee_link: any fixed-base URDF and the link that carries the markers; the robot's joints are the
+        movable joints on the chain from the base to that link (others, e.g. gripper fingers, stay put).
+    home: (n,) joints the data collection moves around; default per robot.
+    n_cameras, cameras: number of default cameras (placed around the end effector's home position, looking
+        at it) or an explicit list of ``CameraSpec``.
+    n_markers, marker_ids, marker_size, layout: K markers of ``dictionary`` (ids 0..K-1 by default), black
+        square side in metres, and their poses T_ee_marker (K, 4, 4) (default: faces of a cube, ``cube_layout``).
+    nominal_focal_error, nominal_pp_error: how far the nominal ("factory") intrinsics are from the true ones:
+        focal lengths scaled by 1 +- e, principal point moved by e px in a random direction (seeded).
+    supersample: render at s times the resolution and average s x s blocks (anti-aliasing).
+    max_facing_deg, min_side_px: when a marker counts as "in view" (``visibility``): angle between its
+        outward normal and the ray to the camera, and shortest projected side.
+    floor: draw a grey floor at z = 0 (off by default: TinyRenderer shades every floor pixel, 3x slower).
+    """
+
+    def __init__(self, env: str = "ur5", *, urdf: str | None = None, ee_link: str | None = None, home=None,
+                 n_cameras: int = 2, cameras: Sequence[CameraSpec] | None = None, image_size=(640, 480),
+                 fov_deg: float = 45.0, camera_distance: float = 0.75, n_markers: int = 3,
+                 marker_ids: Sequence[int] | None = None, marker_size: float = 0.05, layout=None,
+                 dictionary: str = DEFAULT_DICTIONARY, nominal_focal_error: float = 0.02,
+                 nominal_pp_error: float = 3.0, seed: int = 0, supersample: int = 2,
+                 max_facing_deg: float = 70.0, min_side_px: float = 8.0, floor: bool = False):
+        p, pybullet_data = _pybullet()
+        self._p = p
+        specs = _robot_specs()
+        if urdf is None:
+            if env not in specs:
+                raise DVSError(f"unknown env '{env}'; expected one of {', '.join(specs)} or urdf=FILE with ee_link=LINK")
+            spec = specs[env]
+            if ee_link is not None:
+                spec = RobotSpec(spec.urdf, ee_link, spec.home, spec.mount_offset, spec.spread, spec.description)
+        else:
+            if not ee_link:
+                raise DVSError("a user URDF needs ee_link=LINK (the link that carries the markers)")
+            if not os.path.isfile(urdf):
+                raise DVSError(f"{urdf}: no such URDF file")
+            spec = RobotSpec(os.path.abspath(urdf), ee_link, None, 0.07, 0.3, os.path.basename(urdf))
+            env = "urdf"
+        self.env = env
+        self.spec = spec
+        self.supersample = int(supersample)
+        if self.supersample < 1:
+            raise DVSError(f"supersample must be >= 1, found {supersample}")
+        self.max_facing_deg = float(max_facing_deg)
+        self.min_side_px = float(min_side_px)
+
+        self._cid = p.connect(p.DIRECT)
+        try:
+            self._build(p, pybullet_data, spec, home, n_cameras, cameras, image_size, fov_deg, camera_distance,
+                        n_markers, marker_ids, marker_size, layout, dictionary, nominal_focal_error,
+                        nominal_pp_error, seed, floor)
+        except BaseException:
+            self.close()
+            raise
+
+    # ----------------------------------------------------------------- construction
+    def _build(self, p, pybullet_data, spec, home, n_cameras, cameras, image_size, fov_deg, camera_distance,
+               n_markers, marker_ids, marker_size, layout, dictionary, focal_err, pp_err, seed, floor):
+        cid = self._cid
+        path = spec.urdf if os.path.isabs(spec.urdf) else os.path.join(pybullet_data.getDataPath(), spec.urdf)
+        try:
+            self._robot = p.loadURDF(path, useFixedBase=True, physicsClientId=cid)
+        except p.error:
+            raise DVSError(f"{path}: PyBullet could not load this URDF") from None
+        self._joints, self._ee = self._chain(p, spec.ee_link)
+        n = len(self._joints)
+        lim = []
+        for j in self._joints:
+            info = p.getJointInfo(self._robot, j, physicsClientId=cid)
+            lo, hi = float(info[8]), float(info[9])
+            if hi < lo:  # continuous joint: PyBullet reports (0, -1)
+                lo, hi = -np.pi, np.pi
+            lim.append((lo, hi))
+        self.joint_limits = np.array(lim).reshape(n, 2)
+        if home is None:
+            home = spec.home if spec.home is not None else np.zeros(n)
+        home = np.asarray(home, dtype=np.float64).reshape(-1)
+        if home.shape != (n,):
+            raise DVSError(f"home must have shape ({n},) for this robot, found {home.shape}")
+        self.home = np.clip(home, self.joint_limits[:, 0], self.joint_limits[:, 1])
+        spread = np.broadcast_to(np.asarray(spec.spread, dtype=np.float64), (n,)).copy()
+        self.spread = spread
+        # other movable joints (fingers) open and fixed
+        for j in range(p.getNumJoints(self._robot, physicsClientId=cid)):
+            info = p.getJointInfo(self._robot, j, physicsClientId=cid)
+            if j not in self._joints and info[2] == p.JOINT_PRISMATIC:
+                p.resetJointState(self._robot, j, float(info[9]), physicsClientId=cid)
+
+        if floor:
+            vs = p.createVisualShape(p.GEOM_BOX, halfExtents=[2.0, 2.0, 0.005], rgbaColor=[0.55, 0.55, 0.52, 1],
+                                     physicsClientId=cid)
+            p.createMultiBody(0, -1, vs, [0.0, 0.0, -0.005], physicsClientId=cid)
+
+        # marker geometry
+        if marker_ids is None:
+            marker_ids = list(range(int(n_markers)))
+        marker_ids = [int(i) for i in marker_ids]
+        if len(marker_ids) < 1 or len(set(marker_ids)) != len(marker_ids):
+            raise DVSError(f"marker ids must be distinct and at least one, found {marker_ids}")
+        size = dictionary_size(dictionary)
+        if min(marker_ids) < 0 or max(marker_ids) >= size:
+            raise DVSError(f"marker ids must be in 0..{size - 1} for {dictionary}, found {marker_ids}")
+        if not marker_size > 0:
+            raise DVSError(f"marker size must be positive (metres), found {marker_size}")
+        self.marker_ids = marker_ids
+        self.dictionary = dictionary
+        self.marker_size = float(marker_size)
+        bits = dictionary_bits(dictionary) + 2  # data bits and the black frame
+        white_bits = 2  # white margin, in bits: wide enough that corner refinement never snaps to its outline
+        quad_half = self.marker_size / 2.0 * (bits + 2 * white_bits) / bits
+        cube_side = 2.0 * quad_half + 0.004
+        self._corners_local = marker_corners_local(self.marker_size)
+        self._detector = make_detector(dictionary)
+        self._mount = None
+        self._marker_bodies = []
+        self.T_ee_marker = np.zeros((0, 4, 4))
+
+        # cameras, looking at the mount at home
+        self.command_joints(self.home)
+        T_world_ee = self.T_world_ee()
+        target = T_world_ee[:3, 3] + T_world_ee[:3, :3] @ np.array([0, 0, spec.mount_offset])
+        if cameras is None:
+            c = int(n_cameras)
+            if not 1 <= c <= 16:
+                raise DVSError(f"cameras must be between 1 and 16, found {n_cameras}")
+            W, H = (int(x) for x in image_size)
+            cameras = default_cameras(c, target, camera_distance, W, H, fov_deg)
+        cameras = list(cameras)
+        for cam in cameras:
+            if cam.width < 16 or cam.height < 16:
+                raise DVSError(f"image size must be at least 16x16 px, found {cam.width}x{cam.height}")
+        self.cameras = cameras
+        s = self.supersample
+        self._proj = []
+        Ks = []
+        for cam in cameras:
+            proj = projection_from_intrinsics(cam.intrinsics(), cam.width, cam.height, s)
+            self._proj.append(proj)
+            Ks.append(intrinsics_from_projection(proj, cam.width, cam.height, s))  # == cam.intrinsics()
+        self.true_intrinsics = np.stack(Ks)
+        self.true_T_cam_world = np.stack([np.asarray(cam.T_cam_world, dtype=np.float64) for cam in cameras])
+        self._view = [view_matrix(T) for T in self.true_T_cam_world]
+        self.image_size = np.array([[cam.width, cam.height] for cam in cameras], dtype=np.float64)
+        self.nominal_intrinsics = nominal_intrinsics(self.true_intrinsics, focal_err, pp_err, seed)
+
+        # markers: by default on a cube whose middle face looks at the cameras (at home)
+        use_cube = layout is None
+        if use_cube:
+            eyes = np.stack([np_inv(T)[:3, 3] for T in self.true_T_cam_world])
+            to_cams = (eyes - target) / np.linalg.norm(eyes - target, axis=1, keepdims=True)
+            front_ee = T_world_ee[:3, :3].T @ to_cams.mean(0)
+            layout = cube_layout(len(marker_ids), cube_side, spec.mount_offset, front_ee)
+        layout = np.asarray(layout, dtype=np.float64)
+        if layout.shape != (len(marker_ids), 4, 4):
+            raise DVSError(f"layout must have shape ({len(marker_ids)}, 4, 4) (T_ee_marker per marker), found {layout.shape}")
+        self.T_ee_marker = layout
+        if use_cube:
+            self._mount = self._make_mount(p, cube_side, spec.mount_offset, cube_axes(front_ee))
+        import cv2
+
+        with tempfile.TemporaryDirectory(prefix="dvs-markers-") as tmp:
+            for mid in marker_ids:
+                img = marker_image(mid, bit_px=16, dictionary=dictionary, white_bits=white_bits)
+                fn = os.path.join(tmp, f"marker{mid}.png")
+                cv2.imwrite(fn, cv2.cvtColor(img, cv2.COLOR_GRAY2BGR))
+                tex = p.loadTexture(fn, physicsClientId=cid)
+                vs = p.createVisualShape(p.GEOM_MESH, physicsClientId=cid, **_quad_mesh(quad_half))
+                body = p.createMultiBody(0, -1, vs, [0, 0, 0], physicsClientId=cid)
+                p.changeVisualShape(body, -1, textureUniqueId=tex, rgbaColor=[1, 1, 1, 1], physicsClientId=cid)
+                self._marker_bodies.append(body)
+        self.command_joints(self.home)
+        self._last: _Render | None = None
+
+    def _make_mount(self, p, cube_side: float, offset: float, R_ee_cube: np.ndarray) -> int:
+        """The grey cube that carries the markers, on a stalk from the link origin (one body, posed like the link)."""
+        stalk = max(offset - cube_side / 2.0, 1e-3)
+        vs = p.createVisualShapeArray(
+            shapeTypes=[p.GEOM_BOX, p.GEOM_CYLINDER], halfExtents=[[cube_side / 2.0] * 3, [0, 0, 0]],
+            radii=[0, 0.015], lengths=[0, stalk], visualFramePositions=[[0, 0, offset], [0, 0, stalk / 2.0]],
+            visualFrameOrientations=[_R_to_quat_xyzw(R_ee_cube), [0, 0, 0, 1]],
+            rgbaColors=[[0.35, 0.35, 0.38, 1], [0.3, 0.3, 0.3, 1]], physicsClientId=self._cid)
+        return p.createMultiBody(0, -1, vs, [0, 0, 0], physicsClientId=self._cid)
+
+    def _chain(self, p, ee_link: str):
+        cid = self._cid
+        names = {}
+        parents = {}
+        for j in range(p.getNumJoints(self._robot, physicsClientId=cid)):
+            info = p.getJointInfo(self._robot, j, physicsClientId=cid)
+            names[info[12].decode()] = j
+            parents[j] = info[16]
+        if ee_link not in names:
+            raise DVSError(f"link '{ee_link}' is not in the URDF; its links are {', '.join(sorted(names))}")
+        ee = names[ee_link]
+        chain = []
+        j = ee
+        while j >= 0:
+            info = p.getJointInfo(self._robot, j, physicsClientId=cid)
+            if info[2] in (p.JOINT_REVOLUTE, p.JOINT_PRISMATIC):
+                chain.append(j)
+            j = parents[j]
+        if not chain:
+            raise DVSError(f"link '{ee_link}' has no movable joint between it and the base")
+        return chain[::-1], ee
+
+    # ----------------------------------------------------------------- the Robot interface
+    @property
+    def n_joints(self) -> int:
+        return len(self._joints)
+
+    @property
+    def n_cameras(self) -> int:
+        return len(self.cameras)
+
+    @property
+    def n_features(self) -> int:
+        return CORNERS_PER_MARKER * len(self.marker_ids)
+
+    def read_joints(self) -> np.ndarray:
+        """(n,) joint positions read back from the simulator (perfect encoders)."""
+        p = self._p
+        return np.array([p.getJointState(self._robot, j, physicsClientId=self._cid)[0] for j in self._joints])
+
+    def command_joints(self, q) -> None:
+        """Move to joints q (n,) at once (kinematic: no dynamics, no collisions)."""
+        q = np.asarray(q, dtype=np.float64).reshape(-1)
+        if q.shape != (self.n_joints,):
+            raise DVSError(f"joints must have shape ({self.n_joints},), found {q.shape}")
+        if not np.isfinite(q).all():
+            raise DVSError("joints must be finite")
+        p = self._p
+        for j, x in zip(self._joints, q):
+            p.resetJointState(self._robot, j, float(x), physicsClientId=self._cid)
+        T_world_ee = self.T_world_ee()
+        if self._mount is not None:
+            p.resetBasePositionAndOrientation(self._mount, T_world_ee[:3, 3].tolist(), _R_to_quat_xyzw(T_world_ee[:3, :3]),
+                                              physicsClientId=self._cid)
+        for body, T_ee_marker in zip(self._marker_bodies, self.T_ee_marker):
+            T = T_world_ee @ T_ee_marker
+            p.resetBasePositionAndOrientation(body, T[:3, 3].tolist(), _R_to_quat_xyzw(T[:3, :3]), physicsClientId=self._cid)
+        self._last = None
+
+    # ----------------------------------------------------------------- the CameraRig interface
+    def render(self) -> np.ndarray:
+        """Render every camera at the current joints -> (c, H, W, 3) uint8 RGB (all cameras the same size)."""
+        import cv2
+
+        p = self._p
+        s = self.supersample
+        images, segs = [], []
+        for cam, view, proj in zip(self.cameras, self._view, self._proj):
+            W, H = cam.width, cam.height
+            _, _, rgba, _, seg = p.getCameraImage(
+                W * s, H * s, view, proj, lightDirection=[0.4, -0.3, 1.0], shadow=0, lightAmbientCoeff=0.6,
+                lightDiffuseCoeff=0.45, lightSpecularCoeff=0.0, renderer=p.ER_TINY_RENDERER, physicsClientId=self._cid)
+            rgb = np.asarray(rgba, dtype=np.uint8).reshape(H * s, W * s, 4)[..., :3]
+            if s > 1:
+                rgb = cv2.resize(rgb, (W, H), interpolation=cv2.INTER_AREA)
+            images.append(rgb)
+            segs.append(np.asarray(seg, dtype=np.int32).reshape(H * s, W * s))
+        if len({im.shape for im in images}) != 1:
+            images_arr = np.empty(len(images), dtype=object)
+            images_arr[:] = images
+        else:
+            images_arr = np.stack(images)
+        self._last = _Render(images_arr, segs, self.read_joints())
+        return images_arr
+
+    def detect(self, images) -> np.ndarray:
+        """(c, H, W, 3) images -> (c, m, 2) detected corner pixels, NaN where not found."""
+        return np.stack([detect_markers(im, self.marker_ids, self._detector) for im in images])
+
+    def observe(self) -> np.ndarray:
+        """Render and detect: (c, m, 2) pixels, NaN where not found. The images stay in ``last_images``."""
+        return self.detect(self.render())
+
+    @property
+    def last_images(self):
+        return None if self._last is None else self._last.images
+
+    # ----------------------------------------------------------------- true geometry
+    def T_world_ee(self) -> np.ndarray:
+        """(4, 4) pose of the end-effector link frame at the current joints (from PyBullet's link state)."""
+        st = self._p.getLinkState(self._robot, self._ee, computeForwardKinematics=True, physicsClientId=self._cid)
+        return np_T(_quat_xyzw_to_R(st[5]), np.asarray(st[4], dtype=np.float64))
+
+    def marker_corners_world(self, q=None) -> np.ndarray:
+        """(m, 3) true world positions of the marker corners at joints q (n,) (default: the current joints)."""
+        if q is not None:
+            keep = self.read_joints()
+            self.command_joints(q)
+            try:
+                return self.marker_corners_world()
+            finally:
+                self.command_joints(keep)
+        T_world_marker = self.T_world_ee() @ self.T_ee_marker  # (K, 4, 4)
+        p = np.einsum("kij,lj->kli", T_world_marker[:, :3, :3], self._corners_local) + T_world_marker[:, None, :3, 3]
+        return p.reshape(-1, 3)
+
+    def marker_normals_world(self) -> np.ndarray:
+        """(K, 3) outward unit normals of the markers at the current joints."""
+        return -(self.T_world_ee()[:3, :3] @ self.T_ee_marker[:, :3, 2].T).T
+
+    def true_pixels(self, q=None, mask: bool = True) -> np.ndarray:
+        """(c, m, 2) analytic projection of the true corners at joints q with the true cameras.
+
+        With ``mask`` (default), NaN where the marker is not ``visibility()``-visible (needs a render at the
+        current joints, made here if missing); without, every corner in front of the camera is projected.
+        """
+        if q is not None:
+            keep = self.read_joints()
+            self.command_joints(q)
+            try:
+                return self.true_pixels(mask=mask)
+            finally:
+                self.command_joints(keep)
+        uv, z = project_points(self.true_intrinsics, self.true_T_cam_world, self.marker_corners_world())
+        uv[~(z > 0)] = np.nan
+        if mask:
+            vis = np.repeat(self.visibility(), CORNERS_PER_MARKER, axis=1)
+            uv[~vis] = np.nan
+        return uv
+
+    def visibility(self) -> np.ndarray:
+        """(c, K) bool: marker k is in view of camera i at the current joints, meaning all of
+
+        * its four corners project inside the image (2 px margin) in front of the camera,
+        * it faces the camera: angle between its outward normal and the ray to the camera < max_facing_deg,
+        * its shortest projected side is >= min_side_px,
+        * nothing hides it: >= 99% of the (super-sampled) pixels of the black square and half its white margin
+          show the marker in the renderer's segmentation mask.
+        """
+        import cv2
+
+        if self._last is None or not np.array_equal(self._last.q, self.read_joints()):
+            self.render()
+        s = self.supersample
+        p_world = self.marker_corners_world()
+        uv, z = project_points(self.true_intrinsics, self.true_T_cam_world, p_world)
+        K = len(self.marker_ids)
+        uvk = uv.reshape(len(self.cameras), K, 4, 2)
+        normals = self.marker_normals_world()
+        centres = p_world.reshape(K, 4, 3).mean(1)
+        vis = np.zeros((len(self.cameras), K), dtype=bool)
+        cos_max = np.cos(np.radians(self.max_facing_deg))
+        bits = dictionary_bits(self.dictionary) + 2
+        grow = 1.0 + 2.0 * 1.0 / bits  # black square plus one white bit on each side
+        for i, cam in enumerate(self.cameras):
+            eye = np_inv(self.true_T_cam_world[i])[:3, 3]
+            for k in range(K):
+                pts = uvk[i, k]
+                if not (z.reshape(-1, K, 4)[i, k] > 0).all() or not np.isfinite(pts).all():
+                    continue
+                if (pts < 2).any() or (pts[:, 0] > cam.width - 3).any() or (pts[:, 1] > cam.height - 3).any():
+                    continue
+                ray = eye - centres[k]
+                if normals[k] @ ray / np.linalg.norm(ray) < cos_max:
+                    continue
+                if np.linalg.norm(pts - np.roll(pts, 1, 0), axis=1).min() < self.min_side_px:
+                    continue
+                # occlusion test in the super-sampled segmentation; hi-res pixel = s * uv + (s - 1) / 2
+                c0 = pts.mean(0)
+                poly = (s * (c0 + grow * (pts - c0)) + (s - 1) / 2.0) * 16.0
+                mask = np.zeros_like(self._last.segmentation[i], dtype=np.uint8)
+                cv2.fillConvexPoly(mask, np.rint(poly).astype(np.int32), 1, lineType=cv2.LINE_8, shift=4)
+                inside = mask.astype(bool)
+                if inside.sum() == 0:
+                    continue
+                seen = (self._last.segmentation[i][inside] == self._marker_bodies[k]).mean()
+                vis[i, k] = seen >= 0.99
+        return vis
+
+    # ----------------------------------------------------------------- housekeeping
+    def close(self) -> None:
+        if getattr(self, "_cid", None) is not None:
+            try:
+                self._p.disconnect(physicsClientId=self._cid)
+            except Exception:
+                pass
+            self._cid = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def __del__(self):
+        self.close()
+
+
+def _quad_mesh(half: float) -> dict:
+    """A textured square of side 2 half in its z = 0 plane, facing -z, as createVisualShape mesh arguments.
+
+    Texture coordinates: image column -> u, image row -> 1 - v (PyBullet's v = 0 is the image's bottom row,
+    measured); the image's top-left corner sits at (-half, -half), i.e. x right, y down as in the marker frame.
+    """
+    N = 4  # a small grid rather than 2 triangles: keeps texture interpolation well-behaved at grazing angles
+    g = np.linspace(-half, half, N + 1)
+    verts, uvs = [], []
+    for i in range(N + 1):  # rows, top (y = -half) to bottom
+        for j in range(N + 1):
+            verts.append([g[j], g[i], 0.0])
+            uvs.append([j / N, 1.0 - i / N])
+    idx = []
+    for i in range(N):
+        for j in range(N):
+            a = i * (N + 1) + j
+            b, c, d = a + 1, a + N + 1, a + N + 2
+            # counter-clockwise seen from -z (the front): (a, b, c) goes x+ then y+, whose cross product is +z,
+            # so list (a, c, b) to make the front face point at -z
+            idx += [a, c, b, b, c, d]
+    return dict(vertices=verts, indices=idx, uvs=uvs, normals=[[0.0, 0.0, -1.0]] * len(verts))
+
+
+def default_cameras(c: int, target, distance: float = 1.0, width: int = 640, height: int = 480, fov_deg: float = 45.0,
+                    elevation_deg: float = 25.0) -> list:
+    """c cameras on an arc in front of the robot (seen from its base), ``distance`` from ``target``, looking at it.
+
+    The arc's centre is the horizontal direction from the base (world origin) to the target; the cameras are
+    spread over +-40 deg (c = 2), wider for more cameras, at ``elevation_deg`` above the target.
+    """
+    target = np.asarray(target, dtype=np.float64)
+    az0 = np.arctan2(target[1], target[0]) if np.hypot(target[0], target[1]) > 1e-3 else 0.0
+    half = np.radians(min(40.0 + 15.0 * max(c - 2, 0), 150.0))
+    az = az0 + (np.linspace(-half, half, c) if c > 1 else np.array([np.radians(20.0)]))
+    el = np.radians(elevation_deg)
+    out = []
+    for a in az:
+        eye = target + distance * np.array([np.cos(el) * np.cos(a), np.cos(el) * np.sin(a), np.sin(el)])
+        out.append(CameraSpec.looking_at(eye, target, width=width, height=height, fov_deg=fov_deg))
+    return out
+
+
+def nominal_intrinsics(K4: np.ndarray, focal_error: float = 0.02, pp_error: float = 3.0, seed: int = 0) -> np.ndarray:
+    """Factory intrinsics (c, 4): true focal lengths scaled by (1 +- focal_error) (one random sign per camera,
+    the same for fx and fy) and the principal point moved by ``pp_error`` px in a random direction."""
+    rng = np.random.default_rng([int(seed), 7919])
+    K4 = np.asarray(K4, dtype=np.float64)
+    out = K4.copy()
+    sign = rng.choice([-1.0, 1.0], size=len(K4))
+    ang = rng.uniform(0, 2 * np.pi, size=len(K4))
+    out[:, 0] *= 1.0 + sign * focal_error
+    out[:, 1] *= 1.0 + sign * focal_error
+    out[:, 2] += pp_error * np.cos(ang)
+    out[:, 3] += pp_error * np.sin(ang)
+    return out
+
+
+def make_cell(env: str = "ur5", **kw) -> PyBulletCell:
+    """``PyBulletCell(env, **kw)``."""
+    return PyBulletCell(env, **kw)
+
+
+# ---------------------------------------------------------------------------------------------------
+# data collection
+
+
+def collect_dataset(cell: PyBulletCell, samples: int, *, seed: int = 0, spread=None, home=None,
+                    images_dir: str | None = None, progress=None, floor_clearance: float = 0.02) -> dict:
+    """Random joint actions around home -> the arrays of a dataset file (``durablevs.data`` format) plus truth.
+
+    Keys: ``joints`` (T, n), ``pixels`` (T, c, m, 2) detections (NaN = not found), ``actions`` (T-1, n),
+    ``image_size`` (c, 2), ``intrinsics`` (c, 4) *nominal*; for evaluation ``true_pixels`` (T, c, m, 2)
+    (analytic projection, NaN where the marker is not ``visibility()``-visible), ``true_p_world`` (T, m, 3),
+    ``true_intrinsics`` (c, 4), ``true_T_cam_world`` (c, 4, 4), ``marker_ids`` (K,).
+
+    Draws whose markers are lost in every camera, or that put a marker corner below ``floor_clearance``
+    (z, metres), are redrawn. With ``images_dir`` every image is saved as ``sample{t:04d}_cam{i}.png`` and
+    the detections of sample 0 are drawn over its images in ``overlay.png`` (green: detected, red: true).
+    """
+    import cv2
+
+    from ..collection import any_feature_seen, collect
+
+    true_pixels, true_p = [], []
+
+    def accept(q, pix):
+        return any_feature_seen(q, pix) and cell.marker_corners_world()[:, 2].min() > floor_clearance
+
+    def on_sample(t, q, pix):
+        true_pixels.append(cell.true_pixels())
+        true_p.append(cell.marker_corners_world())
+        if images_dir is not None:
+            for i, im in enumerate(cell.last_images):
+                cv2.imwrite(os.path.join(images_dir, f"sample{t:04d}_cam{i}.png"), im[..., ::-1])
+            if t == 0:
+                cv2.imwrite(os.path.join(images_dir, "overlay.png"), overlay(cell.last_images, pix, true_pixels[-1]))
+
+    if images_dir is not None and not os.path.isdir(images_dir):
+        os.makedirs(images_dir)
+    got = collect(cell, samples, home=cell.home if home is None else home,
+                  spread=cell.spread if spread is None else spread, seed=seed, accept=accept,
+                  on_sample=on_sample, progress=progress)
+    return {
+        "joints": got.joints,
+        "pixels": got.pixels,
+        "actions": got.actions,
+        "image_size": cell.image_size.copy(),
+        "intrinsics": cell.nominal_intrinsics.copy(),
+        "true_pixels": np.stack(true_pixels),
+        "true_p_world": np.stack(true_p),
+        "true_intrinsics": cell.true_intrinsics.copy(),
+        "true_T_cam_world": cell.true_T_cam_world.copy(),
+        "marker_ids": np.asarray(cell.marker_ids, dtype=np.float64),
+        "redrawn": np.asarray(float(got.rejected)),
+    }
+
+
+def overlay(images, pixels: np.ndarray, true_pixels: np.ndarray | None = None) -> np.ndarray:
+    """Cameras side by side (BGR, for cv2.imwrite) with detections (green circles, marker id) and true
+    projections (red crosses). images (c, H, W, 3) RGB, pixels / true_pixels (c, m, 2)."""
+    import cv2
+
+    tiles = []
+    for i, im in enumerate(images):
+        bgr = np.ascontiguousarray(im[..., ::-1]).copy()
+        if true_pixels is not None:
+            for u, v in true_pixels[i]:
+                if np.isfinite(u):
+                    cv2.drawMarker(bgr, (int(round(u)), int(round(v))), (0, 0, 255), cv2.MARKER_CROSS, 9, 1)
+        for j, (u, v) in enumerate(pixels[i]):
+            if np.isfinite(u):
+                cv2.circle(bgr, (int(round(u)), int(round(v))), 4, (0, 200, 0), 1)
+                if j % CORNERS_PER_MARKER == 0:
+                    cv2.putText(bgr, str(j // CORNERS_PER_MARKER), (int(u) + 5, int(v) - 5), cv2.FONT_HERSHEY_SIMPLEX,
+                                0.5, (0, 160, 0), 1)
+        cv2.putText(bgr, f"camera {i}", (10, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (40, 40, 40), 1)
+        tiles.append(bgr)
+    return np.concatenate(tiles, axis=1)
