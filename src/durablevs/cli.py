@@ -59,6 +59,12 @@ def _default(o):
 
 
 def main(argv=None) -> int:
+    import os
+
+    # the model's problems are small: one thread avoids oversubscription and spin-waits on a shared CPU
+    import torch
+
+    torch.set_num_threads(int(os.environ.get("DVS_THREADS", "1")))
     try:
         parser = build_parser()
         args = parser.parse_args(argv)

@@ -1,0 +1,309 @@
+"""Learning: the paper's three subroutines, each a least-squares problem that frees some parameters.
+
+Index letters: T samples, n joints, m features, c cameras.
+
+=====  ==============================================  ==============================================
+stage  free                                            data
+=====  ==============================================  ==============================================
+a      cameras (K, T_cam_world), structure p_ee,       pixels
+       per-sample poses T_world_ee (Schur blocks)
+b      base pose, DH table, ee offset G                joints, stage-a poses (measured on the features)
+c      DH table, p_ee, K, T_cam_world                  joints, pixels
+=====  ==============================================  ==============================================
+
+Methods: ``dvs`` (a, b, c), ``nofull`` (a, b), ``onlyfull`` (c from a default start: the triangulated
+cameras and structure, and the paper code's all-zero DH table), ``lbfgs`` (a, b, c, each with the
+paper's L-BFGS instead of Levenberg-Marquardt, from the same initialisations).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+import torch
+
+from .data import Dataset
+from .errors import DVSError
+from .geometry import make_T, np_inv
+from .init import initialise_by_triangulation
+from .kin_init import _points_residual, axes_to_dh, fit_poe
+from .model import GAUGE, DVSModel, Params, cameras, fk, predict, structure
+from .solvers import RobustKernel, Var, lbfgs_minimize, levenberg_marquardt
+
+Tensor = torch.Tensor
+METHODS = ("dvs", "nofull", "onlyfull", "lbfgs")
+SCALE_WEIGHT = 1e4  # weight of the scale-gauge residual (pixels per model unit); it pins a null direction
+# Weak prior on the DH link offsets d_2..d_{n-1}, per model unit of d, in each stage's residual units.
+# Between (nearly) parallel axes the common normal may slide along the axes (d_i + s, d_{i+1} - s) at
+# almost no cost; without a prior LM drifts along that valley for ever. The weights are tiny next to the
+# data (a d of 0.1 unit costs 0.05 px in stage c), so they only choose a point in the valley.
+D_PRIOR = {"b": 1e-4, "c": 0.5}
+
+
+@dataclass
+class LearnResult:
+    model: DVSModel
+    stages: list = field(default_factory=list)  # per stage: dict(name, cost, iterations, seconds)
+    seconds: float = 0.0
+    train_error: dict = field(default_factory=dict)
+
+
+def dh_free_mask(n: int) -> Tensor:
+    """(n, 4) bool: gauge-fixed entries are theta_1, d_1 and the whole last row."""
+    free = torch.ones(n, 4, dtype=torch.bool)
+    free[0, 0] = free[0, 1] = False
+    free[n - 1] = False
+    return free
+
+
+def pixel_residual(uv: Tensor, front: Tensor, depth: Tensor, obs_uv: Tensor, obs: Tensor, K: Tensor) -> Tensor:
+    """Masked pixel residuals (T, c*m*2).
+
+    uv (T, c, m, 2) predicted, obs_uv (T, c, m, 2) with NaN replaced by 0, obs (T, c, m) float 0/1.
+    An observed feature predicted at or behind its camera gets the cheirality residual
+    f * (1 - depth) on both coordinates instead of a meaningless projection: it pulls the point to the
+    front and vanishes as it gets there.
+    """
+    r = uv - obs_uv
+    behind = (~front)[..., None].expand_as(r)
+    fxy = K[:, None, :2].expand_as(r)
+    pen = fxy * (1.0 - depth)[..., None].clamp_min(0.0) + 1.0
+    r = torch.where(behind, pen, r)
+    r = r * obs[..., None]
+    return r.reshape(r.shape[0], -1)
+
+
+def _tensors(ds: Dataset):
+    obs = torch.as_tensor(ds.observed.astype(np.float64))
+    uv = torch.as_tensor(np.nan_to_num(ds.pixels))
+    return uv, obs
+
+
+def nominal_intrinsics(ds: Dataset) -> np.ndarray:
+    """The dataset's nominal intrinsics; without them a guess from the image size (60 deg horizontal FOV)."""
+    if ds.intrinsics is not None:
+        return ds.intrinsics.copy()
+    if ds.image_size is not None:
+        W, H = ds.image_size[:, 0], ds.image_size[:, 1]
+        f = W / (2 * np.tan(np.radians(30)))
+        return np.stack([f, f, (W - 1) / 2, (H - 1) / 2], 1)
+    raise DVSError("the dataset has neither 'intrinsics' (c, 4) nor 'image_size' (c, 2); one is needed to start learning")
+
+
+# ---------------------------------------------------------------------------------------------------
+# stages
+
+
+def stage_a(ds: Dataset, solver, robust, log, max_iter=100):
+    """Cameras + structure + per-sample poses from pixels only. World = reference camera, scale = baseline."""
+    K0 = nominal_intrinsics(ds)
+    init = initialise_by_triangulation(ds.pixels, K0)
+    for line in init.log:
+        log(f"  init: {line}")
+    uv, obs = _tensors(ds)
+    obs = obs * torch.as_tensor(init.sample_ok, dtype=torch.float64)[:, None, None]
+    obs = obs * torch.as_tensor(init.camera_ok, dtype=torch.float64)[None, :, None]
+    c = ds.c
+    cam_free = torch.ones(c, 6, dtype=torch.bool)
+    cam_free[init.ref_camera] = False
+    cam_free[~torch.as_tensor(init.camera_ok)] = False
+    K_free = torch.as_tensor(init.camera_ok)[:, None].expand(c, 4).clone()
+    others = [k for k in np.flatnonzero(init.camera_ok) if k != init.ref_camera]
+    s_cam = others[0]
+    s0 = float(np.linalg.norm(init.T_cam_world[s_cam][:3, 3]))
+    gl = {
+        "K": Var(torch.as_tensor(init.K), free=K_free),
+        "T_cam_world": Var(torch.as_tensor(init.T_cam_world), "se3_left", free=cam_free),
+        "p_ee": Var(torch.as_tensor(init.p_ee)),
+    }
+    bl = {"T_world_ee": Var(torch.as_tensor(init.T_world_ee), "se3_right")}
+
+    def res(v):
+        uvp, front, depth = cameras(structure(v["T_world_ee"], v["p_ee"]), v["K"], v["T_cam_world"])
+        r = pixel_residual(uvp, front, depth, uv, obs, v["K"])
+        rg = SCALE_WEIGHT * (v["T_cam_world"][s_cam, :3, 3].norm() - s0)
+        return r, rg.reshape(1)
+
+    out = solver(res, gl, bl, robust=robust, max_iter=max_iter, ftol=1e-9)
+    return out, init, obs
+
+
+def stage_b(q: np.ndarray, T_world_ee: np.ndarray, p_ee: np.ndarray, ok: np.ndarray, solver, log, max_iter=100):
+    """Base + DH (+ constant ee offset G) from joints and stage-a poses, starting from the POE axis fit."""
+    qn, Tn_ = q[ok], T_world_ee[ok]
+    # measure pose error on the structure's extent (centred feature points)
+    pts = p_ee - p_ee.mean(0)
+    pts = np.concatenate([pts, p_ee.mean(0, keepdims=True)])
+    w, p, M, q_ref, rms, inl = fit_poe(qn, Tn_, p_ee)
+    log(f"  init: POE axis fit rms {rms:.3g} (model units), {int((~inl).sum())} of {len(inl)} stage-a poses "
+        "rejected as inconsistent with any kinematic chain")
+    qn, Tn_ = qn[inl], Tn_[inl]
+    T_base, dh, T_world_n_ref = axes_to_dh(w, p, q_ref)
+    G = np_inv(T_world_n_ref) @ M  # ee frame of stage a, in DH frame n
+    n = q.shape[1]
+    gl = {
+        "T_world_base": Var(torch.as_tensor(T_base), "se3_right"),
+        "dh": Var(torch.as_tensor(dh), free=dh_free_mask(n)),
+        "G": Var(torch.as_tensor(G), "se3_right"),
+    }
+    q_t = torch.as_tensor(qn)
+    T_obs = torch.as_tensor(Tn_)
+    pts_t = torch.as_tensor(p_ee)
+
+    def res(v):
+        r = _points_residual(fk(q_t, v["T_world_base"], v["dh"]) @ v["G"], T_obs, pts_t)
+        return r, D_PRIOR["b"] * v["dh"][1:-1, 1]
+
+    out = solver(res, gl, None, group=3, max_iter=max_iter, ftol=1e-6)
+    return out
+
+
+def intrinsics_prior_weights(ds: Dataset, rel_focal: float, rel_centre: float):
+    """Per-entry weights (c, 4) of the prior pulling K to the nominal values, in pixels per pixel:
+    a focal length off by rel_focal * f (or a principal point off by rel_centre * image size) costs as
+    much as one pixel of residual. None when the dataset has no nominal intrinsics."""
+    if ds.intrinsics is None or rel_focal <= 0:
+        return None
+    K0 = ds.intrinsics
+    size = ds.image_size if ds.image_size is not None else 2 * K0[:, 2:]
+    return np.concatenate([1.0 / (rel_focal * K0[:, :2]), 1.0 / (rel_centre * size)], 1)
+
+
+def stage_c(q: np.ndarray, ds: Dataset, P: Params, solver, robust, max_iter=100, free=None, k_prior=None):
+    """Full model from joints to pixels. ``free``: which groups to free (default all but the base).
+
+    k_prior: optional (c, 4) weights of a Gaussian prior of K around the dataset's nominal intrinsics."""
+    uv, obs = _tensors(ds)
+    q_t = torch.as_tensor(q)
+    n = q.shape[1]
+    free = free or {"dh", "p_ee", "K", "T_cam_world"}
+    gl = {
+        "T_world_base": Var(P.T_world_base.clone(), "se3_right", free=torch.zeros(6, dtype=torch.bool)),
+        "dh": Var(P.dh.clone(), free=dh_free_mask(n) if "dh" in free else torch.zeros(n, 4, dtype=torch.bool)),
+        "p_ee": Var(P.p_ee.clone(), free=None if "p_ee" in free else torch.zeros_like(P.p_ee, dtype=torch.bool)),
+        "K": Var(P.K.clone(), free=None if "K" in free else torch.zeros_like(P.K, dtype=torch.bool)),
+        "T_cam_world": Var(P.T_cam_world.clone(), "se3_left",
+                           free=None if "T_cam_world" in free else torch.zeros(P.K.shape[0], 6, dtype=torch.bool)),
+    }
+    gl = {k: v for k, v in gl.items() if v.free is None or bool(v.free.any())}
+    fixed = {"T_world_base": P.T_world_base, "dh": P.dh, "p_ee": P.p_ee, "K": P.K, "T_cam_world": P.T_cam_world}
+    scale_free = "T_cam_world" in free
+    s0 = float(P.T_cam_world[0, :3, 3].norm())
+    kp = None if k_prior is None else torch.as_tensor(k_prior)
+    K_nom = None if k_prior is None else torch.as_tensor(ds.intrinsics)
+
+    def res(v):
+        a = {**fixed, **v}
+        uvp, front, depth = predict(q_t, a["T_world_base"], a["dh"], a["p_ee"], a["K"], a["T_cam_world"])
+        r = pixel_residual(uvp, front, depth, uv, obs, a["K"])
+        rg = D_PRIOR["c"] * a["dh"][1:-1, 1]
+        if kp is not None:
+            rg = torch.cat([rg, ((a["K"] - K_nom) * kp).reshape(-1)])
+        if scale_free:
+            # scale gauge: camera 0's optical centre stays at distance s0 from the world origin
+            rg = torch.cat([rg, (SCALE_WEIGHT * (a["T_cam_world"][0, :3, 3].norm() - s0)).reshape(1)])
+        return r, rg
+
+    out = solver(res, gl, None, robust=robust, max_iter=max_iter, ftol=1e-9)
+    vals = {**fixed, **out.values}
+    return out, Params(vals["T_world_base"], vals["dh"], vals["p_ee"], vals["K"], vals["T_cam_world"])
+
+
+def to_base_gauge(T_world_base: np.ndarray, dh: np.ndarray, p_ee: np.ndarray, K: np.ndarray, T_cam_world: np.ndarray) -> Params:
+    """Re-express a model so that world = base frame and |camera 0 centre| = 1 (the documented gauge)."""
+    T_cam = np.einsum("cij,jk->cik", T_cam_world, T_world_base)
+    s = 1.0 / max(np.linalg.norm(T_cam[0, :3, 3]), 1e-12)
+    dh = dh.copy()
+    dh[:, 1:3] *= s
+    T_cam = T_cam.copy()
+    T_cam[:, :3, 3] *= s
+    t = lambda x: torch.as_tensor(np.asarray(x, dtype=np.float64))  # noqa: E731
+    return Params(t(np.eye(4)), t(dh), t(p_ee * s), t(K), t(T_cam))
+
+
+def default_params(n: int, ds: Dataset, init) -> Params:
+    """The ``onlyfull`` start: triangulated cameras and structure, all-zero DH, base at the ee centroid."""
+    T_world_base = np.eye(4)
+    ok = init.sample_ok
+    T_world_base[:3, 3] = init.T_world_ee[ok, :3, 3].mean(0)
+    return to_base_gauge(T_world_base, np.zeros((n, 4)), init.p_ee, init.K, init.T_cam_world)
+
+
+# ---------------------------------------------------------------------------------------------------
+
+
+def error_stats(pred: np.ndarray, pixels: np.ndarray) -> dict:
+    """Pixel error over observed features: pred, pixels (T, c, m, 2). Predicted-behind counts as missing."""
+    obs = np.isfinite(pixels).all(-1)
+    e = np.linalg.norm(pred - pixels, axis=-1)[obs]
+    behind = int((~np.isfinite(e)).sum())
+    e = np.where(np.isfinite(e), e, np.nan)
+    if e.size == 0:
+        return {"mean": float("nan"), "median": float("nan"), "p95": float("nan"), "count": 0, "behind_camera": 0}
+    return {"mean": float(np.nanmean(e)), "median": float(np.nanmedian(e)), "p95": float(np.nanpercentile(e, 95)),
+            "count": int(e.size), "behind_camera": behind}
+
+
+def learn(ds: Dataset, method: str = "dvs", seed: int = 0, log: Callable[[str], None] | None = None,
+          robust: str = "huber", robust_scale: float = 3.0, max_iter: int = 100,
+          intrinsics_prior: tuple[float, float] = (0.03, 0.02)) -> LearnResult:
+    """Learn a DVSModel from a dataset with ``joints`` (T, n) and ``pixels`` (T, c, m, 2)."""
+    if method not in METHODS:
+        raise DVSError(f"unknown method {method!r}; expected one of {', '.join(METHODS)}")
+    if ds.joints is None:
+        raise DVSError("learning needs 'joints' (T, n); learning from 'actions' alone is not available in this build")
+    log = log or (lambda s: None)
+    torch.manual_seed(seed)
+    rk = RobustKernel(robust, robust_scale)
+    solver = lbfgs_minimize if method == "lbfgs" else levenberg_marquardt
+    it_a = it_c = max_iter if method != "lbfgs" else 5000
+    it_b = 40 if method != "lbfgs" else 5000
+    t0 = time.perf_counter()
+    stages = []
+    q = ds.joints
+
+    def record(name, out, t):
+        stages.append({"stage": name, "cost": out.cost, "initial_cost": out.initial_cost, "iterations": out.iterations,
+                       "seconds": time.perf_counter() - t, "stop": out.reason})
+        log(f"stage {name}: cost {out.initial_cost:.4g} -> {out.cost:.4g} in {out.iterations} iterations "
+            f"({time.perf_counter() - t:.2f} s, {out.reason})")
+
+    if int(ds.observed.any(1).any(1).sum()) < 3:
+        raise DVSError("fewer than 3 samples observe any feature; nothing to learn from")
+    t = time.perf_counter()
+    out_a, init, _ = stage_a(ds, solver, rk, log, it_a)
+    if method != "onlyfull":
+        record("a (cameras + structure + poses)", out_a, t)
+        va = out_a.values
+        t = time.perf_counter()
+        out_b = stage_b(q, va["T_world_ee"].numpy(), va["p_ee"].numpy(), init.sample_ok, solver, log, it_b)
+        record("b (kinematics from poses)", out_b, t)
+        vb = out_b.values
+        G = vb["G"].numpy()
+        p_ee_n = va["p_ee"].numpy() @ G[:3, :3].T + G[:3, 3]
+        P = to_base_gauge(vb["T_world_base"].numpy(), vb["dh"].numpy(), p_ee_n, va["K"].numpy(), va["T_cam_world"].numpy())
+    else:
+        P = default_params(ds.n, ds, init)
+    if method != "nofull":
+        t = time.perf_counter()
+        kp = intrinsics_prior_weights(ds, *intrinsics_prior) if intrinsics_prior else None
+        out_c, P = stage_c(q, ds, P, solver, rk, it_c, k_prior=kp)
+        record("c (full model)", out_c, t)
+    model = DVSModel.from_params(P, gauge=GAUGE, image_size=ds.image_size)
+    pred = model.predict_np(q)
+    err = error_stats(pred, ds.pixels)
+    # learned pixel noise: RMS per coordinate with the degrees of freedom removed
+    obs = ds.observed
+    resid = (pred - ds.pixels)[obs]
+    p_eff = model.num_parameters() - 6 - 6 - 1 + 6 * 0
+    dof = max(1, 2 * int(obs.sum()) - p_eff)
+    sigma = float(np.sqrt(np.nansum(resid ** 2) / dof))
+    secs = time.perf_counter() - t0
+    model.meta = {"method": method, "seed": seed, "train_samples": int(ds.T), "train_error": err,
+                  "noise_sigma_px": sigma, "seconds": secs, "stages": stages}
+    log(f"learned in {secs:.2f} s: train error mean {err['mean']:.3f} px, median {err['median']:.3f}, "
+        f"p95 {err['p95']:.3f}; noise sigma {sigma:.3f} px")
+    return LearnResult(model, stages, secs, err)
