@@ -45,10 +45,13 @@ D_PRIOR = {"b": 1e-4, "c": 0.5}
 
 @dataclass
 class LearnResult:
+    """``joints``: the joints used for the training samples (inferred ones when learning from actions)."""
+
     model: DVSModel
     stages: list = field(default_factory=list)  # per stage: dict(name, cost, iterations, seconds)
     seconds: float = 0.0
     train_error: dict = field(default_factory=dict)
+    joints: np.ndarray | None = None
 
 
 def dh_free_mask(n: int) -> Tensor:
@@ -97,10 +100,23 @@ def nominal_intrinsics(ds: Dataset) -> np.ndarray:
 # stages
 
 
+def initialise_stage_a(pixels: np.ndarray, K0: np.ndarray, log):
+    """Triangulation when two cameras overlap; otherwise incremental structure from motion (one camera)."""
+    try:
+        return initialise_by_triangulation(pixels, K0)
+    except DVSError as e:
+        try:
+            from .sfm import initialise_by_sfm
+        except ModuleNotFoundError:
+            raise e from None
+        log(f"  init: {e}; using single-camera structure from motion")
+        return initialise_by_sfm(pixels, K0)
+
+
 def stage_a(ds: Dataset, solver, robust, log, max_iter=100):
     """Cameras + structure + per-sample poses from pixels only. World = reference camera, scale = baseline."""
     K0 = nominal_intrinsics(ds)
-    init = initialise_by_triangulation(ds.pixels, K0)
+    init = initialise_stage_a(ds.pixels, K0, log)
     for line in init.log:
         log(f"  init: {line}")
     uv, obs = _tensors(ds)
@@ -112,19 +128,28 @@ def stage_a(ds: Dataset, solver, robust, log, max_iter=100):
     cam_free[~torch.as_tensor(init.camera_ok)] = False
     K_free = torch.as_tensor(init.camera_ok)[:, None].expand(c, 4).clone()
     others = [k for k in np.flatnonzero(init.camera_ok) if k != init.ref_camera]
-    s_cam = others[0]
-    s0 = float(np.linalg.norm(init.T_cam_world[s_cam][:3, 3]))
+    # scale gauge of stage a: the baseline to a second camera, or (one camera) the size of the structure
+    s_cam = others[0] if others else None
+    fok = torch.as_tensor(init.feature_ok)
+
+    def scale_of(v):
+        if s_cam is not None:
+            return v["T_cam_world"][s_cam, :3, 3].norm()
+        P = v["p_ee"][fok]
+        return ((P - P.mean(0)) ** 2).sum(-1).mean().sqrt()
+
     gl = {
         "K": Var(torch.as_tensor(init.K), free=K_free),
         "T_cam_world": Var(torch.as_tensor(init.T_cam_world), "se3_left", free=cam_free),
         "p_ee": Var(torch.as_tensor(init.p_ee)),
     }
     bl = {"T_world_ee": Var(torch.as_tensor(init.T_world_ee), "se3_right")}
+    s0 = float(scale_of({k: v.value for k, v in gl.items()}))
 
     def res(v):
         uvp, front, depth = cameras(structure(v["T_world_ee"], v["p_ee"]), v["K"], v["T_cam_world"])
         r = pixel_residual(uvp, front, depth, uv, obs, v["K"])
-        rg = SCALE_WEIGHT * (v["T_cam_world"][s_cam, :3, 3].norm() - s0)
+        rg = SCALE_WEIGHT * (scale_of(v) - s0)
         return r, rg.reshape(1)
 
     out = solver(res, gl, bl, robust=robust, max_iter=max_iter, ftol=1e-9)
@@ -254,7 +279,13 @@ def learn(ds: Dataset, method: str = "dvs", seed: int = 0, log: Callable[[str], 
     if method not in METHODS:
         raise DVSError(f"unknown method {method!r}; expected one of {', '.join(METHODS)}")
     if ds.joints is None:
-        raise DVSError("learning needs 'joints' (T, n); learning from 'actions' alone is not available in this build")
+        if ds.actions is None:
+            raise DVSError("learning needs 'joints' (T, n) or 'actions' (T-1, n)")
+        try:
+            from .learn_deltas import learn_from_actions
+        except ModuleNotFoundError:
+            raise DVSError("learning from 'actions' alone (no 'joints') is not available in this build") from None
+        return learn_from_actions(ds, method=method, seed=seed, log=log, robust=robust, robust_scale=robust_scale)
     log = log or (lambda s: None)
     torch.manual_seed(seed)
     rk = RobustKernel(robust, robust_scale)
