@@ -86,7 +86,7 @@ def test_axes_to_dh_reproduces_the_kinematics_exactly(robot):
     # POE fit on exact poses gives the true axes; then convert
     w, p, M, q_ref, rms, inl = fit_poe(q, T_true, np.array([[0.0, 0, 0], [0.05, 0, 0], [0, 0.05, 0], [0, 0, 0.05]]))
     assert rms < 1e-8 and inl.all()
-    T_base, dh_ours, T_n_ref = axes_to_dh(w, p, q_ref)
+    T_base, dh_ours, T_n_ref = axes_to_dh(w, p, q_ref, M[:3, 3])
     assert dh_ours[0, 0] == 0 and dh_ours[0, 1] == 0 and np.all(dh_ours[-1] == 0)
     G = np.linalg.inv(T_n_ref) @ M
     T_ours = fk(torch.as_tensor(q), torch.as_tensor(T_base), torch.as_tensor(dh_ours)).numpy() @ G

@@ -116,23 +116,34 @@ def fit_poe(q: np.ndarray, T_obs: np.ndarray, pts: np.ndarray, n_starts: int = 4
                 break
             inl = new_inl
         rms = float(np.sqrt((e_t[inl] ** 2).mean()))
+        prev = None if best is None else best[4]
         if best is None or rms < best[4]:
             w = out.values["w"].numpy()
             w = w / np.linalg.norm(w, axis=1, keepdims=True)
             best = (w, out.values["p"].numpy(), out.values["M"].numpy(), q[r].copy(), rms, inl.copy())
+        if prev is not None and abs(rms - prev) <= 0.05 * max(rms, prev):
+            break  # two starts agree: the same basin, further starts would find it again
     return best
 
 
 PARALLEL_SIN = np.sin(np.radians(3.0))
-"""Axes closer than 3 deg to parallel are treated as parallel: their common normal is ill defined (it runs
-off to infinity as the angle goes to 0), so it is placed through the previous origin (d = 0), the
-parametrisation a real parallel-axis robot (UR, xArm joints 2-3) would have. Stage b then refines."""
+"""Consecutive axes are treated as parallel when closer than 3 deg, or when their common normal would
+meet the previous axis farther than the arm's reach from the previous origin: between nearly parallel
+axes the common normal runs off towards infinity (DH's parallel-axis singularity) and a fitted axis a few
+degrees off its true parallel direction would give link offsets d of several arm lengths. The normal is
+then placed through the previous origin (d = 0), the parametrisation a parallel-axis robot (UR, xArm
+joints 2-3) has by design, and stage b refines the small twist that remains."""
 
 
-def _common_normal(p1, u1, p2, u2, x_prev, o_prev, eps=1e-9):
+def _common_normal(p1, u1, p2, u2, x_prev, o_prev, reach=np.inf):
     """Common normal from line (p1, u1) to line (p2, u2): (foot on line 1, foot on line 2, x direction)."""
     cr = np.cross(u1, u2)
-    if np.linalg.norm(cr) < PARALLEL_SIN:  # (nearly) parallel: the normal through the previous origin
+    far = False
+    if np.linalg.norm(cr) >= PARALLEL_SIN:
+        x = cr / np.linalg.norm(cr)
+        s, t, a = np.linalg.solve(np.stack([u1, -u2, x], 1), p2 - p1)
+        far = np.linalg.norm(p1 + s * u1 - o_prev) > reach
+    if np.linalg.norm(cr) < PARALLEL_SIN or far:  # (nearly) parallel: the normal through the previous origin
         f1 = o_prev
         d = (p2 - f1) - np.dot(p2 - f1, u1) * u1
         if np.linalg.norm(d) < 1e-6:  # coincident
@@ -145,16 +156,22 @@ def _common_normal(p1, u1, p2, u2, x_prev, o_prev, eps=1e-9):
     return p1 + s * u1, p2 + t * u2, x
 
 
-def axes_to_dh(w: np.ndarray, p: np.ndarray, q_ref: np.ndarray):
+def axes_to_dh(w: np.ndarray, p: np.ndarray, q_ref: np.ndarray, centre: np.ndarray | None = None):
     """Lines of the n joint axes at configuration q_ref -> (T_world_base (4, 4), dh (n, 4), T_world_n(q_ref)).
 
     Gauge: theta_offset_1 = d_1 = 0 and the last row zero (frame n = frame n-1 turned by q_n).
+    ``centre``: a point on the arm at q_ref, e.g. the features' centroid (sets where "near the arm" is;
+    default: the centroid of the axes' points).
     """
     n = len(w)
+    # points on each axis closest to the end-effector, and the arm's reach from there
+    e = np.asarray(centre, float) if centre is not None else p.mean(0)
+    p = p + ((e - p) * w).sum(1, keepdims=True) * w
+    reach = 1.5 * max(float(np.linalg.norm(p - e, axis=1).max()), 1e-9)
     frames = []  # frames 0 .. n-1 (z_i = axis i+1)
     z0 = w[0]
     if n >= 2:
-        f1, _, x1 = _common_normal(p[0], w[0], p[1], w[1], _perp(z0), p[0])
+        f1, _, x1 = _common_normal(p[0], w[0], p[1], w[1], _perp(z0), p[0], reach)
     else:
         f1, x1 = p[0], _perp(z0)
     # frame 0: origin at the foot of the first common normal (d_1 = 0), x_0 such that theta_1 = 0
@@ -163,7 +180,7 @@ def axes_to_dh(w: np.ndarray, p: np.ndarray, q_ref: np.ndarray):
     frames.append(_frame(x0, z0, f1))
     o_prev, x_prev = f1, x0
     for i in range(1, n):
-        foot1, foot2, x = _common_normal(p[i - 1], w[i - 1], p[i], w[i], x_prev, o_prev)
+        foot1, foot2, x = _common_normal(p[i - 1], w[i - 1], p[i], w[i], x_prev, o_prev, reach)
         frames.append(_frame(x, w[i], foot2))
         o_prev, x_prev = foot2, x
     dh = np.zeros((n, 4))

@@ -40,7 +40,7 @@ SCALE_WEIGHT = 1e4  # weight of the scale-gauge residual (pixels per model unit)
 # Between (nearly) parallel axes the common normal may slide along the axes (d_i + s, d_{i+1} - s) at
 # almost no cost; without a prior LM drifts along that valley for ever. The weights are tiny next to the
 # data (a d of 0.1 unit costs 0.05 px in stage c), so they only choose a point in the valley.
-D_PRIOR = {"b": 1e-4, "c": 0.5}
+D_PRIOR = {"b": 0.03, "c": 0.5}
 
 
 @dataclass
@@ -79,6 +79,26 @@ def pixel_residual(uv: Tensor, front: Tensor, depth: Tensor, obs_uv: Tensor, obs
     return r.reshape(r.shape[0], -1)
 
 
+def square_marker_residual(p_ee: Tensor, weight: float) -> Tensor:
+    """Soft prior that every group of 4 consecutive features is the corners of a planar square marker.
+
+    p_ee (m, 3) with m % 4 == 0, corners in cyclic order (ArUco: TL, TR, BR, BL). A quadrilateral is a
+    square iff its diagonals bisect each other (3), have equal length (1) and are perpendicular (1):
+    5 scale-free residuals per marker, divided by the diagonal length, times ``weight`` (1 / the relative
+    accuracy of the printed marker: 400 = corners true to 0.25 % of the marker size). It takes 5 of each
+    marker's 12 coordinates out of the fit, which lowers the variance of the learned structure. Returns (5 m/4,).
+    """
+    c = p_ee.reshape(-1, 4, 3)
+    d1 = c[:, 2] - c[:, 0]
+    d2 = c[:, 3] - c[:, 1]
+    n1, n2 = d1.norm(dim=-1), d2.norm(dim=-1)
+    L = 0.5 * (n1 + n2)
+    mid = (c[:, 0] + c[:, 2] - c[:, 1] - c[:, 3]) / L[:, None]
+    eq = (n1 - n2) / L
+    perp = (d1 * d2).sum(-1) / (L * L)
+    return weight * torch.cat([mid.reshape(-1), eq, perp])
+
+
 def _tensors(ds: Dataset):
     obs = torch.as_tensor(ds.observed.astype(np.float64))
     uv = torch.as_tensor(np.nan_to_num(ds.pixels))
@@ -113,7 +133,7 @@ def initialise_stage_a(pixels: np.ndarray, K0: np.ndarray, log):
         return initialise_by_sfm(pixels, K0)
 
 
-def stage_a(ds: Dataset, solver, robust, log, max_iter=100):
+def stage_a(ds: Dataset, solver, robust, log, max_iter=100, marker_prior: float | None = None):
     """Cameras + structure + per-sample poses from pixels only. World = reference camera, scale = baseline."""
     K0 = nominal_intrinsics(ds)
     init = initialise_stage_a(ds.pixels, K0, log)
@@ -149,8 +169,10 @@ def stage_a(ds: Dataset, solver, robust, log, max_iter=100):
     def res(v):
         uvp, front, depth = cameras(structure(v["T_world_ee"], v["p_ee"]), v["K"], v["T_cam_world"])
         r = pixel_residual(uvp, front, depth, uv, obs, v["K"])
-        rg = SCALE_WEIGHT * (scale_of(v) - s0)
-        return r, rg.reshape(1)
+        rg = (SCALE_WEIGHT * (scale_of(v) - s0)).reshape(1)
+        if marker_prior:
+            rg = torch.cat([rg, square_marker_residual(v["p_ee"], marker_prior)])
+        return r, rg
 
     out = solver(res, gl, bl, robust=robust, max_iter=max_iter, ftol=1e-9)
     return out, init, obs
@@ -166,7 +188,7 @@ def stage_b(q: np.ndarray, T_world_ee: np.ndarray, p_ee: np.ndarray, ok: np.ndar
     log(f"  init: POE axis fit rms {rms:.3g} (model units), {int((~inl).sum())} of {len(inl)} stage-a poses "
         "rejected as inconsistent with any kinematic chain")
     qn, Tn_ = qn[inl], Tn_[inl]
-    T_base, dh, T_world_n_ref = axes_to_dh(w, p, q_ref)
+    T_base, dh, T_world_n_ref = axes_to_dh(w, p, q_ref, M[:3, :3] @ p_ee.mean(0) + M[:3, 3])
     G = np_inv(T_world_n_ref) @ M  # ee frame of stage a, in DH frame n
     n = q.shape[1]
     gl = {
@@ -197,7 +219,8 @@ def intrinsics_prior_weights(ds: Dataset, rel_focal: float, rel_centre: float):
     return np.concatenate([1.0 / (rel_focal * K0[:, :2]), 1.0 / (rel_centre * size)], 1)
 
 
-def stage_c(q: np.ndarray, ds: Dataset, P: Params, solver, robust, max_iter=100, free=None, k_prior=None):
+def stage_c(q: np.ndarray, ds: Dataset, P: Params, solver, robust, max_iter=100, free=None, k_prior=None,
+            marker_prior: float | None = None):
     """Full model from joints to pixels. ``free``: which groups to free (default all but the base).
 
     k_prior: optional (c, 4) weights of a Gaussian prior of K around the dataset's nominal intrinsics."""
@@ -225,6 +248,8 @@ def stage_c(q: np.ndarray, ds: Dataset, P: Params, solver, robust, max_iter=100,
         uvp, front, depth = predict(q_t, a["T_world_base"], a["dh"], a["p_ee"], a["K"], a["T_cam_world"])
         r = pixel_residual(uvp, front, depth, uv, obs, a["K"])
         rg = D_PRIOR["c"] * a["dh"][1:-1, 1]
+        if marker_prior and "p_ee" in v:
+            rg = torch.cat([rg, square_marker_residual(a["p_ee"], marker_prior)])
         if kp is not None:
             rg = torch.cat([rg, ((a["K"] - K_nom) * kp).reshape(-1)])
         if scale_free:
@@ -274,7 +299,7 @@ def error_stats(pred: np.ndarray, pixels: np.ndarray) -> dict:
 
 def learn(ds: Dataset, method: str = "dvs", seed: int = 0, log: Callable[[str], None] | None = None,
           robust: str = "huber", robust_scale: float = 3.0, max_iter: int = 100,
-          intrinsics_prior: tuple[float, float] = (0.03, 0.02)) -> LearnResult:
+          intrinsics_prior: tuple[float, float] = (0.03, 0.02), marker_prior: float | None = 400.0) -> LearnResult:
     """Learn a DVSModel from a dataset with ``joints`` (T, n) and ``pixels`` (T, c, m, 2)."""
     if method not in METHODS:
         raise DVSError(f"unknown method {method!r}; expected one of {', '.join(METHODS)}")
@@ -305,7 +330,10 @@ def learn(ds: Dataset, method: str = "dvs", seed: int = 0, log: Callable[[str], 
     if int(ds.observed.any(1).any(1).sum()) < 3:
         raise DVSError("fewer than 3 samples observe any feature; nothing to learn from")
     t = time.perf_counter()
-    out_a, init, _ = stage_a(ds, solver, rk, log, it_a)
+    if marker_prior and ds.m % 4:
+        log(f"  {ds.m} features are not groups of 4 marker corners: no square-marker prior")
+        marker_prior = None
+    out_a, init, _ = stage_a(ds, solver, rk, log, it_a, marker_prior=marker_prior)
     if method != "onlyfull":
         record("a (cameras + structure + poses)", out_a, t)
         va = out_a.values
@@ -321,7 +349,7 @@ def learn(ds: Dataset, method: str = "dvs", seed: int = 0, log: Callable[[str], 
     if method != "nofull":
         t = time.perf_counter()
         kp = intrinsics_prior_weights(ds, *intrinsics_prior) if intrinsics_prior else None
-        out_c, P = stage_c(q, ds, P, solver, rk, it_c, k_prior=kp)
+        out_c, P = stage_c(q, ds, P, solver, rk, it_c, k_prior=kp, marker_prior=marker_prior)
         record("c (full model)", out_c, t)
     model = DVSModel.from_params(P, gauge=GAUGE, image_size=ds.image_size)
     pred = model.predict_np(q)

@@ -43,6 +43,10 @@ def register(sub) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--robust", default="huber", choices=["l2", "huber", "cauchy"])
     p.add_argument("--robust-scale", type=float, default=3.0, help="pixels")
+    p.add_argument("--marker-prior", type=float, default=400.0,
+                   help="weight of the prior that each 4 features are a square marker's corners (0: off)")
+    p.add_argument("--intrinsics-prior", type=float, nargs=2, default=[0.03, 0.02], metavar=("FOCAL", "CENTRE"),
+                   help="relative sigmas of the prior on the nominal focal lengths / principal point (0 0: off)")
     p.add_argument("--joints-out", help="write the joints used/inferred for the training samples")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_learn)
@@ -114,7 +118,11 @@ def cmd_learn(a) -> int:
         save_model(model, a.out)
         out = {"out": a.out, "method": method, **info}
     else:
-        res = learn(ds, method=method, seed=a.seed, log=_progress, robust=a.robust, robust_scale=a.robust_scale)
+        kw = {}
+        if ds.joints is not None:
+            kw = {"marker_prior": a.marker_prior or None,
+                  "intrinsics_prior": tuple(a.intrinsics_prior) if a.intrinsics_prior[0] > 0 else None}
+        res = learn(ds, method=method, seed=a.seed, log=_progress, robust=a.robust, robust_scale=a.robust_scale, **kw)
         save_model(res.model, a.out)
         joints = getattr(res, "joints", None)
         if a.joints_out:
