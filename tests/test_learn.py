@@ -105,3 +105,20 @@ def test_triangulation_initialisation_recovers_cameras_up_to_similarity(ur5_cell
     d1 = rel[:3, 3] / np.linalg.norm(rel[:3, 3])
     d2 = rel_true[:3, 3] / np.linalg.norm(rel_true[:3, 3])
     assert np.allclose(d1, d2, atol=1e-6)
+
+
+def test_square_marker_prior_is_zero_on_squares_and_not_on_other_shapes():
+    from durablevs.learn import square_marker_residual
+    from durablevs.sim.synthetic import marker_layout
+
+    p_ee, _ = marker_layout(3)
+    r = square_marker_residual(torch.as_tensor(p_ee), 400.0)
+    assert r.shape == (15,) and float(r.abs().max()) < 1e-9
+    # scale and rigid motion do not matter
+    assert float(square_marker_residual(torch.as_tensor(p_ee * 7.0 + 1.0), 400.0).abs().max()) < 1e-9
+    bad = p_ee.copy()
+    bad[0] += 0.002  # a corner 2 mm off on a 4 cm marker
+    assert float(square_marker_residual(torch.as_tensor(bad), 400.0).abs().max()) > 5.0
+    rect = p_ee.copy()
+    rect[4:8] = rect[4:8].mean(0) + (rect[4:8] - rect[4:8].mean(0)) * np.array([1.0, 1.0, 1.3])
+    assert float(square_marker_residual(torch.as_tensor(rect), 400.0).abs().max()) > 1.0
