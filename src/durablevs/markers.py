@@ -76,6 +76,10 @@ def make_detector(dictionary: str = DEFAULT_DICTIONARY):
     params.cornerRefinementWinSize = 5
     if hasattr(params, "relativeCornerRefinmentWinSize"):  # (sic) OpenCV's spelling
         params.relativeCornerRefinmentWinSize = 0.5
+    # Candidates closer than this share of their perimeter are merged into one; OpenCV's 0.125 merged
+    # neighbouring markers on adjacent faces of a small cube (one of them was then lost). Markers found
+    # twice at one place are merged in detect_markers instead.
+    params.minMarkerDistanceRate = 0.05
     params.cornerRefinementMaxIterations = 50
     params.cornerRefinementMinAccuracy = 0.01
     return aruco.ArucoDetector(get_dictionary(dictionary), params)
@@ -93,26 +97,54 @@ def to_gray(image: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(img)
 
 
+SAME_MARKER_PX = 1.0
+"""Two detections of one id whose corners all agree within this many pixels are the same marker."""
+
+
+def _detect_once(gray: np.ndarray, detector, row: dict, out: np.ndarray, offset: int = 0) -> None:
+    corners, found, _ = detector.detectMarkers(gray)
+    if found is None or len(found) == 0:
+        return
+    groups: dict = {}
+    for cs, f in zip(corners, np.asarray(found).reshape(-1)):
+        groups.setdefault(int(f), []).append(np.asarray(cs, dtype=np.float64).reshape(4, 2) - offset)
+    for f, found_corners in groups.items():
+        if f not in row or not np.isnan(out[4 * row[f]]).all():
+            continue
+        first = found_corners[0]
+        if all(np.abs(c - first).max() <= SAME_MARKER_PX for c in found_corners[1:]):
+            k = row[f]
+            out[4 * k : 4 * k + 4] = np.mean(found_corners, axis=0)
+
+
+RETRY_PAD_PX = 2
+"""Padding of the second detection pass (see ``detect_markers``)."""
+
+
 def detect_markers(image: np.ndarray, marker_ids: Sequence[int], detector=None) -> np.ndarray:
     """Detect ArUco markers in one image -> features (m, 2) float64, m = 4 len(marker_ids), NaN = not found.
 
     Row ``4 k + j`` is corner j (OpenCV order) of marker ``marker_ids[k]``. Markers not in ``marker_ids``
-    are ignored; a marker id found more than once is ambiguous (a reflection, a second printout) and is
-    reported as not found rather than guessed.
+    are ignored. An id found twice at the same place (within ``SAME_MARKER_PX``) is one marker and its
+    corners are averaged; an id found at two different places is ambiguous (a reflection, a second
+    printout) and is reported as not found rather than guessed.
+
+    Markers still missing after the first pass are looked for again in the image padded by
+    ``RETRY_PAD_PX`` replicated pixels (and the corners shifted back). OpenCV's ArucoDetector (4.8 to 5.x)
+    sometimes drops a clearly visible marker and finds it once the image is shifted by two pixels; on the
+    simulated cells this second pass recovers about 1% of the in-view markers (docs/simulator.md).
     """
+    import cv2
+
     if detector is None:
         detector = make_detector()
     ids = [int(i) for i in marker_ids]
     out = np.full((CORNERS_PER_MARKER * len(ids), 2), np.nan)
-    corners, found, _ = detector.detectMarkers(to_gray(image))
-    if found is None or len(found) == 0:
-        return out
-    found = np.asarray(found).reshape(-1)
     row = {mid: k for k, mid in enumerate(ids)}
-    counts = {int(f): int((found == f).sum()) for f in found}
-    for cs, f in zip(corners, found):
-        f = int(f)
-        if f in row and counts[f] == 1:
-            k = row[f]
-            out[4 * k : 4 * k + 4] = np.asarray(cs, dtype=np.float64).reshape(4, 2)
+    gray = to_gray(image)
+    _detect_once(gray, detector, row, out)
+    if np.isnan(out).any():
+        pad = RETRY_PAD_PX
+        padded = cv2.copyMakeBorder(gray, pad, pad, pad, pad, cv2.BORDER_REPLICATE)
+        _detect_once(padded, detector, row, out, offset=pad)
     return out

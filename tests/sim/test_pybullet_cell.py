@@ -216,3 +216,22 @@ def test_panda_has_seven_arm_joints():
     with PyBulletCell("panda", n_cameras=1) as cell:
         assert cell.n_joints == 7 and cell.joint_limits.shape == (7, 2)
         assert np.isfinite(cell.observe()).all(-1).any()
+
+
+def test_marker_window_matches_a_fully_supersampled_render(ur5):
+    """render() super-samples only a window around the markers; inside it the pixels are those of a
+    whole-frame super-sampled render (same grid), up to rounding at the window's edge."""
+    import cv2
+
+    ur5.command_joints(ur5.home)
+    pix = ur5.observe()
+    for i in range(ur5.n_cameras):
+        proj = projection_from_intrinsics(ur5.true_intrinsics[i], 640, 480, 2)
+        hi, _ = ur5._render_window(ur5._view[i], proj, 1280, 960)
+        full = cv2.resize(hi, (640, 480), interpolation=cv2.INTER_AREA)
+        seg, x0, y0, s = ur5._last.segmentation[i]
+        h, w = seg.shape[0] // s, seg.shape[1] // s
+        a = ur5.last_images[i][y0 + 1: y0 + h - 1, x0 + 1: x0 + w - 1].astype(int)
+        b = full[y0 + 1: y0 + h - 1, x0 + 1: x0 + w - 1].astype(int)
+        assert np.abs(a - b).max() <= 8 and np.abs(a - b).mean() < 0.05
+        np.testing.assert_allclose(ur5.detect(full[None])[0], pix[i], atol=1e-3)

@@ -27,7 +27,6 @@ PyBullet is an optional dependency (``pip install durablevs[sim]``); it is impor
 from __future__ import annotations
 
 import os
-import sys
 import tempfile
 from dataclasses import dataclass
 from typing import Sequence
@@ -36,7 +35,15 @@ import numpy as np
 
 from ..errors import DVSError
 from ..geometry import look_at, np_T, np_inv
-from ..markers import CORNERS_PER_MARKER, DEFAULT_DICTIONARY, dictionary_bits, dictionary_size, make_detector, marker_image, detect_markers
+from ..markers import (
+    CORNERS_PER_MARKER,
+    DEFAULT_DICTIONARY,
+    detect_markers,
+    dictionary_bits,
+    dictionary_size,
+    make_detector,
+    marker_image,
+)
 
 ASSETS = os.path.join(os.path.dirname(__file__), "assets")
 
@@ -167,7 +174,7 @@ def _robot_specs() -> dict:
         # the cube hangs below the fingertips of the hand (panda_hand frame); the fingers are not joints here
         "panda": RobotSpec(
             "franka_panda/panda.urdf", "panda_hand", [0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785],
-            0.165, [0.35, 0.25, 0.35, 0.3, 0.35, 0.3, 0.8], "Franka Emika Panda (pybullet_data), 7 arm joints"),
+            0.19, [0.35, 0.25, 0.35, 0.3, 0.35, 0.3, 0.8], "Franka Emika Panda (pybullet_data), 7 arm joints"),
     }
 
 
@@ -237,7 +244,7 @@ def _R_to_quat_xyzw(R) -> list:
 @dataclass
 class _Render:
     images: np.ndarray  # (c, H, W, 3) uint8 RGB
-    segmentation: list  # c arrays (sH, sW) int32 object ids
+    segmentation: list  # per camera (object ids (h, w) int32, window x0, y0, super-sampling s)
     q: np.ndarray  # (n,) joints at which it was rendered
 
 
@@ -260,6 +267,7 @@ class PyBulletCell:
     max_facing_deg, min_side_px: when a marker counts as "in view" (``visibility``): angle between its
         outward normal and the ray to the camera, and shortest projected side.
     floor: draw a grey floor at z = 0 (off by default: TinyRenderer shades every floor pixel, 3x slower).
+    background, ambient: RGB of the empty background; ambient share of the light (the rest is diffuse).
     """
 
     def __init__(self, env: str = "ur5", *, urdf: str | None = None, ee_link: str | None = None, home=None,
@@ -268,7 +276,8 @@ class PyBulletCell:
                  marker_ids: Sequence[int] | None = None, marker_size: float = 0.05, layout=None,
                  dictionary: str = DEFAULT_DICTIONARY, nominal_focal_error: float = 0.02,
                  nominal_pp_error: float = 3.0, seed: int = 0, supersample: int = 2,
-                 max_facing_deg: float = 70.0, min_side_px: float = 8.0, floor: bool = False):
+                 max_facing_deg: float = 70.0, min_side_px: float = 8.0, floor: bool = False,
+                 background=(110, 110, 110), ambient: float = 0.7):
         p, pybullet_data = _pybullet()
         self._p = p
         specs = _robot_specs()
@@ -291,6 +300,8 @@ class PyBulletCell:
         if self.supersample < 1:
             raise DVSError(f"supersample must be >= 1, found {supersample}")
         self.max_facing_deg = float(max_facing_deg)
+        self.background = np.asarray(background, dtype=np.uint8).reshape(3)
+        self.ambient = float(np.clip(ambient, 0.0, 1.0))
         self.min_side_px = float(min_side_px)
 
         self._cid = p.connect(p.DIRECT)
@@ -357,6 +368,7 @@ class PyBulletCell:
         bits = dictionary_bits(dictionary) + 2  # data bits and the black frame
         white_bits = 2  # white margin, in bits: wide enough that corner refinement never snaps to its outline
         quad_half = self.marker_size / 2.0 * (bits + 2 * white_bits) / bits
+        self._quad_half = quad_half
         cube_side = 2.0 * quad_half + 0.004
         self._corners_local = marker_corners_local(self.marker_size)
         self._detector = make_detector(dictionary)
@@ -379,13 +391,12 @@ class PyBulletCell:
             if cam.width < 16 or cam.height < 16:
                 raise DVSError(f"image size must be at least 16x16 px, found {cam.width}x{cam.height}")
         self.cameras = cameras
-        s = self.supersample
-        self._proj = []
+        self._proj1 = []  # full frames are rendered at their resolution, marker windows at s times it
         Ks = []
         for cam in cameras:
-            proj = projection_from_intrinsics(cam.intrinsics(), cam.width, cam.height, s)
-            self._proj.append(proj)
-            Ks.append(intrinsics_from_projection(proj, cam.width, cam.height, s))  # == cam.intrinsics()
+            proj = projection_from_intrinsics(cam.intrinsics(), cam.width, cam.height, 1)
+            self._proj1.append(proj)
+            Ks.append(intrinsics_from_projection(proj, cam.width, cam.height, 1))  # == cam.intrinsics()
         self.true_intrinsics = np.stack(Ks)
         self.true_T_cam_world = np.stack([np.asarray(cam.T_cam_world, dtype=np.float64) for cam in cameras])
         self._view = [view_matrix(T) for T in self.true_T_cam_world]
@@ -491,22 +502,35 @@ class PyBulletCell:
 
     # ----------------------------------------------------------------- the CameraRig interface
     def render(self) -> np.ndarray:
-        """Render every camera at the current joints -> (c, H, W, 3) uint8 RGB (all cameras the same size)."""
+        """Render every camera at the current joints -> (c, H, W, 3) uint8 RGB (all cameras the same size).
+
+        The whole frame is rendered once at its resolution; the window around the markers (their projected
+        quads plus ``ROI_MARGIN_PX``) is rendered again at s times the resolution, averaged over s x s blocks
+        and pasted in. The detector sees anti-aliased markers for a fraction of the cost of super-sampling the
+        whole frame; pixels of both renders sit on the same grid (``projection_from_intrinsics``).
+        """
         import cv2
 
-        p = self._p
         s = self.supersample
+        quads = self._marker_quads_world()
         images, segs = [], []
-        for cam, view, proj in zip(self.cameras, self._view, self._proj):
+        for i, cam in enumerate(self.cameras):
             W, H = cam.width, cam.height
-            _, _, rgba, _, seg = p.getCameraImage(
-                W * s, H * s, view, proj, lightDirection=[0.4, -0.3, 1.0], shadow=0, lightAmbientCoeff=0.6,
-                lightDiffuseCoeff=0.45, lightSpecularCoeff=0.0, renderer=p.ER_TINY_RENDERER, physicsClientId=self._cid)
-            rgb = np.asarray(rgba, dtype=np.uint8).reshape(H * s, W * s, 4)[..., :3]
+            K4 = self.true_intrinsics[i]
+            rgb, seg = self._render_window(self._view[i], self._proj1[i], W, H)
+            roi = None
             if s > 1:
-                rgb = cv2.resize(rgb, (W, H), interpolation=cv2.INTER_AREA)
+                roi = _bounding_window(K4, self.true_T_cam_world[i], quads, W, H, ROI_MARGIN_PX)
+            if roi is None:
+                segs.append((seg, 0, 0, 1))
+            else:
+                x0, y0, x1, y1 = roi
+                w, h = x1 - x0, y1 - y0
+                proj = projection_from_intrinsics([K4[0], K4[1], K4[2] - x0, K4[3] - y0], w, h, s)
+                hi, seg_hi = self._render_window(self._view[i], proj, w * s, h * s)
+                rgb[y0:y1, x0:x1] = cv2.resize(hi, (w, h), interpolation=cv2.INTER_AREA)
+                segs.append((seg_hi, x0, y0, s))
             images.append(rgb)
-            segs.append(np.asarray(seg, dtype=np.int32).reshape(H * s, W * s))
         if len({im.shape for im in images}) != 1:
             images_arr = np.empty(len(images), dtype=object)
             images_arr[:] = images
@@ -514,6 +538,27 @@ class PyBulletCell:
             images_arr = np.stack(images)
         self._last = _Render(images_arr, segs, self.read_joints())
         return images_arr
+
+    def _render_window(self, view, proj, W: int, H: int):
+        """One TinyRenderer call -> (H, W, 3) uint8 RGB with the background painted, (H, W) int32 object ids."""
+        p = self._p
+        _, _, rgba, _, seg = p.getCameraImage(
+            W, H, view, proj, lightDirection=[0.4, -0.3, 1.0], shadow=0, lightAmbientCoeff=self.ambient,
+            lightDiffuseCoeff=1.0 - self.ambient, lightSpecularCoeff=0.0, renderer=p.ER_TINY_RENDERER,
+            physicsClientId=self._cid)
+        rgb = np.asarray(rgba, dtype=np.uint8).reshape(H, W, 4)[..., :3].copy()
+        seg = np.asarray(seg, dtype=np.int32).reshape(H, W)
+        # TinyRenderer clears to white, brighter than any lit surface, which no lab looks like: a white
+        # background glued to a shaded white marker margin hides the black frame's outline from the detector
+        rgb[seg < 0] = self.background
+        return rgb, seg
+
+    def _marker_quads_world(self) -> np.ndarray:
+        """(4K, 3) world corners of the textured quads (black square plus white margin)."""
+        h = self._quad_half
+        local = np.array([[-h, -h, 0.0], [h, -h, 0.0], [h, h, 0.0], [-h, h, 0.0]])
+        T = self.T_world_ee() @ self.T_ee_marker
+        return (np.einsum("kij,lj->kli", T[:, :3, :3], local) + T[:, None, :3, 3]).reshape(-1, 3)
 
     def detect(self, images) -> np.ndarray:
         """(c, H, W, 3) images -> (c, m, 2) detected corner pixels, NaN where not found."""
@@ -583,7 +628,6 @@ class PyBulletCell:
 
         if self._last is None or not np.array_equal(self._last.q, self.read_joints()):
             self.render()
-        s = self.supersample
         p_world = self.marker_corners_world()
         uv, z = project_points(self.true_intrinsics, self.true_T_cam_world, p_world)
         K = len(self.marker_ids)
@@ -607,15 +651,16 @@ class PyBulletCell:
                     continue
                 if np.linalg.norm(pts - np.roll(pts, 1, 0), axis=1).min() < self.min_side_px:
                     continue
-                # occlusion test in the super-sampled segmentation; hi-res pixel = s * uv + (s - 1) / 2
+                # occlusion test in the (super-sampled) segmentation: hi-res pixel = s (uv - window origin) + (s - 1) / 2
+                seg, x0, y0, ss = self._last.segmentation[i]
                 c0 = pts.mean(0)
-                poly = (s * (c0 + grow * (pts - c0)) + (s - 1) / 2.0) * 16.0
-                mask = np.zeros_like(self._last.segmentation[i], dtype=np.uint8)
+                poly = (ss * (c0 + grow * (pts - c0) - [x0, y0]) + (ss - 1) / 2.0) * 16.0
+                mask = np.zeros_like(seg, dtype=np.uint8)
                 cv2.fillConvexPoly(mask, np.rint(poly).astype(np.int32), 1, lineType=cv2.LINE_8, shift=4)
                 inside = mask.astype(bool)
                 if inside.sum() == 0:
                     continue
-                seen = (self._last.segmentation[i][inside] == self._marker_bodies[k]).mean()
+                seen = (seg[inside] == self._marker_bodies[k]).mean()
                 vis[i, k] = seen >= 0.99
         return vis
 
@@ -636,6 +681,26 @@ class PyBulletCell:
 
     def __del__(self):
         self.close()
+
+
+ROI_MARGIN_PX = 8
+"""Pixels around the markers' projected quads that are rendered super-sampled too."""
+
+
+def _bounding_window(K4, T_cam_world, p_world, W: int, H: int, margin: int):
+    """Integer pixel window (x0, y0, x1, y1), x1/y1 exclusive, around the projections of p_world (k, 3),
+    grown by ``margin`` and clipped to the W x H image; None if no point is in front and inside."""
+    uv, z = project_points(np.asarray(K4)[None], np.asarray(T_cam_world)[None], p_world)
+    uv = uv[0][z[0] > 1e-6]
+    if len(uv) == 0:
+        return None
+    x0 = max(int(np.floor(uv[:, 0].min())) - margin, 0)
+    y0 = max(int(np.floor(uv[:, 1].min())) - margin, 0)
+    x1 = min(int(np.ceil(uv[:, 0].max())) + margin + 1, W)
+    y1 = min(int(np.ceil(uv[:, 1].max())) + margin + 1, H)
+    if x1 - x0 < 2 or y1 - y0 < 2:
+        return None
+    return x0, y0, x1, y1
 
 
 def _quad_mesh(half: float) -> dict:

@@ -1,0 +1,225 @@
+"""Evaluate the PyBullet cells: marker detection against the true geometry, and learning from detections.
+
+    python -m durablevs.experiments.sim_eval [--robots ur5,xarm6,panda] [--train 50] [--test 100]
+                                             [--cameras 2] [--seed 0] [--no-learn] [--json] [--keep DIR]
+
+For each robot: one cell (c cameras, nominal intrinsics a few % off), ``--train`` + ``--test`` samples of
+random joint actions around home, rendered and detected. Reported:
+
+* detection rate: markers in view (``PyBulletCell.visibility``: inside the image, facing the camera within
+  70 deg, >= 8 px sides, unoccluded) that the detector found, over train + test;
+* false detections: detected corners more than 5 px from the analytic projection of the true corner
+  (over every detection, in view or not);
+* detector corner error (px) against the analytic projection: mean, p95, max;
+* learning: ``dvs learn TRAIN.npz`` then ``dvs eval MODEL TEST.npz`` (the CLI, in a subprocess), the learned
+  model's test error against the detections, next to the true geometry's error against the same detections
+  (the floor set by detector noise), and their ratio (target <= 1.1).
+
+Prints a markdown table on stdout (``--json``: one JSON object instead). Progress goes to stderr.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+from ..errors import DVSError
+
+FALSE_DETECTION_PX = 5.0
+
+
+def _stats(e: np.ndarray) -> dict:
+    e = np.asarray(e, dtype=np.float64)
+    if e.size == 0:
+        return {"mean": float("nan"), "median": float("nan"), "p95": float("nan"), "max": float("nan"), "count": 0}
+    return {"mean": float(e.mean()), "median": float(np.median(e)), "p95": float(np.percentile(e, 95)),
+            "max": float(e.max()), "count": int(e.size)}
+
+
+def analytic_pixels(d: dict) -> np.ndarray:
+    """(T, c, m, 2) projection of the true corners with the true cameras, whatever the visibility."""
+    from ..sim.pybullet_cell import project_points
+
+    return np.stack([project_points(d["true_intrinsics"], d["true_T_cam_world"], p)[0] for p in d["true_p_world"]])
+
+
+def detection_metrics(datasets: list) -> dict:
+    """Detection rate of in-view markers, false detections and corner errors over the given datasets."""
+    vis_n = hit_n = det_n = 0
+    out_of_view = 0
+    errs = []
+    for d in datasets:
+        T, c, m, _ = d["pixels"].shape
+        det = np.isfinite(d["pixels"]).all(-1)  # (T, c, m)
+        vis = np.isfinite(d["true_pixels"]).all(-1)
+        det_k = det.reshape(T, c, m // 4, 4).all(-1)
+        vis_k = vis.reshape(T, c, m // 4, 4).all(-1)
+        vis_n += int(vis_k.sum())
+        hit_n += int((vis_k & det_k).sum())
+        det_n += int(det_k.sum())
+        out_of_view += int((det_k & ~vis_k).sum())
+        e = np.linalg.norm(d["pixels"] - analytic_pixels(d), axis=-1)[det]
+        errs.append(e)
+    e = np.concatenate(errs)
+    return {
+        "markers_in_view": vis_n,
+        "detected_in_view": hit_n,
+        "detection_rate": hit_n / max(vis_n, 1),
+        "markers_detected": det_n,
+        "detected_out_of_view": out_of_view,  # grazing or partly hidden markers that were still found
+        "false_corners": int((e > FALSE_DETECTION_PX).sum()),
+        "corner_error_px": _stats(e),
+    }
+
+
+def _dvs(args: list, timeout: float = 1800.0) -> dict:
+    """Run ``dvs ARGS --json`` in a subprocess -> its JSON object (DVSError with its one-line error otherwise)."""
+    env = dict(os.environ)
+    src = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    env["PYTHONPATH"] = src + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    cmd = [sys.executable, "-m", "durablevs.cli", *args, "--json"]
+    try:
+        r = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env)
+    except subprocess.TimeoutExpired:
+        raise DVSError(f"dvs {args[0]} took longer than {timeout:.0f} s") from None
+    if r.returncode != 0:
+        last = (r.stderr.strip().splitlines() or ["(no message)"])[-1]
+        raise DVSError(f"dvs {args[0]} failed (exit {r.returncode}): {last}")
+    lines = [ln for ln in r.stdout.strip().splitlines() if ln.strip()]
+    try:
+        return json.loads(lines[-1])
+    except (IndexError, json.JSONDecodeError):
+        raise DVSError(f"dvs {args[0]} printed no JSON object") from None
+
+
+def learning_metrics(train: dict, test: dict, folder: str, seed: int = 0) -> dict:
+    """Learn from ``train`` with ``dvs learn``, evaluate on ``test`` with ``dvs eval``; compare with the truth."""
+    from ..data import save_npz
+
+    tr, te, model = (os.path.join(folder, x) for x in ("train.npz", "test.npz", "model.json"))
+    save_npz(tr, **train)
+    save_npz(te, **test)
+    t0 = time.perf_counter()
+    learned = _dvs(["learn", tr, "--out", model, "--seed", str(seed)])
+    seconds = time.perf_counter() - t0
+    ev = _dvs(["eval", model, te])
+    obs = np.isfinite(test["pixels"]).all(-1)
+    true_err = np.linalg.norm(test["pixels"] - analytic_pixels(test), axis=-1)[obs]
+    truth = _stats(true_err)
+    return {
+        "learned_test_error_px": {k: float(ev[k]) for k in ("mean", "median", "p95") if k in ev},
+        "true_geometry_error_px": {k: truth[k] for k in ("mean", "median", "p95")},
+        "ratio_mean": float(ev["mean"]) / truth["mean"],
+        "learn_seconds": seconds,
+        "learn_train_error_px": learned.get("train_error"),
+    }
+
+
+def evaluate_robot(env: str, n_train: int, n_test: int, cameras: int, seed: int, learn: bool, keep: str | None,
+                   quiet: bool = False) -> dict:
+    from ..collection import progress_printer
+    from ..sim.pybullet_cell import PyBulletCell, collect_dataset
+
+    t0 = time.perf_counter()
+    with PyBulletCell(env, n_cameras=cameras, seed=seed) as cell:
+        prog = None if quiet else progress_printer(f"{env} train")
+        train = collect_dataset(cell, n_train, seed=1000 * seed + 1, progress=prog)
+        prog = None if quiet else progress_printer(f"{env} test")
+        test = collect_dataset(cell, n_test, seed=1000 * seed + 2, progress=prog)
+        n = cell.n_joints
+    row = {"env": env, "n": n, "c": cameras, "m": int(train["pixels"].shape[2]), "train": n_train, "test": n_test,
+           "collect_seconds": time.perf_counter() - t0,
+           "observed_fraction": float(np.isfinite(np.concatenate([train["pixels"], test["pixels"]])).all(-1).mean()),
+           **detection_metrics([train, test])}
+    if keep:
+        from ..data import save_npz
+
+        folder = os.path.join(keep, env)
+        os.makedirs(folder, exist_ok=True)
+        save_npz(os.path.join(folder, "train.npz"), **train)
+        save_npz(os.path.join(folder, "test.npz"), **test)
+    if learn:
+        with tempfile.TemporaryDirectory(prefix=f"dvs-sim-eval-{env}-") as tmp:
+            try:
+                row.update(learning_metrics(train, test, os.path.join(keep, env) if keep else tmp, seed))
+            except DVSError as e:
+                row["learn_error"] = str(e)
+    return row
+
+
+def markdown(rows: list) -> str:
+    def f(x, p=2):
+        return "n/a" if x is None or (isinstance(x, float) and not np.isfinite(x)) else f"{x:.{p}f}"
+
+    lines = [
+        "| robot | n | samples (train+test) | in-view markers | detection rate | false corners (>5 px) | "
+        "corner error mean / p95 / max (px) | learned test error mean / p95 (px) | true geometry mean / p95 (px) | ratio |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        ce = r["corner_error_px"]
+        le = r.get("learned_test_error_px", {})
+        tg = r.get("true_geometry_error_px", {})
+        learned = f"{f(le.get('mean'))} / {f(le.get('p95'))}" if le else r.get("learn_error", "not run")
+        lines.append(
+            f"| {r['env']} | {r['n']} | {r['train']}+{r['test']} | {r['markers_in_view']} | "
+            f"{100 * r['detection_rate']:.1f}% | {r['false_corners']} | "
+            f"{f(ce['mean'])} / {f(ce['p95'])} / {f(ce['max'])} | {learned} | "
+            f"{f(tg.get('mean'))} / {f(tg.get('p95'))} | {f(r.get('ratio_mean'))} |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m durablevs.experiments.sim_eval", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--robots", default="ur5,xarm6,panda")
+    ap.add_argument("--train", type=int, default=50)
+    ap.add_argument("--test", type=int, default=100)
+    ap.add_argument("--cameras", type=int, default=2)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--no-learn", action="store_true", help="detection metrics only")
+    ap.add_argument("--keep", default=None, help="keep the datasets and models in this folder")
+    ap.add_argument("--quiet", action="store_true")
+    ap.add_argument("--json", action="store_true")
+    a = ap.parse_args(argv)
+    try:
+        from ..sim.pybullet_cell import ROBOTS
+
+        robots = [r.strip() for r in a.robots.split(",") if r.strip()]
+        bad = [r for r in robots if r not in ROBOTS]
+        if bad or not robots:
+            raise DVSError(f"--robots must list some of {', '.join(ROBOTS)}, found {a.robots!r}")
+        if a.train < 1 or a.test < 1:
+            raise DVSError("--train and --test must be >= 1")
+        if a.keep and not os.path.isdir(a.keep):
+            raise DVSError(f"--keep {a.keep}: no such folder")
+        t0 = time.perf_counter()
+        rows = [evaluate_robot(r, a.train, a.test, a.cameras, a.seed, not a.no_learn, a.keep, a.quiet) for r in robots]
+        total = time.perf_counter() - t0
+    except DVSError as e:
+        print(f"sim_eval: error: {e}", file=sys.stderr)
+        return 2
+    passed = all(r["detection_rate"] >= 0.98 and r["false_corners"] == 0 for r in rows)
+    learn_ok = all(r.get("ratio_mean", np.inf) <= 1.1 for r in rows) if not a.no_learn else None
+    if a.json:
+        from ..cli import emit_json
+
+        emit_json({"rows": rows, "detection_ok": passed, "learning_ok": learn_ok, "seconds": total,
+                   "command": "python -m durablevs.experiments.sim_eval " + " ".join(argv if argv is not None else sys.argv[1:])})
+    else:
+        print(markdown(rows))
+        print()
+        print(f"detection: {'PASS' if passed else 'FAIL'} (>= 98% of in-view markers, no corner > {FALSE_DETECTION_PX:.0f} px off)"
+              + ("" if learn_ok is None else f"; learning: {'PASS' if learn_ok else 'FAIL'} (learned / true <= 1.1)")
+              + f"; {total:.0f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
