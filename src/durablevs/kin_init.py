@@ -22,6 +22,7 @@ import numpy as np
 import torch
 
 from .geometry import make_T, np_inv, np_T, so3_exp
+from .jacobians import poe_points_jacobians
 from .solvers import Var, levenberg_marquardt
 
 Tensor = torch.Tensor
@@ -107,7 +108,11 @@ def fit_poe(q: np.ndarray, T_obs: np.ndarray, pts: np.ndarray, n_starts: int = 4
             def res(v):
                 return _points_residual(poe_fk(dq_t, v["w"], v["p"], v["M"]), T_obs_t, pts_t) * sel, None
 
-            out = levenberg_marquardt(res, gl, max_iter=max_iter, group=3)
+            def jac(v):
+                J = poe_points_jacobians(dq_t, v["w"], v["p"], v["M"], pts_t)
+                return {k: J[k] * sel.reshape(-1, *([1] * (J[k].dim() - 1))) for k in J}, {}
+
+            out = levenberg_marquardt(res, gl, max_iter=max_iter, group=3, jac_fn=jac)
             with torch.no_grad():
                 e = _points_residual(poe_fk(dq_t, gl["w"].value, gl["p"].value, gl["M"].value), T_obs_t, pts_t)
             e_t = np.sqrt((e.numpy() ** 2).mean(1))

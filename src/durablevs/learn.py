@@ -29,6 +29,7 @@ from .data import Dataset
 from .errors import DVSError
 from .geometry import make_T, np_inv
 from .init import initialise_by_triangulation
+from .jacobians import full_model_jacobians, kinematics_points_jacobians, stage_a_jacobians
 from .kin_init import _points_residual, axes_to_dh, fit_poe
 from .model import GAUGE, DVSModel, Params, cameras, fk, predict, structure
 from .solvers import RobustKernel, Var, lbfgs_minimize, levenberg_marquardt
@@ -41,6 +42,9 @@ SCALE_WEIGHT = 1e4  # weight of the scale-gauge residual (pixels per model unit)
 # almost no cost; without a prior LM drifts along that valley for ever. The weights are tiny next to the
 # data (a d of 0.1 unit costs 0.05 px in stage c), so they only choose a point in the valley.
 D_PRIOR = {"b": 0.03, "c": 0.5}
+# "analytic": hand-derived Jacobians for stages a and c (src/durablevs/jacobians.py, the fast path);
+# "autodiff": torch.func.jacfwd of the same residuals (the reference; tests compare the two).
+JACOBIANS = "analytic"
 
 
 @dataclass
@@ -166,15 +170,21 @@ def stage_a(ds: Dataset, solver, robust, log, max_iter=100, marker_prior: float 
     bl = {"T_world_ee": Var(torch.as_tensor(init.T_world_ee), "se3_right")}
     s0 = float(scale_of({k: v.value for k, v in gl.items()}))
 
-    def res(v):
-        uvp, front, depth = cameras(structure(v["T_world_ee"], v["p_ee"]), v["K"], v["T_cam_world"])
-        r = pixel_residual(uvp, front, depth, uv, obs, v["K"])
+    def prior(v):
         rg = (SCALE_WEIGHT * (scale_of(v) - s0)).reshape(1)
         if marker_prior:
             rg = torch.cat([rg, square_marker_residual(v["p_ee"], marker_prior)])
-        return r, rg
+        return rg
 
-    out = solver(res, gl, bl, robust=robust, max_iter=max_iter, ftol=1e-9)
+    def res(v):
+        uvp, front, depth = cameras(structure(v["T_world_ee"], v["p_ee"]), v["K"], v["T_cam_world"])
+        return pixel_residual(uvp, front, depth, uv, obs, v["K"]), prior(v)
+
+    def jac(v):
+        return stage_a_jacobians(v["T_world_ee"], v["p_ee"], v["K"], v["T_cam_world"], obs)
+
+    fast = {"jac_fn": jac, "prior_fn": prior} if JACOBIANS == "analytic" else {}
+    out = solver(res, gl, bl, robust=robust, max_iter=max_iter, ftol=1e-9, **fast)
     return out, init, obs
 
 
@@ -200,11 +210,17 @@ def stage_b(q: np.ndarray, T_world_ee: np.ndarray, p_ee: np.ndarray, ok: np.ndar
     T_obs = torch.as_tensor(Tn_)
     pts_t = torch.as_tensor(p_ee)
 
-    def res(v):
-        r = _points_residual(fk(q_t, v["T_world_base"], v["dh"]) @ v["G"], T_obs, pts_t)
-        return r, D_PRIOR["b"] * v["dh"][1:-1, 1]
+    def prior(v):
+        return D_PRIOR["b"] * v["dh"][1:-1, 1]
 
-    out = solver(res, gl, None, group=3, max_iter=max_iter, ftol=1e-6)
+    def res(v):
+        return _points_residual(fk(q_t, v["T_world_base"], v["dh"]) @ v["G"], T_obs, pts_t), prior(v)
+
+    def jac(v):
+        return kinematics_points_jacobians(q_t, v["T_world_base"], v["dh"], v["G"], pts_t), {}
+
+    fast = {"jac_fn": jac, "prior_fn": prior} if JACOBIANS == "analytic" else {}
+    out = solver(res, gl, None, group=3, max_iter=max_iter, ftol=1e-6, **fast)
     return out
 
 
@@ -246,7 +262,15 @@ def stage_c(q: np.ndarray, ds: Dataset, P: Params, solver, robust, max_iter=100,
     def res(v):
         a = {**fixed, **v}
         uvp, front, depth = predict(q_t, a["T_world_base"], a["dh"], a["p_ee"], a["K"], a["T_cam_world"])
-        r = pixel_residual(uvp, front, depth, uv, obs, a["K"])
+        return pixel_residual(uvp, front, depth, uv, obs, a["K"]), prior(v)
+
+    def jac(v):
+        a = {**fixed, **v}
+        J = full_model_jacobians(q_t, a["T_world_base"], a["dh"], a["p_ee"], a["K"], a["T_cam_world"], obs)
+        return {k: J[k] for k in v}, {}
+
+    def prior(v):
+        a = {**fixed, **v}
         rg = D_PRIOR["c"] * a["dh"][1:-1, 1]
         if marker_prior and "p_ee" in v:
             rg = torch.cat([rg, square_marker_residual(a["p_ee"], marker_prior)])
@@ -255,9 +279,10 @@ def stage_c(q: np.ndarray, ds: Dataset, P: Params, solver, robust, max_iter=100,
         if scale_free:
             # scale gauge: camera 0's optical centre stays at distance s0 from the world origin
             rg = torch.cat([rg, (SCALE_WEIGHT * (a["T_cam_world"][0, :3, 3].norm() - s0)).reshape(1)])
-        return r, rg
+        return rg
 
-    out = solver(res, gl, None, robust=robust, max_iter=max_iter, ftol=1e-9)
+    fast = {"jac_fn": jac, "prior_fn": prior} if JACOBIANS == "analytic" else {}
+    out = solver(res, gl, None, robust=robust, max_iter=max_iter, ftol=1e-9, **fast)
     vals = {**fixed, **out.values}
     return out, Params(vals["T_world_base"], vals["dh"], vals["p_ee"], vals["K"], vals["T_cam_world"])
 

@@ -73,6 +73,18 @@ class Var:
             return E @ self.value
         raise ValueError(f"unknown variable kind {self.kind!r}")
 
+    def retract_linear(self, delta: Tensor) -> Tensor:
+        """First-order retraction: the same derivative at delta = 0 as ``retract``, without exp."""
+        if self.kind == "euclid":
+            return self.value + delta
+        from ..geometry import make_T, skew
+
+        W = skew(delta[..., 3:])
+        R, t = self.value[..., :3, :3], self.value[..., :3, 3]
+        if self.kind == "se3_right":  # T (I + [delta]^)
+            return make_T(R + R @ W, t + (R @ delta[..., :3, None])[..., 0])
+        return make_T(R + W @ R, t + (W @ t[..., None])[..., 0] + delta[..., :3])  # (I + [delta]^) T
+
 
 @dataclass
 class LMResult:
@@ -102,12 +114,20 @@ def levenberg_marquardt(
     lam0: float = 1e-3,
     min_diag: float = 1e-9,
     callback: Callable | None = None,
+    jac_fn: Callable | None = None,
+    prior_fn: Callable | None = None,
 ) -> LMResult:
     """Minimise sum_t rho(|r_t|) + |r_g|^2 over the free coordinates of ``globals_`` and ``blocks``.
 
     residual_fn(values: dict[name, Tensor]) -> (r (T, R), r_g (G,) or None); R must be a multiple of
     ``group`` (the robust kernel acts on each consecutive ``group`` of residuals, one image point).
     Returns the optimised values (the input Vars are updated in place too).
+
+    Fast path: ``jac_fn(values) -> (J_globals, J_blocks)``, dicts of analytic Jacobians of ``r`` in full
+    tangent coordinates, (T, R, *tangent_shape) for globals and (T, R, *block_tangent) for blocks, and
+    ``prior_fn(values) -> r_g`` (the same r_g that residual_fn returns), whose small Jacobian is then taken
+    by forward-mode autodiff. Without ``jac_fn`` everything is differentiated by ``torch.func.jacfwd``
+    (the reference path; the two are tested against each other).
     """
     blocks = blocks or {}
     robust = robust or RobustKernel("l2")
@@ -158,8 +178,29 @@ def levenberg_marquardt(
     def fun(dg, db):
         return evaluate(values_at(dg, db))
 
+    def prior_at(dg):
+        # priors depend on the globals only: retract those, take the blocks as they are
+        vals, off = {k: v.value for k, v in blocks.items()}, 0
+        for k, var in globals_.items():
+            S = gsel[k]
+            vals[k] = var.retract_linear((S @ dg[off: off + S.shape[1]]).reshape(var.tangent_shape()))
+            off += S.shape[1]
+        rgv = prior_fn(vals)
+        return torch.zeros(0, dtype=dtype) if rgv is None else rgv
+
+    def jacobians():
+        if jac_fn is None:
+            (Jr_g, Jr_b), (Jg_g, _) = jacfwd(fun, argnums=(0, 1))(zg, zb)
+            return Jr_g, Jr_b, Jg_g
+        Tn_, R_ = r.shape
+        Jgd, Jbd = jac_fn({k: v.value for k, v in {**globals_, **blocks}.items()})
+        Jr_g = torch.cat([Jgd[k].reshape(Tn_, R_, -1) @ gsel[k] for k in globals_], -1) if P else torch.zeros(Tn_, R_, 0, dtype=dtype)
+        Jr_b = torch.cat([Jbd[k].reshape(Tn_, R_, -1) @ bsel[k] for k in blocks], -1) if K else torch.zeros(Tn_, R_, 0, dtype=dtype)
+        Jg_g = jacfwd(prior_at)(zg) if (prior_fn is not None and rg.numel()) else torch.zeros(rg.numel(), P, dtype=dtype)
+        return Jr_g, Jr_b, Jg_g
+
     for it in range(1, max_iter + 1):
-        (Jr_g, Jr_b), (Jg_g, _) = jacfwd(fun, argnums=(0, 1))(zg, zb)
+        Jr_g, Jr_b, Jg_g = jacobians()
         Tn, R = r.shape
         # IRLS weights per 2-D residual
         w = robust.weight(e).repeat_interleave(group, dim=1).sqrt()  # (T, R)
