@@ -9,10 +9,10 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 
 import numpy as np
 
+from .data import atomic_write
 from .errors import DVSError
 from .model import DVSModel, Cameras, FeatureStructure, Kinematics
 
@@ -24,19 +24,7 @@ MODEL_KINDS: dict = {}
 
 
 def write_json_atomic(path: str, obj: dict) -> None:
-    path = os.fspath(path)
-    d = os.path.dirname(os.path.abspath(path))
-    if not os.path.isdir(d):
-        raise DVSError(f"output folder {d} does not exist")
-    fd, tmp = tempfile.mkstemp(dir=d, prefix=".tmp-", suffix=".json")
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(obj, f, indent=1)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    atomic_write(path, lambda f: json.dump(obj, f, indent=1), "w", ".json")
 
 
 def model_to_dict(model: DVSModel) -> dict:
