@@ -145,3 +145,17 @@ def test_real_robot_example_runs_headless(tmp_path, capsys):
         uv = np.c_[fx * p[:, 0] / p[:, 2] + cx, fy * p[:, 1] / p[:, 2] + cy]
         if np.isfinite(pix[4 * k]).all():
             np.testing.assert_allclose(pix[4 * k: 4 * k + 4], uv, atol=1.0)
+
+
+def test_pybullet_cell_without_pybullet_says_what_to_install(monkeypatch, tmp_path, capsys):
+    import sys
+
+    from durablevs.cli import main
+    from durablevs.sim.pybullet_cell import PyBulletCell
+
+    monkeypatch.setitem(sys.modules, "pybullet", None)  # import pybullet now raises ImportError
+    with pytest.raises(DVSError, match=r"durablevs\[sim\]"):
+        PyBulletCell("ur5")
+    assert main(["collect", "--samples", "2", "--out", str(tmp_path / "x.npz")]) == 2
+    assert "durablevs[sim]" in capsys.readouterr().err
+    assert not (tmp_path / "x.npz").exists()

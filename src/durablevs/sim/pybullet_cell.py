@@ -263,7 +263,8 @@ class PyBulletCell:
         square side in metres, and their poses T_ee_marker (K, 4, 4) (default: faces of a cube, ``cube_layout``).
     nominal_focal_error, nominal_pp_error: how far the nominal ("factory") intrinsics are from the true ones:
         focal lengths scaled by 1 +- e, principal point moved by e px in a random direction (seeded).
-    supersample: render at s times the resolution and average s x s blocks (anti-aliasing).
+    supersample: render the window around the markers at s times the resolution and average s x s blocks
+        (anti-aliasing; see ``render``).
     max_facing_deg, min_side_px: when a marker counts as "in view" (``visibility``): angle between its
         outward normal and the ray to the camera, and shortest projected side.
     floor: draw a grey floor at z = 0 (off by default: TinyRenderer shades every floor pixel, 3x slower).
