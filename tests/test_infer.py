@@ -243,3 +243,16 @@ def test_benchmark_queries_reports_every_query(cells):
     assert out["joints_from_image"]["residual_px_median"] < 1e-3
     assert out["speedup_vs_lbfgs"] > 1
     assert out["setup"]["n"] == 6
+
+
+def test_huber_inference_resists_an_outlier(cells):
+    cell = cells["ur5"]
+    A = infer.prepare(cell.true_model())
+    q, uv = _targets(cell, 3, 11)
+    bad = uv.copy()
+    for t in range(3):
+        i, j = np.argwhere(np.isfinite(bad[t]).all(-1))[0]
+        bad[t, i, j] += 40.0  # a detector glitch
+    q_l2, _ = infer.joints_from_image(A, bad, q + 0.03)
+    q_hu, _ = infer.joints_from_image(A, bad, q + 0.03, robust=2.0)
+    assert np.abs(q_hu - q).max() < 0.2 * np.abs(q_l2 - q).max()

@@ -707,15 +707,27 @@ def _image_solve(A: ModelArrays, tgt: np.ndarray, w: np.ndarray, q0: np.ndarray,
         return ev.jac(cache[1], _joint_xiT(cache[0]))
 
     x_ref = q0.copy() if reg else None
-    q, r, _, it = _lm(res, jac, q0, _add, lo=lo, hi=hi, x_ref=x_ref, reg=reg, max_iter=max_iter)
-    if robust is not None:  # Huber: one IRLS pass, weights from the l2 solution
-        k = float(robust)
+    if robust is None:
+        q, r, _, it = _lm(res, jac, q0, _add, lo=lo, hi=hi, x_ref=x_ref, reg=reg, max_iter=max_iter)
+        return q, _rms(r, w), it
+    # Huber M-estimate by iteratively reweighted least squares, weights min(1, k / |e|) per feature, from the
+    # residuals at the start (a warm start sees an outlier at once; an l2 solve first could be dragged away)
+    k = float(robust)
+    q, it = q0.copy(), np.zeros(B, dtype=np.int64)
+    wk = w
+    for p in range(8):
+        r, _ = res(q)
         e = np.sqrt((r.reshape(B, A.c, A.m, 2) ** 2).sum(-1))
-        ev.set_weights(w * np.sqrt(np.where(e > k, k / np.maximum(e, 1e-300), 1.0)))
+        e = np.where(w > 0, e / np.maximum(np.sqrt(wk), 1e-300), 0.0)  # unweighted error
+        w_new = w * np.where(e > k, k / np.maximum(e, 1e-300), 1.0)
+        if p and np.abs(w_new - wk).max() < 1e-3:
+            break
+        wk = w_new
+        ev.set_weights(np.sqrt(wk))
         q, _, _, it2 = _lm(res, jac, q, _add, lo=lo, hi=hi, x_ref=x_ref, reg=reg, max_iter=max_iter)
         it = it + it2
-        ev.set_weights(w)
-        r, _ = res(q)
+    ev.set_weights(w)
+    r, _ = res(q)
     return q, _rms(r, w), it
 
 
@@ -738,7 +750,7 @@ def joints_from_image(model, uv, q0=None, limits=None, *, n_starts: int = 16, ca
     about equally well; a learned model is most accurate on the branch it was trained on). limits (n, 2):
     every iterate stays inside. ``fallback_px``: with q0, targets whose
     warm residual is above it are re-solved multi-start, keeping, among candidates with residual <= max(
-    fallback_px, 1.5 x best), the one nearest the guess. ``robust``: Huber scale in px (one IRLS pass).
+    fallback_px, 1.5 x best), the one nearest the guess. ``robust``: Huber scale in px (iteratively reweighted, from the start).
     method: "numpy" (fast path), "torch" (generic LM, forward-mode autodiff) or "lbfgs" (autograd + L-BFGS,
     the paper's method; no limits other than a clip at the end).
     Returns q (T, n), RMS pixel residual (T,) (and a dict with iterations and seconds if ``return_info``).
@@ -897,13 +909,14 @@ def _time_calls(fn, items, warmup: int = 3):
             "repeats": len(ts)}, outs
 
 
-def benchmark_queries(model, repeats: int = 50, *, joints=None, warm_sigma: float = 0.05, seed: int = 0,
+def benchmark_queries(model, repeats: int = 50, *, joints=None, pixels=None, warm_sigma: float = 0.05, seed: int = 0,
                       lbfgs_repeats: int | None = None, include_cold: bool = True) -> dict:
     """Time each inference query for one target at a time, ours and the paper's L-BFGS reference, in one run.
 
-    model: DVSModel. joints (R, n): configurations to query (their predicted pixels are the targets); default:
-    ``repeats`` random configurations with every feature in front of every camera (and inside the image when
-    the model knows its image size). Warm starts are the true joints + N(0, warm_sigma^2) rad per joint (one
+    model: DVSModel. joints (R, n): configurations to query; pixels (R, c, m, 2): the targets observed there
+    (e.g. a held-out dataset: real detections, with their noise); without pixels the model's own predictions
+    at the joints are the targets. Default joints: ``repeats`` random configurations with every feature in
+    front of every camera (and inside the image when the model knows its image size). Warm starts are the true joints + N(0, warm_sigma^2) rad per joint (one
     servo step away). Every query is timed on its own (T = 1), after 3 warm-up calls, on the prepared model
     arrays (``prepare``, timed separately as ``prepare``).
 
@@ -912,7 +925,8 @@ def benchmark_queries(model, repeats: int = 50, *, joints=None, warm_sigma: floa
     LM: ours), ``joints_from_image_torch`` (warm, generic LM with autodiff), ``joints_from_image_lbfgs``
     (warm, autograd + L-BFGS: the paper's method) and ``joints_from_image_cold`` (multi-start, no guess):
     ``{"median_ms", "p95_ms", "mean_ms", "repeats", "residual_px_median"}`` (``residual_units_median`` for
-    joints from pose); plus ``speedup_vs_lbfgs`` (median L-BFGS time / median ours), ``setup`` (n, m, c,
+    joints from pose; the L-BFGS entry adds ``ours_residual_px_median_same_targets`` and
+    ``max_joint_difference_to_ours_rad`` over the targets it was timed on); plus ``speedup_vs_lbfgs`` (median L-BFGS time / median ours), ``setup`` (n, m, c,
     warm_sigma, threads, numpy/torch versions) and ``paper_ms`` (the paper's Table II, for reference).
     """
     import torch
@@ -928,8 +942,13 @@ def benchmark_queries(model, repeats: int = 50, *, joints=None, warm_sigma: floa
     if joints.ndim != 2 or joints.shape[1] != A.n:
         raise DVSError(f"benchmark joints must have shape (R, {A.n}), found {joints.shape}")
     R = joints.shape[0]
-    uv, _, front = image_jacobian_np(A, joints)
-    uv = np.where(front[..., None], uv, np.nan)
+    if pixels is None:
+        uv, _, front = image_jacobian_np(A, joints)
+        uv = np.where(front[..., None], uv, np.nan)
+    else:
+        uv = np.asarray(pixels, dtype=np.float64)
+        if uv.shape != (R, A.c, A.m, 2):
+            raise DVSError(f"benchmark pixels must have shape ({R}, {A.c}, {A.m}, 2), found {uv.shape}")
     q_warm = joints + rng.normal(0.0, warm_sigma, joints.shape)
     T_true = fk_np(A, joints)
     T_warm = fk_np(A, q_warm)
@@ -949,8 +968,13 @@ def benchmark_queries(model, repeats: int = 50, *, joints=None, warm_sigma: floa
     items_l = list(range(Rl))
     st, res = _time_calls(lambda i: joints_from_image(A, uv[i:i + 1], q_warm[i:i + 1], method="torch")[1][0], items_l, 1)
     out["joints_from_image_torch"] = {**st, "residual_px_median": float(np.median(res))}
-    st, res = _time_calls(lambda i: joints_from_image(A, uv[i:i + 1], q_warm[i:i + 1], method="lbfgs")[1][0], items_l, 1)
-    out["joints_from_image_lbfgs"] = {**st, "residual_px_median": float(np.median(res))}
+    st, outs = _time_calls(lambda i: joints_from_image(A, uv[i:i + 1], q_warm[i:i + 1], method="lbfgs"), items_l, 1)
+    res = [o[1][0] for o in outs]
+    ours = [joints_from_image(A, uv[i:i + 1], q_warm[i:i + 1]) for i in items_l]
+    out["joints_from_image_lbfgs"] = {
+        **st, "residual_px_median": float(np.median(res)),
+        "ours_residual_px_median_same_targets": float(np.median([o[1][0] for o in ours])),
+        "max_joint_difference_to_ours_rad": float(max(np.abs(o[0] - p[0]).max() for o, p in zip(outs, ours)))}
     if include_cold:
         st, res = _time_calls(lambda i: joints_from_image(A, uv[i:i + 1])[1][0], items[: max(1, min(R, 20))], 1)
         out["joints_from_image_cold"] = {**st, "residual_px_median": float(np.median(res))}
@@ -981,3 +1005,61 @@ def _visible_joints(A: ModelArrays, R: int, rng) -> np.ndarray:
     if not out:
         raise DVSError("benchmark: found no joint configuration with the features in front of the cameras; pass joints=")
     return np.array((out * R)[:R])
+
+
+def _main(argv=None) -> int:
+    """``python -m durablevs.infer [--model M.json --data D.npz] [--repeats R] [--json]``: the speed table.
+
+    Default: a synthetic UR5 cell (2 cameras, 3 markers: n = 6, m = 12, c = 2), a model learned from 50 samples
+    with 0.4 px noise, and the queries at 100 held-out noisy samples (their joints and detected pixels).
+    """
+    import argparse
+    import json
+    import os
+
+    import torch
+
+    torch.set_num_threads(int(os.environ.get("DVS_THREADS", "1")))
+    ap = argparse.ArgumentParser(prog="python -m durablevs.infer", description=_main.__doc__.split("\n")[0])
+    ap.add_argument("--model", help="model file; default: learn one on a synthetic UR5 cell")
+    ap.add_argument("--data", help="dataset whose joints (and pixels) are the queries")
+    ap.add_argument("--robot", default="ur5")
+    ap.add_argument("--repeats", type=int, default=100)
+    ap.add_argument("--lbfgs-repeats", type=int, default=30)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--json", action="store_true")
+    a = ap.parse_args(argv)
+    if a.model:
+        from .serialize import load_model
+
+        model = load_model(a.model)
+    else:
+        from .learn import learn
+        from .sim.synthetic import make_cell
+
+        cell = make_cell(a.robot, 2, a.seed)
+        model = learn(cell.dataset(50, a.seed + 1, 0.4)).model
+    joints = pixels = None
+    if a.data:
+        from .data import load_dataset
+
+        ds = load_dataset(a.data, require_pixels=False)
+        joints, pixels = ds.joints[: a.repeats], None if ds.pixels is None else ds.pixels[: a.repeats]
+    elif not a.model:
+        te = cell.dataset(a.repeats, a.seed + 2, 0.4)
+        joints, pixels = te.joints, te.pixels
+    out = benchmark_queries(model, a.repeats, joints=joints, pixels=pixels, seed=a.seed, lbfgs_repeats=a.lbfgs_repeats)
+    if a.json:
+        print(json.dumps(out))
+    else:
+        print(f"{'query (one target)':<28}{'median ms':>10}{'p95 ms':>9}{'residual':>11}")
+        for k, v in out.items():
+            if isinstance(v, dict) and "median_ms" in v:
+                res = v.get("residual_px_median", v.get("residual_units_median", float("nan")))
+                print(f"{k:<28}{v['median_ms']:>10.3f}{v['p95_ms']:>9.3f}{res:>11.2e}")
+        print(f"speed-up of joints_from_image over L-BFGS (medians): {out['speedup_vs_lbfgs']:.0f}x")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(_main())

@@ -9,10 +9,11 @@ The loop (``servo``) is the same for every method and every cell (synthetic, PyB
 
 Controllers:
 
-* ``DVSInference`` (the paper, sec. "Inference"): infer the target joints from the target pixels once, infer the
+* ``DVSInference`` (the paper, sec. "Inference"): infer the target joints from the target pixels, infer the
   current joints from each observation (warm-started from the encoders, or from the last estimate plus the
   last command), command the difference. Inferring the *current* joints from the image closes the loop on
-  the model's own bias: the fixed point is where both images give the same inferred joints.
+  the model's own bias: the fixed point is where both images give the same inferred joints. At each step both
+  are inferred from the features seen in both images, so that the model's error cancels there too.
 * ``DVSGradient``: damped least squares on the learned model's image Jacobian at the current joints,
   dq = -gain (J^T J + mu I)^-1 J^T (s - s*), the gradient-based law of real-time servoing systems.
 * ``CalibratedIBVS``: what a ViSP user runs for point features seen by fixed cameras
@@ -222,6 +223,9 @@ class _DVSBase:
 class DVSInference(_DVSBase):
     """The paper's law: dq = gain (q_target - q_current), both inferred from pixels with the learned model.
 
+    gain applies while the observed error is above ``fine_px`` (default 3x the model's learned pixel noise,
+    ``meta["noise_sigma_px"]``, else 1 px), ``fine_gain`` below it.
+
     model: DVSModel (or ``infer.prepare(model)``). limits (n, 2): joint limits for the inference (default none).
     fallback_px: if the target's inference warm-started from the current joints leaves an RMS residual above
     this, it is redone multi-start and the candidate nearest the current joints among the good ones is kept.
@@ -230,9 +234,15 @@ class DVSInference(_DVSBase):
     name = "dvs"
 
     def __init__(self, model, limits=None, gain: float = 1.0, fallback_px: float = 2.0, n_starts: int = 16,
-                 min_features: int = 4):
+                 min_features: int = 4, fine_gain: float = 0.5, fine_px: float | None = None):
         super().__init__(model, limits, min_features)
         self.gain = float(gain)
+        self.fine_gain = float(fine_gain)
+        if fine_px is None:  # a few times the pixel noise the model was learned with
+            src = model.model if isinstance(model, infer.ModelArrays) else model
+            sigma = (getattr(src, "meta", None) or {}).get("noise_sigma_px")
+            fine_px = 3.0 * float(sigma) if sigma else 1.0
+        self.fine_px = float(fine_px)
         self.fallback_px = fallback_px
         self.n_starts = int(n_starts)
         self.q_target = None
@@ -247,14 +257,28 @@ class DVSInference(_DVSBase):
         if not np.isfinite(res[0]):
             raise DVSError("the target has no features the model knows (all NaN)")
         self.q_target, self.target_residual = q[0], float(res[0])
+        self.target = target
 
     def step(self, obs, q_meas, q_base):
-        q_cur = self.estimate(obs, q_meas, q_base)
+        common = np.isfinite(obs).all(-1) & np.isfinite(self.target).all(-1)
+        use_common = int(common.sum()) >= self.min_features
+        # both ends inferred from the same features: the model's error on a feature subset then cancels at the
+        # fixed point (a marker seen only in the target, or only now, would otherwise offset it)
+        q_cur = self.estimate(np.where(common[..., None], obs, np.nan) if use_common else obs, q_meas, q_base)
         if q_cur is None:
             return None
-        dq = self.gain * (self.q_target - q_cur)
+        q_tgt = self.q_target
+        if use_common:
+            qt, rt = infer.joints_from_image(self.A, np.where(common[..., None], self.target, np.nan)[None],
+                                             self.q_target[None], limits=self.limits)
+            if np.isfinite(rt[0]):
+                q_tgt = qt[0]
+        # near the target each step re-estimates the current joints from a noisy detection; a smaller gain
+        # averages that noise over steps (steady-state variance ~ gain / (2 - gain) of one estimate's)
+        gain = self.fine_gain if pixel_error(obs, self.target) <= self.fine_px else self.gain
+        dq = gain * (q_tgt - q_cur)
         self._last_dq = dq
-        self.last = {"q_est": q_cur.copy()}
+        self.last = {"q_est": q_cur.copy(), "gain": gain}
         return dq
 
 

@@ -189,7 +189,8 @@ def servo_eval(env: str, targets: int = 50, *, seed: int = 0, samples: int = 50,
 
     Per method: ``final_error_px`` (observed pixels vs the target, per target, then median / p95 / mean / max
     over targets), ``final_true_error_px`` (true projections vs the true target pixels; equal to the former on
-    noise-free synthetic cells), ``converged`` (fraction whose final error is <= ``converged_px``),
+    noise-free synthetic cells), ``settled_*`` (the same with each run's median over its last 5 observations:
+    robust to the jitter of detections near the target), ``converged`` (fraction whose final error is <= ``converged_px``),
     ``reached_tolerance`` (fraction that met the loop's tolerance), ``steps_to_converge`` (first step with an
     error <= converged_px, over converged runs) and ``curve_median`` (median error per step over targets; a run
     that stopped keeps its final error). Also ``inference`` (joints inferred from the target pixels, re-projected with the true
@@ -392,6 +393,9 @@ def _run_methods(setup, methods, cfg, log, converged_px) -> dict:
         ok = [r for r in runs if r is not None]
         final = [r.final_error if r is not None else float("nan") for r in runs]
         final_true = [r.final_true_error if r is not None else float("nan") for r in runs]
+        settled = [float(np.median(r.errors[-5:])) if r is not None else float("nan") for r in runs]
+        settled_true = [float(np.median(r.true_errors[-5:])) if r is not None and r.true_errors is not None
+                        else float("nan") for r in runs]
         conv = [r is not None and r.final_error <= converged_px for r in runs]
         steps = [int(np.argmax(r.errors <= converged_px)) for r in ok if r.final_error <= converged_px]
         L = cfg.max_steps + 1
@@ -408,6 +412,7 @@ def _run_methods(setup, methods, cfg, log, converged_px) -> dict:
                 tcurves[k, len(e):] = r.true_errors[-1]
         out[method] = {
             "final_error_px": _stats(final), "final_true_error_px": _stats(final_true),
+            "settled_error_px": _stats(settled), "settled_true_error_px": _stats(settled_true),
             "converged": float(np.mean(conv)), "converged_count": int(np.sum(conv)),
             "reached_tolerance": float(np.mean([r is not None and r.converged for r in runs])),
             "steps_total": _stats([r.steps for r in ok]),
