@@ -17,7 +17,7 @@ import sys
 
 from ..errors import DVSError
 
-QUICK = {  # the --quick variants: each finishes in well under 5 minutes on a 2-core CPU
+QUICK = {  # the --quick variants: each takes under 2 minutes of CPU (one thread)
     "table1": {"cells": 1, "sizes": [50]},
     "table2": {"repeats": 20, "learn_repeats": 1, "lbfgs_learn_repeats": 1},
     "learning": {"cells": 2, "samples": [50], "robots": ["ur5", "xarm6"], "cameras": [2]},
@@ -25,7 +25,7 @@ QUICK = {  # the --quick variants: each finishes in well under 5 minutes on a 2-
 FULL = {
     "table1": {"cells": 5, "sizes": [50, 75, 100]},
     "table2": {"repeats": 100, "learn_repeats": 3, "lbfgs_learn_repeats": 1},
-    "learning": {"cells": 10, "samples": [50, 20], "robots": ["ur5", "xarm6", "iiwa7"], "cameras": [2, 3]},
+    "learning": {"cells": 5, "samples": [50, 20], "robots": ["ur5", "xarm6", "iiwa7"], "cameras": [2, 3]},
 }
 
 
@@ -99,8 +99,9 @@ def register(sub) -> None:
     q.add_argument("--quick", action="store_true", help="the quick variant of every part (minutes)")
     q.add_argument("--sim", action="store_true", help="include the PyBullet cells in Table I")
     q.add_argument("--out", default="docs", help="folder of results.md (figures in OUT/figures; default docs)")
-    q.add_argument("--parts", default="table1,table2,learning,online,servo",
-                   help="parts to (re)run; the others are read back from OUT/results.json when there")
+    q.add_argument("--parts", default=None,
+                   help="comma-separated parts to (re)run (default: table1,table2,learning,online,servo; with --quick "
+                        "all but learning); the others are read back from OUT/results.json when there")
     q.add_argument("--json", action="store_true")
     q.set_defaults(func=cmd_results)
 
@@ -211,7 +212,8 @@ def cmd_results(a) -> int:
     from ..experiments.reproduce import PARTS, jsonable, results_page
 
     torch.set_num_threads(1)
-    parts = [s.strip() for s in a.parts.split(",") if s.strip()]
+    default = "table1,table2,online,servo" if a.quick else ",".join(PARTS)
+    parts = [s.strip() for s in (a.parts if a.parts is not None else default).split(",") if s.strip()]
     bad = [s for s in parts if s not in PARTS]
     if bad:
         raise DVSError(f"--parts: unknown part(s) {bad}; expected some of {', '.join(PARTS)}")

@@ -1020,7 +1020,7 @@ def results_page(out: str, *, quick: bool = False, sim: bool = False, parts=PART
     flag = " --quick" if quick else ""
     seconds = {}
     for part in parts:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), _cpu_seconds()
         log(f"results: {part}{flag}")
         if part == "table1":
             c = cfgs["table1"]
@@ -1038,7 +1038,8 @@ def results_page(out: str, *, quick: bool = False, sim: bool = False, parts=PART
             data = run_colleague_part(part, quick, fig_dir, log)
             command = " ; ".join(r["command"] for r in data.get("runs", [])) or data.get("command", "")
         seconds[part] = time.perf_counter() - t0
-        store[part] = {"data": data, "seconds": seconds[part], "command": command, "quick": quick,
+        store[part] = {"data": data, "seconds": seconds[part], "cpu_seconds": _cpu_seconds() - c0,
+                       "command": command, "quick": quick,
                        "machine": machine_info(), "date": time.strftime("%Y-%m-%d %H:%M")}
         write_json_atomic(store_path, jsonable(store))  # after each part: a long run keeps what it has done
     if "table1" in store:
@@ -1051,6 +1052,13 @@ def results_page(out: str, *, quick: bool = False, sim: bool = False, parts=PART
     return {"page": page, "seconds": seconds}
 
 
+def _cpu_seconds() -> float:
+    """CPU time (user + system) of this process and its finished children: on a shared machine, the wall time a
+    quiet single-threaded run would take (everything here runs on one thread)."""
+    t = os.times()
+    return t.user + t.system + t.children_user + t.children_system
+
+
 def _machine_line(m: dict) -> str:
     la = m.get("load_average")
     return (f"{m.get('cpu', 'unknown CPU')}, {m.get('cpus')} logical CPUs, load average {la} at the end of the run, "
@@ -1058,8 +1066,10 @@ def _machine_line(m: dict) -> str:
 
 
 def _header(entry: dict) -> str:
-    return (f"Command: `{entry['command']}` - run {entry['date']}, took **{entry['seconds']:.0f} s** "
-            f"({'quick variant' if entry['quick'] else 'full variant'}).  \nMachine: {_machine_line(entry['machine'])}.")
+    cpu = entry.get("cpu_seconds")
+    return (f"Command: `{entry['command']}` - run {entry['date']}, took **{entry['seconds']:.0f} s** wall"
+            + (f" ({cpu:.0f} s CPU)" if cpu is not None else "")
+            + f", {'quick variant' if entry['quick'] else 'full variant'}.  \nMachine: {_machine_line(entry['machine'])}.")
 
 
 def ablation_notes(t: dict) -> str:
@@ -1078,10 +1088,54 @@ def ablation_notes(t: dict) -> str:
                     continue
                 rat = [a["test"] / b["test"] for a, b in zip(r["per_cell"], fl["per_cell"])]
                 bad = sum(1 for x in rat if not x <= 2.0)
-                parts.append(f"{LABELS_T1[m]} {min(rat):.2f}-{max(rat):.2f}x the floor"
+                span = f"{rat[0]:.2f}x" if len(rat) == 1 else f"{min(rat):.2f}-{max(rat):.2f}x"
+                parts.append(f"{LABELS_T1[m]} {span} the floor"
                              + (f", **{bad}/{len(rat)} cells > 2x**" if bad else ""))
             lines.append(f"- {env}, {N} samples: " + "; ".join(parts))
     return "\n".join(lines)
+
+
+def _ratios(t: dict, env: str, N: int, method: str) -> list:
+    r, fl = _row(t["rows"], env, N, method), _row(t["rows"], env, N, "true")
+    if r is None or fl is None:
+        return []
+    return [a["test"] / b["test"] for a, b in zip(r["per_cell"], fl["per_cell"])]
+
+
+def ablation_summary(t: dict) -> str:
+    """What the ablations did, against what the paper says they do; every number computed from the table."""
+    sizes, envs = t["config"]["sizes"], t["config"]["envs"]
+    out = []
+    fails = {N: [x for e in envs for x in _ratios(t, e, N, "onlyfull")] for N in sizes}
+    if any(fails.values()):
+        counts = ", ".join(f"{sum(1 for x in v if not x <= 2.0)}/{len(v)} cells at {N} samples" for N, v in fails.items() if v)
+        out.append("**DVS-OnlyFull** (full-model learning only, from the default start: triangulated cameras and "
+                   "structure, all-zero DH table) ends more than 2x above the floor (a local minimum) in " + counts +
+                   ". The paper: it 'sometimes fails to learn accurate models, especially as we reduce the amount of "
+                   "training data', and can match DVS at 75 or 100 samples.")
+    nf = [x for e in envs for N in sizes for x in _ratios(t, e, N, "nofull")]
+    if nf:
+        better = total = 0
+        for e in envs:
+            for N in sizes:
+                for a, b in zip(_ratios(t, e, N, "nofull"), _ratios(t, e, N, "dvs")):
+                    total += 1
+                    better += b < a
+        out.append(f"**DVS-NoFull** (stages a and b, no full-model stage) is {min(nf):.2f}-{max(nf):.2f}x the floor, "
+                   "much closer to it than in the paper (where it is 10-17x DVS): our kinematic stage identifies the "
+                   "joint axes (product of exponentials) from the stage-a poses before refining the DH table, so what "
+                   "is left without the full stage is mostly the error of the stage-a poses. The full stage still "
+                   f"lowers the test error in {better} of {total} (environment, size, cell) cases.")
+    d = [x for e in envs for N in sizes for x in _ratios(t, e, N, "dvs")]
+    if d:
+        out.append(f"**DVS** is {min(d):.3f}-{max(d):.3f}x the floor over every environment, size and cell.")
+    nn = [(_row(t["rows"], e, N, m) or {}).get("test_px", {}).get("mean") for e in envs for N in sizes
+          for m in ("nn1", "nn2", "nn3", "nn4")]
+    nn = [x for x in nn if x is not None]
+    if nn:
+        out.append(f"**Neural baselines**: {min(nn):.1f}-{max(nn):.1f} px mean test error. They are stronger than "
+                   "the paper's (input/output normalisation, early stopping, restarts) and still far from DVS.")
+    return "\n\n".join(out)
 
 
 def page_markdown(store: dict) -> str:
@@ -1105,14 +1159,11 @@ def page_markdown(store: dict) -> str:
               "![error vs samples](figures/table1_error_vs_samples.png)", "",
               "### The claims, checked", "", checks_markdown(t["checks"]), "",
               "### Ablations, per cell", "", ablation_notes(t), "",
-              "How this compares with the paper: DVS-OnlyFull (full-model learning from the default start: triangulated "
-              "cameras and structure, all-zero DH table) falls into local minima in some cells and not others, as the "
-              "paper describes, but in our runs this does not disappear at 75 or 100 samples as reliably as in the "
-              "paper's Table I. DVS-NoFull is much better here than in the paper (close to the floor rather than "
-              "10-17x DVS): our kinematic stage fits the joint axes (product of exponentials) to the stage-a poses "
-              "before the DH refinement, so the only error left without the full stage is that of the stage-a poses. "
-              "The full stage still lowers the error in every cell. Our neural baselines are stronger than the "
-              "paper's (normalisation, early stopping and restarts), and still far from DVS.", ""]
+              *([("PyBullet cells: the *floor* there is the true geometry (analytic projection of the true marker "
+                  "corners) against the detections, so it contains the detector's systematic corner offsets; a learned "
+                  "model absorbs part of them into its feature structure and can go below it (ratio < 1).") , ""]
+                if any(ENVIRONMENTS[e][0] == "pybullet" for e in t["config"]["envs"]) else []),
+              ablation_summary(t), ""]
     if "table2" in store:
         e = store["table2"]
         b = e["data"]
@@ -1152,7 +1203,7 @@ def page_markdown(store: dict) -> str:
             L.append(f"`{r['command']}` (exit {r['rc']}, {r['seconds']:.0f} s)" + (f": {r['error']}" if r.get("error") else ""))
             L.append("")
             if r.get("stdout"):
-                L += ["```", r["stdout"], "```", ""]
+                L += ["<details><summary>output</summary>", "", "```", r["stdout"], "```", "", "</details>", ""]
             if r.get("figure"):
                 L += [f"![{part}](figures/{r['figure']})", ""]
     return "\n".join(L).rstrip() + "\n"
