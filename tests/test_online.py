@@ -252,3 +252,14 @@ def test_trial_summary_and_figure(tmp_path, cell, model):
     assert s["curve"][0]["ratio_median"] > s["curve"][-1]["ratio_median"]
     plot([s], str(tmp_path / "f.png"))
     assert (tmp_path / "f.png").stat().st_size > 1000
+
+
+def test_servo_keeps_converging_when_a_camera_is_bumped_mid_run(cell, model):
+    from durablevs.commands.online import servo_bump_trial
+
+    a = types.SimpleNamespace(noise=NOISE, move_deg=3.0, move_cm=5.0)
+    r = servo_bump_trial(model, cell, 501, a, bump_at=1)
+    assert r["fixed"]["final_true_error_px"] > 2.0  # the stale model servos to the wrong place
+    assert r["online"]["events"] == ["camera-moved"]
+    assert r["online"]["final_true_error_px"] < max(0.3, 1.5 * r["no_bump"]["final_true_error_px"])
+    assert r["online"]["joint_error_rad"] < 0.02 < r["fixed"]["joint_error_rad"]

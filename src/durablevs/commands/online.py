@@ -11,7 +11,7 @@ import numpy as np
 
 from ..errors import DVSError
 
-SCENARIOS = ("camera-moved", "camera-added", "new-marker", "links-changed", "unchanged")
+SCENARIOS = ("camera-moved", "camera-added", "new-marker", "links-changed", "unchanged", "servo-bump")
 EXPECTED = {"camera-moved": "camera", "camera-added": "camera", "new-marker": "features", "links-changed": "kinematics"}
 
 
@@ -238,6 +238,67 @@ def run_trial(scenario, model, cell, train, trial_seed, a, log=None) -> dict:
             "max_seconds_per_sample": float(np.max(secs)) if secs else 0.0}
 
 
+class BumpedCell:
+    """A servo cell (``servo.SyntheticRobotCell``) whose cell is replaced by ``changed`` after ``at`` commands."""
+
+    def __init__(self, rc, changed, at: int):
+        self.rc, self.changed, self.at = rc, changed, int(at)
+        self.n_joints, self.joint_limits = rc.n_joints, rc.joint_limits
+        self.commands = 0
+
+    def read_joints(self):
+        return self.rc.read_joints()
+
+    def command_joints(self, q):
+        self.rc.command_joints(q)
+        self.commands += 1
+        if self.commands == self.at:
+            self.rc.cell, self.rc._model = self.changed, self.changed.true_model()
+
+    def observe(self):
+        return self.rc.observe()
+
+    def true_pixels(self):
+        return self.rc.true_pixels()
+
+
+def servo_bump_trial(model, cell, trial_seed, a, bump_at: int = 1) -> dict:
+    """Servo to a target (the features' pixels at random joints, in every camera) while one camera is bumped
+    after ``bump_at`` commands; with the learned model alone (``fixed``), with an OnlineLearner in the loop
+    (``online``), and without a bump (``no_bump``). The result is measured where the target still means the
+    same pose: the final true pixel error in the cameras that stayed put, and the joint error to the target."""
+    from .. import servo as sv
+    from ..online import OnlineController, OnlineLearner
+
+    rng = np.random.default_rng(trial_seed)
+    changed, truth = change_cell(cell, "camera-moved", rng, a.move_deg, a.move_cm)
+    k = truth["cameras"][0]
+    while True:  # a target both the bumped camera and the others see
+        q_t = cell.sample_joints(1, rng, min_features=8)[0]
+        target = cell.render(q_t[None])[0]
+        seen = np.isfinite(target).all(-1).sum(-1)
+        if seen[k] >= 4 and seen.sum() - seen[k] >= 4:
+            break
+    judge = target.copy()
+    judge[k] = np.nan
+    cfg = sv.ServoConfig(tol_px=0.05, max_steps=40)
+    lim = cell.robot.limits
+    out = {"seed": trial_seed, "camera": k}
+    for mode in ("no_bump", "fixed", "online"):
+        rc = sv.SyntheticRobotCell(cell, noise=a.noise, seed=trial_seed)
+        bc = BumpedCell(rc, cell if mode == "no_bump" else changed, bump_at)
+        if mode == "online":
+            learner = OnlineLearner(model)
+            ctrl = OnlineController(learner, lambda m: sv.DVSInference(m, limits=lim))
+        else:
+            ctrl = sv.DVSInference(model, limits=lim)
+        r = sv.servo(bc, target, ctrl, cfg, truth=bc.true_pixels, truth_target=judge)
+        out[mode] = {"final_true_error_px": r.final_true_error, "steps": r.steps, "reason": r.reason,
+                     "joint_error_rad": float(np.abs(r.joints[-1] - q_t).max()),
+                     "events": [e.kind for e in getattr(ctrl, "events", [])]}
+    return out
+
+
 def summarise(trials: list) -> dict:
     sc = trials[0]["scenario"]
     out = {"scenario": sc, "trials": len(trials)}
@@ -281,6 +342,18 @@ def summarise(trials: list) -> dict:
     wrong = [(t["seed"], t["first_event"]["kind"] if t["first_event"] else None,
               t["first_event"]["cameras"] if t["first_event"] else None) for t in trials if not t["correct"]]
     out["wrong_trials"] = wrong
+    return out
+
+
+def summarise_servo(trials: list) -> dict:
+    out = {"scenario": "servo-bump", "trials": len(trials)}
+    for mode in ("no_bump", "fixed", "online"):
+        e = np.array([t[mode]["final_true_error_px"] for t in trials], float)
+        j = np.array([t[mode]["joint_error_rad"] for t in trials], float)
+        out[mode] = {"median_px": float(np.median(e)), "p90_px": float(np.percentile(e, 90)),
+                     "joint_error_median_rad": float(np.median(j)),
+                     "frac_below_0.5px": float(np.mean(e < 0.5)),
+                     "relearned": float(np.mean(["camera-moved" in t[mode]["events"] for t in trials]))}
     return out
 
 
@@ -375,22 +448,38 @@ def cmd_online_eval(a) -> int:
                 t0 = time.perf_counter()
                 models[ci] = _learned(cells[ci], ci, a, a.cache)
                 _progress(f"cell {ci}: model learned from {a.train} samples ({time.perf_counter() - t0:.1f} s)")
-            tr = run_trial(s, models[ci], cells[ci], trains[ci], 1000 * (a.seed + 1) + 17 * i + 3, a)
+            ts = 1000 * (a.seed + 1) + 17 * i + 3
+            if s == "servo-bump":
+                tr = servo_bump_trial(models[ci], cells[ci], ts, a)
+                _progress(f"servo-bump trial {i}: final true error " + ", ".join(
+                    f"{mode} {tr[mode]['final_true_error_px']:.3f} px" for mode in ("no_bump", "fixed", "online")))
+                trials.append(tr)
+                continue
+            tr = run_trial(s, models[ci], cells[ci], trains[ci], ts, a)
             fe = tr["first_event"]
             _progress(f"{s} trial {i}: first event {fe['kind'] if fe else None} {fe['cameras'] if fe else ''} at "
                       f"{tr['event_delay']} (alarm {tr['detection_delay']}), correct {tr['correct']}, "
                       f"{len(tr['alarms'])} alarms, {len(tr['events'])} events")
             trials.append(tr)
-        summ = summarise(trials)
+        summ = summarise_servo(trials) if s == "servo-bump" else summarise(trials)
         summaries.append(summ)
         all_trials[s] = trials
         if not a.json:
-            if s == "unchanged":
+            if s == "servo-bump":
+                print("servo-bump: a camera bumped by {:g} deg / {:g} cm after the first command; final true pixel "
+                      "error to the target in the cameras that stayed put, over {} runs:".format(a.move_deg, a.move_cm,
+                                                                                                len(trials)))
+                for mode in ("no_bump", "fixed", "online"):
+                    r = summ[mode]
+                    print(f"  {mode:8s} median {r['median_px']:.3f} px, p90 {r['p90_px']:.3f} px, "
+                          f"{100 * r['frac_below_0.5px']:.0f}% below 0.5 px, joint error median "
+                          f"{r['joint_error_median_rad']:.4f} rad")
+            elif s == "unchanged":
                 print(f"scenario unchanged: {summ['samples']} samples in {len(trials)} trials: {summ['alarms']} alarms "
                       f"(residual test), {summ['changes']} changes declared")
             else:
                 print(_table(summ))
-    curves = [x for x in summaries if x["scenario"] != "unchanged"]
+    curves = [x for x in summaries if x["scenario"] not in ("unchanged", "servo-bump")]
     if a.out:
         import json
 
