@@ -1,0 +1,244 @@
+"""The paper's appendix settings on synthetic cells: one camera, joints from actions, kinematic redundancy.
+
+``python -m durablevs.experiments.appendix_eval [--quick] [--cells 20] [--only sfm deltas redundancy] [--json] [--out FILE]``
+
+Three experiments (pixel noise 0.4 px everywhere; test error = mean pixel error on 100 held-out random
+samples of the same cell; floor = the true model's error on them):
+
+* ``sfm``: one camera, 50 training samples (``cell.dataset``), learning started by single-camera structure
+  from motion (``durablevs.sfm``). Target: test error <= 1.1 x floor.
+* ``deltas``: two cameras, a 100-sample random walk (``durablevs.sim.walk``) with action noise 0.002 rad,
+  learned from the actions alone (``durablevs.learn_deltas``). The inferred joints follow the j(0) = 0
+  convention; they are compared to the truth after removing the constant offset ``c`` that best aligns
+  them (the mean difference over the training samples): max and RMS error, target 0.01 rad. The test joints
+  are expressed in the learner's convention with that offset (``q_test + c``); the strict ``q_test - q(0)``
+  is reported too. Target: test error <= 1.2 x floor. "oracle" is the joint error of the same estimator
+  with the *true* model held fixed (joints only): the information limit of the data.
+* ``redundancy``: a UR5 cell (8 inverse-kinematics branches per image), true model, a random walk of
+  ``--track-samples`` samples with unknown start: ``redundancy.track_joints`` with all branches of the first
+  image as hypotheses, and with only two (the true one and the nearest other: the two-branch case). A
+  sample is tracked correctly when the tracked joints are within 0.05 rad (max over joints) of the truth.
+  Baseline: per-image inference (best of 32 random starts), correct when it lands on the true branch.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+
+import numpy as np
+
+from ..learn import error_stats, learn
+from ..sim.synthetic import make_cell
+
+NOISE = 0.4
+TARGETS = {"sfm": 1.1, "deltas": 1.2, "joint_rad": 0.01, "tracked": 0.99}
+
+
+def _floor(cell, te):
+    return error_stats(cell.true_model().predict_np(te.joints), te.pixels)["mean"]
+
+
+def run_sfm_cell(robot: str, seed: int, samples: int = 50) -> dict:
+    cell = make_cell(robot, 1, seed)
+    tr = cell.dataset(samples, 1000 + seed, NOISE)
+    te = cell.dataset(100, 2000 + seed, NOISE)
+    t = time.perf_counter()
+    try:
+        res = learn(tr, seed=seed)
+        e = error_stats(res.model.predict_np(te.joints), te.pixels)["mean"]
+    except Exception as ex:  # a failed cell counts as a failure, not a crash of the table
+        e = float("inf")
+        print(f"  sfm {robot}/{seed}: {ex}", file=sys.stderr)
+    secs = time.perf_counter() - t
+    fl = _floor(cell, te)
+    return {"robot": robot, "seed": seed, "test_error": e, "floor": fl, "ratio": e / fl, "seconds": secs}
+
+
+def oracle_joint_error(cell, tr) -> float:
+    """Max joint error of stage d with the true model held fixed (joints only, j(0) at the truth)."""
+    from ..data import Dataset
+    from ..learn_deltas import action_weight, integrate_actions, stage_d
+    from ..solvers import RobustKernel
+
+    qt = tr.extra["true_joints"]
+    ds = Dataset(qt, tr.pixels, tr.image_size, tr.intrinsics)
+    q0 = integrate_actions(tr.actions, qt[0])
+    _, _, q = stage_d(q0, tr.actions, ds, cell.true_model().params(), action_weight(NOISE, 0.002),
+                      RobustKernel("huber", 3.0), 50, None, free_model=False)
+    return float(np.abs(q - qt).max())
+
+
+def run_deltas_cell(robot: str, seed: int, samples: int = 100, cameras: int = 2, action_noise: float = 0.002,
+                    oracle: bool = True) -> dict:
+    from ..sim.walk import walk_dataset
+
+    cell = make_cell(robot, cameras, seed)
+    tr = walk_dataset(cell, samples, 3000 + seed, NOISE, action_noise)
+    te = cell.dataset(100, 2000 + seed, NOISE)
+    qt = tr.extra["true_joints"]
+    fl = _floor(cell, te)
+    t = time.perf_counter()
+    row = {"robot": robot, "seed": seed, "cameras": cameras, "samples": samples, "floor": fl}
+    try:
+        res = learn(tr, seed=seed)
+        secs = time.perf_counter() - t
+        c = (res.joints - qt).mean(0)
+        err = res.joints - qt - c
+        row.update({
+            "joint_err_max": float(np.abs(err).max()), "joint_err_rms": float(np.sqrt((err ** 2).mean())),
+            "ratio": error_stats(res.model.predict_np(te.joints + c), te.pixels)["mean"] / fl,
+            "ratio_j0": error_stats(res.model.predict_np(te.joints - qt[0]), te.pixels)["mean"] / fl,
+            "seconds": secs,
+        })
+    except Exception as ex:
+        print(f"  deltas {robot}/{seed}: {ex}", file=sys.stderr)
+        row.update({"joint_err_max": float("inf"), "joint_err_rms": float("inf"), "ratio": float("inf"),
+                    "ratio_j0": float("inf"), "seconds": time.perf_counter() - t})
+    if oracle:
+        row["oracle_joint_err_max"] = oracle_joint_error(cell, tr)
+    return row
+
+
+def _wrap(q):
+    return (q + np.pi) % (2 * np.pi) - np.pi
+
+
+def run_redundancy_cell(robot: str, seed: int, samples: int = 200, step: float = 0.7, baseline_every: int = 10) -> dict:
+    from ..redundancy import image_branches, track_joints
+    from ..sim.walk import walk_dataset
+
+    cell = make_cell(robot, 2, seed)
+    tr = walk_dataset(cell, samples, 5000 + seed, NOISE, 0.002, step=step)
+    qt = tr.extra["true_joints"]
+    model = cell.true_model()
+    t = time.perf_counter()
+    B, _ = image_branches(model, tr.pixels[0], 32, seed, pixel_noise=NOISE)
+    d = np.abs(_wrap(B - qt[0])).max(1)
+    i_true = int(np.argmin(d))
+    row = {"robot": robot, "seed": seed, "samples": samples, "step": step, "branches_first_image": int(len(B)),
+           "true_branch_found": bool(d[i_true] < 0.05)}
+    res = track_joints(model, tr.pixels, tr.actions, None, pixel_noise=NOISE, seed=seed)
+    row["tracked_correct"] = float((np.abs(res.joints - qt).max(1) < 0.05).mean())
+    row["track_seconds"] = time.perf_counter() - t
+    # the two-branch case: the true branch of the first image and the nearest other one
+    if len(B) >= 2:
+        others = [k for k in np.argsort(d) if k != i_true]
+        two = B[[i_true, others[0]]][::-1].copy()  # the wrong one first: order must not matter
+        two[1] = qt[0] + _wrap(two[1] - qt[0])  # the true branch, as the unwrapped true value
+        res2 = track_joints(model, tr.pixels, tr.actions, two, pixel_noise=NOISE, seed=seed)
+        row["tracked_correct_two_branches"] = float((np.abs(res2.joints - qt).max(1) < 0.05).mean())
+    # baseline: per-image inference, best of 32 random starts
+    idx = np.arange(0, samples, baseline_every)
+    ok = []
+    for k in idx:
+        Bk, _ = image_branches(model, tr.pixels[k], 32, seed + int(k), pixel_noise=NOISE)
+        ok.append(np.abs(_wrap(Bk[0] - qt[k])).max() < 0.05)
+    row["per_image_correct"] = float(np.mean(ok))
+    return row
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="3 cells per robot, a 100-sample track")
+    ap.add_argument("--cells", type=int, default=None, help="cells per robot (default 20; --quick 3)")
+    ap.add_argument("--robots", nargs="+", default=["ur5", "xarm6", "iiwa7"])
+    ap.add_argument("--only", nargs="+", choices=["sfm", "deltas", "redundancy"], default=["sfm", "deltas", "redundancy"])
+    ap.add_argument("--delta-samples", type=int, default=100)
+    ap.add_argument("--track-samples", type=int, default=None, help="default 200 (--quick 100)")
+    ap.add_argument("--track-cells", type=int, default=None, help="default 3 (--quick 1)")
+    ap.add_argument("--json", action="store_true")
+    ap.add_argument("--out", help="also write every row and the summary as JSON to this file")
+    a = ap.parse_args(argv)
+    cells = a.cells if a.cells is not None else (3 if a.quick else 20)
+    track_T = a.track_samples or (100 if a.quick else 200)
+    track_cells = a.track_cells or (1 if a.quick else 3)
+    rows = {"sfm": [], "deltas": [], "redundancy": []}
+    summary = []
+    lines = []
+
+    def progress(msg):
+        print(msg, file=sys.stderr, flush=True)
+
+    if "sfm" in a.only:
+        lines += ["### One camera, 50 samples (target: test error <= 1.1 x floor)", "",
+                  "| robot | cells | floor (px) | learned (px) | ratio median | ratio max | cells within 1.1x | learn time median (s) |",
+                  "|---|---|---|---|---|---|---|---|"]
+        for robot in a.robots:
+            rs = []
+            for s in range(cells):
+                r = run_sfm_cell(robot, s)
+                rs.append(r)
+                progress(f"  sfm {robot} cell {s}: ratio {r['ratio']:.3f} ({r['seconds']:.1f} s)")
+            rows["sfm"] += rs
+            rat = np.array([r["ratio"] for r in rs])
+            sm = {"experiment": "sfm", "robot": robot, "cells": len(rs), "floor_px": float(np.mean([r["floor"] for r in rs])),
+                  "test_px": float(np.mean([r["test_error"] for r in rs])), "ratio_median": float(np.median(rat)),
+                  "ratio_max": float(rat.max()), "cells_within": int((rat <= TARGETS["sfm"]).sum()),
+                  "seconds_median": float(np.median([r["seconds"] for r in rs]))}
+            summary.append(sm)
+            lines.append(f"| {robot} | {sm['cells']} | {sm['floor_px']:.3f} | {sm['test_px']:.3f} | {sm['ratio_median']:.3f} | "
+                         f"{sm['ratio_max']:.3f} | {sm['cells_within']}/{sm['cells']} | {sm['seconds_median']:.1f} |")
+        lines.append("")
+    if "deltas" in a.only:
+        lines += [f"### Joints from actions (2 cameras, {a.delta_samples}-sample walk, action noise 0.002 rad)", "",
+                  "| robot | cells | joint err max: median / worst (rad) | joint err RMS median (rad) | oracle max median (rad) | "
+                  "cells joints max <= 0.01 | ratio median | ratio max | cells within 1.2x | ratio q-q(0) median | learn time median (s) |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|"]
+        for robot in a.robots:
+            rs = []
+            for s in range(cells):
+                r = run_deltas_cell(robot, s, a.delta_samples)
+                rs.append(r)
+                progress(f"  deltas {robot} cell {s}: ratio {r['ratio']:.3f} (q-q0 {r['ratio_j0']:.3f}), joints max "
+                         f"{r['joint_err_max']:.4f} rms {r['joint_err_rms']:.4f}, oracle {r.get('oracle_joint_err_max', np.nan):.4f} "
+                         f"({r['seconds']:.1f} s)")
+            rows["deltas"] += rs
+            rat = np.array([r["ratio"] for r in rs])
+            jm = np.array([r["joint_err_max"] for r in rs])
+            sm = {"experiment": "deltas", "robot": robot, "cells": len(rs), "joint_err_max_median": float(np.median(jm)),
+                  "joint_err_max_worst": float(jm.max()),
+                  "joint_err_rms_median": float(np.median([r["joint_err_rms"] for r in rs])),
+                  "oracle_max_median": float(np.median([r["oracle_joint_err_max"] for r in rs])),
+                  "cells_joints_within": int((jm <= TARGETS["joint_rad"]).sum()),
+                  "ratio_median": float(np.median(rat)), "ratio_max": float(rat.max()),
+                  "cells_within": int((rat <= TARGETS["deltas"]).sum()),
+                  "ratio_j0_median": float(np.median([r["ratio_j0"] for r in rs])),
+                  "seconds_median": float(np.median([r["seconds"] for r in rs]))}
+            summary.append(sm)
+            lines.append(f"| {robot} | {sm['cells']} | {sm['joint_err_max_median']:.4f} / {sm['joint_err_max_worst']:.4f} | "
+                         f"{sm['joint_err_rms_median']:.4f} | {sm['oracle_max_median']:.4f} | {sm['cells_joints_within']}/{sm['cells']} | "
+                         f"{sm['ratio_median']:.3f} | {sm['ratio_max']:.3f} | {sm['cells_within']}/{sm['cells']} | "
+                         f"{sm['ratio_j0_median']:.3f} | {sm['seconds_median']:.1f} |")
+        lines.append("")
+    if "redundancy" in a.only:
+        lines += [f"### Kinematic redundancy (UR5, true model, {track_T}-sample walk, unknown start)", "",
+                  "| cell | branches in first image | tracked correct (all branches) | tracked correct (two branches) | "
+                  "per-image inference correct | track time (s) |", "|---|---|---|---|---|---|"]
+        for s in range(track_cells):
+            r = run_redundancy_cell("ur5", s, track_T)
+            rows["redundancy"].append(r)
+            progress(f"  redundancy ur5 cell {s}: {r}")
+            lines.append(f"| ur5/{s} | {r['branches_first_image']} | {100 * r['tracked_correct']:.1f} % | "
+                         f"{100 * r.get('tracked_correct_two_branches', float('nan')):.1f} % | {100 * r['per_image_correct']:.0f} % | "
+                         f"{r['track_seconds']:.1f} |")
+        rr = rows["redundancy"]
+        summary.append({"experiment": "redundancy", "cells": len(rr),
+                        "tracked_correct_min": float(min(r["tracked_correct"] for r in rr)),
+                        "tracked_correct_two_branches_min": float(min(r.get("tracked_correct_two_branches", np.nan) for r in rr)),
+                        "per_image_correct_mean": float(np.mean([r["per_image_correct"] for r in rr]))})
+        lines.append("")
+    if a.out:
+        with open(a.out, "w") as f:
+            json.dump({"summary": summary, "rows": rows}, f, indent=1)
+    if a.json:
+        print(json.dumps({"summary": summary}))
+    else:
+        print("\n".join(lines))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

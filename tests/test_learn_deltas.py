@@ -1,0 +1,145 @@
+import numpy as np
+import pytest
+import torch
+
+from durablevs.data import Dataset
+from durablevs.errors import DVSError
+from durablevs.learn import error_stats, learn
+from durablevs.learn_deltas import (JOINT_CONVENTION, action_weight, chain_lm, integrate_actions, prefix_length,
+                                    stage_d)
+from durablevs.redundancy import image_branches, track_joints
+from durablevs.sim.synthetic import make_cell
+from durablevs.sim.walk import walk_dataset
+from durablevs.solvers import RobustKernel, Var, levenberg_marquardt
+
+
+@pytest.fixture(scope="module")
+def walk():
+    cell = make_cell("ur5", 2, 0)
+    return cell, walk_dataset(cell, 60, 3, 0.4, 0.002)
+
+
+def test_walk_data_is_an_imperfect_controller(walk):
+    cell, ds = walk
+    q = ds.extra["true_joints"]
+    assert ds.joints is None and ds.actions.shape == (59, 6)
+    err = np.diff(q, axis=0) - ds.actions
+    assert 0.0015 < err.std() < 0.0025 and abs(err.mean()) < 5e-4
+    assert (ds.observed.any(1).sum(1) >= 4).all()  # markers kept in view
+    lo, hi = cell.robot.home - cell.robot.spread, cell.robot.home + cell.robot.spread
+    assert (q > lo - 0.05).all() and (q < hi + 0.05).all()
+
+
+def test_integration_and_prefix():
+    a = np.arange(6.0).reshape(3, 2)
+    q = integrate_actions(a)
+    assert np.allclose(q[0], 0) and np.allclose(np.diff(q, axis=0), a)
+    assert np.allclose(integrate_actions(a, np.array([1.0, 2.0]))[0], [1, 2])
+    assert prefix_length(500, 6, 0.002) == 100  # (0.02 / 0.002)^2
+    assert prefix_length(500, 6, 0.02) == 20  # at least MIN_PREFIX
+    assert prefix_length(50, 6, 0.0001) == 50
+    assert action_weight(0.4, 0.002) == pytest.approx(200.0)
+
+
+def test_chain_lm_equals_dense_lm_with_joints_as_globals(walk):
+    """The banded normal equations of chain_lm against the generic solver with every joint a global."""
+    cell, ds = walk
+    T = 8
+    q_true = ds.extra["true_joints"][:T]
+    a = ds.actions[: T - 1]
+    sub = Dataset(q_true, ds.pixels[:T], ds.image_size, ds.intrinsics)
+    P = cell.true_model().params()
+    start = integrate_actions(a, q_true[0]) + np.random.default_rng(0).normal(0, 0.01, (T, 6)) * (np.arange(T) > 0)[:, None]
+    rk = RobustKernel("huber", 3.0)
+    _, _, q_chain = stage_d(start, a, sub, P, 150.0, rk, 50, None, free_model=False)
+    from durablevs.learn import _tensors, pixel_residual
+    from durablevs.model import predict
+
+    uv, obs = _tensors(sub)
+    free = torch.ones(T, 6, dtype=torch.bool)
+    free[0] = False
+    gl = {"q": Var(torch.as_tensor(start).clone(), free=free)}
+    a_t = torch.as_tensor(a)
+
+    def res(v):
+        uvp, front, depth = predict(v["q"], *P.astuple())
+        return pixel_residual(uvp, front, depth, uv, obs, P.K), 150.0 * (v["q"][1:] - v["q"][:-1] - a_t).reshape(-1)
+
+    out = levenberg_marquardt(res, gl, None, robust=rk, max_iter=50, ftol=1e-12)
+    assert np.abs(q_chain - out.values["q"].numpy()).max() < 1e-6
+    assert np.allclose(q_chain[0], start[0])  # the gauge row is held
+
+
+def test_chain_lm_penalty_alone_recovers_the_actions():
+    """No pixels: the minimiser of weight^2 |Dq - a|^2 with q(0) held is the integral of the actions."""
+    rng = np.random.default_rng(2)
+    a = torch.as_tensor(rng.normal(0, 0.1, (5, 3)))
+    q0 = torch.as_tensor(rng.normal(0, 0.1, (6, 3)))
+
+    def res(v, q):
+        return torch.zeros(6, 2, dtype=torch.float64) * q[:, :1], None
+
+    out = chain_lm(res, {}, q0.clone(), a, 10.0)
+    expect = integrate_actions(a.numpy(), q0[0].numpy())
+    assert np.abs(out.q.numpy() - expect).max() < 1e-9 and out.cost < 1e-12
+
+
+def test_learning_from_actions_recovers_joints_and_model(walk):
+    cell, ds = walk
+    q = ds.extra["true_joints"]
+    res = learn(ds)  # no 'joints' -> learn_deltas.learn_from_actions
+    assert res.joints.shape == q.shape and np.allclose(res.joints[0], 0.0)
+    assert res.model.meta["joint_convention"] == JOINT_CONVENTION
+    c = (res.joints - q).mean(0)
+    err = res.joints - q - c
+    assert np.abs(err).max() < 0.015 and np.sqrt((err ** 2).mean()) < 0.004
+    # integrating the actions alone is worse
+    drift = integrate_actions(ds.actions) - (q - q[0])
+    assert np.abs(drift - drift.mean(0)).max() > np.abs(err).max()
+    te = cell.dataset(60, 9, 0.4)
+    floor = error_stats(cell.true_model().predict_np(te.joints), te.pixels)["mean"]
+    assert error_stats(res.model.predict_np(te.joints + c), te.pixels)["mean"] / floor < 1.3
+    assert 0.3 < res.model.meta["noise_sigma_px"] < 0.5
+
+
+def test_learning_from_actions_checks_its_input(walk):
+    _, ds = walk
+    bad = Dataset(None, ds.pixels, ds.image_size, ds.intrinsics, ds.actions[:-3])
+    from durablevs.learn_deltas import learn_from_actions
+
+    with pytest.raises(DVSError, match="actions"):
+        learn_from_actions(bad)
+    with pytest.raises(DVSError, match="action_noise"):
+        learn_from_actions(ds, action_noise=0.0)
+
+
+@pytest.fixture(scope="module")
+def track_case():
+    cell = make_cell("ur5", 2, 1)
+    return cell, walk_dataset(cell, 12, 11, 0.4, 0.002)
+
+
+def test_the_first_image_has_several_exact_branches(track_case):
+    cell, ds = track_case
+    q = ds.extra["true_joints"]
+    B, sse = image_branches(cell.true_model(), ds.pixels[0], 24, 0, pixel_noise=0.4)
+    assert len(B) >= 2
+    d = np.abs((B - q[0] + np.pi) % (2 * np.pi) - np.pi).max(1)
+    assert d.min() < 0.05 and np.sort(d)[1] > 0.5  # the truth, and a genuinely different branch
+
+
+def test_track_joints_follows_the_branch_the_actions_agree_with(track_case):
+    cell, ds = track_case
+    q = ds.extra["true_joints"]
+    m = cell.true_model()
+    res = track_joints(m, ds.pixels, ds.actions, None, pixel_noise=0.4, n_starts=24)
+    assert (np.abs(res.joints - q).max(1) < 0.05).all()
+    assert res.branches_at_start >= 2 and res.hypotheses[-1] <= res.hypotheses[0]
+    # two hypotheses at the start, the wrong one first: the actions pick the true one
+    B, _ = image_branches(m, ds.pixels[0], 24, 0, pixel_noise=0.4)
+    d = np.abs((B - q[0] + np.pi) % (2 * np.pi) - np.pi).max(1)
+    two = np.stack([B[np.argsort(d)[1]], q[0] + 0.01])
+    res2 = track_joints(m, ds.pixels, ds.actions, two, pixel_noise=0.4)
+    assert (np.abs(res2.joints - q).max(1) < 0.05).all()
+    with pytest.raises(DVSError, match="actions"):
+        track_joints(m, ds.pixels, ds.actions[1:], q[0])
