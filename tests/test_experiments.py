@@ -220,3 +220,14 @@ def test_results_page_from_stored_parts(tmp_path, tiny_table1, bench_json):
     assert "paper (quoted" in page
     for f in ("table1_error_vs_samples.png", "table2_speed.png"):
         assert os.path.getsize(tmp_path / "figures" / f) > 0
+
+
+def test_bench_without_the_inference_module(monkeypatch):
+    """Before durablevs.infer exists the inference rows say so, and their references are still timed."""
+    monkeypatch.setattr(rp, "_infer_module", lambda: None)
+    b = rp.bench(2, skip=("learn",))
+    for row in ("infer_pose_from_image", "infer_joints_from_pose", "infer_joints_from_image"):
+        assert b["queries"][row]["median_s"] is None and b["queries"][row]["status"] == "not available"
+        assert b["reference"][row]["median_s"] > 0 and b["speedup"][row] is None
+    assert b["queries"]["forward_kinematics"]["median_s"] > 0  # the torch path times the rest
+    assert "not available" in rp.bench_markdown(b)
