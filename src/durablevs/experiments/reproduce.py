@@ -852,8 +852,13 @@ def plot_table1(t: dict, path: str) -> None:
         ax.set_title(f"{env}  (hollow, dotted: paper's {paper_env}, quoted)", fontsize=9)
         ax.set_xticks(t["config"]["sizes"])
         ax.grid(alpha=0.3, which="both")
-    axes[0][0].legend(fontsize=7, ncol=2)
-    fig.tight_layout()
+    from matplotlib.lines import Line2D
+
+    handles, labels = axes[0][0].get_legend_handles_labels()
+    handles.append(Line2D([], [], ls=":", marker="o", mfc="none", color="grey", lw=0.8))
+    labels.append("paper (quoted)")
+    fig.legend(handles, labels, loc="lower center", ncol=len(labels), fontsize=7, frameon=False)
+    fig.tight_layout(rect=(0, 0.07, 1, 1))
     fig.savefig(path, dpi=120)
     plt.close(fig)
 
@@ -877,7 +882,7 @@ def plot_bench(b: dict, path: str) -> None:
     ax.set_xscale("log")
     ax.set_xlabel("seconds per query")
     ax.grid(alpha=0.3, axis="x", which="both")
-    ax.legend(fontsize=7, loc="lower right")
+    ax.legend(fontsize=7, loc="upper right")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
