@@ -324,7 +324,8 @@ def error_stats(pred: np.ndarray, pixels: np.ndarray) -> dict:
 
 def learn(ds: Dataset, method: str = "dvs", seed: int = 0, log: Callable[[str], None] | None = None,
           robust: str = "huber", robust_scale: float = 3.0, max_iter: int = 100,
-          intrinsics_prior: tuple[float, float] = (0.03, 0.02), marker_prior: float | None = 400.0) -> LearnResult:
+          intrinsics_prior: tuple[float, float] = (0.03, 0.02), marker_prior: float | None = 400.0,
+          lbfgs_max_iter: int = 5000) -> LearnResult:
     """Learn a DVSModel from a dataset with ``joints`` (T, n) and ``pixels`` (T, c, m, 2)."""
     if method not in METHODS:
         raise DVSError(f"unknown method {method!r}; expected one of {', '.join(METHODS)}")
@@ -340,8 +341,8 @@ def learn(ds: Dataset, method: str = "dvs", seed: int = 0, log: Callable[[str], 
     torch.manual_seed(seed)
     rk = RobustKernel(robust, robust_scale)
     solver = lbfgs_minimize if method == "lbfgs" else levenberg_marquardt
-    it_a = it_c = max_iter if method != "lbfgs" else 5000
-    it_b = 40 if method != "lbfgs" else 5000
+    it_a = it_c = max_iter if method != "lbfgs" else lbfgs_max_iter
+    it_b = 40 if method != "lbfgs" else lbfgs_max_iter
     t0 = time.perf_counter()
     stages = []
     q = ds.joints
