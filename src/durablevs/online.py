@@ -40,14 +40,21 @@ What happens to each sample
    kinematics changed     base pose (6) + DH table + d_n        ``kinematics-changed``
    =====================  ====================================  =================================
 
-   With fewer than ``kin_min_samples`` samples the kinematics hypothesis is stood in for by "the
-   end-effector is elsewhere" (one free pose per sample, 6 T parameters, which any kinematic change is a
-   special case of); it can block a decision but not be chosen. The best hypothesis is adopted when it beats
-   every hypothesis of another module by ``margin`` (a Bayes factor of ``exp(margin / 2)``), explains at least
-   two anomalous detections (so one wrong marker detection is never taken for a change), and, for a camera,
-   when another camera saw the end-effector in the same samples (otherwise "camera k moved" and "the
-   end-effector is elsewhere" look alike). "Nothing changed" wins when the alarm was noise or an outlier: the
-   suspicion is dismissed and the outlying detections are marked invalid.
+   The kinematic fit has a Gaussian prior tying it to the kinematics before the change (``kin_prior``), and
+   counts the effective number of parameters the samples determine, ``tr(H (H + L)^-1)``, rather than all
+   25. With fewer than ``kin_min_samples`` samples it is stood in for by "the end-effector is elsewhere" (one
+   free pose per sample, 6 T parameters, which any kinematic change is a special case of), which can block a
+   decision but not be chosen; a tool change needs as many samples (it differs from a kinematic change only
+   in how the offset depends on the joints). A detection group (one marker in one camera) is anomalous when
+   its chi-square(8) statistic has p < 0.01. While fewer than two are anomalous nothing is fitted (one wrong
+   marker detection looks like anything), and the suspicion ends once that marker has been seen again,
+   normal, by the same camera. Otherwise the best hypothesis is adopted when it beats every hypothesis of
+   another module by ``margin`` (a Bayes factor of ``exp(margin / 2)``), explains at least two anomalous
+   detections, and, for a camera, when another camera saw the end-effector in the same samples (otherwise
+   "camera k moved" and "the end-effector is elsewhere" look alike). "Nothing changed" wins when the alarm
+   was noise or outliers: the suspicion is dismissed and the outlying detections are marked invalid. After
+   ``max_wait`` samples the best hypothesis that explains two anomalous detections is taken
+   (``confident=False``), or an ``unexplained`` event reports that none does.
 3. **Re-learning**. The adopted fit *is* the re-learned module; for the next ``refine_samples`` samples the
    module is refined again on all samples since the change (the others still held as data), so accuracy
    keeps improving. Samples from before the change lose what the change invalidated (the moved camera's
@@ -72,7 +79,6 @@ from __future__ import annotations
 
 import math
 from collections import deque
-import dataclasses
 from dataclasses import asdict, dataclass, field
 from typing import Callable
 
@@ -84,7 +90,7 @@ from .data import Dataset
 from .errors import DVSError
 from .geometry import np_inv, np_T, transform_points
 from .init import _in_front, _normalise, _pnp, _triangulate
-from .learn import dh_free_mask, pixel_residual, to_base_gauge
+from .learn import dh_free_mask, pixel_residual, square_marker_residual, to_base_gauge
 from .model import GAUGE, DVSModel, Params, cameras, fk, predict, structure
 from .solvers import RobustKernel, Var, levenberg_marquardt
 
@@ -290,6 +296,7 @@ class OnlineLearner:
     kin_prior : (length, angle) sigmas of the Gaussian prior tying re-learned kinematics (base pose, DH table)
         to their values before the change; the length relative to camera 0's distance from the world origin
         (0.02: about 2.5 cm in a cell whose cameras are 1.2 m away), the angle in radians.
+    marker_prior : weight of the square-marker prior on moved and new markers (as ``learn``; None: off).
     log : optional callable(str) for progress messages.
     """
 
@@ -297,7 +304,7 @@ class OnlineLearner:
                  capacity: int = 500, refine_samples: int = 30, max_wait: int = 15, kin_min_samples: int = 3,
                  margin: float = 2 * math.log(100.0), robust_scale: float = 3.0, nominal_intrinsics=None,
                  image_size=None, history: Dataset | None = None, kin_prior: tuple[float, float] = (0.02, 0.02),
-                 log: Callable[[str], None] | None = None):
+                 marker_prior: float | None = 400.0, log: Callable[[str], None] | None = None):
         if not isinstance(model, DVSModel):
             raise DVSError("online recalibration needs a durablevs structured model (kind 'dvs')")
         if not 0 < alpha < 1:
@@ -317,6 +324,7 @@ class OnlineLearner:
         self.margin = float(margin)
         self.robust_scale = float(robust_scale)
         self.kin_prior = kin_prior
+        self.marker_prior = marker_prior
         self.rk = RobustKernel("huber", self.robust_scale * self.sigma)
         self.nominal_K = self._nominal(nominal_intrinsics)
         self.new_image_size = None if image_size is None else np.asarray(image_size, float)
@@ -414,13 +422,13 @@ class OnlineLearner:
         if self.suspect_t0 is None and self.active:
             # a module re-learned from few samples is still imprecise where it has not seen samples: refine it
             # on this sample too before calling the sample an alarm; no window test while it converges
-            saved = (self.P, self.version, [dataclasses.replace(a) for a in self.active])
+            saved = (self.P, self.version)
             test = self._test(t, q, px, record=False)
             self._refine(t)
             if test.alarm:
                 test = self._test(t, q, px, record=False)
-                if test.alarm:
-                    self.P, self.version, self.active = saved
+                if test.alarm:  # not the module's imprecision: a new change; undo this refinement, attribute it
+                    self.P, self.version = saved
                     self.active = []
         else:
             test = self._test(t, q, px)
@@ -710,7 +718,7 @@ class OnlineLearner:
                 return self._robust_cost(self._z(P, q, px))
 
             starts = [min(starts, key=start_cost)]
-        P, p = self._fit(spec, self.P, q, px, start=starts[0], max_iter=20)
+        P, p = self._fit(spec, self.P, q, px, start=starts[0], max_iter=20, edof=spec[0] == "kinematics")
         if spec[0] != "pose":
             self._warm[key] = ("P", P)
         return P, p
@@ -727,13 +735,41 @@ class OnlineLearner:
     def _z_pose(self, h: _Hyp, q, px):
         return h.P._z  # computed by _fit for the pose stand-in
 
-    def _fit(self, spec, P: Params, q, px, max_iter: int = 30, start=None, K_prior=None, anchor: Params | None = None):
+    def _kinematics_edof(self, v, mask, q_t, uv_t, obs_t, base, sl, sa) -> float:
+        """Effective number of kinematic parameters the samples determine, tr(H (H + L)^-1), with H the data's
+        Gauss-Newton information and L the prior's (Hastie, Tibshirani & Friedman, "The elements of statistical
+        learning", eq. 3.50). With few samples the prior pins most of the 25 directions, and counting them all
+        in the penalty would favour any simpler hypothesis that fits worse (e.g. a rigid tool change)."""
+        from torch.func import jacfwd
+
+        from .geometry import se3_exp
+
+        n = mask.shape[0]
+        idx = torch.nonzero(mask.reshape(-1)).reshape(-1)
+        S = torch.zeros(n * 4, idx.numel(), dtype=torch.float64)
+        S[idx, torch.arange(idx.numel())] = 1.0
+        Tb, dh = v["T_world_base"].detach(), v["dh"].detach()
+
+        def f(d):
+            dhd = dh + (S @ d[6:]).reshape(n, 4)
+            uvp, front, depth = predict(q_t, Tb @ se3_exp(d[:6]), dhd, base["p_ee"], base["K"], base["T_cam_world"])
+            return pixel_residual(uvp, front, depth, uv_t, obs_t, base["K"]).reshape(-1)
+
+        J = jacfwd(f)(torch.zeros(6 + idx.numel(), dtype=torch.float64))
+        H = (J.T @ J).numpy() / self.sigma ** 2
+        col = np.tile(np.array([1 / sa, 1 / sl, 1 / sl, 1 / sa]) ** 2, (n, 1)).reshape(-1)[idx.numpy()]
+        Lam = np.diag(np.concatenate([np.full(3, 1 / sl ** 2), np.full(3, 1 / sa ** 2), col]))
+        return float(np.trace(np.linalg.solve(H + Lam, H)))
+
+    def _fit(self, spec, P: Params, q, px, max_iter: int = 30, start=None, K_prior=None, anchor: Params | None = None,
+             edof: bool = False):
         """Re-fit one module on samples q (T, n), px (T, c, m, 2), the rest of P held as data.
 
         spec: ("camera", k, with_K) | ("features", idx) | ("tool",) | ("pose",) | ("kinematics",).
         start: None, ("P", Params) (warm start) or ("T_cam", (4, 4)) (a PnP start for camera k).
         K_prior: optional ((4,) nominal K, (4,) weights in pixels per unit) for camera k's intrinsics.
         anchor: for kinematics, the parameters (same frame as P) the prior is centred on (default P).
+        edof: for kinematics, return the effective number of parameters (see ``_kinematics_edof``).
         Returns (Params, number of free parameters).
         """
         T, c, m = px.shape[0], px.shape[1], px.shape[2]
@@ -776,6 +812,12 @@ class OnlineLearner:
             fr[idx] = True
             gl["p_ee"] = Var(P0.p_ee.clone(), free=fr)
             p = 3 * len(idx)
+            groups = sorted({j // 4 for j in idx})
+            if self.marker_prior and m % 4 == 0 and sorted(idx) == [4 * g + i for g in groups for i in range(4)]:
+                # the corners of a printed square marker, as learn.py assumes (5 of the 12 coordinates pinned)
+                sel = torch.as_tensor(sorted(idx))
+                w = float(self.marker_prior)
+                prior = lambda v: square_marker_residual(v["p_ee"][sel], w)  # noqa: E731
         elif kind == "tool":
             gl["T_tool"] = Var(torch.eye(4, dtype=torch.float64), "se3_right")
             p = 6
@@ -830,6 +872,8 @@ class OnlineLearner:
             Pn = P.clone()
             Pn._z = z  # type: ignore[attr-defined]
             return Pn, p
+        if kind == "kinematics" and edof:
+            p = self._kinematics_edof(v, mask, q_t, uv_t, obs_t, base, sl, sa)
         new = dict(base)
         for kk in ("T_world_base", "dh", "p_ee", "K", "T_cam_world"):
             if kk in v:

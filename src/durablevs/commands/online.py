@@ -86,7 +86,12 @@ def cmd_update(a) -> int:
     after_common = error_stats(new.predict_np(q)[:, :model.c, :model.m], ds.pixels[:, :model.c, :model.m])
     after = error_stats(new.predict_np(q), ds.pixels[:, :new.c, :new.m])
     changes = [e for e in learner.events]
-    out = {"out": a.out, "changed": bool(changes), "samples": int(ds.T),
+    since = None
+    if changes:  # the samples from the first alarm of the first change on (the earlier ones saw the old cell)
+        t0 = max(0, min(e.detected_at for e in changes))
+        since = error_stats(new.predict_np(q[t0:]), ds.pixels[t0:, :new.c, :new.m])
+        since["from_sample"] = int(t0)
+    out = {"out": a.out, "changed": bool(changes), "samples": int(ds.T), "residual_after_since_change": since,
            "events": [e.to_dict() for e in changes],
            "modules": sorted({e.module for e in changes if e.module}),
            "residual_before": before, "residual_after": after, "residual_after_common": after_common,
@@ -101,11 +106,13 @@ def cmd_update(a) -> int:
         for e in changes:
             what = e.kind + (f" camera {e.cameras}" if e.cameras else "") + (f" features {e.features[0]}..{e.features[-1]}"
                                                                           if e.features else "")
-            print(f"sample {e.t}: {what} (first alarm at {e.detected_at}), re-learned from {e.samples_used} samples: "
+            when = "" if e.kind in ("camera-added", "features-added") else f" (first alarm at sample {e.detected_at})"
+            print(f"sample {e.t}: {what}{when}, re-learned from {e.samples_used} samples: "
                   f"RMS residual {e.residual_before_px:.3f} -> {e.residual_after_px:.3f} px")
         if changes:
             print(f"mean residual over {ds.T} samples: {before['mean']:.3f} px before (model's cameras and features), "
-                  f"{after['mean']:.3f} px after (all {new.c} cameras, {new.m} features); wrote {a.out}")
+                  f"{after['mean']:.3f} px after (all {new.c} cameras, {new.m} features), {since['mean']:.3f} px after "
+                  f"over the samples from {since['from_sample']} on; wrote {a.out}")
     return 0
 
 
