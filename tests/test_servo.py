@@ -201,3 +201,15 @@ def test_urdf_kinematics_matches_the_pybullet_cell():
         np.testing.assert_allclose(pw, pc.marker_corners_world(), atol=1e-6)
         kin.close()
         cal.kinematics.close()
+
+
+def test_noisy_observations_settle_below_the_noise(cell, targets):
+    q_t, uv = targets
+    model = cell.true_model()
+    model.meta = {"noise_sigma_px": 0.3}  # as a learned model records it: turns on Huber and the bias averaging
+    ctrl = sv.DVSInference(model)
+    assert abs(ctrl.robust - 0.45) < 1e-12 and abs(ctrl.fine_px - 0.9) < 1e-12
+    rc = sv.SyntheticRobotCell(cell, noise=0.3, seed=4)
+    r = sv.servo(rc, uv[0], ctrl, sv.ServoConfig(tol_px=0.0, max_steps=12, patience=100), truth=rc.true_pixels,
+                 truth_target=uv[0])
+    assert np.median(r.true_errors[-5:]) < 0.15  # each observation alone is 0.3 px off per coordinate

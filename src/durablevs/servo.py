@@ -13,7 +13,10 @@ Controllers:
   current joints from each observation (warm-started from the encoders, or from the last estimate plus the
   last command), command the difference. Inferring the *current* joints from the image closes the loop on
   the model's own bias: the fixed point is where both images give the same inferred joints. At each step both
-  are inferred from the features seen in both images, so that the model's error cancels there too.
+  are inferred from the features seen in both images, so that the model's error cancels there too, with a
+  Huber kernel at 1.5x the model's learned pixel noise; near the target, with encoders, the bias of the current
+  estimate (inferred - measured joints) is averaged over the last steps (detections near the target are
+  noise-dominated).
 * ``DVSGradient``: damped least squares on the learned model's image Jacobian at the current joints,
   dq = -gain (J^T J + mu I)^-1 J^T (s - s*), the gradient-based law of real-time servoing systems.
 * ``CalibratedIBVS``: what a ViSP user runs for point features seen by fixed cameras
@@ -190,8 +193,9 @@ def servo(cell, target_uv, controller, config: ServoConfig | None = None, *, q_s
 
 
 class _DVSBase:
-    def __init__(self, model, limits=None, min_features: int = 4):
+    def __init__(self, model, limits=None, min_features: int = 4, robust: float | None = None):
         self.A = infer.prepare(model)
+        self.robust = robust
         self.limits = None if limits is None else np.asarray(limits, dtype=np.float64)
         self.min_features = int(min_features)
         self.q_est = None
@@ -212,10 +216,10 @@ class _DVSBase:
             self.q_est = None if guess is None else np.asarray(guess, dtype=np.float64)
             return self.q_est
         if guess is None:
-            q, _ = infer.joints_from_image(self.A, obs[None], limits=self.limits)
+            q, _ = infer.joints_from_image(self.A, obs[None], limits=self.limits, robust=self.robust)
         else:
             q, _ = infer.joints_from_image(self.A, obs[None], np.asarray(guess, dtype=np.float64)[None],
-                                           limits=self.limits)
+                                           limits=self.limits, robust=self.robust)
         self.q_est = q[0]
         return self.q_est
 
@@ -223,10 +227,14 @@ class _DVSBase:
 class DVSInference(_DVSBase):
     """The paper's law: dq = gain (q_target - q_current), both inferred from pixels with the learned model.
 
-    gain applies while the observed error is above ``fine_px`` (default 3x the model's learned pixel noise,
-    ``meta["noise_sigma_px"]``, else 1 px), ``fine_gain`` below it.
+    Near the target (observed error below ``fine_px``, default 3x the model's learned pixel noise
+    ``meta["noise_sigma_px"]``, else 1 px) the detections' noise dominates: with encoders the bias of the
+    current estimate (inferred - measured joints) is averaged over the last ``average`` steps, without them
+    the gain drops to ``fine_gain``.
 
     model: DVSModel (or ``infer.prepare(model)``). limits (n, 2): joint limits for the inference (default none).
+    robust: Huber scale (px) of both inferences; "auto" = 1.5x the learned pixel noise (None without it), None
+    = least squares.
     fallback_px: if the target's inference warm-started from the current joints leaves an RMS residual above
     this, it is redone multi-start and the candidate nearest the current joints among the good ones is kept.
     """
@@ -234,13 +242,18 @@ class DVSInference(_DVSBase):
     name = "dvs"
 
     def __init__(self, model, limits=None, gain: float = 1.0, fallback_px: float = 2.0, n_starts: int = 16,
-                 min_features: int = 4, fine_gain: float = 0.5, fine_px: float | None = None):
-        super().__init__(model, limits, min_features)
+                 min_features: int = 4, fine_gain: float = 0.5, fine_px: float | None = None, average: int = 8,
+                 robust: float | str | None = "auto"):
+        src = model.model if isinstance(model, infer.ModelArrays) else model
+        sigma = (getattr(src, "meta", None) or {}).get("noise_sigma_px")  # the pixel noise it was learned with
+        if robust == "auto":  # Huber at 1.5 sigma: detections have heavier tails than a Gaussian
+            robust = 1.5 * float(sigma) if sigma else None
+        super().__init__(model, limits, min_features, robust)
+        self.average = int(average)
+        self._bias, self._bias_key = [], None
         self.gain = float(gain)
         self.fine_gain = float(fine_gain)
         if fine_px is None:  # a few times the pixel noise the model was learned with
-            src = model.model if isinstance(model, infer.ModelArrays) else model
-            sigma = (getattr(src, "meta", None) or {}).get("noise_sigma_px")
             fine_px = 3.0 * float(sigma) if sigma else 1.0
         self.fine_px = float(fine_px)
         self.fallback_px = fallback_px
@@ -250,6 +263,7 @@ class DVSInference(_DVSBase):
 
     def start(self, target, q_meas, obs, q_base=None):
         self.q_est, self._last_dq = None, None
+        self._bias, self._bias_key = [], None
         q_cur = self.estimate(obs, q_meas, q_base)
         guess = None if q_cur is None else q_cur[None]
         q, res = infer.joints_from_image(self.A, target[None], guess, limits=self.limits, n_starts=self.n_starts,
@@ -270,12 +284,23 @@ class DVSInference(_DVSBase):
         q_tgt = self.q_target
         if use_common:
             qt, rt = infer.joints_from_image(self.A, np.where(common[..., None], self.target, np.nan)[None],
-                                             self.q_target[None], limits=self.limits)
+                                             self.q_target[None], limits=self.limits, robust=self.robust)
             if np.isfinite(rt[0]):
                 q_tgt = qt[0]
-        # near the target each step re-estimates the current joints from a noisy detection; a smaller gain
-        # averages that noise over steps (steady-state variance ~ gain / (2 - gain) of one estimate's)
-        gain = self.fine_gain if pixel_error(obs, self.target) <= self.fine_px else self.gain
+        gain = self.gain
+        if pixel_error(obs, self.target) <= self.fine_px:
+            # near the target each step re-estimates the current joints from a noisy detection. With encoders the
+            # image only has to tell the model's bias (inferred - measured joints), which barely changes over the
+            # last few, nearby, poses: average it. Without, a smaller gain averages the estimates instead
+            # (steady-state variance ~ gain / (2 - gain) of one estimate's).
+            if q_meas is not None and self.average > 1:
+                key = common.tobytes()
+                if key != self._bias_key:  # another feature set: another bias
+                    self._bias, self._bias_key = [], key
+                self._bias = (self._bias + [q_cur - q_meas])[-self.average:]
+                q_cur = q_meas + np.mean(self._bias, 0)
+            else:
+                gain = self.fine_gain
         dq = gain * (q_tgt - q_cur)
         self._last_dq = dq
         self.last = {"q_est": q_cur.copy(), "gain": gain}
