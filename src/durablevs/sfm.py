@@ -203,8 +203,9 @@ def register_view(X: np.ndarray, uv: np.ndarray, k4: np.ndarray):
 # the pipeline for one camera
 
 
-def _pair_candidates(uv, obs, k4, log):
-    """Scored initial pairs: list of (score, t1, t2, T_cam_obj(t2) with t1 = identity, X (m, 3) NaN)."""
+def _pair_candidates(uv, obs, k4):
+    """Scored initial pairs, best first: (score, t1, t2, T_cam_obj(t2) with view t1 = identity,
+    X (m, 3) triangulated (NaN elsewhere), median ray angle in degrees)."""
     Tn, m = obs.shape
     shared = obs.astype(int) @ obs.T.astype(int)
     np.fill_diagonal(shared, 0)
@@ -224,7 +225,7 @@ def _pair_candidates(uv, obs, k4, log):
             continue
         best = None
         for k in range(E.shape[0] // 3):
-            n_in, R, t, mk = cv2.recoverPose(E[3 * k: 3 * k + 3], xa, xb, np.eye(3), mask=mask.copy())
+            n_in, R, t, _ = cv2.recoverPose(E[3 * k: 3 * k + 3], xa, xb, np.eye(3), mask=mask.copy())
             if best is None or n_in > best[0]:
                 best = (n_in, R, t[:, 0] / max(np.linalg.norm(t), 1e-12))
         if best is None:
@@ -416,7 +417,7 @@ def sfm_one_camera(uv: np.ndarray, k4: np.ndarray, tries: int = 3) -> SfMResult:
     uv = np.asarray(uv, dtype=np.float64)
     obs = np.isfinite(uv).all(-1)
     Tn, m = obs.shape
-    pairs = _pair_candidates(uv, obs, k4, [])
+    pairs = _pair_candidates(uv, obs, k4)
     if not pairs:
         best_shared = 0
         if Tn >= 2:

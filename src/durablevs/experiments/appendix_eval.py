@@ -19,6 +19,8 @@ samples of the same cell; floor = the true model's error on them):
   image as hypotheses, and with only two (the true one and the nearest other: the two-branch case). A
   sample is tracked correctly when the tracked joints are within 0.05 rad (max over joints) of the truth.
   Baseline: per-image inference (best of 32 random starts), correct when it lands on the true branch.
+  ``--track-learned`` adds the deployment case: the model learned from actions (the ``deltas`` setting)
+  tracks a new walk, compared with the truth in the learner's convention.
 """
 
 from __future__ import annotations
@@ -58,7 +60,8 @@ def run_sfm_cell(robot: str, seed: int, samples: int = 50) -> dict:
 
 
 def oracle_joint_error(cell, tr) -> float:
-    """Max joint error of stage d with the true model held fixed (joints only, j(0) at the truth)."""
+    """Max joint error (after the same mean-offset removal as for the learner) of stage d with the *true*
+    model held fixed: joints only, j(0) started at the truth. What the data can tell about the joints."""
     from ..data import Dataset
     from ..learn_deltas import action_weight, integrate_actions, stage_d
     from ..solvers import RobustKernel
@@ -68,7 +71,8 @@ def oracle_joint_error(cell, tr) -> float:
     q0 = integrate_actions(tr.actions, qt[0])
     _, _, q = stage_d(q0, tr.actions, ds, cell.true_model().params(), action_weight(NOISE, 0.002),
                       RobustKernel("huber", 3.0), 50, None, free_model=False)
-    return float(np.abs(q - qt).max())
+    err = q - qt
+    return float(np.abs(err - err.mean(0)).max())
 
 
 def run_deltas_cell(robot: str, seed: int, samples: int = 100, cameras: int = 2, action_noise: float = 0.002,
@@ -140,6 +144,26 @@ def run_redundancy_cell(robot: str, seed: int, samples: int = 200, step: float =
     return row
 
 
+def run_redundancy_learned(robot: str, seed: int, samples: int = 200, step: float = 0.7, train: int = 100) -> dict:
+    """The deployment case: a model learned from actions alone, then tracking a new walk with no encoders.
+    Correct = within 0.05 rad of the true joints in the learner's convention (q + c, c from training)."""
+    from ..redundancy import track_joints
+    from ..sim.walk import walk_dataset
+
+    cell = make_cell(robot, 2, seed)
+    tr = walk_dataset(cell, train, 3000 + seed, NOISE, 0.002)
+    res = learn(tr, seed=seed)
+    c = (res.joints - tr.extra["true_joints"]).mean(0)
+    te = walk_dataset(cell, samples, 5000 + seed, NOISE, 0.002, step=step)
+    q = te.extra["true_joints"] + c
+    t = time.perf_counter()
+    tr_ = track_joints(res.model, te.pixels, te.actions, None, seed=seed)
+    return {"robot": robot, "seed": seed, "samples": samples, "model": "learned from actions",
+            "branches_first_image": int(tr_.branches_at_start),
+            "tracked_correct": float((np.abs(tr_.joints - q).max(1) < 0.05).mean()),
+            "track_seconds": time.perf_counter() - t}
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="3 cells per robot, a 100-sample track")
@@ -147,8 +171,12 @@ def main(argv=None):
     ap.add_argument("--robots", nargs="+", default=["ur5", "xarm6", "iiwa7"])
     ap.add_argument("--only", nargs="+", choices=["sfm", "deltas", "redundancy"], default=["sfm", "deltas", "redundancy"])
     ap.add_argument("--delta-samples", type=int, default=100)
+    ap.add_argument("--delta-cameras", type=int, default=2, help="1: one camera and no encoders together")
     ap.add_argument("--track-samples", type=int, default=None, help="default 200 (--quick 100)")
     ap.add_argument("--track-cells", type=int, default=None, help="default 3 (--quick 1)")
+    ap.add_argument("--track-learned", action="store_true",
+                    help="also track with a model learned from actions (the no-encoder deployment case)")
+    ap.add_argument("--track-step", type=float, default=0.7, help="walk step, x the joint spread (default 0.7)")
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--out", help="also write every row and the summary as JSON to this file")
     a = ap.parse_args(argv)
@@ -183,14 +211,14 @@ def main(argv=None):
                          f"{sm['ratio_max']:.3f} | {sm['cells_within']}/{sm['cells']} | {sm['seconds_median']:.1f} |")
         lines.append("")
     if "deltas" in a.only:
-        lines += [f"### Joints from actions (2 cameras, {a.delta_samples}-sample walk, action noise 0.002 rad)", "",
+        lines += [f"### Joints from actions ({a.delta_cameras} camera(s), {a.delta_samples}-sample walk, action noise 0.002 rad)", "",
                   "| robot | cells | joint err max: median / worst (rad) | joint err RMS median (rad) | oracle max median (rad) | "
                   "cells joints max <= 0.01 | ratio median | ratio max | cells within 1.2x | ratio q-q(0) median | learn time median (s) |",
                   "|---|---|---|---|---|---|---|---|---|---|---|"]
         for robot in a.robots:
             rs = []
             for s in range(cells):
-                r = run_deltas_cell(robot, s, a.delta_samples)
+                r = run_deltas_cell(robot, s, a.delta_samples, a.delta_cameras)
                 rs.append(r)
                 progress(f"  deltas {robot} cell {s}: ratio {r['ratio']:.3f} (q-q0 {r['ratio_j0']:.3f}), joints max "
                          f"{r['joint_err_max']:.4f} rms {r['joint_err_rms']:.4f}, oracle {r.get('oracle_joint_err_max', np.nan):.4f} "
@@ -214,16 +242,23 @@ def main(argv=None):
                          f"{sm['ratio_j0_median']:.3f} | {sm['seconds_median']:.1f} |")
         lines.append("")
     if "redundancy" in a.only:
-        lines += [f"### Kinematic redundancy (UR5, true model, {track_T}-sample walk, unknown start)", "",
+        lines += [f"### Kinematic redundancy (UR5, true model, {track_T}-sample walk of step {a.track_step}, unknown start)", "",
                   "| cell | branches in first image | tracked correct (all branches) | tracked correct (two branches) | "
                   "per-image inference correct | track time (s) |", "|---|---|---|---|---|---|"]
         for s in range(track_cells):
-            r = run_redundancy_cell("ur5", s, track_T)
+            r = run_redundancy_cell("ur5", s, track_T, a.track_step)
             rows["redundancy"].append(r)
             progress(f"  redundancy ur5 cell {s}: {r}")
             lines.append(f"| ur5/{s} | {r['branches_first_image']} | {100 * r['tracked_correct']:.1f} % | "
                          f"{100 * r.get('tracked_correct_two_branches', float('nan')):.1f} % | {100 * r['per_image_correct']:.0f} % | "
                          f"{r['track_seconds']:.1f} |")
+        if a.track_learned:
+            for s in range(track_cells):
+                r = run_redundancy_learned("ur5", s, track_T, a.track_step)
+                rows["redundancy_learned"] = rows.get("redundancy_learned", []) + [r]
+                progress(f"  redundancy (learned model) ur5 cell {s}: {r}")
+                lines.append(f"| ur5/{s}, model learned from actions | {r['branches_first_image']} | "
+                             f"{100 * r['tracked_correct']:.1f} % | | | {r['track_seconds']:.1f} |")
         rr = rows["redundancy"]
         summary.append({"experiment": "redundancy", "cells": len(rr),
                         "tracked_correct_min": float(min(r["tracked_correct"] for r in rr)),
