@@ -1035,7 +1035,7 @@ def results_page(out: str, *, quick: bool = False, sim: bool = False, parts=PART
         elif part == "table2":
             c = cfgs["table2"]
             data = bench(c["repeats"], learn_repeats=c["learn_repeats"], lbfgs_learn_repeats=c["lbfgs_learn_repeats"], log=log)
-            command = f"dvs reproduce table2{flag}  (= dvs bench{flag})"
+            command = f"dvs reproduce table2{flag} (= dvs bench{flag})"
         elif part == "learning":
             data = learning(**cfgs["learning"], log=log)
             command = f"dvs reproduce learning{flag}"
@@ -1051,9 +1051,17 @@ def results_page(out: str, *, quick: bool = False, sim: bool = False, parts=PART
         plot_table1(store["table1"]["data"], os.path.join(fig_dir, "table1_error_vs_samples.png"))
     if "table2" in store:
         plot_bench(store["table2"]["data"], os.path.join(fig_dir, "table2_speed.png"))
+    quick_store = None
+    qpath = os.path.join(out, "quick", "results.json")
+    if not quick and os.path.exists(qpath):
+        try:
+            with open(qpath) as f:
+                quick_store = _unjson(json.load(f))
+        except (OSError, json.JSONDecodeError):
+            quick_store = None
     page = os.path.join(out, "results.md")
     with open(page, "w") as f:
-        f.write(page_markdown(store))
+        f.write(page_markdown(store, quick_store))
     return {"page": page, "seconds": seconds}
 
 
@@ -1118,6 +1126,16 @@ def ablation_summary(t: dict) -> str:
                    "structure, all-zero DH table) ends more than 2x above the floor (a local minimum) in " + counts +
                    ". The paper: it 'sometimes fails to learn accurate models, especially as we reduce the amount of "
                    "training data', and can match DVS at 75 or 100 samples.")
+        lo, hi = min(s for s in fails if fails[s]), max(s for s in fails if fails[s])
+        f_lo = sum(1 for x in fails[lo] if not x <= 2.0) / len(fails[lo])
+        f_hi = sum(1 for x in fails[hi] if not x <= 2.0) / len(fails[hi])
+        if hi > lo and f_hi >= 0.5:
+            out.append(f"Where we differ: here more data helps DVS-OnlyFull little ({100 * f_lo:.0f} % of cells fail "
+                       f"at {lo} samples, {100 * f_hi:.0f} % at {hi}), while the paper's OnlyFull reaches DVS's error "
+                       "on the simulated xArm at 75 and 100 samples. Our OnlyFull runs Levenberg-Marquardt from the "
+                       "all-zero DH table, where every joint axis is parallel to the first; which local minimum it "
+                       "reaches depends on the cell more than on the amount of data. The conclusion of the ablation "
+                       "is the same: without the first two stages, learning is unreliable.")
     nf = [x for e in envs for N in sizes for x in _ratios(t, e, N, "nofull")]
     if nf:
         better = total = 0
@@ -1143,19 +1161,72 @@ def ablation_summary(t: dict) -> str:
     return "\n\n".join(out)
 
 
-def page_markdown(store: dict) -> str:
+def at_a_glance(store: dict) -> str:
+    """The issue's must-show claims, each with its measured number (or 'not run')."""
+    yn = lambda b: "yes" if b else "**no**"  # noqa: E731
+    L = ["| claim | measured | holds |", "|---|---|---|"]
+    if "table1" in store:
+        ch = store["table1"]["data"]["checks"]
+        for c in ch:
+            L.append(f"| DVS within 1.1x the floor at {c['samples']} samples, {c['env']} | "
+                     f"{_fmt(c.get('dvs_over_floor'), 3)}x (worst cell {_fmt(c.get('dvs_over_floor_worst_cell'), 3)}x) | "
+                     f"{yn(c.get('dvs_within_1.1x_floor'))} |")
+        for c in ch:
+            L.append(f"| DVS >= 5x lower than the best neural baseline at {c['samples']} samples, {c['env']} | "
+                     f"{LABELS_T1.get(c.get('best_nn'), 'n/a')} / DVS = {_fmt(c.get('best_nn_over_dvs'), 1)}x | "
+                     f"{yn(c.get('dvs_5x_better_than_best_nn'))} |")
+    if "table2" in store:
+        b = store["table2"]["data"]
+        q, r = b["queries"].get("learn_50_samples", {}), b["reference"].get("learn_50_samples", {})
+        if q.get("median_s") is not None:
+            L.append(f"| learn from 50 samples <= 3 s | {q['median_s']:.2f} s | {yn(q['median_s'] <= 3)} |")
+            if r.get("median_s") is not None:
+                sp = r["median_s"] / q["median_s"]
+                L.append(f"| learn from 50 samples >= 20x faster than L-BFGS (same run) | {sp:.1f}x "
+                         f"({r['median_s']:.1f} s) | {yn(sp >= 20)} |")
+        for row, v in b["vs_paper"].items():
+            L.append(f"| {TABLE2[row][0]} >= 10x faster than the paper's figure (quoted, other machine) | "
+                     f"{_fmt(v, 1)}x | {yn(v is not None and v >= 10)} |")
+    return "\n".join(L)
+
+
+def run_times(store: dict, quick_store: dict | None) -> str:
+    L = ["| part | variant | command | wall (s) | CPU (s) | load average at the end |", "|---|---|---|---|---|---|"]
+    for name, st in (("full", store), ("quick", quick_store or {})):
+        for part in PARTS:
+            e = st.get(part)
+            if not e:
+                continue
+            L.append(f"| {part} | {'quick' if e['quick'] else 'full'} | `{e['command']}` | {e['seconds']:.0f} | "
+                     f"{_fmt(e.get('cpu_seconds'), 0)} | {e['machine'].get('load_average')} |")
+    return "\n".join(L)
+
+
+def page_markdown(store: dict, quick_store: dict | None = None) -> str:
     L = ["# Results: the paper's experiments, reproduced", "",
          "Generated by `dvs reproduce results` (`--quick` for the quick variants; `--parts table1,...` reruns only some "
-         "parts and keeps the others from `docs/results.json`). Each section names the command that regenerates it, "
-         "how long it took and on which machine. Numbers quoted from the paper come from its own data and machine "
-         "(a 2.40 GHz Intel i9 laptop): they are printed beside ours for orientation, not as the same experiment.", ""]
+         "parts and keeps the others from `docs/results.json`; `--parts ''` only rewrites this page and its figures). "
+         "Each section names the command that regenerates it, how long it took and on which machine. Numbers quoted "
+         "from the paper come from its own data and machine (a 2.40 GHz Intel i9 laptop): they are printed beside ours "
+         "for orientation, not as the same experiment.", "",
+         "**Timings on this page were measured on a shared 2-core machine** (load average in each section's header): "
+         "medians are robust to that, but absolute times will be lower on a quiet machine, and the CPU time of each "
+         "part (one thread) is the better estimate of its quiet wall time. Ratios to the references are measured in "
+         "the same run, query after query, so they are affected much less.", "",
+         "## At a glance", "", at_a_glance(store), "",
+         "## Run times", "", run_times(store, quick_store), "",
+         "The quick variants (`--quick`: Table I with 1 cell and 50 samples, the speed table with 20 repeats and one "
+         "learning run each, one-trial online and 5-target servo evaluations) write their own page with "
+         "`dvs reproduce results --quick --out docs/quick`.", ""]
     if "table1" in store:
         e = store["table1"]
         t = e["data"]
         L += ["## Table I: data efficiency", "", _header(e), "",
-              f"Each cell: a random synthetic cell (cameras, intrinsics; 2 cameras, 3 ArUco-like markers = 12 features, "
-              f"{t['config']['noise_px_synthetic']} px pixel noise, markers missing when out of view or facing away), "
-              f"training on the first N of one draw of random joint configurations, testing on "
+              f"Each cell (seed): *synthetic*: random cameras and intrinsics (2 cameras, 3 square markers = 12 "
+              f"features, {t['config']['noise_px_synthetic']} px pixel noise, markers missing when out of view or "
+              "facing away); *pybullet* (`--sim`): the PyBullet cell of `durablevs.sim.pybullet_cell` (rendered "
+              "640 x 480 images, ArUco detection, 3 markers = 12 features, 2 cameras, nominal intrinsics a few % "
+              "off). Training on the first N of one draw of random joint configurations, testing on "
               f"{t['config']['test_samples']} other samples of the same cell. Error = mean pixel distance over the "
               "observed test features. *true model* = the cell's true geometry on the same test samples (the floor set "
               "by the noise). Neural baselines: `durablevs.baselines` (input/output normalisation, masked MSE, Adam "
@@ -1183,6 +1254,13 @@ def page_markdown(store: dict) -> str:
               "(true joints + N(0, 0.05^2) rad).", "",
               bench_markdown(b), "", "![speed](figures/table2_speed.png)", "", "### Targets, checked", ""]
         L += [_speed_checks(b), ""]
+        pq = b["queries"].get("infer_pose_from_image", {}).get("median_s")
+        if pq is not None and b["vs_paper"].get("infer_pose_from_image", 99) < 10:
+            L += [f"- Infer Pose from Image: {pq * 1e3:.3f} ms against the paper's 0.5 ms. It is a converged "
+                  "multi-camera PnP (Levenberg-Marquardt on the pose, typically 4 iterations from the warm start, "
+                  "~0.1 ms each in numpy on this machine); 10x the paper's figure would need 0.05 ms, less than one "
+                  "iteration. The paper's 0.5 ms is far below the ~100 ms of its other inference queries, which "
+                  "suggests it timed something lighter than a converged solve; we cannot tell from the text.", ""]
         for row in ("gradient_full_model", "gradient_kinematics", "gradient_camera_feature"):
             q = b["queries"].get(row, {})
             if "variants" in q:
