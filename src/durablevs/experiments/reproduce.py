@@ -1193,12 +1193,17 @@ def at_a_glance(store: dict) -> str:
 def run_times(store: dict, quick_store: dict | None) -> str:
     L = ["| part | variant | command | wall (s) | CPU (s) | load average at the end |", "|---|---|---|---|---|---|"]
     for name, st in (("full", store), ("quick", quick_store or {})):
+        es = [st[p] for p in PARTS if st.get(p)]
         for part in PARTS:
             e = st.get(part)
             if not e:
                 continue
             L.append(f"| {part} | {'quick' if e['quick'] else 'full'} | `{e['command']}` | {e['seconds']:.0f} | "
                      f"{_fmt(e.get('cpu_seconds'), 0)} | {e['machine'].get('load_average')} |")
+        if len(es) > 1:
+            cpu = sum(e.get("cpu_seconds") or 0.0 for e in es)
+            L.append(f"| **all** | {name} | `dvs reproduce results{' --quick' if name == 'quick' else ' --sim'}` | "
+                     f"**{sum(e['seconds'] for e in es):.0f}** | {cpu:.0f} | |")
     return "\n".join(L)
 
 
