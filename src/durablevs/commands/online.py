@@ -199,9 +199,7 @@ def _correct(ev, truth) -> bool:
         return False
     if "cameras" in truth and sorted(ev.cameras) != truth["cameras"]:
         return False
-    if "features" in truth and sorted(ev.features) != truth["features"]:
-        return False
-    return True
+    return not ("features" in truth and sorted(ev.features) != truth["features"])
 
 
 def run_trial(scenario, model, cell, train, trial_seed, a, log=None) -> dict:
@@ -366,8 +364,8 @@ def summarise_servo(trials: list) -> dict:
 
 def _table(summary) -> str:
     new = summary["curve"][0]["new_part_frac_within_1.5"] is not None
-    lines = [f"scenario {summary['scenario']}: {summary['trials']} trials, noise floor {summary['floor_px_median']:.3f} px "
-             "(median)",
+    lines = [f"scenario {summary['scenario']}: {summary['trials']} trials, noise floor "
+             f"{summary['floor_px_median']:.3f} px (median)",
              "new samples | error px (median) | error / floor (median) | trials <= 1.5 floor"
              + (" | new part / floor (median) | trials <= 1.5 (new part)" if new else "")]
     fmt = lambda x, f: "-" if x is None else format(x, f)  # noqa: E731
@@ -398,17 +396,23 @@ def plot(summaries: list, path: str) -> None:
     fig, axes = plt.subplots(1, len(panels), figsize=(4.6 * len(panels), 3.6), squeeze=False)
     for ax, (key, ss) in zip(axes[0], panels.items()):
         for s in ss:
-            use_new = s["scenario"] in ("camera-added", "new-marker")
             k = [r["new_samples"] for r in s["curve"]]
-            y = [r["new_part_ratio_median" if use_new else "ratio_median"] for r in s["curve"]]
-            y = [np.nan if v is None else v for v in y]
-            label = s["scenario"] + (" (new part)" if use_new else "")
-            ax.plot(k, y, marker="o", ms=3, label=label)
+            nan = lambda v: np.nan if v is None else v  # noqa: E731
+            if s["scenario"] in ("camera-added", "new-marker"):
+                line, = ax.plot(k, [nan(r["new_part_ratio_median"]) for r in s["curve"]], marker="o", ms=3,
+                                label=s["scenario"] + " (new part)")
+                ax.plot(k, [nan(r["ratio_median"]) for r in s["curve"]], ls="--", color=line.get_color(), lw=1,
+                        label=s["scenario"] + " (all)")
+            else:
+                ax.plot(k, [nan(r["ratio_median"]) for r in s["curve"]], marker="o", ms=3, label=s["scenario"])
         ax.axhline(1.0, color="k", lw=0.8, ls=":")
         ax.axhline(1.5, color="r", lw=0.8, ls="--", label="1.5 x noise floor")
-        ax.set_yscale("log")
-        ax.yaxis.set_major_formatter(matplotlib.ticker.ScalarFormatter())
-        ax.yaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
+        top = max((np.nanmax(ln.get_ydata()) for ln in ax.get_lines() if np.isfinite(ln.get_ydata()).any()), default=2)
+        if top > 3:  # large initial errors: log scale, labelled as plain numbers
+            ax.set_yscale("log")
+            ax.yaxis.set_major_locator(matplotlib.ticker.FixedLocator([1, 1.5, 2, 3, 5, 10, 20, 50, 100]))
+            ax.yaxis.set_major_formatter(matplotlib.ticker.ScalarFormatter())
+            ax.yaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
         ax.set_xlabel("new samples")
         ax.set_ylabel("held-out error / noise floor (median)")
         ax.set_title(f"({key})")
