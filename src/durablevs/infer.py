@@ -457,8 +457,8 @@ def _targets(A: ModelArrays, uv, cameras=None, features=None) -> np.ndarray:
     cams = np.arange(A.c) if cameras is None else np.asarray(cameras, dtype=int).reshape(-1)
     feats = np.arange(A.m) if features is None else np.asarray(features, dtype=int).reshape(-1)
     if uv.ndim != 4 or uv.shape[1:] != (len(cams), len(feats), 2):
-        raise DVSError(f"target pixels must have shape (T, {len(cams)}, {len(feats)}, 2) (T targets, cameras, features, "
-                       f"[u, v]) for this model, found {tuple(uv.shape)}")
+        raise DVSError(f"target pixels must have shape (T, {len(cams)}, {len(feats)}, 2) (T targets, cameras, "
+                       f"features, [u, v]) for this model, found {tuple(uv.shape)}")
     if len(cams) and (cams.min() < 0 or cams.max() >= A.c):
         raise DVSError(f"camera indices must be in 0..{A.c - 1}, found {cams.tolist()}")
     if len(feats) and (feats.min() < 0 or feats.max() >= A.m):
@@ -526,8 +526,10 @@ def _pose_solve(A: ModelArrays, target: np.ndarray, w: np.ndarray, T0: np.ndarra
         E[:, 3, 3] = 1.0
         return Tb @ E
 
-    Tb, r, _, it = _lm(ev.res, lambda x, cache: ev.jac(cache, pose_twists_np(x).reshape(B, 6, 12).transpose(0, 2, 1)), T0, retract,
-                       max_iter=max_iter)
+    def jac(x, cache):
+        return ev.jac(cache, pose_twists_np(x).reshape(B, 6, 12).transpose(0, 2, 1))
+
+    Tb, r, _, it = _lm(ev.res, jac, T0, retract, max_iter=max_iter)
     return Tb, _rms(r, w), it
 
 
@@ -750,7 +752,8 @@ def joints_from_image(model, uv, q0=None, limits=None, *, n_starts: int = 16, ca
     about equally well; a learned model is most accurate on the branch it was trained on). limits (n, 2):
     every iterate stays inside. ``fallback_px``: with q0, targets whose
     warm residual is above it are re-solved multi-start, keeping, among candidates with residual <= max(
-    fallback_px, 1.5 x best), the one nearest the guess. ``robust``: Huber scale in px (iteratively reweighted, from the start).
+    fallback_px, 1.5 x best), the one nearest the guess. ``robust``: Huber scale in px (iteratively
+    reweighted, from the start).
     method: "numpy" (fast path), "torch" (generic LM, forward-mode autodiff) or "lbfgs" (autograd + L-BFGS,
     the paper's method; no limits other than a clip at the end).
     Returns q (T, n), RMS pixel residual (T,) (and a dict with iterations and seconds if ``return_info``).
@@ -916,9 +919,9 @@ def benchmark_queries(model, repeats: int = 50, *, joints=None, pixels=None, war
     model: DVSModel. joints (R, n): configurations to query; pixels (R, c, m, 2): the targets observed there
     (e.g. a held-out dataset: real detections, with their noise); without pixels the model's own predictions
     at the joints are the targets. Default joints: ``repeats`` random configurations with every feature in
-    front of every camera (and inside the image when the model knows its image size). Warm starts are the true joints + N(0, warm_sigma^2) rad per joint (one
-    servo step away). Every query is timed on its own (T = 1), after 3 warm-up calls, on the prepared model
-    arrays (``prepare``, timed separately as ``prepare``).
+    front of every camera (and inside the image when the model knows its image size). Warm starts are the true
+    joints + N(0, warm_sigma^2) rad per joint (one servo step away). Every query is timed on its own (T = 1),
+    after 3 warm-up calls, on the prepared model arrays (``prepare``, timed separately as ``prepare``).
 
     Returns a dict: for each of ``prepare``, ``pose_from_image`` (warm: T0 = true pose perturbed by the same
     joint noise), ``pose_from_image_cold``, ``joints_from_pose`` (warm), ``joints_from_image`` (warm, numpy
@@ -926,8 +929,9 @@ def benchmark_queries(model, repeats: int = 50, *, joints=None, pixels=None, war
     (warm, autograd + L-BFGS: the paper's method) and ``joints_from_image_cold`` (multi-start, no guess):
     ``{"median_ms", "p95_ms", "mean_ms", "repeats", "residual_px_median"}`` (``residual_units_median`` for
     joints from pose; the L-BFGS entry adds ``ours_residual_px_median_same_targets`` and
-    ``max_joint_difference_to_ours_rad`` over the targets it was timed on); plus ``speedup_vs_lbfgs`` (median L-BFGS time / median ours), ``setup`` (n, m, c,
-    warm_sigma, threads, numpy/torch versions) and ``paper_ms`` (the paper's Table II, for reference).
+    ``max_joint_difference_to_ours_rad`` over the targets it was timed on); plus ``speedup_vs_lbfgs`` (median
+    L-BFGS time / median ours), ``setup`` (n, m, c, warm_sigma, threads, numpy/torch versions) and
+    ``paper_ms`` (the paper's Table II, for reference).
     """
     import torch
 
@@ -966,7 +970,8 @@ def benchmark_queries(model, repeats: int = 50, *, joints=None, pixels=None, war
     out["joints_from_image"] = {**st, "residual_px_median": float(np.median(res))}
     Rl = R if lbfgs_repeats is None else max(1, min(R, int(lbfgs_repeats)))
     items_l = list(range(Rl))
-    st, res = _time_calls(lambda i: joints_from_image(A, uv[i:i + 1], q_warm[i:i + 1], method="torch")[1][0], items_l, 1)
+    st, res = _time_calls(lambda i: joints_from_image(A, uv[i:i + 1], q_warm[i:i + 1], method="torch")[1][0],
+                          items_l, 1)
     out["joints_from_image_torch"] = {**st, "residual_px_median": float(np.median(res))}
     st, outs = _time_calls(lambda i: joints_from_image(A, uv[i:i + 1], q_warm[i:i + 1], method="lbfgs"), items_l, 1)
     res = [o[1][0] for o in outs]
@@ -979,8 +984,8 @@ def benchmark_queries(model, repeats: int = 50, *, joints=None, pixels=None, war
         st, res = _time_calls(lambda i: joints_from_image(A, uv[i:i + 1])[1][0], items[: max(1, min(R, 20))], 1)
         out["joints_from_image_cold"] = {**st, "residual_px_median": float(np.median(res))}
     out["speedup_vs_lbfgs"] = out["joints_from_image_lbfgs"]["median_ms"] / out["joints_from_image"]["median_ms"]
-    out["setup"] = {"n": A.n, "m": A.m, "c": A.c, "warm_sigma_rad": warm_sigma, "torch_threads": torch.get_num_threads(),
-                    "numpy": np.__version__, "torch": torch.__version__}
+    out["setup"] = {"n": A.n, "m": A.m, "c": A.c, "warm_sigma_rad": warm_sigma,
+                    "torch_threads": torch.get_num_threads(), "numpy": np.__version__, "torch": torch.__version__}
     out["paper_ms"] = {"pose_from_image": 0.5, "joints_from_pose": 101.2, "joints_from_image": 102.5}
     return out
 
@@ -1003,7 +1008,8 @@ def _visible_joints(A: ModelArrays, R: int, rng) -> np.ndarray:
         if len(out) >= R:
             return np.array(out[:R])
     if not out:
-        raise DVSError("benchmark: found no joint configuration with the features in front of the cameras; pass joints=")
+        raise DVSError("benchmark: found no joint configuration with the features in front of the cameras; "
+                       "pass joints=")
     return np.array((out * R)[:R])
 
 

@@ -1,4 +1,4 @@
-"""Closed-loop visual servoing on any ``durablevs.interfaces.Cell``: the learned model's laws and a calibrated IBVS baseline.
+"""Closed-loop visual servoing on any ``durablevs.interfaces.Cell``: the learned model's laws, calibrated IBVS.
 
 Index letters: n joints, m features, c cameras, k steps.
 
@@ -489,7 +489,8 @@ class CalibratedIBVS:
 
     def start(self, target, q_meas, obs, q_base=None):
         if q_meas is None:
-            raise DVSError("the calibrated IBVS baseline needs joint encoders (its robot Jacobian is evaluated at them)")
+            raise DVSError("the calibrated IBVS baseline needs joint encoders (its robot Jacobian is evaluated at "
+                           "them)")
         K = self.cal.K
         self.s_star = (target - K[:, None, 2:]) / K[:, None, :2]  # (c, m, 2) normalised coordinates
 
@@ -583,14 +584,16 @@ class SyntheticRobotCell:
         return self.cell.render(self.q[None], model=self._model)[0]
 
 
-def synthetic_calibration(cell, focal: float = 0.01, trans: float = 0.005, rot_deg: float = 0.5, seed: int = 0) -> Calibration:
+def synthetic_calibration(cell, focal: float = 0.01, trans: float = 0.005, rot_deg: float = 0.5,
+                          seed: int = 0) -> Calibration:
     """The baseline's calibration of a synthetic cell: datasheet (true) DH, true marker geometry, cameras with
     ``perturb_cameras`` error."""
     K, T = perturb_cameras(cell.K, cell.T_cam_world, focal, trans, rot_deg, seed)
     return Calibration(K, T, DHKinematics(cell.robot.dh, cell.T_world_base), np.asarray(cell.p_ee, dtype=np.float64))
 
 
-def pybullet_calibration(cell, focal: float = 0.01, trans: float = 0.005, rot_deg: float = 0.5, seed: int = 0) -> Calibration:
+def pybullet_calibration(cell, focal: float = 0.01, trans: float = 0.005, rot_deg: float = 0.5,
+                         seed: int = 0) -> Calibration:
     """The baseline's calibration of a PyBullet cell: the URDF's kinematics, the marker corners on the mount as
     designed (true), the true cameras with ``perturb_cameras`` error."""
     from .geometry import np_inv

@@ -92,7 +92,8 @@ def cmd_infer(a) -> int:
         raise DVSError(f"{a.targets}: key 'pixels' must have shape (T, {model.c}, {model.m}, 2) for this model, "
                        f"found {ds.pixels.shape}")
     if ds.joints is not None and ds.joints.shape[1] != model.n:
-        raise DVSError(f"{a.targets}: key 'joints' must have shape (T, {model.n}) for this model, found {ds.joints.shape}")
+        raise DVSError(f"{a.targets}: key 'joints' must have shape (T, {model.n}) for this model, "
+                       f"found {ds.joints.shape}")
     limits = ds.extra.get("limits")
     if limits is not None and limits.shape != (model.n, 2):
         raise DVSError(f"{a.targets}: key 'limits' must have shape ({model.n}, 2), found {limits.shape}")
@@ -190,13 +191,14 @@ def servo_eval(env: str, targets: int = 50, *, seed: int = 0, samples: int = 50,
     Per method: ``final_error_px`` (observed pixels vs the target, per target, then median / p95 / mean / max
     over targets), ``final_true_error_px`` (true projections vs the true target pixels; equal to the former on
     noise-free synthetic cells), ``settled_*`` (the same with each run's median over its last 5 observations:
-    robust to the jitter of detections near the target), ``converged`` (fraction whose final error is <= ``converged_px``),
-    ``reached_tolerance`` (fraction that met the loop's tolerance), ``steps_to_converge`` (first step with an
-    error <= converged_px, over converged runs) and ``curve_median`` (median error per step over targets; a run
-    that stopped keeps its final error). Also ``inference`` (joints inferred from the target pixels, re-projected with the true
-    geometry: cold = multi-start, warm = from home) and, for PyBullet cells, ``detector_noise_px``.
+    robust to the jitter of detections near the target), ``converged`` (fraction whose final error is <=
+    ``converged_px``), ``reached_tolerance`` (fraction that met the loop's tolerance), ``steps_to_converge``
+    (first step with an error <= converged_px, over converged runs) and ``curve_median`` (median error per step
+    over targets; a run that stopped keeps its final error). Also ``inference`` (joints inferred from the target
+    pixels, re-projected with the true geometry: cold = multi-start preferring home, warm = from home) and, for
+    PyBullet cells, ``detector_noise_px``.
     """
-    from ..serialize import load_model, save_model
+    from ..serialize import save_model
     from ..servo import ServoConfig
 
     log = log or (lambda s: None)
@@ -221,7 +223,8 @@ def servo_eval(env: str, targets: int = 50, *, seed: int = 0, samples: int = 50,
                    "config": {"tol_px": cfg.tol_px, "max_steps": cfg.max_steps, "max_joint_step": cfg.max_joint_step,
                               "patience": cfg.patience, "converged_px": converged_px},
                    "calibration_error": {"focal": calib_error[0], "trans_m": calib_error[1], "rot_deg": calib_error[2]},
-                   "model": {"train_error": model.meta.get("train_error"), "noise_sigma_px": model.meta.get("noise_sigma_px")},
+                   "model": {"train_error": model.meta.get("train_error"),
+                             "noise_sigma_px": model.meta.get("noise_sigma_px")},
                    **setup.get("report", {}), "seconds": time.perf_counter() - t_all})
     if out_dir is not None:
         import json
@@ -302,7 +305,8 @@ def _synthetic_setup(robot, K, seed, samples, train_noise, test_noise, calib_err
         rc = SyntheticRobotCell(cell, home, noise=test_noise, seed=seed * 1000 + k)
         return servo(rc, uv[k], make(method), cfg, truth=rc.true_pixels, truth_target=true_uv[k])
 
-    return {"model": model, "run": run, "K": K, "report": {"inference": inf, "robot": robot, "test_noise_px": test_noise}}
+    report = {"inference": inf, "robot": robot, "test_noise_px": test_noise}
+    return {"model": model, "run": run, "K": K, "report": report}
 
 
 def _pybullet_setup(env, K, seed, samples, calib_error, model_path, log) -> dict:
@@ -321,7 +325,8 @@ def _pybullet_setup(env, K, seed, samples, calib_error, model_path, log) -> dict
         if model_path:
             model = load_model(model_path)
         else:
-            ds = Dataset(arrays["joints"], arrays["pixels"], arrays["image_size"], arrays["intrinsics"], arrays["actions"])
+            ds = Dataset(arrays["joints"], arrays["pixels"], arrays["image_size"], arrays["intrinsics"],
+                         arrays["actions"])
             model = _learn(ds, log)
         home = cell.home.copy()
         limits = cell.joint_limits.copy()
@@ -416,7 +421,8 @@ def _run_methods(setup, methods, cfg, log, converged_px) -> dict:
             "converged": float(np.mean(conv)), "converged_count": int(np.sum(conv)),
             "reached_tolerance": float(np.mean([r is not None and r.converged for r in runs])),
             "steps_total": _stats([r.steps for r in ok]),
-            "steps_to_converge": _stats(steps), "max_joint_step_taken": float(max((r.max_step for r in ok), default=0.0)),
+            "steps_to_converge": _stats(steps),
+            "max_joint_step_taken": float(max((r.max_step for r in ok), default=0.0)),
             "reasons": {x: sum(1 for r in ok if r.reason == x) for x in ("tolerance", "max_steps", "stalled", "lost")},
             "seconds": secs,
             "curve_median": np.nanmedian(curves, 0).tolist(),
