@@ -39,6 +39,18 @@ def run_cell(robot, cameras, seed, samples, noise=0.4, method="dvs"):
             "ratio": e / floor, "seconds": secs}
 
 
+def summarize(robot, cameras, samples, rs) -> dict:
+    """One summary row over the cells ``rs`` (rows of ``run_cell``) of one configuration."""
+    rat = np.array([r["ratio"] for r in rs])
+    tgt = TARGETS.get(samples, 1.05)
+    return {"robot": robot, "cameras": cameras, "samples": samples, "cells": len(rs),
+            "floor_px": float(np.mean([r["floor"] for r in rs])),
+            "test_px": float(np.mean([r["test_error"] for r in rs])),
+            "ratio_median": float(np.median(rat)), "ratio_max": float(rat.max()),
+            "target": tgt, "cells_within": int((rat <= tgt).sum()),
+            "learn_s_median": float(np.median([r["seconds"] for r in rs]))}
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cells", type=int, default=20)
@@ -59,14 +71,7 @@ def main(argv=None):
                     rs.append(r)
                     print(f"  {robot} c={c} T={T} cell {s}: ratio {r['ratio']:.3f} ({r['seconds']:.2f} s)", file=sys.stderr)
                 rows += rs
-                rat = np.array([r["ratio"] for r in rs])
-                tgt = TARGETS.get(T, 1.05)
-                summary.append({"robot": robot, "cameras": c, "samples": T, "cells": len(rs),
-                                "floor_px": float(np.mean([r["floor"] for r in rs])),
-                                "test_px": float(np.mean([r["test_error"] for r in rs])),
-                                "ratio_median": float(np.median(rat)), "ratio_max": float(rat.max()),
-                                "target": tgt, "cells_within": int((rat <= tgt).sum()),
-                                "learn_s_median": float(np.median([r["seconds"] for r in rs]))})
+                summary.append(summarize(robot, c, T, rs))
     if a.out:
         with open(a.out, "w") as f:
             json.dump({"summary": summary, "rows": rows}, f, indent=1)

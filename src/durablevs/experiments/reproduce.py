@@ -895,7 +895,7 @@ def plot_bench(b: dict, path: str) -> None:
 def learning(cells: int = 10, samples=(50, 20), robots=("ur5", "xarm6", "iiwa7"), cameras=(2, 3),
              log: Log = _quiet) -> dict:
     """Learned / true-model test error ratio per robot, camera count and training size (``learning_eval``)."""
-    from .learning_eval import TARGETS, run_cell
+    from .learning_eval import run_cell, summarize
 
     t0 = time.perf_counter()
     rows, summary = [], []
@@ -906,14 +906,7 @@ def learning(cells: int = 10, samples=(50, 20), robots=("ur5", "xarm6", "iiwa7")
                 for r in rs:
                     log(f"  learning {robot} c={c} T={T} cell {r['seed']}: ratio {r['ratio']:.3f} ({r['seconds']:.1f} s)")
                 rows += rs
-                rat = np.array([r["ratio"] for r in rs])
-                tgt = TARGETS.get(T, 1.05)
-                summary.append({"robot": robot, "cameras": c, "samples": T, "cells": len(rs),
-                                "floor_px": float(np.mean([r["floor"] for r in rs])),
-                                "test_px": float(np.mean([r["test_error"] for r in rs])),
-                                "ratio_median": float(np.median(rat)), "ratio_max": float(rat.max()),
-                                "target": tgt, "cells_within": int((rat <= tgt).sum()),
-                                "learn_s_median": float(np.median([r["seconds"] for r in rs]))})
+                summary.append(summarize(robot, c, T, rs))
     return {"summary": summary, "rows": rows, "seconds": time.perf_counter() - t0,
             "config": {"cells": cells, "samples": list(samples), "robots": list(robots), "cameras": list(cameras)}}
 
