@@ -199,6 +199,32 @@ def test_pose_from_image_and_joints_from_pose(cells):
     np.testing.assert_allclose(infer.fk_np(A, qc), T, atol=1e-7)
 
 
+def test_single_query_pose_solver_matches_the_damped_one_and_falls_back(cells):
+    cell = cells["ur5"]
+    A = infer.prepare(cell.true_model())
+    q, uv = _targets(cell, 6, 21)
+    uv[0, 0, :2] = np.nan  # don't-care features
+    T = infer.fk_np(A, q)
+    T0 = T @ infer_perturbation()
+    for t in range(len(q)):
+        fast = infer._pose_gn1(A, uv[t], T0[t])
+        assert fast is not None  # a plain Gauss-Newton suffices from here
+        np.testing.assert_allclose(fast[0], T[t], atol=1e-8)
+        assert fast[1] < 1e-6
+        Tp, rp = infer.pose_from_image(A, uv[t:t + 1], T0[t:t + 1])  # the public call takes this path ...
+        np.testing.assert_allclose(Tp[0], fast[0], atol=1e-12)
+        w = np.isfinite(uv[t:t + 1]).all(-1).astype(float)
+        Tl, _, _ = infer._pose_solve(A, np.nan_to_num(uv[t:t + 1]), w, T0[t:t + 1].copy())
+        np.testing.assert_allclose(Tp[0], Tl[0], atol=1e-8)  # ... and agrees with the damped solver
+    # a start that puts the features behind a camera: no plain iteration, the damped solver answers
+    T_behind = T[1].copy()
+    cam_centre = -A.T_cam_world[0, :3, :3].T @ A.T_cam_world[0, :3, 3]
+    T_behind[:3, 3] = cam_centre - 0.2 * A.T_cam_world[0, 2, :3]  # 20 cm behind camera 0
+    assert infer._pose_gn1(A, uv[1], T_behind) is None
+    Tb, rb = infer.pose_from_image(A, uv[1:2], T_behind)
+    assert np.isfinite(rb).all()
+
+
 def infer_perturbation():
     E = np.eye(4)
     E[:3, :3] = infer.so3_exp_np(np.array([0.05, -0.03, 0.04]))

@@ -114,6 +114,14 @@ class ModelArrays:
         self._P2 = P[:, None, None, 2, :3].copy()  # (c, 1, 1, 3)
         self._fxy = self.K[:, None, :2].copy()  # (c, 1, 2)
         self._R2 = self.T_cam_world[:, None, None, 2, :3].copy()  # (c, 1, 1, 3)
+        # single-query pose solver (``_pose_gn1``): stacked camera matrices and [p_h, E_k p_h] for the 6
+        # generators E_k of the body twist, so pixels and their pose Jacobian come from one matrix product
+        self._Pst = P.reshape(-1, 4)  # (3c, 4)
+        Ek = np.zeros((6, 4, 4))
+        Ek[0, 0, 3] = Ek[1, 1, 3] = Ek[2, 2, 3] = 1.0
+        Ek[3, 2, 1], Ek[3, 1, 2], Ek[4, 0, 2], Ek[4, 2, 0], Ek[5, 1, 0], Ek[5, 0, 1] = 1.0, -1.0, 1.0, -1.0, 1.0, -1.0
+        G = np.concatenate([self._p_ee_h.T[None], Ek @ self._p_ee_h.T[None]], 0)  # (7, 4, m)
+        self._Gpose = np.ascontiguousarray(G.transpose(1, 2, 0).reshape(4, self.m * 7))  # (4, 7m)
 
     n = property(lambda self: self.dh.shape[0])
     m = property(lambda self: self.p_ee.shape[0])
@@ -533,6 +541,63 @@ def _pose_solve(A: ModelArrays, target: np.ndarray, w: np.ndarray, T0: np.ndarra
     return Tb, _rms(r, w), it
 
 
+_GN1: list = []  # lapack.dposv, cv2.Rodrigues once imported
+POSE_TOL_PX = 1e-3  # the single-query pose solver stops when the next step would move pixels by less (RMS)
+
+
+def _pose_gn1(A: ModelArrays, target: np.ndarray, T0: np.ndarray, max_iter: int = 20, tol_px: float = POSE_TOL_PX):
+    """One warm-started pose solve, Gauss-Newton on the pixel residual with the least numpy work per step.
+
+    target (c, m, 2) (NaN = don't care), T0 (4, 4) T_world_ee. Each iteration is one (3c, 4) @ (4, 7m) product
+    for the homogeneous pixels and their derivatives along the 6 body-twist generators, a 6 x 6 Cholesky solve
+    and the retraction T exp([rho, phi]) (as ``_pose_solve``). Stops when the last step moved the pixels by less
+    than ``tol_px`` RMS (the error left after it is then ~tol_px^2: quadratic convergence). Returns (T (4, 4),
+    RMS px after the last step, to second order in it), or None whenever the plain iteration is not safe, so the
+    caller can run the damped solver instead: a feature at or behind a camera, a cost increase, a singular
+    system, no convergence in ``max_iter``.
+    """
+    if not _GN1:  # imported once (the function is timed per call)
+        import cv2
+        from scipy.linalg import lapack
+
+        _GN1.extend([lapack.dposv, cv2.Rodrigues])
+    dposv, rodrigues = _GN1
+    c, m = A.c, A.m
+    w = np.isfinite(target).all(-1)  # (c, m)
+    n_obs = 2 * int(w.sum())
+    if n_obs < 6:
+        return None
+    t0 = np.where(w[..., None], target, 0.0).transpose(0, 2, 1)  # (c, 2, m)
+    wf = w.astype(np.float64)
+    T = T0
+    E = np.eye(4)
+    cost_prev = np.inf
+    for _ in range(max_iter):
+        HH = ((A._Pst @ T) @ A._Gpose).reshape(c, 3, m, 7)  # [h, dh/dxi_1..6] per camera row, feature
+        Z = HH[:, 2, :, 0]
+        if Z.min() <= MIN_DEPTH and Z[w].min() <= MIN_DEPTH:
+            return None
+        HH *= (wf / Z)[:, None, :, None]  # unobserved features: zero residual and Jacobian
+        uv = HH[:, :2, :, 0]
+        r = (uv - t0).reshape(-1)
+        cost = r @ r
+        if cost > cost_prev * (1.0 + 1e-9) + 1e-18:
+            return None
+        J = (HH[:, :2, :, 1:] - uv[..., None] * HH[:, 2:3, :, 1:]).reshape(-1, 6)
+        _, dx, info = dposv(J.T @ J, J.T @ r)
+        if info != 0:
+            return None
+        Jd = J @ dx
+        E[:3, :3] = rodrigues(-dx[3:])[0]
+        E[:3, 3] = -dx[:3]
+        T = T @ E
+        if Jd @ Jd < tol_px * tol_px * n_obs:
+            rr = r - Jd
+            return T, float(np.sqrt(rr @ rr / n_obs))
+        cost_prev = cost
+    return None
+
+
 def _pose_candidates(A: ModelArrays, uv: np.ndarray) -> list:
     """Starting poses for one target uv (c, m, 2): PnP in each camera with >= 4 features, and the Kabsch fit
     of features triangulated from >= 2 cameras (when >= 3 are). Returns a list of T_world_ee (4, 4)."""
@@ -604,6 +669,10 @@ def pose_from_image(model, uv, T0=None, *, cameras=None, features=None, max_iter
             T0 = np.broadcast_to(T0, (Tn, 4, 4))
         if T0.shape != (Tn, 4, 4):
             raise DVSError(f"starting poses must have shape ({Tn}, 4, 4), found {T0.shape}")
+        if Tn == 1 and T0.shape == (1, 4, 4):  # the control-loop query: a plain Gauss-Newton, when it is safe
+            fast = _pose_gn1(A, tgt[0], T0[0], max_iter)
+            if fast is not None:
+                return fast[0][None], np.array([fast[1]])
         Tb, res, _ = _pose_solve(A, tgt, w, T0.copy(), max_iter)
         return Tb, np.where(w.reshape(Tn, -1).sum(-1) > 0, res, np.nan)
     starts, owner = [], []

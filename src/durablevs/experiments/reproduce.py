@@ -1254,11 +1254,14 @@ def page_markdown(store: dict, quick_store: dict | None = None) -> str:
         L += [_speed_checks(b), ""]
         pq = b["queries"].get("infer_pose_from_image", {}).get("median_s")
         if pq is not None and b["vs_paper"].get("infer_pose_from_image", 99) < 10:
-            L += [f"- Infer Pose from Image: {pq * 1e3:.3f} ms against the paper's 0.5 ms. It is a converged "
-                  "multi-camera PnP (Levenberg-Marquardt on the pose, typically 4 iterations from the warm start, "
-                  "~0.1 ms each in numpy on this machine); 10x the paper's figure would need 0.05 ms, less than one "
-                  "iteration. The paper's 0.5 ms is far below the ~100 ms of its other inference queries, which "
-                  "suggests it timed something lighter than a converged solve; we cannot tell from the text.", ""]
+            L += [f"- Infer Pose from Image: {pq * 1e3:.3f} ms against the paper's 0.5 ms, short of 10x. It is a "
+                  "converged multi-camera PnP: Gauss-Newton on the pose (`infer._pose_gn1`: one (3c, 4) @ (4, 7m) "
+                  "product gives the pixels and their pose Jacobian, then a 6 x 6 Cholesky solve), 3-4 iterations "
+                  "from the warm start until a step moves the pixels by < 0.001 px, each ~25 us of numpy call "
+                  "overhead on this machine; 0.05 ms would allow two. Stopping earlier would make the row pass "
+                  "and the answer worse, so we do not. The paper's 0.5 ms is below its own forward pass (2.5 ms), "
+                  "which suggests it timed something lighter than a converged solve; we cannot tell from the text.",
+                  ""]
         for row in ("gradient_full_model", "gradient_kinematics", "gradient_camera_feature"):
             q = b["queries"].get(row, {})
             if "variants" in q:
