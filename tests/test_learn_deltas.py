@@ -143,3 +143,19 @@ def test_track_joints_follows_the_branch_the_actions_agree_with(track_case):
     assert (np.abs(res2.joints - q).max(1) < 0.05).all()
     with pytest.raises(DVSError, match="actions"):
         track_joints(m, ds.pixels, ds.actions[1:], q[0])
+
+
+def test_joint_error_up_to_an_offset_is_the_minimax_one():
+    from durablevs.experiments.appendix_eval import joint_errors
+
+    rng = np.random.default_rng(0)
+    q = rng.normal(size=(30, 3))
+    err = np.zeros((30, 3))
+    err[:, 0] = 0.5  # a pure offset: no error up to it
+    err[:, 1] = np.linspace(-0.002, 0.018, 30)  # spread 0.02: 0.01 from the midrange (0.008), 0.01 from the mean
+    err[0, 2], err[1:, 2] = 0.03, 0.0  # one outlier: mean offset 0.001 leaves 0.029, the midrange 0.015
+    e = joint_errors(q + err, q)
+    assert abs(e["joint_err_minimax"] - 0.015) < 1e-12
+    assert abs(e["joint_err_max"] - 0.029) < 1e-12
+    assert e["joint_err_rms"] > 0
+    assert joint_errors(q + 0.3, q)["joint_err_minimax"] < 1e-12

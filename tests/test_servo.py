@@ -213,3 +213,19 @@ def test_noisy_observations_settle_below_the_noise(cell, targets):
     r = sv.servo(rc, uv[0], ctrl, sv.ServoConfig(tol_px=0.0, max_steps=12, patience=100), truth=rc.true_pixels,
                  truth_target=uv[0])
     assert np.median(r.true_errors[-5:]) < 0.15  # each observation alone is 0.3 px off per coordinate
+
+
+def test_paired_comparison_against_the_baseline():
+    from durablevs.commands.servo import paired_comparison
+
+    base = [0.2, 0.3, 0.4, 0.5, float("nan")]
+    better = [0.1, 0.2, 0.3, 0.4, 0.1]  # 0.1 below on every target both finished
+    methods = {"ibvs": {"per_target": {"final_true_error_px": base, "final_error_px": base}},
+               "dvs": {"per_target": {"final_true_error_px": better, "final_error_px": better}}}
+    pc = paired_comparison(methods)["dvs"]
+    assert pc["targets"] == 4 and pc["error"] == "final_true_error_px"
+    assert abs(pc["median_difference_px"] + 0.1) < 1e-12
+    assert pc["at_or_below_baseline"] == 1.0
+    lo, hi = pc["median_difference_ci95_px"]
+    assert abs(lo + 0.1) < 1e-12 and abs(hi + 0.1) < 1e-12
+    assert paired_comparison({"dvs": methods["dvs"]}) == {}

@@ -581,7 +581,7 @@ def _pose_gn1(A: ModelArrays, target: np.ndarray, T0: np.ndarray, max_iter: int 
         uv = HH[:, :2, :, 0]
         r = (uv - t0).reshape(-1)
         cost = r @ r
-        if cost > cost_prev * (1.0 + 1e-9) + 1e-18:
+        if not cost <= cost_prev * (1.0 + 1e-9) + 1e-18:  # also NaN (an unobserved feature exactly at depth 0)
             return None
         J = (HH[:, :2, :, 1:] - uv[..., None] * HH[:, 2:3, :, 1:]).reshape(-1, 6)
         _, dx, info = dposv(J.T @ J, J.T @ r)

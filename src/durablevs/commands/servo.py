@@ -429,11 +429,40 @@ def _run_methods(setup, methods, cfg, log, converged_px) -> dict:
             "curve_p25": np.nanpercentile(curves, 25, 0).tolist(),
             "curve_p75": np.nanpercentile(curves, 75, 0).tolist(),
             "true_curve_median": np.nanmedian(tcurves, 0).tolist() if np.isfinite(tcurves).any() else None,
+            "per_target": {"final_error_px": final, "final_true_error_px": final_true},
         }
         fe = out[method]["final_error_px"]
         log(f"{method}: final error median {fe['median']:.3f} px, p95 {fe['p95']:.3f} px, converged "
             f"{out[method]['converged_count']}/{K}, {secs:.1f} s")
-    return {"methods": out}
+    return {"methods": out, "paired": paired_comparison(out)}
+
+
+def paired_comparison(methods: dict, baseline: str = "ibvs", seed: int = 0, resamples: int = 2000) -> dict:
+    """Each method against ``baseline`` on the same targets: per target d = error(method) - error(baseline)
+    (true error when known, else observed), its median with a 95% bootstrap interval (over targets), and the
+    fraction of targets where the method is at or below the baseline. {method: {...}}; empty without the
+    baseline."""
+    if baseline not in methods:
+        return {}
+    rng = np.random.default_rng(seed)
+    out = {}
+    for key in ("final_true_error_px", "final_error_px"):
+        b = np.asarray(methods[baseline]["per_target"][key], dtype=float)
+        if np.isfinite(b).any():
+            break
+    for name, m in methods.items():
+        if name == baseline:
+            continue
+        d = np.asarray(m["per_target"][key], dtype=float) - b
+        d = d[np.isfinite(d)]
+        if not d.size:
+            continue
+        boot = np.median(d[rng.integers(0, d.size, (resamples, d.size))], 1)
+        out[name] = {"baseline": baseline, "error": key, "targets": int(d.size),
+                     "median_difference_px": float(np.median(d)),
+                     "median_difference_ci95_px": [float(np.percentile(boot, 2.5)), float(np.percentile(boot, 97.5))],
+                     "at_or_below_baseline": float(np.mean(d <= 0))}
+    return out
 
 
 def plot_curves(result: dict, path: str) -> None:
@@ -491,6 +520,11 @@ def format_table(result: dict) -> str:
         f, t, s = m["final_error_px"], m["final_true_error_px"], m["steps_to_converge"]
         lines.append(f"{name:<14}{f['median']:>13.3f}{f['p95']:>11.3f}{t['median']:>13.3f}{t['p95']:>10.3f}"
                      f"{m['converged_count']:>6}/{result['targets']:<4}{s['median']:>13.1f}")
+    for name, pc in result.get("paired", {}).items():
+        lo, hi = pc["median_difference_ci95_px"]
+        lines.append(f"{name} - {pc['baseline']} ({'true' if 'true' in pc['error'] else 'observed'} final error, same "
+                     f"{pc['targets']} targets): median {pc['median_difference_px']:+.3f} px (95% CI {lo:+.3f} .. "
+                     f"{hi:+.3f}), at or below on {100 * pc['at_or_below_baseline']:.0f}%")
     if result.get("png"):
         lines.append(f"plot: {result['png']}")
     return "\n".join(lines)

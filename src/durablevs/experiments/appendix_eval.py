@@ -9,10 +9,12 @@ samples of the same cell; floor = the true model's error on them):
   from motion (``durablevs.sfm``). Target: test error <= 1.1 x floor.
 * ``deltas``: two cameras, a 100-sample random walk (``durablevs.sim.walk``) with action noise 0.002 rad,
   learned from the actions alone (``durablevs.learn_deltas``). The inferred joints follow the j(0) = 0
-  convention; they are compared to the truth after removing the constant offset ``c`` that best aligns
-  them (the mean difference over the training samples): max and RMS error, target 0.01 rad. The test joints
-  are expressed in the learner's convention with that offset (``q_test + c``); the strict ``q_test - q(0)``
-  is reported too. Target: test error <= 1.2 x floor. "oracle" is the joint error of the same estimator
+  convention; they are compared to the truth up to a constant offset per joint. The target, "inferred
+  joints match the truth up to the constant offset within 0.01 rad", is tested literally: the smallest
+  worst-case error over all offsets, ``min_c max_t |q_hat(t) - q(t) - c|`` (c = the midrange of the error,
+  per joint; ``joint_err_minimax``). Also reported: max and RMS error after removing the mean difference
+  ``c_mean`` (``joint_err_max``, ``joint_err_rms``). The test joints are expressed in the learner's
+  convention with ``c_mean`` (``q_test + c_mean``); the strict ``q_test - q(0)`` is reported too. Target: test error <= 1.2 x floor. "oracle" is the joint error of the same estimator
   with the *true* model held fixed (joints only): the information limit of the data.
 * ``redundancy``: a UR5 cell (8 inverse-kinematics branches per image), true model, a random walk of
   ``--track-samples`` samples with unknown start: ``redundancy.track_joints`` with all branches of the first
@@ -59,9 +61,19 @@ def run_sfm_cell(robot: str, seed: int, samples: int = 50) -> dict:
     return {"robot": robot, "seed": seed, "test_error": e, "floor": fl, "ratio": e / fl, "seconds": secs}
 
 
-def oracle_joint_error(cell, tr) -> float:
-    """Max joint error (after the same mean-offset removal as for the learner) of stage d with the *true*
-    model held fixed: joints only, j(0) started at the truth. What the data can tell about the joints."""
+def joint_errors(q_hat: np.ndarray, q_true: np.ndarray) -> dict:
+    """Joint error up to a constant offset: q_hat, q_true (T, n) -> {"joint_err_minimax": min over constant
+    offsets c (n,) of max_t,i |q_hat - q_true - c| (c = per-joint midrange), "joint_err_max" / "joint_err_rms":
+    max / RMS after removing the mean difference}."""
+    err = q_hat - q_true
+    e = err - err.mean(0)
+    return {"joint_err_minimax": float(((err.max(0) - err.min(0)) / 2).max()),
+            "joint_err_max": float(np.abs(e).max()), "joint_err_rms": float(np.sqrt((e ** 2).mean()))}
+
+
+def oracle_joint_error(cell, tr) -> dict:
+    """``joint_errors`` of stage d with the *true* model held fixed: joints only, j(0) started at the truth.
+    What the data can tell about the joints."""
     from ..data import Dataset
     from ..learn_deltas import action_weight, integrate_actions, stage_d
     from ..solvers import RobustKernel
@@ -71,8 +83,7 @@ def oracle_joint_error(cell, tr) -> float:
     q0 = integrate_actions(tr.actions, qt[0])
     _, _, q = stage_d(q0, tr.actions, ds, cell.true_model().params(), action_weight(NOISE, 0.002),
                       RobustKernel("huber", 3.0), 50, None, free_model=False)
-    err = q - qt
-    return float(np.abs(err - err.mean(0)).max())
+    return joint_errors(q, qt)
 
 
 def run_deltas_cell(robot: str, seed: int, samples: int = 100, cameras: int = 2, action_noise: float = 0.002,
@@ -90,19 +101,19 @@ def run_deltas_cell(robot: str, seed: int, samples: int = 100, cameras: int = 2,
         res = learn(tr, seed=seed)
         secs = time.perf_counter() - t
         c = (res.joints - qt).mean(0)
-        err = res.joints - qt - c
         row.update({
-            "joint_err_max": float(np.abs(err).max()), "joint_err_rms": float(np.sqrt((err ** 2).mean())),
+            **joint_errors(res.joints, qt),
             "ratio": error_stats(res.model.predict_np(te.joints + c), te.pixels)["mean"] / fl,
             "ratio_j0": error_stats(res.model.predict_np(te.joints - qt[0]), te.pixels)["mean"] / fl,
             "seconds": secs,
         })
     except Exception as ex:
         print(f"  deltas {robot}/{seed}: {ex}", file=sys.stderr)
-        row.update({"joint_err_max": float("inf"), "joint_err_rms": float("inf"), "ratio": float("inf"),
+        row.update({"joint_err_max": float("inf"), "joint_err_rms": float("inf"), "joint_err_minimax": float("inf"),
+                    "ratio": float("inf"),
                     "ratio_j0": float("inf"), "seconds": time.perf_counter() - t})
     if oracle:
-        row["oracle_joint_err_max"] = oracle_joint_error(cell, tr)
+        row.update({f"oracle_{k}": v for k, v in oracle_joint_error(cell, tr).items()})
     return row
 
 
@@ -212,33 +223,42 @@ def main(argv=None):
         lines.append("")
     if "deltas" in a.only:
         lines += [f"### Joints from actions ({a.delta_cameras} camera(s), {a.delta_samples}-sample walk, action noise 0.002 rad)", "",
-                  "| robot | cells | joint err max: median / worst (rad) | joint err RMS median (rad) | oracle max median (rad) | "
-                  "cells joints max <= 0.01 | ratio median | ratio max | cells within 1.2x | ratio q-q(0) median | learn time median (s) |",
-                  "|---|---|---|---|---|---|---|---|---|---|---|"]
+                  "| robot | cells | joint err up to an offset (minimax): median / worst (rad) | oracle minimax median | "
+                  "cells joints within 0.01 rad | joint err max, mean offset: median / worst | cells max (mean offset) "
+                  "<= 0.01 | oracle max (mean offset) median | joint err RMS median (rad) | ratio median | ratio max | "
+                  "cells within 1.2x | ratio q-q(0) median | learn time median (s) |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for robot in a.robots:
             rs = []
             for s in range(cells):
                 r = run_deltas_cell(robot, s, a.delta_samples, a.delta_cameras)
                 rs.append(r)
-                progress(f"  deltas {robot} cell {s}: ratio {r['ratio']:.3f} (q-q0 {r['ratio_j0']:.3f}), joints max "
+                progress(f"  deltas {robot} cell {s}: ratio {r['ratio']:.3f} (q-q0 {r['ratio_j0']:.3f}), joints minimax "
+                         f"{r['joint_err_minimax']:.4f} (oracle {r.get('oracle_joint_err_minimax', np.nan):.4f}), max "
                          f"{r['joint_err_max']:.4f} rms {r['joint_err_rms']:.4f}, oracle {r.get('oracle_joint_err_max', np.nan):.4f} "
                          f"({r['seconds']:.1f} s)")
             rows["deltas"] += rs
             rat = np.array([r["ratio"] for r in rs])
             jm = np.array([r["joint_err_max"] for r in rs])
+            jx = np.array([r["joint_err_minimax"] for r in rs])
             sm = {"experiment": "deltas", "robot": robot, "cells": len(rs), "joint_err_max_median": float(np.median(jm)),
                   "joint_err_max_worst": float(jm.max()),
+                  "joint_err_minimax_median": float(np.median(jx)), "joint_err_minimax_worst": float(jx.max()),
+                  "oracle_minimax_median": float(np.median([r["oracle_joint_err_minimax"] for r in rs])),
+                  "cells_joints_within": int((jx <= TARGETS["joint_rad"]).sum()),
+                  "cells_joints_max_within": int((jm <= TARGETS["joint_rad"]).sum()),
                   "joint_err_rms_median": float(np.median([r["joint_err_rms"] for r in rs])),
                   "oracle_max_median": float(np.median([r["oracle_joint_err_max"] for r in rs])),
-                  "cells_joints_within": int((jm <= TARGETS["joint_rad"]).sum()),
                   "ratio_median": float(np.median(rat)), "ratio_max": float(rat.max()),
                   "cells_within": int((rat <= TARGETS["deltas"]).sum()),
                   "ratio_j0_median": float(np.median([r["ratio_j0"] for r in rs])),
                   "seconds_median": float(np.median([r["seconds"] for r in rs]))}
             summary.append(sm)
-            lines.append(f"| {robot} | {sm['cells']} | {sm['joint_err_max_median']:.4f} / {sm['joint_err_max_worst']:.4f} | "
-                         f"{sm['joint_err_rms_median']:.4f} | {sm['oracle_max_median']:.4f} | {sm['cells_joints_within']}/{sm['cells']} | "
-                         f"{sm['ratio_median']:.3f} | {sm['ratio_max']:.3f} | {sm['cells_within']}/{sm['cells']} | "
+            lines.append(f"| {robot} | {sm['cells']} | {sm['joint_err_minimax_median']:.4f} / {sm['joint_err_minimax_worst']:.4f} | "
+                         f"{sm['oracle_minimax_median']:.4f} | **{sm['cells_joints_within']}/{sm['cells']}** | "
+                         f"{sm['joint_err_max_median']:.4f} / {sm['joint_err_max_worst']:.4f} | "
+                         f"{sm['cells_joints_max_within']}/{sm['cells']} | {sm['oracle_max_median']:.4f} | "
+                         f"{sm['joint_err_rms_median']:.4f} | {sm['ratio_median']:.3f} | {sm['ratio_max']:.3f} | {sm['cells_within']}/{sm['cells']} | "
                          f"{sm['ratio_j0_median']:.3f} | {sm['seconds_median']:.1f} |")
         lines.append("")
     if "redundancy" in a.only:
