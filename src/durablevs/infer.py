@@ -662,17 +662,18 @@ def pose_from_image(model, uv, T0=None, *, cameras=None, features=None, max_iter
     A = _as_model(model)
     tgt = _targets(A, uv, cameras, features)
     Tn = tgt.shape[0]
-    w = np.isfinite(tgt).all(-1).astype(float)
     if T0 is not None:
         T0 = np.asarray(T0, dtype=np.float64)
         if T0.ndim == 2:
             T0 = np.broadcast_to(T0, (Tn, 4, 4))
         if T0.shape != (Tn, 4, 4):
             raise DVSError(f"starting poses must have shape ({Tn}, 4, 4), found {T0.shape}")
-        if Tn == 1 and T0.shape == (1, 4, 4):  # the control-loop query: a plain Gauss-Newton, when it is safe
+        if Tn == 1:  # the control-loop query: a plain Gauss-Newton, when it is safe
             fast = _pose_gn1(A, tgt[0], T0[0], max_iter)
             if fast is not None:
                 return fast[0][None], np.array([fast[1]])
+    w = np.isfinite(tgt).all(-1).astype(float)
+    if T0 is not None:
         Tb, res, _ = _pose_solve(A, tgt, w, T0.copy(), max_iter)
         return Tb, np.where(w.reshape(Tn, -1).sum(-1) > 0, res, np.nan)
     starts, owner = [], []
