@@ -100,6 +100,29 @@ def time_call(fn: Callable[[int], object], repeats: int, warmup: int = 3) -> dic
             "repeats": repeats}
 
 
+def speed_probe(repeats: int = 20000) -> float:
+    """Median-free machine speed probe: microseconds per small numpy product ((12, 3) @ (3, 3)), the
+    per-call overhead that dominates the single-query rows. On a shared VM it moves by ~2x from minute to
+    minute; the bench records it before and after so that runs can be compared."""
+    a, b = np.ones((12, 3)), np.ones((3, 3))
+    best = float("inf")
+    for _ in range(5):
+        t0 = time.perf_counter()
+        for _ in range(repeats // 5):
+            a @ b
+        best = min(best, (time.perf_counter() - t0) / (repeats // 5))
+    return best * 1e6
+
+
+def _probe_text(setup: dict) -> str:
+    p = setup.get("numpy_small_matmul_us")
+    if not p:
+        return ""
+    return (f" Machine speed during the run: a (12, 3) @ (3, 3) numpy product took {p['before']:.2f} us before and "
+            f"{p['after']:.2f} us after (`speed_probe`; on this shared VM it moves by about 2x between minutes, and "
+            "the single-query rows move with it).")
+
+
 def machine_info() -> dict:
     info = {"python": platform.python_version(), "torch": torch.__version__, "numpy": np.__version__,
             "torch_threads": torch.get_num_threads(), "cpus": os.cpu_count(), "platform": platform.platform()}
@@ -215,6 +238,7 @@ def bench(repeats: int = 50, *, learn_repeats: int = 3, lbfgs_learn_repeats: int
     from ..solvers import Var, lbfgs_minimize
 
     torch.set_num_threads(1)
+    probe_before = speed_probe()
     R = max(1, int(repeats))
     cell, q_np, target, warm = _bench_setup(seed, max(R, 8))
     model = cell.true_model()
@@ -502,7 +526,8 @@ def bench(repeats: int = 50, *, learn_repeats: int = 3, lbfgs_learn_repeats: int
             "setup": {"robot": "ur5 (synthetic)", "n": cell.n, "m": cell.m, "c": cell.c, "repeats": R,
                       "reference_inference_repeats": R_ref, "learn_repeats": learn_repeats,
                       "lbfgs_learn_repeats": lbfgs_learn_repeats, "one_query_per_call": True,
-                      "infer_available": infer is not None, **machine_info()}}
+                      "infer_available": infer is not None,
+                      "numpy_small_matmul_us": {"before": probe_before, "after": speed_probe()}, **machine_info()}}
 
 
 def _flat(x) -> np.ndarray:
@@ -1249,7 +1274,7 @@ def page_markdown(store: dict, quick_store: dict | None = None) -> str:
               "checked against autograd); the *reference* is the paper's way, timed in the same run: the `nn.Module` "
               "with parameters requiring grad and `loss.backward()`, L-BFGS (`torch.optim.LBFGS`, strong Wolfe) for "
               "inference and `learn(method='lbfgs')` for learning. Inference queries start one servo step away "
-              "(true joints + N(0, 0.05^2) rad).", "",
+              "(true joints + N(0, 0.05^2) rad)." + _probe_text(b.get("setup", {})), "",
               bench_markdown(b), "", "![speed](figures/table2_speed.png)", "", "### Targets, checked", ""]
         L += [_speed_checks(b), ""]
         pq = b["queries"].get("infer_pose_from_image", {}).get("median_s")
