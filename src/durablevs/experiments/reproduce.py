@@ -1220,6 +1220,7 @@ def run_times(store: dict, quick_store: dict | None) -> str:
                      f"{_fmt(e.get('cpu_seconds'), 0)} | {e['machine'].get('load_average')} |")
         if len(es) > 1:
             cpu = sum(e.get("cpu_seconds") or 0.0 for e in es)
+            name = "quick" if all(e["quick"] for e in es) else name  # the quick page's own store
             L.append(f"| **all** | {name} | `dvs reproduce results{' --quick' if name == 'quick' else ' --sim'}` | "
                      f"**{sum(e['seconds'] for e in es):.0f}** | {cpu:.0f} | |")
     return "\n".join(L)
@@ -1315,6 +1316,10 @@ def page_markdown(store: dict, quick_store: dict | None = None) -> str:
                 L += ["<details><summary>output</summary>", "", "```", r["stdout"], "```", "", "</details>", ""]
             if r.get("figure"):
                 L += [f"![{part}](figures/{r['figure']})", ""]
+        if part == "servo":
+            L += ["The rendered PyBullet cells against the calibrated IBVS baseline (50 targets per cell, 8-12 min "
+                  "each, so not part of this page's run): [servo.md](servo.md#pybullet-cells-rendered-images-aruco-"
+                  "detection), `dvs servo-eval --env ur5|xarm6|panda --targets 50 --seed 1`.", ""]
     return "\n".join(L).rstrip() + "\n"
 
 
