@@ -216,6 +216,15 @@ def test_single_query_pose_solver_matches_the_damped_one_and_falls_back(cells):
         w = np.isfinite(uv[t:t + 1]).all(-1).astype(float)
         Tl, _, _ = infer._pose_solve(A, np.nan_to_num(uv[t:t + 1]), w, T0[t:t + 1].copy())
         np.testing.assert_allclose(Tp[0], Tl[0], atol=1e-8)  # ... and agrees with the damped solver
+    # noisy targets: same pose as the damped solver and the same residual definition (RMS point distance)
+    noisy = uv + np.random.default_rng(3).normal(0.0, 0.4, uv.shape)
+    w = np.isfinite(noisy).all(-1).astype(float)
+    Tl, rl, _ = infer._pose_solve(A, np.nan_to_num(noisy), w, T0.copy())
+    for t in range(len(q)):
+        Tp, rp = infer.pose_from_image(A, noisy[t:t + 1], T0[t:t + 1])
+        np.testing.assert_allclose(Tp[0], Tl[t], atol=1e-5)  # both stop within ~1e-6 of the optimum
+        np.testing.assert_allclose(rp[0], rl[t], rtol=1e-6)
+        assert 0.2 < rp[0] < 0.9  # ~ 0.4 sqrt(2) per point
     # a start that puts the features behind a camera: no plain iteration, the damped solver answers
     T_behind = T[1].copy()
     cam_centre = -A.T_cam_world[0, :3, :3].T @ A.T_cam_world[0, :3, 3]

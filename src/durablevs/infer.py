@@ -551,7 +551,7 @@ def _pose_gn1(A: ModelArrays, target: np.ndarray, T0: np.ndarray, max_iter: int 
     target (c, m, 2) (NaN = don't care), T0 (4, 4) T_world_ee. Each iteration is one (3c, 4) @ (4, 7m) product
     for the homogeneous pixels and their derivatives along the 6 body-twist generators, a 6 x 6 Cholesky solve
     and the retraction T exp([rho, phi]) (as ``_pose_solve``). Stops when the last step moved the pixels by less
-    than ``tol_px`` RMS (the error left after it is then ~tol_px^2: quadratic convergence). Returns (T (4, 4),
+    than ``tol_px`` RMS per feature (the error left after it is then ~tol_px^2: quadratic convergence). Returns (T (4, 4),
     RMS px after the last step, to second order in it), or None whenever the plain iteration is not safe, so the
     caller can run the damped solver instead: a feature at or behind a camera, a cost increase, a singular
     system, no convergence in ``max_iter``.
@@ -564,8 +564,8 @@ def _pose_gn1(A: ModelArrays, target: np.ndarray, T0: np.ndarray, max_iter: int 
     dposv, rodrigues = _GN1
     c, m = A.c, A.m
     w = np.isfinite(target).all(-1)  # (c, m)
-    n_obs = 2 * int(w.sum())
-    if n_obs < 6:
+    n_feat = int(w.sum())  # the RMS is per observed feature (point distance), as ``_rms``
+    if n_feat < 3:
         return None
     t0 = np.where(w[..., None], target, 0.0).transpose(0, 2, 1)  # (c, 2, m)
     wf = w.astype(np.float64)
@@ -591,9 +591,9 @@ def _pose_gn1(A: ModelArrays, target: np.ndarray, T0: np.ndarray, max_iter: int 
         E[:3, :3] = rodrigues(-dx[3:])[0]
         E[:3, 3] = -dx[:3]
         T = T @ E
-        if Jd @ Jd < tol_px * tol_px * n_obs:
+        if Jd @ Jd < tol_px * tol_px * n_feat:
             rr = r - Jd
-            return T, float(np.sqrt(rr @ rr / n_obs))
+            return T, float(np.sqrt(rr @ rr / n_feat))
         cost_prev = cost
     return None
 
