@@ -1282,9 +1282,9 @@ def page_markdown(store: dict, quick_store: dict | None = None) -> str:
         if pq is not None and b["vs_paper"].get("infer_pose_from_image", 99) < 10:
             L += [f"- Infer Pose from Image: {pq * 1e3:.3f} ms against the paper's 0.5 ms, short of 10x. It is a "
                   "converged multi-camera PnP: Gauss-Newton on the pose (`infer._pose_gn1`: one (3c, 4) @ (4, 7m) "
-                  "product gives the pixels and their pose Jacobian, then a 6 x 6 Cholesky solve), 3-4 iterations "
-                  "from the warm start until a step moves the pixels by < 0.001 px, each ~25 us of numpy call "
-                  "overhead on this machine; 0.05 ms would allow two. Stopping earlier would make the row pass "
+                  "product gives the pixels and their pose Jacobian, then a 6 x 6 Cholesky solve), 4-5 steps "
+                  "from the warm start, the last one moving the pixels by < 0.001 px, each 25-50 us of numpy call "
+                  "overhead on this machine (see the speed probe); 0.05 ms would allow about two. Stopping earlier would make the row pass "
                   "and the answer worse, so we do not. The paper's 0.5 ms is below its own forward pass (2.5 ms), "
                   "which suggests it timed something lighter than a converged solve; we cannot tell from the text.",
                   ""]
