@@ -43,6 +43,7 @@ import numpy as np
 
 from . import infer
 from .errors import DVSError
+from .sim.pybullet_cell import PyBulletClient, movable_chain
 
 # ---------------------------------------------------------------------------------------------------
 # the loop
@@ -359,7 +360,7 @@ class DHKinematics:
         return T[0], J[0]
 
 
-class URDFKinematics:
+class URDFKinematics(PyBulletClient):
     """Kinematics of a URDF chain evaluated by its own PyBullet client (no rendering, not the cell's): the
     "datasheet" model of a simulated arm. Jacobian by central differences of the link pose, h = 1e-3 rad
     (PyBullet reports link poses in single precision, ~1e-7 m, so a smaller h would amplify that)."""
@@ -374,20 +375,7 @@ class URDFKinematics:
         self._cid = p.connect(p.DIRECT)
         path = urdf if os.path.isabs(urdf) else os.path.join(pybullet_data.getDataPath(), urdf)
         self._body = p.loadURDF(path, useFixedBase=True, physicsClientId=self._cid)
-        names, parents = {}, {}
-        for j in range(p.getNumJoints(self._body, physicsClientId=self._cid)):
-            info = p.getJointInfo(self._body, j, physicsClientId=self._cid)
-            names[info[12].decode()] = j
-            parents[j] = info[16]
-        if ee_link not in names:
-            raise DVSError(f"link '{ee_link}' is not in {urdf}")
-        self._ee = names[ee_link]
-        chain, j = [], self._ee
-        while j >= 0:
-            if p.getJointInfo(self._body, j, physicsClientId=self._cid)[2] in (p.JOINT_REVOLUTE, p.JOINT_PRISMATIC):
-                chain.append(j)
-            j = parents[j]
-        self._joints = chain[::-1]
+        self._joints, self._ee = movable_chain(p, self._body, self._cid, ee_link)
         self.n = len(self._joints)
 
     def pose(self, q) -> np.ndarray:
@@ -416,16 +404,6 @@ class URDFKinematics:
             J[3:, i] *= 0.5
         return T, J
 
-    def close(self):
-        if getattr(self, "_cid", None) is not None:
-            try:
-                self._p.disconnect(physicsClientId=self._cid)
-            except Exception:
-                pass
-            self._cid = None
-
-    def __del__(self):
-        self.close()
 
 
 @dataclass

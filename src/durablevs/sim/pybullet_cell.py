@@ -248,7 +248,45 @@ class _Render:
     q: np.ndarray  # (n,) joints at which it was rendered
 
 
-class PyBulletCell:
+class PyBulletClient:
+    """Owns one PyBullet client (``self._p`` the module, ``self._cid`` the client id): ``close`` disconnects
+    it once, and so does garbage collection."""
+
+    def close(self) -> None:
+        if getattr(self, "_cid", None) is not None:
+            try:
+                self._p.disconnect(physicsClientId=self._cid)
+            except Exception:
+                pass
+            self._cid = None
+
+    def __del__(self):
+        self.close()
+
+
+def movable_chain(p, body: int, cid: int, ee_link: str) -> tuple[list[int], int]:
+    """The revolute / prismatic joints from the base of ``body`` to the link named ``ee_link``, base first, and
+    that link's index."""
+    names, parents = {}, {}
+    for j in range(p.getNumJoints(body, physicsClientId=cid)):
+        info = p.getJointInfo(body, j, physicsClientId=cid)
+        names[info[12].decode()] = j
+        parents[j] = info[16]
+    if ee_link not in names:
+        raise DVSError(f"link '{ee_link}' is not in the URDF; its links are {', '.join(sorted(names))}")
+    ee = names[ee_link]
+    chain = []
+    j = ee
+    while j >= 0:
+        if p.getJointInfo(body, j, physicsClientId=cid)[2] in (p.JOINT_REVOLUTE, p.JOINT_PRISMATIC):
+            chain.append(j)
+        j = parents[j]
+    if not chain:
+        raise DVSError(f"link '{ee_link}' has no movable joint between it and the base")
+    return chain[::-1], ee
+
+
+class PyBulletCell(PyBulletClient):
     """A simulated robot cell. See the module docstring; all arrays are float64.
 
     Parameters
@@ -323,7 +361,7 @@ class PyBulletCell:
             self._robot = p.loadURDF(path, useFixedBase=True, physicsClientId=cid)
         except p.error:
             raise DVSError(f"{path}: PyBullet could not load this URDF") from None
-        self._joints, self._ee = self._chain(p, spec.ee_link)
+        self._joints, self._ee = movable_chain(p, self._robot, self._cid, spec.ee_link)
         n = len(self._joints)
         lim = []
         for j in self._joints:
@@ -441,28 +479,6 @@ class PyBulletCell:
             visualFrameOrientations=[_R_to_quat_xyzw(R_ee_cube), [0, 0, 0, 1]],
             rgbaColors=[[0.35, 0.35, 0.38, 1], [0.3, 0.3, 0.3, 1]], physicsClientId=self._cid)
         return p.createMultiBody(0, -1, vs, [0, 0, 0], physicsClientId=self._cid)
-
-    def _chain(self, p, ee_link: str):
-        cid = self._cid
-        names = {}
-        parents = {}
-        for j in range(p.getNumJoints(self._robot, physicsClientId=cid)):
-            info = p.getJointInfo(self._robot, j, physicsClientId=cid)
-            names[info[12].decode()] = j
-            parents[j] = info[16]
-        if ee_link not in names:
-            raise DVSError(f"link '{ee_link}' is not in the URDF; its links are {', '.join(sorted(names))}")
-        ee = names[ee_link]
-        chain = []
-        j = ee
-        while j >= 0:
-            info = p.getJointInfo(self._robot, j, physicsClientId=cid)
-            if info[2] in (p.JOINT_REVOLUTE, p.JOINT_PRISMATIC):
-                chain.append(j)
-            j = parents[j]
-        if not chain:
-            raise DVSError(f"link '{ee_link}' has no movable joint between it and the base")
-        return chain[::-1], ee
 
     # ----------------------------------------------------------------- the Robot interface
     @property
@@ -666,21 +682,10 @@ class PyBulletCell:
         return vis
 
     # ----------------------------------------------------------------- housekeeping
-    def close(self) -> None:
-        if getattr(self, "_cid", None) is not None:
-            try:
-                self._p.disconnect(physicsClientId=self._cid)
-            except Exception:
-                pass
-            self._cid = None
-
     def __enter__(self):
         return self
 
     def __exit__(self, *exc):
-        self.close()
-
-    def __del__(self):
         self.close()
 
 
