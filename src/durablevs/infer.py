@@ -932,7 +932,6 @@ def _torch_solve(A: ModelArrays, tgt: np.ndarray, q0: np.ndarray, lo, hi, method
     q_ref = t(q0)
     lo_t = None if lo is None else t(lo)
     hi_t = None if hi is None else t(hi)
-    n = A.n
     sreg = math.sqrt(REG)
 
     def residual(v):

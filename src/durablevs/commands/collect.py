@@ -13,6 +13,7 @@ from __future__ import annotations
 import os
 
 from ..errors import DVSError
+from .core import _out_dir_ok
 
 
 def register(sub) -> None:
@@ -64,9 +65,7 @@ def _check(args) -> None:
         raise DVSError(f"--width/--height must be between 16 and 4096 px, found {args.width}x{args.height}")
     if not 5.0 <= args.fov <= 150.0:
         raise DVSError(f"--fov must be between 5 and 150 degrees, found {args.fov}")
-    out_dir = os.path.dirname(os.path.abspath(args.out))
-    if not os.path.isdir(out_dir):
-        raise DVSError(f"--out {args.out}: folder {out_dir} does not exist")
+    _out_dir_ok(args.out)
     if os.path.isdir(args.out):
         raise DVSError(f"--out {args.out} is a folder; expected a file name such as data.npz")
     if args.images is not None and os.path.exists(args.images) and not os.path.isdir(args.images):

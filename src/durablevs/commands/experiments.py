@@ -45,6 +45,17 @@ def _out_dir(path: str | None) -> str | None:
     return path
 
 
+def _emit(a, obj: dict, md: str) -> None:
+    """The command's answer on stdout: ``obj`` as JSON with ``--json``, else the markdown."""
+    from ..cli import emit_json
+    from ..experiments.reproduce import jsonable
+
+    if a.json:
+        emit_json(jsonable(obj))
+    else:
+        print(md)
+
+
 def _write(out: str | None, name: str, obj: dict, md: str) -> None:
     if out is None:
         return
@@ -119,8 +130,7 @@ def _bench_args(p) -> None:
 def cmd_bench(a) -> int:
     import torch
 
-    from ..cli import emit_json
-    from ..experiments.reproduce import TABLE2, bench, bench_markdown, jsonable
+    from ..experiments.reproduce import TABLE2, bench, bench_markdown
 
     torch.set_num_threads(1)
     out = _out_dir(a.out)
@@ -139,19 +149,15 @@ def cmd_bench(a) -> int:
               seed=a.seed, skip=skip, log=_progress)
     md = bench_markdown(b)
     _write(out, "bench", b, md)
-    if a.json:
-        emit_json(jsonable(b))
-    else:
-        print(md)
+    _emit(a, b, md)
     return 0
 
 
 def cmd_table1(a) -> int:
     import torch
 
-    from ..cli import emit_json
-    from ..experiments.reproduce import (METHODS_T1, checks_markdown, jsonable, plot_table1, pybullet_available,
-                                         table1, table1_markdown)
+    from ..experiments.reproduce import (METHODS_T1, checks_markdown, plot_table1, pybullet_available, table1,
+                                         table1_markdown)
 
     torch.set_num_threads(1)
     out = _out_dir(a.out)
@@ -175,19 +181,14 @@ def cmd_table1(a) -> int:
     _write(out, "table1", t, md)
     if out is not None:
         plot_table1(t, os.path.join(out, "table1_error_vs_samples.png"))
-    if a.json:
-        emit_json(jsonable(t))
-    else:
-        print(md)
-        print(f"\n({t['seconds']:.0f} s)")
+    _emit(a, t, md + f"\n\n({t['seconds']:.0f} s)")
     return 0
 
 
 def cmd_learning(a) -> int:
     import torch
 
-    from ..cli import emit_json
-    from ..experiments.reproduce import jsonable, learning, learning_markdown
+    from ..experiments.reproduce import learning, learning_markdown
 
     torch.set_num_threads(1)
     out = _out_dir(a.out)
@@ -198,10 +199,7 @@ def cmd_learning(a) -> int:
     r = learning(**cfg, log=_progress)
     md = learning_markdown(r)
     _write(out, "learning", r, md)
-    if a.json:
-        emit_json(jsonable(r))
-    else:
-        print(md)
+    _emit(a, r, md)
     return 0
 
 

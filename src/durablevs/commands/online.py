@@ -10,6 +10,7 @@ import time
 import numpy as np
 
 from ..errors import DVSError
+from .core import _out_dir_ok
 
 SCENARIOS = ("camera-moved", "camera-added", "new-marker", "links-changed", "unchanged", "servo-bump")
 EXPECTED = {"camera-moved": "camera", "camera-added": "camera", "new-marker": "features", "links-changed": "kinematics"}
@@ -61,9 +62,7 @@ def cmd_update(a) -> int:
     from ..online import OnlineLearner
     from ..serialize import load_model, save_model
 
-    d = os.path.dirname(os.path.abspath(a.out))
-    if not os.path.isdir(d):
-        raise DVSError(f"--out {a.out}: folder {d} does not exist")
+    _out_dir_ok(a.out)
     model = load_model(a.model)
     ds = load_dataset(a.new)
     if ds.joints is None:

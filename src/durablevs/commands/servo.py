@@ -24,6 +24,7 @@ import time
 import numpy as np
 
 from ..errors import DVSError
+from .core import _out_dir_ok
 
 SYNTH_ENVS = {"synth-ur5": "ur5", "synth-xarm6": "xarm6", "synth-iiwa7": "iiwa7"}
 PYBULLET_ENVS = ("ur5", "xarm6", "panda")
@@ -78,9 +79,7 @@ def cmd_infer(a) -> int:
     from ..infer import joints_from_image
     from ..serialize import load_model
 
-    out_dir = os.path.dirname(os.path.abspath(a.out))
-    if not os.path.isdir(out_dir):
-        raise DVSError(f"--out {a.out}: folder {out_dir} does not exist")
+    _out_dir_ok(a.out)
     if a.n_starts < 1:
         raise DVSError(f"--n-starts must be >= 1, found {a.n_starts}")
     model = load_model(a.model)
@@ -270,9 +269,20 @@ def _inference_check(model, uv_targets, reproject, home, limits, true_targets=No
     return out
 
 
+def _controller(method: str, model, limits, cal):
+    """A fresh controller for one run: our two laws on the learned model, or IBVS on the calibration."""
+    from ..servo import CalibratedIBVS, DVSGradient, DVSInference
+
+    if method == "dvs":
+        return DVSInference(model, limits=limits)
+    if method == "dvs-gradient":
+        return DVSGradient(model, limits=limits)
+    return CalibratedIBVS(cal)
+
+
 def _synthetic_setup(robot, K, seed, samples, train_noise, test_noise, calib_error, model_path, log) -> dict:
     from ..serialize import load_model
-    from ..servo import DVSGradient, DVSInference, CalibratedIBVS, SyntheticRobotCell, synthetic_calibration
+    from ..servo import SyntheticRobotCell, synthetic_calibration
     from ..sim.synthetic import make_cell
 
     cell = make_cell(robot, 2, seed)
@@ -292,18 +302,11 @@ def _synthetic_setup(robot, K, seed, samples, train_noise, test_noise, calib_err
     inf = _inference_check(model, true_uv, lambda q: true_model.predict_np(q[None])[0], home, limits)
     cal = synthetic_calibration(cell, *calib_error, seed=seed)
 
-    def make(method):
-        if method == "dvs":
-            return DVSInference(model, limits=limits)
-        if method == "dvs-gradient":
-            return DVSGradient(model, limits=limits)
-        return CalibratedIBVS(cal)
-
     def run(k, method, cfg):
         from ..servo import servo
 
         rc = SyntheticRobotCell(cell, home, noise=test_noise, seed=seed * 1000 + k)
-        return servo(rc, uv[k], make(method), cfg, truth=rc.true_pixels, truth_target=true_uv[k])
+        return servo(rc, uv[k], _controller(method, model, limits, cal), cfg, truth=rc.true_pixels, truth_target=true_uv[k])
 
     report = {"inference": inf, "robot": robot, "test_noise_px": test_noise}
     return {"model": model, "run": run, "K": K, "report": report}
@@ -312,7 +315,7 @@ def _synthetic_setup(robot, K, seed, samples, train_noise, test_noise, calib_err
 def _pybullet_setup(env, K, seed, samples, calib_error, model_path, log) -> dict:
     from ..data import Dataset
     from ..serialize import load_model
-    from ..servo import DVSGradient, DVSInference, CalibratedIBVS, pybullet_calibration
+    from ..servo import pybullet_calibration
     from ..sim.pybullet_cell import PyBulletCell, collect_dataset
 
     cell = PyBulletCell(env, seed=seed)
@@ -359,18 +362,11 @@ def _pybullet_setup(env, K, seed, samples, calib_error, model_path, log) -> dict
         cell.close()
         raise
 
-    def make(method):
-        if method == "dvs":
-            return DVSInference(model, limits=limits)
-        if method == "dvs-gradient":
-            return DVSGradient(model, limits=limits)
-        return CalibratedIBVS(cal)
-
     def run(k, method, cfg):
         from ..servo import servo
 
         cell.command_joints(home)
-        return servo(cell, uv[k], make(method), cfg, truth=cell.true_pixels, truth_target=true_uv[k])
+        return servo(cell, uv[k], _controller(method, model, limits, cal), cfg, truth=cell.true_pixels, truth_target=true_uv[k])
 
     def close():
         cell.close()

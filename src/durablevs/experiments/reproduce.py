@@ -101,7 +101,7 @@ def time_call(fn: Callable[[int], object], repeats: int, warmup: int = 3) -> dic
 
 
 def speed_probe(repeats: int = 20000) -> float:
-    """Median-free machine speed probe: microseconds per small numpy product ((12, 3) @ (3, 3)), the
+    """Machine speed probe: microseconds per small numpy product ((12, 3) @ (3, 3)), best of 5 chunks; the
     per-call overhead that dominates the single-query rows. On a shared VM it moves by ~2x from minute to
     minute; the bench records it before and after so that runs can be compared."""
     a, b = np.ones((12, 3)), np.ones((3, 3))
@@ -1336,7 +1336,7 @@ def _speed_checks(b: dict) -> str:
                      f"{r.get('learn_50_samples', {}).get('test_error_px', float('nan')):.3f} px (L-BFGS).")
     below = [TABLE2[k][0] for k, v in b["vs_paper"].items() if v is not None and v < 10]
     na = [TABLE2[k][0] for k in TABLE2 if k != "learn_50_samples" and q.get(k, {}).get("median_s") is None]
-    out.append(f"- Every Table II row >= 10x faster than the paper's figure: "
+    out.append("- Every Table II row >= 10x faster than the paper's figure: "
                + ("yes" if not below and not na else
                   ("**no**: " + ", ".join(below) if below else "") + (f" (not timed: {', '.join(na)})" if na else "")))
     slow = [TABLE2[k][0] for k, v in b["speedup"].items() if k in TABLE2 and v is not None and v < 1]
