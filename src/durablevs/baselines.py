@@ -39,7 +39,7 @@ from torch import nn
 
 from .data import Dataset
 from .errors import DVSError
-from .serialize import FORMAT, MODEL_KINDS, VERSION
+from .serialize import FORMAT, MODEL_KINDS, VERSION, json_array
 
 ARCHITECTURES = {
     "nn1": ((200,), ("tanh",)),
@@ -133,15 +133,7 @@ def model_from_dict(obj: dict, path: str = "<model>") -> NNModel:
     D = 2 * m * c
 
     def arr(x, shape, what):
-        try:
-            a = np.asarray(x, dtype=np.float64)
-        except (TypeError, ValueError):
-            raise DVSError(f"{path}: {what} is not a numeric array") from None
-        if a.shape != shape:
-            raise DVSError(f"{path}: {what} must have shape {shape}, found {a.shape}")
-        if not np.isfinite(a).all():
-            raise DVSError(f"{path}: {what} has NaN or inf")
-        return a
+        return json_array(x, shape, path, what)
 
     try:
         model = NNModel(n, m, c, hidden, acts, method=str(obj.get("method", "custom")),

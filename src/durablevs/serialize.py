@@ -58,18 +58,24 @@ def save_model(model, path: str) -> None:
     write_json_atomic(path, obj)
 
 
+def json_array(x, shape: tuple, path: str, what: str) -> np.ndarray:
+    """A value read from a model file -> float64 array of ``shape``, finite; else a one-line DVSError naming
+    the file and ``what``."""
+    try:
+        a = np.asarray(x, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise DVSError(f"{path}: {what} is not a numeric array") from None
+    if a.shape != shape:
+        raise DVSError(f"{path}: {what} must have shape {shape}, found {a.shape}")
+    if not np.isfinite(a).all():
+        raise DVSError(f"{path}: {what} has NaN or inf")
+    return a
+
+
 def _arr(params, key, shape, path):
     if key not in params:
         raise DVSError(f"{path}: model parameter '{key}' is missing")
-    try:
-        a = np.asarray(params[key], dtype=np.float64)
-    except (TypeError, ValueError):
-        raise DVSError(f"{path}: model parameter '{key}' is not a numeric array") from None
-    if a.shape != shape:
-        raise DVSError(f"{path}: model parameter '{key}' must have shape {shape}, found {a.shape}")
-    if not np.isfinite(a).all():
-        raise DVSError(f"{path}: model parameter '{key}' has NaN or inf")
-    return a
+    return json_array(params[key], shape, path, f"model parameter '{key}'")
 
 
 def model_from_dict(obj: dict, path: str = "<model>"):

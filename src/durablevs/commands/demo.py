@@ -180,6 +180,13 @@ def _figures(out, model, res, pred, test_px, test_true, results, true_corners, t
     import matplotlib.pyplot as plt
 
     files = []
+
+    def save(fig, name):
+        fig.tight_layout()
+        fig.savefig(os.path.join(out, name), dpi=110)
+        plt.close(fig)
+        files.append(name)
+
     # learned feature structure, in the learned end-effector frame
     fig = plt.figure(figsize=(5.5, 5))
     ax = fig.add_subplot(111, projection="3d")
@@ -197,10 +204,7 @@ def _figures(out, model, res, pred, test_px, test_true, results, true_corners, t
     ax.set_box_aspect((1, 1, 1))
     ax.set_title("learned feature structure (ee frame, model units)")
     ax.legend(loc="upper left", fontsize=8)
-    fig.tight_layout()
-    fig.savefig(os.path.join(out, "structure.png"), dpi=110)
-    plt.close(fig)
-    files.append("structure.png")
+    save(fig, "structure.png")
     # held-out error distribution
     obs = np.isfinite(test_px).all(-1)
     e_ours = np.linalg.norm(pred - test_px, axis=-1)[obs]
@@ -215,10 +219,7 @@ def _figures(out, model, res, pred, test_px, test_true, results, true_corners, t
     ax.set_ylabel("features")
     ax.set_title("test error: learned model vs the true geometry")
     ax.legend()
-    fig.tight_layout()
-    fig.savefig(os.path.join(out, "test_error.png"), dpi=110)
-    plt.close(fig)
-    files.append("test_error.png")
+    save(fig, "test_error.png")
     # servo error per step
     fig, ax = plt.subplots(figsize=(6, 4))
     for i, r in enumerate(results):
@@ -229,18 +230,12 @@ def _figures(out, model, res, pred, test_px, test_true, results, true_corners, t
     ax.grid(True, which="both", alpha=0.3)
     if results:
         ax.legend()
-    fig.tight_layout()
-    fig.savefig(os.path.join(out, "servo.png"), dpi=110)
-    plt.close(fig)
-    files.append("servo.png")
+    save(fig, "servo.png")
     # learning progress per stage
     fig, ax = plt.subplots(figsize=(6, 3.2))
     names = [s["stage"].split(" ")[0] for s in res.stages]
     ax.bar(names, [s["seconds"] for s in res.stages])
     ax.set_ylabel("seconds")
     ax.set_title(f"learning time per stage (total {res.seconds:.1f} s)")
-    fig.tight_layout()
-    fig.savefig(os.path.join(out, "learning.png"), dpi=110)
-    plt.close(fig)
-    files.append("learning.png")
+    save(fig, "learning.png")
     return files
