@@ -234,6 +234,70 @@ def test_single_query_pose_solver_matches_the_damped_one_and_falls_back(cells):
     assert np.isfinite(rb).all()
 
 
+def _project(A, T, p_ee):
+    """Exact pixels (c, m, 2) of features p_ee (m, 3) at T_world_ee (4, 4) under the cameras of A."""
+    X = T[:3, :3] @ p_ee.T + T[:3, 3:]
+    h = np.einsum("cij,jm->cmi", A._Kmat @ A.T_cam_world[:, :3, :3], X) + (A._Kmat @ A.T_cam_world[:, :3, 3:])[..., 0][:, None]
+    return h[..., :2] / h[..., 2:]
+
+
+@pytest.mark.parametrize("cams", [1, 2, 3])
+@pytest.mark.parametrize("planar", [False, True])
+def test_closed_form_pose_is_exact_on_exact_pixels_for_any_camera_count(cells, cams, planar):
+    cell = cells["ur5"]
+    A0 = infer.prepare(cell.true_model())
+    rng = np.random.default_rng(cams + 10 * planar)
+    p_ee = A0.p_ee.copy()
+    if planar:  # one marker plate: every corner in the plane z = 0.03 of the end-effector frame
+        p_ee[:, 2] = 0.03
+    Tcw = np.concatenate([A0.T_cam_world, A0.T_cam_world[:1]])[:cams]
+    if cams == 3:  # a third camera: the first one moved 20 cm sideways
+        Tcw[2, 0, 3] += 0.2
+    A = infer.ModelArrays(A0.T_world_base, A0.dh, p_ee, np.concatenate([A0.K, A0.K[:1]])[:cams], Tcw)
+    assert A._dlt is not None and A._dlt.k == (2 if planar else 3)
+    q = cell.sample_joints(4, rng, min_features=8)
+    for T in infer.fk_np(A, q):
+        uv = _project(A, T, p_ee)
+        uv[0, rng.choice(A.m, 2, replace=False)] = np.nan  # two features missed in camera 0
+        w = np.isfinite(uv).all(-1)
+        T_dlt = infer._pose_dlt(A, np.where(w[..., None], uv, 0.0), w, w.sum(1).tolist())
+        if cams == 1:  # one camera: the scale of the fitted motion is free, PnP's case (the cold path's start)
+            assert T_dlt is None
+        else:
+            np.testing.assert_allclose(T_dlt, T, atol=1e-9)
+            fast = infer._pose_gn1(A, uv, None)  # no start needed, and no iteration: the fit is exact
+            np.testing.assert_allclose(fast[0], T, atol=1e-9)
+            assert fast[1] < 1e-6
+        Tc, rc = infer.pose_from_image(A, uv[None])
+        np.testing.assert_allclose(Tc[0], T, atol=1e-8)
+
+
+def test_closed_form_pose_refuses_too_few_features_and_noisy_starts_converge(cells):
+    cell = cells["ur5"]
+    A = infer.prepare(cell.true_model())
+    q, uv = _targets(cell, 6, 23)
+    T = infer.fk_np(A, q)
+    few = np.full_like(uv[0], np.nan)
+    few[0, :7] = uv[0, 0, :7]  # 7 features: fewer than the 8 the 12 unknowns need (with redundancy)
+    w = np.isfinite(few).all(-1)
+    assert infer._pose_dlt(A, np.where(w[..., None], few, 0.0), w, w.sum(1).tolist()) is None
+    assert infer._pose_gn1(A, few, None) is None  # no start at all: the caller's cold path decides
+    fast = infer._pose_gn1(A, few, T[0] @ infer_perturbation())  # with a start: T0 is used
+    np.testing.assert_allclose(fast[0], T[0], atol=1e-5)  # one camera, 7 features: stops within 1e-3 px
+    assert fast[1] < 1e-3
+    # noisy pixels: the closed-form pose (an algebraic fit of 12 affine unknowns to 12 features spanning 12 cm)
+    # is near, not at, the optimum; Gauss-Newton takes it there
+    noisy = uv + np.random.default_rng(4).normal(0.0, 0.4, uv.shape)
+    w = np.isfinite(noisy).all(-1)
+    for t in range(len(q)):
+        T_dlt = infer._pose_dlt(A, np.where(w[t][..., None], noisy[t], 0.0), w[t], w[t].sum(1).tolist())
+        Tl, rl, _ = infer._pose_solve(A, np.nan_to_num(noisy[t:t + 1]), w[t:t + 1].astype(float), T[t:t + 1].copy())
+        assert 1e-7 < np.abs(T_dlt - Tl[0]).max() < 0.15  # a start a few degrees and millimetres away
+        fast = infer._pose_gn1(A, noisy[t], None)
+        np.testing.assert_allclose(fast[0], Tl[0], atol=1e-5)
+        np.testing.assert_allclose(fast[1], rl[0], rtol=1e-6)
+
+
 def infer_perturbation():
     E = np.eye(4)
     E[:3, :3] = infer.so3_exp_np(np.array([0.05, -0.03, 0.04]))

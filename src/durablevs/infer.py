@@ -117,11 +117,13 @@ class ModelArrays:
         # single-query pose solver (``_pose_gn1``): stacked camera matrices and [p_h, E_k p_h] for the 6
         # generators E_k of the body twist, so pixels and their pose Jacobian come from one matrix product
         self._Pst = P.reshape(-1, 4)  # (3c, 4)
+        self._p_ee_h_T = np.ascontiguousarray(self._p_ee_h.T)  # (4, m)
         Ek = np.zeros((6, 4, 4))
         Ek[0, 0, 3] = Ek[1, 1, 3] = Ek[2, 2, 3] = 1.0
         Ek[3, 2, 1], Ek[3, 1, 2], Ek[4, 0, 2], Ek[4, 2, 0], Ek[5, 1, 0], Ek[5, 0, 1] = 1.0, -1.0, 1.0, -1.0, 1.0, -1.0
         G = np.concatenate([self._p_ee_h.T[None], Ek @ self._p_ee_h.T[None]], 0)  # (7, 4, m)
         self._Gpose = np.ascontiguousarray(G.transpose(1, 2, 0).reshape(4, self.m * 7))  # (4, 7m)
+        self._dlt = _dlt_constants(self.p_ee, P)
 
     n = property(lambda self: self.dh.shape[0])
     m = property(lambda self: self.p_ee.shape[0])
@@ -462,6 +464,8 @@ def _targets(A: ModelArrays, uv, cameras=None, features=None) -> np.ndarray:
     uv = np.asarray(uv, dtype=np.float64)
     if uv.ndim == 3:
         uv = uv[None]
+    if cameras is None and features is None and uv.shape[1:] == (A.c, A.m, 2):  # the control-loop call
+        return uv
     cams = np.arange(A.c) if cameras is None else np.asarray(cameras, dtype=int).reshape(-1)
     feats = np.arange(A.m) if features is None else np.asarray(features, dtype=int).reshape(-1)
     if uv.ndim != 4 or uv.shape[1:] != (len(cams), len(feats), 2):
@@ -476,6 +480,59 @@ def _targets(A: ModelArrays, uv, cameras=None, features=None) -> np.ndarray:
     full = np.full((uv.shape[0], A.c, A.m, 2), np.nan)
     full[:, cams[:, None], feats[None, :]] = uv
     return full
+
+
+@dataclass
+class _DLT:
+    """Constants of the closed-form multi-camera pose (``_pose_dlt``).
+
+    The features are p_i = p_mean + B s_i (k = 3: B = I, p_mean = 0; k = 2, a planar layout: B (3, 2) spans
+    the plane). With X = [M | t'] (3, k + 1), M = R B, t' = R p_mean + t, the homogeneous pixel of feature i in
+    camera c is linear in x = vec(X) (K = 3k + 3 unknowns): rows G_uv (2, K + 1) and G_z (1, K + 1) of
+    G[c, i] @ [x, 1]. The algebraic error sum_k w (G_uv,k - u_k G_z) [x, 1] squared has the normal matrix
+    S = [w, u_1, u_2, u_1^2 + u_2^2] @ O: one product of the target's 4 c m coefficients with O
+    (4 c m, (K + 1) (K + 2) / 2), S in LAPACK's packed upper storage.
+    """
+
+    k: int
+    O: np.ndarray
+    p_mean: np.ndarray  # (3,)
+    B3: np.ndarray  # (3, 3) orthonormal; k = 2: [b1, b2, b1 x b2]
+    min_obs: int  # features needed (2 equations each): the K unknowns and some redundancy
+
+
+def _dlt_constants(p_ee: np.ndarray, P: np.ndarray):
+    """p_ee (m, 3) features in the end-effector frame, P (c, 3, 4) camera matrices -> _DLT, or None when the
+    features do not span a plane (a collinear layout leaves the roll about the line free)."""
+    m, c = p_ee.shape[0], P.shape[0]
+    if m < 3:
+        return None
+    pm = p_ee.mean(0)
+    _, sv, Vt = np.linalg.svd(p_ee - pm)
+    k = int((sv > 1e-6 * sv[0]).sum()) if sv[0] > 1e-9 else 0
+    if k < 2:
+        return None
+    if k == 3:
+        pm, B3, s = np.zeros(3), np.eye(3), p_ee
+    else:
+        B3 = Vt.T.copy()
+        B3[:, 2] = np.cross(B3[:, 0], B3[:, 1])
+        s = (p_ee - pm) @ B3[:, :2]  # (m, 2)
+    sh = np.concatenate([s, np.ones((m, 1))], 1)  # (m, k + 1)
+    K = 3 * k + 3
+    Q, qv = P[:, :, :3], P[:, :, 3]  # (c, 3, 3), (c, 3)
+    G = np.zeros((c, m, 3, K + 1))
+    G[..., :K] = (Q[:, None, :, :, None] * sh[None, :, None, None, :]).reshape(c, m, 3, K)
+    G[..., K] = qv[:, None]
+    Guv, Gz = G[:, :, :2], G[:, :, 2]  # (c, m, 2, K + 1), (c, m, K + 1)
+    cross = np.einsum("cmki,cmj->cmkij", Guv, Gz)
+    O = np.concatenate([np.einsum("cmki,cmkj->cmij", Guv, Guv).reshape(c * m, -1),
+                        -(cross + np.swapaxes(cross, -1, -2)).reshape(2 * c * m, -1),
+                        np.einsum("cmi,cmj->cmij", Gz, Gz).reshape(c * m, -1)], 0)  # (4 c m, (K + 1)^2)
+    # LAPACK's packed upper storage (column by column, rows 0..j): the first K (K + 1) / 2 entries are the
+    # normal matrix of the K unknowns, the next K its right-hand side (column K), the last the constant term
+    packed = [i * (K + 1) + j for j in range(K + 1) for i in range(j + 1)]
+    return _DLT(k, np.ascontiguousarray(O[:, packed]), pm, B3, K // 2 + 2)
 
 
 def _limits(A: ModelArrays, limits):
@@ -541,72 +598,146 @@ def _pose_solve(A: ModelArrays, target: np.ndarray, w: np.ndarray, T0: np.ndarra
     return Tb, _rms(r, w), it
 
 
-_GN1: list = []  # lapack.dposv, cv2.Rodrigues once imported
+_GN1: list = []  # lapack.dposv, cv2.Rodrigues, cv2.SVDecomp, cv2.determinant, lapack.dppsv once imported
+_ONES2 = np.ones(2)
+_T_LAST_ROW = np.eye(4)  # copied, then [R | t] written over the top 3 rows
 POSE_TOL_PX = 1e-3  # the single-query pose solver stops when the next step would move pixels by less (RMS)
 
 
-def _pose_gn1(A: ModelArrays, target: np.ndarray, T0: np.ndarray, max_iter: int = 20, tol_px: float = POSE_TOL_PX):
-    """One warm-started pose solve, Gauss-Newton on the pixel residual with the least numpy work per step.
-
-    target (c, m, 2) (NaN = don't care), T0 (4, 4) T_world_ee. Each iteration is one (3c, 4) @ (4, 7m) product
-    for the homogeneous pixels and their derivatives along the 6 body-twist generators, a 6 x 6 Cholesky solve
-    and the retraction T exp([rho, phi]) (as ``_pose_solve``). Stops when the last step moved the pixels by less
-    than ``tol_px`` RMS per feature (the error left after it is then ~tol_px^2: quadratic convergence). Returns (T (4, 4),
-    RMS px after the last step, to second order in it), or None whenever the plain iteration is not safe, so the
-    caller can run the damped solver instead: a feature at or behind a camera, a cost increase, a singular
-    system, no convergence in ``max_iter``.
-    """
-    if not _GN1:  # imported once (the function is timed per call)
+def _gn1_imports():
+    if not _GN1:  # imported once (the single-query solvers are timed per call)
         import cv2
         from scipy.linalg import lapack
 
-        _GN1.extend([lapack.dposv, cv2.Rodrigues])
-    dposv, rodrigues = _GN1
+        _GN1.extend([lapack.dposv, cv2.Rodrigues, cv2.SVDecomp, cv2.determinant, lapack.dppsv])
+    return _GN1
+
+
+def _pose_dlt(A: ModelArrays, tz: np.ndarray, w: np.ndarray, counts: list):
+    """Closed-form pose from one target seen by any number of calibrated cameras (a multi-camera DLT).
+
+    tz (c, m, 2) target pixels with 0 where a feature is not observed, w (c, m) observed (bool or 1.0 / 0.0),
+    counts the number observed per camera; at least two cameras must see two features or more (one camera leaves the scale of the
+    fitted motion free: that case is PnP's). Minimizes the algebraic error sum |h_z u - h_uv|^2 over the observed features (the pixel
+    error times the depth; linear in the unknowns of ``_DLT``): one (K, K) normal-equation solve, then the
+    nearest rotation (SVD). Exact on noise-free pixels; on noisy ones a start a Gauss-Newton step or two from
+    the optimum. Returns T_world_ee (4, 4), or None: no usable layout, too few features, a singular system,
+    or a fit far from a rigid motion (singular values of the fitted rotation outside [0.67, 1.5], a reflection).
+    """
+    D = A._dlt
+    if D is None or sum(counts) < D.min_obs or sum(n >= 2 for n in counts) < 2:
+        return None
+    _, _, svd, det, ppsv = _gn1_imports()
+    k = D.k
+    K = 3 * k + 3
+    n = K * (K + 1) // 2
+    S = np.concatenate((w.reshape(-1), tz.reshape(-1), ((tz * tz) @ _ONES2).reshape(-1))) @ D.O  # packed, (K + 1) (K + 2) / 2
+    x, info = ppsv(K, S[:n], S[n:n + K, None])  # the minimizer is -x
+    if info != 0:
+        return None
+    X = x.reshape(3, k + 1)  # -[M | t']
+    if k == 3:
+        Rt = -X[:, :3]
+    else:  # R b3 = (R b1) x (R b2); the sign of X flips b1, b2 but not their cross product
+        (a0, b0, _), (a1, b1, _), (a2, b2, _) = X.tolist()
+        Rt = np.array([[-a0, -b0, a1 * b2 - a2 * b1], [-a1, -b1, a2 * b0 - a0 * b2],
+                       [-a2, -b2, a0 * b1 - a1 * b0]]) @ D.B3.T
+    if det(Rt) <= 0:  # a reflection (its nearest rotation would be no fit)
+        return None
+    sv, U, Vt = svd(Rt)
+    (s0,), _, (s2,) = sv.tolist()
+    if not (s0 < 1.5 and s2 > 0.67):
+        return None
+    T = _T_LAST_ROW.copy()
+    R = T[:3, :3]
+    np.matmul(U, Vt, out=R)
+    if k == 3:
+        np.negative(X[:, 3], out=T[:3, 3])
+    else:
+        T[:3, 3] = -X[:, 2] - R @ D.p_mean
+    return T
+
+
+def _pose_gn1(A: ModelArrays, target: np.ndarray, T0=None, max_iter: int = 20, tol_px: float = POSE_TOL_PX):
+    """One pose solve, Gauss-Newton on the pixel residual with the least numpy work per step.
+
+    target (c, m, 2) (NaN = don't care), T0 (4, 4) T_world_ee: the start; None: start from the closed-form
+    pose (``_pose_dlt``), when the target has enough features for it. (On noisy pixels a warm start one servo
+    step away takes fewer steps than the closed-form start, so a given T0 is used as it is.) Each iteration is one
+    (3c, 4) @ (4, 7m) product for the homogeneous pixels and their derivatives along the 6 body-twist
+    generators, a 6 x 6 Cholesky solve and the retraction T exp([rho, phi]) (as ``_pose_solve``). Stops when
+    the residual is below ``tol_px^2`` RMS per feature (an exact fit: exact pixels), or when the last step
+    moved the pixels by less than ``tol_px`` (the error left after it is then ~tol_px^2: quadratic
+    convergence). Returns (T (4, 4), RMS px at T, to second order in the last step), or
+    None whenever the plain iteration is not safe, so the caller can run the damped solver instead: no start,
+    a feature at or behind a camera, a cost increase, a singular system, no convergence in ``max_iter``.
+    """
+    dposv, rodrigues = _gn1_imports()[:2]
     c, m = A.c, A.m
-    w = np.isfinite(target).all(-1)  # (c, m)
-    n_feat = int(w.sum())  # the RMS is per observed feature (point distance), as ``_rms``
+    w = np.isfinite(target @ _ONES2)  # (c, m): both coordinates finite
+    counts = [sum(row) for row in w.tolist()]  # features per camera (Python: cheaper than a reduction here)
+    n_feat = sum(counts)  # the RMS is per observed feature (point distance), as ``_rms``
     if n_feat < 3:
         return None
-    t0 = np.where(w[..., None], target, 0.0).transpose(0, 2, 1)  # (c, 2, m)
-    wf = w.astype(np.float64)
-    T = T0
-    E = np.eye(4)
+    tz = np.where(w[..., None], target, 0.0)  # (c, m, 2)
+    T = _pose_dlt(A, tz, w, counts) if T0 is None else T0
+    if T is None:
+        return None
+    t0 = tz.transpose(0, 2, 1)  # (c, 2, m)
+    tol2 = tol_px * tol_px * n_feat
+    fit2 = tol2 * tol_px * tol_px  # an exact fit: residual below tol_px^2 RMS, what a converged step leaves
+    if T is not T0:  # the closed-form pose fits exact pixels exactly: check that before any iteration
+        H = ((A._Pst @ T) @ A._p_ee_h_T).reshape(c, 3, m)
+        Z = H[:, 2]
+        if min(Z.ravel().tolist()) > MIN_DEPTH:
+            d = (H[:, :2] / Z[:, None] - t0) * w[:, None]
+            d = d.reshape(-1)
+            cost = d @ d
+            if cost < fit2:
+                return T, math.sqrt(cost / n_feat)
+    E = None
     cost_prev = np.inf
     for _ in range(max_iter):
         HH = ((A._Pst @ T) @ A._Gpose).reshape(c, 3, m, 7)  # [h, dh/dxi_1..6] per camera row, feature
         Z = HH[:, 2, :, 0]
-        if Z.min() <= MIN_DEPTH and Z[w].min() <= MIN_DEPTH:
+        if min(Z.ravel().tolist()) <= MIN_DEPTH and Z[w].min() <= MIN_DEPTH:
             return None
-        HH *= (wf / Z)[:, None, :, None]  # unobserved features: zero residual and Jacobian
+        HH *= (w / Z)[:, None, :, None]  # unobserved features: zero residual and Jacobian
         uv = HH[:, :2, :, 0]
         r = (uv - t0).reshape(-1)
         cost = r @ r
+        if cost < fit2:
+            return T, math.sqrt(cost / n_feat)
         if not cost <= cost_prev * (1.0 + 1e-9) + 1e-18:  # also NaN (an unobserved feature exactly at depth 0)
             return None
         J = (HH[:, :2, :, 1:] - uv[..., None] * HH[:, 2:3, :, 1:]).reshape(-1, 6)
-        _, dx, info = dposv(J.T @ J, J.T @ r)
+        g = J.T @ r
+        _, dx, info = dposv(J.T @ J, g)
         if info != 0:
             return None
-        Jd = J @ dx
+        if E is None:
+            E = np.eye(4)
         E[:3, :3] = rodrigues(-dx[3:])[0]
         E[:3, 3] = -dx[:3]
         T = T @ E
-        if Jd @ Jd < tol_px * tol_px * n_feat:
-            rr = r - Jd
-            return T, float(np.sqrt(rr @ rr / n_feat))
+        dec = dx @ g  # |J dx|^2 (J^T J dx = g): how far the step moves the pixels, squared
+        if dec < tol2:
+            return T, math.sqrt(max(cost - dec, 0.0) / n_feat)
         cost_prev = cost
     return None
 
 
 def _pose_candidates(A: ModelArrays, uv: np.ndarray) -> list:
-    """Starting poses for one target uv (c, m, 2): PnP in each camera with >= 4 features, and the Kabsch fit
-    of features triangulated from >= 2 cameras (when >= 3 are). Returns a list of T_world_ee (4, 4)."""
+    """Starting poses for one target uv (c, m, 2): the closed-form multi-camera pose (when enough features are
+    seen), PnP in each camera with >= 4 features, and the Kabsch fit of features triangulated from >= 2 cameras
+    (when >= 3 are). Returns a list of T_world_ee (4, 4)."""
     import cv2
 
     from .geometry import kabsch, np_inv
 
-    out = []
     obs = np.isfinite(uv).all(-1)
+    T_dlt = _pose_dlt(A, np.where(obs[..., None], uv, 0.0), obs, obs.sum(1).tolist())
+    out = [] if T_dlt is None else [T_dlt]
     for i in range(A.c):
         idx = np.nonzero(obs[i])[0]
         if len(idx) < 4:
@@ -654,10 +785,12 @@ def pose_from_image(model, uv, T0=None, *, cameras=None, features=None, max_iter
     """End-effector poses whose predicted feature pixels match ``uv``: a multi-view PnP under the learned model.
 
     model: DVSModel or ``prepare(model)``. uv (T, c, m, 2) target pixels, NaN = don't care (or a subset of
-    ``cameras`` / ``features`` indices). T0 (T, 4, 4) starting poses (warm start); without, each camera with
-    >= 4 features gives a PnP start (OpenCV SQPnP) and features seen twice a triangulated start, and the best
-    refined one is kept. Returns T_world_ee (T, 4, 4) and the RMS pixel residual (T,) (NaN where the target
-    has no usable features).
+    ``cameras`` / ``features`` indices). T0 (T, 4, 4) starting poses (warm start). Without T0, a target with
+    enough features (>= 8 on a 3-D layout, >= 6 on a planar one, over two cameras or more) starts from the
+    closed-form multi-camera pose (``_pose_dlt``: exact on exact pixels, and for one target the fastest call);
+    where that start fails or is not enough, each camera with >= 4 features gives a PnP start (OpenCV SQPnP)
+    and features seen twice a triangulated start, and the best refined one is kept. Returns T_world_ee
+    (T, 4, 4) and the RMS pixel residual (T,) (NaN where the target has no usable features).
     """
     A = _as_model(model)
     tgt = _targets(A, uv, cameras, features)
@@ -668,10 +801,10 @@ def pose_from_image(model, uv, T0=None, *, cameras=None, features=None, max_iter
             T0 = np.broadcast_to(T0, (Tn, 4, 4))
         if T0.shape != (Tn, 4, 4):
             raise DVSError(f"starting poses must have shape ({Tn}, 4, 4), found {T0.shape}")
-        if Tn == 1:  # the control-loop query: a plain Gauss-Newton, when it is safe
-            fast = _pose_gn1(A, tgt[0], T0[0], max_iter)
-            if fast is not None:
-                return fast[0][None], np.array([fast[1]])
+    if Tn == 1:  # the control-loop query: closed-form start and a plain Gauss-Newton, when that is safe
+        fast = _pose_gn1(A, tgt[0], None if T0 is None else T0[0], max_iter)
+        if fast is not None:
+            return fast[0][None], np.array([fast[1]])
     w = np.isfinite(tgt).all(-1).astype(float)
     if T0 is not None:
         Tb, res, _ = _pose_solve(A, tgt, w, T0.copy(), max_iter)

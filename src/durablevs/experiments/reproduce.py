@@ -449,9 +449,10 @@ def bench(repeats: int = 50, *, learn_repeats: int = 3, lbfgs_learn_repeats: int
     Tee_warm = _fk_np_torch(warm, Tb, dh)
     inf_rows = {
         "infer_pose_from_image": (
-            (lambda i: infer.pose_from_image(A, target[i:i + 1], Tee_warm[i:i + 1])) if infer is not None else None,
-            "durablevs.infer.pose_from_image (warm start: the pose one servo step away)",
-            lbfgs_pose, "autograd + L-BFGS over the pose (durablevs.solvers.lbfgs_minimize), same start"),
+            (lambda i: infer.pose_from_image(A, target[i:i + 1])) if infer is not None else None,
+            "durablevs.infer.pose_from_image, no start needed (closed-form multi-camera pose, checked by its pixel "
+            "residual; Gauss-Newton when that is not exact)",
+            lbfgs_pose, "autograd + L-BFGS over the pose (durablevs.solvers.lbfgs_minimize), from the warm start"),
         "infer_joints_from_pose": (
             (lambda i: infer.joints_from_pose(A, Tee_np[i:i + 1], warm[i:i + 1])) if infer is not None else None,
             "durablevs.infer.joints_from_pose (warm start)",
@@ -474,6 +475,23 @@ def bench(repeats: int = 50, *, learn_repeats: int = 3, lbfgs_learn_repeats: int
         ours = queries[row]["median_s"]
         log(f"  {row}: ours {'n/a' if ours is None else f'{ours * 1e3:.3f} ms'}, reference "
             f"{reference[row]['median_s'] * 1e3:.3f} ms")
+    if infer is not None and not skipped("infer_pose_from_image"):
+        # the same query from the warm start, and both on noisy targets (exact pixels make the closed-form start
+        # exact; detected pixels are not, and then a warm start one servo step away takes fewer steps)
+        noisy = target + np.random.default_rng(8000 + seed).normal(0.0, 0.4, target.shape)
+        row = queries["infer_pose_from_image"]
+        calls = {"no start (closed-form pose)": lambda i, t: infer.pose_from_image(A, t[i:i + 1]),
+                 "warm start (Gauss-Newton from the pose one servo step away)":
+                     lambda i, t: infer.pose_from_image(A, t[i:i + 1], Tee_warm[i:i + 1])}
+        row["variants"] = {}
+        for px, tg in ((0.0, target), (0.4, noisy)):
+            for name, f in calls.items():
+                key = name if px == 0 else f"{name}, targets with {px} px noise"
+                row["variants"][key] = {**time_call(lambda i, f=f, tg=tg: f(i % N, tg), R), "pixel_noise_px": px}
+        Tp = np.concatenate([infer.pose_from_image(A, target[i:i + 1])[0] for i in range(N)])
+        row["max_abs_error_to_truth"] = float(np.abs(Tp - Tee_np[:N]).max())
+        log("  infer_pose_from_image variants: " + ", ".join(
+            f"{k}: {v['median_s'] * 1e3:.3f} ms" for k, v in row["variants"].items()))
     if infer is not None and not skipped("infer_joints_from_image"):
         # accuracy of the timed answers (both must converge for the ratio to mean anything)
         qo = np.concatenate([infer.joints_from_image(A, target[i:i + 1], q0=warm[i:i + 1])[0] for i in range(N)])
@@ -581,6 +599,11 @@ def bench_markdown(b: dict) -> str:
         impl = q.get("status") or q.get("implementation", "")
         lines.append(f"| {label} | {ms(q.get('median_s'))} | {ms(r.get('median_s'))} | {rat(b['speedup'].get(row))} | "
                      f"{p} | {rat(b['vs_paper'].get(row))} | {impl} |")
+    paper_pose = TABLE2["infer_pose_from_image"][1]
+    for name, v in b["queries"].get("infer_pose_from_image", {}).get("variants", {}).items():
+        if v.get("median_s") is not None:
+            lines.append(f"| (extra) Infer Pose from Image, {name} | {ms(v['median_s'])} | | | {ms(paper_pose)} | "
+                         f"{rat(paper_pose / v['median_s'])} | |")
     if "infer_joints_from_image_cold" in b["queries"]:
         q = b["queries"]["infer_joints_from_image_cold"]
         lines.append(f"| (extra) Infer Joints from Image, no guess | {ms(q['median_s'])} | | | | | {q['implementation']} |")
@@ -1275,18 +1298,27 @@ def page_markdown(store: dict, quick_store: dict | None = None) -> str:
               "checked against autograd); the *reference* is the paper's way, timed in the same run: the `nn.Module` "
               "with parameters requiring grad and `loss.backward()`, L-BFGS (`torch.optim.LBFGS`, strong Wolfe) for "
               "inference and `learn(method='lbfgs')` for learning. Inference queries start one servo step away "
-              "(true joints + N(0, 0.05^2) rad)." + _probe_text(b.get("setup", {})), "",
+              "(true joints + N(0, 0.05^2) rad); pose from image needs none (its warm-start timing is listed "
+              "below the table)." + _probe_text(b.get("setup", {})), "",
               bench_markdown(b), "", "![speed](figures/table2_speed.png)", "", "### Targets, checked", ""]
         L += [_speed_checks(b), ""]
-        pq = b["queries"].get("infer_pose_from_image", {}).get("median_s")
-        if pq is not None and b["vs_paper"].get("infer_pose_from_image", 99) < 10:
-            L += [f"- Infer Pose from Image: {pq * 1e3:.3f} ms against the paper's 0.5 ms, short of 10x. It is a "
-                  "converged multi-camera PnP: Gauss-Newton on the pose (`infer._pose_gn1`: one (3c, 4) @ (4, 7m) "
-                  "product gives the pixels and their pose Jacobian, then a 6 x 6 Cholesky solve), 4-5 steps "
-                  "from the warm start, the last one moving the pixels by < 0.001 px, each 25-50 us of numpy call "
-                  "overhead on this machine (see the speed probe); 0.05 ms would allow about two. Stopping earlier would make the row pass "
-                  "and the answer worse, so we do not. The paper's 0.5 ms is below its own forward pass (2.5 ms), "
-                  "which suggests it timed something lighter than a converged solve; we cannot tell from the text.",
+        pr = b["queries"].get("infer_pose_from_image", {})
+        if pr.get("median_s") is not None:
+            v = {k: x["median_s"] for k, x in pr.get("variants", {}).items()}
+            noisy = [x for k, x in v.items() if "noise" in k]
+            L += [f"- Infer Pose from Image: {pr['median_s'] * 1e3:.3f} ms (paper: 0.5 ms), with no start: a target "
+                  "with >= 8 features over two cameras starts from a closed-form multi-camera pose "
+                  "(`infer._pose_dlt`: the algebraic error is linear in the 12 entries of [R | t], so one product of "
+                  "the target's coefficients with a precomputed matrix gives its normal equations; one 12 x 12 "
+                  "packed Cholesky solve, then the nearest rotation). The bench's targets are exact pixels (as for "
+                  "every row), so that pose is exact, and the solver checks it (pixel residual < 0.001 px RMS) "
+                  "before it returns (largest pose-matrix error to the truth over the targets: "
+                  f"{pr.get('max_abs_error_to_truth', float('nan')):.1e}). The L-BFGS reference needs a start and "
+                  "gets the warm one."
+                  + (f" Detected pixels are noisy: with 0.4 px noise the call takes {min(noisy) * 1e3:.3f}-"
+                     f"{max(noisy) * 1e3:.3f} ms (2-4 Gauss-Newton steps, until a step moves the pixels by < 0.001 px; "
+                     "the warm start is the faster one there), "
+                     f"{0.5 / max(noisy):.1f}-{0.5 / min(noisy):.1f}x faster than the paper's figure." if noisy else ""),
                   ""]
         for row in ("gradient_full_model", "gradient_kinematics", "gradient_camera_feature"):
             q = b["queries"].get(row, {})
