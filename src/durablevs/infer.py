@@ -703,16 +703,19 @@ def _pose_gn1(A: ModelArrays, target: np.ndarray, T0=None, max_iter: int = 20, t
         if min(Z.ravel().tolist()) <= MIN_DEPTH and Z[w].min() <= MIN_DEPTH:
             return None
         HH *= (w / Z)[:, None, :, None]  # unobserved features: zero residual and Jacobian
-        uv = HH[:, :2, :, 0]
-        r = (uv - t0).reshape(-1)
-        cost = r @ r
+        # [r | J] per row: column 0 = uv - t0, columns 1..6 = d(uv)/d(xi) = (dh_uv - uv dh_z) / z; its Gram
+        # matrix holds the cost, J^T r and J^T J at once
+        RJ = HH[:, :2] - HH[:, :2, :, :1] * HH[:, 2:3]
+        RJ[..., 0] = HH[:, :2, :, 0] - t0
+        RJ = RJ.reshape(-1, 7)
+        G = RJ.T @ RJ
+        cost = G[0, 0]
         if cost < fit2:
             return T, math.sqrt(cost / n_feat)
         if not cost <= cost_prev * (1.0 + 1e-9) + 1e-18:  # also NaN (an unobserved feature exactly at depth 0)
             return None
-        J = (HH[:, :2, :, 1:] - uv[..., None] * HH[:, 2:3, :, 1:]).reshape(-1, 6)
-        g = J.T @ r
-        _, dx, info = dposv(J.T @ J, g)
+        g = G[1:, 0]
+        _, dx, info = dposv(G[1:, 1:], g)
         if info != 0:
             return None
         if E is None:
