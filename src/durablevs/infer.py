@@ -622,7 +622,7 @@ def _pose_dlt(A: ModelArrays, tz: np.ndarray, w: np.ndarray, counts: list):
     error times the depth; linear in the unknowns of ``_DLT``): one (K, K) normal-equation solve, then the
     nearest rotation (SVD). Exact on noise-free pixels; on noisy ones a start a Gauss-Newton step or two from
     the optimum. Returns T_world_ee (4, 4), or None: no usable layout, too few features, a singular system,
-    or a fit far from a rigid motion (singular values of the fitted rotation outside [0.67, 1.5], a reflection).
+    or a fit far from a rigid motion (singular values of the fitted rotation outside [0.25, 4], a reflection).
     """
     D = A._dlt
     if D is None or sum(counts) < D.min_obs or sum(n >= 2 for n in counts) < 2:
@@ -646,7 +646,7 @@ def _pose_dlt(A: ModelArrays, tz: np.ndarray, w: np.ndarray, counts: list):
         return None
     sv, U, Vt = svd(Rt)
     (s0,), _, (s2,) = sv.tolist()
-    if not (s0 < 1.5 and s2 > 0.67):
+    if not (s0 < 4.0 and s2 > 0.25):
         return None
     T = _T_LAST_ROW.copy()
     R = T[:3, :3]
