@@ -281,7 +281,12 @@ def test_closed_form_pose_refuses_too_few_features_and_noisy_starts_converge(cel
     few[0, :7] = uv[0, 0, :7]  # 7 features: fewer than the 8 the 12 unknowns need (with redundancy)
     w = np.isfinite(few).all(-1)
     assert infer._pose_dlt(A, np.where(w[..., None], few, 0.0), w, w.sum(1).tolist()) is None
-    assert infer._pose_gn1(A, few, None) is None  # no start at all: the caller's cold path decides
+    fast = infer._pose_gn1(A, few, None)  # one camera sees them all: PnP there is the start
+    np.testing.assert_allclose(fast[0], T[0], atol=1e-8)
+    assert fast[1] < 1e-6
+    none = np.full_like(few, np.nan)
+    none[0, :3], none[1, :3] = uv[0, 0, :3], uv[0, 1, :3]  # 3 + 3 features: no closed form, no PnP
+    assert infer._pose_gn1(A, none, None) is None  # (the caller's multi-start decides)
     fast = infer._pose_gn1(A, few, T[0] @ infer_perturbation())  # with a start: T0 is used
     np.testing.assert_allclose(fast[0], T[0], atol=1e-5)  # one camera, 7 features: stops within 1e-3 px
     assert fast[1] < 1e-3

@@ -117,6 +117,10 @@ class ModelArrays:
         # single-query pose solver (``_pose_gn1``): stacked camera matrices and [p_h, E_k p_h] for the 6
         # generators E_k of the body twist, so pixels and their pose Jacobian come from one matrix product
         self._Pst = P.reshape(-1, 4)  # (3c, 4)
+        Rcw = self.T_cam_world[:, :3, :3]
+        self._T_world_cam = np.tile(np.eye(4), (self.c, 1, 1))  # (c, 4, 4): a PnP pose to the world frame
+        self._T_world_cam[:, :3, :3] = np.swapaxes(Rcw, -1, -2)
+        self._T_world_cam[:, :3, 3] = -np.einsum("cji,cj->ci", Rcw, self.T_cam_world[:, :3, 3])
         self._p_ee_h_T = np.ascontiguousarray(self._p_ee_h.T)  # (4, m)
         Ek = np.zeros((6, 4, 4))
         Ek[0, 0, 3] = Ek[1, 1, 3] = Ek[2, 2, 3] = 1.0
@@ -658,11 +662,33 @@ def _pose_dlt(A: ModelArrays, tz: np.ndarray, w: np.ndarray, counts: list):
     return T
 
 
+def _pnp_in_camera(A: ModelArrays, uv: np.ndarray, obs: np.ndarray, i: int):
+    """PnP (OpenCV SQPnP) from the features camera i sees in uv (c, m, 2) (obs (c, m) observed): T_world_ee
+    (4, 4), or None with fewer than 4 features or no solution."""
+    idx = np.flatnonzero(obs[i])
+    if len(idx) < 4:
+        return None
+    import cv2
+
+    try:
+        ok, rvec, tvec = cv2.solvePnP(A.p_ee[idx], np.ascontiguousarray(uv[i, idx]), A._Kmat[i], None,
+                                      flags=cv2.SOLVEPNP_SQPNP)
+    except cv2.error:
+        return None
+    if not ok:
+        return None
+    T_cam_ee = np.eye(4)
+    T_cam_ee[:3, :3] = cv2.Rodrigues(rvec)[0]
+    T_cam_ee[:3, 3] = tvec.reshape(3)
+    return A._T_world_cam[i] @ T_cam_ee
+
+
 def _pose_gn1(A: ModelArrays, target: np.ndarray, T0=None, max_iter: int = 20, tol_px: float = POSE_TOL_PX):
     """One pose solve, Gauss-Newton on the pixel residual with the least numpy work per step.
 
     target (c, m, 2) (NaN = don't care), T0 (4, 4) T_world_ee: the start; None: start from the closed-form
-    pose (``_pose_dlt``), when the target has enough features for it. (On noisy pixels a warm start one servo
+    pose (``_pose_dlt``) when the target has enough features for it, else from PnP in the camera that sees the
+    most (``_pnp_in_camera``). (On noisy pixels a warm start one servo
     step away takes fewer steps than the closed-form start, so a given T0 is used as it is.) Each iteration is one
     (3c, 4) @ (4, 7m) product for the homogeneous pixels and their derivatives along the 6 body-twist
     generators, a 6 x 6 Cholesky solve and the retraction T exp([rho, phi]) (as ``_pose_solve``). Stops when
@@ -680,9 +706,13 @@ def _pose_gn1(A: ModelArrays, target: np.ndarray, T0=None, max_iter: int = 20, t
     if n_feat < 3:
         return None
     tz = np.where(w[..., None], target, 0.0)  # (c, m, 2)
-    T = _pose_dlt(A, tz, w, counts) if T0 is None else T0
+    T = T0
     if T is None:
-        return None
+        T = _pose_dlt(A, tz, w, counts)
+        if T is None:  # one camera sees (nearly) all: PnP there
+            T = _pnp_in_camera(A, target, w, max(range(c), key=counts.__getitem__))
+        if T is None:
+            return None
     t0 = tz.transpose(0, 2, 1)  # (c, 2, m)
     tol2 = tol_px * tol_px * n_feat
     fit2 = tol2 * tol_px * tol_px  # an exact fit: residual below tol_px^2 RMS, what a converged step leaves
@@ -734,29 +764,15 @@ def _pose_candidates(A: ModelArrays, uv: np.ndarray) -> list:
     """Starting poses for one target uv (c, m, 2): the closed-form multi-camera pose (when enough features are
     seen), PnP in each camera with >= 4 features, and the Kabsch fit of features triangulated from >= 2 cameras
     (when >= 3 are). Returns a list of T_world_ee (4, 4)."""
-    import cv2
-
-    from .geometry import kabsch, np_inv
+    from .geometry import kabsch
 
     obs = np.isfinite(uv).all(-1)
     T_dlt = _pose_dlt(A, np.where(obs[..., None], uv, 0.0), obs, obs.sum(1).tolist())
     out = [] if T_dlt is None else [T_dlt]
     for i in range(A.c):
-        idx = np.nonzero(obs[i])[0]
-        if len(idx) < 4:
-            continue
-        Kmat = np.array([[A.K[i, 0], 0, A.K[i, 2]], [0, A.K[i, 1], A.K[i, 3]], [0, 0, 1.0]])
-        try:
-            ok, rvec, tvec = cv2.solvePnP(A.p_ee[idx].astype(np.float64), uv[i, idx].astype(np.float64), Kmat, None,
-                                          flags=cv2.SOLVEPNP_SQPNP)
-        except cv2.error:
-            ok = False
-        if not ok:
-            continue
-        T_cam_ee = np.eye(4)
-        T_cam_ee[:3, :3] = cv2.Rodrigues(rvec)[0]
-        T_cam_ee[:3, 3] = tvec.reshape(3)
-        out.append(np_inv(A.T_cam_world[i]) @ T_cam_ee)
+        T_ = _pnp_in_camera(A, uv, obs, i)
+        if T_ is not None:
+            out.append(T_)
     # triangulation (linear, DLT) of features seen in >= 2 cameras
     both = obs.sum(0) >= 2
     if both.sum() >= 3 and A.c >= 2:
