@@ -663,18 +663,22 @@ def _pose_dlt(A: ModelArrays, tz: np.ndarray, w: np.ndarray, counts: list):
 
 
 def _pnp_in_camera(A: ModelArrays, uv: np.ndarray, obs: np.ndarray, i: int):
-    """PnP (OpenCV SQPnP) from the features camera i sees in uv (c, m, 2) (obs (c, m) observed): T_world_ee
-    (4, 4), or None with fewer than 4 features or no solution."""
+    """PnP from the features camera i sees in uv (c, m, 2) (obs (c, m) observed): OpenCV's IPPE when they are
+    coplanar, SQPnP otherwise. Returns T_world_ee (4, 4), or None with fewer than 4 features or no solution."""
     idx = np.flatnonzero(obs[i])
     if len(idx) < 4:
         return None
     import cv2
 
-    try:
-        ok, rvec, tvec = cv2.solvePnP(A.p_ee[idx], np.ascontiguousarray(uv[i, idx]), A._Kmat[i], None,
-                                      flags=cv2.SOLVEPNP_SQPNP)
-    except cv2.error:
-        return None
+    P3, p2 = A.p_ee[idx], np.ascontiguousarray(uv[i, idx])
+    ok = False
+    for flag in (cv2.SOLVEPNP_IPPE, cv2.SOLVEPNP_SQPNP):  # IPPE: coplanar features (one marker), 4x faster
+        try:
+            ok, rvec, tvec = cv2.solvePnP(P3, p2, A._Kmat[i], None, flags=flag)
+        except cv2.error:
+            ok = False
+        if ok:
+            break
     if not ok:
         return None
     T_cam_ee = np.eye(4)
@@ -807,7 +811,7 @@ def pose_from_image(model, uv, T0=None, *, cameras=None, features=None, max_iter
     ``cameras`` / ``features`` indices). T0 (T, 4, 4) starting poses (warm start). Without T0, a target with
     enough features (>= 8 on a 3-D layout, >= 6 on a planar one, over two cameras or more) starts from the
     closed-form multi-camera pose (``_pose_dlt``: exact on exact pixels, and for one target the fastest call);
-    where that start fails or is not enough, each camera with >= 4 features gives a PnP start (OpenCV SQPnP)
+    where that start fails or is not enough, each camera with >= 4 features gives a PnP start (OpenCV IPPE or SQPnP)
     and features seen twice a triangulated start, and the best refined one is kept. Returns T_world_ee
     (T, 4, 4) and the RMS pixel residual (T,) (NaN where the target has no usable features).
     """
