@@ -119,8 +119,8 @@ def _probe_text(setup: dict) -> str:
     if not p:
         return ""
     return (f" Machine speed during the run: a (12, 3) @ (3, 3) numpy product took {p['before']:.2f} us before and "
-            f"{p['after']:.2f} us after (`speed_probe`; on this shared VM it moves by about 2x between minutes, and "
-            "the single-query rows move with it).")
+            f"{p['after']:.2f} us after (`speed_probe`; on this shared VM it switches between about 1.0 and 1.9 us, at "
+            "times within seconds, and the single-query rows move with it).")
 
 
 def machine_info() -> dict:
@@ -1311,14 +1311,16 @@ def page_markdown(store: dict, quick_store: dict | None = None) -> str:
                   "(`infer._pose_dlt`: the algebraic error is linear in the 12 entries of [R | t], so one product of "
                   "the target's coefficients with a precomputed matrix gives its normal equations; one 12 x 12 "
                   "packed Cholesky solve, then the nearest rotation). The bench's targets are exact pixels (as for "
-                  "every row), so that pose is exact, and the solver checks it (pixel residual < 0.001 px RMS) "
+                  "every row), so that pose is exact, and the solver checks it (pixel residual < 1e-6 px RMS) "
                   "before it returns (largest pose-matrix error to the truth over the targets: "
                   f"{pr.get('max_abs_error_to_truth', float('nan')):.1e}). The L-BFGS reference needs a start and "
                   "gets the warm one."
                   + (f" Detected pixels are noisy: with 0.4 px noise the call takes {min(noisy) * 1e3:.3f}-"
-                     f"{max(noisy) * 1e3:.3f} ms (2-4 Gauss-Newton steps, until a step moves the pixels by < 0.001 px; "
-                     "the warm start is the faster one there), "
-                     f"{0.5 / max(noisy):.1f}-{0.5 / min(noisy):.1f}x faster than the paper's figure." if noisy else ""),
+                     f"{max(noisy) * 1e3:.3f} ms (Gauss-Newton until a step moves the pixels by < 0.001 px: 2-4 "
+                     "steps from the warm start, the faster one there, 2-5 from the closed-form pose), "
+                     f"{TABLE2['infer_pose_from_image'][1] / max(noisy):.1f}-"
+                     f"{TABLE2['infer_pose_from_image'][1] / min(noisy):.1f}x faster than the paper's figure."
+                     if noisy else ""),
                   ""]
         for row in ("gradient_full_model", "gradient_kinematics", "gradient_camera_feature"):
             q = b["queries"].get(row, {})
