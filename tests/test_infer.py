@@ -237,7 +237,8 @@ def test_single_query_pose_solver_matches_the_damped_one_and_falls_back(cells):
 def _project(A, T, p_ee):
     """Exact pixels (c, m, 2) of features p_ee (m, 3) at T_world_ee (4, 4) under the cameras of A."""
     X = T[:3, :3] @ p_ee.T + T[:3, 3:]
-    h = np.einsum("cij,jm->cmi", A._Kmat @ A.T_cam_world[:, :3, :3], X) + (A._Kmat @ A.T_cam_world[:, :3, 3:])[..., 0][:, None]
+    h = (np.einsum("cij,jm->cmi", A._Kmat @ A.T_cam_world[:, :3, :3], X)
+         + (A._Kmat @ A.T_cam_world[:, :3, 3:])[..., 0][:, None])
     return h[..., :2] / h[..., 2:]
 
 

@@ -621,12 +621,13 @@ def _pose_dlt(A: ModelArrays, tz: np.ndarray, w: np.ndarray, counts: list):
     """Closed-form pose from one target seen by any number of calibrated cameras (a multi-camera DLT).
 
     tz (c, m, 2) target pixels with 0 where a feature is not observed, w (c, m) observed (bool or 1.0 / 0.0),
-    counts the number observed per camera; at least two cameras must see two features or more (one camera leaves the scale of the
-    fitted motion free: that case is PnP's). Minimizes the algebraic error sum |h_z u - h_uv|^2 over the observed features (the pixel
-    error times the depth; linear in the unknowns of ``_DLT``): one (K, K) normal-equation solve, then the
-    nearest rotation (SVD). Exact on noise-free pixels; on noisy ones a start a Gauss-Newton step or two from
-    the optimum. Returns T_world_ee (4, 4), or None: no usable layout, too few features, a singular system,
-    or a fit far from a rigid motion (singular values of the fitted rotation outside [0.25, 4], a reflection).
+    counts the number observed per camera; at least two cameras must see two features or more (one camera
+    leaves the scale of the fitted motion free: that case is PnP's). Minimizes the algebraic error
+    sum |h_z u - h_uv|^2 over the observed features (the pixel error times the depth; linear in the unknowns of
+    ``_DLT``): one (K, K) normal-equation solve, then the nearest rotation (SVD). Exact on noise-free pixels;
+    on noisy ones a start a few Gauss-Newton steps from the optimum. Returns T_world_ee (4, 4), or None: no
+    usable layout, too few features, a singular system, or a fit far from a rigid motion (singular values of
+    the fitted rotation outside [0.25, 4], a reflection).
     """
     D = A._dlt
     if D is None or sum(counts) < D.min_obs or sum(n >= 2 for n in counts) < 2:
@@ -635,8 +636,9 @@ def _pose_dlt(A: ModelArrays, tz: np.ndarray, w: np.ndarray, counts: list):
     k = D.k
     K = 3 * k + 3
     n = K * (K + 1) // 2
-    S = np.concatenate((w.reshape(-1), tz.reshape(-1), ((tz * tz) @ _ONES2).reshape(-1))) @ D.O  # packed, (K + 1) (K + 2) / 2
-    x, info = ppsv(K, S[:n], S[n:n + K, None])  # the minimizer is -x
+    coef = np.concatenate((w.reshape(-1), tz.reshape(-1), ((tz * tz) @ _ONES2).reshape(-1)))  # [w, u, v, u^2 + v^2]
+    S = coef @ D.O  # the normal matrix, packed: (K + 1) (K + 2) / 2
+    x, info = ppsv(K, S[:n], S[n:n + K, None])  # the minimizer is -x (LAPACK overwrites S[:n] with the factor)
     if info != 0:
         return None
     X = x.reshape(3, k + 1)  # -[M | t']
@@ -692,15 +694,15 @@ def _pose_gn1(A: ModelArrays, target: np.ndarray, T0=None, max_iter: int = 20, t
 
     target (c, m, 2) (NaN = don't care), T0 (4, 4) T_world_ee: the start; None: start from the closed-form
     pose (``_pose_dlt``) when the target has enough features for it, else from PnP in the camera that sees the
-    most (``_pnp_in_camera``). (On noisy pixels a warm start one servo
-    step away takes fewer steps than the closed-form start, so a given T0 is used as it is.) Each iteration is one
-    (3c, 4) @ (4, 7m) product for the homogeneous pixels and their derivatives along the 6 body-twist
-    generators, a 6 x 6 Cholesky solve and the retraction T exp([rho, phi]) (as ``_pose_solve``). Stops when
-    the residual is below ``tol_px^2`` RMS per feature (an exact fit: exact pixels), or when the last step
-    moved the pixels by less than ``tol_px`` (the error left after it is then ~tol_px^2: quadratic
-    convergence). Returns (T (4, 4), RMS px at T, to second order in the last step), or
-    None whenever the plain iteration is not safe, so the caller can run the damped solver instead: no start,
-    a feature at or behind a camera, a cost increase, a singular system, no convergence in ``max_iter``.
+    most (``_pnp_in_camera``). (On noisy pixels a warm start one servo step away takes fewer steps than the
+    closed-form start, so a given T0 is used as it is.) Each iteration is one (3c, 4) @ (4, 7m) product for the
+    homogeneous pixels and their derivatives along the 6 body-twist generators, a 6 x 6 Cholesky solve and the
+    retraction T exp([rho, phi]) (as ``_pose_solve``). Stops when the residual is below ``tol_px^2`` RMS per
+    feature (an exact fit: exact pixels), or when the last step moved the pixels by less than ``tol_px`` (the
+    error left after it is then ~tol_px^2: quadratic convergence). Returns (T (4, 4), RMS px at T, to second
+    order in the last step), or None whenever the plain iteration is not safe, so the caller can run the damped
+    solver instead: no start, a feature at or behind a camera, a cost increase, a singular system, no
+    convergence in ``max_iter``.
     """
     dposv, rodrigues = _gn1_imports()[:2]
     c, m = A.c, A.m
@@ -811,8 +813,8 @@ def pose_from_image(model, uv, T0=None, *, cameras=None, features=None, max_iter
     ``cameras`` / ``features`` indices). T0 (T, 4, 4) starting poses (warm start). Without T0, a target with
     enough features (>= 8 on a 3-D layout, >= 6 on a planar one, over two cameras or more) starts from the
     closed-form multi-camera pose (``_pose_dlt``: exact on exact pixels, and for one target the fastest call);
-    where that start fails or is not enough, each camera with >= 4 features gives a PnP start (OpenCV IPPE or SQPnP)
-    and features seen twice a triangulated start, and the best refined one is kept. Returns T_world_ee
+    where that start fails or is not enough, each camera with >= 4 features gives a PnP start (OpenCV IPPE or
+    SQPnP) and features seen twice a triangulated start, and the best refined one is kept. Returns T_world_ee
     (T, 4, 4) and the RMS pixel residual (T,) (NaN where the target has no usable features).
     """
     A = _as_model(model)
