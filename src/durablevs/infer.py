@@ -722,15 +722,6 @@ def _pose_gn1(A: ModelArrays, target: np.ndarray, T0=None, max_iter: int = 20, t
     t0 = tz.transpose(0, 2, 1)  # (c, 2, m)
     tol2 = tol_px * tol_px * n_feat
     fit2 = tol2 * tol_px * tol_px  # an exact fit: residual below tol_px^2 RMS, what a converged step leaves
-    if T is not T0:  # the closed-form pose fits exact pixels exactly: check that before any iteration
-        H = ((A._Pst @ T) @ A._p_ee_h_T).reshape(c, 3, m)
-        Z = H[:, 2]
-        if min(Z.ravel().tolist()) > MIN_DEPTH:
-            d = (H[:, :2] / Z[:, None] - t0) * w[:, None]
-            d = d.reshape(-1)
-            cost = d @ d
-            if cost < fit2:
-                return T, math.sqrt(cost / n_feat)
     E = None
     cost_prev = np.inf
     for _ in range(max_iter):
@@ -739,17 +730,19 @@ def _pose_gn1(A: ModelArrays, target: np.ndarray, T0=None, max_iter: int = 20, t
         if min(Z.ravel().tolist()) <= MIN_DEPTH and Z[w].min() <= MIN_DEPTH:
             return None
         HH *= (w / Z)[:, None, :, None]  # unobserved features: zero residual and Jacobian
-        # [r | J] per row: column 0 = uv - t0, columns 1..6 = d(uv)/d(xi) = (dh_uv - uv dh_z) / z; its Gram
-        # matrix holds the cost, J^T r and J^T J at once
-        RJ = HH[:, :2] - HH[:, :2, :, :1] * HH[:, 2:3]
-        RJ[..., 0] = HH[:, :2, :, 0] - t0
-        RJ = RJ.reshape(-1, 7)
-        G = RJ.T @ RJ
-        cost = G[0, 0]
-        if cost < fit2:
+        r = HH[:, :2, :, 0] - t0  # (c, 2, m)
+        r1 = r.reshape(-1)
+        cost = r1 @ r1
+        if cost < fit2:  # an exact fit (the closed-form start on exact pixels): done before any step
             return T, math.sqrt(cost / n_feat)
         if not cost <= cost_prev * (1.0 + 1e-9) + 1e-18:  # also NaN (an unobserved feature exactly at depth 0)
             return None
+        # [r | J] per row: column 0 = uv - t0, columns 1..6 = d(uv)/d(xi) = (dh_uv - uv dh_z) / z; its Gram
+        # matrix holds J^T r and J^T J at once
+        RJ = HH[:, :2] - HH[:, :2, :, :1] * HH[:, 2:3]
+        RJ[..., 0] = r
+        RJ = RJ.reshape(-1, 7)
+        G = RJ.T @ RJ
         g = G[1:, 0]
         _, dx, info = dposv(G[1:, 1:], g)
         if info != 0:
