@@ -117,10 +117,9 @@ class ModelArrays:
         # single-query pose solver (``_pose_gn1``): stacked camera matrices and [p_h, E_k p_h] for the 6
         # generators E_k of the body twist, so pixels and their pose Jacobian come from one matrix product
         self._Pst = P.reshape(-1, 4)  # (3c, 4)
-        Rcw = self.T_cam_world[:, :3, :3]
-        self._T_world_cam = np.tile(np.eye(4), (self.c, 1, 1))  # (c, 4, 4): a PnP pose to the world frame
-        self._T_world_cam[:, :3, :3] = np.swapaxes(Rcw, -1, -2)
-        self._T_world_cam[:, :3, 3] = -np.einsum("cji,cj->ci", Rcw, self.T_cam_world[:, :3, 3])
+        from .geometry import np_inv
+
+        self._T_world_cam = np_inv(self.T_cam_world)  # (c, 4, 4): a PnP pose to the world frame
         self._p_ee_h_T = np.ascontiguousarray(self._p_ee_h.T)  # (4, m)
         Ek = np.zeros((6, 4, 4))
         Ek[0, 0, 3] = Ek[1, 1, 3] = Ek[2, 2, 3] = 1.0
@@ -775,7 +774,7 @@ def _pose_candidates(A: ModelArrays, uv: np.ndarray) -> list:
     # triangulation (linear, DLT) of features seen in >= 2 cameras
     both = obs.sum(0) >= 2
     if both.sum() >= 3 and A.c >= 2:
-        P = _camera_matrices(A) @ A.T_cam_world[:, :3, :]  # (c, 3, 4)
+        P = A._Pst.reshape(A.c, 3, 4)  # K [R | t] per camera
         pts = []
         for j in np.nonzero(both)[0]:
             rows = []
@@ -790,13 +789,6 @@ def _pose_candidates(A: ModelArrays, uv: np.ndarray) -> list:
         if good.sum() >= 3:
             out.append(kabsch(A.p_ee[np.nonzero(both)[0][good]], pts[good]))
     return out
-
-
-def _camera_matrices(A: ModelArrays) -> np.ndarray:
-    """(c, 3, 3) pinhole camera matrices [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]."""
-    M = np.zeros((A.c, 3, 3))
-    M[:, 0, 0], M[:, 1, 1], M[:, 0, 2], M[:, 1, 2], M[:, 2, 2] = A.K[:, 0], A.K[:, 1], A.K[:, 2], A.K[:, 3], 1.0
-    return M
 
 
 def pose_from_image(model, uv, T0=None, *, cameras=None, features=None, max_iter: int = 50):

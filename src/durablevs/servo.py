@@ -405,7 +405,6 @@ class URDFKinematics(PyBulletClient):
         return T, J
 
 
-
 @dataclass
 class Calibration:
     """What the calibrated baseline believes: intrinsics K (c, 4), camera poses T_cam_world (c, 4, 4), the robot

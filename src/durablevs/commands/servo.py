@@ -306,7 +306,8 @@ def _synthetic_setup(robot, K, seed, samples, train_noise, test_noise, calib_err
         from ..servo import servo
 
         rc = SyntheticRobotCell(cell, home, noise=test_noise, seed=seed * 1000 + k)
-        return servo(rc, uv[k], _controller(method, model, limits, cal), cfg, truth=rc.true_pixels, truth_target=true_uv[k])
+        return servo(rc, uv[k], _controller(method, model, limits, cal), cfg, truth=rc.true_pixels,
+                     truth_target=true_uv[k])
 
     report = {"inference": inf, "robot": robot, "test_noise_px": test_noise}
     return {"model": model, "run": run, "K": K, "report": report}
@@ -366,7 +367,8 @@ def _pybullet_setup(env, K, seed, samples, calib_error, model_path, log) -> dict
         from ..servo import servo
 
         cell.command_joints(home)
-        return servo(cell, uv[k], _controller(method, model, limits, cal), cfg, truth=cell.true_pixels, truth_target=true_uv[k])
+        return servo(cell, uv[k], _controller(method, model, limits, cal), cfg, truth=cell.true_pixels,
+                     truth_target=true_uv[k])
 
     def close():
         cell.close()

@@ -102,8 +102,8 @@ def time_call(fn: Callable[[int], object], repeats: int, warmup: int = 3) -> dic
 
 def speed_probe(repeats: int = 20000) -> float:
     """Machine speed probe: microseconds per small numpy product ((12, 3) @ (3, 3)), best of 5 chunks; the
-    per-call overhead that dominates the single-query rows. On a shared VM it moves by ~2x from minute to
-    minute; the bench records it before and after so that runs can be compared."""
+    per-call overhead that dominates the single-query rows. On this shared VM it switches between about 1.0 and
+    1.9 us, at times within seconds; the bench records it before and after so that runs can be compared."""
     a, b = np.ones((12, 3)), np.ones((3, 3))
     best = float("inf")
     for _ in range(5):
@@ -480,6 +480,8 @@ def bench(repeats: int = 50, *, learn_repeats: int = 3, lbfgs_learn_repeats: int
         # exact; detected pixels are not, and then a warm start one servo step away takes fewer steps)
         noisy = target + np.random.default_rng(8000 + seed).normal(0.0, 0.4, target.shape)
         row = queries["infer_pose_from_image"]
+        # (the first variant on exact targets is the row's own call, timed again later in the run: it shows how
+        # far the machine's phase moves a single-query median)
         calls = {"no start (closed-form pose)": lambda i, t: infer.pose_from_image(A, t[i:i + 1]),
                  "warm start (Gauss-Newton from the pose one servo step away)":
                      lambda i, t: infer.pose_from_image(A, t[i:i + 1], Tee_warm[i:i + 1])}
