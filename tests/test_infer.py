@@ -242,6 +242,11 @@ def _project(A, T, p_ee):
     return h[..., :2] / h[..., 2:]
 
 
+def _dlt(A, uv):
+    """The closed-form pose of one target uv (c, m, 2), NaN = unobserved: (T, sv) or None."""
+    return infer._pose_dlt(A, np.nan_to_num(uv).reshape(-1), np.isfinite(uv).reshape(-1))
+
+
 @pytest.mark.parametrize("cams", [1, 2, 3])
 @pytest.mark.parametrize("planar", [False, True])
 def test_closed_form_pose_is_exact_on_exact_pixels_for_any_camera_count(cells, cams, planar):
@@ -261,11 +266,17 @@ def test_closed_form_pose_is_exact_on_exact_pixels_for_any_camera_count(cells, c
         uv = _project(A, T, p_ee)
         uv[0, rng.choice(A.m, 2, replace=False)] = np.nan  # two features missed in camera 0
         w = np.isfinite(uv).all(-1)
-        T_dlt = infer._pose_dlt(A, np.where(w[..., None], uv, 0.0), w, w.sum(1).tolist())
+        fit = _dlt(A, uv)
         if cams == 1:  # one camera: the scale of the fitted motion is free, PnP's case (the cold path's start)
-            assert T_dlt is None
+            assert fit is None or not infer._dlt_start_ok(A, *fit, w.sum(1).tolist())
         else:
-            np.testing.assert_allclose(T_dlt, T, atol=1e-9)
+            np.testing.assert_allclose(fit[0], T, atol=1e-9)
+            assert infer._dlt_start_ok(A, *fit, w.sum(1).tolist())
+            tz, ok = np.nan_to_num(uv).reshape(-1), np.isfinite(uv).reshape(-1)
+            assert infer._exact_rms(A, fit[0], tz, ok, 1e-3) < 1e-6
+            bumped = fit[0].copy()
+            bumped[0, 3] += 1e-4  # 0.1 mm: no longer an exact fit (a few hundredths of a pixel)
+            assert infer._exact_rms(A, bumped, tz, ok, 1e-3) is None
             fast = infer._pose_gn1(A, uv, None)  # no start needed, and no iteration: the fit is exact
             np.testing.assert_allclose(fast[0], T, atol=1e-9)
             assert fast[1] < 1e-6
@@ -281,7 +292,8 @@ def test_closed_form_pose_refuses_too_few_features_and_noisy_starts_converge(cel
     few = np.full_like(uv[0], np.nan)
     few[0, :7] = uv[0, 0, :7]  # 7 features: fewer than the 8 the 12 unknowns need (with redundancy)
     w = np.isfinite(few).all(-1)
-    assert infer._pose_dlt(A, np.where(w[..., None], few, 0.0), w, w.sum(1).tolist()) is None
+    fit = _dlt(A, few)
+    assert fit is None or not infer._dlt_start_ok(A, *fit, w.sum(1).tolist())
     fast = infer._pose_gn1(A, few, None)  # one camera sees them all: PnP there is the start
     np.testing.assert_allclose(fast[0], T[0], atol=1e-8)
     assert fast[1] < 1e-6
@@ -296,7 +308,10 @@ def test_closed_form_pose_refuses_too_few_features_and_noisy_starts_converge(cel
     noisy = uv + np.random.default_rng(4).normal(0.0, 0.4, uv.shape)
     w = np.isfinite(noisy).all(-1)
     for t in range(len(q)):
-        T_dlt = infer._pose_dlt(A, np.where(w[t][..., None], noisy[t], 0.0), w[t], w[t].sum(1).tolist())
+        T_dlt, sv = _dlt(A, noisy[t])
+        assert infer._dlt_start_ok(A, T_dlt, sv, w[t].sum(1).tolist())
+        tz, ok = np.nan_to_num(noisy[t]).reshape(-1), np.isfinite(noisy[t]).reshape(-1)
+        assert infer._exact_rms(A, T_dlt, tz, ok, 1e-3) is None  # noisy: never taken as the answer
         Tl, rl, _ = infer._pose_solve(A, np.nan_to_num(noisy[t:t + 1]), w[t:t + 1].astype(float), T[t:t + 1].copy())
         assert 1e-7 < np.abs(T_dlt - Tl[0]).max() < 0.15  # a start a few degrees and millimetres away
         fast = infer._pose_gn1(A, noisy[t], None)

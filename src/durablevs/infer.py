@@ -127,6 +127,7 @@ class ModelArrays:
         G = np.concatenate([self._p_ee_h.T[None], Ek @ self._p_ee_h.T[None]], 0)  # (7, 4, m)
         self._Gpose = np.ascontiguousarray(G.transpose(1, 2, 0).reshape(4, self.m * 7))  # (4, 7m)
         self._dlt = _dlt_constants(self.p_ee, P)
+        self._uv_shape = (self.c, self.m, 2)  # one target's pixels
 
     n = property(lambda self: self.dh.shape[0])
     m = property(lambda self: self.p_ee.shape[0])
@@ -467,7 +468,7 @@ def _targets(A: ModelArrays, uv, cameras=None, features=None) -> np.ndarray:
     uv = np.asarray(uv, dtype=np.float64)
     if uv.ndim == 3:
         uv = uv[None]
-    if cameras is None and features is None and uv.shape[1:] == (A.c, A.m, 2):  # the control-loop call
+    if cameras is None and features is None and uv.shape[1:] == A._uv_shape:  # the control-loop call
         return uv
     cams = np.arange(A.c) if cameras is None else np.asarray(cameras, dtype=int).reshape(-1)
     feats = np.arange(A.m) if features is None else np.asarray(features, dtype=int).reshape(-1)
@@ -487,18 +488,22 @@ def _targets(A: ModelArrays, uv, cameras=None, features=None) -> np.ndarray:
 
 @dataclass
 class _DLT:
-    """Constants of the closed-form multi-camera pose (``_pose_dlt``).
+    """Constants of the closed-form multi-camera pose (``_pose_dlt``) and of its exactness check.
 
     The features are p_i = p_mean + B s_i (k = 3: B = I, p_mean = 0; k = 2, a planar layout: B (3, 2) spans
     the plane). With X = [M | t'] (3, k + 1), M = R B, t' = R p_mean + t, the homogeneous pixel of feature i in
-    camera c is linear in x = vec(X) (K = 3k + 3 unknowns): rows G_uv (2, K + 1) and G_z (1, K + 1) of
-    G[c, i] @ [x, 1]. The algebraic error sum_k w (G_uv,k - u_k G_z) [x, 1] squared has the normal matrix
-    S = [w, u_1, u_2, u_1^2 + u_2^2] @ O: one product of the target's 4 c m coefficients with O
-    (4 c m, (K + 1) (K + 2) / 2), S in LAPACK's packed upper storage.
+    camera c is linear in x = vec(X) (K = 3k + 3 unknowns): rows G_a (K + 1) (a = u, v) and G_z (K + 1) of
+    G[c, i] @ [x, 1]. The algebraic error sum_a w_a ((G_a - u_a G_z) [x, 1])^2 over the observed coordinates
+    has the normal matrix S = [w_a, u_a, u_a^2] @ O: one product of the target's 6 c m coefficients (weight,
+    pixel, squared pixel per coordinate; 0 where unobserved) with O (6 c m, K (K + 1) / 2 + K), S in LAPACK's
+    packed upper storage followed by the right-hand side (signed so that the solve gives the minimiser).
+    ``G16`` (16, 4 c m): T_world_ee.reshape(16) @ G16 = the homogeneous pixels [h_u, h_v] of every (camera,
+    feature) in the target's (c, m, 2) order, then their depths h_z in the same order (each twice).
     """
 
     k: int
     O: np.ndarray
+    G16: np.ndarray
     p_mean: np.ndarray  # (3,)
     B3: np.ndarray  # (3, 3) orthonormal; k = 2: [b1, b2, b1 x b2]
     min_obs: int  # features needed (2 equations each): the K unknowns and some redundancy
@@ -527,15 +532,20 @@ def _dlt_constants(p_ee: np.ndarray, P: np.ndarray):
     G = np.zeros((c, m, 3, K + 1))
     G[..., :K] = (Q[:, None, :, :, None] * sh[None, :, None, None, :]).reshape(c, m, 3, K)
     G[..., K] = qv[:, None]
-    Guv, Gz = G[:, :, :2], G[:, :, 2]  # (c, m, 2, K + 1), (c, m, K + 1)
-    cross = np.einsum("cmki,cmj->cmkij", Guv, Gz)
-    O = np.concatenate([np.einsum("cmki,cmkj->cmij", Guv, Guv).reshape(c * m, -1),
+    Ga, Gz = G[:, :, :2], np.broadcast_to(G[:, :, 2:], (c, m, 2, K + 1))  # per coordinate (c, m, 2, K + 1)
+    cross = np.einsum("cmai,cmaj->cmaij", Ga, Gz)
+    O = np.concatenate([np.einsum("cmai,cmaj->cmaij", Ga, Ga).reshape(2 * c * m, -1),
                         -(cross + np.swapaxes(cross, -1, -2)).reshape(2 * c * m, -1),
-                        np.einsum("cmi,cmj->cmij", Gz, Gz).reshape(c * m, -1)], 0)  # (4 c m, (K + 1)^2)
-    # LAPACK's packed upper storage (column by column, rows 0..j): the first K (K + 1) / 2 entries are the
-    # normal matrix of the K unknowns, the next K its right-hand side (column K), the last the constant term
-    packed = [i * (K + 1) + j for j in range(K + 1) for i in range(j + 1)]
-    return _DLT(k, np.ascontiguousarray(O[:, packed]), pm, B3, K // 2 + 2)
+                        np.einsum("cmai,cmaj->cmaij", Gz, Gz).reshape(2 * c * m, -1)], 0)  # (6 c m, (K + 1)^2)
+    # LAPACK's packed upper storage (column by column, rows 0..j) of the K unknowns' normal matrix, then its
+    # right-hand side (column K, negated: the minimiser solves S x = -S[:K, K]); the constant term is not needed
+    packed = [i * (K + 1) + j for j in range(K) for i in range(j + 1)]
+    rhs = [i * (K + 1) + K for i in range(K)]
+    O = np.concatenate([O[:, packed], -O[:, rhs]], 1)
+    ph = np.concatenate([p_ee, np.ones((m, 1))], 1)  # (m, 4)
+    G16 = np.einsum("cai,mj->ijcma", P, ph).reshape(16, c, m, 3)  # d h[c, m, a] / d T[i, j]
+    G16 = np.concatenate([G16[..., :2].reshape(16, -1), G16[..., [2, 2]].reshape(16, -1)], 1)
+    return _DLT(k, np.ascontiguousarray(O), np.ascontiguousarray(G16), pm, B3, K // 2 + 2)
 
 
 def _limits(A: ModelArrays, limits):
@@ -616,51 +626,70 @@ def _gn1_imports():
     return _GN1
 
 
-def _pose_dlt(A: ModelArrays, tz: np.ndarray, w: np.ndarray, counts: list):
+def _pose_dlt(A: ModelArrays, tz: np.ndarray, ok: np.ndarray):
     """Closed-form pose from one target seen by any number of calibrated cameras (a multi-camera DLT).
 
-    tz (c, m, 2) target pixels with 0 where a feature is not observed, w (c, m) observed (bool or 1.0 / 0.0),
-    counts the number observed per camera; at least two cameras must see two features or more (one camera
-    leaves the scale of the fitted motion free: that case is PnP's). Minimizes the algebraic error
-    sum |h_z u - h_uv|^2 over the observed features (the pixel error times the depth; linear in the unknowns of
-    ``_DLT``): one (K, K) normal-equation solve, then the nearest rotation (SVD). Exact on noise-free pixels;
-    on noisy ones a start a few Gauss-Newton steps from the optimum. Returns T_world_ee (4, 4), or None: no
-    usable layout, too few features, a singular system, or a fit far from a rigid motion (singular values of
-    the fitted rotation outside [0.25, 4], a reflection).
+    tz (2 c m,) the target's pixels flattened from (c, m, 2), 0 where not observed; ok (2 c m,) observed (bool).
+    Minimizes the algebraic error sum |h_z u - h_u|^2 over the observed coordinates (the pixel error times the
+    depth; linear in the unknowns of ``_DLT``): one (K, K) normal-equation solve, then the nearest rotation
+    (SVD). Exact on noise-free pixels; on noisy ones a start a few Gauss-Newton steps from the optimum. With
+    one camera (the scale of the fitted motion is free) or too few features the system is singular or the fit
+    meaningless: ``_dlt_start_ok`` says whether the result may start an iteration, ``_exact_rms`` whether it
+    already explains the target. Returns (T_world_ee (4, 4), sv (3,) the singular values of the fitted
+    rotation block), or None: no usable layout or a singular system.
     """
     D = A._dlt
-    if D is None or sum(counts) < D.min_obs or sum(n >= 2 for n in counts) < 2:
+    if D is None:
         return None
-    _, _, svd, det, ppsv = _gn1_imports()
+    _, _, svd, _, ppsv = _GN1 or _gn1_imports()
     k = D.k
     K = 3 * k + 3
     n = K * (K + 1) // 2
-    coef = np.concatenate((w.reshape(-1), tz.reshape(-1), ((tz * tz) @ _ONES2).reshape(-1)))  # [w, u, v, u^2 + v^2]
-    S = coef @ D.O  # the normal matrix, packed: (K + 1) (K + 2) / 2
-    x, info = ppsv(K, S[:n], S[n:n + K, None])  # the minimizer is -x (LAPACK overwrites S[:n] with the factor)
+    S = np.concatenate((ok, tz, tz * tz)) @ D.O  # the normal matrix (packed) and the right-hand side
+    x, info = ppsv(K, S[:n], S[n:, None])  # (LAPACK overwrites S[:n] with the factor)
     if info != 0:
         return None
-    X = x.reshape(3, k + 1)  # -[M | t']
-    if k == 3:
-        Rt = -X[:, :3]
-    else:  # R b3 = (R b1) x (R b2); the sign of X flips b1, b2 but not their cross product
-        (a0, b0, _), (a1, b1, _), (a2, b2, _) = X.tolist()
-        Rt = np.array([[-a0, -b0, a1 * b2 - a2 * b1], [-a1, -b1, a2 * b0 - a0 * b2],
-                       [-a2, -b2, a0 * b1 - a1 * b0]]) @ D.B3.T
-    if det(Rt) <= 0:  # a reflection (its nearest rotation would be no fit)
-        return None
-    sv, U, Vt = svd(Rt)
-    (s0,), _, (s2,) = sv.tolist()
-    if not (s0 < 4.0 and s2 > 0.25):
-        return None
+    X = x.reshape(3, k + 1)  # [M | t']
     T = _T_LAST_ROW.copy()
+    if k == 3:
+        T[:3] = X
+        sv, U, Vt = svd(X[:, :3])
+    else:  # R b3 = (R b1) x (R b2)
+        (a0, b0, _), (a1, b1, _), (a2, b2, _) = X.tolist()
+        sv, U, Vt = svd(np.array([[a0, b0, a1 * b2 - a2 * b1], [a1, b1, a2 * b0 - a0 * b2],
+                                  [a2, b2, a0 * b1 - a1 * b0]]) @ D.B3.T)
     R = T[:3, :3]
     np.matmul(U, Vt, out=R)
-    if k == 3:
-        np.negative(X[:, 3], out=T[:3, 3])
-    else:
-        T[:3, 3] = -X[:, 2] - R @ D.p_mean
-    return T
+    if k == 2:
+        T[:3, 3] = X[:, 2] - R @ D.p_mean
+    return T, sv
+
+
+def _dlt_start_ok(A: ModelArrays, T: np.ndarray, sv: np.ndarray, counts: list) -> bool:
+    """Whether a ``_pose_dlt`` fit may start Gauss-Newton: enough features (>= ``_DLT.min_obs``) over two cameras
+    or more that see two or more (``counts`` per camera), a fit near a rigid motion (singular values of the
+    fitted rotation block in [0.25, 4]) and no reflection."""
+    if sum(counts) < A._dlt.min_obs or sum(n >= 2 for n in counts) < 2:
+        return False
+    (s0,), _, (s2,) = sv.tolist()
+    return s0 < 4.0 and s2 > 0.25 and (_GN1 or _gn1_imports())[3](T[:3, :3]) > 0
+
+
+def _exact_rms(A: ModelArrays, T: np.ndarray, tz: np.ndarray, ok: np.ndarray, tol_px: float):
+    """The RMS pixel distance of pose T (4, 4) to the target (tz, ok as ``_pose_dlt``) when T explains it
+    exactly (below ``tol_px^2`` RMS, with at least ``_DLT.min_obs`` features seen, all in front of the cameras),
+    else None."""
+    h = T.reshape(16) @ A._dlt.G16  # [h_u, h_v] per camera, feature; then h_z twice
+    q = len(tz)
+    hz = h[q:]
+    if not hz.min() > MIN_DEPTH:  # (also NaN)
+        return None
+    r = (h[:q] / hz - tz)[ok]
+    nf = 0.5 * len(r)
+    cost = r @ r
+    if nf < A._dlt.min_obs or not cost < tol_px ** 4 * nf or not (_GN1 or _gn1_imports())[3](T[:3, :3]) > 0:
+        return None
+    return math.sqrt(cost / nf)
 
 
 def _pnp_in_camera(A: ModelArrays, uv: np.ndarray, obs: np.ndarray, i: int):
@@ -691,19 +720,30 @@ def _pnp_in_camera(A: ModelArrays, uv: np.ndarray, obs: np.ndarray, i: int):
 def _pose_gn1(A: ModelArrays, target: np.ndarray, T0=None, max_iter: int = 20, tol_px: float = POSE_TOL_PX):
     """One pose solve, Gauss-Newton on the pixel residual with the least numpy work per step.
 
-    target (c, m, 2) (NaN = don't care), T0 (4, 4) T_world_ee: the start; None: start from the closed-form
-    pose (``_pose_dlt``) when the target has enough features for it, else from PnP in the camera that sees the
-    most (``_pnp_in_camera``). (On noisy pixels a warm start one servo step away takes fewer steps than the
-    closed-form start, so a given T0 is used as it is.) Each iteration is one (3c, 4) @ (4, 7m) product for the
-    homogeneous pixels and their derivatives along the 6 body-twist generators, a 6 x 6 Cholesky solve and the
-    retraction T exp([rho, phi]) (as ``_pose_solve``). Stops when the residual is below ``tol_px^2`` RMS per
+    target (c, m, 2) (NaN = don't care), T0 (4, 4) T_world_ee: the start; None: the closed-form pose
+    (``_pose_dlt``), returned at once when it explains the target to ``tol_px^2`` RMS (``_exact_rms``: exact
+    pixels; one (16,) @ (16, 4 c m) product, no Jacobian), else the start when it is a usable one
+    (``_dlt_start_ok``), else PnP in the camera that sees the most (``_pnp_in_camera``). (On noisy pixels a
+    warm start one servo step away takes fewer steps than the closed-form start, so a given T0 is used as it
+    is.) Each iteration is one (3c, 4) @ (4, 7m) product for the homogeneous pixels and their derivatives
+    along the 6 body-twist generators, a 6 x 6 Cholesky solve and the retraction T exp([rho, phi]) (as
+    ``_pose_solve``). Stops when the residual is below ``tol_px^2`` RMS per
     feature (an exact fit: exact pixels), or when the last step moved the pixels by less than ``tol_px`` (the
     error left after it is then ~tol_px^2: quadratic convergence). Returns (T (4, 4), RMS px at T, to second
     order in the last step), or None whenever the plain iteration is not safe, so the caller can run the damped
     solver instead: no start, a feature at or behind a camera, a cost increase, a singular system, no
     convergence in ``max_iter``.
     """
-    dposv, rodrigues = _gn1_imports()[:2]
+    T = T0
+    if T is None:  # the closed-form pose: on exact pixels the answer, checked by its pixel residual
+        ok = np.isfinite(target)
+        tzr, okr = np.where(ok, target, 0.0).reshape(-1), ok.reshape(-1)  # (2 c m,)
+        fit = _pose_dlt(A, tzr, okr)
+        if fit is not None:
+            rms = _exact_rms(A, fit[0], tzr, okr, tol_px)
+            if rms is not None:
+                return fit[0], rms
+    dposv, rodrigues = (_GN1 or _gn1_imports())[:2]
     c, m = A.c, A.m
     w = np.isfinite(target @ _ONES2)  # (c, m): both coordinates finite
     counts = [sum(row) for row in w.tolist()]  # features per camera (Python: cheaper than a reduction here)
@@ -711,10 +751,10 @@ def _pose_gn1(A: ModelArrays, target: np.ndarray, T0=None, max_iter: int = 20, t
     if n_feat < 3:
         return None
     tz = np.where(w[..., None], target, 0.0)  # (c, m, 2)
-    T = T0
     if T is None:
-        T = _pose_dlt(A, tz, w, counts)
-        if T is None:  # one camera sees (nearly) all: PnP there
+        if fit is not None and _dlt_start_ok(A, fit[0], fit[1], counts):
+            T = fit[0]
+        else:  # one camera sees (nearly) all: PnP there
             T = _pnp_in_camera(A, target, w, max(range(c), key=counts.__getitem__))
         if T is None:
             return None
@@ -765,8 +805,8 @@ def _pose_candidates(A: ModelArrays, uv: np.ndarray) -> list:
     from .geometry import kabsch
 
     obs = np.isfinite(uv).all(-1)
-    T_dlt = _pose_dlt(A, np.where(obs[..., None], uv, 0.0), obs, obs.sum(1).tolist())
-    out = [] if T_dlt is None else [T_dlt]
+    fit = _pose_dlt(A, np.where(obs[..., None], uv, 0.0).reshape(-1), np.repeat(obs.reshape(-1), 2))
+    out = [fit[0]] if fit is not None and _dlt_start_ok(A, fit[0], fit[1], obs.sum(1).tolist()) else []
     for i in range(A.c):
         T_ = _pnp_in_camera(A, uv, obs, i)
         if T_ is not None:
