@@ -319,6 +319,24 @@ def test_closed_form_pose_refuses_too_few_features_and_noisy_starts_converge(cel
         np.testing.assert_allclose(fast[1], rl[0], rtol=1e-6)
 
 
+def test_exact_fit_check_refuses_features_behind_a_camera(cells):
+    cell = cells["ur5"]
+    A0 = infer.prepare(cell.true_model())
+    q, _ = _targets(cell, 1, 5)
+    T = infer.fk_np(A0, q)[0]
+    Tcw = A0.T_cam_world.copy()
+    Tcw[0] = np.diag([-1.0, 1.0, -1.0, 1.0]) @ Tcw[0]  # camera 0 turned half round: the arm is behind it
+    A = infer.ModelArrays(A0.T_world_base, A0.dh, A0.p_ee, A0.K, Tcw)
+    for model in (A0, A):
+        uv = _project(model, T, model.p_ee)  # the pinhole formula, also for points behind the camera
+        tz, ok = uv.reshape(-1), np.isfinite(uv).reshape(-1)
+        rms = infer._exact_rms(model, T, tz, ok, 1e-3)
+        if model is A0:
+            assert rms < 1e-9
+        else:  # the pixels match, but no camera sees what is behind it
+            assert rms is None
+
+
 def infer_perturbation():
     E = np.eye(4)
     E[:3, :3] = infer.so3_exp_np(np.array([0.05, -0.03, 0.04]))

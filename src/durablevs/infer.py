@@ -502,6 +502,8 @@ class _DLT:
     """
 
     k: int
+    K: int  # unknowns: 3 k + 3
+    n: int  # packed normal-matrix entries: K (K + 1) / 2
     O: np.ndarray
     G16: np.ndarray
     p_mean: np.ndarray  # (3,)
@@ -532,6 +534,8 @@ def _dlt_constants(p_ee: np.ndarray, P: np.ndarray):
     G = np.zeros((c, m, 3, K + 1))
     G[..., :K] = (Q[:, None, :, :, None] * sh[None, :, None, None, :]).reshape(c, m, 3, K)
     G[..., K] = qv[:, None]
+    # unknowns reordered to [vec(M) (3k, row-major), t' (3)]: the fitted M is then one contiguous block
+    G = G[..., [r * (k + 1) + j for r in range(3) for j in range(k)] + [r * (k + 1) + k for r in range(3)] + [K]]
     Ga, Gz = G[:, :, :2], np.broadcast_to(G[:, :, 2:], (c, m, 2, K + 1))  # per coordinate (c, m, 2, K + 1)
     cross = np.einsum("cmai,cmaj->cmaij", Ga, Gz)
     O = np.concatenate([np.einsum("cmai,cmaj->cmaij", Ga, Ga).reshape(2 * c * m, -1),
@@ -545,7 +549,7 @@ def _dlt_constants(p_ee: np.ndarray, P: np.ndarray):
     ph = np.concatenate([p_ee, np.ones((m, 1))], 1)  # (m, 4)
     G16 = np.einsum("cai,mj->ijcma", P, ph).reshape(16, c, m, 3)  # d h[c, m, a] / d T[i, j]
     G16 = np.concatenate([G16[..., :2].reshape(16, -1), G16[..., [2, 2]].reshape(16, -1)], 1)
-    return _DLT(k, np.ascontiguousarray(O), np.ascontiguousarray(G16), pm, B3, K // 2 + 2)
+    return _DLT(k, K, K * (K + 1) // 2, np.ascontiguousarray(O), np.ascontiguousarray(G16), pm, B3, K // 2 + 2)
 
 
 def _limits(A: ModelArrays, limits):
@@ -613,6 +617,7 @@ def _pose_solve(A: ModelArrays, target: np.ndarray, w: np.ndarray, T0: np.ndarra
 
 _GN1: list = []  # lapack.dposv, cv2.Rodrigues, cv2.SVDecomp, cv2.determinant, lapack.dppsv once imported
 _ONES2 = np.ones(2)
+_MIN = np.minimum.reduce  # ndarray.min without its Python wrapper (a microsecond per call)
 _T_LAST_ROW = np.eye(4)  # copied, then [R | t] written over the top 3 rows
 POSE_TOL_PX = 1e-3  # the single-query pose solver stops when the next step would move pixels by less (RMS)
 
@@ -642,26 +647,23 @@ def _pose_dlt(A: ModelArrays, tz: np.ndarray, ok: np.ndarray):
     if D is None:
         return None
     _, _, svd, _, ppsv = _GN1 or _gn1_imports()
-    k = D.k
-    K = 3 * k + 3
-    n = K * (K + 1) // 2
+    k, n = D.k, D.n
     S = np.concatenate((ok, tz, tz * tz)) @ D.O  # the normal matrix (packed) and the right-hand side
-    x, info = ppsv(K, S[:n], S[n:, None])  # (LAPACK overwrites S[:n] with the factor)
+    x, info = ppsv(D.K, S[:n], S[n:, None])  # (LAPACK overwrites S[:n] with the factor)
     if info != 0:
         return None
-    X = x.reshape(3, k + 1)  # [M | t']
     T = _T_LAST_ROW.copy()
+    R = T[:3, :3]
     if k == 3:
-        T[:3] = X
-        sv, U, Vt = svd(X[:, :3])
+        sv, U, Vt = svd(x[:9].reshape(3, 3))
+        np.matmul(U, Vt, out=R)
+        T[:3, 3] = x[9:, 0]
     else:  # R b3 = (R b1) x (R b2)
-        (a0, b0, _), (a1, b1, _), (a2, b2, _) = X.tolist()
+        a0, b0, a1, b1, a2, b2 = x[:6, 0].tolist()
         sv, U, Vt = svd(np.array([[a0, b0, a1 * b2 - a2 * b1], [a1, b1, a2 * b0 - a0 * b2],
                                   [a2, b2, a0 * b1 - a1 * b0]]) @ D.B3.T)
-    R = T[:3, :3]
-    np.matmul(U, Vt, out=R)
-    if k == 2:
-        T[:3, 3] = X[:, 2] - R @ D.p_mean
+        np.matmul(U, Vt, out=R)
+        T[:3, 3] = x[6:, 0] - R @ D.p_mean
     return T, sv
 
 
@@ -682,7 +684,7 @@ def _exact_rms(A: ModelArrays, T: np.ndarray, tz: np.ndarray, ok: np.ndarray, to
     h = T.reshape(16) @ A._dlt.G16  # [h_u, h_v] per camera, feature; then h_z twice
     q = len(tz)
     hz = h[q:]
-    if not hz.min() > MIN_DEPTH:  # (also NaN)
+    if not _MIN(hz) > MIN_DEPTH:  # (also NaN)
         return None
     r = (h[:q] / hz - tz)[ok]
     nf = 0.5 * len(r)
