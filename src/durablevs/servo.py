@@ -43,7 +43,6 @@ import numpy as np
 
 from . import infer
 from .errors import DVSError
-from .sim.pybullet_cell import PyBulletClient, movable_chain
 
 # ---------------------------------------------------------------------------------------------------
 # the loop
@@ -360,51 +359,6 @@ class DHKinematics:
         return T[0], J[0]
 
 
-class URDFKinematics(PyBulletClient):
-    """Kinematics of a URDF chain evaluated by its own PyBullet client (no rendering, not the cell's): the
-    "datasheet" model of a simulated arm. Jacobian by central differences of the link pose, h = 1e-3 rad
-    (PyBullet reports link poses in single precision, ~1e-7 m, so a smaller h would amplify that)."""
-
-    def __init__(self, urdf: str, ee_link: str):
-        from .sim.pybullet_cell import _pybullet
-
-        p, pybullet_data = _pybullet()
-        import os
-
-        self._p = p
-        self._cid = p.connect(p.DIRECT)
-        path = urdf if os.path.isabs(urdf) else os.path.join(pybullet_data.getDataPath(), urdf)
-        self._body = p.loadURDF(path, useFixedBase=True, physicsClientId=self._cid)
-        self._joints, self._ee = movable_chain(p, self._body, self._cid, ee_link)
-        self.n = len(self._joints)
-
-    def pose(self, q) -> np.ndarray:
-        from .sim.pybullet_cell import _quat_xyzw_to_R
-
-        p = self._p
-        for j, x in zip(self._joints, np.asarray(q, dtype=np.float64)):
-            p.resetJointState(self._body, j, float(x), physicsClientId=self._cid)
-        st = p.getLinkState(self._body, self._ee, computeForwardKinematics=True, physicsClientId=self._cid)
-        T = np.eye(4)
-        T[:3, :3] = _quat_xyzw_to_R(st[5])
-        T[:3, 3] = st[4]
-        return T
-
-    def pose_jacobian(self, q, h: float = 1e-3):
-        q = np.asarray(q, dtype=np.float64)
-        T = self.pose(q)
-        J = np.zeros((6, self.n))
-        for i in range(self.n):
-            d = np.zeros(self.n)
-            d[i] = h
-            Tp, Tm = self.pose(q + d), self.pose(q - d)
-            J[:3, i] = (Tp[:3, 3] - Tm[:3, 3]) / (2 * h)
-            W = (Tp[:3, :3] - Tm[:3, :3]) / (2 * h) @ T[:3, :3].T  # = [omega]x
-            J[3:, i] = [W[2, 1] - W[1, 2], W[0, 2] - W[2, 0], W[1, 0] - W[0, 1]]
-            J[3:, i] *= 0.5
-        return T, J
-
-
 @dataclass
 class Calibration:
     """What the calibrated baseline believes: intrinsics K (c, 4), camera poses T_cam_world (c, 4, 4), the robot
@@ -580,4 +534,14 @@ def pybullet_calibration(cell, focal: float = 0.01, trans: float = 0.005, rot_de
     T_ee_world = np_inv(cell.T_world_ee())
     p_ee = p_world @ T_ee_world[:3, :3].T + T_ee_world[:3, 3]
     spec = cell.spec
+    from .sim.pybullet_cell import URDFKinematics
+
     return Calibration(K, T, URDFKinematics(spec.urdf, spec.ee_link), p_ee)
+
+
+def __getattr__(name):  # URDFKinematics lives with the simulator (it needs PyBullet); kept importable from here
+    if name == "URDFKinematics":
+        from .sim.pybullet_cell import URDFKinematics
+
+        return URDFKinematics
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -286,6 +286,45 @@ def movable_chain(p, body: int, cid: int, ee_link: str) -> tuple[list[int], int]
     return chain[::-1], ee
 
 
+class URDFKinematics(PyBulletClient):
+    """Kinematics of a URDF chain evaluated by its own PyBullet client (no rendering, not the cell's): the
+    "datasheet" model of a simulated arm. Jacobian by central differences of the link pose, h = 1e-3 rad
+    (PyBullet reports link poses in single precision, ~1e-7 m, so a smaller h would amplify that)."""
+
+    def __init__(self, urdf: str, ee_link: str):
+        p, pybullet_data = _pybullet()
+        self._p = p
+        self._cid = p.connect(p.DIRECT)
+        path = urdf if os.path.isabs(urdf) else os.path.join(pybullet_data.getDataPath(), urdf)
+        self._body = p.loadURDF(path, useFixedBase=True, physicsClientId=self._cid)
+        self._joints, self._ee = movable_chain(p, self._body, self._cid, ee_link)
+        self.n = len(self._joints)
+
+    def pose(self, q) -> np.ndarray:
+        p = self._p
+        for j, x in zip(self._joints, np.asarray(q, dtype=np.float64)):
+            p.resetJointState(self._body, j, float(x), physicsClientId=self._cid)
+        st = p.getLinkState(self._body, self._ee, computeForwardKinematics=True, physicsClientId=self._cid)
+        T = np.eye(4)
+        T[:3, :3] = _quat_xyzw_to_R(st[5])
+        T[:3, 3] = st[4]
+        return T
+
+    def pose_jacobian(self, q, h: float = 1e-3):
+        q = np.asarray(q, dtype=np.float64)
+        T = self.pose(q)
+        J = np.zeros((6, self.n))
+        for i in range(self.n):
+            d = np.zeros(self.n)
+            d[i] = h
+            Tp, Tm = self.pose(q + d), self.pose(q - d)
+            J[:3, i] = (Tp[:3, 3] - Tm[:3, 3]) / (2 * h)
+            W = (Tp[:3, :3] - Tm[:3, :3]) / (2 * h) @ T[:3, :3].T  # = [omega]x
+            J[3:, i] = [W[2, 1] - W[1, 2], W[0, 2] - W[2, 0], W[1, 0] - W[0, 1]]
+            J[3:, i] *= 0.5
+        return T, J
+
+
 class PyBulletCell(PyBulletClient):
     """A simulated robot cell. See the module docstring; all arrays are float64.
 
