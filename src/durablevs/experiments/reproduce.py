@@ -585,8 +585,8 @@ def _px_rms(model, q: np.ndarray, target: np.ndarray) -> float:
 
 def bench_markdown(b: dict) -> str:
     """The speed table: ours, the reference in the same run, the ratio, and the paper's figure (quoted)."""
-    def ms(x):
-        return "n/a" if x is None else (f"{x * 1e3:.3f} ms" if x < 1 else f"{x:.2f} s")
+    def ms(x, seconds=False):  # the learning row in seconds throughout
+        return "n/a" if x is None else (f"{x * 1e3:.3f} ms" if x < 1 and not seconds else f"{x:.2f} s")
 
     def rat(x):
         return "n/a" if x is None else f"{x:.1f}x"
@@ -599,7 +599,9 @@ def bench_markdown(b: dict) -> str:
         r = b["reference"].get(row, {})
         p = PAPER_LEARN_TEXT if row == "learn_50_samples" else ms(paper)
         impl = q.get("status") or q.get("implementation", "")
-        lines.append(f"| {label} | {ms(q.get('median_s'))} | {ms(r.get('median_s'))} | {rat(b['speedup'].get(row))} | "
+        sec = row.startswith("learn")
+        lines.append(f"| {label} | {ms(q.get('median_s'), sec)} | {ms(r.get('median_s'), sec)} | "
+                     f"{rat(b['speedup'].get(row))} | "
                      f"{p} | {rat(b['vs_paper'].get(row))} | {impl} |")
     paper_pose = TABLE2["infer_pose_from_image"][1]
     for name, v in b["queries"].get("infer_pose_from_image", {}).get("variants", {}).items():
