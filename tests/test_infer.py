@@ -243,8 +243,8 @@ def _project(A, T, p_ee):
 
 
 def _dlt(A, uv):
-    """The closed-form pose of one target uv (c, m, 2), NaN = unobserved: (T, sv) or None."""
-    return infer._pose_dlt(A, np.nan_to_num(uv).reshape(-1), np.isfinite(uv).reshape(-1))
+    """The closed-form pose of one target uv (c, m, 2), NaN = unobserved: (T, sv, rms if exact) or None."""
+    return infer._pose_dlt(A, uv.reshape(-1))
 
 
 @pytest.mark.parametrize("cams", [1, 2, 3])
@@ -268,15 +268,14 @@ def test_closed_form_pose_is_exact_on_exact_pixels_for_any_camera_count(cells, c
         w = np.isfinite(uv).all(-1)
         fit = _dlt(A, uv)
         if cams == 1:  # one camera: the scale of the fitted motion is free, PnP's case (the cold path's start)
-            assert fit is None or not infer._dlt_start_ok(A, *fit, w.sum(1).tolist())
+            assert fit is None or (fit[2] is None and not infer._dlt_start_ok(A, *fit[:2], w.sum(1).tolist()))
         else:
             np.testing.assert_allclose(fit[0], T, atol=1e-9)
-            assert infer._dlt_start_ok(A, *fit, w.sum(1).tolist())
-            tz, ok = np.nan_to_num(uv).reshape(-1), np.isfinite(uv).reshape(-1)
-            assert infer._exact_rms(A, fit[0], tz, ok, 1e-3) < 1e-6
-            bumped = fit[0].copy()
-            bumped[0, 3] += 1e-4  # 0.1 mm: no longer an exact fit (a few hundredths of a pixel)
-            assert infer._exact_rms(A, bumped, tz, ok, 1e-3) is None
+            assert infer._dlt_start_ok(A, *fit[:2], w.sum(1).tolist())
+            assert fit[2] < 1e-6  # exact, and checked
+            bumped = uv.copy()
+            bumped[1, np.flatnonzero(w[1])[0]] += [0.01, -0.01]  # one feature 0.01 px off: no longer exact
+            assert _dlt(A, bumped)[2] is None
             fast = infer._pose_gn1(A, uv, None)  # no start needed, and no iteration: the fit is exact
             np.testing.assert_allclose(fast[0], T, atol=1e-9)
             assert fast[1] < 1e-6
@@ -293,7 +292,7 @@ def test_closed_form_pose_refuses_too_few_features_and_noisy_starts_converge(cel
     few[0, :7] = uv[0, 0, :7]  # 7 features: fewer than the 8 the 12 unknowns need (with redundancy)
     w = np.isfinite(few).all(-1)
     fit = _dlt(A, few)
-    assert fit is None or not infer._dlt_start_ok(A, *fit, w.sum(1).tolist())
+    assert fit is None or (fit[2] is None and not infer._dlt_start_ok(A, *fit[:2], w.sum(1).tolist()))
     fast = infer._pose_gn1(A, few, None)  # one camera sees them all: PnP there is the start
     np.testing.assert_allclose(fast[0], T[0], atol=1e-8)
     assert fast[1] < 1e-6
@@ -308,10 +307,9 @@ def test_closed_form_pose_refuses_too_few_features_and_noisy_starts_converge(cel
     noisy = uv + np.random.default_rng(4).normal(0.0, 0.4, uv.shape)
     w = np.isfinite(noisy).all(-1)
     for t in range(len(q)):
-        T_dlt, sv = _dlt(A, noisy[t])
+        T_dlt, sv, rms = _dlt(A, noisy[t])
         assert infer._dlt_start_ok(A, T_dlt, sv, w[t].sum(1).tolist())
-        tz, ok = np.nan_to_num(noisy[t]).reshape(-1), np.isfinite(noisy[t]).reshape(-1)
-        assert infer._exact_rms(A, T_dlt, tz, ok, 1e-3) is None  # noisy: never taken as the answer
+        assert rms is None  # noisy: never taken as the answer
         Tl, rl, _ = infer._pose_solve(A, np.nan_to_num(noisy[t:t + 1]), w[t:t + 1].astype(float), T[t:t + 1].copy())
         assert 1e-7 < np.abs(T_dlt - Tl[0]).max() < 0.15  # a start a few degrees and millimetres away
         fast = infer._pose_gn1(A, noisy[t], None)
@@ -319,7 +317,7 @@ def test_closed_form_pose_refuses_too_few_features_and_noisy_starts_converge(cel
         np.testing.assert_allclose(fast[1], rl[0], rtol=1e-6)
 
 
-def test_exact_fit_check_refuses_features_behind_a_camera(cells):
+def test_closed_form_exact_check_refuses_features_behind_a_camera(cells):
     cell = cells["ur5"]
     A0 = infer.prepare(cell.true_model())
     q, _ = _targets(cell, 1, 5)
@@ -329,8 +327,8 @@ def test_exact_fit_check_refuses_features_behind_a_camera(cells):
     A = infer.ModelArrays(A0.T_world_base, A0.dh, A0.p_ee, A0.K, Tcw)
     for model in (A0, A):
         uv = _project(model, T, model.p_ee)  # the pinhole formula, also for points behind the camera
-        tz, ok = uv.reshape(-1), np.isfinite(uv).reshape(-1)
-        rms = infer._exact_rms(model, T, tz, ok, 1e-3)
+        T_dlt, _, rms = _dlt(model, uv)
+        np.testing.assert_allclose(T_dlt, T, atol=1e-9)  # the algebraic fit is exact either way
         if model is A0:
             assert rms < 1e-9
         else:  # the pixels match, but no camera sees what is behind it

@@ -631,30 +631,35 @@ def _gn1_imports():
     return _GN1
 
 
-def _pose_dlt(A: ModelArrays, tz: np.ndarray, ok: np.ndarray):
+def _pose_dlt(A: ModelArrays, t: np.ndarray, tol_px: float = POSE_TOL_PX):
     """Closed-form pose from one target seen by any number of calibrated cameras (a multi-camera DLT).
 
-    tz (2 c m,) the target's pixels flattened from (c, m, 2), 0 where not observed; ok (2 c m,) observed (bool).
-    Minimizes the algebraic error sum |h_z u - h_u|^2 over the observed coordinates (the pixel error times the
-    depth; linear in the unknowns of ``_DLT``): one (K, K) normal-equation solve, then the nearest rotation
-    (SVD). Exact on noise-free pixels; on noisy ones a start a few Gauss-Newton steps from the optimum. With
-    one camera (the scale of the fitted motion is free) or too few features the system is singular or the fit
-    meaningless: ``_dlt_start_ok`` says whether the result may start an iteration, ``_exact_rms`` whether it
-    already explains the target. Returns (T_world_ee (4, 4), sv (3,) the singular values of the fitted
-    rotation block), or None: no usable layout or a singular system.
+    t (2 c m,) the target's pixels flattened from (c, m, 2), NaN where not observed. Minimizes the algebraic
+    error sum |h_z u - h_u|^2 over the observed coordinates (the pixel error times the depth; linear in the
+    unknowns of ``_DLT``): one (K, K) normal-equation solve, then the nearest rotation (SVD). Exact on
+    noise-free pixels; on noisy ones a start a few Gauss-Newton steps from the optimum. With one camera (the
+    scale of the fitted motion is free) or too few features the system is singular or the fit meaningless:
+    ``_dlt_start_ok`` says whether the result may start an iteration.
+
+    Returns (T_world_ee (4, 4), sv (3,) the singular values of the fitted rotation block, rms), or None (no
+    usable layout, a singular system). rms is the RMS pixel distance of T to the target when T explains it
+    exactly: below ``tol_px^2`` RMS, with at least ``_DLT.min_obs`` features seen, all in front of their
+    cameras, a proper rotation (one (16,) @ (16, 4 c m) product of T with ``_DLT.G16``, no Jacobian); else None.
     """
     D = A._dlt
     if D is None:
         return None
-    _, _, svd, _, ppsv = _GN1 or _gn1_imports()
-    k, n = D.k, D.n
+    _, _, svd, det, ppsv = _GN1 or _gn1_imports()
+    ok = np.isfinite(t)
+    tz = np.where(ok, t, 0.0)
+    n = D.n
     S = np.concatenate((ok, tz, tz * tz)) @ D.O  # the normal matrix (packed) and the right-hand side
     x, info = ppsv(D.K, S[:n], S[n:, None])  # (LAPACK overwrites S[:n] with the factor)
     if info != 0:
         return None
     T = _T_LAST_ROW.copy()
     R = T[:3, :3]
-    if k == 3:
+    if D.k == 3:
         sv, U, Vt = svd(x[:9].reshape(3, 3))
         np.matmul(U, Vt, out=R)
         T[:3, 3] = x[9:, 0]
@@ -664,7 +669,18 @@ def _pose_dlt(A: ModelArrays, tz: np.ndarray, ok: np.ndarray):
                                   [a2, b2, a0 * b1 - a1 * b0]]) @ D.B3.T)
         np.matmul(U, Vt, out=R)
         T[:3, 3] = x[6:, 0] - R @ D.p_mean
-    return T, sv
+    # the exactness check: pixels of T, then the residual over the observed coordinates
+    h = T.reshape(16) @ D.G16  # [h_u, h_v] per camera, feature; then h_z twice
+    q = len(tz)
+    hz = h[q:]
+    if not _MIN(hz) > MIN_DEPTH:  # a feature at or behind a camera (also NaN)
+        return T, sv, None
+    r = (h[:q] / hz - tz)[ok]
+    nf = 0.5 * len(r)
+    cost = r @ r
+    if nf < D.min_obs or not cost < tol_px ** 4 * nf or not det(R) > 0:
+        return T, sv, None
+    return T, sv, math.sqrt(cost / nf)
 
 
 def _dlt_start_ok(A: ModelArrays, T: np.ndarray, sv: np.ndarray, counts: list) -> bool:
@@ -675,23 +691,6 @@ def _dlt_start_ok(A: ModelArrays, T: np.ndarray, sv: np.ndarray, counts: list) -
         return False
     (s0,), _, (s2,) = sv.tolist()
     return s0 < 4.0 and s2 > 0.25 and (_GN1 or _gn1_imports())[3](T[:3, :3]) > 0
-
-
-def _exact_rms(A: ModelArrays, T: np.ndarray, tz: np.ndarray, ok: np.ndarray, tol_px: float):
-    """The RMS pixel distance of pose T (4, 4) to the target (tz, ok as ``_pose_dlt``) when T explains it
-    exactly (below ``tol_px^2`` RMS, with at least ``_DLT.min_obs`` features seen, all in front of the cameras),
-    else None."""
-    h = T.reshape(16) @ A._dlt.G16  # [h_u, h_v] per camera, feature; then h_z twice
-    q = len(tz)
-    hz = h[q:]
-    if not _MIN(hz) > MIN_DEPTH:  # (also NaN)
-        return None
-    r = (h[:q] / hz - tz)[ok]
-    nf = 0.5 * len(r)
-    cost = r @ r
-    if nf < A._dlt.min_obs or not cost < tol_px ** 4 * nf or not (_GN1 or _gn1_imports())[3](T[:3, :3]) > 0:
-        return None
-    return math.sqrt(cost / nf)
 
 
 def _pnp_in_camera(A: ModelArrays, uv: np.ndarray, obs: np.ndarray, i: int):
@@ -723,14 +722,13 @@ def _pose_gn1(A: ModelArrays, target: np.ndarray, T0=None, max_iter: int = 20, t
     """One pose solve, Gauss-Newton on the pixel residual with the least numpy work per step.
 
     target (c, m, 2) (NaN = don't care), T0 (4, 4) T_world_ee: the start; None: the closed-form pose
-    (``_pose_dlt``), returned at once when it explains the target to ``tol_px^2`` RMS (``_exact_rms``: exact
-    pixels; one (16,) @ (16, 4 c m) product, no Jacobian), else the start when it is a usable one
-    (``_dlt_start_ok``), else PnP in the camera that sees the most (``_pnp_in_camera``). (On noisy pixels a
-    warm start one servo step away takes fewer steps than the closed-form start, so a given T0 is used as it
-    is.) Each iteration is one (3c, 4) @ (4, 7m) product for the homogeneous pixels and their derivatives
-    along the 6 body-twist generators, a 6 x 6 Cholesky solve and the retraction T exp([rho, phi]) (as
-    ``_pose_solve``). Stops when the residual is below ``tol_px^2`` RMS per
-    feature (an exact fit: exact pixels), or when the last step moved the pixels by less than ``tol_px`` (the
+    (``_pose_dlt``), returned at once when it explains the target to ``tol_px^2`` RMS (exact pixels), else
+    the start when it is a usable one (``_dlt_start_ok``), else PnP in the camera that sees the most
+    (``_pnp_in_camera``). (On noisy pixels a warm start one servo step away takes fewer steps than the
+    closed-form start, so a given T0 is used as it is.) Each iteration is one (3c, 4) @ (4, 7m) product for
+    the homogeneous pixels and their derivatives along the 6 body-twist generators, a 6 x 6 Cholesky solve
+    and the retraction T exp([rho, phi]) (as ``_pose_solve``). Stops when the residual is below ``tol_px^2``
+    RMS per feature (an exact fit: exact pixels), or when the last step moved the pixels by less than ``tol_px`` (the
     error left after it is then ~tol_px^2: quadratic convergence). Returns (T (4, 4), RMS px at T, to second
     order in the last step), or None whenever the plain iteration is not safe, so the caller can run the damped
     solver instead: no start, a feature at or behind a camera, a cost increase, a singular system, no
@@ -738,13 +736,9 @@ def _pose_gn1(A: ModelArrays, target: np.ndarray, T0=None, max_iter: int = 20, t
     """
     T = T0
     if T is None:  # the closed-form pose: on exact pixels the answer, checked by its pixel residual
-        ok = np.isfinite(target)
-        tzr, okr = np.where(ok, target, 0.0).reshape(-1), ok.reshape(-1)  # (2 c m,)
-        fit = _pose_dlt(A, tzr, okr)
-        if fit is not None:
-            rms = _exact_rms(A, fit[0], tzr, okr, tol_px)
-            if rms is not None:
-                return fit[0], rms
+        fit = _pose_dlt(A, target.reshape(-1), tol_px)
+        if fit is not None and fit[2] is not None:
+            return fit[0], fit[2]
     dposv, rodrigues = (_GN1 or _gn1_imports())[:2]
     c, m = A.c, A.m
     w = np.isfinite(target @ _ONES2)  # (c, m): both coordinates finite
@@ -807,7 +801,7 @@ def _pose_candidates(A: ModelArrays, uv: np.ndarray) -> list:
     from .geometry import kabsch
 
     obs = np.isfinite(uv).all(-1)
-    fit = _pose_dlt(A, np.where(obs[..., None], uv, 0.0).reshape(-1), np.repeat(obs.reshape(-1), 2))
+    fit = _pose_dlt(A, np.where(obs[..., None], uv, np.nan).reshape(-1))
     out = [fit[0]] if fit is not None and _dlt_start_ok(A, fit[0], fit[1], obs.sum(1).tolist()) else []
     for i in range(A.c):
         T_ = _pnp_in_camera(A, uv, obs, i)
