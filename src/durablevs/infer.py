@@ -491,9 +491,9 @@ class _DLT:
     """Constants of the closed-form multi-camera pose (``_pose_dlt``) and of its exactness check.
 
     The features are p_i = p_mean + B s_i (k = 3: B = I, p_mean = 0; k = 2, a planar layout: B (3, 2) spans
-    the plane). With X = [M | t'] (3, k + 1), M = R B, t' = R p_mean + t, the homogeneous pixel of feature i in
-    camera c is linear in x = vec(X) (K = 3k + 3 unknowns): rows G_a (K + 1) (a = u, v) and G_z (K + 1) of
-    G[c, i] @ [x, 1]. The algebraic error sum_a w_a ((G_a - u_a G_z) [x, 1])^2 over the observed coordinates
+    the plane). With M = R B (3, k) and t' = R p_mean + t, the homogeneous pixel of feature i in camera c is
+    linear in x = [vec(M) (row-major), t'] (K = 3k + 3 unknowns): rows G_a (K + 1) (a = u, v) and G_z (K + 1)
+    of G[c, i] @ [x, 1]. The algebraic error sum_a w_a ((G_a - u_a G_z) [x, 1])^2 over the observed coordinates
     has the normal matrix S = [w_a, u_a, u_a^2] @ O: one product of the target's 6 c m coefficients (weight,
     pixel, squared pixel per coordinate; 0 where unobserved) with O (6 c m, K (K + 1) / 2 + K), S in LAPACK's
     packed upper storage followed by the right-hand side (signed so that the solve gives the minimiser).
