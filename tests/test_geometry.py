@@ -4,7 +4,7 @@ import torch
 from torch.autograd import gradcheck
 
 from durablevs.geometry import (dh_transform, invert_T, kabsch, look_at, make_T, matrix_from_rotvec, np_T, project,
-                                rotvec_from_matrix, se3_exp, so3_exp, transform_points)
+                                rotvec_from_matrix, se3_exp, so3_exp, transform_points, triangulate_dlt)
 
 
 @pytest.mark.parametrize("shape", [(3,), (5, 3), (2, 4, 3)])
@@ -84,6 +84,20 @@ def test_look_at_puts_the_target_on_the_optical_axis():
     T = look_at(np.array([1.0, 2.0, 1.5]), np.array([0.2, 0.1, 0.3]))
     p = T[:3, :3] @ np.array([0.2, 0.1, 0.3]) + T[:3, 3]
     assert abs(p[0]) < 1e-12 and abs(p[1]) < 1e-12 and p[2] > 0
+
+
+def test_triangulate_dlt_recovers_a_known_point_from_three_pixel_views():
+    X = np.array([0.1, -0.2, 1.5])
+    K = np.array([[600.0, 0, 320], [0, 610.0, 240], [0, 0, 1]])
+    P = []
+    for eye in ([0.0, 0, 0], [0.4, 0, 0.1], [-0.2, 0.3, 0]):
+        T_cam_world = look_at(np.array(eye), X + 0.05)
+        P.append(K @ T_cam_world[:3])
+    P = np.array(P)  # (3, 3, 4) K [R | t]
+    h = P @ np.append(X, 1.0)
+    x = h[:, :2] / h[:, 2:]  # pixels
+    assert np.allclose(triangulate_dlt(P, x), X, atol=1e-9)
+    assert np.allclose(triangulate_dlt(P[:2], x[:2]), X, atol=1e-9)  # two views suffice
 
 
 def test_kabsch_recovers_a_known_transform():

@@ -177,3 +177,13 @@ def kabsch(P: np.ndarray, Q: np.ndarray) -> np.ndarray:
     D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
     R = Vt.T @ D @ U.T
     return np_T(R, cq - R @ cp)
+
+
+def triangulate_dlt(P: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """Linear (DLT) triangulation of one point from V >= 2 views: P (V, 3+, 4) projection matrices (rows 0-2
+    used: [R | t] for normalised points, K [R | t] for pixels), x (V, 2) the point in each view. Returns (3,),
+    NaN when the solution is at infinity. (OpenCV's triangulatePoints takes two views only.)"""
+    A = np.concatenate([x[:, :1] * P[:, 2, :] - P[:, 0, :], x[:, 1:] * P[:, 2, :] - P[:, 1, :]])
+    _, _, Vt = np.linalg.svd(A)
+    Xh = Vt[-1]
+    return Xh[:3] / Xh[3] if abs(Xh[3]) > 1e-12 else np.full(3, np.nan)

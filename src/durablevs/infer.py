@@ -120,7 +120,6 @@ class ModelArrays:
         from .geometry import np_inv
 
         self._T_world_cam = np_inv(self.T_cam_world)  # (c, 4, 4): a PnP pose to the world frame
-        self._p_ee_h_T = np.ascontiguousarray(self._p_ee_h.T)  # (4, m)
         Ek = np.zeros((6, 4, 4))
         Ek[0, 0, 3] = Ek[1, 1, 3] = Ek[2, 2, 3] = 1.0
         Ek[3, 2, 1], Ek[3, 1, 2], Ek[4, 0, 2], Ek[4, 2, 0], Ek[5, 1, 0], Ek[5, 0, 1] = 1.0, -1.0, 1.0, -1.0, 1.0, -1.0
@@ -798,7 +797,7 @@ def _pose_candidates(A: ModelArrays, uv: np.ndarray) -> list:
     """Starting poses for one target uv (c, m, 2): the closed-form multi-camera pose (when enough features are
     seen), PnP in each camera with >= 4 features, and the Kabsch fit of features triangulated from >= 2 cameras
     (when >= 3 are). Returns a list of T_world_ee (4, 4)."""
-    from .geometry import kabsch
+    from .geometry import kabsch, triangulate_dlt
 
     obs = np.isfinite(uv).all(-1)
     fit = _pose_dlt(A, np.where(obs[..., None], uv, np.nan).reshape(-1))
@@ -811,16 +810,7 @@ def _pose_candidates(A: ModelArrays, uv: np.ndarray) -> list:
     both = obs.sum(0) >= 2
     if both.sum() >= 3 and A.c >= 2:
         P = A._Pst.reshape(A.c, 3, 4)  # K [R | t] per camera
-        pts = []
-        for j in np.nonzero(both)[0]:
-            rows = []
-            for i in np.nonzero(obs[:, j])[0]:
-                u, v = uv[i, j]
-                rows += [u * P[i, 2] - P[i, 0], v * P[i, 2] - P[i, 1]]
-            _, _, Vt = np.linalg.svd(np.array(rows))
-            X = Vt[-1]
-            pts.append(X[:3] / X[3] if abs(X[3]) > 1e-12 else np.full(3, np.nan))
-        pts = np.array(pts)
+        pts = np.array([triangulate_dlt(P[obs[:, j]], uv[obs[:, j], j]) for j in np.flatnonzero(both)])
         good = np.isfinite(pts).all(-1)
         if good.sum() >= 3:
             out.append(kabsch(A.p_ee[np.nonzero(both)[0][good]], pts[good]))

@@ -66,7 +66,7 @@ import numpy as np
 import torch
 
 from .errors import DVSError
-from .geometry import np_inv, np_T
+from .geometry import np_inv, np_T, triangulate_dlt
 from .init import StageAInit, _Kmat, _normalise, _pnp
 from .model import cameras, structure
 from .solvers import RobustKernel, Var, levenberg_marquardt
@@ -124,14 +124,6 @@ def _project_np(T_cam_obj: np.ndarray, X: np.ndarray, k4: np.ndarray):
     z = p[..., 2]
     uv = p[..., :2] / np.where(np.abs(z) > 1e-12, z, 1e-12)[..., None] * k4[:2] + k4[2:]
     return uv, z
-
-
-def _triangulate_multi(T_views: np.ndarray, x: np.ndarray) -> np.ndarray:
-    """Linear (DLT) triangulation of one point from V >= 2 views (V, 4, 4) and normalised points (V, 2)."""
-    A = np.concatenate([x[:, :1] * T_views[:, 2, :] - T_views[:, 0, :], x[:, 1:] * T_views[:, 2, :] - T_views[:, 1, :]])
-    _, _, Vt = np.linalg.svd(A)
-    Xh = Vt[-1]
-    return Xh[:3] / Xh[3] if abs(Xh[3]) > 1e-12 else np.full(3, np.nan)
 
 
 def _is_planar(X: np.ndarray) -> bool:
@@ -332,7 +324,7 @@ def _incremental(uv, obs, k4, F, poses, reg, amb, log, max_rounds=20):
             if len(vs) < 2:
                 continue
             x = _normalise(uv[vs, j], k4)
-            X = _triangulate_multi(poses[vs], x)
+            X = triangulate_dlt(poses[vs], x)
             if not np.isfinite(X).all() or _ray_angles(poses[vs], X) < np.radians(MIN_ANGLE_DEG):
                 continue
             pr, z = _project_np(poses[vs], np.broadcast_to(X, (len(vs), 1, 3)), k4)
