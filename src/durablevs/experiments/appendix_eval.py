@@ -14,8 +14,9 @@ samples of the same cell; floor = the true model's error on them):
   worst-case error over all offsets, ``min_c max_t |q_hat(t) - q(t) - c|`` (c = the midrange of the error,
   per joint; ``joint_err_minimax``). Also reported: max and RMS error after removing the mean difference
   ``c_mean`` (``joint_err_max``, ``joint_err_rms``). The test joints are expressed in the learner's
-  convention with ``c_mean`` (``q_test + c_mean``); the strict ``q_test - q(0)`` is reported too. Target: test error <= 1.2 x floor. "oracle" is the joint error of the same estimator
-  with the *true* model held fixed (joints only): the information limit of the data.
+  convention with ``c_mean`` (``q_test + c_mean``); the strict ``q_test - q(0)`` is reported too. Target:
+  test error <= 1.2 x floor. "oracle" is the joint error of the same estimator with the *true* model held
+  fixed (joints only): the information limit of the data.
 * ``redundancy``: a UR5 cell (8 inverse-kinematics branches per image), true model, a random walk of
   ``--track-samples`` samples with unknown start: ``redundancy.track_joints`` with all branches of the first
   image as hypotheses, and with only two (the true one and the nearest other: the two-branch case). A

@@ -102,8 +102,9 @@ def time_call(fn: Callable[[int], object], repeats: int, warmup: int = 3) -> dic
 
 def speed_probe(repeats: int = 20000) -> float:
     """Machine speed probe: microseconds per small numpy product ((12, 3) @ (3, 3)), best of 5 chunks; the
-    per-call overhead that dominates the single-query rows. On this shared VM it switches between about 1.0 and
-    1.9 us, at times within seconds; the bench records it before and after so that runs can be compared."""
+    per-call overhead that dominates the single-query rows. On this shared VM it switches between about 0.8 and
+    2 us (2.4 at worst), at times within seconds; the bench records it before and after so that runs can be
+    compared."""
     a, b = np.ones((12, 3)), np.ones((3, 3))
     best = float("inf")
     for _ in range(5):
@@ -119,7 +120,7 @@ def _probe_text(setup: dict) -> str:
     if not p:
         return ""
     return (f" Machine speed during the run: a (12, 3) @ (3, 3) numpy product took {p['before']:.2f} us before and "
-            f"{p['after']:.2f} us after (`speed_probe`; on this shared VM it switches between about 1.0 and 1.9 us, at "
+            f"{p['after']:.2f} us after (`speed_probe`; on this shared VM it switches between about 0.8 and 2 us, at "
             "times within seconds, and the single-query rows move with it).")
 
 
