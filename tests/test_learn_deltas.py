@@ -5,8 +5,9 @@ import torch
 from durablevs.data import Dataset
 from durablevs.errors import DVSError
 from durablevs.learn import error_stats, learn
-from durablevs.learn_deltas import (JOINT_CONVENTION, action_weight, chain_lm, integrate_actions, prefix_length,
-                                    stage_d)
+from durablevs.learn_deltas import (JOINT_CONVENTION, REWEIGHT_TOL, action_weight, chain_lm, integrate_actions,
+                                    prefix_length, stage_d, structure_candidates)
+from durablevs.learn import dh_free_mask
 from durablevs.redundancy import image_branches, track_joints
 from durablevs.sim.synthetic import make_cell
 from durablevs.sim.walk import walk_dataset
@@ -99,7 +100,48 @@ def test_learning_from_actions_recovers_joints_and_model(walk):
     te = cell.dataset(60, 9, 0.4)
     floor = error_stats(cell.true_model().predict_np(te.joints), te.pixels)["mean"]
     assert error_stats(res.model.predict_np(te.joints + c), te.pixels)["mean"] / floor < 1.3
-    assert 0.3 < res.model.meta["noise_sigma_px"] < 0.5
+    # the pixel noise (0.4 px) is estimated from the solution, and lambda is the one that estimate gives
+    sigma, w = res.model.meta["noise_sigma_px"], res.model.meta["action_weight_px_per_rad"]
+    assert abs(sigma - 0.4) < 0.03
+    assert abs(action_weight(sigma, 0.002) / w - 1) <= REWEIGHT_TOL
+    # the UR5's structure (twists 0 / +-90 deg, zero lengths) is found and held exactly
+    st = res.model.meta["kinematic_structure"]
+    assert st["snapped"] and st["delta_chi2"] <= st["limit"]
+    alpha = res.model.params().dh[:-1, 3].numpy()
+    assert np.abs(alpha - np.round(alpha / (np.pi / 2)) * np.pi / 2).max() == 0.0
+
+
+def test_structure_candidates():
+    n = 4
+    dh = torch.tensor([[0.0, 0.0, 0.004, np.pi / 2 + 0.01],   # a ~ 0 and a near-right twist: both candidates
+                       [0.3, 0.3, 0.2, -np.pi / 2 - 0.2],     # 11 deg off: not a candidate; d, a too long
+                       [0.1, -0.01, 0.5, 0.03],              # d ~ 0, twist ~ 0
+                       [0.2, 0.001, 0.001, 0.02]], dtype=torch.float64)  # the gauge row: never touched
+    out, snapped = structure_candidates(dh, dh_free_mask(n))
+    assert snapped.tolist() == [[False, False, True, True], [False, False, False, False],
+                                [False, True, False, True], [False, False, False, False]]
+    assert out[0, 3] == np.pi / 2 and out[0, 2] == 0 and out[2, 1] == 0 and out[2, 3] == 0
+    assert torch.equal(out[~snapped], dh[~snapped])
+    out2, snapped2 = structure_candidates(dh, dh_free_mask(n), lengths=False)
+    assert snapped2[:, 1:3].sum() == 0 and snapped2[:, 3].tolist() == [True, False, True, False]
+
+
+def test_a_structure_the_data_contradict_is_not_held():
+    """A UR5 whose second twist is 3 deg off 90 (a candidate, but wrong): the likelihood-ratio test rejects the
+    snapped structure, and the learned twist stays near the true value."""
+    import dataclasses
+
+    cell = make_cell("ur5", 2, 0)
+    dh = cell.robot.dh.copy()
+    dh[1, 3] += np.radians(3.0)
+    cell.robot = dataclasses.replace(cell.robot, dh=dh)
+    ds = walk_dataset(cell, 60, 3, 0.4, 0.002)
+    res = learn(ds)
+    st = res.model.meta["kinematic_structure"]
+    assert not st["snapped"] and all(t["delta_chi2"] > t["limit"] for t in st["tried"])
+    # ...where the true one would have been kept (the fixture's cell): see the test above
+    learned = res.model.params().dh[:, 3].numpy()
+    assert np.abs(np.abs(learned[1]) - np.abs(dh[1, 3])) < np.radians(1.0)
 
 
 def test_learning_from_actions_checks_its_input(walk):
@@ -126,6 +168,37 @@ def test_the_first_image_has_several_exact_branches(track_case):
     assert len(B) >= 2
     d = np.abs((B - q[0] + np.pi) % (2 * np.pi) - np.pi).max(1)
     assert d.min() < 0.05 and np.sort(d)[1] > 0.5  # the truth, and a genuinely different branch
+
+
+def test_solve_ik_numpy_equals_torch(track_case):
+    """The batched numpy MAP inverse kinematics against the generic torch solver: same minimiser and costs."""
+    from durablevs.redundancy import solve_ik
+
+    cell, ds = track_case
+    q = ds.extra["true_joints"]
+    rng = np.random.default_rng(4)
+    starts = q[2] + rng.normal(0, 0.02, (3, 6))
+    prior = q[2] + rng.normal(0, 0.004, (3, 6))  # three hypotheses near the truth, each with its own prior
+    out = {m: solve_ik(cell.true_model(), ds.pixels[2], starts, prior, 150.0, max_iter=50, ftol=1e-12, method=m)
+           for m in ("numpy", "torch")}
+    np.testing.assert_allclose(out["numpy"][0], out["torch"][0], atol=1e-6)
+    for i in (1, 2):
+        np.testing.assert_allclose(out["numpy"][i], out["torch"][i], rtol=1e-5)
+    with pytest.raises(DVSError, match="method"):
+        solve_ik(cell.true_model(), ds.pixels[2], starts, method="jax")
+
+
+def test_image_branches_draws_starts_until_no_new_branch_appears():
+    """One marker in one camera: the planar-pose ambiguity doubles the UR5's 8 branches; one batch of 64
+    random starts misses some, the batches that follow (until one adds nothing) find more."""
+    cell = make_cell("ur5", 1, 0)
+    ds = walk_dataset(cell, 3, 2, 0.4, 0.002)
+    assert np.isfinite(ds.pixels[0]).all(-1).sum() == 4
+    one, _ = image_branches(cell.true_model(), ds.pixels[0], 64, 0, pixel_noise=0.4, max_starts=64)
+    many, _ = image_branches(cell.true_model(), ds.pixels[0], 64, 0, pixel_noise=0.4)
+    assert len(many) > len(one) >= 8
+    wrapped = (many - ds.extra["true_joints"][0] + np.pi) % (2 * np.pi) - np.pi
+    assert np.abs(wrapped).max(1).min() < 0.15  # one marker pins the pose to ~0.07 rad at 0.4 px
 
 
 def test_track_joints_follows_the_branch_the_actions_agree_with(track_case):

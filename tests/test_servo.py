@@ -165,6 +165,31 @@ def test_dvs_infer_cli(tmp_path, cell, targets, capsys):
     assert "pixels" in err and "(T, 2, 12, 2)" in err and err.count("\n") == 1
 
 
+def test_dvs_infer_cli_tracks_a_sequence_with_actions(tmp_path, capsys):
+    """No encoders: with 'actions' in TARGETS the sequence is tracked and stays on the true IK branch, where
+    solving each image alone (--per-image) picks whichever of the 8 branches fits best."""
+    from durablevs.sim.walk import walk_dataset
+
+    cell = make_cell("ur5", 2, 1)
+    ds = walk_dataset(cell, 12, 11, 0.4, 0.002)
+    q_true = ds.extra["true_joints"]
+    mf, tf, out = tmp_path / "model.json", tmp_path / "seq.npz", tmp_path / "joints.npz"
+    save_model(cell.true_model(), str(mf))
+    save_npz(str(tf), pixels=ds.pixels, actions=ds.actions)
+    assert main(["infer", str(mf), str(tf), "--out", str(out), "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    z = np.load(out)
+    assert info["mode"] == "tracked" and z["joints"].shape == (12, 6)
+    assert np.abs(z["joints"] - q_true).max() < 0.05 and info["residual_px"]["max"] < 2.0
+    assert main(["infer", str(mf), str(tf), "--out", str(out), "--per-image", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["mode"] == "per-image"
+    wrapped = (np.load(out)["joints"] - q_true + np.pi) % (2 * np.pi) - np.pi
+    assert (np.abs(wrapped).max(1) > 0.05).any()  # some image is explained by another branch
+    save_npz(str(tf), pixels=ds.pixels, actions=ds.actions[:, :5])
+    assert main(["infer", str(mf), str(tf), "--out", str(out)]) == 2
+    assert "actions" in capsys.readouterr().err
+
+
 def test_servo_eval_cli(tmp_path, cell, capsys):
     mf = tmp_path / "model.json"
     save_model(cell.true_model(), str(mf))

@@ -933,9 +933,10 @@ def joints_from_pose(model, T_world_ee, q0=None, limits=None, *, n_starts: int =
 
 
 def _image_solve(A: ModelArrays, tgt: np.ndarray, w: np.ndarray, q0: np.ndarray, lo, hi, max_iter: int,
-                 reg: float, robust=None, tgt0=None):
+                 reg: float, robust=None, tgt0=None, x_ref=None):
     """tgt (B, c, m, 2) (NaN allowed; ``tgt0`` = it with NaN -> 0 if at hand), w (B, c, m), q0 (B, n)
-    -> q (B, n), RMS px (B,), iterations (B,)."""
+    -> q (B, n), RMS px (B,), iterations (B,). ``reg`` (px^2 / rad^2) adds reg |q - x_ref|^2 (x_ref (B, n),
+    default q0): a Gaussian prior on the joints."""
     B, n = q0.shape
     ev = _Img(A, np.nan_to_num(tgt) if tgt0 is None else tgt0, w)
 
@@ -947,7 +948,7 @@ def _image_solve(A: ModelArrays, tgt: np.ndarray, w: np.ndarray, q0: np.ndarray,
     def jac(q, cache):
         return ev.jac(cache[1], _joint_xiT(cache[0]))
 
-    x_ref = q0.copy() if reg else None
+    x_ref = (q0 if x_ref is None else np.asarray(x_ref, dtype=np.float64)).copy() if reg else None
     if robust is None:
         q, r, _, it = _lm(res, jac, q0, _add, lo=lo, hi=hi, x_ref=x_ref, reg=reg, max_iter=max_iter)
         return q, _rms(r, w), it

@@ -325,8 +325,12 @@ def error_stats(pred: np.ndarray, pixels: np.ndarray) -> dict:
 def learn(ds: Dataset, method: str = "dvs", seed: int = 0, log: Callable[[str], None] | None = None,
           robust: str = "huber", robust_scale: float = 3.0, max_iter: int = 100,
           intrinsics_prior: tuple[float, float] = (0.03, 0.02), marker_prior: float | None = 400.0,
-          lbfgs_max_iter: int = 5000) -> LearnResult:
-    """Learn a DVSModel from a dataset with ``joints`` (T, n) and ``pixels`` (T, c, m, 2)."""
+          lbfgs_max_iter: int = 5000, **from_actions) -> LearnResult:
+    """Learn a DVSModel from a dataset with ``joints`` (T, n) and ``pixels`` (T, c, m, 2).
+
+    A dataset with ``actions`` (T-1, n) and no joints goes to ``learn_deltas.learn_from_actions``;
+    ``from_actions`` are its own options (``action_noise``, ``pixel_noise``, ``prefix``, ``snap_structure``).
+    """
     if method not in METHODS:
         raise DVSError(f"unknown method {method!r}; expected one of {', '.join(METHODS)}")
     if ds.joints is None:
@@ -336,7 +340,11 @@ def learn(ds: Dataset, method: str = "dvs", seed: int = 0, log: Callable[[str], 
             from .learn_deltas import learn_from_actions
         except ModuleNotFoundError:
             raise DVSError("learning from 'actions' alone (no 'joints') is not available in this build") from None
-        return learn_from_actions(ds, method=method, seed=seed, log=log, robust=robust, robust_scale=robust_scale)
+        return learn_from_actions(ds, method=method, seed=seed, log=log, robust=robust, robust_scale=robust_scale,
+                                  **from_actions)
+    if from_actions:
+        raise DVSError(f"options {', '.join(sorted(from_actions))} apply only when learning from 'actions' "
+                       "(the dataset has 'joints')")
     log = log or (lambda s: None)
     torch.manual_seed(seed)
     rk = RobustKernel(robust, robust_scale)

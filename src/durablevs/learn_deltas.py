@@ -30,7 +30,18 @@ Procedure:
 3. refine joints and model jointly on the prefix (stage d, below);
 4. while samples remain: integrate the actions from the last refined joints over the next chunk (of the
    prefix's length, so the drift is again bounded), and refine everything so far jointly;
-5. re-estimate ``sigma_pixel`` from the residuals, and refine once more if lambda changed by > 25 %.
+5. re-estimate ``sigma_pixel`` from the residuals (:func:`chain_pixel_sigma`) and refine again with the new
+   lambda, until lambda settles (``sqrt(lambda)`` within ``REWEIGHT_TOL``, at most ``MAX_REWEIGHTS`` rounds).
+   The first estimate comes from the prefix fit on *integrated* joints, whose drift inflates it (several px
+   for 0.4 px of noise), so one round is not enough: on 100-sample iiwa7 walks a single round left
+   ``sqrt(lambda)`` up to 1.5x too large;
+6. **kinematic structure** (``snap_structure``): industrial arms are built with consecutive joint axes
+   parallel or perpendicular and many link offsets / lengths zero. Twists within ``SNAP_ALPHA`` of a multiple
+   of 90 deg and d, a within ``SNAP_LENGTH`` of 0 are held there and everything is re-solved; the result is
+   kept if the cost rose by no more than a chi-square test allows (:func:`_snap_structure`), else the twists
+   alone are tried, else nothing is held (the report is ``model.meta["kinematic_structure"]``). With the
+   joints unknown the model otherwise spends its freedom on the action noise: on the iiwa7 (15 entries held)
+   the test error drops from 1.11x to 1.07x the floor (median, 0.4 px) and from 1.20x to 1.12x (0.26 px).
 
 Stage d is a Levenberg-Marquardt problem (:func:`chain_lm`) whose free variables are the model's (as in
 stage c: DH table, features, intrinsics, camera poses; same gauge terms and priors) and the joints
@@ -64,6 +75,11 @@ from .model import GAUGE, DVSModel, Params, predict
 from .solvers import RobustKernel, Var
 
 DEFAULT_ACTION_NOISE = 0.002  # rad, per joint and action
+REWEIGHT_TOL = 0.05  # relative change of sqrt(lambda) at which the re-weighting stops
+MAX_REWEIGHTS = 4
+SNAP_ALPHA = math.radians(5.0)  # a learned twist this close to a multiple of 90 deg is a structure candidate
+SNAP_LENGTH = 0.02  # model units (|camera 0 centre| = 1, ~2-3 cm in a 1-1.5 m cell): a d or a this small, too
+SNAP_LEVEL = 0.99  # the likelihood-ratio test that accepts the snapped structure
 DRIFT_TOL = 0.02  # rad: integration drift (one sigma) accepted at the end of the prefix / of each chunk
 MIN_PREFIX = 20
 JOINT_CONVENTION = "j(0) = 0: joints are relative to the first training sample's configuration"
@@ -96,6 +112,21 @@ def pixel_sigma(model: DVSModel, q: np.ndarray, pixels: np.ndarray, extra_dof: i
     r = (pred - pixels)[obs]
     dof = max(1, 2 * int(obs.sum()) - (model.num_parameters() - 13) - extra_dof)
     return float(np.sqrt(np.nansum(r ** 2) / dof))
+
+
+def chain_pixel_sigma(model: DVSModel, q: np.ndarray, pixels: np.ndarray, actions: np.ndarray,
+                      action_noise: float, held: int = 0) -> float:
+    """sigma_pixel of a stage-d solution: q (T, n) the solved joints, actions (T-1, n).
+
+    With lambda = (sigma_pixel / sigma_action)^2 the whole stage-d cost divided by sigma_pixel^2 is a chi-square
+    with (pixel rows + penalty rows - unknowns) degrees of freedom. The (T-1) n free joints and the (T-1) n
+    penalty rows cancel, so ``sum r_pixel^2 / sigma^2 + sum r_action^2 / sigma_action^2 = 2 n_obs - p_model``,
+    i.e. the pixel residuals carry ``2 n_obs - p_model - sum r_action^2 / sigma_action^2`` of them. Counting
+    only the model's parameters (``pixel_sigma`` alone) under-estimates sigma_pixel by ~5 % at T = 100.
+    ``held``: model parameters held fixed beyond the gauge (a snapped kinematic structure).
+    """
+    r_a = np.diff(q, axis=0) - actions[: q.shape[0] - 1]
+    return pixel_sigma(model, q, pixels, extra_dof=int(round(float((r_a ** 2).sum()) / action_noise ** 2)) - held)
 
 
 @dataclass
@@ -222,11 +253,13 @@ def chain_lm(residual_fn, globals_: dict[str, Var], q: torch.Tensor, actions: to
 
 
 def stage_d(q: np.ndarray, actions: np.ndarray, ds: Dataset, P: Params, weight: float, robust: RobustKernel,
-            max_iter: int = 100, k_prior=None, free_model: bool = True, marker_prior: float | None = None):
+            max_iter: int = 100, k_prior=None, free_model: bool = True, marker_prior: float | None = None,
+            dh_free: torch.Tensor | None = None):
     """Joints j(1..T-1) and (if free_model) the model jointly; j(0) is held (the offset gauge).
 
     q (T, n) starting joints, actions (T-1, n), weight = sqrt(lambda) (px / rad); k_prior, marker_prior as in
-    ``learn.stage_c``. Returns (ChainResult, Params, q (T, n)).
+    ``learn.stage_c``; dh_free (n, 4) bool: the DH entries to free (default ``learn.dh_free_mask``: all but the
+    gauge). Returns (ChainResult, Params, q (T, n)).
     """
     uv, obs = _tensors(ds)
     Tn, n = q.shape
@@ -234,7 +267,7 @@ def stage_d(q: np.ndarray, actions: np.ndarray, ds: Dataset, P: Params, weight: 
     gl = {}
     if free_model:
         gl = {
-            "dh": Var(P.dh.clone(), free=dh_free_mask(n)),
+            "dh": Var(P.dh.clone(), free=dh_free_mask(n) if dh_free is None else dh_free),
             "p_ee": Var(P.p_ee.clone()),
             "K": Var(P.K.clone()),
             "T_cam_world": Var(P.T_cam_world.clone(), "se3_left"),
@@ -266,15 +299,33 @@ def stage_d(q: np.ndarray, actions: np.ndarray, ds: Dataset, P: Params, weight: 
     return out, P2, out.q.numpy().copy()
 
 
+def structure_candidates(dh: torch.Tensor, free: torch.Tensor, alpha_tol: float = SNAP_ALPHA,
+                         length_tol: float = SNAP_LENGTH, lengths: bool = True):
+    """The kinematic structure a learned DH table (n, 4) suggests: twists within ``alpha_tol`` of a multiple of
+    90 deg and (``lengths``) link offsets / lengths d, a within ``length_tol`` (model units) of 0, among the
+    ``free`` (n, 4) entries. Returns (dh (n, 4) with those entries set exactly, snapped (n, 4) bool)."""
+    dh = dh.clone()
+    snapped = torch.zeros_like(free)
+    right = math.pi / 2
+    alpha_near = torch.round(dh[:, 3] / right) * right
+    snapped[:, 3] = free[:, 3] & ((dh[:, 3] - alpha_near).abs() < alpha_tol)
+    if lengths:
+        snapped[:, 1:3] = free[:, 1:3] & (dh[:, 1:3].abs() < length_tol)
+    dh[:, 3] = torch.where(snapped[:, 3], alpha_near, dh[:, 3])
+    dh[:, 1:3] = torch.where(snapped[:, 1:3], torch.zeros_like(dh[:, 1:3]), dh[:, 1:3])
+    return dh, snapped
+
+
 def learn_from_actions(ds: Dataset, method: str = "dvs", seed: int = 0, log: Callable[[str], None] | None = None,
                        robust: str = "huber", robust_scale: float = 3.0, action_noise: float = DEFAULT_ACTION_NOISE,
                        pixel_noise: float | None = None, prefix: int | None = None, max_iter: int = 100,
                        intrinsics_prior: tuple[float, float] | None = (0.03, 0.02),
-                       marker_prior: float | None = 400.0) -> LearnResult:
+                       marker_prior: float | None = 400.0, snap_structure: bool = True) -> LearnResult:
     """Learn a DVSModel and the joints from ``actions`` (T-1, n) and ``pixels`` (T, c, m, 2).
 
     Returns a LearnResult whose ``joints`` (T, n) are the inferred joints in the j(0) = 0 convention (see
-    the module docstring); the model expects joints in that convention.
+    the module docstring); the model expects joints in that convention. ``snap_structure``: step 6 of the
+    procedure (twists of 0 / 90 / 180 deg and zero link lengths, kept only when the data accept them).
     """
     log = log or (lambda s: None)
     if ds.actions is None or ds.pixels is None:
@@ -305,42 +356,87 @@ def learn_from_actions(ds: Dataset, method: str = "dvs", seed: int = 0, log: Cal
     w = action_weight(sig, action_noise)
     kp_full = intrinsics_prior_weights(ds, *intrinsics_prior) if intrinsics_prior else None
 
-    def run_d(upto, q_start, P, w, label):
+    def run_d(upto, q_start, P, w, label, dh_free=None):
         t = time.perf_counter()
         part = Dataset(q_start[:upto], ds.pixels[:upto], ds.image_size, ds.intrinsics, None, {})
-        out, P, q_new = stage_d(q_start[:upto], actions, part, P, w, rk, max_iter, kp_full, marker_prior=marker_prior)
+        out, P, q_new = stage_d(q_start[:upto], actions, part, P, w, rk, max_iter, kp_full, marker_prior=marker_prior,
+                                dh_free=dh_free)
         stages.append({"stage": label, "cost": out.cost, "initial_cost": out.initial_cost, "iterations": out.iterations,
                        "seconds": time.perf_counter() - t, "stop": out.reason})
         log(f"stage {label}: cost {out.initial_cost:.4g} -> {out.cost:.4g} in {out.iterations} iterations "
             f"({time.perf_counter() - t:.2f} s, {out.reason}); lambda^(1/2) = {w:.3g} px/rad")
-        return P, q_new
+        return P, q_new, out.cost
 
-    P, qk = run_d(k, q, P, w, f"d (joints + model, samples 0-{k - 1})")
+    P, qk, _ = run_d(k, q, P, w, f"d (joints + model, samples 0-{k - 1})")
     q = q.copy()
     q[:k] = qk
     done = k
     while done < Tn:
         nxt = min(Tn, done + k)
         q[done:nxt] = integrate_actions(actions[done - 1: nxt - 1], q[done - 1])[1:]
-        P, qn = run_d(nxt, q, P, w, f"d (joints + model, samples 0-{nxt - 1})")
+        P, qn, _ = run_d(nxt, q, P, w, f"d (joints + model, samples 0-{nxt - 1})")
         q[:nxt] = qn
         done = nxt
     if pixel_noise is None:
-        model = DVSModel.from_params(P, gauge=GAUGE, image_size=ds.image_size)
-        sig2 = pixel_sigma(model, q, ds.pixels)
-        w2 = action_weight(sig2, action_noise)
-        log(f"  pixel noise re-estimated: {sig:.3f} -> {sig2:.3f} px")
-        if abs(w2 / w - 1) > 0.25:
+        for _ in range(MAX_REWEIGHTS):
+            model = DVSModel.from_params(P, gauge=GAUGE, image_size=ds.image_size)
+            sig2 = chain_pixel_sigma(model, q, ds.pixels, actions, action_noise)
+            w2 = action_weight(sig2, action_noise)
+            log(f"  pixel noise re-estimated: {sig:.3f} -> {sig2:.3f} px")
+            sig = sig2
+            if abs(w2 / w - 1) <= REWEIGHT_TOL:
+                break
             w = w2
-            P, q = run_d(Tn, q, P, w, "d (joints + model, re-weighted)")
+            P, q, _ = run_d(Tn, q, P, w, "d (joints + model, re-weighted)")
+    structure, held = {"snapped": False}, 0
+    if snap_structure:
+        P, q, structure = _snap_structure(P, q, stages[-1]["cost"], sig, w, run_d, Tn, stages, log)
+        held = structure.get("held", 0)
     model = DVSModel.from_params(P, gauge=GAUGE, image_size=ds.image_size)
     pred = model.predict_np(q)
     err = error_stats(pred, ds.pixels)
-    sigma = pixel_sigma(model, q, ds.pixels)
+    sigma = chain_pixel_sigma(model, q, ds.pixels, actions, action_noise, held)
     secs = time.perf_counter() - t0
     model.meta = {"method": method, "seed": seed, "train_samples": int(Tn), "train_error": err, "noise_sigma_px": sigma,
                   "seconds": secs, "stages": stages, "joints_from": "actions", "joint_convention": JOINT_CONVENTION,
-                  "action_noise_rad": float(action_noise), "action_weight_px_per_rad": float(w), "prefix": int(k)}
+                  "action_noise_rad": float(action_noise), "action_weight_px_per_rad": float(w), "prefix": int(k),
+                  "kinematic_structure": structure}
     log(f"learned from actions in {secs:.2f} s: train error mean {err['mean']:.3f} px, median {err['median']:.3f}; "
         f"noise sigma {sigma:.3f} px")
     return LearnResult(model, stages, secs, err, joints=q)
+
+
+def _snap_structure(P: Params, q: np.ndarray, cost: float, sigma: float, w: float, run_d, Tn: int, stages: list,
+                    log):
+    """Step 6: hold the structure candidates (:func:`structure_candidates`) at their exact values, re-solve, and
+    keep the result if the cost rose by no more than the ``SNAP_LEVEL`` quantile of chi-square with one degree
+    of freedom per held entry (a likelihood-ratio test, costs in units of sigma_pixel^2); if all candidates
+    fail the test, the twists alone are tried. ``cost``: stage d's cost at (P, q) with weight w; run_d, stages
+    as in ``learn_from_actions`` (each try is a stage, marked ``kept``). Returns (P, q, report)."""
+    from scipy.stats import chi2
+
+    n = P.dh.shape[0]
+    free = dh_free_mask(n)
+    tried = []
+    for lengths in (True, False):
+        dh, snapped = structure_candidates(P.dh, free, lengths=lengths)
+        k = int(snapped.sum())
+        if k == 0 or (tried and k == tried[-1]["held"]):
+            continue
+        P_s = Params(P.T_world_base, dh, P.p_ee, P.K, P.T_cam_world)
+        P2, q2, cost2 = run_d(Tn, q, P_s, w, "d (snapped kinematic structure)", dh_free=free & ~snapped)
+        d_chi2 = (cost2 - cost) / sigma ** 2
+        limit = float(chi2.ppf(SNAP_LEVEL, k))
+        rep = {"held": k, "delta_chi2": float(d_chi2), "limit": limit,
+               "twists": [int(i) for i in torch.nonzero(snapped[:, 3]).reshape(-1)],
+               "zero_d": [int(i) for i in torch.nonzero(snapped[:, 1]).reshape(-1)],
+               "zero_a": [int(i) for i in torch.nonzero(snapped[:, 2]).reshape(-1)]}
+        tried.append(rep)
+        ok = d_chi2 <= limit
+        stages[-1]["kept"] = bool(ok)
+        log(f"  kinematic structure: {k} DH entries held ({len(rep['twists'])} twists at multiples of 90 deg, "
+            f"{len(rep['zero_d']) + len(rep['zero_a'])} lengths at 0): cost +{d_chi2:.1f} sigma^2 "
+            f"(limit {limit:.1f}) -> {'kept' if ok else 'rejected'}")
+        if ok:
+            return P2, q2, {"snapped": True, **rep, "tried": len(tried)}
+    return P, q, {"snapped": False, "tried": tried}

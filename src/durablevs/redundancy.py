@@ -17,7 +17,8 @@ backtracking):
   inverse kinematics from ``n_starts`` random starts in [-pi, pi]^n (the branches);
 * t -> t+1: every hypothesis h is propagated to ``h + a(t)`` and corrected on image t+1 by a MAP inverse
   kinematics: min over q of |pixel residual|^2 + (sigma_pixel / sigma_action)^2 |q - h - a(t)|^2
-  (``solvers.levenberg_marquardt``, the hypotheses as independent blocks); its cost, in units of
+  (:func:`solve_ik`: ``infer``'s batched numpy Levenberg-Marquardt over all hypotheses at once, or the generic
+  torch solver); its cost, in units of
   sigma_pixel^2, is added to the hypothesis' path cost;
 * hypotheses closer than ``merge_tol`` rad are merged (the cheaper survives), those more than ``prune``
   above the best are dropped, at most ``beam`` are kept (all of the first image's branches start: they
@@ -58,16 +59,26 @@ def _arrays(model: DVSModel):
     return P.T_world_base, P.dh, P.p_ee, P.K, P.T_cam_world
 
 
-def solve_ik(model: DVSModel, uv: np.ndarray, starts: np.ndarray, prior: np.ndarray | None = None,
-             prior_weight: float = 0.0, robust: RobustKernel | None = None, max_iter: int = 30, ftol: float = 1e-7):
+def solve_ik(model, uv: np.ndarray, starts: np.ndarray, prior: np.ndarray | None = None,
+             prior_weight: float = 0.0, robust: RobustKernel | None = None, max_iter: int = 30, ftol: float = 1e-7,
+             method: str = "numpy"):
     """Joints explaining one image from S starts, independently. uv (c, m, 2) with NaN, starts (S, n).
 
     prior (S, n) and prior_weight (px / rad): adds prior_weight * (q - prior) to each candidate's residual
     (MAP with a Gaussian prior). Returns (q (S, n), pixel SSE (S,), prior SSE (S,), observed coordinates).
+    model: DVSModel, or ``infer.prepare(model)`` for method "numpy". method: "numpy" (``infer``'s batched
+    Levenberg-Marquardt, Huber by reweighting; the default, ~100x faster) or "torch" (the generic
+    ``solvers.levenberg_marquardt`` with the hypotheses as blocks).
     """
-    Tb, dh, p_ee, K, Tc = _arrays(model)
+    starts = np.asarray(starts, dtype=np.float64)
     S, n = starts.shape
     obs1 = np.isfinite(uv).all(-1)
+    rk = robust or RobustKernel("huber", 3.0)
+    if method == "numpy":
+        return _solve_ik_np(model, uv, obs1, starts, prior, prior_weight, rk, max_iter)
+    if method != "torch":
+        raise DVSError(f"unknown inverse-kinematics method {method!r}; expected numpy or torch")
+    Tb, dh, p_ee, K, Tc = _arrays(model)
     tgt = torch.as_tensor(np.nan_to_num(uv))[None].expand(S, *uv.shape)
     ob = torch.as_tensor(obs1.astype(np.float64))[None].expand(S, *obs1.shape)
     pr = None if prior is None or prior_weight <= 0 else torch.as_tensor(np.asarray(prior, dtype=np.float64))
@@ -83,8 +94,8 @@ def solve_ik(model: DVSModel, uv: np.ndarray, starts: np.ndarray, prior: np.ndar
             r = torch.cat([r, rp], 1)
         return r, None
 
-    blocks = {"q": Var(torch.as_tensor(np.asarray(starts, dtype=np.float64)).clone())}
-    levenberg_marquardt(res, {}, blocks, robust=robust or RobustKernel("huber", 3.0), max_iter=max_iter, ftol=ftol)
+    blocks = {"q": Var(torch.as_tensor(starts).clone())}
+    levenberg_marquardt(res, {}, blocks, robust=rk, max_iter=max_iter, ftol=ftol)
     q = blocks["q"].value
     with torch.no_grad():
         uvp, front, depth = predict(q, Tb, dh, p_ee, K, Tc)
@@ -92,6 +103,27 @@ def solve_ik(model: DVSModel, uv: np.ndarray, starts: np.ndarray, prior: np.ndar
         sse = (r * r).sum(1).numpy()
         psse = np.zeros(S) if pr is None else ((prior_weight * (q - pr)) ** 2).sum(1).numpy()
     return q.numpy().copy(), sse, psse, 2 * int(obs1.sum())
+
+
+def _solve_ik_np(model, uv, obs1, starts, prior, prior_weight, rk: RobustKernel, max_iter: int):
+    """``solve_ik`` on ``infer``'s numpy kernels (same cost, same return)."""
+    from . import infer
+
+    A = model if isinstance(model, infer.ModelArrays) else infer.prepare(model)
+    S = starts.shape[0]
+    if rk.kind not in ("huber", "l2"):
+        raise DVSError(f"solve_ik (numpy) supports the huber and l2 kernels, not {rk.kind!r}; use method='torch'")
+    tgt0 = np.broadcast_to(np.where(obs1[..., None], uv, 0.0), (S,) + uv.shape)
+    w = np.broadcast_to(obs1.astype(np.float64), (S,) + obs1.shape)
+    use_prior = prior is not None and prior_weight > 0
+    reg = float(prior_weight) ** 2 if use_prior else 0.0
+    q, _, _ = infer._image_solve(A, tgt0, w, starts, None, None, max_iter, reg,
+                                 rk.scale if rk.kind == "huber" else None, tgt0,
+                                 x_ref=np.asarray(prior, dtype=np.float64) if use_prior else None)
+    r, _ = infer._Img(A, tgt0, w).res(infer._frames(A, q)[-1])
+    sse = (r * r).sum(-1)
+    psse = (reg * ((q - prior) ** 2).sum(-1)) if use_prior else np.zeros(S)
+    return q, sse, psse, 2 * int(obs1.sum())
 
 
 def _merge(q: np.ndarray, cost: np.ndarray, tol: float):
@@ -103,34 +135,57 @@ def _merge(q: np.ndarray, cost: np.ndarray, tol: float):
     return np.array(keep, dtype=int)
 
 
-def image_branches(model: DVSModel, uv: np.ndarray, n_starts: int = 32, seed: int = 0, merge_tol: float = 0.05,
-                   pixel_noise: float = 0.5, tol_sigma: float = 3.0, robust: RobustKernel | None = None):
+def image_branches(model: DVSModel, uv: np.ndarray, n_starts: int = 64, seed: int = 0, merge_tol: float = 0.05,
+                   pixel_noise: float = 0.5, tol_sigma: float = 3.0, robust: RobustKernel | None = None,
+                   method: str = "numpy", max_starts: int = 1024):
     """Distinct joint solutions that explain one image (c, m, 2) about as well as the best one, from random
     starts in [-pi, pi]^n, wrapped into [-pi, pi) (the 2 pi copies of a solution are one branch here).
     Returns (q (B, n), pixel SSE (B,)), best first. 'About as well': SSE within ``tol_sigma`` sigma of the
-    chi-square spread, ``tol_sigma * sigma^2 * sqrt(2 k)`` for k observed coordinates."""
+    chi-square spread, ``tol_sigma * sigma^2 * sqrt(2 k)`` for k observed coordinates.
+
+    Starts come in batches of ``n_starts`` until a batch finds no new branch (at most ``max_starts``): an
+    image of one marker in one camera has the planar-pose ambiguity on top of the arm's branches (16 for a
+    UR5), and 64 starts found only 9 of them for a learned model.
+    """
     rng = np.random.default_rng(seed)
     n = model.n
-    starts = np.concatenate([np.zeros((1, n)), rng.uniform(-np.pi, np.pi, (n_starts - 1, n))])
-    q, sse, _, k = solve_ik(model, uv, starts, robust=robust, max_iter=60, ftol=1e-10)
-    q = (q + np.pi) % (2 * np.pi) - np.pi
-    ok = np.isfinite(sse) & (sse <= sse.min() + tol_sigma * pixel_noise ** 2 * np.sqrt(2 * max(k, 1)) + 1e-9)
-    q, sse = q[ok], sse[ok]
-    keep = _merge(q, sse, merge_tol)
-    return q[keep], sse[keep]
+    mm = model
+    if method == "numpy":
+        from .infer import prepare
+
+        mm = prepare(model)
+    Q, E = [], []
+    count, used, k = 0, 0, 0
+    while used < max_starts:
+        size = min(n_starts, max_starts - used)
+        starts = rng.uniform(-np.pi, np.pi, (size, n))
+        if used == 0:
+            starts[0] = 0.0
+        q, sse, _, k = solve_ik(mm, uv, starts, robust=robust, max_iter=60, ftol=1e-10, method=method)
+        used += size
+        Q.append((q + np.pi) % (2 * np.pi) - np.pi)
+        E.append(sse)
+        q, sse = np.concatenate(Q), np.concatenate(E)
+        ok = np.isfinite(sse) & (sse <= sse.min() + tol_sigma * pixel_noise ** 2 * np.sqrt(2 * max(k, 1)) + 1e-9)
+        keep = _merge(q[ok], sse[ok], merge_tol)
+        if len(keep) <= count:
+            break
+        count = len(keep)
+    return q[ok][keep], sse[ok][keep]
 
 
 def track_joints(model: DVSModel, pixels_seq: np.ndarray, actions: np.ndarray, q0: np.ndarray | None = None, *,
                  action_noise: float = DEFAULT_ACTION_NOISE, pixel_noise: float | None = None, beam: int = 16,
-                 n_starts: int = 32, merge_tol: float = 0.05, prune: float = 200.0, seed: int = 0,
-                 max_iter: int = 20, robust: RobustKernel | None = None) -> TrackResult:
+                 n_starts: int = 64, merge_tol: float = 0.05, prune: float = 200.0, seed: int = 0,
+                 max_iter: int = 20, robust: RobustKernel | None = None, method: str = "numpy") -> TrackResult:
     """Joints (T, n) for an image sequence pixels_seq (T, c, m, 2) and the actions (T-1, n) commanded between
     them, choosing among the inverse-kinematics branches the one consistent with the actions.
 
     q0: (n,) or (S, n) guesses for the first sample (each is a hypothesis, held with the action prior), or
     None: the branches of the first image from ``n_starts`` random starts. pixel_noise (px): default the
     model's learned ``meta['noise_sigma_px']`` (0.5 if absent). prune: hypotheses whose path cost exceeds the
-    best by more than this (in sigma_pixel^2) are dropped.
+    best by more than this (in sigma_pixel^2) are dropped. method: the inverse-kinematics solver of
+    :func:`solve_ik` ("numpy", the default, or "torch").
     """
     pixels_seq = np.asarray(pixels_seq, dtype=np.float64)
     if pixels_seq.ndim != 4 or pixels_seq.shape[1:] != (model.c, model.m, 2):
@@ -142,14 +197,20 @@ def track_joints(model: DVSModel, pixels_seq: np.ndarray, actions: np.ndarray, q
     sig = pixel_noise if pixel_noise is not None else float(model.meta.get("noise_sigma_px", 0.5) or 0.5)
     w = sig / action_noise
     rk = robust or RobustKernel("huber", 3.0)
+    if method == "numpy":
+        from .infer import prepare
+
+        mm = prepare(model)  # the model's arrays, once for the whole sequence
+    else:
+        mm = model
     # t = 0
     if q0 is None:
-        H, sse = image_branches(model, pixels_seq[0], n_starts, seed, merge_tol, sig, robust=rk)
+        H, sse = image_branches(model, pixels_seq[0], n_starts, seed, merge_tol, sig, robust=rk, method=method)
         cost = sse / sig ** 2
         branches = len(H)
     else:
         q0 = np.atleast_2d(np.asarray(q0, dtype=np.float64))
-        H, sse, psse, _ = solve_ik(model, pixels_seq[0], q0, q0, w, rk, max_iter)
+        H, sse, psse, _ = solve_ik(mm, pixels_seq[0], q0, q0, w, rk, max_iter, method=method)
         cost = (sse + psse) / sig ** 2
         branches = len(q0)
     order = np.argsort(cost)  # every branch of the first image survives: they are equally good explanations
@@ -161,7 +222,7 @@ def track_joints(model: DVSModel, pixels_seq: np.ndarray, actions: np.ndarray, q
         if not np.isfinite(pixels_seq[t]).any():  # nothing seen: dead reckoning
             Hn, sse, psse = pred, np.zeros(len(H)), np.zeros(len(H))
         else:
-            Hn, sse, psse, _ = solve_ik(model, pixels_seq[t], pred, pred, w, rk, max_iter)
+            Hn, sse, psse, _ = solve_ik(mm, pixels_seq[t], pred, pred, w, rk, max_iter, method=method)
         cn = cost + (sse + psse) / sig ** 2
         keep = _merge(Hn, cn, merge_tol)
         keep = keep[cn[keep] <= cn[keep].min() + prune][:beam]

@@ -46,6 +46,11 @@ def register(sub) -> None:
     p.add_argument("--intrinsics-prior", type=float, nargs=2, default=[0.03, 0.02], metavar=("FOCAL", "CENTRE"),
                    help="relative sigmas of the prior on the nominal focal lengths / principal point (0 0: off)")
     p.add_argument("--joints-out", help="write the joints used/inferred for the training samples")
+    p.add_argument("--action-noise", type=float, default=None, metavar="RAD",
+                   help="learning from actions: the controller's execution error per joint and action (default 0.002)")
+    p.add_argument("--free-structure", action="store_true",
+                   help="learning from actions: don't hold the DH twists at multiples of 90 deg and small lengths at 0, "
+                        "even where the data accept it")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_learn)
 
@@ -120,6 +125,12 @@ def cmd_learn(a) -> int:
         if ds.joints is not None:
             kw = {"marker_prior": a.marker_prior or None,
                   "intrinsics_prior": tuple(a.intrinsics_prior) if a.intrinsics_prior[0] > 0 else None}
+        else:
+            if a.action_noise is not None:
+                if not a.action_noise > 0:
+                    raise DVSError(f"--action-noise must be > 0 rad, found {a.action_noise}")
+                kw["action_noise"] = a.action_noise
+            kw["snap_structure"] = not a.free_structure
         res = learn(ds, method=method, seed=a.seed, log=_progress, robust=a.robust, robust_scale=a.robust_scale, **kw)
         save_model(res.model, a.out)
         joints = getattr(res, "joints", None)

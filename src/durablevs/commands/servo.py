@@ -35,10 +35,15 @@ def register(sub) -> None:
     p = sub.add_parser("infer", help="joints whose predicted pixels match target pixels",
                        description="Infer joints from target pixels with a learned model (NaN = don't care).")
     p.add_argument("model", help="model file (.json) from dvs learn")
-    p.add_argument("targets", help=".npz with 'pixels' (T, c, m, 2); optional 'joints' (T, n) guesses, 'limits' (n, 2)")
+    p.add_argument("targets", help=".npz with 'pixels' (T, c, m, 2); optional 'joints' (T, n) guesses, 'limits' (n, 2), "
+                                   "'actions' (T-1, n): a sequence, tracked (see --per-image)")
     p.add_argument("--out", required=True, help="output .npz with 'joints' (T, n) and 'residual' (T,)")
     p.add_argument("--n-starts", type=int, default=16, help="random starts per target without guesses (default 16)")
     p.add_argument("--seed", type=int, default=0, help="seed of the random starts")
+    p.add_argument("--per-image", action="store_true",
+                   help="with 'actions' in TARGETS: solve every image alone instead of tracking the sequence")
+    p.add_argument("--action-noise", type=float, default=0.002, metavar="RAD",
+                   help="tracking: the controller's execution error per joint and action (default 0.002)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_infer)
 
@@ -96,12 +101,27 @@ def cmd_infer(a) -> int:
     limits = ds.extra.get("limits")
     if limits is not None and limits.shape != (model.n, 2):
         raise DVSError(f"{a.targets}: key 'limits' must have shape ({model.n}, 2), found {limits.shape}")
+    track = ds.actions is not None and not a.per_image
     t0 = time.perf_counter()
-    q, res = joints_from_image(model, ds.pixels, ds.joints, limits=limits, n_starts=a.n_starts, seed=a.seed)
+    if track:  # no encoders: the IK branch the commanded actions agree with (redundancy.track_joints)
+        from ..redundancy import track_joints
+
+        if ds.actions.shape != (ds.pixels.shape[0] - 1, model.n):
+            raise DVSError(f"{a.targets}: key 'actions' must have shape (T-1, n) = ({ds.pixels.shape[0] - 1}, "
+                           f"{model.n}) for this model, found {ds.actions.shape}")
+        if not a.action_noise > 0:
+            raise DVSError(f"--action-noise must be > 0 rad, found {a.action_noise}")
+        q0 = None if ds.joints is None else ds.joints[0]
+        tr = track_joints(model, ds.pixels, ds.actions, q0, action_noise=a.action_noise, seed=a.seed)
+        seen = np.isfinite(ds.pixels).all(-1).any((1, 2))
+        q, res = tr.joints, np.where(seen, tr.pixel_rms * np.sqrt(2.0), np.nan)  # RMS point distance, as below
+    else:
+        q, res = joints_from_image(model, ds.pixels, ds.joints, limits=limits, n_starts=a.n_starts, seed=a.seed)
     secs = time.perf_counter() - t0
     save_npz(a.out, joints=q, residual=res)
     fin = res[np.isfinite(res)]
     summary = {"out": a.out, "targets": int(q.shape[0]), "warm_start": ds.joints is not None, "seconds": secs,
+               "mode": "tracked" if track else "per-image",
                "residual_px": {"median": float(np.median(fin)) if fin.size else float("nan"),
                                "p95": float(np.percentile(fin, 95)) if fin.size else float("nan"),
                                "max": float(fin.max()) if fin.size else float("nan")},
@@ -110,8 +130,8 @@ def cmd_infer(a) -> int:
         emit_json(summary)
     else:
         r = summary["residual_px"]
-        print(f"wrote {a.out}: {q.shape[0]} targets, residual median {r['median']:.3f} px, p95 {r['p95']:.3f} px "
-              f"({secs * 1e3:.1f} ms)")
+        print(f"wrote {a.out}: {q.shape[0]} targets{' (tracked with the actions)' if track else ''}, residual median "
+              f"{r['median']:.3f} px, p95 {r['p95']:.3f} px ({secs * 1e3:.1f} ms)")
     return 0
 
 

@@ -2,7 +2,7 @@
 
 ``python -m durablevs.experiments.appendix_eval [--quick] [--cells 20] [--only sfm deltas redundancy] [--json] [--out FILE]``
 
-Three experiments (pixel noise 0.4 px everywhere; test error = mean pixel error on 100 held-out random
+Three experiments (pixel noise 0.4 px everywhere unless ``--noise``; test error = mean pixel error on 100 held-out random
 samples of the same cell; floor = the true model's error on them):
 
 * ``sfm``: one camera, 50 training samples (``cell.dataset``), learning started by single-camera structure
@@ -46,10 +46,10 @@ def _floor(cell, te):
     return error_stats(cell.true_model().predict_np(te.joints), te.pixels)["mean"]
 
 
-def run_sfm_cell(robot: str, seed: int, samples: int = 50) -> dict:
+def run_sfm_cell(robot: str, seed: int, samples: int = 50, noise: float = NOISE) -> dict:
     cell = make_cell(robot, 1, seed)
-    tr = cell.dataset(samples, 1000 + seed, NOISE)
-    te = cell.dataset(100, 2000 + seed, NOISE)
+    tr = cell.dataset(samples, 1000 + seed, noise)
+    te = cell.dataset(100, 2000 + seed, noise)
     t = time.perf_counter()
     try:
         res = learn(tr, seed=seed)
@@ -72,7 +72,7 @@ def joint_errors(q_hat: np.ndarray, q_true: np.ndarray) -> dict:
             "joint_err_max": float(np.abs(e).max()), "joint_err_rms": float(np.sqrt((e ** 2).mean()))}
 
 
-def oracle_joint_error(cell, tr) -> dict:
+def oracle_joint_error(cell, tr, noise: float = NOISE, action_noise: float = 0.002) -> dict:
     """``joint_errors`` of stage d with the *true* model held fixed: joints only, j(0) started at the truth.
     What the data can tell about the joints."""
     from ..data import Dataset
@@ -82,18 +82,18 @@ def oracle_joint_error(cell, tr) -> dict:
     qt = tr.extra["true_joints"]
     ds = Dataset(qt, tr.pixels, tr.image_size, tr.intrinsics)
     q0 = integrate_actions(tr.actions, qt[0])
-    _, _, q = stage_d(q0, tr.actions, ds, cell.true_model().params(), action_weight(NOISE, 0.002),
+    _, _, q = stage_d(q0, tr.actions, ds, cell.true_model().params(), action_weight(noise, action_noise),
                       RobustKernel("huber", 3.0), 50, None, free_model=False)
     return joint_errors(q, qt)
 
 
 def run_deltas_cell(robot: str, seed: int, samples: int = 100, cameras: int = 2, action_noise: float = 0.002,
-                    oracle: bool = True) -> dict:
+                    oracle: bool = True, noise: float = NOISE) -> dict:
     from ..sim.walk import walk_dataset
 
     cell = make_cell(robot, cameras, seed)
-    tr = walk_dataset(cell, samples, 3000 + seed, NOISE, action_noise)
-    te = cell.dataset(100, 2000 + seed, NOISE)
+    tr = walk_dataset(cell, samples, 3000 + seed, noise, action_noise)
+    te = cell.dataset(100, 2000 + seed, noise)
     qt = tr.extra["true_joints"]
     fl = _floor(cell, te)
     t = time.perf_counter()
@@ -107,6 +107,7 @@ def run_deltas_cell(robot: str, seed: int, samples: int = 100, cameras: int = 2,
             "ratio": error_stats(res.model.predict_np(te.joints + c), te.pixels)["mean"] / fl,
             "ratio_j0": error_stats(res.model.predict_np(te.joints - qt[0]), te.pixels)["mean"] / fl,
             "seconds": secs,
+            "structure_held": int(res.model.meta.get("kinematic_structure", {}).get("held", 0)),
         })
     except Exception as ex:
         print(f"  deltas {robot}/{seed}: {ex}", file=sys.stderr)
@@ -114,7 +115,7 @@ def run_deltas_cell(robot: str, seed: int, samples: int = 100, cameras: int = 2,
                     "ratio": float("inf"),
                     "ratio_j0": float("inf"), "seconds": time.perf_counter() - t})
     if oracle:
-        row.update({f"oracle_{k}": v for k, v in oracle_joint_error(cell, tr).items()})
+        row.update({f"oracle_{k}": v for k, v in oracle_joint_error(cell, tr, noise, action_noise).items()})
     return row
 
 
@@ -184,6 +185,7 @@ def main(argv=None):
     ap.add_argument("--only", nargs="+", choices=["sfm", "deltas", "redundancy"], default=["sfm", "deltas", "redundancy"])
     ap.add_argument("--delta-samples", type=int, default=100)
     ap.add_argument("--delta-cameras", type=int, default=2, help="1: one camera and no encoders together")
+    ap.add_argument("--noise", type=float, default=NOISE, help=f"pixel noise of the sfm and deltas data (default {NOISE} px)")
     ap.add_argument("--track-samples", type=int, default=None, help="default 200 (--quick 100)")
     ap.add_argument("--track-cells", type=int, default=None, help="default 3 (--quick 1)")
     ap.add_argument("--track-learned", action="store_true",
@@ -203,13 +205,13 @@ def main(argv=None):
         print(msg, file=sys.stderr, flush=True)
 
     if "sfm" in a.only:
-        lines += ["### One camera, 50 samples (target: test error <= 1.1 x floor)", "",
+        lines += [f"### One camera, 50 samples, pixel noise {a.noise} px (target: test error <= 1.1 x floor)", "",
                   "| robot | cells | floor (px) | learned (px) | ratio median | ratio max | cells within 1.1x | learn time median (s) |",
                   "|---|---|---|---|---|---|---|---|"]
         for robot in a.robots:
             rs = []
             for s in range(cells):
-                r = run_sfm_cell(robot, s)
+                r = run_sfm_cell(robot, s, noise=a.noise)
                 rs.append(r)
                 progress(f"  sfm {robot} cell {s}: ratio {r['ratio']:.3f} ({r['seconds']:.1f} s)")
             rows["sfm"] += rs
@@ -223,7 +225,8 @@ def main(argv=None):
                          f"{sm['ratio_max']:.3f} | {sm['cells_within']}/{sm['cells']} | {sm['seconds_median']:.1f} |")
         lines.append("")
     if "deltas" in a.only:
-        lines += [f"### Joints from actions ({a.delta_cameras} camera(s), {a.delta_samples}-sample walk, action noise 0.002 rad)", "",
+        lines += [f"### Joints from actions ({a.delta_cameras} camera(s), {a.delta_samples}-sample walk, action noise 0.002 rad, "
+                  f"pixel noise {a.noise} px)", "",
                   "| robot | cells | joint err up to an offset (minimax): median / worst (rad) | oracle minimax median | "
                   "cells joints within 0.01 rad | joint err max, mean offset: median / worst | cells max (mean offset) "
                   "<= 0.01 | oracle max (mean offset) median | joint err RMS median (rad) | ratio median | ratio max | "
@@ -232,7 +235,7 @@ def main(argv=None):
         for robot in a.robots:
             rs = []
             for s in range(cells):
-                r = run_deltas_cell(robot, s, a.delta_samples, a.delta_cameras)
+                r = run_deltas_cell(robot, s, a.delta_samples, a.delta_cameras, noise=a.noise)
                 rs.append(r)
                 progress(f"  deltas {robot} cell {s}: ratio {r['ratio']:.3f} (q-q0 {r['ratio_j0']:.3f}), joints minimax "
                          f"{r['joint_err_minimax']:.4f} (oracle {r.get('oracle_joint_err_minimax', np.nan):.4f}), max "
