@@ -29,6 +29,20 @@ def test_gauge_fixed_learning_recovers_the_floor(ur5_cell, ur5_data, ur5_learned
     assert 0.3 < model.meta["noise_sigma_px"] < 0.5
 
 
+def test_the_kinematic_structure_step_holds_the_true_structure(ur5_cell, ur5_data, ur5_learned):
+    """Opt-in with joints: the UR5's twists (0, +-90 deg) and zero lengths are held exactly, the
+    likelihood-ratio test accepts them, and the model predicts no worse than the free one."""
+    assert "kinematic_structure" not in ur5_learned.model.meta  # off by default with joints
+    res = learn(ur5_data[0], snap_structure=True)
+    st = res.model.meta["kinematic_structure"]
+    assert st["snapped"] and st["delta_chi2"] <= st["limit"] and st["held"] >= 8
+    dh = res.model.params().dh.numpy()
+    true_alpha = ur5_cell.robot.dh[:-1, 3]
+    assert np.array_equal(np.abs(dh[:-1, 3]), np.abs(true_alpha))
+    assert res.stages[-1]["stage"].startswith("c (snapped") and res.stages[-1]["kept"]
+    assert _ratio(res.model, ur5_cell, ur5_data[1]) <= _ratio(ur5_learned.model, ur5_cell, ur5_data[1]) + 0.01
+
+
 def test_model_file_roundtrip_identical_predictions(tmp_path, ur5_data, ur5_learned):
     path = tmp_path / "m.json"
     save_model(ur5_learned.model, str(path))

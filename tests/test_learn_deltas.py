@@ -5,9 +5,9 @@ import torch
 from durablevs.data import Dataset
 from durablevs.errors import DVSError
 from durablevs.learn import error_stats, learn
+from durablevs.learn import dh_free_mask, structure_candidates
 from durablevs.learn_deltas import (JOINT_CONVENTION, REWEIGHT_TOL, action_weight, chain_lm, integrate_actions,
-                                    prefix_length, stage_d, structure_candidates)
-from durablevs.learn import dh_free_mask
+                                    prefix_length, stage_d)
 from durablevs.redundancy import image_branches, track_joints
 from durablevs.sim.synthetic import make_cell
 from durablevs.sim.walk import walk_dataset

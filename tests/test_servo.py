@@ -207,6 +207,15 @@ def test_servo_eval_cli(tmp_path, cell, capsys):
 
 
 @pytest.mark.sim
+def test_urdf_kinematics_reports_a_bad_urdf_in_one_line(tmp_path):
+    pytest.importorskip("pybullet")
+    bad = tmp_path / "robot.urdf"
+    bad.write_text("<robot name='x'><link name='a'/>")  # truncated
+    with pytest.raises(DVSError, match="could not load this URDF"):
+        sv.URDFKinematics(str(bad), "a")
+
+
+@pytest.mark.sim
 def test_urdf_kinematics_matches_the_pybullet_cell():
     pytest.importorskip("pybullet")
     from durablevs.sim.pybullet_cell import PyBulletCell

@@ -18,6 +18,7 @@ paper's L-BFGS instead of Levenberg-Marquardt, from the same initialisations).
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 from typing import Callable
@@ -58,12 +59,72 @@ class LearnResult:
     joints: np.ndarray | None = None
 
 
+SNAP_ALPHA = math.radians(5.0)  # a learned twist this close to a multiple of 90 deg is a structure candidate
+SNAP_LENGTH = 0.02  # model units (|camera 0 centre| = 1, ~2-3 cm in a 1-1.5 m cell): a d or a this small, too
+SNAP_LEVEL = 0.99  # the likelihood-ratio test that accepts the snapped structure
+
+
 def dh_free_mask(n: int) -> Tensor:
     """(n, 4) bool: gauge-fixed entries are theta_1, d_1 and the whole last row."""
     free = torch.ones(n, 4, dtype=torch.bool)
     free[0, 0] = free[0, 1] = False
     free[n - 1] = False
     return free
+
+
+def structure_candidates(dh: torch.Tensor, free: torch.Tensor, alpha_tol: float = SNAP_ALPHA,
+                         length_tol: float = SNAP_LENGTH, lengths: bool = True):
+    """The kinematic structure a learned DH table (n, 4) suggests: twists within ``alpha_tol`` of a multiple of
+    90 deg and (``lengths``) link offsets / lengths d, a within ``length_tol`` (model units) of 0, among the
+    ``free`` (n, 4) entries. Returns (dh (n, 4) with those entries set exactly, snapped (n, 4) bool)."""
+    dh = dh.clone()
+    snapped = torch.zeros_like(free)
+    right = math.pi / 2
+    alpha_near = torch.round(dh[:, 3] / right) * right
+    snapped[:, 3] = free[:, 3] & ((dh[:, 3] - alpha_near).abs() < alpha_tol)
+    if lengths:
+        snapped[:, 1:3] = free[:, 1:3] & (dh[:, 1:3].abs() < length_tol)
+    dh[:, 3] = torch.where(snapped[:, 3], alpha_near, dh[:, 3])
+    dh[:, 1:3] = torch.where(snapped[:, 1:3], torch.zeros_like(dh[:, 1:3]), dh[:, 1:3])
+    return dh, snapped
+
+
+def snap_kinematic_structure(P: Params, cost: float, sigma: float, refit, stages: list, log):
+    """Hold the kinematic structure a learned model suggests (:func:`structure_candidates`) at its exact
+    values, re-solve, and keep the result if the cost rose by no more than the ``SNAP_LEVEL`` quantile of
+    chi-square with one degree of freedom per held entry (a likelihood-ratio test, costs in units of
+    sigma_pixel^2); if all candidates fail, the twists alone are tried.
+
+    P: the learned parameters, ``cost`` their stage cost, sigma the pixel noise (px). ``refit(P_s, dh_free)``
+    re-solves from P_s with only the ``dh_free`` (n, 4) DH entries free and returns (P, extra, cost), appending
+    a stage record to ``stages`` (marked here with ``kept``). Returns (P, extra or None, report).
+    """
+    from scipy.stats import chi2
+
+    n = P.dh.shape[0]
+    free = dh_free_mask(n)
+    tried = []
+    for lengths in (True, False):
+        dh, snapped = structure_candidates(P.dh, free, lengths=lengths)
+        k = int(snapped.sum())
+        if k == 0 or (tried and k == tried[-1]["held"]):
+            continue
+        P2, extra, cost2 = refit(Params(P.T_world_base, dh, P.p_ee, P.K, P.T_cam_world), free & ~snapped)
+        d_chi2 = (cost2 - cost) / sigma ** 2
+        limit = float(chi2.ppf(SNAP_LEVEL, k))
+        rep = {"held": k, "delta_chi2": float(d_chi2), "limit": limit,
+               "twists": [int(i) for i in torch.nonzero(snapped[:, 3]).reshape(-1)],
+               "zero_d": [int(i) for i in torch.nonzero(snapped[:, 1]).reshape(-1)],
+               "zero_a": [int(i) for i in torch.nonzero(snapped[:, 2]).reshape(-1)]}
+        tried.append(rep)
+        ok = d_chi2 <= limit
+        stages[-1]["kept"] = bool(ok)
+        log(f"  kinematic structure: {k} DH entries held ({len(rep['twists'])} twists at multiples of 90 deg, "
+            f"{len(rep['zero_d']) + len(rep['zero_a'])} lengths at 0): cost +{d_chi2:.1f} sigma^2 "
+            f"(limit {limit:.1f}) -> {'kept' if ok else 'rejected'}")
+        if ok:
+            return P2, extra, {"snapped": True, **rep, "tried": len(tried)}
+    return P, None, {"snapped": False, "tried": tried}
 
 
 def pixel_residual(uv: Tensor, front: Tensor, depth: Tensor, obs_uv: Tensor, obs: Tensor, K: Tensor) -> Tensor:
@@ -236,17 +297,19 @@ def intrinsics_prior_weights(ds: Dataset, rel_focal: float, rel_centre: float):
 
 
 def stage_c(q: np.ndarray, ds: Dataset, P: Params, solver, robust, max_iter=100, free=None, k_prior=None,
-            marker_prior: float | None = None):
+            marker_prior: float | None = None, dh_free: Tensor | None = None):
     """Full model from joints to pixels. ``free``: which groups to free (default all but the base).
 
-    k_prior: optional (c, 4) weights of a Gaussian prior of K around the dataset's nominal intrinsics."""
+    k_prior: optional (c, 4) weights of a Gaussian prior of K around the dataset's nominal intrinsics.
+    dh_free: (n, 4) bool, the DH entries to free (default ``dh_free_mask``: all but the gauge)."""
     uv, obs = _tensors(ds)
     q_t = torch.as_tensor(q)
     n = q.shape[1]
     free = free or {"dh", "p_ee", "K", "T_cam_world"}
     gl = {
         "T_world_base": Var(P.T_world_base.clone(), "se3_right", free=torch.zeros(6, dtype=torch.bool)),
-        "dh": Var(P.dh.clone(), free=dh_free_mask(n) if "dh" in free else torch.zeros(n, 4, dtype=torch.bool)),
+        "dh": Var(P.dh.clone(), free=(dh_free_mask(n) if dh_free is None else dh_free) if "dh" in free
+                  else torch.zeros(n, 4, dtype=torch.bool)),
         "p_ee": Var(P.p_ee.clone(), free=None if "p_ee" in free else torch.zeros_like(P.p_ee, dtype=torch.bool)),
         "K": Var(P.K.clone(), free=None if "K" in free else torch.zeros_like(P.K, dtype=torch.bool)),
         "T_cam_world": Var(P.T_cam_world.clone(), "se3_left",
@@ -310,6 +373,15 @@ def default_params(n: int, ds: Dataset, init) -> Params:
 # ---------------------------------------------------------------------------------------------------
 
 
+def _noise_sigma(model: DVSModel, q: np.ndarray, ds: Dataset, held: int = 0) -> float:
+    """Learned pixel noise: RMS per coordinate of the training residuals with the model's degrees of freedom
+    removed (all parameters but the 13 of the gauge, less ``held`` ones held by the structure step)."""
+    obs = ds.observed
+    resid = (model.predict_np(q) - ds.pixels)[obs]
+    dof = max(1, 2 * int(obs.sum()) - (model.num_parameters() - 13 - held))
+    return float(np.sqrt(np.nansum(resid ** 2) / dof))
+
+
 def error_stats(pred: np.ndarray, pixels: np.ndarray) -> dict:
     """Pixel error over observed features: pred, pixels (T, c, m, 2). Predicted-behind counts as missing."""
     obs = np.isfinite(pixels).all(-1)
@@ -325,11 +397,14 @@ def error_stats(pred: np.ndarray, pixels: np.ndarray) -> dict:
 def learn(ds: Dataset, method: str = "dvs", seed: int = 0, log: Callable[[str], None] | None = None,
           robust: str = "huber", robust_scale: float = 3.0, max_iter: int = 100,
           intrinsics_prior: tuple[float, float] = (0.03, 0.02), marker_prior: float | None = 400.0,
-          lbfgs_max_iter: int = 5000, **from_actions) -> LearnResult:
+          lbfgs_max_iter: int = 5000, snap_structure: bool | None = None, **from_actions) -> LearnResult:
     """Learn a DVSModel from a dataset with ``joints`` (T, n) and ``pixels`` (T, c, m, 2).
 
+    ``snap_structure``: after stage c, hold the DH twists at multiples of 90 deg and small link lengths at 0
+    where a likelihood-ratio test accepts it (:func:`snap_kinematic_structure`; report in
+    ``model.meta["kinematic_structure"]``). Default: off with joints, on when learning from actions.
     A dataset with ``actions`` (T-1, n) and no joints goes to ``learn_deltas.learn_from_actions``;
-    ``from_actions`` are its own options (``action_noise``, ``pixel_noise``, ``prefix``, ``snap_structure``).
+    ``from_actions`` are its own options (``action_noise``, ``pixel_noise``, ``prefix``).
     """
     if method not in METHODS:
         raise DVSError(f"unknown method {method!r}; expected one of {', '.join(METHODS)}")
@@ -340,6 +415,8 @@ def learn(ds: Dataset, method: str = "dvs", seed: int = 0, log: Callable[[str], 
             from .learn_deltas import learn_from_actions
         except ModuleNotFoundError:
             raise DVSError("learning from 'actions' alone (no 'joints') is not available in this build") from None
+        if snap_structure is not None:
+            from_actions["snap_structure"] = snap_structure
         return learn_from_actions(ds, method=method, seed=seed, log=log, robust=robust, robust_scale=robust_scale,
                                   **from_actions)
     if from_actions:
@@ -385,18 +462,25 @@ def learn(ds: Dataset, method: str = "dvs", seed: int = 0, log: Callable[[str], 
         kp = intrinsics_prior_weights(ds, *intrinsics_prior) if intrinsics_prior else None
         out_c, P = stage_c(q, ds, P, solver, rk, it_c, k_prior=kp, marker_prior=marker_prior)
         record("c (full model)", out_c, t)
+    structure, held = None, 0
+    if snap_structure and method != "nofull":
+        def refit(P_s, dh_free):
+            t = time.perf_counter()
+            out, P2 = stage_c(q, ds, P_s, solver, rk, it_c, k_prior=kp, marker_prior=marker_prior, dh_free=dh_free)
+            record("c (snapped kinematic structure)", out, t)
+            return P2, None, out.cost
+
+        sig = _noise_sigma(DVSModel.from_params(P, gauge=GAUGE, image_size=ds.image_size), q, ds)
+        P, _, structure = snap_kinematic_structure(P, out_c.cost, sig, refit, stages, log)
+        held = structure.get("held", 0)
     model = DVSModel.from_params(P, gauge=GAUGE, image_size=ds.image_size)
-    pred = model.predict_np(q)
-    err = error_stats(pred, ds.pixels)
-    # learned pixel noise: RMS per coordinate with the degrees of freedom removed
-    obs = ds.observed
-    resid = (pred - ds.pixels)[obs]
-    p_eff = model.num_parameters() - 6 - 6 - 1 + 6 * 0
-    dof = max(1, 2 * int(obs.sum()) - p_eff)
-    sigma = float(np.sqrt(np.nansum(resid ** 2) / dof))
+    err = error_stats(model.predict_np(q), ds.pixels)
+    sigma = _noise_sigma(model, q, ds, held)
     secs = time.perf_counter() - t0
     model.meta = {"method": method, "seed": seed, "train_samples": int(ds.T), "train_error": err,
                   "noise_sigma_px": sigma, "seconds": secs, "stages": stages}
+    if structure is not None:
+        model.meta["kinematic_structure"] = structure
     log(f"learned in {secs:.2f} s: train error mean {err['mean']:.3f} px, median {err['median']:.3f}, "
         f"p95 {err['p95']:.3f}; noise sigma {sigma:.3f} px")
     return LearnResult(model, stages, secs, err)

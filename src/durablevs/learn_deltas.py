@@ -36,10 +36,11 @@ Procedure:
    for 0.4 px of noise), so one round is not enough: on 100-sample iiwa7 walks a single round left
    ``sqrt(lambda)`` up to 1.5x too large;
 6. **kinematic structure** (``snap_structure``): industrial arms are built with consecutive joint axes
-   parallel or perpendicular and many link offsets / lengths zero. Twists within ``SNAP_ALPHA`` of a multiple
-   of 90 deg and d, a within ``SNAP_LENGTH`` of 0 are held there and everything is re-solved; the result is
-   kept if the cost rose by no more than a chi-square test allows (:func:`_snap_structure`), else the twists
-   alone are tried, else nothing is held (the report is ``model.meta["kinematic_structure"]``). With the
+   parallel or perpendicular and many link offsets / lengths zero. Twists within ``learn.SNAP_ALPHA`` of a
+   multiple of 90 deg and d, a within ``learn.SNAP_LENGTH`` of 0 are held there and everything is re-solved;
+   the result is kept if the cost rose by no more than a chi-square test allows
+   (:func:`learn.snap_kinematic_structure`), else the twists alone are tried, else nothing is held
+   (``model.meta["kinematic_structure"]``). With the
    joints unknown the model otherwise spends its freedom on the action noise: on the iiwa7 (15 entries held)
    the test error drops from 1.11x to 1.07x the floor (median, 0.4 px) and from 1.20x to 1.12x (0.26 px).
 
@@ -70,6 +71,7 @@ from torch.func import jacfwd
 from .data import Dataset
 from .errors import DVSError
 from .learn import (D_PRIOR, SCALE_WEIGHT, LearnResult, _tensors, dh_free_mask, error_stats, intrinsics_prior_weights,
+                    snap_kinematic_structure,
                     learn, pixel_residual, square_marker_residual)
 from .model import GAUGE, DVSModel, Params, predict
 from .solvers import RobustKernel, Var
@@ -77,9 +79,6 @@ from .solvers import RobustKernel, Var
 DEFAULT_ACTION_NOISE = 0.002  # rad, per joint and action
 REWEIGHT_TOL = 0.05  # relative change of sqrt(lambda) at which the re-weighting stops
 MAX_REWEIGHTS = 4
-SNAP_ALPHA = math.radians(5.0)  # a learned twist this close to a multiple of 90 deg is a structure candidate
-SNAP_LENGTH = 0.02  # model units (|camera 0 centre| = 1, ~2-3 cm in a 1-1.5 m cell): a d or a this small, too
-SNAP_LEVEL = 0.99  # the likelihood-ratio test that accepts the snapped structure
 DRIFT_TOL = 0.02  # rad: integration drift (one sigma) accepted at the end of the prefix / of each chunk
 MIN_PREFIX = 20
 JOINT_CONVENTION = "j(0) = 0: joints are relative to the first training sample's configuration"
@@ -299,23 +298,6 @@ def stage_d(q: np.ndarray, actions: np.ndarray, ds: Dataset, P: Params, weight: 
     return out, P2, out.q.numpy().copy()
 
 
-def structure_candidates(dh: torch.Tensor, free: torch.Tensor, alpha_tol: float = SNAP_ALPHA,
-                         length_tol: float = SNAP_LENGTH, lengths: bool = True):
-    """The kinematic structure a learned DH table (n, 4) suggests: twists within ``alpha_tol`` of a multiple of
-    90 deg and (``lengths``) link offsets / lengths d, a within ``length_tol`` (model units) of 0, among the
-    ``free`` (n, 4) entries. Returns (dh (n, 4) with those entries set exactly, snapped (n, 4) bool)."""
-    dh = dh.clone()
-    snapped = torch.zeros_like(free)
-    right = math.pi / 2
-    alpha_near = torch.round(dh[:, 3] / right) * right
-    snapped[:, 3] = free[:, 3] & ((dh[:, 3] - alpha_near).abs() < alpha_tol)
-    if lengths:
-        snapped[:, 1:3] = free[:, 1:3] & (dh[:, 1:3].abs() < length_tol)
-    dh[:, 3] = torch.where(snapped[:, 3], alpha_near, dh[:, 3])
-    dh[:, 1:3] = torch.where(snapped[:, 1:3], torch.zeros_like(dh[:, 1:3]), dh[:, 1:3])
-    return dh, snapped
-
-
 def learn_from_actions(ds: Dataset, method: str = "dvs", seed: int = 0, log: Callable[[str], None] | None = None,
                        robust: str = "huber", robust_scale: float = 3.0, action_noise: float = DEFAULT_ACTION_NOISE,
                        pixel_noise: float | None = None, prefix: int | None = None, max_iter: int = 100,
@@ -390,7 +372,12 @@ def learn_from_actions(ds: Dataset, method: str = "dvs", seed: int = 0, log: Cal
             P, q, _ = run_d(Tn, q, P, w, "d (joints + model, re-weighted)")
     structure, held = {"snapped": False}, 0
     if snap_structure:
-        P, q, structure = _snap_structure(P, q, stages[-1]["cost"], sig, w, run_d, Tn, stages, log)
+        def refit(P_s, dh_free):
+            P2, q2, cost2 = run_d(Tn, q, P_s, w, "d (snapped kinematic structure)", dh_free=dh_free)
+            return P2, q2, cost2
+
+        P, q_s, structure = snap_kinematic_structure(P, stages[-1]["cost"], sig, refit, stages, log)
+        q = q if q_s is None else q_s
         held = structure.get("held", 0)
     model = DVSModel.from_params(P, gauge=GAUGE, image_size=ds.image_size)
     pred = model.predict_np(q)
@@ -405,38 +392,3 @@ def learn_from_actions(ds: Dataset, method: str = "dvs", seed: int = 0, log: Cal
         f"noise sigma {sigma:.3f} px")
     return LearnResult(model, stages, secs, err, joints=q)
 
-
-def _snap_structure(P: Params, q: np.ndarray, cost: float, sigma: float, w: float, run_d, Tn: int, stages: list,
-                    log):
-    """Step 6: hold the structure candidates (:func:`structure_candidates`) at their exact values, re-solve, and
-    keep the result if the cost rose by no more than the ``SNAP_LEVEL`` quantile of chi-square with one degree
-    of freedom per held entry (a likelihood-ratio test, costs in units of sigma_pixel^2); if all candidates
-    fail the test, the twists alone are tried. ``cost``: stage d's cost at (P, q) with weight w; run_d, stages
-    as in ``learn_from_actions`` (each try is a stage, marked ``kept``). Returns (P, q, report)."""
-    from scipy.stats import chi2
-
-    n = P.dh.shape[0]
-    free = dh_free_mask(n)
-    tried = []
-    for lengths in (True, False):
-        dh, snapped = structure_candidates(P.dh, free, lengths=lengths)
-        k = int(snapped.sum())
-        if k == 0 or (tried and k == tried[-1]["held"]):
-            continue
-        P_s = Params(P.T_world_base, dh, P.p_ee, P.K, P.T_cam_world)
-        P2, q2, cost2 = run_d(Tn, q, P_s, w, "d (snapped kinematic structure)", dh_free=free & ~snapped)
-        d_chi2 = (cost2 - cost) / sigma ** 2
-        limit = float(chi2.ppf(SNAP_LEVEL, k))
-        rep = {"held": k, "delta_chi2": float(d_chi2), "limit": limit,
-               "twists": [int(i) for i in torch.nonzero(snapped[:, 3]).reshape(-1)],
-               "zero_d": [int(i) for i in torch.nonzero(snapped[:, 1]).reshape(-1)],
-               "zero_a": [int(i) for i in torch.nonzero(snapped[:, 2]).reshape(-1)]}
-        tried.append(rep)
-        ok = d_chi2 <= limit
-        stages[-1]["kept"] = bool(ok)
-        log(f"  kinematic structure: {k} DH entries held ({len(rep['twists'])} twists at multiples of 90 deg, "
-            f"{len(rep['zero_d']) + len(rep['zero_a'])} lengths at 0): cost +{d_chi2:.1f} sigma^2 "
-            f"(limit {limit:.1f}) -> {'kept' if ok else 'rejected'}")
-        if ok:
-            return P2, q2, {"snapped": True, **rep, "tried": len(tried)}
-    return P, q, {"snapped": False, "tried": tried}

@@ -48,9 +48,10 @@ def register(sub) -> None:
     p.add_argument("--joints-out", help="write the joints used/inferred for the training samples")
     p.add_argument("--action-noise", type=float, default=None, metavar="RAD",
                    help="learning from actions: the controller's execution error per joint and action (default 0.002)")
-    p.add_argument("--free-structure", action="store_true",
-                   help="learning from actions: don't hold the DH twists at multiples of 90 deg and small lengths at 0, "
-                        "even where the data accept it")
+    p.add_argument("--structure", choices=["auto", "snap", "free"], default="auto",
+                   help="snap: hold the DH twists at multiples of 90 deg and small link lengths at 0 where a "
+                        "likelihood-ratio test accepts it; free: never; auto (default): snap when learning from "
+                        "actions, free with joints")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_learn)
 
@@ -121,16 +122,16 @@ def cmd_learn(a) -> int:
         save_model(model, a.out)
         out = {"out": a.out, "method": method, **info}
     else:
-        kw = {}
+        kw = {} if a.structure == "auto" else {"snap_structure": a.structure == "snap"}
+        if ds.joints is not None and a.action_noise is not None:
+            raise DVSError(f"--action-noise applies to learning from actions; {a.train} has 'joints'")
         if ds.joints is not None:
-            kw = {"marker_prior": a.marker_prior or None,
-                  "intrinsics_prior": tuple(a.intrinsics_prior) if a.intrinsics_prior[0] > 0 else None}
-        else:
-            if a.action_noise is not None:
-                if not a.action_noise > 0:
-                    raise DVSError(f"--action-noise must be > 0 rad, found {a.action_noise}")
-                kw["action_noise"] = a.action_noise
-            kw["snap_structure"] = not a.free_structure
+            kw.update({"marker_prior": a.marker_prior or None,
+                       "intrinsics_prior": tuple(a.intrinsics_prior) if a.intrinsics_prior[0] > 0 else None})
+        elif a.action_noise is not None:
+            if not a.action_noise > 0:
+                raise DVSError(f"--action-noise must be > 0 rad, found {a.action_noise}")
+            kw["action_noise"] = a.action_noise
         res = learn(ds, method=method, seed=a.seed, log=_progress, robust=a.robust, robust_scale=a.robust_scale, **kw)
         save_model(res.model, a.out)
         joints = getattr(res, "joints", None)

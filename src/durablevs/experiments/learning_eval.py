@@ -1,6 +1,6 @@
 """Learning accuracy on synthetic cells: learned-model test error vs the true model's, per robot.
 
-``python -m durablevs.experiments.learning_eval [--cells 20] [--samples 50 20] [--json] [--out FILE]``
+``python -m durablevs.experiments.learning_eval [--cells 20] [--samples 50 20] [--structure snap] [--json] [--out FILE]``
 
 For each robot (ur5, xarm6, iiwa7), camera count (2, 3) and training size, learns on ``cells`` random
 cells (0.4 px noise) and evaluates on 100 held-out samples of the same cell. The ratio is
@@ -22,13 +22,13 @@ from ..sim.synthetic import make_cell
 TARGETS = {50: 1.05, 20: 1.2}
 
 
-def run_cell(robot, cameras, seed, samples, noise=0.4, method="dvs"):
+def run_cell(robot, cameras, seed, samples, noise=0.4, method="dvs", snap_structure=None):
     cell = make_cell(robot, cameras, seed)
     tr = cell.dataset(samples, 1000 + seed, noise)
     te = cell.dataset(100, 2000 + seed, noise)
     t = time.perf_counter()
     try:
-        res = learn(tr, method=method, seed=seed)
+        res = learn(tr, method=method, seed=seed, snap_structure=snap_structure)
         secs = time.perf_counter() - t
         e = error_stats(res.model.predict_np(te.joints), te.pixels)["mean"]
     except Exception as ex:  # a failed cell counts as a failure, not a crash of the table
@@ -58,6 +58,8 @@ def main(argv=None):
     ap.add_argument("--robots", nargs="+", default=["ur5", "xarm6", "iiwa7"])
     ap.add_argument("--cameras", type=int, nargs="+", default=[2, 3])
     ap.add_argument("--method", default="dvs")
+    ap.add_argument("--structure", choices=["free", "snap"], default="free",
+                    help="snap: learn with the kinematic-structure step (learn.snap_kinematic_structure)")
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--out", help="also write the JSON rows to this file")
     a = ap.parse_args(argv)
@@ -67,7 +69,7 @@ def main(argv=None):
             for c in a.cameras:
                 rs = []
                 for s in range(a.cells):
-                    r = run_cell(robot, c, s, T, method=a.method)
+                    r = run_cell(robot, c, s, T, method=a.method, snap_structure=a.structure == "snap")
                     rs.append(r)
                     print(f"  {robot} c={c} T={T} cell {s}: ratio {r['ratio']:.3f} ({r['seconds']:.2f} s)", file=sys.stderr)
                 rows += rs

@@ -296,7 +296,11 @@ class URDFKinematics(PyBulletClient):
         self._p = p
         self._cid = p.connect(p.DIRECT)
         path = urdf if os.path.isabs(urdf) else os.path.join(pybullet_data.getDataPath(), urdf)
-        self._body = p.loadURDF(path, useFixedBase=True, physicsClientId=self._cid)
+        try:
+            self._body = p.loadURDF(path, useFixedBase=True, physicsClientId=self._cid)
+        except p.error:
+            self.close()
+            raise DVSError(f"{path}: PyBullet could not load this URDF") from None
         self._joints, self._ee = movable_chain(p, self._body, self._cid, ee_link)
         self.n = len(self._joints)
 
