@@ -232,3 +232,18 @@ def test_joint_error_up_to_an_offset_is_the_minimax_one():
     assert abs(e["joint_err_max"] - 0.029) < 1e-12
     assert e["joint_err_rms"] > 0
     assert joint_errors(q + 0.3, q)["joint_err_minimax"] < 1e-12
+
+
+def test_appendix_eval_replots_the_joint_figure(tmp_path, capsys):
+    import json
+
+    from durablevs.experiments.appendix_eval import main
+
+    rows = [{"robot": r, "seed": s, "joint_err_minimax": 0.006 + 0.001 * s, "oracle_joint_err_minimax": 0.006 + 0.0009 * s}
+            for r in ("ur5", "iiwa7") for s in range(5)]
+    f = tmp_path / "run.json"
+    f.write_text(json.dumps({"rows": {"deltas": rows}, "config": {"noise": 0.4, "delta_cameras": 2, "delta_samples": 100}}))
+    png = tmp_path / "deltas.png"
+    assert main(["--replot", str(f), str(f), "--plot", str(png)]) == 0
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10000
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".tmp-")]  # written by rename

@@ -1,6 +1,7 @@
 """The paper's appendix settings on synthetic cells: one camera, joints from actions, kinematic redundancy.
 
-``python -m durablevs.experiments.appendix_eval [--quick] [--cells 20] [--only sfm deltas redundancy] [--json] [--out FILE]``
+``python -m durablevs.experiments.appendix_eval [--quick] [--cells 20] [--only sfm deltas redundancy] [--noise PX]
+[--json] [--out FILE] [--plot PNG]``; ``--replot FILE... --plot PNG`` redraws the figure from earlier ``--out`` files.
 
 Three experiments (pixel noise 0.4 px everywhere unless ``--noise``; test error = mean pixel error on 100 held-out random
 samples of the same cell; floor = the true model's error on them):
@@ -177,6 +178,51 @@ def run_redundancy_learned(robot: str, seed: int, samples: int = 200, step: floa
             "track_seconds": time.perf_counter() - t}
 
 
+ROBOT_STYLE = {"ur5": ("#3182bd", "o"), "xarm6": ("#31a354", "s"), "iiwa7": ("#e6550d", "^")}
+
+
+def _run_label(config: dict, fallback: str) -> str:
+    if not config:
+        return fallback
+    return (f"{config['delta_cameras']} camera(s), {config['delta_samples']} samples, "
+            f"{config['noise']} px")
+
+
+def plot_deltas(runs: list, path: str) -> None:
+    """Per cell, the worst joint error up to a constant offset (the 0.01 rad criterion): learned model against
+    the oracle (true model, same estimator). ``runs``: [(panel title, rows of run_deltas_cell)]."""
+    from ..data import atomic_write
+    from .reproduce import _plt
+
+    plt = _plt()
+    fig, axes = plt.subplots(1, len(runs), figsize=(4.4 * len(runs), 4.2), squeeze=False)
+    lim = (0.004, 0.013)
+    for ax, (title, rows) in zip(axes[0], runs):
+        counts = []
+        for robot, (colour, marker) in ROBOT_STYLE.items():
+            rs = [r for r in rows if r["robot"] == robot and np.isfinite(r["joint_err_minimax"])]
+            if not rs:
+                continue
+            x = [r["oracle_joint_err_minimax"] for r in rs]
+            y = [r["joint_err_minimax"] for r in rs]
+            ok = sum(v <= TARGETS["joint_rad"] for v in y)
+            counts.append(f"{robot} {ok}/{len(rs)}")
+            ax.scatter(x, y, s=22, c=colour, marker=marker, alpha=0.8, label=f"{robot}: {ok}/{len(rs)} within")
+        ax.plot(lim, lim, ":", color="grey", lw=0.8, label="learned = oracle")
+        ax.axhline(TARGETS["joint_rad"], color="#cb181d", lw=0.8)
+        ax.axvline(TARGETS["joint_rad"], color="#cb181d", lw=0.8, ls="--")
+        ax.set_xlim(*lim)
+        ax.set_ylim(*lim)
+        ax.set_xlabel("oracle (true model): worst joint error up to an offset (rad)", fontsize=8)
+        ax.set_ylabel("learned from actions (rad)", fontsize=8)
+        ax.set_title(title, fontsize=9)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, loc="upper left")
+    fig.tight_layout()
+    atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=120), "wb", ".png")
+    plt.close(fig)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="3 cells per robot, a 100-sample track")
@@ -193,7 +239,21 @@ def main(argv=None):
     ap.add_argument("--track-step", type=float, default=0.7, help="walk step, x the joint spread (default 0.7)")
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--out", help="also write every row and the summary as JSON to this file")
+    ap.add_argument("--plot", metavar="PNG", help="figure of the joints-from-actions cells (learner vs oracle)")
+    ap.add_argument("--replot", nargs="+", metavar="JSON",
+                    help="only draw --plot from earlier --out files, one panel each (no experiment is run)")
     a = ap.parse_args(argv)
+    if a.replot:
+        if not a.plot:
+            raise SystemExit("--replot needs --plot PNG")
+        runs = []
+        for f in a.replot:
+            with open(f) as fh:
+                d = json.load(fh)
+            runs.append((_run_label(d.get("config", {}), f), d["rows"].get("deltas", [])))
+        plot_deltas(runs, a.plot)
+        print(f"wrote {a.plot}")
+        return 0
     cells = a.cells if a.cells is not None else (3 if a.quick else 20)
     track_T = a.track_samples or (100 if a.quick else 200)
     track_cells = a.track_cells or (1 if a.quick else 3)
@@ -289,9 +349,12 @@ def main(argv=None):
                         "tracked_correct_two_branches_min": float(min(r.get("tracked_correct_two_branches", np.nan) for r in rr)),
                         "per_image_correct_mean": float(np.mean([r["per_image_correct"] for r in rr]))})
         lines.append("")
+    config = {"noise": a.noise, "delta_cameras": a.delta_cameras, "delta_samples": a.delta_samples}
     if a.out:
         with open(a.out, "w") as f:
-            json.dump({"summary": summary, "rows": rows}, f, indent=1)
+            json.dump({"summary": summary, "rows": rows, "config": config}, f, indent=1)
+    if a.plot and rows["deltas"]:
+        plot_deltas([(_run_label(config, ""), rows["deltas"])], a.plot)
     if a.json:
         print(json.dumps({"summary": summary}))
     else:
