@@ -185,6 +185,8 @@ def test_dvs_infer_cli_tracks_a_sequence_with_actions(tmp_path, capsys):
     assert json.loads(capsys.readouterr().out)["mode"] == "per-image"
     wrapped = (np.load(out)["joints"] - q_true + np.pi) % (2 * np.pi) - np.pi
     assert (np.abs(wrapped).max(1) > 0.05).any()  # some image is explained by another branch
+    assert main(["infer", str(mf), str(tf), "--out", str(out), "--action-noise", "0"]) == 2
+    assert "action_noise must be > 0" in capsys.readouterr().err
     save_npz(str(tf), pixels=ds.pixels, actions=ds.actions[:, :5])
     assert main(["infer", str(mf), str(tf), "--out", str(out)]) == 2
     assert "actions" in capsys.readouterr().err

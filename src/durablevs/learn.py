@@ -373,13 +373,14 @@ def default_params(n: int, ds: Dataset, init) -> Params:
 # ---------------------------------------------------------------------------------------------------
 
 
-def _noise_sigma(model: DVSModel, q: np.ndarray, ds: Dataset, held: int = 0) -> float:
-    """Learned pixel noise: RMS per coordinate of the training residuals with the model's degrees of freedom
-    removed (all parameters but the 13 of the gauge, less ``held`` ones held by the structure step)."""
-    obs = ds.observed
-    resid = (model.predict_np(q) - ds.pixels)[obs]
-    dof = max(1, 2 * int(obs.sum()) - (model.num_parameters() - 13 - held))
-    return float(np.sqrt(np.nansum(resid ** 2) / dof))
+def pixel_sigma(model: DVSModel, q: np.ndarray, pixels: np.ndarray, extra_dof: int = 0) -> float:
+    """Learned pixel noise: RMS per coordinate of the training residuals, with the model's degrees of freedom
+    (all parameters but the 13 of the gauge) and ``extra_dof`` more removed (negative: parameters held)."""
+    pred = model.predict_np(q)
+    obs = np.isfinite(pixels).all(-1)
+    r = (pred - pixels)[obs]
+    dof = max(1, 2 * int(obs.sum()) - (model.num_parameters() - 13) - extra_dof)
+    return float(np.sqrt(np.nansum(r ** 2) / dof))
 
 
 def error_stats(pred: np.ndarray, pixels: np.ndarray) -> dict:
@@ -470,12 +471,12 @@ def learn(ds: Dataset, method: str = "dvs", seed: int = 0, log: Callable[[str], 
             record("c (snapped kinematic structure)", out, t)
             return P2, None, out.cost
 
-        sig = _noise_sigma(DVSModel.from_params(P, gauge=GAUGE, image_size=ds.image_size), q, ds)
+        sig = pixel_sigma(DVSModel.from_params(P, gauge=GAUGE, image_size=ds.image_size), q, ds.pixels)
         P, _, structure = snap_kinematic_structure(P, out_c.cost, sig, refit, stages, log)
         held = structure.get("held", 0)
     model = DVSModel.from_params(P, gauge=GAUGE, image_size=ds.image_size)
     err = error_stats(model.predict_np(q), ds.pixels)
-    sigma = _noise_sigma(model, q, ds, held)
+    sigma = pixel_sigma(model, q, ds.pixels, extra_dof=-held)
     secs = time.perf_counter() - t0
     model.meta = {"method": method, "seed": seed, "train_samples": int(ds.T), "train_error": err,
                   "noise_sigma_px": sigma, "seconds": secs, "stages": stages}

@@ -71,8 +71,7 @@ from torch.func import jacfwd
 from .data import Dataset
 from .errors import DVSError
 from .learn import (D_PRIOR, SCALE_WEIGHT, LearnResult, _tensors, dh_free_mask, error_stats, intrinsics_prior_weights,
-                    snap_kinematic_structure,
-                    learn, pixel_residual, square_marker_residual)
+                    learn, pixel_residual, pixel_sigma, snap_kinematic_structure, square_marker_residual)
 from .model import GAUGE, DVSModel, Params, predict
 from .solvers import RobustKernel, Var
 
@@ -102,15 +101,6 @@ def prefix_length(T: int, n: int, action_noise: float, drift_tol: float = DRIFT_
 def action_weight(pixel_noise: float, action_noise: float) -> float:
     """sqrt(lambda), pixels per radian: the penalty residual is ``action_weight * (j(t+1) - j(t) - a(t))``."""
     return float(pixel_noise / max(action_noise, 1e-12))
-
-
-def pixel_sigma(model: DVSModel, q: np.ndarray, pixels: np.ndarray, extra_dof: int = 0) -> float:
-    """RMS per coordinate of the training residuals, with the model's (and ``extra_dof``) degrees of freedom removed."""
-    pred = model.predict_np(q)
-    obs = np.isfinite(pixels).all(-1)
-    r = (pred - pixels)[obs]
-    dof = max(1, 2 * int(obs.sum()) - (model.num_parameters() - 13) - extra_dof)
-    return float(np.sqrt(np.nansum(r ** 2) / dof))
 
 
 def chain_pixel_sigma(model: DVSModel, q: np.ndarray, pixels: np.ndarray, actions: np.ndarray,
@@ -373,8 +363,7 @@ def learn_from_actions(ds: Dataset, method: str = "dvs", seed: int = 0, log: Cal
     structure, held = {"snapped": False}, 0
     if snap_structure:
         def refit(P_s, dh_free):
-            P2, q2, cost2 = run_d(Tn, q, P_s, w, "d (snapped kinematic structure)", dh_free=dh_free)
-            return P2, q2, cost2
+            return run_d(Tn, q, P_s, w, "d (snapped kinematic structure)", dh_free=dh_free)
 
         P, q_s, structure = snap_kinematic_structure(P, stages[-1]["cost"], sig, refit, stages, log)
         q = q if q_s is None else q_s

@@ -109,7 +109,7 @@ def _solve_ik_np(model, uv, obs1, starts, prior, prior_weight, rk: RobustKernel,
     """``solve_ik`` on ``infer``'s numpy kernels (same cost, same return)."""
     from . import infer
 
-    A = model if isinstance(model, infer.ModelArrays) else infer.prepare(model)
+    A = _for_solver(model, "numpy")
     S = starts.shape[0]
     if rk.kind not in ("huber", "l2"):
         raise DVSError(f"solve_ik (numpy) supports the huber and l2 kernels, not {rk.kind!r}; use method='torch'")
@@ -126,6 +126,16 @@ def _solve_ik_np(model, uv, obs1, starts, prior, prior_weight, rk: RobustKernel,
     return q, sse, psse, 2 * int(obs1.sum())
 
 
+def _for_solver(model, method: str):
+    """What :func:`solve_ik` takes for ``method``: the model's numpy arrays (``infer.prepare``, once per
+    sequence) for "numpy", the model itself for "torch"."""
+    if method != "numpy":
+        return model
+    from . import infer
+
+    return model if isinstance(model, infer.ModelArrays) else infer.prepare(model)
+
+
 def _merge(q: np.ndarray, cost: np.ndarray, tol: float):
     """Indices of hypotheses to keep: cheapest first, dropping any within tol (max-abs) of a kept one."""
     keep = []
@@ -135,7 +145,7 @@ def _merge(q: np.ndarray, cost: np.ndarray, tol: float):
     return np.array(keep, dtype=int)
 
 
-def image_branches(model: DVSModel, uv: np.ndarray, n_starts: int = 64, seed: int = 0, merge_tol: float = 0.05,
+def image_branches(model, uv: np.ndarray, n_starts: int = 64, seed: int = 0, merge_tol: float = 0.05,
                    pixel_noise: float = 0.5, tol_sigma: float = 3.0, robust: RobustKernel | None = None,
                    method: str = "numpy", max_starts: int = 1024):
     """Distinct joint solutions that explain one image (c, m, 2) about as well as the best one, from random
@@ -145,15 +155,12 @@ def image_branches(model: DVSModel, uv: np.ndarray, n_starts: int = 64, seed: in
 
     Starts come in batches of ``n_starts`` until a batch finds no new branch (at most ``max_starts``): an
     image of one marker in one camera has the planar-pose ambiguity on top of the arm's branches (16 for a
-    UR5), and 64 starts found only 9 of them for a learned model.
+    UR5), and 64 starts found only 9 of them for a learned model. model: DVSModel (or, for "numpy", its
+    ``infer.prepare`` arrays).
     """
     rng = np.random.default_rng(seed)
     n = model.n
-    mm = model
-    if method == "numpy":
-        from .infer import prepare
-
-        mm = prepare(model)
+    mm = _for_solver(model, method)
     Q, E = [], []
     count, used, k = 0, 0, 0
     while used < max_starts:
@@ -194,18 +201,15 @@ def track_joints(model: DVSModel, pixels_seq: np.ndarray, actions: np.ndarray, q
     actions = np.asarray(actions, dtype=np.float64)
     if actions.shape != (Tn - 1, n):
         raise DVSError(f"actions must have shape (T-1, n) = ({Tn - 1}, {n}), found {actions.shape}")
+    if not action_noise > 0:
+        raise DVSError(f"action_noise must be > 0 rad (the expected controller error per action), found {action_noise}")
     sig = pixel_noise if pixel_noise is not None else float(model.meta.get("noise_sigma_px", 0.5) or 0.5)
     w = sig / action_noise
     rk = robust or RobustKernel("huber", 3.0)
-    if method == "numpy":
-        from .infer import prepare
-
-        mm = prepare(model)  # the model's arrays, once for the whole sequence
-    else:
-        mm = model
+    mm = _for_solver(model, method)  # once for the whole sequence
     # t = 0
     if q0 is None:
-        H, sse = image_branches(model, pixels_seq[0], n_starts, seed, merge_tol, sig, robust=rk, method=method)
+        H, sse = image_branches(mm, pixels_seq[0], n_starts, seed, merge_tol, sig, robust=rk, method=method)
         cost = sse / sig ** 2
         branches = len(H)
     else:

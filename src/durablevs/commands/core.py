@@ -129,9 +129,7 @@ def cmd_learn(a) -> int:
             kw.update({"marker_prior": a.marker_prior or None,
                        "intrinsics_prior": tuple(a.intrinsics_prior) if a.intrinsics_prior[0] > 0 else None})
         elif a.action_noise is not None:
-            if not a.action_noise > 0:
-                raise DVSError(f"--action-noise must be > 0 rad, found {a.action_noise}")
-            kw["action_noise"] = a.action_noise
+            kw["action_noise"] = a.action_noise  # checked by learn_from_actions
         res = learn(ds, method=method, seed=a.seed, log=_progress, robust=a.robust, robust_scale=a.robust_scale, **kw)
         save_model(res.model, a.out)
         joints = getattr(res, "joints", None)

@@ -109,8 +109,6 @@ def cmd_infer(a) -> int:
         if ds.actions.shape != (ds.pixels.shape[0] - 1, model.n):
             raise DVSError(f"{a.targets}: key 'actions' must have shape (T-1, n) = ({ds.pixels.shape[0] - 1}, "
                            f"{model.n}) for this model, found {ds.actions.shape}")
-        if not a.action_noise > 0:
-            raise DVSError(f"--action-noise must be > 0 rad, found {a.action_noise}")
         q0 = None if ds.joints is None else ds.joints[0]
         tr = track_joints(model, ds.pixels, ds.actions, q0, action_noise=a.action_noise, seed=a.seed)
         seen = np.isfinite(ds.pixels).all(-1).any((1, 2))

@@ -198,7 +198,6 @@ def plot_deltas(runs: list, path: str) -> None:
     fig, axes = plt.subplots(1, len(runs), figsize=(4.4 * len(runs), 4.2), squeeze=False)
     lim = (0.004, 0.013)
     for ax, (title, rows) in zip(axes[0], runs):
-        counts = []
         for robot, (colour, marker) in ROBOT_STYLE.items():
             rs = [r for r in rows if r["robot"] == robot and np.isfinite(r["joint_err_minimax"])]
             if not rs:
@@ -206,7 +205,6 @@ def plot_deltas(runs: list, path: str) -> None:
             x = [r["oracle_joint_err_minimax"] for r in rs]
             y = [r["joint_err_minimax"] for r in rs]
             ok = sum(v <= TARGETS["joint_rad"] for v in y)
-            counts.append(f"{robot} {ok}/{len(rs)}")
             ax.scatter(x, y, s=22, c=colour, marker=marker, alpha=0.8, label=f"{robot}: {ok}/{len(rs)} within")
         ax.plot(lim, lim, ":", color="grey", lw=0.8, label="learned = oracle")
         ax.axhline(TARGETS["joint_rad"], color="#cb181d", lw=0.8)
