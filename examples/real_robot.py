@@ -2,7 +2,7 @@
 
     python examples/real_robot.py --samples 10 --out /tmp/real.npz
 
-A real cell is two small objects (see ``durablevs.interfaces``):
+A real cell is two small objects (see ``durablevs.hardware.interfaces``):
 
 * a robot with ``n_joints``, ``read_joints()`` (None without encoders), ``command_joints(q)`` and optionally
   ``joint_limits`` (n, 2): a few lines around your arm's driver (RTDE, ROS, a vendor SDK ...);
@@ -21,11 +21,11 @@ import sys
 
 import numpy as np
 
-from durablevs.collection import collect, progress_printer
-from durablevs.data import save_npz
-from durablevs.geometry import look_at, np_dh, np_inv, np_T
-from durablevs.interfaces import Cell, OpenCVCameraRig
-from durablevs.markers import marker_image
+from durablevs.hardware.collection import collect, progress_printer
+from durablevs.io.dataset import save_npz
+from durablevs.core.geometry import look_at, np_dh, np_inv, np_T
+from durablevs.hardware.interfaces import Cell, OpenCVCameraRig
+from durablevs.vision.markers import marker_image
 
 # UR5 standard DH table (Universal Robots, "DH parameters for calculations of kinematics and dynamics")
 DH_D = [0.089159, 0.0, 0.0, 0.10915, 0.09465, 0.0823]

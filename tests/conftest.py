@@ -20,7 +20,7 @@ def ur5_data(ur5_cell):
 
 @pytest.fixture(scope="session")
 def ur5_learned(ur5_data):
-    from durablevs.learn import learn
+    from durablevs.learning.learn import learn
 
     return learn(ur5_data[0])
 

@@ -7,11 +7,11 @@ import pytest
 import torch
 
 from durablevs import cli
-from durablevs.baselines import ARCHITECTURES, NNModel, _Ensemble, learn_nn, model_from_dict, train_nn
-from durablevs.data import Dataset
-from durablevs.errors import DVSError
-from durablevs.learn import error_stats
-from durablevs.serialize import MODEL_KINDS, load_model, save_model
+from durablevs.baselines.nn import ARCHITECTURES, NNModel, _Ensemble, learn_nn, model_from_dict, train_nn
+from durablevs.io.dataset import Dataset
+from durablevs.core.errors import DVSError
+from durablevs.learning.learn import error_stats
+from durablevs.io.model_file import MODEL_KINDS, load_model, save_model
 
 
 @pytest.fixture(scope="module")

@@ -3,7 +3,7 @@ import pytest
 import torch
 from torch.autograd import gradcheck
 
-from durablevs.geometry import (dh_transform, invert_T, kabsch, look_at, make_T, matrix_from_rotvec, np_T, project,
+from durablevs.core.geometry import (dh_transform, invert_T, kabsch, look_at, make_T, matrix_from_rotvec, np_T, project,
                                 rotvec_from_matrix, se3_exp, so3_exp, transform_points, triangulate_dlt)
 
 

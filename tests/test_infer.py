@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 import torch
 
-from durablevs import infer
-from durablevs.errors import DVSError
-from durablevs.model import fk
+from durablevs.inference import infer
+from durablevs.core.errors import DVSError
+from durablevs.core.model import fk
 from durablevs.sim.synthetic import make_cell
 
 

@@ -7,11 +7,11 @@ import cv2
 import numpy as np
 import pytest
 
-from durablevs.collection import collect
-from durablevs.data import load_dataset
-from durablevs.errors import DVSError
-from durablevs.interfaces import CameraRig, Cell, OpenCVCameraRig, Robot
-from durablevs.markers import detect_markers, marker_image
+from durablevs.hardware.collection import collect
+from durablevs.io.dataset import load_dataset
+from durablevs.core.errors import DVSError
+from durablevs.hardware.interfaces import CameraRig, Cell, OpenCVCameraRig, Robot
+from durablevs.vision.markers import detect_markers, marker_image
 
 EXAMPLE = os.path.join(os.path.dirname(__file__), "..", "examples", "real_robot.py")
 
@@ -150,7 +150,7 @@ def test_real_robot_example_runs_headless(tmp_path, capsys):
 def test_pybullet_cell_without_pybullet_says_what_to_install(monkeypatch, tmp_path, capsys):
     import sys
 
-    from durablevs.cli import main
+    from durablevs.cli.main import main
     from durablevs.sim.pybullet_cell import PyBulletCell
 
     monkeypatch.setitem(sys.modules, "pybullet", None)  # import pybullet now raises ImportError

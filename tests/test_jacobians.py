@@ -5,10 +5,10 @@ import pytest
 import torch
 from torch.func import jacfwd
 
-import durablevs.learn as L
-from durablevs.geometry import se3_exp
-from durablevs.jacobians import full_model_jacobians, stage_a_jacobians
-from durablevs.model import cameras, predict, structure
+import durablevs.learning.learn as L
+from durablevs.core.geometry import se3_exp
+from durablevs.core.jacobians import full_model_jacobians, stage_a_jacobians
+from durablevs.core.model import cameras, predict, structure
 from durablevs.sim.synthetic import make_cell
 
 
@@ -45,7 +45,7 @@ def test_full_model_jacobians_match_autodiff(robot):
 
 def test_stage_a_jacobians_match_autodiff():
     cell, ds, P, uv, obs, q = _setup("xarm6")
-    from durablevs.model import fk
+    from durablevs.core.model import fk
 
     T_ee = fk(q, P.T_world_base, P.dh)
     Jg, Jb = stage_a_jacobians(T_ee, P.p_ee, P.K, P.T_cam_world, obs)
@@ -89,9 +89,9 @@ def test_learning_with_analytic_and_autodiff_jacobians_agree(monkeypatch):
 
 
 def test_kinematics_points_jacobians_match_autodiff():
-    from durablevs.jacobians import kinematics_points_jacobians
-    from durablevs.kin_init import _points_residual
-    from durablevs.model import fk
+    from durablevs.core.jacobians import kinematics_points_jacobians
+    from durablevs.learning.poe import _points_residual
+    from durablevs.core.model import fk
 
     cell, ds, P, uv, obs, q = _setup("iiwa7")
     rng = np.random.default_rng(1)
@@ -110,8 +110,8 @@ def test_kinematics_points_jacobians_match_autodiff():
 
 
 def test_poe_points_jacobians_match_autodiff():
-    from durablevs.jacobians import poe_points_jacobians
-    from durablevs.kin_init import _points_residual, poe_fk
+    from durablevs.core.jacobians import poe_points_jacobians
+    from durablevs.learning.poe import _points_residual, poe_fk
 
     rng = np.random.default_rng(2)
     n, T = 6, 7

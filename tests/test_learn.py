@@ -2,12 +2,12 @@ import numpy as np
 import pytest
 import torch
 
-from durablevs.data import Dataset
-from durablevs.init import initialise_by_triangulation
-from durablevs.kin_init import axes_to_dh, fit_poe
-from durablevs.learn import error_stats, learn
-from durablevs.model import fk
-from durablevs.serialize import load_model, model_from_dict, model_to_dict, save_model
+from durablevs.io.dataset import Dataset
+from durablevs.learning.triangulation_start import initialise_by_triangulation
+from durablevs.learning.poe import axes_to_dh, fit_poe
+from durablevs.learning.learn import error_stats, learn
+from durablevs.core.model import fk
+from durablevs.io.model_file import load_model, model_from_dict, model_to_dict, save_model
 from durablevs.sim.synthetic import ROBOTS, make_cell
 
 
@@ -52,7 +52,7 @@ def test_model_file_roundtrip_identical_predictions(tmp_path, ur5_data, ur5_lear
     d = model_to_dict(m2)
     assert d["format"] == "durablevs-model" and d["version"] == 1 and d["gauge"]
     d["parameters"]["dh"] = d["parameters"]["dh"][:-1]
-    from durablevs.errors import DVSError
+    from durablevs.core.errors import DVSError
 
     with pytest.raises(DVSError, match="dh"):
         model_from_dict(d)
@@ -124,7 +124,7 @@ def test_triangulation_initialisation_recovers_cameras_up_to_similarity(ur5_cell
 
 
 def test_square_marker_prior_is_zero_on_squares_and_not_on_other_shapes():
-    from durablevs.learn import square_marker_residual
+    from durablevs.learning.learn import square_marker_residual
     from durablevs.sim.synthetic import marker_layout
 
     p_ee, _ = marker_layout(3)

@@ -2,13 +2,13 @@ import numpy as np
 import pytest
 import torch
 
-from durablevs.data import Dataset
-from durablevs.errors import DVSError
-from durablevs.learn import error_stats, learn
-from durablevs.learn import dh_free_mask, structure_candidates
-from durablevs.learn_deltas import (JOINT_CONVENTION, REWEIGHT_TOL, action_weight, chain_lm, integrate_actions,
+from durablevs.io.dataset import Dataset
+from durablevs.core.errors import DVSError
+from durablevs.learning.learn import error_stats, learn
+from durablevs.learning.learn import dh_free_mask, structure_candidates
+from durablevs.learning.deltas import (JOINT_CONVENTION, REWEIGHT_TOL, action_weight, chain_lm, integrate_actions,
                                     prefix_length, stage_d)
-from durablevs.redundancy import image_branches, track_joints
+from durablevs.inference.tracking import image_branches, track_joints
 from durablevs.sim.synthetic import make_cell
 from durablevs.sim.walk import walk_dataset
 from durablevs.solvers import RobustKernel, Var, levenberg_marquardt
@@ -53,8 +53,8 @@ def test_chain_lm_equals_dense_lm_with_joints_as_globals(walk):
     start = integrate_actions(a, q_true[0]) + np.random.default_rng(0).normal(0, 0.01, (T, 6)) * (np.arange(T) > 0)[:, None]
     rk = RobustKernel("huber", 3.0)
     _, _, q_chain = stage_d(start, a, sub, P, 150.0, rk, 50, None, free_model=False)
-    from durablevs.learn import _tensors, pixel_residual
-    from durablevs.model import predict
+    from durablevs.learning.learn import _tensors, pixel_residual
+    from durablevs.core.model import predict
 
     uv, obs = _tensors(sub)
     free = torch.ones(T, 6, dtype=torch.bool)
@@ -147,7 +147,7 @@ def test_a_structure_the_data_contradict_is_not_held():
 def test_learning_from_actions_checks_its_input(walk):
     _, ds = walk
     bad = Dataset(None, ds.pixels, ds.image_size, ds.intrinsics, ds.actions[:-3])
-    from durablevs.learn_deltas import learn_from_actions
+    from durablevs.learning.deltas import learn_from_actions
 
     with pytest.raises(DVSError, match="actions"):
         learn_from_actions(bad)
@@ -172,7 +172,7 @@ def test_the_first_image_has_several_exact_branches(track_case):
 
 def test_solve_ik_numpy_equals_torch(track_case):
     """The batched numpy MAP inverse kinematics against the generic torch solver: same minimiser and costs."""
-    from durablevs.redundancy import solve_ik
+    from durablevs.inference.tracking import solve_ik
 
     cell, ds = track_case
     q = ds.extra["true_joints"]

@@ -3,8 +3,8 @@ import pytest
 import torch
 from torch.autograd import gradcheck
 
-from durablevs.geometry import np_dh
-from durablevs.model import DVSModel, cameras, fk, predict, structure
+from durablevs.core.geometry import np_dh
+from durablevs.core.model import DVSModel, cameras, fk, predict, structure
 from durablevs.sim.synthetic import ROBOTS, make_cell
 
 UR5 = ROBOTS["ur5"].dh

@@ -1,4 +1,4 @@
-"""Online recalibration (durablevs.online): detection, attribution, module re-learning, the buffer, the CLI.
+"""Online recalibration (durablevs.online.learner): detection, attribution, module re-learning, the buffer, the CLI.
 
 Most tests start from the exact model of a synthetic cell put into the learned gauge (fast, no learning);
 one uses the session's learned model, whose own prediction error the residual test must tolerate.
@@ -10,12 +10,12 @@ import types
 import numpy as np
 import pytest
 
-from durablevs.commands.online import change_cell, plot, run_trial, summarise
-from durablevs.errors import DVSError
-from durablevs.learn import error_stats, to_base_gauge
-from durablevs.model import GAUGE, DVSModel
-from durablevs.online import OnlineLearner, SampleBuffer, trimmed_chi2_sf
-from durablevs.serialize import save_model
+from durablevs.cli.online import change_cell, plot, run_trial, summarise
+from durablevs.core.errors import DVSError
+from durablevs.learning.learn import error_stats, to_base_gauge
+from durablevs.core.model import GAUGE, DVSModel
+from durablevs.online.learner import OnlineLearner, SampleBuffer, trimmed_chi2_sf
+from durablevs.io.model_file import save_model
 from durablevs.sim.synthetic import make_cell
 
 NOISE = 0.4
@@ -217,7 +217,7 @@ def test_bad_input_is_a_one_line_error(cell, model):
 
 
 def test_dvs_update_cli(tmp_path, cell, model, capsys):
-    from durablevs.cli import main
+    from durablevs.cli.main import main
 
     mpath, npath, out = tmp_path / "m.json", tmp_path / "new.npz", tmp_path / "m2.json"
     save_model(model, str(mpath))
@@ -227,7 +227,7 @@ def test_dvs_update_cli(tmp_path, cell, model, capsys):
     res = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert res["changed"] and res["modules"] == ["camera"] and res["events"][0]["cameras"] == truth["cameras"]
     assert res["residual_after"]["mean"] < 1.0 < res["residual_before"]["mean"]
-    from durablevs.serialize import load_model
+    from durablevs.io.model_file import load_model
 
     m2 = load_model(str(out))
     assert m2.meta["online_events"][0]["kind"] == "camera-moved"
@@ -255,7 +255,7 @@ def test_trial_summary_and_figure(tmp_path, cell, model):
 
 
 def test_servo_keeps_converging_when_a_camera_is_bumped_mid_run(cell, model):
-    from durablevs.commands.online import servo_bump_trial
+    from durablevs.cli.online import servo_bump_trial
 
     a = types.SimpleNamespace(noise=NOISE, move_deg=3.0, move_cm=5.0)
     r = servo_bump_trial(model, cell, 501, a, bump_at=1)
@@ -267,7 +267,7 @@ def test_servo_keeps_converging_when_a_camera_is_bumped_mid_run(cell, model):
 
 @pytest.mark.slow
 def test_online_eval_cli_writes_table_and_figure(tmp_path, capsys):
-    from durablevs.cli import main
+    from durablevs.cli.main import main
 
     out = tmp_path / "ev"
     rc = main(["online-eval", "--scenario", "new-marker", "--trials", "1", "--train", "25", "--samples", "3",

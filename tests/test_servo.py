@@ -5,12 +5,12 @@ import json
 import numpy as np
 import pytest
 
-from durablevs import servo as sv
-from durablevs.cli import main
-from durablevs.data import save_npz
-from durablevs.errors import DVSError
-from durablevs.interfaces import Cell, CameraRig, Robot
-from durablevs.serialize import save_model
+from durablevs.control import servo as sv
+from durablevs.cli.main import main
+from durablevs.io.dataset import save_npz
+from durablevs.core.errors import DVSError
+from durablevs.hardware.interfaces import Cell, CameraRig, Robot
+from durablevs.io.model_file import save_model
 from durablevs.sim.synthetic import make_cell
 
 
@@ -139,7 +139,7 @@ def test_perturbed_calibration_has_the_requested_size(cell):
     K, T = sv.perturb_cameras(cell.K, cell.T_cam_world, 0.01, 0.005, 0.5, seed=3)
     np.testing.assert_allclose(np.abs(K[:, :2] / cell.K[:, :2] - 1), 0.01, rtol=1e-9)
     np.testing.assert_allclose(K[:, 2:], cell.K[:, 2:])
-    from durablevs.geometry import np_inv, rotvec_from_matrix
+    from durablevs.core.geometry import np_inv, rotvec_from_matrix
 
     for i in range(cell.c):
         a, b = np_inv(cell.T_cam_world[i]), np_inv(T[i])
@@ -252,7 +252,7 @@ def test_noisy_observations_settle_below_the_noise(cell, targets):
 
 
 def test_paired_comparison_against_the_baseline():
-    from durablevs.commands.servo import paired_comparison
+    from durablevs.cli.servo import paired_comparison
 
     base = [0.2, 0.3, 0.4, 0.5, float("nan")]
     better = [0.1, 0.2, 0.3, 0.4, 0.1]  # 0.1 below on every target both finished

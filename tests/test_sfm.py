@@ -2,11 +2,11 @@ import numpy as np
 import pytest
 import torch
 
-from durablevs.errors import DVSError
-from durablevs.geometry import np_inv, np_T
-from durablevs.init import initialise_by_triangulation
-from durablevs.learn import error_stats, learn
-from durablevs.sfm import initialise_by_sfm, mirror, register_view, sfm_one_camera, umeyama
+from durablevs.core.errors import DVSError
+from durablevs.core.geometry import np_inv, np_T
+from durablevs.learning.triangulation_start import initialise_by_triangulation
+from durablevs.learning.learn import error_stats, learn
+from durablevs.learning.sfm import initialise_by_sfm, mirror, register_view, sfm_one_camera, umeyama
 from durablevs.sim.synthetic import make_cell
 
 
@@ -54,7 +54,7 @@ def test_mirror_twin_is_an_affine_invariant():
     """Under orthographic projection the twin has exactly the same image: the reason it must be tested."""
     rng = np.random.default_rng(0)
     F = rng.normal(0, 0.05, (12, 3))
-    from durablevs.geometry import matrix_from_rotvec
+    from durablevs.core.geometry import matrix_from_rotvec
 
     poses = np_T(matrix_from_rotvec(rng.normal(0, 0.5, (6, 3))), np.array([0, 0, 1.0]) + rng.normal(0, 0.05, (6, 3)))
     F2, P2 = mirror(F, poses)
@@ -67,7 +67,7 @@ def test_mirror_twin_is_an_affine_invariant():
 def test_register_view_flags_the_planar_ambiguity():
     k4 = np.array([600.0, 600, 320, 240])
     sq = np.array([[-1, 1, 0], [1, 1, 0], [1, -1, 0], [-1, -1, 0]], float) * 0.02
-    from durablevs.geometry import matrix_from_rotvec
+    from durablevs.core.geometry import matrix_from_rotvec
 
     T = np_T(matrix_from_rotvec(np.array([0.9, 0.2, 0.0])), np.array([0.05, -0.02, 1.2]))
     uv = (sq @ T[:3, :3].T + T[:3, 3])

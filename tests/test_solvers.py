@@ -1,7 +1,7 @@
 import numpy as np
 import torch
 
-from durablevs.geometry import matrix_from_rotvec, np_T, transform_points
+from durablevs.core.geometry import matrix_from_rotvec, np_T, transform_points
 from durablevs.solvers import RobustKernel, Var, lbfgs_minimize, levenberg_marquardt
 
 

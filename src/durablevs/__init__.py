@@ -3,9 +3,9 @@
 joints q (T, n) -> Kinematics -> T_world_ee -> FeatureStructure -> p_world -> Cameras -> uv (T, c, m, 2)
 """
 
-from .data import Dataset, load_dataset
-from .errors import DVSError
-from .model import Cameras, DVSModel, FeatureStructure, Kinematics
+from durablevs.io.dataset import Dataset, load_dataset
+from durablevs.core.errors import DVSError
+from durablevs.core.model import Cameras, DVSModel, FeatureStructure, Kinematics
 
 __version__ = "0.1.0"
 __all__ = ["Dataset", "load_dataset", "DVSError", "DVSModel", "Kinematics", "FeatureStructure", "Cameras"]

@@ -7,10 +7,10 @@ import pytest
 
 pytest.importorskip("pybullet")
 
-from durablevs.cli import main  # noqa: E402
-from durablevs.data import load_dataset  # noqa: E402
-from durablevs.errors import DVSError  # noqa: E402
-from durablevs.geometry import np_dh  # noqa: E402
+from durablevs.cli.main import main  # noqa: E402
+from durablevs.io.dataset import load_dataset  # noqa: E402
+from durablevs.core.errors import DVSError  # noqa: E402
+from durablevs.core.geometry import np_dh  # noqa: E402
 from durablevs.sim.pybullet_cell import (  # noqa: E402
     ASSETS,
     PyBulletCell,

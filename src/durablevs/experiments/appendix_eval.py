@@ -7,9 +7,9 @@ Three experiments (pixel noise 0.4 px everywhere unless ``--noise``; test error 
 samples of the same cell; floor = the true model's error on them):
 
 * ``sfm``: one camera, 50 training samples (``cell.dataset``), learning started by single-camera structure
-  from motion (``durablevs.sfm``). Target: test error <= 1.1 x floor.
+  from motion (``durablevs.learning.sfm``). Target: test error <= 1.1 x floor.
 * ``deltas``: two cameras, a 100-sample random walk (``durablevs.sim.walk``) with action noise 0.002 rad,
-  learned from the actions alone (``durablevs.learn_deltas``). The inferred joints follow the j(0) = 0
+  learned from the actions alone (``durablevs.learning.deltas``). The inferred joints follow the j(0) = 0
   convention; they are compared to the truth up to a constant offset per joint. The target, "inferred
   joints match the truth up to the constant offset within 0.01 rad", is tested literally: the smallest
   worst-case error over all offsets, ``min_c max_t |q_hat(t) - q(t) - c|`` (c = the midrange of the error,
@@ -36,8 +36,8 @@ import time
 
 import numpy as np
 
-from ..learn import error_stats, learn
-from ..sim.synthetic import make_cell
+from durablevs.learning.learn import error_stats, learn
+from durablevs.sim.synthetic import make_cell
 
 NOISE = 0.4
 TARGETS = {"sfm": 1.1, "deltas": 1.2, "joint_rad": 0.01, "tracked": 0.99}
@@ -76,9 +76,9 @@ def joint_errors(q_hat: np.ndarray, q_true: np.ndarray) -> dict:
 def oracle_joint_error(cell, tr, noise: float = NOISE, action_noise: float = 0.002) -> dict:
     """``joint_errors`` of stage d with the *true* model held fixed: joints only, j(0) started at the truth.
     What the data can tell about the joints."""
-    from ..data import Dataset
-    from ..learn_deltas import action_weight, integrate_actions, stage_d
-    from ..solvers import RobustKernel
+    from durablevs.io.dataset import Dataset
+    from durablevs.learning.deltas import action_weight, integrate_actions, stage_d
+    from durablevs.solvers import RobustKernel
 
     qt = tr.extra["true_joints"]
     ds = Dataset(qt, tr.pixels, tr.image_size, tr.intrinsics)
@@ -90,7 +90,7 @@ def oracle_joint_error(cell, tr, noise: float = NOISE, action_noise: float = 0.0
 
 def run_deltas_cell(robot: str, seed: int, samples: int = 100, cameras: int = 2, action_noise: float = 0.002,
                     oracle: bool = True, noise: float = NOISE) -> dict:
-    from ..sim.walk import walk_dataset
+    from durablevs.sim.walk import walk_dataset
 
     cell = make_cell(robot, cameras, seed)
     tr = walk_dataset(cell, samples, 3000 + seed, noise, action_noise)
@@ -125,8 +125,8 @@ def _wrap(q):
 
 
 def run_redundancy_cell(robot: str, seed: int, samples: int = 200, step: float = 0.7, baseline_every: int = 10) -> dict:
-    from ..redundancy import image_branches, track_joints
-    from ..sim.walk import walk_dataset
+    from durablevs.inference.tracking import image_branches, track_joints
+    from durablevs.sim.walk import walk_dataset
 
     cell = make_cell(robot, 2, seed)
     tr = walk_dataset(cell, samples, 5000 + seed, NOISE, 0.002, step=step)
@@ -161,8 +161,8 @@ def run_redundancy_cell(robot: str, seed: int, samples: int = 200, step: float =
 def run_redundancy_learned(robot: str, seed: int, samples: int = 200, step: float = 0.7, train: int = 100) -> dict:
     """The deployment case: a model learned from actions alone, then tracking a new walk with no encoders.
     Correct = within 0.05 rad of the true joints in the learner's convention (q + c, c from training)."""
-    from ..redundancy import track_joints
-    from ..sim.walk import walk_dataset
+    from durablevs.inference.tracking import track_joints
+    from durablevs.sim.walk import walk_dataset
 
     cell = make_cell(robot, 2, seed)
     tr = walk_dataset(cell, train, 3000 + seed, NOISE, 0.002)
@@ -191,10 +191,10 @@ def _run_label(config: dict, fallback: str) -> str:
 def plot_deltas(runs: list, path: str) -> None:
     """Per cell, the worst joint error up to a constant offset (the 0.01 rad criterion): learned model against
     the oracle (true model, same estimator). ``runs``: [(panel title, rows of run_deltas_cell)]."""
-    from ..data import atomic_write
-    from .reproduce import _plt
+    from durablevs.io.dataset import atomic_write
+    from durablevs.experiments.common import pyplot
 
-    plt = _plt()
+    plt = pyplot()
     fig, axes = plt.subplots(1, len(runs), figsize=(4.4 * len(runs), 4.2), squeeze=False)
     lim = (0.004, 0.013)
     for ax, (title, rows) in zip(axes[0], runs):

@@ -16,8 +16,8 @@ import time
 
 import numpy as np
 
-from ..learn import error_stats, learn
-from ..sim.synthetic import make_cell
+from durablevs.learning.learn import error_stats, learn
+from durablevs.sim.synthetic import make_cell
 
 TARGETS = {50: 1.05, 20: 1.2}
 

@@ -3,10 +3,10 @@
 Index letters: n joints, K markers, m = 4K features, c cameras, T samples, H x W images, s super-sampling.
 
 A cell is a robot arm (``ur5``, ``xarm6``, ``panda`` or any URDF) with K ArUco markers rigidly attached to
-its end-effector link, watched by c pinhole cameras. It satisfies ``durablevs.interfaces.Cell``:
+its end-effector link, watched by c pinhole cameras. It satisfies ``durablevs.hardware.interfaces.Cell``:
 ``command_joints(q)`` moves the arm (kinematically, instantly), ``read_joints()`` reads it back,
 ``observe()`` renders every camera with PyBullet's software renderer (``ER_TINY_RENDERER``, headless,
-``p.DIRECT``) and runs the shared detector (``durablevs.markers.detect_markers``) -> (c, m, 2) pixels, NaN
+``p.DIRECT``) and runs the shared detector (``durablevs.vision.markers.detect_markers``) -> (c, m, 2) pixels, NaN
 where a corner was not found.
 
 For evaluation the cell also exposes the *true* geometry: ``marker_corners_world()`` (m, 3) from the link
@@ -33,9 +33,9 @@ from typing import Sequence
 
 import numpy as np
 
-from ..errors import DVSError
-from ..geometry import look_at, np_T, np_inv
-from ..markers import (
+from durablevs.core.errors import DVSError
+from durablevs.core.geometry import look_at, np_T, np_inv
+from durablevs.vision.markers import (
     CORNERS_PER_MARKER,
     DEFAULT_DICTIONARY,
     detect_markers,
@@ -821,7 +821,7 @@ def make_cell(env: str = "ur5", **kw) -> PyBulletCell:
 
 def collect_dataset(cell: PyBulletCell, samples: int, *, seed: int = 0, spread=None, home=None,
                     images_dir: str | None = None, progress=None, floor_clearance: float = 0.02) -> dict:
-    """Random joint actions around home -> the arrays of a dataset file (``durablevs.data`` format) plus truth.
+    """Random joint actions around home -> the arrays of a dataset file (``durablevs.io.dataset`` format) plus truth.
 
     Keys: ``joints`` (T, n), ``pixels`` (T, c, m, 2) detections (NaN = not found), ``actions`` (T-1, n),
     ``image_size`` (c, 2), ``intrinsics`` (c, 4) *nominal*; for evaluation ``true_pixels`` (T, c, m, 2)
@@ -834,7 +834,7 @@ def collect_dataset(cell: PyBulletCell, samples: int, *, seed: int = 0, spread=N
     """
     import cv2
 
-    from ..collection import any_feature_seen, collect
+    from durablevs.hardware.collection import any_feature_seen, collect
 
     true_pixels, true_p = [], []
 

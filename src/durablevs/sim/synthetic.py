@@ -19,10 +19,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..data import Dataset
-from ..errors import DVSError
-from ..geometry import look_at, matrix_from_rotvec, np_T
-from ..model import DVSModel
+from durablevs.io.dataset import Dataset
+from durablevs.core.errors import DVSError
+from durablevs.core.geometry import look_at, matrix_from_rotvec, np_T
+from durablevs.core.model import DVSModel
 
 PI = np.pi
 

@@ -15,9 +15,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..data import Dataset
-from ..errors import DVSError
-from .synthetic import SyntheticCell
+from durablevs.io.dataset import Dataset
+from durablevs.core.errors import DVSError
+from durablevs.sim.synthetic import SyntheticCell
 
 
 def random_walk_joints(cell: SyntheticCell, T: int, rng, action_noise: float = 0.002, step: float = 0.7,

@@ -1,9 +1,9 @@
 """Least-squares machinery shared by learning, inference, servoing and online recalibration."""
 
-from .lm import LMResult, Var, levenberg_marquardt
-from .robust import RobustKernel
+from durablevs.solvers.lm import LMResult, Var, levenberg_marquardt
+from durablevs.solvers.robust import RobustKernel
 
 __all__ = ["LMResult", "Var", "levenberg_marquardt", "RobustKernel"]
-from .lbfgs import lbfgs_minimize  # noqa: E402
+from durablevs.solvers.lbfgs import lbfgs_minimize  # noqa: E402
 
 __all__ += ["lbfgs_minimize"]

@@ -10,8 +10,8 @@ import math
 
 import torch
 
-from .lm import LMResult, Var
-from .robust import RobustKernel
+from durablevs.solvers.lm import LMResult, Var
+from durablevs.solvers.robust import RobustKernel
 
 
 def lbfgs_minimize(residual_fn, globals_: dict[str, Var], blocks: dict[str, Var] | None = None, *,

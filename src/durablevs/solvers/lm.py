@@ -29,8 +29,8 @@ from typing import Callable
 import torch
 from torch.func import jacfwd
 
-from ..geometry import se3_exp
-from .robust import RobustKernel
+from durablevs.core.geometry import se3_exp
+from durablevs.solvers.robust import RobustKernel
 
 Tensor = torch.Tensor
 
@@ -77,7 +77,7 @@ class Var:
         """First-order retraction: the same derivative at delta = 0 as ``retract``, without exp."""
         if self.kind == "euclid":
             return self.value + delta
-        from ..geometry import make_T, skew
+        from durablevs.core.geometry import make_T, skew
 
         W = skew(delta[..., 3:])
         R, t = self.value[..., :3, :3], self.value[..., :3, 3]

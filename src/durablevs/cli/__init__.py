@@ -1,0 +1,3 @@
+from durablevs.cli.main import main
+
+__all__ = ["main"]

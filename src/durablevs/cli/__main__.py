@@ -1,0 +1,5 @@
+import sys
+
+from durablevs.cli.main import main
+
+sys.exit(main())

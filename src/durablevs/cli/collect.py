@@ -1,0 +1,110 @@
+"""``dvs collect``: a dataset from a simulated robot cell with rendered images and ArUco detection.
+
+    dvs collect --env ur5|xarm6|panda [--urdf FILE --ee-link LINK] --samples T --cameras C --seed S
+                --out F.npz [--images DIR] [--markers K] [--json]
+
+The file holds the dataset keys of ``durablevs.io.dataset`` (``joints``, ``pixels``, ``image_size``, nominal
+``intrinsics``, ``actions``) and, for evaluation, ``true_pixels``, ``true_p_world``, ``true_intrinsics``,
+``true_T_cam_world`` and ``marker_ids``. It is written only when collection succeeded (atomically).
+"""
+
+from __future__ import annotations
+
+import os
+
+from durablevs.core.errors import DVSError
+from durablevs.cli.core import _out_dir_ok
+
+
+def register(sub) -> None:
+    p = sub.add_parser("collect", help="data from a simulated robot (PyBullet) with rendered images and marker detection",
+                       description=__doc__.split("\n\n")[0])
+    p.add_argument("--env", default=None, help="ur5, xarm6 or panda (default ur5 unless --urdf is given)")
+    p.add_argument("--urdf", default=None, help="any fixed-base robot URDF instead of --env")
+    p.add_argument("--ee-link", default=None, help="with --urdf: the link that carries the markers")
+    p.add_argument("--samples", type=int, default=50, help="number of samples T (default 50)")
+    p.add_argument("--cameras", type=int, default=2, help="number of cameras C (default 2)")
+    p.add_argument("--markers", type=int, default=3, help="number of ArUco markers K, 1..5 (default 3; m = 4K features)")
+    p.add_argument("--seed", type=int, default=0, help="random seed of the joint actions and nominal intrinsics")
+    p.add_argument("--spread", type=float, default=None, help="half-width (rad) of the random joint actions (default per robot)")
+    p.add_argument("--width", type=int, default=640, help="image width (default 640)")
+    p.add_argument("--height", type=int, default=480, help="image height (default 480)")
+    p.add_argument("--fov", type=float, default=45.0, help="vertical field of view, degrees (default 45)")
+    p.add_argument("--out", required=True, help="output dataset .npz")
+    p.add_argument("--images", default=None, help="folder for one PNG per sample and camera, and overlay.png")
+    p.add_argument("--quiet", action="store_true", help="no progress line on stderr")
+    p.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
+    p.set_defaults(func=run)
+
+
+def _check(args) -> None:
+    from durablevs.sim.pybullet_cell import ROBOTS
+
+    if args.urdf is None:
+        env = args.env or "ur5"
+        if env not in ROBOTS:
+            raise DVSError(f"--env must be one of {', '.join(ROBOTS)} (or use --urdf FILE --ee-link LINK), found '{env}'")
+        if args.ee_link is not None:
+            raise DVSError("--ee-link goes with --urdf; the built-in robots know their end-effector link")
+    else:
+        if args.env is not None:
+            raise DVSError("give either --env or --urdf, not both")
+        if not args.ee_link:
+            raise DVSError("--urdf needs --ee-link LINK (the link that carries the markers)")
+        if not os.path.isfile(args.urdf):
+            raise DVSError(f"--urdf {args.urdf}: no such file")
+    if args.samples < 1:
+        raise DVSError(f"--samples must be >= 1, found {args.samples}")
+    if not 1 <= args.cameras <= 16:
+        raise DVSError(f"--cameras must be between 1 and 16, found {args.cameras}")
+    if not 1 <= args.markers <= 5:
+        raise DVSError(f"--markers must be between 1 and 5 (faces of the marker cube), found {args.markers}")
+    if args.spread is not None and not 0 < args.spread <= 3.2:
+        raise DVSError(f"--spread must be in (0, 3.2] radians, found {args.spread}")
+    if not (16 <= args.width <= 4096 and 16 <= args.height <= 4096):
+        raise DVSError(f"--width/--height must be between 16 and 4096 px, found {args.width}x{args.height}")
+    if not 5.0 <= args.fov <= 150.0:
+        raise DVSError(f"--fov must be between 5 and 150 degrees, found {args.fov}")
+    _out_dir_ok(args.out)
+    if os.path.isdir(args.out):
+        raise DVSError(f"--out {args.out} is a folder; expected a file name such as data.npz")
+    if args.images is not None and os.path.exists(args.images) and not os.path.isdir(args.images):
+        raise DVSError(f"--images {args.images} exists and is not a folder")
+
+
+def run(args) -> int:
+    _check(args)
+    import numpy as np
+
+    from durablevs.cli.main import emit_json
+    from durablevs.hardware.collection import progress_printer
+    from durablevs.io.dataset import save_npz
+    from durablevs.sim.pybullet_cell import PyBulletCell, collect_dataset
+
+    env = args.env or ("urdf" if args.urdf else "ur5")
+    kw = dict(n_cameras=args.cameras, n_markers=args.markers, seed=args.seed, image_size=(args.width, args.height),
+              fov_deg=args.fov)
+    if args.urdf:
+        cell = PyBulletCell(urdf=args.urdf, ee_link=args.ee_link, **kw)
+    else:
+        cell = PyBulletCell(env, **kw)
+    with cell:
+        progress = None if args.quiet else progress_printer(f"collect {env}")
+        arrays = collect_dataset(cell, args.samples, seed=args.seed, spread=args.spread, images_dir=args.images,
+                                 progress=progress)
+    save_npz(args.out, **arrays)
+    obs = np.isfinite(arrays["pixels"]).all(-1)
+    vis = np.isfinite(arrays["true_pixels"]).all(-1)
+    summary = {
+        "out": args.out, "env": env, "samples": int(obs.shape[0]), "cameras": int(obs.shape[1]),
+        "features": int(obs.shape[2]), "joints": int(arrays["joints"].shape[1]),
+        "observed_fraction": float(obs.mean()),
+        "detection_rate_in_view": float((obs & vis).sum() / max(vis.sum(), 1)),
+        "redrawn": int(arrays["redrawn"]),
+    }
+    if args.json:
+        emit_json(summary)
+    else:
+        print(f"wrote {args.out}: {summary['samples']} samples, {summary['cameras']} cameras, {summary['features']} "
+              f"features, {summary['observed_fraction']:.0%} observed")
+    return 0

@@ -1,0 +1,189 @@
+"""dvs synth | learn | predict | eval."""
+
+from __future__ import annotations
+
+import os
+import sys
+
+from durablevs.core.errors import DVSError
+
+
+def _out_dir_ok(path: str, flag: str = "--out") -> None:
+    d = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(d):
+        raise DVSError(f"{flag} {path}: folder {d} does not exist")
+
+
+def _progress(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+def register(sub) -> None:
+    p = sub.add_parser("synth", help="synthetic cell data (no rendering)")
+    p.add_argument("--robot", default="ur5", help="ur5, xarm6 or iiwa7 (alias 7dof)")
+    p.add_argument("--cameras", type=int, default=2)
+    p.add_argument("--samples", type=int, default=50)
+    p.add_argument("--seed", type=int, default=0, help="the cell (cameras, intrinsics) and, by default, the samples")
+    p.add_argument("--sample-seed", type=int, default=None, help="another sample set from the same cell")
+    p.add_argument("--noise", type=float, default=0.4, help="pixel noise sigma")
+    p.add_argument("--markers", type=int, default=3)
+    p.add_argument("--out", required=True)
+    p.add_argument("--test-out", help="also write held-out samples of the same cell here")
+    p.add_argument("--test-samples", type=int, default=100)
+    p.add_argument("--true-model-out", help="also write the true model (a durablevs model file)")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_synth)
+
+    p = sub.add_parser("learn", help="learn a model from joints + pixels")
+    p.add_argument("train")
+    p.add_argument("--out", required=True)
+    p.add_argument("--method", default="dvs", help="dvs | nofull | onlyfull | lbfgs (and nn1..nn4 where installed)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--robust", default="huber", choices=["l2", "huber", "cauchy"])
+    p.add_argument("--robust-scale", type=float, default=3.0, help="pixels")
+    p.add_argument("--marker-prior", type=float, default=400.0,
+                   help="weight of the prior that each 4 features are a square marker's corners (0: off)")
+    p.add_argument("--intrinsics-prior", type=float, nargs=2, default=[0.03, 0.02], metavar=("FOCAL", "CENTRE"),
+                   help="relative sigmas of the prior on the nominal focal lengths / principal point (0 0: off)")
+    p.add_argument("--joints-out", help="write the joints used/inferred for the training samples")
+    p.add_argument("--action-noise", type=float, default=None, metavar="RAD",
+                   help="learning from actions: the controller's execution error per joint and action (default 0.002)")
+    p.add_argument("--structure", choices=["auto", "snap", "free"], default="auto",
+                   help="snap: hold the DH twists at multiples of 90 deg and small link lengths at 0 where a "
+                        "likelihood-ratio test accepts it; free: never; auto (default): snap when learning from "
+                        "actions, free with joints")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_learn)
+
+    p = sub.add_parser("predict", help="predicted pixels at the joints of DATA")
+    p.add_argument("model")
+    p.add_argument("data")
+    p.add_argument("--out", required=True)
+    p.set_defaults(func=cmd_predict)
+
+    p = sub.add_parser("eval", help="pixel error of a model on a dataset")
+    p.add_argument("model")
+    p.add_argument("data")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_eval)
+
+
+def cmd_synth(a) -> int:
+    from durablevs.sim.synthetic import make_cell
+    from durablevs.io.model_file import save_model
+    from durablevs.cli.main import emit_json
+
+    for flag, v in (("--samples", a.samples), ("--markers", a.markers), ("--test-samples", a.test_samples)):
+        if v < 1:
+            raise DVSError(f"{flag} must be >= 1, found {v}")
+    if a.noise < 0:
+        raise DVSError(f"--noise must be >= 0, found {a.noise}")
+    for flag, path in (("--out", a.out), ("--test-out", a.test_out), ("--true-model-out", a.true_model_out)):
+        if path:
+            _out_dir_ok(path, flag)
+    cell = make_cell(a.robot, a.cameras, a.seed, n_markers=a.markers)
+    s = a.seed if a.sample_seed is None else a.sample_seed
+    ds = cell.dataset(a.samples, s, a.noise)
+    ds.save(a.out)
+    info = {"out": a.out, "robot": cell.robot.name, "n": cell.n, "m": cell.m, "c": cell.c, "samples": a.samples,
+            "observed_fraction": float(ds.observed.mean())}
+    if a.test_out:
+        te = cell.dataset(a.test_samples, 1_000_003 + s, a.noise)
+        te.save(a.test_out)
+        info["test_out"] = a.test_out
+    if a.true_model_out:
+        save_model(cell.true_model(), a.true_model_out)
+        info["true_model_out"] = a.true_model_out
+    if a.json:
+        emit_json(info)
+    else:
+        print(f"wrote {a.out}: {cell.robot.name}, n={cell.n} joints, m={cell.m} features, c={cell.c} cameras, "
+              f"{a.samples} samples, {100 * info['observed_fraction']:.0f}% of features observed")
+    return 0
+
+
+def cmd_learn(a) -> int:
+    from durablevs.cli.main import emit_json
+    from durablevs.io.dataset import load_dataset, save_npz
+    from durablevs.learning.learn import learn
+    from durablevs.io.model_file import save_model
+
+    _out_dir_ok(a.out)
+    if a.joints_out:
+        _out_dir_ok(a.joints_out, "--joints-out")
+    ds = load_dataset(a.train)
+    method = a.method.lower()
+    if method.startswith("nn"):
+        try:
+            from durablevs.baselines.nn import learn_nn
+        except ModuleNotFoundError:
+            raise DVSError(f"method {a.method!r} (neural baselines) is not available in this build") from None
+        model, info = learn_nn(ds, method, seed=a.seed, log=_progress)
+        save_model(model, a.out)
+        out = {"out": a.out, "method": method, **info}
+    else:
+        kw = {} if a.structure == "auto" else {"snap_structure": a.structure == "snap"}
+        if ds.joints is not None and a.action_noise is not None:
+            raise DVSError(f"--action-noise applies to learning from actions; {a.train} has 'joints'")
+        if ds.joints is not None:
+            kw.update({"marker_prior": a.marker_prior or None,
+                       "intrinsics_prior": tuple(a.intrinsics_prior) if a.intrinsics_prior[0] > 0 else None})
+        elif a.action_noise is not None:
+            kw["action_noise"] = a.action_noise  # checked by learn_from_actions
+        res = learn(ds, method=method, seed=a.seed, log=_progress, robust=a.robust, robust_scale=a.robust_scale, **kw)
+        save_model(res.model, a.out)
+        joints = getattr(res, "joints", None)
+        if a.joints_out:
+            save_npz(a.joints_out, joints=ds.joints if joints is None else joints)
+        out = {"out": a.out, "method": method, "seconds": res.seconds, "train_error": res.train_error,
+               "noise_sigma_px": res.model.meta.get("noise_sigma_px"),
+               "stages": res.stages, "n": res.model.n, "m": res.model.m, "c": res.model.c}
+    if a.json:
+        emit_json(out)
+    else:
+        te = out.get("train_error", {})
+        print(f"wrote {a.out}: final residual (train) mean {te.get('mean', float('nan')):.3f} px, "
+              f"median {te.get('median', float('nan')):.3f} px, p95 {te.get('p95', float('nan')):.3f} px")
+    return 0
+
+
+def _check_model_data(model, ds, path):
+    if ds.joints is None:
+        raise DVSError(f"{path}: missing key 'joints' (T, {model.n})")
+    if ds.joints.shape[1] != model.n:
+        raise DVSError(f"{path}: key 'joints' must have shape (T, {model.n}) for this model, found {ds.joints.shape}")
+    if ds.pixels is not None and ds.pixels.shape[1:3] != (model.c, model.m):
+        raise DVSError(f"{path}: key 'pixels' must have shape (T, {model.c}, {model.m}, 2) for this model, "
+                       f"found {ds.pixels.shape}")
+
+
+def cmd_predict(a) -> int:
+    from durablevs.io.dataset import load_dataset, save_npz
+    from durablevs.io.model_file import load_model
+
+    _out_dir_ok(a.out)
+    model = load_model(a.model)
+    ds = load_dataset(a.data, require_pixels=False)
+    _check_model_data(model, ds, a.data)
+    pred = model.predict_np(ds.joints)
+    save_npz(a.out, pixels=pred, joints=ds.joints)
+    print(f"wrote {a.out}: pixels {pred.shape}")
+    return 0
+
+
+def cmd_eval(a) -> int:
+    from durablevs.cli.main import emit_json
+    from durablevs.io.dataset import load_dataset
+    from durablevs.learning.learn import error_stats
+    from durablevs.io.model_file import load_model
+
+    model = load_model(a.model)
+    ds = load_dataset(a.data)
+    _check_model_data(model, ds, a.data)
+    st = error_stats(model.predict_np(ds.joints), ds.pixels)
+    if a.json:
+        emit_json(st)
+    else:
+        print(f"pixel error over {st['count']} observed features: mean {st['mean']:.3f}, median {st['median']:.3f}, "
+              f"p95 {st['p95']:.3f} px" + (f" ({st['behind_camera']} predicted behind a camera)" if st["behind_camera"] else ""))
+    return 0

@@ -1,0 +1,239 @@
+"""The structured generative model: joints -> kinematics -> pose -> feature structure -> cameras -> pixels.
+
+Index letters used in every shape below: T samples, n joints, m features, c cameras.
+
+Each stage is a pure function on tensors (used directly by the solvers, which differentiate through
+them with forward-mode autodiff) plus a thin ``nn.Module`` that holds the stage's parameters:
+
+=================  ==============================================  ==============================
+stage              function                                        parameters
+=================  ==============================================  ==============================
+Kinematics         ``fk(q, T_world_base, dh) -> T_world_ee``         base pose (6), DH table (n, 4)
+FeatureStructure   ``structure(T_world_ee, p_ee) -> p_world``       p_ee (m, 3)
+Cameras            ``cameras(p_world, K, T_cam_world) -> uv``       K (c, 4), T_cam_world (c, 6)
+=================  ==============================================  ==============================
+
+The DH table columns are ``[theta_offset, d, a, alpha]`` (standard DH, radians / model units).
+Rotations are stored as rotation vectors so that the model file holds exactly 6 + 4n + 3m + 10c numbers.
+
+Gauge (see README "Gauge"): the learned model is defined only up to a similarity of the world and a
+few trades between the base, the first and last DH rows and the feature structure. We fix:
+
+* world frame = robot base frame: ``T_world_base`` is the identity (kept as a parameter so that models
+  in other gauges, e.g. a user's metric calibration, load too);
+* ``theta_offset_1 = d_1 = 0``: a rotation about / translation along the first joint axis is the same
+  as moving the base;
+* the whole last DH row is zero: everything rigid after the last joint rotation is absorbed by the
+  feature structure, so the end-effector frame is "frame n-1 turned by q_n";
+* scale: the distance from the world origin to the optical centre of camera 0 is 1 model unit.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+from durablevs.core.geometry import dh_transform, make_T, matrix_from_rotvec, project, rotvec_from_matrix, so3_exp, transform_points
+
+Tensor = torch.Tensor
+DTYPE = torch.float64
+
+GAUGE = "base-identity/theta1-d1-zero/last-row-zero/cam0-distance-1"
+
+
+# ---------------------------------------------------------------------------------------------------
+# pure stage functions
+
+
+def fk(q: Tensor, T_world_base: Tensor, dh: Tensor) -> Tensor:
+    """Forward kinematics. q (..., n), T_world_base (4, 4), dh (n, 4) -> T_world_ee (..., 4, 4)."""
+    L = dh_transform(q + dh[:, 0], dh[:, 1], dh[:, 2], dh[:, 3])  # (..., n, 4, 4)
+    T = T_world_base.expand(q.shape[:-1] + (4, 4))
+    for i in range(dh.shape[0]):
+        T = T @ L[..., i, :, :]
+    return T
+
+
+def fk_frames(q: Tensor, T_world_base: Tensor, dh: Tensor) -> Tensor:
+    """All link frames: (..., n+1, 4, 4), frame 0 is the base, frame n the end-effector."""
+    L = dh_transform(q + dh[:, 0], dh[:, 1], dh[:, 2], dh[:, 3])
+    T = T_world_base.expand(q.shape[:-1] + (4, 4))
+    out = [T]
+    for i in range(dh.shape[0]):
+        T = T @ L[..., i, :, :]
+        out.append(T)
+    return torch.stack(out, -3)
+
+
+def structure(T_world_ee: Tensor, p_ee: Tensor) -> Tensor:
+    """Feature positions in the world. T_world_ee (..., 4, 4), p_ee (m, 3) -> p_world (..., m, 3)."""
+    return transform_points(T_world_ee, p_ee)
+
+
+def cameras(p_world: Tensor, K: Tensor, T_cam_world: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """Project world points into every camera.
+
+    p_world (..., m, 3), K (c, 4) [fx, fy, cx, cy], T_cam_world (c, 4, 4)
+    -> uv (..., c, m, 2), in_front (..., c, m) bool, depth (..., c, m).
+    """
+    p = p_world[..., None, :, :]  # (..., 1, m, 3)
+    p_cam = p @ T_cam_world[:, :3, :3].transpose(-1, -2) + T_cam_world[:, None, :3, 3]  # (..., c, m, 3)
+    uv, front = project(K[:, None, :], p_cam)
+    return uv, front, p_cam[..., 2]
+
+
+def predict(q: Tensor, T_world_base: Tensor, dh: Tensor, p_ee: Tensor, K: Tensor, T_cam_world: Tensor):
+    """Full model: q (..., n) -> uv (..., c, m, 2), in_front (..., c, m), depth (..., c, m)."""
+    return cameras(structure(fk(q, T_world_base, dh), p_ee), K, T_cam_world)
+
+
+# ---------------------------------------------------------------------------------------------------
+# modules
+
+
+def _p(x) -> nn.Parameter:
+    return nn.Parameter(torch.as_tensor(np.asarray(x, dtype=np.float64), dtype=DTYPE).clone())
+
+
+class Kinematics(nn.Module):
+    """K_R: joints -> end-effector pose. Parameters: base pose (rotvec 3 + translation 3), DH (n, 4)."""
+
+    def __init__(self, dh, base_rotvec=(0.0, 0.0, 0.0), base_trans=(0.0, 0.0, 0.0)):
+        super().__init__()
+        self.dh = _p(dh)
+        self.base_rotvec = _p(base_rotvec)
+        self.base_trans = _p(base_trans)
+
+    @property
+    def n(self) -> int:
+        return self.dh.shape[0]
+
+    def T_world_base(self) -> Tensor:
+        return make_T(so3_exp(self.base_rotvec), self.base_trans)
+
+    def forward(self, q: Tensor) -> Tensor:
+        """q (..., n) -> T_world_ee (..., 4, 4)."""
+        return fk(q, self.T_world_base(), self.dh)
+
+
+class FeatureStructure(nn.Module):
+    """S_F: end-effector pose -> feature positions. Parameter p_ee (m, 3), features in the ee frame."""
+
+    def __init__(self, p_ee):
+        super().__init__()
+        self.p_ee = _p(p_ee)
+
+    @property
+    def m(self) -> int:
+        return self.p_ee.shape[0]
+
+    def forward(self, T_world_ee: Tensor) -> Tensor:
+        """T_world_ee (..., 4, 4) -> p_world (..., m, 3)."""
+        return structure(T_world_ee, self.p_ee)
+
+
+class Cameras(nn.Module):
+    """C_V: world points -> pixels in c pinhole cameras. Parameters K (c, 4), T_cam_world (rotvec + t)."""
+
+    def __init__(self, K, rotvec, trans):
+        super().__init__()
+        self.K = _p(K)
+        self.rotvec = _p(rotvec)
+        self.trans = _p(trans)
+
+    @property
+    def c(self) -> int:
+        return self.K.shape[0]
+
+    def T_cam_world(self) -> Tensor:
+        return make_T(so3_exp(self.rotvec), self.trans)
+
+    def forward(self, p_world: Tensor):
+        """p_world (..., m, 3) -> uv (..., c, m, 2), in_front (..., c, m), depth (..., c, m)."""
+        return cameras(p_world, self.K, self.T_cam_world())
+
+
+@dataclass
+class Params:
+    """Plain-tensor view of every parameter, as the solvers use them (rotations as matrices)."""
+
+    T_world_base: Tensor  # (4, 4)
+    dh: Tensor  # (n, 4)
+    p_ee: Tensor  # (m, 3)
+    K: Tensor  # (c, 4)
+    T_cam_world: Tensor  # (c, 4, 4)
+
+    def clone(self) -> "Params":
+        return Params(*(x.detach().clone() for x in self.astuple()))
+
+    def astuple(self):
+        return (self.T_world_base, self.dh, self.p_ee, self.K, self.T_cam_world)
+
+
+class DVSModel(nn.Module):
+    """The composition C_V(S_F(K_R(q))). ``forward(q (..., n)) -> uv (..., c, m, 2), visible (..., c, m)``."""
+
+    def __init__(self, kinematics: Kinematics, features: FeatureStructure, cams: Cameras, gauge: str = GAUGE,
+                 image_size=None, meta: dict | None = None):
+        super().__init__()
+        self.kinematics = kinematics
+        self.features = features
+        self.cameras = cams
+        self.gauge = gauge
+        self.image_size = None if image_size is None else np.asarray(image_size, dtype=np.float64)
+        self.meta = dict(meta or {})
+
+    # sizes
+    n = property(lambda self: self.kinematics.n)
+    m = property(lambda self: self.features.m)
+    c = property(lambda self: self.cameras.c)
+
+    def num_parameters(self) -> int:
+        return sum(p.numel() for p in self.parameters())
+
+    def forward(self, q: Tensor):
+        uv, front, _ = self.cameras(self.features(self.kinematics(q)))
+        return uv, front
+
+    @torch.no_grad()
+    def predict_np(self, q: np.ndarray) -> np.ndarray:
+        """q (T, n) -> uv (T, c, m, 2) with NaN where the point is behind the camera."""
+        uv, front = self(torch.as_tensor(np.asarray(q, dtype=np.float64)))
+        uv = uv.clone()
+        uv[~front] = float("nan")
+        return uv.numpy()
+
+    # conversion to / from the solver's plain tensors
+    def params(self) -> Params:
+        with torch.no_grad():
+            return Params(
+                self.kinematics.T_world_base().clone(),
+                self.kinematics.dh.detach().clone(),
+                self.features.p_ee.detach().clone(),
+                self.cameras.K.detach().clone(),
+                self.cameras.T_cam_world().clone(),
+            )
+
+    @classmethod
+    def from_params(cls, P: Params, gauge: str = GAUGE, image_size=None, meta=None) -> "DVSModel":
+        Tb = P.T_world_base.detach().numpy()
+        Tc = P.T_cam_world.detach().numpy()
+        kin = Kinematics(P.dh.detach().numpy(), rotvec_from_matrix(Tb[:3, :3]), Tb[:3, 3])
+        feat = FeatureStructure(P.p_ee.detach().numpy())
+        cams = Cameras(P.K.detach().numpy(), rotvec_from_matrix(Tc[:, :3, :3]), Tc[:, :3, 3])
+        return cls(kin, feat, cams, gauge=gauge, image_size=image_size, meta=meta)
+
+    @classmethod
+    def from_arrays(cls, T_world_base, dh, p_ee, K, T_cam_world, **kw) -> "DVSModel":
+        t = lambda x: torch.as_tensor(np.asarray(x, dtype=np.float64))  # noqa: E731
+        return cls.from_params(Params(t(T_world_base), t(dh), t(p_ee), t(K), t(T_cam_world)), **kw)
+
+
+def T_from_rotvec_np(rotvec, trans) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = matrix_from_rotvec(np.asarray(rotvec, float))
+    T[:3, 3] = trans
+    return T

@@ -1,0 +1,499 @@
+"""Table II: the speed benchmark (``dvs bench``)."""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import numpy as np
+import torch
+
+from durablevs.experiments.common import machine_info, pyplot, quiet, speed_probe, time_call, to_float
+from durablevs.experiments.paper import PAPER_LEARN_TEXT, TABLE2
+from durablevs.inference import infer
+
+Log = Callable[[str], None]
+
+# ---------------------------------------------------------------------------------------------------
+# numpy forward passes of the camera / feature stage (the fast path of the forward rows)
+
+
+def np_camera_feature(T_world_ee: np.ndarray, p_ee: np.ndarray, K: np.ndarray, T_cam_world: np.ndarray) -> np.ndarray:
+    """T_world_ee (B, 4, 4), p_ee (m, 3), K (c, 4), T_cam_world (c, 4, 4) -> uv (B, c, m, 2) (no visibility)."""
+    p_world = p_ee @ np.swapaxes(T_world_ee[:, :3, :3], -1, -2) + T_world_ee[:, None, :3, 3]  # (B, m, 3)
+    p_cam = p_world[:, None] @ np.swapaxes(T_cam_world[:, :3, :3], -1, -2) + T_cam_world[:, None, :3, 3]  # (B, c, m, 3)
+    z = np.maximum(p_cam[..., 2:], 1e-6)
+    return p_cam[..., :2] / z * K[:, None, :2] + K[:, None, 2:]
+
+
+def np_pose_pixel_jacobian(T_world_ee: np.ndarray, p_ee: np.ndarray, K: np.ndarray, T_cam_world: np.ndarray):
+    """Pixels and their Jacobian with respect to the body perturbation T_world_ee exp([rho, phi]).
+
+    T_world_ee (4, 4) -> uv (c, m, 2), J (c, m, 2, 6). With p = R p_ee + t and the retraction of
+    ``durablevs.core.geometry.se3_exp`` (rotation and translation decoupled): dp/drho = R, dp/dphi = -R [p_ee]x;
+    the pinhole derivative is [[fx/Z, 0, -fx X/Z^2], [0, fy/Z, -fy Y/Z^2]] on p_cam = R_c p + t_c.
+    """
+    R, t = T_world_ee[:3, :3], T_world_ee[:3, 3]
+    m = p_ee.shape[0]
+    px = np.zeros((m, 3, 3))
+    px[:, 0, 1], px[:, 0, 2], px[:, 1, 2] = -p_ee[:, 2], p_ee[:, 1], -p_ee[:, 0]
+    px[:, 1, 0], px[:, 2, 0], px[:, 2, 1] = p_ee[:, 2], -p_ee[:, 1], p_ee[:, 0]
+    dp = np.concatenate([np.broadcast_to(R, (m, 3, 3)), -R @ px], -1)  # (m, 3, 6)
+    p_world = p_ee @ R.T + t
+    Rc = T_cam_world[:, :3, :3]
+    p_cam = p_world[None] @ np.swapaxes(Rc, -1, -2) + T_cam_world[:, None, :3, 3]  # (c, m, 3)
+    z = np.maximum(p_cam[..., 2], 1e-6)
+    f = K[:, None, :2]
+    uv = p_cam[..., :2] / z[..., None] * f + K[:, None, 2:]
+    D = np.zeros(p_cam.shape[:2] + (2, 3))
+    D[..., 0, 0] = f[..., 0] / z
+    D[..., 1, 1] = f[..., 1] / z
+    D[..., :, 2] = -f * p_cam[..., :2] / (z * z)[..., None]
+    J = D @ (Rc[:, None] @ dp[None])  # (c, m, 2, 6)
+    return uv, J
+
+
+def np_pose_loss_gradient(T: np.ndarray, J: np.ndarray, T_goal: np.ndarray) -> np.ndarray:
+    """Gradient over q of |R - R_g|^2 + |t - t_g|^2 from the geometric Jacobian J (6, n) = [v; w] at pose T.
+
+    A joint speed moves t at v and turns R at dR = [w]x R, so d/dq_i = 2 (v_i . (t - t_g) + w_i . a) with
+    a = vex-like contraction of G = (R - R_g) R^T: <G, [w]x> = w . (G32 - G23, G13 - G31, G21 - G12)."""
+    G = (T[:3, :3] - T_goal[:3, :3]) @ T[:3, :3].T
+    a = np.array([G[2, 1] - G[1, 2], G[0, 2] - G[2, 0], G[1, 0] - G[0, 1]])
+    return 2 * (J[:3].T @ (T[:3, 3] - T_goal[:3, 3]) + J[3:].T @ a)
+
+
+# ---------------------------------------------------------------------------------------------------
+# Table II: the speed benchmark
+
+
+def _bench_setup(seed: int = 0, R: int = 50):
+    from durablevs.sim.synthetic import make_cell
+
+    cell = make_cell("ur5", 2, seed)  # 6-DoF UR5, 3 markers = 12 features, 2 cameras
+    rng = np.random.default_rng(7000 + seed)
+    q = cell.sample_joints(R, rng)
+    target = cell.render(q)  # (R, c, m, 2) noise-free pixels, NaN where a marker is not detected
+    warm = q + rng.normal(0.0, 0.05, q.shape)  # one servo step away: the guess of every warm query
+    return cell, q, target, warm
+
+
+def _best(variants: dict) -> tuple[str, dict]:
+    ok = {k: v for k, v in variants.items() if v.get("median_s") is not None}
+    k = min(ok, key=lambda k: ok[k]["median_s"])
+    return k, ok[k]
+
+
+def bench(repeats: int = 50, *, learn_repeats: int = 3, lbfgs_learn_repeats: int = 1, seed: int = 0,
+          skip: tuple = (), log: Log = quiet) -> dict:
+    """Time every Table II query for one target at a time: ours (each candidate implementation; the fastest is
+    "ours") and the reference (the paper's way: autograd on the nn.Module; L-BFGS for inference and learning).
+
+    Returns ``{"queries": {row: {"median_s", "implementation", "variants", ...}}, "reference": {row:
+    {"median_s", "implementation", ...}}, "speedup": {row: reference / ours}, "paper_s": {...},
+    "vs_paper": {row: paper / ours}, "setup": {...}}``. Rows in ``skip`` (keys of ``TABLE2`` or "learn" /
+    "infer") are left out of the timing and reported with ``"status": "skipped"``.
+    """
+    from durablevs.core.geometry import make_T, se3_exp, so3_exp
+    from durablevs.learning.learn import pixel_residual
+    from durablevs.core.model import cameras as cam_fn, fk, predict, structure
+    from durablevs.solvers import Var, lbfgs_minimize
+
+    torch.set_num_threads(1)
+    probe_before = speed_probe()
+    R = max(1, int(repeats))
+    cell, q_np, target, warm = _bench_setup(seed, max(R, 8))
+    model = cell.true_model()
+    P = model.params()
+    Tb, dh, p_ee, K, Tcw = P.astuple()
+    q_t = torch.as_tensor(q_np)
+    obs = torch.as_tensor(np.isfinite(target).all(-1).astype(np.float64))  # (R, c, m)
+    tgt_t = torch.as_tensor(np.nan_to_num(target))
+    with torch.no_grad():
+        Tee_t = fk(q_t, Tb, dh)  # (R, 4, 4) true poses
+    Tee_np = Tee_t.numpy()
+    A = infer.prepare(model) if infer is not None and hasattr(infer, "prepare") else None
+    K_np, Tcw_np, p_np = K.numpy(), Tcw.numpy(), p_ee.numpy()
+    N = len(q_np)
+    queries: dict = {}
+    reference: dict = {}
+
+    def skipped(row):
+        return row in skip or (row.startswith("learn") and "learn" in skip) or (row.startswith("infer") and "infer" in skip)
+
+    def paper_module():
+        """A fresh DVSModel whose parameters require grad (what the paper's code timed)."""
+        from durablevs.core.model import DVSModel
+
+        return DVSModel.from_params(P)
+
+    ref_model = paper_module()
+
+    def sq_loss(uv, obs_i, tgt_i):
+        return (((uv - tgt_i) ** 2).sum(-1) * obs_i).sum()
+
+    # ---- forward rows
+    rows: dict = {}
+    rows["forward_kinematics"] = (
+        {"torch (pure functions, no_grad)": lambda i: _nograd(fk, q_t[i], Tb, dh),
+         **({"numpy (durablevs.inference.infer.fk_np)": lambda i: infer.fk_np(A, q_np[i:i + 1])} if A is not None else {})},
+        ("autograd nn.Module (Kinematics.forward, parameters requiring grad)", lambda i: ref_model.kinematics(q_t[i])),
+    )
+    rows["forward_camera_feature"] = (
+        {"torch (pure functions, no_grad)": lambda i: _nograd(lambda T: cam_fn(structure(T, p_ee), K, Tcw), Tee_t[i]),
+         "numpy (np_camera_feature)": lambda i: np_camera_feature(Tee_np[i:i + 1], p_np, K_np, Tcw_np)},
+        ("autograd nn.Module (Cameras(FeatureStructure(T)))", lambda i: ref_model.cameras(ref_model.features(Tee_t[i]))),
+    )
+    rows["forward_full_model"] = (
+        {"torch (pure functions, no_grad)": lambda i: _nograd(predict, q_t[i], Tb, dh, p_ee, K, Tcw),
+         **({"numpy (infer.fk_np + np_camera_feature)":
+             lambda i: np_camera_feature(infer.fk_np(A, q_np[i:i + 1]), p_np, K_np, Tcw_np)} if A is not None else {})},
+        ("autograd nn.Module (DVSModel.forward)", lambda i: ref_model(q_t[i])),
+    )
+
+    # ---- gradient rows: gradient of the squared pixel (pose) error with respect to the query variable
+    def grad_full_backward(i):
+        q = q_t[i].clone().requires_grad_()
+        uv, _, _ = predict(q, Tb, dh, p_ee, K, Tcw)
+        return torch.autograd.grad(sq_loss(uv, obs[i], tgt_t[i]), q)[0]
+
+    def grad_full_jacfwd(i):
+        from torch.func import jacfwd
+
+        J = jacfwd(lambda q: predict(q, Tb, dh, p_ee, K, Tcw)[0])(q_t[i])  # (c, m, 2, n)
+        with torch.no_grad():
+            r = (predict(q_t[i], Tb, dh, p_ee, K, Tcw)[0] - tgt_t[i]) * obs[i][..., None]
+        return 2 * torch.einsum("cmk,cmkn->n", r, J)
+
+    def grad_full_numpy(i):
+        uv, J, _ = infer.image_jacobian_np(A, q_np[i:i + 1])
+        r = np.nan_to_num(uv[0] - target[i])
+        return 2 * np.einsum("cmk,cmkn->n", r, J[0])
+
+    def grad_full_ref(i):
+        q = q_t[i].clone().requires_grad_()
+        ref_model.zero_grad(set_to_none=True)
+        uv, _ = ref_model(q)
+        sq_loss(uv, obs[i], tgt_t[i]).backward()
+        return q.grad
+
+    rows["gradient_full_model"] = (
+        {"torch autograd backward (d loss / d q)": grad_full_backward,
+         "torch.func.jacfwd (d uv / d q, then 2 J^T r)": grad_full_jacfwd,
+         **({"numpy analytic Jacobian (infer.image_jacobian_np, then 2 J^T r)": grad_full_numpy} if A is not None else {})},
+        ("autograd nn.Module, loss.backward() (all parameters require grad)", grad_full_ref),
+    )
+
+    T_goal = Tee_t.roll(1, 0)  # pose targets: another sample's pose
+
+    def pose_loss(T, i):
+        return ((T[:3, :] - T_goal[i, :3, :]) ** 2).sum()
+
+    def grad_kin_backward(i):
+        q = q_t[i].clone().requires_grad_()
+        return torch.autograd.grad(pose_loss(fk(q, Tb, dh), i), q)[0]
+
+    def grad_kin_jacfwd(i):
+        from torch.func import jacfwd
+
+        J = jacfwd(lambda q: fk(q, Tb, dh))(q_t[i])  # (4, 4, n)
+        with torch.no_grad():
+            r = fk(q_t[i], Tb, dh)[:3, :] - T_goal[i, :3, :]
+        return 2 * torch.einsum("ij,ijn->n", r, J[:3])
+
+    Tg_np = T_goal.numpy()
+
+    def grad_kin_numpy(i):
+        T, J = infer.geometric_jacobian_np(A, q_np[i:i + 1])  # (1, 6, n) [linear; angular] in the world
+        return np_pose_loss_gradient(T[0], J[0], Tg_np[i])
+
+    def grad_kin_ref(i):
+        q = q_t[i].clone().requires_grad_()
+        ref_model.zero_grad(set_to_none=True)
+        pose_loss(ref_model.kinematics(q), i).backward()
+        return q.grad
+
+    rows["gradient_kinematics"] = (
+        {"torch autograd backward (d loss / d q)": grad_kin_backward,
+         "torch.func.jacfwd (d T / d q, then the chain rule)": grad_kin_jacfwd,
+         **({"numpy geometric Jacobian (infer.geometric_jacobian_np, 6 x n)": grad_kin_numpy} if A is not None else {})},
+        ("autograd nn.Module, loss.backward() (all parameters require grad)", grad_kin_ref),
+    )
+
+    z6 = torch.zeros(6, dtype=torch.float64)
+
+    def cf_uv(delta, i):
+        return cam_fn(structure(Tee_t[i] @ se3_exp(delta), p_ee), K, Tcw)[0]
+
+    def grad_cf_backward(i):
+        d = z6.clone().requires_grad_()
+        return torch.autograd.grad(sq_loss(cf_uv(d, i), obs[i], tgt_t[i]), d)[0]
+
+    def grad_cf_jacfwd(i):
+        from torch.func import jacfwd
+
+        J = jacfwd(lambda d: cf_uv(d, i))(z6)  # (c, m, 2, 6)
+        with torch.no_grad():
+            r = (cf_uv(z6, i) - tgt_t[i]) * obs[i][..., None]
+        return 2 * torch.einsum("cmk,cmkn->n", r, J)
+
+    def grad_cf_numpy(i):
+        uv, J = np_pose_pixel_jacobian(Tee_np[i], p_np, K_np, Tcw_np)
+        r = np.nan_to_num(uv - target[i])
+        return 2 * np.einsum("cmk,cmkn->n", r, J)
+
+    Tee_rv = [torch.as_tensor(_rotvec(Tee_np[i, :3, :3])) for i in range(N)]
+
+    def grad_cf_ref(i):
+        rv = Tee_rv[i].clone().requires_grad_()
+        t = Tee_t[i, :3, 3].clone().requires_grad_()
+        ref_model.zero_grad(set_to_none=True)
+        uv, _, _ = ref_model.cameras(ref_model.features(make_T(so3_exp(rv), t)))
+        sq_loss(uv, obs[i], tgt_t[i]).backward()
+        return rv.grad
+
+    rows["gradient_camera_feature"] = (
+        {"torch autograd backward (d loss / d pose)": grad_cf_backward,
+         "torch.func.jacfwd (d uv / d pose, then 2 J^T r)": grad_cf_jacfwd,
+         "numpy analytic Jacobian (np_pose_pixel_jacobian, then 2 J^T r)": grad_cf_numpy},
+        ("autograd nn.Module, loss.backward() (all parameters require grad)", grad_cf_ref),
+    )
+
+    for row, (variants, (ref_name, ref_fn)) in rows.items():
+        if skipped(row):
+            continue
+        vs = {}
+        for name, fn in variants.items():
+            vs[name] = time_call(lambda i, fn=fn: fn(i % N), R)
+        best_name, best = _best(vs)
+        queries[row] = {**best, "implementation": best_name, "variants": vs}
+        if row.startswith("gradient"):  # every variant computes the same gradient: check it at sample 0
+            outs = {name: _flat(fn(0)) for name, fn in variants.items()}
+            first = next(iter(outs.values()))
+            queries[row]["max_abs_difference_to_autograd"] = {name: float(np.abs(o - first).max()) for name, o in outs.items()}
+        reference[row] = {**time_call(lambda i: ref_fn(i % N), R), "implementation": ref_name}
+        log(f"  {row}: ours {best['median_s'] * 1e3:.3f} ms ({best_name}), reference "
+            f"{reference[row]['median_s'] * 1e3:.3f} ms")
+
+    # ---- inference rows
+    def lbfgs_pose(i):
+        obs_i, tgt_i = obs[i:i + 1], tgt_t[i:i + 1]
+        T0 = torch.as_tensor(_fk_np_torch(warm[i:i + 1], Tb, dh))
+
+        def res(v):
+            uv, front, depth = cam_fn(structure(v["T"], p_ee), K, Tcw)
+            return pixel_residual(uv, front, depth, tgt_i, obs_i, K), None
+
+        out = lbfgs_minimize(res, {}, {"T": Var(T0.clone(), "se3_right")}, max_iter=500, ftol=1e-14)
+        return out.values["T"]
+
+    def lbfgs_ik(i):
+        p_t = structure(Tee_t[i:i + 1], p_ee)  # (1, m, 3)
+
+        def res(v):
+            return (structure(fk(v["q"], Tb, dh), p_ee) - p_t).reshape(1, -1), None
+
+        out = lbfgs_minimize(res, {}, {"q": Var(torch.as_tensor(warm[i:i + 1]).clone())}, group=3, max_iter=500,
+                             ftol=1e-14)
+        return out.values["q"]
+
+    def lbfgs_joints_image(i):
+        obs_i, tgt_i = obs[i:i + 1], tgt_t[i:i + 1]
+
+        def res(v):
+            uv, front, depth = predict(v["q"], Tb, dh, p_ee, K, Tcw)
+            return pixel_residual(uv, front, depth, tgt_i, obs_i, K), None
+
+        out = lbfgs_minimize(res, {}, {"q": Var(torch.as_tensor(warm[i:i + 1]).clone())}, max_iter=500, ftol=1e-14)
+        return out.values["q"]
+
+    Tee_warm = _fk_np_torch(warm, Tb, dh)
+    inf_rows = {
+        "infer_pose_from_image": (
+            (lambda i: infer.pose_from_image(A, target[i:i + 1])) if infer is not None else None,
+            "durablevs.inference.infer.pose_from_image, no start needed (closed-form multi-camera pose, checked by its pixel "
+            "residual; Gauss-Newton when that is not exact)",
+            lbfgs_pose, "autograd + L-BFGS over the pose (durablevs.solvers.lbfgs_minimize), from the warm start"),
+        "infer_joints_from_pose": (
+            (lambda i: infer.joints_from_pose(A, Tee_np[i:i + 1], warm[i:i + 1])) if infer is not None else None,
+            "durablevs.inference.infer.joints_from_pose (warm start)",
+            lbfgs_ik, "autograd + L-BFGS over the joints (3-D feature residual), same start"),
+        "infer_joints_from_image": (
+            (lambda i: infer.joints_from_image(A, target[i:i + 1], q0=warm[i:i + 1])) if infer is not None else None,
+            "durablevs.inference.infer.joints_from_image (warm start)",
+            lbfgs_joints_image, "autograd + L-BFGS over the joints (pixel residual), same start"),
+    }
+    R_ref = max(1, min(R, 20))  # L-BFGS queries take tens of ms each
+    for row, (fn, name, ref_fn, ref_name) in inf_rows.items():
+        if skipped(row):
+            continue
+        if fn is None:
+            queries[row] = {"median_s": None, "status": "not available",
+                            "implementation": "durablevs.inference.infer is not in this build"}
+        else:
+            queries[row] = {**time_call(lambda i, fn=fn: fn(i % N), R), "implementation": name}
+        reference[row] = {**time_call(lambda i: ref_fn(i % N), R_ref, warmup=1), "implementation": ref_name}
+        ours = queries[row]["median_s"]
+        log(f"  {row}: ours {'n/a' if ours is None else f'{ours * 1e3:.3f} ms'}, reference "
+            f"{reference[row]['median_s'] * 1e3:.3f} ms")
+    if infer is not None and not skipped("infer_pose_from_image"):
+        # the same query from the warm start, and both on noisy targets (exact pixels make the closed-form start
+        # exact; detected pixels are not, and then a warm start one servo step away takes fewer steps)
+        noisy = target + np.random.default_rng(8000 + seed).normal(0.0, 0.4, target.shape)
+        row = queries["infer_pose_from_image"]
+        # (the first variant on exact targets is the row's own call, timed again later in the run: it shows how
+        # far the machine's phase moves a single-query median)
+        calls = {"no start (closed-form pose)": lambda i, t: infer.pose_from_image(A, t[i:i + 1]),
+                 "warm start (Gauss-Newton from the pose one servo step away)":
+                     lambda i, t: infer.pose_from_image(A, t[i:i + 1], Tee_warm[i:i + 1])}
+        row["variants"] = {}
+        for px, tg in ((0.0, target), (0.4, noisy)):
+            for name, f in calls.items():
+                key = name if px == 0 else f"{name}, targets with {px} px noise"
+                row["variants"][key] = {**time_call(lambda i, f=f, tg=tg: f(i % N, tg), R), "pixel_noise_px": px}
+        Tp = np.concatenate([infer.pose_from_image(A, target[i:i + 1])[0] for i in range(N)])
+        row["max_abs_error_to_truth"] = float(np.abs(Tp - Tee_np[:N]).max())
+        log("  infer_pose_from_image variants: " + ", ".join(
+            f"{k}: {v['median_s'] * 1e3:.3f} ms" for k, v in row["variants"].items()))
+    if infer is not None and not skipped("infer_joints_from_image"):
+        # accuracy of the timed answers (both must converge for the ratio to mean anything)
+        qo = np.concatenate([infer.joints_from_image(A, target[i:i + 1], q0=warm[i:i + 1])[0] for i in range(N)])
+        qr = np.concatenate([lbfgs_joints_image(i).detach().numpy() for i in range(min(N, R_ref))])
+        queries["infer_joints_from_image"]["residual_px_median"] = _px_rms(model, qo, target)
+        reference["infer_joints_from_image"]["residual_px_median"] = _px_rms(model, qr, target[:len(qr)])
+        # the cold query (no guess: multi-start), for servoing from an unknown state
+        queries["infer_joints_from_image_cold"] = {
+            **time_call(lambda i: infer.joints_from_image(A, target[i % N:i % N + 1]), max(1, min(R, 10)), warmup=1),
+            "implementation": "durablevs.inference.infer.joints_from_image without a guess (multi-start)"}
+
+    # ---- learning
+    if not skipped("learn_50_samples"):
+        from durablevs.learning.learn import error_stats, learn
+
+        tr = cell.dataset(50, 1000 + seed, 0.4)
+        te = cell.dataset(100, 2000 + seed, 0.4)
+        errs = {}
+
+        def run(method):
+            def f(_i):
+                res = learn(tr, method=method, seed=seed)
+                errs[method] = error_stats(res.model.predict_np(te.joints), te.pixels)["mean"]
+            return f
+
+        queries["learn_50_samples"] = {**time_call(run("dvs"), learn_repeats, warmup=1),
+                                       "implementation": "durablevs.learning.learn.learn(method='dvs'): Levenberg-Marquardt"}
+        queries["learn_50_samples"]["test_error_px"] = errs["dvs"]
+        log(f"  learn_50_samples: ours {queries['learn_50_samples']['median_s']:.2f} s")
+        reference["learn_50_samples"] = {**time_call(run("lbfgs"), lbfgs_learn_repeats, warmup=0),
+                                         "implementation": "durablevs.learning.learn.learn(method='lbfgs'): autograd + L-BFGS, "
+                                                           "same stages and starts"}
+        reference["learn_50_samples"]["test_error_px"] = errs["lbfgs"]
+        log(f"  learn_50_samples: reference {reference['learn_50_samples']['median_s']:.2f} s")
+
+    speedup, vs_paper = {}, {}
+    for row in list(queries):
+        o = queries[row].get("median_s")
+        r = reference.get(row, {}).get("median_s")
+        if row in reference:
+            speedup[row] = None if (o is None or r is None) else r / o
+        paper = TABLE2.get(row, (None, None))[1]
+        if paper is not None:
+            vs_paper[row] = None if o is None else paper / o
+    for row in TABLE2:
+        if row not in queries and skipped(row):
+            queries[row] = {"median_s": None, "status": "skipped"}
+    return {"queries": queries, "reference": reference, "speedup": speedup,
+            "paper_s": {k: v[1] for k, v in TABLE2.items()}, "vs_paper": vs_paper,
+            "setup": {"robot": "ur5 (synthetic)", "n": cell.n, "m": cell.m, "c": cell.c, "repeats": R,
+                      "reference_inference_repeats": R_ref, "learn_repeats": learn_repeats,
+                      "lbfgs_learn_repeats": lbfgs_learn_repeats, "one_query_per_call": True,
+                      "infer_available": infer is not None,
+                      "numpy_small_matmul_us": {"before": probe_before, "after": speed_probe()}, **machine_info()}}
+
+
+def _flat(x) -> np.ndarray:
+    if isinstance(x, torch.Tensor):
+        x = x.detach().numpy()
+    return np.asarray(x, dtype=np.float64).reshape(-1)
+
+
+def _nograd(fn, *args):
+    with torch.no_grad():
+        return fn(*args)
+
+
+def _rotvec(Rm: np.ndarray) -> np.ndarray:
+    from durablevs.core.geometry import rotvec_from_matrix
+
+    return rotvec_from_matrix(Rm)
+
+
+def _fk_np_torch(q: np.ndarray, Tb, dh) -> np.ndarray:
+    from durablevs.core.model import fk
+
+    with torch.no_grad():
+        return fk(torch.as_tensor(q), Tb, dh).numpy()
+
+
+def _px_rms(model, q: np.ndarray, target: np.ndarray) -> float:
+    """Median over queries of the RMS pixel distance between the model at q and the target (observed features)."""
+    uv = model.predict_np(q)
+    d = np.linalg.norm(uv - target, axis=-1)
+    obs = np.isfinite(target).all(-1)
+    per = [float(np.sqrt(np.nanmean(d[t][obs[t]] ** 2))) for t in range(len(q)) if obs[t].any()]
+    return float(np.median(per)) if per else float("nan")
+
+
+def bench_markdown(b: dict) -> str:
+    """The speed table: ours, the reference in the same run, the ratio, and the paper's figure (quoted)."""
+    def ms(x, seconds=False):  # the learning row in seconds throughout
+        return "n/a" if x is None else (f"{x * 1e3:.3f} ms" if x < 1 and not seconds else f"{x:.2f} s")
+
+    def rat(x):
+        return "n/a" if x is None else f"{x:.1f}x"
+
+    lines = ["| query | ours (median) | reference (median, same run) | speed-up vs reference | paper (quoted, "
+             "other machine) | paper / ours | ours: implementation |",
+             "|---|---|---|---|---|---|---|"]
+    for row, (label, paper) in TABLE2.items():
+        q = b["queries"].get(row, {})
+        r = b["reference"].get(row, {})
+        p = PAPER_LEARN_TEXT if row == "learn_50_samples" else ms(paper)
+        impl = q.get("status") or q.get("implementation", "")
+        sec = row.startswith("learn")
+        lines.append(f"| {label} | {ms(q.get('median_s'), sec)} | {ms(r.get('median_s'), sec)} | "
+                     f"{rat(b['speedup'].get(row))} | "
+                     f"{p} | {rat(b['vs_paper'].get(row))} | {impl} |")
+    paper_pose = TABLE2["infer_pose_from_image"][1]
+    for name, v in b["queries"].get("infer_pose_from_image", {}).get("variants", {}).items():
+        if v.get("median_s") is not None:
+            lines.append(f"| (extra) Infer Pose from Image, {name} | {ms(v['median_s'])} | | | {ms(paper_pose)} | "
+                         f"{rat(paper_pose / v['median_s'])} | |")
+    if "infer_joints_from_image_cold" in b["queries"]:
+        q = b["queries"]["infer_joints_from_image_cold"]
+        lines.append(f"| (extra) Infer Joints from Image, no guess | {ms(q['median_s'])} | | | | | {q['implementation']} |")
+    return "\n".join(lines)
+
+
+def plot_bench(b: dict, path: str) -> None:
+    """Horizontal bars (log scale): ours, the reference of the same run, and the paper's figure (quoted)."""
+    plt = pyplot()
+    rows = [r for r in TABLE2 if b["queries"].get(r, {}).get("median_s") is not None
+            or b["reference"].get(r, {}).get("median_s") is not None]
+    fig, ax = plt.subplots(figsize=(8, 0.55 * len(rows) + 1.2))
+    y = np.arange(len(rows))
+    h = 0.27
+    get = lambda d, r: to_float(d.get(r, {}).get("median_s"))  # noqa: E731
+    ax.barh(y - h, [get(b["queries"], r) for r in rows], h, color="#31a354", label="ours (median)")
+    ax.barh(y, [get(b["reference"], r) for r in rows], h, color="#bdbdbd", label="reference: autograd / L-BFGS (same run)")
+    ax.barh(y + h, [np.nan if TABLE2[r][1] is None else TABLE2[r][1] for r in rows], h, color="#fd8d3c",
+            label="paper (quoted, other machine)")
+    ax.set_yticks(y)
+    ax.set_yticklabels([TABLE2[r][0] for r in rows], fontsize=8)
+    ax.invert_yaxis()
+    ax.set_xscale("log")
+    ax.set_xlabel("seconds per query")
+    ax.grid(alpha=0.3, axis="x", which="both")
+    ax.legend(fontsize=7, loc="upper right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)

@@ -1,0 +1,118 @@
+"""Helpers shared by the experiment runners: timing one query at a time, machine info, JSON round trips, figures."""
+
+from __future__ import annotations
+
+import math
+import os
+import platform
+import time
+from typing import Callable
+
+import numpy as np
+import torch
+
+
+Log = Callable[[str], None]
+
+
+def quiet(_msg: str) -> None:
+    pass
+
+# ---------------------------------------------------------------------------------------------------
+# timing
+
+
+def time_call(fn: Callable[[int], object], repeats: int, warmup: int = 3) -> dict:
+    """Call ``fn(i)`` for i in 0..repeats-1, each timed alone, after ``warmup`` untimed calls.
+
+    Returns {"median_s", "p95_s", "min_s", "repeats"}: the median is robust to the other users of a shared CPU."""
+    repeats = max(1, int(repeats))
+    for i in range(warmup):
+        fn(i % repeats)
+    ts = np.empty(repeats)
+    for i in range(repeats):
+        t0 = time.perf_counter()
+        fn(i)
+        ts[i] = time.perf_counter() - t0
+    return {"median_s": float(np.median(ts)), "p95_s": float(np.percentile(ts, 95)), "min_s": float(ts.min()),
+            "repeats": repeats}
+
+
+def speed_probe(repeats: int = 20000) -> float:
+    """Machine speed probe: microseconds per small numpy product ((12, 3) @ (3, 3)), best of 5 chunks; the
+    per-call overhead that dominates the single-query rows. On this shared VM it switches between about 0.8 and
+    2 us (2.4 at worst), at times within seconds; the bench records it before and after so that runs can be
+    compared."""
+    a, b = np.ones((12, 3)), np.ones((3, 3))
+    best = float("inf")
+    for _ in range(5):
+        t0 = time.perf_counter()
+        for _ in range(repeats // 5):
+            a @ b
+        best = min(best, (time.perf_counter() - t0) / (repeats // 5))
+    return best * 1e6
+
+
+def probe_text(setup: dict) -> str:
+    p = setup.get("numpy_small_matmul_us")
+    if not p:
+        return ""
+    return (f" Machine speed during the run: a (12, 3) @ (3, 3) numpy product took {p['before']:.2f} us before and "
+            f"{p['after']:.2f} us after (`speed_probe`; on this shared VM it switches between about 0.8 and 2 us, at "
+            "times within seconds, and the single-query rows move with it).")
+
+
+def machine_info() -> dict:
+    info = {"python": platform.python_version(), "torch": torch.__version__, "numpy": np.__version__,
+            "torch_threads": torch.get_num_threads(), "cpus": os.cpu_count(), "platform": platform.platform()}
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    info["cpu"] = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    try:
+        info["load_average"] = [round(x, 2) for x in os.getloadavg()]
+    except OSError:
+        pass
+    return info
+
+
+
+def jsonable(o):
+    """Plain JSON types (numpy scalars/arrays -> Python; inf/NaN -> strings would break readers, so None)."""
+    if isinstance(o, dict):
+        return {str(k): jsonable(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [jsonable(v) for v in o]
+    if isinstance(o, np.ndarray):
+        return jsonable(o.tolist())
+    if isinstance(o, np.generic):
+        o = o.item()
+    if isinstance(o, float) and not math.isfinite(o):
+        return None if math.isnan(o) else ("inf" if o > 0 else "-inf")
+    return o
+
+
+def to_float(x) -> float:
+    """Inverse of ``jsonable`` for numbers read back from a results file."""
+    if x is None:
+        return float("nan")
+    if x == "inf":
+        return float("inf")
+    if x == "-inf":
+        return float("-inf")
+    return float(x)
+
+
+
+
+def pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt

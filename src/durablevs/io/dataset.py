@@ -1,0 +1,197 @@
+"""Datasets: the ``.npz`` format of ../shared/design.md, validated on load, written atomically.
+
+Index letters: T samples, n joints, c cameras, m features (ordered by marker id, then corner).
+
+=============  ==================  ===========================================================
+key            shape               meaning
+=============  ==================  ===========================================================
+joints         (T, n) float64      joint positions, radians (may be absent when actions given)
+pixels         (T, c, m, 2)        pixel coordinates; NaN (both coordinates) = not observed
+image_size     (c, 2)              optional [width, height] per camera
+intrinsics     (c, 4)              optional nominal [fx, fy, cx, cy] (factory values)
+actions        (T-1, n)            optional commanded joint deltas
+=============  ==================  ===========================================================
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+import zipfile
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from durablevs.core.errors import DVSError
+
+OPTIONAL_KEYS = ("image_size", "intrinsics", "actions")
+
+
+@dataclass
+class Dataset:
+    """A validated dataset. ``pixels`` may be None for joint-only files (``dvs predict`` input)."""
+
+    joints: np.ndarray | None  # (T, n)
+    pixels: np.ndarray | None  # (T, c, m, 2)
+    image_size: np.ndarray | None = None  # (c, 2)
+    intrinsics: np.ndarray | None = None  # (c, 4)
+    actions: np.ndarray | None = None  # (T-1, n)
+    extra: dict = field(default_factory=dict)  # any other arrays found in the file (kept on save)
+
+    @property
+    def T(self) -> int:
+        if self.joints is not None:
+            return self.joints.shape[0]
+        if self.pixels is not None:
+            return self.pixels.shape[0]
+        return self.actions.shape[0] + 1
+
+    @property
+    def n(self) -> int:
+        return (self.joints if self.joints is not None else self.actions).shape[1]
+
+    @property
+    def c(self) -> int:
+        return self.pixels.shape[1]
+
+    @property
+    def m(self) -> int:
+        return self.pixels.shape[2]
+
+    @property
+    def observed(self) -> np.ndarray:
+        """(T, c, m) bool."""
+        return np.isfinite(self.pixels).all(-1)
+
+    def subset(self, idx) -> "Dataset":
+        idx = np.asarray(idx)
+        return Dataset(
+            None if self.joints is None else self.joints[idx],
+            None if self.pixels is None else self.pixels[idx],
+            self.image_size,
+            self.intrinsics,
+            None,
+            {},
+        )
+
+    def save(self, path: str) -> None:
+        arrays = {k: v for k, v in self.extra.items()}
+        for k in ("joints", "pixels") + OPTIONAL_KEYS:
+            v = getattr(self, k)
+            if v is not None:
+                arrays[k] = v
+        save_npz(path, **arrays)
+
+
+def atomic_write(path: str, write, mode: str = "wb", suffix: str = "") -> None:
+    """Call ``write(file)`` on a temporary file in the destination folder, then rename it onto ``path``:
+    readers never see a half-written file, and a failure leaves no output at all."""
+    path = os.fspath(path)
+    d = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(d):
+        raise DVSError(f"output folder {d} does not exist")
+    fd, tmp = tempfile.mkstemp(dir=d, prefix=".tmp-", suffix=suffix)
+    try:
+        with os.fdopen(fd, mode) as f:
+            write(f)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def save_npz(path: str, **arrays) -> None:
+    """Write an npz atomically (see ``atomic_write``)."""
+    atomic_write(path, lambda f: np.savez(f, **arrays), "wb", ".npz")
+
+
+def _array(z, key, path):
+    try:
+        a = np.asarray(z[key])
+    except Exception as e:  # a damaged member
+        raise DVSError(f"{path}: key '{key}' could not be read ({e.__class__.__name__})") from None
+    if a.dtype == object or not np.issubdtype(a.dtype, np.number):
+        raise DVSError(f"{path}: key '{key}' must be numeric, found dtype {a.dtype}")
+    return a.astype(np.float64)
+
+
+def _shape(a, key, path, expected: str, ndim: int):
+    if a.ndim != ndim:
+        raise DVSError(f"{path}: key '{key}' must have shape {expected}, found shape {tuple(a.shape)}")
+
+
+def load_dataset(path: str, require_pixels: bool = True, require_joints: bool = True) -> Dataset:
+    """Load and validate a dataset file; every problem raises DVSError naming the key and shapes."""
+    path = os.fspath(path)
+    if not os.path.exists(path):
+        raise DVSError(f"{path}: no such file")
+    try:
+        z = np.load(path, allow_pickle=False)
+    except Exception:
+        raise DVSError(f"{path}: not an .npz file (expected numpy arrays 'joints' (T, n) and 'pixels' (T, c, m, 2))") from None
+    if not isinstance(z, np.lib.npyio.NpzFile):
+        raise DVSError(f"{path}: not an .npz archive (found a single array)")
+    try:
+        keys = set(z.files)
+    except zipfile.BadZipFile:
+        raise DVSError(f"{path}: damaged .npz archive") from None
+    arrays = {k: _array(z, k, path) for k in keys}
+    joints = arrays.pop("joints", None)
+    pixels = arrays.pop("pixels", None)
+    image_size = arrays.pop("image_size", None)
+    intrinsics = arrays.pop("intrinsics", None)
+    actions = arrays.pop("actions", None)
+
+    if joints is not None:
+        _shape(joints, "joints", path, "(T, n)", 2)
+        if joints.shape[1] < 1:
+            raise DVSError(f"{path}: key 'joints' must have at least one joint column, found shape {joints.shape}")
+        if not np.isfinite(joints).all():
+            bad = int((~np.isfinite(joints)).any(1).sum())
+            raise DVSError(f"{path}: key 'joints' has NaN or inf in {bad} rows; joint positions must be finite")
+    if actions is not None:
+        _shape(actions, "actions", path, "(T-1, n)", 2)
+        if not np.isfinite(actions).all():
+            raise DVSError(f"{path}: key 'actions' has NaN or inf; commanded deltas must be finite")
+    if joints is None and (require_joints and actions is None):
+        raise DVSError(f"{path}: missing key 'joints' (T, n) (or 'actions' (T-1, n)); found keys {sorted(keys)}")
+    if pixels is None:
+        if require_pixels:
+            raise DVSError(f"{path}: missing key 'pixels' (T, c, m, 2); found keys {sorted(keys)}")
+    else:
+        _shape(pixels, "pixels", path, "(T, c, m, 2)", 4)
+        if pixels.shape[3] != 2 or pixels.shape[1] < 1 or pixels.shape[2] < 1:
+            raise DVSError(f"{path}: key 'pixels' must have shape (T, c, m, 2), found shape {pixels.shape}")
+        if np.isinf(pixels).any():
+            raise DVSError(f"{path}: key 'pixels' has inf values; use NaN for features that are not observed")
+        half = np.isnan(pixels).any(-1) != np.isnan(pixels).all(-1)
+        if half.any():
+            raise DVSError(f"{path}: key 'pixels' has {int(half.sum())} features with one NaN coordinate; "
+                           "both u and v must be NaN where a feature is not observed")
+        if require_pixels and not np.isfinite(pixels).all(-1).any():
+            raise DVSError(f"{path}: key 'pixels' has no observed feature (all NaN)")
+    T = None
+    for key, a, off in (("joints", joints, 0), ("pixels", pixels, 0), ("actions", actions, 1)):
+        if a is None:
+            continue
+        t = a.shape[0] + off
+        if T is None:
+            T = t
+        elif t != T:
+            want = "T-1" if off else "T"
+            raise DVSError(f"{path}: key '{key}' has {a.shape[0]} rows but the other keys imply {want} = {T - off}")
+    if joints is not None and actions is not None and actions.shape[1] != joints.shape[1]:
+        raise DVSError(f"{path}: key 'actions' must have shape (T-1, {joints.shape[1]}), found {actions.shape}")
+    if T is not None and T < 1:
+        raise DVSError(f"{path}: the dataset has no samples (T = 0)")
+    c = None if pixels is None else pixels.shape[1]
+    for key, a, w in (("image_size", image_size, 2), ("intrinsics", intrinsics, 4)):
+        if a is None:
+            continue
+        if a.ndim != 2 or a.shape[1] != w or (c is not None and a.shape[0] != c):
+            exp = f"({c if c is not None else 'c'}, {w})"
+            raise DVSError(f"{path}: key '{key}' must have shape {exp}, found shape {a.shape}")
+        if not np.isfinite(a).all() or (a[:, :2] <= 0).any():
+            raise DVSError(f"{path}: key '{key}' must be finite with positive {'width/height' if w == 2 else 'focal lengths'}")
+    return Dataset(joints, pixels, image_size, intrinsics, actions, arrays)

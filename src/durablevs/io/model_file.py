@@ -1,0 +1,131 @@
+"""Model files (.json): ``{"format": "durablevs-model", "version": 1, ...}``, written atomically.
+
+Holds n, m, c, the gauge, every parameter as plain lists (rotations as rotation vectors), the optional
+image sizes and free-form ``meta`` (learning method, residuals, the learned pixel-noise level).
+Other model kinds (the neural baselines) use the same envelope with ``"kind"`` set; see ``MODEL_KINDS``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+
+import numpy as np
+
+from durablevs.io.dataset import atomic_write
+from durablevs.core.errors import DVSError
+from durablevs.core.model import DVSModel, Cameras, FeatureStructure, Kinematics
+
+FORMAT = "durablevs-model"
+VERSION = 1
+
+# kind -> loader(dict, path) -> model object with .predict_np(q (T, n)) -> (T, c, m, 2); filled by plug-ins
+MODEL_KINDS: dict = {}
+
+
+def write_json_atomic(path: str, obj: dict) -> None:
+    atomic_write(path, lambda f: json.dump(obj, f, indent=1), "w", ".json")
+
+
+def model_to_dict(model: DVSModel) -> dict:
+    k, f, c = model.kinematics, model.features, model.cameras
+    lst = lambda t: t.detach().cpu().numpy().tolist()  # noqa: E731
+    return {
+        "format": FORMAT,
+        "version": VERSION,
+        "kind": "dvs",
+        "n": model.n,
+        "m": model.m,
+        "c": model.c,
+        "gauge": model.gauge,
+        "parameters": {
+            "base_rotvec": lst(k.base_rotvec),
+            "base_trans": lst(k.base_trans),
+            "dh": lst(k.dh),
+            "dh_columns": ["theta_offset", "d", "a", "alpha"],
+            "p_ee": lst(f.p_ee),
+            "intrinsics": lst(c.K),
+            "cam_rotvec": lst(c.rotvec),
+            "cam_trans": lst(c.trans),
+        },
+        "image_size": None if model.image_size is None else np.asarray(model.image_size).tolist(),
+        "meta": model.meta,
+    }
+
+
+def save_model(model, path: str) -> None:
+    obj = model.to_dict() if hasattr(model, "to_dict") else model_to_dict(model)
+    write_json_atomic(path, obj)
+
+
+def json_array(x, shape: tuple, path: str, what: str) -> np.ndarray:
+    """A value read from a model file -> float64 array of ``shape``, finite; else a one-line DVSError naming
+    the file and ``what``."""
+    try:
+        a = np.asarray(x, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise DVSError(f"{path}: {what} is not a numeric array") from None
+    if a.shape != shape:
+        raise DVSError(f"{path}: {what} must have shape {shape}, found {a.shape}")
+    if not np.isfinite(a).all():
+        raise DVSError(f"{path}: {what} has NaN or inf")
+    return a
+
+
+def _arr(params, key, shape, path):
+    if key not in params:
+        raise DVSError(f"{path}: model parameter '{key}' is missing")
+    return json_array(params[key], shape, path, f"model parameter '{key}'")
+
+
+def model_from_dict(obj: dict, path: str = "<model>"):
+    if not isinstance(obj, dict) or obj.get("format") != FORMAT:
+        raise DVSError(f"{path}: not a durablevs model file (expected \"format\": \"{FORMAT}\")")
+    if obj.get("version") != VERSION:
+        raise DVSError(f"{path}: unsupported model version {obj.get('version')!r} (this durablevs reads version {VERSION})")
+    kind = obj.get("kind", "dvs")
+    if kind != "dvs":
+        if kind not in MODEL_KINDS:
+            _load_plugins()
+        if kind not in MODEL_KINDS:
+            raise DVSError(f"{path}: unknown model kind {kind!r}")
+        return MODEL_KINDS[kind](obj, path)
+    try:
+        n, m, c = int(obj["n"]), int(obj["m"]), int(obj["c"])
+        params = obj["parameters"]
+    except (KeyError, TypeError, ValueError):
+        raise DVSError(f"{path}: model file lacks n, m, c or parameters") from None
+    if min(n, m, c) < 1:
+        raise DVSError(f"{path}: n, m, c must be >= 1, found {n}, {m}, {c}")
+    kin = Kinematics(_arr(params, "dh", (n, 4), path), _arr(params, "base_rotvec", (3,), path),
+                     _arr(params, "base_trans", (3,), path))
+    feat = FeatureStructure(_arr(params, "p_ee", (m, 3), path))
+    cams = Cameras(_arr(params, "intrinsics", (c, 4), path), _arr(params, "cam_rotvec", (c, 3), path),
+                   _arr(params, "cam_trans", (c, 3), path))
+    image_size = obj.get("image_size")
+    if image_size is not None:
+        image_size = np.asarray(image_size, dtype=np.float64)
+        if image_size.shape != (c, 2):
+            raise DVSError(f"{path}: image_size must have shape ({c}, 2), found {image_size.shape}")
+    return DVSModel(kin, feat, cams, gauge=str(obj.get("gauge", "")), image_size=image_size, meta=obj.get("meta") or {})
+
+
+def _load_plugins():
+    try:  # the neural baselines register their loader on import
+        import importlib
+
+        importlib.import_module("durablevs.baselines.nn")
+    except ModuleNotFoundError:
+        pass
+
+
+def load_model(path: str):
+    path = os.fspath(path)
+    if not os.path.exists(path):
+        raise DVSError(f"{path}: no such file")
+    try:
+        with open(path) as f:
+            obj = json.load(f)
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        raise DVSError(f"{path}: not a JSON file (expected a durablevs model)") from None
+    return model_from_dict(obj, path)
