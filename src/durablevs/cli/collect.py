@@ -13,7 +13,7 @@ from __future__ import annotations
 import os
 
 from durablevs.core.errors import DVSError
-from durablevs.cli.core import _out_dir_ok
+from durablevs.cli.common import check_out_dir
 
 
 def register(sub) -> None:
@@ -65,7 +65,7 @@ def _check(args) -> None:
         raise DVSError(f"--width/--height must be between 16 and 4096 px, found {args.width}x{args.height}")
     if not 5.0 <= args.fov <= 150.0:
         raise DVSError(f"--fov must be between 5 and 150 degrees, found {args.fov}")
-    _out_dir_ok(args.out)
+    check_out_dir(args.out)
     if os.path.isdir(args.out):
         raise DVSError(f"--out {args.out} is a folder; expected a file name such as data.npz")
     if args.images is not None and os.path.exists(args.images) and not os.path.isdir(args.images):
@@ -76,7 +76,7 @@ def run(args) -> int:
     _check(args)
     import numpy as np
 
-    from durablevs.cli.main import emit_json
+    from durablevs.cli.common import emit_json
     from durablevs.hardware.collection import progress_printer
     from durablevs.io.dataset import save_npz
     from durablevs.sim.pybullet_cell import PyBulletCell, collect_dataset

@@ -5,13 +5,8 @@ from __future__ import annotations
 import os
 import sys
 
+from durablevs.cli.common import check_out_dir
 from durablevs.core.errors import DVSError
-
-
-def _out_dir_ok(path: str, flag: str = "--out") -> None:
-    d = os.path.dirname(os.path.abspath(path))
-    if not os.path.isdir(d):
-        raise DVSError(f"{flag} {path}: folder {d} does not exist")
 
 
 def _progress(msg: str) -> None:
@@ -71,7 +66,7 @@ def register(sub) -> None:
 def cmd_synth(a) -> int:
     from durablevs.sim.synthetic import make_cell
     from durablevs.io.model_file import save_model
-    from durablevs.cli.main import emit_json
+    from durablevs.cli.common import emit_json
 
     for flag, v in (("--samples", a.samples), ("--markers", a.markers), ("--test-samples", a.test_samples)):
         if v < 1:
@@ -80,7 +75,7 @@ def cmd_synth(a) -> int:
         raise DVSError(f"--noise must be >= 0, found {a.noise}")
     for flag, path in (("--out", a.out), ("--test-out", a.test_out), ("--true-model-out", a.true_model_out)):
         if path:
-            _out_dir_ok(path, flag)
+            check_out_dir(path, flag)
     cell = make_cell(a.robot, a.cameras, a.seed, n_markers=a.markers)
     s = a.seed if a.sample_seed is None else a.sample_seed
     ds = cell.dataset(a.samples, s, a.noise)
@@ -103,14 +98,14 @@ def cmd_synth(a) -> int:
 
 
 def cmd_learn(a) -> int:
-    from durablevs.cli.main import emit_json
+    from durablevs.cli.common import emit_json
     from durablevs.io.dataset import load_dataset, save_npz
     from durablevs.learning.learn import learn
     from durablevs.io.model_file import save_model
 
-    _out_dir_ok(a.out)
+    check_out_dir(a.out)
     if a.joints_out:
-        _out_dir_ok(a.joints_out, "--joints-out")
+        check_out_dir(a.joints_out, "--joints-out")
     ds = load_dataset(a.train)
     method = a.method.lower()
     if method.startswith("nn"):
@@ -161,7 +156,7 @@ def cmd_predict(a) -> int:
     from durablevs.io.dataset import load_dataset, save_npz
     from durablevs.io.model_file import load_model
 
-    _out_dir_ok(a.out)
+    check_out_dir(a.out)
     model = load_model(a.model)
     ds = load_dataset(a.data, require_pixels=False)
     _check_model_data(model, ds, a.data)
@@ -172,7 +167,7 @@ def cmd_predict(a) -> int:
 
 
 def cmd_eval(a) -> int:
-    from durablevs.cli.main import emit_json
+    from durablevs.cli.common import emit_json
     from durablevs.io.dataset import load_dataset
     from durablevs.learning.learn import error_stats
     from durablevs.io.model_file import load_model

@@ -51,7 +51,7 @@ def _have_pybullet() -> bool:
 
 
 def cmd_demo(a) -> int:
-    from durablevs.cli.main import emit_json
+    from durablevs.cli.common import emit_json
 
     for flag, v, lo in (("--samples", a.samples, 10), ("--test-samples", a.test_samples, 1), ("--targets", a.targets, 0),
                         ("--cameras", a.cameras, 2)):

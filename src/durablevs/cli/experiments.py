@@ -47,7 +47,7 @@ def _out_dir(path: str | None) -> str | None:
 
 def _emit(a, obj: dict, md: str) -> None:
     """The command's answer on stdout: ``obj`` as JSON with ``--json``, else the markdown."""
-    from durablevs.cli.main import emit_json
+    from durablevs.cli.common import emit_json
     from durablevs.experiments.common import jsonable
 
     if a.json:
@@ -207,7 +207,7 @@ def cmd_learning(a) -> int:
 def cmd_results(a) -> int:
     import torch
 
-    from durablevs.cli.main import emit_json
+    from durablevs.cli.common import emit_json
     from durablevs.experiments.common import jsonable
     from durablevs.experiments.report import PARTS, results_page
 

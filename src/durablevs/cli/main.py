@@ -42,22 +42,6 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def emit_json(obj) -> None:
-    """Print one JSON object on stdout (the --json contract)."""
-    sys.stdout.write(json.dumps(obj, default=_default) + "\n")
-    sys.stdout.flush()
-
-
-def _default(o):
-    import numpy as np
-
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    raise TypeError(type(o))
-
-
 def main(argv=None) -> int:
     import os
 

@@ -10,7 +10,7 @@ import time
 import numpy as np
 
 from durablevs.core.errors import DVSError
-from durablevs.cli.core import _out_dir_ok
+from durablevs.cli.common import check_out_dir
 
 SCENARIOS = ("camera-moved", "camera-added", "new-marker", "links-changed", "unchanged", "servo-bump")
 EXPECTED = {"camera-moved": "camera", "camera-added": "camera", "new-marker": "features", "links-changed": "kinematics"}
@@ -56,13 +56,13 @@ def register(sub) -> None:
 
 
 def cmd_update(a) -> int:
-    from durablevs.cli.main import emit_json
+    from durablevs.cli.common import emit_json
     from durablevs.io.dataset import load_dataset
     from durablevs.learning.learn import error_stats
     from durablevs.online.learner import OnlineLearner
     from durablevs.io.model_file import load_model, save_model
 
-    _out_dir_ok(a.out)
+    check_out_dir(a.out)
     model = load_model(a.model)
     ds = load_dataset(a.new)
     if ds.joints is None:
@@ -425,7 +425,7 @@ def plot(summaries: list, path: str) -> None:
 def cmd_online_eval(a) -> int:
     import torch
 
-    from durablevs.cli.main import emit_json
+    from durablevs.cli.common import emit_json
     from durablevs.sim.synthetic import make_cell
 
     torch.set_num_threads(int(os.environ.get("DVS_THREADS", "1")))

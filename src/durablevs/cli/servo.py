@@ -24,7 +24,7 @@ import time
 import numpy as np
 
 from durablevs.core.errors import DVSError
-from durablevs.cli.core import _out_dir_ok
+from durablevs.cli.common import check_out_dir
 
 SYNTH_ENVS = {"synth-ur5": "ur5", "synth-xarm6": "xarm6", "synth-iiwa7": "iiwa7"}
 PYBULLET_ENVS = ("ur5", "xarm6", "panda")
@@ -79,12 +79,12 @@ def register(sub) -> None:
 
 
 def cmd_infer(a) -> int:
-    from durablevs.cli.main import emit_json
+    from durablevs.cli.common import emit_json
     from durablevs.io.dataset import load_dataset, save_npz
     from durablevs.inference.infer import joints_from_image
     from durablevs.io.model_file import load_model
 
-    _out_dir_ok(a.out)
+    check_out_dir(a.out)
     if a.n_starts < 1:
         raise DVSError(f"--n-starts must be >= 1, found {a.n_starts}")
     model = load_model(a.model)
@@ -155,7 +155,7 @@ def _methods(spec: str) -> list:
 
 
 def cmd_servo_eval(a) -> int:
-    from durablevs.cli.main import emit_json
+    from durablevs.cli.common import emit_json
 
     if a.env not in SYNTH_ENVS and a.env not in PYBULLET_ENVS:
         raise DVSError(f"--env must be one of {', '.join(list(SYNTH_ENVS) + list(PYBULLET_ENVS))}, found {a.env!r}")
