@@ -1,6 +1,6 @@
 # Two entry points for a fresh machine (see README):
 #   make demo  - create .venv, install durablevs with the simulator extra, run `dvs demo`
-#   make test  - create .venv, install durablevs with the dev extra, run the test suite
+#   make test  - create .venv, install durablevs with the dev extra, run ruff, mypy and the test suite
 PY ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
@@ -23,6 +23,8 @@ demo: install
 	$(BIN)/dvs demo
 
 test: install-dev
+	$(BIN)/ruff check src tests examples
+	$(BIN)/mypy
 	$(BIN)/python -m pytest -q --durations=15
 
 bench: install
