@@ -138,3 +138,17 @@ def test_step_bound_and_pixel_error():
     b = np.array([[[3.0, 4.0], [np.nan, 0.0], [0.0, 1.0]]])
     assert pixel_error(a, b) == 3.0
     assert np.isnan(pixel_error(a, np.full_like(b, np.nan)))
+
+
+def test_control_does_not_import_the_simulator():
+    """Simulated cells plug into the loop from durablevs.sim.servo_cell; control itself never imports sim."""
+    import ast
+    import pathlib
+
+    import durablevs.control
+
+    for path in pathlib.Path(durablevs.control.__file__).parent.glob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = ([a.name for a in node.names] if isinstance(node, ast.Import)
+                     else [node.module or ""] if isinstance(node, ast.ImportFrom) else [])
+            assert not any(n.startswith("durablevs.sim") for n in names), (path.name, names)

@@ -94,7 +94,7 @@ class ServoResult:
     reason: str
     max_step: float
     true_errors: np.ndarray | None = None
-    info: list = field(default_factory=list)
+    info: list[dict] = field(default_factory=list)
 
     @property
     def final_error(self) -> float:
