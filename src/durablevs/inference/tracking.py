@@ -17,9 +17,9 @@ backtracking):
   inverse kinematics from ``n_starts`` random starts in [-pi, pi]^n (the branches);
 * t -> t+1: every hypothesis h is propagated to ``h + a(t)`` and corrected on image t+1 by a MAP inverse
   kinematics: min over q of |pixel residual|^2 + (sigma_pixel / sigma_action)^2 |q - h - a(t)|^2
-  (:func:`solve_ik`: ``infer``'s batched numpy Levenberg-Marquardt over all hypotheses at once, or the generic
-  torch solver); its cost, in units of
-  sigma_pixel^2, is added to the hypothesis' path cost;
+  (:func:`solve_ik`: the batched numpy Levenberg-Marquardt (``durablevs.solvers.numpy_lm``) over all
+  hypotheses at once, or the generic torch solver); its cost, in units of sigma_pixel^2, is added to the
+  hypothesis' path cost;
 * hypotheses closer than ``merge_tol`` rad are merged (the cheaper survives), those more than ``prune``
   above the best are dropped, at most ``beam`` are kept (all of the first image's branches start: they
   explain it equally well, and which one is true is what the following samples decide);
@@ -38,8 +38,10 @@ import numpy as np
 import torch
 
 from durablevs.core.errors import DVSError
-from durablevs.learning.learn import pixel_residual
+from durablevs.core.kernels import ModelArrays, PixelResidual, fk
 from durablevs.core.model import DVSModel, predict
+from durablevs.inference.joints import solve_joints_image
+from durablevs.learning.learn import pixel_residual
 from durablevs.solvers import RobustKernel, Var, levenberg_marquardt
 
 DEFAULT_ACTION_NOISE = 0.002  # rad per joint and action (as learn_deltas)
@@ -66,7 +68,7 @@ def solve_ik(model, uv: np.ndarray, starts: np.ndarray, prior: np.ndarray | None
 
     prior (S, n) and prior_weight (px / rad): adds prior_weight * (q - prior) to each candidate's residual
     (MAP with a Gaussian prior). Returns (q (S, n), pixel SSE (S,), prior SSE (S,), observed coordinates).
-    model: DVSModel, or ``infer.prepare(model)`` for method "numpy". method: "numpy" (``infer``'s batched
+    model: DVSModel, or ``durablevs.core.kernels.prepare(model)`` for method "numpy". method: "numpy" (the batched
     Levenberg-Marquardt, Huber by reweighting; the default, ~100x faster) or "torch" (the generic
     ``solvers.levenberg_marquardt`` with the hypotheses as blocks).
     """
@@ -106,9 +108,8 @@ def solve_ik(model, uv: np.ndarray, starts: np.ndarray, prior: np.ndarray | None
 
 
 def _solve_ik_np(model, uv, obs1, starts, prior, prior_weight, rk: RobustKernel, max_iter: int):
-    """``solve_ik`` on ``infer``'s numpy kernels (same cost, same return)."""
-    from durablevs.inference import infer
-
+    """``solve_ik`` on the numpy kernels (``durablevs.inference.joints.solve_joints_image``; same cost, same
+    return)."""
     A = _for_solver(model, "numpy")
     S = starts.shape[0]
     if rk.kind not in ("huber", "l2"):
@@ -117,23 +118,21 @@ def _solve_ik_np(model, uv, obs1, starts, prior, prior_weight, rk: RobustKernel,
     w = np.broadcast_to(obs1.astype(np.float64), (S,) + obs1.shape)
     use_prior = prior is not None and prior_weight > 0
     reg = float(prior_weight) ** 2 if use_prior else 0.0
-    q, _, _ = infer._image_solve(A, tgt0, w, starts, None, None, max_iter, reg,
+    q, _, _ = solve_joints_image(A, tgt0, w, starts, None, None, max_iter, reg,
                                  rk.scale if rk.kind == "huber" else None, tgt0,
                                  x_ref=np.asarray(prior, dtype=np.float64) if use_prior else None)
-    r, _ = infer._Img(A, tgt0, w).res(infer._frames(A, q)[-1])
+    r, _ = PixelResidual(A, tgt0, w).residual(fk(A, q))
     sse = (r * r).sum(-1)
     psse = (reg * ((q - prior) ** 2).sum(-1)) if use_prior else np.zeros(S)
     return q, sse, psse, 2 * int(obs1.sum())
 
 
 def _for_solver(model, method: str):
-    """What :func:`solve_ik` takes for ``method``: the model's numpy arrays (``infer.prepare``, once per
-    sequence) for "numpy", the model itself for "torch"."""
+    """What :func:`solve_ik` takes for ``method``: the model's numpy arrays (``durablevs.core.kernels.prepare``,
+    once per sequence) for "numpy", the model itself for "torch"."""
     if method != "numpy":
         return model
-    from durablevs.inference import infer
-
-    return model if isinstance(model, infer.ModelArrays) else infer.prepare(model)
+    return ModelArrays.from_model(model)
 
 
 def _merge(q: np.ndarray, cost: np.ndarray, tol: float):
@@ -156,7 +155,7 @@ def image_branches(model, uv: np.ndarray, n_starts: int = 64, seed: int = 0, mer
     Starts come in batches of ``n_starts`` until a batch finds no new branch (at most ``max_starts``): an
     image of one marker in one camera has the planar-pose ambiguity on top of the arm's branches (16 for a
     UR5), and 64 starts found only 9 of them for a learned model. model: DVSModel (or, for "numpy", its
-    ``infer.prepare`` arrays).
+    ``durablevs.core.kernels.prepare`` arrays).
     """
     rng = np.random.default_rng(seed)
     n = model.n

@@ -1,0 +1,422 @@
+"""The one numpy kernel of the model: joints -> DH kinematics -> end-effector pose -> features -> pixels.
+
+Index letters: B independent problems (targets x starts) on the leading axis, n joints, m features, c cameras.
+Everything is float64. Inference, control, online detection and the benchmark call these functions; the torch
+model (``durablevs.core.model``) is tested against them.
+
+Analytic Jacobians:
+
+* kinematics: for revolute joint i (axis z_{i-1}, origin o_{i-1} of DH frame i-1), a point p fixed to the
+  end effector moves with  dp/dq_i = z_{i-1} x (p - o_{i-1})  (the geometric Jacobian, Spong eq. 4.52);
+* pose: T <- T exp(delta), delta = [rho, phi] (``durablevs.core.geometry.se3_exp``):
+  dp/drho = R, dp/dphi = -R [p_ee]_x;
+* pinhole: with P = K [R | t] (3, 4) and h = P p_h = (Z u, Z v, Z): d(u, v)/d p = (P[:2, :3] - (u, v) P[2, :3]) / Z.
+
+A motion of the end effector is written as the 3x4 top of a twist matrix xi (p_dot = xi p_h, p_h = [p, 1]):
+for joint i, xi_i = [[z]x, -[z]x o] with z, o the axis and origin of DH frame i-1. A pixel coordinate whose
+gradient with respect to the world point is a (3,) then has d(pixel)/d(motion) = vec(a p_h^T) . vec(xi), so a
+whole Jacobian is one matrix product (R, 12) @ (12, k): no per-joint or per-point loop.
+
+Kinematics without cameras (a datasheet arm): ``ModelArrays.kinematics_only(T_world_base, dh)``, then
+``fk``, ``fk_frames`` and ``geometric_jacobian``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from durablevs.core.errors import DVSError
+from durablevs.core.geometry import MIN_DEPTH, np_inv
+
+
+def _skew_map() -> np.ndarray:
+    """E (3, 9) with ``(z @ E).reshape(3, 3) == skew(z)``."""
+    E = np.zeros((3, 9))
+    E[2, 1], E[1, 2], E[2, 3], E[0, 5], E[1, 6], E[0, 7] = -1.0, 1.0, 1.0, -1.0, -1.0, 1.0
+    return E
+
+
+SKEW = _skew_map()  # (3, 9): (z @ SKEW).reshape(3, 3) = [z]x
+
+
+@dataclass
+class ModelArrays:
+    """The parameters of a DVSModel as float64 numpy arrays, with the kernels' precomputed constants.
+
+    T_world_base (4, 4), dh (n, 4) [theta_offset, d, a, alpha], p_ee (m, 3), K (c, 4) [fx, fy, cx, cy],
+    T_cam_world (c, 4, 4). ``model`` keeps the DVSModel for the torch paths (None if built from arrays);
+    ``image_size`` (c, 2) [width, height] if known; ``noise_sigma_px`` the learned pixel noise (per coordinate,
+    ``model.meta["noise_sigma_px"]``) if the model records one.
+
+    Public constants (read by inference and control): ``K_mat`` (c, 3, 3) intrinsic matrices, ``P`` (c, 3, 4)
+    camera matrices K [R | t], ``P_stacked`` (3c, 4), ``T_world_cam`` (c, 4, 4), ``p_ee_h`` (m, 4) homogeneous
+    features, ``G_pose`` (4, 7m) [p_h, E_k p_h] for the 6 body-twist generators E_k (pixels and their pose
+    Jacobian from one product), ``dlt`` (``DLT`` or None) the constants of the closed-form multi-camera pose,
+    ``uv_shape`` = (c, m, 2) one target's pixels.
+    """
+
+    T_world_base: np.ndarray
+    dh: np.ndarray
+    p_ee: np.ndarray
+    K: np.ndarray
+    T_cam_world: np.ndarray
+    model: object = None
+    image_size: np.ndarray | None = None
+    noise_sigma_px: float | None = None
+
+    def __post_init__(self):
+        n = self.n
+        ca, sa = np.cos(self.dh[:, 3]), np.sin(self.dh[:, 3])
+        a, d = self.dh[:, 2], self.dh[:, 1]
+        # DH link transform (Spong eq. 3.10) = M0 + cos(theta) Mc + sin(theta) Ms, theta = q + theta_offset
+        Mc, Ms, M0 = np.zeros((n, 4, 4)), np.zeros((n, 4, 4)), np.zeros((n, 4, 4))
+        Mc[:, 0, 0], Mc[:, 0, 3], Mc[:, 1, 1], Mc[:, 1, 2] = 1.0, a, ca, -sa
+        Ms[:, 0, 1], Ms[:, 0, 2], Ms[:, 1, 0], Ms[:, 1, 3] = -ca, sa, 1.0, a
+        M0[:, 2, 1], M0[:, 2, 2], M0[:, 2, 3], M0[:, 3, 3] = sa, ca, d, 1.0
+        self.link_cs = np.stack([Mc.reshape(n, 16), Ms.reshape(n, 16)], 1)[:, None]  # (n, 1, 2, 16)
+        self.link_const = M0.reshape(n, 1, 1, 16)
+        self.theta_off2 = np.stack([self.dh[:, 0], self.dh[:, 0] - np.pi / 2], -1)  # cos(x - pi/2) = sin(x)
+        self.p_ee_h = np.concatenate([self.p_ee, np.ones((self.m, 1))], 1)  # (m, 4)
+        Kmat = np.zeros((self.c, 3, 3))
+        Kmat[:, 0, 0], Kmat[:, 1, 1], Kmat[:, 0, 2], Kmat[:, 1, 2], Kmat[:, 2, 2] = (
+            self.K[:, 0], self.K[:, 1], self.K[:, 2], self.K[:, 3], 1.0)
+        self.K_mat = Kmat
+        P = Kmat @ self.T_cam_world[:, :3, :]  # (c, 3, 4) camera matrices K [R | t]
+        self.P = P
+        self.PT = np.ascontiguousarray(np.swapaxes(P, -1, -2))  # (c, 4, 3)
+        self.P01 = P[:, None, :2, :3].copy()  # (c, 1, 2, 3)
+        self.P2 = P[:, None, None, 2, :3].copy()  # (c, 1, 1, 3)
+        self.fxy = self.K[:, None, :2].copy()  # (c, 1, 2)
+        self.R2 = self.T_cam_world[:, None, None, 2, :3].copy()  # (c, 1, 1, 3)
+        self.P_stacked = P.reshape(-1, 4)  # (3c, 4)
+        self.T_world_cam = np_inv(self.T_cam_world) if self.c else np.zeros((0, 4, 4))  # (c, 4, 4)
+        Ek = np.zeros((6, 4, 4))
+        Ek[0, 0, 3] = Ek[1, 1, 3] = Ek[2, 2, 3] = 1.0
+        Ek[3, 2, 1], Ek[3, 1, 2], Ek[4, 0, 2], Ek[4, 2, 0], Ek[5, 1, 0], Ek[5, 0, 1] = 1.0, -1.0, 1.0, -1.0, 1.0, -1.0
+        G = np.concatenate([self.p_ee_h.T[None], Ek @ self.p_ee_h.T[None]], 0)  # (7, 4, m)
+        self.G_pose = np.ascontiguousarray(G.transpose(1, 2, 0).reshape(4, self.m * 7))  # (4, 7m)
+        self.dlt = dlt_constants(self.p_ee, P)
+        self.uv_shape = (self.c, self.m, 2)
+
+    n = property(lambda self: self.dh.shape[0])
+    m = property(lambda self: self.p_ee.shape[0])
+    c = property(lambda self: self.K.shape[0])
+
+    @classmethod
+    def from_model(cls, model) -> ModelArrays:
+        """A DVSModel (or ModelArrays, returned as it is) -> ModelArrays (a fraction of a ms)."""
+        if isinstance(model, ModelArrays):
+            return model
+        if not hasattr(model, "params"):
+            raise DVSError(f"inference needs a durablevs model (DVSModel), found {type(model).__name__}; neural "
+                           "baselines have no structured inverse")
+        P = model.params()
+        a = [x.detach().cpu().numpy().astype(np.float64) for x in P.astuple()]
+        sigma = (getattr(model, "meta", None) or {}).get("noise_sigma_px")
+        return cls(*a, model=model, image_size=getattr(model, "image_size", None),
+                   noise_sigma_px=None if sigma is None else float(sigma))
+
+    @classmethod
+    def kinematics_only(cls, T_world_base, dh) -> ModelArrays:
+        """An arm without cameras or features: T_world_base (4, 4) (None: identity), dh (n, 4) standard DH rows
+        [theta_offset, d, a, alpha]. Only the kinematics functions (``fk``, ``fk_frames``, ``geometric_jacobian``)
+        apply (m = c = 0)."""
+        Tb = np.eye(4) if T_world_base is None else np.asarray(T_world_base, dtype=np.float64)
+        return cls(Tb, np.asarray(dh, dtype=np.float64), np.zeros((0, 3)), np.zeros((0, 4)), np.zeros((0, 4, 4)))
+
+    def torch_model(self):
+        """The DVSModel these arrays came from (built from the arrays when there is none)."""
+        if self.model is None:
+            from durablevs.core.model import DVSModel  # torch: only the reference paths need it
+
+            self.model = DVSModel.from_arrays(self.T_world_base, self.dh, self.p_ee, self.K, self.T_cam_world)
+        return self.model
+
+
+def prepare(model) -> ModelArrays:
+    """A DVSModel -> ModelArrays (a fraction of a ms). Pass the result instead of the model to repeated queries."""
+    return ModelArrays.from_model(model)
+
+
+# ---------------------------------------------------------------------------------------------------
+# kinematics
+
+
+def frames_joint_major(A: ModelArrays, q: np.ndarray) -> np.ndarray:
+    """q (B, n) float64 -> frames (n+1, B, 4, 4) in the world, joint-major (the fast internal layout):
+    frame 0 = base, frame i = after joint i, frame n = end effector."""
+    B, n = q.shape
+    cs = np.cos(q.T[:, :, None] + A.theta_off2[:, None, :])  # (n, B, 2) = cos, sin of theta
+    L = (cs[:, :, None, :] @ A.link_cs + A.link_const).reshape(n, B, 4, 4)
+    F = np.empty((n + 1, B, 4, 4))
+    F[0] = A.T_world_base
+    for i in range(n):
+        np.matmul(F[i], L[i], out=F[i + 1])
+    return F
+
+
+def fk_frames(A: ModelArrays, q: np.ndarray) -> np.ndarray:
+    """q (B, n) -> frames (B, n+1, 4, 4): frame 0 = base, frame i = after joint i, frame n = end effector."""
+    return np.ascontiguousarray(frames_joint_major(A, np.asarray(q, dtype=np.float64).reshape(-1, A.n)).swapaxes(0, 1))
+
+
+def fk(A: ModelArrays, q: np.ndarray) -> np.ndarray:
+    """q (B, n) -> T_world_ee (B, 4, 4)."""
+    return frames_joint_major(A, np.asarray(q, dtype=np.float64).reshape(-1, A.n))[-1]
+
+
+def joint_twists(F: np.ndarray) -> np.ndarray:
+    """Frames (n+1, B, 4, 4) (joint-major) -> xi (n, B, 3, 4): p_dot = xi_i [p, 1] per unit speed of revolute
+    joint i (world frame)."""
+    n, B = F.shape[0] - 1, F.shape[1]
+    Zs = (F[:-1, :, :3, 2] @ SKEW).reshape(n, B, 3, 3)
+    return np.concatenate([Zs, -(Zs @ F[:-1, :, :3, 3:])], -1)
+
+
+def joint_twist_columns(F: np.ndarray) -> np.ndarray:
+    """Frames (n+1, B, 4, 4) (joint-major) -> xiT (B, 12, n): column i = vec of joint i's 3x4 twist (for
+    ``PixelResidual.jacobian``)."""
+    xi = joint_twists(F)
+    return xi.reshape(xi.shape[0], xi.shape[1], 12).transpose(1, 2, 0)
+
+
+def geometric_jacobian(A: ModelArrays, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """q (B, n) -> T_world_ee (B, 4, 4), J (B, 6, n): [linear velocity of the ee origin; angular velocity] per
+    unit joint speed, in the world frame (Spong eq. 4.52 for revolute joints)."""
+    F = frames_joint_major(A, np.asarray(q, dtype=np.float64).reshape(-1, A.n))
+    z = F[:-1, :, :3, 2]  # (n, B, 3)
+    lin = np.cross(z, F[-1:, :, :3, 3] - F[:-1, :, :3, 3])
+    return F[-1], np.concatenate([lin, z], -1).transpose(1, 2, 0)
+
+
+def feature_points(A: ModelArrays, T_world_ee: np.ndarray) -> np.ndarray:
+    """T_world_ee (B, 4, 4) -> homogeneous feature points in the world p_h (B, m, 4)."""
+    return A.p_ee_h @ np.swapaxes(T_world_ee, -1, -2)
+
+
+def points_and_jacobian(A: ModelArrays, q: np.ndarray, jac: bool = True):
+    """Features in the world and their joint Jacobian: q (B, n) -> p_world (B, m, 3), J (B, m, 3, n) (or None).
+
+    J[b, j, :, i] = z_{i-1} x (p_j - o_{i-1}) (revolute joints; DH frame i-1 holds joint i's axis as its z).
+    """
+    q = np.asarray(q, dtype=np.float64).reshape(-1, A.n)
+    F = frames_joint_major(A, q)
+    ph = feature_points(A, F[-1])  # (B, m, 4)
+    if not jac:
+        return ph[..., :3], None
+    J = joint_twists(F)[:, :, None] @ ph[None, :, :, :, None]  # (n, B, m, 3, 1)
+    return ph[..., :3], np.ascontiguousarray(J[..., 0].transpose(1, 2, 3, 0))
+
+
+# ---------------------------------------------------------------------------------------------------
+# pixels
+
+
+class PixelResidual:
+    """Pixel residuals of the features of end-effector poses, and their Jacobian through twists.
+
+    tgt (B, c, m, 2) target pixels with NaN replaced by 0, w (B, c, m) weights (0 = not observed).
+    ``residual(T_world_ee (B, 4, 4))`` -> r (B, R = c m 2) and a cache; ``jacobian(cache, xiT (B, 12, k))`` ->
+    J (B, R, k) where column j of xiT is vec of the 3x4 twist of unknown j. An observed feature at or behind its
+    camera gets the cheirality residual f (1 - depth)+ + 1 on both coordinates (as
+    ``durablevs.learning.learn.pixel_residual``), which pushes it back to the front.
+    """
+
+    def __init__(self, A: ModelArrays, tgt: np.ndarray, w: np.ndarray):
+        self.A, self.tgt = A, tgt
+        self.set_weights(w)
+
+    def set_weights(self, w: np.ndarray) -> None:
+        """w (B, c, m): new per-feature weights (multiplying the residual)."""
+        self.w = w
+        self.w2 = w[..., None]
+        self.wJ = np.repeat(w, 2, -1).reshape(w.shape[0], -1, 1)
+
+    def residual(self, T_world_ee: np.ndarray):
+        A = self.A
+        ph = feature_points(A, T_world_ee)  # (B, m, 4)
+        h = ph[:, None] @ A.PT  # (B, c, m, 3)
+        Z = h[..., 2:]
+        if Z.min() > MIN_DEPTH:
+            uv = h[..., :2] / Z
+            r = uv - self.tgt
+            behind = None
+        else:
+            behind = Z <= MIN_DEPTH
+            uv = h[..., :2] / np.where(behind, MIN_DEPTH, Z)
+            r = np.where(behind, A.fxy * np.maximum(1.0 - Z, 0.0) + 1.0, uv - self.tgt)
+        r *= self.w2
+        return r.reshape(T_world_ee.shape[0], -1), (ph, uv, Z, behind)
+
+    def jacobian(self, cache, xiT: np.ndarray) -> np.ndarray:
+        A = self.A
+        ph, uv, Z, behind = cache
+        B = ph.shape[0]
+        if behind is None:
+            a = (A.P01 - uv[..., None] * A.P2) / Z[..., None]  # (B, c, m, 2, 3): d(u, v)/d p_world
+        else:
+            a = (A.P01 - uv[..., None] * A.P2) / np.where(behind, MIN_DEPTH, Z)[..., None]
+            pen = np.where((Z < 1.0)[..., None], -A.fxy[..., None] * A.R2, 0.0)
+            a = np.where(behind[..., None], pen, a)
+        O = (a[..., None] * ph[:, None, :, None, None, :]).reshape(B, -1, 12)
+        J = O @ xiT
+        J *= self.wJ
+        return J
+
+
+def rms_per_target(r: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """r (B, ...) masked pixel residuals, w (B, c, m) weights -> RMS point distance over observed features (B,)."""
+    nobs = np.maximum(w.reshape(w.shape[0], -1).sum(-1), 1e-300)
+    return np.sqrt((r * r).reshape(r.shape[0], -1).sum(-1) / nobs)
+
+
+def image_jacobian(A: ModelArrays, q: np.ndarray):
+    """Predicted pixels and their joint Jacobian: q (B, n) -> uv (B, c, m, 2), J (B, c, m, 2, n), in_front (B, c, m).
+
+    uv is the plain projection (a behind-camera point is projected from a clamped depth and has in_front False);
+    J is the derivative of that projection.
+    """
+    q = np.asarray(q, dtype=np.float64).reshape(-1, A.n)
+    B, n = q.shape
+    F = frames_joint_major(A, q)
+    ev = PixelResidual(A, np.zeros((B, A.c, A.m, 2)), np.ones((B, A.c, A.m)))
+    ph = feature_points(A, F[-1])
+    h = ph[:, None] @ A.PT
+    Z = np.maximum(h[..., 2:], MIN_DEPTH)
+    uv = h[..., :2] / Z
+    J = ev.jacobian((ph, uv, Z, None), joint_twist_columns(F))
+    return uv, J.reshape(B, A.c, A.m, 2, n), h[..., 2] > MIN_DEPTH
+
+
+def pixels(A: ModelArrays, T_world_ee: np.ndarray):
+    """T_world_ee (B, 4, 4) -> uv (B, c, m, 2) plain projection (depth clamped at MIN_DEPTH), in_front (B, c, m)."""
+    h = feature_points(A, np.asarray(T_world_ee, dtype=np.float64).reshape(-1, 4, 4))[:, None] @ A.PT
+    return h[..., :2] / np.maximum(h[..., 2:], MIN_DEPTH), h[..., 2] > MIN_DEPTH
+
+
+def pose_pixel_jacobian(A: ModelArrays, T_world_ee: np.ndarray):
+    """Pixels and their Jacobian with respect to the body perturbation T_world_ee exp([rho, phi]).
+
+    T_world_ee (B, 4, 4) -> uv (B, c, m, 2), J (B, c, m, 2, 6), in_front (B, c, m) (as ``image_jacobian``,
+    with the 6 pose twists of ``pose_twists`` as the unknowns).
+    """
+    T = np.asarray(T_world_ee, dtype=np.float64).reshape(-1, 4, 4)
+    B = T.shape[0]
+    ev = PixelResidual(A, np.zeros((B, A.c, A.m, 2)), np.ones((B, A.c, A.m)))
+    ph = feature_points(A, T)
+    h = ph[:, None] @ A.PT
+    Z = np.maximum(h[..., 2:], MIN_DEPTH)
+    uv = h[..., :2] / Z
+    J = ev.jacobian((ph, uv, Z, None), pose_twists(T).reshape(B, 6, 12).transpose(0, 2, 1))
+    return uv, J.reshape(B, A.c, A.m, 2, 6), h[..., 2] > MIN_DEPTH
+
+
+# ---------------------------------------------------------------------------------------------------
+# poses
+
+
+def so3_exp(phi: np.ndarray) -> np.ndarray:
+    """Rodrigues, batched: phi (..., 3) -> R (..., 3, 3), Taylor series of the coefficients near the identity."""
+    t2 = (phi * phi).sum(-1)
+    small = t2 < 1e-6
+    t2s = np.where(small, 1.0, t2)
+    ts = np.sqrt(t2s)
+    A_ = np.where(small, 1.0 - t2 / 6.0 + t2 * t2 / 120.0, np.sin(ts) / ts)
+    B_ = np.where(small, 0.5 - t2 / 24.0 + t2 * t2 / 720.0, (1.0 - np.cos(ts)) / t2s)
+    K = (phi @ SKEW).reshape(phi.shape[:-1] + (3, 3))
+    return np.eye(3) + A_[..., None, None] * K + B_[..., None, None] * (K @ K)
+
+
+def pose_retract(T_world_ee: np.ndarray, delta: np.ndarray) -> np.ndarray:
+    """T_world_ee (B, 4, 4), delta (B, 6) [rho, phi] -> T exp(delta) (B, 4, 4) (decoupled retraction of
+    ``durablevs.core.geometry.se3_exp``: rotation exp(phi), translation rho)."""
+    E = np.zeros_like(T_world_ee)
+    E[:, :3, :3] = so3_exp(delta[:, 3:])
+    E[:, :3, 3] = delta[:, :3]
+    E[:, 3, 3] = 1.0
+    return T_world_ee @ E
+
+
+def pose_twists(T: np.ndarray) -> np.ndarray:
+    """T_world_ee (B, 4, 4) -> xi (B, 6, 3, 4) of the body perturbation T exp([rho, phi]) (decoupled retraction,
+    ``durablevs.core.geometry.se3_exp``): rho_k translates along R e_k, phi_k turns about the axis R e_k through t."""
+    B = T.shape[0]
+    axes = np.swapaxes(T[:, :3, :3], -1, -2)  # (B, 3, 3): row k = R e_k
+    Zs = (axes @ SKEW).reshape(B, 3, 3, 3)
+    rot = np.concatenate([Zs, -(Zs @ T[:, None, :3, 3:])], -1)  # (B, 3, 3, 4)
+    tr = np.zeros((B, 3, 3, 4))
+    tr[..., 3] = axes
+    return np.concatenate([tr, rot], 1)
+
+
+# ---------------------------------------------------------------------------------------------------
+# constants of the closed-form multi-camera pose
+
+
+@dataclass
+class DLT:
+    """Constants of the closed-form multi-camera pose (``durablevs.inference.pose.pose_dlt``) and of its
+    exactness check.
+
+    The features are p_i = p_mean + B s_i (k = 3: B = I, p_mean = 0; k = 2, a planar layout: B (3, 2) spans
+    the plane). With M = R B (3, k) and t' = R p_mean + t, the homogeneous pixel of feature i in camera c is
+    linear in x = [vec(M) (row-major), t'] (K = 3k + 3 unknowns): rows G_a (K + 1) (a = u, v) and G_z (K + 1)
+    of G[c, i] @ [x, 1]. The algebraic error sum_a w_a ((G_a - u_a G_z) [x, 1])^2 over the observed coordinates
+    has the normal matrix S = [w_a, u_a, u_a^2] @ O: one product of the target's 6 c m coefficients (weight,
+    pixel, squared pixel per coordinate; 0 where unobserved) with O (6 c m, K (K + 1) / 2 + K), S in LAPACK's
+    packed upper storage followed by the right-hand side (signed so that the solve gives the minimiser).
+    ``G16`` (16, 4 c m): T_world_ee.reshape(16) @ G16 = the homogeneous pixels [h_u, h_v] of every (camera,
+    feature) in the target's (c, m, 2) order, then their depths h_z in the same order (each twice).
+    """
+
+    k: int
+    K: int  # unknowns: 3 k + 3
+    n: int  # packed normal-matrix entries: K (K + 1) / 2
+    O: np.ndarray
+    G16: np.ndarray
+    p_mean: np.ndarray  # (3,)
+    B3: np.ndarray  # (3, 3) orthonormal; k = 2: [b1, b2, b1 x b2]
+    min_obs: int  # features needed (2 equations each): the K unknowns and some redundancy
+
+
+def dlt_constants(p_ee: np.ndarray, P: np.ndarray) -> DLT | None:
+    """p_ee (m, 3) features in the end-effector frame, P (c, 3, 4) camera matrices -> DLT, or None when the
+    features do not span a plane (a collinear layout leaves the roll about the line free)."""
+    m, c = p_ee.shape[0], P.shape[0]
+    if m < 3 or c < 1:
+        return None
+    pm = p_ee.mean(0)
+    _, sv, Vt = np.linalg.svd(p_ee - pm)
+    k = int((sv > 1e-6 * sv[0]).sum()) if sv[0] > 1e-9 else 0
+    if k < 2:
+        return None
+    if k == 3:
+        pm, B3, s = np.zeros(3), np.eye(3), p_ee
+    else:
+        B3 = Vt.T.copy()
+        B3[:, 2] = np.cross(B3[:, 0], B3[:, 1])
+        s = (p_ee - pm) @ B3[:, :2]  # (m, 2)
+    sh = np.concatenate([s, np.ones((m, 1))], 1)  # (m, k + 1)
+    K = 3 * k + 3
+    Q, qv = P[:, :, :3], P[:, :, 3]  # (c, 3, 3), (c, 3)
+    G = np.zeros((c, m, 3, K + 1))
+    G[..., :K] = (Q[:, None, :, :, None] * sh[None, :, None, None, :]).reshape(c, m, 3, K)
+    G[..., K] = qv[:, None]
+    # unknowns reordered to [vec(M) (3k, row-major), t' (3)]: the fitted M is then one contiguous block
+    G = G[..., [r * (k + 1) + j for r in range(3) for j in range(k)] + [r * (k + 1) + k for r in range(3)] + [K]]
+    Ga, Gz = G[:, :, :2], np.broadcast_to(G[:, :, 2:], (c, m, 2, K + 1))  # per coordinate (c, m, 2, K + 1)
+    cross = np.einsum("cmai,cmaj->cmaij", Ga, Gz)
+    O = np.concatenate([np.einsum("cmai,cmaj->cmaij", Ga, Ga).reshape(2 * c * m, -1),
+                        -(cross + np.swapaxes(cross, -1, -2)).reshape(2 * c * m, -1),
+                        np.einsum("cmai,cmaj->cmaij", Gz, Gz).reshape(2 * c * m, -1)], 0)  # (6 c m, (K + 1)^2)
+    # LAPACK's packed upper storage (column by column, rows 0..j) of the K unknowns' normal matrix, then its
+    # right-hand side (column K, negated: the minimiser solves S x = -S[:K, K]); the constant term is not needed
+    packed = [i * (K + 1) + j for j in range(K) for i in range(j + 1)]
+    rhs = [i * (K + 1) + K for i in range(K)]
+    O = np.concatenate([O[:, packed], -O[:, rhs]], 1)
+    ph = np.concatenate([p_ee, np.ones((m, 1))], 1)  # (m, 4)
+    G16 = np.einsum("cai,mj->ijcma", P, ph).reshape(16, c, m, 3)  # d h[c, m, a] / d T[i, j]
+    G16 = np.concatenate([G16[..., :2].reshape(16, -1), G16[..., [2, 2]].reshape(16, -1)], 1)
+    return DLT(k, K, K * (K + 1) // 2, np.ascontiguousarray(O), np.ascontiguousarray(G16), pm, B3, K // 2 + 2)
