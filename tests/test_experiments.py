@@ -5,75 +5,10 @@ import os
 
 import numpy as np
 import pytest
-import torch
 
 from durablevs import cli
-from durablevs.experiments import bench as bn
-from durablevs.experiments import common
-from durablevs.experiments import paper
-from durablevs.experiments import report
+from durablevs.experiments import common, report
 from durablevs.experiments import table1 as t1
-from durablevs.core.geometry import se3_exp
-from durablevs.core.model import cameras, structure
-
-
-# ---------------------------------------------------------------------------------------------------
-# the numpy kernels of the bench agree with autograd
-
-
-def _pose_setup(ur5_cell):
-    model = ur5_cell.true_model()
-    P = model.params()
-    q = torch.as_tensor(ur5_cell.robot.home)
-    with torch.no_grad():
-        T = model.kinematics(q)
-    return P, T
-
-
-def test_np_camera_feature_matches_the_model(ur5_cell):
-    P, T = _pose_setup(ur5_cell)
-    with torch.no_grad():
-        uv = cameras(structure(T, P.p_ee), P.K, P.T_cam_world)[0].numpy()
-    got = bn.np_camera_feature(T.numpy()[None], P.p_ee.numpy(), P.K.numpy(), P.T_cam_world.numpy())[0]
-    np.testing.assert_allclose(got, uv, atol=1e-9)
-
-
-def test_np_pose_pixel_jacobian_matches_jacfwd(ur5_cell):
-    from torch.func import jacfwd
-
-    P, T = _pose_setup(ur5_cell)
-    f = lambda d: cameras(structure(T @ se3_exp(d), P.p_ee), P.K, P.T_cam_world)[0]  # noqa: E731
-    J = jacfwd(f)(torch.zeros(6, dtype=torch.float64)).numpy()
-    uv, Jn = bn.np_pose_pixel_jacobian(T.numpy(), P.p_ee.numpy(), P.K.numpy(), P.T_cam_world.numpy())
-    np.testing.assert_allclose(uv, f(torch.zeros(6, dtype=torch.float64)).detach().numpy(), atol=1e-9)
-    np.testing.assert_allclose(Jn, J, rtol=1e-7, atol=1e-6)
-
-
-def test_np_pose_loss_gradient_matches_autograd(ur5_cell):
-    from durablevs.core.model import fk
-
-    model = ur5_cell.true_model()
-    P = model.params()
-    q0 = ur5_cell.robot.home + 0.1
-    with torch.no_grad():
-        Tg = fk(torch.as_tensor(ur5_cell.robot.home - 0.2), P.T_world_base, P.dh).numpy()
-    q = torch.as_tensor(q0).requires_grad_()
-    T = fk(q, P.T_world_base, P.dh)
-    ((T[:3, :] - torch.as_tensor(Tg[:3, :])) ** 2).sum().backward()
-    # geometric Jacobian by central differences of the pose (linear: origin; angular: vee(dR R^T))
-    eps = 1e-6
-    J = np.zeros((6, 6))
-    for i in range(6):
-        d = np.zeros(6)
-        d[i] = eps
-        with torch.no_grad():
-            Tp = fk(torch.as_tensor(q0 + d), P.T_world_base, P.dh).numpy()
-            Tm = fk(torch.as_tensor(q0 - d), P.T_world_base, P.dh).numpy()
-        J[:3, i] = (Tp[:3, 3] - Tm[:3, 3]) / (2 * eps)
-        W = (Tp[:3, :3] - Tm[:3, :3]) / (2 * eps) @ T.detach().numpy()[:3, :3].T
-        J[3:, i] = [W[2, 1], W[0, 2], W[1, 0]]
-    g = bn.np_pose_loss_gradient(T.detach().numpy(), J, Tg)
-    np.testing.assert_allclose(g, q.grad.numpy(), rtol=1e-5, atol=1e-7)
 
 
 def test_time_call_counts_and_warms_up():
@@ -84,7 +19,7 @@ def test_time_call_counts_and_warms_up():
 
 
 # ---------------------------------------------------------------------------------------------------
-# dvs bench
+# dvs bench output, read by the results page (the bench's own tests: tests/experiments/test_bench.py)
 
 
 @pytest.fixture(scope="module")
@@ -97,54 +32,6 @@ def bench_json():
         rc = cli.main(["bench", "--json", "--repeats", "2", "--skip", "learn"])
     assert rc == 0
     return json.loads(buf.getvalue())
-
-
-def test_bench_json_has_the_exact_keys(bench_json):
-    b = bench_json
-    assert {"queries", "reference", "speedup"} <= set(b)
-    for row in paper.TABLE2:
-        assert row in b["queries"]
-        assert "median_s" in b["queries"][row]
-    assert b["queries"]["learn_50_samples"]["status"] == "skipped"
-    timed = [r for r in paper.TABLE2 if r != "learn_50_samples"]
-    for row in timed:
-        assert row in b["reference"] and b["reference"][row]["median_s"] > 0
-        if b["queries"][row]["median_s"] is None:  # inference before durablevs.inference.infer exists
-            assert b["queries"][row]["status"] == "not available" and row.startswith("infer")
-        else:
-            assert b["queries"][row]["median_s"] > 0
-            assert b["speedup"][row] == pytest.approx(b["reference"][row]["median_s"] / b["queries"][row]["median_s"])
-    # every gradient implementation computes the same gradient
-    for row in ("gradient_full_model", "gradient_kinematics", "gradient_camera_feature"):
-        diffs = b["queries"][row]["max_abs_difference_to_autograd"]
-        assert len(diffs) >= 2 and max(diffs.values()) < 1e-6
-    assert b["setup"]["n"] == 6 and b["setup"]["m"] == 12 and b["setup"]["c"] == 2
-
-
-def test_bench_learning_rows(monkeypatch):
-    """The learning rows with a stand-in learner (the real L-BFGS reference takes minutes)."""
-    import durablevs.learning.learn as L
-
-    calls = []
-
-    def fake_learn(ds, method="dvs", seed=0, **kw):
-        from durablevs.sim.synthetic import make_cell
-
-        calls.append(method)
-        return L.LearnResult(make_cell("ur5", 2, seed).true_model())
-
-    monkeypatch.setattr(L, "learn", fake_learn)
-    b = bn.bench(2, learn_repeats=2, lbfgs_learn_repeats=1, skip=("forward_kinematics", "forward_camera_feature",
-                 "forward_full_model", "gradient_full_model", "gradient_kinematics", "gradient_camera_feature", "infer"))
-    assert calls.count("dvs") == 3 and calls.count("lbfgs") == 1  # one warm-up for ours, none for the reference
-    assert b["queries"]["learn_50_samples"]["test_error_px"] > 0
-    assert b["speedup"]["learn_50_samples"] > 0
-    md = bn.bench_markdown(b)
-    assert "Learn from 50 samples" in md and "less than a minute" in md
-
-
-def test_bench_bad_skip_is_one_line():
-    assert cli.main(["bench", "--skip", "nonsense"]) == 2
 
 
 # ---------------------------------------------------------------------------------------------------

@@ -1,74 +1,46 @@
-"""Table II: the speed benchmark (``dvs bench``)."""
+"""Table II: the speed benchmark (``dvs bench``).
+
+Every "ours" row times a code path the library itself runs: the numpy kernel (``durablevs.core.kernels``) for the
+forward and gradient rows, the public inference functions (``durablevs.inference.pose.infer_pose``,
+``durablevs.inference.joints.infer_joints`` / ``infer_joints_from_pose``) for the inference rows; the reference
+is the paper's way (autograd on the nn.Module; L-BFGS for inference and learning), timed in the same run. A
+start-up row times ``python -m durablevs.cli --help`` and ``... learn --help`` as subprocesses.
+"""
 
 from __future__ import annotations
 
-from typing import Callable
+import logging
+import os
+import subprocess
+import sys
+import time
 
 import numpy as np
 import torch
+from torch.func import jacfwd
 
-from durablevs.experiments.common import machine_info, pyplot, quiet, speed_probe, time_call, to_float
+import durablevs.learning.learn as learning
+from durablevs.core.geometry import make_T, rotvec_from_matrix, se3_exp, so3_exp
+from durablevs.core.kernels import fk as np_fk
+from durablevs.core.kernels import geometric_jacobian, image_jacobian, pixels, pose_pixel_jacobian, prepare
+from durablevs.core.model import DVSModel, fk, predict, structure
+from durablevs.core.model import cameras as cam_fn
+from durablevs.experiments.common import machine_info, pyplot, speed_probe, time_call, to_float
 from durablevs.experiments.paper import PAPER_LEARN_TEXT, TABLE2
-from durablevs.inference import infer
+from durablevs.inference.joints import infer_joints, infer_joints_from_pose
+from durablevs.inference.pose import infer_pose
+from durablevs.sim.synthetic import make_cell
+from durablevs.solvers import Var, lbfgs_minimize
 
-Log = Callable[[str], None]
-
-# ---------------------------------------------------------------------------------------------------
-# numpy forward passes of the camera / feature stage (the fast path of the forward rows)
-
-
-def np_camera_feature(T_world_ee: np.ndarray, p_ee: np.ndarray, K: np.ndarray, T_cam_world: np.ndarray) -> np.ndarray:
-    """T_world_ee (B, 4, 4), p_ee (m, 3), K (c, 4), T_cam_world (c, 4, 4) -> uv (B, c, m, 2) (no visibility)."""
-    p_world = p_ee @ np.swapaxes(T_world_ee[:, :3, :3], -1, -2) + T_world_ee[:, None, :3, 3]  # (B, m, 3)
-    p_cam = p_world[:, None] @ np.swapaxes(T_cam_world[:, :3, :3], -1, -2) + T_cam_world[:, None, :3, 3]  # (B, c, m, 3)
-    z = np.maximum(p_cam[..., 2:], 1e-6)
-    return p_cam[..., :2] / z * K[:, None, :2] + K[:, None, 2:]
-
-
-def np_pose_pixel_jacobian(T_world_ee: np.ndarray, p_ee: np.ndarray, K: np.ndarray, T_cam_world: np.ndarray):
-    """Pixels and their Jacobian with respect to the body perturbation T_world_ee exp([rho, phi]).
-
-    T_world_ee (4, 4) -> uv (c, m, 2), J (c, m, 2, 6). With p = R p_ee + t and the retraction of
-    ``durablevs.core.geometry.se3_exp`` (rotation and translation decoupled): dp/drho = R, dp/dphi = -R [p_ee]x;
-    the pinhole derivative is [[fx/Z, 0, -fx X/Z^2], [0, fy/Z, -fy Y/Z^2]] on p_cam = R_c p + t_c.
-    """
-    R, t = T_world_ee[:3, :3], T_world_ee[:3, 3]
-    m = p_ee.shape[0]
-    px = np.zeros((m, 3, 3))
-    px[:, 0, 1], px[:, 0, 2], px[:, 1, 2] = -p_ee[:, 2], p_ee[:, 1], -p_ee[:, 0]
-    px[:, 1, 0], px[:, 2, 0], px[:, 2, 1] = p_ee[:, 2], -p_ee[:, 1], p_ee[:, 0]
-    dp = np.concatenate([np.broadcast_to(R, (m, 3, 3)), -R @ px], -1)  # (m, 3, 6)
-    p_world = p_ee @ R.T + t
-    Rc = T_cam_world[:, :3, :3]
-    p_cam = p_world[None] @ np.swapaxes(Rc, -1, -2) + T_cam_world[:, None, :3, 3]  # (c, m, 3)
-    z = np.maximum(p_cam[..., 2], 1e-6)
-    f = K[:, None, :2]
-    uv = p_cam[..., :2] / z[..., None] * f + K[:, None, 2:]
-    D = np.zeros(p_cam.shape[:2] + (2, 3))
-    D[..., 0, 0] = f[..., 0] / z
-    D[..., 1, 1] = f[..., 1] / z
-    D[..., :, 2] = -f * p_cam[..., :2] / (z * z)[..., None]
-    J = D @ (Rc[:, None] @ dp[None])  # (c, m, 2, 6)
-    return uv, J
-
-
-def np_pose_loss_gradient(T: np.ndarray, J: np.ndarray, T_goal: np.ndarray) -> np.ndarray:
-    """Gradient over q of |R - R_g|^2 + |t - t_g|^2 from the geometric Jacobian J (6, n) = [v; w] at pose T.
-
-    A joint speed moves t at v and turns R at dR = [w]x R, so d/dq_i = 2 (v_i . (t - t_g) + w_i . a) with
-    a = vex-like contraction of G = (R - R_g) R^T: <G, [w]x> = w . (G32 - G23, G13 - G31, G21 - G12)."""
-    G = (T[:3, :3] - T_goal[:3, :3]) @ T[:3, :3].T
-    a = np.array([G[2, 1] - G[1, 2], G[0, 2] - G[2, 0], G[1, 0] - G[0, 1]])
-    return 2 * (J[:3].T @ (T[:3, 3] - T_goal[:3, 3]) + J[3:].T @ a)
-
+log = logging.getLogger(__name__)
+STARTUP_TARGET_S = 0.3  # wall time of ``dvs --help`` we aim for
+STARTUP_COMMANDS = {"cli_help": ["--help"], "cli_learn_help": ["learn", "--help"]}
 
 # ---------------------------------------------------------------------------------------------------
 # Table II: the speed benchmark
 
 
 def _bench_setup(seed: int = 0, R: int = 50):
-    from durablevs.sim.synthetic import make_cell
-
     cell = make_cell("ur5", 2, seed)  # 6-DoF UR5, 3 markers = 12 features, 2 cameras
     rng = np.random.default_rng(7000 + seed)
     q = cell.sample_joints(R, rng)
@@ -83,21 +55,38 @@ def _best(variants: dict) -> tuple[str, dict]:
     return k, ok[k]
 
 
+def startup_times(repeats: int = 7) -> dict:
+    """Wall time of ``python -m durablevs.cli --help`` and ``python -m durablevs.cli learn --help`` as fresh
+    subprocesses (this interpreter, this environment): {name: {"median_s", "min_s", "repeats", "command",
+    "returncode"}} plus "target_s" (``STARTUP_TARGET_S``)."""
+    out: dict = {}
+    for name, args in STARTUP_COMMANDS.items():
+        cmd = [sys.executable, "-m", "durablevs.cli", *args]
+        ts, rc = [], 0
+        for _ in range(max(1, int(repeats))):
+            t0 = time.perf_counter()
+            rc = subprocess.run(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=os.environ.copy(),
+                                check=False).returncode
+            ts.append(time.perf_counter() - t0)
+        out[name] = {"median_s": float(np.median(ts)), "min_s": float(min(ts)), "repeats": len(ts),
+                     "command": "python -m durablevs.cli " + " ".join(args), "returncode": int(rc)}
+        log.info(f"  startup {out[name]['command']}: {out[name]['median_s'] * 1e3:.0f} ms")
+    out["target_s"] = STARTUP_TARGET_S
+    return out
+
+
 def bench(repeats: int = 50, *, learn_repeats: int = 3, lbfgs_learn_repeats: int = 1, seed: int = 0,
-          skip: tuple = (), log: Log = quiet) -> dict:
+          skip: tuple = (), startup_repeats: int = 7) -> dict:
     """Time every Table II query for one target at a time: ours (each candidate implementation; the fastest is
     "ours") and the reference (the paper's way: autograd on the nn.Module; L-BFGS for inference and learning).
 
     Returns ``{"queries": {row: {"median_s", "implementation", "variants", ...}}, "reference": {row:
     {"median_s", "implementation", ...}}, "speedup": {row: reference / ours}, "paper_s": {...},
-    "vs_paper": {row: paper / ours}, "setup": {...}}``. Rows in ``skip`` (keys of ``TABLE2`` or "learn" /
-    "infer") are left out of the timing and reported with ``"status": "skipped"``.
+    "vs_paper": {row: paper / ours}, "startup": {...}, "setup": {...}}``; "startup" is ``startup_times`` with
+    min(startup_repeats, repeats) runs of each command. Rows in ``skip`` (keys of ``TABLE2`` or "learn" /
+    "infer" / "startup") are left out of the timing and reported with ``"status": "skipped"`` (the start-up row
+    is then absent). Progress lines go to this module's logger.
     """
-    from durablevs.core.geometry import make_T, se3_exp, so3_exp
-    from durablevs.learning.learn import pixel_residual
-    from durablevs.core.model import cameras as cam_fn, fk, predict, structure
-    from durablevs.solvers import Var, lbfgs_minimize
-
     torch.set_num_threads(1)
     probe_before = speed_probe()
     R = max(1, int(repeats))
@@ -111,19 +100,17 @@ def bench(repeats: int = 50, *, learn_repeats: int = 3, lbfgs_learn_repeats: int
     with torch.no_grad():
         Tee_t = fk(q_t, Tb, dh)  # (R, 4, 4) true poses
     Tee_np = Tee_t.numpy()
-    A = infer.prepare(model) if infer is not None and hasattr(infer, "prepare") else None
-    K_np, Tcw_np, p_np = K.numpy(), Tcw.numpy(), p_ee.numpy()
+    A = prepare(model)
     N = len(q_np)
     queries: dict = {}
     reference: dict = {}
 
     def skipped(row):
-        return row in skip or (row.startswith("learn") and "learn" in skip) or (row.startswith("infer") and "infer" in skip)
+        return (row in skip or (row.startswith("learn") and "learn" in skip)
+                or (row.startswith("infer") and "infer" in skip))
 
     def paper_module():
         """A fresh DVSModel whose parameters require grad (what the paper's code timed)."""
-        from durablevs.core.model import DVSModel
-
         return DVSModel.from_params(P)
 
     ref_model = paper_module()
@@ -135,18 +122,18 @@ def bench(repeats: int = 50, *, learn_repeats: int = 3, lbfgs_learn_repeats: int
     rows: dict = {}
     rows["forward_kinematics"] = (
         {"torch (pure functions, no_grad)": lambda i: _nograd(fk, q_t[i], Tb, dh),
-         **({"numpy (durablevs.inference.infer.fk_np)": lambda i: infer.fk_np(A, q_np[i:i + 1])} if A is not None else {})},
+         "numpy (durablevs.core.kernels.fk)": lambda i: np_fk(A, q_np[i:i + 1])},
         ("autograd nn.Module (Kinematics.forward, parameters requiring grad)", lambda i: ref_model.kinematics(q_t[i])),
     )
     rows["forward_camera_feature"] = (
         {"torch (pure functions, no_grad)": lambda i: _nograd(lambda T: cam_fn(structure(T, p_ee), K, Tcw), Tee_t[i]),
-         "numpy (np_camera_feature)": lambda i: np_camera_feature(Tee_np[i:i + 1], p_np, K_np, Tcw_np)},
-        ("autograd nn.Module (Cameras(FeatureStructure(T)))", lambda i: ref_model.cameras(ref_model.features(Tee_t[i]))),
+         "numpy (durablevs.core.kernels.pixels)": lambda i: pixels(A, Tee_np[i:i + 1])},
+        ("autograd nn.Module (Cameras(FeatureStructure(T)))",
+         lambda i: ref_model.cameras(ref_model.features(Tee_t[i]))),
     )
     rows["forward_full_model"] = (
         {"torch (pure functions, no_grad)": lambda i: _nograd(predict, q_t[i], Tb, dh, p_ee, K, Tcw),
-         **({"numpy (infer.fk_np + np_camera_feature)":
-             lambda i: np_camera_feature(infer.fk_np(A, q_np[i:i + 1]), p_np, K_np, Tcw_np)} if A is not None else {})},
+         "numpy (durablevs.core.kernels.fk + pixels)": lambda i: pixels(A, np_fk(A, q_np[i:i + 1]))},
         ("autograd nn.Module (DVSModel.forward)", lambda i: ref_model(q_t[i])),
     )
 
@@ -157,15 +144,13 @@ def bench(repeats: int = 50, *, learn_repeats: int = 3, lbfgs_learn_repeats: int
         return torch.autograd.grad(sq_loss(uv, obs[i], tgt_t[i]), q)[0]
 
     def grad_full_jacfwd(i):
-        from torch.func import jacfwd
-
         J = jacfwd(lambda q: predict(q, Tb, dh, p_ee, K, Tcw)[0])(q_t[i])  # (c, m, 2, n)
         with torch.no_grad():
             r = (predict(q_t[i], Tb, dh, p_ee, K, Tcw)[0] - tgt_t[i]) * obs[i][..., None]
         return 2 * torch.einsum("cmk,cmkn->n", r, J)
 
     def grad_full_numpy(i):
-        uv, J, _ = infer.image_jacobian_np(A, q_np[i:i + 1])
+        uv, J, _ = image_jacobian(A, q_np[i:i + 1])
         r = np.nan_to_num(uv[0] - target[i])
         return 2 * np.einsum("cmk,cmkn->n", r, J[0])
 
@@ -179,7 +164,7 @@ def bench(repeats: int = 50, *, learn_repeats: int = 3, lbfgs_learn_repeats: int
     rows["gradient_full_model"] = (
         {"torch autograd backward (d loss / d q)": grad_full_backward,
          "torch.func.jacfwd (d uv / d q, then 2 J^T r)": grad_full_jacfwd,
-         **({"numpy analytic Jacobian (infer.image_jacobian_np, then 2 J^T r)": grad_full_numpy} if A is not None else {})},
+         "numpy analytic Jacobian (durablevs.core.kernels.image_jacobian, then 2 J^T r)": grad_full_numpy},
         ("autograd nn.Module, loss.backward() (all parameters require grad)", grad_full_ref),
     )
 
@@ -193,8 +178,6 @@ def bench(repeats: int = 50, *, learn_repeats: int = 3, lbfgs_learn_repeats: int
         return torch.autograd.grad(pose_loss(fk(q, Tb, dh), i), q)[0]
 
     def grad_kin_jacfwd(i):
-        from torch.func import jacfwd
-
         J = jacfwd(lambda q: fk(q, Tb, dh))(q_t[i])  # (4, 4, n)
         with torch.no_grad():
             r = fk(q_t[i], Tb, dh)[:3, :] - T_goal[i, :3, :]
@@ -203,8 +186,13 @@ def bench(repeats: int = 50, *, learn_repeats: int = 3, lbfgs_learn_repeats: int
     Tg_np = T_goal.numpy()
 
     def grad_kin_numpy(i):
-        T, J = infer.geometric_jacobian_np(A, q_np[i:i + 1])  # (1, 6, n) [linear; angular] in the world
-        return np_pose_loss_gradient(T[0], J[0], Tg_np[i])
+        """The chain rule on the geometric Jacobian J (6, n) = [v; w]: a joint speed moves t at v and turns R at
+        dR = [w]x R, so d/dq_i = 2 (v_i . (t - t_g) + w_i . a), <G, [w]x> = w . a, G = (R - R_g) R^T."""
+        T, J = geometric_jacobian(A, q_np[i:i + 1])  # (1, 6, n) [linear; angular] in the world
+        T, J, Tg = T[0], J[0], Tg_np[i]
+        G = (T[:3, :3] - Tg[:3, :3]) @ T[:3, :3].T
+        a = np.array([G[2, 1] - G[1, 2], G[0, 2] - G[2, 0], G[1, 0] - G[0, 1]])
+        return 2 * (J[:3].T @ (T[:3, 3] - Tg[:3, 3]) + J[3:].T @ a)
 
     def grad_kin_ref(i):
         q = q_t[i].clone().requires_grad_()
@@ -215,7 +203,7 @@ def bench(repeats: int = 50, *, learn_repeats: int = 3, lbfgs_learn_repeats: int
     rows["gradient_kinematics"] = (
         {"torch autograd backward (d loss / d q)": grad_kin_backward,
          "torch.func.jacfwd (d T / d q, then the chain rule)": grad_kin_jacfwd,
-         **({"numpy geometric Jacobian (infer.geometric_jacobian_np, 6 x n)": grad_kin_numpy} if A is not None else {})},
+         "numpy geometric Jacobian (durablevs.core.kernels.geometric_jacobian, 6 x n)": grad_kin_numpy},
         ("autograd nn.Module, loss.backward() (all parameters require grad)", grad_kin_ref),
     )
 
@@ -229,17 +217,15 @@ def bench(repeats: int = 50, *, learn_repeats: int = 3, lbfgs_learn_repeats: int
         return torch.autograd.grad(sq_loss(cf_uv(d, i), obs[i], tgt_t[i]), d)[0]
 
     def grad_cf_jacfwd(i):
-        from torch.func import jacfwd
-
         J = jacfwd(lambda d: cf_uv(d, i))(z6)  # (c, m, 2, 6)
         with torch.no_grad():
             r = (cf_uv(z6, i) - tgt_t[i]) * obs[i][..., None]
         return 2 * torch.einsum("cmk,cmkn->n", r, J)
 
     def grad_cf_numpy(i):
-        uv, J = np_pose_pixel_jacobian(Tee_np[i], p_np, K_np, Tcw_np)
-        r = np.nan_to_num(uv - target[i])
-        return 2 * np.einsum("cmk,cmkn->n", r, J)
+        uv, J, _ = pose_pixel_jacobian(A, Tee_np[i:i + 1])
+        r = np.nan_to_num(uv[0] - target[i])
+        return 2 * np.einsum("cmk,cmkn->n", r, J[0])
 
     Tee_rv = [torch.as_tensor(_rotvec(Tee_np[i, :3, :3])) for i in range(N)]
 
@@ -254,7 +240,7 @@ def bench(repeats: int = 50, *, learn_repeats: int = 3, lbfgs_learn_repeats: int
     rows["gradient_camera_feature"] = (
         {"torch autograd backward (d loss / d pose)": grad_cf_backward,
          "torch.func.jacfwd (d uv / d pose, then 2 J^T r)": grad_cf_jacfwd,
-         "numpy analytic Jacobian (np_pose_pixel_jacobian, then 2 J^T r)": grad_cf_numpy},
+         "numpy analytic Jacobian (durablevs.core.kernels.pose_pixel_jacobian, then 2 J^T r)": grad_cf_numpy},
         ("autograd nn.Module, loss.backward() (all parameters require grad)", grad_cf_ref),
     )
 
@@ -269,10 +255,11 @@ def bench(repeats: int = 50, *, learn_repeats: int = 3, lbfgs_learn_repeats: int
         if row.startswith("gradient"):  # every variant computes the same gradient: check it at sample 0
             outs = {name: _flat(fn(0)) for name, fn in variants.items()}
             first = next(iter(outs.values()))
-            queries[row]["max_abs_difference_to_autograd"] = {name: float(np.abs(o - first).max()) for name, o in outs.items()}
-        reference[row] = {**time_call(lambda i: ref_fn(i % N), R), "implementation": ref_name}
-        log(f"  {row}: ours {best['median_s'] * 1e3:.3f} ms ({best_name}), reference "
-            f"{reference[row]['median_s'] * 1e3:.3f} ms")
+            queries[row]["max_abs_difference_to_autograd"] = {name: float(np.abs(o - first).max())
+                                                              for name, o in outs.items()}
+        reference[row] = {**time_call(lambda i, ref_fn=ref_fn: ref_fn(i % N), R), "implementation": ref_name}
+        log.info(f"  {row}: ours {best['median_s'] * 1e3:.3f} ms ({best_name}), reference "
+                 f"{reference[row]['median_s'] * 1e3:.3f} ms")
 
     # ---- inference rows
     def lbfgs_pose(i):
@@ -281,7 +268,7 @@ def bench(repeats: int = 50, *, learn_repeats: int = 3, lbfgs_learn_repeats: int
 
         def res(v):
             uv, front, depth = cam_fn(structure(v["T"], p_ee), K, Tcw)
-            return pixel_residual(uv, front, depth, tgt_i, obs_i, K), None
+            return learning.pixel_residual(uv, front, depth, tgt_i, obs_i, K), None
 
         out = lbfgs_minimize(res, {}, {"T": Var(T0.clone(), "se3_right")}, max_iter=500, ftol=1e-14)
         return out.values["T"]
@@ -301,7 +288,7 @@ def bench(repeats: int = 50, *, learn_repeats: int = 3, lbfgs_learn_repeats: int
 
         def res(v):
             uv, front, depth = predict(v["q"], Tb, dh, p_ee, K, Tcw)
-            return pixel_residual(uv, front, depth, tgt_i, obs_i, K), None
+            return learning.pixel_residual(uv, front, depth, tgt_i, obs_i, K), None
 
         out = lbfgs_minimize(res, {}, {"q": Var(torch.as_tensor(warm[i:i + 1]).clone())}, max_iter=500, ftol=1e-14)
         return out.values["q"]
@@ -309,85 +296,80 @@ def bench(repeats: int = 50, *, learn_repeats: int = 3, lbfgs_learn_repeats: int
     Tee_warm = _fk_np_torch(warm, Tb, dh)
     inf_rows = {
         "infer_pose_from_image": (
-            (lambda i: infer.pose_from_image(A, target[i:i + 1])) if infer is not None else None,
-            "durablevs.inference.infer.pose_from_image, no start needed (closed-form multi-camera pose, checked by its pixel "
-            "residual; Gauss-Newton when that is not exact)",
+            lambda i: infer_pose(A, target[i:i + 1]),
+            "durablevs.inference.pose.infer_pose, no start needed (closed-form multi-camera pose, checked by its "
+            "pixel residual; Gauss-Newton when that is not exact)",
             lbfgs_pose, "autograd + L-BFGS over the pose (durablevs.solvers.lbfgs_minimize), from the warm start"),
         "infer_joints_from_pose": (
-            (lambda i: infer.joints_from_pose(A, Tee_np[i:i + 1], warm[i:i + 1])) if infer is not None else None,
-            "durablevs.inference.infer.joints_from_pose (warm start)",
+            lambda i: infer_joints_from_pose(A, Tee_np[i:i + 1], warm[i:i + 1]),
+            "durablevs.inference.joints.infer_joints_from_pose (warm start)",
             lbfgs_ik, "autograd + L-BFGS over the joints (3-D feature residual), same start"),
         "infer_joints_from_image": (
-            (lambda i: infer.joints_from_image(A, target[i:i + 1], q0=warm[i:i + 1])) if infer is not None else None,
-            "durablevs.inference.infer.joints_from_image (warm start)",
+            lambda i: infer_joints(A, target[i:i + 1], q0=warm[i:i + 1]),
+            "durablevs.inference.joints.infer_joints (warm start)",
             lbfgs_joints_image, "autograd + L-BFGS over the joints (pixel residual), same start"),
     }
     R_ref = max(1, min(R, 20))  # L-BFGS queries take tens of ms each
     for row, (fn, name, ref_fn, ref_name) in inf_rows.items():
         if skipped(row):
             continue
-        if fn is None:
-            queries[row] = {"median_s": None, "status": "not available",
-                            "implementation": "durablevs.inference.infer is not in this build"}
-        else:
-            queries[row] = {**time_call(lambda i, fn=fn: fn(i % N), R), "implementation": name}
-        reference[row] = {**time_call(lambda i: ref_fn(i % N), R_ref, warmup=1), "implementation": ref_name}
-        ours = queries[row]["median_s"]
-        log(f"  {row}: ours {'n/a' if ours is None else f'{ours * 1e3:.3f} ms'}, reference "
-            f"{reference[row]['median_s'] * 1e3:.3f} ms")
-    if infer is not None and not skipped("infer_pose_from_image"):
+        queries[row] = {**time_call(lambda i, fn=fn: fn(i % N), R), "implementation": name}
+        reference[row] = {**time_call(lambda i, ref_fn=ref_fn: ref_fn(i % N), R_ref, warmup=1),
+                          "implementation": ref_name}
+        log.info(f"  {row}: ours {queries[row]['median_s'] * 1e3:.3f} ms, reference "
+                 f"{reference[row]['median_s'] * 1e3:.3f} ms")
+    if not skipped("infer_pose_from_image"):
         # the same query from the warm start, and both on noisy targets (exact pixels make the closed-form start
         # exact; detected pixels are not, and then a warm start one servo step away takes fewer steps)
         noisy = target + np.random.default_rng(8000 + seed).normal(0.0, 0.4, target.shape)
         row = queries["infer_pose_from_image"]
         # (the first variant on exact targets is the row's own call, timed again later in the run: it shows how
         # far the machine's phase moves a single-query median)
-        calls = {"no start (closed-form pose)": lambda i, t: infer.pose_from_image(A, t[i:i + 1]),
+        calls = {"no start (closed-form pose)": lambda i, t: infer_pose(A, t[i:i + 1]),
                  "warm start (Gauss-Newton from the pose one servo step away)":
-                     lambda i, t: infer.pose_from_image(A, t[i:i + 1], Tee_warm[i:i + 1])}
+                     lambda i, t: infer_pose(A, t[i:i + 1], Tee_warm[i:i + 1])}
         row["variants"] = {}
         for px, tg in ((0.0, target), (0.4, noisy)):
             for name, f in calls.items():
                 key = name if px == 0 else f"{name}, targets with {px} px noise"
                 row["variants"][key] = {**time_call(lambda i, f=f, tg=tg: f(i % N, tg), R), "pixel_noise_px": px}
-        Tp = np.concatenate([infer.pose_from_image(A, target[i:i + 1])[0] for i in range(N)])
+        Tp = np.concatenate([infer_pose(A, target[i:i + 1]).T_world_ee for i in range(N)])
         row["max_abs_error_to_truth"] = float(np.abs(Tp - Tee_np[:N]).max())
-        log("  infer_pose_from_image variants: " + ", ".join(
+        log.info("  infer_pose_from_image variants: " + ", ".join(
             f"{k}: {v['median_s'] * 1e3:.3f} ms" for k, v in row["variants"].items()))
-    if infer is not None and not skipped("infer_joints_from_image"):
+    if not skipped("infer_joints_from_image"):
         # accuracy of the timed answers (both must converge for the ratio to mean anything)
-        qo = np.concatenate([infer.joints_from_image(A, target[i:i + 1], q0=warm[i:i + 1])[0] for i in range(N)])
+        qo = np.concatenate([infer_joints(A, target[i:i + 1], q0=warm[i:i + 1]).q for i in range(N)])
         qr = np.concatenate([lbfgs_joints_image(i).detach().numpy() for i in range(min(N, R_ref))])
         queries["infer_joints_from_image"]["residual_px_median"] = _px_rms(model, qo, target)
         reference["infer_joints_from_image"]["residual_px_median"] = _px_rms(model, qr, target[:len(qr)])
         # the cold query (no guess: multi-start), for servoing from an unknown state
         queries["infer_joints_from_image_cold"] = {
-            **time_call(lambda i: infer.joints_from_image(A, target[i % N:i % N + 1]), max(1, min(R, 10)), warmup=1),
-            "implementation": "durablevs.inference.infer.joints_from_image without a guess (multi-start)"}
+            **time_call(lambda i: infer_joints(A, target[i % N:i % N + 1]), max(1, min(R, 10)), warmup=1),
+            "implementation": "durablevs.inference.joints.infer_joints without a guess (multi-start)"}
 
     # ---- learning
     if not skipped("learn_50_samples"):
-        from durablevs.learning.learn import error_stats, learn
-
         tr = cell.dataset(50, 1000 + seed, 0.4)
         te = cell.dataset(100, 2000 + seed, 0.4)
         errs = {}
 
         def run(method):
             def f(_i):
-                res = learn(tr, method=method, seed=seed)
-                errs[method] = error_stats(res.model.predict_np(te.joints), te.pixels)["mean"]
+                res = learning.learn(tr, method=method, seed=seed)
+                errs[method] = learning.error_stats(res.model.predict_np(te.joints), te.pixels)["mean"]
             return f
 
         queries["learn_50_samples"] = {**time_call(run("dvs"), learn_repeats, warmup=1),
-                                       "implementation": "durablevs.learning.learn.learn(method='dvs'): Levenberg-Marquardt"}
+                                       "implementation": "durablevs.learning.learn.learn(method='dvs'): "
+                                                         "Levenberg-Marquardt"}
         queries["learn_50_samples"]["test_error_px"] = errs["dvs"]
-        log(f"  learn_50_samples: ours {queries['learn_50_samples']['median_s']:.2f} s")
+        log.info(f"  learn_50_samples: ours {queries['learn_50_samples']['median_s']:.2f} s")
         reference["learn_50_samples"] = {**time_call(run("lbfgs"), lbfgs_learn_repeats, warmup=0),
-                                         "implementation": "durablevs.learning.learn.learn(method='lbfgs'): autograd + L-BFGS, "
-                                                           "same stages and starts"}
+                                         "implementation": "durablevs.learning.learn.learn(method='lbfgs'): "
+                                                           "autograd + L-BFGS, same stages and starts"}
         reference["learn_50_samples"]["test_error_px"] = errs["lbfgs"]
-        log(f"  learn_50_samples: reference {reference['learn_50_samples']['median_s']:.2f} s")
+        log.info(f"  learn_50_samples: reference {reference['learn_50_samples']['median_s']:.2f} s")
 
     speedup, vs_paper = {}, {}
     for row in list(queries):
@@ -401,12 +383,14 @@ def bench(repeats: int = 50, *, learn_repeats: int = 3, lbfgs_learn_repeats: int
     for row in TABLE2:
         if row not in queries and skipped(row):
             queries[row] = {"median_s": None, "status": "skipped"}
+    startup = None if "startup" in skip else startup_times(min(int(startup_repeats), R))
     return {"queries": queries, "reference": reference, "speedup": speedup,
             "paper_s": {k: v[1] for k, v in TABLE2.items()}, "vs_paper": vs_paper,
+            **({} if startup is None else {"startup": startup}),
             "setup": {"robot": "ur5 (synthetic)", "n": cell.n, "m": cell.m, "c": cell.c, "repeats": R,
                       "reference_inference_repeats": R_ref, "learn_repeats": learn_repeats,
                       "lbfgs_learn_repeats": lbfgs_learn_repeats, "one_query_per_call": True,
-                      "infer_available": infer is not None,
+                      "infer_available": True,
                       "numpy_small_matmul_us": {"before": probe_before, "after": speed_probe()}, **machine_info()}}
 
 
@@ -422,14 +406,10 @@ def _nograd(fn, *args):
 
 
 def _rotvec(Rm: np.ndarray) -> np.ndarray:
-    from durablevs.core.geometry import rotvec_from_matrix
-
     return rotvec_from_matrix(Rm)
 
 
 def _fk_np_torch(q: np.ndarray, Tb, dh) -> np.ndarray:
-    from durablevs.core.model import fk
-
     with torch.no_grad():
         return fk(torch.as_tensor(q), Tb, dh).numpy()
 
@@ -470,7 +450,12 @@ def bench_markdown(b: dict) -> str:
                          f"{rat(paper_pose / v['median_s'])} | |")
     if "infer_joints_from_image_cold" in b["queries"]:
         q = b["queries"]["infer_joints_from_image_cold"]
-        lines.append(f"| (extra) Infer Joints from Image, no guess | {ms(q['median_s'])} | | | | | {q['implementation']} |")
+        lines.append(f"| (extra) Infer Joints from Image, no guess | {ms(q['median_s'])} | | | | | "
+                     f"{q['implementation']} |")
+    for v in (b.get("startup") or {}).values():
+        if isinstance(v, dict):
+            lines.append(f"| (extra) Process start-up, `{v['command']}` | {ms(v['median_s'])} | | | | | "
+                         f"target {ms(b['startup']['target_s'])}, median of {v['repeats']} subprocess runs |")
     return "\n".join(lines)
 
 
@@ -484,7 +469,8 @@ def plot_bench(b: dict, path: str) -> None:
     h = 0.27
     get = lambda d, r: to_float(d.get(r, {}).get("median_s"))  # noqa: E731
     ax.barh(y - h, [get(b["queries"], r) for r in rows], h, color="#31a354", label="ours (median)")
-    ax.barh(y, [get(b["reference"], r) for r in rows], h, color="#bdbdbd", label="reference: autograd / L-BFGS (same run)")
+    ax.barh(y, [get(b["reference"], r) for r in rows], h, color="#bdbdbd",
+            label="reference: autograd / L-BFGS (same run)")
     ax.barh(y + h, [np.nan if TABLE2[r][1] is None else TABLE2[r][1] for r in rows], h, color="#fd8d3c",
             label="paper (quoted, other machine)")
     ax.set_yticks(y)
