@@ -29,6 +29,7 @@ import numpy as np
 
 from durablevs.core.errors import DVSError
 from durablevs.core.geometry import MIN_DEPTH, np_inv
+from durablevs.core.model import DVSModel
 
 
 def _skew_map() -> np.ndarray:
@@ -54,7 +55,8 @@ class ModelArrays:
     camera matrices K [R | t], ``P_stacked`` (3c, 4), ``T_world_cam`` (c, 4, 4), ``p_ee_h`` (m, 4) homogeneous
     features, ``G_pose`` (4, 7m) [p_h, E_k p_h] for the 6 body-twist generators E_k (pixels and their pose
     Jacobian from one product), ``dlt`` (``DLT`` or None) the constants of the closed-form multi-camera pose,
-    ``uv_shape`` = (c, m, 2) one target's pixels.
+    ``uv_shape`` = (c, m, 2) one target's pixels, ``feature_radius`` the features' RMS distance from their
+    centroid.
     """
 
     T_world_base: np.ndarray
@@ -99,6 +101,8 @@ class ModelArrays:
         self.G_pose = np.ascontiguousarray(G.transpose(1, 2, 0).reshape(4, self.m * 7))  # (4, 7m)
         self.dlt = dlt_constants(self.p_ee, P)
         self.uv_shape = (self.c, self.m, 2)
+        # RMS distance of the features from their centroid (the scale of a 3-D feature residual; 0 if m = 0)
+        self.feature_radius = float(np.sqrt(((self.p_ee - self.p_ee.mean(0)) ** 2).sum(-1).mean())) if self.m else 0.0
 
     n = property(lambda self: self.dh.shape[0])
     m = property(lambda self: self.p_ee.shape[0])
@@ -129,8 +133,6 @@ class ModelArrays:
     def torch_model(self):
         """The DVSModel these arrays came from (built from the arrays when there is none)."""
         if self.model is None:
-            from durablevs.core.model import DVSModel  # torch: only the reference paths need it
-
             self.model = DVSModel.from_arrays(self.T_world_base, self.dh, self.p_ee, self.K, self.T_cam_world)
         return self.model
 

@@ -161,8 +161,7 @@ def infer_joints_from_pose(model, T_world_ee, q0=None, limits=None, *, n_starts:
         sel = np.arange(Tn) * S + best
         q, res, it = q[sel], res[sel], it[sel]
     if tol is None:
-        radius = float(np.sqrt(((A.p_ee - A.p_ee.mean(0)) ** 2).sum(-1).mean())) if A.m else 1.0
-        tol = POINTS_TOL_REL * (radius if radius > 0 else 1.0)
+        tol = POINTS_TOL_REL * (A.feature_radius if A.feature_radius > 0 else 1.0)
     ok, reason = explain(res, tol, "units")
     return JointsResult(q, None, res, np.asarray(it), ok, float(tol), reason, time.perf_counter() - t_start)
 

@@ -5,6 +5,7 @@ Index letters: T targets, n joints.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -13,6 +14,7 @@ from durablevs.core.kernels import ModelArrays
 
 DEFAULT_TOL_PX = 1.0  # explained-pixel tolerance (RMS px) when the model records no pixel-noise estimate
 NOISE_MULTIPLE = 3.0  # default tolerance: this many times the model's learned pixel-noise sigma
+_TRUE1 = np.ones(1, dtype=bool)
 
 
 def default_tolerance_px(A: ModelArrays, tol_px: float | None = None) -> float:
@@ -22,11 +24,13 @@ def default_tolerance_px(A: ModelArrays, tol_px: float | None = None) -> float:
     if tol_px is not None:
         return float(tol_px)
     s = A.noise_sigma_px
-    return NOISE_MULTIPLE * float(s) if s is not None and np.isfinite(s) and s > 0 else DEFAULT_TOL_PX
+    return NOISE_MULTIPLE * float(s) if s is not None and s > 0 and s < math.inf else DEFAULT_TOL_PX
 
 
 def explain(residual: np.ndarray, tol: float, units: str = "px") -> tuple[np.ndarray, str]:
     """residual (T,) -> explained (T,) bool (finite and <= tol) and a short reason ('' when all are explained)."""
+    if len(residual) == 1 and residual[0] <= tol:  # the control-loop call, on Python floats (NaN: False)
+        return _TRUE1.copy(), ""
     residual = np.asarray(residual, dtype=np.float64)
     ok = np.isfinite(residual) & (residual <= tol)
     if ok.all():
