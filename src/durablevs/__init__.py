@@ -3,6 +3,7 @@
 joints q (T, n) -> Kinematics -> T_world_ee -> FeatureStructure -> p_world -> Cameras -> uv (T, c, m, 2)
 """
 
+import durablevs.baselines  # noqa: F401  (registers the neural model kinds with io.model_file)
 from durablevs.io.dataset import Dataset, load_dataset
 from durablevs.core.errors import DVSError
 from durablevs.core.model import Cameras, DVSModel, FeatureStructure, Kinematics

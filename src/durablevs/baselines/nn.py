@@ -23,23 +23,26 @@ They are trained on exactly the pairs (q_t, pixels_t) the structured model learn
   the member with the lowest validation error is kept.
 
 The model file uses the durablevs envelope with ``"kind": "nn"`` and every weight as plain lists; loading
-it needs only this module (``durablevs.io.model_file`` imports it for unknown kinds). With 12 features in
+it needs this module imported (it registers the kind with ``io.model_file.register_model_kind``). With 12 features in
 2 cameras an MLP has D = 48 outputs: the paper's count of 2798 parameters for 50 hidden units is
 6*50 + 50 + 50*48 + 48.
 """
 
 from __future__ import annotations
 
+import logging
 import time
-from typing import Callable
 
 import numpy as np
 import torch
 from torch import nn
 
-from durablevs.io.dataset import Dataset
 from durablevs.core.errors import DVSError
-from durablevs.io.model_file import FORMAT, MODEL_KINDS, VERSION, json_array
+from durablevs.core.metrics import error_stats
+from durablevs.io.dataset import Dataset
+from durablevs.io.model_file import FORMAT, VERSION, json_array, register_model_kind
+
+log = logging.getLogger(__name__)
 
 ARCHITECTURES = {
     "nn1": ((200,), ("tanh",)),
@@ -155,7 +158,7 @@ def model_from_dict(obj: dict, path: str = "<model>") -> NNModel:
     return model
 
 
-MODEL_KINDS["nn"] = model_from_dict
+register_model_kind("nn", model_from_dict)
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -221,7 +224,7 @@ class _Ensemble(nn.Module):
         return [(W[r].detach().T.clone(), b[r, 0].detach().clone()) for W, b in zip(self.W, self.b)]
 
 
-def train_nn(ds: Dataset, method: str = "nn1", seed: int = 0, log: Callable[[str], None] | None = None, *,
+def train_nn(ds: Dataset, method: str = "nn1", seed: int = 0, *,
              hidden=None, activations=None, restarts: int = 4, max_steps: int = 2000, lr: float = 5e-3,
              weight_decay: float = 0.0, val_fraction: float = 0.2, eval_every: int = 10,
              patience: int = 200) -> tuple[NNModel, dict]:
@@ -229,7 +232,6 @@ def train_nn(ds: Dataset, method: str = "nn1", seed: int = 0, log: Callable[[str
 
     ``restarts`` networks from different random initialisations are trained together; each stops
     ``patience`` steps after its best validation loss; the member with the lowest one is returned."""
-    log = log or (lambda s: None)
     method = method.lower()
     if hidden is None:
         if method not in ARCHITECTURES:
@@ -293,8 +295,6 @@ def train_nn(ds: Dataset, method: str = "nn1", seed: int = 0, log: Callable[[str
             L.weight.copy_(W)
             L.bias.copy_(b)
     secs = time.perf_counter() - t0
-    from durablevs.learning.learn import error_stats
-
     tr_err = error_stats(model.predict_np(q[tr]), ds.pixels[tr])
     va_err = error_stats(model.predict_np(q[va]), ds.pixels[va])
     info = {"method": method, "seconds": secs, "train_error": tr_err, "validation_error": va_err,
@@ -304,11 +304,11 @@ def train_nn(ds: Dataset, method: str = "nn1", seed: int = 0, log: Callable[[str
             "n": n, "m": m, "c": c}
     model.meta = {k: info[k] for k in ("method", "seconds", "train_error", "validation_error", "best_step",
                                        "restarts", "train_samples", "validation_samples")} | {"seed": seed}
-    log(f"{method}: {model.num_parameters()} parameters, {R} restarts, best at step {best_step[r]} of {step}, "
+    log.info(f"{method}: {model.num_parameters()} parameters, {R} restarts, best at step {best_step[r]} of {step}, "
         f"{secs:.2f} s; validation error mean {va_err['mean']:.3f} px (train {tr_err['mean']:.3f} px)")
     return model, info
 
 
-def learn_nn(ds: Dataset, method: str, seed: int = 0, log: Callable[[str], None] | None = None, **kw):
+def learn_nn(ds: Dataset, method: str, seed: int = 0, **kw):
     """The ``dvs learn --method nn1..nn4`` entry point: (model, info dict)."""
-    return train_nn(ds, method, seed, log, **kw)
+    return train_nn(ds, method, seed, **kw)

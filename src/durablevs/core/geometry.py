@@ -169,14 +169,21 @@ def look_at(eye: np.ndarray, target: np.ndarray, up=(0.0, 0.0, 1.0)) -> np.ndarr
     return np_inv(np_T(R_world_cam, eye))
 
 
-def kabsch(P: np.ndarray, Q: np.ndarray) -> np.ndarray:
-    """Rigid T (4, 4) minimising sum |T P_k - Q_k|^2 for P, Q (k, 3), k >= 3 (Arun et al. 1987)."""
+def kabsch(P: np.ndarray, Q: np.ndarray, scale: bool = False):
+    """Rigid T (4, 4) minimising sum |T P_k - Q_k|^2 for P, Q (k, 3), k >= 3 (Arun et al. 1987).
+
+    ``scale=True``: the similarity instead (Umeyama 1991), minimising sum |s R P_k + t - Q_k|^2; returns
+    (s, T) with T = [R | t] (4, 4) the rotation and translation of the similarity."""
     cp, cq = P.mean(0), Q.mean(0)
-    H = (P - cp).T @ (Q - cq)
-    U, _, Vt = np.linalg.svd(H)
+    Pc, Qc = P - cp, Q - cq
+    H = Pc.T @ Qc
+    U, S, Vt = np.linalg.svd(H)
     D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
     R = Vt.T @ D @ U.T
-    return np_T(R, cq - R @ cp)
+    if not scale:
+        return np_T(R, cq - R @ cp)
+    s = float(np.trace(np.diag(S) @ D) / max(float((Pc ** 2).sum()), 1e-300))
+    return s, np_T(R, cq - s * R @ cp)
 
 
 def triangulate_dlt(P: np.ndarray, x: np.ndarray) -> np.ndarray:

@@ -36,7 +36,15 @@ import numpy as np
 import torch
 from torch import nn
 
-from durablevs.core.geometry import dh_transform, make_T, matrix_from_rotvec, project, rotvec_from_matrix, so3_exp, transform_points
+from durablevs.core.geometry import (
+    dh_transform,
+    make_T,
+    matrix_from_rotvec,
+    project,
+    rotvec_from_matrix,
+    so3_exp,
+    transform_points,
+)
 
 Tensor = torch.Tensor
 DTYPE = torch.float64
@@ -166,7 +174,7 @@ class Params:
     K: Tensor  # (c, 4)
     T_cam_world: Tensor  # (c, 4, 4)
 
-    def clone(self) -> "Params":
+    def clone(self) -> Params:
         return Params(*(x.detach().clone() for x in self.astuple()))
 
     def astuple(self):
@@ -218,7 +226,7 @@ class DVSModel(nn.Module):
             )
 
     @classmethod
-    def from_params(cls, P: Params, gauge: str = GAUGE, image_size=None, meta=None) -> "DVSModel":
+    def from_params(cls, P: Params, gauge: str = GAUGE, image_size=None, meta=None) -> DVSModel:
         Tb = P.T_world_base.detach().numpy()
         Tc = P.T_cam_world.detach().numpy()
         kin = Kinematics(P.dh.detach().numpy(), rotvec_from_matrix(Tb[:3, :3]), Tb[:3, 3])
@@ -227,7 +235,7 @@ class DVSModel(nn.Module):
         return cls(kin, feat, cams, gauge=gauge, image_size=image_size, meta=meta)
 
     @classmethod
-    def from_arrays(cls, T_world_base, dh, p_ee, K, T_cam_world, **kw) -> "DVSModel":
+    def from_arrays(cls, T_world_base, dh, p_ee, K, T_cam_world, **kw) -> DVSModel:
         t = lambda x: torch.as_tensor(np.asarray(x, dtype=np.float64))  # noqa: E731
         return cls.from_params(Params(t(T_world_base), t(dh), t(p_ee), t(K), t(T_cam_world)), **kw)
 

@@ -16,13 +16,13 @@ actions        (T-1, n)            optional commanded joint deltas
 from __future__ import annotations
 
 import os
-import tempfile
 import zipfile
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from durablevs.core.errors import DVSError
+from durablevs.io.atomic import atomic_write
 
 OPTIONAL_KEYS = ("image_size", "intrinsics", "actions")
 
@@ -83,26 +83,8 @@ class Dataset:
         save_npz(path, **arrays)
 
 
-def atomic_write(path: str, write, mode: str = "wb", suffix: str = "") -> None:
-    """Call ``write(file)`` on a temporary file in the destination folder, then rename it onto ``path``:
-    readers never see a half-written file, and a failure leaves no output at all."""
-    path = os.fspath(path)
-    d = os.path.dirname(os.path.abspath(path))
-    if not os.path.isdir(d):
-        raise DVSError(f"output folder {d} does not exist")
-    fd, tmp = tempfile.mkstemp(dir=d, prefix=".tmp-", suffix=suffix)
-    try:
-        with os.fdopen(fd, mode) as f:
-            write(f)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def save_npz(path: str, **arrays) -> None:
-    """Write an npz atomically (see ``atomic_write``)."""
+    """Write an npz atomically (see ``io.atomic.atomic_write``)."""
     atomic_write(path, lambda f: np.savez(f, **arrays), "wb", ".npz")
 
 

@@ -2,29 +2,38 @@
 
 Holds n, m, c, the gauge, every parameter as plain lists (rotations as rotation vectors), the optional
 image sizes and free-form ``meta`` (learning method, residuals, the learned pixel-noise level).
-Other model kinds (the neural baselines) use the same envelope with ``"kind"`` set; see ``MODEL_KINDS``.
+Other model kinds (the neural baselines) use the same envelope with ``"kind"`` set; the module that
+defines a kind registers it with :func:`register_model_kind` (``durablevs.baselines`` registers ``"nn"``
+when imported; the package ``durablevs`` imports it), so this module knows no model class but DVSModel.
 """
 
 from __future__ import annotations
 
 import json
 import os
+from typing import Callable
 
 import numpy as np
 
-from durablevs.io.dataset import atomic_write
 from durablevs.core.errors import DVSError
-from durablevs.core.model import DVSModel, Cameras, FeatureStructure, Kinematics
+from durablevs.core.model import Cameras, DVSModel, FeatureStructure, Kinematics
+from durablevs.io.atomic import write_json_atomic
 
 FORMAT = "durablevs-model"
 VERSION = 1
 
-# kind -> loader(dict, path) -> model object with .predict_np(q (T, n)) -> (T, c, m, 2); filled by plug-ins
-MODEL_KINDS: dict = {}
+# kind -> from_dict(dict, path) -> model object with .predict_np(q (T, n)) -> (T, c, m, 2) and .to_dict();
+# filled by register_model_kind
+MODEL_KINDS: dict[str, Callable] = {}
 
 
-def write_json_atomic(path: str, obj: dict) -> None:
-    atomic_write(path, lambda f: json.dump(obj, f, indent=1), "w", ".json")
+def register_model_kind(kind: str, from_dict: Callable) -> None:
+    """Make ``load_model`` read files with ``"kind": kind`` through ``from_dict(obj: dict, path: str)``.
+    The model class writes its own files (``save_model`` calls its ``to_dict()``, which must set the envelope
+    ``"format"``, ``"version"`` and ``"kind"``)."""
+    if kind == "dvs":
+        raise DVSError("model kind 'dvs' is built in")
+    MODEL_KINDS[kind] = from_dict
 
 
 def model_to_dict(model: DVSModel) -> dict:
@@ -54,6 +63,7 @@ def model_to_dict(model: DVSModel) -> dict:
 
 
 def save_model(model, path: str) -> None:
+    """Write a model file atomically: a DVSModel, or a registered kind's model (its ``to_dict()``)."""
     obj = model.to_dict() if hasattr(model, "to_dict") else model_to_dict(model)
     write_json_atomic(path, obj)
 
@@ -86,8 +96,6 @@ def model_from_dict(obj: dict, path: str = "<model>"):
     kind = obj.get("kind", "dvs")
     if kind != "dvs":
         if kind not in MODEL_KINDS:
-            _load_plugins()
-        if kind not in MODEL_KINDS:
             raise DVSError(f"{path}: unknown model kind {kind!r}")
         return MODEL_KINDS[kind](obj, path)
     try:
@@ -108,15 +116,6 @@ def model_from_dict(obj: dict, path: str = "<model>"):
         if image_size.shape != (c, 2):
             raise DVSError(f"{path}: image_size must have shape ({c}, 2), found {image_size.shape}")
     return DVSModel(kin, feat, cams, gauge=str(obj.get("gauge", "")), image_size=image_size, meta=obj.get("meta") or {})
-
-
-def _load_plugins():
-    try:  # the neural baselines register their loader on import
-        import importlib
-
-        importlib.import_module("durablevs.baselines.nn")
-    except ModuleNotFoundError:
-        pass
 
 
 def load_model(path: str):

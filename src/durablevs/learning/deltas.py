@@ -25,7 +25,7 @@ Procedure:
 
 1. integrate the actions (``j(0) = 0``, a perfect controller); the integration error is a random walk with
    standard deviation ``sigma_action sqrt(t)``;
-2. learn the model (stages a, b, c of ``learn.py``; one camera goes through structure from motion) on the
+2. learn the model (stages a, b, c of ``learning.stages``; one camera goes through structure from motion) on the
    *prefix* of samples over which that drift stays below ``DRIFT_TOL`` (at least ``MIN_PREFIX`` samples);
 3. refine joints and model jointly on the prefix (stage d, below);
 4. while samples remain: integrate the actions from the last refined joints over the next chunk (of the
@@ -36,10 +36,10 @@ Procedure:
    for 0.4 px of noise), so one round is not enough: on 100-sample iiwa7 walks a single round left
    ``sqrt(lambda)`` up to 1.5x too large;
 6. **kinematic structure** (``snap_structure``): industrial arms are built with consecutive joint axes
-   parallel or perpendicular and many link offsets / lengths zero. Twists within ``learn.SNAP_ALPHA`` of a
-   multiple of 90 deg and d, a within ``learn.SNAP_LENGTH`` of 0 are held there and everything is re-solved;
+   parallel or perpendicular and many link offsets / lengths zero. Twists within ``learning.structure.SNAP_ALPHA`` of a
+   multiple of 90 deg and d, a within ``learning.structure.SNAP_LENGTH`` of 0 are held there and everything is re-solved;
    the result is kept if the cost rose by no more than a chi-square test allows
-   (:func:`learn.snap_kinematic_structure`), else the twists alone are tried, else nothing is held
+   (:func:`learning.structure.snap_kinematic_structure`), else the twists alone are tried, else nothing is held
    (``model.meta["kinematic_structure"]``). With the
    joints unknown the model otherwise spends its freedom on the action noise: on the iiwa7 (15 entries held)
    the test error drops from 1.11x to 1.07x the floor (median, 0.4 px) and from 1.20x to 1.12x (0.26 px).
@@ -54,26 +54,37 @@ directions (the compressed-Jacobian trick of ``solvers.lm``), and the normal equ
 (T-1, T) difference matrix (block-tridiagonal). They are assembled densely, P + (T-1) n unknowns (~ 400 for
 T = 50, n = 6; a banded Cholesky would make it linear in T, not needed below T of several hundred).
 
-The ``method`` argument chooses how the prefix model is learned (``learn.METHODS``); stage d is always LM.
+The ``method`` argument chooses how the prefix model is learned (``learning.from_joints.METHODS``); stage d is always LM.
 """
 
 from __future__ import annotations
 
+import logging
 import math
 import time
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 import torch
 from torch.func import jacfwd
 
-from durablevs.io.dataset import Dataset
 from durablevs.core.errors import DVSError
-from durablevs.learning.learn import (D_PRIOR, SCALE_WEIGHT, LearnResult, _tensors, dh_free_mask, error_stats, intrinsics_prior_weights,
-                    learn, pixel_residual, pixel_sigma, snap_kinematic_structure, square_marker_residual)
+from durablevs.core.gauge import dh_free_mask
+from durablevs.core.metrics import error_stats, pixel_sigma
 from durablevs.core.model import GAUGE, DVSModel, Params, predict
+from durablevs.core.residuals import (
+    intrinsics_prior_weights,
+    observation_tensors,
+    pixel_residual,
+    square_marker_residual,
+)
+from durablevs.io.dataset import Dataset
+from durablevs.learning.from_joints import LearnResult, learn_from_joints
+from durablevs.learning.stages import D_PRIOR, SCALE_WEIGHT
+from durablevs.learning.structure import snap_kinematic_structure
 from durablevs.solvers import RobustKernel, Var
+
+log = logging.getLogger(__name__)
 
 DEFAULT_ACTION_NOISE = 0.002  # rad, per joint and action
 REWEIGHT_TOL = 0.05  # relative change of sqrt(lambda) at which the re-weighting stops
@@ -247,10 +258,10 @@ def stage_d(q: np.ndarray, actions: np.ndarray, ds: Dataset, P: Params, weight: 
     """Joints j(1..T-1) and (if free_model) the model jointly; j(0) is held (the offset gauge).
 
     q (T, n) starting joints, actions (T-1, n), weight = sqrt(lambda) (px / rad); k_prior, marker_prior as in
-    ``learn.stage_c``; dh_free (n, 4) bool: the DH entries to free (default ``learn.dh_free_mask``: all but the
+    ``learning.stages.stage_c``; dh_free (n, 4) bool: the DH entries to free (default ``core.gauge.dh_free_mask``: all but the
     gauge). Returns (ChainResult, Params, q (T, n)).
     """
-    uv, obs = _tensors(ds)
+    uv, obs = observation_tensors(ds.pixels)
     Tn, n = q.shape
     a_t = torch.as_tensor(actions[: Tn - 1])
     gl = {}
@@ -288,8 +299,7 @@ def stage_d(q: np.ndarray, actions: np.ndarray, ds: Dataset, P: Params, weight: 
     return out, P2, out.q.numpy().copy()
 
 
-def learn_from_actions(ds: Dataset, method: str = "dvs", seed: int = 0, log: Callable[[str], None] | None = None,
-                       robust: str = "huber", robust_scale: float = 3.0, action_noise: float = DEFAULT_ACTION_NOISE,
+def learn_from_actions(ds: Dataset, method: str = "dvs", seed: int = 0, robust: str = "huber", robust_scale: float = 3.0, action_noise: float = DEFAULT_ACTION_NOISE,
                        pixel_noise: float | None = None, prefix: int | None = None, max_iter: int = 100,
                        intrinsics_prior: tuple[float, float] | None = (0.03, 0.02),
                        marker_prior: float | None = 400.0, snap_structure: bool = True) -> LearnResult:
@@ -299,7 +309,6 @@ def learn_from_actions(ds: Dataset, method: str = "dvs", seed: int = 0, log: Cal
     the module docstring); the model expects joints in that convention. ``snap_structure``: step 6 of the
     procedure (twists of 0 / 90 / 180 deg and zero link lengths, kept only when the data accept them).
     """
-    log = log or (lambda s: None)
     if ds.actions is None or ds.pixels is None:
         raise DVSError("learning from actions needs 'actions' (T-1, n) and 'pixels' (T, c, m, 2)")
     Tn = ds.pixels.shape[0]
@@ -315,18 +324,18 @@ def learn_from_actions(ds: Dataset, method: str = "dvs", seed: int = 0, log: Cal
     q = integrate_actions(actions)
     k = prefix if prefix is not None else prefix_length(Tn, n, action_noise)
     k = int(min(max(k, 2), Tn))
-    log(f"joints from actions: integrated (j(0) = 0), prefix of {k}/{Tn} samples "
+    log.info(f"joints from actions: integrated (j(0) = 0), prefix of {k}/{Tn} samples "
         f"(expected drift {action_noise * np.sqrt(k):.3g} rad at its end)")
     sub = Dataset(q[:k], ds.pixels[:k], ds.image_size, ds.intrinsics, None, {})
     if marker_prior and ds.m % 4:
         marker_prior = None
-    res0 = learn(sub, method=method, seed=seed, log=log, robust=robust, robust_scale=robust_scale, max_iter=max_iter,
-                 intrinsics_prior=intrinsics_prior, marker_prior=marker_prior)
+    res0 = learn_from_joints(sub, method=method, seed=seed, robust=robust, robust_scale=robust_scale,
+                             max_iter=max_iter, intrinsics_prior=intrinsics_prior, marker_prior=marker_prior)
     stages = list(res0.stages)
     P = res0.model.params()
     sig = pixel_noise if pixel_noise is not None else pixel_sigma(res0.model, q[:k], ds.pixels[:k])
     w = action_weight(sig, action_noise)
-    kp_full = intrinsics_prior_weights(ds, *intrinsics_prior) if intrinsics_prior else None
+    kp_full = intrinsics_prior_weights(ds.intrinsics, ds.image_size, *intrinsics_prior) if intrinsics_prior else None
 
     def run_d(upto, q_start, P, w, label, dh_free=None):
         t = time.perf_counter()
@@ -335,7 +344,7 @@ def learn_from_actions(ds: Dataset, method: str = "dvs", seed: int = 0, log: Cal
                                 dh_free=dh_free)
         stages.append({"stage": label, "cost": out.cost, "initial_cost": out.initial_cost, "iterations": out.iterations,
                        "seconds": time.perf_counter() - t, "stop": out.reason})
-        log(f"stage {label}: cost {out.initial_cost:.4g} -> {out.cost:.4g} in {out.iterations} iterations "
+        log.info(f"stage {label}: cost {out.initial_cost:.4g} -> {out.cost:.4g} in {out.iterations} iterations "
             f"({time.perf_counter() - t:.2f} s, {out.reason}); lambda^(1/2) = {w:.3g} px/rad")
         return P, q_new, out.cost
 
@@ -354,7 +363,7 @@ def learn_from_actions(ds: Dataset, method: str = "dvs", seed: int = 0, log: Cal
             model = DVSModel.from_params(P, gauge=GAUGE, image_size=ds.image_size)
             sig2 = chain_pixel_sigma(model, q, ds.pixels, actions, action_noise)
             w2 = action_weight(sig2, action_noise)
-            log(f"  pixel noise re-estimated: {sig:.3f} -> {sig2:.3f} px")
+            log.info(f"  pixel noise re-estimated: {sig:.3f} -> {sig2:.3f} px")
             sig = sig2
             if abs(w2 / w - 1) <= REWEIGHT_TOL:
                 break
@@ -365,7 +374,7 @@ def learn_from_actions(ds: Dataset, method: str = "dvs", seed: int = 0, log: Cal
         def refit(P_s, dh_free):
             return run_d(Tn, q, P_s, w, "d (snapped kinematic structure)", dh_free=dh_free)
 
-        P, q_s, structure = snap_kinematic_structure(P, stages[-1]["cost"], sig, refit, stages, log)
+        P, q_s, structure = snap_kinematic_structure(P, stages[-1]["cost"], sig, refit, stages)
         q = q if q_s is None else q_s
         held = structure.get("held", 0)
     model = DVSModel.from_params(P, gauge=GAUGE, image_size=ds.image_size)
@@ -377,7 +386,7 @@ def learn_from_actions(ds: Dataset, method: str = "dvs", seed: int = 0, log: Cal
                   "seconds": secs, "stages": stages, "joints_from": "actions", "joint_convention": JOINT_CONVENTION,
                   "action_noise_rad": float(action_noise), "action_weight_px_per_rad": float(w), "prefix": int(k),
                   "kinematic_structure": structure}
-    log(f"learned from actions in {secs:.2f} s: train error mean {err['mean']:.3f} px, median {err['median']:.3f}; "
+    log.info(f"learned from actions in {secs:.2f} s: train error mean {err['mean']:.3f} px, median {err['median']:.3f}; "
         f"noise sigma {sigma:.3f} px")
     return LearnResult(model, stages, secs, err, joints=q)
 

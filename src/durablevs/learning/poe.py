@@ -20,9 +20,11 @@ from __future__ import annotations
 
 import numpy as np
 import torch
+from scipy.spatial.transform import Rotation
 
 from durablevs.core.geometry import make_T, np_inv, np_T, so3_exp
 from durablevs.core.jacobians import poe_points_jacobians
+from durablevs.core.residuals import points_residual
 from durablevs.solvers import Var, levenberg_marquardt
 
 Tensor = torch.Tensor
@@ -30,22 +32,19 @@ Tensor = torch.Tensor
 
 def se3_log_np(T: np.ndarray) -> np.ndarray:
     """(..., 4, 4) -> (..., 6) [v, w] twist coordinates of the true SE(3) logarithm (spatial twist)."""
-    from scipy.spatial.transform import Rotation
-
     R = T[..., :3, :3].reshape(-1, 3, 3)
     t = T[..., :3, 3].reshape(-1, 3)
-    w = Rotation.from_matrix(R).as_rotvec()
-    out = np.zeros((len(R), 6))
-    for k in range(len(R)):
-        th = np.linalg.norm(w[k])
-        W = np.array([[0, -w[k, 2], w[k, 1]], [w[k, 2], 0, -w[k, 0]], [-w[k, 1], w[k, 0], 0]])
-        if th < 1e-8:
-            Vinv = np.eye(3) - 0.5 * W
-        else:
-            a = th / 2 / np.tan(th / 2)
-            Vinv = np.eye(3) - 0.5 * W + (1 - a) / th**2 * (W @ W)
-        out[k, :3] = Vinv @ t[k]
-        out[k, 3:] = w[k]
+    w = Rotation.from_matrix(R).as_rotvec().reshape(-1, 3)
+    th = np.linalg.norm(w, axis=1)
+    z = np.zeros(len(w))
+    W = np.stack([np.stack([z, -w[:, 2], w[:, 1]], 1), np.stack([w[:, 2], z, -w[:, 0]], 1),
+                  np.stack([-w[:, 1], w[:, 0], z], 1)], 1)  # (N, 3, 3) the hat of w
+    small = th < 1e-8
+    ths = np.where(small, 1.0, th)
+    a = ths / 2 / np.tan(ths / 2)
+    coef = np.where(small, 0.0, (1 - a) / ths**2)
+    Vinv = np.eye(3) - 0.5 * W + coef[:, None, None] * (W @ W)
+    out = np.concatenate([np.einsum("nij,nj->ni", Vinv, t), w], 1)
     return out.reshape(T.shape[:-2] + (6,))
 
 
@@ -60,13 +59,6 @@ def poe_fk(dq: Tensor, w: Tensor, p: Tensor, M: Tensor) -> Tensor:
     for i in range(1, dq.shape[1]):
         out = out @ E[:, i]
     return out @ M
-
-
-def _points_residual(T_pred: Tensor, T_obs: Tensor, pts: Tensor) -> Tensor:
-    """Pose error measured on the structure's points: (T, k*3)."""
-    a = pts @ T_pred[:, :3, :3].transpose(-1, -2) + T_pred[:, None, :3, 3]
-    b = pts @ T_obs[:, :3, :3].transpose(-1, -2) + T_obs[:, None, :3, 3]
-    return (a - b).reshape(a.shape[0], -1)
 
 
 def fit_poe(q: np.ndarray, T_obs: np.ndarray, pts: np.ndarray, n_starts: int = 4, max_iter: int = 60,
@@ -106,7 +98,7 @@ def fit_poe(q: np.ndarray, T_obs: np.ndarray, pts: np.ndarray, n_starts: int = 4
             sel = torch.as_tensor(inl, dtype=torch.float64)[:, None]
 
             def res(v):
-                return _points_residual(poe_fk(dq_t, v["w"], v["p"], v["M"]), T_obs_t, pts_t) * sel, None
+                return points_residual(poe_fk(dq_t, v["w"], v["p"], v["M"]), T_obs_t, pts_t) * sel, None
 
             def jac(v):
                 J = poe_points_jacobians(dq_t, v["w"], v["p"], v["M"], pts_t)
@@ -114,7 +106,7 @@ def fit_poe(q: np.ndarray, T_obs: np.ndarray, pts: np.ndarray, n_starts: int = 4
 
             out = levenberg_marquardt(res, gl, max_iter=max_iter, group=3, jac_fn=jac)
             with torch.no_grad():
-                e = _points_residual(poe_fk(dq_t, gl["w"].value, gl["p"].value, gl["M"].value), T_obs_t, pts_t)
+                e = points_residual(poe_fk(dq_t, gl["w"].value, gl["p"].value, gl["M"].value), T_obs_t, pts_t)
             e_t = np.sqrt((e.numpy() ** 2).mean(1))
             new_inl = e_t <= outlier_factor * np.median(e_t[inl]) + 1e-12
             if new_inl.sum() < max(n + 2, Tn // 2) or (new_inl == inl).all():

@@ -43,7 +43,7 @@ cameras shares enough features at the same samples): run the single-camera recon
 frame), and bring every other camera k into it with :func:`align_to_reference`:
 
 * the two reconstructions of the *same* rigid object are related by a similarity S (scale, rotation,
-  translation) of the object frame, fitted in closed form (Umeyama 1991) on the features both know
+  translation) of the object frame, fitted in closed form (Umeyama 1991; ``core.geometry.kabsch`` with ``scale=True``) on the features both know
   (>= 3, not collinear) -- the features need not be seen at the same samples;
 * at every sample registered by both, ``T_camk_world = T_camk_obj(t) S^-1 T_world_obj(t)^-1``; these
   estimates vote (a planar-ambiguous view may carry a flipped pose), and the agreeing ones are averaged
@@ -66,12 +66,13 @@ import numpy as np
 import torch
 
 from durablevs.core.errors import DVSError
-from durablevs.core.geometry import np_inv, np_T, triangulate_dlt
+from durablevs.core.geometry import kabsch, np_inv, np_T, triangulate_dlt
+from durablevs.core.model import cameras, structure
+from durablevs.core.residuals import pixel_residual
 from durablevs.learning.triangulation_start import StageAInit
+from durablevs.solvers import RobustKernel, Var, levenberg_marquardt
 from durablevs.vision.pnp import MIN_PNP, camera_matrix, pnp
 from durablevs.vision.triangulation import normalise
-from durablevs.core.model import cameras, structure
-from durablevs.solvers import RobustKernel, Var, levenberg_marquardt
 
 MIN_PAIR = 8  # shared features for a robust essential matrix (the five-point solver needs 5, RANSAC more)
 MIN_ANGLE_DEG = 2.0  # widest ray angle for a feature to be triangulated
@@ -266,7 +267,6 @@ def bundle_adjust(uv, obs, k4, F, poses, views, robust_scale=3.0, max_iter=30):
     s0 = float(((p0 - p0.mean(0)) ** 2).sum(-1).mean().sqrt())
     gl = {"p": Var(p0.clone())}
     bl = {"T": Var(torch.as_tensor(poses[vi]).clone(), "se3_right")}
-    from durablevs.learning.learn import pixel_residual  # local: learn imports this module lazily
 
     def res(v):
         uvp, front, depth = cameras(structure(v["T"], v["p"]), K, I)
@@ -453,19 +453,6 @@ def sfm_one_camera(uv: np.ndarray, k4: np.ndarray, tries: int = 3) -> SfMResult:
 # several cameras: one reconstruction each, aligned on the shared structure
 
 
-def umeyama(P: np.ndarray, Q: np.ndarray):
-    """Similarity (s, R, t) minimising sum |s R P_k + t - Q_k|^2, P, Q (k, 3) (Umeyama 1991)."""
-    mp, mq = P.mean(0), Q.mean(0)
-    Pc, Qc = P - mp, Q - mq
-    H = Qc.T @ Pc / len(P)
-    U, S, Vt = np.linalg.svd(H)
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
-    R = U @ D @ Vt
-    var = (Pc ** 2).sum() / len(P)
-    s = float(np.trace(np.diag(S) @ D) / max(var, 1e-300))
-    return s, R, mq - s * R @ mp
-
-
 def align_to_reference(ref: SfMResult, other: SfMResult):
     """T_cam_other_cam_ref (4, 4) and the other's poses in the reference object frame, or None.
 
@@ -476,11 +463,10 @@ def align_to_reference(ref: SfMResult, other: SfMResult):
     both = ref.feature_ok & other.feature_ok
     if both.sum() < 3:
         return None
-    s, R, t = umeyama(other.p_obj[both], ref.p_obj[both])
+    s, S = kabsch(other.p_obj[both], ref.p_obj[both], scale=True)
     if np.linalg.svd(ref.p_obj[both] - ref.p_obj[both].mean(0), compute_uv=False)[1] < 1e-6:
         return None  # collinear
     # rescale the other reconstruction by s, then the rigid S maps its object frame into the reference's
-    S = np_T(R, t)
     Tk = other.T_cam_obj.copy()
     Tk[:, :3, 3] *= s
     Tk = Tk @ np_inv(S)  # T_camk_objref

@@ -2,13 +2,22 @@ import numpy as np
 import pytest
 import torch
 
-from durablevs.io.dataset import Dataset
 from durablevs.core.errors import DVSError
-from durablevs.learning.learn import error_stats, learn
-from durablevs.learning.learn import dh_free_mask, structure_candidates
-from durablevs.learning.deltas import (JOINT_CONVENTION, REWEIGHT_TOL, action_weight, chain_lm, integrate_actions,
-                                    prefix_length, stage_d)
+from durablevs.core.gauge import dh_free_mask
+from durablevs.core.metrics import error_stats
 from durablevs.inference.tracking import image_branches, track_joints
+from durablevs.io.dataset import Dataset
+from durablevs.learning.deltas import (
+    JOINT_CONVENTION,
+    REWEIGHT_TOL,
+    action_weight,
+    chain_lm,
+    integrate_actions,
+    prefix_length,
+    stage_d,
+)
+from durablevs.learning.learn import learn
+from durablevs.learning.structure import structure_candidates
 from durablevs.sim.synthetic import make_cell
 from durablevs.sim.walk import walk_dataset
 from durablevs.solvers import RobustKernel, Var, levenberg_marquardt
@@ -53,10 +62,10 @@ def test_chain_lm_equals_dense_lm_with_joints_as_globals(walk):
     start = integrate_actions(a, q_true[0]) + np.random.default_rng(0).normal(0, 0.01, (T, 6)) * (np.arange(T) > 0)[:, None]
     rk = RobustKernel("huber", 3.0)
     _, _, q_chain = stage_d(start, a, sub, P, 150.0, rk, 50, None, free_model=False)
-    from durablevs.learning.learn import _tensors, pixel_residual
     from durablevs.core.model import predict
+    from durablevs.core.residuals import observation_tensors, pixel_residual
 
-    uv, obs = _tensors(sub)
+    uv, obs = observation_tensors(sub.pixels)
     free = torch.ones(T, 6, dtype=torch.bool)
     free[0] = False
     gl = {"q": Var(torch.as_tensor(start).clone(), free=free)}

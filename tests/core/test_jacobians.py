@@ -5,10 +5,12 @@ import pytest
 import torch
 from torch.func import jacfwd
 
-import durablevs.learning.learn as L
+import durablevs.learning.stages as stages
 from durablevs.core.geometry import se3_exp
 from durablevs.core.jacobians import full_model_jacobians, stage_a_jacobians
 from durablevs.core.model import cameras, predict, structure
+from durablevs.core.residuals import observation_tensors, pixel_residual, points_residual
+from durablevs.learning.learn import learn
 from durablevs.sim.synthetic import make_cell
 
 
@@ -16,7 +18,7 @@ def _setup(robot="ur5", T=6):
     cell = make_cell(robot, 2, 1)
     ds = cell.dataset(T, 3, 0.4)
     P = cell.true_model().params()
-    uv, obs = L._tensors(ds)
+    uv, obs = observation_tensors(ds.pixels)
     return cell, ds, P, uv, obs, torch.as_tensor(ds.joints)
 
 
@@ -29,7 +31,7 @@ def test_full_model_jacobians_match_autodiff(robot):
 
     def r_of(Tb, d, p, K, Tc):
         uvp, front, depth = predict(q, Tb, d, p, K, Tc)
-        return L.pixel_residual(uvp, front, depth, uv, obs, K)
+        return pixel_residual(uvp, front, depth, uv, obs, K)
 
     args = (P.T_world_base, dh, P.p_ee, P.K, P.T_cam_world)
     checks = {
@@ -52,7 +54,7 @@ def test_stage_a_jacobians_match_autodiff():
 
     def r_of(Te, p, K, Tc):
         uvp, front, depth = cameras(structure(Te, p), K, Tc)
-        return L.pixel_residual(uvp, front, depth, uv, obs, K)
+        return pixel_residual(uvp, front, depth, uv, obs, K)
 
     assert torch.allclose(Jg["p_ee"], jacfwd(lambda x: r_of(T_ee, x, P.K, P.T_cam_world))(P.p_ee), atol=1e-7)
     assert torch.allclose(Jg["K"], jacfwd(lambda x: r_of(T_ee, P.p_ee, x, P.T_cam_world))(P.K), atol=1e-7)
@@ -73,7 +75,7 @@ def test_behind_camera_cheirality_residual_jacobian():
     def r_of(K):
         uvp, front, depth = predict(q, P.T_world_base, P.dh, P.p_ee, K, Tc)
         assert not front[:, 1].any()
-        return L.pixel_residual(uvp, front, depth, uv, obs, K)
+        return pixel_residual(uvp, front, depth, uv, obs, K)
 
     assert torch.allclose(J["K"], jacfwd(r_of)(P.K), atol=1e-7)
 
@@ -81,16 +83,15 @@ def test_behind_camera_cheirality_residual_jacobian():
 def test_learning_with_analytic_and_autodiff_jacobians_agree(monkeypatch):
     cell = make_cell("ur5", 2, 2)
     ds = cell.dataset(25, 4, 0.4)
-    a = L.learn(ds)
-    monkeypatch.setattr(L, "JACOBIANS", "autodiff")
-    b = L.learn(ds)
+    a = learn(ds)
+    monkeypatch.setattr(stages, "JACOBIANS", "autodiff")
+    b = learn(ds)
     q = cell.dataset(20, 5, 0.0).joints
     assert np.allclose(a.model.predict_np(q), b.model.predict_np(q), atol=1e-3)
 
 
 def test_kinematics_points_jacobians_match_autodiff():
     from durablevs.core.jacobians import kinematics_points_jacobians
-    from durablevs.learning.poe import _points_residual
     from durablevs.core.model import fk
 
     cell, ds, P, uv, obs, q = _setup("iiwa7")
@@ -102,7 +103,7 @@ def test_kinematics_points_jacobians_match_autodiff():
     J = kinematics_points_jacobians(q, Tb, P.dh, G, pts)
 
     def r_of(Tb_, dh_, G_):
-        return _points_residual(fk(q, Tb_, dh_) @ G_, T_obs, pts)
+        return points_residual(fk(q, Tb_, dh_) @ G_, T_obs, pts)
 
     assert torch.allclose(J["dh"], jacfwd(lambda x: r_of(Tb, x, G))(P.dh), atol=1e-9)
     assert torch.allclose(J["G"], jacfwd(lambda d: r_of(Tb, P.dh, G @ se3_exp(d)))(torch.zeros(6)), atol=1e-9)
@@ -111,7 +112,7 @@ def test_kinematics_points_jacobians_match_autodiff():
 
 def test_poe_points_jacobians_match_autodiff():
     from durablevs.core.jacobians import poe_points_jacobians
-    from durablevs.learning.poe import _points_residual, poe_fk
+    from durablevs.learning.poe import poe_fk
 
     rng = np.random.default_rng(2)
     n, T = 6, 7
@@ -125,7 +126,7 @@ def test_poe_points_jacobians_match_autodiff():
     J = poe_points_jacobians(dq, w, p, M, pts)
 
     def r_of(w_, p_, M_):
-        return _points_residual(poe_fk(dq, w_, p_, M_), T_obs, pts)
+        return points_residual(poe_fk(dq, w_, p_, M_), T_obs, pts)
 
     assert torch.allclose(J["w"], jacfwd(lambda x: r_of(x, p, M))(w), atol=1e-9)
     assert torch.allclose(J["p"], jacfwd(lambda x: r_of(w, x, M))(p), atol=1e-9)

@@ -1,12 +1,15 @@
+import logging
+
 import numpy as np
 import pytest
 import torch
 
 from durablevs.core.errors import DVSError
-from durablevs.core.geometry import np_inv, np_T
+from durablevs.core.geometry import kabsch, np_inv, np_T
+from durablevs.core.metrics import error_stats
+from durablevs.learning.learn import learn
+from durablevs.learning.sfm import initialise_by_sfm, mirror, register_view, sfm_one_camera
 from durablevs.learning.triangulation_start import initialise_by_triangulation
-from durablevs.learning.learn import error_stats, learn
-from durablevs.learning.sfm import initialise_by_sfm, mirror, register_view, sfm_one_camera, umeyama
 from durablevs.sim.synthetic import make_cell
 
 
@@ -30,7 +33,8 @@ def test_sfm_recovers_structure_and_poses_up_to_similarity(one_camera):
     r = sfm_one_camera(ds.pixels[:, 0], ds.intrinsics[0])
     fk = r.feature_ok
     assert fk.all()
-    s, R, t = umeyama(r.p_obj[fk], cell.p_ee[fk])
+    s, S = kabsch(r.p_obj[fk], cell.p_ee[fk], scale=True)
+    R, t = S[:3, :3], S[:3, 3]
     assert np.linalg.norm(s * r.p_obj @ R.T + t - cell.p_ee, axis=1).max() < 0.004  # m, on a 13 cm structure
     # unambiguous poses agree with the truth once mapped by the same similarity
     S = np_T(R, t)
@@ -83,11 +87,11 @@ def test_register_view_flags_the_planar_ambiguity():
     assert not amb2 and _rot_deg(T2, T) < 0.1
 
 
-def test_one_camera_learning_reaches_the_floor(one_camera):
+def test_one_camera_learning_reaches_the_floor(one_camera, caplog):
     cell, ds = one_camera
-    logs = []
-    res = learn(ds, log=logs.append)
-    assert any("structure from motion" in line for line in logs)
+    with caplog.at_level(logging.INFO, logger="durablevs"):
+        res = learn(ds)
+    assert any("structure from motion" in r.getMessage() for r in caplog.records)
     te = cell.dataset(60, 7, 0.4)
     floor = error_stats(cell.true_model().predict_np(te.joints), te.pixels)["mean"]
     assert error_stats(res.model.predict_np(te.joints), te.pixels)["mean"] / floor < 1.12

@@ -2,12 +2,13 @@ import numpy as np
 import pytest
 import torch
 
-from durablevs.io.dataset import Dataset
-from durablevs.learning.triangulation_start import initialise_by_triangulation
-from durablevs.learning.poe import axes_to_dh, fit_poe
-from durablevs.learning.learn import error_stats, learn
+from durablevs.core.metrics import error_stats
 from durablevs.core.model import fk
+from durablevs.io.dataset import Dataset
 from durablevs.io.model_file import load_model, model_from_dict, model_to_dict, save_model
+from durablevs.learning.learn import learn
+from durablevs.learning.poe import axes_to_dh, fit_poe
+from durablevs.learning.triangulation_start import initialise_by_triangulation
 from durablevs.sim.synthetic import ROBOTS, make_cell
 
 
@@ -124,7 +125,7 @@ def test_triangulation_initialisation_recovers_cameras_up_to_similarity(ur5_cell
 
 
 def test_square_marker_prior_is_zero_on_squares_and_not_on_other_shapes():
-    from durablevs.learning.learn import square_marker_residual
+    from durablevs.core.residuals import square_marker_residual
     from durablevs.sim.synthetic import marker_layout
 
     p_ee, _ = marker_layout(3)

@@ -3,8 +3,20 @@ import pytest
 import torch
 from torch.autograd import gradcheck
 
-from durablevs.core.geometry import (dh_transform, invert_T, kabsch, look_at, make_T, matrix_from_rotvec, np_T, project,
-                                rotvec_from_matrix, se3_exp, so3_exp, transform_points, triangulate_dlt)
+from durablevs.core.geometry import (
+    dh_transform,
+    invert_T,
+    kabsch,
+    look_at,
+    matrix_from_rotvec,
+    np_T,
+    project,
+    rotvec_from_matrix,
+    se3_exp,
+    so3_exp,
+    transform_points,
+    triangulate_dlt,
+)
 
 
 @pytest.mark.parametrize("shape", [(3,), (5, 3), (2, 4, 3)])
