@@ -8,9 +8,9 @@ import torch
 
 from durablevs import cli
 from durablevs.baselines.nn import ARCHITECTURES, NNModel, _Ensemble, learn_nn, model_from_dict, train_nn
-from durablevs.io.dataset import Dataset
 from durablevs.core.errors import DVSError
 from durablevs.core.metrics import error_stats
+from durablevs.io.dataset import Dataset
 from durablevs.io.model_file import MODEL_KINDS, load_model, save_model
 
 

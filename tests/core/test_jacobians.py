@@ -11,11 +11,11 @@ from durablevs.core.jacobians import full_model_jacobians, stage_a_jacobians
 from durablevs.core.model import cameras, predict, structure
 from durablevs.core.residuals import observation_tensors, pixel_residual, points_residual
 from durablevs.learning.learn import learn
-from durablevs.sim.synthetic import make_cell
+from durablevs.sim.synthetic import make_synthetic_cell
 
 
 def _setup(robot="ur5", T=6):
-    cell = make_cell(robot, 2, 1)
+    cell = make_synthetic_cell(robot, 2, 1)
     ds = cell.dataset(T, 3, 0.4)
     P = cell.true_model().params()
     uv, obs = observation_tensors(ds.pixels)
@@ -81,7 +81,7 @@ def test_behind_camera_cheirality_residual_jacobian():
 
 
 def test_learning_with_analytic_and_autodiff_jacobians_agree(monkeypatch):
-    cell = make_cell("ur5", 2, 2)
+    cell = make_synthetic_cell("ur5", 2, 2)
     ds = cell.dataset(25, 4, 0.4)
     a = learn(ds)
     monkeypatch.setattr(stages, "JACOBIANS", "autodiff")

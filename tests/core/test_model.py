@@ -5,7 +5,7 @@ from torch.autograd import gradcheck
 
 from durablevs.core.geometry import np_dh
 from durablevs.core.model import DVSModel, cameras, fk, predict, structure
-from durablevs.sim.synthetic import ROBOTS, make_cell
+from durablevs.sim.synthetic import ROBOTS, make_synthetic_cell
 
 UR5 = ROBOTS["ur5"].dh
 
@@ -47,12 +47,12 @@ def test_fk_batched_equals_looped():
 
 def test_parameter_count():
     for robot, c in (("ur5", 2), ("iiwa7", 3)):
-        model = make_cell(robot, c, 0).true_model()
+        model = make_synthetic_cell(robot, c, 0).true_model()
         assert model.num_parameters() == 6 + 4 * model.n + 3 * model.m + 10 * model.c
 
 
 def _small_problem():
-    cell = make_cell("ur5", 2, 0)
+    cell = make_synthetic_cell("ur5", 2, 0)
     m = cell.true_model()
     q = torch.as_tensor(cell.sample_joints(3, np.random.default_rng(0)))
     return m, q

@@ -7,10 +7,10 @@ import cv2
 import numpy as np
 import pytest
 
-from durablevs.hardware.collection import collect
-from durablevs.io.dataset import load_dataset
 from durablevs.core.errors import DVSError
+from durablevs.hardware.collection import collect
 from durablevs.hardware.interfaces import CameraRig, Cell, OpenCVCameraRig, Robot
+from durablevs.io.dataset import load_dataset
 from durablevs.vision.markers import detect_markers, marker_image
 
 EXAMPLE = os.path.join(os.path.dirname(__file__), "..", "examples", "real_robot.py")
@@ -151,7 +151,7 @@ def test_pybullet_cell_without_pybullet_says_what_to_install(monkeypatch, tmp_pa
     import sys
 
     from durablevs.cli.main import main
-    from durablevs.sim.pybullet_cell import PyBulletCell
+    from durablevs.sim.pybullet.cell import PyBulletCell
 
     monkeypatch.setitem(sys.modules, "pybullet", None)  # import pybullet now raises ImportError
     with pytest.raises(DVSError, match=r"durablevs\[sim\]"):

@@ -6,8 +6,8 @@ import sys
 import numpy as np
 import pytest
 
-from durablevs.io.dataset import load_dataset, save_npz
 from durablevs.core.errors import DVSError
+from durablevs.io.dataset import load_dataset, save_npz
 
 GOOD = dict(joints=np.zeros((5, 6)), pixels=np.ones((5, 2, 4, 2)))
 

@@ -18,14 +18,14 @@ from durablevs.learning.deltas import (
 )
 from durablevs.learning.learn import learn
 from durablevs.learning.structure import structure_candidates
-from durablevs.sim.synthetic import make_cell
+from durablevs.sim.synthetic import make_synthetic_cell
 from durablevs.sim.walk import walk_dataset
 from durablevs.solvers import RobustKernel, Var, levenberg_marquardt
 
 
 @pytest.fixture(scope="module")
 def walk():
-    cell = make_cell("ur5", 2, 0)
+    cell = make_synthetic_cell("ur5", 2, 0)
     return cell, walk_dataset(cell, 60, 3, 0.4, 0.002)
 
 
@@ -140,7 +140,7 @@ def test_a_structure_the_data_contradict_is_not_held():
     snapped structure, and the learned twist stays near the true value."""
     import dataclasses
 
-    cell = make_cell("ur5", 2, 0)
+    cell = make_synthetic_cell("ur5", 2, 0)
     dh = cell.robot.dh.copy()
     dh[1, 3] += np.radians(3.0)
     cell.robot = dataclasses.replace(cell.robot, dh=dh)
@@ -166,7 +166,7 @@ def test_learning_from_actions_checks_its_input(walk):
 
 @pytest.fixture(scope="module")
 def track_case():
-    cell = make_cell("ur5", 2, 1)
+    cell = make_synthetic_cell("ur5", 2, 1)
     return cell, walk_dataset(cell, 12, 11, 0.4, 0.002)
 
 
@@ -200,7 +200,7 @@ def test_solve_ik_numpy_equals_torch(track_case):
 def test_image_branches_draws_starts_until_no_new_branch_appears():
     """One marker in one camera: the planar-pose ambiguity doubles the UR5's 8 branches; one batch of 64
     random starts misses some, the batches that follow (until one adds nothing) find more."""
-    cell = make_cell("ur5", 1, 0)
+    cell = make_synthetic_cell("ur5", 1, 0)
     ds = walk_dataset(cell, 3, 2, 0.4, 0.002)
     assert np.isfinite(ds.pixels[0]).all(-1).sum() == 4
     one, _ = image_branches(cell.true_model(), ds.pixels[0], 64, 0, pixel_noise=0.4, max_starts=64)

@@ -9,7 +9,7 @@ from durablevs.io.model_file import load_model, model_from_dict, model_to_dict, 
 from durablevs.learning.learn import learn
 from durablevs.learning.poe import axes_to_dh, fit_poe
 from durablevs.learning.triangulation_start import initialise_by_triangulation
-from durablevs.sim.synthetic import ROBOTS, make_cell
+from durablevs.sim.synthetic import ROBOTS, make_synthetic_cell
 
 
 def _ratio(model, cell, test):
@@ -60,7 +60,7 @@ def test_model_file_roundtrip_identical_predictions(tmp_path, ur5_data, ur5_lear
 
 
 def test_missing_observations_single_camera_features_and_empty_samples():
-    cell = make_cell("xarm6", 2, 3)
+    cell = make_synthetic_cell("xarm6", 2, 3)
     tr = cell.dataset(45, 5, 0.4)
     px = tr.pixels.copy()
     rng = np.random.default_rng(0)

@@ -10,7 +10,7 @@ from durablevs.core.metrics import error_stats
 from durablevs.learning.learn import learn
 from durablevs.learning.sfm import initialise_by_sfm, mirror, register_view, sfm_one_camera
 from durablevs.learning.triangulation_start import initialise_by_triangulation
-from durablevs.sim.synthetic import make_cell
+from durablevs.sim.synthetic import make_synthetic_cell
 
 
 def _rot_deg(A, B):
@@ -24,7 +24,7 @@ def _true_T_cam_ee(cell, q, k=0):
 
 @pytest.fixture(scope="module")
 def one_camera():
-    cell = make_cell("ur5", 1, 1)  # incremental SfM lands on the depth-reversed twin first in this cell
+    cell = make_synthetic_cell("ur5", 1, 1)  # incremental SfM lands on the depth-reversed twin first in this cell
     return cell, cell.dataset(40, 1001, 0.4)
 
 
@@ -98,7 +98,7 @@ def test_one_camera_learning_reaches_the_floor(one_camera, caplog):
 
 
 def test_two_cameras_that_never_see_a_feature_together():
-    cell = make_cell("xarm6", 2, 2)
+    cell = make_synthetic_cell("xarm6", 2, 2)
     ds = cell.dataset(50, 3, 0.3)
     px = ds.pixels.copy()
     both = np.isfinite(px).all(-1).all(1)  # (T, m): seen by both cameras at the same sample
@@ -119,7 +119,7 @@ def test_two_cameras_that_never_see_a_feature_together():
 
 
 def test_no_initial_pair_is_a_clear_error():
-    cell = make_cell("ur5", 1, 0)
+    cell = make_synthetic_cell("ur5", 1, 0)
     ds = cell.dataset(20, 0, 0.4)
     px = ds.pixels.copy()
     px[:, :, 4:] = np.nan  # one marker only: at most 4 shared features per pair

@@ -8,17 +8,13 @@ import pytest
 pytest.importorskip("pybullet")
 
 from durablevs.cli.main import main  # noqa: E402
-from durablevs.io.dataset import load_dataset  # noqa: E402
 from durablevs.core.errors import DVSError  # noqa: E402
 from durablevs.core.geometry import np_dh  # noqa: E402
-from durablevs.sim.pybullet_cell import (  # noqa: E402
-    ASSETS,
-    PyBulletCell,
-    collect_dataset,
-    intrinsics_from_projection,
-    projection_from_intrinsics,
-    view_matrix,
-)
+from durablevs.io.dataset import load_dataset  # noqa: E402
+from durablevs.sim.pybullet.cell import PyBulletCell  # noqa: E402
+from durablevs.sim.pybullet.client import intrinsics_from_projection, projection_from_intrinsics, view_matrix  # noqa: E402
+from durablevs.sim.pybullet.collection import collect_dataset  # noqa: E402
+from durablevs.sim.pybullet.robots import ASSETS  # noqa: E402
 
 pytestmark = pytest.mark.sim
 

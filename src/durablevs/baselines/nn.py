@@ -140,7 +140,8 @@ def model_from_dict(obj: dict, path: str = "<model>") -> NNModel:
 
     try:
         model = NNModel(n, m, c, hidden, acts, method=str(obj.get("method", "custom")),
-                        in_mean=arr(norm.get("in_mean"), (n,), "in_mean"), in_std=arr(norm.get("in_std"), (n,), "in_std"),
+                        in_mean=arr(norm.get("in_mean"), (n,), "in_mean"),
+                        in_std=arr(norm.get("in_std"), (n,), "in_std"),
                         out_mean=arr(norm.get("out_mean"), (D,), "out_mean"),
                         out_std=arr(norm.get("out_std"), (D,), "out_std"), meta=obj.get("meta") or {})
     except AttributeError:

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import torch
 
+from durablevs.core.geometry import MIN_DEPTH, make_T, skew, so3_exp
 from durablevs.core.model import fk_frames
 
 Tensor = torch.Tensor
@@ -38,10 +39,8 @@ def projection_jacobians(Y: Tensor, K: Tensor, obs: Tensor):
     """Y (T, c, m, 3) camera-frame points, K (c, 4), obs (T, c, m) 0/1.
 
     Returns (A (T, c, m, 2, 3) d r / d Y, B (T, c, m, 2, 4) d r / d K), including the cheirality residual
-    f (1 - z)_+ + 1 used for observed points at or behind the camera (see learn.pixel_residual).
+    f (1 - z)_+ + 1 used for observed points at or behind the camera (see core.residuals.pixel_residual).
     """
-    from durablevs.core.geometry import MIN_DEPTH
-
     x, y, z = Y[..., 0], Y[..., 1], Y[..., 2]
     front = z > MIN_DEPTH
     zs = torch.where(front, z, torch.full_like(z, MIN_DEPTH))
@@ -100,7 +99,8 @@ def stage_a_jacobians(T_world_ee: Tensor, p_ee: Tensor, K: Tensor, T_cam_world: 
 
 def full_model_jacobians(q: Tensor, T_world_base: Tensor, dh: Tensor, p_ee: Tensor, K: Tensor, T_cam_world: Tensor,
                          obs: Tensor):
-    """Jacobians of the stage-c residual (joints -> pixels) w.r.t. T_world_base (se3_right), dh, p_ee, K, T_cam_world."""
+    """Jacobians of the stage-c residual (joints -> pixels) w.r.t. T_world_base (se3_right), dh, p_ee, K,
+    T_cam_world."""
     Tn, n = q.shape
     m, c = p_ee.shape[0], K.shape[0]
     F = fk_frames(q, T_world_base, dh)  # (T, n+1, 4, 4)
@@ -158,7 +158,6 @@ def kinematics_points_jacobians(q: Tensor, T_world_base: Tensor, dh: Tensor, G: 
 
 def _so3_left_jacobian(phi: Tensor) -> Tensor:
     """J_l(phi) (..., 3, 3): exp(phi + d) = exp(J_l(phi) d) exp(phi) to first order (Barfoot, eq. 7.77)."""
-    from durablevs.core.geometry import skew
 
     t2 = (phi * phi).sum(-1)
     small = t2 < 1e-6
@@ -177,7 +176,6 @@ def poe_points_jacobians(dq: Tensor, w: Tensor, p: Tensor, M: Tensor, pts: Tenso
     dq (T, n); w (n, 3) axis directions (normalised inside); p (n, 3) points on the axes; M (4, 4) se3_right;
     pts (k, 3). Returns {"w": (T, R, n, 3), "p": (T, R, n, 3), "M": (T, R, 6)} with R = 3k.
     """
-    from durablevs.core.geometry import make_T, so3_exp
 
     Tn, n = dq.shape
     k = pts.shape[0]

@@ -12,8 +12,8 @@ drawn for the same seed, so a deterministic cell gives the same dataset.
 from __future__ import annotations
 
 import sys
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 
@@ -62,7 +62,10 @@ def collect(cell, samples: int, *, home=None, spread=0.3, seed: int = 0, accept:
         raise DVSError(f"home must have shape ({n},), found {home.shape}")
     spread = np.broadcast_to(np.asarray(spread, dtype=np.float64), (n,))
     lim = getattr(cell, "joint_limits", None)
-    lo, hi = (np.full(n, -np.inf), np.full(n, np.inf)) if lim is None else (np.asarray(lim)[:, 0], np.asarray(lim)[:, 1])
+    if lim is None:
+        lo, hi = np.full(n, -np.inf), np.full(n, np.inf)
+    else:
+        lo, hi = np.asarray(lim)[:, 0], np.asarray(lim)[:, 1]
     accept = accept or any_feature_seen
     rng = np.random.default_rng(int(seed))
 

@@ -31,7 +31,8 @@ hardware, wrap your arm's driver in a few lines and use ``OpenCVCameraRig`` for 
 
 from __future__ import annotations
 
-from typing import Protocol, Sequence, runtime_checkable
+from collections.abc import Sequence
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 
@@ -74,7 +75,8 @@ class Cell:
             if not hasattr(robot, name):
                 raise DVSError(f"robot {type(robot).__name__} has no '{name}'; see durablevs.hardware.interfaces.Robot")
         if not hasattr(cameras, "observe"):
-            raise DVSError(f"camera rig {type(cameras).__name__} has no 'observe'; see durablevs.hardware.interfaces.CameraRig")
+            raise DVSError(f"camera rig {type(cameras).__name__} has no 'observe'; "
+                           "see durablevs.hardware.interfaces.CameraRig")
         self.robot = robot
         self.cameras = cameras
 

@@ -63,7 +63,7 @@ class Dataset:
         """(T, c, m) bool."""
         return np.isfinite(self.pixels).all(-1)
 
-    def subset(self, idx) -> "Dataset":
+    def subset(self, idx) -> Dataset:
         idx = np.asarray(idx)
         return Dataset(
             None if self.joints is None else self.joints[idx],
@@ -111,7 +111,8 @@ def load_dataset(path: str, require_pixels: bool = True, require_joints: bool = 
     try:
         z = np.load(path, allow_pickle=False)
     except Exception:
-        raise DVSError(f"{path}: not an .npz file (expected numpy arrays 'joints' (T, n) and 'pixels' (T, c, m, 2))") from None
+        raise DVSError(f"{path}: not an .npz file (expected numpy arrays 'joints' (T, n) and "
+                       "'pixels' (T, c, m, 2))") from None
     if not isinstance(z, np.lib.npyio.NpzFile):
         raise DVSError(f"{path}: not an .npz archive (found a single array)")
     try:
@@ -175,5 +176,6 @@ def load_dataset(path: str, require_pixels: bool = True, require_joints: bool = 
             exp = f"({c if c is not None else 'c'}, {w})"
             raise DVSError(f"{path}: key '{key}' must have shape {exp}, found shape {a.shape}")
         if not np.isfinite(a).all() or (a[:, :2] <= 0).any():
-            raise DVSError(f"{path}: key '{key}' must be finite with positive {'width/height' if w == 2 else 'focal lengths'}")
+            what = "width/height" if w == 2 else "focal lengths"
+            raise DVSError(f"{path}: key '{key}' must be finite with positive {what}")
     return Dataset(joints, pixels, image_size, intrinsics, actions, arrays)

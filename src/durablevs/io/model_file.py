@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import json
 import os
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 
@@ -92,7 +92,8 @@ def model_from_dict(obj: dict, path: str = "<model>"):
     if not isinstance(obj, dict) or obj.get("format") != FORMAT:
         raise DVSError(f"{path}: not a durablevs model file (expected \"format\": \"{FORMAT}\")")
     if obj.get("version") != VERSION:
-        raise DVSError(f"{path}: unsupported model version {obj.get('version')!r} (this durablevs reads version {VERSION})")
+        raise DVSError(f"{path}: unsupported model version {obj.get('version')!r} "
+                       f"(this durablevs reads version {VERSION})")
     kind = obj.get("kind", "dvs")
     if kind != "dvs":
         if kind not in MODEL_KINDS:

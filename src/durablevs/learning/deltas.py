@@ -37,7 +37,8 @@ Procedure:
    ``sqrt(lambda)`` up to 1.5x too large;
 6. **kinematic structure** (``snap_structure``): industrial arms are built with consecutive joint axes
    parallel or perpendicular and many link offsets / lengths zero. Twists within ``learning.structure.SNAP_ALPHA`` of a
-   multiple of 90 deg and d, a within ``learning.structure.SNAP_LENGTH`` of 0 are held there and everything is re-solved;
+   multiple of 90 deg and d, a within ``learning.structure.SNAP_LENGTH`` of 0 are held there and everything is
+   re-solved;
    the result is kept if the cost rose by no more than a chi-square test allows
    (:func:`learning.structure.snap_kinematic_structure`), else the twists alone are tried, else nothing is held
    (``model.meta["kinematic_structure"]``). With the
@@ -54,7 +55,8 @@ directions (the compressed-Jacobian trick of ``solvers.lm``), and the normal equ
 (T-1, T) difference matrix (block-tridiagonal). They are assembled densely, P + (T-1) n unknowns (~ 400 for
 T = 50, n = 6; a banded Cholesky would make it linear in T, not needed below T of several hundred).
 
-The ``method`` argument chooses how the prefix model is learned (``learning.from_joints.METHODS``); stage d is always LM.
+The ``method`` argument chooses how the prefix model is learned (``learning.from_joints.METHODS``); stage d is
+always LM.
 """
 
 from __future__ import annotations
@@ -102,7 +104,8 @@ def integrate_actions(actions: np.ndarray, j0: np.ndarray | None = None) -> np.n
     return np.concatenate([j0[None], j0[None] + np.cumsum(actions, 0)])
 
 
-def prefix_length(T: int, n: int, action_noise: float, drift_tol: float = DRIFT_TOL, min_prefix: int = MIN_PREFIX) -> int:
+def prefix_length(T: int, n: int, action_noise: float, drift_tol: float = DRIFT_TOL,
+                  min_prefix: int = MIN_PREFIX) -> int:
     """Samples over which integrated actions drift by less than drift_tol (one sigma): (drift_tol / sigma)^2,
     at least ``max(min_prefix, 3 n)`` (enough for the kinematic fit), at most T."""
     k = int((drift_tol / max(action_noise, 1e-12)) ** 2)
@@ -196,7 +199,7 @@ def chain_lm(residual_fn, globals_: dict[str, Var], q: torch.Tensor, actions: to
         r_, rg_ = residual_fn(values_at(dg), q + dq[None])
         return r_, (torch.zeros(0, dtype=dtype) if rg_ is None else rg_)
 
-    for it in range(1, max_iter + 1):
+    for it in range(1, max_iter + 1):  # noqa: B007 (it: the iterations done, reported after the loop)
         (Jr_g, Jr_q), (Jg_g, _) = jacfwd(fun, argnums=(0, 1))(zg, zq)
         w = robust.weight(e).repeat_interleave(group, dim=1).sqrt()
         rw = r * w
@@ -258,7 +261,8 @@ def stage_d(q: np.ndarray, actions: np.ndarray, ds: Dataset, P: Params, weight: 
     """Joints j(1..T-1) and (if free_model) the model jointly; j(0) is held (the offset gauge).
 
     q (T, n) starting joints, actions (T-1, n), weight = sqrt(lambda) (px / rad); k_prior, marker_prior as in
-    ``learning.stages.stage_c``; dh_free (n, 4) bool: the DH entries to free (default ``core.gauge.dh_free_mask``: all but the
+    ``learning.stages.stage_c``; dh_free (n, 4) bool: the DH entries to free (default
+    ``core.gauge.dh_free_mask``: all but the
     gauge). Returns (ChainResult, Params, q (T, n)).
     """
     uv, obs = observation_tensors(ds.pixels)
@@ -299,7 +303,8 @@ def stage_d(q: np.ndarray, actions: np.ndarray, ds: Dataset, P: Params, weight: 
     return out, P2, out.q.numpy().copy()
 
 
-def learn_from_actions(ds: Dataset, method: str = "dvs", seed: int = 0, robust: str = "huber", robust_scale: float = 3.0, action_noise: float = DEFAULT_ACTION_NOISE,
+def learn_from_actions(ds: Dataset, method: str = "dvs", seed: int = 0, robust: str = "huber",
+                       robust_scale: float = 3.0, action_noise: float = DEFAULT_ACTION_NOISE,
                        pixel_noise: float | None = None, prefix: int | None = None, max_iter: int = 100,
                        intrinsics_prior: tuple[float, float] | None = (0.03, 0.02),
                        marker_prior: float | None = 400.0, snap_structure: bool = True) -> LearnResult:
@@ -386,7 +391,8 @@ def learn_from_actions(ds: Dataset, method: str = "dvs", seed: int = 0, robust: 
                   "seconds": secs, "stages": stages, "joints_from": "actions", "joint_convention": JOINT_CONVENTION,
                   "action_noise_rad": float(action_noise), "action_weight_px_per_rad": float(w), "prefix": int(k),
                   "kinematic_structure": structure}
-    log.info(f"learned from actions in {secs:.2f} s: train error mean {err['mean']:.3f} px, median {err['median']:.3f}; "
+    log.info(f"learned from actions in {secs:.2f} s: train error mean {err['mean']:.3f} px, "
+             f"median {err['median']:.3f}; "
         f"noise sigma {sigma:.3f} px")
     return LearnResult(model, stages, secs, err, joints=q)
 

@@ -83,7 +83,8 @@ def learn_from_joints(ds: Dataset, method: str = "dvs", seed: int = 0, robust: s
         vb = out_b.values
         G = vb["G"].numpy()
         p_ee_n = va["p_ee"].numpy() @ G[:3, :3].T + G[:3, 3]
-        P = to_base_gauge(vb["T_world_base"].numpy(), vb["dh"].numpy(), p_ee_n, va["K"].numpy(), va["T_cam_world"].numpy())
+        P = to_base_gauge(vb["T_world_base"].numpy(), vb["dh"].numpy(), p_ee_n, va["K"].numpy(),
+                          va["T_cam_world"].numpy())
     else:
         P = default_params(ds.n, ds, init)
     if method != "nofull":

@@ -97,10 +97,10 @@ def fit_poe(q: np.ndarray, T_obs: np.ndarray, pts: np.ndarray, n_starts: int = 4
         for _round in range(3):
             sel = torch.as_tensor(inl, dtype=torch.float64)[:, None]
 
-            def res(v):
+            def res(v, dq_t=dq_t, sel=sel):
                 return points_residual(poe_fk(dq_t, v["w"], v["p"], v["M"]), T_obs_t, pts_t) * sel, None
 
-            def jac(v):
+            def jac(v, dq_t=dq_t, sel=sel):
                 J = poe_points_jacobians(dq_t, v["w"], v["p"], v["M"], pts_t)
                 return {k: J[k] * sel.reshape(-1, *([1] * (J[k].dim() - 1))) for k in J}, {}
 

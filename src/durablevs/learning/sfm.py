@@ -43,7 +43,8 @@ cameras shares enough features at the same samples): run the single-camera recon
 frame), and bring every other camera k into it with :func:`align_to_reference`:
 
 * the two reconstructions of the *same* rigid object are related by a similarity S (scale, rotation,
-  translation) of the object frame, fitted in closed form (Umeyama 1991; ``core.geometry.kabsch`` with ``scale=True``) on the features both know
+  translation) of the object frame, fitted in closed form (Umeyama 1991; ``core.geometry.kabsch`` with
+  ``scale=True``) on the features both know
   (>= 3, not collinear) -- the features need not be seen at the same samples;
 * at every sample registered by both, ``T_camk_world = T_camk_obj(t) S^-1 T_world_obj(t)^-1``; these
   estimates vote (a planar-ambiguous view may carry a flipped pose), and the agreeing ones are averaged
@@ -172,7 +173,8 @@ def register_view(X: np.ndarray, uv: np.ndarray, k4: np.ndarray):
     Xp = (X - c) @ Vt.T
     Xp[:, 2] = 0.0
     try:
-        n_sol, rvecs, tvecs, _ = cv2.solvePnPGeneric(np.ascontiguousarray(Xp), np.ascontiguousarray(uv), camera_matrix(k4), None,
+        n_sol, rvecs, tvecs, _ = cv2.solvePnPGeneric(np.ascontiguousarray(Xp), np.ascontiguousarray(uv),
+                                                     camera_matrix(k4), None,
                                                      flags=cv2.SOLVEPNP_IPPE)
     except cv2.error:
         n_sol = 0
@@ -535,5 +537,6 @@ def initialise_by_sfm(pixels: np.ndarray, K_nominal: np.ndarray) -> StageAInit:
     if feature_ok.any():
         F[~feature_ok] = F[feature_ok].mean(0)
     poses[~ok] = np.eye(4)
-    log.append(f"structure: {feature_ok.sum()}/{m} features, poses: {ok.sum()}/{Tn} samples, cameras: {cam_ok.sum()}/{c}")
+    log.append(f"structure: {feature_ok.sum()}/{m} features, poses: {ok.sum()}/{Tn} samples, "
+               f"cameras: {cam_ok.sum()}/{c}")
     return StageAInit(T_cam, K_nominal.copy(), F, poses, ok, cam_ok, feature_ok, ref, log)

@@ -27,7 +27,8 @@ def starting_intrinsics(ds: Dataset) -> np.ndarray:
         W, H = ds.image_size[:, 0], ds.image_size[:, 1]
         f = W / (2 * np.tan(np.radians(30)))
         return np.stack([f, f, (W - 1) / 2, (H - 1) / 2], 1)
-    raise DVSError("the dataset has neither 'intrinsics' (c, 4) nor 'image_size' (c, 2); one is needed to start learning")
+    raise DVSError("the dataset has neither 'intrinsics' (c, 4) nor 'image_size' (c, 2); "
+                   "one is needed to start learning")
 
 
 def initialise_stage_a(pixels: np.ndarray, K0: np.ndarray) -> StageAInit:

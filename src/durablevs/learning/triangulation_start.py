@@ -45,7 +45,8 @@ class StageAInit:
     log: list
 
 
-def initialise_by_triangulation(pixels: np.ndarray, K_nominal: np.ndarray, usable: np.ndarray | None = None) -> StageAInit:
+def initialise_by_triangulation(pixels: np.ndarray, K_nominal: np.ndarray,
+                                usable: np.ndarray | None = None) -> StageAInit:
     """pixels (T, c, m, 2) with NaN, K_nominal (c, 4) -> StageAInit. Needs c >= 2 cameras with overlap."""
     Tn, c, m, _ = pixels.shape
     obs = np.isfinite(pixels).all(-1)
@@ -68,7 +69,8 @@ def initialise_by_triangulation(pixels: np.ndarray, K_nominal: np.ndarray, usabl
     thr = 1.5 / float(np.mean(K_nominal[[a, b], :2]))
     E, mask = cv2.findEssentialMat(xa, xb, np.eye(3), method=cv2.RANSAC, prob=0.9999, threshold=thr)
     if E is None:
-        raise DVSError("the essential matrix could not be estimated from the camera pair; are the nominal intrinsics right?")
+        raise DVSError("the essential matrix could not be estimated from the camera pair; "
+                       "are the nominal intrinsics right?")
     E = E[:3]
     _, R, t, _ = cv2.recoverPose(E, xa, xb, np.eye(3), mask=mask)
     T_cam = np.full((c, 4, 4), np.nan)
@@ -201,5 +203,6 @@ def initialise_by_triangulation(pixels: np.ndarray, K_nominal: np.ndarray, usabl
         F[~feature_ok] = F[feature_ok].mean(0)
     poses[~sample_ok] = np.eye(4)
     T_cam[~cam_ok] = np.eye(4)
-    log.append(f"structure: {feature_ok.sum()}/{m} features, poses: {sample_ok.sum()}/{Tn} samples, cameras: {cam_ok.sum()}/{c}")
+    log.append(f"structure: {feature_ok.sum()}/{m} features, poses: {sample_ok.sum()}/{Tn} samples, "
+               f"cameras: {cam_ok.sum()}/{c}")
     return StageAInit(T_cam, K_nominal.copy(), F, poses, sample_ok, cam_ok, feature_ok, a, log)

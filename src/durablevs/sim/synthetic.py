@@ -19,16 +19,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from durablevs.io.dataset import Dataset
 from durablevs.core.errors import DVSError
 from durablevs.core.geometry import look_at, matrix_from_rotvec, np_T
 from durablevs.core.model import DVSModel
+from durablevs.io.dataset import Dataset
 
 PI = np.pi
 
 
 @dataclass(frozen=True)
-class RobotSpec:
+class DHRobotSpec:
     name: str
     dh: np.ndarray  # (n, 4) [theta_offset, d, a, alpha]
     home: np.ndarray  # (n,)
@@ -39,7 +39,7 @@ class RobotSpec:
 def _spec(name, dh, home, spread, limit=2 * PI):
     dh = np.asarray(dh, float)
     n = dh.shape[0]
-    return RobotSpec(name, dh, np.asarray(home, float), np.asarray(spread, float),
+    return DHRobotSpec(name, dh, np.asarray(home, float), np.asarray(spread, float),
                      np.tile([-limit, limit], (n, 1)).astype(float))
 
 
@@ -97,7 +97,7 @@ def marker_layout(n_markers: int = 3, size: float = 0.04, radius: float = 0.045,
 class SyntheticCell:
     """A synthetic cell with its true parameters. ``true_model`` is a DVSModel in the robot's true frame."""
 
-    robot: RobotSpec
+    robot: DHRobotSpec
     T_world_base: np.ndarray  # (4, 4)
     p_ee: np.ndarray  # (m, 3)
     normals_ee: np.ndarray  # (K, 3)
@@ -121,7 +121,8 @@ class SyntheticCell:
 
     def true_model(self) -> DVSModel:
         return DVSModel.from_arrays(self.T_world_base, self.robot.dh, self.p_ee, self.K, self.T_cam_world,
-                                    gauge="true", image_size=self.image_size, meta={"source": f"synthetic {self.robot.name}"})
+                                    gauge="true", image_size=self.image_size,
+                                    meta={"source": f"synthetic {self.robot.name}"})
 
     def render(self, q: np.ndarray, rng=None, noise: float = 0.0, model: DVSModel | None = None) -> np.ndarray:
         """q (T, n) -> pixels (T, c, m, 2), NaN where a marker is not detected; + N(0, noise^2) per coordinate."""
@@ -143,7 +144,8 @@ class SyntheticCell:
         cosang = (view * n_world[:, None]).sum(-1) / np.linalg.norm(view, axis=-1)
         facing = cosang > np.cos(np.radians(self.max_view_angle))
         W, H = self.image_size[:, 0], self.image_size[:, 1]
-        inside = (uv[..., 0] >= 0) & (uv[..., 0] <= W[None, :, None] - 1) & (uv[..., 1] >= 0) & (uv[..., 1] <= H[None, :, None] - 1)
+        inside = ((uv[..., 0] >= 0) & (uv[..., 0] <= W[None, :, None] - 1)
+                  & (uv[..., 1] >= 0) & (uv[..., 1] <= H[None, :, None] - 1))
         ok = (inside & front).reshape(Tn, self.c, K4, 4).all(-1) & facing
         ok = np.repeat(ok, 4, axis=-1)
         if noise > 0:
@@ -176,7 +178,7 @@ class SyntheticCell:
                        {"true_pixels": true_px, "noise_sigma": np.array(noise)})
 
 
-def make_cell(robot: str = "ur5", cameras: int = 2, seed: int = 0, n_markers: int = 3,
+def make_synthetic_cell(robot: str = "ur5", cameras: int = 2, seed: int = 0, n_markers: int = 3,
               intrinsics_error: float = 0.02, image_size=(640, 480)) -> SyntheticCell:
     """A random cell: cameras on an arc 1.0-1.4 m from the home end-effector position, looking at it.
 
@@ -218,9 +220,14 @@ def make_cell(robot: str = "ur5", cameras: int = 2, seed: int = 0, n_markers: in
         f = rng.uniform(550, 700)
         K = np.array([f * rng.uniform(0.99, 1.01), f, W / 2 + rng.uniform(-8, 8), H / 2 + rng.uniform(-8, 8)])
         err = rng.normal(0, intrinsics_error, 2)
-        Knom = np.array([K[0] * (1 + err[0]), K[1] * (1 + err[1]), K[2] + rng.normal(0, 0.01 * W), K[3] + rng.normal(0, 0.01 * H)])
+        Knom = np.array([K[0] * (1 + err[0]), K[1] * (1 + err[1]), K[2] + rng.normal(0, 0.01 * W),
+                         K[3] + rng.normal(0, 0.01 * H)])
         Ks.append(K)
         Kn.append(Knom)
         Tcs.append(Tc)
     return SyntheticCell(spec, T_world_base, p_ee, normals, np.array(Ks), np.array(Kn), np.array(Tcs),
                          np.tile(np.asarray(image_size, float), (cameras, 1)))
+
+
+# MERGE-COMPAT: the old name, imported by inference/, cli/, experiments/ and tests/conftest.py until the merge
+make_cell = make_synthetic_cell

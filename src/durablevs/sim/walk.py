@@ -15,8 +15,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from durablevs.io.dataset import Dataset
 from durablevs.core.errors import DVSError
+from durablevs.io.dataset import Dataset
 from durablevs.sim.synthetic import SyntheticCell
 
 
@@ -42,7 +42,8 @@ def random_walk_joints(cell: SyntheticCell, T: int, rng, action_noise: float = 0
             if visible(q_next):
                 break
         else:
-            raise DVSError(f"random walk of {spec.name}: no action keeps the markers in view after 200 draws at step {t}")
+            raise DVSError(f"random walk of {spec.name}: no action keeps the markers in view after 200 draws "
+                           f"at step {t}")
         actions[t] = a
         q[t + 1] = q_next
         belief = belief + a
