@@ -107,7 +107,8 @@ def test_kinematics_points_jacobians_match_autodiff():
 
     assert torch.allclose(J["dh"], jacfwd(lambda x: r_of(Tb, x, G))(P.dh), atol=1e-9)
     assert torch.allclose(J["G"], jacfwd(lambda d: r_of(Tb, P.dh, G @ se3_exp(d)))(torch.zeros(6)), atol=1e-9)
-    assert torch.allclose(J["T_world_base"], jacfwd(lambda d: r_of(Tb @ se3_exp(d), P.dh, G))(torch.zeros(6)), atol=1e-9)
+    J_ad = jacfwd(lambda d: r_of(Tb @ se3_exp(d), P.dh, G))(torch.zeros(6))
+    assert torch.allclose(J["T_world_base"], J_ad, atol=1e-9)
 
 
 def test_poe_points_jacobians_match_autodiff():

@@ -69,7 +69,7 @@ def test_gradcheck_every_parameter_group(group):
 
     def f(x):
         with torch.no_grad():
-            for k, v in P.items():
+            for v in P.values():
                 v.requires_grad_(False)
         if group == "joints":
             uv, _ = m(x)

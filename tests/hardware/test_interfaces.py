@@ -13,7 +13,7 @@ from durablevs.hardware.interfaces import CameraRig, Cell, OpenCVCameraRig, Robo
 from durablevs.io.dataset import load_dataset
 from durablevs.vision.markers import detect_markers, marker_image
 
-EXAMPLE = os.path.join(os.path.dirname(__file__), "..", "examples", "real_robot.py")
+EXAMPLE = os.path.join(os.path.dirname(__file__), "..", "..", "examples", "real_robot.py")
 
 
 def _scene(placements, size=(320, 240)):

@@ -59,7 +59,8 @@ def test_chain_lm_equals_dense_lm_with_joints_as_globals(walk):
     a = ds.actions[: T - 1]
     sub = Dataset(q_true, ds.pixels[:T], ds.image_size, ds.intrinsics)
     P = cell.true_model().params()
-    start = integrate_actions(a, q_true[0]) + np.random.default_rng(0).normal(0, 0.01, (T, 6)) * (np.arange(T) > 0)[:, None]
+    kick = np.random.default_rng(0).normal(0, 0.01, (T, 6)) * (np.arange(T) > 0)[:, None]
+    start = integrate_actions(a, q_true[0]) + kick
     rk = RobustKernel("huber", 3.0)
     _, _, q_chain = stage_d(start, a, sub, P, 150.0, rk, 50, None, free_model=False)
     from durablevs.core.model import predict
@@ -248,10 +249,12 @@ def test_appendix_eval_replots_the_joint_figure(tmp_path, capsys):
 
     from durablevs.experiments.appendix_eval import main
 
-    rows = [{"robot": r, "seed": s, "joint_err_minimax": 0.006 + 0.001 * s, "oracle_joint_err_minimax": 0.006 + 0.0009 * s}
+    rows = [{"robot": r, "seed": s, "joint_err_minimax": 0.006 + 0.001 * s,
+             "oracle_joint_err_minimax": 0.006 + 0.0009 * s}
             for r in ("ur5", "iiwa7") for s in range(5)]
     f = tmp_path / "run.json"
-    f.write_text(json.dumps({"rows": {"deltas": rows}, "config": {"noise": 0.4, "delta_cameras": 2, "delta_samples": 100}}))
+    config = {"noise": 0.4, "delta_cameras": 2, "delta_samples": 100}
+    f.write_text(json.dumps({"rows": {"deltas": rows}, "config": config}))
     png = tmp_path / "deltas.png"
     assert main(["--replot", str(f), str(f), "--plot", str(png)]) == 0
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10000

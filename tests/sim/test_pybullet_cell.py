@@ -107,7 +107,7 @@ def test_cell_renders_markers_and_detects_them_at_home(ur5):
 def test_detections_match_the_analytic_projection(ur5):
     rng = np.random.default_rng(1)
     errs, hit, visible = [], 0, 0
-    for t in range(4):
+    for _ in range(4):
         q = ur5.home + rng.uniform(-1, 1, 6) * ur5.spread * 0.5
         ur5.command_joints(q)
         pix = ur5.observe()

@@ -44,7 +44,8 @@ def test_schur_step_equals_dense_step():
     P, poses, obs = _rigid_problem(2, T=4, k=4)
     rng = np.random.default_rng(3)
     P0 = torch.as_tensor(P + rng.normal(0, 0.05, P.shape))
-    Tp = torch.as_tensor(np.stack([p @ np_T(matrix_from_rotvec(rng.normal(0, 0.05, 3)), rng.normal(0, 0.05, 3)) for p in poses]))
+    Tp = torch.as_tensor(np.stack([p @ np_T(matrix_from_rotvec(rng.normal(0, 0.05, 3)), rng.normal(0, 0.05, 3))
+                                   for p in poses]))
 
     def res(v):
         return (transform_points(v["T"], v["P"]) - obs).reshape(len(poses), -1), (v["P"][0] - torch.as_tensor(P[0]))
@@ -71,8 +72,10 @@ def test_robust_kernel_rejects_an_outlier():
         return (v["mu"] - y).reshape(40, 2), None
 
     l2 = levenberg_marquardt(res, {"mu": Var(torch.zeros(2))}, group=2)
-    hub = levenberg_marquardt(res, {"mu": Var(torch.zeros(2))}, group=2, robust=RobustKernel("huber", 0.3), max_iter=100)
-    cau = levenberg_marquardt(res, {"mu": Var(torch.zeros(2))}, group=2, robust=RobustKernel("cauchy", 0.3), max_iter=100)
+    hub = levenberg_marquardt(res, {"mu": Var(torch.zeros(2))}, group=2, robust=RobustKernel("huber", 0.3),
+                              max_iter=100)
+    cau = levenberg_marquardt(res, {"mu": Var(torch.zeros(2))}, group=2, robust=RobustKernel("cauchy", 0.3),
+                              max_iter=100)
     truth = np.array([1.0, -2.0])
     assert np.linalg.norm(l2.values["mu"].numpy() - truth) > 0.5
     assert np.linalg.norm(hub.values["mu"].numpy() - truth) < 0.1
