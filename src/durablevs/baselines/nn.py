@@ -306,7 +306,7 @@ def train_nn(ds: Dataset, method: str = "nn1", seed: int = 0, *,
     model.meta = {k: info[k] for k in ("method", "seconds", "train_error", "validation_error", "best_step",
                                        "restarts", "train_samples", "validation_samples")} | {"seed": seed}
     log.info(f"{method}: {model.num_parameters()} parameters, {R} restarts, best at step {best_step[r]} of {step}, "
-        f"{secs:.2f} s; validation error mean {va_err['mean']:.3f} px (train {tr_err['mean']:.3f} px)")
+             f"{secs:.2f} s; validation error mean {va_err['mean']:.3f} px (train {tr_err['mean']:.3f} px)")
     return model, info
 
 

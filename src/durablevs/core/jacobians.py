@@ -13,7 +13,7 @@ a world point X on the end-effector moves, per unit of
 * alpha_i: about axis x_i through o_i:           x_i x (X - o_i)
 (Spong, Hutchinson & Vidyasagar, ch. 3-4; the same reasoning as the geometric Jacobian of joint i).
 
-Each function returns Jacobians with the residual layout of ``learn.pixel_residual``:
+Each function returns Jacobians with the residual layout of ``core.residuals.pixel_residual``:
 (T, c*m*2, *tangent_shape), observed entries only (others zero). ``tests/test_jacobians.py`` checks every
 block against forward-mode autodiff of the residual functions.
 """

@@ -4,7 +4,7 @@ Index letters: n joints, c cameras, m features (4 per ArUco marker, ordered by m
 
 Everything that collects data or servos talks to a ``Cell``: something with the ``Robot`` methods (move,
 and read back the joints if it has encoders) and the ``CameraRig`` method ``observe`` (pixels of every
-feature in every camera, NaN where not seen). ``durablevs.sim.pybullet_cell.PyBulletCell`` is one; for real
+feature in every camera, NaN where not seen). ``durablevs.sim.pybullet.cell.PyBulletCell`` is one; for real
 hardware, wrap your arm's driver in a few lines and use ``OpenCVCameraRig`` for the cameras::
 
     import numpy as np

@@ -1,5 +1,7 @@
-"""Learning a DVSModel from joints (or actions) and pixels: ``learn`` returns a ``LearnResult``."""
+"""Learning a DVSModel from joints (or actions) and pixels: ``durablevs.learning.learn.learn`` returns a
+``LearnResult``.
 
-from durablevs.learning.learn import LearnResult, learn
-
-__all__ = ["LearnResult", "learn"]
+The package does not re-export ``learn``: a package attribute ``learn`` (the function) would shadow the
+submodule ``durablevs.learning.learn``, which ``import durablevs.learning.learn as L`` and monkeypatching
+need; the top-level ``durablevs`` API re-exports ``learn`` and ``LearnResult``.
+"""

@@ -330,7 +330,7 @@ def learn_from_actions(ds: Dataset, method: str = "dvs", seed: int = 0, robust: 
     k = prefix if prefix is not None else prefix_length(Tn, n, action_noise)
     k = int(min(max(k, 2), Tn))
     log.info(f"joints from actions: integrated (j(0) = 0), prefix of {k}/{Tn} samples "
-        f"(expected drift {action_noise * np.sqrt(k):.3g} rad at its end)")
+             f"(expected drift {action_noise * np.sqrt(k):.3g} rad at its end)")
     sub = Dataset(q[:k], ds.pixels[:k], ds.image_size, ds.intrinsics, None, {})
     if marker_prior and ds.m % 4:
         marker_prior = None
@@ -350,7 +350,7 @@ def learn_from_actions(ds: Dataset, method: str = "dvs", seed: int = 0, robust: 
         stages.append({"stage": label, "cost": out.cost, "initial_cost": out.initial_cost, "iterations": out.iterations,
                        "seconds": time.perf_counter() - t, "stop": out.reason})
         log.info(f"stage {label}: cost {out.initial_cost:.4g} -> {out.cost:.4g} in {out.iterations} iterations "
-            f"({time.perf_counter() - t:.2f} s, {out.reason}); lambda^(1/2) = {w:.3g} px/rad")
+                 f"({time.perf_counter() - t:.2f} s, {out.reason}); lambda^(1/2) = {w:.3g} px/rad")
         return P, q_new, out.cost
 
     P, qk, _ = run_d(k, q, P, w, f"d (joints + model, samples 0-{k - 1})")

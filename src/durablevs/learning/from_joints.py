@@ -65,7 +65,7 @@ def learn_from_joints(ds: Dataset, method: str = "dvs", seed: int = 0, robust: s
         stages.append({"stage": name, "cost": out.cost, "initial_cost": out.initial_cost, "iterations": out.iterations,
                        "seconds": time.perf_counter() - t, "stop": out.reason})
         log.info(f"stage {name}: cost {out.initial_cost:.4g} -> {out.cost:.4g} in {out.iterations} iterations "
-            f"({time.perf_counter() - t:.2f} s, {out.reason})")
+                 f"({time.perf_counter() - t:.2f} s, {out.reason})")
 
     if int(ds.observed.any(1).any(1).sum()) < 3:
         raise DVSError("fewer than 3 samples observe any feature; nothing to learn from")
@@ -112,5 +112,5 @@ def learn_from_joints(ds: Dataset, method: str = "dvs", seed: int = 0, robust: s
     if structure is not None:
         model.meta["kinematic_structure"] = structure
     log.info(f"learned in {secs:.2f} s: train error mean {err['mean']:.3f} px, median {err['median']:.3f}, "
-        f"p95 {err['p95']:.3f}; noise sigma {sigma:.3f} px")
+             f"p95 {err['p95']:.3f}; noise sigma {sigma:.3f} px")
     return LearnResult(model, stages, secs, err)
