@@ -8,17 +8,13 @@ import pytest
 pytest.importorskip("pybullet")
 
 from durablevs.cli.main import main  # noqa: E402
-from durablevs.io.dataset import load_dataset  # noqa: E402
 from durablevs.core.errors import DVSError  # noqa: E402
 from durablevs.core.geometry import np_dh  # noqa: E402
-from durablevs.sim.pybullet_cell import (  # noqa: E402
-    ASSETS,
-    PyBulletCell,
-    collect_dataset,
-    intrinsics_from_projection,
-    projection_from_intrinsics,
-    view_matrix,
-)
+from durablevs.io.dataset import load_dataset  # noqa: E402
+from durablevs.sim.pybullet.cell import PyBulletCell  # noqa: E402
+from durablevs.sim.pybullet.client import intrinsics_from_projection, projection_from_intrinsics, view_matrix  # noqa: E402
+from durablevs.sim.pybullet.collection import collect_dataset  # noqa: E402
+from durablevs.sim.pybullet.robots import ASSETS  # noqa: E402
 
 pytestmark = pytest.mark.sim
 
@@ -111,7 +107,7 @@ def test_cell_renders_markers_and_detects_them_at_home(ur5):
 def test_detections_match_the_analytic_projection(ur5):
     rng = np.random.default_rng(1)
     errs, hit, visible = [], 0, 0
-    for t in range(4):
+    for _ in range(4):
         q = ur5.home + rng.uniform(-1, 1, 6) * ur5.spread * 0.5
         ur5.command_joints(q)
         pix = ur5.observe()

@@ -16,13 +16,13 @@ actions        (T-1, n)            optional commanded joint deltas
 from __future__ import annotations
 
 import os
-import tempfile
 import zipfile
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from durablevs.core.errors import DVSError
+from durablevs.io.atomic import atomic_write
 
 OPTIONAL_KEYS = ("image_size", "intrinsics", "actions")
 
@@ -63,7 +63,7 @@ class Dataset:
         """(T, c, m) bool."""
         return np.isfinite(self.pixels).all(-1)
 
-    def subset(self, idx) -> "Dataset":
+    def subset(self, idx) -> Dataset:
         idx = np.asarray(idx)
         return Dataset(
             None if self.joints is None else self.joints[idx],
@@ -83,26 +83,8 @@ class Dataset:
         save_npz(path, **arrays)
 
 
-def atomic_write(path: str, write, mode: str = "wb", suffix: str = "") -> None:
-    """Call ``write(file)`` on a temporary file in the destination folder, then rename it onto ``path``:
-    readers never see a half-written file, and a failure leaves no output at all."""
-    path = os.fspath(path)
-    d = os.path.dirname(os.path.abspath(path))
-    if not os.path.isdir(d):
-        raise DVSError(f"output folder {d} does not exist")
-    fd, tmp = tempfile.mkstemp(dir=d, prefix=".tmp-", suffix=suffix)
-    try:
-        with os.fdopen(fd, mode) as f:
-            write(f)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def save_npz(path: str, **arrays) -> None:
-    """Write an npz atomically (see ``atomic_write``)."""
+    """Write an npz atomically (see ``io.atomic.atomic_write``)."""
     atomic_write(path, lambda f: np.savez(f, **arrays), "wb", ".npz")
 
 
@@ -129,7 +111,8 @@ def load_dataset(path: str, require_pixels: bool = True, require_joints: bool = 
     try:
         z = np.load(path, allow_pickle=False)
     except Exception:
-        raise DVSError(f"{path}: not an .npz file (expected numpy arrays 'joints' (T, n) and 'pixels' (T, c, m, 2))") from None
+        raise DVSError(f"{path}: not an .npz file (expected numpy arrays 'joints' (T, n) and "
+                       "'pixels' (T, c, m, 2))") from None
     if not isinstance(z, np.lib.npyio.NpzFile):
         raise DVSError(f"{path}: not an .npz archive (found a single array)")
     try:
@@ -193,5 +176,6 @@ def load_dataset(path: str, require_pixels: bool = True, require_joints: bool = 
             exp = f"({c if c is not None else 'c'}, {w})"
             raise DVSError(f"{path}: key '{key}' must have shape {exp}, found shape {a.shape}")
         if not np.isfinite(a).all() or (a[:, :2] <= 0).any():
-            raise DVSError(f"{path}: key '{key}' must be finite with positive {'width/height' if w == 2 else 'focal lengths'}")
+            what = "width/height" if w == 2 else "focal lengths"
+            raise DVSError(f"{path}: key '{key}' must be finite with positive {what}")
     return Dataset(joints, pixels, image_size, intrinsics, actions, arrays)

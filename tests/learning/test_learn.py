@@ -2,13 +2,14 @@ import numpy as np
 import pytest
 import torch
 
-from durablevs.io.dataset import Dataset
-from durablevs.learning.triangulation_start import initialise_by_triangulation
-from durablevs.learning.poe import axes_to_dh, fit_poe
-from durablevs.learning.learn import error_stats, learn
+from durablevs.core.metrics import error_stats
 from durablevs.core.model import fk
+from durablevs.io.dataset import Dataset
 from durablevs.io.model_file import load_model, model_from_dict, model_to_dict, save_model
-from durablevs.sim.synthetic import ROBOTS, make_cell
+from durablevs.learning.learn import learn
+from durablevs.learning.poe import axes_to_dh, fit_poe
+from durablevs.learning.triangulation_start import initialise_by_triangulation
+from durablevs.sim.synthetic import ROBOTS, make_synthetic_cell
 
 
 def _ratio(model, cell, test):
@@ -59,7 +60,7 @@ def test_model_file_roundtrip_identical_predictions(tmp_path, ur5_data, ur5_lear
 
 
 def test_missing_observations_single_camera_features_and_empty_samples():
-    cell = make_cell("xarm6", 2, 3)
+    cell = make_synthetic_cell("xarm6", 2, 3)
     tr = cell.dataset(45, 5, 0.4)
     px = tr.pixels.copy()
     rng = np.random.default_rng(0)
@@ -124,7 +125,7 @@ def test_triangulation_initialisation_recovers_cameras_up_to_similarity(ur5_cell
 
 
 def test_square_marker_prior_is_zero_on_squares_and_not_on_other_shapes():
-    from durablevs.learning.learn import square_marker_residual
+    from durablevs.core.residuals import square_marker_residual
     from durablevs.sim.synthetic import marker_layout
 
     p_ee, _ = marker_layout(3)

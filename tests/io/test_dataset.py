@@ -6,8 +6,8 @@ import sys
 import numpy as np
 import pytest
 
-from durablevs.io.dataset import load_dataset, save_npz
 from durablevs.core.errors import DVSError
+from durablevs.io.dataset import load_dataset, save_npz
 
 GOOD = dict(joints=np.zeros((5, 6)), pixels=np.ones((5, 2, 4, 2)))
 
@@ -27,7 +27,8 @@ BAD_CASES = {
     "T mismatch": (dict(joints=np.zeros((4, 6)), pixels=np.ones((5, 2, 4, 2))), "rows"),
     "NaN joints": (dict(joints=np.full((5, 6), np.nan), pixels=np.ones((5, 2, 4, 2))), "NaN"),
     "nothing observed": (dict(joints=np.zeros((5, 6)), pixels=np.full((5, 2, 4, 2), np.nan)), "no observed"),
-    "half NaN": (dict(joints=np.zeros((5, 6)), pixels=np.where(np.arange(2) == 0, np.nan, 1.0) * np.ones((5, 2, 4, 2))), "both"),
+    "half NaN": (dict(joints=np.zeros((5, 6)),
+                      pixels=np.where(np.arange(2) == 0, np.nan, 1.0) * np.ones((5, 2, 4, 2))), "both"),
     "intrinsics shape": (dict(**GOOD, intrinsics=np.ones((3, 4))), "intrinsics"),
     "image_size shape": (dict(**GOOD, image_size=np.ones((2, 3))), "image_size"),
     "actions shape": (dict(**GOOD, actions=np.zeros((5, 6))), "actions"),

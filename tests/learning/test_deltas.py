@@ -2,21 +2,30 @@ import numpy as np
 import pytest
 import torch
 
-from durablevs.io.dataset import Dataset
 from durablevs.core.errors import DVSError
-from durablevs.learning.learn import error_stats, learn
-from durablevs.learning.learn import dh_free_mask, structure_candidates
-from durablevs.learning.deltas import (JOINT_CONVENTION, REWEIGHT_TOL, action_weight, chain_lm, integrate_actions,
-                                    prefix_length, stage_d)
+from durablevs.core.gauge import dh_free_mask
+from durablevs.core.metrics import error_stats
 from durablevs.inference.tracking import image_branches, track_joints
-from durablevs.sim.synthetic import make_cell
+from durablevs.io.dataset import Dataset
+from durablevs.learning.deltas import (
+    JOINT_CONVENTION,
+    REWEIGHT_TOL,
+    action_weight,
+    chain_lm,
+    integrate_actions,
+    prefix_length,
+    stage_d,
+)
+from durablevs.learning.learn import learn
+from durablevs.learning.structure import structure_candidates
+from durablevs.sim.synthetic import make_synthetic_cell
 from durablevs.sim.walk import walk_dataset
 from durablevs.solvers import RobustKernel, Var, levenberg_marquardt
 
 
 @pytest.fixture(scope="module")
 def walk():
-    cell = make_cell("ur5", 2, 0)
+    cell = make_synthetic_cell("ur5", 2, 0)
     return cell, walk_dataset(cell, 60, 3, 0.4, 0.002)
 
 
@@ -50,13 +59,14 @@ def test_chain_lm_equals_dense_lm_with_joints_as_globals(walk):
     a = ds.actions[: T - 1]
     sub = Dataset(q_true, ds.pixels[:T], ds.image_size, ds.intrinsics)
     P = cell.true_model().params()
-    start = integrate_actions(a, q_true[0]) + np.random.default_rng(0).normal(0, 0.01, (T, 6)) * (np.arange(T) > 0)[:, None]
+    kick = np.random.default_rng(0).normal(0, 0.01, (T, 6)) * (np.arange(T) > 0)[:, None]
+    start = integrate_actions(a, q_true[0]) + kick
     rk = RobustKernel("huber", 3.0)
     _, _, q_chain = stage_d(start, a, sub, P, 150.0, rk, 50, None, free_model=False)
-    from durablevs.learning.learn import _tensors, pixel_residual
     from durablevs.core.model import predict
+    from durablevs.core.residuals import observation_tensors, pixel_residual
 
-    uv, obs = _tensors(sub)
+    uv, obs = observation_tensors(sub.pixels)
     free = torch.ones(T, 6, dtype=torch.bool)
     free[0] = False
     gl = {"q": Var(torch.as_tensor(start).clone(), free=free)}
@@ -131,7 +141,7 @@ def test_a_structure_the_data_contradict_is_not_held():
     snapped structure, and the learned twist stays near the true value."""
     import dataclasses
 
-    cell = make_cell("ur5", 2, 0)
+    cell = make_synthetic_cell("ur5", 2, 0)
     dh = cell.robot.dh.copy()
     dh[1, 3] += np.radians(3.0)
     cell.robot = dataclasses.replace(cell.robot, dh=dh)
@@ -157,7 +167,7 @@ def test_learning_from_actions_checks_its_input(walk):
 
 @pytest.fixture(scope="module")
 def track_case():
-    cell = make_cell("ur5", 2, 1)
+    cell = make_synthetic_cell("ur5", 2, 1)
     return cell, walk_dataset(cell, 12, 11, 0.4, 0.002)
 
 
@@ -191,7 +201,7 @@ def test_solve_ik_numpy_equals_torch(track_case):
 def test_image_branches_draws_starts_until_no_new_branch_appears():
     """One marker in one camera: the planar-pose ambiguity doubles the UR5's 8 branches; one batch of 64
     random starts misses some, the batches that follow (until one adds nothing) find more."""
-    cell = make_cell("ur5", 1, 0)
+    cell = make_synthetic_cell("ur5", 1, 0)
     ds = walk_dataset(cell, 3, 2, 0.4, 0.002)
     assert np.isfinite(ds.pixels[0]).all(-1).sum() == 4
     one, _ = image_branches(cell.true_model(), ds.pixels[0], 64, 0, pixel_noise=0.4, max_starts=64)
@@ -239,10 +249,12 @@ def test_appendix_eval_replots_the_joint_figure(tmp_path, capsys):
 
     from durablevs.experiments.appendix_eval import main
 
-    rows = [{"robot": r, "seed": s, "joint_err_minimax": 0.006 + 0.001 * s, "oracle_joint_err_minimax": 0.006 + 0.0009 * s}
+    rows = [{"robot": r, "seed": s, "joint_err_minimax": 0.006 + 0.001 * s,
+             "oracle_joint_err_minimax": 0.006 + 0.0009 * s}
             for r in ("ur5", "iiwa7") for s in range(5)]
     f = tmp_path / "run.json"
-    f.write_text(json.dumps({"rows": {"deltas": rows}, "config": {"noise": 0.4, "delta_cameras": 2, "delta_samples": 100}}))
+    config = {"noise": 0.4, "delta_cameras": 2, "delta_samples": 100}
+    f.write_text(json.dumps({"rows": {"deltas": rows}, "config": config}))
     png = tmp_path / "deltas.png"
     assert main(["--replot", str(f), str(f), "--plot", str(png)]) == 0
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10000

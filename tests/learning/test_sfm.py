@@ -1,13 +1,16 @@
+import logging
+
 import numpy as np
 import pytest
 import torch
 
 from durablevs.core.errors import DVSError
-from durablevs.core.geometry import np_inv, np_T
+from durablevs.core.geometry import kabsch, np_inv, np_T
+from durablevs.core.metrics import error_stats
+from durablevs.learning.learn import learn
+from durablevs.learning.sfm import initialise_by_sfm, mirror, register_view, sfm_one_camera
 from durablevs.learning.triangulation_start import initialise_by_triangulation
-from durablevs.learning.learn import error_stats, learn
-from durablevs.learning.sfm import initialise_by_sfm, mirror, register_view, sfm_one_camera, umeyama
-from durablevs.sim.synthetic import make_cell
+from durablevs.sim.synthetic import make_synthetic_cell
 
 
 def _rot_deg(A, B):
@@ -21,7 +24,7 @@ def _true_T_cam_ee(cell, q, k=0):
 
 @pytest.fixture(scope="module")
 def one_camera():
-    cell = make_cell("ur5", 1, 1)  # incremental SfM lands on the depth-reversed twin first in this cell
+    cell = make_synthetic_cell("ur5", 1, 1)  # incremental SfM lands on the depth-reversed twin first in this cell
     return cell, cell.dataset(40, 1001, 0.4)
 
 
@@ -30,7 +33,8 @@ def test_sfm_recovers_structure_and_poses_up_to_similarity(one_camera):
     r = sfm_one_camera(ds.pixels[:, 0], ds.intrinsics[0])
     fk = r.feature_ok
     assert fk.all()
-    s, R, t = umeyama(r.p_obj[fk], cell.p_ee[fk])
+    s, S = kabsch(r.p_obj[fk], cell.p_ee[fk], scale=True)
+    R, t = S[:3, :3], S[:3, 3]
     assert np.linalg.norm(s * r.p_obj @ R.T + t - cell.p_ee, axis=1).max() < 0.004  # m, on a 13 cm structure
     # unambiguous poses agree with the truth once mapped by the same similarity
     S = np_T(R, t)
@@ -83,18 +87,18 @@ def test_register_view_flags_the_planar_ambiguity():
     assert not amb2 and _rot_deg(T2, T) < 0.1
 
 
-def test_one_camera_learning_reaches_the_floor(one_camera):
+def test_one_camera_learning_reaches_the_floor(one_camera, caplog):
     cell, ds = one_camera
-    logs = []
-    res = learn(ds, log=logs.append)
-    assert any("structure from motion" in line for line in logs)
+    with caplog.at_level(logging.INFO, logger="durablevs"):
+        res = learn(ds)
+    assert any("structure from motion" in r.getMessage() for r in caplog.records)
     te = cell.dataset(60, 7, 0.4)
     floor = error_stats(cell.true_model().predict_np(te.joints), te.pixels)["mean"]
     assert error_stats(res.model.predict_np(te.joints), te.pixels)["mean"] / floor < 1.12
 
 
 def test_two_cameras_that_never_see_a_feature_together():
-    cell = make_cell("xarm6", 2, 2)
+    cell = make_synthetic_cell("xarm6", 2, 2)
     ds = cell.dataset(50, 3, 0.3)
     px = ds.pixels.copy()
     both = np.isfinite(px).all(-1).all(1)  # (T, m): seen by both cameras at the same sample
@@ -115,7 +119,7 @@ def test_two_cameras_that_never_see_a_feature_together():
 
 
 def test_no_initial_pair_is_a_clear_error():
-    cell = make_cell("ur5", 1, 0)
+    cell = make_synthetic_cell("ur5", 1, 0)
     ds = cell.dataset(20, 0, 0.4)
     px = ds.pixels.copy()
     px[:, :, 4:] = np.nan  # one marker only: at most 4 shared features per pair
