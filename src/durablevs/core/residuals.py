@@ -10,6 +10,9 @@ import torch
 
 Tensor = torch.Tensor
 
+DEFAULT_ACTION_NOISE = 0.002  # rad per joint and action: a controller's execution error, the prior of learning
+# from actions (durablevs.learning.deltas) and of tracking (durablevs.inference.tracking)
+
 
 def observation_tensors(pixels: np.ndarray) -> tuple[Tensor, Tensor]:
     """pixels (T, c, m, 2) with NaN where a feature is not observed -> (obs_uv (T, c, m, 2) with NaN replaced

@@ -20,16 +20,18 @@ import torch
 from torch.func import jacfwd
 
 import durablevs.learning.learn as learning
+from durablevs.core import residuals
 from durablevs.core.geometry import make_T, rotvec_from_matrix, se3_exp, so3_exp
 from durablevs.core.kernels import fk as np_fk
 from durablevs.core.kernels import geometric_jacobian, image_jacobian, pixels, pose_pixel_jacobian, prepare
+from durablevs.core.metrics import error_stats
 from durablevs.core.model import DVSModel, fk, predict, structure
 from durablevs.core.model import cameras as cam_fn
 from durablevs.experiments.common import machine_info, pyplot, speed_probe, time_call, to_float
 from durablevs.experiments.paper import PAPER_LEARN_TEXT, TABLE2
 from durablevs.inference.joints import infer_joints, infer_joints_from_pose
 from durablevs.inference.pose import infer_pose
-from durablevs.sim.synthetic import make_cell
+from durablevs.sim.synthetic import make_synthetic_cell
 from durablevs.solvers import Var, lbfgs_minimize
 
 log = logging.getLogger(__name__)
@@ -41,7 +43,7 @@ STARTUP_COMMANDS = {"cli_help": ["--help"], "cli_learn_help": ["learn", "--help"
 
 
 def _bench_setup(seed: int = 0, R: int = 50):
-    cell = make_cell("ur5", 2, seed)  # 6-DoF UR5, 3 markers = 12 features, 2 cameras
+    cell = make_synthetic_cell("ur5", 2, seed)  # 6-DoF UR5, 3 markers = 12 features, 2 cameras
     rng = np.random.default_rng(7000 + seed)
     q = cell.sample_joints(R, rng)
     target = cell.render(q)  # (R, c, m, 2) noise-free pixels, NaN where a marker is not detected
@@ -268,7 +270,7 @@ def bench(repeats: int = 50, *, learn_repeats: int = 3, lbfgs_learn_repeats: int
 
         def res(v):
             uv, front, depth = cam_fn(structure(v["T"], p_ee), K, Tcw)
-            return learning.pixel_residual(uv, front, depth, tgt_i, obs_i, K), None
+            return residuals.pixel_residual(uv, front, depth, tgt_i, obs_i, K), None
 
         out = lbfgs_minimize(res, {}, {"T": Var(T0.clone(), "se3_right")}, max_iter=500, ftol=1e-14)
         return out.values["T"]
@@ -288,7 +290,7 @@ def bench(repeats: int = 50, *, learn_repeats: int = 3, lbfgs_learn_repeats: int
 
         def res(v):
             uv, front, depth = predict(v["q"], Tb, dh, p_ee, K, Tcw)
-            return learning.pixel_residual(uv, front, depth, tgt_i, obs_i, K), None
+            return residuals.pixel_residual(uv, front, depth, tgt_i, obs_i, K), None
 
         out = lbfgs_minimize(res, {}, {"q": Var(torch.as_tensor(warm[i:i + 1]).clone())}, max_iter=500, ftol=1e-14)
         return out.values["q"]
@@ -357,7 +359,7 @@ def bench(repeats: int = 50, *, learn_repeats: int = 3, lbfgs_learn_repeats: int
         def run(method):
             def f(_i):
                 res = learning.learn(tr, method=method, seed=seed)
-                errs[method] = learning.error_stats(res.model.predict_np(te.joints), te.pixels)["mean"]
+                errs[method] = error_stats(res.model.predict_np(te.joints), te.pixels)["mean"]
             return f
 
         queries["learn_50_samples"] = {**time_call(run("dvs"), learn_repeats, warmup=1),

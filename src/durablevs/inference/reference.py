@@ -14,7 +14,7 @@ import torch
 
 from durablevs.core.kernels import ModelArrays, PixelResidual, fk, rms_per_target
 from durablevs.core.model import predict
-from durablevs.learning.learn import pixel_residual
+from durablevs.core.residuals import pixel_residual
 from durablevs.solvers import Var, lbfgs_minimize, levenberg_marquardt
 
 REFERENCE_METHODS = ("torch", "lbfgs")

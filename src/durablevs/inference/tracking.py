@@ -40,11 +40,9 @@ import torch
 from durablevs.core.errors import DVSError
 from durablevs.core.kernels import ModelArrays, PixelResidual, fk
 from durablevs.core.model import DVSModel, predict
+from durablevs.core.residuals import DEFAULT_ACTION_NOISE, pixel_residual
 from durablevs.inference.joints import solve_joints_image
-from durablevs.learning.learn import pixel_residual
 from durablevs.solvers import RobustKernel, Var, levenberg_marquardt
-
-DEFAULT_ACTION_NOISE = 0.002  # rad per joint and action (as learn_deltas)
 
 
 @dataclass

@@ -75,6 +75,7 @@ from durablevs.core.gauge import dh_free_mask
 from durablevs.core.metrics import error_stats, pixel_sigma
 from durablevs.core.model import GAUGE, DVSModel, Params, predict
 from durablevs.core.residuals import (
+    DEFAULT_ACTION_NOISE,
     intrinsics_prior_weights,
     observation_tensors,
     pixel_residual,
@@ -88,7 +89,6 @@ from durablevs.solvers import RobustKernel, Var
 
 log = logging.getLogger(__name__)
 
-DEFAULT_ACTION_NOISE = 0.002  # rad, per joint and action
 REWEIGHT_TOL = 0.05  # relative change of sqrt(lambda) at which the re-weighting stops
 MAX_REWEIGHTS = 4
 DRIFT_TOL = 0.02  # rad: integration drift (one sigma) accepted at the end of the prefix / of each chunk

@@ -17,7 +17,8 @@ import numpy as np
 from durablevs.control.ibvs import Calibration, DHKinematics, perturb_cameras
 from durablevs.core.errors import DVSError
 from durablevs.core.geometry import np_inv
-from durablevs.sim.pybullet_cell import PyBulletCell, URDFKinematics
+from durablevs.sim.pybullet.cell import PyBulletCell
+from durablevs.sim.pybullet.client import URDFKinematics
 from durablevs.sim.synthetic import SyntheticCell
 
 
