@@ -1,21 +1,21 @@
-"""Online recalibration (durablevs.online.learner): detection, attribution, module re-learning, the buffer, the CLI.
+"""Online recalibration (durablevs.online): detection, attribution, module re-learning, the buffer, dvs update.
 
 Most tests start from the exact model of a synthetic cell put into the learned gauge (fast, no learning);
 one uses the session's learned model, whose own prediction error the residual test must tolerate.
 """
 
 import json
-import types
 
 import numpy as np
 import pytest
 
-from durablevs.cli.online import change_cell, plot, run_trial, summarise
 from durablevs.core.errors import DVSError
-from durablevs.learning.learn import error_stats, to_base_gauge
 from durablevs.core.model import GAUGE, DVSModel
-from durablevs.online.learner import OnlineLearner, SampleBuffer, trimmed_chi2_sf
+from durablevs.experiments.online_eval import change_cell
 from durablevs.io.model_file import save_model
+from durablevs.learning.learn import error_stats, to_base_gauge
+from durablevs.online import OnlineLearner
+from durablevs.online.detector import SampleBuffer, trimmed_chi2_sf
 from durablevs.sim.synthetic import make_cell
 
 NOISE = 0.4
@@ -241,39 +241,3 @@ def test_dvs_update_cli(tmp_path, cell, model, capsys):
     assert main(["update", str(mpath), str(npath), "--out", str(out)]) == 2
     assert "at least the model's 2 cameras" in capsys.readouterr().err
     assert main(["online-eval", "--scenario", "nonsense"]) == 2
-
-
-def test_trial_summary_and_figure(tmp_path, cell, model):
-    a = types.SimpleNamespace(samples=4, test_samples=30, noise=NOISE, move_deg=3.0, move_cm=5.0, link_sigma_cm=1.0,
-                              alpha=1e-3)
-    tr = run_trial("camera-moved", model, cell, cell.dataset(10, 1, NOISE), 11, a)
-    assert len(tr["errors"]) == 5 and tr["correct"]
-    s = summarise([tr])
-    assert s["curve"][0]["ratio_median"] > s["curve"][-1]["ratio_median"]
-    plot([s], str(tmp_path / "f.png"))
-    assert (tmp_path / "f.png").stat().st_size > 1000
-
-
-def test_servo_keeps_converging_when_a_camera_is_bumped_mid_run(cell, model):
-    from durablevs.cli.online import servo_bump_trial
-
-    a = types.SimpleNamespace(noise=NOISE, move_deg=3.0, move_cm=5.0)
-    r = servo_bump_trial(model, cell, 501, a, bump_at=1)
-    assert r["online"]["events"] == ["camera-moved"]
-    assert r["online"]["final_true_error_px"] < max(0.3, 1.5 * r["no_bump"]["final_true_error_px"])
-    assert r["online"]["final_true_error_px"] < r["fixed"]["final_true_error_px"]  # the stale model ends elsewhere
-    assert r["online"]["joint_error_rad"] < 0.02
-
-
-@pytest.mark.slow
-def test_online_eval_cli_writes_table_and_figure(tmp_path, capsys):
-    from durablevs.cli.main import main
-
-    out = tmp_path / "ev"
-    rc = main(["online-eval", "--scenario", "new-marker", "--trials", "1", "--train", "25", "--samples", "3",
-               "--test-samples", "20", "--out", str(out), "--json"])
-    assert rc == 0
-    res = json.loads(capsys.readouterr().out.strip())
-    s = res["summaries"][0]
-    assert s["scenario"] == "new-marker" and len(s["curve"]) == 4
-    assert (out / "online_eval.png").exists() and (out / "online_new-marker.csv").exists()

@@ -1,0 +1,32 @@
+"""What the online learner reports: one :class:`ChangeEvent` per change of the model."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+
+@dataclass
+class ChangeEvent:
+    """A change of the model. ``t``: index (0-based count of ``observe`` calls) of the sample that produced it.
+
+    kind: camera-moved | camera-changed (pose + intrinsics) | features-moved | tool-changed |
+    kinematics-changed | camera-added | features-added | unexplained (alarms that no module explains; the
+    model is kept). module: camera | features | kinematics | None. ``detected_at``: the first alarm of this
+    episode. ``residual_*_px``: RMS pixel residual over the ``samples_used`` samples, old and new model.
+    ``scores``: penalised cost J of every hypothesis at the decision (lower is better).
+    """
+
+    t: int
+    kind: str
+    module: str | None
+    cameras: list = field(default_factory=list)
+    features: list = field(default_factory=list)
+    detected_at: int = -1
+    samples_used: int = 0
+    residual_before_px: float = float("nan")
+    residual_after_px: float = float("nan")
+    confident: bool = True
+    scores: dict = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        return asdict(self)

@@ -1,0 +1,426 @@
+"""The hypotheses the online learner weighs after an alarm: one class per way the cell can have changed.
+
+Index letters: T samples, n joints, m features, c cameras, G detection groups (markers).
+
+Each hypothesis says which parameters it frees (``variables``), how it is started (``starts``: extra starting
+points besides the current model and the previous step's fit), how it is fitted (``fit``: Levenberg-Marquardt
+on the samples' pixel residuals with everything else held as data, plus the hypothesis's own prior), how it is
+scored (the :class:`Fit`'s ``p``, free parameters in the penalty ``ln(N) p``, and ``z``, its residuals) and
+what adopting it means (``kind``, ``module``, ``cameras``, ``features``, ``invalidate``):
+
+=====================  ====================================  =================================
+hypothesis             free                                  reported as
+=====================  ====================================  =================================
+CameraMoved            T_cam_world[k] (6), or + K[k] (10)    ``camera-moved`` / ``camera-changed``
+FeaturesMoved          the features' p_ee (3 each)           ``features-moved``
+ToolChanged            one rigid transform of all p_ee (6)   ``tool-changed``
+KinematicsChanged      base pose (6) + DH table + d_n        ``kinematics-changed``
+EndEffectorElsewhere   one pose offset per sample (6 T)      (a stand-in; never adopted)
+=====================  ====================================  =================================
+
+Hypotheses are immutable and compare by value, so they key warm starts and the modules being refined.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from torch.func import jacfwd
+
+from durablevs.core.geometry import se3_exp, transform_points
+from durablevs.core.model import Params, cameras, fk, predict, structure
+from durablevs.learning.learn import dh_free_mask, pixel_residual, square_marker_residual
+from durablevs.online.detector import BIG_Z, SampleBuffer, detection_groups
+from durablevs.solvers import RobustKernel, Var, levenberg_marquardt
+from durablevs.vision.pnp import pnp
+
+PARAM_NAMES = ("T_world_base", "dh", "p_ee", "K", "T_cam_world")
+
+
+@dataclass
+class FitSettings:
+    """What every fit shares: pixel noise ``sigma``, the Huber ``robust`` kernel, the square-marker prior weight
+    (None: off) and the kinematic prior's (length, angle) sigmas (see ``OnlineLearner``)."""
+
+    sigma: float
+    robust: RobustKernel
+    marker_prior: float | None
+    kin_prior: tuple[float, float]
+
+
+@dataclass
+class Fit:
+    """A fitted hypothesis: the model P with the module re-fitted, ``p`` free parameters (effective for the
+    kinematics), and for hypotheses that are not a model (``EndEffectorElsewhere``) their residuals z (T, c, m)."""
+
+    P: Params
+    p: float
+    z: np.ndarray | None = None
+
+
+@dataclass
+class Samples:
+    """Samples as the solvers take them: q (T, n), uv (T, c, m, 2) with NaN as 0, obs (T, c, m) as 0/1."""
+
+    q: torch.Tensor
+    uv: torch.Tensor
+    obs_f: torch.Tensor
+    obs: np.ndarray
+    px: np.ndarray
+
+    @classmethod
+    def of(cls, q: np.ndarray, px: np.ndarray) -> Samples:
+        obs = np.isfinite(px).all(-1)
+        return cls(torch.as_tensor(q), torch.as_tensor(np.nan_to_num(px)), torch.as_tensor(obs.astype(np.float64)),
+                   obs, px)
+
+
+def _pixel_residuals(v: dict, base: dict, s: Samples):
+    """Pixel residuals of the model ``base`` with the free values ``v`` substituted; ``dT`` (T, 4, 4) offsets
+    the end-effector per sample, ``T_tool`` (4, 4) moves every feature rigidly."""
+    a = {**base, **{kk: vv for kk, vv in v.items() if kk in base}}
+    T_ee = fk(s.q, a["T_world_base"], a["dh"])
+    if "dT" in v:
+        T_ee = T_ee @ v["dT"]
+    p_ee = a["p_ee"] if "T_tool" not in v else transform_points(v["T_tool"], a["p_ee"])
+    uvp, front, depth = cameras(structure(T_ee, p_ee), a["K"], a["T_cam_world"])
+    return pixel_residual(uvp, front, depth, s.uv, s.obs_f, a["K"])
+
+
+class Hypothesis:
+    """One way the cell may have changed. Subclasses define ``name``, ``group`` (hypotheses of the same group
+    re-learn the same module and do not compete for the margin), the event fields and ``variables``."""
+
+    name: str = ""
+    kind: str = ""
+    module: str = ""
+
+    @property
+    def group(self) -> tuple:
+        raise NotImplementedError
+
+    def cameras(self) -> list:
+        """Cameras the change concerns (reported in the event)."""
+        return []
+
+    def features(self, m: int) -> list:
+        """Features the change concerns, of m (reported in the event)."""
+        return []
+
+    def invalidate(self, buffer: SampleBuffer, t0: int) -> None:
+        """Drop what the change invalidated in the samples older than t0 (default: everything)."""
+        buffer.invalidate_before(t0)
+
+    def starts(self, P: Params, q: np.ndarray, px: np.ndarray) -> list:
+        """Starting points besides the current model P and the previous fit (default: none)."""
+        return []
+
+    def variables(self, P0: Params, P: Params, s: Samples, cfg: FitSettings, anchor: Params | None):
+        """-> (free Vars by parameter name, number of free parameters, prior callable(values) or None).
+        P0: the starting point; P: the model whose other parameters are held as data."""
+        raise NotImplementedError
+
+    def fit(self, cfg: FitSettings, P: Params, q: np.ndarray, px: np.ndarray, start: Params | None = None,
+            max_iter: int = 30, anchor: Params | None = None, effective_dof: bool = False) -> Fit:
+        """Re-fit the module on samples q (T, n), px (T, c, m, 2), the rest of P held as data.
+
+        start: a starting point (default P). anchor, effective_dof: the kinematics' prior centre and whether
+        to count the parameters the samples determine (see ``KinematicsChanged``); ignored by the others."""
+        s = Samples.of(q, px)
+        P0 = P if start is None else start
+        base = dict(zip(PARAM_NAMES, P.astuple()))
+        gl, p, prior = self.variables(P0, P, s, cfg, anchor)
+        if p == 0:
+            return Fit(P, 0)
+
+        def res(v):
+            return _pixel_residuals(v, base, s), (prior(v) if prior is not None else None)
+
+        v = levenberg_marquardt(res, gl, None, robust=cfg.robust, max_iter=max_iter, ftol=1e-8).values
+        return self.result(v, P, s, base, cfg, p, effective_dof=effective_dof, anchor=anchor)
+
+    def result(self, v: dict, P: Params, s: Samples, base: dict, cfg: FitSettings, p: float,
+               effective_dof: bool = False, anchor: Params | None = None) -> Fit:
+        """The fitted model: P with the solver's values ``v`` substituted (base: P's tensors by name)."""
+        new = dict(base)
+        for kk in PARAM_NAMES:
+            if kk in v:
+                new[kk] = v[kk].detach()
+        return Fit(Params(*(new[kk] for kk in PARAM_NAMES)), p)
+
+
+@dataclass(frozen=True)
+class CameraMoved(Hypothesis):
+    """Camera k moved (its pose, 6 parameters) or, ``with_K``, also changed its intrinsics (10, with a weak
+    prior at the current intrinsics, 10 %). ``added``: a camera just registered; its intrinsics prior is
+    ``K_prior`` = ((4,) nominal K, (4,) weights in pixels per unit). Started also from a PnP of its pixels."""
+
+    k: int
+    with_K: bool = False
+    added: bool = False
+    K_prior: tuple | None = field(default=None, compare=False, hash=False)
+
+    name = property(lambda self: f"camera {self.k} {'pose+intrinsics' if self.with_K else 'pose'}")
+    kind = property(lambda self: "camera-changed" if self.with_K else "camera-moved")
+    module = "camera"
+
+    @property
+    def group(self) -> tuple:
+        return ("camera", self.k)
+
+    def cameras(self) -> list:
+        return [self.k]
+
+    def invalidate(self, buffer: SampleBuffer, t0: int) -> None:
+        buffer.invalidate_before(t0, cameras=[self.k])
+
+    def starts(self, P: Params, q: np.ndarray, px: np.ndarray) -> list:
+        """The model with camera k's pose from a PnP of its pixels against the model's 3-D features."""
+        k = self.k
+        obs = np.isfinite(px[:, k]).all(-1)
+        if obs.sum() < 6:
+            return []
+        with torch.no_grad():
+            Xw = structure(fk(torch.as_tensor(q), P.T_world_base, P.dh), P.p_ee).numpy()
+        T = pnp(Xw[obs], px[:, k][obs], P.K[k].numpy())
+        if T is None:
+            return []
+        Tc = P.T_cam_world.clone()
+        Tc[k] = torch.as_tensor(T)
+        return [Params(P.T_world_base, P.dh, P.p_ee, P.K, Tc)]
+
+    def variables(self, P0, P, s, cfg, anchor):
+        k, c = self.k, s.px.shape[1]
+        fr = torch.zeros(c, 6, dtype=torch.bool)
+        fr[k] = True
+        gl = {"T_cam_world": Var(P0.T_cam_world.clone(), "se3_left", free=fr)}
+        p, prior = 6, None
+        if self.with_K:
+            fK = torch.zeros(c, 4, dtype=torch.bool)
+            fK[k] = True
+            gl["K"] = Var(P0.K.clone(), free=fK)
+            p += 4
+            if self.K_prior is None:  # an existing camera: a weak prior at its current intrinsics (10 %)
+                K0 = P.K[k].clone()
+                wK = 1.0 / (0.1 * torch.cat([K0[:2], K0[:2]]))
+            else:
+                K0, wK = (torch.as_tensor(np.asarray(x, float)) for x in self.K_prior)
+            prior = lambda v: (v["K"][k] - K0) * wK  # noqa: E731  (pixels of residual, as learn.py)
+        return gl, p, prior
+
+
+@dataclass(frozen=True)
+class FeaturesMoved(Hypothesis):
+    """The features ``idx`` (a marker's corners, group g) moved on the end-effector: their p_ee (3 each) are
+    free; a whole printed square marker keeps the square-marker prior (``FitSettings.marker_prior``)."""
+
+    idx: tuple
+    g: int = field(default=-1, compare=False)  # the marker's index, for the name only
+
+    name = property(lambda self: f"marker {self.g}")
+    kind = "features-moved"
+    module = "features"
+
+    @property
+    def group(self) -> tuple:
+        return ("features", self.g)
+
+    def features(self, m: int) -> list:
+        return list(self.idx)
+
+    def invalidate(self, buffer: SampleBuffer, t0: int) -> None:
+        buffer.invalidate_before(t0, features=list(self.idx))
+
+    def variables(self, P0, P, s, cfg, anchor):
+        idx, m = list(self.idx), s.px.shape[2]
+        fr = torch.zeros(m, 3, dtype=torch.bool)
+        fr[idx] = True
+        gl = {"p_ee": Var(P0.p_ee.clone(), free=fr)}
+        prior = None
+        groups = sorted({j // 4 for j in idx})
+        if cfg.marker_prior and m % 4 == 0 and sorted(idx) == [4 * g + i for g in groups for i in range(4)]:
+            # the corners of a printed square marker, as learn.py assumes (5 of the 12 coordinates pinned)
+            sel = torch.as_tensor(sorted(idx))
+            w = float(cfg.marker_prior)
+            prior = lambda v: square_marker_residual(v["p_ee"][sel], w)  # noqa: E731
+        return gl, 3 * len(idx), prior
+
+
+@dataclass(frozen=True)
+class ToolChanged(Hypothesis):
+    """The tool changed: one rigid transform T_tool (6) of every feature in the end-effector frame."""
+
+    name = "tool"
+    kind = "tool-changed"
+    module = "features"
+
+    @property
+    def group(self) -> tuple:
+        return ("tool",)
+
+    def features(self, m: int) -> list:
+        return list(range(m))
+
+    def variables(self, P0, P, s, cfg, anchor):
+        return {"T_tool": Var(torch.eye(4, dtype=torch.float64), "se3_right")}, 6, None
+
+    def result(self, v, P, s, base, cfg, p, effective_dof=False, anchor=None):
+        with torch.no_grad():
+            p_ee = transform_points(v["T_tool"], P.p_ee)
+        return Fit(Params(base["T_world_base"], base["dh"], p_ee, base["K"], base["T_cam_world"]), p)
+
+
+@dataclass(frozen=True)
+class EndEffectorElsewhere(Hypothesis):
+    """The end-effector is elsewhere: one free pose offset per sample seen by >= 3 features (6 each). Any
+    kinematic change is a special case of it; it stands in for the kinematics while too few samples determine
+    them, can block a decision but is never adopted. Its fit carries its residuals z."""
+
+    name = "end-effector elsewhere"
+    kind = "kinematics-changed"
+    module = "kinematics"
+
+    @property
+    def group(self) -> tuple:
+        return ("kinematics",)
+
+    def variables(self, P0, P, s, cfg, anchor):
+        T = s.px.shape[0]
+        seen = s.obs.reshape(T, -1).sum(1) >= 3
+        fr = torch.zeros(T, 6, dtype=torch.bool)
+        fr[torch.as_tensor(seen)] = True
+        return {"dT": Var(torch.eye(4, dtype=torch.float64).repeat(T, 1, 1), "se3_right", free=fr)}, \
+            6 * int(seen.sum()), None
+
+    def result(self, v, P, s, base, cfg, p, effective_dof=False, anchor=None):
+        sig = cfg.sigma
+        with torch.no_grad():
+            T_ee = fk(s.q, P.T_world_base, P.dh) @ v["dT"]
+            uvp, front, _ = cameras(structure(T_ee, P.p_ee), P.K, P.T_cam_world)
+        z = ((uvp.numpy() - s.px) ** 2).sum(-1) / sig ** 2
+        z = np.where(front.numpy(), z, BIG_Z)
+        z[~s.obs] = np.nan
+        return Fit(P.clone(), p, z)
+
+
+@dataclass(frozen=True)
+class KinematicsChanged(Hypothesis):
+    """The kinematics changed: base pose (6) + the DH table's free entries + d_n, with a Gaussian prior tying
+    them to ``anchor`` (default: the model before the change), sigmas ``FitSettings.kin_prior`` (length
+    relative to camera 0's distance from the world origin, angle in radians)."""
+
+    name = "kinematics"
+    kind = "kinematics-changed"
+    module = "kinematics"
+
+    @property
+    def group(self) -> tuple:
+        return ("kinematics",)
+
+    @staticmethod
+    def _scales(A: Params, cfg: FitSettings) -> tuple[float, float]:
+        Tc0 = A.T_cam_world[0].detach()
+        L = float((Tc0[:3, :3].T @ Tc0[:3, 3]).norm()) or 1.0
+        return cfg.kin_prior[0] * L, cfg.kin_prior[1]
+
+    @staticmethod
+    def free_mask(n: int) -> torch.Tensor:
+        """(n, 4) bool: the DH entries the learner frees, plus d_n (in the learned gauge it is the structure's,
+        but the structure is data now)."""
+        mask = dh_free_mask(n)
+        mask[n - 1, 1] = True
+        return mask
+
+    def variables(self, P0, P, s, cfg, anchor):
+        n = P.dh.shape[0]
+        mask = self.free_mask(n)
+        gl = {"T_world_base": Var(P0.T_world_base.clone(), "se3_right"), "dh": Var(P0.dh.clone(), free=mask)}
+        p = 6 + int(mask.sum())
+        A = anchor if anchor is not None else P
+        sl, sa = self._scales(A, cfg)
+        dh0, Tb0 = A.dh.clone(), A.T_world_base.clone()
+        scale = torch.tensor([1 / sa, 1 / sl, 1 / sl, 1 / sa], dtype=torch.float64) * mask.double()
+        sig = cfg.sigma
+
+        def prior(v):
+            Tb = v["T_world_base"]
+            dR = Tb0[:3, :3].T @ Tb[:3, :3]
+            rot = 0.5 * torch.stack([dR[2, 1] - dR[1, 2], dR[0, 2] - dR[2, 0], dR[1, 0] - dR[0, 1]])
+            return sig * torch.cat([(Tb[:3, 3] - Tb0[:3, 3]) / sl, rot / sa, ((v["dh"] - dh0) * scale).reshape(-1)])
+
+        return gl, p, prior
+
+    def result(self, v, P, s, base, cfg, p, effective_dof=False, anchor=None):
+        out = super().result(v, P, s, base, cfg, p)
+        if effective_dof:
+            sl, sa = self._scales(anchor if anchor is not None else P, cfg)
+            out.p = self.effective_dof(v, s, base, cfg.sigma, sl, sa)
+        return out
+
+    def effective_dof(self, v: dict, s: Samples, base: dict, sigma: float, sl: float, sa: float) -> float:
+        """Effective number of kinematic parameters the samples determine, tr(H (H + L)^-1), with H the data's
+        Gauss-Newton information and L the prior's (Hastie, Tibshirani & Friedman, "The elements of statistical
+        learning", eq. 3.50). With few samples the prior pins most of the 25 directions, and counting them all
+        in the penalty would favour any simpler hypothesis that fits worse (e.g. a rigid tool change)."""
+        n = base["dh"].shape[0]
+        mask = self.free_mask(n)
+        idx = torch.nonzero(mask.reshape(-1)).reshape(-1)
+        S = torch.zeros(n * 4, idx.numel(), dtype=torch.float64)
+        S[idx, torch.arange(idx.numel())] = 1.0
+        Tb, dh = v["T_world_base"].detach(), v["dh"].detach()
+
+        def f(d):
+            dhd = dh + (S @ d[6:]).reshape(n, 4)
+            uvp, front, depth = predict(s.q, Tb @ se3_exp(d[:6]), dhd, base["p_ee"], base["K"], base["T_cam_world"])
+            return pixel_residual(uvp, front, depth, s.uv, s.obs_f, base["K"]).reshape(-1)
+
+        J = jacfwd(f)(torch.zeros(6 + idx.numel(), dtype=torch.float64))
+        H = (J.T @ J).numpy() / sigma ** 2
+        col = np.tile(np.array([1 / sa, 1 / sl, 1 / sl, 1 / sa]) ** 2, (n, 1)).reshape(-1)[idx.numpy()]
+        Lam = np.diag(np.concatenate([np.full(3, 1 / sl ** 2), np.full(3, 1 / sa ** 2), col]))
+        return float(np.trace(np.linalg.solve(H + Lam, H)))
+
+
+@dataclass
+class Candidate:
+    """A hypothesis weighed at one attribution step. ``decidable``: it may be adopted (the kinematics and the
+    tool need ``kin_min_samples`` samples); ``ok``: its extra condition holds (a camera needs another camera's
+    view of the end-effector in the same samples, else "camera k moved" and "the end-effector is elsewhere" look
+    alike). ``fit``, ``cost`` (robust cost / sigma^2), ``J`` (penalised) and ``evidence`` (anomalous detections
+    it explains) are filled in by the learner."""
+
+    hyp: Hypothesis
+    decidable: bool = True
+    ok: bool = True
+    fit: Fit | None = None
+    cost: float = 0.0
+    J: float = 0.0
+    evidence: int = 0
+
+
+def candidates(obs: np.ndarray, anom: np.ndarray, T: int, kin_min_samples: int) -> list:
+    """The hypotheses worth fitting, in a fixed order: each camera (pose, then pose + intrinsics), each marker,
+    the tool, the kinematics (or, with fewer than ``kin_min_samples`` samples, its stand-in).
+
+    obs (T, c, m) observed features; anom (c, G) detection groups anomalous in some sample: a camera or a
+    marker with no anomalous detection cannot explain anything and is not fitted."""
+    c, m = obs.shape[1], obs.shape[2]
+    out = []
+    for k in range(c):
+        if not obs[:, k].any() or not anom[k].any():
+            continue
+        for with_K in (False, True):
+            out.append(Candidate(CameraMoved(k, with_K),
+                                 ok=(c == 1 or int(obs[:, [i for i in range(c) if i != k]].sum()) >= 4)))
+    grp = detection_groups(m)
+    for g in range(int(grp.max()) + 1):
+        idx = np.flatnonzero(grp == g)
+        if not obs[:, :, idx].any() or not anom[:, g].any():
+            continue
+        out.append(Candidate(FeaturesMoved(tuple(int(i) for i in idx), g)))
+    enough = T >= kin_min_samples
+    out.append(Candidate(ToolChanged(), decidable=enough))
+    out.append(Candidate(KinematicsChanged()) if enough else Candidate(EndEffectorElsewhere(), decidable=False))
+    return out
