@@ -3,6 +3,7 @@ on synthetic cells (see durablevs.experiments.online_eval)."""
 
 from __future__ import annotations
 
+import logging
 import os
 
 from durablevs.cli.common import check_out_dir, emit_json, setup_progress
@@ -124,7 +125,14 @@ def cmd_online_eval(a) -> int:
     cfg = EvalConfig(trials=a.trials, cells=a.cells, samples=a.samples, train=a.train, test_samples=a.test_samples,
                      robot=a.robot, cameras=a.cameras, noise=a.noise, move_deg=a.move_deg, move_cm=a.move_cm,
                      link_sigma_cm=a.link_sigma_cm, alpha=a.alpha, seed=a.seed, cache=a.cache, out=a.out)
-    res = online_eval(scen, cfg)
+    # per-trial progress only: the learners' own per-sample lines stay quiet (as before the move to logging)
+    quiet = logging.getLogger("durablevs.online")
+    level = quiet.level
+    quiet.setLevel(logging.WARNING)
+    try:
+        res = online_eval(scen, cfg)
+    finally:
+        quiet.setLevel(level)
     if not a.json:
         for s, summ in zip(scen, res["summaries"]):
             trials = res["trials"][s]
