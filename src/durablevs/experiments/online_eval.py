@@ -20,12 +20,14 @@ import time
 
 import numpy as np
 
-from durablevs.control import servo as sv
+from durablevs.control import DVSInference, ServoConfig, servo
 from durablevs.core.errors import DVSError
 from durablevs.core.geometry import matrix_from_rotvec, np_inv, np_T
+from durablevs.core.metrics import error_stats
 from durablevs.io.model_file import load_model, save_model
-from durablevs.learning.learn import error_stats, learn
+from durablevs.learning.learn import learn
 from durablevs.online import OnlineController, OnlineLearner
+from durablevs.sim.servo_cell import SyntheticRobotCell
 from durablevs.sim.synthetic import make_cell, marker_layout
 
 log = logging.getLogger(__name__)
@@ -198,7 +200,7 @@ class BumpedCell:
         self.commands += 1
         if self.commands == self.at:
             # control.servo.SyntheticRobotCell has no public way to swap its cell yet
-            self.rc.cell, self.rc._model = self.changed, self.changed.true_model()
+            self.rc.replace_cell(self.changed)
 
     def observe(self):
         return self.rc.observe()
@@ -223,18 +225,18 @@ def servo_bump_trial(model, cell, trial_seed, a, bump_at: int = 1) -> dict:
             break
     judge = target.copy()
     judge[k] = np.nan
-    cfg = sv.ServoConfig(tol_px=0.05, max_steps=40)
+    cfg = ServoConfig(tol_px=0.05, max_steps=40)
     lim = cell.robot.limits
     out = {"seed": trial_seed, "camera": k}
     for mode in ("no_bump", "fixed", "online"):
-        rc = sv.SyntheticRobotCell(cell, noise=a.noise, seed=trial_seed)
+        rc = SyntheticRobotCell(cell, noise=a.noise, seed=trial_seed)
         bc = BumpedCell(rc, cell if mode == "no_bump" else changed, bump_at)
         if mode == "online":
             learner = OnlineLearner(model)
-            ctrl = OnlineController(learner, lambda m: sv.DVSInference(m, limits=lim))
+            ctrl = OnlineController(learner, lambda m: DVSInference(m, limits=lim))
         else:
-            ctrl = sv.DVSInference(model, limits=lim)
-        r = sv.servo(bc, target, ctrl, cfg, truth=bc.true_pixels, truth_target=judge)
+            ctrl = DVSInference(model, limits=lim)
+        r = servo(bc, target, ctrl, cfg, truth=bc.true_pixels, truth_target=judge)
         out[mode] = {"final_true_error_px": r.final_true_error, "steps": r.steps, "reason": r.reason,
                      "joint_error_rad": float(np.abs(r.joints[-1] - q_t).max()),
                      "events": [e.kind for e in getattr(ctrl, "events", [])]}

@@ -10,7 +10,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from durablevs.inference import infer
+from durablevs.inference.joints import infer_joints
 from durablevs.online.events import ChangeEvent
 from durablevs.online.learner import OnlineLearner
 
@@ -54,9 +54,9 @@ class OnlineController:
             if cams or feats:
                 if self._q_goal is None:
                     g = q_meas if q_meas is not None else q_base
-                    q, _ = infer.joints_from_image(self._model0, self._target0[None],
-                                                   None if g is None else np.asarray(g, float)[None], fallback_px=2.0)
-                    self._q_goal = q[0]
+                    sol = infer_joints(self._model0, self._target0[None],
+                                       None if g is None else np.asarray(g, float)[None], fallback_px=2.0)
+                    self._q_goal = sol.q[0]
                 pred = model.predict_np(self._q_goal[None])[0]
                 tgt = self._target0.copy()
                 c0, m0 = tgt.shape[:2]

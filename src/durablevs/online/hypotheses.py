@@ -29,9 +29,10 @@ import numpy as np
 import torch
 from torch.func import jacfwd
 
+from durablevs.core.gauge import dh_free_mask
 from durablevs.core.geometry import se3_exp, transform_points
 from durablevs.core.model import Params, cameras, fk, predict, structure
-from durablevs.learning.learn import dh_free_mask, pixel_residual, square_marker_residual
+from durablevs.core.residuals import pixel_residual, square_marker_residual
 from durablevs.online.detector import BIG_Z, SampleBuffer, detection_groups
 from durablevs.solvers import RobustKernel, Var, levenberg_marquardt
 from durablevs.vision.pnp import pnp

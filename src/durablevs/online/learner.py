@@ -87,9 +87,9 @@ import numpy as np
 from scipy import stats
 
 from durablevs.core.errors import DVSError
+from durablevs.core.gauge import to_base_gauge
 from durablevs.core.model import GAUGE, DVSModel, Params
 from durablevs.io.dataset import Dataset
-from durablevs.learning.learn import to_base_gauge
 from durablevs.online.detector import (
     ResidualTest,
     SampleBuffer,
