@@ -2,14 +2,12 @@
 
 from __future__ import annotations
 
-import sys
+import logging
 
 from durablevs.cli.common import check_out_dir
 from durablevs.core.errors import DVSError
 
-
-def _progress(msg: str) -> None:
-    print(msg, file=sys.stderr, flush=True)
+log = logging.getLogger(__name__)
 
 
 def register(sub) -> None:
@@ -112,7 +110,7 @@ def cmd_learn(a) -> int:
             from durablevs.baselines.nn import learn_nn
         except ModuleNotFoundError:
             raise DVSError(f"method {a.method!r} (neural baselines) is not available in this build") from None
-        model, info = learn_nn(ds, method, seed=a.seed, log=_progress)
+        model, info = learn_nn(ds, method, seed=a.seed, log=log.info)
         save_model(model, a.out)
         out = {"out": a.out, "method": method, **info}
     else:
@@ -124,7 +122,7 @@ def cmd_learn(a) -> int:
                        "intrinsics_prior": tuple(a.intrinsics_prior) if a.intrinsics_prior[0] > 0 else None})
         elif a.action_noise is not None:
             kw["action_noise"] = a.action_noise  # checked by learn_from_actions
-        res = learn(ds, method=method, seed=a.seed, log=_progress, robust=a.robust, robust_scale=a.robust_scale, **kw)
+        res = learn(ds, method=method, seed=a.seed, log=log.info, robust=a.robust, robust_scale=a.robust_scale, **kw)
         save_model(res.model, a.out)
         joints = getattr(res, "joints", None)
         if a.joints_out:

@@ -9,13 +9,13 @@ OpenCV's ArUco detector; without it (or with ``--synthetic``) the demo runs on a
 
 from __future__ import annotations
 
+import logging
 import os
-import sys
 import time
 
-import numpy as np
-
 from durablevs.core.errors import DVSError
+
+log = logging.getLogger(__name__)
 
 
 def register(sub) -> None:
@@ -33,12 +33,13 @@ def register(sub) -> None:
 
 
 class _Stage:
-    def __init__(self, quiet=False):
+    """Progress lines with the seconds since the demo started, through this module's logger."""
+
+    def __init__(self):
         self.t0 = time.perf_counter()
-        self.quiet = quiet
 
     def __call__(self, msg):
-        print(f"[{time.perf_counter() - self.t0:6.1f} s] {msg}", file=sys.stderr, flush=True)
+        log.info(f"[{time.perf_counter() - self.t0:6.1f} s] {msg}")
 
 
 def _have_pybullet() -> bool:
@@ -62,15 +63,15 @@ def cmd_demo(a) -> int:
     except ImportError:
         raise DVSError("dvs demo draws figures with matplotlib: pip install 'durablevs[sim]'") from None
     os.makedirs(a.out, exist_ok=True)
-    log = _Stage()
+    stage = _Stage()
     use_pb = not a.synthetic and _have_pybullet()
     if not use_pb and not a.synthetic:
-        log("PyBullet is not installed (pip install 'durablevs[sim]'): running on a synthetic cell")
-    summary = _run(a, log, use_pb)
+        stage("PyBullet is not installed (pip install 'durablevs[sim]'): running on a synthetic cell")
+    summary = _run(a, stage, use_pb)
     summary["out"] = os.path.abspath(a.out)
-    log(f"done. Files in {summary['out']}:")
+    stage(f"done. Files in {summary['out']}:")
     for f in summary["files"]:
-        print(f"  {os.path.join(summary['out'], f)}", file=sys.stderr)
+        log.info(f"  {os.path.join(summary['out'], f)}")
     if a.json:
         emit_json(summary)
     else:
@@ -82,6 +83,8 @@ def cmd_demo(a) -> int:
 
 
 def _run(a, log, use_pb: bool) -> dict:
+    import numpy as np
+
     from durablevs.io.dataset import Dataset, save_npz
     from durablevs.learning.learn import error_stats, learn
     from durablevs.io.model_file import save_model
@@ -175,6 +178,7 @@ def _run(a, log, use_pb: bool) -> dict:
 
 def _figures(out, model, res, pred, test_px, test_true, results, true_corners, true_T_ee) -> list:
     import matplotlib
+    import numpy as np
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt

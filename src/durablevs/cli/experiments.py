@@ -12,10 +12,13 @@ Progress goes to stderr; ``--json`` prints one JSON object on stdout; ``--out DI
 
 from __future__ import annotations
 
+import logging
 import os
-import sys
 
+from durablevs.cli.common import prepare_out_dir
 from durablevs.core.errors import DVSError
+
+log = logging.getLogger(__name__)
 
 QUICK = {  # the --quick variants: each takes under 2 minutes of CPU (one thread)
     "table1": {"cells": 1, "sizes": [50]},
@@ -27,22 +30,6 @@ FULL = {
     "table2": {"repeats": 100, "learn_repeats": 3, "lbfgs_learn_repeats": 1},
     "learning": {"cells": 5, "samples": [50, 20], "robots": ["ur5", "xarm6", "iiwa7"], "cameras": [2, 3]},
 }
-
-
-def _progress(msg: str) -> None:
-    print(msg, file=sys.stderr, flush=True)
-
-
-def _out_dir(path: str | None) -> str | None:
-    if path is None:
-        return None
-    if os.path.exists(path) and not os.path.isdir(path):
-        raise DVSError(f"--out {path} exists and is not a folder")
-    parent = os.path.dirname(os.path.abspath(path))
-    if not os.path.isdir(parent):
-        raise DVSError(f"--out {path}: folder {parent} does not exist")
-    os.makedirs(path, exist_ok=True)
-    return path
 
 
 def _emit(a, obj: dict, md: str) -> None:
@@ -65,6 +52,13 @@ def _write(out: str | None, name: str, obj: dict, md: str) -> None:
     write_json_atomic(os.path.join(out, f"{name}.json"), jsonable(obj))
     with open(os.path.join(out, f"{name}.md"), "w") as f:
         f.write(md + "\n")
+
+
+def _one_thread() -> None:
+    """The timings and tables are measured on one torch thread, whatever DVS_THREADS says."""
+    import torch
+
+    torch.set_num_threads(1)
 
 
 def _positive(flag: str, v) -> None:
@@ -128,13 +122,11 @@ def _bench_args(p) -> None:
 
 
 def cmd_bench(a) -> int:
-    import torch
-
     from durablevs.experiments.bench import bench, bench_markdown
     from durablevs.experiments.paper import TABLE2
 
-    torch.set_num_threads(1)
-    out = _out_dir(a.out)
+    _one_thread()
+    out = prepare_out_dir(a.out)
     cfg = dict(QUICK["table2"] if a.quick else FULL["table2"])
     _positive("--repeats", a.repeats)
     _positive("--learn-repeats", a.learn_repeats)
@@ -147,7 +139,7 @@ def cmd_bench(a) -> int:
     if bad:
         raise DVSError(f"--skip: unknown row(s) {bad}; expected some of {', '.join(TABLE2)}, learn, infer")
     b = bench(cfg["repeats"], learn_repeats=cfg["learn_repeats"], lbfgs_learn_repeats=cfg["lbfgs_learn_repeats"],
-              seed=a.seed, skip=skip, log=_progress)
+              seed=a.seed, skip=skip, log=log.info)
     md = bench_markdown(b)
     _write(out, "bench", b, md)
     _emit(a, b, md)
@@ -155,13 +147,11 @@ def cmd_bench(a) -> int:
 
 
 def cmd_table1(a) -> int:
-    import torch
-
     from durablevs.experiments.table1 import (METHODS_T1, checks_markdown, plot_table1, pybullet_available, table1,
                                          table1_markdown)
 
-    torch.set_num_threads(1)
-    out = _out_dir(a.out)
+    _one_thread()
+    out = prepare_out_dir(a.out)
     cfg = dict(QUICK["table1"] if a.quick else FULL["table1"])
     _positive("--cells", a.cells)
     if a.cells:
@@ -177,7 +167,7 @@ def cmd_table1(a) -> int:
             raise DVSError("--sim needs PyBullet (pip install durablevs[sim]) and durablevs.sim.pybullet_cell.collect_dataset")
         envs += ["ur5-pybullet", "xarm6-pybullet"]
     methods = METHODS_T1 if not a.methods else tuple(m.strip().lower() for m in a.methods.split(",") if m.strip())
-    t = table1(envs, cfg["sizes"], cfg["cells"], methods, log=_progress)
+    t = table1(envs, cfg["sizes"], cfg["cells"], methods)
     md = table1_markdown(t) + "\n\n" + checks_markdown(t["checks"])
     _write(out, "table1", t, md)
     if out is not None:
@@ -187,17 +177,15 @@ def cmd_table1(a) -> int:
 
 
 def cmd_learning(a) -> int:
-    import torch
-
     from durablevs.experiments.report import learning, learning_markdown
 
-    torch.set_num_threads(1)
-    out = _out_dir(a.out)
+    _one_thread()
+    out = prepare_out_dir(a.out)
     cfg = dict(QUICK["learning"] if a.quick else FULL["learning"])
     _positive("--cells", a.cells)
     if a.cells:
         cfg["cells"] = a.cells
-    r = learning(**cfg, log=_progress)
+    r = learning(**cfg)
     md = learning_markdown(r)
     _write(out, "learning", r, md)
     _emit(a, r, md)
@@ -205,20 +193,18 @@ def cmd_learning(a) -> int:
 
 
 def cmd_results(a) -> int:
-    import torch
-
     from durablevs.cli.common import emit_json
     from durablevs.experiments.common import jsonable
     from durablevs.experiments.report import PARTS, results_page
 
-    torch.set_num_threads(1)
+    _one_thread()
     default = "table1,table2,online,servo" if a.quick else ",".join(PARTS)
     parts = [s.strip() for s in (a.parts if a.parts is not None else default).split(",") if s.strip()]
     bad = [s for s in parts if s not in PARTS]
     if bad:
         raise DVSError(f"--parts: unknown part(s) {bad}; expected some of {', '.join(PARTS)}")
-    out = _out_dir(a.out)
-    res = results_page(out, quick=a.quick, sim=a.sim, parts=parts, quick_cfg=QUICK, full_cfg=FULL, log=_progress)
+    out = prepare_out_dir(a.out)
+    res = results_page(out, quick=a.quick, sim=a.sim, parts=parts, quick_cfg=QUICK, full_cfg=FULL)
     if a.json:
         emit_json(jsonable({"page": res["page"], "seconds": res["seconds"]}))
     else:

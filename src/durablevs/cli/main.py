@@ -1,5 +1,10 @@
-"""The ``dvs`` command. Each sub-command lives in ``durablevs/commands/<name>.py`` and provides
-``register(subparsers)``; heavy imports happen inside the handlers so ``dvs --help`` is instant.
+"""The ``dvs`` command. Each sub-command lives in a module of ``durablevs.cli`` that provides
+``register(subparsers)``.
+
+Parsing imports only the standard library: ``dvs --help``, ``dvs CMD --help`` and argument errors answer at
+once. ``dvs CMD ...`` imports only the module that registers CMD (``COMMANDS``); the top-level help imports
+every command module, which therefore import nothing heavy at module level. numpy, torch, cv2 are imported
+inside the handlers, and torch's thread count is set just before a handler that uses torch runs.
 
 Every handler raises DVSError for bad input; ``main`` turns it into one line on stderr and exit code 2.
 """
@@ -8,18 +13,28 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 
+from durablevs.cli.common import setup_progress
 from durablevs.core.errors import DVSError
 
-COMMAND_MODULES = [
+COMMAND_MODULES = [  # in the order of the top-level help
     "durablevs.cli.core",  # synth, learn, predict, eval
     "durablevs.cli.collect",  # collect (PyBullet cells)
     "durablevs.cli.servo",  # infer, servo-eval
     "durablevs.cli.online",  # update, online-eval
     "durablevs.cli.experiments",  # bench, reproduce
     "durablevs.cli.demo",  # demo
+    "durablevs.cli.markers",  # markers
 ]
+COMMANDS = {  # command -> the module that registers it (a command missing here still works: all are loaded)
+    "synth": "durablevs.cli.core", "learn": "durablevs.cli.core", "predict": "durablevs.cli.core",
+    "eval": "durablevs.cli.core", "collect": "durablevs.cli.collect", "infer": "durablevs.cli.servo",
+    "servo-eval": "durablevs.cli.servo", "update": "durablevs.cli.online", "online-eval": "durablevs.cli.online",
+    "bench": "durablevs.cli.experiments", "reproduce": "durablevs.cli.experiments", "demo": "durablevs.cli.demo",
+    "markers": "durablevs.cli.markers",
+}
 
 
 class _Parser(argparse.ArgumentParser):
@@ -27,10 +42,13 @@ class _Parser(argparse.ArgumentParser):
         raise DVSError(f"{self.prog}: {message}")
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
+    """The ``dvs`` parser. With ``argv`` naming a known command first, only that command's module is loaded."""
     p = _Parser(prog="dvs", description="durablevs: calibration-free visual servoing (DURableVS)")
     sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
-    for name in COMMAND_MODULES:
+    first = argv[0] if argv else None
+    names = [COMMANDS[first]] if first in COMMANDS else COMMAND_MODULES
+    for name in names:
         try:
             mod = importlib.import_module(name)
         except ModuleNotFoundError as e:
@@ -41,19 +59,25 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def main(argv=None) -> int:
-    import os
-
-    # the model's problems are small: one thread avoids oversubscription and spin-waits on a shared CPU
+def limit_threads() -> None:
+    """One torch thread (or ``DVS_THREADS``): the model's problems are small, and one thread avoids
+    oversubscription and spin-waits on a shared CPU."""
     import torch
 
     torch.set_num_threads(int(os.environ.get("DVS_THREADS", "1")))
+
+
+def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    setup_progress()
     try:
-        parser = build_parser()
+        parser = build_parser(argv)
         args = parser.parse_args(argv)
         if not getattr(args, "func", None):
             parser.print_help()
             return 0
+        if getattr(args, "uses_torch", True):
+            limit_threads()
         rc = args.func(args)
         return int(rc or 0)
     except DVSError as e:

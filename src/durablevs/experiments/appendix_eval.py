@@ -31,13 +31,22 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import sys
 import time
 
 import numpy as np
 
+from durablevs.experiments.common import pyplot
+from durablevs.inference.tracking import image_branches, track_joints
+from durablevs.io.dataset import Dataset, atomic_write
+from durablevs.learning.deltas import action_weight, integrate_actions, stage_d
 from durablevs.learning.learn import error_stats, learn
 from durablevs.sim.synthetic import make_cell
+from durablevs.sim.walk import walk_dataset
+from durablevs.solvers import RobustKernel
+
+log = logging.getLogger(__name__)
 
 NOISE = 0.4
 TARGETS = {"sfm": 1.1, "deltas": 1.2, "joint_rad": 0.01, "tracked": 0.99}
@@ -57,7 +66,7 @@ def run_sfm_cell(robot: str, seed: int, samples: int = 50, noise: float = NOISE)
         e = error_stats(res.model.predict_np(te.joints), te.pixels)["mean"]
     except Exception as ex:  # a failed cell counts as a failure, not a crash of the table
         e = float("inf")
-        print(f"  sfm {robot}/{seed}: {ex}", file=sys.stderr)
+        log.warning(f"  sfm {robot}/{seed}: {ex}")
     secs = time.perf_counter() - t
     fl = _floor(cell, te)
     return {"robot": robot, "seed": seed, "test_error": e, "floor": fl, "ratio": e / fl, "seconds": secs}
@@ -76,10 +85,6 @@ def joint_errors(q_hat: np.ndarray, q_true: np.ndarray) -> dict:
 def oracle_joint_error(cell, tr, noise: float = NOISE, action_noise: float = 0.002) -> dict:
     """``joint_errors`` of stage d with the *true* model held fixed: joints only, j(0) started at the truth.
     What the data can tell about the joints."""
-    from durablevs.io.dataset import Dataset
-    from durablevs.learning.deltas import action_weight, integrate_actions, stage_d
-    from durablevs.solvers import RobustKernel
-
     qt = tr.extra["true_joints"]
     ds = Dataset(qt, tr.pixels, tr.image_size, tr.intrinsics)
     q0 = integrate_actions(tr.actions, qt[0])
@@ -90,8 +95,6 @@ def oracle_joint_error(cell, tr, noise: float = NOISE, action_noise: float = 0.0
 
 def run_deltas_cell(robot: str, seed: int, samples: int = 100, cameras: int = 2, action_noise: float = 0.002,
                     oracle: bool = True, noise: float = NOISE) -> dict:
-    from durablevs.sim.walk import walk_dataset
-
     cell = make_cell(robot, cameras, seed)
     tr = walk_dataset(cell, samples, 3000 + seed, noise, action_noise)
     te = cell.dataset(100, 2000 + seed, noise)
@@ -111,7 +114,7 @@ def run_deltas_cell(robot: str, seed: int, samples: int = 100, cameras: int = 2,
             "structure_held": int(res.model.meta.get("kinematic_structure", {}).get("held", 0)),
         })
     except Exception as ex:
-        print(f"  deltas {robot}/{seed}: {ex}", file=sys.stderr)
+        log.warning(f"  deltas {robot}/{seed}: {ex}")
         row.update({"joint_err_max": float("inf"), "joint_err_rms": float("inf"), "joint_err_minimax": float("inf"),
                     "ratio": float("inf"),
                     "ratio_j0": float("inf"), "seconds": time.perf_counter() - t})
@@ -125,9 +128,6 @@ def _wrap(q):
 
 
 def run_redundancy_cell(robot: str, seed: int, samples: int = 200, step: float = 0.7, baseline_every: int = 10) -> dict:
-    from durablevs.inference.tracking import image_branches, track_joints
-    from durablevs.sim.walk import walk_dataset
-
     cell = make_cell(robot, 2, seed)
     tr = walk_dataset(cell, samples, 5000 + seed, NOISE, 0.002, step=step)
     qt = tr.extra["true_joints"]
@@ -161,9 +161,6 @@ def run_redundancy_cell(robot: str, seed: int, samples: int = 200, step: float =
 def run_redundancy_learned(robot: str, seed: int, samples: int = 200, step: float = 0.7, train: int = 100) -> dict:
     """The deployment case: a model learned from actions alone, then tracking a new walk with no encoders.
     Correct = within 0.05 rad of the true joints in the learner's convention (q + c, c from training)."""
-    from durablevs.inference.tracking import track_joints
-    from durablevs.sim.walk import walk_dataset
-
     cell = make_cell(robot, 2, seed)
     tr = walk_dataset(cell, train, 3000 + seed, NOISE, 0.002)
     res = learn(tr, seed=seed)
@@ -191,9 +188,6 @@ def _run_label(config: dict, fallback: str) -> str:
 def plot_deltas(runs: list, path: str) -> None:
     """Per cell, the worst joint error up to a constant offset (the 0.01 rad criterion): learned model against
     the oracle (true model, same estimator). ``runs``: [(panel title, rows of run_deltas_cell)]."""
-    from durablevs.io.dataset import atomic_write
-    from durablevs.experiments.common import pyplot
-
     plt = pyplot()
     fig, axes = plt.subplots(1, len(runs), figsize=(4.4 * len(runs), 4.2), squeeze=False)
     lim = (0.004, 0.013)
@@ -259,9 +253,8 @@ def main(argv=None):
     summary = []
     lines = []
 
-    def progress(msg):
-        print(msg, file=sys.stderr, flush=True)
-
+    logging.basicConfig(format="%(message)s", level=logging.INFO, stream=sys.stderr)
+    progress = log.info
     if "sfm" in a.only:
         lines += [f"### One camera, 50 samples, pixel noise {a.noise} px (target: test error <= 1.1 x floor)", "",
                   "| robot | cells | floor (px) | learned (px) | ratio median | ratio max | cells within 1.1x | learn time median (s) |",

@@ -96,6 +96,15 @@ def jsonable(o):
     return o
 
 
+def json_default(o):
+    """``json.dumps(..., default=json_default)``: numpy scalars and arrays as plain numbers and lists (NaN kept)."""
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    raise TypeError(type(o))
+
+
 def to_float(x) -> float:
     """Inverse of ``jsonable`` for numbers read back from a results file."""
     if x is None:
@@ -110,6 +119,7 @@ def to_float(x) -> float:
 
 
 def pyplot():
+    """matplotlib's pyplot on the headless Agg backend (matplotlib is an extra: ``pip install durablevs[viz]``)."""
     import matplotlib
 
     matplotlib.use("Agg")

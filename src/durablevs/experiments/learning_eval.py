@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import sys
 import time
 
@@ -18,6 +19,8 @@ import numpy as np
 
 from durablevs.learning.learn import error_stats, learn
 from durablevs.sim.synthetic import make_cell
+
+log = logging.getLogger(__name__)
 
 TARGETS = {50: 1.05, 20: 1.2}
 
@@ -33,7 +36,7 @@ def run_cell(robot, cameras, seed, samples, noise=0.4, method="dvs", snap_struct
         e = error_stats(res.model.predict_np(te.joints), te.pixels)["mean"]
     except Exception as ex:  # a failed cell counts as a failure, not a crash of the table
         secs, e = time.perf_counter() - t, float("inf")
-        print(f"  cell {robot}/{cameras}/{seed}: {ex}", file=sys.stderr)
+        log.warning(f"  cell {robot}/{cameras}/{seed}: {ex}")
     floor = error_stats(cell.true_model().predict_np(te.joints), te.pixels)["mean"]
     return {"robot": robot, "cameras": cameras, "seed": seed, "samples": samples, "test_error": e, "floor": floor,
             "ratio": e / floor, "seconds": secs}
@@ -63,6 +66,7 @@ def main(argv=None):
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--out", help="also write the JSON rows to this file")
     a = ap.parse_args(argv)
+    logging.basicConfig(format="%(message)s", level=logging.INFO, stream=sys.stderr)
     rows, summary = [], []
     for T in a.samples:
         for robot in a.robots:
@@ -71,7 +75,7 @@ def main(argv=None):
                 for s in range(a.cells):
                     r = run_cell(robot, c, s, T, method=a.method, snap_structure=a.structure == "snap")
                     rs.append(r)
-                    print(f"  {robot} c={c} T={T} cell {s}: ratio {r['ratio']:.3f} ({r['seconds']:.2f} s)", file=sys.stderr)
+                    log.info(f"  {robot} c={c} T={T} cell {s}: ratio {r['ratio']:.3f} ({r['seconds']:.2f} s)")
                 rows += rs
                 summary.append(summarize(robot, c, T, rs))
     if a.out:

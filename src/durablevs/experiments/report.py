@@ -3,20 +3,22 @@
 from __future__ import annotations
 
 import json
+import logging
 import os
+import shutil
 import subprocess
 import sys
+import tempfile
 import time
-from typing import Callable
 
 from durablevs.experiments.bench import bench, bench_markdown, plot_bench
 from durablevs.experiments.common import (
     jsonable,
     machine_info,
     probe_text,
-    quiet,
     to_float,
 )
+from durablevs.experiments.learning_eval import run_cell, summarize
 from durablevs.experiments.paper import TABLE2
 from durablevs.experiments.table1 import (
     ENVIRONMENTS,
@@ -29,18 +31,16 @@ from durablevs.experiments.table1 import (
     table1_markdown,
     table1_row,
 )
+from durablevs.io.model_file import write_json_atomic
 
-Log = Callable[[str], None]
+log = logging.getLogger(__name__)
 
 # ---------------------------------------------------------------------------------------------------
 # learning accuracy over many cells (wraps durablevs.experiments.learning_eval)
 
 
-def learning(cells: int = 10, samples=(50, 20), robots=("ur5", "xarm6", "iiwa7"), cameras=(2, 3),
-             log: Log = quiet) -> dict:
+def learning(cells: int = 10, samples=(50, 20), robots=("ur5", "xarm6", "iiwa7"), cameras=(2, 3)) -> dict:
     """Learned / true-model test error ratio per robot, camera count and training size (``learning_eval``)."""
-    from durablevs.experiments.learning_eval import run_cell, summarize
-
     t0 = time.perf_counter()
     rows, summary = [], []
     for T in samples:
@@ -48,7 +48,7 @@ def learning(cells: int = 10, samples=(50, 20), robots=("ur5", "xarm6", "iiwa7")
             for c in cameras:
                 rs = [run_cell(robot, c, s, T) for s in range(cells)]
                 for r in rs:
-                    log(f"  learning {robot} c={c} T={T} cell {r['seed']}: ratio {r['ratio']:.3f} ({r['seconds']:.1f} s)")
+                    log.info(f"  learning {robot} c={c} T={T} cell {r['seed']}: ratio {r['ratio']:.3f} ({r['seconds']:.1f} s)")
                 rows += rs
                 summary.append(summarize(robot, c, T, rs))
     return {"summary": summary, "rows": rows, "seconds": time.perf_counter() - t0,
@@ -91,13 +91,8 @@ def _unjson(o):
 
 
 def _command_exists(name: str) -> bool:
-    from durablevs.cli.main import build_parser
-
-    p = build_parser()
-    for act in p._subparsers._group_actions:  # argparse keeps the sub-commands here
-        if name in getattr(act, "choices", {}):
-            return True
-    return False
+    """Whether this build's ``dvs`` has the command ``name`` (``dvs NAME --help`` answers without loading torch)."""
+    return _run_dvs([name, "--help"], 120)[0] == 0
 
 
 def _run_dvs(args: list, timeout: float) -> tuple[int, str, str]:
@@ -113,11 +108,8 @@ def _run_dvs(args: list, timeout: float) -> tuple[int, str, str]:
     return r.returncode, r.stdout, r.stderr
 
 
-def run_colleague_part(part: str, quick: bool, fig_dir: str, log: Log = quiet, timeout: float = 3600) -> dict:
+def run_colleague_part(part: str, quick: bool, fig_dir: str, timeout: float = 3600) -> dict:
     """Run ``dvs online-eval`` / ``dvs servo-eval`` (when this build has them); keep their table and figure."""
-    import shutil
-    import tempfile
-
     cmd, qargs, fargs, fig = COLLEAGUE_RUNS[part]
     if not _command_exists(cmd):
         return {"status": "not available", "command": f"dvs {cmd}"}
@@ -125,7 +117,7 @@ def run_colleague_part(part: str, quick: bool, fig_dir: str, log: Log = quiet, t
     for k, args in enumerate(qargs if quick else fargs):
         tmp = tempfile.mkdtemp(prefix=f"dvs-{part}-")
         full = [cmd, *args, "--out", tmp]
-        log(f"  running dvs {' '.join(full[:-2])}")
+        log.info(f"  running dvs {' '.join(full[:-2])}")
         t0 = time.perf_counter()
         rc, out, err = _run_dvs(full, timeout)
         secs = time.perf_counter() - t0
@@ -139,15 +131,13 @@ def run_colleague_part(part: str, quick: bool, fig_dir: str, log: Log = quiet, t
             run["figure"] = name
         shutil.rmtree(tmp, ignore_errors=True)
         runs.append(run)
-        log(f"  dvs {cmd}: exit {rc} in {secs:.0f} s")
+        log.info(f"  dvs {cmd}: exit {rc} in {secs:.0f} s")
     return {"status": "ok" if all(r["rc"] == 0 for r in runs) else "failed", "runs": runs}
 
 
 def results_page(out: str, *, quick: bool = False, sim: bool = False, parts=PARTS, quick_cfg: dict,
-                 full_cfg: dict, log: Log = quiet) -> dict:
+                 full_cfg: dict) -> dict:
     """(Re)run ``parts``, keep the others from ``out/results.json``, write ``out/results.md`` and its figures."""
-    from durablevs.io.model_file import write_json_atomic
-
     fig_dir = os.path.join(out, "figures")
     os.makedirs(fig_dir, exist_ok=True)
     store_path = os.path.join(out, "results.json")
@@ -163,21 +153,22 @@ def results_page(out: str, *, quick: bool = False, sim: bool = False, parts=PART
     seconds = {}
     for part in parts:
         t0, c0 = time.perf_counter(), _cpu_seconds()
-        log(f"results: {part}{flag}")
+        log.info(f"results: {part}{flag}")
         if part == "table1":
             c = cfgs["table1"]
             envs = ["ur5-synthetic", "xarm6-synthetic"] + (["ur5-pybullet", "xarm6-pybullet"] if sim and pybullet_available() else [])
-            data = table1(envs, c["sizes"], c["cells"], log=log)
+            data = table1(envs, c["sizes"], c["cells"])
             command = f"dvs reproduce table1{flag}" + (" --sim" if sim else "")
         elif part == "table2":
             c = cfgs["table2"]
-            data = bench(c["repeats"], learn_repeats=c["learn_repeats"], lbfgs_learn_repeats=c["lbfgs_learn_repeats"], log=log)
+            data = bench(c["repeats"], learn_repeats=c["learn_repeats"], lbfgs_learn_repeats=c["lbfgs_learn_repeats"],
+                         log=log.info)
             command = f"dvs reproduce table2{flag} (= dvs bench{flag})"
         elif part == "learning":
-            data = learning(**cfgs["learning"], log=log)
+            data = learning(**cfgs["learning"])
             command = f"dvs reproduce learning{flag}"
         else:
-            data = run_colleague_part(part, quick, fig_dir, log)
+            data = run_colleague_part(part, quick, fig_dir)
             command = " ; ".join(r["command"] for r in data.get("runs", [])) or data.get("command", "")
         seconds[part] = time.perf_counter() - t0
         store[part] = {"data": data, "seconds": seconds[part], "cpu_seconds": _cpu_seconds() - c0,

@@ -31,6 +31,10 @@ import time
 import numpy as np
 
 from durablevs.core.errors import DVSError
+from durablevs.experiments.common import json_default
+from durablevs.hardware.collection import progress_printer
+from durablevs.io.dataset import save_npz
+from durablevs.sim.pybullet_cell import ROBOTS, PyBulletCell, collect_dataset, project_points
 
 FALSE_DETECTION_PX = 5.0
 
@@ -45,8 +49,6 @@ def _stats(e: np.ndarray) -> dict:
 
 def analytic_pixels(d: dict) -> np.ndarray:
     """(T, c, m, 2) projection of the true corners with the true cameras, whatever the visibility."""
-    from durablevs.sim.pybullet_cell import project_points
-
     return np.stack([project_points(d["true_intrinsics"], d["true_T_cam_world"], p)[0] for p in d["true_p_world"]])
 
 
@@ -101,8 +103,6 @@ def _dvs(args: list, timeout: float = 1800.0) -> dict:
 
 def learning_metrics(train: dict, test: dict, folder: str, seed: int = 0) -> dict:
     """Learn from ``train`` with ``dvs learn``, evaluate on ``test`` with ``dvs eval``; compare with the truth."""
-    from durablevs.io.dataset import save_npz
-
     tr, te, model = (os.path.join(folder, x) for x in ("train.npz", "test.npz", "model.json"))
     save_npz(tr, **train)
     save_npz(te, **test)
@@ -124,9 +124,6 @@ def learning_metrics(train: dict, test: dict, folder: str, seed: int = 0) -> dic
 
 def evaluate_robot(env: str, n_train: int, n_test: int, cameras: int, seed: int, learn: bool, keep: str | None,
                    quiet: bool = False) -> dict:
-    from durablevs.hardware.collection import progress_printer
-    from durablevs.sim.pybullet_cell import PyBulletCell, collect_dataset
-
     t0 = time.perf_counter()
     with PyBulletCell(env, n_cameras=cameras, seed=seed) as cell:
         prog = None if quiet else progress_printer(f"{env} train")
@@ -139,8 +136,6 @@ def evaluate_robot(env: str, n_train: int, n_test: int, cameras: int, seed: int,
            "observed_fraction": float(np.isfinite(np.concatenate([train["pixels"], test["pixels"]])).all(-1).mean()),
            **detection_metrics([train, test])}
     if keep:
-        from durablevs.io.dataset import save_npz
-
         folder = os.path.join(keep, env)
         os.makedirs(folder, exist_ok=True)
         save_npz(os.path.join(folder, "train.npz"), **train)
@@ -189,8 +184,6 @@ def main(argv=None) -> int:
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args(argv)
     try:
-        from durablevs.sim.pybullet_cell import ROBOTS
-
         robots = [r.strip() for r in a.robots.split(",") if r.strip()]
         bad = [r for r in robots if r not in ROBOTS]
         if bad or not robots:
@@ -208,10 +201,9 @@ def main(argv=None) -> int:
     passed = all(r["detection_rate"] >= 0.98 and r["false_corners"] == 0 for r in rows)
     learn_ok = all(r.get("ratio_mean", np.inf) <= 1.1 for r in rows) if not a.no_learn else None
     if a.json:
-        from durablevs.cli.main import emit_json
-
-        emit_json({"rows": rows, "detection_ok": passed, "learning_ok": learn_ok, "seconds": total,
-                   "command": "python -m durablevs.experiments.sim_eval " + " ".join(argv if argv is not None else sys.argv[1:])})
+        print(json.dumps({"rows": rows, "detection_ok": passed, "learning_ok": learn_ok, "seconds": total,
+                          "command": "python -m durablevs.experiments.sim_eval "
+                          + " ".join(argv if argv is not None else sys.argv[1:])}, default=json_default), flush=True)
     else:
         print(markdown(rows))
         print()

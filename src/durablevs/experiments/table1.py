@@ -2,17 +2,22 @@
 
 from __future__ import annotations
 
+import logging
 import math
 import time
-from typing import Callable
 
 import numpy as np
 
+from durablevs.baselines.nn import learn_nn
 from durablevs.core.errors import DVSError
-from durablevs.experiments.common import pyplot, quiet, to_float
+from durablevs.experiments.common import pyplot, to_float
 from durablevs.experiments.paper import PAPER_TABLE1
+from durablevs.io.dataset import Dataset
+from durablevs.learning.learn import error_stats, learn
+from durablevs.sim import pybullet_cell
+from durablevs.sim.synthetic import make_cell
 
-Log = Callable[[str], None]
+log = logging.getLogger(__name__)
 
 # ---------------------------------------------------------------------------------------------------
 # Table I: data efficiency
@@ -34,8 +39,6 @@ TEST_SAMPLES = 100
 def pybullet_available() -> bool:
     """True when the PyBullet cells and their data collector can run here."""
     try:
-        from durablevs.sim import pybullet_cell
-
         if not hasattr(pybullet_cell, "collect_dataset"):
             return False
         import pybullet  # noqa: F401
@@ -44,47 +47,36 @@ def pybullet_available() -> bool:
     return True
 
 
-def _cell_data(env: str, seed: int, n_train: int, log: Log):
+def _cell_data(env: str, seed: int, n_train: int):
     """One cell of an environment: (train Dataset with n_train samples, test Dataset, floor error function).
 
     The floor is the pixel error of the true geometry on the test samples: for synthetic cells the true
     model; for PyBullet cells the analytic projection of the true marker corners against the detections."""
-    from durablevs.io.dataset import Dataset
-    from durablevs.learning.learn import error_stats
-
     kind, robot, _ = ENVIRONMENTS[env]
     if kind == "synthetic":
-        from durablevs.sim.synthetic import make_cell
-
         cell = make_cell(robot, 2, seed)  # 3 markers = 12 features, 2 cameras
         tr = cell.dataset(n_train, 1000 + seed, NOISE_PX)
         te = cell.dataset(TEST_SAMPLES, 2000 + seed, NOISE_PX)
         floor = error_stats(cell.true_model().predict_np(te.joints), te.pixels)
         return tr, te, floor
-    from durablevs.sim.pybullet_cell import PyBulletCell, collect_dataset, project_points
-
     t0 = time.perf_counter()
-    with PyBulletCell(robot, n_cameras=2, seed=seed) as cell:
-        d_tr = collect_dataset(cell, n_train, seed=1000 * seed + 1)
-        d_te = collect_dataset(cell, TEST_SAMPLES, seed=1000 * seed + 2)
-    log(f"  collected {env} cell {seed}: {n_train} + {TEST_SAMPLES} rendered samples in {time.perf_counter() - t0:.1f} s")
+    with pybullet_cell.PyBulletCell(robot, n_cameras=2, seed=seed) as cell:
+        d_tr = pybullet_cell.collect_dataset(cell, n_train, seed=1000 * seed + 1)
+        d_te = pybullet_cell.collect_dataset(cell, TEST_SAMPLES, seed=1000 * seed + 2)
+    log.info(f"  collected {env} cell {seed}: {n_train} + {TEST_SAMPLES} rendered samples in {time.perf_counter() - t0:.1f} s")
 
     def ds(d):
         return Dataset(d["joints"], d["pixels"], d["image_size"], d["intrinsics"], None, {})
 
-    truth = np.stack([project_points(d_te["true_intrinsics"], d_te["true_T_cam_world"], p)[0] for p in d_te["true_p_world"]])
+    truth = np.stack([pybullet_cell.project_points(d_te["true_intrinsics"], d_te["true_T_cam_world"], p)[0] for p in d_te["true_p_world"]])
     return ds(d_tr), ds(d_te), error_stats(truth, d_te["pixels"])
 
 
-def run_method(method: str, tr, te, seed: int, log: Log = quiet) -> dict:
+def run_method(method: str, tr, te, seed: int) -> dict:
     """Learn with one Table I method on ``tr`` and evaluate on ``te``: {"test", "seconds", "train"}."""
-    from durablevs.learning.learn import error_stats, learn
-
     t0 = time.perf_counter()
     try:
         if method.startswith("nn"):
-            from durablevs.baselines.nn import learn_nn
-
             model, info = learn_nn(tr, method, seed=seed)
             train = info["train_error"]["mean"]
         else:
@@ -94,7 +86,7 @@ def run_method(method: str, tr, te, seed: int, log: Log = quiet) -> dict:
         test = error_stats(model.predict_np(te.joints), te.pixels)
         e = test["mean"] if test["behind_camera"] == 0 else float("inf")
     except DVSError as ex:  # a failed fit counts as a failure of the method, not a crash of the table
-        log(f"    {method}: failed ({ex})")
+        log.info(f"    {method}: failed ({ex})")
         return {"test": float("inf"), "seconds": time.perf_counter() - t0, "train": float("nan"), "error": str(ex)}
     return {"test": float(e), "seconds": secs, "train": float(train)}
 
@@ -110,7 +102,7 @@ def _summary(values: list) -> dict:
 
 
 def table1(envs=("ur5-synthetic", "xarm6-synthetic"), sizes=(50, 75, 100), cells: int = 3,
-           methods=METHODS_T1, log: Log = quiet) -> dict:
+           methods=METHODS_T1) -> dict:
     """Run Table I. Returns {"config", "rows": [{env, samples, method, summary, per_cell}], "seconds"}.
 
     Per cell (seed s) the training sets are nested (the first N of one 100-sample draw) so that the curves
@@ -126,17 +118,17 @@ def table1(envs=("ur5-synthetic", "xarm6-synthetic"), sizes=(50, 75, 100), cells
     per: dict = {}  # (env, N, method) -> list of per-cell dicts
     for env in envs:
         for s in range(cells):
-            full_tr, te, floor = _cell_data(env, s, max(sizes), log)
+            full_tr, te, floor = _cell_data(env, s, max(sizes))
             for N in sizes:
                 tr = full_tr.subset(np.arange(N))
                 for method in methods:
                     if method == "true":
                         r = {"test": floor["mean"], "seconds": 0.0, "train": float("nan")}
                     else:
-                        r = run_method(method, tr, te, s, log)
+                        r = run_method(method, tr, te, s)
                     r["cell"] = s
                     per.setdefault((env, N, method), []).append(r)
-                    log(f"  {env} cell {s} N={N} {method}: test {r['test']:.3f} px ({r['seconds']:.1f} s)")
+                    log.info(f"  {env} cell {s} N={N} {method}: test {r['test']:.3f} px ({r['seconds']:.1f} s)")
     rows = []
     for (env, N, method), rs in per.items():
         rows.append({"env": env, "samples": N, "method": method,
@@ -242,6 +234,7 @@ COLOURS = {"nn1": "#9ecae1", "nn2": "#6baed6", "nn3": "#3182bd", "nn4": "#08519c
 def plot_table1(t: dict, path: str) -> None:
     """Test error vs training samples, one panel per environment, log scale; the paper's values as hollow marks."""
     plt = pyplot()
+    from matplotlib.lines import Line2D
     envs = t["config"]["envs"]
     fig, axes = plt.subplots(1, len(envs), figsize=(4.6 * len(envs), 3.8), squeeze=False)
     for ax, env in zip(axes[0], envs):
@@ -265,8 +258,6 @@ def plot_table1(t: dict, path: str) -> None:
         ax.set_title(f"{env}  (hollow, dotted: paper's {paper_env}, quoted)", fontsize=9)
         ax.set_xticks(t["config"]["sizes"])
         ax.grid(alpha=0.3, which="both")
-    from matplotlib.lines import Line2D
-
     handles, labels = axes[0][0].get_legend_handles_labels()
     handles.append(Line2D([], [], ls=":", marker="o", mfc="none", color="grey", lw=0.8))
     labels.append("paper (quoted)")

@@ -12,11 +12,13 @@ Needs OpenCV >= 4.7 (the ``cv2.aruco.ArucoDetector`` class; OpenCV 5.x has the s
 
 from __future__ import annotations
 
+import os
 from typing import Sequence
 
 import numpy as np
 
 from durablevs.core.errors import DVSError
+from durablevs.io.dataset import atomic_write
 
 DEFAULT_DICTIONARY = "DICT_4X4_50"
 CORNERS_PER_MARKER = 4
@@ -148,3 +150,157 @@ def detect_markers(image: np.ndarray, marker_ids: Sequence[int], detector=None) 
         padded = cv2.copyMakeBorder(gray, pad, pad, pad, pad, cv2.BORDER_REPLICATE)
         _detect_once(padded, detector, row, out, offset=pad)
     return out
+
+
+# ---------------------------------------------------------------------------------------------------
+# printable sheets at true size (``dvs markers``)
+
+INCH_M = 0.0254
+PAGES_M = {"A4": (0.210, 0.297), "letter": (0.2159, 0.2794)}
+"""Paper sizes, (width, height) in metres."""
+PAGE_MARGIN_M = 0.010
+LABEL_M = 0.006
+"""Height of the line under each marker that prints its id and size."""
+
+
+def parse_ids(spec: str) -> list[int]:
+    """Marker ids from "0-3", "0,2,5-7" or "4" -> [0, 1, 2, 3], ... (in the order given, each once).
+
+    Raises DVSError (one line) for anything else, an empty list, a repeated id or a descending range."""
+    ids: list[int] = []
+    for part in str(spec).split(","):
+        part = part.strip()
+        lo, sep, hi = part.partition("-")
+        try:
+            a = int(lo)
+            b = int(hi) if sep else a
+        except ValueError:
+            raise DVSError(f"--ids {spec!r}: expected ids and ranges such as 0-3 or 0,2,5-7") from None
+        if a < 0 or b < a:
+            raise DVSError(f"--ids {spec!r}: ids are >= 0 and ranges go up (0-3), found {part!r}")
+        ids += range(a, b + 1)
+    if len(set(ids)) != len(ids):
+        raise DVSError(f"--ids {spec!r}: each id once (two markers with one id cannot be told apart)")
+    return ids
+
+
+def sheet_layout(n: int, size_m: float, page: str = "A4") -> list[tuple[int, float, float]]:
+    """Where n markers of black-square side ``size_m`` go: [(page index, x, y)] in metres from the page's
+    top-left corner to the black square's top-left corner, row by row, as many per page as fit.
+
+    Each marker gets a white quiet zone of a quarter of its side all round (two modules of a 6x6 marker,
+    more for 4x4), then a line for its label, inside a ``PAGE_MARGIN_M`` page margin."""
+    if page not in PAGES_M:
+        raise DVSError(f"--page must be one of {', '.join(PAGES_M)}, found {page!r}")
+    W, H = PAGES_M[page]
+    quiet = 0.25 * size_m
+    cell_w, cell_h = size_m + 2 * quiet, size_m + 2 * quiet + LABEL_M
+    biggest = min((W - 2 * PAGE_MARGIN_M) / 1.5, (H - 2 * PAGE_MARGIN_M - LABEL_M) / 1.5)
+    if not 0 < size_m <= biggest:  # NaN too
+        raise DVSError(f"--size must be in (0, {biggest:.3f}] m for an {page} page (black square side with its "
+                       f"quiet zone), found {size_m}")
+    cols = int((W - 2 * PAGE_MARGIN_M) // cell_w)
+    rows = int((H - 2 * PAGE_MARGIN_M) // cell_h)
+    out = []
+    for k in range(n):
+        p, r = divmod(k, cols * rows)
+        row, col = divmod(r, cols)
+        out.append((p, PAGE_MARGIN_M + col * cell_w + quiet, PAGE_MARGIN_M + row * cell_h + quiet))
+    return out
+
+
+def _label(marker_id: int, size_m: float, dictionary: str) -> str:
+    return f"id {marker_id}  {size_m * 1000:.1f} mm  {dictionary}"
+
+
+def _check_ids(ids: Sequence[int], dictionary: str) -> list[int]:
+    ids = [int(i) for i in ids]
+    if not ids:
+        raise DVSError("no marker ids given")
+    n = dictionary_size(dictionary)
+    bad = [i for i in ids if not 0 <= i < n]
+    if bad:
+        raise DVSError(f"marker id(s) {bad} are not in {dictionary} (ids 0..{n - 1})")
+    return ids
+
+
+def marker_sheet(ids: Sequence[int], size_m: float, dpi: float = 300, page: str = "A4",
+                 dictionary: str = DEFAULT_DICTIONARY) -> list[np.ndarray]:
+    """Printable pages of ArUco markers at true size: one (H, W) uint8 image per page at ``dpi``.
+
+    The black square of every marker (the detected corners) is ``size_m`` metres wide, that is
+    round(size_m * dpi / 0.0254) pixels; white quiet zone and layout as in ``sheet_layout``; the id, size and
+    dictionary are printed small under each marker. Print at 100 % (no "fit to page")."""
+    import cv2
+
+    ids = _check_ids(ids, dictionary)
+    if not 50 <= dpi <= 2400:
+        raise DVSError(f"--dpi must be between 50 and 2400, found {dpi}")
+    layout = sheet_layout(len(ids), size_m, page)
+    d = get_dictionary(dictionary)
+    px = lambda m: int(round(m / INCH_M * dpi))  # noqa: E731
+    side = px(size_m)
+    if side < int(d.markerSize) + 2:
+        raise DVSError(f"--size {size_m} m is {side} px at {dpi} dpi: too small to draw; use a larger --size or --dpi")
+    W, H = PAGES_M[page]
+    pages = [np.full((px(H), px(W)), 255, np.uint8) for _ in range(layout[-1][0] + 1)]
+    scale = max(px(0.0025) / 22.0, 0.3)  # Hershey simplex: about 22 px high at scale 1; text about 2.5 mm high
+    for mid, (p, x, y) in zip(ids, layout):
+        img = _aruco().generateImageMarker(d, mid, side, borderBits=1)
+        r0, c0 = px(y), px(x)
+        pages[p][r0 : r0 + side, c0 : c0 + side] = img
+        base = r0 + side + px(0.25 * size_m) + px(0.0035)
+        cv2.putText(pages[p], _label(mid, size_m, dictionary), (c0, base), cv2.FONT_HERSHEY_SIMPLEX, scale, 96,
+                    max(1, int(round(scale * 1.5))), cv2.LINE_AA)
+    return pages
+
+
+def save_marker_sheet(path: str, ids: Sequence[int], size_m: float, dpi: float = 300, page: str = "A4",
+                      dictionary: str = DEFAULT_DICTIONARY) -> list[str]:
+    """Write the sheet: ``.png`` (cv2, one file per page: PATH, or PATH-1.png, PATH-2.png ... when there are
+    several) or ``.pdf`` (matplotlib's PDF backend, one page each, vector placement at true size). Returns the
+    files written; nothing is written when an argument is bad. DVSError when matplotlib is missing for PDF."""
+    import cv2
+
+    ext = os.path.splitext(path)[1].lower()
+    if ext not in (".pdf", ".png"):
+        raise DVSError(f"--out {path}: expected a .pdf or .png file name")
+    ids = _check_ids(ids, dictionary)
+    if ext == ".png":
+        pages = marker_sheet(ids, size_m, dpi, page, dictionary)
+        stem = path[: -len(ext)]
+        paths = [path] if len(pages) == 1 else [f"{stem}-{k + 1}.png" for k in range(len(pages))]
+        for p, img in zip(paths, pages):
+            ok, buf = cv2.imencode(".png", img, [cv2.IMWRITE_PNG_COMPRESSION, 9])
+            atomic_write(p, lambda f, b=buf: f.write(b.tobytes()), "wb", ".png")
+        return paths
+    try:
+        import matplotlib
+    except ImportError:
+        raise DVSError("PDF output needs matplotlib (pip install 'durablevs[viz]'); or write a .png") from None
+    matplotlib.use("Agg")
+    from matplotlib.backends.backend_pdf import PdfPages
+    from matplotlib.figure import Figure
+
+    layout = sheet_layout(len(ids), size_m, page)
+    W, H = PAGES_M[page]
+    d = get_dictionary(dictionary)
+    cells = int(d.markerSize) + 2
+
+    def write(f):
+        with PdfPages(f) as pdf:
+            for p in range(layout[-1][0] + 1):
+                fig = Figure(figsize=(W / INCH_M, H / INCH_M))
+                for mid, (q, x, y) in zip(ids, layout):
+                    if q != p:
+                        continue
+                    img = _aruco().generateImageMarker(d, mid, 64 * cells, borderBits=1)  # crisp where a viewer smooths
+                    ax = fig.add_axes((x / W, 1 - (y + size_m) / H, size_m / W, size_m / H))
+                    ax.imshow(img, cmap="gray", vmin=0, vmax=255, interpolation="none", aspect="auto")
+                    ax.set_axis_off()
+                    fig.text(x / W, 1 - (y + 1.25 * size_m + 0.0035) / H, _label(mid, size_m, dictionary),
+                             fontsize=6, color="0.35", va="baseline")
+                pdf.savefig(fig)
+
+    atomic_write(path, write, "wb", ".pdf")
+    return [path]
