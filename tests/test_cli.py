@@ -15,8 +15,27 @@ def _dvs(*args):
 
 def test_synth_learn_eval_predict_end_to_end(tmp_path):
     tr, te, mod, true, pred = (str(tmp_path / f) for f in ("tr.npz", "te.npz", "m.json", "true.json", "p.npz"))
-    _dvs("synth", "--robot", "xarm6", "--cameras", "2", "--samples", "30", "--seed", "4", "--noise", "0.4",
-         "--out", tr, "--test-out", te, "--test-samples", "40", "--true-model-out", true)
+    _dvs(
+        "synth",
+        "--robot",
+        "xarm6",
+        "--cameras",
+        "2",
+        "--samples",
+        "30",
+        "--seed",
+        "4",
+        "--noise",
+        "0.4",
+        "--out",
+        tr,
+        "--test-out",
+        te,
+        "--test-samples",
+        "40",
+        "--true-model-out",
+        true,
+    )
     r = _dvs("learn", tr, "--out", mod, "--json")
     out = json.loads(r.stdout)  # --json: exactly one JSON object on stdout
     assert out["method"] == "dvs" and len(out["stages"]) == 3
@@ -48,14 +67,25 @@ def test_predict_needs_only_joints(tmp_path):
 
 def _imported(*args):
     """Top-level modules a ``python -X importtime -m durablevs.cli ARGS`` run imported (its exit status too)."""
-    r = subprocess.run([sys.executable, "-X", "importtime", "-m", "durablevs.cli", *args], capture_output=True,
-                       text=True)
+    r = subprocess.run(
+        [sys.executable, "-X", "importtime", "-m", "durablevs.cli", *args], capture_output=True, text=True
+    )
     mods = {ln.split("|")[-1].strip().split(".")[0] for ln in r.stderr.splitlines() if ln.startswith("import time:")}
     return r.returncode, mods, [ln for ln in r.stderr.splitlines() if not ln.startswith("import time:")]
 
 
-@pytest.mark.parametrize("args", [["--help"], ["learn", "--help"], ["servo-eval", "--help"], ["markers", "--help"],
-                                  ["reproduce", "table1", "--help"], ["learn"], ["synth", "--samples", "x"]])
+@pytest.mark.parametrize(
+    "args",
+    [
+        ["--help"],
+        ["learn", "--help"],
+        ["servo-eval", "--help"],
+        ["markers", "--help"],
+        ["reproduce", "table1", "--help"],
+        ["learn"],
+        ["synth", "--samples", "x"],
+    ],
+)
 def test_parsing_imports_no_numpy_torch_or_cv2(args):
     rc, mods, err = _imported(*args)
     assert rc == (0 if "--help" in args else 2)
@@ -102,20 +132,31 @@ def test_markers_several_pages_and_pdf(tmp_path):
     info = json.loads(_dvs("markers", "--ids", "0-11", "--size", "0.05", "--out", str(out), "--json").stdout)
     assert info["pages"] == 2 and out.read_bytes().startswith(b"%PDF")
     png = tmp_path / "p.png"
-    info = json.loads(_dvs("markers", "--ids", "0-11", "--size", "0.05", "--dpi", "60", "--out", str(png),
-                           "--json").stdout)
+    info = json.loads(
+        _dvs("markers", "--ids", "0-11", "--size", "0.05", "--dpi", "60", "--out", str(png), "--json").stdout
+    )
     assert info["out"] == [str(tmp_path / "p-1.png"), str(tmp_path / "p-2.png")]
     assert all(os.path.exists(p) for p in info["out"])
 
 
-@pytest.mark.parametrize("args", [["--ids", "0-3x", "--size", "0.04"], ["--ids", "3-1", "--size", "0.04"],
-                                  ["--ids", "1,1", "--size", "0.04"], ["--ids", "48-52", "--size", "0.04"],
-                                  ["--ids", "0-3", "--size", "0"], ["--ids", "0-3", "--size", "-0.04"],
-                                  ["--ids", "0-3", "--size", "0.5"], ["--ids", "0-3", "--size", "abc"]])
+@pytest.mark.parametrize(
+    "args",
+    [
+        ["--ids", "0-3x", "--size", "0.04"],
+        ["--ids", "3-1", "--size", "0.04"],
+        ["--ids", "1,1", "--size", "0.04"],
+        ["--ids", "48-52", "--size", "0.04"],
+        ["--ids", "0-3", "--size", "0"],
+        ["--ids", "0-3", "--size", "-0.04"],
+        ["--ids", "0-3", "--size", "0.5"],
+        ["--ids", "0-3", "--size", "abc"],
+    ],
+)
 def test_markers_bad_input_is_one_line_and_no_file(tmp_path, args):
     out = tmp_path / "m.png"
-    r = subprocess.run([sys.executable, "-m", "durablevs.cli", "markers", *args, "--out", str(out)],
-                       capture_output=True, text=True)
+    r = subprocess.run(
+        [sys.executable, "-m", "durablevs.cli", "markers", *args, "--out", str(out)], capture_output=True, text=True
+    )
     assert r.returncode == 2
     assert len(r.stderr.strip().splitlines()) == 1 and r.stderr.startswith("dvs: error: ")
     assert list(tmp_path.iterdir()) == []

@@ -22,7 +22,8 @@ _EXPORTS = {  # public name -> the module that defines it
     "FeatureStructure": "durablevs.core.model",
     "Cameras": "durablevs.core.model",
 }
-__all__ = list(_EXPORTS)
+__all__ = ["Dataset", "load_dataset", "DVSError", "DVSModel", "Kinematics", "FeatureStructure", "Cameras"]
+assert set(__all__) == set(_EXPORTS)
 
 if TYPE_CHECKING:
     from durablevs.core.errors import DVSError

@@ -12,21 +12,28 @@ from __future__ import annotations
 
 import os
 
-from durablevs.core.errors import DVSError
 from durablevs.cli.common import check_out_dir
+from durablevs.core.errors import DVSError
 
 
 def register(sub) -> None:
-    p = sub.add_parser("collect", help="data from a simulated robot (PyBullet) with rendered images and marker detection",
-                       description=__doc__.split("\n\n")[0])
+    p = sub.add_parser(
+        "collect",
+        help="data from a simulated robot (PyBullet) with rendered images and marker detection",
+        description=__doc__.split("\n\n")[0],
+    )
     p.add_argument("--env", default=None, help="ur5, xarm6 or panda (default ur5 unless --urdf is given)")
     p.add_argument("--urdf", default=None, help="any fixed-base robot URDF instead of --env")
     p.add_argument("--ee-link", default=None, help="with --urdf: the link that carries the markers")
     p.add_argument("--samples", type=int, default=50, help="number of samples T (default 50)")
     p.add_argument("--cameras", type=int, default=2, help="number of cameras C (default 2)")
-    p.add_argument("--markers", type=int, default=3, help="number of ArUco markers K, 1..5 (default 3; m = 4K features)")
+    p.add_argument(
+        "--markers", type=int, default=3, help="number of ArUco markers K, 1..5 (default 3; m = 4K features)"
+    )
     p.add_argument("--seed", type=int, default=0, help="random seed of the joint actions and nominal intrinsics")
-    p.add_argument("--spread", type=float, default=None, help="half-width (rad) of the random joint actions (default per robot)")
+    p.add_argument(
+        "--spread", type=float, default=None, help="half-width (rad) of the random joint actions (default per robot)"
+    )
     p.add_argument("--width", type=int, default=640, help="image width (default 640)")
     p.add_argument("--height", type=int, default=480, help="image height (default 480)")
     p.add_argument("--fov", type=float, default=45.0, help="vertical field of view, degrees (default 45)")
@@ -43,7 +50,9 @@ def _check(args) -> None:
     if args.urdf is None:
         env = args.env or "ur5"
         if env not in ROBOTS:
-            raise DVSError(f"--env must be one of {', '.join(ROBOTS)} (or use --urdf FILE --ee-link LINK), found '{env}'")
+            raise DVSError(
+                f"--env must be one of {', '.join(ROBOTS)} (or use --urdf FILE --ee-link LINK), found '{env}'"
+            )
         if args.ee_link is not None:
             raise DVSError("--ee-link goes with --urdf; the built-in robots know their end-effector link")
     else:
@@ -82,22 +91,32 @@ def run(args) -> int:
     from durablevs.sim.pybullet_cell import PyBulletCell, collect_dataset
 
     env = args.env or ("urdf" if args.urdf else "ur5")
-    kw = dict(n_cameras=args.cameras, n_markers=args.markers, seed=args.seed, image_size=(args.width, args.height),
-              fov_deg=args.fov)
+    kw = dict(
+        n_cameras=args.cameras,
+        n_markers=args.markers,
+        seed=args.seed,
+        image_size=(args.width, args.height),
+        fov_deg=args.fov,
+    )
     if args.urdf:
         cell = PyBulletCell(urdf=args.urdf, ee_link=args.ee_link, **kw)
     else:
         cell = PyBulletCell(env, **kw)
     with cell:
         progress = None if args.quiet else progress_printer(f"collect {env}")
-        arrays = collect_dataset(cell, args.samples, seed=args.seed, spread=args.spread, images_dir=args.images,
-                                 progress=progress)
+        arrays = collect_dataset(
+            cell, args.samples, seed=args.seed, spread=args.spread, images_dir=args.images, progress=progress
+        )
     save_npz(args.out, **arrays)
     obs = np.isfinite(arrays["pixels"]).all(-1)
     vis = np.isfinite(arrays["true_pixels"]).all(-1)
     summary = {
-        "out": args.out, "env": env, "samples": int(obs.shape[0]), "cameras": int(obs.shape[1]),
-        "features": int(obs.shape[2]), "joints": int(arrays["joints"].shape[1]),
+        "out": args.out,
+        "env": env,
+        "samples": int(obs.shape[0]),
+        "cameras": int(obs.shape[1]),
+        "features": int(obs.shape[2]),
+        "joints": int(arrays["joints"].shape[1]),
         "observed_fraction": float(obs.mean()),
         "detection_rate_in_view": float((obs & vis).sum() / max(vis.sum(), 1)),
         "redrawn": int(arrays["redrawn"]),
@@ -105,6 +124,8 @@ def run(args) -> int:
     if args.json:
         emit_json(summary)
     else:
-        print(f"wrote {args.out}: {summary['samples']} samples, {summary['cameras']} cameras, {summary['features']} "
-              f"features, {summary['observed_fraction']:.0%} observed")
+        print(
+            f"wrote {args.out}: {summary['samples']} samples, {summary['cameras']} cameras, {summary['features']} "
+            f"features, {summary['observed_fraction']:.0%} observed"
+        )
     return 0

@@ -33,17 +33,36 @@ def register(sub) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--robust", default="huber", choices=["l2", "huber", "cauchy"])
     p.add_argument("--robust-scale", type=float, default=3.0, help="pixels")
-    p.add_argument("--marker-prior", type=float, default=400.0,
-                   help="weight of the prior that each 4 features are a square marker's corners (0: off)")
-    p.add_argument("--intrinsics-prior", type=float, nargs=2, default=[0.03, 0.02], metavar=("FOCAL", "CENTRE"),
-                   help="relative sigmas of the prior on the nominal focal lengths / principal point (0 0: off)")
+    p.add_argument(
+        "--marker-prior",
+        type=float,
+        default=400.0,
+        help="weight of the prior that each 4 features are a square marker's corners (0: off)",
+    )
+    p.add_argument(
+        "--intrinsics-prior",
+        type=float,
+        nargs=2,
+        default=[0.03, 0.02],
+        metavar=("FOCAL", "CENTRE"),
+        help="relative sigmas of the prior on the nominal focal lengths / principal point (0 0: off)",
+    )
     p.add_argument("--joints-out", help="write the joints used/inferred for the training samples")
-    p.add_argument("--action-noise", type=float, default=None, metavar="RAD",
-                   help="learning from actions: the controller's execution error per joint and action (default 0.002)")
-    p.add_argument("--structure", choices=["auto", "snap", "free"], default="auto",
-                   help="snap: hold the DH twists at multiples of 90 deg and small link lengths at 0 where a "
-                        "likelihood-ratio test accepts it; free: never; auto (default): snap when learning from "
-                        "actions, free with joints")
+    p.add_argument(
+        "--action-noise",
+        type=float,
+        default=None,
+        metavar="RAD",
+        help="learning from actions: the controller's execution error per joint and action (default 0.002)",
+    )
+    p.add_argument(
+        "--structure",
+        choices=["auto", "snap", "free"],
+        default="auto",
+        help="snap: hold the DH twists at multiples of 90 deg and small link lengths at 0 where a "
+        "likelihood-ratio test accepts it; free: never; auto (default): snap when learning from "
+        "actions, free with joints",
+    )
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_learn)
 
@@ -61,9 +80,9 @@ def register(sub) -> None:
 
 
 def cmd_synth(a) -> int:
-    from durablevs.sim.synthetic import make_cell
-    from durablevs.io.model_file import save_model
     from durablevs.cli.common import emit_json
+    from durablevs.io.model_file import save_model
+    from durablevs.sim.synthetic import make_cell
 
     for flag, v in (("--samples", a.samples), ("--markers", a.markers), ("--test-samples", a.test_samples)):
         if v < 1:
@@ -77,8 +96,15 @@ def cmd_synth(a) -> int:
     s = a.seed if a.sample_seed is None else a.sample_seed
     ds = cell.dataset(a.samples, s, a.noise)
     ds.save(a.out)
-    info = {"out": a.out, "robot": cell.robot.name, "n": cell.n, "m": cell.m, "c": cell.c, "samples": a.samples,
-            "observed_fraction": float(ds.observed.mean())}
+    info = {
+        "out": a.out,
+        "robot": cell.robot.name,
+        "n": cell.n,
+        "m": cell.m,
+        "c": cell.c,
+        "samples": a.samples,
+        "observed_fraction": float(ds.observed.mean()),
+    }
     if a.test_out:
         te = cell.dataset(a.test_samples, 1_000_003 + s, a.noise)
         te.save(a.test_out)
@@ -89,16 +115,18 @@ def cmd_synth(a) -> int:
     if a.json:
         emit_json(info)
     else:
-        print(f"wrote {a.out}: {cell.robot.name}, n={cell.n} joints, m={cell.m} features, c={cell.c} cameras, "
-              f"{a.samples} samples, {100 * info['observed_fraction']:.0f}% of features observed")
+        print(
+            f"wrote {a.out}: {cell.robot.name}, n={cell.n} joints, m={cell.m} features, c={cell.c} cameras, "
+            f"{a.samples} samples, {100 * info['observed_fraction']:.0f}% of features observed"
+        )
     return 0
 
 
 def cmd_learn(a) -> int:
     from durablevs.cli.common import emit_json
     from durablevs.io.dataset import load_dataset, save_npz
-    from durablevs.learning.learn import learn
     from durablevs.io.model_file import save_model
+    from durablevs.learning.learn import learn
 
     check_out_dir(a.out)
     if a.joints_out:
@@ -118,8 +146,12 @@ def cmd_learn(a) -> int:
         if ds.joints is not None and a.action_noise is not None:
             raise DVSError(f"--action-noise applies to learning from actions; {a.train} has 'joints'")
         if ds.joints is not None:
-            kw.update({"marker_prior": a.marker_prior or None,
-                       "intrinsics_prior": tuple(a.intrinsics_prior) if a.intrinsics_prior[0] > 0 else None})
+            kw.update(
+                {
+                    "marker_prior": a.marker_prior or None,
+                    "intrinsics_prior": tuple(a.intrinsics_prior) if a.intrinsics_prior[0] > 0 else None,
+                }
+            )
         elif a.action_noise is not None:
             kw["action_noise"] = a.action_noise  # checked by learn_from_actions
         res = learn(ds, method=method, seed=a.seed, log=log.info, robust=a.robust, robust_scale=a.robust_scale, **kw)
@@ -127,15 +159,25 @@ def cmd_learn(a) -> int:
         joints = getattr(res, "joints", None)
         if a.joints_out:
             save_npz(a.joints_out, joints=ds.joints if joints is None else joints)
-        out = {"out": a.out, "method": method, "seconds": res.seconds, "train_error": res.train_error,
-               "noise_sigma_px": res.model.meta.get("noise_sigma_px"),
-               "stages": res.stages, "n": res.model.n, "m": res.model.m, "c": res.model.c}
+        out = {
+            "out": a.out,
+            "method": method,
+            "seconds": res.seconds,
+            "train_error": res.train_error,
+            "noise_sigma_px": res.model.meta.get("noise_sigma_px"),
+            "stages": res.stages,
+            "n": res.model.n,
+            "m": res.model.m,
+            "c": res.model.c,
+        }
     if a.json:
         emit_json(out)
     else:
         te = out.get("train_error", {})
-        print(f"wrote {a.out}: final residual (train) mean {te.get('mean', float('nan')):.3f} px, "
-              f"median {te.get('median', float('nan')):.3f} px, p95 {te.get('p95', float('nan')):.3f} px")
+        print(
+            f"wrote {a.out}: final residual (train) mean {te.get('mean', float('nan')):.3f} px, "
+            f"median {te.get('median', float('nan')):.3f} px, p95 {te.get('p95', float('nan')):.3f} px"
+        )
     return 0
 
 
@@ -145,8 +187,9 @@ def _check_model_data(model, ds, path):
     if ds.joints.shape[1] != model.n:
         raise DVSError(f"{path}: key 'joints' must have shape (T, {model.n}) for this model, found {ds.joints.shape}")
     if ds.pixels is not None and ds.pixels.shape[1:3] != (model.c, model.m):
-        raise DVSError(f"{path}: key 'pixels' must have shape (T, {model.c}, {model.m}, 2) for this model, "
-                       f"found {ds.pixels.shape}")
+        raise DVSError(
+            f"{path}: key 'pixels' must have shape (T, {model.c}, {model.m}, 2) for this model, found {ds.pixels.shape}"
+        )
 
 
 def cmd_predict(a) -> int:
@@ -166,8 +209,8 @@ def cmd_predict(a) -> int:
 def cmd_eval(a) -> int:
     from durablevs.cli.common import emit_json
     from durablevs.io.dataset import load_dataset
-    from durablevs.learning.learn import error_stats
     from durablevs.io.model_file import load_model
+    from durablevs.learning.learn import error_stats
 
     model = load_model(a.model)
     ds = load_dataset(a.data)
@@ -176,6 +219,9 @@ def cmd_eval(a) -> int:
     if a.json:
         emit_json(st)
     else:
-        print(f"pixel error over {st['count']} observed features: mean {st['mean']:.3f}, median {st['median']:.3f}, "
-              f"p95 {st['p95']:.3f} px" + (f" ({st['behind_camera']} predicted behind a camera)" if st["behind_camera"] else ""))
+        print(
+            f"pixel error over {st['count']} observed features: mean {st['mean']:.3f}, median {st['median']:.3f}, "
+            f"p95 {st['p95']:.3f} px"
+            + (f" ({st['behind_camera']} predicted behind a camera)" if st["behind_camera"] else "")
+        )
     return 0

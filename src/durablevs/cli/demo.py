@@ -54,8 +54,12 @@ def _have_pybullet() -> bool:
 def cmd_demo(a) -> int:
     from durablevs.cli.common import emit_json
 
-    for flag, v, lo in (("--samples", a.samples, 10), ("--test-samples", a.test_samples, 1), ("--targets", a.targets, 0),
-                        ("--cameras", a.cameras, 2)):
+    for flag, v, lo in (
+        ("--samples", a.samples, 10),
+        ("--test-samples", a.test_samples, 1),
+        ("--targets", a.targets, 0),
+        ("--cameras", a.cameras, 2),
+    ):
         if v < lo:
             raise DVSError(f"{flag} must be >= {lo}, found {v}")
     try:
@@ -76,19 +80,21 @@ def cmd_demo(a) -> int:
         emit_json(summary)
     else:
         t = summary["test_error"]
-        print(f"test error: learned {t['learned_mean']:.3f} px, true geometry {t['true_geometry_mean']:.3f} px; "
-              f"servo: {summary['servo']['converged']}/{summary['servo']['targets']} targets reached, "
-              f"median final error {summary['servo']['median_final_px']:.3f} px; figures in {summary['out']}")
+        print(
+            f"test error: learned {t['learned_mean']:.3f} px, true geometry {t['true_geometry_mean']:.3f} px; "
+            f"servo: {summary['servo']['converged']}/{summary['servo']['targets']} targets reached, "
+            f"median final error {summary['servo']['median_final_px']:.3f} px; figures in {summary['out']}"
+        )
     return 0
 
 
 def _run(a, log, use_pb: bool) -> dict:
     import numpy as np
 
-    from durablevs.io.dataset import Dataset, save_npz
-    from durablevs.learning.learn import error_stats, learn
-    from durablevs.io.model_file import save_model
     from durablevs.control.servo import DVSInference, ServoConfig, servo
+    from durablevs.io.dataset import Dataset, save_npz
+    from durablevs.io.model_file import save_model
+    from durablevs.learning.learn import error_stats, learn
 
     files = []
     if use_pb:
@@ -131,8 +137,13 @@ def _run(a, log, use_pb: bool) -> dict:
         home = sc.robot.home
         cell = SyntheticRobotCell(sc, q0=home, noise=0.4, seed=a.seed)
         true_corners, true_T_ee = None, None
-    save_npz(os.path.join(a.out, "train.npz"), joints=train.joints, pixels=train.pixels, image_size=train.image_size,
-             intrinsics=train.intrinsics)
+    save_npz(
+        os.path.join(a.out, "train.npz"),
+        joints=train.joints,
+        pixels=train.pixels,
+        image_size=train.image_size,
+        intrinsics=train.intrinsics,
+    )
     files.append("train.npz")
     log(f"learning from {train.T} samples ({100 * train.observed.mean():.0f}% of the features observed)")
     res = learn(train, log=lambda s: log("  " + s))
@@ -162,16 +173,28 @@ def _run(a, log, use_pb: bool) -> dict:
         cell.command_joints(home)
         r = servo(cell, target, DVSInference(model, limits=limits), ServoConfig(tol_px=0.1, max_steps=20))
         results.append(r)
-        log(f"servo to target {k + 1}/{a.targets}: {r.errors[0]:.1f} px -> {r.final_error:.3f} px in {r.steps} steps ({r.reason})")
+        log(
+            f"servo to target {k + 1}/{a.targets}: {r.errors[0]:.1f} px -> {r.final_error:.3f} px in {r.steps} steps "
+            f"({r.reason})"
+        )
     files += _figures(a.out, model, res, pred, test_px, test_true, results, true_corners, true_T_ee)
     finals = np.array([r.final_error for r in results]) if results else np.array([np.nan])
     return {
-        "env": a.env if use_pb else f"synth-{a.env}", "rendered": use_pb,
+        "env": a.env if use_pb else f"synth-{a.env}",
+        "rendered": use_pb,
         "learn_seconds": res.seconds,
-        "test_error": {"learned_mean": ours["mean"], "learned_median": ours["median"], "learned_p95": ours["p95"],
-                       "true_geometry_mean": floor["mean"]},
-        "servo": {"targets": len(results), "converged": int(sum(r.final_error <= 0.5 for r in results)),
-                  "median_final_px": float(np.nanmedian(finals)), "steps": [r.steps for r in results]},
+        "test_error": {
+            "learned_mean": ours["mean"],
+            "learned_median": ours["median"],
+            "learned_p95": ours["p95"],
+            "true_geometry_mean": floor["mean"],
+        },
+        "servo": {
+            "targets": len(results),
+            "converged": int(sum(r.final_error <= 0.5 for r in results)),
+            "median_final_px": float(np.nanmedian(finals)),
+            "steps": [r.steps for r in results],
+        },
         "files": files,
     }
 
@@ -196,7 +219,7 @@ def _figures(out, model, res, pred, test_px, test_true, results, true_corners, t
     ax = fig.add_subplot(111, projection="3d")
     P = model.features.p_ee.detach().numpy()
     for k in range(P.shape[0] // 4):
-        sq = P[4 * k: 4 * k + 4]
+        sq = P[4 * k : 4 * k + 4]
         loop = np.vstack([sq, sq[:1]])
         ax.plot(loop[:, 0], loop[:, 1], loop[:, 2], "-", color=f"C{k}", label=f"marker {k}")
         ax.scatter(sq[:, 0], sq[:, 1], sq[:, 2], color=f"C{k}", s=12)
@@ -217,8 +240,12 @@ def _figures(out, model, res, pred, test_px, test_true, results, true_corners, t
     fig, ax = plt.subplots(figsize=(6, 4))
     hi = float(np.nanpercentile(np.concatenate([e_ours, e_true]), 99.5)) if e_ours.size else 1.0
     bins = np.linspace(0, hi, 40)
-    ax.hist(e_true[np.isfinite(e_true)], bins=bins, alpha=0.6, label=f"true geometry (mean {np.nanmean(e_true):.3f} px)")
-    ax.hist(e_ours[np.isfinite(e_ours)], bins=bins, alpha=0.6, label=f"learned model (mean {np.nanmean(e_ours):.3f} px)")
+    ax.hist(
+        e_true[np.isfinite(e_true)], bins=bins, alpha=0.6, label=f"true geometry (mean {np.nanmean(e_true):.3f} px)"
+    )
+    ax.hist(
+        e_ours[np.isfinite(e_ours)], bins=bins, alpha=0.6, label=f"learned model (mean {np.nanmean(e_ours):.3f} px)"
+    )
     ax.set_xlabel("pixel error on held-out samples (px)")
     ax.set_ylabel("features")
     ax.set_title("test error: learned model vs the true geometry")

@@ -46,8 +46,8 @@ def _emit(a, obj: dict, md: str) -> None:
 def _write(out: str | None, name: str, obj: dict, md: str) -> None:
     if out is None:
         return
-    from durablevs.io.model_file import write_json_atomic
     from durablevs.experiments.common import jsonable
+    from durablevs.io.model_file import write_json_atomic
 
     write_json_atomic(os.path.join(out, f"{name}.json"), jsonable(obj))
     with open(os.path.join(out, f"{name}.md"), "w") as f:
@@ -67,10 +67,13 @@ def _positive(flag: str, v) -> None:
 
 
 def register(sub) -> None:
-    p = sub.add_parser("bench", help="the speed table (paper Table II): every query and its reference, timed",
-                       description="Time each Table II query one at a time (median after warm-up) on a 6-DoF robot "
-                                   "with 12 features in 2 cameras, and the reference implementations (autograd, "
-                                   "L-BFGS) in the same run.")
+    p = sub.add_parser(
+        "bench",
+        help="the speed table (paper Table II): every query and its reference, timed",
+        description="Time each Table II query one at a time (median after warm-up) on a 6-DoF robot "
+        "with 12 features in 2 cameras, and the reference implementations (autograd, "
+        "L-BFGS) in the same run.",
+    )
     _bench_args(p)
     p.set_defaults(func=cmd_bench)
 
@@ -79,11 +82,15 @@ def register(sub) -> None:
     rs.required = True
 
     q = rs.add_parser("table1", help="data efficiency: test error vs training samples, DVS vs ablations vs NNs")
-    q.add_argument("--quick", action="store_true", help=f"{QUICK['table1']['cells']} cell, sizes {QUICK['table1']['sizes']}")
+    q.add_argument(
+        "--quick", action="store_true", help=f"{QUICK['table1']['cells']} cell, sizes {QUICK['table1']['sizes']}"
+    )
     q.add_argument("--sim", action="store_true", help="also the PyBullet cells (rendered images + ArUco detection)")
     q.add_argument("--cells", type=int, help=f"cells (seeds) per environment (default {FULL['table1']['cells']})")
     q.add_argument("--sizes", type=int, nargs="+", help="training sizes (default 50 75 100)")
-    q.add_argument("--envs", nargs="+", help="environments (default the synthetic UR5 and xArm6, + PyBullet with --sim)")
+    q.add_argument(
+        "--envs", nargs="+", help="environments (default the synthetic UR5 and xArm6, + PyBullet with --sim)"
+    )
     q.add_argument("--methods", help="comma-separated subset of nn1,nn2,nn3,nn4,nofull,onlyfull,dvs,true")
     q.add_argument("--json", action="store_true")
     q.add_argument("--out", help="folder for table1.json, table1.md and the figure")
@@ -104,9 +111,12 @@ def register(sub) -> None:
     q.add_argument("--quick", action="store_true", help="the quick variant of every part (minutes)")
     q.add_argument("--sim", action="store_true", help="include the PyBullet cells in Table I")
     q.add_argument("--out", default="docs", help="folder of results.md (figures in OUT/figures; default docs)")
-    q.add_argument("--parts", default=None,
-                   help="comma-separated parts to (re)run (default: table1,table2,learning,online,servo; with --quick "
-                        "all but learning); the others are read back from OUT/results.json when there")
+    q.add_argument(
+        "--parts",
+        default=None,
+        help="comma-separated parts to (re)run (default: table1,table2,learning,online,servo; with --quick "
+        "all but learning); the others are read back from OUT/results.json when there",
+    )
     q.add_argument("--json", action="store_true")
     q.set_defaults(func=cmd_results)
 
@@ -138,8 +148,14 @@ def cmd_bench(a) -> int:
     bad = [s for s in skip if s not in TABLE2 and s not in ("learn", "infer")]
     if bad:
         raise DVSError(f"--skip: unknown row(s) {bad}; expected some of {', '.join(TABLE2)}, learn, infer")
-    b = bench(cfg["repeats"], learn_repeats=cfg["learn_repeats"], lbfgs_learn_repeats=cfg["lbfgs_learn_repeats"],
-              seed=a.seed, skip=skip, log=log.info)
+    b = bench(
+        cfg["repeats"],
+        learn_repeats=cfg["learn_repeats"],
+        lbfgs_learn_repeats=cfg["lbfgs_learn_repeats"],
+        seed=a.seed,
+        skip=skip,
+        log=log.info,
+    )
     md = bench_markdown(b)
     _write(out, "bench", b, md)
     _emit(a, b, md)
@@ -147,8 +163,14 @@ def cmd_bench(a) -> int:
 
 
 def cmd_table1(a) -> int:
-    from durablevs.experiments.table1 import (METHODS_T1, checks_markdown, plot_table1, pybullet_available, table1,
-                                         table1_markdown)
+    from durablevs.experiments.table1 import (
+        METHODS_T1,
+        checks_markdown,
+        plot_table1,
+        pybullet_available,
+        table1,
+        table1_markdown,
+    )
 
     _one_thread()
     out = prepare_out_dir(a.out)
@@ -164,7 +186,9 @@ def cmd_table1(a) -> int:
     envs = a.envs or ["ur5-synthetic", "xarm6-synthetic"]
     if a.sim and not a.envs:
         if not pybullet_available():
-            raise DVSError("--sim needs PyBullet (pip install durablevs[sim]) and durablevs.sim.pybullet_cell.collect_dataset")
+            raise DVSError(
+                "--sim needs PyBullet (pip install durablevs[sim]) and durablevs.sim.pybullet_cell.collect_dataset"
+            )
         envs += ["ur5-pybullet", "xarm6-pybullet"]
     methods = METHODS_T1 if not a.methods else tuple(m.strip().lower() for m in a.methods.split(",") if m.strip())
     t = table1(envs, cfg["sizes"], cfg["cells"], methods)
@@ -177,7 +201,7 @@ def cmd_table1(a) -> int:
 
 
 def cmd_learning(a) -> int:
-    from durablevs.experiments.report import learning, learning_markdown
+    from durablevs.experiments.learning_eval import learning, learning_markdown
 
     _one_thread()
     out = prepare_out_dir(a.out)

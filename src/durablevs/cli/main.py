@@ -29,10 +29,18 @@ COMMAND_MODULES = [  # in the order of the top-level help
     "durablevs.cli.markers",  # markers
 ]
 COMMANDS = {  # command -> the module that registers it (a command missing here still works: all are loaded)
-    "synth": "durablevs.cli.core", "learn": "durablevs.cli.core", "predict": "durablevs.cli.core",
-    "eval": "durablevs.cli.core", "collect": "durablevs.cli.collect", "infer": "durablevs.cli.servo",
-    "servo-eval": "durablevs.cli.servo", "update": "durablevs.cli.online", "online-eval": "durablevs.cli.online",
-    "bench": "durablevs.cli.experiments", "reproduce": "durablevs.cli.experiments", "demo": "durablevs.cli.demo",
+    "synth": "durablevs.cli.core",
+    "learn": "durablevs.cli.core",
+    "predict": "durablevs.cli.core",
+    "eval": "durablevs.cli.core",
+    "collect": "durablevs.cli.collect",
+    "infer": "durablevs.cli.servo",
+    "servo-eval": "durablevs.cli.servo",
+    "update": "durablevs.cli.online",
+    "online-eval": "durablevs.cli.online",
+    "bench": "durablevs.cli.experiments",
+    "reproduce": "durablevs.cli.experiments",
+    "demo": "durablevs.cli.demo",
     "markers": "durablevs.cli.markers",
 }
 

@@ -16,15 +16,19 @@ from durablevs.core.errors import DVSError
 
 
 def register(sub) -> None:
-    p = sub.add_parser("markers", help="printable ArUco markers at true size (PDF or PNG)",
-                       description=__doc__.split("\n\n")[0])
+    p = sub.add_parser(
+        "markers", help="printable ArUco markers at true size (PDF or PNG)", description=__doc__.split("\n\n")[0]
+    )
     p.add_argument("--ids", required=True, help="marker ids: 0-3, or 0,2,5-7")
-    p.add_argument("--size", type=float, required=True, metavar="METRES",
-                   help="side of the black square in metres (e.g. 0.04)")
+    p.add_argument(
+        "--size", type=float, required=True, metavar="METRES", help="side of the black square in metres (e.g. 0.04)"
+    )
     p.add_argument("--out", required=True, help="output file, .pdf (needs matplotlib) or .png")
     p.add_argument("--dpi", type=float, default=300, help="PNG resolution (default 300)")
     p.add_argument("--page", default="A4", help="A4 (default) or letter")
-    p.add_argument("--dictionary", default="DICT_4X4_50", help="ArUco dictionary (default DICT_4X4_50, as the cells use)")
+    p.add_argument(
+        "--dictionary", default="DICT_4X4_50", help="ArUco dictionary (default DICT_4X4_50, as the cells use)"
+    )
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_markers, uses_torch=False)
 
@@ -41,9 +45,20 @@ def cmd_markers(a) -> int:
     files = save_marker_sheet(a.out, ids, a.size, dpi=a.dpi, page=a.page, dictionary=a.dictionary)
     pages = sheet_layout(len(ids), a.size, a.page)[-1][0] + 1
     if a.json:
-        emit_json({"out": files, "ids": ids, "size_m": a.size, "pages": pages, "page": a.page,
-                   "dictionary": a.dictionary, "dpi": a.dpi if a.out.lower().endswith(".png") else None})
+        emit_json(
+            {
+                "out": files,
+                "ids": ids,
+                "size_m": a.size,
+                "pages": pages,
+                "page": a.page,
+                "dictionary": a.dictionary,
+                "dpi": a.dpi if a.out.lower().endswith(".png") else None,
+            }
+        )
     else:
-        print(f"wrote {', '.join(files)}: {len(ids)} markers ({a.dictionary}), black square {a.size * 1000:.1f} mm, "
-              f"{pages} {a.page} page{'s' if pages > 1 else ''}; print at 100 % and measure one")
+        print(
+            f"wrote {', '.join(files)}: {len(ids)} markers ({a.dictionary}), black square {a.size * 1000:.1f} mm, "
+            f"{pages} {a.page} page{'s' if pages > 1 else ''}; print at 100 % and measure one"
+        )
     return 0

@@ -29,26 +29,44 @@ METHODS = ("dvs", "dvs-gradient", "ibvs")
 
 
 def register(sub) -> None:
-    p = sub.add_parser("infer", help="joints whose predicted pixels match target pixels",
-                       description="Infer joints from target pixels with a learned model (NaN = don't care).")
+    p = sub.add_parser(
+        "infer",
+        help="joints whose predicted pixels match target pixels",
+        description="Infer joints from target pixels with a learned model (NaN = don't care).",
+    )
     p.add_argument("model", help="model file (.json) from dvs learn")
-    p.add_argument("targets", help=".npz with 'pixels' (T, c, m, 2); optional 'joints' (T, n) guesses, 'limits' (n, 2), "
-                                   "'actions' (T-1, n): a sequence, tracked (see --per-image)")
+    p.add_argument(
+        "targets",
+        help=".npz with 'pixels' (T, c, m, 2); optional 'joints' (T, n) guesses, 'limits' (n, 2), "
+        "'actions' (T-1, n): a sequence, tracked (see --per-image)",
+    )
     p.add_argument("--out", required=True, help="output .npz with 'joints' (T, n) and 'residual' (T,)")
     p.add_argument("--n-starts", type=int, default=16, help="random starts per target without guesses (default 16)")
     p.add_argument("--seed", type=int, default=0, help="seed of the random starts")
-    p.add_argument("--per-image", action="store_true",
-                   help="with 'actions' in TARGETS: solve every image alone instead of tracking the sequence")
-    p.add_argument("--action-noise", type=float, default=0.002, metavar="RAD",
-                   help="tracking: the controller's execution error per joint and action (default 0.002)")
+    p.add_argument(
+        "--per-image",
+        action="store_true",
+        help="with 'actions' in TARGETS: solve every image alone instead of tracking the sequence",
+    )
+    p.add_argument(
+        "--action-noise",
+        type=float,
+        default=0.002,
+        metavar="RAD",
+        help="tracking: the controller's execution error per joint and action (default 0.002)",
+    )
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_infer)
 
-    p = sub.add_parser("servo-eval", help="closed-loop servoing to random targets: ours and the calibrated baseline",
-                       description="Servo to K random reachable targets from home with every method; report "
-                                   "final pixel error, convergence and steps, and plot error vs step.")
-    p.add_argument("--env", required=True,
-                   help=f"{', '.join(SYNTH_ENVS)} (synthetic) or {', '.join(PYBULLET_ENVS)} (PyBullet)")
+    p = sub.add_parser(
+        "servo-eval",
+        help="closed-loop servoing to random targets: ours and the calibrated baseline",
+        description="Servo to K random reachable targets from home with every method; report "
+        "final pixel error, convergence and steps, and plot error vs step.",
+    )
+    p.add_argument(
+        "--env", required=True, help=f"{', '.join(SYNTH_ENVS)} (synthetic) or {', '.join(PYBULLET_ENVS)} (PyBullet)"
+    )
     p.add_argument("--targets", type=int, default=50, help="number of random targets K (default 50)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--samples", type=int, default=50, help="training samples (default 50)")
@@ -58,8 +76,12 @@ def register(sub) -> None:
     p.add_argument("--tol", type=float, default=0.05, help="stop when the mean pixel error is below (px, default 0.05)")
     p.add_argument("--max-steps", type=int, default=40)
     p.add_argument("--patience", type=int, default=6, help="stop after this many observations without progress")
-    p.add_argument("--converged-px", type=float, default=0.5,
-                   help="a run counts as converged when its final error is at most this (px, default 0.5)")
+    p.add_argument(
+        "--converged-px",
+        type=float,
+        default=0.5,
+        help="a run counts as converged when its final error is at most this (px, default 0.5)",
+    )
     p.add_argument("--max-joint-step", type=float, default=0.25, help="radians per command (default 0.25)")
     p.add_argument("--calib-focal", type=float, default=0.01, help="baseline: relative focal length error (0.01)")
     p.add_argument("--calib-trans", type=float, default=0.005, help="baseline: camera position error, metres (0.005)")
@@ -79,8 +101,8 @@ def cmd_infer(a) -> int:
     import numpy as np
 
     from durablevs.cli.common import emit_json
-    from durablevs.io.dataset import load_dataset, save_npz
     from durablevs.inference.infer import joints_from_image
+    from durablevs.io.dataset import load_dataset, save_npz
     from durablevs.io.model_file import load_model
 
     check_out_dir(a.out)
@@ -88,15 +110,19 @@ def cmd_infer(a) -> int:
         raise DVSError(f"--n-starts must be >= 1, found {a.n_starts}")
     model = load_model(a.model)
     if not hasattr(model, "params"):
-        raise DVSError(f"{a.model}: inference needs a durablevs (structured) model; this one is kind "
-                       f"{type(model).__name__}")
+        raise DVSError(
+            f"{a.model}: inference needs a durablevs (structured) model; this one is kind {type(model).__name__}"
+        )
     ds = load_dataset(a.targets, require_pixels=True, require_joints=False)
     if ds.pixels.shape[1:3] != (model.c, model.m):
-        raise DVSError(f"{a.targets}: key 'pixels' must have shape (T, {model.c}, {model.m}, 2) for this model, "
-                       f"found {ds.pixels.shape}")
+        raise DVSError(
+            f"{a.targets}: key 'pixels' must have shape (T, {model.c}, {model.m}, 2) for this model, "
+            f"found {ds.pixels.shape}"
+        )
     if ds.joints is not None and ds.joints.shape[1] != model.n:
-        raise DVSError(f"{a.targets}: key 'joints' must have shape (T, {model.n}) for this model, "
-                       f"found {ds.joints.shape}")
+        raise DVSError(
+            f"{a.targets}: key 'joints' must have shape (T, {model.n}) for this model, found {ds.joints.shape}"
+        )
     limits = ds.extra.get("limits")
     if limits is not None and limits.shape != (model.n, 2):
         raise DVSError(f"{a.targets}: key 'limits' must have shape ({model.n}, 2), found {limits.shape}")
@@ -106,8 +132,10 @@ def cmd_infer(a) -> int:
         from durablevs.inference.tracking import track_joints
 
         if ds.actions.shape != (ds.pixels.shape[0] - 1, model.n):
-            raise DVSError(f"{a.targets}: key 'actions' must have shape (T-1, n) = ({ds.pixels.shape[0] - 1}, "
-                           f"{model.n}) for this model, found {ds.actions.shape}")
+            raise DVSError(
+                f"{a.targets}: key 'actions' must have shape (T-1, n) = ({ds.pixels.shape[0] - 1}, "
+                f"{model.n}) for this model, found {ds.actions.shape}"
+            )
         q0 = None if ds.joints is None else ds.joints[0]
         tr = track_joints(model, ds.pixels, ds.actions, q0, action_noise=a.action_noise, seed=a.seed)
         seen = np.isfinite(ds.pixels).all(-1).any((1, 2))
@@ -117,18 +145,27 @@ def cmd_infer(a) -> int:
     secs = time.perf_counter() - t0
     save_npz(a.out, joints=q, residual=res)
     fin = res[np.isfinite(res)]
-    summary = {"out": a.out, "targets": int(q.shape[0]), "warm_start": ds.joints is not None, "seconds": secs,
-               "mode": "tracked" if track else "per-image",
-               "residual_px": {"median": float(np.median(fin)) if fin.size else float("nan"),
-                               "p95": float(np.percentile(fin, 95)) if fin.size else float("nan"),
-                               "max": float(fin.max()) if fin.size else float("nan")},
-               "no_features": int((~np.isfinite(res)).sum())}
+    summary = {
+        "out": a.out,
+        "targets": int(q.shape[0]),
+        "warm_start": ds.joints is not None,
+        "seconds": secs,
+        "mode": "tracked" if track else "per-image",
+        "residual_px": {
+            "median": float(np.median(fin)) if fin.size else float("nan"),
+            "p95": float(np.percentile(fin, 95)) if fin.size else float("nan"),
+            "max": float(fin.max()) if fin.size else float("nan"),
+        },
+        "no_features": int((~np.isfinite(res)).sum()),
+    }
     if a.json:
         emit_json(summary)
     else:
         r = summary["residual_px"]
-        print(f"wrote {a.out}: {q.shape[0]} targets{' (tracked with the actions)' if track else ''}, residual median "
-              f"{r['median']:.3f} px, p95 {r['p95']:.3f} px ({secs * 1e3:.1f} ms)")
+        print(
+            f"wrote {a.out}: {q.shape[0]} targets{' (tracked with the actions)' if track else ''}, residual median "
+            f"{r['median']:.3f} px, p95 {r['p95']:.3f} px ({secs * 1e3:.1f} ms)"
+        )
     return 0
 
 
@@ -155,10 +192,20 @@ def cmd_servo_eval(a) -> int:
         raise DVSError("--patience must be >= 1 and --converged-px > 0")
     cfg = ServoConfig(tol_px=a.tol, max_steps=a.max_steps, max_joint_step=a.max_joint_step, patience=a.patience)
     quiet_progress(a.quiet)
-    result = servo_eval(a.env, a.targets, seed=a.seed, samples=a.samples, train_noise=a.train_noise,
-                        test_noise=a.test_noise, methods=parse_methods(a.methods), config=cfg,
-                        calib_error=(a.calib_focal, a.calib_trans, a.calib_rot), model_path=a.model,
-                        out_dir=a.out, converged_px=a.converged_px)
+    result = servo_eval(
+        a.env,
+        a.targets,
+        seed=a.seed,
+        samples=a.samples,
+        train_noise=a.train_noise,
+        test_noise=a.test_noise,
+        methods=parse_methods(a.methods),
+        config=cfg,
+        calib_error=(a.calib_focal, a.calib_trans, a.calib_rot),
+        model_path=a.model,
+        out_dir=a.out,
+        converged_px=a.converged_px,
+    )
     if a.json:
         emit_json(result)
     else:

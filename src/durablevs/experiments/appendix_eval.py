@@ -3,8 +3,8 @@
 ``python -m durablevs.experiments.appendix_eval [--quick] [--cells 20] [--only sfm deltas redundancy] [--noise PX]
 [--json] [--out FILE] [--plot PNG]``; ``--replot FILE... --plot PNG`` redraws the figure from earlier ``--out`` files.
 
-Three experiments (pixel noise 0.4 px everywhere unless ``--noise``; test error = mean pixel error on 100 held-out random
-samples of the same cell; floor = the true model's error on them):
+Three experiments (pixel noise 0.4 px everywhere unless ``--noise``; test error = mean pixel error on 100 held-out
+random samples of the same cell; floor = the true model's error on them):
 
 * ``sfm``: one camera, 50 training samples (``cell.dataset``), learning started by single-camera structure
   from motion (``durablevs.learning.sfm``). Target: test error <= 1.1 x floor.
@@ -78,8 +78,11 @@ def joint_errors(q_hat: np.ndarray, q_true: np.ndarray) -> dict:
     max / RMS after removing the mean difference}."""
     err = q_hat - q_true
     e = err - err.mean(0)
-    return {"joint_err_minimax": float(((err.max(0) - err.min(0)) / 2).max()),
-            "joint_err_max": float(np.abs(e).max()), "joint_err_rms": float(np.sqrt((e ** 2).mean()))}
+    return {
+        "joint_err_minimax": float(((err.max(0) - err.min(0)) / 2).max()),
+        "joint_err_max": float(np.abs(e).max()),
+        "joint_err_rms": float(np.sqrt((e**2).mean())),
+    }
 
 
 def oracle_joint_error(cell, tr, noise: float = NOISE, action_noise: float = 0.002) -> dict:
@@ -88,13 +91,29 @@ def oracle_joint_error(cell, tr, noise: float = NOISE, action_noise: float = 0.0
     qt = tr.extra["true_joints"]
     ds = Dataset(qt, tr.pixels, tr.image_size, tr.intrinsics)
     q0 = integrate_actions(tr.actions, qt[0])
-    _, _, q = stage_d(q0, tr.actions, ds, cell.true_model().params(), action_weight(noise, action_noise),
-                      RobustKernel("huber", 3.0), 50, None, free_model=False)
+    _, _, q = stage_d(
+        q0,
+        tr.actions,
+        ds,
+        cell.true_model().params(),
+        action_weight(noise, action_noise),
+        RobustKernel("huber", 3.0),
+        50,
+        None,
+        free_model=False,
+    )
     return joint_errors(q, qt)
 
 
-def run_deltas_cell(robot: str, seed: int, samples: int = 100, cameras: int = 2, action_noise: float = 0.002,
-                    oracle: bool = True, noise: float = NOISE) -> dict:
+def run_deltas_cell(
+    robot: str,
+    seed: int,
+    samples: int = 100,
+    cameras: int = 2,
+    action_noise: float = 0.002,
+    oracle: bool = True,
+    noise: float = NOISE,
+) -> dict:
     cell = make_cell(robot, cameras, seed)
     tr = walk_dataset(cell, samples, 3000 + seed, noise, action_noise)
     te = cell.dataset(100, 2000 + seed, noise)
@@ -106,18 +125,27 @@ def run_deltas_cell(robot: str, seed: int, samples: int = 100, cameras: int = 2,
         res = learn(tr, seed=seed)
         secs = time.perf_counter() - t
         c = (res.joints - qt).mean(0)
-        row.update({
-            **joint_errors(res.joints, qt),
-            "ratio": error_stats(res.model.predict_np(te.joints + c), te.pixels)["mean"] / fl,
-            "ratio_j0": error_stats(res.model.predict_np(te.joints - qt[0]), te.pixels)["mean"] / fl,
-            "seconds": secs,
-            "structure_held": int(res.model.meta.get("kinematic_structure", {}).get("held", 0)),
-        })
+        row.update(
+            {
+                **joint_errors(res.joints, qt),
+                "ratio": error_stats(res.model.predict_np(te.joints + c), te.pixels)["mean"] / fl,
+                "ratio_j0": error_stats(res.model.predict_np(te.joints - qt[0]), te.pixels)["mean"] / fl,
+                "seconds": secs,
+                "structure_held": int(res.model.meta.get("kinematic_structure", {}).get("held", 0)),
+            }
+        )
     except Exception as ex:
         log.warning(f"  deltas {robot}/{seed}: {ex}")
-        row.update({"joint_err_max": float("inf"), "joint_err_rms": float("inf"), "joint_err_minimax": float("inf"),
-                    "ratio": float("inf"),
-                    "ratio_j0": float("inf"), "seconds": time.perf_counter() - t})
+        row.update(
+            {
+                "joint_err_max": float("inf"),
+                "joint_err_rms": float("inf"),
+                "joint_err_minimax": float("inf"),
+                "ratio": float("inf"),
+                "ratio_j0": float("inf"),
+                "seconds": time.perf_counter() - t,
+            }
+        )
     if oracle:
         row.update({f"oracle_{k}": v for k, v in oracle_joint_error(cell, tr, noise, action_noise).items()})
     return row
@@ -136,8 +164,14 @@ def run_redundancy_cell(robot: str, seed: int, samples: int = 200, step: float =
     B, _ = image_branches(model, tr.pixels[0], 32, seed, pixel_noise=NOISE)
     d = np.abs(_wrap(B - qt[0])).max(1)
     i_true = int(np.argmin(d))
-    row = {"robot": robot, "seed": seed, "samples": samples, "step": step, "branches_first_image": int(len(B)),
-           "true_branch_found": bool(d[i_true] < 0.05)}
+    row = {
+        "robot": robot,
+        "seed": seed,
+        "samples": samples,
+        "step": step,
+        "branches_first_image": int(len(B)),
+        "true_branch_found": bool(d[i_true] < 0.05),
+    }
     res = track_joints(model, tr.pixels, tr.actions, None, pixel_noise=NOISE, seed=seed)
     row["tracked_correct"] = float((np.abs(res.joints - qt).max(1) < 0.05).mean())
     row["track_seconds"] = time.perf_counter() - t
@@ -169,10 +203,15 @@ def run_redundancy_learned(robot: str, seed: int, samples: int = 200, step: floa
     q = te.extra["true_joints"] + c
     t = time.perf_counter()
     tr_ = track_joints(res.model, te.pixels, te.actions, None, seed=seed)
-    return {"robot": robot, "seed": seed, "samples": samples, "model": "learned from actions",
-            "branches_first_image": int(tr_.branches_at_start),
-            "tracked_correct": float((np.abs(tr_.joints - q).max(1) < 0.05).mean()),
-            "track_seconds": time.perf_counter() - t}
+    return {
+        "robot": robot,
+        "seed": seed,
+        "samples": samples,
+        "model": "learned from actions",
+        "branches_first_image": int(tr_.branches_at_start),
+        "tracked_correct": float((np.abs(tr_.joints - q).max(1) < 0.05).mean()),
+        "track_seconds": time.perf_counter() - t,
+    }
 
 
 ROBOT_STYLE = {"ur5": ("#3182bd", "o"), "xarm6": ("#31a354", "s"), "iiwa7": ("#e6550d", "^")}
@@ -181,8 +220,7 @@ ROBOT_STYLE = {"ur5": ("#3182bd", "o"), "xarm6": ("#31a354", "s"), "iiwa7": ("#e
 def _run_label(config: dict, fallback: str) -> str:
     if not config:
         return fallback
-    return (f"{config['delta_cameras']} camera(s), {config['delta_samples']} samples, "
-            f"{config['noise']} px")
+    return f"{config['delta_cameras']} camera(s), {config['delta_samples']} samples, {config['noise']} px"
 
 
 def plot_deltas(runs: list, path: str) -> None:
@@ -220,20 +258,31 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true", help="3 cells per robot, a 100-sample track")
     ap.add_argument("--cells", type=int, default=None, help="cells per robot (default 20; --quick 3)")
     ap.add_argument("--robots", nargs="+", default=["ur5", "xarm6", "iiwa7"])
-    ap.add_argument("--only", nargs="+", choices=["sfm", "deltas", "redundancy"], default=["sfm", "deltas", "redundancy"])
+    ap.add_argument(
+        "--only", nargs="+", choices=["sfm", "deltas", "redundancy"], default=["sfm", "deltas", "redundancy"]
+    )
     ap.add_argument("--delta-samples", type=int, default=100)
     ap.add_argument("--delta-cameras", type=int, default=2, help="1: one camera and no encoders together")
-    ap.add_argument("--noise", type=float, default=NOISE, help=f"pixel noise of the sfm and deltas data (default {NOISE} px)")
+    ap.add_argument(
+        "--noise", type=float, default=NOISE, help=f"pixel noise of the sfm and deltas data (default {NOISE} px)"
+    )
     ap.add_argument("--track-samples", type=int, default=None, help="default 200 (--quick 100)")
     ap.add_argument("--track-cells", type=int, default=None, help="default 3 (--quick 1)")
-    ap.add_argument("--track-learned", action="store_true",
-                    help="also track with a model learned from actions (the no-encoder deployment case)")
+    ap.add_argument(
+        "--track-learned",
+        action="store_true",
+        help="also track with a model learned from actions (the no-encoder deployment case)",
+    )
     ap.add_argument("--track-step", type=float, default=0.7, help="walk step, x the joint spread (default 0.7)")
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--out", help="also write every row and the summary as JSON to this file")
     ap.add_argument("--plot", metavar="PNG", help="figure of the joints-from-actions cells (learner vs oracle)")
-    ap.add_argument("--replot", nargs="+", metavar="JSON",
-                    help="only draw --plot from earlier --out files, one panel each (no experiment is run)")
+    ap.add_argument(
+        "--replot",
+        nargs="+",
+        metavar="JSON",
+        help="only draw --plot from earlier --out files, one panel each (no experiment is run)",
+    )
     a = ap.parse_args(argv)
     if a.replot:
         if not a.plot:
@@ -256,9 +305,13 @@ def main(argv=None):
     logging.basicConfig(format="%(message)s", level=logging.INFO, stream=sys.stderr)
     progress = log.info
     if "sfm" in a.only:
-        lines += [f"### One camera, 50 samples, pixel noise {a.noise} px (target: test error <= 1.1 x floor)", "",
-                  "| robot | cells | floor (px) | learned (px) | ratio median | ratio max | cells within 1.1x | learn time median (s) |",
-                  "|---|---|---|---|---|---|---|---|"]
+        lines += [
+            f"### One camera, 50 samples, pixel noise {a.noise} px (target: test error <= 1.1 x floor)",
+            "",
+            "| robot | cells | floor (px) | learned (px) | ratio median | ratio max | cells within 1.1x | learn time "
+            "median (s) |",
+            "|---|---|---|---|---|---|---|---|",
+        ]
         for robot in a.robots:
             rs = []
             for s in range(cells):
@@ -267,78 +320,121 @@ def main(argv=None):
                 progress(f"  sfm {robot} cell {s}: ratio {r['ratio']:.3f} ({r['seconds']:.1f} s)")
             rows["sfm"] += rs
             rat = np.array([r["ratio"] for r in rs])
-            sm = {"experiment": "sfm", "robot": robot, "cells": len(rs), "floor_px": float(np.mean([r["floor"] for r in rs])),
-                  "test_px": float(np.mean([r["test_error"] for r in rs])), "ratio_median": float(np.median(rat)),
-                  "ratio_max": float(rat.max()), "cells_within": int((rat <= TARGETS["sfm"]).sum()),
-                  "seconds_median": float(np.median([r["seconds"] for r in rs]))}
+            sm = {
+                "experiment": "sfm",
+                "robot": robot,
+                "cells": len(rs),
+                "floor_px": float(np.mean([r["floor"] for r in rs])),
+                "test_px": float(np.mean([r["test_error"] for r in rs])),
+                "ratio_median": float(np.median(rat)),
+                "ratio_max": float(rat.max()),
+                "cells_within": int((rat <= TARGETS["sfm"]).sum()),
+                "seconds_median": float(np.median([r["seconds"] for r in rs])),
+            }
             summary.append(sm)
-            lines.append(f"| {robot} | {sm['cells']} | {sm['floor_px']:.3f} | {sm['test_px']:.3f} | {sm['ratio_median']:.3f} | "
-                         f"{sm['ratio_max']:.3f} | {sm['cells_within']}/{sm['cells']} | {sm['seconds_median']:.1f} |")
+            lines.append(
+                f"| {robot} | {sm['cells']} | {sm['floor_px']:.3f} | {sm['test_px']:.3f} | {sm['ratio_median']:.3f} | "
+                f"{sm['ratio_max']:.3f} | {sm['cells_within']}/{sm['cells']} | {sm['seconds_median']:.1f} |"
+            )
         lines.append("")
     if "deltas" in a.only:
-        lines += [f"### Joints from actions ({a.delta_cameras} camera(s), {a.delta_samples}-sample walk, action noise 0.002 rad, "
-                  f"pixel noise {a.noise} px)", "",
-                  "| robot | cells | joint err up to an offset (minimax): median / worst (rad) | oracle minimax median | "
-                  "cells joints within 0.01 rad | joint err max, mean offset: median / worst | cells max (mean offset) "
-                  "<= 0.01 | oracle max (mean offset) median | joint err RMS median (rad) | ratio median | ratio max | "
-                  "cells within 1.2x | ratio q-q(0) median | learn time median (s) |",
-                  "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+        lines += [
+            f"### Joints from actions ({a.delta_cameras} camera(s), {a.delta_samples}-sample walk, action noise "
+            "0.002 rad, "
+            f"pixel noise {a.noise} px)",
+            "",
+            "| robot | cells | joint err up to an offset (minimax): median / worst (rad) | oracle minimax median | "
+            "cells joints within 0.01 rad | joint err max, mean offset: median / worst | cells max (mean offset) "
+            "<= 0.01 | oracle max (mean offset) median | joint err RMS median (rad) | ratio median | ratio max | "
+            "cells within 1.2x | ratio q-q(0) median | learn time median (s) |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        ]
         for robot in a.robots:
             rs = []
             for s in range(cells):
                 r = run_deltas_cell(robot, s, a.delta_samples, a.delta_cameras, noise=a.noise)
                 rs.append(r)
-                progress(f"  deltas {robot} cell {s}: ratio {r['ratio']:.3f} (q-q0 {r['ratio_j0']:.3f}), joints minimax "
-                         f"{r['joint_err_minimax']:.4f} (oracle {r.get('oracle_joint_err_minimax', np.nan):.4f}), max "
-                         f"{r['joint_err_max']:.4f} rms {r['joint_err_rms']:.4f}, oracle {r.get('oracle_joint_err_max', np.nan):.4f} "
-                         f"({r['seconds']:.1f} s)")
+                progress(
+                    f"  deltas {robot} cell {s}: ratio {r['ratio']:.3f} (q-q0 {r['ratio_j0']:.3f}), joints minimax "
+                    f"{r['joint_err_minimax']:.4f} (oracle {r.get('oracle_joint_err_minimax', np.nan):.4f}), max "
+                    f"{r['joint_err_max']:.4f} rms {r['joint_err_rms']:.4f}, oracle "
+                    f"{r.get('oracle_joint_err_max', np.nan):.4f} "
+                    f"({r['seconds']:.1f} s)"
+                )
             rows["deltas"] += rs
             rat = np.array([r["ratio"] for r in rs])
             jm = np.array([r["joint_err_max"] for r in rs])
             jx = np.array([r["joint_err_minimax"] for r in rs])
-            sm = {"experiment": "deltas", "robot": robot, "cells": len(rs), "joint_err_max_median": float(np.median(jm)),
-                  "joint_err_max_worst": float(jm.max()),
-                  "joint_err_minimax_median": float(np.median(jx)), "joint_err_minimax_worst": float(jx.max()),
-                  "oracle_minimax_median": float(np.median([r["oracle_joint_err_minimax"] for r in rs])),
-                  "cells_joints_within": int((jx <= TARGETS["joint_rad"]).sum()),
-                  "cells_joints_max_within": int((jm <= TARGETS["joint_rad"]).sum()),
-                  "joint_err_rms_median": float(np.median([r["joint_err_rms"] for r in rs])),
-                  "oracle_max_median": float(np.median([r["oracle_joint_err_max"] for r in rs])),
-                  "ratio_median": float(np.median(rat)), "ratio_max": float(rat.max()),
-                  "cells_within": int((rat <= TARGETS["deltas"]).sum()),
-                  "ratio_j0_median": float(np.median([r["ratio_j0"] for r in rs])),
-                  "seconds_median": float(np.median([r["seconds"] for r in rs]))}
+            sm = {
+                "experiment": "deltas",
+                "robot": robot,
+                "cells": len(rs),
+                "joint_err_max_median": float(np.median(jm)),
+                "joint_err_max_worst": float(jm.max()),
+                "joint_err_minimax_median": float(np.median(jx)),
+                "joint_err_minimax_worst": float(jx.max()),
+                "oracle_minimax_median": float(np.median([r["oracle_joint_err_minimax"] for r in rs])),
+                "cells_joints_within": int((jx <= TARGETS["joint_rad"]).sum()),
+                "cells_joints_max_within": int((jm <= TARGETS["joint_rad"]).sum()),
+                "joint_err_rms_median": float(np.median([r["joint_err_rms"] for r in rs])),
+                "oracle_max_median": float(np.median([r["oracle_joint_err_max"] for r in rs])),
+                "ratio_median": float(np.median(rat)),
+                "ratio_max": float(rat.max()),
+                "cells_within": int((rat <= TARGETS["deltas"]).sum()),
+                "ratio_j0_median": float(np.median([r["ratio_j0"] for r in rs])),
+                "seconds_median": float(np.median([r["seconds"] for r in rs])),
+            }
             summary.append(sm)
-            lines.append(f"| {robot} | {sm['cells']} | {sm['joint_err_minimax_median']:.4f} / {sm['joint_err_minimax_worst']:.4f} | "
-                         f"{sm['oracle_minimax_median']:.4f} | **{sm['cells_joints_within']}/{sm['cells']}** | "
-                         f"{sm['joint_err_max_median']:.4f} / {sm['joint_err_max_worst']:.4f} | "
-                         f"{sm['cells_joints_max_within']}/{sm['cells']} | {sm['oracle_max_median']:.4f} | "
-                         f"{sm['joint_err_rms_median']:.4f} | {sm['ratio_median']:.3f} | {sm['ratio_max']:.3f} | {sm['cells_within']}/{sm['cells']} | "
-                         f"{sm['ratio_j0_median']:.3f} | {sm['seconds_median']:.1f} |")
+            lines.append(
+                f"| {robot} | {sm['cells']} | {sm['joint_err_minimax_median']:.4f} / "
+                f"{sm['joint_err_minimax_worst']:.4f} | "
+                f"{sm['oracle_minimax_median']:.4f} | **{sm['cells_joints_within']}/{sm['cells']}** | "
+                f"{sm['joint_err_max_median']:.4f} / {sm['joint_err_max_worst']:.4f} | "
+                f"{sm['cells_joints_max_within']}/{sm['cells']} | {sm['oracle_max_median']:.4f} | "
+                f"{sm['joint_err_rms_median']:.4f} | {sm['ratio_median']:.3f} | {sm['ratio_max']:.3f} | "
+                f"{sm['cells_within']}/{sm['cells']} | "
+                f"{sm['ratio_j0_median']:.3f} | {sm['seconds_median']:.1f} |"
+            )
         lines.append("")
     if "redundancy" in a.only:
-        lines += [f"### Kinematic redundancy (UR5, true model, {track_T}-sample walk of step {a.track_step}, unknown start)", "",
-                  "| cell | branches in first image | tracked correct (all branches) | tracked correct (two branches) | "
-                  "per-image inference correct | track time (s) |", "|---|---|---|---|---|---|"]
+        lines += [
+            f"### Kinematic redundancy (UR5, true model, {track_T}-sample walk of step {a.track_step}, unknown start)",
+            "",
+            "| cell | branches in first image | tracked correct (all branches) | tracked correct (two branches) | "
+            "per-image inference correct | track time (s) |",
+            "|---|---|---|---|---|---|",
+        ]
         for s in range(track_cells):
             r = run_redundancy_cell("ur5", s, track_T, a.track_step)
             rows["redundancy"].append(r)
             progress(f"  redundancy ur5 cell {s}: {r}")
-            lines.append(f"| ur5/{s} | {r['branches_first_image']} | {100 * r['tracked_correct']:.1f} % | "
-                         f"{100 * r.get('tracked_correct_two_branches', float('nan')):.1f} % | {100 * r['per_image_correct']:.0f} % | "
-                         f"{r['track_seconds']:.1f} |")
+            lines.append(
+                f"| ur5/{s} | {r['branches_first_image']} | {100 * r['tracked_correct']:.1f} % | "
+                f"{100 * r.get('tracked_correct_two_branches', float('nan')):.1f} % | "
+                f"{100 * r['per_image_correct']:.0f} % | "
+                f"{r['track_seconds']:.1f} |"
+            )
         if a.track_learned:
             for s in range(track_cells):
                 r = run_redundancy_learned("ur5", s, track_T, a.track_step)
                 rows["redundancy_learned"] = rows.get("redundancy_learned", []) + [r]
                 progress(f"  redundancy (learned model) ur5 cell {s}: {r}")
-                lines.append(f"| ur5/{s}, model learned from actions | {r['branches_first_image']} | "
-                             f"{100 * r['tracked_correct']:.1f} % | | | {r['track_seconds']:.1f} |")
+                lines.append(
+                    f"| ur5/{s}, model learned from actions | {r['branches_first_image']} | "
+                    f"{100 * r['tracked_correct']:.1f} % | | | {r['track_seconds']:.1f} |"
+                )
         rr = rows["redundancy"]
-        summary.append({"experiment": "redundancy", "cells": len(rr),
-                        "tracked_correct_min": float(min(r["tracked_correct"] for r in rr)),
-                        "tracked_correct_two_branches_min": float(min(r.get("tracked_correct_two_branches", np.nan) for r in rr)),
-                        "per_image_correct_mean": float(np.mean([r["per_image_correct"] for r in rr]))})
+        summary.append(
+            {
+                "experiment": "redundancy",
+                "cells": len(rr),
+                "tracked_correct_min": float(min(r["tracked_correct"] for r in rr)),
+                "tracked_correct_two_branches_min": float(
+                    min(r.get("tracked_correct_two_branches", np.nan) for r in rr)
+                ),
+                "per_image_correct_mean": float(np.mean([r["per_image_correct"] for r in rr])),
+            }
+        )
         lines.append("")
     config = {"noise": a.noise, "delta_cameras": a.delta_cameras, "delta_samples": a.delta_samples}
     if a.out:

@@ -6,17 +6,17 @@ import math
 import os
 import platform
 import time
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 import torch
-
 
 Log = Callable[[str], None]
 
 
 def quiet(_msg: str) -> None:
     pass
+
 
 # ---------------------------------------------------------------------------------------------------
 # timing
@@ -34,8 +34,12 @@ def time_call(fn: Callable[[int], object], repeats: int, warmup: int = 3) -> dic
         t0 = time.perf_counter()
         fn(i)
         ts[i] = time.perf_counter() - t0
-    return {"median_s": float(np.median(ts)), "p95_s": float(np.percentile(ts, 95)), "min_s": float(ts.min()),
-            "repeats": repeats}
+    return {
+        "median_s": float(np.median(ts)),
+        "p95_s": float(np.percentile(ts, 95)),
+        "min_s": float(ts.min()),
+        "repeats": repeats,
+    }
 
 
 def speed_probe(repeats: int = 20000) -> float:
@@ -57,14 +61,22 @@ def probe_text(setup: dict) -> str:
     p = setup.get("numpy_small_matmul_us")
     if not p:
         return ""
-    return (f" Machine speed during the run: a (12, 3) @ (3, 3) numpy product took {p['before']:.2f} us before and "
-            f"{p['after']:.2f} us after (`speed_probe`; on this shared VM it switches between about 0.8 and 2 us, at "
-            "times within seconds, and the single-query rows move with it).")
+    return (
+        f" Machine speed during the run: a (12, 3) @ (3, 3) numpy product took {p['before']:.2f} us before and "
+        f"{p['after']:.2f} us after (`speed_probe`; on this shared VM it switches between about 0.8 and 2 us, at "
+        "times within seconds, and the single-query rows move with it)."
+    )
 
 
 def machine_info() -> dict:
-    info = {"python": platform.python_version(), "torch": torch.__version__, "numpy": np.__version__,
-            "torch_threads": torch.get_num_threads(), "cpus": os.cpu_count(), "platform": platform.platform()}
+    info = {
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+        "numpy": np.__version__,
+        "torch_threads": torch.get_num_threads(),
+        "cpus": os.cpu_count(),
+        "platform": platform.platform(),
+    }
     try:
         with open("/proc/cpuinfo") as f:
             for line in f:
@@ -78,7 +90,6 @@ def machine_info() -> dict:
     except OSError:
         pass
     return info
-
 
 
 def jsonable(o):
@@ -114,8 +125,6 @@ def to_float(x) -> float:
     if x == "-inf":
         return float("-inf")
     return float(x)
-
-
 
 
 def pyplot():

@@ -1,6 +1,7 @@
 """Learning accuracy on synthetic cells: learned-model test error vs the true model's, per robot.
 
-``python -m durablevs.experiments.learning_eval [--cells 20] [--samples 50 20] [--structure snap] [--json] [--out FILE]``
+``python -m durablevs.experiments.learning_eval [--cells 20] [--samples 50 20] [--structure snap] [--json]
+[--out FILE]``
 
 For each robot (ur5, xarm6, iiwa7), camera count (2, 3) and training size, learns on ``cells`` random
 cells (0.4 px noise) and evaluates on 100 held-out samples of the same cell. The ratio is
@@ -17,6 +18,7 @@ import time
 
 import numpy as np
 
+from durablevs.experiments.common import to_float
 from durablevs.learning.learn import error_stats, learn
 from durablevs.sim.synthetic import make_cell
 
@@ -38,20 +40,77 @@ def run_cell(robot, cameras, seed, samples, noise=0.4, method="dvs", snap_struct
         secs, e = time.perf_counter() - t, float("inf")
         log.warning(f"  cell {robot}/{cameras}/{seed}: {ex}")
     floor = error_stats(cell.true_model().predict_np(te.joints), te.pixels)["mean"]
-    return {"robot": robot, "cameras": cameras, "seed": seed, "samples": samples, "test_error": e, "floor": floor,
-            "ratio": e / floor, "seconds": secs}
+    return {
+        "robot": robot,
+        "cameras": cameras,
+        "seed": seed,
+        "samples": samples,
+        "test_error": e,
+        "floor": floor,
+        "ratio": e / floor,
+        "seconds": secs,
+    }
 
 
 def summarize(robot, cameras, samples, rs) -> dict:
     """One summary row over the cells ``rs`` (rows of ``run_cell``) of one configuration."""
     rat = np.array([r["ratio"] for r in rs])
     tgt = TARGETS.get(samples, 1.05)
-    return {"robot": robot, "cameras": cameras, "samples": samples, "cells": len(rs),
-            "floor_px": float(np.mean([r["floor"] for r in rs])),
-            "test_px": float(np.mean([r["test_error"] for r in rs])),
-            "ratio_median": float(np.median(rat)), "ratio_max": float(rat.max()),
-            "target": tgt, "cells_within": int((rat <= tgt).sum()),
-            "learn_s_median": float(np.median([r["seconds"] for r in rs]))}
+    return {
+        "robot": robot,
+        "cameras": cameras,
+        "samples": samples,
+        "cells": len(rs),
+        "floor_px": float(np.mean([r["floor"] for r in rs])),
+        "test_px": float(np.mean([r["test_error"] for r in rs])),
+        "ratio_median": float(np.median(rat)),
+        "ratio_max": float(rat.max()),
+        "target": tgt,
+        "cells_within": int((rat <= tgt).sum()),
+        "learn_s_median": float(np.median([r["seconds"] for r in rs])),
+    }
+
+
+# ---------------------------------------------------------------------------------------------------
+# the `dvs reproduce learning` part of the results page
+
+
+def learning(cells: int = 10, samples=(50, 20), robots=("ur5", "xarm6", "iiwa7"), cameras=(2, 3)) -> dict:
+    """Learned / true-model test error ratio per robot, camera count and training size (``run_cell`` per cell)."""
+    t0 = time.perf_counter()
+    rows, summary = [], []
+    for T in samples:
+        for robot in robots:
+            for c in cameras:
+                rs = [run_cell(robot, c, s, T) for s in range(cells)]
+                for r in rs:
+                    log.info(
+                        f"  learning {robot} c={c} T={T} cell {r['seed']}: ratio {r['ratio']:.3f} "
+                        f"({r['seconds']:.1f} s)"
+                    )
+                rows += rs
+                summary.append(summarize(robot, c, T, rs))
+    return {
+        "summary": summary,
+        "rows": rows,
+        "seconds": time.perf_counter() - t0,
+        "config": {"cells": cells, "samples": list(samples), "robots": list(robots), "cameras": list(cameras)},
+    }
+
+
+def learning_markdown(r: dict) -> str:
+    lines = [
+        "| robot | cameras | train samples | floor (px) | learned (px) | ratio median | ratio max | cells within "
+        "target | learn time median (s) |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for s in r["summary"]:
+        lines.append(
+            f"| {s['robot']} | {s['cameras']} | {s['samples']} | {to_float(s['floor_px']):.3f} | "
+            f"{to_float(s['test_px']):.3f} | {to_float(s['ratio_median']):.3f} | {to_float(s['ratio_max']):.3f} | "
+            f"{s['cells_within']}/{s['cells']} (<= {s['target']}x) | {to_float(s['learn_s_median']):.2f} |"
+        )
+    return "\n".join(lines)
 
 
 def main(argv=None):
@@ -61,8 +120,12 @@ def main(argv=None):
     ap.add_argument("--robots", nargs="+", default=["ur5", "xarm6", "iiwa7"])
     ap.add_argument("--cameras", type=int, nargs="+", default=[2, 3])
     ap.add_argument("--method", default="dvs")
-    ap.add_argument("--structure", choices=["free", "snap"], default="free",
-                    help="snap: learn with the kinematic-structure step (learn.snap_kinematic_structure)")
+    ap.add_argument(
+        "--structure",
+        choices=["free", "snap"],
+        default="free",
+        help="snap: learn with the kinematic-structure step (learn.snap_kinematic_structure)",
+    )
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--out", help="also write the JSON rows to this file")
     a = ap.parse_args(argv)
@@ -84,11 +147,17 @@ def main(argv=None):
     if a.json:
         print(json.dumps({"summary": summary}))
         return 0
-    print("| robot | cameras | train samples | floor (px) | learned (px) | ratio median | ratio max | cells within target | learn time median (s) |")
+    print(
+        "| robot | cameras | train samples | floor (px) | learned (px) | ratio median | ratio max | cells within "
+        "target | learn time median (s) |"
+    )
     print("|---|---|---|---|---|---|---|---|---|")
     for s in summary:
-        print(f"| {s['robot']} | {s['cameras']} | {s['samples']} | {s['floor_px']:.3f} | {s['test_px']:.3f} | {s['ratio_median']:.3f} | "
-              f"{s['ratio_max']:.3f} | {s['cells_within']}/{s['cells']} (<= {s['target']}x) | {s['learn_s_median']:.2f} |")
+        print(
+            f"| {s['robot']} | {s['cameras']} | {s['samples']} | {s['floor_px']:.3f} | {s['test_px']:.3f} | "
+            f"{s['ratio_median']:.3f} | "
+            f"{s['ratio_max']:.3f} | {s['cells_within']}/{s['cells']} (<= {s['target']}x) | {s['learn_s_median']:.2f} |"
+        )
     return 0
 
 

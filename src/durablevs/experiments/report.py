@@ -16,9 +16,8 @@ from durablevs.experiments.common import (
     jsonable,
     machine_info,
     probe_text,
-    to_float,
 )
-from durablevs.experiments.learning_eval import run_cell, summarize
+from durablevs.experiments.learning_eval import learning, learning_markdown
 from durablevs.experiments.paper import TABLE2
 from durablevs.experiments.table1 import (
     ENVIRONMENTS,
@@ -36,45 +35,22 @@ from durablevs.io.model_file import write_json_atomic
 log = logging.getLogger(__name__)
 
 # ---------------------------------------------------------------------------------------------------
-# learning accuracy over many cells (wraps durablevs.experiments.learning_eval)
-
-
-def learning(cells: int = 10, samples=(50, 20), robots=("ur5", "xarm6", "iiwa7"), cameras=(2, 3)) -> dict:
-    """Learned / true-model test error ratio per robot, camera count and training size (``learning_eval``)."""
-    t0 = time.perf_counter()
-    rows, summary = [], []
-    for T in samples:
-        for robot in robots:
-            for c in cameras:
-                rs = [run_cell(robot, c, s, T) for s in range(cells)]
-                for r in rs:
-                    log.info(f"  learning {robot} c={c} T={T} cell {r['seed']}: ratio {r['ratio']:.3f} ({r['seconds']:.1f} s)")
-                rows += rs
-                summary.append(summarize(robot, c, T, rs))
-    return {"summary": summary, "rows": rows, "seconds": time.perf_counter() - t0,
-            "config": {"cells": cells, "samples": list(samples), "robots": list(robots), "cameras": list(cameras)}}
-
-
-def learning_markdown(r: dict) -> str:
-    lines = ["| robot | cameras | train samples | floor (px) | learned (px) | ratio median | ratio max | cells within "
-             "target | learn time median (s) |", "|---|---|---|---|---|---|---|---|---|"]
-    for s in r["summary"]:
-        lines.append(f"| {s['robot']} | {s['cameras']} | {s['samples']} | {to_float(s['floor_px']):.3f} | "
-                     f"{to_float(s['test_px']):.3f} | {to_float(s['ratio_median']):.3f} | {to_float(s['ratio_max']):.3f} | "
-                     f"{s['cells_within']}/{s['cells']} (<= {s['target']}x) | {to_float(s['learn_s_median']):.2f} |")
-    return "\n".join(lines)
-
-
-# ---------------------------------------------------------------------------------------------------
 # the results page
 
 PARTS = ("table1", "table2", "learning", "online", "servo")
 COLLEAGUE_RUNS = {  # part -> (command, quick args, full args, figure written into --out)
-    "online": ("online-eval", [["--scenario", "all", "--trials", "1"]], [["--scenario", "all", "--trials", "5"]],
-               "online_eval.png"),
-    "servo": ("servo-eval", [["--env", "synth-ur5", "--targets", "5", "--quiet"]],
-              [["--env", "synth-ur5", "--targets", "50", "--quiet"], ["--env", "synth-xarm6", "--targets", "50", "--quiet"]],
-              "servo_error.png"),
+    "online": (
+        "online-eval",
+        [["--scenario", "all", "--trials", "1"]],
+        [["--scenario", "all", "--trials", "5"]],
+        "online_eval.png",
+    ),
+    "servo": (
+        "servo-eval",
+        [["--env", "synth-ur5", "--targets", "5", "--quiet"]],
+        [["--env", "synth-ur5", "--targets", "50", "--quiet"], ["--env", "synth-xarm6", "--targets", "50", "--quiet"]],
+        "servo_error.png",
+    ),
 }
 
 
@@ -101,8 +77,9 @@ def _run_dvs(args: list, timeout: float) -> tuple[int, str, str]:
     env["PYTHONPATH"] = src + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
     env.setdefault("OMP_NUM_THREADS", "1")
     try:
-        r = subprocess.run([sys.executable, "-m", "durablevs.cli", *args], capture_output=True, text=True,
-                           timeout=timeout, env=env)
+        r = subprocess.run(
+            [sys.executable, "-m", "durablevs.cli", *args], capture_output=True, text=True, timeout=timeout, env=env
+        )
     except subprocess.TimeoutExpired:
         return 124, "", f"timed out after {timeout:.0f} s"
     return r.returncode, r.stdout, r.stderr
@@ -135,8 +112,9 @@ def run_colleague_part(part: str, quick: bool, fig_dir: str, timeout: float = 36
     return {"status": "ok" if all(r["rc"] == 0 for r in runs) else "failed", "runs": runs}
 
 
-def results_page(out: str, *, quick: bool = False, sim: bool = False, parts=PARTS, quick_cfg: dict,
-                 full_cfg: dict) -> dict:
+def results_page(
+    out: str, *, quick: bool = False, sim: bool = False, parts=PARTS, quick_cfg: dict, full_cfg: dict
+) -> dict:
     """(Re)run ``parts``, keep the others from ``out/results.json``, write ``out/results.md`` and its figures."""
     fig_dir = os.path.join(out, "figures")
     os.makedirs(fig_dir, exist_ok=True)
@@ -156,13 +134,19 @@ def results_page(out: str, *, quick: bool = False, sim: bool = False, parts=PART
         log.info(f"results: {part}{flag}")
         if part == "table1":
             c = cfgs["table1"]
-            envs = ["ur5-synthetic", "xarm6-synthetic"] + (["ur5-pybullet", "xarm6-pybullet"] if sim and pybullet_available() else [])
+            envs = ["ur5-synthetic", "xarm6-synthetic"] + (
+                ["ur5-pybullet", "xarm6-pybullet"] if sim and pybullet_available() else []
+            )
             data = table1(envs, c["sizes"], c["cells"])
             command = f"dvs reproduce table1{flag}" + (" --sim" if sim else "")
         elif part == "table2":
             c = cfgs["table2"]
-            data = bench(c["repeats"], learn_repeats=c["learn_repeats"], lbfgs_learn_repeats=c["lbfgs_learn_repeats"],
-                         log=log.info)
+            data = bench(
+                c["repeats"],
+                learn_repeats=c["learn_repeats"],
+                lbfgs_learn_repeats=c["lbfgs_learn_repeats"],
+                log=log.info,
+            )
             command = f"dvs reproduce table2{flag} (= dvs bench{flag})"
         elif part == "learning":
             data = learning(**cfgs["learning"])
@@ -171,9 +155,15 @@ def results_page(out: str, *, quick: bool = False, sim: bool = False, parts=PART
             data = run_colleague_part(part, quick, fig_dir)
             command = " ; ".join(r["command"] for r in data.get("runs", [])) or data.get("command", "")
         seconds[part] = time.perf_counter() - t0
-        store[part] = {"data": data, "seconds": seconds[part], "cpu_seconds": _cpu_seconds() - c0,
-                       "command": command, "quick": quick,
-                       "machine": machine_info(), "date": time.strftime("%Y-%m-%d %H:%M")}
+        store[part] = {
+            "data": data,
+            "seconds": seconds[part],
+            "cpu_seconds": _cpu_seconds() - c0,
+            "command": command,
+            "quick": quick,
+            "machine": machine_info(),
+            "date": time.strftime("%Y-%m-%d %H:%M"),
+        }
         write_json_atomic(store_path, jsonable(store))  # after each part: a long run keeps what it has done
     if "table1" in store:
         plot_table1(store["table1"]["data"], os.path.join(fig_dir, "table1_error_vs_samples.png"))
@@ -202,15 +192,19 @@ def _cpu_seconds() -> float:
 
 def _machine_line(m: dict) -> str:
     la = m.get("load_average")
-    return (f"{m.get('cpu', 'unknown CPU')}, {m.get('cpus')} logical CPUs, load average {la} at the end of the run, "
-            f"torch {m.get('torch')} ({m.get('torch_threads')} thread), numpy {m.get('numpy')}, Python {m.get('python')}")
+    return (
+        f"{m.get('cpu', 'unknown CPU')}, {m.get('cpus')} logical CPUs, load average {la} at the end of the run, "
+        f"torch {m.get('torch')} ({m.get('torch_threads')} thread), numpy {m.get('numpy')}, Python {m.get('python')}"
+    )
 
 
 def _header(entry: dict) -> str:
     cpu = entry.get("cpu_seconds")
-    return (f"Command: `{entry['command']}` - run {entry['date']}, took **{entry['seconds']:.0f} s** wall"
-            + (f" ({cpu:.0f} s CPU)" if cpu is not None else "")
-            + f", {'quick variant' if entry['quick'] else 'full variant'}.  \nMachine: {_machine_line(entry['machine'])}.")
+    return (
+        f"Command: `{entry['command']}` - run {entry['date']}, took **{entry['seconds']:.0f} s** wall"
+        + (f" ({cpu:.0f} s CPU)" if cpu is not None else "")
+        + f", {'quick variant' if entry['quick'] else 'full variant'}.  \nMachine: {_machine_line(entry['machine'])}."
+    )
 
 
 def ablation_notes(t: dict) -> str:
@@ -230,8 +224,7 @@ def ablation_notes(t: dict) -> str:
                 rat = [a["test"] / b["test"] for a, b in zip(r["per_cell"], fl["per_cell"])]
                 bad = sum(1 for x in rat if not x <= 2.0)
                 span = f"{rat[0]:.2f}x" if len(rat) == 1 else f"{min(rat):.2f}-{max(rat):.2f}x"
-                parts.append(f"{LABELS_T1[m]} {span} the floor"
-                             + (f", **{bad}/{len(rat)} cells > 2x**" if bad else ""))
+                parts.append(f"{LABELS_T1[m]} {span} the floor" + (f", **{bad}/{len(rat)} cells > 2x**" if bad else ""))
             lines.append(f"- {env}, {N} samples: " + "; ".join(parts))
     return "\n".join(lines)
 
@@ -249,21 +242,28 @@ def ablation_summary(t: dict) -> str:
     out = []
     fails = {N: [x for e in envs for x in _ratios(t, e, N, "onlyfull")] for N in sizes}
     if any(fails.values()):
-        counts = ", ".join(f"{sum(1 for x in v if not x <= 2.0)}/{len(v)} cells at {N} samples" for N, v in fails.items() if v)
-        out.append("**DVS-OnlyFull** (full-model learning only, from the default start: triangulated cameras and "
-                   "structure, all-zero DH table) ends more than 2x above the floor (a local minimum) in " + counts +
-                   ". The paper: it 'sometimes fails to learn accurate models, especially as we reduce the amount of "
-                   "training data', and can match DVS at 75 or 100 samples.")
+        counts = ", ".join(
+            f"{sum(1 for x in v if not x <= 2.0)}/{len(v)} cells at {N} samples" for N, v in fails.items() if v
+        )
+        out.append(
+            "**DVS-OnlyFull** (full-model learning only, from the default start: triangulated cameras and "
+            "structure, all-zero DH table) ends more than 2x above the floor (a local minimum) in "
+            + counts
+            + ". The paper: it 'sometimes fails to learn accurate models, especially as we reduce the amount of "
+            "training data', and can match DVS at 75 or 100 samples."
+        )
         lo, hi = min(s for s in fails if fails[s]), max(s for s in fails if fails[s])
         f_lo = sum(1 for x in fails[lo] if not x <= 2.0) / len(fails[lo])
         f_hi = sum(1 for x in fails[hi] if not x <= 2.0) / len(fails[hi])
         if hi > lo and f_hi >= 0.5:
-            out.append(f"Where we differ: here more data helps DVS-OnlyFull little ({100 * f_lo:.0f} % of cells fail "
-                       f"at {lo} samples, {100 * f_hi:.0f} % at {hi}), while the paper's OnlyFull reaches DVS's error "
-                       "on the simulated xArm at 75 and 100 samples. Our OnlyFull runs Levenberg-Marquardt from the "
-                       "all-zero DH table, where every joint axis is parallel to the first; which local minimum it "
-                       "reaches depends on the cell more than on the amount of data. The conclusion of the ablation "
-                       "is the same: without the first two stages, learning is unreliable.")
+            out.append(
+                f"Where we differ: here more data helps DVS-OnlyFull little ({100 * f_lo:.0f} % of cells fail "
+                f"at {lo} samples, {100 * f_hi:.0f} % at {hi}), while the paper's OnlyFull reaches DVS's error "
+                "on the simulated xArm at 75 and 100 samples. Our OnlyFull runs Levenberg-Marquardt from the "
+                "all-zero DH table, where every joint axis is parallel to the first; which local minimum it "
+                "reaches depends on the cell more than on the amount of data. The conclusion of the ablation "
+                "is the same: without the first two stages, learning is unreliable."
+            )
     nf = [x for e in envs for N in sizes for x in _ratios(t, e, N, "nofull")]
     if nf:
         better = total = 0
@@ -272,20 +272,28 @@ def ablation_summary(t: dict) -> str:
                 for a, b in zip(_ratios(t, e, N, "nofull"), _ratios(t, e, N, "dvs")):
                     total += 1
                     better += b < a
-        out.append(f"**DVS-NoFull** (stages a and b, no full-model stage) is {min(nf):.2f}-{max(nf):.2f}x the floor, "
-                   "much closer to it than in the paper (where it is 10-17x DVS): our kinematic stage identifies the "
-                   "joint axes (product of exponentials) from the stage-a poses before refining the DH table, so what "
-                   "is left without the full stage is mostly the error of the stage-a poses. The full stage still "
-                   f"lowers the test error in {better} of {total} (environment, size, cell) cases.")
+        out.append(
+            f"**DVS-NoFull** (stages a and b, no full-model stage) is {min(nf):.2f}-{max(nf):.2f}x the floor, "
+            "much closer to it than in the paper (where it is 10-17x DVS): our kinematic stage identifies the "
+            "joint axes (product of exponentials) from the stage-a poses before refining the DH table, so what "
+            "is left without the full stage is mostly the error of the stage-a poses. The full stage still "
+            f"lowers the test error in {better} of {total} (environment, size, cell) cases."
+        )
     d = [x for e in envs for N in sizes for x in _ratios(t, e, N, "dvs")]
     if d:
         out.append(f"**DVS** is {min(d):.3f}-{max(d):.3f}x the floor over every environment, size and cell.")
-    nn = [(table1_row(t["rows"], e, N, m) or {}).get("test_px", {}).get("mean") for e in envs for N in sizes
-          for m in ("nn1", "nn2", "nn3", "nn4")]
+    nn = [
+        (table1_row(t["rows"], e, N, m) or {}).get("test_px", {}).get("mean")
+        for e in envs
+        for N in sizes
+        for m in ("nn1", "nn2", "nn3", "nn4")
+    ]
     nn = [x for x in nn if x is not None]
     if nn:
-        out.append(f"**Neural baselines**: {min(nn):.1f}-{max(nn):.1f} px mean test error. They are stronger than "
-                   "the paper's (input/output normalisation, early stopping, restarts) and still far from DVS.")
+        out.append(
+            f"**Neural baselines**: {min(nn):.1f}-{max(nn):.1f} px mean test error. They are stronger than "
+            "the paper's (input/output normalisation, early stopping, restarts) and still far from DVS."
+        )
     return "\n\n".join(out)
 
 
@@ -296,13 +304,17 @@ def at_a_glance(store: dict) -> str:
     if "table1" in store:
         ch = store["table1"]["data"]["checks"]
         for c in ch:
-            L.append(f"| DVS within 1.1x the floor at {c['samples']} samples, {c['env']} | "
-                     f"{fmt(c.get('dvs_over_floor'), 3)}x (worst cell {fmt(c.get('dvs_over_floor_worst_cell'), 3)}x) | "
-                     f"{yn(c.get('dvs_within_1.1x_floor'))} |")
+            L.append(
+                f"| DVS within 1.1x the floor at {c['samples']} samples, {c['env']} | "
+                f"{fmt(c.get('dvs_over_floor'), 3)}x (worst cell {fmt(c.get('dvs_over_floor_worst_cell'), 3)}x) | "
+                f"{yn(c.get('dvs_within_1.1x_floor'))} |"
+            )
         for c in ch:
-            L.append(f"| DVS >= 5x lower than the best neural baseline at {c['samples']} samples, {c['env']} | "
-                     f"{LABELS_T1.get(c.get('best_nn'), 'n/a')} / DVS = {fmt(c.get('best_nn_over_dvs'), 1)}x | "
-                     f"{yn(c.get('dvs_5x_better_than_best_nn'))} |")
+            L.append(
+                f"| DVS >= 5x lower than the best neural baseline at {c['samples']} samples, {c['env']} | "
+                f"{LABELS_T1.get(c.get('best_nn'), 'n/a')} / DVS = {fmt(c.get('best_nn_over_dvs'), 1)}x | "
+                f"{yn(c.get('dvs_5x_better_than_best_nn'))} |"
+            )
     if "table2" in store:
         b = store["table2"]["data"]
         q, r = b["queries"].get("learn_50_samples", {}), b["reference"].get("learn_50_samples", {})
@@ -310,11 +322,15 @@ def at_a_glance(store: dict) -> str:
             L.append(f"| learn from 50 samples <= 3 s | {q['median_s']:.2f} s | {yn(q['median_s'] <= 3)} |")
             if r.get("median_s") is not None:
                 sp = r["median_s"] / q["median_s"]
-                L.append(f"| learn from 50 samples >= 20x faster than L-BFGS (same run) | {sp:.1f}x "
-                         f"({r['median_s']:.1f} s) | {yn(sp >= 20)} |")
+                L.append(
+                    f"| learn from 50 samples >= 20x faster than L-BFGS (same run) | {sp:.1f}x "
+                    f"({r['median_s']:.1f} s) | {yn(sp >= 20)} |"
+                )
         for row, v in b["vs_paper"].items():
-            L.append(f"| {TABLE2[row][0]} >= 10x faster than the paper's figure (quoted, other machine) | "
-                     f"{fmt(v, 1)}x | {yn(v is not None and v >= 10)} |")
+            L.append(
+                f"| {TABLE2[row][0]} >= 10x faster than the paper's figure (quoted, other machine) | "
+                f"{fmt(v, 1)}x | {yn(v is not None and v >= 10)} |"
+            )
     return "\n".join(L)
 
 
@@ -326,92 +342,150 @@ def run_times(store: dict, quick_store: dict | None) -> str:
             e = st.get(part)
             if not e:
                 continue
-            L.append(f"| {part} | {'quick' if e['quick'] else 'full'} | `{e['command']}` | {e['seconds']:.0f} | "
-                     f"{fmt(e.get('cpu_seconds'), 0)} | {e['machine'].get('load_average')} |")
+            L.append(
+                f"| {part} | {'quick' if e['quick'] else 'full'} | `{e['command']}` | {e['seconds']:.0f} | "
+                f"{fmt(e.get('cpu_seconds'), 0)} | {e['machine'].get('load_average')} |"
+            )
         if len(es) > 1:
             cpu = sum(e.get("cpu_seconds") or 0.0 for e in es)
             name = "quick" if all(e["quick"] for e in es) else name  # the quick page's own store
-            L.append(f"| **all** | {name} | `dvs reproduce results{' --quick' if name == 'quick' else ' --sim'}` | "
-                     f"**{sum(e['seconds'] for e in es):.0f}** | {cpu:.0f} | |")
+            L.append(
+                f"| **all** | {name} | `dvs reproduce results{' --quick' if name == 'quick' else ' --sim'}` | "
+                f"**{sum(e['seconds'] for e in es):.0f}** | {cpu:.0f} | |"
+            )
     return "\n".join(L)
 
 
 def page_markdown(store: dict, quick_store: dict | None = None) -> str:
-    L = ["# Results: the paper's experiments, reproduced", "",
-         "Generated by `dvs reproduce results` (`--quick` for the quick variants; `--parts table1,...` reruns only some "
-         "parts and keeps the others from `docs/results.json`; `--parts ''` only rewrites this page and its figures). "
-         "Each section names the command that regenerates it, how long it took and on which machine. Numbers quoted "
-         "from the paper come from its own data and machine (a 2.40 GHz Intel i9 laptop): they are printed beside ours "
-         "for orientation, not as the same experiment.", "",
-         "**Timings on this page were measured on a shared 2-core machine** (load average in each section's header): "
-         "medians are robust to that, but absolute times will be lower on a quiet machine, and the CPU time of each "
-         "part (one thread) is the better estimate of its quiet wall time. Ratios to the references are measured in "
-         "the same run, query after query, so they are affected much less.", "",
-         "## At a glance", "", at_a_glance(store), "",
-         "## Run times", "", run_times(store, quick_store), "",
-         "The quick variants (`--quick`: Table I with 1 cell and 50 samples, the speed table with 20 repeats and one "
-         "learning run each, one-trial online and 5-target servo evaluations) write their own page with "
-         "`dvs reproduce results --quick --out docs/quick`.", ""]
+    L = [
+        "# Results: the paper's experiments, reproduced",
+        "",
+        "Generated by `dvs reproduce results` (`--quick` for the quick variants; `--parts table1,...` reruns only some "
+        "parts and keeps the others from `docs/results.json`; `--parts ''` only rewrites this page and its figures). "
+        "Each section names the command that regenerates it, how long it took and on which machine. Numbers quoted "
+        "from the paper come from its own data and machine (a 2.40 GHz Intel i9 laptop): they are printed beside ours "
+        "for orientation, not as the same experiment.",
+        "",
+        "**Timings on this page were measured on a shared 2-core machine** (load average in each section's header): "
+        "medians are robust to that, but absolute times will be lower on a quiet machine, and the CPU time of each "
+        "part (one thread) is the better estimate of its quiet wall time. Ratios to the references are measured in "
+        "the same run, query after query, so they are affected much less.",
+        "",
+        "## At a glance",
+        "",
+        at_a_glance(store),
+        "",
+        "## Run times",
+        "",
+        run_times(store, quick_store),
+        "",
+        "The quick variants (`--quick`: Table I with 1 cell and 50 samples, the speed table with 20 repeats and one "
+        "learning run each, one-trial online and 5-target servo evaluations) write their own page with "
+        "`dvs reproduce results --quick --out docs/quick`.",
+        "",
+    ]
     if "table1" in store:
         e = store["table1"]
         t = e["data"]
-        L += ["## Table I: data efficiency", "", _header(e), "",
-              f"Each cell (seed): *synthetic*: random cameras and intrinsics (2 cameras, 3 square markers = 12 "
-              f"features, {t['config']['noise_px_synthetic']} px pixel noise, markers missing when out of view or "
-              "facing away); *pybullet* (`--sim`): the PyBullet cell of `durablevs.sim.pybullet_cell` (rendered "
-              "640 x 480 images, ArUco detection, 3 markers = 12 features, 2 cameras, nominal intrinsics a few % "
-              "off). Training on the first N of one draw of random joint configurations, testing on "
-              f"{t['config']['test_samples']} other samples of the same cell. Error = mean pixel distance over the "
-              "observed test features. *true model* = the cell's true geometry on the same test samples (the floor set "
-              "by the noise). Neural baselines: `durablevs.baselines.nn` (input/output normalisation, masked MSE, Adam "
-              "full batch, early stopping on a 20 % validation split, 4 restarts, best on validation).", "",
-              table1_markdown(t), "",
-              "![error vs samples](figures/table1_error_vs_samples.png)", "",
-              "### The claims, checked", "", checks_markdown(t["checks"]), "",
-              "### Ablations, per cell", "", ablation_notes(t), "",
-              *([("PyBullet cells: the *floor* there is the true geometry (analytic projection of the true marker "
-                  "corners) against the detections, so it contains the detector's systematic corner offsets; a learned "
-                  "model absorbs part of them into its feature structure and can go below it (ratio < 1).") , ""]
-                if any(ENVIRONMENTS[e][0] == "pybullet" for e in t["config"]["envs"]) else []),
-              ablation_summary(t), ""]
+        L += [
+            "## Table I: data efficiency",
+            "",
+            _header(e),
+            "",
+            f"Each cell (seed): *synthetic*: random cameras and intrinsics (2 cameras, 3 square markers = 12 "
+            f"features, {t['config']['noise_px_synthetic']} px pixel noise, markers missing when out of view or "
+            "facing away); *pybullet* (`--sim`): the PyBullet cell of `durablevs.sim.pybullet_cell` (rendered "
+            "640 x 480 images, ArUco detection, 3 markers = 12 features, 2 cameras, nominal intrinsics a few % "
+            "off). Training on the first N of one draw of random joint configurations, testing on "
+            f"{t['config']['test_samples']} other samples of the same cell. Error = mean pixel distance over the "
+            "observed test features. *true model* = the cell's true geometry on the same test samples (the floor set "
+            "by the noise). Neural baselines: `durablevs.baselines.nn` (input/output normalisation, masked MSE, Adam "
+            "full batch, early stopping on a 20 % validation split, 4 restarts, best on validation).",
+            "",
+            table1_markdown(t),
+            "",
+            "![error vs samples](figures/table1_error_vs_samples.png)",
+            "",
+            "### The claims, checked",
+            "",
+            checks_markdown(t["checks"]),
+            "",
+            "### Ablations, per cell",
+            "",
+            ablation_notes(t),
+            "",
+            *(
+                [
+                    (
+                        "PyBullet cells: the *floor* there is the true geometry (analytic projection of the true "
+                        "marker "
+                        "corners) against the detections, so it contains the detector's systematic corner offsets; a "
+                        "learned "
+                        "model absorbs part of them into its feature structure and can go below it (ratio < 1)."
+                    ),
+                    "",
+                ]
+                if any(ENVIRONMENTS[e][0] == "pybullet" for e in t["config"]["envs"])
+                else []
+            ),
+            ablation_summary(t),
+            "",
+        ]
     if "table2" in store:
         e = store["table2"]
         b = e["data"]
-        L += ["## Table II: speed", "", _header(e), "",
-              f"One query at a time on a 6-DoF UR5 model with {b['setup']['m']} features in {b['setup']['c']} cameras, "
-              f"median over {b['setup']['repeats']} calls after 3 warm-up calls ({b['setup']['reference_inference_repeats']} "
-              "for the L-BFGS inference references; learning: median of the runs). *Ours* is the fastest implementation "
-              "in the package for the query (every candidate is in `bench.json` under `variants`, with its gradient "
-              "checked against autograd); the *reference* is the paper's way, timed in the same run: the `nn.Module` "
-              "with parameters requiring grad and `loss.backward()`, L-BFGS (`torch.optim.LBFGS`, strong Wolfe) for "
-              "inference and `learn(method='lbfgs')` for learning. Inference queries start one servo step away "
-              "(true joints + N(0, 0.05^2) rad); pose from image needs none (its warm-start timing is listed "
-              "below the table)." + probe_text(b.get("setup", {})), "",
-              bench_markdown(b), "", "![speed](figures/table2_speed.png)", "", "### Targets, checked", ""]
+        L += [
+            "## Table II: speed",
+            "",
+            _header(e),
+            "",
+            f"One query at a time on a 6-DoF UR5 model with {b['setup']['m']} features in {b['setup']['c']} cameras, "
+            f"median over {b['setup']['repeats']} calls after 3 warm-up calls "
+            f"({b['setup']['reference_inference_repeats']} "
+            "for the L-BFGS inference references; learning: median of the runs). *Ours* is the fastest implementation "
+            "in the package for the query (every candidate is in `bench.json` under `variants`, with its gradient "
+            "checked against autograd); the *reference* is the paper's way, timed in the same run: the `nn.Module` "
+            "with parameters requiring grad and `loss.backward()`, L-BFGS (`torch.optim.LBFGS`, strong Wolfe) for "
+            "inference and `learn(method='lbfgs')` for learning. Inference queries start one servo step away "
+            "(true joints + N(0, 0.05^2) rad); pose from image needs none (its warm-start timing is listed "
+            "below the table)." + probe_text(b.get("setup", {})),
+            "",
+            bench_markdown(b),
+            "",
+            "![speed](figures/table2_speed.png)",
+            "",
+            "### Targets, checked",
+            "",
+        ]
         L += [_speed_checks(b), ""]
         pr = b["queries"].get("infer_pose_from_image", {})
         if pr.get("median_s") is not None:
             v = {k: x["median_s"] for k, x in pr.get("variants", {}).items()}
             noisy = [x for k, x in v.items() if "noise" in k]
-            L += [f"- Infer Pose from Image: {pr['median_s'] * 1e3:.3f} ms (paper: 0.5 ms), with no start: a target "
-                  "with >= 8 features over two cameras starts from a closed-form multi-camera pose "
-                  "(`infer._pose_dlt`: the algebraic error is linear in the 12 entries of [R | t], so one product of "
-                  "the target's coefficients with a precomputed matrix gives its normal equations; one 12 x 12 "
-                  "packed Cholesky solve, then the nearest rotation). The bench's targets are exact pixels (as for "
-                  "every row), so that pose is exact, and the solver checks it before it returns (pixel residual "
-                  "< 1e-6 px RMS, from one product of the pose with precomputed homogeneous-pixel coefficients, "
-                  "no Jacobian; largest pose-matrix error to the truth over the targets: "
-                  f"{pr.get('max_abs_error_to_truth', float('nan')):.1e}). The L-BFGS reference needs a start and "
-                  "gets the warm one. Of all rows this one is the closest to its 10x target, and like every "
-                  "single-query row it moves by about 2x with the machine's speed (see the probe): one run does "
-                  "not settle it (README, *Speed*, lists the spread over repeated runs)."
-                  + (f" Detected pixels are noisy: with 0.4 px noise the call takes {min(noisy) * 1e3:.3f}-"
-                     f"{max(noisy) * 1e3:.3f} ms (Gauss-Newton until a step moves the pixels by < 0.001 px: 2-4 "
-                     "steps from the warm start, the faster one there, 2-5 from the closed-form pose), "
-                     f"{TABLE2['infer_pose_from_image'][1] / max(noisy):.1f}-"
-                     f"{TABLE2['infer_pose_from_image'][1] / min(noisy):.1f}x faster than the paper's figure."
-                     if noisy else ""),
-                  ""]
+            L += [
+                f"- Infer Pose from Image: {pr['median_s'] * 1e3:.3f} ms (paper: 0.5 ms), with no start: a target "
+                "with >= 8 features over two cameras starts from a closed-form multi-camera pose "
+                "(`infer._pose_dlt`: the algebraic error is linear in the 12 entries of [R | t], so one product of "
+                "the target's coefficients with a precomputed matrix gives its normal equations; one 12 x 12 "
+                "packed Cholesky solve, then the nearest rotation). The bench's targets are exact pixels (as for "
+                "every row), so that pose is exact, and the solver checks it before it returns (pixel residual "
+                "< 1e-6 px RMS, from one product of the pose with precomputed homogeneous-pixel coefficients, "
+                "no Jacobian; largest pose-matrix error to the truth over the targets: "
+                f"{pr.get('max_abs_error_to_truth', float('nan')):.1e}). The L-BFGS reference needs a start and "
+                "gets the warm one. Of all rows this one is the closest to its 10x target, and like every "
+                "single-query row it moves by about 2x with the machine's speed (see the probe): one run does "
+                "not settle it (README, *Speed*, lists the spread over repeated runs)."
+                + (
+                    f" Detected pixels are noisy: with 0.4 px noise the call takes {min(noisy) * 1e3:.3f}-"
+                    f"{max(noisy) * 1e3:.3f} ms (Gauss-Newton until a step moves the pixels by < 0.001 px: 2-4 "
+                    "steps from the warm start, the faster one there, 2-5 from the closed-form pose), "
+                    f"{TABLE2['infer_pose_from_image'][1] / max(noisy):.1f}-"
+                    f"{TABLE2['infer_pose_from_image'][1] / min(noisy):.1f}x faster than the paper's figure."
+                    if noisy
+                    else ""
+                ),
+                "",
+            ]
         for row in ("gradient_full_model", "gradient_kinematics", "gradient_camera_feature"):
             q = b["queries"].get(row, {})
             if "variants" in q:
@@ -420,9 +494,17 @@ def page_markdown(store: dict, quick_store: dict | None = None) -> str:
         L.append("")
     if "learning" in store:
         e = store["learning"]
-        L += ["## Learning accuracy over many cells", "", _header(e), "",
-              "Learned-model test error / true-model test error (the noise floor) on 100 held-out samples, per cell; "
-              "`durablevs.experiments.learning_eval`.", "", learning_markdown(e["data"]), ""]
+        L += [
+            "## Learning accuracy over many cells",
+            "",
+            _header(e),
+            "",
+            "Learned-model test error / true-model test error (the noise floor) on 100 held-out samples, per cell; "
+            "`durablevs.experiments.learning_eval`.",
+            "",
+            learning_markdown(e["data"]),
+            "",
+        ]
     for part, title in (("online", "Online learning (dvs online-eval)"), ("servo", "Servoing (dvs servo-eval)")):
         if part not in store:
             continue
@@ -434,16 +516,22 @@ def page_markdown(store: dict, quick_store: dict | None = None) -> str:
             continue
         L += [_header(e), ""]
         for r in d.get("runs", []):
-            L.append(f"`{r['command']}` (exit {r['rc']}, {r['seconds']:.0f} s)" + (f": {r['error']}" if r.get("error") else ""))
+            L.append(
+                f"`{r['command']}` (exit {r['rc']}, {r['seconds']:.0f} s)"
+                + (f": {r['error']}" if r.get("error") else "")
+            )
             L.append("")
             if r.get("stdout"):
                 L += ["<details><summary>output</summary>", "", "```", r["stdout"], "```", "", "</details>", ""]
             if r.get("figure"):
                 L += [f"![{part}](figures/{r['figure']})", ""]
         if part == "servo":
-            L += ["The rendered PyBullet cells against the calibrated IBVS baseline (50 targets per cell, 8-12 min "
-                  "each, so not part of this page's run): [servo.md](servo.md#pybullet-cells-rendered-images-aruco-"
-                  "detection), `dvs servo-eval --env ur5|xarm6|panda --targets 50 --seed 1`.", ""]
+            L += [
+                "The rendered PyBullet cells against the calibrated IBVS baseline (50 targets per cell, 8-12 min "
+                "each, so not part of this page's run): [servo.md](servo.md#pybullet-cells-rendered-images-aruco-"
+                "detection), `dvs servo-eval --env ur5|xarm6|panda --targets 50 --seed 1`.",
+                "",
+            ]
     return "\n".join(L).rstrip() + "\n"
 
 
@@ -453,16 +541,26 @@ def _speed_checks(b: dict) -> str:
     ln = q.get("learn_50_samples", {}).get("median_s")
     lr = r.get("learn_50_samples", {}).get("median_s")
     if ln is not None:
-        out.append(f"- Learn from 50 samples: {ln:.2f} s (target <= 3 s: {'yes' if ln <= 3 else '**no**'}); "
-                   + (f"L-BFGS reference {lr:.1f} s, {lr / ln:.1f}x (target >= 20x: {'yes' if lr / ln >= 20 else '**no**'}); "
-                      if lr else "")
-                   + f"test error {q['learn_50_samples'].get('test_error_px', float('nan')):.3f} px (ours) vs "
-                     f"{r.get('learn_50_samples', {}).get('test_error_px', float('nan')):.3f} px (L-BFGS).")
+        out.append(
+            f"- Learn from 50 samples: {ln:.2f} s (target <= 3 s: {'yes' if ln <= 3 else '**no**'}); "
+            + (
+                f"L-BFGS reference {lr:.1f} s, {lr / ln:.1f}x (target >= 20x: {'yes' if lr / ln >= 20 else '**no**'}); "
+                if lr
+                else ""
+            )
+            + f"test error {q['learn_50_samples'].get('test_error_px', float('nan')):.3f} px (ours) vs "
+            f"{r.get('learn_50_samples', {}).get('test_error_px', float('nan')):.3f} px (L-BFGS)."
+        )
     below = [TABLE2[k][0] for k, v in b["vs_paper"].items() if v is not None and v < 10]
     na = [TABLE2[k][0] for k in TABLE2 if k != "learn_50_samples" and q.get(k, {}).get("median_s") is None]
-    out.append("- Every Table II row >= 10x faster than the paper's figure: "
-               + ("yes" if not below and not na else
-                  ("**no**: " + ", ".join(below) if below else "") + (f" (not timed: {', '.join(na)})" if na else "")))
+    out.append(
+        "- Every Table II row >= 10x faster than the paper's figure: "
+        + (
+            "yes"
+            if not below and not na
+            else ("**no**: " + ", ".join(below) if below else "") + (f" (not timed: {', '.join(na)})" if na else "")
+        )
+    )
     slow = [TABLE2[k][0] for k, v in b["speedup"].items() if k in TABLE2 and v is not None and v < 1]
     if slow:
         out.append(f"- Slower than the reference of the same run: {', '.join(slow)}")

@@ -50,8 +50,12 @@ def _stats(x) -> dict:
     x = x[np.isfinite(x)]
     if not x.size:
         return {"median": float("nan"), "p95": float("nan"), "mean": float("nan"), "max": float("nan")}
-    return {"median": float(np.median(x)), "p95": float(np.percentile(x, 95)), "mean": float(x.mean()),
-            "max": float(x.max())}
+    return {
+        "median": float(np.median(x)),
+        "p95": float(np.percentile(x, 95)),
+        "mean": float(x.mean()),
+        "max": float(x.max()),
+    }
 
 
 def parse_methods(spec: str) -> list:
@@ -66,14 +70,28 @@ def parse_methods(spec: str) -> list:
 def _learn(ds):
     t = time.perf_counter()
     res = learn(ds)
-    log.info(f"learned from {ds.T} samples in {time.perf_counter() - t:.1f} s "
-             f"(train median {res.train_error.get('median', float('nan')):.3f} px)")
+    log.info(
+        f"learned from {ds.T} samples in {time.perf_counter() - t:.1f} s "
+        f"(train median {res.train_error.get('median', float('nan')):.3f} px)"
+    )
     return res.model
 
 
-def servo_eval(env: str, targets: int = 50, *, seed: int = 0, samples: int = 50, train_noise: float = 0.4,
-               test_noise: float = 0.0, methods=METHODS, config=None, calib_error=(0.01, 0.005, 0.5),
-               model_path: str | None = None, out_dir: str | None = None, converged_px: float = 0.5) -> dict:
+def servo_eval(
+    env: str,
+    targets: int = 50,
+    *,
+    seed: int = 0,
+    samples: int = 50,
+    train_noise: float = 0.4,
+    test_noise: float = 0.0,
+    methods=METHODS,
+    config=None,
+    calib_error=(0.01, 0.005, 0.5),
+    model_path: str | None = None,
+    out_dir: str | None = None,
+    converged_px: float = 0.5,
+) -> dict:
     """Run the servoing evaluation; returns the JSON-ready result dict (see ``format_table``).
 
     Per method: ``final_error_px`` (observed pixels vs the target, per target, then median / p95 / mean / max
@@ -89,8 +107,9 @@ def servo_eval(env: str, targets: int = 50, *, seed: int = 0, samples: int = 50,
     cfg = config or ServoConfig()
     t_all = time.perf_counter()
     if env in SYNTH_ENVS:
-        setup = _synthetic_setup(SYNTH_ENVS[env], targets, seed, samples, train_noise, test_noise, calib_error,
-                                 model_path)
+        setup = _synthetic_setup(
+            SYNTH_ENVS[env], targets, seed, samples, train_noise, test_noise, calib_error, model_path
+        )
     elif env in PYBULLET_ENVS:
         setup = _pybullet_setup(env, targets, seed, samples, calib_error, model_path)
     else:
@@ -103,13 +122,25 @@ def servo_eval(env: str, targets: int = 50, *, seed: int = 0, samples: int = 50,
     finally:
         if setup.get("close"):
             setup["close"]()
-    result.update({"env": env, "targets": int(targets), "seed": int(seed), "train_samples": int(samples),
-                   "config": {"tol_px": cfg.tol_px, "max_steps": cfg.max_steps, "max_joint_step": cfg.max_joint_step,
-                              "patience": cfg.patience, "converged_px": converged_px},
-                   "calibration_error": {"focal": calib_error[0], "trans_m": calib_error[1], "rot_deg": calib_error[2]},
-                   "model": {"train_error": model.meta.get("train_error"),
-                             "noise_sigma_px": model.meta.get("noise_sigma_px")},
-                   **setup.get("report", {}), "seconds": time.perf_counter() - t_all})
+    result.update(
+        {
+            "env": env,
+            "targets": int(targets),
+            "seed": int(seed),
+            "train_samples": int(samples),
+            "config": {
+                "tol_px": cfg.tol_px,
+                "max_steps": cfg.max_steps,
+                "max_joint_step": cfg.max_joint_step,
+                "patience": cfg.patience,
+                "converged_px": converged_px,
+            },
+            "calibration_error": {"focal": calib_error[0], "trans_m": calib_error[1], "rot_deg": calib_error[2]},
+            "model": {"train_error": model.meta.get("train_error"), "noise_sigma_px": model.meta.get("noise_sigma_px")},
+            **setup.get("report", {}),
+            "seconds": time.perf_counter() - t_all,
+        }
+    )
     if out_dir is not None:
         png = os.path.join(out_dir, "servo_error.png")
         plot_curves(result, png)
@@ -125,8 +156,14 @@ def _inference_check(model, uv_targets, reproject, home, limits, true_targets=No
     out = {}
     for name, guess in (("cold", None), ("warm", np.broadcast_to(home, (uv_targets.shape[0], len(home))))):
         t = time.perf_counter()
-        q, res = joints_from_image(model, uv_targets, guess, limits=limits, fallback_px=None if guess is None else 2.0,
-                                   prefer=home if guess is None else None)
+        q, res = joints_from_image(
+            model,
+            uv_targets,
+            guess,
+            limits=limits,
+            fallback_px=None if guess is None else 2.0,
+            prefer=home if guess is None else None,
+        )
         secs = time.perf_counter() - t
         err = []
         for k in range(q.shape[0]):
@@ -135,8 +172,12 @@ def _inference_check(model, uv_targets, reproject, home, limits, true_targets=No
             err.append(d[np.isfinite(d)])
         e = np.concatenate(err) if err else np.zeros(0)
         per_target = [float(np.median(x)) if x.size else float("nan") for x in err]
-        out[name] = {"reprojection_px": _stats(e), "per_target_median_px": _stats(per_target),
-                     "model_residual_px": _stats(res), "seconds": secs}
+        out[name] = {
+            "reprojection_px": _stats(e),
+            "per_target_median_px": _stats(per_target),
+            "model_residual_px": _stats(res),
+            "seconds": secs,
+        }
     return out
 
 
@@ -169,8 +210,9 @@ def _synthetic_setup(robot, K, seed, samples, train_noise, test_noise, calib_err
 
     def run(k, method, cfg):
         rc = SyntheticRobotCell(cell, home, noise=test_noise, seed=seed * 1000 + k)
-        return servo(rc, uv[k], _controller(method, model, limits, cal), cfg, truth=rc.true_pixels,
-                     truth_target=true_uv[k])
+        return servo(
+            rc, uv[k], _controller(method, model, limits, cal), cfg, truth=rc.true_pixels, truth_target=true_uv[k]
+        )
 
     report = {"inference": inf, "robot": robot, "test_noise_px": test_noise}
     return {"model": model, "run": run, "K": K, "report": report}
@@ -187,8 +229,9 @@ def _pybullet_setup(env, K, seed, samples, calib_error, model_path) -> dict:
         if model_path:
             model = load_model(model_path)
         else:
-            ds = Dataset(arrays["joints"], arrays["pixels"], arrays["image_size"], arrays["intrinsics"],
-                         arrays["actions"])
+            ds = Dataset(
+                arrays["joints"], arrays["pixels"], arrays["image_size"], arrays["intrinsics"], arrays["actions"]
+            )
             model = _learn(ds)
         home = cell.home.copy()
         limits = cell.joint_limits.copy()
@@ -223,8 +266,9 @@ def _pybullet_setup(env, K, seed, samples, calib_error, model_path) -> dict:
 
     def run(k, method, cfg):
         cell.command_joints(home)
-        return servo(cell, uv[k], _controller(method, model, limits, cal), cfg, truth=cell.true_pixels,
-                     truth_target=true_uv[k])
+        return servo(
+            cell, uv[k], _controller(method, model, limits, cal), cfg, truth=cell.true_pixels, truth_target=true_uv[k]
+        )
 
     def close():
         cell.close()
@@ -253,8 +297,10 @@ def _run_methods(setup, methods, cfg, converged_px) -> dict:
         final = [r.final_error if r is not None else float("nan") for r in runs]
         final_true = [r.final_true_error if r is not None else float("nan") for r in runs]
         settled = [float(np.median(r.errors[-5:])) if r is not None else float("nan") for r in runs]
-        settled_true = [float(np.median(r.true_errors[-5:])) if r is not None and r.true_errors is not None
-                        else float("nan") for r in runs]
+        settled_true = [
+            float(np.median(r.true_errors[-5:])) if r is not None and r.true_errors is not None else float("nan")
+            for r in runs
+        ]
         conv = [r is not None and r.final_error <= converged_px for r in runs]
         steps = [int(np.argmax(r.errors <= converged_px)) for r in ok if r.final_error <= converged_px]
         L = cfg.max_steps + 1
@@ -265,14 +311,17 @@ def _run_methods(setup, methods, cfg, converged_px) -> dict:
                 continue
             e = r.errors
             curves[k, : len(e)] = e
-            curves[k, len(e):] = e[-1]
+            curves[k, len(e) :] = e[-1]
             if r.true_errors is not None:
                 tcurves[k, : len(e)] = r.true_errors
-                tcurves[k, len(e):] = r.true_errors[-1]
+                tcurves[k, len(e) :] = r.true_errors[-1]
         out[method] = {
-            "final_error_px": _stats(final), "final_true_error_px": _stats(final_true),
-            "settled_error_px": _stats(settled), "settled_true_error_px": _stats(settled_true),
-            "converged": float(np.mean(conv)), "converged_count": int(np.sum(conv)),
+            "final_error_px": _stats(final),
+            "final_true_error_px": _stats(final_true),
+            "settled_error_px": _stats(settled),
+            "settled_true_error_px": _stats(settled_true),
+            "converged": float(np.mean(conv)),
+            "converged_count": int(np.sum(conv)),
             "reached_tolerance": float(np.mean([r is not None and r.converged for r in runs])),
             "steps_total": _stats([r.steps for r in ok]),
             "steps_to_converge": _stats(steps),
@@ -286,8 +335,10 @@ def _run_methods(setup, methods, cfg, converged_px) -> dict:
             "per_target": {"final_error_px": final, "final_true_error_px": final_true},
         }
         fe = out[method]["final_error_px"]
-        log.info(f"{method}: final error median {fe['median']:.3f} px, p95 {fe['p95']:.3f} px, converged "
-            f"{out[method]['converged_count']}/{K}, {secs:.1f} s")
+        log.info(
+            f"{method}: final error median {fe['median']:.3f} px, p95 {fe['p95']:.3f} px, converged "
+            f"{out[method]['converged_count']}/{K}, {secs:.1f} s"
+        )
     return {"methods": out, "paired": paired_comparison(out)}
 
 
@@ -312,10 +363,14 @@ def paired_comparison(methods: dict, baseline: str = "ibvs", seed: int = 0, resa
         if not d.size:
             continue
         boot = np.median(d[rng.integers(0, d.size, (resamples, d.size))], 1)
-        out[name] = {"baseline": baseline, "error": key, "targets": int(d.size),
-                     "median_difference_px": float(np.median(d)),
-                     "median_difference_ci95_px": [float(np.percentile(boot, 2.5)), float(np.percentile(boot, 97.5))],
-                     "at_or_below_baseline": float(np.mean(d <= 0))}
+        out[name] = {
+            "baseline": baseline,
+            "error": key,
+            "targets": int(d.size),
+            "median_difference_px": float(np.median(d)),
+            "median_difference_ci95_px": [float(np.percentile(boot, 2.5)), float(np.percentile(boot, 97.5))],
+            "at_or_below_baseline": float(np.mean(d <= 0)),
+        }
     return out
 
 
@@ -354,28 +409,38 @@ def plot_curves(result: dict, path: str) -> None:
 
 def format_table(result: dict) -> str:
     """The human-readable answer of ``dvs servo-eval``: one line per method, then the paired comparisons."""
-    lines = [f"servo-eval {result['env']}: {result['targets']} targets, seed {result['seed']}, stop at "
-             f"{result['config']['tol_px']} px, converged = final <= {result['config']['converged_px']} px, "
-             f"{result['seconds']:.0f} s"]
+    lines = [
+        f"servo-eval {result['env']}: {result['targets']} targets, seed {result['seed']}, stop at "
+        f"{result['config']['tol_px']} px, converged = final <= {result['config']['converged_px']} px, "
+        f"{result['seconds']:.0f} s"
+    ]
     if result.get("detector_noise_px"):
         d = result["detector_noise_px"]
         lines.append(f"detector noise (detected vs true corners): median {d['median']:.3f} px, p95 {d['p95']:.3f} px")
     inf = result.get("inference", {})
     for k, v in inf.items():
         r = v["reprojection_px"]
-        lines.append(f"inferred joints ({k}) re-projected with the true geometry: median {r['median']:.3f} px, "
-                     f"p95 {r['p95']:.3f} px")
-    lines.append(f"{'method':<14}{'final median':>13}{'final p95':>11}{'true median':>13}{'true p95':>10}"
-                 f"{'converged':>11}{'steps (med)':>13}")
+        lines.append(
+            f"inferred joints ({k}) re-projected with the true geometry: median {r['median']:.3f} px, "
+            f"p95 {r['p95']:.3f} px"
+        )
+    lines.append(
+        f"{'method':<14}{'final median':>13}{'final p95':>11}{'true median':>13}{'true p95':>10}"
+        f"{'converged':>11}{'steps (med)':>13}"
+    )
     for name, m in result["methods"].items():
         f, t, s = m["final_error_px"], m["final_true_error_px"], m["steps_to_converge"]
-        lines.append(f"{name:<14}{f['median']:>13.3f}{f['p95']:>11.3f}{t['median']:>13.3f}{t['p95']:>10.3f}"
-                     f"{m['converged_count']:>6}/{result['targets']:<4}{s['median']:>13.1f}")
+        lines.append(
+            f"{name:<14}{f['median']:>13.3f}{f['p95']:>11.3f}{t['median']:>13.3f}{t['p95']:>10.3f}"
+            f"{m['converged_count']:>6}/{result['targets']:<4}{s['median']:>13.1f}"
+        )
     for name, pc in result.get("paired", {}).items():
         lo, hi = pc["median_difference_ci95_px"]
-        lines.append(f"{name} - {pc['baseline']} ({'true' if 'true' in pc['error'] else 'observed'} final error, same "
-                     f"{pc['targets']} targets): median {pc['median_difference_px']:+.3f} px (95% CI {lo:+.3f} .. "
-                     f"{hi:+.3f}), at or below on {100 * pc['at_or_below_baseline']:.0f}%")
+        lines.append(
+            f"{name} - {pc['baseline']} ({'true' if 'true' in pc['error'] else 'observed'} final error, same "
+            f"{pc['targets']} targets): median {pc['median_difference_px']:+.3f} px (95% CI {lo:+.3f} .. "
+            f"{hi:+.3f}), at or below on {100 * pc['at_or_below_baseline']:.0f}%"
+        )
     if result.get("png"):
         lines.append(f"plot: {result['png']}")
     return "\n".join(lines)

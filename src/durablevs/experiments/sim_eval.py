@@ -43,8 +43,13 @@ def _stats(e: np.ndarray) -> dict:
     e = np.asarray(e, dtype=np.float64)
     if e.size == 0:
         return {"mean": float("nan"), "median": float("nan"), "p95": float("nan"), "max": float("nan"), "count": 0}
-    return {"mean": float(e.mean()), "median": float(np.median(e)), "p95": float(np.percentile(e, 95)),
-            "max": float(e.max()), "count": int(e.size)}
+    return {
+        "mean": float(e.mean()),
+        "median": float(np.median(e)),
+        "p95": float(np.percentile(e, 95)),
+        "max": float(e.max()),
+        "count": int(e.size),
+    }
 
 
 def analytic_pixels(d: dict) -> np.ndarray:
@@ -122,8 +127,9 @@ def learning_metrics(train: dict, test: dict, folder: str, seed: int = 0) -> dic
     }
 
 
-def evaluate_robot(env: str, n_train: int, n_test: int, cameras: int, seed: int, learn: bool, keep: str | None,
-                   quiet: bool = False) -> dict:
+def evaluate_robot(
+    env: str, n_train: int, n_test: int, cameras: int, seed: int, learn: bool, keep: str | None, quiet: bool = False
+) -> dict:
     t0 = time.perf_counter()
     with PyBulletCell(env, n_cameras=cameras, seed=seed) as cell:
         prog = None if quiet else progress_printer(f"{env} train")
@@ -131,10 +137,17 @@ def evaluate_robot(env: str, n_train: int, n_test: int, cameras: int, seed: int,
         prog = None if quiet else progress_printer(f"{env} test")
         test = collect_dataset(cell, n_test, seed=1000 * seed + 2, progress=prog)
         n = cell.n_joints
-    row = {"env": env, "n": n, "c": cameras, "m": int(train["pixels"].shape[2]), "train": n_train, "test": n_test,
-           "collect_seconds": time.perf_counter() - t0,
-           "observed_fraction": float(np.isfinite(np.concatenate([train["pixels"], test["pixels"]])).all(-1).mean()),
-           **detection_metrics([train, test])}
+    row = {
+        "env": env,
+        "n": n,
+        "c": cameras,
+        "m": int(train["pixels"].shape[2]),
+        "train": n_train,
+        "test": n_test,
+        "collect_seconds": time.perf_counter() - t0,
+        "observed_fraction": float(np.isfinite(np.concatenate([train["pixels"], test["pixels"]])).all(-1).mean()),
+        **detection_metrics([train, test]),
+    }
     if keep:
         folder = os.path.join(keep, env)
         os.makedirs(folder, exist_ok=True)
@@ -155,7 +168,8 @@ def markdown(rows: list) -> str:
 
     lines = [
         "| robot | n | samples (train+test) | in-view markers | detection rate | false corners (>5 px) | "
-        "corner error mean / p95 / max (px) | learned test error mean / p95 (px) | true geometry mean / p95 (px) | ratio |",
+        "corner error mean / p95 / max (px) | learned test error mean / p95 (px) | true geometry mean / p95 (px) | "
+        "ratio |",
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
@@ -167,7 +181,8 @@ def markdown(rows: list) -> str:
             f"| {r['env']} | {r['n']} | {r['train']}+{r['test']} | {r['markers_in_view']} | "
             f"{100 * r['detection_rate']:.1f}% | {r['false_corners']} | "
             f"{f(ce['mean'])} / {f(ce['p95'])} / {f(ce['max'])} | {learned} | "
-            f"{f(tg.get('mean'))} / {f(tg.get('p95'))} | {f(r.get('ratio_mean'))} |")
+            f"{f(tg.get('mean'))} / {f(tg.get('p95'))} | {f(r.get('ratio_mean'))} |"
+        )
     return "\n".join(lines)
 
 
@@ -201,15 +216,29 @@ def main(argv=None) -> int:
     passed = all(r["detection_rate"] >= 0.98 and r["false_corners"] == 0 for r in rows)
     learn_ok = all(r.get("ratio_mean", np.inf) <= 1.1 for r in rows) if not a.no_learn else None
     if a.json:
-        print(json.dumps({"rows": rows, "detection_ok": passed, "learning_ok": learn_ok, "seconds": total,
-                          "command": "python -m durablevs.experiments.sim_eval "
-                          + " ".join(argv if argv is not None else sys.argv[1:])}, default=json_default), flush=True)
+        print(
+            json.dumps(
+                {
+                    "rows": rows,
+                    "detection_ok": passed,
+                    "learning_ok": learn_ok,
+                    "seconds": total,
+                    "command": "python -m durablevs.experiments.sim_eval "
+                    + " ".join(argv if argv is not None else sys.argv[1:]),
+                },
+                default=json_default,
+            ),
+            flush=True,
+        )
     else:
         print(markdown(rows))
         print()
-        print(f"detection: {'PASS' if passed else 'FAIL'} (>= 98% of in-view markers, no corner > {FALSE_DETECTION_PX:.0f} px off)"
-              + ("" if learn_ok is None else f"; learning: {'PASS' if learn_ok else 'FAIL'} (learned / true <= 1.1)")
-              + f"; {total:.0f} s")
+        print(
+            f"detection: {'PASS' if passed else 'FAIL'} (>= 98% of in-view markers, no corner > "
+            f"{FALSE_DETECTION_PX:.0f} px off)"
+            + ("" if learn_ok is None else f"; learning: {'PASS' if learn_ok else 'FAIL'} (learned / true <= 1.1)")
+            + f"; {total:.0f} s"
+        )
     return 0
 
 

@@ -23,8 +23,16 @@ log = logging.getLogger(__name__)
 # Table I: data efficiency
 
 METHODS_T1 = ("nn1", "nn2", "nn3", "nn4", "nofull", "onlyfull", "dvs", "true")
-LABELS_T1 = {"nn1": "NN1", "nn2": "NN2", "nn3": "NN3", "nn4": "NN4", "nofull": "DVS-NoFull",
-             "onlyfull": "DVS-OnlyFull", "dvs": "DVS", "true": "true model (floor)"}
+LABELS_T1 = {
+    "nn1": "NN1",
+    "nn2": "NN2",
+    "nn3": "NN3",
+    "nn4": "NN4",
+    "nofull": "DVS-NoFull",
+    "onlyfull": "DVS-OnlyFull",
+    "dvs": "DVS",
+    "true": "true model (floor)",
+}
 # environment -> (kind, robot, the paper's environment whose numbers are quoted beside it)
 ENVIRONMENTS = {
     "ur5-synthetic": ("synthetic", "ur5", "UR5 (sim)"),
@@ -63,12 +71,20 @@ def _cell_data(env: str, seed: int, n_train: int):
     with pybullet_cell.PyBulletCell(robot, n_cameras=2, seed=seed) as cell:
         d_tr = pybullet_cell.collect_dataset(cell, n_train, seed=1000 * seed + 1)
         d_te = pybullet_cell.collect_dataset(cell, TEST_SAMPLES, seed=1000 * seed + 2)
-    log.info(f"  collected {env} cell {seed}: {n_train} + {TEST_SAMPLES} rendered samples in {time.perf_counter() - t0:.1f} s")
+    log.info(
+        f"  collected {env} cell {seed}: {n_train} + {TEST_SAMPLES} rendered samples in "
+        f"{time.perf_counter() - t0:.1f} s"
+    )
 
     def ds(d):
         return Dataset(d["joints"], d["pixels"], d["image_size"], d["intrinsics"], None, {})
 
-    truth = np.stack([pybullet_cell.project_points(d_te["true_intrinsics"], d_te["true_T_cam_world"], p)[0] for p in d_te["true_p_world"]])
+    truth = np.stack(
+        [
+            pybullet_cell.project_points(d_te["true_intrinsics"], d_te["true_T_cam_world"], p)[0]
+            for p in d_te["true_p_world"]
+        ]
+    )
     return ds(d_tr), ds(d_te), error_stats(truth, d_te["pixels"])
 
 
@@ -94,15 +110,24 @@ def run_method(method: str, tr, te, seed: int) -> dict:
 def _summary(values: list) -> dict:
     v = np.asarray(values, dtype=np.float64)
     fin = v[np.isfinite(v)]
-    out = {"mean": float(v.mean()) if len(fin) == len(v) else float("inf"), "cells": len(v), "failed": int(len(v) - len(fin))}
+    out = {
+        "mean": float(v.mean()) if len(fin) == len(v) else float("inf"),
+        "cells": len(v),
+        "failed": int(len(v) - len(fin)),
+    }
     if len(fin):
-        out.update({"median": float(np.median(fin)), "std": float(fin.std(ddof=1)) if len(fin) > 1 else 0.0,
-                    "min": float(fin.min()), "max": float(fin.max())})
+        out.update(
+            {
+                "median": float(np.median(fin)),
+                "std": float(fin.std(ddof=1)) if len(fin) > 1 else 0.0,
+                "min": float(fin.min()),
+                "max": float(fin.max()),
+            }
+        )
     return out
 
 
-def table1(envs=("ur5-synthetic", "xarm6-synthetic"), sizes=(50, 75, 100), cells: int = 3,
-           methods=METHODS_T1) -> dict:
+def table1(envs=("ur5-synthetic", "xarm6-synthetic"), sizes=(50, 75, 100), cells: int = 3, methods=METHODS_T1) -> dict:
     """Run Table I. Returns {"config", "rows": [{env, samples, method, summary, per_cell}], "seconds"}.
 
     Per cell (seed s) the training sets are nested (the first N of one 100-sample draw) so that the curves
@@ -131,13 +156,31 @@ def table1(envs=("ur5-synthetic", "xarm6-synthetic"), sizes=(50, 75, 100), cells
                     log.info(f"  {env} cell {s} N={N} {method}: test {r['test']:.3f} px ({r['seconds']:.1f} s)")
     rows = []
     for (env, N, method), rs in per.items():
-        rows.append({"env": env, "samples": N, "method": method,
-                     "test_px": _summary([r["test"] for r in rs]),
-                     "seconds_median": float(np.median([r["seconds"] for r in rs])),
-                     "per_cell": rs})
-    return {"config": {"envs": list(envs), "sizes": sizes, "cells": cells, "methods": list(methods),
-                       "test_samples": TEST_SAMPLES, "noise_px_synthetic": NOISE_PX, "cameras": 2, "features": 12},
-            "rows": rows, "checks": table1_checks(rows), "seconds": time.perf_counter() - t_all}
+        rows.append(
+            {
+                "env": env,
+                "samples": N,
+                "method": method,
+                "test_px": _summary([r["test"] for r in rs]),
+                "seconds_median": float(np.median([r["seconds"] for r in rs])),
+                "per_cell": rs,
+            }
+        )
+    return {
+        "config": {
+            "envs": list(envs),
+            "sizes": sizes,
+            "cells": cells,
+            "methods": list(methods),
+            "test_samples": TEST_SAMPLES,
+            "noise_px_synthetic": NOISE_PX,
+            "cameras": 2,
+            "features": 12,
+        },
+        "rows": rows,
+        "checks": table1_checks(rows),
+        "seconds": time.perf_counter() - t_all,
+    }
 
 
 def table1_row(rows, env, N, method):
@@ -210,31 +253,46 @@ def table1_markdown(t: dict) -> str:
                 cells_.append(txt)
             out.append(f"| {N} | " + " | ".join(cells_) + " |")
         out.append("")
-    out.append("Mean test error (px) over the cells ± standard deviation across cells; parentheses: the paper's "
-               "Table I (quoted, its own data and cells).")
+    out.append(
+        "Mean test error (px) over the cells ± standard deviation across cells; parentheses: the paper's "
+        "Table I (quoted, its own data and cells)."
+    )
     return "\n".join(out)
 
 
 def checks_markdown(checks: list) -> str:
-    lines = ["| environment | samples | DVS / floor (mean) | worst cell | within 1.1x | best NN | best NN / DVS | >= 5x |",
-             "|---|---|---|---|---|---|---|---|"]
+    lines = [
+        "| environment | samples | DVS / floor (mean) | worst cell | within 1.1x | best NN | best NN / DVS | >= 5x |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
     for c in checks:
         yn = lambda b: "yes" if b else "**no**"  # noqa: E731
-        lines.append(f"| {c['env']} | {c['samples']} | {fmt(c.get('dvs_over_floor'), 3)} | "
-                     f"{fmt(c.get('dvs_over_floor_worst_cell'), 3)} | {yn(c.get('dvs_within_1.1x_floor'))} | "
-                     f"{LABELS_T1.get(c.get('best_nn'), 'n/a')} | {fmt(c.get('best_nn_over_dvs'), 1)} | "
-                     f"{yn(c.get('dvs_5x_better_than_best_nn'))} |")
+        lines.append(
+            f"| {c['env']} | {c['samples']} | {fmt(c.get('dvs_over_floor'), 3)} | "
+            f"{fmt(c.get('dvs_over_floor_worst_cell'), 3)} | {yn(c.get('dvs_within_1.1x_floor'))} | "
+            f"{LABELS_T1.get(c.get('best_nn'), 'n/a')} | {fmt(c.get('best_nn_over_dvs'), 1)} | "
+            f"{yn(c.get('dvs_5x_better_than_best_nn'))} |"
+        )
     return "\n".join(lines)
 
 
-COLOURS = {"nn1": "#9ecae1", "nn2": "#6baed6", "nn3": "#3182bd", "nn4": "#08519c", "nofull": "#fdae6b",
-           "onlyfull": "#e6550d", "dvs": "#31a354", "true": "black"}
+COLOURS = {
+    "nn1": "#9ecae1",
+    "nn2": "#6baed6",
+    "nn3": "#3182bd",
+    "nn4": "#08519c",
+    "nofull": "#fdae6b",
+    "onlyfull": "#e6550d",
+    "dvs": "#31a354",
+    "true": "black",
+}
 
 
 def plot_table1(t: dict, path: str) -> None:
     """Test error vs training samples, one panel per environment, log scale; the paper's values as hollow marks."""
     plt = pyplot()
     from matplotlib.lines import Line2D
+
     envs = t["config"]["envs"]
     fig, axes = plt.subplots(1, len(envs), figsize=(4.6 * len(envs), 3.8), squeeze=False)
     for ax, env in zip(axes[0], envs):
@@ -250,8 +308,16 @@ def plot_table1(t: dict, path: str) -> None:
             ax.plot(x, y, ls, marker="o", ms=4, color=COLOURS[m], label=LABELS_T1[m])
             pq = [PAPER_TABLE1.get(paper_env, {}).get(N, {}).get(m) for N in x]
             if any(v is not None for v in pq):
-                ax.plot(x, [np.nan if v is None else v for v in pq], ":", marker="o", ms=5, mfc="none",
-                        color=COLOURS[m], lw=0.8)
+                ax.plot(
+                    x,
+                    [np.nan if v is None else v for v in pq],
+                    ":",
+                    marker="o",
+                    ms=5,
+                    mfc="none",
+                    color=COLOURS[m],
+                    lw=0.8,
+                )
         ax.set_yscale("log")
         ax.set_xlabel("training samples")
         ax.set_ylabel("mean test error (px)")

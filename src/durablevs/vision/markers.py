@@ -13,7 +13,7 @@ Needs OpenCV >= 4.7 (the ``cv2.aruco.ArucoDetector`` class; OpenCV 5.x has the s
 from __future__ import annotations
 
 import os
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -50,7 +50,9 @@ def dictionary_size(name: str = DEFAULT_DICTIONARY) -> int:
     return int(get_dictionary(name).bytesList.shape[0])
 
 
-def marker_image(marker_id: int, bit_px: int = 16, dictionary: str = DEFAULT_DICTIONARY, white_bits: int = 1) -> np.ndarray:
+def marker_image(
+    marker_id: int, bit_px: int = 16, dictionary: str = DEFAULT_DICTIONARY, white_bits: int = 1
+) -> np.ndarray:
     """The printable marker: (S, S) uint8, black square with ``white_bits`` bits of white margin around it.
 
     S = bit_px * (bits + 2 + 2 * white_bits): the dictionary's data bits, the one-bit black frame that
@@ -197,8 +199,10 @@ def sheet_layout(n: int, size_m: float, page: str = "A4") -> list[tuple[int, flo
     cell_w, cell_h = size_m + 2 * quiet, size_m + 2 * quiet + LABEL_M
     biggest = min((W - 2 * PAGE_MARGIN_M) / 1.5, (H - 2 * PAGE_MARGIN_M - LABEL_M) / 1.5)
     if not 0 < size_m <= biggest:  # NaN too
-        raise DVSError(f"--size must be in (0, {biggest:.3f}] m for an {page} page (black square side with its "
-                       f"quiet zone), found {size_m}")
+        raise DVSError(
+            f"--size must be in (0, {biggest:.3f}] m for an {page} page (black square side with its "
+            f"quiet zone), found {size_m}"
+        )
     cols = int((W - 2 * PAGE_MARGIN_M) // cell_w)
     rows = int((H - 2 * PAGE_MARGIN_M) // cell_h)
     out = []
@@ -224,8 +228,9 @@ def _check_ids(ids: Sequence[int], dictionary: str) -> list[int]:
     return ids
 
 
-def marker_sheet(ids: Sequence[int], size_m: float, dpi: float = 300, page: str = "A4",
-                 dictionary: str = DEFAULT_DICTIONARY) -> list[np.ndarray]:
+def marker_sheet(
+    ids: Sequence[int], size_m: float, dpi: float = 300, page: str = "A4", dictionary: str = DEFAULT_DICTIONARY
+) -> list[np.ndarray]:
     """Printable pages of ArUco markers at true size: one (H, W) uint8 image per page at ``dpi``.
 
     The black square of every marker (the detected corners) is ``size_m`` metres wide, that is
@@ -250,13 +255,27 @@ def marker_sheet(ids: Sequence[int], size_m: float, dpi: float = 300, page: str 
         r0, c0 = px(y), px(x)
         pages[p][r0 : r0 + side, c0 : c0 + side] = img
         base = r0 + side + px(0.25 * size_m) + px(0.0035)
-        cv2.putText(pages[p], _label(mid, size_m, dictionary), (c0, base), cv2.FONT_HERSHEY_SIMPLEX, scale, 96,
-                    max(1, int(round(scale * 1.5))), cv2.LINE_AA)
+        cv2.putText(
+            pages[p],
+            _label(mid, size_m, dictionary),
+            (c0, base),
+            cv2.FONT_HERSHEY_SIMPLEX,
+            scale,
+            96,
+            max(1, int(round(scale * 1.5))),
+            cv2.LINE_AA,
+        )
     return pages
 
 
-def save_marker_sheet(path: str, ids: Sequence[int], size_m: float, dpi: float = 300, page: str = "A4",
-                      dictionary: str = DEFAULT_DICTIONARY) -> list[str]:
+def save_marker_sheet(
+    path: str,
+    ids: Sequence[int],
+    size_m: float,
+    dpi: float = 300,
+    page: str = "A4",
+    dictionary: str = DEFAULT_DICTIONARY,
+) -> list[str]:
     """Write the sheet: ``.png`` (cv2, one file per page: PATH, or PATH-1.png, PATH-2.png ... when there are
     several) or ``.pdf`` (matplotlib's PDF backend, one page each, vector placement at true size). Returns the
     files written; nothing is written when an argument is bad. DVSError when matplotlib is missing for PDF."""
@@ -298,8 +317,14 @@ def save_marker_sheet(path: str, ids: Sequence[int], size_m: float, dpi: float =
                     ax = fig.add_axes((x / W, 1 - (y + size_m) / H, size_m / W, size_m / H))
                     ax.imshow(img, cmap="gray", vmin=0, vmax=255, interpolation="none", aspect="auto")
                     ax.set_axis_off()
-                    fig.text(x / W, 1 - (y + 1.25 * size_m + 0.0035) / H, _label(mid, size_m, dictionary),
-                             fontsize=6, color="0.35", va="baseline")
+                    fig.text(
+                        x / W,
+                        1 - (y + 1.25 * size_m + 0.0035) / H,
+                        _label(mid, size_m, dictionary),
+                        fontsize=6,
+                        color="0.35",
+                        va="baseline",
+                    )
                 pdf.savefig(fig)
 
     atomic_write(path, write, "wb", ".pdf")
