@@ -17,8 +17,9 @@ import tempfile
 import numpy as np
 
 import durablevs as dvs
-from durablevs.control.servo import DVSInference, ServoConfig, SyntheticRobotCell
-from durablevs.sim.synthetic import make_cell
+from durablevs.control import DVSInference, ServoConfig
+from durablevs.sim.servo_cell import SyntheticRobotCell
+from durablevs.sim.synthetic import make_synthetic_cell
 from durablevs.sim.walk import walk_dataset
 
 
@@ -27,7 +28,7 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default=None, help="folder for train.npz and model.json (default: a temporary one)")
     a = ap.parse_args(argv)
     out = a.out or tempfile.mkdtemp(prefix="dvs-quickstart-")
-    cell = make_cell("ur5", 2, 0)
+    cell = make_synthetic_cell("ur5", 2, 0)
     cell.dataset(50, 0, 0.4).save(os.path.join(out, "train.npz"))  # what `dvs synth` writes
     test = cell.dataset(20, 1, 0.4)
 

@@ -21,10 +21,10 @@ import sys
 
 import numpy as np
 
-from durablevs.hardware.collection import collect, progress_printer
-from durablevs.io.dataset import save_npz
 from durablevs.core.geometry import look_at, np_dh, np_inv, np_T
+from durablevs.hardware.collection import collect, progress_printer
 from durablevs.hardware.interfaces import Cell, OpenCVCameraRig
+from durablevs.io.dataset import save_npz
 from durablevs.vision.markers import marker_image
 
 # UR5 standard DH table (Universal Robots, "DH parameters for calculations of kinematics and dynamics")
@@ -130,7 +130,8 @@ def main(argv=None) -> int:
     finally:
         cell.close()
     seen = np.isfinite(got.pixels).all(-1).mean()
-    print(f"{len(got.joints)} samples, {got.pixels.shape[1]} cameras, {got.pixels.shape[2]} features, {seen:.0%} observed")
+    _, c, m, _ = got.pixels.shape
+    print(f"{len(got.joints)} samples, {c} cameras, {m} features, {seen:.0%} observed")
     if args.out:
         save_npz(args.out, joints=got.joints, pixels=got.pixels, actions=got.actions,
                  image_size=np.array([[640.0, 480.0]] * got.pixels.shape[1]))

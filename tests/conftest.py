@@ -8,9 +8,9 @@ torch.set_num_threads(1)
 
 @pytest.fixture(scope="session")
 def ur5_cell():
-    from durablevs.sim.synthetic import make_cell
+    from durablevs.sim.synthetic import make_synthetic_cell
 
-    return make_cell("ur5", 2, 0)
+    return make_synthetic_cell("ur5", 2, 0)
 
 
 @pytest.fixture(scope="session")

@@ -127,7 +127,7 @@ def lazy_internal_imports(mods: dict | None = None) -> list[str]:
     for name, path in mods.items():
         if name.startswith("durablevs.cli"):
             continue
-        for tgt, attr, node, in_func in _imports(name, path, mods):
+        for tgt, _, node, in_func in _imports(name, path, mods):
             if in_func:
                 out.append(f"{name}:{node.lineno} -> {tgt}")
     return out

@@ -51,14 +51,39 @@ _API = {
     "servo": "durablevs.control.loop",
     "ServoConfig": "durablevs.control.loop",
     "ServoResult": "durablevs.control.loop",
-    "OnlineLearner": "durablevs.online.learner",
-    "ChangeEvent": "durablevs.online.learner",
+    "OnlineLearner": "durablevs.online",
+    "ChangeEvent": "durablevs.online",
     "Robot": "durablevs.hardware.interfaces",
     "CameraRig": "durablevs.hardware.interfaces",
     "Cell": "durablevs.hardware.interfaces",
 }
 
-__all__ = sorted(_API) + ["__version__"]
+__all__ = [
+    "CameraRig",
+    "Cell",
+    "ChangeEvent",
+    "DVSError",
+    "DVSModel",
+    "Dataset",
+    "JointsResult",
+    "LearnResult",
+    "OnlineLearner",
+    "PoseResult",
+    "Robot",
+    "ServoConfig",
+    "ServoResult",
+    "TrackResult",
+    "infer_joints",
+    "infer_joints_from_pose",
+    "infer_pose",
+    "learn",
+    "load_dataset",
+    "load_model",
+    "save_model",
+    "servo",
+    "track_joints",
+    "__version__",
+]
 
 
 def __getattr__(name: str):
@@ -84,4 +109,4 @@ if TYPE_CHECKING:  # for type checkers and IDEs: the same names, imported eagerl
     from durablevs.io.dataset import Dataset, load_dataset
     from durablevs.io.model_file import load_model, save_model
     from durablevs.learning.learn import LearnResult, learn
-    from durablevs.online.learner import ChangeEvent, OnlineLearner
+    from durablevs.online import ChangeEvent, OnlineLearner

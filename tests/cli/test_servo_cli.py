@@ -8,12 +8,12 @@ import pytest
 from durablevs.cli.main import main
 from durablevs.io.dataset import save_npz
 from durablevs.io.model_file import save_model
-from durablevs.sim.synthetic import make_cell
+from durablevs.sim.synthetic import make_synthetic_cell
 
 
 @pytest.fixture(scope="module")
 def cell():
-    return make_cell("ur5", 2, 0)
+    return make_synthetic_cell("ur5", 2, 0)
 
 
 @pytest.fixture(scope="module")
@@ -45,7 +45,7 @@ def test_dvs_infer_cli_tracks_a_sequence_with_actions(tmp_path, capsys):
     solving each image alone (--per-image) picks whichever of the 8 branches fits best."""
     from durablevs.sim.walk import walk_dataset
 
-    cell = make_cell("ur5", 2, 1)
+    cell = make_synthetic_cell("ur5", 2, 1)
     ds = walk_dataset(cell, 12, 11, 0.4, 0.002)
     q_true = ds.extra["true_joints"]
     mf, tf, out = tmp_path / "model.json", tmp_path / "seq.npz", tmp_path / "joints.npz"
@@ -85,7 +85,7 @@ def test_servo_eval_cli(tmp_path, cell, capsys):
 
 
 def test_paired_comparison_against_the_baseline():
-    from durablevs.cli.servo import paired_comparison
+    from durablevs.experiments.servo_eval import paired_comparison
 
     base = [0.2, 0.3, 0.4, 0.5, float("nan")]
     better = [0.1, 0.2, 0.3, 0.4, 0.1]  # 0.1 below on every target both finished

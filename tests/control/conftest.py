@@ -1,12 +1,12 @@
 import numpy as np
 import pytest
 
-from durablevs.sim.synthetic import make_cell
+from durablevs.sim.synthetic import make_synthetic_cell
 
 
 @pytest.fixture(scope="module")
 def cell():
-    return make_cell("ur5", 2, 0)
+    return make_synthetic_cell("ur5", 2, 0)
 
 
 @pytest.fixture(scope="module")

@@ -21,12 +21,12 @@ from durablevs.core.kernels import (
 )
 from durablevs.core.model import cameras, structure
 from durablevs.core.model import fk as torch_fk
-from durablevs.sim.synthetic import make_cell
+from durablevs.sim.synthetic import make_synthetic_cell
 
 
 @pytest.fixture(scope="module")
 def cells():
-    return {r: make_cell(r, 2, 0) for r in ("ur5", "iiwa7")}
+    return {r: make_synthetic_cell(r, 2, 0) for r in ("ur5", "iiwa7")}
 
 
 def _targets(cell, T, seed):

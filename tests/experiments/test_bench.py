@@ -47,10 +47,10 @@ def test_bench_learning_rows(monkeypatch):
     calls = []
 
     def fake_learn(ds, method="dvs", seed=0, **kw):
-        from durablevs.sim.synthetic import make_cell
+        from durablevs.sim.synthetic import make_synthetic_cell
 
         calls.append(method)
-        return L.LearnResult(make_cell("ur5", 2, seed).true_model())
+        return L.LearnResult(make_synthetic_cell("ur5", 2, seed).true_model())
 
     monkeypatch.setattr(L, "learn", fake_learn)
     b = bn.bench(2, learn_repeats=2, lbfgs_learn_repeats=1, skip=("forward_kinematics", "forward_camera_feature",

@@ -7,10 +7,10 @@ import types
 import numpy as np
 import pytest
 
+from durablevs.core.gauge import to_base_gauge
 from durablevs.core.model import GAUGE, DVSModel
 from durablevs.experiments.online_eval import plot, run_trial, servo_bump_trial, summarise
-from durablevs.learning.learn import to_base_gauge
-from durablevs.sim.synthetic import make_cell
+from durablevs.sim.synthetic import make_synthetic_cell
 
 NOISE = 0.4
 
@@ -30,7 +30,7 @@ def gauge_model(cell, sigma=NOISE):
 
 @pytest.fixture(scope="module")
 def cell():
-    return make_cell("ur5", 2, 0)
+    return make_synthetic_cell("ur5", 2, 0)
 
 
 @pytest.fixture(scope="module")

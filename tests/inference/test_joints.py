@@ -9,12 +9,12 @@ from durablevs.core.kernels import fk, image_jacobian, prepare, so3_exp
 from durablevs.inference import joints as joints_mod
 from durablevs.inference.joints import JointsResult, infer_joints, infer_joints_from_pose, wrap_near
 from durablevs.inference.pose import PoseResult, infer_pose
-from durablevs.sim.synthetic import make_cell
+from durablevs.sim.synthetic import make_synthetic_cell
 
 
 @pytest.fixture(scope="module")
 def cells():
-    return {r: make_cell(r, 2, 0) for r in ("ur5", "iiwa7")}
+    return {r: make_synthetic_cell(r, 2, 0) for r in ("ur5", "iiwa7")}
 
 
 def _targets(cell, T, seed):

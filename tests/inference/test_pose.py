@@ -6,12 +6,12 @@ import pytest
 
 from durablevs.core.kernels import ModelArrays, fk, prepare, so3_exp
 from durablevs.inference.pose import PoseResult, dlt_start_ok, infer_pose, pose_dlt, pose_gauss_newton, refine_poses
-from durablevs.sim.synthetic import make_cell
+from durablevs.sim.synthetic import make_synthetic_cell
 
 
 @pytest.fixture(scope="module")
 def cells():
-    return {r: make_cell(r, 2, 0) for r in ("ur5", "iiwa7")}
+    return {r: make_synthetic_cell(r, 2, 0) for r in ("ur5", "iiwa7")}
 
 
 def _targets(cell, T, seed):

@@ -10,13 +10,14 @@ import numpy as np
 import pytest
 
 from durablevs.core.errors import DVSError
+from durablevs.core.gauge import to_base_gauge
+from durablevs.core.metrics import error_stats
 from durablevs.core.model import GAUGE, DVSModel
 from durablevs.experiments.online_eval import change_cell
 from durablevs.io.model_file import save_model
-from durablevs.learning.learn import error_stats, to_base_gauge
 from durablevs.online import OnlineLearner
 from durablevs.online.detector import SampleBuffer, trimmed_chi2_sf
-from durablevs.sim.synthetic import make_cell
+from durablevs.sim.synthetic import make_synthetic_cell
 
 NOISE = 0.4
 
@@ -36,7 +37,7 @@ def gauge_model(cell, sigma=NOISE):
 
 @pytest.fixture(scope="module")
 def cell():
-    return make_cell("ur5", 2, 0)
+    return make_synthetic_cell("ur5", 2, 0)
 
 
 @pytest.fixture(scope="module")

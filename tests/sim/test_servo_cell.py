@@ -6,12 +6,12 @@ import pytest
 from durablevs.core.errors import DVSError
 from durablevs.hardware.interfaces import CameraRig, Cell, Robot
 from durablevs.sim.servo_cell import SyntheticRobotCell, pybullet_calibration, synthetic_calibration
-from durablevs.sim.synthetic import make_cell
+from durablevs.sim.synthetic import make_synthetic_cell
 
 
 @pytest.fixture(scope="module")
 def cell():
-    return make_cell("ur5", 2, 0)
+    return make_synthetic_cell("ur5", 2, 0)
 
 
 def test_synthetic_adapter_satisfies_the_interfaces(cell):
@@ -29,7 +29,7 @@ def test_synthetic_adapter_satisfies_the_interfaces(cell):
 
 
 def test_replacing_the_cell_changes_what_is_seen_not_the_joints(cell):
-    other = make_cell("ur5", 2, 1)
+    other = make_synthetic_cell("ur5", 2, 1)
     rc = SyntheticRobotCell(cell, cell.robot.home + 0.05)
     rc.replace_cell(other)
     np.testing.assert_array_equal(rc.read_joints(), cell.robot.home + 0.05)
@@ -51,7 +51,7 @@ def test_synthetic_calibration_is_the_datasheet_and_perturbed_cameras(cell):
 @pytest.mark.sim
 def test_urdf_kinematics_reports_a_bad_urdf_in_one_line(tmp_path):
     pytest.importorskip("pybullet")
-    from durablevs.sim.pybullet_cell import URDFKinematics
+    from durablevs.sim.pybullet.client import URDFKinematics
 
     bad = tmp_path / "robot.urdf"
     bad.write_text("<robot name='x'><link name='a'/>")  # truncated
@@ -62,7 +62,8 @@ def test_urdf_kinematics_reports_a_bad_urdf_in_one_line(tmp_path):
 @pytest.mark.sim
 def test_urdf_kinematics_matches_the_pybullet_cell():
     pytest.importorskip("pybullet")
-    from durablevs.sim.pybullet_cell import PyBulletCell, URDFKinematics
+    from durablevs.sim.pybullet.cell import PyBulletCell
+    from durablevs.sim.pybullet.client import URDFKinematics
 
     with PyBulletCell("xarm6") as pc:
         kin = URDFKinematics(pc.spec.urdf, pc.spec.ee_link)

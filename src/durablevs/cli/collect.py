@@ -45,7 +45,7 @@ def register(sub) -> None:
 
 
 def _check(args) -> None:
-    from durablevs.sim.pybullet_cell import ROBOTS
+    from durablevs.sim.pybullet.robots import ROBOTS
 
     if args.urdf is None:
         env = args.env or "ur5"
@@ -88,7 +88,8 @@ def run(args) -> int:
     from durablevs.cli.common import emit_json
     from durablevs.hardware.collection import progress_printer
     from durablevs.io.dataset import save_npz
-    from durablevs.sim.pybullet_cell import PyBulletCell, collect_dataset
+    from durablevs.sim.pybullet.cell import PyBulletCell
+    from durablevs.sim.pybullet.collection import collect_dataset
 
     env = args.env or ("urdf" if args.urdf else "ur5")
     kw = dict(

@@ -82,7 +82,7 @@ def register(sub) -> None:
 def cmd_synth(a) -> int:
     from durablevs.cli.common import emit_json
     from durablevs.io.model_file import save_model
-    from durablevs.sim.synthetic import make_cell
+    from durablevs.sim.synthetic import make_synthetic_cell
 
     for flag, v in (("--samples", a.samples), ("--markers", a.markers), ("--test-samples", a.test_samples)):
         if v < 1:
@@ -92,7 +92,7 @@ def cmd_synth(a) -> int:
     for flag, path in (("--out", a.out), ("--test-out", a.test_out), ("--true-model-out", a.true_model_out)):
         if path:
             check_out_dir(path, flag)
-    cell = make_cell(a.robot, a.cameras, a.seed, n_markers=a.markers)
+    cell = make_synthetic_cell(a.robot, a.cameras, a.seed, n_markers=a.markers)
     s = a.seed if a.sample_seed is None else a.sample_seed
     ds = cell.dataset(a.samples, s, a.noise)
     ds.save(a.out)
@@ -138,7 +138,7 @@ def cmd_learn(a) -> int:
             from durablevs.baselines.nn import learn_nn
         except ModuleNotFoundError:
             raise DVSError(f"method {a.method!r} (neural baselines) is not available in this build") from None
-        model, info = learn_nn(ds, method, seed=a.seed, log=log.info)
+        model, info = learn_nn(ds, method, seed=a.seed)
         save_model(model, a.out)
         out = {"out": a.out, "method": method, **info}
     else:
@@ -154,7 +154,7 @@ def cmd_learn(a) -> int:
             )
         elif a.action_noise is not None:
             kw["action_noise"] = a.action_noise  # checked by learn_from_actions
-        res = learn(ds, method=method, seed=a.seed, log=log.info, robust=a.robust, robust_scale=a.robust_scale, **kw)
+        res = learn(ds, method=method, seed=a.seed, robust=a.robust, robust_scale=a.robust_scale, **kw)
         save_model(res.model, a.out)
         joints = getattr(res, "joints", None)
         if a.joints_out:
@@ -208,9 +208,9 @@ def cmd_predict(a) -> int:
 
 def cmd_eval(a) -> int:
     from durablevs.cli.common import emit_json
+    from durablevs.core.metrics import error_stats
     from durablevs.io.dataset import load_dataset
     from durablevs.io.model_file import load_model
-    from durablevs.learning.learn import error_stats
 
     model = load_model(a.model)
     ds = load_dataset(a.data)

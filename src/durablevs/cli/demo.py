@@ -91,18 +91,20 @@ def cmd_demo(a) -> int:
 def _run(a, log, use_pb: bool) -> dict:
     import numpy as np
 
-    from durablevs.control.servo import DVSInference, ServoConfig, servo
+    from durablevs.control import DVSInference, ServoConfig, servo
+    from durablevs.core.metrics import error_stats
     from durablevs.io.dataset import Dataset, save_npz
     from durablevs.io.model_file import save_model
-    from durablevs.learning.learn import error_stats, learn
+    from durablevs.learning.learn import learn
 
     files = []
     if use_pb:
-        from durablevs.sim.pybullet_cell import collect_dataset, make_cell, overlay
+        from durablevs.sim.pybullet.cell import make_pybullet_cell
+        from durablevs.sim.pybullet.collection import collect_dataset, overlay
 
         env = {"iiwa7": "panda"}.get(a.env, a.env)
         log(f"building the PyBullet cell: {env}, {a.cameras} cameras, 3 ArUco markers")
-        cell = make_cell(env, n_cameras=a.cameras, seed=a.seed)
+        cell = make_pybullet_cell(env, n_cameras=a.cameras, seed=a.seed)
         from durablevs.hardware.collection import progress_printer
 
         prog = progress_printer("  collect")
@@ -124,8 +126,8 @@ def _run(a, log, use_pb: bool) -> dict:
         true_corners = cell.marker_corners_world(tr["joints"][0]) if hasattr(cell, "marker_corners_world") else None
         true_T_ee = cell.T_world_ee()
     else:
-        from durablevs.control.servo import SyntheticRobotCell
-        from durablevs.sim.synthetic import make_cell as make_synth
+        from durablevs.sim.servo_cell import SyntheticRobotCell
+        from durablevs.sim.synthetic import make_synthetic_cell as make_synth
 
         robot = {"panda": "iiwa7"}.get(a.env, a.env)
         log(f"synthetic cell: {robot}, {a.cameras} cameras, 0.4 px detection noise")
@@ -146,7 +148,7 @@ def _run(a, log, use_pb: bool) -> dict:
     )
     files.append("train.npz")
     log(f"learning from {train.T} samples ({100 * train.observed.mean():.0f}% of the features observed)")
-    res = learn(train, log=lambda s: log("  " + s))
+    res = learn(train)
     model = res.model
     save_model(model, os.path.join(a.out, "model.json"))
     files.append("model.json")

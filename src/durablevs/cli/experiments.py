@@ -154,7 +154,6 @@ def cmd_bench(a) -> int:
         lbfgs_learn_repeats=cfg["lbfgs_learn_repeats"],
         seed=a.seed,
         skip=skip,
-        log=log.info,
     )
     md = bench_markdown(b)
     _write(out, "bench", b, md)
@@ -187,7 +186,7 @@ def cmd_table1(a) -> int:
     if a.sim and not a.envs:
         if not pybullet_available():
             raise DVSError(
-                "--sim needs PyBullet (pip install durablevs[sim]) and durablevs.sim.pybullet_cell.collect_dataset"
+                "--sim needs PyBullet (pip install durablevs[sim])"
             )
         envs += ["ur5-pybullet", "xarm6-pybullet"]
     methods = METHODS_T1 if not a.methods else tuple(m.strip().lower() for m in a.methods.split(",") if m.strip())

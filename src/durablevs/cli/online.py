@@ -50,9 +50,9 @@ def register(sub) -> None:
 
 
 def cmd_update(a) -> int:
+    from durablevs.core.metrics import error_stats
     from durablevs.io.dataset import load_dataset
     from durablevs.io.model_file import load_model, save_model
-    from durablevs.learning.learn import error_stats
     from durablevs.online import OnlineLearner
 
     setup_progress()

@@ -101,7 +101,7 @@ def cmd_infer(a) -> int:
     import numpy as np
 
     from durablevs.cli.common import emit_json
-    from durablevs.inference.infer import joints_from_image
+    from durablevs.inference.joints import infer_joints
     from durablevs.io.dataset import load_dataset, save_npz
     from durablevs.io.model_file import load_model
 
@@ -141,7 +141,8 @@ def cmd_infer(a) -> int:
         seen = np.isfinite(ds.pixels).all(-1).any((1, 2))
         q, res = tr.joints, np.where(seen, tr.pixel_rms * np.sqrt(2.0), np.nan)  # RMS point distance, as below
     else:
-        q, res = joints_from_image(model, ds.pixels, ds.joints, limits=limits, n_starts=a.n_starts, seed=a.seed)
+        sol = infer_joints(model, ds.pixels, ds.joints, limits=limits, n_starts=a.n_starts, seed=a.seed)
+        q, res = sol.q, sol.rms_px
     secs = time.perf_counter() - t0
     save_npz(a.out, joints=q, residual=res)
     fin = res[np.isfinite(res)]
@@ -175,7 +176,7 @@ def cmd_infer(a) -> int:
 
 def cmd_servo_eval(a) -> int:
     from durablevs.cli.common import emit_json, prepare_out_dir, quiet_progress
-    from durablevs.control.servo import ServoConfig
+    from durablevs.control import ServoConfig
     from durablevs.experiments.servo_eval import format_table, parse_methods, servo_eval
 
     if a.env not in SYNTH_ENVS and a.env not in PYBULLET_ENVS:

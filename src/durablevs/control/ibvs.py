@@ -9,7 +9,7 @@ Jacobian mapped into each camera, features of all cameras stacked, dq = -lambda 
 
 What it believes is a ``Calibration``: the true cameras plus configurable error (``perturb_cameras``: default 1%
 focal length, 5 mm and 0.5 deg camera pose), kinematics from the datasheet (``DHKinematics`` for a DH table;
-``durablevs.sim.pybullet_cell.URDFKinematics`` for a URDF) and the marker geometry as designed. The simulated
+``durablevs.sim.pybullet.client.URDFKinematics`` for a URDF) and the marker geometry as designed. The simulated
 cells' calibrations are built in ``durablevs.sim.servo_cell``.
 """
 

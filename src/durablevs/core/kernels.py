@@ -223,7 +223,7 @@ class PixelResidual:
     ``residual(T_world_ee (B, 4, 4))`` -> r (B, R = c m 2) and a cache; ``jacobian(cache, xiT (B, 12, k))`` ->
     J (B, R, k) where column j of xiT is vec of the 3x4 twist of unknown j. An observed feature at or behind its
     camera gets the cheirality residual f (1 - depth)+ + 1 on both coordinates (as
-    ``durablevs.learning.learn.pixel_residual``), which pushes it back to the front.
+    ``durablevs.core.residuals.pixel_residual``), which pushes it back to the front.
     """
 
     def __init__(self, A: ModelArrays, tgt: np.ndarray, w: np.ndarray):

@@ -37,12 +37,13 @@ import time
 
 import numpy as np
 
+from durablevs.core.metrics import error_stats
 from durablevs.experiments.common import pyplot
 from durablevs.inference.tracking import image_branches, track_joints
 from durablevs.io.dataset import Dataset, atomic_write
 from durablevs.learning.deltas import action_weight, integrate_actions, stage_d
-from durablevs.learning.learn import error_stats, learn
-from durablevs.sim.synthetic import make_cell
+from durablevs.learning.learn import learn
+from durablevs.sim.synthetic import make_synthetic_cell
 from durablevs.sim.walk import walk_dataset
 from durablevs.solvers import RobustKernel
 
@@ -57,7 +58,7 @@ def _floor(cell, te):
 
 
 def run_sfm_cell(robot: str, seed: int, samples: int = 50, noise: float = NOISE) -> dict:
-    cell = make_cell(robot, 1, seed)
+    cell = make_synthetic_cell(robot, 1, seed)
     tr = cell.dataset(samples, 1000 + seed, noise)
     te = cell.dataset(100, 2000 + seed, noise)
     t = time.perf_counter()
@@ -114,7 +115,7 @@ def run_deltas_cell(
     oracle: bool = True,
     noise: float = NOISE,
 ) -> dict:
-    cell = make_cell(robot, cameras, seed)
+    cell = make_synthetic_cell(robot, cameras, seed)
     tr = walk_dataset(cell, samples, 3000 + seed, noise, action_noise)
     te = cell.dataset(100, 2000 + seed, noise)
     qt = tr.extra["true_joints"]
@@ -156,7 +157,7 @@ def _wrap(q):
 
 
 def run_redundancy_cell(robot: str, seed: int, samples: int = 200, step: float = 0.7, baseline_every: int = 10) -> dict:
-    cell = make_cell(robot, 2, seed)
+    cell = make_synthetic_cell(robot, 2, seed)
     tr = walk_dataset(cell, samples, 5000 + seed, NOISE, 0.002, step=step)
     qt = tr.extra["true_joints"]
     model = cell.true_model()
@@ -195,7 +196,7 @@ def run_redundancy_cell(robot: str, seed: int, samples: int = 200, step: float =
 def run_redundancy_learned(robot: str, seed: int, samples: int = 200, step: float = 0.7, train: int = 100) -> dict:
     """The deployment case: a model learned from actions alone, then tracking a new walk with no encoders.
     Correct = within 0.05 rad of the true joints in the learner's convention (q + c, c from training)."""
-    cell = make_cell(robot, 2, seed)
+    cell = make_synthetic_cell(robot, 2, seed)
     tr = walk_dataset(cell, train, 3000 + seed, NOISE, 0.002)
     res = learn(tr, seed=seed)
     c = (res.joints - tr.extra["true_joints"]).mean(0)

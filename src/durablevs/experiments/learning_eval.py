@@ -18,9 +18,10 @@ import time
 
 import numpy as np
 
+from durablevs.core.metrics import error_stats
 from durablevs.experiments.common import to_float
-from durablevs.learning.learn import error_stats, learn
-from durablevs.sim.synthetic import make_cell
+from durablevs.learning.learn import learn
+from durablevs.sim.synthetic import make_synthetic_cell
 
 log = logging.getLogger(__name__)
 
@@ -28,7 +29,7 @@ TARGETS = {50: 1.05, 20: 1.2}
 
 
 def run_cell(robot, cameras, seed, samples, noise=0.4, method="dvs", snap_structure=None):
-    cell = make_cell(robot, cameras, seed)
+    cell = make_synthetic_cell(robot, cameras, seed)
     tr = cell.dataset(samples, 1000 + seed, noise)
     te = cell.dataset(100, 2000 + seed, noise)
     t = time.perf_counter()

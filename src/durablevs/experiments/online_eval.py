@@ -28,7 +28,7 @@ from durablevs.io.model_file import load_model, save_model
 from durablevs.learning.learn import learn
 from durablevs.online import OnlineController, OnlineLearner
 from durablevs.sim.servo_cell import SyntheticRobotCell
-from durablevs.sim.synthetic import make_cell, marker_layout
+from durablevs.sim.synthetic import make_synthetic_cell, marker_layout
 
 log = logging.getLogger(__name__)
 
@@ -86,7 +86,7 @@ def change_cell(cell, scenario: str, rng, move_deg=3.0, move_cm=5.0, link_sigma_
         Tc[k] = np_inv(np_T(R, T_world_cam[:3, 3] + dt))
         return dataclasses.replace(cell, T_cam_world=Tc), {"module": "camera", "cameras": [k]}
     if scenario == "camera-added":
-        other = make_cell(cell.robot.name, 3, int(rng.integers(1 << 30)))
+        other = make_synthetic_cell(cell.robot.name, 3, int(rng.integers(1 << 30)))
         j = 1  # the middle camera of a three-camera cell: between the two existing ones
         cat = lambda a, b: np.concatenate([a, b[j:j + 1]])  # noqa: E731
         new = dataclasses.replace(cell, K=cat(cell.K, other.K), K_nominal=cat(cell.K_nominal, other.K_nominal),
@@ -199,7 +199,6 @@ class BumpedCell:
         self.rc.command_joints(q)
         self.commands += 1
         if self.commands == self.at:
-            # control.servo.SyntheticRobotCell has no public way to swap its cell yet
             self.rc.replace_cell(self.changed)
 
     def observe(self):
@@ -391,7 +390,7 @@ def online_eval(scen: list, a: EvalConfig) -> dict:
         for i in range(a.trials):
             ci = a.seed + (i % ncells)
             if ci not in models:
-                cells[ci] = make_cell(a.robot, a.cameras, ci)
+                cells[ci] = make_synthetic_cell(a.robot, a.cameras, ci)
                 trains[ci] = cells[ci].dataset(a.train, ci, a.noise)
                 t0 = time.perf_counter()
                 models[ci] = _learned(cells[ci], ci, a, a.cache)

@@ -145,8 +145,7 @@ def results_page(
                 c["repeats"],
                 learn_repeats=c["learn_repeats"],
                 lbfgs_learn_repeats=c["lbfgs_learn_repeats"],
-                log=log.info,
-            )
+                    )
             command = f"dvs reproduce table2{flag} (= dvs bench{flag})"
         elif part == "learning":
             data = learning(**cfgs["learning"])
@@ -394,7 +393,7 @@ def page_markdown(store: dict, quick_store: dict | None = None) -> str:
             "",
             f"Each cell (seed): *synthetic*: random cameras and intrinsics (2 cameras, 3 square markers = 12 "
             f"features, {t['config']['noise_px_synthetic']} px pixel noise, markers missing when out of view or "
-            "facing away); *pybullet* (`--sim`): the PyBullet cell of `durablevs.sim.pybullet_cell` (rendered "
+            "facing away); *pybullet* (`--sim`): the PyBullet cell of `durablevs.sim.pybullet` (rendered "
             "640 x 480 images, ArUco detection, 3 markers = 12 features, 2 cameras, nominal intrinsics a few % "
             "off). Training on the first N of one draw of random joint configurations, testing on "
             f"{t['config']['test_samples']} other samples of the same cell. Error = mean pixel distance over the "

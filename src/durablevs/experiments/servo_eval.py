@@ -19,24 +19,17 @@ import time
 
 import numpy as np
 
-from durablevs.control.servo import (
-    CalibratedIBVS,
-    DVSGradient,
-    DVSInference,
-    ServoConfig,
-    SyntheticRobotCell,
-    pybullet_calibration,
-    servo,
-    synthetic_calibration,
-)
+from durablevs.control import CalibratedIBVS, DVSGradient, DVSInference, ServoConfig, servo
 from durablevs.core.errors import DVSError
 from durablevs.experiments.common import json_default, pyplot
-from durablevs.inference.infer import joints_from_image
+from durablevs.inference.joints import infer_joints
 from durablevs.io.dataset import Dataset
 from durablevs.io.model_file import load_model, save_model, write_json_atomic
 from durablevs.learning.learn import learn
-from durablevs.sim.pybullet_cell import PyBulletCell, collect_dataset
-from durablevs.sim.synthetic import make_cell
+from durablevs.sim.pybullet.cell import PyBulletCell
+from durablevs.sim.pybullet.collection import collect_dataset
+from durablevs.sim.servo_cell import SyntheticRobotCell, pybullet_calibration, synthetic_calibration
+from durablevs.sim.synthetic import make_synthetic_cell
 
 log = logging.getLogger(__name__)
 
@@ -156,7 +149,7 @@ def _inference_check(model, uv_targets, reproject, home, limits, true_targets=No
     out = {}
     for name, guess in (("cold", None), ("warm", np.broadcast_to(home, (uv_targets.shape[0], len(home))))):
         t = time.perf_counter()
-        q, res = joints_from_image(
+        sol = infer_joints(
             model,
             uv_targets,
             guess,
@@ -164,6 +157,7 @@ def _inference_check(model, uv_targets, reproject, home, limits, true_targets=No
             fallback_px=None if guess is None else 2.0,
             prefer=home if guess is None else None,
         )
+        q, res = sol.q, sol.rms_px
         secs = time.perf_counter() - t
         err = []
         for k in range(q.shape[0]):
@@ -191,7 +185,7 @@ def _controller(method: str, model, limits, cal):
 
 
 def _synthetic_setup(robot, K, seed, samples, train_noise, test_noise, calib_error, model_path) -> dict:
-    cell = make_cell(robot, 2, seed)
+    cell = make_synthetic_cell(robot, 2, seed)
     if model_path:
         model = load_model(model_path)
     else:

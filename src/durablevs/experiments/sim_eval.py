@@ -34,7 +34,10 @@ from durablevs.core.errors import DVSError
 from durablevs.experiments.common import json_default
 from durablevs.hardware.collection import progress_printer
 from durablevs.io.dataset import save_npz
-from durablevs.sim.pybullet_cell import ROBOTS, PyBulletCell, collect_dataset, project_points
+from durablevs.sim.pybullet.cell import PyBulletCell
+from durablevs.sim.pybullet.client import project_points
+from durablevs.sim.pybullet.collection import collect_dataset
+from durablevs.sim.pybullet.robots import ROBOTS
 
 FALSE_DETECTION_PX = 5.0
 

@@ -10,12 +10,15 @@ import numpy as np
 
 from durablevs.baselines.nn import learn_nn
 from durablevs.core.errors import DVSError
+from durablevs.core.metrics import error_stats
 from durablevs.experiments.common import pyplot, to_float
 from durablevs.experiments.paper import PAPER_TABLE1
 from durablevs.io.dataset import Dataset
-from durablevs.learning.learn import error_stats, learn
-from durablevs.sim import pybullet_cell
-from durablevs.sim.synthetic import make_cell
+from durablevs.learning.learn import learn
+from durablevs.sim.pybullet.cell import PyBulletCell
+from durablevs.sim.pybullet.client import project_points
+from durablevs.sim.pybullet.collection import collect_dataset
+from durablevs.sim.synthetic import make_synthetic_cell
 
 log = logging.getLogger(__name__)
 
@@ -45,10 +48,8 @@ TEST_SAMPLES = 100
 
 
 def pybullet_available() -> bool:
-    """True when the PyBullet cells and their data collector can run here."""
+    """True when PyBullet (the ``sim`` extra) is installed, so the PyBullet cells can run here."""
     try:
-        if not hasattr(pybullet_cell, "collect_dataset"):
-            return False
         import pybullet  # noqa: F401
     except ImportError:
         return False
@@ -62,15 +63,15 @@ def _cell_data(env: str, seed: int, n_train: int):
     model; for PyBullet cells the analytic projection of the true marker corners against the detections."""
     kind, robot, _ = ENVIRONMENTS[env]
     if kind == "synthetic":
-        cell = make_cell(robot, 2, seed)  # 3 markers = 12 features, 2 cameras
+        cell = make_synthetic_cell(robot, 2, seed)  # 3 markers = 12 features, 2 cameras
         tr = cell.dataset(n_train, 1000 + seed, NOISE_PX)
         te = cell.dataset(TEST_SAMPLES, 2000 + seed, NOISE_PX)
         floor = error_stats(cell.true_model().predict_np(te.joints), te.pixels)
         return tr, te, floor
     t0 = time.perf_counter()
-    with pybullet_cell.PyBulletCell(robot, n_cameras=2, seed=seed) as cell:
-        d_tr = pybullet_cell.collect_dataset(cell, n_train, seed=1000 * seed + 1)
-        d_te = pybullet_cell.collect_dataset(cell, TEST_SAMPLES, seed=1000 * seed + 2)
+    with PyBulletCell(robot, n_cameras=2, seed=seed) as cell:
+        d_tr = collect_dataset(cell, n_train, seed=1000 * seed + 1)
+        d_te = collect_dataset(cell, TEST_SAMPLES, seed=1000 * seed + 2)
     log.info(
         f"  collected {env} cell {seed}: {n_train} + {TEST_SAMPLES} rendered samples in "
         f"{time.perf_counter() - t0:.1f} s"
@@ -81,7 +82,7 @@ def _cell_data(env: str, seed: int, n_train: int):
 
     truth = np.stack(
         [
-            pybullet_cell.project_points(d_te["true_intrinsics"], d_te["true_T_cam_world"], p)[0]
+            project_points(d_te["true_intrinsics"], d_te["true_T_cam_world"], p)[0]
             for p in d_te["true_p_world"]
         ]
     )

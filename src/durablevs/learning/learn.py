@@ -46,10 +46,3 @@ def learn(ds: Dataset, method: str = "dvs", seed: int = 0,
     return learn_from_joints(ds, method=method, seed=seed, robust=robust, robust_scale=robust_scale,
                              max_iter=max_iter, intrinsics_prior=intrinsics_prior, marker_prior=marker_prior,
                              lbfgs_max_iter=lbfgs_max_iter, snap_structure=snap_structure)
-
-
-# MERGE-COMPAT: old names that inference/, online/, cli/, experiments/ still import from here; the lead
-# removes this block once those callers use the new homes (see the report of the learning branch).
-from durablevs.core.gauge import dh_free_mask, to_base_gauge  # noqa: E402,F401
-from durablevs.core.metrics import error_stats, pixel_sigma  # noqa: E402,F401
-from durablevs.core.residuals import pixel_residual, square_marker_residual  # noqa: E402,F401

@@ -1,5 +1,5 @@
 """The servo-loop hook: :class:`OnlineController` runs an :class:`~durablevs.online.learner.OnlineLearner` inside
-``durablevs.control.servo.servo`` around any of its controllers.
+``durablevs.control.servo`` around any of its controllers.
 
 Index letters: n joints, m features, c cameras. Targets are pixels (c, m, 2), NaN where not given.
 """
@@ -16,7 +16,7 @@ from durablevs.online.learner import OnlineLearner
 
 
 class OnlineController:
-    """Runs an OnlineLearner inside ``durablevs.control.servo.servo``: wraps any of its controllers.
+    """Runs an OnlineLearner inside ``durablevs.control.servo``: wraps any of its controllers.
 
     ::
 

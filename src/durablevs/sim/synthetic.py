@@ -227,7 +227,3 @@ def make_synthetic_cell(robot: str = "ur5", cameras: int = 2, seed: int = 0, n_m
         Tcs.append(Tc)
     return SyntheticCell(spec, T_world_base, p_ee, normals, np.array(Ks), np.array(Kn), np.array(Tcs),
                          np.tile(np.asarray(image_size, float), (cameras, 1)))
-
-
-# MERGE-COMPAT: the old name, imported by inference/, cli/, experiments/ and tests/conftest.py until the merge
-make_cell = make_synthetic_cell

@@ -63,4 +63,5 @@ def lbfgs_minimize(residual_fn, globals_: dict[str, Var], blocks: dict[str, Var]
     state = opt.state[opt._params[0]]
     its = int(state.get("n_iter", 0))
     vals = {k: v.value for k, v in allv.items()}
-    return LMResult(vals, c1 if math.isfinite(c1) else float("inf"), c0, its, True, f"lbfgs ({calls[0]} evaluations)", [c0, c1])
+    final = c1 if math.isfinite(c1) else float("inf")
+    return LMResult(vals, final, c0, its, True, f"lbfgs ({calls[0]} evaluations)", [c0, c1])

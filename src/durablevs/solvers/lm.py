@@ -23,13 +23,13 @@ Damping follows Marquardt (diagonal of J^T J with a floor) and Nielsen's update 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
 
 import torch
 from torch.func import jacfwd
 
-from durablevs.core.geometry import se3_exp
+from durablevs.core.geometry import make_T, se3_exp, skew
 from durablevs.solvers.robust import RobustKernel
 
 Tensor = torch.Tensor
@@ -77,8 +77,6 @@ class Var:
         """First-order retraction: the same derivative at delta = 0 as ``retract``, without exp."""
         if self.kind == "euclid":
             return self.value + delta
-        from durablevs.core.geometry import make_T, skew
-
         W = skew(delta[..., 3:])
         R, t = self.value[..., :3, :3], self.value[..., :3, 3]
         if self.kind == "se3_right":  # T (I + [delta]^)
@@ -194,9 +192,13 @@ def levenberg_marquardt(
             return Jr_g, Jr_b, Jg_g
         Tn_, R_ = r.shape
         Jgd, Jbd = jac_fn({k: v.value for k, v in {**globals_, **blocks}.items()})
-        Jr_g = torch.cat([Jgd[k].reshape(Tn_, R_, -1) @ gsel[k] for k in globals_], -1) if P else torch.zeros(Tn_, R_, 0, dtype=dtype)
-        Jr_b = torch.cat([Jbd[k].reshape(Tn_, R_, -1) @ bsel[k] for k in blocks], -1) if K else torch.zeros(Tn_, R_, 0, dtype=dtype)
-        Jg_g = jacfwd(prior_at)(zg) if (prior_fn is not None and rg.numel()) else torch.zeros(rg.numel(), P, dtype=dtype)
+        empty = torch.zeros(Tn_, R_, 0, dtype=dtype)
+        Jr_g = torch.cat([Jgd[k].reshape(Tn_, R_, -1) @ gsel[k] for k in globals_], -1) if P else empty
+        Jr_b = torch.cat([Jbd[k].reshape(Tn_, R_, -1) @ bsel[k] for k in blocks], -1) if K else empty
+        if prior_fn is not None and rg.numel():
+            Jg_g = jacfwd(prior_at)(zg)
+        else:
+            Jg_g = torch.zeros(rg.numel(), P, dtype=dtype)
         return Jr_g, Jr_b, Jg_g
 
     for it in range(1, max_iter + 1):

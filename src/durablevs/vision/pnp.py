@@ -20,11 +20,11 @@ def pnp(X, uv, k4):
     if len(X) < MIN_PNP:
         return None
     if len(X) < 8:  # too few for RANSAC to help: the globally optimal SQPnP solution, then refine
-        ok, rvec, tvec = cv2.solvePnP(X.astype(np.float64), uv.astype(np.float64), camera_matrix(k4), None, flags=cv2.SOLVEPNP_SQPNP)
+        X, uv, K = X.astype(np.float64), uv.astype(np.float64), camera_matrix(k4)
+        ok, rvec, tvec = cv2.solvePnP(X, uv, K, None, flags=cv2.SOLVEPNP_SQPNP)
         if not ok:
             return None
-        ok, rvec, tvec = cv2.solvePnP(X.astype(np.float64), uv.astype(np.float64), camera_matrix(k4), None, rvec, tvec,
-                                      useExtrinsicGuess=True, flags=cv2.SOLVEPNP_ITERATIVE)
+        ok, rvec, tvec = cv2.solvePnP(X, uv, K, None, rvec, tvec, useExtrinsicGuess=True, flags=cv2.SOLVEPNP_ITERATIVE)
         R, _ = cv2.Rodrigues(rvec)
         T = np_T(R, tvec[:, 0])
         proj = (X @ R.T + tvec[:, 0])
@@ -37,8 +37,9 @@ def pnp(X, uv, k4):
     if not ok or inl is None or len(inl) < MIN_PNP:
         return None
     inl = inl[:, 0]
-    ok, rvec, tvec = cv2.solvePnP(X[inl].astype(np.float64), uv[inl].astype(np.float64), camera_matrix(k4), None, rvec, tvec,
-                                  useExtrinsicGuess=True, flags=cv2.SOLVEPNP_ITERATIVE)
+    X_in, uv_in = X[inl].astype(np.float64), uv[inl].astype(np.float64)
+    ok, rvec, tvec = cv2.solvePnP(X_in, uv_in, camera_matrix(k4), None, rvec, tvec, useExtrinsicGuess=True,
+                                  flags=cv2.SOLVEPNP_ITERATIVE)
     if not ok:
         return None
     R, _ = cv2.Rodrigues(rvec)
