@@ -9,6 +9,7 @@ import pytest
 from durablevs import cli
 from durablevs.experiments import common, report
 from durablevs.experiments import table1 as t1
+from durablevs.io.jsonable import to_jsonable
 
 
 def test_time_call_counts_and_warms_up():
@@ -104,7 +105,7 @@ def test_results_page_from_stored_parts(tmp_path, tiny_table1, bench_json):
                         "machine": m, "date": "2026-01-01 00:00"},
              "table2": {"data": bench_json, "seconds": 3.0, "command": "dvs bench --quick", "quick": True,
                         "machine": m, "date": "2026-01-01 00:00"}}
-    (tmp_path / "results.json").write_text(json.dumps(common.jsonable(store)))
+    (tmp_path / "results.json").write_text(json.dumps(to_jsonable(store)))
     res = report.results_page(str(tmp_path), parts=(), quick_cfg={}, full_cfg={})
     page = open(res["page"]).read()
     assert "## Table I" in page and "## Table II" in page and "took **12 s**" in page

@@ -33,18 +33,10 @@ def prepare_out_dir(path: str | None, flag: str = "--out") -> str | None:
 
 def emit_json(obj) -> None:
     """Print one JSON object on stdout (the --json contract): numpy scalars and arrays become plain JSON."""
-    sys.stdout.write(json.dumps(obj, default=_plain) + "\n")
+    from durablevs.io.jsonable import json_default  # numpy is loaded by then: a command has run
+
+    sys.stdout.write(json.dumps(obj, default=json_default) + "\n")
     sys.stdout.flush()
-
-
-def _plain(o):
-    import numpy as np
-
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    raise TypeError(type(o))
 
 
 class _StderrHandler(logging.StreamHandler):

@@ -134,10 +134,8 @@ def cmd_learn(a) -> int:
     ds = load_dataset(a.train)
     method = a.method.lower()
     if method.startswith("nn"):
-        try:
-            from durablevs.baselines.nn import learn_nn
-        except ModuleNotFoundError:
-            raise DVSError(f"method {a.method!r} (neural baselines) is not available in this build") from None
+        from durablevs.baselines.nn import learn_nn
+
         model, info = learn_nn(ds, method, seed=a.seed)
         save_model(model, a.out)
         out = {"out": a.out, "method": method, **info}

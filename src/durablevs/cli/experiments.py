@@ -35,10 +35,10 @@ FULL = {
 def _emit(a, obj: dict, md: str) -> None:
     """The command's answer on stdout: ``obj`` as JSON with ``--json``, else the markdown."""
     from durablevs.cli.common import emit_json
-    from durablevs.experiments.common import jsonable
+    from durablevs.io.jsonable import to_jsonable
 
     if a.json:
-        emit_json(jsonable(obj))
+        emit_json(to_jsonable(obj))
     else:
         print(md)
 
@@ -46,10 +46,10 @@ def _emit(a, obj: dict, md: str) -> None:
 def _write(out: str | None, name: str, obj: dict, md: str) -> None:
     if out is None:
         return
-    from durablevs.experiments.common import jsonable
-    from durablevs.io.model_file import write_json_atomic
+    from durablevs.io.atomic import write_json_atomic
+    from durablevs.io.jsonable import to_jsonable
 
-    write_json_atomic(os.path.join(out, f"{name}.json"), jsonable(obj))
+    write_json_atomic(os.path.join(out, f"{name}.json"), to_jsonable(obj))
     with open(os.path.join(out, f"{name}.md"), "w") as f:
         f.write(md + "\n")
 
@@ -217,8 +217,8 @@ def cmd_learning(a) -> int:
 
 def cmd_results(a) -> int:
     from durablevs.cli.common import emit_json
-    from durablevs.experiments.common import jsonable
     from durablevs.experiments.report import PARTS, results_page
+    from durablevs.io.jsonable import to_jsonable
 
     _one_thread()
     default = "table1,table2,online,servo" if a.quick else ",".join(PARTS)
@@ -229,7 +229,7 @@ def cmd_results(a) -> int:
     out = prepare_out_dir(a.out)
     res = results_page(out, quick=a.quick, sim=a.sim, parts=parts, quick_cfg=QUICK, full_cfg=FULL)
     if a.json:
-        emit_json(jsonable({"page": res["page"], "seconds": res["seconds"]}))
+        emit_json(to_jsonable({"page": res["page"], "seconds": res["seconds"]}))
     else:
         print(f"wrote {res['page']} ({', '.join(f'{k} {v:.0f} s' for k, v in res['seconds'].items())})")
     return 0

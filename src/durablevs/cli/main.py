@@ -57,13 +57,7 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     first = argv[0] if argv else None
     names = [COMMANDS[first]] if first in COMMANDS else COMMAND_MODULES
     for name in names:
-        try:
-            mod = importlib.import_module(name)
-        except ModuleNotFoundError as e:
-            if e.name == name:  # command module not written yet
-                continue
-            raise
-        mod.register(sub)
+        importlib.import_module(name).register(sub)
     return p
 
 

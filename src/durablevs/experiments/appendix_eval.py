@@ -40,7 +40,8 @@ import numpy as np
 from durablevs.core.metrics import error_stats
 from durablevs.experiments.common import pyplot
 from durablevs.inference.tracking import image_branches, track_joints
-from durablevs.io.dataset import Dataset, atomic_write
+from durablevs.io.atomic import atomic_write
+from durablevs.io.dataset import Dataset
 from durablevs.learning.deltas import action_weight, integrate_actions, stage_d
 from durablevs.learning.learn import learn
 from durablevs.sim.synthetic import make_synthetic_cell

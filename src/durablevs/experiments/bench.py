@@ -27,10 +27,11 @@ from durablevs.core.kernels import geometric_jacobian, image_jacobian, pixels, p
 from durablevs.core.metrics import error_stats
 from durablevs.core.model import DVSModel, fk, predict, structure
 from durablevs.core.model import cameras as cam_fn
-from durablevs.experiments.common import machine_info, pyplot, speed_probe, time_call, to_float
+from durablevs.experiments.common import machine_info, pyplot, speed_probe, time_call
 from durablevs.experiments.paper import PAPER_LEARN_TEXT, TABLE2
 from durablevs.inference.joints import infer_joints, infer_joints_from_pose
 from durablevs.inference.pose import infer_pose
+from durablevs.io.jsonable import from_jsonable_number
 from durablevs.sim.synthetic import make_synthetic_cell
 from durablevs.solvers import Var, lbfgs_minimize
 
@@ -469,7 +470,7 @@ def plot_bench(b: dict, path: str) -> None:
     fig, ax = plt.subplots(figsize=(8, 0.55 * len(rows) + 1.2))
     y = np.arange(len(rows))
     h = 0.27
-    get = lambda d, r: to_float(d.get(r, {}).get("median_s"))  # noqa: E731
+    get = lambda d, r: from_jsonable_number(d.get(r, {}).get("median_s"))  # noqa: E731
     ax.barh(y - h, [get(b["queries"], r) for r in rows], h, color="#31a354", label="ours (median)")
     ax.barh(y, [get(b["reference"], r) for r in rows], h, color="#bdbdbd",
             label="reference: autograd / L-BFGS (same run)")

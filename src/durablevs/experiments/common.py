@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 import os
 import platform
 import time
@@ -90,41 +89,6 @@ def machine_info() -> dict:
     except OSError:
         pass
     return info
-
-
-def jsonable(o):
-    """Plain JSON types (numpy scalars/arrays -> Python; inf/NaN -> strings would break readers, so None)."""
-    if isinstance(o, dict):
-        return {str(k): jsonable(v) for k, v in o.items()}
-    if isinstance(o, (list, tuple)):
-        return [jsonable(v) for v in o]
-    if isinstance(o, np.ndarray):
-        return jsonable(o.tolist())
-    if isinstance(o, np.generic):
-        o = o.item()
-    if isinstance(o, float) and not math.isfinite(o):
-        return None if math.isnan(o) else ("inf" if o > 0 else "-inf")
-    return o
-
-
-def json_default(o):
-    """``json.dumps(..., default=json_default)``: numpy scalars and arrays as plain numbers and lists (NaN kept)."""
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    raise TypeError(type(o))
-
-
-def to_float(x) -> float:
-    """Inverse of ``jsonable`` for numbers read back from a results file."""
-    if x is None:
-        return float("nan")
-    if x == "inf":
-        return float("inf")
-    if x == "-inf":
-        return float("-inf")
-    return float(x)
 
 
 def pyplot():

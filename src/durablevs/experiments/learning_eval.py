@@ -19,7 +19,7 @@ import time
 import numpy as np
 
 from durablevs.core.metrics import error_stats
-from durablevs.experiments.common import to_float
+from durablevs.io.jsonable import from_jsonable_number as num
 from durablevs.learning.learn import learn
 from durablevs.sim.synthetic import make_synthetic_cell
 
@@ -107,9 +107,9 @@ def learning_markdown(r: dict) -> str:
     ]
     for s in r["summary"]:
         lines.append(
-            f"| {s['robot']} | {s['cameras']} | {s['samples']} | {to_float(s['floor_px']):.3f} | "
-            f"{to_float(s['test_px']):.3f} | {to_float(s['ratio_median']):.3f} | {to_float(s['ratio_max']):.3f} | "
-            f"{s['cells_within']}/{s['cells']} (<= {s['target']}x) | {to_float(s['learn_s_median']):.2f} |"
+            f"| {s['robot']} | {s['cameras']} | {s['samples']} | {num(s['floor_px']):.3f} | "
+            f"{num(s['test_px']):.3f} | {num(s['ratio_median']):.3f} | {num(s['ratio_max']):.3f} | "
+            f"{s['cells_within']}/{s['cells']} (<= {s['target']}x) | {num(s['learn_s_median']):.2f} |"
         )
     return "\n".join(lines)
 

@@ -12,11 +12,7 @@ import tempfile
 import time
 
 from durablevs.experiments.bench import bench, bench_markdown, plot_bench
-from durablevs.experiments.common import (
-    jsonable,
-    machine_info,
-    probe_text,
-)
+from durablevs.experiments.common import machine_info, probe_text
 from durablevs.experiments.learning_eval import learning, learning_markdown
 from durablevs.experiments.paper import TABLE2
 from durablevs.experiments.table1 import (
@@ -30,7 +26,8 @@ from durablevs.experiments.table1 import (
     table1_markdown,
     table1_row,
 )
-from durablevs.io.model_file import write_json_atomic
+from durablevs.io.atomic import write_json_atomic
+from durablevs.io.jsonable import to_jsonable
 
 log = logging.getLogger(__name__)
 
@@ -38,7 +35,7 @@ log = logging.getLogger(__name__)
 # the results page
 
 PARTS = ("table1", "table2", "learning", "online", "servo")
-COLLEAGUE_RUNS = {  # part -> (command, quick args, full args, figure written into --out)
+SUBCOMMAND_RUNS = {  # part -> (command, quick args, full args, figure written into --out)
     "online": (
         "online-eval",
         [["--scenario", "all", "--trials", "1"]],
@@ -66,11 +63,6 @@ def _unjson(o):
     return o
 
 
-def _command_exists(name: str) -> bool:
-    """Whether this build's ``dvs`` has the command ``name`` (``dvs NAME --help`` answers without loading torch)."""
-    return _run_dvs([name, "--help"], 120)[0] == 0
-
-
 def _run_dvs(args: list, timeout: float) -> tuple[int, str, str]:
     env = dict(os.environ)
     src = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
@@ -85,11 +77,9 @@ def _run_dvs(args: list, timeout: float) -> tuple[int, str, str]:
     return r.returncode, r.stdout, r.stderr
 
 
-def run_colleague_part(part: str, quick: bool, fig_dir: str, timeout: float = 3600) -> dict:
-    """Run ``dvs online-eval`` / ``dvs servo-eval`` (when this build has them); keep their table and figure."""
-    cmd, qargs, fargs, fig = COLLEAGUE_RUNS[part]
-    if not _command_exists(cmd):
-        return {"status": "not available", "command": f"dvs {cmd}"}
+def run_subcommand_part(part: str, quick: bool, fig_dir: str, timeout: float = 3600) -> dict:
+    """Run ``dvs online-eval`` / ``dvs servo-eval`` as subprocesses; keep their table and figure."""
+    cmd, qargs, fargs, fig = SUBCOMMAND_RUNS[part]
     runs = []
     for k, args in enumerate(qargs if quick else fargs):
         tmp = tempfile.mkdtemp(prefix=f"dvs-{part}-")
@@ -151,7 +141,7 @@ def results_page(
             data = learning(**cfgs["learning"])
             command = f"dvs reproduce learning{flag}"
         else:
-            data = run_colleague_part(part, quick, fig_dir)
+            data = run_subcommand_part(part, quick, fig_dir)
             command = " ; ".join(r["command"] for r in data.get("runs", [])) or data.get("command", "")
         seconds[part] = time.perf_counter() - t0
         store[part] = {
@@ -163,7 +153,7 @@ def results_page(
             "machine": machine_info(),
             "date": time.strftime("%Y-%m-%d %H:%M"),
         }
-        write_json_atomic(store_path, jsonable(store))  # after each part: a long run keeps what it has done
+        write_json_atomic(store_path, to_jsonable(store))  # after each part: a long run keeps what it has done
     if "table1" in store:
         plot_table1(store["table1"]["data"], os.path.join(fig_dir, "table1_error_vs_samples.png"))
     if "table2" in store:
@@ -510,9 +500,6 @@ def page_markdown(store: dict, quick_store: dict | None = None) -> str:
         e = store[part]
         d = e["data"]
         L += [f"## {title}", ""]
-        if d.get("status") == "not available":
-            L += [f"`{d['command']}` is not in this build yet; the page includes it once it is.", ""]
-            continue
         L += [_header(e), ""]
         for r in d.get("runs", []):
             L.append(

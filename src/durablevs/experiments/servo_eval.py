@@ -21,10 +21,12 @@ import numpy as np
 
 from durablevs.control import CalibratedIBVS, DVSGradient, DVSInference, ServoConfig, servo
 from durablevs.core.errors import DVSError
-from durablevs.experiments.common import json_default, pyplot
+from durablevs.experiments.common import pyplot
 from durablevs.inference.joints import infer_joints
+from durablevs.io.atomic import write_json_atomic
 from durablevs.io.dataset import Dataset
-from durablevs.io.model_file import load_model, save_model, write_json_atomic
+from durablevs.io.jsonable import json_default
+from durablevs.io.model_file import load_model, save_model
 from durablevs.learning.learn import learn
 from durablevs.sim.pybullet.cell import PyBulletCell
 from durablevs.sim.pybullet.collection import collect_dataset

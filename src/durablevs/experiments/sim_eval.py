@@ -31,9 +31,9 @@ import time
 import numpy as np
 
 from durablevs.core.errors import DVSError
-from durablevs.experiments.common import json_default
 from durablevs.hardware.collection import progress_printer
 from durablevs.io.dataset import save_npz
+from durablevs.io.jsonable import json_default
 from durablevs.sim.pybullet.cell import PyBulletCell
 from durablevs.sim.pybullet.client import project_points
 from durablevs.sim.pybullet.collection import collect_dataset

@@ -11,9 +11,10 @@ import numpy as np
 from durablevs.baselines.nn import learn_nn
 from durablevs.core.errors import DVSError
 from durablevs.core.metrics import error_stats
-from durablevs.experiments.common import pyplot, to_float
+from durablevs.experiments.common import pyplot
 from durablevs.experiments.paper import PAPER_TABLE1
 from durablevs.io.dataset import Dataset
+from durablevs.io.jsonable import from_jsonable_number
 from durablevs.learning.learn import learn
 from durablevs.sim.pybullet.cell import PyBulletCell
 from durablevs.sim.pybullet.client import project_points
@@ -303,7 +304,7 @@ def plot_table1(t: dict, path: str) -> None:
             if not rs:
                 continue
             x = [r["samples"] for r in rs]
-            y = [to_float(r["test_px"]["mean"]) for r in rs]
+            y = [from_jsonable_number(r["test_px"]["mean"]) for r in rs]
             y = [v if math.isfinite(v) else np.nan for v in y]
             ls = "--" if m == "true" else "-"
             ax.plot(x, y, ls, marker="o", ms=4, color=COLOURS[m], label=LABELS_T1[m])

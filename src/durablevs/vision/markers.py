@@ -18,7 +18,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from durablevs.core.errors import DVSError
-from durablevs.io.dataset import atomic_write
+from durablevs.io.atomic import atomic_write
 
 DEFAULT_DICTIONARY = "DICT_4X4_50"
 CORNERS_PER_MARKER = 4
