@@ -51,7 +51,8 @@ def main(argv=None) -> int:
     print(f"tracked {trk.joints.shape[0]} images on one IK branch")
 
     robot = SyntheticRobotCell(cell, cell.robot.home, noise=0.0, seed=0)  # a simulated dvs.Cell
-    result = dvs.servo(robot, uv[0], DVSInference(model, limits=cell.robot.limits), ServoConfig(tol_px=0.1))
+    # the target is a held-out image with 0.4 px detection noise: no pose matches it closer than about 0.5 px
+    result = dvs.servo(robot, uv[0], DVSInference(model, limits=cell.robot.limits), ServoConfig(tol_px=1.0))
     print(f"servo: {result.errors[0]:.1f} px -> {result.final_error:.3f} px in {result.steps} steps ({result.reason})")
 
     learner = dvs.OnlineLearner(model)

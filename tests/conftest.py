@@ -1,3 +1,7 @@
+import contextlib
+import io
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -27,3 +31,35 @@ def ur5_learned(ur5_data):
 
 def rng(seed=0):
     return np.random.default_rng(seed)
+
+
+@pytest.fixture(scope="session")
+def synthetic_cells():
+    """A 6-DoF and a 7-DoF synthetic cell (2 cameras, 3 markers), for the kernel and inference tests."""
+    from durablevs.sim.synthetic import make_synthetic_cell
+
+    return {r: make_synthetic_cell(r, 2, 0) for r in ("ur5", "iiwa7")}
+
+
+def draw_targets(cell, T, seed):
+    """T joint configurations (T, n) that show >= 8 features, and their exact pixels (T, c, m, 2)."""
+    q = cell.sample_joints(T, np.random.default_rng(seed), min_features=8)
+    return q, cell.render(q)
+
+
+@pytest.fixture(scope="session")
+def targets():
+    """``draw_targets`` as a fixture: targets(cell, T, seed) -> (q (T, n), uv (T, c, m, 2))."""
+    return draw_targets
+
+
+@pytest.fixture(scope="session")
+def bench_json():
+    """``dvs bench --json`` with 2 repeats and no learning rows (once per session: several tests read it)."""
+    from durablevs import cli
+
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        rc = cli.main(["bench", "--json", "--repeats", "2", "--skip", "learn"])
+    assert rc == 0
+    return json.loads(buf.getvalue())

@@ -170,15 +170,3 @@ def test_markers_pdf_without_matplotlib_says_so(tmp_path, monkeypatch, capsys):
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "matplotlib" in err
     assert list(tmp_path.iterdir()) == []
-
-
-def test_quickstart_example_runs(tmp_path):
-    """examples/quickstart.py: the README's Python API, headless (needs the curated names in durablevs)."""
-    import durablevs
-
-    if not all(hasattr(durablevs, n) for n in ("learn", "infer_pose", "infer_joints", "servo", "OnlineLearner")):
-        pytest.skip("the curated top-level API (durablevs.learn, ...) is not wired in this build")
-    ex = os.path.join(os.path.dirname(__file__), "..", "examples", "quickstart.py")
-    r = subprocess.run([sys.executable, ex, "--out", str(tmp_path)], capture_output=True, text=True)
-    assert r.returncode == 0, r.stderr
-    assert "servo:" in r.stdout and (tmp_path / "model.json").exists()

@@ -23,18 +23,6 @@ def test_time_call_counts_and_warms_up():
 # dvs bench output, read by the results page (the bench's own tests: tests/experiments/test_bench.py)
 
 
-@pytest.fixture(scope="module")
-def bench_json():
-    import contextlib
-    import io
-
-    buf = io.StringIO()
-    with contextlib.redirect_stdout(buf):
-        rc = cli.main(["bench", "--json", "--repeats", "2", "--skip", "learn"])
-    assert rc == 0
-    return json.loads(buf.getvalue())
-
-
 # ---------------------------------------------------------------------------------------------------
 # dvs reproduce table1
 

@@ -21,22 +21,11 @@ from durablevs.core.kernels import (
 )
 from durablevs.core.model import cameras, structure
 from durablevs.core.model import fk as torch_fk
-from durablevs.sim.synthetic import make_synthetic_cell
-
-
-@pytest.fixture(scope="module")
-def cells():
-    return {r: make_synthetic_cell(r, 2, 0) for r in ("ur5", "iiwa7")}
-
-
-def _targets(cell, T, seed):
-    q = cell.sample_joints(T, np.random.default_rng(seed), min_features=8)
-    return q, cell.render(q)
 
 
 @pytest.mark.parametrize("robot", ["ur5", "iiwa7"])
-def test_kernels_match_the_torch_model(cells, robot):
-    cell = cells[robot]
+def test_kernels_match_the_torch_model(synthetic_cells, robot):
+    cell = synthetic_cells[robot]
     model = cell.true_model()
     A = prepare(model)
     q = cell.sample_joints(5, np.random.default_rng(0))
@@ -53,9 +42,9 @@ def test_kernels_match_the_torch_model(cells, robot):
 
 
 @pytest.mark.parametrize("robot", ["ur5", "iiwa7"])
-def test_analytic_jacobians_against_central_differences(cells, robot):
-    A = prepare(cells[robot].true_model())
-    q = cells[robot].sample_joints(3, np.random.default_rng(1))
+def test_analytic_jacobians_against_central_differences(synthetic_cells, robot):
+    A = prepare(synthetic_cells[robot].true_model())
+    q = synthetic_cells[robot].sample_joints(3, np.random.default_rng(1))
     h = 1e-6
     _, J, _ = image_jacobian(A, q)
     p, Jp = points_and_jacobian(A, q)
@@ -73,9 +62,9 @@ def test_analytic_jacobians_against_central_differences(cells, robot):
         np.testing.assert_allclose(Jg[:, 3:, i], np.stack([W[:, 2, 1], W[:, 0, 2], W[:, 1, 0]], -1), atol=1e-8)
 
 
-def test_pose_jacobian_against_central_differences_on_the_manifold(cells):
-    A = prepare(cells["ur5"].true_model())
-    q, uv = _targets(cells["ur5"], 2, 2)
+def test_pose_jacobian_against_central_differences_on_the_manifold(targets, synthetic_cells):
+    A = prepare(synthetic_cells["ur5"].true_model())
+    q, uv = targets(synthetic_cells["ur5"], 2, 2)
     T0 = fk(A, q)
     w = np.ones(uv.shape[:-1])
     ev = PixelResidual(A, np.zeros_like(uv), w)

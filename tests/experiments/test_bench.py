@@ -9,18 +9,6 @@ from durablevs.experiments import bench as bn
 from durablevs.experiments import paper
 
 
-@pytest.fixture(scope="module")
-def bench_json():
-    import contextlib
-    import io
-
-    buf = io.StringIO()
-    with contextlib.redirect_stdout(buf):
-        rc = cli.main(["bench", "--json", "--repeats", "2", "--skip", "learn"])
-    assert rc == 0
-    return json.loads(buf.getvalue())
-
-
 def test_bench_json_has_the_exact_keys(bench_json):
     b = bench_json
     assert {"queries", "reference", "speedup"} <= set(b)

@@ -8,25 +8,7 @@ from durablevs.core.errors import DVSError
 from durablevs.core.kernels import fk, image_jacobian, prepare, so3_exp
 from durablevs.inference import joints as joints_mod
 from durablevs.inference.joints import JointsResult, infer_joints, infer_joints_from_pose, wrap_near
-from durablevs.inference.pose import PoseResult, infer_pose
-from durablevs.sim.synthetic import make_synthetic_cell
-
-
-@pytest.fixture(scope="module")
-def cells():
-    return {r: make_synthetic_cell(r, 2, 0) for r in ("ur5", "iiwa7")}
-
-
-def _targets(cell, T, seed):
-    q = cell.sample_joints(T, np.random.default_rng(seed), min_features=8)
-    return q, cell.render(q)
-
-
-def _pfi(*a, **k):
-    """infer_pose as (T_world_ee, rms_px), checking the result type."""
-    r = infer_pose(*a, **k)
-    assert isinstance(r, PoseResult) and r.explained.shape == r.rms_px.shape
-    return r.T_world_ee, r.rms_px
+from durablevs.inference.pose import infer_pose
 
 
 def _jfi(*a, **k):
@@ -44,10 +26,10 @@ def _jfp(*a, **k):
 
 
 @pytest.mark.parametrize("robot", ["ur5", "iiwa7"])
-def test_joints_from_image_warm_recovers_the_true_joints(cells, robot):
-    cell = cells[robot]
+def test_joints_from_image_warm_recovers_the_true_joints(targets, synthetic_cells, robot):
+    cell = synthetic_cells[robot]
     A = prepare(cell.true_model())
-    q, uv = _targets(cell, 8, 3)
+    q, uv = targets(cell, 8, 3)
     guess = q + np.random.default_rng(0).normal(0, 0.05, q.shape)
     qh, res = _jfi(A, uv, guess, limits=cell.robot.limits)
     assert res.max() < 1e-3
@@ -56,10 +38,10 @@ def test_joints_from_image_warm_recovers_the_true_joints(cells, robot):
         np.testing.assert_allclose(qh, q, atol=1e-5)
 
 
-def test_joints_from_image_cold_recovers_the_pixels_within_limits(cells):
-    cell = cells["ur5"]
+def test_joints_from_image_cold_recovers_the_pixels_within_limits(targets, synthetic_cells):
+    cell = synthetic_cells["ur5"]
     A = prepare(cell.true_model())
-    q, uv = _targets(cell, 6, 4)
+    q, uv = targets(cell, 6, 4)
     lim = cell.robot.limits
     qh, res = _jfi(A, uv, limits=lim, n_starts=12)
     assert res.max() < 1e-3
@@ -68,10 +50,10 @@ def test_joints_from_image_cold_recovers_the_pixels_within_limits(cells):
     np.testing.assert_allclose(qp, q, atol=1e-4)  # the branch nearest home is the one the targets came from
 
 
-def test_nan_pixels_and_subsets_of_cameras_and_features(cells):
-    cell = cells["ur5"]
+def test_nan_pixels_and_subsets_of_cameras_and_features(targets, synthetic_cells):
+    cell = synthetic_cells["ur5"]
     A = prepare(cell.true_model())
-    q, uv = _targets(cell, 4, 5)
+    q, uv = targets(cell, 4, 5)
     guess = q + 0.03
     part = uv.copy()
     part[:, 1] = np.nan  # camera 1 sees nothing
@@ -88,10 +70,10 @@ def test_nan_pixels_and_subsets_of_cameras_and_features(cells):
     assert np.isnan(re[0]) and np.allclose(qe, guess[:1])
 
 
-def test_joint_limits_are_never_exceeded(cells, monkeypatch):
-    cell = cells["ur5"]
+def test_joint_limits_are_never_exceeded(targets, synthetic_cells, monkeypatch):
+    cell = synthetic_cells["ur5"]
     A = prepare(cell.true_model())
-    q, uv = _targets(cell, 6, 6)
+    q, uv = targets(cell, 6, 6)
     lim = np.stack([q.mean(0) - 0.05, q.mean(0) + 0.05], 1)  # the targets are mostly outside this box
     T = fk(A, q)
     seen = []
@@ -111,10 +93,10 @@ def test_joint_limits_are_never_exceeded(cells, monkeypatch):
     assert np.isclose(qw, lim[:, 0]).any() or np.isclose(qw, lim[:, 1]).any()  # some limit is active
 
 
-def test_redundant_arm_returns_the_solution_nearest_the_guess(cells):
-    cell = cells["iiwa7"]
+def test_redundant_arm_returns_the_solution_nearest_the_guess(targets, synthetic_cells):
+    cell = synthetic_cells["iiwa7"]
     A = prepare(cell.true_model())
-    q, uv = _targets(cell, 4, 7)
+    q, uv = targets(cell, 4, 7)
     _, J, _ = image_jacobian(A, q)
     rng = np.random.default_rng(1)
     for k in range(len(q)):
@@ -127,10 +109,10 @@ def test_redundant_arm_returns_the_solution_nearest_the_guess(cells):
         assert np.linalg.norm(qh[0] - q0) < 0.5 * np.linalg.norm(q[k] - q0)
 
 
-def test_fast_path_agrees_with_the_torch_paths(cells):
-    cell = cells["ur5"]
+def test_fast_path_agrees_with_the_torch_paths(targets, synthetic_cells):
+    cell = synthetic_cells["ur5"]
     A = prepare(cell.true_model())
-    q, uv = _targets(cell, 2, 8)
+    q, uv = targets(cell, 2, 8)
     uv = uv + np.random.default_rng(0).normal(0, 0.3, uv.shape)  # a nonzero-residual problem
     guess = q + np.random.default_rng(1).normal(0, 0.05, q.shape)
     qn, rn = _jfi(A, uv, guess)
@@ -141,15 +123,16 @@ def test_fast_path_agrees_with_the_torch_paths(cells):
     np.testing.assert_allclose(ql, qn[:1], atol=1e-4)
 
 
-def test_pose_from_image_and_joints_from_pose(cells):
-    cell = cells["ur5"]
+def test_pose_from_image_and_joints_from_pose(targets, synthetic_cells):
+    cell = synthetic_cells["ur5"]
     A = prepare(cell.true_model())
-    q, uv = _targets(cell, 5, 9)
+    q, uv = targets(cell, 5, 9)
     T = fk(A, q)
-    Tc, rc = _pfi(A, uv)  # cold: PnP / triangulation starts
+    cold = infer_pose(A, uv)  # cold: PnP / triangulation starts
+    Tc, rc = cold.T_world_ee, cold.rms_px
     np.testing.assert_allclose(Tc, T, atol=1e-6)
     assert rc.max() < 1e-6
-    Tw, _ = _pfi(A, uv, T @ infer_perturbation())
+    Tw = infer_pose(A, uv, T @ infer_perturbation()).T_world_ee
     np.testing.assert_allclose(Tw, T, atol=1e-6)
     qw, rw = _jfp(A, T, q + 0.05)
     np.testing.assert_allclose(qw, q, atol=1e-6)
@@ -175,8 +158,8 @@ def test_wrap_near_keeps_pixels():
     assert np.allclose(wrap_near(q, np.full(3, 6.0), lim[:, 0], lim[:, 1])[0, 0], 3.0)  # 3 + 2 pi > 7
 
 
-def test_bad_input_raises_one_line_errors(cells):
-    A = prepare(cells["ur5"].true_model())
+def test_bad_input_raises_one_line_errors(synthetic_cells):
+    A = prepare(synthetic_cells["ur5"].true_model())
     uv = np.zeros((2, A.c, A.m, 2))
     with pytest.raises(DVSError, match=r"shape \(T, 2, 12, 2\)"):
         _jfi(A, np.zeros((2, 3, A.m, 2)))
@@ -192,10 +175,10 @@ def test_bad_input_raises_one_line_errors(cells):
         prepare(object())
 
 
-def test_huber_inference_resists_an_outlier(cells):
-    cell = cells["ur5"]
+def test_huber_inference_resists_an_outlier(targets, synthetic_cells):
+    cell = synthetic_cells["ur5"]
     A = prepare(cell.true_model())
-    q, uv = _targets(cell, 3, 11)
+    q, uv = targets(cell, 3, 11)
     bad = uv.copy()
     for t in range(3):
         i, j = np.argwhere(np.isfinite(bad[t]).all(-1))[0]
@@ -205,10 +188,10 @@ def test_huber_inference_resists_an_outlier(cells):
     assert np.abs(q_hu - q).max() < 0.2 * np.abs(q_l2 - q).max()
 
 
-def test_joints_results_say_whether_they_explain_the_target(cells):
-    cell = cells["ur5"]
+def test_joints_results_say_whether_they_explain_the_target(targets, synthetic_cells):
+    cell = synthetic_cells["ur5"]
     A = prepare(cell.true_model())
-    q, uv = _targets(cell, 3, 32)
+    q, uv = targets(cell, 3, 32)
     uv[1] = np.nan
     r = infer_joints(A, uv, q + 0.02)
     assert r.explained.tolist() == [True, False, True] and "1 of 3" in r.reason and r.seconds > 0

@@ -6,17 +6,6 @@ import pytest
 
 from durablevs.core.kernels import ModelArrays, fk, prepare, so3_exp
 from durablevs.inference.pose import PoseResult, dlt_start_ok, infer_pose, pose_dlt, pose_gauss_newton, refine_poses
-from durablevs.sim.synthetic import make_synthetic_cell
-
-
-@pytest.fixture(scope="module")
-def cells():
-    return {r: make_synthetic_cell(r, 2, 0) for r in ("ur5", "iiwa7")}
-
-
-def _targets(cell, T, seed):
-    q = cell.sample_joints(T, np.random.default_rng(seed), min_features=8)
-    return q, cell.render(q)
 
 
 def _pfi(*a, **k):
@@ -26,10 +15,10 @@ def _pfi(*a, **k):
     return r.T_world_ee, r.rms_px
 
 
-def test_single_query_pose_solver_matches_the_damped_one_and_falls_back(cells):
-    cell = cells["ur5"]
+def test_single_query_pose_solver_matches_the_damped_one_and_falls_back(targets, synthetic_cells):
+    cell = synthetic_cells["ur5"]
     A = prepare(cell.true_model())
-    q, uv = _targets(cell, 6, 21)
+    q, uv = targets(cell, 6, 21)
     uv[0, 0, :2] = np.nan  # don't-care features
     T = fk(A, q)
     T0 = T @ infer_perturbation()
@@ -76,8 +65,8 @@ def _dlt(A, uv):
 
 @pytest.mark.parametrize("cams", [1, 2, 3])
 @pytest.mark.parametrize("planar", [False, True])
-def test_closed_form_pose_is_exact_on_exact_pixels_for_any_camera_count(cells, cams, planar):
-    cell = cells["ur5"]
+def test_closed_form_pose_is_exact_on_exact_pixels_for_any_camera_count(synthetic_cells, cams, planar):
+    cell = synthetic_cells["ur5"]
     A0 = prepare(cell.true_model())
     rng = np.random.default_rng(cams + 10 * planar)
     p_ee = A0.p_ee.copy()
@@ -110,10 +99,10 @@ def test_closed_form_pose_is_exact_on_exact_pixels_for_any_camera_count(cells, c
         np.testing.assert_allclose(Tc[0], T, atol=1e-8)
 
 
-def test_closed_form_pose_refuses_too_few_features_and_noisy_starts_converge(cells):
-    cell = cells["ur5"]
+def test_closed_form_pose_refuses_too_few_features_and_noisy_starts_converge(targets, synthetic_cells):
+    cell = synthetic_cells["ur5"]
     A = prepare(cell.true_model())
-    q, uv = _targets(cell, 6, 23)
+    q, uv = targets(cell, 6, 23)
     T = fk(A, q)
     few = np.full_like(uv[0], np.nan)
     few[0, :7] = uv[0, 0, :7]  # 7 features: fewer than the 8 the 12 unknowns need (with redundancy)
@@ -144,10 +133,10 @@ def test_closed_form_pose_refuses_too_few_features_and_noisy_starts_converge(cel
         np.testing.assert_allclose(fast[1], rl[0], rtol=1e-6)
 
 
-def test_closed_form_exact_check_refuses_features_behind_a_camera(cells):
-    cell = cells["ur5"]
+def test_closed_form_exact_check_refuses_features_behind_a_camera(targets, synthetic_cells):
+    cell = synthetic_cells["ur5"]
     A0 = prepare(cell.true_model())
-    q, _ = _targets(cell, 1, 5)
+    q, _ = targets(cell, 1, 5)
     T = fk(A0, q)[0]
     Tcw = A0.T_cam_world.copy()
     Tcw[0] = np.diag([-1.0, 1.0, -1.0, 1.0]) @ Tcw[0]  # camera 0 turned half round: the arm is behind it
@@ -169,10 +158,10 @@ def infer_perturbation():
     return E
 
 
-def test_pose_result_says_whether_it_explains_the_target(cells):
-    cell = cells["ur5"]
+def test_pose_result_says_whether_it_explains_the_target(targets, synthetic_cells):
+    cell = synthetic_cells["ur5"]
     A = prepare(cell.true_model())
-    q, uv = _targets(cell, 3, 31)
+    q, uv = targets(cell, 3, 31)
     uv[2] = np.nan  # nothing observed
     r = infer_pose(A, uv)
     assert r.explained.tolist() == [True, True, False] and r.tolerance_px == 1.0
