@@ -63,3 +63,16 @@ def bench_json():
         rc = cli.main(["bench", "--json", "--repeats", "2", "--skip", "learn"])
     assert rc == 0
     return json.loads(buf.getvalue())
+
+
+@pytest.fixture(scope="session")
+def cell(ur5_cell):
+    """The synthetic UR5 cell the servo tests move in (``ur5_cell``)."""
+    return ur5_cell
+
+
+@pytest.fixture(scope="session")
+def servo_targets(ur5_cell):
+    """Three servo targets in the UR5 cell: joints (3, n) and their exact pixels (3, c, m, 2)."""
+    q = ur5_cell.sample_joints(3, np.random.default_rng(5), min_features=8)
+    return q, ur5_cell.render(q)

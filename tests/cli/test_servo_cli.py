@@ -3,7 +3,6 @@
 import json
 
 import numpy as np
-import pytest
 
 from durablevs.cli.main import main
 from durablevs.io.dataset import save_npz
@@ -11,19 +10,8 @@ from durablevs.io.model_file import save_model
 from durablevs.sim.synthetic import make_synthetic_cell
 
 
-@pytest.fixture(scope="module")
-def cell():
-    return make_synthetic_cell("ur5", 2, 0)
-
-
-@pytest.fixture(scope="module")
-def targets(cell):
-    q = cell.sample_joints(3, np.random.default_rng(5), min_features=8)
-    return q, cell.render(q)
-
-
-def test_dvs_infer_cli(tmp_path, cell, targets, capsys):
-    q_t, uv = targets
+def test_dvs_infer_cli(tmp_path, cell, servo_targets, capsys):
+    q_t, uv = servo_targets
     mf = tmp_path / "model.json"
     save_model(cell.true_model(), str(mf))
     tf = tmp_path / "targets.npz"

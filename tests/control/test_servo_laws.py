@@ -6,8 +6,8 @@ from durablevs.control import DVSInference, ServoConfig, servo
 from durablevs.sim.servo_cell import SyntheticRobotCell
 
 
-def test_noisy_observations_settle_below_the_noise(cell, targets):
-    q_t, uv = targets
+def test_noisy_observations_settle_below_the_noise(cell, servo_targets):
+    q_t, uv = servo_targets
     model = cell.true_model()
     model.meta = {"noise_sigma_px": 0.3}  # as a learned model records it: turns on Huber and the bias averaging
     ctrl = DVSInference(model)
@@ -18,8 +18,8 @@ def test_noisy_observations_settle_below_the_noise(cell, targets):
     assert np.median(r.true_errors[-5:]) < 0.15  # each observation alone is 0.3 px off per coordinate
 
 
-def test_without_a_recorded_noise_the_inference_is_least_squares(cell, targets):
-    q_t, uv = targets
+def test_without_a_recorded_noise_the_inference_is_least_squares(cell, servo_targets):
+    q_t, uv = servo_targets
     ctrl = DVSInference(cell.true_model())
     assert ctrl.robust is None and ctrl.fine_px == 1.0
     rc = SyntheticRobotCell(cell)

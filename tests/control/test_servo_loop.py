@@ -10,8 +10,8 @@ from durablevs.sim.servo_cell import SyntheticRobotCell, synthetic_calibration
 
 
 @pytest.mark.parametrize("method", ["dvs", "dvs-gradient", "ibvs"])
-def test_each_method_converges_on_a_synthetic_cell(cell, targets, method):
-    q_t, uv = targets
+def test_each_method_converges_on_a_synthetic_cell(cell, servo_targets, method):
+    q_t, uv = servo_targets
     model = cell.true_model()
     for k in range(len(q_t)):
         rc = SyntheticRobotCell(cell)
@@ -25,8 +25,8 @@ def test_each_method_converges_on_a_synthetic_cell(cell, targets, method):
             assert r.steps <= 6  # the inference law gets there in a few steps
 
 
-def test_steps_never_exceed_the_bound_nor_the_limits(cell, targets):
-    q_t, uv = targets
+def test_steps_never_exceed_the_bound_nor_the_limits(cell, servo_targets):
+    q_t, uv = servo_targets
     model = cell.true_model()
     home = cell.robot.home
     lim = np.stack([home - 0.3, home + 0.3], 1)  # narrower than the robot's; SyntheticRobotCell checks its own
@@ -71,8 +71,8 @@ class _Dropout:
         return obs
 
 
-def test_features_dropping_out_of_a_camera(cell, targets):
-    q_t, uv = targets
+def test_features_dropping_out_of_a_camera(cell, servo_targets):
+    q_t, uv = servo_targets
     model = cell.true_model()
     for ctrl in (DVSInference(model), CalibratedIBVS(synthetic_calibration(cell))):
         rc = SyntheticRobotCell(cell)
@@ -80,8 +80,8 @@ def test_features_dropping_out_of_a_camera(cell, targets):
         assert r.converged, r.errors
 
 
-def test_without_encoders(cell, targets):
-    q_t, uv = targets
+def test_without_encoders(cell, servo_targets):
+    q_t, uv = servo_targets
     model = cell.true_model()
     rc = SyntheticRobotCell(cell, encoders=False)
     r = servo(rc, uv[2], DVSInference(model), q_start=cell.robot.home)
@@ -106,8 +106,8 @@ class _Fixed:
         return self.dq
 
 
-def test_the_result_says_why_the_loop_stopped(cell, targets):
-    q_t, uv = targets
+def test_the_result_says_why_the_loop_stopped(cell, servo_targets):
+    q_t, uv = servo_targets
     rc = SyntheticRobotCell(cell)
     r = servo(rc, uv[0], _Fixed(None))
     assert isinstance(r, ServoResult) and r.reason == "lost" and not r.converged and r.steps == 0
@@ -120,8 +120,8 @@ def test_the_result_says_why_the_loop_stopped(cell, targets):
     assert {"tolerance", "max_steps", "stalled", "lost"} == set(REASONS)
 
 
-def test_bad_input_is_refused(cell, targets):
-    q_t, uv = targets
+def test_bad_input_is_refused(cell, servo_targets):
+    q_t, uv = servo_targets
     rc = SyntheticRobotCell(cell)
     with pytest.raises(DVSError, match=r"\(c, m, 2\)"):
         servo(rc, uv[0, 0], _Fixed(None))
