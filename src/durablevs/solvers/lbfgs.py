@@ -60,7 +60,7 @@ def lbfgs_minimize(residual_fn, globals_: dict[str, Var], blocks: dict[str, Var]
         c1 = float(cost_fn())
         for k, v in allv.items():
             v.value = v.retract(deltas[k] * masks[k]).detach()
-    state = opt.state[opt._params[0]]
+    state = opt.state[opt.param_groups[0]["params"][0]]
     its = int(state.get("n_iter", 0))
     vals = {k: v.value for k, v in allv.items()}
     final = c1 if math.isfinite(c1) else float("inf")
