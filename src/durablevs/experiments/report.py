@@ -454,8 +454,8 @@ def page_markdown(store: dict, quick_store: dict | None = None) -> str:
             L += [
                 f"- Infer Pose from Image: {pr['median_s'] * 1e3:.3f} ms (paper: 0.5 ms), with no start: a target "
                 "with >= 8 features over two cameras starts from a closed-form multi-camera pose "
-                "(`durablevs.inference.pose.pose_dlt`: the algebraic error is linear in the 12 entries of [R | t], so one product of "
-                "the target's coefficients with a precomputed matrix gives its normal equations; one 12 x 12 "
+                "(`durablevs.inference.pose.pose_dlt`: the algebraic error is linear in the 12 entries of [R | t], "
+                "so one product of the target's coefficients with a precomputed matrix gives its normal equations; one 12 x 12 "
                 "packed Cholesky solve, then the nearest rotation). The bench's targets are exact pixels (as for "
                 "every row), so that pose is exact, and the solver checks it before it returns (pixel residual "
                 "< 1e-6 px RMS, from one product of the pose with precomputed homogeneous-pixel coefficients, "
