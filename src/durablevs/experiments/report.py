@@ -452,18 +452,18 @@ def page_markdown(store: dict, quick_store: dict | None = None) -> str:
             v = {k: x["median_s"] for k, x in pr.get("variants", {}).items()}
             noisy = [x for k, x in v.items() if "noise" in k]
             L += [
-                f"- Infer Pose from Image: {pr['median_s'] * 1e3:.3f} ms (paper: 0.5 ms), with no start: a target "
-                "with >= 8 features over two cameras starts from a closed-form multi-camera pose "
-                "(`durablevs.inference.pose.pose_dlt`: the algebraic error is linear in the 12 entries of [R | t], "
-                "so one product of the target's coefficients with a precomputed matrix gives its normal equations; one 12 x 12 "
-                "packed Cholesky solve, then the nearest rotation). The bench's targets are exact pixels (as for "
-                "every row), so that pose is exact, and the solver checks it before it returns (pixel residual "
-                "< 1e-6 px RMS, from one product of the pose with precomputed homogeneous-pixel coefficients, "
-                "no Jacobian; largest pose-matrix error to the truth over the targets: "
+                f"- Infer Pose from Image: {pr['median_s'] * 1e3:.3f} ms (paper: 0.5 ms), with no start: a target with"
+                " >= 8 features over two cameras starts from a closed-form multi-camera pose "
+                "(`durablevs.inference.pose.pose_dlt`: the algebraic error is linear in the 12 entries of [R | t], so"
+                " one product of the target's coefficients with a precomputed matrix gives its normal equations; one "
+                "12 x 12 packed Cholesky solve, then the nearest rotation). The bench's targets are exact pixels (as "
+                "for every row), so that pose is exact, and the solver checks it before it returns (pixel residual < "
+                "1e-6 px RMS, from one product of the pose with precomputed homogeneous-pixel coefficients, no "
+                "Jacobian; largest pose-matrix error to the truth over the targets: "
                 f"{pr.get('max_abs_error_to_truth', float('nan')):.1e}). The L-BFGS reference needs a start and "
                 "gets the warm one. Of all rows this one is the closest to its 10x target, and like every "
                 "single-query row it moves by about 2x with the machine's speed (see the probe): one run does "
-                "not settle it (README, *Speed*, lists the spread over repeated runs)."
+                "not settle it (docs/speed.md lists the spread over repeated runs)."
                 + (
                     f" Detected pixels are noisy: with 0.4 px noise the call takes {min(noisy) * 1e3:.3f}-"
                     f"{max(noisy) * 1e3:.3f} ms (Gauss-Newton until a step moves the pixels by < 0.001 px: 2-4 "
