@@ -117,9 +117,9 @@ class ModelArrays:
             raise DVSError(f"inference needs a durablevs model (DVSModel), found {type(model).__name__}; neural "
                            "baselines have no structured inverse")
         P = model.params()
-        a = [x.detach().cpu().numpy().astype(np.float64) for x in P.astuple()]
+        Tb, dh, p_ee, K, T_cw = (x.detach().cpu().numpy().astype(np.float64) for x in P.astuple())
         sigma = (getattr(model, "meta", None) or {}).get("noise_sigma_px")
-        return cls(*a, model=model, image_size=getattr(model, "image_size", None),
+        return cls(Tb, dh, p_ee, K, T_cw, model=model, image_size=getattr(model, "image_size", None),
                    noise_sigma_px=None if sigma is None else float(sigma))
 
     @classmethod

@@ -125,6 +125,7 @@ def dlt_start_ok(A: ModelArrays, T: np.ndarray, sv: np.ndarray, counts: list) ->
     """Whether a ``pose_dlt`` fit may start Gauss-Newton: enough features (>= ``DLT.min_obs``) over two cameras
     or more that see two or more (``counts`` per camera), a fit near a rigid motion (singular values of the
     fitted rotation block in [0.25, 4]) and no reflection. T (4, 4), sv (3, 1)."""
+    assert A.dlt is not None, "T, sv come from pose_dlt, which needs A.dlt"
     if sum(counts) < A.dlt.min_obs or sum(n >= 2 for n in counts) < 2:
         return False
     (s0,), _, (s2,) = sv.tolist()
@@ -263,16 +264,17 @@ def solve_poses(A: ModelArrays, tgt: np.ndarray, T0: np.ndarray | None = None, m
     if T0 is not None:
         Tb, res, it = refine_poses(A, tgt, w, T0.copy(), max_iter)
         return Tb, np.where(w.reshape(Tn, -1).sum(-1) > 0, res, np.nan), it
-    starts, owner = [], []
+    starts: list[np.ndarray] = []
+    owners: list[int] = []  # the target of each start
     for t in range(Tn):
         for T_ in pose_candidates(A, tgt[t]):
             starts.append(T_)
-            owner.append(t)
+            owners.append(t)
     out = np.tile(np.eye(4), (Tn, 1, 1))
     res = np.full(Tn, np.nan)
     iters = np.zeros(Tn, dtype=np.int64)
     if starts:
-        owner = np.array(owner)
+        owner = np.array(owners)
         Tb, r, it = refine_poses(A, tgt[owner], w[owner], np.stack(starts), max_iter)
         for t in range(Tn):
             k = np.nonzero(owner == t)[0]

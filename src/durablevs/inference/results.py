@@ -82,4 +82,6 @@ class JointsResult:
     @property
     def residual(self) -> np.ndarray:
         """rms_px or rms_points, whichever the query has (T,)."""
-        return self.rms_px if self.rms_px is not None else self.rms_points
+        r = self.rms_px if self.rms_px is not None else self.rms_points
+        assert r is not None, "a JointsResult has rms_px or rms_points"
+        return r

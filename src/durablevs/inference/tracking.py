@@ -135,7 +135,7 @@ def _for_solver(model, method: str):
 
 def _merge(q: np.ndarray, cost: np.ndarray, tol: float):
     """Indices of hypotheses to keep: cheapest first, dropping any within tol (max-abs) of a kept one."""
-    keep = []
+    keep: list[int] = []
     for i in np.argsort(cost):
         if all(np.abs(q[i] - q[j]).max() > tol for j in keep):
             keep.append(i)

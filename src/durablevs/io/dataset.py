@@ -44,23 +44,29 @@ class Dataset:
             return self.joints.shape[0]
         if self.pixels is not None:
             return self.pixels.shape[0]
+        assert self.actions is not None, "T needs joints, pixels or actions"
         return self.actions.shape[0] + 1
 
     @property
     def n(self) -> int:
-        return (self.joints if self.joints is not None else self.actions).shape[1]
+        rows = self.joints if self.joints is not None else self.actions
+        assert rows is not None, "n needs joints or actions"
+        return rows.shape[1]
 
     @property
     def c(self) -> int:
+        assert self.pixels is not None, "c needs pixels"
         return self.pixels.shape[1]
 
     @property
     def m(self) -> int:
+        assert self.pixels is not None, "m needs pixels"
         return self.pixels.shape[2]
 
     @property
     def observed(self) -> np.ndarray:
         """(T, c, m) bool."""
+        assert self.pixels is not None, "observed needs pixels"
         return np.isfinite(self.pixels).all(-1)
 
     def subset(self, idx) -> Dataset:

@@ -60,6 +60,7 @@ def learn_from_joints(ds: Dataset, method: str = "dvs", seed: int = 0, robust: s
     t0 = time.perf_counter()
     stages = []
     q = ds.joints
+    assert q is not None and ds.pixels is not None, "learning from joints needs joints and pixels"
 
     def record(name, out, t):
         stages.append({"stage": name, "cost": out.cost, "initial_cost": out.initial_cost, "iterations": out.iterations,
@@ -67,7 +68,7 @@ def learn_from_joints(ds: Dataset, method: str = "dvs", seed: int = 0, robust: s
         log.info(f"stage {name}: cost {out.initial_cost:.4g} -> {out.cost:.4g} in {out.iterations} iterations "
                  f"({time.perf_counter() - t:.2f} s, {out.reason})")
 
-    if int(ds.observed.any(1).any(1).sum()) < 3:
+    if int(ds.observed.any(1).any(1).sum()) < 3:  # type: ignore[call-overload]  # numpy stubs: any(1) may be a scalar
         raise DVSError("fewer than 3 samples observe any feature; nothing to learn from")
     t = time.perf_counter()
     if marker_prior and ds.m % 4:

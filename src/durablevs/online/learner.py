@@ -341,6 +341,7 @@ class OnlineLearner:
                  "attributing")
 
     def _attribute(self, t: int, last_alarm: bool, force: bool = False) -> ChangeEvent | None:
+        assert self.suspect_t0 is not None and self.suspect_alarm is not None, "called only while suspecting"
         entries = self.buffer.since(self.suspect_t0)
         T = len(entries)
         q, px = SampleBuffer.stack(entries, self.c, self.m)
@@ -363,7 +364,8 @@ class OnlineLearner:
             return None
         cost0 = self._cost(z0)
         lam = math.log(max(2.0 * obs.sum(), 2.0))
-        hyps = candidates(obs, anom0.any(0), T, self.kin_min_samples)
+        hyps = candidates(obs, anom0.any(0),  # type: ignore[arg-type]  # numpy stubs: any(axis) may be a scalar
+                          T, self.kin_min_samples)
         for h in hyps:
             h.fit = self._fit_best(h.hyp, q, px)
             zh = h.fit.z if h.fit.z is not None else self._z(h.fit.P, q, px)
@@ -411,6 +413,8 @@ class OnlineLearner:
 
     def _adopt(self, h: Candidate, entries, t, q, px, confident, scores) -> ChangeEvent:
         hyp = h.hyp
+        assert h.fit is not None, "_attribute fits every candidate"
+        assert self.suspect_t0 is not None and self.suspect_alarm is not None, "called only while suspecting"
         z0 = self._z(self.P, q, px)
         P_old = self.P
         P_new = self._regauge(h.fit.P)
@@ -444,6 +448,7 @@ class OnlineLearner:
                 same_shape = a.P_fit is not None and a.P_fit.K.shape == self.P.K.shape \
                     and a.P_fit.p_ee.shape == self.P.p_ee.shape
                 if same_shape:
+                    assert a.P_fit is not None  # same_shape checked it
                     a.P_fit = a.hyp.fit(self.fit_settings, a.P_fit, q, px, max_iter=10, anchor=a.anchor).P
                     self.P = self._regauge(a.P_fit)
                 else:
