@@ -16,11 +16,13 @@ from durablevs.core.kernels import (
     points_and_jacobian,
     pose_pixel_jacobian,
     pose_twists,
+    predict,
     prepare,
     so3_exp,
 )
-from durablevs.core.model import cameras, structure
+from durablevs.core.model import DVSModel, Params, cameras, structure
 from durablevs.core.model import fk as torch_fk
+from durablevs.core.model import predict as torch_predict
 from durablevs.sim.synthetic import make_synthetic_cell
 
 
@@ -156,3 +158,36 @@ def test_kinematics_only_arrays_need_no_camera(ur5_cell):
     np.testing.assert_allclose(fk(K, q), fk(A, q), atol=1e-14)
     np.testing.assert_allclose(geometric_jacobian(K, q)[1], geometric_jacobian(A, q)[1], atol=1e-14)
     np.testing.assert_allclose(fk(ModelArrays.kinematics_only(None, A.dh), q)[:, 3, 3], 1.0)
+
+
+def camera_among_the_features(model, q):
+    """The model with camera 0 moved to the features' centroid at q[0] (same orientation): some features are
+    then behind it, some in front (Params, and the DVSModel)."""
+    P = model.params()
+    with torch.no_grad():
+        X = structure(torch_fk(torch.as_tensor(q[:1]), P.T_world_base, P.dh), P.p_ee)[0]
+    Tc = P.T_cam_world.clone()
+    Tc[0, :3, 3] = -Tc[0, :3, :3] @ X.mean(0)
+    P = Params(P.T_world_base, P.dh, P.p_ee, P.K, Tc)
+    return P, DVSModel.from_params(P)
+
+
+def test_predict_matches_the_torch_model_behind_the_camera_too(ur5_cell):
+    """kernels.predict: pixels, in_front and depth as core.model.predict / DVSModel.predict_np in float64, with
+    features behind a camera (there in_front is False and predict_np's NaN; the kernel's uv stays finite)."""
+    q = ur5_cell.sample_joints(6, np.random.default_rng(7))
+    P, model = camera_among_the_features(ur5_cell.true_model(), q)
+    A = ModelArrays.from_params(P)
+    uv, front, depth = predict(A, q)
+    with torch.no_grad():
+        uv_t, front_t, depth_t = (x.numpy() for x in torch_predict(torch.as_tensor(q), *P.astuple()))
+    assert uv.dtype == depth.dtype == np.float64 and uv.shape == uv_t.shape and front.shape == front_t.shape
+    assert (~front[:, 0]).any() and front[:, 0].any() and front[:, 1].all()
+    np.testing.assert_array_equal(front, front_t)
+    np.testing.assert_allclose(depth, depth_t, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(uv[front], uv_t[front], rtol=0, atol=1e-9)
+    ref = model.predict_np(q)
+    assert np.isnan(ref[~front]).all() and np.isfinite(uv).all()
+    np.testing.assert_allclose(uv[front], ref[front], rtol=0, atol=1e-9)
+    # from a DVSModel (prepare) and from its Params: the same arrays
+    np.testing.assert_allclose(predict(prepare(model), q)[0], uv, rtol=0, atol=1e-12)

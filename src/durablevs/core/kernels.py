@@ -24,6 +24,7 @@ Kinematics without cameras (a datasheet arm): ``ModelArrays.kinematics_only(T_wo
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -99,7 +100,6 @@ class ModelArrays:
         Ek[3, 2, 1], Ek[3, 1, 2], Ek[4, 0, 2], Ek[4, 2, 0], Ek[5, 1, 0], Ek[5, 0, 1] = 1.0, -1.0, 1.0, -1.0, 1.0, -1.0
         G = np.concatenate([self.p_ee_h.T[None], Ek @ self.p_ee_h.T[None]], 0)  # (7, 4, m)
         self.G_pose = np.ascontiguousarray(G.transpose(1, 2, 0).reshape(4, self.m * 7))  # (4, 7m)
-        self.dlt = dlt_constants(self.p_ee, P)
         self.uv_shape = (self.c, self.m, 2)
         # RMS distance of the features from their centroid (the scale of a 3-D feature residual; 0 if m = 0)
         self.feature_radius = float(np.sqrt(((self.p_ee - self.p_ee.mean(0)) ** 2).sum(-1).mean())) if self.m else 0.0
@@ -107,6 +107,11 @@ class ModelArrays:
     n = property(lambda self: self.dh.shape[0])
     m = property(lambda self: self.p_ee.shape[0])
     c = property(lambda self: self.K.shape[0])
+
+    @cached_property
+    def dlt(self) -> DLT | None:
+        """The constants of the closed-form multi-camera pose (``dlt_constants``), computed on first use."""
+        return dlt_constants(self.p_ee, self.P)
 
     @classmethod
     def from_model(cls, model) -> ModelArrays:
@@ -116,11 +121,16 @@ class ModelArrays:
         if not hasattr(model, "params"):
             raise DVSError(f"inference needs a durablevs model (DVSModel), found {type(model).__name__}; neural "
                            "baselines have no structured inverse")
-        P = model.params()
-        a = [x.detach().cpu().numpy().astype(np.float64) for x in P.astuple()]
         sigma = (getattr(model, "meta", None) or {}).get("noise_sigma_px")
-        return cls(*a, model=model, image_size=getattr(model, "image_size", None),
-                   noise_sigma_px=None if sigma is None else float(sigma))
+        return cls.from_params(model.params(), model=model, image_size=getattr(model, "image_size", None),
+                               noise_sigma_px=None if sigma is None else float(sigma))
+
+    @classmethod
+    def from_params(cls, P, **kw) -> ModelArrays:
+        """The solvers' plain tensors (``durablevs.core.model.Params``: T_world_base (4, 4), dh (n, 4),
+        p_ee (m, 3), K (c, 4), T_cam_world (c, 4, 4)) -> ModelArrays (float64 copies; ``kw``: ``model``,
+        ``image_size``, ``noise_sigma_px``). About 0.1 ms: prepare a model once for repeated queries."""
+        return cls(*(x.detach().cpu().numpy().astype(np.float64) for x in P.astuple()), **kw)
 
     @classmethod
     def kinematics_only(cls, T_world_base, dh) -> ModelArrays:
@@ -296,6 +306,19 @@ def pixels(A: ModelArrays, T_world_ee: np.ndarray):
     """T_world_ee (B, 4, 4) -> uv (B, c, m, 2) plain projection (depth clamped at MIN_DEPTH), in_front (B, c, m)."""
     h = feature_points(A, np.asarray(T_world_ee, dtype=np.float64).reshape(-1, 4, 4))[:, None] @ A.PT
     return h[..., :2] / np.maximum(h[..., 2:], MIN_DEPTH), h[..., 2] > MIN_DEPTH
+
+
+def predict(A: ModelArrays, q: np.ndarray):
+    """Pixels and depths of the features at joints q: q (B, n) -> uv (B, c, m, 2), in_front (B, c, m) bool,
+    depth (B, c, m) (the camera-frame z), as ``durablevs.core.model.predict``.
+
+    in_front is depth > MIN_DEPTH. The uv of a feature at or behind its camera is a projection from the clamped
+    depth MIN_DEPTH (finite, meaningless, not the torch model's number): callers mask it with in_front.
+    """
+    q = np.asarray(q, dtype=np.float64).reshape(-1, A.n)
+    h = feature_points(A, frames_joint_major(A, q)[-1])[:, None] @ A.PT  # (B, c, m, 3) = (Z u, Z v, Z)
+    Z = h[..., 2]
+    return h[..., :2] / np.maximum(h[..., 2:], MIN_DEPTH), Z > MIN_DEPTH, Z
 
 
 def pose_pixel_jacobian(A: ModelArrays, T_world_ee: np.ndarray):

@@ -14,11 +14,12 @@ from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
-import torch
 from scipy import optimize, stats
 
+from durablevs.core import kernels
 from durablevs.core.errors import DVSError
-from durablevs.core.model import Params, predict
+from durablevs.core.kernels import ModelArrays
+from durablevs.core.model import Params
 
 BIG_Z = 1e6  # normalised squared residual of an observed feature that the model puts behind its camera
 
@@ -27,11 +28,17 @@ BIG_Z = 1e6  # normalised squared residual of an observed feature that the model
 # residuals (the one place the model's pixels are computed for detection and scoring)
 
 
-def normalised_residuals(P: Params, q: np.ndarray, px: np.ndarray, sigma: float) -> np.ndarray:
-    """q (T, n), px (T, c, m, 2) -> z (T, c, m) normalised squared residuals of the model P, NaN where unobserved."""
-    with torch.no_grad():
-        uv, front, _ = predict(torch.as_tensor(q), *P.astuple())
-    uv, front = uv.numpy(), front.numpy()
+def normalised_residuals(A: ModelArrays | Params, q: np.ndarray, px: np.ndarray, sigma: float) -> np.ndarray:
+    """q (T, n), px (T, c, m, 2) -> z (T, c, m) normalised squared residuals of the model A, NaN where unobserved,
+    BIG_Z where it puts an observed feature at or behind its camera.
+
+    A: the model's numpy arrays (``durablevs.core.kernels.ModelArrays``; pass them to repeated calls) or its
+    plain tensors (``Params``, prepared on each call). The pixels come from the numpy kernel
+    (``durablevs.core.kernels.predict``); they equal the torch model's to ~1e-12 px.
+    """
+    if not isinstance(A, ModelArrays):
+        A = ModelArrays.from_params(A)
+    uv, front, _ = kernels.predict(A, q)
     z = ((uv - px) ** 2).sum(-1) / sigma ** 2
     z = np.where(front, z, BIG_Z)
     z[~np.isfinite(px).all(-1)] = np.nan

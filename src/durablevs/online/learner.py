@@ -88,6 +88,7 @@ from scipy import stats
 
 from durablevs.core.errors import DVSError
 from durablevs.core.gauge import to_base_gauge
+from durablevs.core.kernels import ModelArrays
 from durablevs.core.model import GAUGE, DVSModel, Params
 from durablevs.io.dataset import Dataset
 from durablevs.online.detector import (
@@ -200,6 +201,7 @@ class OnlineLearner:
         self.active: list[ActiveModule] = []
         self._warm: dict = {}  # hypothesis -> its fit at the previous attribution step
         self._model_cache: tuple[int, DVSModel] | None = None
+        self._arrays: deque[tuple[Params, ModelArrays]] = deque(maxlen=8)  # the kernel's arrays of recent models
         if history is not None:
             if history.joints is None or history.pixels is None:
                 raise DVSError("history needs 'joints' and 'pixels'")
@@ -314,8 +316,18 @@ class OnlineLearner:
                        None, None, {})
 
     # -- 1. test ------------------------------------------------------------------------------------
+    def _prepared(self, P: Params) -> ModelArrays:
+        """The numpy kernel's arrays of the model P (the current ``self.P`` or a hypothesis's fit), prepared once
+        per Params object: the learner never modifies a Params in place, it swaps in a new one."""
+        for P_, A in self._arrays:
+            if P_ is P:
+                return A
+        A = ModelArrays.from_params(P)
+        self._arrays.append((P, A))
+        return A
+
     def _z(self, P: Params, q: np.ndarray, px: np.ndarray) -> np.ndarray:
-        return normalised_residuals(P, q, px, self.sigma)
+        return normalised_residuals(self._prepared(P), q, px, self.sigma)
 
     def _cost(self, z: np.ndarray) -> float:
         return robust_cost(z, self.robust_scale)
