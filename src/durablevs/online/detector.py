@@ -39,6 +39,12 @@ def normalised_residuals(A: ModelArrays | Params, q: np.ndarray, px: np.ndarray,
     if not isinstance(A, ModelArrays):
         A = ModelArrays.from_params(A)
     uv, front, _ = kernels.predict(A, q)
+    return pixel_z(uv, front, px, sigma)
+
+
+def pixel_z(uv: np.ndarray, front: np.ndarray, px: np.ndarray, sigma: float) -> np.ndarray:
+    """Predicted pixels uv (T, c, m, 2) with in_front (T, c, m), observed px (T, c, m, 2) (NaN: unobserved) ->
+    z (T, c, m) normalised squared residuals: NaN where unobserved, BIG_Z where observed but not in front."""
     z = ((uv - px) ** 2).sum(-1) / sigma ** 2
     z = np.where(front, z, BIG_Z)
     z[~np.isfinite(px).all(-1)] = np.nan

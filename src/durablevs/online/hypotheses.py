@@ -29,11 +29,13 @@ import numpy as np
 import torch
 from torch.func import jacfwd
 
+from durablevs.core import kernels
 from durablevs.core.gauge import dh_free_mask
 from durablevs.core.geometry import se3_exp, transform_points
+from durablevs.core.kernels import ModelArrays
 from durablevs.core.model import Params, cameras, fk, predict, structure
 from durablevs.core.residuals import pixel_residual, square_marker_residual
-from durablevs.online.detector import BIG_Z, SampleBuffer, detection_groups
+from durablevs.online.detector import SampleBuffer, detection_groups, pixel_z
 from durablevs.solvers import RobustKernel, Var, levenberg_marquardt
 from durablevs.vision.pnp import pnp
 
@@ -296,14 +298,10 @@ class EndEffectorElsewhere(Hypothesis):
             6 * int(seen.sum()), None
 
     def result(self, v, P, s, base, cfg, p, effective_dof=False, anchor=None):
-        sig = cfg.sigma
-        with torch.no_grad():
-            T_ee = fk(s.q, P.T_world_base, P.dh) @ v["dT"]
-            uvp, front, _ = cameras(structure(T_ee, P.p_ee), P.K, P.T_cam_world)
-        z = ((uvp.numpy() - s.px) ** 2).sum(-1) / sig ** 2
-        z = np.where(front.numpy(), z, BIG_Z)
-        z[~s.obs] = np.nan
-        return Fit(P.clone(), p, z)
+        A = ModelArrays.from_params(P)  # the residuals of the fitted offsets through the numpy kernel
+        T_ee = kernels.fk(A, s.q.numpy()) @ v["dT"].detach().numpy()
+        uv, front = kernels.pixels(A, T_ee)
+        return Fit(P.clone(), p, pixel_z(uv, front, s.px, cfg.sigma))
 
 
 @dataclass(frozen=True)
