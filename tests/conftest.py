@@ -76,3 +76,26 @@ def servo_targets(ur5_cell):
     """Three servo targets in the UR5 cell: joints (3, n) and their exact pixels (3, c, m, 2)."""
     q = ur5_cell.sample_joints(3, np.random.default_rng(5), min_features=8)
     return q, ur5_cell.render(q)
+
+
+def true_model_in_learned_gauge(cell, sigma=0.4):
+    """A synthetic cell's true model re-expressed in the gauge learning uses (d_1 -> base, d_n -> the marker
+    layout, |camera 0| = 1), with the pixel noise sigma it records."""
+    from durablevs.core.gauge import to_base_gauge
+    from durablevs.core.model import GAUGE, DVSModel
+
+    dh = cell.robot.dh.copy()
+    Tb = np.eye(4)
+    Tb[2, 3] = dh[0, 1]
+    dh[0, 1] = 0.0
+    p = cell.p_ee.copy()
+    p[:, 2] += dh[-1, 1]
+    dh[-1, 1] = 0.0
+    P = to_base_gauge(Tb, dh, p, cell.K, cell.T_cam_world)
+    return DVSModel.from_params(P, gauge=GAUGE, image_size=cell.image_size, meta={"noise_sigma_px": sigma})
+
+
+@pytest.fixture(scope="session")
+def gauge_model():
+    """``true_model_in_learned_gauge`` as a fixture: gauge_model(cell, sigma=0.4) -> DVSModel."""
+    return true_model_in_learned_gauge

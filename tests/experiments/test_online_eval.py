@@ -4,28 +4,12 @@ servo-bump trial and ``dvs online-eval``."""
 import json
 import types
 
-import numpy as np
 import pytest
 
-from durablevs.core.gauge import to_base_gauge
-from durablevs.core.model import GAUGE, DVSModel
 from durablevs.experiments.online_eval import plot, run_trial, servo_bump_trial, summarise
 from durablevs.sim.synthetic import make_synthetic_cell
 
 NOISE = 0.4
-
-
-def gauge_model(cell, sigma=NOISE):
-    """The cell's true model re-expressed in the learned gauge (as tests/online/test_online.py)."""
-    dh = cell.robot.dh.copy()
-    Tb = np.eye(4)
-    Tb[2, 3] = dh[0, 1]
-    dh[0, 1] = 0.0
-    p = cell.p_ee.copy()
-    p[:, 2] += dh[-1, 1]
-    dh[-1, 1] = 0.0
-    P = to_base_gauge(Tb, dh, p, cell.K, cell.T_cam_world)
-    return DVSModel.from_params(P, gauge=GAUGE, image_size=cell.image_size, meta={"noise_sigma_px": sigma})
 
 
 @pytest.fixture(scope="module")
@@ -34,7 +18,7 @@ def cell():
 
 
 @pytest.fixture(scope="module")
-def model(cell):
+def model(cell, gauge_model):
     return gauge_model(cell)
 
 

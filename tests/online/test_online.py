@@ -10,7 +10,6 @@ import numpy as np
 import pytest
 
 from durablevs.core.errors import DVSError
-from durablevs.core.gauge import to_base_gauge
 from durablevs.core.metrics import error_stats
 from durablevs.core.model import GAUGE, DVSModel
 from durablevs.experiments.online_eval import change_cell
@@ -22,26 +21,13 @@ from durablevs.sim.synthetic import make_synthetic_cell
 NOISE = 0.4
 
 
-def gauge_model(cell, sigma=NOISE):
-    """The cell's true model re-expressed in the learned gauge (d_1 -> base, d_n -> structure, |cam 0| = 1)."""
-    dh = cell.robot.dh.copy()
-    Tb = np.eye(4)
-    Tb[2, 3] = dh[0, 1]
-    dh[0, 1] = 0.0
-    p = cell.p_ee.copy()
-    p[:, 2] += dh[-1, 1]
-    dh[-1, 1] = 0.0
-    P = to_base_gauge(Tb, dh, p, cell.K, cell.T_cam_world)
-    return DVSModel.from_params(P, gauge=GAUGE, image_size=cell.image_size, meta={"noise_sigma_px": sigma})
-
-
 @pytest.fixture(scope="module")
 def cell():
     return make_synthetic_cell("ur5", 2, 0)
 
 
 @pytest.fixture(scope="module")
-def model(cell):
+def model(cell, gauge_model):
     return gauge_model(cell)
 
 
