@@ -79,3 +79,16 @@ def test_startup_row(monkeypatch):
     assert s["target_s"] == 0.3 and s["cli_help"]["repeats"] == 3 and s["cli_learn_help"]["median_s"] >= 0
     md = bn.bench_markdown({"queries": {}, "reference": {}, "speedup": {}, "vs_paper": {}, "startup": s})
     assert "Process start-up" in md and "learn --help" in md
+
+
+def test_bench_skips_the_start_up_row_on_request(capsys):
+    assert cli.main(["bench", "--json", "--repeats", "1", "--skip", "learn,infer,startup"]) == 0
+    b = json.loads(capsys.readouterr().out)
+    assert "startup" not in b
+
+
+def test_bench_json_has_the_start_up_row(bench_json):
+    s = bench_json["startup"]
+    assert s["target_s"] == 0.3
+    for row in ("cli_help", "cli_learn_help"):
+        assert s[row]["returncode"] == 0 and s[row]["median_s"] > 0

@@ -125,7 +125,7 @@ def _bench_args(p) -> None:
     p.add_argument("--repeats", type=int, help=f"timed calls per query (default {FULL['table2']['repeats']})")
     p.add_argument("--learn-repeats", type=int, help="timed learning runs (default 3; L-BFGS reference: 1)")
     p.add_argument("--quick", action="store_true", help="20 repeats, one learning run each")
-    p.add_argument("--skip", default="", help="comma-separated rows to skip (row keys, or 'learn' / 'infer')")
+    p.add_argument("--skip", default="", help="comma-separated rows to skip (row keys, 'learn', 'infer', 'startup')")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", action="store_true")
     p.add_argument("--out", help="folder for bench.json and bench.md")
@@ -145,9 +145,9 @@ def cmd_bench(a) -> int:
     if a.learn_repeats:
         cfg["learn_repeats"] = a.learn_repeats
     skip = tuple(s.strip() for s in a.skip.split(",") if s.strip())
-    bad = [s for s in skip if s not in TABLE2 and s not in ("learn", "infer")]
+    bad = [s for s in skip if s not in TABLE2 and s not in ("learn", "infer", "startup")]
     if bad:
-        raise DVSError(f"--skip: unknown row(s) {bad}; expected some of {', '.join(TABLE2)}, learn, infer")
+        raise DVSError(f"--skip: unknown row(s) {bad}; expected some of {', '.join(TABLE2)}, learn, infer, startup")
     b = bench(
         cfg["repeats"],
         learn_repeats=cfg["learn_repeats"],

@@ -38,7 +38,7 @@ import time
 import numpy as np
 
 from durablevs.core.metrics import error_stats
-from durablevs.experiments.common import pyplot
+from durablevs.experiments.common import progress_to_stderr, pyplot
 from durablevs.inference.tracking import image_branches, track_joints
 from durablevs.io.atomic import atomic_write
 from durablevs.io.dataset import Dataset
@@ -304,7 +304,7 @@ def main(argv=None):
     summary = []
     lines = []
 
-    logging.basicConfig(format="%(message)s", level=logging.INFO, stream=sys.stderr)
+    progress_to_stderr(log)
     progress = log.info
     if "sfm" in a.only:
         lines += [

@@ -1,9 +1,11 @@
-"""Helpers shared by the experiment runners: timing one query at a time, machine info, JSON round trips, figures."""
+"""Helpers shared by the experiment runners: timing one query at a time, machine info, progress lines, figures."""
 
 from __future__ import annotations
 
+import logging
 import os
 import platform
+import sys
 import time
 from collections.abc import Callable
 
@@ -13,12 +15,14 @@ import torch
 Log = Callable[[str], None]
 
 
-def quiet(_msg: str) -> None:
-    pass
-
-
-# ---------------------------------------------------------------------------------------------------
-# timing
+def progress_to_stderr(logger: logging.Logger) -> None:
+    """An evaluation script's own progress lines (``logger``, INFO) to stderr as plain lines; the library's
+    loggers stay quiet (as ``python -m durablevs.experiments.X`` printed only its own lines)."""
+    h = logging.StreamHandler(sys.stderr)
+    h.setFormatter(logging.Formatter("%(message)s"))
+    logger.addHandler(h)
+    logger.setLevel(logging.INFO)
+    logger.propagate = False
 
 
 def time_call(fn: Callable[[int], object], repeats: int, warmup: int = 3) -> dict:

@@ -19,6 +19,7 @@ import time
 import numpy as np
 
 from durablevs.core.metrics import error_stats
+from durablevs.experiments.common import progress_to_stderr
 from durablevs.io.jsonable import from_jsonable_number as num
 from durablevs.learning.learn import learn
 from durablevs.sim.synthetic import make_synthetic_cell
@@ -130,7 +131,7 @@ def main(argv=None):
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--out", help="also write the JSON rows to this file")
     a = ap.parse_args(argv)
-    logging.basicConfig(format="%(message)s", level=logging.INFO, stream=sys.stderr)
+    progress_to_stderr(log)
     rows, summary = [], []
     for T in a.samples:
         for robot in a.robots:
