@@ -65,17 +65,19 @@ def bench_json():
     return json.loads(buf.getvalue())
 
 
-@pytest.fixture(scope="session")
-def cell(ur5_cell):
-    """The synthetic UR5 cell the servo tests move in (``ur5_cell``)."""
-    return ur5_cell
+@pytest.fixture(scope="module")
+def cell():
+    """A synthetic UR5 cell (2 cameras, 3 markers), fresh for each test module (the servo and online tests)."""
+    from durablevs.sim.synthetic import make_synthetic_cell
+
+    return make_synthetic_cell("ur5", 2, 0)
 
 
-@pytest.fixture(scope="session")
-def servo_targets(ur5_cell):
-    """Three servo targets in the UR5 cell: joints (3, n) and their exact pixels (3, c, m, 2)."""
-    q = ur5_cell.sample_joints(3, np.random.default_rng(5), min_features=8)
-    return q, ur5_cell.render(q)
+@pytest.fixture(scope="module")
+def servo_targets(cell):
+    """Three servo targets in ``cell``: joints (3, n) and their exact pixels (3, c, m, 2)."""
+    q = cell.sample_joints(3, np.random.default_rng(5), min_features=8)
+    return q, cell.render(q)
 
 
 def true_model_in_learned_gauge(cell, sigma=0.4):
@@ -99,3 +101,9 @@ def true_model_in_learned_gauge(cell, sigma=0.4):
 def gauge_model():
     """``true_model_in_learned_gauge`` as a fixture: gauge_model(cell, sigma=0.4) -> DVSModel."""
     return true_model_in_learned_gauge
+
+
+@pytest.fixture(scope="module")
+def model(cell):
+    """``cell``'s true model in the learned gauge, fresh for each test module (the online tests start from it)."""
+    return true_model_in_learned_gauge(cell)

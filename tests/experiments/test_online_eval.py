@@ -7,19 +7,8 @@ import types
 import pytest
 
 from durablevs.experiments.online_eval import plot, run_trial, servo_bump_trial, summarise
-from durablevs.sim.synthetic import make_synthetic_cell
 
 NOISE = 0.4
-
-
-@pytest.fixture(scope="module")
-def cell():
-    return make_synthetic_cell("ur5", 2, 0)
-
-
-@pytest.fixture(scope="module")
-def model(cell, gauge_model):
-    return gauge_model(cell)
 
 
 def test_trial_summary_and_figure(tmp_path, cell, model):

@@ -16,19 +16,8 @@ from durablevs.experiments.online_eval import change_cell
 from durablevs.io.model_file import save_model
 from durablevs.online import OnlineLearner
 from durablevs.online.detector import SampleBuffer, trimmed_chi2_sf
-from durablevs.sim.synthetic import make_synthetic_cell
 
 NOISE = 0.4
-
-
-@pytest.fixture(scope="module")
-def cell():
-    return make_synthetic_cell("ur5", 2, 0)
-
-
-@pytest.fixture(scope="module")
-def model(cell, gauge_model):
-    return gauge_model(cell)
 
 
 def _feed(learner, ds, upto=None):
