@@ -14,7 +14,7 @@ a world point X on the end-effector moves, per unit of
 (Spong, Hutchinson & Vidyasagar, ch. 3-4; the same reasoning as the geometric Jacobian of joint i).
 
 Each function returns Jacobians with the residual layout of ``core.residuals.pixel_residual``:
-(T, c*m*2, *tangent_shape), observed entries only (others zero). ``tests/test_jacobians.py`` checks every
+(T, c*m*2, *tangent_shape), observed entries only (others zero). ``tests/core/test_jacobians.py`` checks every
 block against forward-mode autodiff of the residual functions.
 """
 
