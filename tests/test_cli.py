@@ -94,13 +94,6 @@ def test_parsing_imports_no_numpy_torch_or_cv2(args):
         assert len(err) == 1 and err[0].startswith("dvs: error: ")  # one line
 
 
-def test_servo_eval_names_agree_with_the_runner():
-    from durablevs.cli import servo as cs
-    from durablevs.experiments import servo_eval as se
-
-    assert (cs.SYNTH_ENVS, cs.PYBULLET_ENVS, cs.METHODS) == (se.SYNTH_ENVS, se.PYBULLET_ENVS, se.METHODS)
-
-
 # ---------------------------------------------------------------------------------------------------
 # dvs markers
 

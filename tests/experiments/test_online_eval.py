@@ -43,10 +43,3 @@ def test_online_eval_cli_writes_table_and_figure(tmp_path, capsys):
     s = res["summaries"][0]
     assert s["scenario"] == "new-marker" and len(s["curve"]) == 4
     assert (out / "online_eval.png").exists() and (out / "online_new-marker.csv").exists()
-
-
-def test_cli_lists_the_same_scenarios():
-    from durablevs.cli import online as cli_online
-    from durablevs.experiments import online_eval
-
-    assert cli_online.SCENARIOS == online_eval.SCENARIOS

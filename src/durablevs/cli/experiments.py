@@ -185,9 +185,7 @@ def cmd_table1(a) -> int:
     envs = a.envs or ["ur5-synthetic", "xarm6-synthetic"]
     if a.sim and not a.envs:
         if not pybullet_available():
-            raise DVSError(
-                "--sim needs PyBullet (pip install durablevs[sim])"
-            )
+            raise DVSError("--sim needs PyBullet (pip install durablevs[sim])")
         envs += ["ur5-pybullet", "xarm6-pybullet"]
     methods = METHODS_T1 if not a.methods else tuple(m.strip().lower() for m in a.methods.split(",") if m.strip())
     t = table1(envs, cfg["sizes"], cfg["cells"], methods)

@@ -8,10 +8,7 @@ import os
 
 from durablevs.cli.common import check_out_dir, emit_json, setup_progress
 from durablevs.core.errors import DVSError
-
-# durablevs.experiments.online_eval.SCENARIOS, spelled out so that ``dvs --help`` imports nothing heavy (a test
-# checks that the two agree)
-SCENARIOS = ("camera-moved", "camera-added", "new-marker", "links-changed", "unchanged", "servo-bump")
+from durablevs.experiments.choices import SCENARIOS
 
 
 def register(sub) -> None:

@@ -21,11 +21,7 @@ import time
 
 from durablevs.cli.common import check_out_dir
 from durablevs.core.errors import DVSError
-
-# the same names as durablevs.experiments.servo_eval (kept here so that parsing imports no numpy)
-SYNTH_ENVS = {"synth-ur5": "ur5", "synth-xarm6": "xarm6", "synth-iiwa7": "iiwa7"}
-PYBULLET_ENVS = ("ur5", "xarm6", "panda")
-METHODS = ("dvs", "dvs-gradient", "ibvs")
+from durablevs.experiments.choices import METHODS, PYBULLET_ENVS, SYNTH_ENVS
 
 
 def register(sub) -> None:

@@ -12,8 +12,6 @@ from collections.abc import Callable
 import numpy as np
 import torch
 
-Log = Callable[[str], None]
-
 
 def progress_to_stderr(logger: logging.Logger) -> None:
     """An evaluation script's own progress lines (``logger``, INFO) to stderr as plain lines; the library's

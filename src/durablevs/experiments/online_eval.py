@@ -24,6 +24,7 @@ from durablevs.control import DVSInference, ServoConfig, servo
 from durablevs.core.errors import DVSError
 from durablevs.core.geometry import matrix_from_rotvec, np_inv, np_T
 from durablevs.core.metrics import error_stats
+from durablevs.experiments.choices import SCENARIOS
 from durablevs.io.model_file import load_model, save_model
 from durablevs.learning.learn import learn
 from durablevs.online import OnlineController, OnlineLearner
@@ -32,7 +33,6 @@ from durablevs.sim.synthetic import make_synthetic_cell, marker_layout
 
 log = logging.getLogger(__name__)
 
-SCENARIOS = ("camera-moved", "camera-added", "new-marker", "links-changed", "unchanged", "servo-bump")
 EXPECTED = {"camera-moved": "camera", "camera-added": "camera", "new-marker": "features", "links-changed": "kinematics"}
 
 

@@ -21,6 +21,7 @@ import numpy as np
 
 from durablevs.control import CalibratedIBVS, DVSGradient, DVSInference, ServoConfig, servo
 from durablevs.core.errors import DVSError
+from durablevs.experiments.choices import METHODS, PYBULLET_ENVS, SYNTH_ENVS
 from durablevs.experiments.common import pyplot
 from durablevs.inference.joints import infer_joints
 from durablevs.io.atomic import write_json_atomic
@@ -35,9 +36,6 @@ from durablevs.sim.synthetic import make_synthetic_cell
 
 log = logging.getLogger(__name__)
 
-SYNTH_ENVS = {"synth-ur5": "ur5", "synth-xarm6": "xarm6", "synth-iiwa7": "iiwa7"}
-PYBULLET_ENVS = ("ur5", "xarm6", "panda")
-METHODS = ("dvs", "dvs-gradient", "ibvs")
 
 
 def _stats(x) -> dict:
