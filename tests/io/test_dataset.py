@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from durablevs.core.errors import DVSError
-from durablevs.io.dataset import load_dataset, save_npz
+from durablevs.io.dataset import Dataset, load_dataset, save_npz
 
 GOOD = dict(joints=np.zeros((5, 6)), pixels=np.ones((5, 2, 4, 2)))
 
@@ -104,3 +104,16 @@ def test_cli_bad_files_and_models(tmp_path):
     _one_line_error(_dvs("learn", data))  # missing --out
     _one_line_error(_dvs("synth", "--robot", "nosuch", "--out", str(tmp_path / "s.npz")))
     _one_line_error(_dvs("learn", data, "--out", str(tmp_path / "nodir" / "m.json")))
+
+
+def test_joint_types_round_trip_and_validation(tmp_path):
+    ds = Dataset(np.zeros((3, 4)), np.zeros((3, 1, 4, 2)), joint_types="RRPR")
+    ds.save(str(tmp_path / "a.npz"))
+    back = load_dataset(str(tmp_path / "a.npz"))
+    assert back.joint_types == "RRPR" and back.types == "RRPR" and "joint_types" not in back.extra
+    assert back.subset([0]).joint_types == "RRPR"
+    assert Dataset(np.zeros((3, 2)), None).types == "RR"
+    for bad, msg in (("RRX", "'R' (revolute)"), ("RRP", "one letter per joint")):
+        np.savez(tmp_path / "b.npz", joints=np.zeros((3, 4)), pixels=np.zeros((3, 1, 4, 2)), joint_types=bad)
+        with pytest.raises(DVSError, match=msg):
+            load_dataset(str(tmp_path / "b.npz"))

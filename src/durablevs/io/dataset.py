@@ -10,6 +10,8 @@ pixels         (T, c, m, 2)        pixel coordinates; NaN (both coordinates) = n
 image_size     (c, 2)              optional [width, height] per camera
 intrinsics     (c, 4)              optional nominal [fx, fy, cx, cy] (factory values)
 actions        (T-1, n)            optional commanded joint deltas
+joint_types    str of n letters    optional ``R`` revolute / ``P`` prismatic per joint (default all ``R``;
+                                   prismatic joints in metres)
 =============  ==================  ===========================================================
 """
 
@@ -37,6 +39,12 @@ class Dataset:
     intrinsics: np.ndarray | None = None  # (c, 4)
     actions: np.ndarray | None = None  # (T-1, n)
     extra: dict = field(default_factory=dict)  # any other arrays found in the file (kept on save)
+    joint_types: str | None = None  # n letters, 'R' revolute / 'P' prismatic; None = all revolute
+
+    @property
+    def types(self) -> str:
+        """The joint types, n letters (all ``R`` when the file gives none)."""
+        return self.joint_types if self.joint_types is not None else "R" * self.n
 
     @property
     def T(self) -> int:
@@ -78,6 +86,7 @@ class Dataset:
             self.intrinsics,
             None,
             {},
+            self.joint_types,
         )
 
     def save(self, path: str) -> None:
@@ -86,6 +95,8 @@ class Dataset:
             v = getattr(self, k)
             if v is not None:
                 arrays[k] = v
+        if self.joint_types is not None:
+            arrays["joint_types"] = np.array(self.joint_types)
         save_npz(path, **arrays)
 
 
@@ -125,7 +136,8 @@ def load_dataset(path: str, require_pixels: bool = True, require_joints: bool = 
         keys = set(z.files)
     except zipfile.BadZipFile:
         raise DVSError(f"{path}: damaged .npz archive") from None
-    arrays = {k: _array(z, k, path) for k in keys}
+    joint_types = _joint_types(z, path) if "joint_types" in keys else None
+    arrays = {k: _array(z, k, path) for k in keys - {"joint_types"}}
     joints = arrays.pop("joints", None)
     pixels = arrays.pop("pixels", None)
     image_size = arrays.pop("image_size", None)
@@ -184,4 +196,28 @@ def load_dataset(path: str, require_pixels: bool = True, require_joints: bool = 
         if not np.isfinite(a).all() or (a[:, :2] <= 0).any():
             what = "width/height" if w == 2 else "focal lengths"
             raise DVSError(f"{path}: key '{key}' must be finite with positive {what}")
-    return Dataset(joints, pixels, image_size, intrinsics, actions, arrays)
+    if joint_types is not None:
+        n = joints.shape[1] if joints is not None else (actions.shape[1] if actions is not None else None)
+        if n is not None and len(joint_types) != n:
+            raise DVSError(f"{path}: key 'joint_types' must have one letter per joint ({n}), found {joint_types!r}")
+    return Dataset(joints, pixels, image_size, intrinsics, actions, arrays, joint_types)
+
+
+def check_joint_types(types, what: str = "joint_types") -> str:
+    """``types`` as a string of ``R``/``P`` letters, or DVSError naming ``what``."""
+    s = str(types).strip().upper()
+    if not s or set(s) - {"R", "P"}:
+        raise DVSError(f"{what} must be a string of 'R' (revolute) / 'P' (prismatic) letters, one per joint, "
+                       f"found {types!r}")
+    return s
+
+
+def _joint_types(z, path) -> str:
+    try:
+        a = np.asarray(z["joint_types"])
+    except Exception as e:
+        raise DVSError(f"{path}: key 'joint_types' could not be read ({e.__class__.__name__})") from None
+    if a.dtype.kind not in "US" or a.ndim != 0:
+        raise DVSError(f"{path}: key 'joint_types' must be a string such as 'RRPR', found dtype {a.dtype} "
+                       f"shape {a.shape}")
+    return check_joint_types(a.item() if a.dtype.kind == "U" else a.item().decode(), f"{path}: key 'joint_types'")
