@@ -113,7 +113,7 @@ def test_joint_types_round_trip_and_validation(tmp_path):
     assert back.joint_types == "RRPR" and back.types == "RRPR" and "joint_types" not in back.extra
     assert back.subset([0]).joint_types == "RRPR"
     assert Dataset(np.zeros((3, 2)), None).types == "RR"
-    for bad, msg in (("RRX", "'R' (revolute)"), ("RRP", "one letter per joint")):
+    for bad, msg in (("RRX", "'R' .revolute."), ("RRP", "one letter per joint")):
         np.savez(tmp_path / "b.npz", joints=np.zeros((3, 4)), pixels=np.zeros((3, 1, 4, 2)), joint_types=bad)
         with pytest.raises(DVSError, match=msg):
             load_dataset(str(tmp_path / "b.npz"))
