@@ -2,8 +2,9 @@
 
     python examples/quickstart.py [--out DIR]
 
-Headless, seconds long (the learning step is most of it). The data come from ``durablevs.sim.synthetic``, the
-same cells as ``dvs synth``: a UR5 with 3 markers (m = 12 features) seen by 2 cameras, 0.4 px pixel noise.
+Headless, seconds long (the learning step is most of it). The data come from ``durablevs.sim.synthetic`` (``dvs synth``
+uses the independent zoo generator, ``durablevs.sim.zoo``): a UR5 with 3 markers (m = 12 features) seen by 2
+cameras, 0.4 px pixel noise.
 Index letters: T samples, n joints, m features, c cameras.
 """
 

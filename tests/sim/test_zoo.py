@@ -192,3 +192,14 @@ def test_bad_family_and_layout_are_one_line_errors():
         make_zoo_cell("ur5", layout="ring")
     with pytest.raises(DVSError, match="cameras"):
         make_zoo_cell("ur5", cameras=5)
+
+
+@pytest.mark.parametrize("robot", ["ur5", "iiwa7", "random5", "planar"])
+def test_the_model_and_the_zoo_agree_on_revolute_cells(robot):
+    """Two independent implementations (DVSModel in torch; zoo's numpy chain + cv2) of the same cell."""
+    from durablevs.cli.core import zoo_true_model
+
+    cell = make_zoo_cell(robot, 3, seed=2)
+    ds = cell.dataset(10, 1, noise=0.0)
+    pred = zoo_true_model(cell).predict_np(ds.joints)
+    np.testing.assert_allclose(pred[ds.observed], ds.pixels[ds.observed], atol=1e-8)

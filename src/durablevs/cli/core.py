@@ -11,14 +11,19 @@ log = logging.getLogger(__name__)
 
 
 def register(sub) -> None:
-    p = sub.add_parser("synth", help="synthetic cell data (no rendering)")
-    p.add_argument("--robot", default="ur5", help="ur5, xarm6 or iiwa7 (alias 7dof)")
-    p.add_argument("--cameras", type=int, default=2)
+    p = sub.add_parser("synth", help="synthetic cell data from the zoo generator (sim/zoo.py; no rendering)")
+    p.add_argument(
+        "--robot",
+        default="ur5",
+        help="ur5, xarm6, iiwa7 (alias 7dof), random3..random7, planar, scara (RRPR), gantry (PPP + 1-3 R)",
+    )
+    p.add_argument("--cameras", type=int, default=2, help="1-4")
     p.add_argument("--samples", type=int, default=50)
     p.add_argument("--seed", type=int, default=0, help="the cell (cameras, intrinsics) and, by default, the samples")
     p.add_argument("--sample-seed", type=int, default=None, help="another sample set from the same cell")
     p.add_argument("--noise", type=float, default=0.4, help="pixel noise sigma")
-    p.add_argument("--markers", type=int, default=3)
+    p.add_argument("--markers", type=int, default=3, help="1-6 square markers (4 corners each)")
+    p.add_argument("--layout", default="fanned", choices=["fanned", "cube"], help="the marker mount")
     p.add_argument("--out", required=True)
     p.add_argument("--test-out", help="also write held-out samples of the same cell here")
     p.add_argument("--test-samples", type=int, default=100)
@@ -82,7 +87,7 @@ def register(sub) -> None:
 def cmd_synth(a) -> int:
     from durablevs.cli.common import emit_json
     from durablevs.io.model_file import save_model
-    from durablevs.sim.synthetic import make_synthetic_cell
+    from durablevs.sim.zoo import make_zoo_cell
 
     for flag, v in (("--samples", a.samples), ("--markers", a.markers), ("--test-samples", a.test_samples)):
         if v < 1:
@@ -92,16 +97,17 @@ def cmd_synth(a) -> int:
     for flag, path in (("--out", a.out), ("--test-out", a.test_out), ("--true-model-out", a.true_model_out)):
         if path:
             check_out_dir(path, flag)
-    cell = make_synthetic_cell(a.robot, a.cameras, a.seed, n_markers=a.markers)
+    cell = make_zoo_cell(a.robot, a.cameras, a.seed, markers=a.markers, layout=a.layout)
     s = a.seed if a.sample_seed is None else a.sample_seed
     ds = cell.dataset(a.samples, s, a.noise)
     ds.save(a.out)
     info = {
         "out": a.out,
-        "robot": cell.robot.name,
+        "robot": cell.name,
         "n": cell.n,
         "m": cell.m,
         "c": cell.c,
+        "joint_types": cell.joint_types,
         "samples": a.samples,
         "observed_fraction": float(ds.observed.mean()),
     }
@@ -110,16 +116,29 @@ def cmd_synth(a) -> int:
         te.save(a.test_out)
         info["test_out"] = a.test_out
     if a.true_model_out:
-        save_model(cell.true_model(), a.true_model_out)
+        save_model(zoo_true_model(cell), a.true_model_out)
         info["true_model_out"] = a.true_model_out
     if a.json:
         emit_json(info)
     else:
         print(
-            f"wrote {a.out}: {cell.robot.name}, n={cell.n} joints, m={cell.m} features, c={cell.c} cameras, "
-            f"{a.samples} samples, {100 * info['observed_fraction']:.0f}% of features observed"
+            f"wrote {a.out}: {cell.name}, n={cell.n} joints ({cell.joint_types}), m={cell.m} features, "
+            f"c={cell.c} cameras, {a.samples} samples, {100 * info['observed_fraction']:.0f}% of features observed"
         )
     return 0
+
+
+def zoo_true_model(cell):
+    """The zoo cell's true parameters as a durablevs model (the same standard DH rows, flange = end effector).
+
+    The model file has no prismatic rows yet: a cell with a prismatic joint raises DVSError."""
+    from durablevs.core.model import DVSModel
+
+    if "P" in cell.joint_types:
+        raise DVSError(f"--true-model-out: robot {cell.name!r} has prismatic joints ({cell.joint_types}), which "
+                       "the model file cannot hold yet")
+    return DVSModel.from_arrays(cell.T_world_base, cell.arm.dh, cell.p_flange, cell.K_true, cell.T_cam_world,
+                                gauge="true", image_size=cell.image_size, meta={"source": f"zoo {cell.name}"})
 
 
 def cmd_learn(a) -> int:
