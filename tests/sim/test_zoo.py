@@ -129,6 +129,7 @@ def test_render_is_the_pinhole_projection():
         obs = np.isfinite(px[:, i, :, 0])
         assert obs.any()
         np.testing.assert_allclose(px[:, i][obs], uv[obs], atol=1e-9)
+        np.testing.assert_allclose(cell.project(q)[:, i], uv, atol=1e-9)  # every feature, seen or not
 
 
 @pytest.mark.parametrize("robot", ["ur5", "xarm6", "iiwa7", "random6", "random7", "random3", "planar", "scara",

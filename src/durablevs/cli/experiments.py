@@ -1,10 +1,11 @@
-"""dvs bench | reproduce table1 | table2 | learning | results.
+"""dvs bench | reproduce table1 | table2 | learning | results | zoo-eval.
 
     dvs bench [--json] [--repeats N] [--quick] [--skip ROWS] [--out DIR]
     dvs reproduce table1 [--quick] [--json] [--out DIR] [--sim] [--cells S] [--sizes 50 75 100] [--envs ...]
     dvs reproduce table2 [--quick] [--json] [--out DIR] [--repeats N]      (the same as dvs bench)
     dvs reproduce learning [--quick] [--json] [--out DIR]
     dvs reproduce results [--quick] [--sim] [--out docs] [--parts table1,table2,...]
+    dvs zoo-eval [--families ...] [--cameras 2 3] [--cells 20] [--samples 50] [--jobs 2] [--json] [--out FILE]
 
 Progress goes to stderr; ``--json`` prints one JSON object on stdout; ``--out DIR`` also writes
 ``<name>.json`` and ``<name>.md`` (and figures) there.
@@ -15,8 +16,9 @@ from __future__ import annotations
 import logging
 import os
 
-from durablevs.cli.common import prepare_out_dir
+from durablevs.cli.common import check_out_dir, prepare_out_dir
 from durablevs.core.errors import DVSError
+from durablevs.experiments.choices import ZOO_FAMILIES
 
 log = logging.getLogger(__name__)
 
@@ -77,6 +79,17 @@ def register(sub) -> None:
     _bench_args(p)
     p.set_defaults(func=cmd_bench)
 
+    p = sub.add_parser(
+        "zoo-eval",
+        help="learning, shuffled-joint and inference checks on the independent zoo generator (issue 15)",
+        description="For each family x camera count x cell: learn on 50 samples (0.4 px), test error / noise "
+        "floor on 100 held-out ones, inference with no guess on targets from the training distribution, "
+        "targets moved to another IK branch; shuffled-joint datasets per family; `dvs learn` timed on a few "
+        "cells. Progress on stderr.",
+    )
+    _zoo_args(p)
+    p.set_defaults(func=cmd_zoo_eval)
+
     p = sub.add_parser("reproduce", help="the paper's tables and figures, regenerated")
     rs = p.add_subparsers(dest="what", metavar="WHAT", parser_class=type(p))
     rs.required = True
@@ -129,6 +142,30 @@ def _bench_args(p) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", action="store_true")
     p.add_argument("--out", help="folder for bench.json and bench.md")
+
+
+def _zoo_args(p) -> None:
+    p.add_argument("--families", nargs="+", default=list(ZOO_FAMILIES),
+                   help="zoo families (default: %(default)s; also random3..random7)")
+    p.add_argument("--cameras", type=int, nargs="+", default=[2, 3])
+    p.add_argument("--cells", type=int, default=20, help="cells per family and camera count")
+    p.add_argument("--samples", type=int, default=50, help="training samples per cell")
+    p.add_argument("--shuffled", type=int, default=20, help="shuffled-joint datasets per family")
+    p.add_argument("--targets", type=int, default=20, help="inference targets per cell")
+    p.add_argument("--branch-targets", type=int, default=10, help="targets moved to another IK branch per cell")
+    p.add_argument("--cli-cells", type=int, default=2, help="cells (and shuffled sets) per family run through "
+                   "`dvs learn` in a subprocess")
+    p.add_argument("--jobs", type=int, default=2, help="worker processes")
+    p.add_argument("--json", action="store_true", help="the summaries as one JSON object on stdout")
+    p.add_argument("--out", help="also write the whole result, rows included, to this JSON file (atomically)")
+
+
+def cmd_zoo_eval(a) -> int:
+    from durablevs.experiments.zoo_eval import run_from_args
+
+    if a.out:
+        check_out_dir(a.out, "--out")
+    return run_from_args(a)
 
 
 def cmd_bench(a) -> int:

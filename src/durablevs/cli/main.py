@@ -24,7 +24,7 @@ COMMAND_MODULES = [  # in the order of the top-level help
     "durablevs.cli.collect",  # collect (PyBullet cells)
     "durablevs.cli.servo",  # infer, servo-eval
     "durablevs.cli.online",  # update, online-eval
-    "durablevs.cli.experiments",  # bench, reproduce
+    "durablevs.cli.experiments",  # bench, reproduce, zoo-eval
     "durablevs.cli.demo",  # demo
     "durablevs.cli.markers",  # markers
 ]
@@ -40,6 +40,7 @@ COMMANDS = {  # command -> the module that registers it (a command missing here 
     "online-eval": "durablevs.cli.online",
     "bench": "durablevs.cli.experiments",
     "reproduce": "durablevs.cli.experiments",
+    "zoo-eval": "durablevs.cli.experiments",
     "demo": "durablevs.cli.demo",
     "markers": "durablevs.cli.markers",
 }

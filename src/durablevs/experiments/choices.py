@@ -8,3 +8,6 @@ METHODS = ("dvs", "dvs-gradient", "ibvs")
 
 # dvs online-eval --scenario ("all" = the first four)
 SCENARIOS = ("camera-moved", "camera-added", "new-marker", "links-changed", "unchanged", "servo-bump")
+
+# dvs zoo-eval --families: the default families (any zoo family works, see durablevs.sim.zoo.FAMILIES)
+ZOO_FAMILIES = ("ur5", "xarm6", "iiwa7", "random6", "random7", "planar", "scara", "gantry")

@@ -344,6 +344,23 @@ class ZooCell:
         and its normal is within ``max_view_angle`` of the ray to the camera."""
         return np.isfinite(self.render(q))[..., 0]
 
+    def _project(self, p_world: np.ndarray, i: int) -> np.ndarray:
+        """p_world (T, m, 3) -> camera i's pixels (T, m, 2) through ``cv2.projectPoints`` (its distortion)."""
+        T = self.T_cam_world[i]
+        fx, fy, cx, cy = self.K_true[i]
+        Km = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
+        uv = cv2.projectPoints(p_world.reshape(-1, 3), cv2.Rodrigues(T[:3, :3])[0], T[:3, 3].copy(), Km,
+                               self.distortion[i])[0]
+        return uv.reshape(p_world.shape[:-1] + (2,))
+
+    def project(self, q: np.ndarray) -> np.ndarray:
+        """q (T, n) -> pixels (T, c, m, 2) of every feature, seen or not (NaN only behind a camera)."""
+        p_world = self.features_world(q)
+        out = np.stack([self._project(p_world, i) for i in range(self.c)], 1)
+        depth = np.einsum("cj,tmj->tcm", self.T_cam_world[:, 2, :3], p_world) + self.T_cam_world[None, :, 2, 3, None]
+        out[depth <= 0] = np.nan
+        return out
+
     def render(self, q: np.ndarray, noise: float = 0.0, rng=None) -> np.ndarray:
         """q (T, n) -> pixels (T, c, m, 2), NaN where a marker is not seen; + N(0, noise^2) per coordinate."""
         q = self._q(q)
@@ -356,11 +373,7 @@ class ZooCell:
         cos_max = np.cos(np.radians(self.max_view_angle))
         for i in range(self.c):
             T = self.T_cam_world[i]
-            fx, fy, cx, cy = self.K_true[i]
-            Km = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
-            rvec = cv2.Rodrigues(T[:3, :3])[0]
-            uv = cv2.projectPoints(p_world.reshape(-1, 3), rvec, T[:3, 3].copy(), Km,
-                                   self.distortion[i])[0].reshape(Tn, self.m, 2)
+            uv = self._project(p_world, i)
             depth = (p_world @ T[2, :3] + T[2, 3])  # (T, m)
             W, H = self.image_size[i]
             ok = (depth > 0.05) & (uv[..., 0] >= 0) & (uv[..., 0] <= W - 1) & (uv[..., 1] >= 0) & (uv[..., 1] <= H - 1)
