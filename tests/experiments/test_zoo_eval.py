@@ -78,3 +78,13 @@ def test_a_shuffled_dataset_is_run_and_counted(monkeypatch):
     ds = Z.make_zoo_cell("ur5", 2, 0).dataset(12, 1000, Z.NOISE)
     assert not (seen["joints"] == ds.joints).all()
     assert r["poor_fit"] and Z.summarize_shuffled([r], [])["poor_fit"] == 1
+
+
+def test_mount_options_reach_the_cell():
+    import numpy as np
+
+    even = Z.zoo_cell("ur5", 2, 0, {"markers": 2, "layout": "mixed"})
+    odd = Z.zoo_cell("ur5", 2, 1, {"markers": 2, "layout": "mixed"})
+    assert even.m == odd.m == 8
+    assert odd.info["layout"] == "cube" and even.info["layout"] == "fanned"
+    np.testing.assert_allclose(odd.normals_flange, [[0, 0, 1], [1, 0, 0]])  # the cube's bottom, then a side

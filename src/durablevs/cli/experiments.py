@@ -155,6 +155,9 @@ def _zoo_args(p) -> None:
     p.add_argument("--branch-targets", type=int, default=10, help="targets moved to another IK branch per cell")
     p.add_argument("--cli-cells", type=int, default=2, help="cells (and shuffled sets) per family run through "
                    "`dvs learn` in a subprocess")
+    p.add_argument("--markers", type=int, default=3, help="markers per cell, 1-6")
+    p.add_argument("--layout", default="fanned", choices=["fanned", "cube", "mixed"],
+                   help="marker mount (mixed: cube on odd cell seeds)")
     p.add_argument("--jobs", type=int, default=2, help="worker processes")
     p.add_argument("--json", action="store_true", help="the summaries as one JSON object on stdout")
     p.add_argument("--out", help="also write the whole result, rows included, to this JSON file (atomically)")

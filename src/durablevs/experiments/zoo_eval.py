@@ -129,10 +129,20 @@ def _inference(cell, model, seed: int, targets: int, branch_targets: int) -> dic
     return out
 
 
+def zoo_cell(family: str, cameras: int, seed: int, mount: dict | None = None):
+    """The zoo cell of one row. ``mount``: {"markers": 1-6, "layout": "fanned" | "cube" | "mixed"} (default 3
+    fanned markers; mixed: cube on odd seeds)."""
+    mount = mount or {}
+    layout = mount.get("layout", "fanned")
+    if layout == "mixed":
+        layout = "cube" if seed % 2 else "fanned"
+    return make_zoo_cell(family, cameras, seed, markers=int(mount.get("markers", 3)), layout=layout)
+
+
 def run_cell(family: str, cameras: int, seed: int, samples: int = 50, targets: int = 20,
-             branch_targets: int = 10) -> dict:
+             branch_targets: int = 10, mount: dict | None = None) -> dict:
     """One learning cell (see the module docstring): a JSON-ready row."""
-    cell = make_zoo_cell(family, cameras, seed)
+    cell = zoo_cell(family, cameras, seed, mount)
     tr = cell.dataset(samples, 1000 + seed, NOISE)
     te = cell.dataset(TEST_SAMPLES, 2000 + seed, NOISE)
     floor = error_stats(te.extra["true_pixels"], te.pixels)["mean"]
@@ -155,9 +165,9 @@ def run_cell(family: str, cameras: int, seed: int, samples: int = 50, targets: i
     return row
 
 
-def run_shuffled(family: str, cameras: int, seed: int, samples: int = 50) -> dict:
+def run_shuffled(family: str, cameras: int, seed: int, samples: int = 50, mount: dict | None = None) -> dict:
     """One shuffled-joints dataset of a zoo cell, learned in process: did learning say it explains nothing?"""
-    cell = make_zoo_cell(family, cameras, seed)
+    cell = zoo_cell(family, cameras, seed, mount)
     ds = shuffled(cell.dataset(samples, 1000 + seed, NOISE), seed)
     res, secs, err = _learn(ds, seed)
     explains, reason = fit_verdict(res) if res is not None else (None, "")
@@ -165,9 +175,10 @@ def run_shuffled(family: str, cameras: int, seed: int, samples: int = 50) -> dic
             "explains": explains, "fit_reason": reason, "poor_fit": explains is False}
 
 
-def run_cli(family: str, cameras: int, seed: int, samples: int = 50, shuffle: bool = False) -> dict:
+def run_cli(family: str, cameras: int, seed: int, samples: int = 50, shuffle: bool = False,
+            mount: dict | None = None) -> dict:
     """``dvs learn`` in a subprocess on one zoo dataset: wall seconds (start-up included) and exit status."""
-    cell = make_zoo_cell(family, cameras, seed)
+    cell = zoo_cell(family, cameras, seed, mount)
     ds = cell.dataset(samples, 1000 + seed, NOISE)
     if shuffle:
         ds = shuffled(ds, seed)
@@ -246,14 +257,15 @@ def summarize_inference(rows: list[dict]) -> dict:
 
 
 def zoo_eval(families=ZOO_FAMILIES, cameras=(2, 3), cells: int = 20, samples: int = 50, jobs: int = 2,
-             shuffled_sets: int = 20, targets: int = 20, branch_targets: int = 10, cli_cells: int = 2) -> dict:
+             shuffled_sets: int = 20, targets: int = 20, branch_targets: int = 10, cli_cells: int = 2,
+             mount: dict | None = None) -> dict:
     """The whole evaluation (see the module docstring) as one JSON-ready dict."""
     t0 = time.perf_counter()
     for f in families:  # bad names fail here, once, with the generator's one-line message
-        make_zoo_cell(f, min(cameras), 0)
-    tasks = [("cell", (f, c, s, samples, targets, branch_targets)) for f in families for c in cameras
+        zoo_cell(f, min(cameras), 0, mount)
+    tasks = [("cell", (f, c, s, samples, targets, branch_targets, mount)) for f in families for c in cameras
              for s in range(cells)]
-    tasks += [("shuffled", (f, cameras[0], s, samples)) for f in families for s in range(shuffled_sets)]
+    tasks += [("shuffled", (f, cameras[0], s, samples, mount)) for f in families for s in range(shuffled_sets)]
     cell_rows: list[dict] = []
     sh_rows: list[dict] = []
     done = 0
@@ -284,7 +296,7 @@ def zoo_eval(families=ZOO_FAMILIES, cameras=(2, 3), cells: int = 20, samples: in
     for f in families:  # one at a time, after the pool: wall times without the workers' load
         for s in range(cli_cells):
             for shuffle in (False, True):
-                r = run_cli(f, cameras[0], s, samples, shuffle)
+                r = run_cli(f, cameras[0], s, samples, shuffle, mount)
                 cli_rows.append(r)
                 log.info(f"dvs learn {f} c={cameras[0]} cell {s}{' shuffled' if shuffle else ''}: exit "
                          f"{r['exit_status']}, {r['wall_s']:.2f} s")
@@ -309,7 +321,7 @@ def zoo_eval(families=ZOO_FAMILIES, cameras=(2, 3), cells: int = 20, samples: in
         "shuffled_rows": sh_rows,
         "config": {"families": list(families), "cameras": list(cameras), "cells": cells, "samples": samples,
                    "noise": NOISE, "test_samples": TEST_SAMPLES, "shuffled_sets": shuffled_sets, "targets": targets,
-                   "branch_targets": branch_targets, "cli_cells": cli_cells, "jobs": jobs,
+                   "branch_targets": branch_targets, "cli_cells": cli_cells, "jobs": jobs, "mount": mount or {},
                    "pass_ratio": PASS_RATIO, "bad_ratio": BAD_RATIO},
         "machine": machine_info(),
         "seconds": time.perf_counter() - t0,
@@ -366,8 +378,10 @@ def run_from_args(a) -> int:
             raise DVSError(f"{flag} must be >= 0, found {v}")
     if any(not 1 <= c <= 4 for c in a.cameras):
         raise DVSError(f"--cameras must be in 1..4, found {a.cameras}")
+    if not 1 <= a.markers <= 6:
+        raise DVSError(f"--markers must be in 1..6, found {a.markers}")
     r = zoo_eval(a.families, tuple(a.cameras), a.cells, a.samples, a.jobs, a.shuffled, a.targets,
-                 a.branch_targets, a.cli_cells)
+                 a.branch_targets, a.cli_cells, {"markers": a.markers, "layout": a.layout})
     if a.out:
         write_json_atomic(a.out, to_jsonable(r))
     if a.json:
