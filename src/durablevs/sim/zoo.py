@@ -405,14 +405,15 @@ class ZooCell:
         raise DVSError(f"robot {self.name!r}: could not find {T} joint samples seen by {need} cameras")
 
     def dataset(self, T: int, seed: int, noise: float = 0.4, min_features: int = 4) -> Dataset:
-        """T samples: joints, noisy pixels (``noise`` px), image_size, nominal intrinsics, joint_types (when any
-        joint is prismatic); ``extra`` holds ``true_pixels`` (noise-free) and ``noise_sigma``."""
+        """T samples: joints, noisy pixels (``noise`` px), image_size, nominal intrinsics, actions (the joint
+        deltas between consecutive samples, as ``dvs synth`` always wrote), joint_types (when any joint is
+        prismatic); ``extra`` holds ``true_pixels`` (noise-free) and ``noise_sigma``."""
         rng = np.random.default_rng(seed)
         q = self.sample_joints(T, rng, min_features)
         true_px = self.render(q)
         px = true_px + rng.normal(0.0, noise, true_px.shape) if noise > 0 else true_px.copy()
         types = self.joint_types if "P" in self.joint_types else None
-        return Dataset(q, px, self.image_size.copy(), self.intrinsics.copy(), None,
+        return Dataset(q, px, self.image_size.copy(), self.intrinsics.copy(), np.diff(q, axis=0),
                        {"true_pixels": true_px, "noise_sigma": np.array(float(noise))}, types)
 
     def other_branch(self, q: np.ndarray, min_change: float = 1.0, starts: int = 24,
