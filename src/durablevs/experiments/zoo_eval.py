@@ -206,8 +206,7 @@ def _task(kind: str, args: tuple) -> tuple[str, dict]:
     if not WARM:
         _learn(make_zoo_cell("ur5", 2, 0).dataset(20, 0, NOISE), 0)
         WARM.append(True)
-    fn = {"cell": run_cell, "shuffled": run_shuffled}[kind]
-    return kind, fn(*args)
+    return kind, (run_cell(*args) if kind == "cell" else run_shuffled(*args))
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -263,8 +262,9 @@ def zoo_eval(families=ZOO_FAMILIES, cameras=(2, 3), cells: int = 20, samples: in
     t0 = time.perf_counter()
     for f in families:  # bad names fail here, once, with the generator's one-line message
         zoo_cell(f, min(cameras), 0, mount)
-    tasks = [("cell", (f, c, s, samples, targets, branch_targets, mount)) for f in families for c in cameras
-             for s in range(cells)]
+    tasks: list[tuple[str, tuple]] = [
+        ("cell", (f, c, s, samples, targets, branch_targets, mount)) for f in families for c in cameras
+        for s in range(cells)]
     tasks += [("shuffled", (f, cameras[0], s, samples, mount)) for f in families for s in range(shuffled_sets)]
     cell_rows: list[dict] = []
     sh_rows: list[dict] = []
