@@ -98,6 +98,7 @@ def cmd_synth(a) -> int:
         if path:
             check_out_dir(path, flag)
     cell = make_zoo_cell(a.robot, a.cameras, a.seed, markers=a.markers, layout=a.layout)
+    true_model = zoo_true_model(cell) if a.true_model_out else None  # before writing anything: it may refuse
     s = a.seed if a.sample_seed is None else a.sample_seed
     ds = cell.dataset(a.samples, s, a.noise)
     ds.save(a.out)
@@ -115,8 +116,8 @@ def cmd_synth(a) -> int:
         te = cell.dataset(a.test_samples, 1_000_003 + s, a.noise)
         te.save(a.test_out)
         info["test_out"] = a.test_out
-    if a.true_model_out:
-        save_model(zoo_true_model(cell), a.true_model_out)
+    if true_model is not None:
+        save_model(true_model, a.true_model_out)
         info["true_model_out"] = a.true_model_out
     if a.json:
         emit_json(info)
