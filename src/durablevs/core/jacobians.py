@@ -11,7 +11,9 @@ a world point X on the end-effector moves, per unit of
 * d_i:     along z_{i-1}:                        z_{i-1}
 * a_i:     along x_i:                            x_i
 * alpha_i: about axis x_i through o_i:           x_i x (X - o_i)
-(Spong, Hutchinson & Vidyasagar, ch. 3-4; the same reasoning as the geometric Jacobian of joint i).
+(Spong, Hutchinson & Vidyasagar, ch. 3-4; the same reasoning as the geometric Jacobian of joint i). These hold
+for prismatic rows too (d_i = d_offset + q_i only changes where the frames are): ``joint_types`` only changes
+the frames.
 
 Each function returns Jacobians with the residual layout of ``core.residuals.pixel_residual``:
 (T, c*m*2, *tangent_shape), observed entries only (others zero). ``tests/core/test_jacobians.py`` checks every
@@ -98,12 +100,12 @@ def stage_a_jacobians(T_world_ee: Tensor, p_ee: Tensor, K: Tensor, T_cam_world: 
 
 
 def full_model_jacobians(q: Tensor, T_world_base: Tensor, dh: Tensor, p_ee: Tensor, K: Tensor, T_cam_world: Tensor,
-                         obs: Tensor):
+                         obs: Tensor, joint_types: str | None = None):
     """Jacobians of the stage-c residual (joints -> pixels) w.r.t. T_world_base (se3_right), dh, p_ee, K,
-    T_cam_world."""
+    T_cam_world. joint_types: n letters R/P (None: all revolute)."""
     Tn, n = q.shape
     m, c = p_ee.shape[0], K.shape[0]
-    F = fk_frames(q, T_world_base, dh)  # (T, n+1, 4, 4)
+    F = fk_frames(q, T_world_base, dh, joint_types)  # (T, n+1, 4, 4)
     T_ee = F[:, -1]
     R_ee = T_ee[:, :3, :3]
     X = p_ee @ R_ee.transpose(-1, -2) + T_ee[:, None, :3, 3]  # (T, m, 3)
@@ -137,12 +139,13 @@ def _dh_point_motion(F: Tensor, X: Tensor) -> Tensor:
                         torch.cross(xi, Xe - o_i[:, None], dim=-1)], -1)
 
 
-def kinematics_points_jacobians(q: Tensor, T_world_base: Tensor, dh: Tensor, G: Tensor, pts: Tensor):
+def kinematics_points_jacobians(q: Tensor, T_world_base: Tensor, dh: Tensor, G: Tensor, pts: Tensor,
+                                joint_types: str | None = None):
     """Stage b: residual X = T_world_base L_1..L_n G pts (minus data), (T, k*3). Jacobians w.r.t.
     T_world_base (se3_right) (T, R, 6), dh (T, R, n, 4), G (se3_right) (T, R, 6)."""
     Tn, n = q.shape
     k = pts.shape[0]
-    F = fk_frames(q, T_world_base, dh)
+    F = fk_frames(q, T_world_base, dh, joint_types)
     T_ee = F[:, -1] @ G
     X = pts @ T_ee[:, :3, :3].transpose(-1, -2) + T_ee[:, None, :3, 3]  # (T, k, 3)
     Jdh = _dh_point_motion(F, X).permute(0, 1, 3, 2, 4).reshape(Tn, k * 3, n, 4)

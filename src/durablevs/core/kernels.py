@@ -7,13 +7,15 @@ model (``durablevs.core.model``) is tested against them.
 Analytic Jacobians:
 
 * kinematics: for revolute joint i (axis z_{i-1}, origin o_{i-1} of DH frame i-1), a point p fixed to the
-  end effector moves with  dp/dq_i = z_{i-1} x (p - o_{i-1})  (the geometric Jacobian, Spong eq. 4.52);
+  end effector moves with  dp/dq_i = z_{i-1} x (p - o_{i-1})  (the geometric Jacobian, Spong eq. 4.52); for a
+  prismatic joint (d_i = d_offset + q_i) dp/dq_i = z_{i-1}, and the joint adds nothing to the angular velocity;
 * pose: T <- T exp(delta), delta = [rho, phi] (``durablevs.core.geometry.se3_exp``):
   dp/drho = R, dp/dphi = -R [p_ee]_x;
 * pinhole: with P = K [R | t] (3, 4) and h = P p_h = (Z u, Z v, Z): d(u, v)/d p = (P[:2, :3] - (u, v) P[2, :3]) / Z.
 
 A motion of the end effector is written as the 3x4 top of a twist matrix xi (p_dot = xi p_h, p_h = [p, 1]):
-for joint i, xi_i = [[z]x, -[z]x o] with z, o the axis and origin of DH frame i-1. A pixel coordinate whose
+for revolute joint i, xi_i = [[z]x, -[z]x o] with z, o the axis and origin of DH frame i-1; for a prismatic one
+xi_i = [0, z]. A pixel coordinate whose
 gradient with respect to the world point is a (3,) then has d(pixel)/d(motion) = vec(a p_h^T) . vec(xi), so a
 whole Jacobian is one matrix product (R, 12) @ (12, k): no per-joint or per-point loop.
 
@@ -30,7 +32,7 @@ import numpy as np
 
 from durablevs.core.errors import DVSError
 from durablevs.core.geometry import MIN_DEPTH, np_inv
-from durablevs.core.model import DVSModel
+from durablevs.core.model import DVSModel, check_joint_types, prismatic_mask
 
 
 def _skew_map() -> np.ndarray:
@@ -48,7 +50,7 @@ class ModelArrays:
     """The parameters of a DVSModel as float64 numpy arrays, with the kernels' precomputed constants.
 
     T_world_base (4, 4), dh (n, 4) [theta_offset, d, a, alpha], p_ee (m, 3), K (c, 4) [fx, fy, cx, cy],
-    T_cam_world (c, 4, 4). ``model`` keeps the DVSModel for the torch paths (None if built from arrays);
+    T_cam_world (c, 4, 4), ``joint_types`` n letters R/P (None: all revolute). ``model`` keeps the DVSModel for the torch paths (None if built from arrays);
     ``image_size`` (c, 2) [width, height] if known; ``noise_sigma_px`` the learned pixel noise (per coordinate,
     ``model.meta["noise_sigma_px"]``) if the model records one.
 
@@ -68,9 +70,14 @@ class ModelArrays:
     model: object = None
     image_size: np.ndarray | None = None
     noise_sigma_px: float | None = None
+    joint_types: str | None = None
 
     def __post_init__(self):
         n = self.n
+        self.joint_types = check_joint_types(self.joint_types, n)
+        self.prismatic = prismatic_mask(self.joint_types, n)  # (n,) bool
+        self.any_prismatic = bool(self.prismatic.any())
+        self.revolute_f = (~self.prismatic).astype(np.float64)[:, None]  # (n, 1): multiplies q in theta
         ca, sa = np.cos(self.dh[:, 3]), np.sin(self.dh[:, 3])
         a, d = self.dh[:, 2], self.dh[:, 1]
         # DH link transform (Spong eq. 3.10) = M0 + cos(theta) Mc + sin(theta) Ms, theta = q + theta_offset
@@ -123,28 +130,31 @@ class ModelArrays:
                            "baselines have no structured inverse")
         sigma = (getattr(model, "meta", None) or {}).get("noise_sigma_px")
         return cls.from_params(model.params(), model=model, image_size=getattr(model, "image_size", None),
-                               noise_sigma_px=None if sigma is None else float(sigma))
+                               noise_sigma_px=None if sigma is None else float(sigma))  # types: from params
 
     @classmethod
     def from_params(cls, P, **kw) -> ModelArrays:
         """The solvers' plain tensors (``durablevs.core.model.Params``: T_world_base (4, 4), dh (n, 4),
-        p_ee (m, 3), K (c, 4), T_cam_world (c, 4, 4)) -> ModelArrays (float64 copies; ``kw``: ``model``,
-        ``image_size``, ``noise_sigma_px``). About 0.1 ms: prepare a model once for repeated queries."""
+        p_ee (m, 3), K (c, 4), T_cam_world (c, 4, 4), joint_types) -> ModelArrays (float64 copies; ``kw``:
+        ``model``, ``image_size``, ``noise_sigma_px``). About 0.1 ms: prepare a model once for repeated queries."""
         Tb, dh, p_ee, K, T_cw = (x.detach().cpu().numpy().astype(np.float64) for x in P.astuple())
+        kw.setdefault("joint_types", getattr(P, "joint_types", None))
         return cls(Tb, dh, p_ee, K, T_cw, **kw)
 
     @classmethod
-    def kinematics_only(cls, T_world_base, dh) -> ModelArrays:
+    def kinematics_only(cls, T_world_base, dh, joint_types: str | None = None) -> ModelArrays:
         """An arm without cameras or features: T_world_base (4, 4) (None: identity), dh (n, 4) standard DH rows
-        [theta_offset, d, a, alpha]. Only the kinematics functions (``fk``, ``fk_frames``, ``geometric_jacobian``)
-        apply (m = c = 0)."""
+        [theta_offset, d, a, alpha], joint_types n letters R/P (None: all revolute). Only the kinematics
+        functions (``fk``, ``fk_frames``, ``geometric_jacobian``) apply (m = c = 0)."""
         Tb = np.eye(4) if T_world_base is None else np.asarray(T_world_base, dtype=np.float64)
-        return cls(Tb, np.asarray(dh, dtype=np.float64), np.zeros((0, 3)), np.zeros((0, 4)), np.zeros((0, 4, 4)))
+        return cls(Tb, np.asarray(dh, dtype=np.float64), np.zeros((0, 3)), np.zeros((0, 4)), np.zeros((0, 4, 4)),
+                   joint_types=joint_types)
 
     def torch_model(self):
         """The DVSModel these arrays came from (built from the arrays when there is none)."""
         if self.model is None:
-            self.model = DVSModel.from_arrays(self.T_world_base, self.dh, self.p_ee, self.K, self.T_cam_world)
+            self.model = DVSModel.from_arrays(self.T_world_base, self.dh, self.p_ee, self.K, self.T_cam_world,
+                                              joint_types=self.joint_types)
         return self.model
 
 
@@ -161,8 +171,11 @@ def frames_joint_major(A: ModelArrays, q: np.ndarray) -> np.ndarray:
     """q (B, n) float64 -> frames (n+1, B, 4, 4) in the world, joint-major (the fast internal layout):
     frame 0 = base, frame i = after joint i, frame n = end effector."""
     B, n = q.shape
-    cs = np.cos(q.T[:, :, None] + A.theta_off2[:, None, :])  # (n, B, 2) = cos, sin of theta
+    qT = q.T * A.revolute_f if A.any_prismatic else q.T  # (n, B): the part of q that turns theta
+    cs = np.cos(qT[:, :, None] + A.theta_off2[:, None, :])  # (n, B, 2) = cos, sin of theta
     L = (cs[:, :, None, :] @ A.link_cs + A.link_const).reshape(n, B, 4, 4)
+    if A.any_prismatic:  # d = d_offset + q: the link's translation along its z (entry [2, 3] holds d)
+        L[A.prismatic, :, 2, 3] += q.T[A.prismatic]
     F = np.empty((n + 1, B, 4, 4))
     F[0] = A.T_world_base
     for i in range(n):
@@ -180,28 +193,38 @@ def fk(A: ModelArrays, q: np.ndarray) -> np.ndarray:
     return frames_joint_major(A, np.asarray(q, dtype=np.float64).reshape(-1, A.n))[-1]
 
 
-def joint_twists(F: np.ndarray) -> np.ndarray:
-    """Frames (n+1, B, 4, 4) (joint-major) -> xi (n, B, 3, 4): p_dot = xi_i [p, 1] per unit speed of revolute
-    joint i (world frame)."""
+def joint_twists(F: np.ndarray, prismatic: np.ndarray | None = None) -> np.ndarray:
+    """Frames (n+1, B, 4, 4) (joint-major) -> xi (n, B, 3, 4): p_dot = xi_i [p, 1] per unit speed of joint i
+    (world frame): [[z]x, -[z]x o] for a revolute joint; ``prismatic`` (n,) bool marks joints whose twist is the
+    translation [0, z]."""
     n, B = F.shape[0] - 1, F.shape[1]
     Zs = (F[:-1, :, :3, 2] @ SKEW).reshape(n, B, 3, 3)
-    return np.concatenate([Zs, -(Zs @ F[:-1, :, :3, 3:])], -1)
+    xi = np.concatenate([Zs, -(Zs @ F[:-1, :, :3, 3:])], -1)
+    if prismatic is not None and prismatic.any():
+        xi[prismatic] = 0.0
+        xi[prismatic, :, :, 3] = F[:-1][prismatic][:, :, :3, 2]
+    return xi
 
 
-def joint_twist_columns(F: np.ndarray) -> np.ndarray:
+def joint_twist_columns(F: np.ndarray, prismatic: np.ndarray | None = None) -> np.ndarray:
     """Frames (n+1, B, 4, 4) (joint-major) -> xiT (B, 12, n): column i = vec of joint i's 3x4 twist (for
-    ``PixelResidual.jacobian``)."""
-    xi = joint_twists(F)
+    ``PixelResidual.jacobian``; ``prismatic`` as ``joint_twists``)."""
+    xi = joint_twists(F, prismatic)
     return xi.reshape(xi.shape[0], xi.shape[1], 12).transpose(1, 2, 0)
 
 
 def geometric_jacobian(A: ModelArrays, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """q (B, n) -> T_world_ee (B, 4, 4), J (B, 6, n): [linear velocity of the ee origin; angular velocity] per
-    unit joint speed, in the world frame (Spong eq. 4.52 for revolute joints)."""
+    unit joint speed, in the world frame (Spong eq. 4.52: revolute [z x (o_n - o); z], prismatic [z; 0])."""
     F = frames_joint_major(A, np.asarray(q, dtype=np.float64).reshape(-1, A.n))
     z = F[:-1, :, :3, 2]  # (n, B, 3)
     lin = np.cross(z, F[-1:, :, :3, 3] - F[:-1, :, :3, 3])
-    return F[-1], np.concatenate([lin, z], -1).transpose(1, 2, 0)
+    ang = z
+    if A.any_prismatic:
+        lin[A.prismatic] = z[A.prismatic]
+        ang = z.copy()
+        ang[A.prismatic] = 0.0
+    return F[-1], np.concatenate([lin, ang], -1).transpose(1, 2, 0)
 
 
 def feature_points(A: ModelArrays, T_world_ee: np.ndarray) -> np.ndarray:
@@ -212,14 +235,15 @@ def feature_points(A: ModelArrays, T_world_ee: np.ndarray) -> np.ndarray:
 def points_and_jacobian(A: ModelArrays, q: np.ndarray, jac: bool = True):
     """Features in the world and their joint Jacobian: q (B, n) -> p_world (B, m, 3), J (B, m, 3, n) (or None).
 
-    J[b, j, :, i] = z_{i-1} x (p_j - o_{i-1}) (revolute joints; DH frame i-1 holds joint i's axis as its z).
+    J[b, j, :, i] = z_{i-1} x (p_j - o_{i-1}) for a revolute joint, z_{i-1} for a prismatic one (DH frame i-1
+    holds joint i's axis as its z).
     """
     q = np.asarray(q, dtype=np.float64).reshape(-1, A.n)
     F = frames_joint_major(A, q)
     ph = feature_points(A, F[-1])  # (B, m, 4)
     if not jac:
         return ph[..., :3], None
-    J = joint_twists(F)[:, :, None] @ ph[None, :, :, :, None]  # (n, B, m, 3, 1)
+    J = joint_twists(F, A.prismatic)[:, :, None] @ ph[None, :, :, :, None]  # (n, B, m, 3, 1)
     return ph[..., :3], np.ascontiguousarray(J[..., 0].transpose(1, 2, 3, 0))
 
 
@@ -299,7 +323,7 @@ def image_jacobian(A: ModelArrays, q: np.ndarray):
     h = ph[:, None] @ A.PT
     Z = np.maximum(h[..., 2:], MIN_DEPTH)
     uv = h[..., :2] / Z
-    J = ev.jacobian((ph, uv, Z, None), joint_twist_columns(F))
+    J = ev.jacobian((ph, uv, Z, None), joint_twist_columns(F, A.prismatic))
     return uv, J.reshape(B, A.c, A.m, 2, n), h[..., 2] > MIN_DEPTH
 
 

@@ -13,7 +13,10 @@ FeatureStructure   ``structure(T_world_ee, p_ee) -> p_world``       p_ee (m, 3)
 Cameras            ``cameras(p_world, K, T_cam_world) -> uv``       K (c, 4), T_cam_world (c, 6)
 =================  ==============================================  ==============================
 
-The DH table columns are ``[theta_offset, d, a, alpha]`` (standard DH, radians / model units).
+The DH table columns are ``[theta_offset, d, a, alpha]`` (standard DH, radians / model units). Each row is a
+revolute joint (``R``: theta = theta_offset + q, q in radians) or a prismatic one (``P``: d = d_offset + q, q in
+metres, theta constant); ``joint_types`` is a string of n letters (None = all ``R``). A model with a prismatic
+joint is metric: one model unit is one metre (a slide of q moves the chain by q model units).
 Rotations are stored as rotation vectors so that the model file holds exactly 6 + 4n + 3m + 10c numbers.
 
 Gauge (see README "Gauge"): the learned model is defined only up to a similarity of the world and a
@@ -25,7 +28,10 @@ few trades between the base, the first and last DH rows and the feature structur
   as moving the base;
 * the whole last DH row is zero: everything rigid after the last joint rotation is absorbed by the
   feature structure, so the end-effector frame is "frame n-1 turned by q_n";
-* scale: the distance from the world origin to the optical centre of camera 0 is 1 model unit.
+* scale: the distance from the world origin to the optical centre of camera 0 is 1 model unit (all-revolute
+  arms; with a prismatic joint the slide's metres set the scale instead).
+
+Prismatic rows add their own trades; see ``durablevs.core.gauge.dh_free_mask``.
 """
 
 from __future__ import annotations
@@ -36,6 +42,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from durablevs.core.errors import DVSError
 from durablevs.core.geometry import (
     dh_transform,
     make_T,
@@ -56,18 +63,46 @@ GAUGE = "base-identity/theta1-d1-zero/last-row-zero/cam0-distance-1"
 # pure stage functions
 
 
-def fk(q: Tensor, T_world_base: Tensor, dh: Tensor) -> Tensor:
-    """Forward kinematics. q (..., n), T_world_base (4, 4), dh (n, 4) -> T_world_ee (..., 4, 4)."""
-    L = dh_transform(q + dh[:, 0], dh[:, 1], dh[:, 2], dh[:, 3])  # (..., n, 4, 4)
+def check_joint_types(joint_types, n: int) -> str | None:
+    """``joint_types`` (str of n letters R/P, or None) -> the upper-case string, None when all revolute (the
+    default); DVSError naming ``joint_types`` otherwise."""
+    if joint_types is None:
+        return None
+    s = str(joint_types).strip().upper()
+    if len(s) != n or set(s) - {"R", "P"}:
+        raise DVSError(f"joint_types must be {n} letters 'R' (revolute) / 'P' (prismatic), one per joint, "
+                       f"found {joint_types!r}")
+    return s if "P" in s else None
+
+
+def prismatic_mask(joint_types: str | None, n: int) -> np.ndarray:
+    """(n,) bool, True for the prismatic joints of ``joint_types`` (None: all revolute)."""
+    return np.array([t == "P" for t in joint_types]) if joint_types else np.zeros(n, bool)
+
+
+def link_transforms(q: Tensor, dh: Tensor, joint_types: str | None = None) -> Tensor:
+    """q (..., n), dh (n, 4), joint_types (n letters or None) -> the DH link transforms (..., n, 4, 4).
+
+    Revolute row: theta = theta_offset + q; prismatic row: d = d_offset + q (theta_offset constant)."""
+    if not joint_types or "P" not in joint_types:
+        return dh_transform(q + dh[:, 0], dh[:, 1], dh[:, 2], dh[:, 3])
+    pm = torch.as_tensor(prismatic_mask(joint_types, dh.shape[0]), dtype=dh.dtype)
+    return dh_transform(dh[:, 0] + q * (1.0 - pm), dh[:, 1] + q * pm, dh[:, 2], dh[:, 3])
+
+
+def fk(q: Tensor, T_world_base: Tensor, dh: Tensor, joint_types: str | None = None) -> Tensor:
+    """Forward kinematics. q (..., n), T_world_base (4, 4), dh (n, 4), joint_types (n letters R/P or None: all
+    R) -> T_world_ee (..., 4, 4)."""
+    L = link_transforms(q, dh, joint_types)  # (..., n, 4, 4)
     T = T_world_base.expand(q.shape[:-1] + (4, 4))
     for i in range(dh.shape[0]):
         T = T @ L[..., i, :, :]
     return T
 
 
-def fk_frames(q: Tensor, T_world_base: Tensor, dh: Tensor) -> Tensor:
+def fk_frames(q: Tensor, T_world_base: Tensor, dh: Tensor, joint_types: str | None = None) -> Tensor:
     """All link frames: (..., n+1, 4, 4), frame 0 is the base, frame n the end-effector."""
-    L = dh_transform(q + dh[:, 0], dh[:, 1], dh[:, 2], dh[:, 3])
+    L = link_transforms(q, dh, joint_types)
     T = T_world_base.expand(q.shape[:-1] + (4, 4))
     out = [T]
     for i in range(dh.shape[0]):
@@ -93,9 +128,10 @@ def cameras(p_world: Tensor, K: Tensor, T_cam_world: Tensor) -> tuple[Tensor, Te
     return uv, front, p_cam[..., 2]
 
 
-def predict(q: Tensor, T_world_base: Tensor, dh: Tensor, p_ee: Tensor, K: Tensor, T_cam_world: Tensor):
+def predict(q: Tensor, T_world_base: Tensor, dh: Tensor, p_ee: Tensor, K: Tensor, T_cam_world: Tensor,
+            joint_types: str | None = None):
     """Full model: q (..., n) -> uv (..., c, m, 2), in_front (..., c, m), depth (..., c, m)."""
-    return cameras(structure(fk(q, T_world_base, dh), p_ee), K, T_cam_world)
+    return cameras(structure(fk(q, T_world_base, dh, joint_types), p_ee), K, T_cam_world)
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -107,13 +143,20 @@ def _p(x) -> nn.Parameter:
 
 
 class Kinematics(nn.Module):
-    """K_R: joints -> end-effector pose. Parameters: base pose (rotvec 3 + translation 3), DH (n, 4)."""
+    """K_R: joints -> end-effector pose. Parameters: base pose (rotvec 3 + translation 3), DH (n, 4).
+    ``joint_types``: n letters R/P (None or all R: revolute arm; stored as None)."""
 
-    def __init__(self, dh, base_rotvec=(0.0, 0.0, 0.0), base_trans=(0.0, 0.0, 0.0)):
+    def __init__(self, dh, base_rotvec=(0.0, 0.0, 0.0), base_trans=(0.0, 0.0, 0.0), joint_types: str | None = None):
         super().__init__()
         self.dh = _p(dh)
         self.base_rotvec = _p(base_rotvec)
         self.base_trans = _p(base_trans)
+        self.joint_types = check_joint_types(joint_types, self.dh.shape[0])
+
+    @property
+    def types(self) -> str:
+        """The joint types, n letters (all ``R`` for a revolute arm)."""
+        return self.joint_types or "R" * self.n
 
     @property
     def n(self) -> int:
@@ -124,7 +167,7 @@ class Kinematics(nn.Module):
 
     def forward(self, q: Tensor) -> Tensor:
         """q (..., n) -> T_world_ee (..., 4, 4)."""
-        return fk(q, self.T_world_base(), self.dh)
+        return fk(q, self.T_world_base(), self.dh, self.joint_types)
 
 
 class FeatureStructure(nn.Module):
@@ -166,16 +209,18 @@ class Cameras(nn.Module):
 
 @dataclass
 class Params:
-    """Plain-tensor view of every parameter, as the solvers use them (rotations as matrices)."""
+    """Plain-tensor view of every parameter, as the solvers use them (rotations as matrices).
+    ``joint_types``: n letters R/P, or None for a revolute arm (not a tensor; not in ``astuple``)."""
 
     T_world_base: Tensor  # (4, 4)
     dh: Tensor  # (n, 4)
     p_ee: Tensor  # (m, 3)
     K: Tensor  # (c, 4)
     T_cam_world: Tensor  # (c, 4, 4)
+    joint_types: str | None = None
 
     def clone(self) -> Params:
-        return Params(*(x.detach().clone() for x in self.astuple()))
+        return Params(*(x.detach().clone() for x in self.astuple()), joint_types=self.joint_types)
 
     def astuple(self):
         return (self.T_world_base, self.dh, self.p_ee, self.K, self.T_cam_world)
@@ -198,6 +243,7 @@ class DVSModel(nn.Module):
     n = property(lambda self: self.kinematics.n)
     m = property(lambda self: self.features.m)
     c = property(lambda self: self.cameras.c)
+    joint_types = property(lambda self: self.kinematics.joint_types, doc="n letters R/P, or None (all revolute)")
 
     def num_parameters(self) -> int:
         return sum(p.numel() for p in self.parameters())
@@ -223,21 +269,22 @@ class DVSModel(nn.Module):
                 self.features.p_ee.detach().clone(),
                 self.cameras.K.detach().clone(),
                 self.cameras.T_cam_world().clone(),
+                joint_types=self.kinematics.joint_types,
             )
 
     @classmethod
     def from_params(cls, P: Params, gauge: str = GAUGE, image_size=None, meta=None) -> DVSModel:
         Tb = P.T_world_base.detach().numpy()
         Tc = P.T_cam_world.detach().numpy()
-        kin = Kinematics(P.dh.detach().numpy(), rotvec_from_matrix(Tb[:3, :3]), Tb[:3, 3])
+        kin = Kinematics(P.dh.detach().numpy(), rotvec_from_matrix(Tb[:3, :3]), Tb[:3, 3], P.joint_types)
         feat = FeatureStructure(P.p_ee.detach().numpy())
         cams = Cameras(P.K.detach().numpy(), rotvec_from_matrix(Tc[:, :3, :3]), Tc[:, :3, 3])
         return cls(kin, feat, cams, gauge=gauge, image_size=image_size, meta=meta)
 
     @classmethod
-    def from_arrays(cls, T_world_base, dh, p_ee, K, T_cam_world, **kw) -> DVSModel:
+    def from_arrays(cls, T_world_base, dh, p_ee, K, T_cam_world, joint_types: str | None = None, **kw) -> DVSModel:
         t = lambda x: torch.as_tensor(np.asarray(x, dtype=np.float64))  # noqa: E731
-        return cls.from_params(Params(t(T_world_base), t(dh), t(p_ee), t(K), t(T_cam_world)), **kw)
+        return cls.from_params(Params(t(T_world_base), t(dh), t(p_ee), t(K), t(T_cam_world), joint_types), **kw)
 
 
 def T_from_rotvec_np(rotvec, trans) -> np.ndarray:

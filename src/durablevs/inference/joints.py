@@ -70,22 +70,32 @@ def check_guess(A: ModelArrays, q0, T: int):
     return q0.copy()
 
 
+PRISMATIC_START_RANGE = 0.5
+"""Metres: random starts of a prismatic joint without limits are uniform in [-0.5, 0.5] m (a revolute one's in
+[-pi, pi]); with limits, in the limits clipped to this box."""
+
+
 def random_starts(A: ModelArrays, count: int, lo=None, hi=None, rng=None) -> np.ndarray:
-    """(count, n) joints uniform in the limits (each clipped to [-pi, pi]) or in [-pi, pi]^n without limits."""
+    """(count, n) joints uniform in the limits (each clipped to [-pi, pi] rad, or +-PRISMATIC_START_RANGE m for a
+    prismatic joint) or in that box without limits."""
     rng = np.random.default_rng(0) if rng is None else rng
-    a = np.full(A.n, -np.pi) if lo is None else np.maximum(lo, -np.pi)
-    b = np.full(A.n, np.pi) if hi is None else np.minimum(hi, np.pi)
+    box = np.where(A.prismatic, PRISMATIC_START_RANGE, np.pi)
+    a = -box if lo is None else np.maximum(lo, -box)
+    b = box.copy() if hi is None else np.minimum(hi, box)
     if lo is not None:  # limits entirely outside [-pi, pi]
         a, b = np.where(a > b, lo, a), np.where(a > b, hi, b)
     return a + rng.uniform(size=(count, A.n)) * (b - a)
 
 
-def wrap_near(q: np.ndarray, ref: np.ndarray, lo=None, hi=None) -> np.ndarray:
+def wrap_near(q: np.ndarray, ref: np.ndarray, lo=None, hi=None, prismatic=None) -> np.ndarray:
     """Shift each revolute joint of q (..., n) by multiples of 2 pi to be nearest ref (n,) or (..., n), where the
-    shifted value stays within the limits: the same pose, the same pixels (the DH transform sees cos, sin only)."""
+    shifted value stays within the limits: the same pose, the same pixels (the DH transform sees cos, sin only).
+    ``prismatic`` (n,) bool: those joints (metres) are left as they are."""
     qn = ref + np.remainder(q - ref + np.pi, 2 * np.pi) - np.pi
     if lo is not None:
         qn = np.where((qn >= lo) & (qn <= hi), qn, q)
+    if prismatic is not None:
+        qn = np.where(prismatic, q, qn)
     return qn
 
 
@@ -112,7 +122,7 @@ class PointResidual:
     def jacobian(self, q, cache):
         F, ph = cache
         B, n = q.shape
-        J = joint_twists(F)[:, :, None] @ ph[None, :, :, :, None]  # (n, B, m, 3, 1)
+        J = joint_twists(F, self.A.prismatic)[:, :, None] @ ph[None, :, :, :, None]  # (n, B, m, 3, 1)
         return J.reshape(n, B, -1).transpose(1, 2, 0)
 
 
@@ -188,7 +198,7 @@ def solve_joints_image(A: ModelArrays, tgt: np.ndarray, w: np.ndarray, q0: np.nd
         return r, (F, cache)
 
     def jac(q, cache):
-        return ev.jacobian(cache[1], joint_twist_columns(cache[0]))
+        return ev.jacobian(cache[1], joint_twist_columns(cache[0], A.prismatic))
 
     x_ref = (q0 if x_ref is None else np.asarray(x_ref, dtype=np.float64)).copy() if reg else None
     if robust is None:
@@ -307,7 +317,7 @@ def multistart(A: ModelArrays, tgt, w, lo, hi, n_starts, max_iter, seed, robust,
     res = np.where(np.isfinite(res), res, np.inf).reshape(Tn, S)
     q = q.reshape(Tn, S, A.n)
     ref = np.zeros(A.n) if prefer is None else prefer[:, None, :]
-    q = wrap_near(q, ref, lo, hi)
+    q = wrap_near(q, ref, lo, hi, A.prismatic)
     if keep_all:
         return q, res
     best = np.argmin(res, 1)
