@@ -50,7 +50,8 @@ class ModelArrays:
     """The parameters of a DVSModel as float64 numpy arrays, with the kernels' precomputed constants.
 
     T_world_base (4, 4), dh (n, 4) [theta_offset, d, a, alpha], p_ee (m, 3), K (c, 4) [fx, fy, cx, cy],
-    T_cam_world (c, 4, 4), ``joint_types`` n letters R/P (None: all revolute). ``model`` keeps the DVSModel for the torch paths (None if built from arrays);
+    T_cam_world (c, 4, 4), ``joint_types`` n letters R/P (None: all revolute). ``model`` keeps the DVSModel for
+    the torch paths (None if built from arrays);
     ``image_size`` (c, 2) [width, height] if known; ``noise_sigma_px`` the learned pixel noise (per coordinate,
     ``model.meta["noise_sigma_px"]``) if the model records one.
 
