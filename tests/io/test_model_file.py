@@ -46,3 +46,48 @@ def test_unknown_kind(tmp_path):
     p.write_text(json.dumps({"format": FORMAT, "version": VERSION, "kind": "nope"}))
     with pytest.raises(DVSError, match="unknown model kind 'nope'"):
         load_model(str(p))
+
+
+def _prismatic_model():
+    import numpy as np
+
+    from durablevs.core.geometry import look_at
+    from durablevs.core.model import DVSModel
+
+    dh = np.array([[0.0, 0.0, 0.3, 0.0], [0.4, 0.1, 0.2, 0.0], [0.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0]])
+    return DVSModel.from_arrays(np.eye(4), dh, np.array([[0.0, 0.0, 0.1], [0.05, 0.0, 0.1], [0.0, 0.05, 0.1]]),
+                                np.array([[600.0, 600.0, 320.0, 240.0]]), look_at([1.5, 0.0, 1.0], [0, 0, 0])[None],
+                                joint_types="RRPR")
+
+
+def test_version_2_keeps_joint_types_and_version_1_loads_as_revolute(tmp_path):
+    import numpy as np
+
+    from durablevs.io.model_file import save_model
+
+    model = _prismatic_model()
+    path = tmp_path / "m.json"
+    save_model(model, str(path))
+    obj = json.loads(path.read_text())
+    assert obj["version"] == VERSION == 2 and obj["joint_types"] == "RRPR"
+    back = load_model(str(path))
+    q = np.array([[0.1, -0.2, 0.15, 0.3]])
+    assert back.joint_types == "RRPR"
+    np.testing.assert_allclose(back.predict_np(q), model.predict_np(q), atol=1e-12)
+    # a version-1 file (written before joint types existed) is an all-revolute arm
+    obj1 = {k: v for k, v in obj.items() if k != "joint_types"}
+    obj1["version"] = 1
+    path.write_text(json.dumps(obj1))
+    old = load_model(str(path))
+    assert old.joint_types is None and old.kinematics.types == "RRRR"
+    assert np.abs(old.predict_np(q) - model.predict_np(q)).max() > 1.0
+    # unknown optional keys are left alone (room for additions); bad joint types and versions are named
+    obj["joint_support"] = {"anything": 1}
+    path.write_text(json.dumps(obj))
+    assert load_model(str(path)).joint_types == "RRPR"
+    path.write_text(json.dumps({**obj, "joint_types": "RRP"}))
+    with pytest.raises(DVSError, match="joint_types"):
+        load_model(str(path))
+    path.write_text(json.dumps({**obj, "version": 3}))
+    with pytest.raises(DVSError, match="reads versions 1, 2"):
+        load_model(str(path))

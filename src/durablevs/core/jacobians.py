@@ -173,21 +173,24 @@ def _so3_left_jacobian(phi: Tensor) -> Tensor:
     return eye + a[..., None, None] * K + b[..., None, None] * (K @ K)
 
 
-def poe_points_jacobians(dq: Tensor, w: Tensor, p: Tensor, M: Tensor, pts: Tensor):
-    """Jacobians of the POE points residual X = E_1(dq_1) ... E_n(dq_n) M pts (see kin_init.poe_fk).
+def poe_points_jacobians(dq: Tensor, w: Tensor, p: Tensor, M: Tensor, pts: Tensor, prismatic=None):
+    """Jacobians of the POE points residual X = E_1(dq_1) ... E_n(dq_n) M pts (see learning.poe.poe_fk).
 
-    dq (T, n); w (n, 3) axis directions (normalised inside); p (n, 3) points on the axes; M (4, 4) se3_right;
-    pts (k, 3). Returns {"w": (T, R, n, 3), "p": (T, R, n, 3), "M": (T, R, 6)} with R = 3k.
+    dq (T, n); w (n, 3) axis directions (normalised inside; for a prismatic joint the translation per unit q,
+    not normalised); p (n, 3) points on the axes (unused for a prismatic joint); M (4, 4) se3_right; pts (k, 3);
+    prismatic (n,) bool or None. Returns {"w": (T, R, n, 3), "p": (T, R, n, 3), "M": (T, R, 6)} with R = 3k.
     """
 
     Tn, n = dq.shape
     k = pts.shape[0]
+    pm = torch.zeros(n, dtype=torch.bool) if prismatic is None else torch.as_tensor(prismatic, dtype=torch.bool)
     wn_norm = w.norm(dim=-1, keepdim=True)
     wn = w / wn_norm
-    phi = wn * dq[..., None]  # (T, n, 3)
+    phi = wn * dq[..., None] * (~pm)[:, None]  # (T, n, 3): a slide does not turn
     R = so3_exp(phi)
     eye = torch.eye(3, dtype=dq.dtype)
-    E = make_T(R, ((eye - R) @ p[:, :, None])[..., 0])  # (T, n, 4, 4)
+    t = torch.where(pm[:, None], w * dq[..., None], ((eye - R) @ p[:, :, None])[..., 0])
+    E = make_T(R, t)  # (T, n, 4, 4)
     # prefixes A_{i-1} = E_1 .. E_{i-1} (rotation parts) and suffix points S_i = E_{i+1} .. E_n M pts
     A = [torch.eye(4, dtype=dq.dtype).expand(Tn, 4, 4)]
     for i in range(n - 1):
@@ -202,6 +205,10 @@ def poe_points_jacobians(dq: Tensor, w: Tensor, p: Tensor, M: Tensor, pts: Tenso
     Jw, Jp = [], []
     for i in range(n):
         AR = A[i][:, :3, :3]  # (T, 3, 3)
+        if pm[i]:  # X = A (S + w dq): dX/dw = A_R dq
+            Jw.append((AR * dq[:, i, None, None])[:, None].expand(Tn, k, 3, 3))
+            Jp.append(torch.zeros(Tn, k, 3, 3, dtype=dq.dtype))
+            continue
         V = (S[i] - p[i]) @ R[:, i].transpose(-1, -2)  # (T, k, 3) = R_i (Y - p_i)
         dZ_dw = -_cross_mat(V) @ (Jl[:, i] * dq[:, i, None, None] @ Pw[i])[:, None]  # (T, k, 3, 3)
         Jw.append(torch.einsum("tij,tkjl->tkil", AR, dZ_dw))

@@ -1,5 +1,7 @@
-"""Model files (.json): ``{"format": "durablevs-model", "version": 1, ...}``, written atomically.
+"""Model files (.json): ``{"format": "durablevs-model", "version": 2, ...}``, written atomically.
 
+Version 2 adds ``"joint_types"`` (n letters, ``R`` revolute / ``P`` prismatic); version 1 files (no such key)
+still load, as all-revolute arms. Unknown optional top-level keys are ignored (room for additions).
 Holds n, m, c, the gauge, every parameter as plain lists (rotations as rotation vectors), the optional
 image sizes and free-form ``meta`` (learning method, residuals, the learned pixel-noise level).
 Other model kinds (the neural baselines) use the same envelope with ``"kind"`` set; the module that
@@ -23,7 +25,8 @@ from durablevs.core.model import Cameras, DVSModel, FeatureStructure, Kinematics
 from durablevs.io.atomic import write_json_atomic
 
 FORMAT = "durablevs-model"
-VERSION = 1
+VERSION = 2
+READ_VERSIONS = (1, 2)  # version 1: no "joint_types" (all revolute)
 
 # kind -> from_dict(dict, path) -> model object with .predict_np(q (T, n)) -> (T, c, m, 2) and .to_dict();
 # filled by register_model_kind
@@ -52,6 +55,7 @@ def model_to_dict(model: DVSModel) -> dict:
         "m": model.m,
         "c": model.c,
         "gauge": model.gauge,
+        "joint_types": model.kinematics.types,
         "parameters": {
             "base_rotvec": lst(k.base_rotvec),
             "base_trans": lst(k.base_trans),
@@ -96,10 +100,10 @@ def _arr(params, key, shape, path):
 def model_from_dict(obj: dict, path: str = "<model>"):
     if not isinstance(obj, dict) or obj.get("format") != FORMAT:
         raise DVSError(f"{path}: not a durablevs model file (expected \"format\": \"{FORMAT}\")")
-    if obj.get("version") != VERSION:
-        raise DVSError(f"{path}: unsupported model version {obj.get('version')!r} "
-                       f"(this durablevs reads version {VERSION})")
     kind = obj.get("kind", "dvs")
+    if obj.get("version") not in READ_VERSIONS:
+        raise DVSError(f"{path}: unsupported model version {obj.get('version')!r} "
+                       f"(this durablevs reads versions {', '.join(map(str, READ_VERSIONS))})")
     if kind != "dvs":
         if kind not in MODEL_KINDS and kind in KIND_PROVIDERS:
             importlib.import_module(KIND_PROVIDERS[kind])
@@ -113,8 +117,12 @@ def model_from_dict(obj: dict, path: str = "<model>"):
         raise DVSError(f"{path}: model file lacks n, m, c or parameters") from None
     if min(n, m, c) < 1:
         raise DVSError(f"{path}: n, m, c must be >= 1, found {n}, {m}, {c}")
+    types = obj.get("joint_types") if obj.get("version") != 1 else None
+    if types is not None and (not isinstance(types, str) or len(types) != n or set(types.upper()) - {"R", "P"}):
+        raise DVSError(f"{path}: \"joint_types\" must be a string of {n} letters R (revolute) / P (prismatic), "
+                       f"found {types!r}")
     kin = Kinematics(_arr(params, "dh", (n, 4), path), _arr(params, "base_rotvec", (3,), path),
-                     _arr(params, "base_trans", (3,), path))
+                     _arr(params, "base_trans", (3,), path), types)
     feat = FeatureStructure(_arr(params, "p_ee", (m, 3), path))
     cams = Cameras(_arr(params, "intrinsics", (c, 4), path), _arr(params, "cam_rotvec", (c, 3), path),
                    _arr(params, "cam_trans", (c, 3), path))

@@ -79,15 +79,23 @@ def learn_from_joints(ds: Dataset, method: str = "dvs", seed: int = 0, robust: s
         record("a (cameras + structure + poses)", out_a, t)
         va = out_a.values
         t = time.perf_counter()
-        out_b = stage_b(q, va["T_world_ee"].numpy(), va["p_ee"].numpy(), init.sample_ok, solver, it_b)
+        kin: dict = {}
+        out_b = stage_b(q, va["T_world_ee"].numpy(), va["p_ee"].numpy(), init.sample_ok, solver, it_b,
+                        joint_types=ds.joint_types, info=kin)
         record("b (kinematics from poses)", out_b, t)
         vb = out_b.values
         G = vb["G"].numpy()
-        p_ee_n = va["p_ee"].numpy() @ G[:3, :3].T + G[:3, 3]
-        P = to_base_gauge(vb["T_world_base"].numpy(), vb["dh"].numpy(), p_ee_n, va["K"].numpy(),
-                          va["T_cam_world"].numpy())
+        s = kin["scale"]  # stage-a units per metre (1 without slides)
+        p_ee_n = (va["p_ee"].numpy() / s) @ G[:3, :3].T + G[:3, 3]
+        T_cam = va["T_cam_world"].numpy().copy()
+        T_cam[:, :3, 3] /= s
+        types = kin["joint_types"]
+        P = to_base_gauge(vb["T_world_base"].numpy(), vb["dh"].numpy(), p_ee_n, va["K"].numpy(), T_cam, types)
     else:
+        types = ds.types
         P = default_params(ds.n, ds, init)
+        if "P" in types:
+            P.joint_types = types
     if method != "nofull":
         t = time.perf_counter()
         kp = intrinsics_prior_weights(ds.intrinsics, ds.image_size, *intrinsics_prior) if intrinsics_prior else None
@@ -109,7 +117,9 @@ def learn_from_joints(ds: Dataset, method: str = "dvs", seed: int = 0, robust: s
     sigma = pixel_sigma(model, q, ds.pixels, extra_dof=-held)
     secs = time.perf_counter() - t0
     model.meta = {"method": method, "seed": seed, "train_samples": int(ds.T), "train_error": err,
-                  "noise_sigma_px": sigma, "seconds": secs, "stages": stages}
+                  "noise_sigma_px": sigma, "seconds": secs, "stages": stages, "joint_types": model.kinematics.types,
+                  "joint_types_source": "dataset" if ds.joint_types is not None
+                  else ("detected" if method != "onlyfull" else "default")}
     if structure is not None:
         model.meta["kinematic_structure"] = structure
     log.info(f"learned in {secs:.2f} s: train error mean {err['mean']:.3f} px, median {err['median']:.3f}, "

@@ -25,7 +25,7 @@ from durablevs.core.jacobians import full_model_jacobians, kinematics_points_jac
 from durablevs.core.model import Params, cameras, fk, predict, structure
 from durablevs.core.residuals import observation_tensors, pixel_residual, points_residual, square_marker_residual
 from durablevs.io.dataset import Dataset
-from durablevs.learning.poe import axes_to_dh, fit_poe
+from durablevs.learning.poe import axes_to_dh, fit_poe_typed
 from durablevs.learning.starts import initialise_stage_a, starting_intrinsics
 from durablevs.solvers import Var
 
@@ -93,22 +93,38 @@ def stage_a(ds: Dataset, solver, robust, max_iter=100, marker_prior: float | Non
     return out, init, obs
 
 
-def stage_b(q: np.ndarray, T_world_ee: np.ndarray, p_ee: np.ndarray, ok: np.ndarray, solver, max_iter=100):
-    """Base + DH (+ constant ee offset G) from joints and stage-a poses, starting from the POE axis fit."""
-    qn, Tn_ = q[ok], T_world_ee[ok]
-    # measure pose error on the structure's extent (centred feature points)
-    pts = p_ee - p_ee.mean(0)
-    pts = np.concatenate([pts, p_ee.mean(0, keepdims=True)])
-    w, p, M, q_ref, rms, inl = fit_poe(qn, Tn_, p_ee)
-    log.info(f"  init: POE axis fit rms {rms:.3g} (model units), {int((~inl).sum())} of {len(inl)} stage-a poses "
-             "rejected as inconsistent with any kinematic chain")
-    qn, Tn_ = qn[inl], Tn_[inl]
-    T_base, dh, T_world_n_ref = axes_to_dh(w, p, q_ref, M[:3, :3] @ p_ee.mean(0) + M[:3, 3])
-    G = np_inv(T_world_n_ref) @ M  # ee frame of stage a, in DH frame n
+def stage_b(q: np.ndarray, T_world_ee: np.ndarray, p_ee: np.ndarray, ok: np.ndarray, solver, max_iter=100,
+            joint_types: str | None = "", info: dict | None = None):
+    """Base + DH (+ constant ee offset G) from joints and stage-a poses, starting from the POE axis fit.
+
+    joint_types: n letters R/P; None: detect them (``learning.poe.fit_poe_typed``); "" (default): all revolute.
+    With a slide the stage-a world is rescaled to metres first: T_world_ee and p_ee are taken in stage-a units
+    and ``info`` (a dict, filled when given) gets "joint_types" (n letters), "scale" (stage-a units per metre:
+    divide stage a's translations by it), "poe_rms" and "poe_rms_by_types". The returned solution is in the
+    rescaled (metric) world."""
     n = q.shape[1]
+    qn, Tn_ = q[ok], T_world_ee[ok]
+    fit = fit_poe_typed(qn, Tn_, p_ee, "R" * n if joint_types == "" else joint_types)
+    types = fit.joint_types
+    log.info(f"  init: POE axis fit rms {fit.rms:.3g} (model units), joint types {types}"
+             f"{' (detected)' if joint_types is None else ''}, {int((~fit.inliers).sum())} of {len(fit.inliers)} "
+             "stage-a poses rejected as inconsistent with any kinematic chain")
+    s = fit.scale if "P" in types else 1.0
+    if info is not None:
+        info.update(joint_types=types, scale=s, poe_rms=fit.rms,
+                    poe_rms_by_types={k: float(v) for k, v in fit.rms_by_types.items()})
+    qn, Tn_ = qn[fit.inliers], Tn_[fit.inliers].copy()
+    Tn_[:, :3, 3] /= s
+    p_ee = p_ee / s
+    M = fit.M.copy()
+    M[:3, 3] /= s
+    T_base, dh, T_world_n_ref = axes_to_dh(fit.w, fit.p / s, fit.q_ref, M[:3, :3] @ p_ee.mean(0) + M[:3, 3],
+                                           types)
+    G = np_inv(T_world_n_ref) @ M  # ee frame of stage a, in DH frame n
+    jt = types if "P" in types else None
     gl = {
         "T_world_base": Var(torch.as_tensor(T_base), "se3_right"),
-        "dh": Var(torch.as_tensor(dh), free=dh_free_mask(n)),
+        "dh": Var(torch.as_tensor(dh), free=dh_free_mask(n, jt, dh)),
         "G": Var(torch.as_tensor(G), "se3_right"),
     }
     q_t = torch.as_tensor(qn)
@@ -119,10 +135,10 @@ def stage_b(q: np.ndarray, T_world_ee: np.ndarray, p_ee: np.ndarray, ok: np.ndar
         return D_PRIOR["b"] * v["dh"][1:-1, 1]
 
     def res(v):
-        return points_residual(fk(q_t, v["T_world_base"], v["dh"]) @ v["G"], T_obs, pts_t), prior(v)
+        return points_residual(fk(q_t, v["T_world_base"], v["dh"], jt) @ v["G"], T_obs, pts_t), prior(v)
 
     def jac(v):
-        return kinematics_points_jacobians(q_t, v["T_world_base"], v["dh"], v["G"], pts_t), {}
+        return kinematics_points_jacobians(q_t, v["T_world_base"], v["dh"], v["G"], pts_t, jt), {}
 
     fast = {"jac_fn": jac, "prior_fn": prior} if JACOBIANS == "analytic" else {}
     out = solver(res, gl, None, group=3, max_iter=max_iter, ftol=1e-6, **fast)
@@ -134,14 +150,16 @@ def stage_c(q: np.ndarray, ds: Dataset, P: Params, solver, robust, max_iter=100,
     """Full model from joints to pixels. ``free``: which groups to free (default all but the base).
 
     k_prior: optional (c, 4) weights of a Gaussian prior of K around the dataset's nominal intrinsics.
-    dh_free: (n, 4) bool, the DH entries to free (default ``dh_free_mask``: all but the gauge)."""
+    dh_free: (n, 4) bool, the DH entries to free (default ``dh_free_mask``: all but the gauge).
+    The joint types are ``P.joint_types``; with a slide the model is metric and the scale is not held."""
     uv, obs = observation_tensors(ds.pixels)
     q_t = torch.as_tensor(q)
     n = q.shape[1]
+    jt = P.joint_types
     free = free or {"dh", "p_ee", "K", "T_cam_world"}
     gl = {
         "T_world_base": Var(P.T_world_base.clone(), "se3_right", free=torch.zeros(6, dtype=torch.bool)),
-        "dh": Var(P.dh.clone(), free=(dh_free_mask(n) if dh_free is None else dh_free) if "dh" in free
+        "dh": Var(P.dh.clone(), free=(dh_free_mask(n, jt, P.dh) if dh_free is None else dh_free) if "dh" in free
                   else torch.zeros(n, 4, dtype=torch.bool)),
         "p_ee": Var(P.p_ee.clone(), free=None if "p_ee" in free else torch.zeros_like(P.p_ee, dtype=torch.bool)),
         "K": Var(P.K.clone(), free=None if "K" in free else torch.zeros_like(P.K, dtype=torch.bool)),
@@ -150,19 +168,19 @@ def stage_c(q: np.ndarray, ds: Dataset, P: Params, solver, robust, max_iter=100,
     }
     gl = {k: v for k, v in gl.items() if v.free is None or bool(v.free.any())}
     fixed = {"T_world_base": P.T_world_base, "dh": P.dh, "p_ee": P.p_ee, "K": P.K, "T_cam_world": P.T_cam_world}
-    scale_free = "T_cam_world" in free
+    scale_free = "T_cam_world" in free and not jt  # a slide's metres fix the scale
     s0 = float(P.T_cam_world[0, :3, 3].norm())
     kp = None if k_prior is None else torch.as_tensor(k_prior)
     K_nom = None if k_prior is None else torch.as_tensor(ds.intrinsics)
 
     def res(v):
         a = {**fixed, **v}
-        uvp, front, depth = predict(q_t, a["T_world_base"], a["dh"], a["p_ee"], a["K"], a["T_cam_world"])
+        uvp, front, depth = predict(q_t, a["T_world_base"], a["dh"], a["p_ee"], a["K"], a["T_cam_world"], jt)
         return pixel_residual(uvp, front, depth, uv, obs, a["K"]), prior(v)
 
     def jac(v):
         a = {**fixed, **v}
-        J = full_model_jacobians(q_t, a["T_world_base"], a["dh"], a["p_ee"], a["K"], a["T_cam_world"], obs)
+        J = full_model_jacobians(q_t, a["T_world_base"], a["dh"], a["p_ee"], a["K"], a["T_cam_world"], obs, jt)
         return {k: J[k] for k in v}, {}
 
     def prior(v):
@@ -180,7 +198,7 @@ def stage_c(q: np.ndarray, ds: Dataset, P: Params, solver, robust, max_iter=100,
     fast = {"jac_fn": jac, "prior_fn": prior} if JACOBIANS == "analytic" else {}
     out = solver(res, gl, None, robust=robust, max_iter=max_iter, ftol=1e-9, **fast)
     vals = {**fixed, **out.values}
-    return out, Params(vals["T_world_base"], vals["dh"], vals["p_ee"], vals["K"], vals["T_cam_world"])
+    return out, Params(vals["T_world_base"], vals["dh"], vals["p_ee"], vals["K"], vals["T_cam_world"], jt)
 
 
 def default_params(n: int, ds: Dataset, init) -> Params:

@@ -50,14 +50,15 @@ def snap_kinematic_structure(P: Params, cost: float, sigma: float, refit, stages
     a stage record to ``stages`` (marked here with ``kept``). Returns (P, extra or None, report).
     """
     n = P.dh.shape[0]
-    free = dh_free_mask(n)
+    free = dh_free_mask(n, P.joint_types, P.dh)
     tried = []
     for lengths in (True, False):
         dh, snapped = structure_candidates(P.dh, free, lengths=lengths)
         k = int(snapped.sum())
         if k == 0 or (tried and k == tried[-1]["held"]):
             continue
-        P2, extra, cost2 = refit(Params(P.T_world_base, dh, P.p_ee, P.K, P.T_cam_world), free & ~snapped)
+        P2, extra, cost2 = refit(Params(P.T_world_base, dh, P.p_ee, P.K, P.T_cam_world, P.joint_types),
+                                 free & ~snapped)
         d_chi2 = (cost2 - cost) / sigma ** 2
         limit = float(chi2.ppf(SNAP_LEVEL, k))
         rep = {"held": k, "delta_chi2": float(d_chi2), "limit": limit,
