@@ -37,6 +37,11 @@ SCALE_WEIGHT = 1e4  # weight of the scale-gauge residual (pixels per model unit)
 # almost no cost; without a prior LM drifts along that valley for ever. The weights are tiny next to the
 # data (a d of 0.1 unit costs 0.05 px in stage c), so they only choose a point in the valley.
 D_PRIOR = {"b": 0.03, "c": 0.5}
+# Metric models (a prismatic joint): no scale gauge, and when every revolute axis after the slides is parallel
+# (a SCARA; a gantry with one wrist axis) the world and the features may slide together along that axis at no
+# cost. A weak pull of camera 0's optical centre towards its start (pixels per metre; the data constrain a
+# camera's position by ~f / depth ~ 400 px per metre per observation) pins that valley and is negligible elsewhere.
+CENTRE_PRIOR = 10.0
 # "analytic": hand-derived Jacobians for stages a and c (core/jacobians.py, the fast path);
 # "autodiff": torch.func.jacfwd of the same residuals (the reference; tests compare the two).
 JACOBIANS = "analytic"
@@ -170,6 +175,7 @@ def stage_c(q: np.ndarray, ds: Dataset, P: Params, solver, robust, max_iter=100,
     fixed = {"T_world_base": P.T_world_base, "dh": P.dh, "p_ee": P.p_ee, "K": P.K, "T_cam_world": P.T_cam_world}
     scale_free = "T_cam_world" in free and not jt  # a slide's metres fix the scale
     s0 = float(P.T_cam_world[0, :3, 3].norm())
+    centre0 = -P.T_cam_world[0, :3, :3].T @ P.T_cam_world[0, :3, 3]
     kp = None if k_prior is None else torch.as_tensor(k_prior)
     K_nom = None if k_prior is None else torch.as_tensor(ds.intrinsics)
 
@@ -193,6 +199,9 @@ def stage_c(q: np.ndarray, ds: Dataset, P: Params, solver, robust, max_iter=100,
         if scale_free:
             # scale gauge: camera 0's optical centre stays at distance s0 from the world origin
             rg = torch.cat([rg, (SCALE_WEIGHT * (a["T_cam_world"][0, :3, 3].norm() - s0)).reshape(1)])
+        elif jt and "T_cam_world" in free:
+            T0 = a["T_cam_world"][0]
+            rg = torch.cat([rg, CENTRE_PRIOR * (-T0[:3, :3].T @ T0[:3, 3] - centre0)])
         return rg
 
     fast = {"jac_fn": jac, "prior_fn": prior} if JACOBIANS == "analytic" else {}
