@@ -163,3 +163,19 @@ def test_markers_pdf_without_matplotlib_says_so(tmp_path, monkeypatch, capsys):
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "matplotlib" in err
     assert list(tmp_path.iterdir()) == []
+
+
+def test_learn_a_scara_cell_with_its_prismatic_axis(tmp_path):
+    tr, te, mod, true = (str(tmp_path / f) for f in ("tr.npz", "te.npz", "m.json", "true.json"))
+    _dvs("synth", "--robot", "scara", "--samples", "50", "--seed", "0", "--noise", "0.4", "--out", tr,
+         "--test-out", te, "--test-samples", "60", "--true-model-out", true)
+    out = json.loads(_dvs("learn", tr, "--out", mod, "--json").stdout)
+    assert out["joint_types"] == "RRPR" and out["joint_types_source"] == "dataset"
+    assert json.loads(open(mod).read())["joint_types"] == "RRPR"
+    ours = json.loads(_dvs("eval", mod, te, "--json").stdout)
+    floor = json.loads(_dvs("eval", true, te, "--json").stdout)
+    assert ours["mean"] < 1.1 * floor["mean"]
+    for bad in ("RRXR", "RRP"):
+        r = subprocess.run([sys.executable, "-m", "durablevs.cli", "learn", tr, "--out", mod, "--joint-types", bad],
+                           capture_output=True, text=True)
+        assert r.returncode != 0 and "--joint-types" in r.stderr and len(r.stderr.strip().splitlines()) == 1

@@ -54,6 +54,12 @@ def register(sub) -> None:
     )
     p.add_argument("--joints-out", help="write the joints used/inferred for the training samples")
     p.add_argument(
+        "--joint-types",
+        metavar="TYPES",
+        help="one letter per joint, R revolute / P prismatic (metres), e.g. RRPR; overrides the dataset's "
+        "joint_types (default: the dataset's key, else detected from the data)",
+    )
+    p.add_argument(
         "--action-noise",
         type=float,
         default=None,
@@ -129,15 +135,12 @@ def cmd_synth(a) -> int:
 
 
 def zoo_true_model(cell):
-    """The zoo cell's true parameters as a durablevs model (the same standard DH rows, flange = end effector).
-
-    The model file has no prismatic rows yet: a cell with a prismatic joint raises DVSError."""
+    """The zoo cell's true parameters as a durablevs model (the same standard DH rows and joint types, flange =
+    end effector)."""
     from durablevs.core.model import DVSModel
 
-    if "P" in cell.joint_types:
-        raise DVSError(f"--true-model-out: robot {cell.name!r} has prismatic joints ({cell.joint_types}), which "
-                       "the model file cannot hold yet")
     return DVSModel.from_arrays(cell.T_world_base, cell.arm.dh, cell.p_flange, cell.K_true, cell.T_cam_world,
+                                joint_types=cell.joint_types,
                                 gauge="true", image_size=cell.image_size, meta={"source": f"zoo {cell.name}"})
 
 
@@ -151,6 +154,13 @@ def cmd_learn(a) -> int:
     if a.joints_out:
         check_out_dir(a.joints_out, "--joints-out")
     ds = load_dataset(a.train)
+    if a.joint_types is not None:
+        from durablevs.io.dataset import check_joint_types
+
+        types = check_joint_types(a.joint_types, "--joint-types")
+        if len(types) != ds.n:
+            raise DVSError(f"--joint-types must have one letter per joint ({ds.n}), found {a.joint_types!r}")
+        ds.joint_types = types
     method = a.method.lower()
     if method.startswith("nn"):
         from durablevs.baselines.nn import learn_nn
@@ -186,6 +196,8 @@ def cmd_learn(a) -> int:
             "n": res.model.n,
             "m": res.model.m,
             "c": res.model.c,
+            "joint_types": res.model.kinematics.types,
+            "joint_types_source": res.model.meta.get("joint_types_source"),
         }
     if a.json:
         emit_json(out)
@@ -194,6 +206,7 @@ def cmd_learn(a) -> int:
         print(
             f"wrote {a.out}: final residual (train) mean {te.get('mean', float('nan')):.3f} px, "
             f"median {te.get('median', float('nan')):.3f} px, p95 {te.get('p95', float('nan')):.3f} px"
+            + (f"; joint types {out['joint_types']} ({out['joint_types_source']})" if "joint_types" in out else "")
         )
     return 0
 
