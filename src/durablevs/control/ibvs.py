@@ -38,11 +38,12 @@ class PoseJacobian(Protocol):
 
 class DHKinematics:
     """Datasheet kinematics of a standard-DH arm: dh (n, 4) [theta_offset, d, a, alpha], T_world_base (4, 4)
-    (default identity). ``pose_jacobian(q) -> T_world_ee (4, 4), J (6, n)`` (world frame, [linear velocity of
-    the ee origin; angular velocity])."""
+    (default identity), joint_types n letters R/P (default all revolute; a prismatic row's d = d_offset + q,
+    q in metres). ``pose_jacobian(q) -> T_world_ee (4, 4), J (6, n)`` (world frame, [linear velocity of the ee
+    origin; angular velocity]; a slide has linear part z and no angular part)."""
 
-    def __init__(self, dh, T_world_base=None):
-        self._chain = model_queries.dh_chain(dh, T_world_base)
+    def __init__(self, dh, T_world_base=None, joint_types: str | None = None):
+        self._chain = model_queries.dh_chain(dh, T_world_base, joint_types)
         self.n = np.asarray(dh).shape[0]
 
     def pose_jacobian(self, q) -> tuple[np.ndarray, np.ndarray]:

@@ -47,10 +47,11 @@ def image_jacobian(A, q: np.ndarray) -> np.ndarray:
     return J[0]
 
 
-def dh_chain(dh: np.ndarray, T_world_base: np.ndarray | None = None):
+def dh_chain(dh: np.ndarray, T_world_base: np.ndarray | None = None, joint_types: str | None = None):
     """A standard-DH chain alone, for ``chain_pose_jacobian``: dh (n, 4) [theta_offset, d, a, alpha] rows,
-    T_world_base (4, 4) (default identity): the kernel's kinematics-only arrays (no features, no cameras)."""
-    return kernels.ModelArrays.kinematics_only(T_world_base, dh)
+    T_world_base (4, 4) (default identity), joint_types n letters R/P (default all revolute): the kernel's
+    kinematics-only arrays (no features, no cameras)."""
+    return kernels.ModelArrays.kinematics_only(T_world_base, dh, joint_types)
 
 
 def chain_pose_jacobian(chain, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

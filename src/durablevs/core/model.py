@@ -220,7 +220,8 @@ class Params:
     joint_types: str | None = None
 
     def clone(self) -> Params:
-        return Params(*(x.detach().clone() for x in self.astuple()), joint_types=self.joint_types)
+        Tb, dh, p_ee, K, Tc = (x.detach().clone() for x in self.astuple())
+        return Params(Tb, dh, p_ee, K, Tc, self.joint_types)
 
     def astuple(self):
         return (self.T_world_base, self.dh, self.p_ee, self.K, self.T_cam_world)

@@ -39,9 +39,9 @@ import torch
 
 from durablevs.core.errors import DVSError
 from durablevs.core.kernels import ModelArrays, PixelResidual, fk
-from durablevs.core.model import DVSModel, predict
+from durablevs.core.model import DVSModel, predict, prismatic_mask
 from durablevs.core.residuals import DEFAULT_ACTION_NOISE, pixel_residual
-from durablevs.inference.joints import solve_joints_image
+from durablevs.inference.joints import PRISMATIC_START_RANGE, solve_joints_image
 from durablevs.solvers import RobustKernel, Var, levenberg_marquardt
 
 
@@ -79,13 +79,14 @@ def solve_ik(model, uv: np.ndarray, starts: np.ndarray, prior: np.ndarray | None
     if method != "torch":
         raise DVSError(f"unknown inverse-kinematics method {method!r}; expected numpy or torch")
     Tb, dh, p_ee, K, Tc = _arrays(model)
+    jt = model.joint_types
     tgt = torch.as_tensor(np.nan_to_num(uv))[None].expand(S, *uv.shape)
     ob = torch.as_tensor(obs1.astype(np.float64))[None].expand(S, *obs1.shape)
     pr = None if prior is None or prior_weight <= 0 else torch.as_tensor(np.asarray(prior, dtype=np.float64))
     pad = n % 2  # the kernel acts on pairs of residuals
 
     def res(v):
-        uvp, front, depth = predict(v["q"], Tb, dh, p_ee, K, Tc)
+        uvp, front, depth = predict(v["q"], Tb, dh, p_ee, K, Tc, jt)
         r = pixel_residual(uvp, front, depth, tgt, ob, K)
         if pr is not None:
             rp = prior_weight * (v["q"] - pr)
@@ -98,7 +99,7 @@ def solve_ik(model, uv: np.ndarray, starts: np.ndarray, prior: np.ndarray | None
     levenberg_marquardt(res, {}, blocks, robust=rk, max_iter=max_iter, ftol=ftol)
     q = blocks["q"].value
     with torch.no_grad():
-        uvp, front, depth = predict(q, Tb, dh, p_ee, K, Tc)
+        uvp, front, depth = predict(q, Tb, dh, p_ee, K, Tc, jt)
         r = pixel_residual(uvp, front, depth, tgt, ob, K)
         sse = (r * r).sum(1).numpy()
         psse = np.zeros(S) if pr is None else ((prior_weight * (q - pr)) ** 2).sum(1).numpy()
@@ -158,16 +159,18 @@ def image_branches(model, uv: np.ndarray, n_starts: int = 64, seed: int = 0, mer
     rng = np.random.default_rng(seed)
     n = model.n
     mm = _for_solver(model, method)
+    slide = prismatic_mask(model.joint_types, n)
+    box = np.where(slide, PRISMATIC_START_RANGE, np.pi)  # starts: +-pi rad, +-0.5 m for a slide
     Q, E = [], []
     count, used, k = 0, 0, 0
     while used < max_starts:
         size = min(n_starts, max_starts - used)
-        starts = rng.uniform(-np.pi, np.pi, (size, n))
+        starts = rng.uniform(-1.0, 1.0, (size, n)) * box
         if used == 0:
             starts[0] = 0.0
         q, sse, _, k = solve_ik(mm, uv, starts, robust=robust, max_iter=60, ftol=1e-10, method=method)
         used += size
-        Q.append((q + np.pi) % (2 * np.pi) - np.pi)
+        Q.append(np.where(slide, q, (q + np.pi) % (2 * np.pi) - np.pi))  # slides (metres) are not wrapped
         E.append(sse)
         q, sse = np.concatenate(Q), np.concatenate(E)
         ok = np.isfinite(sse) & (sse <= sse.min() + tol_sigma * pixel_noise ** 2 * np.sqrt(2 * max(k, 1)) + 1e-9)

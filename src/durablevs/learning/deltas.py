@@ -271,7 +271,7 @@ def stage_d(q: np.ndarray, actions: np.ndarray, ds: Dataset, P: Params, weight: 
     gl = {}
     if free_model:
         gl = {
-            "dh": Var(P.dh.clone(), free=dh_free_mask(n) if dh_free is None else dh_free),
+            "dh": Var(P.dh.clone(), free=dh_free_mask(n, P.joint_types, P.dh) if dh_free is None else dh_free),
             "p_ee": Var(P.p_ee.clone()),
             "K": Var(P.K.clone()),
             "T_cam_world": Var(P.T_cam_world.clone(), "se3_left"),
@@ -283,7 +283,7 @@ def stage_d(q: np.ndarray, actions: np.ndarray, ds: Dataset, P: Params, weight: 
 
     def res(v, qq):
         a = {**fixed, **v}
-        uvp, front, depth = predict(qq, a["T_world_base"], a["dh"], a["p_ee"], a["K"], a["T_cam_world"])
+        uvp, front, depth = predict(qq, a["T_world_base"], a["dh"], a["p_ee"], a["K"], a["T_cam_world"], P.joint_types)
         r = pixel_residual(uvp, front, depth, uv, obs, a["K"])
         if not free_model:
             return r, None
@@ -299,7 +299,7 @@ def stage_d(q: np.ndarray, actions: np.ndarray, ds: Dataset, P: Params, weight: 
     q_free[0] = False
     out = chain_lm(res, gl, torch.as_tensor(q).clone(), a_t, weight, q_free, robust=robust, max_iter=max_iter)
     vals = {**fixed, **out.values}
-    P2 = Params(vals["T_world_base"], vals["dh"], vals["p_ee"], vals["K"], vals["T_cam_world"])
+    P2 = Params(vals["T_world_base"], vals["dh"], vals["p_ee"], vals["K"], vals["T_cam_world"], P.joint_types)
     return out, P2, out.q.numpy().copy()
 
 
@@ -331,7 +331,7 @@ def learn_from_actions(ds: Dataset, method: str = "dvs", seed: int = 0, robust: 
     k = int(min(max(k, 2), Tn))
     log.info(f"joints from actions: integrated (j(0) = 0), prefix of {k}/{Tn} samples "
              f"(expected drift {action_noise * np.sqrt(k):.3g} rad at its end)")
-    sub = Dataset(q[:k], ds.pixels[:k], ds.image_size, ds.intrinsics, None, {})
+    sub = Dataset(q[:k], ds.pixels[:k], ds.image_size, ds.intrinsics, None, {}, ds.joint_types)
     if marker_prior and ds.m % 4:
         marker_prior = None
     res0 = learn_from_joints(sub, method=method, seed=seed, robust=robust, robust_scale=robust_scale,
@@ -344,7 +344,7 @@ def learn_from_actions(ds: Dataset, method: str = "dvs", seed: int = 0, robust: 
 
     def run_d(upto, q_start, P, w, label, dh_free=None):
         t = time.perf_counter()
-        part = Dataset(q_start[:upto], ds.pixels[:upto], ds.image_size, ds.intrinsics, None, {})
+        part = Dataset(q_start[:upto], ds.pixels[:upto], ds.image_size, ds.intrinsics, None, {}, ds.joint_types)
         out, P, q_new = stage_d(q_start[:upto], actions, part, P, w, rk, max_iter, kp_full, marker_prior=marker_prior,
                                 dh_free=dh_free)
         stages.append({"stage": label, "cost": out.cost, "initial_cost": out.initial_cost, "iterations": out.iterations,

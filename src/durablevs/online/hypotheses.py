@@ -84,7 +84,7 @@ def _pixel_residuals(v: dict, base: dict, s: Samples):
     """Pixel residuals of the model ``base`` with the free values ``v`` substituted; ``dT`` (T, 4, 4) offsets
     the end-effector per sample, ``T_tool`` (4, 4) moves every feature rigidly."""
     a = {**base, **{kk: vv for kk, vv in v.items() if kk in base}}
-    T_ee = fk(s.q, a["T_world_base"], a["dh"])
+    T_ee = fk(s.q, a["T_world_base"], a["dh"], base.get("joint_types"))
     if "dT" in v:
         T_ee = T_ee @ v["dT"]
     p_ee = a["p_ee"] if "T_tool" not in v else transform_points(v["T_tool"], a["p_ee"])
@@ -133,7 +133,8 @@ class Hypothesis:
         to count the parameters the samples determine (see ``KinematicsChanged``); ignored by the others."""
         s = Samples.of(q, px)
         P0 = P if start is None else start
-        base = dict(zip(PARAM_NAMES, P.astuple()))
+        base: dict = dict(zip(PARAM_NAMES, P.astuple()))
+        base["joint_types"] = P.joint_types
         gl, p, prior = self.variables(P0, P, s, cfg, anchor)
         if p == 0:
             return Fit(P, 0)
@@ -151,7 +152,7 @@ class Hypothesis:
         for kk in PARAM_NAMES:
             if kk in v:
                 new[kk] = v[kk].detach()
-        return Fit(Params(*(new[kk] for kk in PARAM_NAMES)), p)
+        return Fit(Params(*(new[kk] for kk in PARAM_NAMES), joint_types=P.joint_types), p)
 
 
 @dataclass(frozen=True)
@@ -186,13 +187,13 @@ class CameraMoved(Hypothesis):
         if obs.sum() < 6:
             return []
         with torch.no_grad():
-            Xw = structure(fk(torch.as_tensor(q), P.T_world_base, P.dh), P.p_ee).numpy()
+            Xw = structure(fk(torch.as_tensor(q), P.T_world_base, P.dh, P.joint_types), P.p_ee).numpy()
         T = pnp(Xw[obs], px[:, k][obs], P.K[k].numpy())
         if T is None:
             return []
         Tc = P.T_cam_world.clone()
         Tc[k] = torch.as_tensor(T)
-        return [Params(P.T_world_base, P.dh, P.p_ee, P.K, Tc)]
+        return [Params(P.T_world_base, P.dh, P.p_ee, P.K, Tc, P.joint_types)]
 
     def variables(self, P0, P, s, cfg, anchor):
         k, c = self.k, s.px.shape[1]
@@ -272,7 +273,7 @@ class ToolChanged(Hypothesis):
     def result(self, v, P, s, base, cfg, p, effective_dof=False, anchor=None):
         with torch.no_grad():
             p_ee = transform_points(v["T_tool"], P.p_ee)
-        return Fit(Params(base["T_world_base"], base["dh"], p_ee, base["K"], base["T_cam_world"]), p)
+        return Fit(Params(base["T_world_base"], base["dh"], p_ee, base["K"], base["T_cam_world"], P.joint_types), p)
 
 
 @dataclass(frozen=True)
@@ -325,16 +326,16 @@ class KinematicsChanged(Hypothesis):
         return cfg.kin_prior[0] * L, cfg.kin_prior[1]
 
     @staticmethod
-    def free_mask(n: int) -> torch.Tensor:
-        """(n, 4) bool: the DH entries the learner frees, plus d_n (in the learned gauge it is the structure's,
-        but the structure is data now)."""
-        mask = dh_free_mask(n)
+    def free_mask(n: int, joint_types: str | None = None, dh=None) -> torch.Tensor:
+        """(n, 4) bool: the DH entries the learner frees (joint types and dh as ``core.gauge.dh_free_mask``),
+        plus d_n (in the learned gauge it is the structure's, but the structure is data now)."""
+        mask = dh_free_mask(n, joint_types, dh)
         mask[n - 1, 1] = True
         return mask
 
     def variables(self, P0, P, s, cfg, anchor):
         n = P.dh.shape[0]
-        mask = self.free_mask(n)
+        mask = self.free_mask(n, P.joint_types, P.dh)
         gl = {"T_world_base": Var(P0.T_world_base.clone(), "se3_right"), "dh": Var(P0.dh.clone(), free=mask)}
         p = 6 + int(mask.sum())
         A = anchor if anchor is not None else P
@@ -364,7 +365,7 @@ class KinematicsChanged(Hypothesis):
         learning", eq. 3.50). With few samples the prior pins most of the 25 directions, and counting them all
         in the penalty would favour any simpler hypothesis that fits worse (e.g. a rigid tool change)."""
         n = base["dh"].shape[0]
-        mask = self.free_mask(n)
+        mask = self.free_mask(n, base.get("joint_types"), base["dh"])
         idx = torch.nonzero(mask.reshape(-1)).reshape(-1)
         S = torch.zeros(n * 4, idx.numel(), dtype=torch.float64)
         S[idx, torch.arange(idx.numel())] = 1.0
@@ -372,7 +373,8 @@ class KinematicsChanged(Hypothesis):
 
         def f(d):
             dhd = dh + (S @ d[6:]).reshape(n, 4)
-            uvp, front, depth = predict(s.q, Tb @ se3_exp(d[:6]), dhd, base["p_ee"], base["K"], base["T_cam_world"])
+            uvp, front, depth = predict(s.q, Tb @ se3_exp(d[:6]), dhd, base["p_ee"], base["K"], base["T_cam_world"],
+                                        base.get("joint_types"))
             return pixel_residual(uvp, front, depth, s.uv, s.obs_f, base["K"]).reshape(-1)
 
         J = jacfwd(f)(torch.zeros(6 + idx.numel(), dtype=torch.float64))

@@ -482,7 +482,7 @@ class OnlineLearner:
             # Rz(q_n) Tz(d_n) p = Rz(q_n) (p + d_n e_z): a slide along the last axis belongs to the structure
             p_ee[:, 2] += dh[n - 1, 1]
             dh[n - 1, 1] = 0.0
-        return to_base_gauge(P.T_world_base.numpy(), dh, p_ee, P.K.numpy(), P.T_cam_world.numpy())
+        return to_base_gauge(P.T_world_base.numpy(), dh, p_ee, P.K.numpy(), P.T_cam_world.numpy(), P.joint_types)
 
     def _fit_best(self, hyp: Hypothesis, q, px):
         """Fit hyp once, from the start that explains the samples best: the current model, the warm start of the

@@ -26,7 +26,7 @@ from durablevs.vision.pnp import pnp
 def world_points(P: Params, q: np.ndarray) -> np.ndarray:
     """q (T, n) -> the model's feature positions in the world, (T, m, 3)."""
     with torch.no_grad():
-        return structure(fk(torch.as_tensor(q), P.T_world_base, P.dh), P.p_ee).numpy()
+        return structure(fk(torch.as_tensor(q), P.T_world_base, P.dh, P.joint_types), P.p_ee).numpy()
 
 
 @dataclass
@@ -74,7 +74,7 @@ def propose_camera(P: Params, entries: list, k: int, K_nominal: np.ndarray | Non
     if T_ck is None:
         return None
     P_ext = Params(P.T_world_base, P.dh, P.p_ee, torch.cat([P.K, torch.as_tensor(K_init)[None]]),
-                   torch.cat([P.T_cam_world, torch.as_tensor(T_ck)[None]]))
+                   torch.cat([P.T_cam_world, torch.as_tensor(T_ck)[None]]), P.joint_types)
     return Proposal(P_ext, entries, q, px, K_prior, "PnP" if K_nominal is not None else "DLT", int(obs.sum()))
 
 
@@ -85,7 +85,7 @@ def propose_features(P: Params, entries: list, m_new: int) -> Proposal | None:
     entries = [e for e in entries if e.px.shape[1] > m]
     q, px = SampleBuffer.stack(entries, c, m_new)
     with torch.no_grad():
-        T_world_ee = fk(torch.as_tensor(q), P.T_world_base, P.dh).numpy()
+        T_world_ee = fk(torch.as_tensor(q), P.T_world_base, P.dh, P.joint_types).numpy()
     Tc = P.T_cam_world.numpy()
     K = P.K.numpy()
     new = []
@@ -94,5 +94,6 @@ def propose_features(P: Params, entries: list, m_new: int) -> Proposal | None:
         if X is None:
             return None
         new.append(X)
-    P_ext = Params(P.T_world_base, P.dh, torch.cat([P.p_ee, torch.as_tensor(np.array(new))]), P.K, P.T_cam_world)
+    P_ext = Params(P.T_world_base, P.dh, torch.cat([P.p_ee, torch.as_tensor(np.array(new))]), P.K, P.T_cam_world,
+                   P.joint_types)
     return Proposal(P_ext, entries, q, px)
