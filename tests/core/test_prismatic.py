@@ -139,3 +139,31 @@ def test_analytic_learning_jacobians_with_prismatic_rows(types):
     Jk = kinematics_points_jacobians(q, P.T_world_base, dh, G, pts, types)
     want = jacfwd(lambda d: points_residual(torch_fk(q, P.T_world_base, d, types) @ G, T_obs, pts))(dh)
     assert torch.allclose(Jk["dh"], want, atol=1e-8)
+
+
+def test_poe_points_jacobians_with_slides_match_autodiff():
+    from durablevs.core.jacobians import poe_points_jacobians
+    from durablevs.learning.poe import poe_fk
+
+    rng = np.random.default_rng(3)
+    n, T = 5, 6
+    pm = np.array([False, True, False, True, True])
+    dq = torch.as_tensor(rng.uniform(-0.5, 0.5, (T, n)))
+    dq[0] = 0.0
+    w = torch.as_tensor(rng.normal(size=(n, 3)))
+    p = torch.as_tensor(rng.normal(size=(n, 3)))
+    M = se3_exp(torch.as_tensor(rng.normal(size=6)))
+    pts = torch.as_tensor(rng.normal(size=(4, 3)))
+    T_obs = se3_exp(torch.as_tensor(rng.normal(size=(T, 6))))
+    J = poe_points_jacobians(dq, w, p, M, pts, pm)
+
+    def r_of(w_, p_, M_):
+        return points_residual(poe_fk(dq, w_, p_, M_, pm), T_obs, pts)
+
+    assert torch.allclose(J["w"], jacfwd(lambda x: r_of(x, p, M))(w), atol=1e-9)
+    assert torch.allclose(J["p"], jacfwd(lambda x: r_of(w, x, M))(p), atol=1e-9)
+    assert torch.allclose(J["M"], jacfwd(lambda d: r_of(w, p, M @ se3_exp(d)))(torch.zeros(6)), atol=1e-9)
+    # a slide translates by w dq (known answer), whatever p says
+    one = poe_fk(torch.tensor([[0.0, 0.3, 0.0, 0.0, 0.0]], dtype=torch.float64), w, p,
+                 torch.eye(4, dtype=torch.float64), pm)
+    np.testing.assert_allclose(one[0, :3, 3].numpy(), 0.3 * w[1].numpy(), atol=1e-12)
