@@ -96,6 +96,8 @@ ROTATION_RATE_SPLIT = 0.5
 """A joint whose regressed rotation rate |w_i| (rad per unit q) is below this looks prismatic (revolute: 1)."""
 SLIDE_PREFERENCE = 1.25
 """Detected slides are kept when their fit's residual is at most this multiple of the all-revolute one."""
+COMPARE_ITER = 20
+"""Iterations of the quick all-revolute comparison fit (a full fit follows when it comes within 2x)."""
 
 
 def fit_poe(q: np.ndarray, T_obs: np.ndarray, pts: np.ndarray, n_starts: int = 4, max_iter: int = 60,
@@ -123,15 +125,18 @@ def fit_poe_typed(q: np.ndarray, T_obs: np.ndarray, pts: np.ndarray, joint_types
         return _fit(q, T_obs, pts, joint_types, n_starts, max_iter, outlier_factor)
     rates = regressed_rotation_rates(q, T_obs)
     guess = "".join("P" if r < ROTATION_RATE_SPLIT else "R" for r in rates)
-    fit_r = _fit(q, T_obs, pts, "R" * n, n_starts, max_iter, outlier_factor)
-    tried = {"R" * n: fit_r.rms}
-    best = fit_r
-    if "P" in guess:
-        fit_p = _fit(q, T_obs, pts, guess, n_starts, max_iter, outlier_factor)
-        tried[guess] = fit_p.rms
-        if fit_p.rms <= SLIDE_PREFERENCE * fit_r.rms:
-            best = fit_p
-    best.rms_by_types = tried
+    if "P" not in guess:
+        best = _fit(q, T_obs, pts, guess, n_starts, max_iter, outlier_factor)
+        best.rms_by_types = {guess: best.rms}
+        return best
+    fit_p = _fit(q, T_obs, pts, guess, n_starts, max_iter, outlier_factor)
+    # the all-revolute alternative gets one start and COMPARE_ITER iterations: a screw turning q_i radians
+    # per metre cannot mimic a slide, so its residual stays far above; a full fit only when it comes close
+    fit_r = _fit(q, T_obs, pts, "R" * n, 1, COMPARE_ITER, outlier_factor)
+    if fit_p.rms > SLIDE_PREFERENCE * fit_r.rms / 2:
+        fit_r = _fit(q, T_obs, pts, "R" * n, n_starts, max_iter, outlier_factor)
+    best = fit_p if fit_p.rms <= SLIDE_PREFERENCE * fit_r.rms else fit_r
+    best.rms_by_types = {guess: fit_p.rms, "R" * n: fit_r.rms}
     return best
 
 
