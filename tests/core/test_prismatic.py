@@ -167,3 +167,21 @@ def test_poe_points_jacobians_with_slides_match_autodiff():
     one = poe_fk(torch.tensor([[0.0, 0.3, 0.0, 0.0, 0.0]], dtype=torch.float64), w, p,
                  torch.eye(4, dtype=torch.float64), pm)
     np.testing.assert_allclose(one[0, :3, 3].numpy(), 0.3 * w[1].numpy(), atol=1e-12)
+
+
+@pytest.mark.parametrize("family,seed", [("scara", 0), ("gantry", 1), ("gantry", 2)])
+def test_model_and_kernel_render_zoo_prismatic_cells_like_the_independent_generator(family, seed):
+    """The zoo (plain numpy DH chain with prismatic rows + cv2.projectPoints, no durablevs model code) is the
+    reference: the torch model and the numpy kernel with the cell's true parameters give the same pixels."""
+    from durablevs.sim.zoo import make_zoo_cell
+
+    cell = make_zoo_cell(family, 2, seed)
+    model = DVSModel.from_arrays(cell.T_world_base, cell.arm.dh, cell.p_flange, cell.K_true, cell.T_cam_world,
+                                 joint_types=cell.joint_types)
+    q = cell.sample_joints(6, np.random.default_rng(seed))
+    want = cell.render(q)
+    seen = np.isfinite(want).all(-1)
+    assert seen.mean() > 0.3
+    np.testing.assert_allclose(model.predict_np(q)[seen], want[seen], atol=1e-8)
+    uv, front, _ = predict(ModelArrays.from_model(model), q)
+    np.testing.assert_allclose(uv[seen], want[seen], atol=1e-8)
