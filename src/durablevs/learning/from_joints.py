@@ -92,7 +92,7 @@ def learn_from_joints(ds: Dataset, method: str = "dvs", seed: int = 0, robust: s
         types = kin["joint_types"]
         P = to_base_gauge(vb["T_world_base"].numpy(), vb["dh"].numpy(), p_ee_n, va["K"].numpy(), T_cam, types)
     else:
-        types = ds.types
+        types, kin = ds.types, {}
         P = default_params(ds.n, ds, init)
         if "P" in types:
             P.joint_types = types
@@ -120,6 +120,8 @@ def learn_from_joints(ds: Dataset, method: str = "dvs", seed: int = 0, robust: s
                   "noise_sigma_px": sigma, "seconds": secs, "stages": stages, "joint_types": model.kinematics.types,
                   "joint_types_source": "dataset" if ds.joint_types is not None
                   else ("detected" if method != "onlyfull" else "default")}
+    if kin.get("poe_rms_by_types") and ds.joint_types is None:  # the detection's residual comparison
+        model.meta["joint_types_poe_rms"] = kin["poe_rms_by_types"]
     if structure is not None:
         model.meta["kinematic_structure"] = structure
     log.info(f"learned in {secs:.2f} s: train error mean {err['mean']:.3f} px, median {err['median']:.3f}, "
