@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import sys
 
 from durablevs.cli.common import check_out_dir
 from durablevs.core.errors import DVSError
@@ -48,6 +49,20 @@ def register(sub) -> None:
         help="relative sigmas of the prior on the nominal focal lengths / principal point (0 0: off)",
     )
     p.add_argument("--joints-out", help="write the joints used/inferred for the training samples")
+    p.add_argument(
+        "--noise-px",
+        type=float,
+        default=None,
+        metavar="PX",
+        help="per-coordinate pixel noise of the marker detector that the goodness-of-fit verdict judges the fit "
+        "against (default 1.0: ArUco corners are good to 0.1-1 px); the fit explains the data when its robust "
+        "residual scale is <= 2x this and <= 10%% of the observations are off by > 5x this",
+    )
+    p.add_argument(
+        "--allow-poor-fit",
+        action="store_true",
+        help="write the model even when it does not explain the data (the exit status is still 3)",
+    )
     p.add_argument(
         "--action-noise",
         type=float,
@@ -131,7 +146,10 @@ def cmd_learn(a) -> int:
     check_out_dir(a.out)
     if a.joints_out:
         check_out_dir(a.joints_out, "--joints-out")
+    if a.noise_px is not None and not a.noise_px > 0:
+        raise DVSError(f"--noise-px must be > 0 pixels, found {a.noise_px}")
     ds = load_dataset(a.train)
+    rc = 0
     method = a.method.lower()
     if method.startswith("nn"):
         from durablevs.baselines.nn import learn_nn
@@ -152,10 +170,21 @@ def cmd_learn(a) -> int:
             )
         elif a.action_noise is not None:
             kw["action_noise"] = a.action_noise  # checked by learn_from_actions
+        if a.noise_px is not None:
+            kw["noise_px"] = a.noise_px
         res = learn(ds, method=method, seed=a.seed, robust=a.robust, robust_scale=a.robust_scale, **kw)
-        save_model(res.model, a.out)
+        explains = res.fit is None or res.fit.explains
+        written = explains or a.allow_poor_fit
+        if written:
+            save_model(res.model, a.out)
+        if not explains:
+            rc = 3
+            assert res.fit is not None
+            print(f"the learned model does not explain the data: {res.fit.reason}; "
+                  + (f"model written to {a.out} anyway (--allow-poor-fit)" if written
+                     else "no model written (--allow-poor-fit writes it)"), file=sys.stderr)
         joints = getattr(res, "joints", None)
-        if a.joints_out:
+        if a.joints_out and written:
             save_npz(a.joints_out, joints=ds.joints if joints is None else joints)
         out = {
             "out": a.out,
@@ -167,16 +196,20 @@ def cmd_learn(a) -> int:
             "n": res.model.n,
             "m": res.model.m,
             "c": res.model.c,
+            "explains": explains,
+            "model_written": written,
+            "fit": None if res.fit is None else res.fit.to_dict(),
+            "start": res.model.meta.get("start"),
         }
     if a.json:
         emit_json(out)
-    else:
+    elif out.get("model_written", True):
         te = out.get("train_error", {})
         print(
             f"wrote {a.out}: final residual (train) mean {te.get('mean', float('nan')):.3f} px, "
             f"median {te.get('median', float('nan')):.3f} px, p95 {te.get('p95', float('nan')):.3f} px"
         )
-    return 0
+    return rc
 
 
 def _check_model_data(model, ds, path):

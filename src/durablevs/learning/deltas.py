@@ -335,7 +335,8 @@ def learn_from_actions(ds: Dataset, method: str = "dvs", seed: int = 0, robust: 
     if marker_prior and ds.m % 4:
         marker_prior = None
     res0 = learn_from_joints(sub, method=method, seed=seed, robust=robust, robust_scale=robust_scale,
-                             max_iter=max_iter, intrinsics_prior=intrinsics_prior, marker_prior=marker_prior)
+                             max_iter=max_iter, intrinsics_prior=intrinsics_prior, marker_prior=marker_prior,
+                             alternatives=False)
     stages = list(res0.stages)
     P = res0.model.params()
     sig = pixel_noise if pixel_noise is not None else pixel_sigma(res0.model, q[:k], ds.pixels[:k])

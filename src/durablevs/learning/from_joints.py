@@ -19,36 +19,44 @@ import torch
 
 from durablevs.core.errors import DVSError
 from durablevs.core.gauge import to_base_gauge
-from durablevs.core.metrics import error_stats, pixel_sigma
-from durablevs.core.model import GAUGE, DVSModel
+from durablevs.core.metrics import DETECTION_NOISE_PX, FitVerdict, error_stats, fit_verdict, pixel_sigma
+from durablevs.core.model import GAUGE, DVSModel, cameras, structure
 from durablevs.core.residuals import intrinsics_prior_weights
 from durablevs.io.dataset import Dataset
-from durablevs.learning.stages import default_params, stage_a, stage_b, stage_c
+from durablevs.learning.stages import default_params, robust_pixel_cost, stage_a, stage_b, stage_c
+from durablevs.learning.starts import stage_a_candidates, start_degeneracy, starting_intrinsics
 from durablevs.learning.structure import snap_kinematic_structure
 from durablevs.solvers import RobustKernel, lbfgs_minimize, levenberg_marquardt
 
 log = logging.getLogger(__name__)
 METHODS = ("dvs", "nofull", "onlyfull", "lbfgs")
+MAX_STARTS = 4  # stage-a starts taken through stages b and c at most, when the first does not explain the data
 
 
 @dataclass
 class LearnResult:
-    """``joints``: the joints used for the training samples (inferred ones when learning from actions)."""
+    """``joints``: the joints used for the training samples (inferred ones when learning from actions).
+    ``fit.explains`` False: the model does not explain the data (``fit.reason`` says why)."""
 
     model: DVSModel
     stages: list = field(default_factory=list)  # per stage: dict(name, cost, iterations, seconds)
     seconds: float = 0.0
     train_error: dict = field(default_factory=dict)
     joints: np.ndarray | None = None
+    fit: FitVerdict | None = None  # the goodness-of-fit verdict (``core.metrics.fit_verdict``), also meta["fit"]
 
 
 def learn_from_joints(ds: Dataset, method: str = "dvs", seed: int = 0, robust: str = "huber",
                       robust_scale: float = 3.0, max_iter: int = 100,
                       intrinsics_prior: tuple[float, float] | None = (0.03, 0.02),
                       marker_prior: float | None = 400.0, lbfgs_max_iter: int = 5000,
-                      snap_structure: bool | None = None) -> LearnResult:
+                      snap_structure: bool | None = None, noise_px: float = DETECTION_NOISE_PX,
+                      alternatives: bool = True) -> LearnResult:
     """Learn a DVSModel from a dataset with ``joints`` (T, n) and ``pixels`` (T, c, m, 2); see ``learn.learn``.
 
+    ``noise_px``: the detector's per-coordinate pixel noise the verdict judges the fit against.
+    ``alternatives``: try the other stage-a starts when the first looks degenerate or the fitted model does
+    not explain the data (methods dvs and nofull; at most ``MAX_STARTS`` are taken to the end).
     Progress lines go to this module's logger (INFO)."""
     if method not in METHODS:
         raise DVSError(f"unknown method {method!r}; expected one of {', '.join(METHODS)}")
@@ -62,7 +70,7 @@ def learn_from_joints(ds: Dataset, method: str = "dvs", seed: int = 0, robust: s
     q = ds.joints
     assert q is not None and ds.pixels is not None, "learning from joints needs joints and pixels"
 
-    def record(name, out, t):
+    def record(stages, name, out, t):
         stages.append({"stage": name, "cost": out.cost, "initial_cost": out.initial_cost, "iterations": out.iterations,
                        "seconds": time.perf_counter() - t, "stop": out.reason})
         log.info(f"stage {name}: cost {out.initial_cost:.4g} -> {out.cost:.4g} in {out.iterations} iterations "
@@ -70,48 +78,113 @@ def learn_from_joints(ds: Dataset, method: str = "dvs", seed: int = 0, robust: s
 
     if int(ds.observed.any(1).any(1).sum()) < 3:  # type: ignore[call-overload]  # numpy stubs: any(1) may be a scalar
         raise DVSError("fewer than 3 samples observe any feature; nothing to learn from")
-    t = time.perf_counter()
     if marker_prior and ds.m % 4:
         log.info(f"  {ds.m} features are not groups of 4 marker corners: no square-marker prior")
         marker_prior = None
-    out_a, init, _ = stage_a(ds, solver, rk, it_a, marker_prior=marker_prior)
-    if method != "onlyfull":
-        record("a (cameras + structure + poses)", out_a, t)
-        va = out_a.values
-        t = time.perf_counter()
-        out_b = stage_b(q, va["T_world_ee"].numpy(), va["p_ee"].numpy(), init.sample_ok, solver, it_b)
-        record("b (kinematics from poses)", out_b, t)
-        vb = out_b.values
-        G = vb["G"].numpy()
-        p_ee_n = va["p_ee"].numpy() @ G[:3, :3].T + G[:3, 3]
-        P = to_base_gauge(vb["T_world_base"].numpy(), vb["dh"].numpy(), p_ee_n, va["K"].numpy(),
-                          va["T_cam_world"].numpy())
-    else:
-        P = default_params(ds.n, ds, init)
-    if method != "nofull":
-        t = time.perf_counter()
-        kp = intrinsics_prior_weights(ds.intrinsics, ds.image_size, *intrinsics_prior) if intrinsics_prior else None
-        out_c, P = stage_c(q, ds, P, solver, rk, it_c, k_prior=kp, marker_prior=marker_prior)
-        record("c (full model)", out_c, t)
-    structure, held = None, 0
-    if snap_structure and method != "nofull":
-        def refit(P_s, dh_free):
-            t = time.perf_counter()
-            out, P2 = stage_c(q, ds, P_s, solver, rk, it_c, k_prior=kp, marker_prior=marker_prior, dh_free=dh_free)
-            record("c (snapped kinematic structure)", out, t)
-            return P2, None, out.cost
+    kp = intrinsics_prior_weights(ds.intrinsics, ds.image_size, *intrinsics_prior) if intrinsics_prior else None
 
-        sig = pixel_sigma(DVSModel.from_params(P, gauge=GAUGE, image_size=ds.image_size), q, ds.pixels)
-        P, _, structure = snap_kinematic_structure(P, out_c.cost, sig, refit, stages)
-        held = structure.get("held", 0)
+    def run_a(name, make):
+        """Stage a from one start: (name, out_a, init, stage-a verdict, degeneracy flags, seconds), or None."""
+        t = time.perf_counter()
+        try:
+            init = make()
+        except DVSError as e:
+            log.info(f"  start {name}: {e}")
+            return None
+        out_a, init, obs_a = stage_a(ds, solver, rk, it_a, marker_prior=marker_prior, init=init)
+        va = out_a.values
+        with torch.no_grad():
+            uv_a, _, _ = cameras(structure(va["T_world_ee"], va["p_ee"]), va["K"], va["T_cam_world"])
+        px_a = np.where((obs_a.numpy() > 0)[..., None], ds.pixels, np.nan)
+        verdict_a = fit_verdict(uv_a.numpy(), px_a, noise_px)
+        flags = start_degeneracy(init)
+        log.info(f"  start {name}: stage-a residual scale {verdict_a.sigma_px:.3g} px"
+                 + (f"; suspect: {', '.join(flags)}" if flags else ""))
+        return {"name": name, "out_a": out_a, "init": init, "verdict_a": verdict_a, "flags": flags,
+                "seconds": time.perf_counter() - t}
+
+    def finish(a):
+        """Stages b and c (and the structure snap) from a stage-a result: (P, stages, structure, held, cost)."""
+        stages_k: list = []
+        out_a, init = a["out_a"], a["init"]
+        if method != "onlyfull":
+            record(stages_k, "a (cameras + structure + poses)", out_a, time.perf_counter() - a["seconds"])
+            stages_k[-1]["start"] = a["name"]
+            va = out_a.values
+            t = time.perf_counter()
+            out_b = stage_b(q, va["T_world_ee"].numpy(), va["p_ee"].numpy(), init.sample_ok, solver, it_b)
+            record(stages_k, "b (kinematics from poses)", out_b, t)
+            vb = out_b.values
+            G = vb["G"].numpy()
+            p_ee_n = va["p_ee"].numpy() @ G[:3, :3].T + G[:3, 3]
+            P = to_base_gauge(vb["T_world_base"].numpy(), vb["dh"].numpy(), p_ee_n, va["K"].numpy(),
+                              va["T_cam_world"].numpy())
+        else:
+            P = default_params(ds.n, ds, init)
+        out_c = None
+        if method != "nofull":
+            t = time.perf_counter()
+            out_c, P = stage_c(q, ds, P, solver, rk, it_c, k_prior=kp, marker_prior=marker_prior)
+            record(stages_k, "c (full model)", out_c, t)
+        structure_k, held_k = None, 0
+        if snap_structure and out_c is not None:
+            def refit(P_s, dh_free):
+                t = time.perf_counter()
+                out, P2 = stage_c(q, ds, P_s, solver, rk, it_c, k_prior=kp, marker_prior=marker_prior,
+                                  dh_free=dh_free)
+                record(stages_k, "c (snapped kinematic structure)", out, t)
+                return P2, None, out.cost
+
+            sig = pixel_sigma(DVSModel.from_params(P, gauge=GAUGE, image_size=ds.image_size), q, ds.pixels)
+            P, _, structure_k = snap_kinematic_structure(P, out_c.cost, sig, refit, stages_k)
+            held_k = structure_k.get("held", 0)
+        model_k = DVSModel.from_params(P, gauge=GAUGE, image_size=ds.image_size)
+        pred = model_k.predict_np(q)
+        return {"P": P, "stages": stages_k, "structure": structure_k, "held": held_k,
+                "verdict": fit_verdict(pred, ds.pixels, noise_px), "cost": robust_pixel_cost(pred, ds.pixels, rk)}
+
+    # The common case runs one start; the alternatives run only when it looks degenerate (or fits stage a
+    # badly), and again when the fitted model does not explain the data (see ``learning.starts``).
+    candidates = stage_a_candidates(ds.pixels, starting_intrinsics(ds))
+    alternatives = alternatives and method in ("dvs", "nofull")
+    queue = [a for a in [run_a(*candidates[0])] if a is not None]
+    pending = candidates[1:] if alternatives else []
+    if not queue or queue[0]["flags"] or not queue[0]["verdict_a"].explains:
+        queue += [a for a in (run_a(*cand) for cand in pending) if a is not None]
+        pending = []
+        queue.sort(key=lambda a: (not a["verdict_a"].explains, a["verdict_a"].sigma_px))
+    if not queue:
+        raise DVSError("no stage-a start could be built from the pixels (see the log lines 'start ...')")
+    tried: list = []
+    best = None
+    while queue and len(tried) < MAX_STARTS:
+        a = queue.pop(0)
+        f = finish(a)
+        tried.append({"start": a["name"], "suspect": a["flags"], "stage_a_sigma_px": a["verdict_a"].sigma_px,
+                      "sigma_px": f["verdict"].sigma_px, "explains": f["verdict"].explains, "cost": f["cost"]})
+        log.info(f"  start {a['name']}: {f['verdict'].reason}")
+        if best is None or (not f["verdict"].explains, f["cost"]) < (not best["verdict"].explains, best["cost"]):
+            best = {**f, "name": a["name"]}
+        if best["verdict"].explains:
+            break
+        if pending:  # the first start did not explain the data: bring in the others
+            queue += [a for a in (run_a(*cand) for cand in pending) if a is not None]
+            pending = []
+            queue.sort(key=lambda a: (not a["verdict_a"].explains, a["verdict_a"].sigma_px))
+    assert best is not None
+    P, kin_structure, held, fit = best["P"], best["structure"], best["held"], best["verdict"]
+    stages.extend(best["stages"])
+    start_info = {"used": best["name"], "candidates_tried": len(tried), "tried": tried}
     model = DVSModel.from_params(P, gauge=GAUGE, image_size=ds.image_size)
     err = error_stats(model.predict_np(q), ds.pixels)
     sigma = pixel_sigma(model, q, ds.pixels, extra_dof=-held)
     secs = time.perf_counter() - t0
     model.meta = {"method": method, "seed": seed, "train_samples": int(ds.T), "train_error": err,
-                  "noise_sigma_px": sigma, "seconds": secs, "stages": stages}
-    if structure is not None:
-        model.meta["kinematic_structure"] = structure
+                  "noise_sigma_px": sigma, "seconds": secs, "stages": stages, "start": start_info,
+                  "fit": fit.to_dict()}
+    if kin_structure is not None:
+        model.meta["kinematic_structure"] = kin_structure
     log.info(f"learned in {secs:.2f} s: train error mean {err['mean']:.3f} px, median {err['median']:.3f}, "
-             f"p95 {err['p95']:.3f}; noise sigma {sigma:.3f} px")
-    return LearnResult(model, stages, secs, err)
+             f"p95 {err['p95']:.3f}; noise sigma {sigma:.3f} px; start {best['name']} of {len(tried)} tried")
+    log.info(f"fit: {fit.reason}")
+    return LearnResult(model, stages, secs, err, fit=fit)

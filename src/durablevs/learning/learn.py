@@ -12,6 +12,7 @@ Import direction inside ``learning``: ``learn`` -> ``deltas`` -> ``from_joints``
 from __future__ import annotations
 
 from durablevs.core.errors import DVSError
+from durablevs.core.metrics import DETECTION_NOISE_PX, fit_verdict
 from durablevs.io.dataset import Dataset
 from durablevs.learning.deltas import learn_from_actions
 from durablevs.learning.from_joints import METHODS, LearnResult, learn_from_joints
@@ -22,7 +23,8 @@ __all__ = ["METHODS", "LearnResult", "learn"]
 def learn(ds: Dataset, method: str = "dvs", seed: int = 0,
           robust: str = "huber", robust_scale: float = 3.0, max_iter: int = 100,
           intrinsics_prior: tuple[float, float] = (0.03, 0.02), marker_prior: float | None = 400.0,
-          lbfgs_max_iter: int = 5000, snap_structure: bool | None = None, **from_actions) -> LearnResult:
+          lbfgs_max_iter: int = 5000, snap_structure: bool | None = None,
+          noise_px: float = DETECTION_NOISE_PX, **from_actions) -> LearnResult:
     """Learn a DVSModel from a dataset with ``joints`` (T, n) and ``pixels`` (T, c, m, 2).
 
     ``snap_structure``: after stage c, hold the DH twists at multiples of 90 deg and small link lengths at 0
@@ -30,6 +32,9 @@ def learn(ds: Dataset, method: str = "dvs", seed: int = 0,
     ``model.meta["kinematic_structure"]``). Default: off with joints, on when learning from actions.
     A dataset with ``actions`` (T-1, n) and no joints goes to ``learning.deltas.learn_from_actions``;
     ``from_actions`` are its own options (``action_noise``, ``pixel_noise``, ``prefix``).
+
+    ``noise_px``: the per-coordinate pixel noise of the marker detector. The result's ``fit`` (also
+    ``model.meta["fit"]``) says whether the model explains the data against it (``core.metrics.fit_verdict``).
     """
     if method not in METHODS:
         raise DVSError(f"unknown method {method!r}; expected one of {', '.join(METHODS)}")
@@ -38,11 +43,15 @@ def learn(ds: Dataset, method: str = "dvs", seed: int = 0,
             raise DVSError("learning needs 'joints' (T, n) or 'actions' (T-1, n)")
         if snap_structure is not None:
             from_actions["snap_structure"] = snap_structure
-        return learn_from_actions(ds, method=method, seed=seed, robust=robust, robust_scale=robust_scale,
-                                  **from_actions)
+        res = learn_from_actions(ds, method=method, seed=seed, robust=robust, robust_scale=robust_scale,
+                                 **from_actions)
+        assert res.joints is not None
+        res.fit = fit_verdict(res.model.predict_np(res.joints), ds.pixels, noise_px)
+        res.model.meta["fit"] = res.fit.to_dict()
+        return res
     if from_actions:
         raise DVSError(f"options {', '.join(sorted(from_actions))} apply only when learning from 'actions' "
                        "(the dataset has 'joints')")
     return learn_from_joints(ds, method=method, seed=seed, robust=robust, robust_scale=robust_scale,
                              max_iter=max_iter, intrinsics_prior=intrinsics_prior, marker_prior=marker_prior,
-                             lbfgs_max_iter=lbfgs_max_iter, snap_structure=snap_structure)
+                             lbfgs_max_iter=lbfgs_max_iter, snap_structure=snap_structure, noise_px=noise_px)

@@ -27,6 +27,7 @@ from durablevs.core.residuals import observation_tensors, pixel_residual, points
 from durablevs.io.dataset import Dataset
 from durablevs.learning.poe import axes_to_dh, fit_poe
 from durablevs.learning.starts import initialise_stage_a, starting_intrinsics
+from durablevs.learning.triangulation_start import StageAInit
 from durablevs.solvers import Var
 
 log = logging.getLogger(__name__)
@@ -42,10 +43,13 @@ D_PRIOR = {"b": 0.03, "c": 0.5}
 JACOBIANS = "analytic"
 
 
-def stage_a(ds: Dataset, solver, robust, max_iter=100, marker_prior: float | None = None):
-    """Cameras + structure + per-sample poses from pixels only. World = reference camera, scale = baseline."""
-    K0 = starting_intrinsics(ds)
-    init = initialise_stage_a(ds.pixels, K0)
+def stage_a(ds: Dataset, solver, robust, max_iter=100, marker_prior: float | None = None,
+            init: StageAInit | None = None):
+    """Cameras + structure + per-sample poses from pixels only. World = reference camera, scale = baseline.
+
+    ``init``: the start (default ``initialise_stage_a``; alternatives: ``starts.stage_a_candidates``)."""
+    if init is None:
+        init = initialise_stage_a(ds.pixels, starting_intrinsics(ds))
     for line in init.log:
         log.info(f"  init: {line}")
     uv, obs = observation_tensors(ds.pixels)
@@ -189,3 +193,13 @@ def default_params(n: int, ds: Dataset, init) -> Params:
     ok = init.sample_ok
     T_world_base[:3, 3] = init.T_world_ee[ok, :3, 3].mean(0)
     return to_base_gauge(T_world_base, np.zeros((n, 4)), init.p_ee, init.K, init.T_cam_world)
+
+
+def robust_pixel_cost(pred: np.ndarray, pixels: np.ndarray, robust) -> float:
+    """Robust cost (sum of ``robust.rho`` of the 2-D errors) of predicted pixels ``pred`` against ``pixels``,
+    both (T, c, m, 2) with NaN: observed and predicted behind a camera costs as a 100-pixel error. It ranks
+    the fits of different starts on the same data (the stage costs carry priors and masks of their own)."""
+    obs = np.isfinite(pixels).all(-1)
+    e = np.linalg.norm(pred - pixels, axis=-1)[obs]
+    e = np.where(np.isfinite(e), e, 100.0)
+    return float(robust.rho(torch.as_tensor(e)).sum())

@@ -19,7 +19,7 @@ camera (the one of the best-connected camera pair) and the scale is |baseline of
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
@@ -43,11 +43,56 @@ class StageAInit:
     feature_ok: np.ndarray  # (m,) bool: feature position recovered
     ref_camera: int
     log: list
+    diagnostics: dict = field(default_factory=dict)  # e.g. the pair, its inlier share, the baseline/depth ratio
+
+
+def camera_pairs(pixels: np.ndarray) -> list[tuple[int, int]]:
+    """pixels (T, c, m, 2) with NaN -> the camera pairs (a < b) sharing >= MIN_PAIR observations at the same
+    samples, most shared first (the first is the pair :func:`initialise_by_triangulation` picks by default)."""
+    obs = np.isfinite(pixels).all(-1)
+    c = obs.shape[1]
+    shared = [(int((obs[:, i] & obs[:, j]).sum()), i, j) for i in range(c) for j in range(i + 1, c)]
+    return [(i, j) for n, i, j in sorted(shared, key=lambda x: -x[0]) if n >= MIN_PAIR]
+
+
+def pose_from_homography(xa: np.ndarray, xb: np.ndarray, thr: float):
+    """Relative pose (R, t) of camera b from camera a for near-planar points: xa, xb (N, 2) normalised
+    coordinates. Where the points are (nearly) coplanar the essential matrix is ill-conditioned, while the
+    homography is not; ``decomposeHomographyMat`` gives up to four (R, t, plane normal) solutions, the
+    visibility test (points in front of both cameras) leaves one or two, and the one whose triangulated
+    points reproject best is kept. Returns None when no solution passes."""
+    H, mask = cv2.findHomography(xa, xb, cv2.RANSAC, thr)
+    if H is None:
+        return None
+    _, Rs, ts, normals = cv2.decomposeHomographyMat(H, np.eye(3))
+    inl = mask.ravel().astype(bool)
+    pa = xa[inl].reshape(-1, 1, 2).astype(np.float32)  # the visibility filter takes float32 points
+    pb = xb[inl].reshape(-1, 1, 2).astype(np.float32)
+    keep = cv2.filterHomographyDecompByVisibleRefpoints(Rs, normals, pa, pb)
+    best = None
+    for i in (np.asarray(keep).ravel() if keep is not None else range(len(Rs))):
+        R, t = Rs[int(i)], ts[int(i)][:, 0]
+        if np.linalg.norm(t) < 1e-12:
+            continue
+        Tb = np_T(R, t / np.linalg.norm(t))
+        X = triangulate_pair(np.eye(4), Tb, xa[inl], xb[inl])
+        front = in_front(np.eye(4), X) & in_front(Tb, X)
+        proj = X @ R.T + t / np.linalg.norm(t)
+        err = np.linalg.norm(proj[:, :2] / proj[:, 2:3] - xb[inl], axis=-1)
+        score = (int(front.sum()), -float(np.median(err)))
+        if best is None or score > best[0]:
+            best = (score, R, t[:, None], int(inl.sum()))
+    return None if best is None else best[1:]
 
 
 def initialise_by_triangulation(pixels: np.ndarray, K_nominal: np.ndarray,
-                                usable: np.ndarray | None = None) -> StageAInit:
-    """pixels (T, c, m, 2) with NaN, K_nominal (c, 4) -> StageAInit. Needs c >= 2 cameras with overlap."""
+                                usable: np.ndarray | None = None, pair: tuple[int, int] | None = None,
+                                relative_pose: str = "essential") -> StageAInit:
+    """pixels (T, c, m, 2) with NaN, K_nominal (c, 4) -> StageAInit. Needs c >= 2 cameras with overlap.
+
+    ``pair``: the camera pair to start from (default: the one sharing the most observations);
+    ``relative_pose``: "essential" (five-point, any scene) or "homography" (near-planar scenes,
+    :func:`pose_from_homography`)."""
     Tn, c, m, _ = pixels.shape
     obs = np.isfinite(pixels).all(-1)
     if usable is not None:
@@ -58,7 +103,7 @@ def initialise_by_triangulation(pixels: np.ndarray, K_nominal: np.ndarray,
     for i in range(c):
         for j in range(i + 1, c):
             shared[i, j] = shared[j, i] = (obs[:, i] & obs[:, j]).sum()
-    a, b = np.unravel_index(np.argmax(shared), shared.shape)
+    a, b = np.unravel_index(np.argmax(shared), shared.shape) if pair is None else pair
     a, b = int(min(a, b)), int(max(a, b))
     if c < 2 or shared[a, b] < MIN_PAIR:
         raise DVSError(f"triangulation needs two cameras sharing >= {MIN_PAIR} observations; the best pair shares "
@@ -67,16 +112,24 @@ def initialise_by_triangulation(pixels: np.ndarray, K_nominal: np.ndarray,
     xa = normalise(pixels[:, a][both], K_nominal[a])
     xb = normalise(pixels[:, b][both], K_nominal[b])
     thr = 1.5 / float(np.mean(K_nominal[[a, b], :2]))
-    E, mask = cv2.findEssentialMat(xa, xb, np.eye(3), method=cv2.RANSAC, prob=0.9999, threshold=thr)
-    if E is None:
-        raise DVSError("the essential matrix could not be estimated from the camera pair; "
-                       "are the nominal intrinsics right?")
-    E = E[:3]
-    _, R, t, _ = cv2.recoverPose(E, xa, xb, np.eye(3), mask=mask)
+    if relative_pose == "homography":
+        hp = pose_from_homography(xa, xb, thr)
+        if hp is None:
+            raise DVSError(f"no relative pose of cameras {a}-{b} from the homography")
+        R, t, n_inl = hp
+    else:
+        E, mask = cv2.findEssentialMat(xa, xb, np.eye(3), method=cv2.RANSAC, prob=0.9999, threshold=thr)
+        if E is None:
+            raise DVSError("the essential matrix could not be estimated from the camera pair; "
+                           "are the nominal intrinsics right?")
+        E = E[:3]
+        _, R, t, _ = cv2.recoverPose(E, xa, xb, np.eye(3), mask=mask)
+        n_inl = int(mask.sum())
     T_cam = np.full((c, 4, 4), np.nan)
     T_cam[a] = np.eye(4)
     T_cam[b] = np_T(R, t[:, 0] / np.linalg.norm(t))
-    log.append(f"cameras {a}-{b}: essential matrix from {both.sum()} correspondences, {int(mask.sum())} inliers")
+    log.append(f"cameras {a}-{b}: {relative_pose} from {both.sum()} correspondences, {n_inl} inliers")
+    diagnostics = {"pair": [a, b], "relative_pose": relative_pose, "inlier_share": n_inl / max(1, int(both.sum()))}
     cam_ok = np.zeros(c, bool)
     cam_ok[[a, b]] = True
     # 2. triangulate everything seen by >= 2 registered cameras
@@ -205,4 +258,6 @@ def initialise_by_triangulation(pixels: np.ndarray, K_nominal: np.ndarray,
     T_cam[~cam_ok] = np.eye(4)
     log.append(f"structure: {feature_ok.sum()}/{m} features, poses: {sample_ok.sum()}/{Tn} samples, "
                f"cameras: {cam_ok.sum()}/{c}")
-    return StageAInit(T_cam, K_nominal.copy(), F, poses, sample_ok, cam_ok, feature_ok, a, log)
+    depth = np.nanmedian(np.linalg.norm(Xw[np.isfinite(Xw).all(-1)], axis=-1)) if np.isfinite(Xw).any() else np.nan
+    diagnostics["baseline_over_depth"] = float(1.0 / depth) if np.isfinite(depth) and depth > 0 else float("nan")
+    return StageAInit(T_cam, K_nominal.copy(), F, poses, sample_ok, cam_ok, feature_ok, a, log, diagnostics)
