@@ -24,13 +24,13 @@ from durablevs.core.model import GAUGE, DVSModel, cameras, structure
 from durablevs.core.residuals import intrinsics_prior_weights
 from durablevs.io.dataset import Dataset
 from durablevs.learning.stages import default_params, robust_pixel_cost, stage_a, stage_b, stage_c
-from durablevs.learning.starts import stage_a_candidates, start_degeneracy, starting_intrinsics
+from durablevs.learning.starts import START_FLAGS, stage_a_candidates, start_degeneracy, starting_intrinsics
 from durablevs.learning.structure import snap_kinematic_structure
 from durablevs.solvers import RobustKernel, lbfgs_minimize, levenberg_marquardt
 
 log = logging.getLogger(__name__)
 METHODS = ("dvs", "nofull", "onlyfull", "lbfgs")
-MAX_STARTS = 4  # stage-a starts taken through stages b and c at most, when the first does not explain the data
+MAX_STARTS = 3  # stage-a starts taken through stages b and c at most, when the first does not explain the data
 
 
 @dataclass
@@ -99,7 +99,7 @@ def learn_from_joints(ds: Dataset, method: str = "dvs", seed: int = 0, robust: s
         verdict_a = fit_verdict(uv_a.numpy(), px_a, noise_px)
         flags = start_degeneracy(init)
         log.info(f"  start {name}: stage-a residual scale {verdict_a.sigma_px:.3g} px"
-                 + (f"; suspect: {', '.join(flags)}" if flags else ""))
+                 + (f"; suspect: {', '.join(flags.values())}" if flags else ""))
         return {"name": name, "out_a": out_a, "init": init, "verdict_a": verdict_a, "flags": flags,
                 "seconds": time.perf_counter() - t}
 
@@ -149,7 +149,7 @@ def learn_from_joints(ds: Dataset, method: str = "dvs", seed: int = 0, robust: s
     alternatives = alternatives and method in ("dvs", "nofull")
     queue = [a for a in [run_a(*candidates[0])] if a is not None]
     pending = candidates[1:] if alternatives else []
-    if not queue or queue[0]["flags"] or not queue[0]["verdict_a"].explains:
+    if not queue or set(queue[0]["flags"]) & set(START_FLAGS) or not queue[0]["verdict_a"].explains:
         queue += [a for a in (run_a(*cand) for cand in pending) if a is not None]
         pending = []
         queue.sort(key=lambda a: (not a["verdict_a"].explains, a["verdict_a"].sigma_px))
@@ -160,7 +160,7 @@ def learn_from_joints(ds: Dataset, method: str = "dvs", seed: int = 0, robust: s
     while queue and len(tried) < MAX_STARTS:
         a = queue.pop(0)
         f = finish(a)
-        tried.append({"start": a["name"], "suspect": a["flags"], "stage_a_sigma_px": a["verdict_a"].sigma_px,
+        tried.append({"start": a["name"], "suspect": list(a["flags"].values()), "stage_a_sigma_px": a["verdict_a"].sigma_px,
                       "sigma_px": f["verdict"].sigma_px, "explains": f["verdict"].explains, "cost": f["cost"]})
         log.info(f"  start {a['name']}: {f['verdict'].reason}")
         if best is None or (not f["verdict"].explains, f["cost"]) < (not best["verdict"].explains, best["cost"]):

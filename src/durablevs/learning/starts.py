@@ -32,6 +32,7 @@ PLANAR_RATIO = 0.02  # s3 / s1: below, nearly on a plane
 MOTION_PLANAR_RATIO = 0.05  # s3 / s1 of the flange positions: the robot moves in a plane
 MIN_BASELINE_OVER_DEPTH = 0.1
 MIN_INLIER_SHARE = 0.8  # of the pair's correspondences; with detection noise a sound pose keeps > 95 %
+START_FLAGS = ("single_marker", "collinear", "planar", "inliers", "baseline")
 
 
 def starting_intrinsics(ds: Dataset) -> np.ndarray:
@@ -65,28 +66,31 @@ def _sv_ratios(X: np.ndarray) -> np.ndarray:
     return sv / sv[0] if sv[0] > 0 else np.zeros(3)
 
 
-def start_degeneracy(init: StageAInit) -> list[str]:
-    """What makes a stage-a start suspect (empty list: nothing): one short phrase per finding."""
-    flags = []
+def start_degeneracy(init: StageAInit) -> dict[str, str]:
+    """What makes a stage-a start suspect (empty: nothing): {finding: short phrase}. Findings: "single_marker",
+    "collinear", "planar", "planar_motion", "inliers", "baseline". "planar_motion" is a property of the data
+    (an arm whose axes are all parallel always has it), not of the start; it is reported, and
+    :data:`START_FLAGS` are the findings that make learning try the alternatives before the first start."""
+    flags = {}
     ok = init.sample_ok
     if int(init.feature_ok.sum()) <= 4:
-        flags.append(f"{int(init.feature_ok.sum())} features (a single marker)")
+        flags["single_marker"] = f"{int(init.feature_ok.sum())} features (a single marker)"
     if ok.sum() >= 3:
         P = (np.einsum("tij,mj->tmi", init.T_world_ee[ok, :3, :3], init.p_ee[init.feature_ok])
              + init.T_world_ee[ok, None, :3, 3]).reshape(-1, 3)
         r = _sv_ratios(P)
         if r[1] < COLLINEAR_RATIO:
-            flags.append(f"near-collinear point set (s2/s1 {r[1]:.3f})")
+            flags["collinear"] = f"near-collinear point set (s2/s1 {r[1]:.3f})"
         elif r[2] < PLANAR_RATIO:
-            flags.append(f"near-planar point set (s3/s1 {r[2]:.3f})")
+            flags["planar"] = f"near-planar point set (s3/s1 {r[2]:.3f})"
         rm = _sv_ratios(init.T_world_ee[ok, :3, 3])
         if rm[2] < MOTION_PLANAR_RATIO:
-            flags.append(f"planar flange motion (s3/s1 {rm[2]:.3f})")
+            flags["planar_motion"] = f"planar flange motion (s3/s1 {rm[2]:.3f})"
     d = init.diagnostics
     if d.get("inlier_share", 1.0) < MIN_INLIER_SHARE:
-        flags.append(f"{100 * d['inlier_share']:.0f}% inliers of the camera pair's relative pose")
+        flags["inliers"] = f"{100 * d['inlier_share']:.0f}% inliers of the camera pair's relative pose"
     if d.get("baseline_over_depth", 1.0) < MIN_BASELINE_OVER_DEPTH:
-        flags.append(f"small baseline ({d['baseline_over_depth']:.3f} of the depth)")
+        flags["baseline"] = f"small baseline ({d['baseline_over_depth']:.3f} of the depth)"
     return flags
 
 
