@@ -69,6 +69,7 @@ def learn_from_joints(ds: Dataset, method: str = "dvs", seed: int = 0, robust: s
     stages = []
     q = ds.joints
     assert q is not None and ds.pixels is not None, "learning from joints needs joints and pixels"
+    pixels: np.ndarray = ds.pixels  # (T, c, m, 2), narrowed for the closures below
 
     def record(stages, name, out, t):
         stages.append({"stage": name, "cost": out.cost, "initial_cost": out.initial_cost, "iterations": out.iterations,
@@ -95,7 +96,7 @@ def learn_from_joints(ds: Dataset, method: str = "dvs", seed: int = 0, robust: s
         va = out_a.values
         with torch.no_grad():
             uv_a, _, _ = cameras(structure(va["T_world_ee"], va["p_ee"]), va["K"], va["T_cam_world"])
-        px_a = np.where((obs_a.numpy() > 0)[..., None], ds.pixels, np.nan)
+        px_a = np.where((obs_a.numpy() > 0)[..., None], pixels, np.nan)
         verdict_a = fit_verdict(uv_a.numpy(), px_a, noise_px)
         flags = start_degeneracy(init)
         log.info(f"  start {name}: stage-a residual scale {verdict_a.sigma_px:.3g} px"
@@ -135,13 +136,20 @@ def learn_from_joints(ds: Dataset, method: str = "dvs", seed: int = 0, robust: s
                 record(stages_k, "c (snapped kinematic structure)", out, t)
                 return P2, None, out.cost
 
-            sig = pixel_sigma(DVSModel.from_params(P, gauge=GAUGE, image_size=ds.image_size), q, ds.pixels)
+            sig = pixel_sigma(DVSModel.from_params(P, gauge=GAUGE, image_size=ds.image_size), q, pixels)
             P, _, structure_k = snap_kinematic_structure(P, out_c.cost, sig, refit, stages_k)
             held_k = structure_k.get("held", 0)
         model_k = DVSModel.from_params(P, gauge=GAUGE, image_size=ds.image_size)
         pred = model_k.predict_np(q)
         return {"P": P, "stages": stages_k, "structure": structure_k, "held": held_k,
-                "verdict": fit_verdict(pred, ds.pixels, noise_px), "cost": robust_pixel_cost(pred, ds.pixels, rk)}
+                "verdict": fit_verdict(pred, pixels, noise_px), "cost": robust_pixel_cost(pred, pixels, rk)}
+
+    def rank(queue):
+        """Best stage-a fit first: one that explains the pixels it used, used >= 90 % of what the widest start
+        used (a start that leaves a camera out fits the rest easily), then the lowest residual scale."""
+        most = max(a["verdict_a"].observations for a in queue) if queue else 0
+        queue.sort(key=lambda a: (not a["verdict_a"].explains, a["verdict_a"].observations < 0.9 * most,
+                                  a["verdict_a"].sigma_px))
 
     # The common case runs one start; the alternatives run only when it looks degenerate (or fits stage a
     # badly), and again when the fitted model does not explain the data (see ``learning.starts``).
@@ -152,7 +160,7 @@ def learn_from_joints(ds: Dataset, method: str = "dvs", seed: int = 0, robust: s
     if not queue or set(queue[0]["flags"]) & set(START_FLAGS) or not queue[0]["verdict_a"].explains:
         queue += [a for a in (run_a(*cand) for cand in pending) if a is not None]
         pending = []
-        queue.sort(key=lambda a: (not a["verdict_a"].explains, a["verdict_a"].sigma_px))
+        rank(queue)
     if not queue:
         raise DVSError("no stage-a start could be built from the pixels (see the log lines 'start ...')")
     tried: list = []
@@ -160,8 +168,9 @@ def learn_from_joints(ds: Dataset, method: str = "dvs", seed: int = 0, robust: s
     while queue and len(tried) < MAX_STARTS:
         a = queue.pop(0)
         f = finish(a)
-        tried.append({"start": a["name"], "suspect": list(a["flags"].values()), "stage_a_sigma_px": a["verdict_a"].sigma_px,
-                      "sigma_px": f["verdict"].sigma_px, "explains": f["verdict"].explains, "cost": f["cost"]})
+        tried.append({"start": a["name"], "suspect": list(a["flags"].values()),
+                      "stage_a_sigma_px": a["verdict_a"].sigma_px, "sigma_px": f["verdict"].sigma_px,
+                      "explains": f["verdict"].explains, "cost": f["cost"]})
         log.info(f"  start {a['name']}: {f['verdict'].reason}")
         if best is None or (not f["verdict"].explains, f["cost"]) < (not best["verdict"].explains, best["cost"]):
             best = {**f, "name": a["name"]}
@@ -170,7 +179,7 @@ def learn_from_joints(ds: Dataset, method: str = "dvs", seed: int = 0, robust: s
         if pending:  # the first start did not explain the data: bring in the others
             queue += [a for a in (run_a(*cand) for cand in pending) if a is not None]
             pending = []
-            queue.sort(key=lambda a: (not a["verdict_a"].explains, a["verdict_a"].sigma_px))
+            rank(queue)
     assert best is not None
     P, kin_structure, held, fit = best["P"], best["structure"], best["held"], best["verdict"]
     stages.extend(best["stages"])

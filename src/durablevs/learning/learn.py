@@ -45,7 +45,7 @@ def learn(ds: Dataset, method: str = "dvs", seed: int = 0,
             from_actions["snap_structure"] = snap_structure
         res = learn_from_actions(ds, method=method, seed=seed, robust=robust, robust_scale=robust_scale,
                                  **from_actions)
-        assert res.joints is not None
+        assert res.joints is not None and ds.pixels is not None
         res.fit = fit_verdict(res.model.predict_np(res.joints), ds.pixels, noise_px)
         res.model.meta["fit"] = res.fit.to_dict()
         return res
