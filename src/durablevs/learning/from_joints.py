@@ -30,7 +30,9 @@ from durablevs.solvers import RobustKernel, lbfgs_minimize, levenberg_marquardt
 
 log = logging.getLogger(__name__)
 METHODS = ("dvs", "nofull", "onlyfull", "lbfgs")
-MAX_STARTS = 3  # stage-a starts taken through stages b and c at most, when the first does not explain the data
+# Stage-a starts taken through stages b and c at most when the first looks degenerate; when it looked sound
+# (and fitted the pixels) but the model does not explain the data, one more is tried.
+MAX_STARTS = 3
 
 
 @dataclass
@@ -157,7 +159,10 @@ def learn_from_joints(ds: Dataset, method: str = "dvs", seed: int = 0, robust: s
     alternatives = alternatives and method in ("dvs", "nofull")
     queue = [a for a in [run_a(*candidates[0])] if a is not None]
     pending = candidates[1:] if alternatives else []
-    if not queue or set(queue[0]["flags"]) & set(START_FLAGS) or not queue[0]["verdict_a"].explains:
+    suspect = not queue or bool(set(queue[0]["flags"]) & set(START_FLAGS)) or not queue[0]["verdict_a"].explains
+    # a sound first start that fits stage a but not the joints: one more start, then the verdict stands
+    max_starts = MAX_STARTS if suspect else 2
+    if suspect:
         queue += [a for a in (run_a(*cand) for cand in pending) if a is not None]
         pending = []
         rank(queue)
@@ -165,7 +170,7 @@ def learn_from_joints(ds: Dataset, method: str = "dvs", seed: int = 0, robust: s
         raise DVSError("no stage-a start could be built from the pixels (see the log lines 'start ...')")
     tried: list = []
     best = None
-    while queue and len(tried) < MAX_STARTS:
+    while queue and len(tried) < max_starts:
         a = queue.pop(0)
         f = finish(a)
         tried.append({"start": a["name"], "suspect": list(a["flags"].values()),
