@@ -1,11 +1,12 @@
 """Stage-a starts: degeneracy found, alternatives tried, the one that explains the data kept."""
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from durablevs.core.metrics import error_stats
 from durablevs.learning.learn import learn
 from durablevs.learning.starts import stage_a_candidates, start_degeneracy, starting_intrinsics
-from durablevs.learning.triangulation_start import initialise_by_triangulation
+from durablevs.learning.triangulation_start import initialise_by_triangulation, pose_from_homography
 from durablevs.sim.zoo import make_zoo_cell
 
 
@@ -47,3 +48,19 @@ def test_start_degeneracy_finds_a_collinear_structure():
     init.p_ee = init.p_ee * np.array([1.0, 1e-3, 1e-3])  # squash the structure onto a line ...
     init.T_world_ee[:] = init.T_world_ee[0]  # ... that does not move
     assert "collinear" in start_degeneracy(init)
+
+
+def test_homography_pose_of_a_planar_scene():
+    """Points on a plane (where the essential matrix is ill-conditioned): the homography decomposition, the
+    visibility filter and the reprojection choice give camera b's true rotation and baseline direction."""
+    rng = np.random.default_rng(0)
+    X = np.c_[rng.uniform(-0.5, 0.5, (60, 2)), np.full(60, 3.0)]  # the plane z = 3 in camera a
+    X[:, 2] += 0.3 * X[:, 0]  # tilted
+    R = Rotation.from_rotvec([0.05, -0.25, 0.03]).as_matrix()
+    t = np.array([0.6, 0.05, 0.1])
+    Xb = X @ R.T + t
+    xa, xb = X[:, :2] / X[:, 2:], Xb[:, :2] / Xb[:, 2:]
+    R_est, t_est, inliers = pose_from_homography(xa, xb, 1e-3)
+    assert inliers == 60
+    assert np.degrees(Rotation.from_matrix(R_est @ R.T).magnitude()) < 0.1
+    assert np.degrees(np.arccos(t_est[:, 0] @ t / np.linalg.norm(t) / np.linalg.norm(t_est))) < 0.5

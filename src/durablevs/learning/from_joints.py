@@ -157,8 +157,12 @@ def learn_from_joints(ds: Dataset, method: str = "dvs", seed: int = 0, robust: s
     # badly), and again when the fitted model does not explain the data (see ``learning.starts``).
     candidates = stage_a_candidates(ds.pixels, starting_intrinsics(ds))
     alternatives = alternatives and method in ("dvs", "nofull")
-    queue = [a for a in [run_a(*candidates[0])] if a is not None]
-    pending = candidates[1:] if alternatives else []
+    queue: list = []
+    pending = list(candidates)
+    while not queue and pending:  # the first start that can be built (any method: as the old fallback did)
+        first = run_a(*pending.pop(0))
+        queue += [first] if first is not None else []
+    pending = pending if alternatives else []
     suspect = not queue or bool(set(queue[0]["flags"]) & set(START_FLAGS)) or not queue[0]["verdict_a"].explains
     # a sound first start that fits stage a but not the joints: one more start, then the verdict stands
     max_starts = MAX_STARTS if suspect else 2
