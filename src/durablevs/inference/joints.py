@@ -33,6 +33,7 @@ from durablevs.core.kernels import (
     joint_twists,
     rms_per_target,
 )
+from durablevs.core.support import JointSupport, model_support
 from durablevs.inference.pose import full_targets, solve_poses
 from durablevs.inference.reference import REFERENCE_METHODS, torch_joints_solve
 from durablevs.inference.results import JointsResult, default_tolerance_px, explain
@@ -91,6 +92,18 @@ def wrap_near(q: np.ndarray, ref: np.ndarray, lo=None, hi=None) -> np.ndarray:
 
 def _add(x, d):
     return x + d
+
+
+NO_SUPPORT_NOTE = ("the model records no training-joint support (learned before it was recorded): "
+                   "'extrapolated' is not checked")
+
+
+def support_check(sup: JointSupport | None, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, str]:
+    """q (T, n) -> extrapolated (T,) bool, squared Mahalanobis distance (T,) under the support, note."""
+    if sup is None:
+        return np.zeros(q.shape[0], dtype=bool), np.full(q.shape[0], np.nan), NO_SUPPORT_NOTE
+    d2 = sup.distance2(q)
+    return sup.extrapolated(q, d2), d2, ""
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -163,7 +176,9 @@ def infer_joints_from_pose(model, T_world_ee, q0=None, limits=None, *, n_starts:
     if tol is None:
         tol = POINTS_TOL_REL * (A.feature_radius if A.feature_radius > 0 else 1.0)
     ok, reason = explain(res, tol, "units")
-    return JointsResult(q, None, res, np.asarray(it), ok, float(tol), reason, time.perf_counter() - t_start)
+    ext, d2, note = support_check(model_support(A), q)
+    return JointsResult(q, None, res, np.asarray(it), ok, float(tol), reason, time.perf_counter() - t_start,
+                        ext, d2, note)
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -235,8 +250,14 @@ def infer_joints(model, uv, q0=None, limits=None, *, n_starts: int = 16, cameras
     the paper's method; no limits other than a clip at the end). tol_px: RMS pixel residual up to which a target
     counts as explained (default 3 x the model's pixel-noise sigma, else 1 px).
 
+    Inside the data: when the model records its training joints' support (``model.meta["joint_support"]``,
+    ``durablevs.core.support``) and no guess or ``prefer`` is given, half the starts are drawn from the training
+    joints' distribution (and one is its mean), and among the candidates that explain the target (RMS residual
+    <= the tolerance) the one nearest the training joints (Mahalanobis) wins: a learned model is validated only
+    where it was trained. Every path reports whether its answer lies outside the support (``extrapolated``).
+
     Returns a JointsResult: q (T, n), rms_px (T,) (NaN where a target has no observed feature), iterations (T,)
-    (-1 for multi-start), explained (T,), reason, seconds.
+    (-1 for multi-start), explained (T,), reason, seconds, extrapolated (T,), support_distance (T,), note.
     """
     t_start = time.perf_counter()
     A = ModelArrays.from_model(model)
@@ -247,6 +268,7 @@ def infer_joints(model, uv, q0=None, limits=None, *, n_starts: int = 16, cameras
     w = fin.all(-1).astype(float)
     nobs = w.reshape(Tn, -1).sum(-1)
     g = check_guess(A, q0, Tn)
+    sup = model_support(A)
     if method not in METHODS:
         raise DVSError(f"unknown inference method {method!r}; expected one of {', '.join(METHODS)}")
     if method != "numpy":
@@ -271,25 +293,41 @@ def infer_joints(model, uv, q0=None, limits=None, *, n_starts: int = 16, cameras
                     q[t], res[t] = cand_q[b], cand_r[b]
     else:
         pref = None if prefer is None else check_guess(A, prefer, Tn)
-        q, res = multistart(A, tgt, w, lo, hi, n_starts, max_iter, seed, robust, prefer=pref)
+        q, res = multistart(A, tgt, w, lo, hi, n_starts, max_iter, seed, robust, prefer=pref, support=sup,
+                            tol=default_tolerance_px(A, tol_px))
         it = np.full(Tn, -1)
     res = np.where(nobs > 0, res, np.nan)
     tol = default_tolerance_px(A, tol_px)
     ok, reason = explain(res, tol)
-    return JointsResult(q, res, None, np.asarray(it), ok, tol, reason, time.perf_counter() - t_start)
+    ext, d2, note = support_check(sup, q)
+    return JointsResult(q, res, None, np.asarray(it), ok, tol, reason, time.perf_counter() - t_start, ext, d2, note)
 
 
-def multistart(A: ModelArrays, tgt, w, lo, hi, n_starts, max_iter, seed, robust, keep_all=False, prefer=None):
+def multistart(A: ModelArrays, tgt, w, lo, hi, n_starts, max_iter, seed, robust, keep_all=False, prefer=None,
+               support: JointSupport | None = None, tol: float | None = None):
     """Multi-start search for T targets: pose -> IK from S random starts -> image refinement; best residual.
 
     tgt (T, c, m, 2), w (T, c, m), prefer (T, n) or None -> q (T, n), RMS px (T,); with ``keep_all`` every
-    candidate: q (T, S, n), RMS px (T, S) (inf where not finite)."""
+    candidate: q (T, S, n), RMS px (T, S) (inf where not finite). With a ``support`` (and no ``prefer``):
+    S // 2 of the starts are training-like draws and one more is the training mean; the answer is, among the
+    candidates with residual <= ``tol`` px, the one of smallest Mahalanobis distance (the best residual when
+    none is within ``tol``)."""
     Tn = tgt.shape[0]
     S = int(n_starts)
     if S < 1:
         raise DVSError(f"n_starts must be >= 1, found {n_starts}")
     rng = np.random.default_rng(seed)
+    use_support = support is not None and prefer is None and not keep_all
     starts = random_starts(A, Tn * S, lo, hi, rng)
+    if use_support:
+        assert support is not None  # use_support checked it
+        k = S // 2
+        tl = support.draw(Tn * k, rng).reshape(Tn, k, A.n)
+        starts = np.concatenate([starts.reshape(Tn, S, A.n)[:, :S - k], tl,
+                                 np.broadcast_to(support.mean, (Tn, 1, A.n))], 1).reshape(-1, A.n)
+        if lo is not None:
+            starts = np.clip(starts, lo, hi)
+        S += 1
     T_pose, pres, _ = solve_poses(A, tgt)
     have = np.isfinite(pres)
     if have.any():
@@ -306,11 +344,16 @@ def multistart(A: ModelArrays, tgt, w, lo, hi, n_starts, max_iter, seed, robust,
     q, res, _ = solve_joints_image(A, tb, wb, starts, lo, hi, max(max_iter, 50), 0.0, robust)
     res = np.where(np.isfinite(res), res, np.inf).reshape(Tn, S)
     q = q.reshape(Tn, S, A.n)
-    ref = np.zeros(A.n) if prefer is None else prefer[:, None, :]
+    ref = (np.zeros(A.n) if support is None else support.mean) if prefer is None else prefer[:, None, :]
     q = wrap_near(q, ref, lo, hi)
     if keep_all:
         return q, res
     best = np.argmin(res, 1)
+    if use_support:  # among the explanations, the one nearest the training joints
+        assert support is not None  # use_support checked it
+        good = res <= (np.inf if tol is None else tol)
+        d2 = np.where(good, support.distance2(q), np.inf)
+        best = np.where(good.any(1), np.argmin(d2, 1), best)
     if prefer is not None:  # among equally good explanations, the one nearest the preferred joints
         tie = res <= np.maximum(1.5 * res[np.arange(Tn), best], res[np.arange(Tn), best] + TIE_PX)[:, None]
         d = np.linalg.norm(q - prefer[:, None, :], axis=-1)

@@ -68,7 +68,10 @@ class JointsResult:
     (RMS pixel distance over the observed features, image queries) or ``rms_points`` (T,) (RMS 3-D feature
     distance in model units, joints from pose), the other None; iterations (T,) (-1: multi-start, not counted);
     explained (T,) bool = residual finite and <= tolerance (in the residual's units); reason: '' or why some are
-    not explained; seconds: wall time of the call."""
+    not explained; seconds: wall time of the call. ``extrapolated`` (T,) bool: the joints lie outside the
+    training joints' support (``durablevs.core.support``), where the model was never checked against data;
+    ``support_distance`` (T,): their squared Mahalanobis distance from the training joints (NaN, and
+    extrapolated all False, when the model records no support; ``note`` then says so)."""
 
     q: np.ndarray
     rms_px: np.ndarray | None
@@ -78,6 +81,9 @@ class JointsResult:
     tolerance: float
     reason: str = ""
     seconds: float = 0.0
+    extrapolated: np.ndarray | None = None
+    support_distance: np.ndarray | None = None
+    note: str = ""
 
     @property
     def residual(self) -> np.ndarray:

@@ -1,7 +1,9 @@
 """Model files (.json): ``{"format": "durablevs-model", "version": 1, ...}``, written atomically.
 
 Holds n, m, c, the gauge, every parameter as plain lists (rotations as rotation vectors), the optional
-image sizes and free-form ``meta`` (learning method, residuals, the learned pixel-noise level).
+image sizes, free-form ``meta`` (learning method, residuals, the learned pixel-noise level) and the optional
+``"joint_support"`` (the training joints' mean, covariance, min, max, count: ``core.support``; in memory it is
+``model.meta["joint_support"]``; absent in older files).
 Other model kinds (the neural baselines) use the same envelope with ``"kind"`` set; the module that
 defines a kind registers it with :func:`register_model_kind` (``durablevs.baselines`` registers ``"nn"``
 when imported), so this module knows no model class but DVSModel. A file of a kind not registered yet makes
@@ -20,6 +22,8 @@ import numpy as np
 
 from durablevs.core.errors import DVSError
 from durablevs.core.model import Cameras, DVSModel, FeatureStructure, Kinematics
+from durablevs.core.support import META_KEY as SUPPORT_KEY
+from durablevs.core.support import JointSupport
 from durablevs.io.atomic import write_json_atomic
 
 FORMAT = "durablevs-model"
@@ -63,7 +67,8 @@ def model_to_dict(model: DVSModel) -> dict:
             "cam_trans": lst(c.trans),
         },
         "image_size": None if model.image_size is None else np.asarray(model.image_size).tolist(),
-        "meta": model.meta,
+        "meta": {k: v for k, v in model.meta.items() if k != SUPPORT_KEY},
+        **({SUPPORT_KEY: model.meta[SUPPORT_KEY]} if SUPPORT_KEY in model.meta else {}),
     }
 
 
@@ -123,7 +128,11 @@ def model_from_dict(obj: dict, path: str = "<model>"):
         image_size = np.asarray(image_size, dtype=np.float64)
         if image_size.shape != (c, 2):
             raise DVSError(f"{path}: image_size must have shape ({c}, 2), found {image_size.shape}")
-    return DVSModel(kin, feat, cams, gauge=str(obj.get("gauge", "")), image_size=image_size, meta=obj.get("meta") or {})
+    meta = dict(obj.get("meta") or {})
+    if obj.get(SUPPORT_KEY) is not None:  # optional (files written before it was recorded have none)
+        JointSupport.from_dict(obj[SUPPORT_KEY], n, f"{path}: joint_support")  # validates; kept as plain lists
+        meta[SUPPORT_KEY] = obj[SUPPORT_KEY]
+    return DVSModel(kin, feat, cams, gauge=str(obj.get("gauge", "")), image_size=image_size, meta=meta)
 
 
 def load_model(path: str):

@@ -12,6 +12,8 @@ Import direction inside ``learning``: ``learn`` -> ``deltas`` -> ``from_joints``
 from __future__ import annotations
 
 from durablevs.core.errors import DVSError
+from durablevs.core.model import DVSModel
+from durablevs.core.support import META_KEY, JointSupport
 from durablevs.io.dataset import Dataset
 from durablevs.learning.deltas import learn_from_actions
 from durablevs.learning.from_joints import METHODS, LearnResult, learn_from_joints
@@ -30,6 +32,7 @@ def learn(ds: Dataset, method: str = "dvs", seed: int = 0,
     ``model.meta["kinematic_structure"]``). Default: off with joints, on when learning from actions.
     A dataset with ``actions`` (T-1, n) and no joints goes to ``learning.deltas.learn_from_actions``;
     ``from_actions`` are its own options (``action_noise``, ``pixel_noise``, ``prefix``).
+    Every method records the training joints' support in ``model.meta["joint_support"]`` (``with_support``).
     """
     if method not in METHODS:
         raise DVSError(f"unknown method {method!r}; expected one of {', '.join(METHODS)}")
@@ -38,11 +41,22 @@ def learn(ds: Dataset, method: str = "dvs", seed: int = 0,
             raise DVSError("learning needs 'joints' (T, n) or 'actions' (T-1, n)")
         if snap_structure is not None:
             from_actions["snap_structure"] = snap_structure
-        return learn_from_actions(ds, method=method, seed=seed, robust=robust, robust_scale=robust_scale,
-                                  **from_actions)
+        return with_support(learn_from_actions(ds, method=method, seed=seed, robust=robust,
+                                               robust_scale=robust_scale, **from_actions))
     if from_actions:
         raise DVSError(f"options {', '.join(sorted(from_actions))} apply only when learning from 'actions' "
                        "(the dataset has 'joints')")
-    return learn_from_joints(ds, method=method, seed=seed, robust=robust, robust_scale=robust_scale,
-                             max_iter=max_iter, intrinsics_prior=intrinsics_prior, marker_prior=marker_prior,
-                             lbfgs_max_iter=lbfgs_max_iter, snap_structure=snap_structure)
+    res = learn_from_joints(ds, method=method, seed=seed, robust=robust, robust_scale=robust_scale,
+                            max_iter=max_iter, intrinsics_prior=intrinsics_prior, marker_prior=marker_prior,
+                            lbfgs_max_iter=lbfgs_max_iter, snap_structure=snap_structure)
+    return with_support(res, ds.joints)
+
+
+def with_support(res: LearnResult, joints=None) -> LearnResult:
+    """Record the training joints' distribution (``core.support.JointSupport``) of ``joints`` (T, n) (default
+    ``res.joints``, the inferred ones when learning from actions) in ``res.model.meta["joint_support"]``;
+    structured models only (the neural baselines have no inverse to guide)."""
+    q = res.joints if joints is None else joints
+    if isinstance(res.model, DVSModel) and q is not None and len(q) >= 2:
+        res.model.meta[META_KEY] = JointSupport.from_joints(q).to_dict()
+    return res
