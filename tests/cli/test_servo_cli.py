@@ -86,3 +86,27 @@ def test_paired_comparison_against_the_baseline():
     lo, hi = pc["median_difference_ci95_px"]
     assert abs(lo + 0.1) < 1e-12 and abs(hi + 0.1) < 1e-12
     assert paired_comparison({"dvs": methods["dvs"]}) == {}
+
+
+def test_dvs_infer_reports_extrapolated_per_target(tmp_path, cell, servo_targets, capsys):
+    from durablevs.core.support import JointSupport
+
+    q_t, uv = servo_targets
+    model = cell.true_model()
+    mf = tmp_path / "model.json"
+    save_model(model, str(mf))
+    tf = tmp_path / "targets.npz"
+    save_npz(str(tf), pixels=uv)
+    out = tmp_path / "joints.npz"
+    assert main(["infer", str(mf), str(tf), "--out", str(out), "--json"]) == 0  # no support: a note, all False
+    info = json.loads(capsys.readouterr().out)
+    assert info["extrapolated"] == [False] * 3 and "no training-joint support" in info["note"]
+    # a support centred far from the targets (joint 0 shifted by 2 rad): every answer is outside it
+    q_train = q_t[[0, 1, 2, 0, 1, 2]] + np.random.default_rng(0).normal(0, 0.05, (6, q_t.shape[1]))
+    q_train[:, 0] += 2.0
+    model.meta["joint_support"] = JointSupport.from_joints(q_train).to_dict()
+    save_model(model, str(mf))
+    assert main(["infer", str(mf), str(tf), "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "3 extrapolated" in text
+    assert np.load(out)["extrapolated"].all()

@@ -4,8 +4,10 @@
     dvs servo-eval --env E --targets K [--seed S] [--json] [--out DIR]
 
 TARGETS holds ``pixels`` (T, c, m, 2) (NaN = don't care), optionally ``joints`` (T, n) starting guesses and
-``limits`` (n, 2) joint limits; JOINTS gets ``joints`` (T, n) and ``residual`` (T,) (RMS pixel distance of the
-model's pixels at those joints from the targets over the given features).
+``limits`` (n, 2) joint limits; JOINTS gets ``joints`` (T, n), ``residual`` (T,) (RMS pixel distance of the
+model's pixels at those joints from the targets over the given features) and ``extrapolated`` (T,) (the joints
+lie outside the training joints' support recorded in the model; all False, with a note, for models without one).
+Without guesses the answer is, among the solutions that explain a target, the one nearest the training joints.
 
 servo-eval environments: ``synth-ur5``, ``synth-xarm6``, ``synth-iiwa7`` (synthetic cell, model learned from
 50 samples with 0.4 px noise, observations noise-free at test time unless --test-noise) and the PyBullet cells
@@ -140,7 +142,11 @@ def cmd_infer(a) -> int:
         sol = infer_joints(model, ds.pixels, ds.joints, limits=limits, n_starts=a.n_starts, seed=a.seed)
         q, res = sol.q, sol.rms_px
     secs = time.perf_counter() - t0
-    save_npz(a.out, joints=q, residual=res)
+    from durablevs.core.support import model_support
+    from durablevs.inference.joints import support_check
+
+    extrapolated, support_d2, note = support_check(model_support(model), q)
+    save_npz(a.out, joints=q, residual=res, extrapolated=extrapolated)
     fin = res[np.isfinite(res)]
     summary = {
         "out": a.out,
@@ -154,6 +160,10 @@ def cmd_infer(a) -> int:
             "max": float(fin.max()) if fin.size else float("nan"),
         },
         "no_features": int((~np.isfinite(res)).sum()),
+        "extrapolated": [bool(x) for x in extrapolated],  # per target: outside the training joints' support
+        "support_distance": [None if not np.isfinite(x) else float(x) for x in support_d2],  # squared Mahalanobis
+        "extrapolated_count": int(extrapolated.sum()),
+        "note": note,
     }
     if a.json:
         emit_json(summary)
@@ -161,7 +171,8 @@ def cmd_infer(a) -> int:
         r = summary["residual_px"]
         print(
             f"wrote {a.out}: {q.shape[0]} targets{' (tracked with the actions)' if track else ''}, residual median "
-            f"{r['median']:.3f} px, p95 {r['p95']:.3f} px ({secs * 1e3:.1f} ms)"
+            f"{r['median']:.3f} px, p95 {r['p95']:.3f} px ({secs * 1e3:.1f} ms); "
+            + (f"note: {note}" if note else f"{int(extrapolated.sum())} extrapolated (outside the training joints)")
         )
     return 0
 

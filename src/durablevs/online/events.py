@@ -14,6 +14,10 @@ class ChangeEvent:
     model is kept). module: camera | features | kinematics | None. ``detected_at``: the first alarm of this
     episode. ``residual_*_px``: RMS pixel residual over the ``samples_used`` samples, old and new model.
     ``scores``: penalised cost J of every hypothesis at the decision (lower is better).
+    ``pixel_std_px``: for a structural update (camera-added, features-added), the predicted pixel standard
+    deviation of the new module's predictions (RMS over the configurations seen; ``online.confidence``);
+    ``confident`` is False while it is above about the noise (the module is not determined by its samples yet),
+    and turns True (``confident_at``: the sample) once later samples determine it.
     """
 
     t: int
@@ -27,6 +31,8 @@ class ChangeEvent:
     residual_after_px: float = float("nan")
     confident: bool = True
     scores: dict = field(default_factory=dict)
+    pixel_std_px: float = float("nan")
+    confident_at: int = -1
 
     def to_dict(self) -> dict:
         return asdict(self)

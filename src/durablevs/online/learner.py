@@ -82,6 +82,7 @@ import logging
 import math
 from collections import deque
 from dataclasses import dataclass
+from functools import partial
 
 import numpy as np
 from scipy import stats
@@ -90,7 +91,10 @@ from durablevs.core.errors import DVSError
 from durablevs.core.gauge import to_base_gauge
 from durablevs.core.kernels import ModelArrays
 from durablevs.core.model import GAUGE, DVSModel, Params
+from durablevs.core.support import META_KEY as SUPPORT_KEY
+from durablevs.core.support import model_support
 from durablevs.io.dataset import Dataset
+from durablevs.online.confidence import CONFIDENT_STD, module_pixel_std, prediction_joints, recheck
 from durablevs.online.detector import (
     ResidualTest,
     SampleBuffer,
@@ -129,6 +133,8 @@ class ActiveModule:
     until: int
     P_fit: Params | None = None
     anchor: Params | None = None
+    event: ChangeEvent | None = None  # a structural update not yet confident: re-checked after each refinement
+    K_weights: np.ndarray | None = None  # a new camera's intrinsics prior weights (4,)
 
 
 class OnlineLearner:
@@ -174,6 +180,7 @@ class OnlineLearner:
         self.P = model.params()
         self.gauge = model.gauge
         self.meta = dict(model.meta)
+        self.support = model_support(model)  # the training joints' support, pooled with the samples seen
         self.image_size = None if model.image_size is None else np.asarray(model.image_size, float).copy()
         self.alpha = float(alpha)
         self.sigma = self._sigma(model, sigma_px)
@@ -225,6 +232,9 @@ class OnlineLearner:
         if self._model_cache is None or self._model_cache[0] != self.version:
             meta = dict(self.meta)
             meta["online_events"] = [e.to_dict() for e in self.events]
+            if self.support is not None:
+                seen = [e.q for e in self.buffer.entries if e.t >= 0]
+                meta[SUPPORT_KEY] = (self.support.merged(np.array(seen)) if seen else self.support).to_dict()
             model = DVSModel.from_params(self.P, gauge=self.gauge, image_size=self.image_size, meta=meta)
             self._model_cache = (self.version, model)
         return self._model_cache[1]
@@ -467,6 +477,10 @@ class OnlineLearner:
                     a.P_fit = None
                     self.P = self._regauge(a.hyp.fit(self.fit_settings, self.P, q, px, max_iter=10).P)
                 self.version += 1
+                if a.event is not None:  # a structural update not confident yet: determined now?
+                    a.hyp, done = recheck(a.event, a.hyp, t, partial(self._module_std, self.P, q, px), a.K_weights,
+                                          self.sigma, self.m)
+                    a.event = None if done else a.event
             if t < a.until:
                 keep.append(a)
         self.active = keep
@@ -525,6 +539,14 @@ class OnlineLearner:
         hyp = CameraMoved(k, True, added=True, K_prior=prop.K_prior)
         z_init = self._z(prop.P, q, px)
         P_ref = hyp.fit(self.fit_settings, prop.P, q, px, max_iter=50).P
+        K_w = None if prop.K_prior is None else np.asarray(prop.K_prior[1], float)
+        std = self._module_std(P_ref, q, px, camera=k, K_weights=K_w)
+        if std > CONFIDENT_STD * self.sigma and prop.K_prior is not None:
+            # the views do not determine the intrinsics: hold them at the prior (nominal) until they do
+            hyp = CameraMoved(k, False, added=True, K_prior=prop.K_prior)
+            P_ref = hyp.fit(self.fit_settings, prop.P, q, px, max_iter=50).P
+            std = self._module_std(P_ref, q, px, camera=k, K_weights=K_w)
+        confident = std <= CONFIDENT_STD * self.sigma
         z = self._z(P_ref, q, px)[:, k]
         if not np.isfinite(z).any() or self._rms(z) > 3 * self.sigma:
             return None  # PnP found no consistent pose yet: wait for more samples
@@ -537,12 +559,14 @@ class OnlineLearner:
         if K0 is not None:
             self.nominal_K[k] = K0
         ev = ChangeEvent(t, "camera-added", "camera", [k], [], t, len(prop.entries), self._rms(z_init[:, k]),
-                         self._rms(z), True, {})
+                         self._rms(z), confident, {}, pixel_std_px=std, confident_at=t if confident else -1)
         self.events.append(ev)
+        held = "" if hyp.with_K else ", intrinsics held at nominal"
         log.info(f"t={t}: camera {k} added ({prop.method} against {prop.points} model points), "
-                 f"residual {ev.residual_after_px:.2f} px")
+                 f"residual {ev.residual_after_px:.2f} px, predicted pixel std {std:.2g} px"
+                 f"{'' if confident else f' (not determined yet{held})'}")
         t0 = min(e.t for e in prop.entries)
-        self.active = self.active + [ActiveModule(hyp, t0, t + self.refine_samples)]
+        self.active.append(ActiveModule(hyp, t0, t + self.refine_samples, None, None, None if confident else ev, K_w))
         return ev
 
     def _add_features(self, t: int, m_new: int) -> ChangeEvent | None:
@@ -557,12 +581,20 @@ class OnlineLearner:
         if not np.isfinite(z).any() or self._rms(z) > 3 * self.sigma:
             return None
         z_init = self._z(prop.P, q, px)[:, :, self.m:]
+        std = self._module_std(P_ref, q, px, features=idx)
+        confident = std <= CONFIDENT_STD * self.sigma
         self.P = self._regauge(P_ref)
         self.version += 1
         ev = ChangeEvent(t, "features-added", "features", [], list(idx), t, len(prop.entries), self._rms(z_init),
-                         self._rms(z), True, {})
+                         self._rms(z), confident, {}, pixel_std_px=std, confident_at=t if confident else -1)
         self.events.append(ev)
-        log.info(f"t={t}: features {idx[0]}..{idx[-1]} added by triangulation, residual {ev.residual_after_px:.2f} px")
+        log.info(f"t={t}: features {idx[0]}..{idx[-1]} added by triangulation, residual {ev.residual_after_px:.2f} px, "
+                 f"predicted pixel std {std:.2g} px{'' if confident else ' (not determined yet)'}")
         t0 = min(e.t for e in prop.entries)
-        self.active = self.active + [ActiveModule(hyp, t0, t + self.refine_samples)]
+        self.active = self.active + [ActiveModule(hyp, t0, t + self.refine_samples, event=None if confident else ev)]
         return ev
+
+    def _module_std(self, P: Params, q, px, camera: int | None = None, K_weights=None, features=None) -> float:
+        """``online.confidence.module_pixel_std`` at the buffer's joints and training-like draws."""
+        return module_pixel_std(P, q, px, prediction_joints(self.buffer.entries, self.support), self.sigma,
+                                camera=camera, with_K=True, K_weights=K_weights, features=features)

@@ -1,0 +1,117 @@
+"""Is a re-learned module determined by its samples? The predicted pixel uncertainty of its predictions.
+
+Index letters: T samples (fit), Q configurations (prediction), n joints, m features, c cameras, p the module's
+parameters (a camera: 4 intrinsics + 6 pose, or 6 with the intrinsics held; features: 3 each).
+
+The module's Gauss-Newton covariance (``durablevs.core.covariance``) from the pixel residuals of the samples
+it was fitted on, everything else held as data (the same conditioning as the fit; the gauge is fixed because
+the rest of the model is), with the intrinsics prior of a new camera as information; then the pixel standard
+deviation of the module's predictions at the configurations the model is used at (the buffer's joints and
+training-like draws from the model's joint support, or perturbations of the buffered joints). A module is *confident* when that std (RMS over the
+predictions) is at most ``CONFIDENT_STD`` x the pixel noise sigma: one view of a new camera with free
+intrinsics leaves focal length and distance traded against each other, and its std at other configurations is
+many times the noise.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable, Iterable
+
+import numpy as np
+import torch
+
+from durablevs.core.covariance import normal_matrix, parameter_covariance, prediction_std
+from durablevs.core.jacobians import stage_a_jacobians
+from durablevs.core.model import Params, fk
+from durablevs.core.support import JointSupport
+from durablevs.online.events import ChangeEvent
+from durablevs.online.hypotheses import CameraMoved, Hypothesis
+
+log = logging.getLogger("durablevs.online.learner")
+
+CONFIDENT_STD = 1.0  # a module is determined when its predictions' pixel std is at most this x sigma
+PERTURB_RAD = 0.3  # without a joint support: predictions checked this far (per joint) from the buffered joints
+
+
+def module_columns(P: Params, q: np.ndarray, obs: np.ndarray, camera: int | None, with_K: bool,
+                   features) -> tuple[np.ndarray, np.ndarray]:
+    """The pixel-residual Jacobian of one module at joints q (T, n), observed mask obs (T, c, m):
+    -> J (T, c*m*2, p) (camera k: [K_k (4, if with_K), T_cam_world_k (6)]; features: their p_ee (3 each)),
+    depth (T, c, m) camera-frame z."""
+    with torch.no_grad():
+        T_ee = fk(torch.as_tensor(np.asarray(q, dtype=np.float64)), P.T_world_base, P.dh)
+        J, _ = stage_a_jacobians(T_ee, P.p_ee, P.K, P.T_cam_world, torch.as_tensor(obs.astype(np.float64)))
+        X = P.p_ee @ T_ee[:, :3, :3].transpose(-1, -2) + T_ee[:, None, :3, 3]
+        depth = (torch.einsum("cij,tmj->tcm", P.T_cam_world[:, :3, :3], X) + P.T_cam_world[None, :, None, 2, 3])
+    if camera is not None:
+        cols = [J["K"][:, :, camera]] if with_K else []
+        Jm = torch.cat(cols + [J["T_cam_world"][:, :, camera]], -1)
+    else:
+        Jm = J["p_ee"][:, :, list(features)].flatten(-2)
+    return Jm.numpy(), depth.numpy()
+
+
+def module_pixel_std(P: Params, q_fit: np.ndarray, px_fit: np.ndarray, q_pred: np.ndarray, sigma: float, *,
+                     camera: int | None = None, with_K: bool = True, K_weights=None, features=None) -> float:
+    """RMS predicted pixel std (px) of camera ``camera``'s (or the features ``features``') predictions at q_pred
+    (Q, n), for the module fitted on q_fit (T, n), px_fit (T, c, m, 2) (NaN = not seen) with noise sigma.
+    K_weights (4,): the camera's intrinsics prior weights (px per unit), counted as information when with_K."""
+    obs = np.isfinite(px_fit).all(-1)
+    J_fit, _ = module_columns(P, q_fit, obs, camera, with_K, features)
+    prior = None
+    if camera is not None and with_K and K_weights is not None:
+        prior = np.concatenate([np.asarray(K_weights, dtype=np.float64), np.zeros(6)])
+    C = parameter_covariance(normal_matrix(J_fit), sigma, prior)
+    c, m = P.K.shape[0], P.p_ee.shape[0]
+    Q = len(q_pred)
+    Jp, depth = module_columns(P, q_pred, np.ones((Q, c, m), dtype=bool), camera, with_K, features)
+    Jp = Jp.reshape(Q, c, m, 2, -1)
+    sel = depth > 0.0
+    if camera is not None:
+        keep = np.zeros((c, m), dtype=bool)
+        keep[camera] = True
+    else:
+        keep = np.zeros((c, m), dtype=bool)
+        keep[:, list(features)] = True
+    sel &= keep[None]
+    if not sel.any():
+        return float("inf")
+    std = prediction_std(Jp[sel], C)
+    return float(np.sqrt(np.mean(std**2)))
+
+
+def prediction_joints(entries: Iterable, support: JointSupport | None) -> np.ndarray:
+    """(Q, n) configurations at which a new module's predictions must hold: the buffer entries' joints (the
+    latest 200) and 20 training-like draws from the model's joint support; without a support (older models),
+    20 draws within PERTURB_RAD of the buffered joints (a module must hold near where it is used, not only at
+    the samples it was fitted on)."""
+    q = [e.q for e in list(entries)[-200:]]
+    rng = np.random.default_rng(0)
+    if support is not None:
+        q += list(support.draw(20, rng))
+    elif q:
+        base = np.array(q)[rng.integers(len(q), size=20)]
+        q += list(base + rng.uniform(-PERTURB_RAD, PERTURB_RAD, base.shape))
+    return np.array(q)
+
+
+def recheck(ev: ChangeEvent, hyp: Hypothesis, t: int, std_of: Callable[..., float], K_weights, sigma: float,
+            m: int) -> tuple[Hypothesis, bool]:
+    """A structural update ``ev`` (its module ``hyp``) that was not confident, after a refinement at sample t:
+    std_of(camera=, K_weights=) / std_of(features=) gives the module's predicted pixel std now. Updates
+    ``ev.pixel_std_px`` and, once it is at most CONFIDENT_STD x sigma, ``ev.confident`` / ``ev.confident_at``.
+    Returns the hypothesis to refine from now on (a camera whose intrinsics were held gets them freed) and
+    whether the module is determined."""
+    if isinstance(hyp, CameraMoved):
+        std = std_of(camera=hyp.k, K_weights=K_weights)
+    else:
+        std = std_of(features=hyp.features(m))
+    ev.pixel_std_px = std
+    if std > CONFIDENT_STD * sigma:
+        return hyp, False
+    ev.confident, ev.confident_at = True, t
+    log.info(f"t={t}: the {ev.kind} module is determined now (predicted pixel std {std:.2g} px)")
+    if isinstance(hyp, CameraMoved) and not hyp.with_K:
+        hyp = CameraMoved(hyp.k, True, added=True, K_prior=hyp.K_prior)
+    return hyp, True
