@@ -25,10 +25,15 @@ The pixel uncertainty of a prediction uv = f(x) at new joints is J_pred C J_pred
 from __future__ import annotations
 
 import numpy as np
+import torch
 
 from durablevs.core.errors import DVSError
+from durablevs.core.gauge import dh_free_mask
+from durablevs.core.jacobians import full_model_jacobians
+from durablevs.core.model import Params
 
 EIG_FLOOR_REL = 1e-14  # eigenvalues below this fraction of the largest are treated as this (huge variance)
+GAUGE_RCOND = 1e-9  # model-level: directions with less relative information are the gauge, projected out
 
 
 def normal_matrix(J: np.ndarray, sigma: float = 1.0) -> np.ndarray:
@@ -37,7 +42,7 @@ def normal_matrix(J: np.ndarray, sigma: float = 1.0) -> np.ndarray:
     J = np.asarray(J, dtype=np.float64)
     if J.ndim != 3:
         raise DVSError(f"the residual Jacobian must have shape (T, R, p), found {J.shape}")
-    return np.einsum("trp,trq->pq", J, J) / float(sigma) ** 2
+    return np.tensordot(J, J, axes=([0, 1], [0, 1])) / float(sigma) ** 2  # one BLAS product over (t, r)
 
 
 def symmetric_inverse(H: np.ndarray) -> np.ndarray:
@@ -99,5 +104,42 @@ def prediction_std(J_pred: np.ndarray, C: np.ndarray) -> np.ndarray:
     """J_pred (..., 2, p) Jacobians of predicted pixels, C (p, p) -> (...,) the RMS per coordinate of each
     prediction's standard deviation, sqrt(tr(J C J^T) / 2), in px."""
     J_pred = np.asarray(J_pred, dtype=np.float64)
-    v = np.einsum("...ip,pq,...iq->...", J_pred, C, J_pred)
+    v = ((J_pred @ C) * J_pred).sum((-2, -1))
     return np.sqrt(np.maximum(v, 0.0) / J_pred.shape[-2])
+
+
+def model_pixel_std(P: Params, q: np.ndarray, obs: np.ndarray, sigma: float, q_pred: np.ndarray | None = None,
+                    base_fixed: bool = True) -> dict:
+    """The predicted pixel uncertainty of a whole fitted model, per module.
+
+    P: the model's parameters; q (T, n), obs (T, c, m) bool: the samples it was fitted on; sigma: pixel noise
+    per coordinate; q_pred (Q, n): where to predict (default q). The gauge is fixed as the learned gauge fixes
+    it (the base pose held when ``base_fixed``, the DH entries of ``core.gauge.dh_free_mask`` only) and the
+    remaining similarity (scale) by projecting out the directions the data do not see (pseudo-inverse with
+    relative cut GAUGE_RCOND; predictions do not move along them). Priors of the fit are left out, so the
+    numbers are upper bounds where a prior helped.
+
+    Returns {"overall": RMS std over every prediction, "cameras": [c] RMS std of each camera's predictions,
+    "markers": [m // 4] of each marker's 4 corners (features in groups of 4; [] otherwise)}, in px.
+    """
+    n, m, c = P.dh.shape[0], P.p_ee.shape[0], P.K.shape[0]
+
+    def jac(qq: np.ndarray) -> np.ndarray:  # (T, c*m*2, p) pixel Jacobian of every parameter, all features
+        with torch.no_grad():
+            J = full_model_jacobians(torch.as_tensor(np.asarray(qq, dtype=np.float64)), P.T_world_base, P.dh,
+                                     P.p_ee, P.K, P.T_cam_world, torch.ones(len(qq), c, m, dtype=torch.float64))
+            return torch.cat([J[k].flatten(2) for k in ("T_world_base", "dh", "p_ee", "K", "T_cam_world")],
+                             -1).numpy()
+
+    mask = np.concatenate([np.full(6, not base_fixed), dh_free_mask(n).numpy().reshape(-1), np.ones(3 * m, bool),
+                           np.ones(10 * c, bool)])
+    J = jac(q)
+    rows = np.repeat(np.asarray(obs, dtype=np.float64).reshape(len(q), -1), 2, axis=1)  # (T, c*m*2)
+    H = normal_matrix(J[..., mask] * rows[..., None])
+    C = np.zeros((mask.size, mask.size))
+    C[np.ix_(mask, mask)] = float(sigma) ** 2 * np.linalg.pinv(H, rcond=GAUGE_RCOND, hermitian=True)
+    Jp = (J if q_pred is None else jac(q_pred)).reshape(-1, c, m, 2, mask.size)
+    std = prediction_std(Jp, C)  # (Q, c, m)
+    rms = lambda a: float(np.sqrt(np.mean(a**2))) if a.size else float("nan")  # noqa: E731
+    markers = [rms(std[:, :, 4 * g:4 * g + 4]) for g in range(m // 4)] if m % 4 == 0 else []
+    return {"overall": rms(std), "cameras": [rms(std[:, k]) for k in range(c)], "markers": markers}

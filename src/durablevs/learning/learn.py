@@ -11,6 +11,9 @@ Import direction inside ``learning``: ``learn`` -> ``deltas`` -> ``from_joints``
 
 from __future__ import annotations
 
+import numpy as np
+
+from durablevs.core.covariance import model_pixel_std
 from durablevs.core.errors import DVSError
 from durablevs.core.model import DVSModel
 from durablevs.core.support import META_KEY, JointSupport
@@ -32,7 +35,9 @@ def learn(ds: Dataset, method: str = "dvs", seed: int = 0,
     ``model.meta["kinematic_structure"]``). Default: off with joints, on when learning from actions.
     A dataset with ``actions`` (T-1, n) and no joints goes to ``learning.deltas.learn_from_actions``;
     ``from_actions`` are its own options (``action_noise``, ``pixel_noise``, ``prefix``).
-    Every method records the training joints' support in ``model.meta["joint_support"]`` (``with_support``).
+    Every method records the training joints' support in ``model.meta["joint_support"]`` (``with_support``)
+    and the predicted pixel uncertainty of every module in ``model.meta["prediction_std_px"]``
+    (``with_uncertainty``).
     """
     if method not in METHODS:
         raise DVSError(f"unknown method {method!r}; expected one of {', '.join(METHODS)}")
@@ -41,15 +46,15 @@ def learn(ds: Dataset, method: str = "dvs", seed: int = 0,
             raise DVSError("learning needs 'joints' (T, n) or 'actions' (T-1, n)")
         if snap_structure is not None:
             from_actions["snap_structure"] = snap_structure
-        return with_support(learn_from_actions(ds, method=method, seed=seed, robust=robust,
-                                               robust_scale=robust_scale, **from_actions))
+        return with_uncertainty(with_support(learn_from_actions(ds, method=method, seed=seed, robust=robust,
+                                                                robust_scale=robust_scale, **from_actions)), ds)
     if from_actions:
         raise DVSError(f"options {', '.join(sorted(from_actions))} apply only when learning from 'actions' "
                        "(the dataset has 'joints')")
     res = learn_from_joints(ds, method=method, seed=seed, robust=robust, robust_scale=robust_scale,
                             max_iter=max_iter, intrinsics_prior=intrinsics_prior, marker_prior=marker_prior,
                             lbfgs_max_iter=lbfgs_max_iter, snap_structure=snap_structure)
-    return with_support(res, ds.joints)
+    return with_uncertainty(with_support(res, ds.joints), ds, ds.joints)
 
 
 def with_support(res: LearnResult, joints=None) -> LearnResult:
@@ -59,4 +64,17 @@ def with_support(res: LearnResult, joints=None) -> LearnResult:
     q = res.joints if joints is None else joints
     if isinstance(res.model, DVSModel) and q is not None and len(q) >= 2:
         res.model.meta[META_KEY] = JointSupport.from_joints(q).to_dict()
+    return res
+
+
+def with_uncertainty(res: LearnResult, ds: Dataset, joints=None) -> LearnResult:
+    """Record the predicted pixel std of the model's predictions at the training joints, from the Gauss-Newton
+    covariance of all its parameters (``core.covariance.model_pixel_std``: overall, per camera, per marker),
+    in ``res.model.meta["prediction_std_px"]``; structured models with a learned noise level only."""
+    q = res.joints if joints is None else joints
+    sigma = getattr(res.model, "meta", {}).get("noise_sigma_px") if isinstance(res.model, DVSModel) else None
+    if q is None or sigma is None or not float(sigma) > 0 or ds.pixels is None:
+        return res
+    obs = np.isfinite(ds.pixels).all(-1)
+    res.model.meta["prediction_std_px"] = model_pixel_std(res.model.params(), q, obs, float(sigma))
     return res

@@ -7,10 +7,10 @@ The module's Gauss-Newton covariance (``durablevs.core.covariance``) from the pi
 it was fitted on, everything else held as data (the same conditioning as the fit; the gauge is fixed because
 the rest of the model is), with the intrinsics prior of a new camera as information; then the pixel standard
 deviation of the module's predictions at the configurations the model is used at (the buffer's joints and
-training-like draws from the model's joint support, or perturbations of the buffered joints). A module is *confident* when that std (RMS over the
-predictions) is at most ``CONFIDENT_STD`` x the pixel noise sigma: one view of a new camera with free
-intrinsics leaves focal length and distance traded against each other, and its std at other configurations is
-many times the noise.
+training-like draws from the model's joint support, or perturbations of the buffered joints). A module is
+*confident* when that std (RMS over the predictions) is at most ``CONFIDENT_STD`` x the pixel noise sigma:
+one view of a new camera with free intrinsics leaves focal length and distance traded against each other, and
+its std at other configurations is many times the noise.
 """
 
 from __future__ import annotations
