@@ -47,3 +47,22 @@ def test_module_pixel_std_falls_with_more_views(cell, model):
     many = module_pixel_std(P, stream.joints[order[:12]], stream.pixels[order[:12]], q_pred, NOISE, camera=2,
                             K_weights=K_w)
     assert one > 2 * many and many < NOISE
+
+
+def test_dvs_update_says_not_confident_for_one_view_of_a_new_camera(tmp_path, cell, model, capsys):
+    import json
+
+    from durablevs.cli.main import main
+    from durablevs.io.dataset import save_npz
+    from durablevs.io.model_file import save_model
+
+    changed, stream, order = _new_camera_stream(cell)
+    mf, nf = tmp_path / "m.json", tmp_path / "new.npz"
+    save_model(model, str(mf))
+    save_npz(str(nf), joints=stream.joints[order[:2]], pixels=stream.pixels[order[:2]],
+             intrinsics=stream.intrinsics, image_size=stream.image_size)
+    assert main(["update", str(mf), str(nf), "--out", str(tmp_path / "m2.json"), "--json"]) == 0
+    (ev,) = json.loads(capsys.readouterr().out)["events"]
+    assert ev["kind"] == "camera-added" and ev["confident"] is False and ev["pixel_std_px"] > NOISE
+    assert main(["update", str(mf), str(nf), "--out", str(tmp_path / "m2.json")]) == 0
+    assert "NOT confident" in capsys.readouterr().out

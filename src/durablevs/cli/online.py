@@ -98,8 +98,11 @@ def cmd_update(a) -> int:
             what = (e.kind + (f" camera {e.cameras}" if e.cameras else "")
                     + (f" features {e.features[0]}..{e.features[-1]}" if e.features else ""))
             when = "" if e.kind in ("camera-added", "features-added") else f" (first alarm at sample {e.detected_at})"
+            unsure = "" if e.confident else (
+                f"; NOT confident: predicted pixel std {e.pixel_std_px:.2g} px, more views needed"
+                if e.pixel_std_px == e.pixel_std_px else "; not confident")
             print(f"sample {e.t}: {what}{when}, re-learned from {e.samples_used} samples: "
-                  f"RMS residual {e.residual_before_px:.3f} -> {e.residual_after_px:.3f} px")
+                  f"RMS residual {e.residual_before_px:.3f} -> {e.residual_after_px:.3f} px{unsure}")
         if changes:
             print(f"mean residual over {ds.T} samples: {before['mean']:.3f} px before (model's cameras and features), "
                   f"{after['mean']:.3f} px after (all {new.c} cameras, {new.m} features), {since['mean']:.3f} px after "
