@@ -11,8 +11,10 @@ branch on purpose (the true model's inverse kinematics of the same end-effector 
 solution > 0.5 rad from the training-like one): the learned model solved from that configuration (a local
 solve) must say ``extrapolated``.
 
-Run: ``python -m durablevs.experiments.support_eval [--robots ur5,iiwa7] [--cells 1] [--json]``.
-The targets come from ``durablevs.sim.synthetic`` (to be switched to ``durablevs.sim.zoo`` once it lands).
+Run: ``python -m durablevs.experiments.support_eval [--robots ur5,iiwa7] [--cells 1] [--generator zoo] [--json]``.
+``--generator zoo`` (default): cells from ``durablevs.sim.zoo`` (its own numpy DH chain and
+``cv2.projectPoints``, no code shared with the model; other branches from ``ZooCell.other_branch``);
+``synthetic``: ``durablevs.sim.synthetic`` cells (rendered by the true DVSModel).
 """
 
 from __future__ import annotations
@@ -26,13 +28,15 @@ from durablevs.core.kernels import ModelArrays, fk
 from durablevs.inference.joints import infer_joints, random_starts, solve_joints_points
 from durablevs.learning.learn import learn
 from durablevs.sim.synthetic import make_synthetic_cell
+from durablevs.sim.zoo import make_zoo_cell
 
 BRANCH_MIN_RAD = 0.5  # an "other branch" solution differs from the target's joints by more than this (max abs)
 
 
-def true_error_px(true_model, q: np.ndarray, px_true: np.ndarray) -> np.ndarray:
-    """q (T, n) inferred joints, px_true (T, c, m, 2) noise-free target pixels (NaN = not seen) -> RMS px (T,)."""
-    pred = true_model.predict_np(q)
+def true_error_px(true_model, q: np.ndarray, px_true: np.ndarray, project=None) -> np.ndarray:
+    """q (T, n) inferred joints, px_true (T, c, m, 2) noise-free target pixels (NaN = not seen) -> RMS px (T,)
+    of the true cell's pixels at q (``true_model.predict_np`` or ``project(q)``) against px_true."""
+    pred = true_model.predict_np(q) if project is None else project(q)
     d2 = ((pred - px_true) ** 2).sum(-1)
     obs = np.isfinite(d2)
     return np.sqrt(np.where(obs, d2, 0.0).reshape(len(q), -1).sum(-1) / np.maximum(obs.reshape(len(q), -1).sum(-1), 1))
@@ -53,6 +57,42 @@ def other_branch(true_model, q: np.ndarray, rng, starts: int = 64) -> np.ndarray
         if ok.any():
             out[t] = qs[np.flatnonzero(ok)[np.argmax(dq[ok])]]
     return out
+
+
+def run_zoo_cell(robot: str, seed: int, samples: int = 50, targets: int = 20, noise: float = 0.4,
+                 cameras: int = 2) -> dict:
+    """As ``run_cell`` on a ``durablevs.sim.zoo`` cell (the true pixels by its own projection)."""
+    cell = make_zoo_cell(robot, cameras, seed)
+    model = learn(cell.dataset(samples, seed, noise), seed=seed).model
+    tg = cell.dataset(targets, 3000 + seed, 0.0)  # noise-free target pixels (NaN where not detected)
+    sol = infer_joints(model, tg.pixels)
+    err = true_error_px(None, sol.q, tg.pixels, cell.project)
+    noisy = cell.dataset(targets, 3000 + seed, noise).pixels
+    err_noisy = true_error_px(None, infer_joints(model, noisy).q, tg.pixels, cell.project)
+    err_floor = true_error_px(None, infer_joints(model, noisy, q0=tg.joints).q, tg.pixels, cell.project)
+    rng = np.random.default_rng(4000 + seed)
+    tried = flagged = cold_ext = 0
+    for t in range(targets):
+        q2 = cell.other_branch(tg.joints[t], seed=seed + t)
+        if q2 is None:
+            continue
+        px2 = cell.render(q2[None], noise, rng)
+        if not np.isfinite(px2).all(-1).any():
+            continue
+        tried += 1
+        flagged += int(infer_joints(model, px2, q0=q2[None]).extrapolated[0])
+        cold_ext += int(infer_joints(model, px2).extrapolated[0])
+    return row(robot, seed, cell.n, sol, err, tg.joints, err_noisy, err_floor, targets, tried, flagged, cold_ext)
+
+
+def row(robot, seed, n, sol, err, q_t, err_noisy, err_floor, targets, tried, flagged, cold_ext) -> dict:
+    return {"robot": robot, "seed": seed, "n": n, "true_px_median": float(np.median(err)),
+            "true_px_max": float(err.max()), "far_from_target": int((np.abs(sol.q - q_t).max(-1) > 0.5).sum()),
+            "noisy_true_px_median": float(np.median(err_noisy)), "noisy_true_px_max": float(err_noisy.max()),
+            "noisy_floor_px_median": float(np.median(err_floor)), "explained": int(sol.explained.sum()),
+            "extrapolated_in_distribution": int(sol.extrapolated.sum()), "targets": targets,
+            "other_branch_targets": tried, "other_branch_flagged": flagged,
+            "other_branch_cold_extrapolated": cold_ext, "cold_seconds_per_target": sol.seconds / targets}
 
 
 def run_cell(robot: str, seed: int, samples: int = 50, targets: int = 20, noise: float = 0.4,
@@ -83,22 +123,19 @@ def run_cell(robot: str, seed: int, samples: int = 50, targets: int = 20, noise:
         flagged = int(local.extrapolated.sum())
         cold = infer_joints(model, px_on)
         cold_ext = int(cold.extrapolated.sum())
-    return {"robot": robot, "seed": seed, "n": cell.n, "true_px_median": float(np.median(err)),
-            "true_px_max": float(err.max()), "far_from_target": int((np.abs(sol.q - q_t).max(-1) > 0.5).sum()),
-            "noisy_true_px_median": float(np.median(err_noisy)), "noisy_true_px_max": float(err_noisy.max()),
-            "noisy_floor_px_median": float(np.median(err_floor)), "explained": int(sol.explained.sum()),
-            "extrapolated_in_distribution": int(sol.extrapolated.sum()), "targets": targets,
-            "other_branch_targets": int(have.sum()), "other_branch_flagged": flagged,
-            "other_branch_cold_extrapolated": cold_ext, "cold_seconds_per_target": sol.seconds / targets}
+    return row(robot, seed, cell.n, sol, err, q_t, err_noisy, err_floor, targets, int(have.sum()), flagged,
+               cold_ext)
 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--robots", default="ur5,iiwa7")
     p.add_argument("--cells", type=int, default=1)
+    p.add_argument("--generator", choices=("zoo", "synthetic"), default="zoo")
     p.add_argument("--json", action="store_true")
     a = p.parse_args(argv)
-    rows = [run_cell(r, s) for r in a.robots.split(",") for s in range(a.cells)]
+    run = run_zoo_cell if a.generator == "zoo" else run_cell
+    rows = [run(r, s) for r in a.robots.split(",") for s in range(a.cells)]
     if a.json:
         print(json.dumps(rows))
     else:
