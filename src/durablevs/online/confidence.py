@@ -26,7 +26,7 @@ from durablevs.core.jacobians import stage_a_jacobians
 from durablevs.core.model import Params, fk
 from durablevs.core.support import JointSupport
 from durablevs.online.events import ChangeEvent
-from durablevs.online.hypotheses import CameraMoved, Hypothesis
+from durablevs.online.hypotheses import CameraMoved, FeaturesMoved, Hypothesis
 
 log = logging.getLogger("durablevs.online.learner")
 
@@ -96,22 +96,35 @@ def prediction_joints(entries: Iterable, support: JointSupport | None) -> np.nda
     return np.array(q)
 
 
-def recheck(ev: ChangeEvent, hyp: Hypothesis, t: int, std_of: Callable[..., float], K_weights, sigma: float,
-            m: int) -> tuple[Hypothesis, bool]:
-    """A structural update ``ev`` (its module ``hyp``) that was not confident, after a refinement at sample t:
-    std_of(camera=, K_weights=) / std_of(features=) gives the module's predicted pixel std now. Updates
-    ``ev.pixel_std_px`` and, once it is at most CONFIDENT_STD x sigma, ``ev.confident`` / ``ev.confident_at``.
-    Returns the hypothesis to refine from now on (a camera whose intrinsics were held gets them freed) and
-    whether the module is determined."""
+def hypothesis_std(hyp: Hypothesis, K_k: np.ndarray, std_of: Callable[..., float]) -> float:
+    """The predicted pixel std of a re-learned camera or marker module (NaN for the other modules): std_of
+    (camera=, with_K=, K_weights=) / std_of(features=) -> px. A camera just added counts its intrinsics as free
+    under their prior (also while they are held at it); an existing camera re-fitted with intrinsics under the
+    10 % prior at its current K_k (4,) (as ``CameraMoved.variables``); a moved camera by its pose only."""
     if isinstance(hyp, CameraMoved):
-        std = std_of(camera=hyp.k, K_weights=K_weights)
-    else:
-        std = std_of(features=hyp.features(m))
+        free_K = hyp.with_K or hyp.added
+        w = None
+        if free_K and hyp.K_prior is not None:
+            w = np.asarray(hyp.K_prior[1], dtype=np.float64)
+        elif free_K and not hyp.added:
+            K_k = np.asarray(K_k, dtype=np.float64)
+            w = 1.0 / (0.1 * np.r_[K_k[:2], K_k[:2]])
+        return std_of(camera=hyp.k, with_K=free_K, K_weights=w)
+    if isinstance(hyp, FeaturesMoved):
+        return std_of(features=list(hyp.idx))
+    return float("nan")
+
+
+def recheck(ev: ChangeEvent, hyp: Hypothesis, t: int, std: float, sigma: float) -> tuple[Hypothesis, bool]:
+    """An update ``ev`` (its module ``hyp``) that was not confident, after a refinement at sample t, whose
+    module's predicted pixel std is ``std`` now (``hypothesis_std``). Updates ``ev.pixel_std_px`` and, once
+    it is at most CONFIDENT_STD x sigma, ``ev.confident`` / ``ev.confident_at``. Returns the hypothesis to
+    refine from now on (a new camera whose intrinsics were held gets them freed) and whether it is determined."""
     ev.pixel_std_px = std
-    if std > CONFIDENT_STD * sigma:
+    if not std <= CONFIDENT_STD * sigma:
         return hyp, False
     ev.confident, ev.confident_at = True, t
     log.info(f"t={t}: the {ev.kind} module is determined now (predicted pixel std {std:.2g} px)")
     if isinstance(hyp, CameraMoved) and not hyp.with_K:
-        hyp = CameraMoved(hyp.k, True, added=True, K_prior=hyp.K_prior)
+        hyp = CameraMoved(hyp.k, True, added=hyp.added, K_prior=hyp.K_prior)
     return hyp, True

@@ -94,7 +94,7 @@ from durablevs.core.model import GAUGE, DVSModel, Params
 from durablevs.core.support import META_KEY as SUPPORT_KEY
 from durablevs.core.support import model_support
 from durablevs.io.dataset import Dataset
-from durablevs.online.confidence import CONFIDENT_STD, module_pixel_std, prediction_joints, recheck
+from durablevs.online.confidence import CONFIDENT_STD, hypothesis_std, module_pixel_std, prediction_joints, recheck
 from durablevs.online.detector import (
     ResidualTest,
     SampleBuffer,
@@ -133,8 +133,7 @@ class ActiveModule:
     until: int
     P_fit: Params | None = None
     anchor: Params | None = None
-    event: ChangeEvent | None = None  # a structural update not yet confident: re-checked after each refinement
-    K_weights: np.ndarray | None = None  # a new camera's intrinsics prior weights (4,)
+    event: ChangeEvent | None = None  # an update not confident yet: re-checked after each refinement
 
 
 class OnlineLearner:
@@ -441,20 +440,22 @@ class OnlineLearner:
         P_old = self.P
         P_new = self._regauge(h.fit.P)
         z1 = self._z(P_new, q, px)
+        std = self._hyp_std(hyp, P_new, q, px)
+        weak = std > CONFIDENT_STD * self.sigma  # not determined by its samples (NaN, kinematics: the margin decides)
         t0 = self.suspect_t0
         cams, feats = hyp.cameras(), hyp.features(self.m)
         hyp.invalidate(self.buffer, t0)  # what the change invalidated in the older samples
         self.P = P_new
         self.version += 1
         ev = ChangeEvent(t, hyp.kind, hyp.module, cams, feats, self.suspect_alarm, len(entries), self._rms(z0),
-                         self._rms(z1), confident, {k: float(v) for k, v in scores.items()})
+                         self._rms(z1), confident and not weak, {k: float(v) for k, v in scores.items()}, std)
         self.events.append(ev)
         log.info(f"t={t}: {hyp.kind} {cams or ''}{feats if isinstance(hyp, FeaturesMoved) else ''} re-learned from "
                  f"{len(entries)} samples: residual {ev.residual_before_px:.2f} -> {ev.residual_after_px:.2f} px")
         self.suspect_t0 = None
         self.residual_test.reset()
         self._warm = {}
-        act = ActiveModule(hyp, t0, t + self.refine_samples)
+        act = ActiveModule(hyp, t0, t + self.refine_samples, event=ev if confident and weak else None)
         if isinstance(hyp, KinematicsChanged):
             act.P_fit, act.anchor = h.fit.P, P_old
         self.active = [a for a in self.active if a.hyp != hyp] + [act]
@@ -477,9 +478,8 @@ class OnlineLearner:
                     a.P_fit = None
                     self.P = self._regauge(a.hyp.fit(self.fit_settings, self.P, q, px, max_iter=10).P)
                 self.version += 1
-                if a.event is not None:  # a structural update not confident yet: determined now?
-                    a.hyp, done = recheck(a.event, a.hyp, t, partial(self._module_std, self.P, q, px), a.K_weights,
-                                          self.sigma, self.m)
+                if a.event is not None:  # an update not confident yet: determined now?
+                    a.hyp, done = recheck(a.event, a.hyp, t, self._hyp_std(a.hyp, self.P, q, px), self.sigma)
                     a.event = None if done else a.event
             if t < a.until:
                 keep.append(a)
@@ -539,13 +539,12 @@ class OnlineLearner:
         hyp = CameraMoved(k, True, added=True, K_prior=prop.K_prior)
         z_init = self._z(prop.P, q, px)
         P_ref = hyp.fit(self.fit_settings, prop.P, q, px, max_iter=50).P
-        K_w = None if prop.K_prior is None else np.asarray(prop.K_prior[1], float)
-        std = self._module_std(P_ref, q, px, camera=k, K_weights=K_w)
+        std = self._hyp_std(hyp, P_ref, q, px)
         if std > CONFIDENT_STD * self.sigma and prop.K_prior is not None:
             # the views do not determine the intrinsics: hold them at the prior (nominal) until they do
             hyp = CameraMoved(k, False, added=True, K_prior=prop.K_prior)
             P_ref = hyp.fit(self.fit_settings, prop.P, q, px, max_iter=50).P
-            std = self._module_std(P_ref, q, px, camera=k, K_weights=K_w)
+            std = self._hyp_std(hyp, P_ref, q, px)
         confident = std <= CONFIDENT_STD * self.sigma
         z = self._z(P_ref, q, px)[:, k]
         if not np.isfinite(z).any() or self._rms(z) > 3 * self.sigma:
@@ -566,7 +565,7 @@ class OnlineLearner:
                  f"residual {ev.residual_after_px:.2f} px, predicted pixel std {std:.2g} px"
                  f"{'' if confident else f' (not determined yet{held})'}")
         t0 = min(e.t for e in prop.entries)
-        self.active.append(ActiveModule(hyp, t0, t + self.refine_samples, None, None, None if confident else ev, K_w))
+        self.active.append(ActiveModule(hyp, t0, t + self.refine_samples, None, None, None if confident else ev))
         return ev
 
     def _add_features(self, t: int, m_new: int) -> ChangeEvent | None:
@@ -581,7 +580,7 @@ class OnlineLearner:
         if not np.isfinite(z).any() or self._rms(z) > 3 * self.sigma:
             return None
         z_init = self._z(prop.P, q, px)[:, :, self.m:]
-        std = self._module_std(P_ref, q, px, features=idx)
+        std = self._hyp_std(hyp, P_ref, q, px)
         confident = std <= CONFIDENT_STD * self.sigma
         self.P = self._regauge(P_ref)
         self.version += 1
@@ -594,7 +593,7 @@ class OnlineLearner:
         self.active = self.active + [ActiveModule(hyp, t0, t + self.refine_samples, event=None if confident else ev)]
         return ev
 
-    def _module_std(self, P: Params, q, px, camera: int | None = None, K_weights=None, features=None) -> float:
-        """``online.confidence.module_pixel_std`` at the buffer's joints and training-like draws."""
-        return module_pixel_std(P, q, px, prediction_joints(self.buffer.entries, self.support), self.sigma,
-                                camera=camera, with_K=True, K_weights=K_weights, features=features)
+    def _hyp_std(self, hyp: Hypothesis, P: Params, q, px) -> float:
+        """hyp's module's predicted pixel std in P fitted on q, px (``online.confidence``; NaN: no such module)."""
+        q_pred, K_k = prediction_joints(self.buffer.entries, self.support), P.K[getattr(hyp, "k", 0)].numpy()
+        return hypothesis_std(hyp, K_k, partial(module_pixel_std, P, q, px, q_pred, self.sigma))
