@@ -448,7 +448,8 @@ class OnlineLearner:
         self.P = P_new
         self.version += 1
         ev = ChangeEvent(t, hyp.kind, hyp.module, cams, feats, self.suspect_alarm, len(entries), self._rms(z0),
-                         self._rms(z1), confident and not weak, {k: float(v) for k, v in scores.items()}, std)
+                         self._rms(z1), confident and not weak, {k: float(v) for k, v in scores.items()}, std,
+                         t if confident and not weak else -1)
         self.events.append(ev)
         log.info(f"t={t}: {hyp.kind} {cams or ''}{feats if isinstance(hyp, FeaturesMoved) else ''} re-learned from "
                  f"{len(entries)} samples: residual {ev.residual_before_px:.2f} -> {ev.residual_after_px:.2f} px")
