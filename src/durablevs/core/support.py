@@ -29,7 +29,8 @@ from durablevs.core.errors import DVSError
 META_KEY = "joint_support"  # model.meta key (and model file top-level key)
 REG_VAR = 1e-4  # rad^2 (or m^2) added to the covariance diagonal
 CHI2_QUANTILE = 0.999
-RANGE_MARGIN = 0.1  # fraction of each joint's training range allowed beyond its min / max
+RANGE_MARGIN = 0.25  # fraction of each joint's training range allowed beyond its min / max (50 uniform draws: a new
+#   draw from the same distribution overshoots by up to ~0.15)
 MIN_MARGIN = 0.02  # rad (or m) of margin beyond min / max in any case
 
 
