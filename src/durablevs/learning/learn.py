@@ -11,8 +11,13 @@ Import direction inside ``learning``: ``learn`` -> ``deltas`` -> ``from_joints``
 
 from __future__ import annotations
 
+import numpy as np
+
+from durablevs.core.covariance import model_pixel_std
 from durablevs.core.errors import DVSError
 from durablevs.core.metrics import DETECTION_NOISE_PX, fit_verdict
+from durablevs.core.model import DVSModel
+from durablevs.core.support import META_KEY, JointSupport
 from durablevs.io.dataset import Dataset
 from durablevs.learning.deltas import learn_from_actions
 from durablevs.learning.from_joints import METHODS, LearnResult, learn_from_joints
@@ -35,6 +40,9 @@ def learn(ds: Dataset, method: str = "dvs", seed: int = 0,
 
     ``noise_px``: the per-coordinate pixel noise of the marker detector. The result's ``fit`` (also
     ``model.meta["fit"]``) says whether the model explains the data against it (``core.metrics.fit_verdict``).
+    Every method records the training joints' support in ``model.meta["joint_support"]`` (``with_support``)
+    and the predicted pixel uncertainty of every module in ``model.meta["prediction_std_px"]``
+    (``with_uncertainty``).
     """
     if method not in METHODS:
         raise DVSError(f"unknown method {method!r}; expected one of {', '.join(METHODS)}")
@@ -48,10 +56,34 @@ def learn(ds: Dataset, method: str = "dvs", seed: int = 0,
         assert res.joints is not None and ds.pixels is not None
         res.fit = fit_verdict(res.model.predict_np(res.joints), ds.pixels, noise_px)
         res.model.meta["fit"] = res.fit.to_dict()
-        return res
+        return with_uncertainty(with_support(res), ds)
     if from_actions:
         raise DVSError(f"options {', '.join(sorted(from_actions))} apply only when learning from 'actions' "
                        "(the dataset has 'joints')")
-    return learn_from_joints(ds, method=method, seed=seed, robust=robust, robust_scale=robust_scale,
-                             max_iter=max_iter, intrinsics_prior=intrinsics_prior, marker_prior=marker_prior,
-                             lbfgs_max_iter=lbfgs_max_iter, snap_structure=snap_structure, noise_px=noise_px)
+    res = learn_from_joints(ds, method=method, seed=seed, robust=robust, robust_scale=robust_scale,
+                            max_iter=max_iter, intrinsics_prior=intrinsics_prior, marker_prior=marker_prior,
+                            lbfgs_max_iter=lbfgs_max_iter, snap_structure=snap_structure, noise_px=noise_px)
+    return with_uncertainty(with_support(res, ds.joints), ds, ds.joints)
+
+
+def with_support(res: LearnResult, joints=None) -> LearnResult:
+    """Record the training joints' distribution (``core.support.JointSupport``) of ``joints`` (T, n) (default
+    ``res.joints``, the inferred ones when learning from actions) in ``res.model.meta["joint_support"]``;
+    structured models only (the neural baselines have no inverse to guide)."""
+    q = res.joints if joints is None else joints
+    if isinstance(res.model, DVSModel) and q is not None and len(q) >= 2:
+        res.model.meta[META_KEY] = JointSupport.from_joints(q).to_dict()
+    return res
+
+
+def with_uncertainty(res: LearnResult, ds: Dataset, joints=None) -> LearnResult:
+    """Record the predicted pixel std of the model's predictions at the training joints, from the Gauss-Newton
+    covariance of all its parameters (``core.covariance.model_pixel_std``: overall, per camera, per marker),
+    in ``res.model.meta["prediction_std_px"]``; structured models with a learned noise level only."""
+    q = res.joints if joints is None else joints
+    sigma = getattr(res.model, "meta", {}).get("noise_sigma_px") if isinstance(res.model, DVSModel) else None
+    if q is None or sigma is None or not float(sigma) > 0 or ds.pixels is None:
+        return res
+    obs = np.isfinite(ds.pixels).all(-1)
+    res.model.meta["prediction_std_px"] = model_pixel_std(res.model.params(), q, obs, float(sigma))
+    return res

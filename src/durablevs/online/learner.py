@@ -82,6 +82,7 @@ import logging
 import math
 from collections import deque
 from dataclasses import dataclass
+from functools import partial
 
 import numpy as np
 from scipy import stats
@@ -90,7 +91,10 @@ from durablevs.core.errors import DVSError
 from durablevs.core.gauge import to_base_gauge
 from durablevs.core.kernels import ModelArrays
 from durablevs.core.model import GAUGE, DVSModel, Params
+from durablevs.core.support import META_KEY as SUPPORT_KEY
+from durablevs.core.support import model_support
 from durablevs.io.dataset import Dataset
+from durablevs.online.confidence import CONFIDENT_STD, hypothesis_std, module_pixel_std, prediction_joints, recheck
 from durablevs.online.detector import (
     ResidualTest,
     SampleBuffer,
@@ -129,6 +133,7 @@ class ActiveModule:
     until: int
     P_fit: Params | None = None
     anchor: Params | None = None
+    event: ChangeEvent | None = None  # an update not confident yet: re-checked after each refinement
 
 
 class OnlineLearner:
@@ -174,6 +179,7 @@ class OnlineLearner:
         self.P = model.params()
         self.gauge = model.gauge
         self.meta = dict(model.meta)
+        self.support = model_support(model)  # the training joints' support, pooled with the samples seen
         self.image_size = None if model.image_size is None else np.asarray(model.image_size, float).copy()
         self.alpha = float(alpha)
         self.sigma = self._sigma(model, sigma_px)
@@ -225,6 +231,9 @@ class OnlineLearner:
         if self._model_cache is None or self._model_cache[0] != self.version:
             meta = dict(self.meta)
             meta["online_events"] = [e.to_dict() for e in self.events]
+            if self.support is not None:
+                seen = [e.q for e in self.buffer.entries if e.t >= 0]
+                meta[SUPPORT_KEY] = (self.support.merged(np.array(seen)) if seen else self.support).to_dict()
             model = DVSModel.from_params(self.P, gauge=self.gauge, image_size=self.image_size, meta=meta)
             self._model_cache = (self.version, model)
         return self._model_cache[1]
@@ -431,20 +440,23 @@ class OnlineLearner:
         P_old = self.P
         P_new = self._regauge(h.fit.P)
         z1 = self._z(P_new, q, px)
+        std = self._hyp_std(hyp, P_new, q, px)
+        weak = std > CONFIDENT_STD * self.sigma  # not determined by its samples (NaN, kinematics: the margin decides)
         t0 = self.suspect_t0
         cams, feats = hyp.cameras(), hyp.features(self.m)
         hyp.invalidate(self.buffer, t0)  # what the change invalidated in the older samples
         self.P = P_new
         self.version += 1
         ev = ChangeEvent(t, hyp.kind, hyp.module, cams, feats, self.suspect_alarm, len(entries), self._rms(z0),
-                         self._rms(z1), confident, {k: float(v) for k, v in scores.items()})
+                         self._rms(z1), confident and not weak, {k: float(v) for k, v in scores.items()}, std,
+                         t if confident and not weak else -1)
         self.events.append(ev)
         log.info(f"t={t}: {hyp.kind} {cams or ''}{feats if isinstance(hyp, FeaturesMoved) else ''} re-learned from "
                  f"{len(entries)} samples: residual {ev.residual_before_px:.2f} -> {ev.residual_after_px:.2f} px")
         self.suspect_t0 = None
         self.residual_test.reset()
         self._warm = {}
-        act = ActiveModule(hyp, t0, t + self.refine_samples)
+        act = ActiveModule(hyp, t0, t + self.refine_samples, event=ev if confident and weak else None)
         if isinstance(hyp, KinematicsChanged):
             act.P_fit, act.anchor = h.fit.P, P_old
         self.active = [a for a in self.active if a.hyp != hyp] + [act]
@@ -467,6 +479,9 @@ class OnlineLearner:
                     a.P_fit = None
                     self.P = self._regauge(a.hyp.fit(self.fit_settings, self.P, q, px, max_iter=10).P)
                 self.version += 1
+                if a.event is not None:  # an update not confident yet: determined now?
+                    a.hyp, done = recheck(a.event, a.hyp, t, self._hyp_std(a.hyp, self.P, q, px), self.sigma)
+                    a.event = None if done else a.event
             if t < a.until:
                 keep.append(a)
         self.active = keep
@@ -525,6 +540,13 @@ class OnlineLearner:
         hyp = CameraMoved(k, True, added=True, K_prior=prop.K_prior)
         z_init = self._z(prop.P, q, px)
         P_ref = hyp.fit(self.fit_settings, prop.P, q, px, max_iter=50).P
+        std = self._hyp_std(hyp, P_ref, q, px)
+        if std > CONFIDENT_STD * self.sigma and prop.K_prior is not None:
+            # the views do not determine the intrinsics: hold them at the prior (nominal) until they do
+            hyp = CameraMoved(k, False, added=True, K_prior=prop.K_prior)
+            P_ref = hyp.fit(self.fit_settings, prop.P, q, px, max_iter=50).P
+            std = self._hyp_std(hyp, P_ref, q, px)
+        confident = std <= CONFIDENT_STD * self.sigma
         z = self._z(P_ref, q, px)[:, k]
         if not np.isfinite(z).any() or self._rms(z) > 3 * self.sigma:
             return None  # PnP found no consistent pose yet: wait for more samples
@@ -537,12 +559,14 @@ class OnlineLearner:
         if K0 is not None:
             self.nominal_K[k] = K0
         ev = ChangeEvent(t, "camera-added", "camera", [k], [], t, len(prop.entries), self._rms(z_init[:, k]),
-                         self._rms(z), True, {})
+                         self._rms(z), confident, {}, pixel_std_px=std, confident_at=t if confident else -1)
         self.events.append(ev)
+        held = "" if hyp.with_K else ", intrinsics held at nominal"
         log.info(f"t={t}: camera {k} added ({prop.method} against {prop.points} model points), "
-                 f"residual {ev.residual_after_px:.2f} px")
+                 f"residual {ev.residual_after_px:.2f} px, predicted pixel std {std:.2g} px"
+                 f"{'' if confident else f' (not determined yet{held})'}")
         t0 = min(e.t for e in prop.entries)
-        self.active = self.active + [ActiveModule(hyp, t0, t + self.refine_samples)]
+        self.active.append(ActiveModule(hyp, t0, t + self.refine_samples, None, None, None if confident else ev))
         return ev
 
     def _add_features(self, t: int, m_new: int) -> ChangeEvent | None:
@@ -557,12 +581,20 @@ class OnlineLearner:
         if not np.isfinite(z).any() or self._rms(z) > 3 * self.sigma:
             return None
         z_init = self._z(prop.P, q, px)[:, :, self.m:]
+        std = self._hyp_std(hyp, P_ref, q, px)
+        confident = std <= CONFIDENT_STD * self.sigma
         self.P = self._regauge(P_ref)
         self.version += 1
         ev = ChangeEvent(t, "features-added", "features", [], list(idx), t, len(prop.entries), self._rms(z_init),
-                         self._rms(z), True, {})
+                         self._rms(z), confident, {}, pixel_std_px=std, confident_at=t if confident else -1)
         self.events.append(ev)
-        log.info(f"t={t}: features {idx[0]}..{idx[-1]} added by triangulation, residual {ev.residual_after_px:.2f} px")
+        log.info(f"t={t}: features {idx[0]}..{idx[-1]} added by triangulation, residual {ev.residual_after_px:.2f} px, "
+                 f"predicted pixel std {std:.2g} px{'' if confident else ' (not determined yet)'}")
         t0 = min(e.t for e in prop.entries)
-        self.active = self.active + [ActiveModule(hyp, t0, t + self.refine_samples)]
+        self.active = self.active + [ActiveModule(hyp, t0, t + self.refine_samples, event=None if confident else ev)]
         return ev
+
+    def _hyp_std(self, hyp: Hypothesis, P: Params, q, px) -> float:
+        """hyp's module's predicted pixel std in P fitted on q, px (``online.confidence``; NaN: no such module)."""
+        q_pred, K_k = prediction_joints(self.buffer.entries, self.support), P.K[getattr(hyp, "k", 0)].numpy()
+        return hypothesis_std(hyp, K_k, partial(module_pixel_std, P, q, px, q_pred, self.sigma))
