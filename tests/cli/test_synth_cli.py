@@ -8,6 +8,7 @@ import numpy as np
 
 from durablevs.cli.main import main as dvs
 from durablevs.io.dataset import load_dataset
+from durablevs.io.model_file import load_model
 
 
 def test_synth_writes_a_zoo_scara_with_its_joint_types(tmp_path, capsys):
@@ -22,9 +23,14 @@ def test_synth_writes_a_zoo_scara_with_its_joint_types(tmp_path, capsys):
     np.testing.assert_allclose(ds.actions, np.diff(ds.joints, axis=0))
 
 
-def test_true_model_of_a_prismatic_arm_is_refused_before_writing(tmp_path, capsys):
-    out = tmp_path / "g.npz"
-    rc = dvs(["synth", "--robot", "gantry", "--out", str(out), "--true-model-out", str(tmp_path / "t.json")])
-    err = capsys.readouterr().err.strip()
-    assert rc == 2 and len(err.splitlines()) == 1 and "prismatic" in err
-    assert not out.exists()
+def test_true_model_of_a_prismatic_arm_renders_the_synthetic_pixels(tmp_path, capsys):
+    out, true = tmp_path / "g.npz", tmp_path / "t.json"
+    rc = dvs(["synth", "--robot", "gantry", "--samples", "6", "--noise", "0", "--out", str(out),
+              "--true-model-out", str(true)])
+    assert rc == 0
+    capsys.readouterr()
+    ds = load_dataset(str(out))
+    model = load_model(str(true))
+    assert model.kinematics.types == ds.joint_types and "P" in ds.joint_types
+    obs = ds.observed
+    assert np.abs(model.predict_np(ds.joints)[obs] - ds.pixels[obs]).max() < 1e-6

@@ -10,9 +10,12 @@ Per family x camera count x cell seed (``run_cell``):
   the learned model / floor, the floor being the mean |noisy - noise-free| pixel distance on the same test set
   (the generator is the truth). In-process learn seconds, and the fit verdict where ``LearnResult`` has one
   (``fit.explains``, ``fit.reason``; read with getattr, None before it exists).
-* inference: ``targets`` targets from the training distribution (joints known, 0.4 px), ``infer_joints`` with no
-  starting guess; score = mean pixel distance between the TRUE cell's noise-free pixels at the inferred joints
-  and at the target's joints, over the target's observed features.
+* inference: ``targets`` targets from the training distribution (joints known), ``infer_joints`` with no
+  starting guess on the target view's noise-free pixels; score = mean pixel distance between the TRUE cell's
+  noise-free pixels at the inferred joints and at the target's joints, over the target's observed features
+  (this measures the learned model and the choice among solutions). The same targets with 0.4 px of detection
+  noise are reported beside it (``errors_noisy_px``): there the noise fitted by the n joints sets a floor of
+  about 0.4 * sqrt(2 n / observed coordinates) px per feature, 0.2-0.25 px on these cells.
 * branch targets: up to ``branch_targets`` of those targets moved on purpose to ``ZooCell.other_branch(q)`` (the
   same flange pose, so the same image, with joints > 1 rad away); the solver is started there (q0 = the other
   branch) and its answer is read for ``JointsResult.extrapolated`` (getattr; None before it exists): a solution
@@ -97,15 +100,20 @@ def _inference(cell, model, seed: int, targets: int, branch_targets: int) -> dic
         return out
     tg = cell.dataset(targets, 3000 + seed, NOISE)
     true_px = tg.extra["true_pixels"]
+    clean = np.where(tg.observed[..., None], true_px, np.nan)  # the target view, noise-free
     try:
-        res = _infer(model, tg.pixels)
+        res = _infer(model, clean)
+        res_noisy = _infer(model, tg.pixels)
     except Exception as ex:
         out["error"] = f"{type(ex).__name__}: {ex}"
         return out
-    at = cell.project(res.q)
     out["targets"] = targets
-    out["errors_px"] = [_pixel_error(at[t : t + 1], true_px[t : t + 1], tg.observed[t : t + 1]) for t in range(targets)]
+    for key, r in (("errors_px", res), ("errors_noisy_px", res_noisy)):
+        at = cell.project(r.q)
+        out[key] = [_pixel_error(at[t : t + 1], true_px[t : t + 1], tg.observed[t : t + 1]) for t in range(targets)]
     out["joint_change_max"] = [float(np.abs(res.q[t] - tg.joints[t]).max()) for t in range(targets)]
+    ext = getattr(res, "extrapolated", None)
+    out["in_support_flagged"] = None if ext is None else int(np.asarray(ext).sum())
     flags: list = []
     rng = np.random.default_rng(4000 + seed)
     for t in range(min(branch_targets, targets)):
@@ -241,6 +249,8 @@ def summarize_shuffled(rows: list[dict], cli: list[dict]) -> dict:
 
 def summarize_inference(rows: list[dict]) -> dict:
     errs = np.array([e for r in rows for e in r["inference"]["errors_px"]], float)
+    noisy = np.array([e for r in rows for e in r["inference"].get("errors_noisy_px", [])], float)
+    inside = [r["inference"].get("in_support_flagged") for r in rows if r["inference"]["targets"]]
     tried = sum(r["inference"]["branch_tried"] for r in rows)
     flagged = [r["inference"]["branch_flagged"] for r in rows if r["inference"]["branch_tried"]]
     have = bool(flagged) and all(f is not None for f in flagged)
@@ -249,6 +259,9 @@ def summarize_inference(rows: list[dict]) -> dict:
         "error_median_px": float(np.median(errs)) if errs.size else float("nan"),
         "error_max_px": float(errs.max()) if errs.size else float("nan"),
         "above_1px": int((errs > 1.0).sum()),
+        "noisy_error_median_px": float(np.median(noisy)) if noisy.size else float("nan"),
+        "noisy_error_max_px": float(noisy.max()) if noisy.size else float("nan"),
+        "in_distribution_flagged": int(sum(inside)) if inside and None not in inside else None,
         "branch_targets": int(tried),
         "branch_flagged": int(sum(flagged)) if have else None,
         "branch_share": (sum(flagged) / tried) if have and tried else None,
@@ -348,12 +361,15 @@ def zoo_markdown(r: dict) -> str:
             L.append(f"| {s['family']} | {s['datasets']} | {s['poor_fit']} | {s['verdicts']} | "
                      f"{s['cli_status3']}/{s['cli_runs']} |")
     if r["inference"]:
-        L += ["", "| family | targets | true-model error median (px) | max (px) | > 1 px | other-branch targets | "
-              "flagged extrapolated |", "|---|---|---|---|---|---|---|"]
+        L += ["", "| family | targets | true-model error median (px) | max (px) | > 1 px | with 0.4 px noise: "
+              "median / max (px) | in-distribution flagged extrapolated | other-branch targets flagged |",
+              "|---|---|---|---|---|---|---|---|"]
         for s in r["inference"]:
             share = "n/a" if s["branch_flagged"] is None else f"{s['branch_flagged']}/{s['branch_targets']}"
+            inside = s.get("in_distribution_flagged")
             L.append(f"| {s['family']} | {s['targets']} | {_f(s['error_median_px'])} | {_f(s['error_max_px'])} | "
-                     f"{s['above_1px']} | {s['branch_targets']} | {share} |")
+                     f"{s['above_1px']} | {_f(s.get('noisy_error_median_px'))} / {_f(s.get('noisy_error_max_px'))} | "
+                     f"{'n/a' if inside is None else inside} | {share} |")
     c = r["cli"]
     L += ["", f"In-process learning time, median over the cells: {_f(r['learn_s_median'], '.2f')} s; `dvs learn` wall "
           f"time including start-up, median: {_f(c['wall_s_median'], '.2f')} s; good cells that `dvs learn` "
