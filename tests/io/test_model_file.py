@@ -82,7 +82,7 @@ def test_version_2_keeps_joint_types_and_version_1_loads_as_revolute(tmp_path):
     assert old.joint_types is None and old.kinematics.types == "RRRR"
     assert np.abs(old.predict_np(q) - model.predict_np(q)).max() > 1.0
     # unknown optional keys are left alone (room for additions); bad joint types and versions are named
-    obj["joint_support"] = {"anything": 1}
+    obj["a_future_key"] = {"anything": 1}
     path.write_text(json.dumps(obj))
     assert load_model(str(path)).joint_types == "RRPR"
     path.write_text(json.dumps({**obj, "joint_types": "RRP"}))
