@@ -9,7 +9,6 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
-from scipy.stats import median_abs_deviation
 
 from durablevs.core.model import DVSModel
 
@@ -26,6 +25,8 @@ OUTLIER_SIGMAS = 5.0  # an observation is outlying when a coordinate is off by m
 # Share of outlying observations a good fit may have: the Huber kernel tolerates wrong detections, and a
 # detector seldom returns more than a few % of wrong corners; beyond 10 % the model is what is wrong.
 MAX_OUTLIER_SHARE = 0.10
+
+MAD_TO_SIGMA = 1.482602218505602  # 1 / Phi^-1(3/4): the MAD of a Gaussian times this is its sigma
 
 
 def pixel_sigma(model: DVSModel, q: np.ndarray, pixels: np.ndarray, extra_dof: int = 0) -> float:
@@ -76,7 +77,7 @@ class FitVerdict:
 def robust_scale(r: np.ndarray) -> float:
     """Robust per-coordinate scale of residuals r (any shape, finite): 1.4826 x MAD, the standard deviation
     for Gaussian residuals and unmoved by a minority of outliers."""
-    return float(median_abs_deviation(r, axis=None, scale="normal")) if r.size else float("nan")
+    return float(MAD_TO_SIGMA * np.median(np.abs(r - np.median(r)))) if r.size else float("nan")
 
 
 def _judge(r: np.ndarray, noise_px: float) -> tuple[float, float, bool]:

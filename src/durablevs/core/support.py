@@ -22,7 +22,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import stats
 
 from durablevs.core.errors import DVSError
 
@@ -47,7 +46,9 @@ class JointSupport:
 
     def __post_init__(self):
         self.precision = np.linalg.inv(self.cov)
-        self.chi2_limit = float(stats.chi2.ppf(CHI2_QUANTILE, self.n))
+        from scipy.special import chdtri  # chi-square quantile; scipy.special loads only when a support is built
+
+        self.chi2_limit = float(chdtri(self.n, 1.0 - CHI2_QUANTILE))
         margin = RANGE_MARGIN * (self.hi - self.lo) + MIN_MARGIN
         self.box_lo, self.box_hi = self.lo - margin, self.hi + margin
 

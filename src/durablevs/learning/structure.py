@@ -10,7 +10,7 @@ import logging
 import math
 
 import torch
-from scipy.stats import chi2
+from scipy.special import chdtri
 
 from durablevs.core.gauge import dh_free_mask
 from durablevs.core.model import Params
@@ -60,7 +60,7 @@ def snap_kinematic_structure(P: Params, cost: float, sigma: float, refit, stages
         P2, extra, cost2 = refit(Params(P.T_world_base, dh, P.p_ee, P.K, P.T_cam_world, P.joint_types),
                                  free & ~snapped)
         d_chi2 = (cost2 - cost) / sigma ** 2
-        limit = float(chi2.ppf(SNAP_LEVEL, k))
+        limit = float(chdtri(k, 1.0 - SNAP_LEVEL))  # the chi-square SNAP_LEVEL quantile
         rep = {"held": k, "delta_chi2": float(d_chi2), "limit": limit,
                "twists": [int(i) for i in torch.nonzero(snapped[:, 3]).reshape(-1)],
                "zero_d": [int(i) for i in torch.nonzero(snapped[:, 1]).reshape(-1)],

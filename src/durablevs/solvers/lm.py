@@ -196,7 +196,7 @@ def levenberg_marquardt(
         Jr_g = torch.cat([Jgd[k].reshape(Tn_, R_, -1) @ gsel[k] for k in globals_], -1) if P else empty
         Jr_b = torch.cat([Jbd[k].reshape(Tn_, R_, -1) @ bsel[k] for k in blocks], -1) if K else empty
         if prior_fn is not None and rg.numel():
-            Jg_g = jacfwd(prior_at)(zg)
+            Jg_g = torch.autograd.functional.jacobian(prior_at, zg)  # few rows: reverse mode, no vmap
         else:
             Jg_g = torch.zeros(rg.numel(), P, dtype=dtype)
         return Jr_g, Jr_b, Jg_g
