@@ -40,15 +40,24 @@ def test_bench_learning_rows(monkeypatch):
         calls.append(method)
         return L.LearnResult(make_synthetic_cell("ur5", 2, seed).true_model())
 
+    class Done:
+        returncode = 0
+
+    cli_runs = []
     monkeypatch.setattr(L, "learn", fake_learn)
+    monkeypatch.setattr(bn.subprocess, "run", lambda cmd, **kw: cli_runs.append(cmd) or Done())
     b = bn.bench(2, learn_repeats=2, lbfgs_learn_repeats=1, skip=("forward_kinematics", "forward_camera_feature",
                  "forward_full_model", "gradient_full_model", "gradient_kinematics", "gradient_camera_feature", "infer",
                  "startup"))
-    assert calls.count("dvs") == 3 and calls.count("lbfgs") == 1  # one warm-up for ours, none for the reference
+    # ur5 row: one warm-up + 2 for ours, none for the reference; zoo row: one warm-up + 2
+    assert calls.count("dvs") == 6 and calls.count("lbfgs") == 1
     assert b["queries"]["learn_50_samples"]["test_error_px"] > 0
     assert b["speedup"]["learn_50_samples"] > 0
+    zoo = b["queries"]["learn_50_samples_zoo"]
+    assert len(cli_runs) == 2 and all(c[-4] == "learn" and c[-2] == "--out" for c in cli_runs)
+    assert zoo["cli_returncode"] == 0 and zoo["cli_wall_s"] >= 0 and zoo["test_error_over_floor"] > 0
     md = bn.bench_markdown(b)
-    assert "Learn from 50 samples" in md and "less than a minute" in md
+    assert "Learn from 50 samples" in md and "less than a minute" in md and "zoo random6" in md
 
 
 def test_bench_bad_skip_is_one_line():

@@ -13,6 +13,7 @@ import logging
 import os
 import subprocess
 import sys
+import tempfile
 import time
 
 import numpy as np
@@ -33,11 +34,14 @@ from durablevs.inference.joints import infer_joints, infer_joints_from_pose
 from durablevs.inference.pose import infer_pose
 from durablevs.io.jsonable import from_jsonable_number
 from durablevs.sim.synthetic import make_synthetic_cell
+from durablevs.sim.zoo import make_zoo_cell
 from durablevs.solvers import Var, lbfgs_minimize
 
 log = logging.getLogger(__name__)
 STARTUP_TARGET_S = 0.3  # wall time of ``dvs --help`` we aim for
 STARTUP_COMMANDS = {"cli_help": ["--help"], "cli_learn_help": ["learn", "--help"]}
+ZOO_BENCH_CELL = ("random6", 2)  # the learning row's second cell: a random 6-DoF arm of the independent zoo
+CLI_LEARN_TARGET_S = 2.5  # wall time of ``dvs learn`` on 50 samples, start-up included, we aim for
 
 # ---------------------------------------------------------------------------------------------------
 # Table II: the speed benchmark
@@ -50,6 +54,36 @@ def _bench_setup(seed: int = 0, R: int = 50):
     target = cell.render(q)  # (R, c, m, 2) noise-free pixels, NaN where a marker is not detected
     warm = q + rng.normal(0.0, 0.05, q.shape)  # one servo step away: the guess of every warm query
     return cell, q, target, warm
+
+
+def zoo_learn_row(repeats: int = 3, seed: int = 0) -> dict:
+    """Learning on a cell of the independent zoo generator (``ZOO_BENCH_CELL``, 50 samples, 0.4 px): in-process
+    time (``time_call``) and the wall time of ``python -m durablevs.cli learn`` on the same file as a fresh
+    subprocess (start-up included; median of ``repeats``), with the test error / noise floor of the model."""
+    family, cams = ZOO_BENCH_CELL
+    cell = make_zoo_cell(family, cams, seed)
+    tr, te = cell.dataset(50, 1000 + seed, 0.4), cell.dataset(100, 2000 + seed, 0.4)
+    out: dict = {}
+
+    def f(_i):
+        res = learning.learn(tr, seed=seed)
+        out["ratio"] = (error_stats(res.model.predict_np(te.joints), te.pixels)["mean"]
+                        / error_stats(te.extra["true_pixels"], te.pixels)["mean"])
+
+    row = {**time_call(f, repeats, warmup=1), "cell": f"zoo {family}, {cams} cameras, seed {seed}",
+           "implementation": "durablevs.learning.learn.learn(method='dvs') on a zoo cell"}
+    row["test_error_over_floor"] = out["ratio"]
+    with tempfile.TemporaryDirectory() as d:
+        data, model = os.path.join(d, "train.npz"), os.path.join(d, "model.json")
+        tr.save(data)
+        walls, rc = [], 0
+        for _ in range(max(1, repeats)):
+            t0 = time.perf_counter()
+            rc = subprocess.run([sys.executable, "-m", "durablevs.cli", "learn", data, "--out", model],
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, check=False).returncode
+            walls.append(time.perf_counter() - t0)
+    row.update(cli_wall_s=float(np.median(walls)), cli_returncode=int(rc), cli_target_s=CLI_LEARN_TARGET_S)
+    return row
 
 
 def _best(variants: dict) -> tuple[str, dict]:
@@ -373,6 +407,10 @@ def bench(repeats: int = 50, *, learn_repeats: int = 3, lbfgs_learn_repeats: int
                                                            "autograd + L-BFGS, same stages and starts"}
         reference["learn_50_samples"]["test_error_px"] = errs["lbfgs"]
         log.info(f"  learn_50_samples: reference {reference['learn_50_samples']['median_s']:.2f} s")
+    if not skipped("learn_50_samples_zoo"):
+        queries["learn_50_samples_zoo"] = zoo_learn_row(learn_repeats, seed)
+        log.info(f"  learn_50_samples_zoo: ours {queries['learn_50_samples_zoo']['median_s']:.2f} s in process, "
+                 f"dvs learn {queries['learn_50_samples_zoo']['cli_wall_s']:.2f} s wall")
 
     speedup, vs_paper = {}, {}
     for row in list(queries):
@@ -455,6 +493,11 @@ def bench_markdown(b: dict) -> str:
         q = b["queries"]["infer_joints_from_image_cold"]
         lines.append(f"| (extra) Infer Joints from Image, no guess | {ms(q['median_s'])} | | | | | "
                      f"{q['implementation']} |")
+    if "learn_50_samples_zoo" in b["queries"]:
+        q = b["queries"]["learn_50_samples_zoo"]
+        lines.append(f"| (extra) Learn from 50 samples, {q['cell']} | {ms(q['median_s'], True)} | | | | | "
+                     f"test error {q['test_error_over_floor']:.3f}x the floor; `dvs learn` on the same file "
+                     f"{ms(q['cli_wall_s'], True)} wall with start-up (target {ms(q['cli_target_s'], True)}) |")
     for v in (b.get("startup") or {}).values():
         if isinstance(v, dict):
             lines.append(f"| (extra) Process start-up, `{v['command']}` | {ms(v['median_s'])} | | | | | "

@@ -26,6 +26,7 @@ from durablevs.experiments.table1 import (
     table1_markdown,
     table1_row,
 )
+from durablevs.experiments.zoo_eval import zoo_command, zoo_markdown
 from durablevs.io.atomic import write_json_atomic
 from durablevs.io.jsonable import to_jsonable
 
@@ -35,6 +36,7 @@ log = logging.getLogger(__name__)
 # the results page
 
 PARTS = ("table1", "table2", "learning", "online", "servo")
+ZOO_FILE = "zoo.json"  # the zoo evaluation's output next to results.json, rendered into the page when present
 SUBCOMMAND_RUNS = {  # part -> (command, quick args, full args, figure written into --out)
     "online": (
         "online-eval",
@@ -166,9 +168,17 @@ def results_page(
                 quick_store = _unjson(json.load(f))
         except (OSError, json.JSONDecodeError):
             quick_store = None
+    zoo = None
+    zpath = os.path.join(out, ZOO_FILE)
+    if os.path.exists(zpath):  # written by ``dvs zoo-eval ... --out docs/zoo.json`` (a long run of its own)
+        try:
+            with open(zpath) as f:
+                zoo = _unjson(json.load(f))
+        except (OSError, json.JSONDecodeError):
+            zoo = None
     page = os.path.join(out, "results.md")
     with open(page, "w") as f:
-        f.write(page_markdown(store, quick_store))
+        f.write(page_markdown(store, quick_store, zoo))
     return {"page": page, "seconds": seconds}
 
 
@@ -345,7 +355,7 @@ def run_times(store: dict, quick_store: dict | None) -> str:
     return "\n".join(L)
 
 
-def page_markdown(store: dict, quick_store: dict | None = None) -> str:
+def page_markdown(store: dict, quick_store: dict | None = None, zoo: dict | None = None) -> str:
     L = [
         "# Results: the paper's experiments, reproduced",
         "",
@@ -492,6 +502,29 @@ def page_markdown(store: dict, quick_store: dict | None = None) -> str:
             "`durablevs.experiments.learning_eval`.",
             "",
             learning_markdown(e["data"]),
+            "",
+        ]
+    if zoo is not None:
+        m = zoo.get("machine", {})
+        L += [
+            "## Any arm: the zoo of the independent generator (issue 15)",
+            "",
+            f"Command: `{zoo_command(zoo['config'])} --out docs/zoo.json` - took **{zoo['seconds']:.0f} s** wall "
+            f"({zoo['config']['jobs']} worker processes), stored in [zoo.json](zoo.json) with every cell's row.  ",
+            f"Machine: {m.get('cpu', '?')}, {m.get('cpus', '?')} logical CPUs, torch {m.get('torch', '?')}, "
+            f"numpy {m.get('numpy', '?')}, Python {m.get('python', '?')}.",
+            "",
+            "Cells come from `durablevs.sim.zoo`, which shares no code with the model (plain numpy DH chain with "
+            "prismatic rows, `cv2.projectPoints`); the ratio is the held-out error of the learned model over the "
+            "generator's own noise floor on 100 held-out samples (0.4 px). Families: the three datasheet arms, "
+            "random 6- and 7-DoF arms, an arm whose axes are all parallel, a SCARA (RRPR) and a gantry (PPP + 1-3 "
+            "revolute); cameras 0.6-3 m away; 3 markers, fanned on even seeds and on a cube on odd ones. "
+            "Inference: targets from the training distribution, no starting guess, scored by the TRUE cell at the "
+            "inferred joints; other-branch targets are the same flange pose on another IK branch, solved from "
+            "there and read for `extrapolated`. What the page's claims mean and how they are measured: "
+            "`durablevs.experiments.zoo_eval`.",
+            "",
+            zoo_markdown(zoo),
             "",
         ]
     for part, title in (("online", "Online learning (dvs online-eval)"), ("servo", "Servoing (dvs servo-eval)")):

@@ -347,6 +347,67 @@ def _f(x, fmt=".3f") -> str:
     return format(num(x), fmt)
 
 
+def zoo_command(cfg: dict) -> str:
+    """The ``dvs zoo-eval`` command line that reproduces a run with config ``cfg`` (the JSON's "config")."""
+    mount = cfg.get("mount") or {}
+    parts = ["dvs zoo-eval", "--families", *cfg["families"], "--cameras", *map(str, cfg["cameras"]),
+             "--cells", str(cfg["cells"]), "--samples", str(cfg["samples"]), "--shuffled", str(cfg["shuffled_sets"]),
+             "--targets", str(cfg["targets"]), "--branch-targets", str(cfg["branch_targets"]),
+             "--cli-cells", str(cfg["cli_cells"]), "--jobs", str(cfg["jobs"])]
+    if mount.get("markers") is not None:
+        parts += ["--markers", str(mount["markers"])]
+    if mount.get("layout"):
+        parts += ["--layout", mount["layout"]]
+    return " ".join(parts)
+
+
+LEARN_S_TARGET = 1.0  # median in-process learning time over the zoo, seconds (issue 15)
+CLI_WALL_TARGET = 2.5  # ``dvs learn`` wall time including start-up, seconds (issue 15)
+INFER_MEDIAN_TARGET, INFER_MAX_TARGET, BRANCH_SHARE_TARGET = 0.2, 1.0, 0.95
+
+
+def zoo_checks(r: dict) -> list[dict]:
+    """The issue's must-show claims over a zoo run ``r``: [{"claim", "measured", "holds"}]."""
+    out = []
+    for s in r["summary"]:
+        need = int(np.ceil(0.95 * s["cells"]))
+        out.append({"claim": f"{s['family']}, {s['cameras']} cameras: <= {PASS_RATIO}x the floor on >= {need}/"
+                             f"{s['cells']} cells, none above {BAD_RATIO}x without status 3",
+                    "measured": f"{s['passed']}/{s['cells']} (max {_f(s['ratio_max'])}x), {s['silent_bad']} silent",
+                    "holds": s["passed"] >= need and s["silent_bad"] == 0})
+    sh = r["shuffled"]
+    if sh:
+        n, poor = sum(s["datasets"] for s in sh), sum(s["poor_fit"] for s in sh)
+        runs, st3 = sum(s["cli_runs"] for s in sh), sum(s["cli_status3"] for s in sh)
+        out.append({"claim": "shuffled-joint datasets end with a poor-fit verdict / `dvs learn` status 3 on all",
+                    "measured": f"{poor}/{n} in process, {st3}/{runs} `dvs learn` exit 3",
+                    "holds": poor == n and st3 == runs})
+    good = [s for s in r["summary"]]
+    flagged = sum(s["good_flagged_poor"] for s in good)
+    out.append({"claim": "no good cell judged a poor fit (in process and `dvs learn`)",
+                "measured": f"{flagged} in process, {r['cli']['good_status3']} `dvs learn` exit 3",
+                "holds": flagged == 0 and r["cli"]["good_status3"] == 0})
+    for s in r["inference"]:
+        out.append({"claim": f"{s['family']}: inference with no guess, true-model error median <= "
+                             f"{INFER_MEDIAN_TARGET} px and none > {INFER_MAX_TARGET} px",
+                    "measured": f"median {_f(s['error_median_px'])} px, max {_f(s['error_max_px'])} px "
+                                f"({s['targets']} targets)",
+                    "holds": s["error_median_px"] <= INFER_MEDIAN_TARGET and s["error_max_px"] <= INFER_MAX_TARGET})
+    tried = sum(s["branch_targets"] for s in r["inference"])
+    fl = [s["branch_flagged"] for s in r["inference"] if s["branch_targets"]]
+    if tried and None not in fl:
+        out.append({"claim": f"targets on another IK branch flagged extrapolated on >= {BRANCH_SHARE_TARGET:.0%}",
+                    "measured": f"{sum(fl)}/{tried}", "holds": sum(fl) >= BRANCH_SHARE_TARGET * tried})
+    if r.get("learn_s_median") is not None:
+        out.append({"claim": f"learning time median <= {LEARN_S_TARGET} s in process over the zoo",
+                    "measured": f"{r['learn_s_median']:.2f} s", "holds": r["learn_s_median"] <= LEARN_S_TARGET})
+    w = r["cli"].get("wall_s_median")
+    if w is not None:
+        out.append({"claim": f"`dvs learn` <= {CLI_WALL_TARGET} s wall including start-up",
+                    "measured": f"{w:.2f} s (median)", "holds": w <= CLI_WALL_TARGET})
+    return out
+
+
 def zoo_markdown(r: dict) -> str:
     L = ["| family | cameras | cells within 1.05x | ratio median | ratio max | > 1.2x without a poor-fit verdict | "
          "good cells flagged poor | failed | learn s median |", "|---|---|---|---|---|---|---|---|---|"]
@@ -370,6 +431,8 @@ def zoo_markdown(r: dict) -> str:
             L.append(f"| {s['family']} | {s['targets']} | {_f(s['error_median_px'])} | {_f(s['error_max_px'])} | "
                      f"{s['above_1px']} | {_f(s.get('noisy_error_median_px'))} / {_f(s.get('noisy_error_max_px'))} | "
                      f"{'n/a' if inside is None else inside} | {share} |")
+    L += ["", "| claim | measured | holds |", "|---|---|---|"]
+    L += [f"| {c['claim']} | {c['measured']} | {'yes' if c['holds'] else '**no**'} |" for c in zoo_checks(r)]
     c = r["cli"]
     L += ["", f"In-process learning time, median over the cells: {_f(r['learn_s_median'], '.2f')} s; `dvs learn` wall "
           f"time including start-up, median: {_f(c['wall_s_median'], '.2f')} s; good cells that `dvs learn` "

@@ -101,6 +101,8 @@ def learn_from_joints(ds: Dataset, method: str = "dvs", seed: int = 0, robust: s
         px_a = np.where((obs_a.numpy() > 0)[..., None], pixels, np.nan)
         verdict_a = fit_verdict(uv_a.numpy(), px_a, noise_px)
         flags = start_degeneracy(init)
+        if out_a.reason == "max_iter":  # a start far from the basin crawls: worth comparing with the others
+            flags["unconverged"] = f"stage a stopped at its {it_a} iterations without converging"
         log.info(f"  start {name}: stage-a residual scale {verdict_a.sigma_px:.3g} px"
                  + (f"; suspect: {', '.join(flags.values())}" if flags else ""))
         return {"name": name, "out_a": out_a, "init": init, "verdict_a": verdict_a, "flags": flags,
@@ -171,7 +173,8 @@ def learn_from_joints(ds: Dataset, method: str = "dvs", seed: int = 0, robust: s
         first = run_a(*pending.pop(0))
         queue += [first] if first is not None else []
     pending = pending if alternatives else []
-    suspect = not queue or bool(set(queue[0]["flags"]) & set(START_FLAGS)) or not queue[0]["verdict_a"].explains
+    suspect = (not queue or bool(set(queue[0]["flags"]) & {*START_FLAGS, "unconverged"})
+               or not queue[0]["verdict_a"].explains)
     # a sound first start that fits stage a but not the joints: one more start, then the verdict stands
     max_starts = MAX_STARTS if suspect else 2
     if suspect:
