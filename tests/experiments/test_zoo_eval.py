@@ -31,6 +31,13 @@ def test_tiny_zoo_eval_writes_the_schema(tmp_path, capsys):
     (row,) = full["rows"]
     assert row["floor"] > 0 and row["learn_s"] > 0 and len(row["inference"]["errors_px"]) == 2
     assert full["config"]["families"] == ["planar"]
+    assert len(row["inference"]["errors_noisy_px"]) == 2
+    # the results page's section: the command that reproduces the run, and one verdict per claim
+    md = "\n".join(Z.zoo_section(full, full))
+    assert Z.zoo_command(full["config"]) in md and "--cells 1 --samples 20" in md
+    claims = Z.zoo_checks(full)
+    assert any("shuffled" in c["claim"] for c in claims) and all(isinstance(c["holds"], bool) for c in claims)
+    assert sum(line.startswith("| planar, 2 cameras") for line in md.splitlines()) == 1
 
 
 def _row(ratio, explains, family="ur5"):

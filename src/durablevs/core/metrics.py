@@ -97,7 +97,8 @@ def fit_verdict(pred: np.ndarray, pixels: np.ndarray, noise_px: float = DETECTIO
     obs = np.isfinite(pixels).all(-1)  # (T, c, m)
     r_all = pred - pixels
     max_sigma = SCALE_FACTOR * noise_px
-    per_camera, bad = [], []
+    per_camera: list[dict] = []
+    bad = []
     for k in range(pixels.shape[1]):
         rk = r_all[:, k][obs[:, k]]
         if not len(rk):

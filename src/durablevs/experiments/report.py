@@ -26,7 +26,7 @@ from durablevs.experiments.table1 import (
     table1_markdown,
     table1_row,
 )
-from durablevs.experiments.zoo_eval import zoo_command, zoo_markdown
+from durablevs.experiments.zoo_eval import zoo_section
 from durablevs.io.atomic import write_json_atomic
 from durablevs.io.jsonable import to_jsonable
 
@@ -37,6 +37,7 @@ log = logging.getLogger(__name__)
 
 PARTS = ("table1", "table2", "learning", "online", "servo")
 ZOO_FILE = "zoo.json"  # the zoo evaluation's output next to results.json, rendered into the page when present
+ZOO_TIMING_FILE = "zoo_timing.json"  # the same, one process on a quiet machine, for the learning-time claims
 SUBCOMMAND_RUNS = {  # part -> (command, quick args, full args, figure written into --out)
     "online": (
         "online-eval",
@@ -168,18 +169,22 @@ def results_page(
                 quick_store = _unjson(json.load(f))
         except (OSError, json.JSONDecodeError):
             quick_store = None
-    zoo = None
-    zpath = os.path.join(out, ZOO_FILE)
-    if os.path.exists(zpath):  # written by ``dvs zoo-eval ... --out docs/zoo.json`` (a long run of its own)
-        try:
-            with open(zpath) as f:
-                zoo = _unjson(json.load(f))
-        except (OSError, json.JSONDecodeError):
-            zoo = None
+    zoo, zoo_timing = (read_zoo(os.path.join(out, name)) for name in (ZOO_FILE, ZOO_TIMING_FILE))
     page = os.path.join(out, "results.md")
     with open(page, "w") as f:
-        f.write(page_markdown(store, quick_store, zoo))
+        f.write(page_markdown(store, quick_store, zoo, zoo_timing))
     return {"page": page, "seconds": seconds}
+
+
+def read_zoo(path: str) -> dict | None:
+    """A ``dvs zoo-eval --out`` file next to results.json (a long run of its own), or None when absent/unreadable."""
+    if not os.path.exists(path):
+        return None
+    try:
+        with open(path) as f:
+            return _unjson(json.load(f))
+    except (OSError, json.JSONDecodeError):
+        return None
 
 
 def _cpu_seconds() -> float:
@@ -355,7 +360,8 @@ def run_times(store: dict, quick_store: dict | None) -> str:
     return "\n".join(L)
 
 
-def page_markdown(store: dict, quick_store: dict | None = None, zoo: dict | None = None) -> str:
+def page_markdown(store: dict, quick_store: dict | None = None, zoo: dict | None = None,
+                  zoo_timing: dict | None = None) -> str:
     L = [
         "# Results: the paper's experiments, reproduced",
         "",
@@ -504,29 +510,7 @@ def page_markdown(store: dict, quick_store: dict | None = None, zoo: dict | None
             learning_markdown(e["data"]),
             "",
         ]
-    if zoo is not None:
-        m = zoo.get("machine", {})
-        L += [
-            "## Any arm: the zoo of the independent generator (issue 15)",
-            "",
-            f"Command: `{zoo_command(zoo['config'])} --out docs/zoo.json` - took **{zoo['seconds']:.0f} s** wall "
-            f"({zoo['config']['jobs']} worker processes), stored in [zoo.json](zoo.json) with every cell's row.  ",
-            f"Machine: {m.get('cpu', '?')}, {m.get('cpus', '?')} logical CPUs, torch {m.get('torch', '?')}, "
-            f"numpy {m.get('numpy', '?')}, Python {m.get('python', '?')}.",
-            "",
-            "Cells come from `durablevs.sim.zoo`, which shares no code with the model (plain numpy DH chain with "
-            "prismatic rows, `cv2.projectPoints`); the ratio is the held-out error of the learned model over the "
-            "generator's own noise floor on 100 held-out samples (0.4 px). Families: the three datasheet arms, "
-            "random 6- and 7-DoF arms, an arm whose axes are all parallel, a SCARA (RRPR) and a gantry (PPP + 1-3 "
-            "revolute); cameras 0.6-3 m away; 3 markers, fanned on even seeds and on a cube on odd ones. "
-            "Inference: targets from the training distribution, no starting guess, scored by the TRUE cell at the "
-            "inferred joints; other-branch targets are the same flange pose on another IK branch, solved from "
-            "there and read for `extrapolated`. What the page's claims mean and how they are measured: "
-            "`durablevs.experiments.zoo_eval`.",
-            "",
-            zoo_markdown(zoo),
-            "",
-        ]
+    L += zoo_section(zoo, zoo_timing)
     for part, title in (("online", "Online learning (dvs online-eval)"), ("servo", "Servoing (dvs servo-eval)")):
         if part not in store:
             continue

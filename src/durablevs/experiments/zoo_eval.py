@@ -33,6 +33,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -388,6 +389,8 @@ def zoo_checks(r: dict) -> list[dict]:
                 "measured": f"{flagged} in process, {r['cli']['good_status3']} `dvs learn` exit 3",
                 "holds": flagged == 0 and r["cli"]["good_status3"] == 0})
     for s in r["inference"]:
+        if not s["targets"]:
+            continue
         out.append({"claim": f"{s['family']}: inference with no guess, true-model error median <= "
                              f"{INFER_MEDIAN_TARGET} px and none > {INFER_MAX_TARGET} px",
                     "measured": f"median {_f(s['error_median_px'])} px, max {_f(s['error_max_px'])} px "
@@ -438,6 +441,54 @@ def zoo_markdown(r: dict) -> str:
           f"time including start-up, median: {_f(c['wall_s_median'], '.2f')} s; good cells that `dvs learn` "
           f"exited 3 on: {c['good_status3']}."]
     return "\n".join(L)
+
+
+def zoo_section(zoo: dict | None, zoo_timing: dict | None = None) -> list[str]:
+    """The results page's section (markdown lines) for a full zoo run and a quiet timing run (either may be None)."""
+    L: list[str] = []
+    if zoo is not None:
+        m = zoo.get("machine", {})
+        L += [
+            "## Any arm: the zoo of the independent generator (issue 15)",
+            "",
+            f"Command: `{zoo_command(zoo['config'])} --out docs/zoo.json` - took **{zoo['seconds']:.0f} s** wall "
+            f"({zoo['config']['jobs']} worker processes), stored in [zoo.json](zoo.json) with every cell's row.  ",
+            f"Machine: {m.get('cpu', '?')}, {m.get('cpus', '?')} logical CPUs, torch {m.get('torch', '?')}, "
+            f"numpy {m.get('numpy', '?')}, Python {m.get('python', '?')}.",
+            "",
+            "Cells come from `durablevs.sim.zoo`, which shares no code with the model (plain numpy DH chain with "
+            "prismatic rows, `cv2.projectPoints`); the ratio is the held-out error of the learned model over the "
+            "generator's own noise floor on 100 held-out samples (0.4 px). Families: the three datasheet arms, "
+            "random 6- and 7-DoF arms, an arm whose axes are all parallel, a SCARA (RRPR) and a gantry (PPP + 1-3 "
+            "revolute); cameras 0.6-3 m away; 3 markers, fanned on even seeds and on a cube on odd ones. "
+            "Inference: targets from the training distribution, no starting guess, scored by the TRUE cell at the "
+            "inferred joints; other-branch targets are the same flange pose on another IK branch, solved from "
+            "there and read for `extrapolated`. What the page's claims mean and how they are measured: "
+            "`durablevs.experiments.zoo_eval`.",
+            "",
+            zoo_markdown(zoo),
+            "",
+        ]
+    if zoo_timing is not None:
+        L += [
+            "### Learning time on a quiet machine",
+            "",
+            f"Command: `{zoo_command(zoo_timing['config'])} --out docs/zoo_timing.json` (one process, nothing else "
+            f"running; stored in [zoo_timing.json](zoo_timing.json)): the run above shares 2 cores between 2 "
+            "workers, so its times are not the ones to quote.",
+            "",
+            "| claim | measured | holds |",
+            "|---|---|---|",
+            *[f"| {c['claim']} | {c['measured']} | {'yes' if c['holds'] else '**no**'} |"
+              for c in zoo_checks(zoo_timing) if "time" in c["claim"] or "wall" in c["claim"]],
+            "",
+            "| family | learn s median (in process, 10 cells) |",
+            "|---|---|",
+            *[f"| {f} | {statistics.median(r['learn_s'] for r in zoo_timing['rows'] if r['family'] == f):.2f} |"
+              for f in zoo_timing["config"]["families"]],
+            "",
+        ]
+    return L
 
 
 def main(argv=None) -> int:
