@@ -107,3 +107,28 @@ def gauge_model():
 def model(cell):
     """``cell``'s true model in the learned gauge, fresh for each test module (the online tests start from it)."""
     return true_model_in_learned_gauge(cell)
+
+
+@pytest.fixture
+def joint_jacobians_match_differences():
+    """A check: the kernel's image, point and geometric joint Jacobians of ModelArrays ``A`` at joints ``q`` (T, n)
+    against central differences of its own pixels / points / fk (step 1e-6)."""
+    from durablevs.core.kernels import fk, geometric_jacobian, image_jacobian, points_and_jacobian
+
+    def check(A, q, h: float = 1e-6) -> None:
+        _, J, _ = image_jacobian(A, q)
+        _, Jp = points_and_jacobian(A, q)
+        T, Jg = geometric_jacobian(A, q)
+        for i in range(A.n):
+            d = np.zeros(A.n)
+            d[i] = h
+            num = (image_jacobian(A, q + d)[0] - image_jacobian(A, q - d)[0]) / (2 * h)
+            np.testing.assert_allclose(J[..., i], num, atol=2e-6 * np.abs(J).max())
+            nump = (points_and_jacobian(A, q + d)[0] - points_and_jacobian(A, q - d)[0]) / (2 * h)
+            np.testing.assert_allclose(Jp[..., i], nump, atol=1e-8)
+            Tp, Tm = fk(A, q + d), fk(A, q - d)
+            np.testing.assert_allclose(Jg[:, :3, i], (Tp[:, :3, 3] - Tm[:, :3, 3]) / (2 * h), atol=1e-8)
+            W = (Tp[:, :3, :3] - Tm[:, :3, :3]) / (2 * h) @ np.swapaxes(T[:, :3, :3], -1, -2)  # [omega]x
+            np.testing.assert_allclose(Jg[:, 3:, i], np.stack([W[:, 2, 1], W[:, 0, 2], W[:, 1, 0]], -1), atol=1e-8)
+
+    return check

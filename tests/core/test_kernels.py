@@ -13,7 +13,6 @@ from durablevs.core.kernels import (
     geometric_jacobian,
     image_jacobian,
     pixels,
-    points_and_jacobian,
     pose_pixel_jacobian,
     pose_twists,
     predict,
@@ -44,24 +43,10 @@ def test_kernels_match_the_torch_model(synthetic_cells, robot):
 
 
 @pytest.mark.parametrize("robot", ["ur5", "iiwa7"])
-def test_analytic_jacobians_against_central_differences(synthetic_cells, robot):
+def test_analytic_jacobians_against_central_differences(synthetic_cells, robot, joint_jacobians_match_differences):
     A = prepare(synthetic_cells[robot].true_model())
     q = synthetic_cells[robot].sample_joints(3, np.random.default_rng(1))
-    h = 1e-6
-    _, J, _ = image_jacobian(A, q)
-    p, Jp = points_and_jacobian(A, q)
-    T, Jg = geometric_jacobian(A, q)
-    for i in range(A.n):
-        d = np.zeros(A.n)
-        d[i] = h
-        num = (image_jacobian(A, q + d)[0] - image_jacobian(A, q - d)[0]) / (2 * h)
-        np.testing.assert_allclose(J[..., i], num, atol=2e-6 * np.abs(J).max())
-        nump = (points_and_jacobian(A, q + d)[0] - points_and_jacobian(A, q - d)[0]) / (2 * h)
-        np.testing.assert_allclose(Jp[..., i], nump, atol=1e-8)
-        Tp, Tm = fk(A, q + d), fk(A, q - d)
-        np.testing.assert_allclose(Jg[:, :3, i], (Tp[:, :3, 3] - Tm[:, :3, 3]) / (2 * h), atol=1e-8)
-        W = (Tp[:, :3, :3] - Tm[:, :3, :3]) / (2 * h) @ np.swapaxes(T[:, :3, :3], -1, -2)  # [omega]x
-        np.testing.assert_allclose(Jg[:, 3:, i], np.stack([W[:, 2, 1], W[:, 0, 2], W[:, 1, 0]], -1), atol=1e-8)
+    joint_jacobians_match_differences(A, q)
 
 
 def test_pose_jacobian_against_central_differences_on_the_manifold(targets, synthetic_cells):

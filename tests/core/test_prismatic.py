@@ -9,7 +9,7 @@ from torch.func import jacfwd
 from durablevs.core.errors import DVSError
 from durablevs.core.geometry import look_at, se3_exp
 from durablevs.core.jacobians import full_model_jacobians, kinematics_points_jacobians
-from durablevs.core.kernels import ModelArrays, fk, geometric_jacobian, image_jacobian, points_and_jacobian, predict
+from durablevs.core.kernels import ModelArrays, fk, geometric_jacobian, predict
 from durablevs.core.model import DVSModel, Kinematics, check_joint_types
 from durablevs.core.model import fk as torch_fk
 from durablevs.core.model import predict as torch_predict
@@ -79,24 +79,12 @@ def test_kernels_match_torch_with_mixed_types(types):
 
 
 @pytest.mark.parametrize("types", TYPES)
-def test_joint_jacobians_against_central_differences(types):
+def test_joint_jacobians_against_central_differences(types, joint_jacobians_match_differences):
     A = ModelArrays.from_model(mixed_model(types, 2))
     q = joints(types, 3, 3)
-    h = 1e-6
-    _, J, _ = image_jacobian(A, q)
-    _, Jp = points_and_jacobian(A, q)
-    T, Jg = geometric_jacobian(A, q)
-    for i in range(A.n):
-        d = np.zeros(A.n)
-        d[i] = h
-        num = (image_jacobian(A, q + d)[0] - image_jacobian(A, q - d)[0]) / (2 * h)
-        np.testing.assert_allclose(J[..., i], num, atol=2e-6 * np.abs(J).max())
-        nump = (points_and_jacobian(A, q + d)[0] - points_and_jacobian(A, q - d)[0]) / (2 * h)
-        np.testing.assert_allclose(Jp[..., i], nump, atol=1e-8)
-        Tp, Tm = fk(A, q + d), fk(A, q - d)
-        np.testing.assert_allclose(Jg[:, :3, i], (Tp[:, :3, 3] - Tm[:, :3, 3]) / (2 * h), atol=1e-8)
-        W = (Tp[:, :3, :3] - Tm[:, :3, :3]) / (2 * h) @ np.swapaxes(T[:, :3, :3], -1, -2)  # [omega]x
-        np.testing.assert_allclose(Jg[:, 3:, i], np.stack([W[:, 2, 1], W[:, 0, 2], W[:, 1, 0]], -1), atol=1e-8)
+    joint_jacobians_match_differences(A, q)
+    _, Jg = geometric_jacobian(A, q)
+    for i in range(A.n):  # a slide: linear part its unit axis, no angular part
         if types[i] == "P":
             assert np.abs(Jg[:, 3:, i]).max() < 1e-12 and np.allclose(np.linalg.norm(Jg[:, :3, i], axis=1), 1.0)
 
