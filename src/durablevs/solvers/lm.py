@@ -196,7 +196,8 @@ def levenberg_marquardt(
         Jr_g = torch.cat([Jgd[k].reshape(Tn_, R_, -1) @ gsel[k] for k in globals_], -1) if P else empty
         Jr_b = torch.cat([Jbd[k].reshape(Tn_, R_, -1) @ bsel[k] for k in blocks], -1) if K else empty
         if prior_fn is not None and rg.numel():
-            Jg_g = torch.autograd.functional.jacobian(prior_at, zg)  # few rows: reverse mode, no vmap
+            # few rows: reverse mode, batched over the rows (jacfwd cost ~35 ms a call in a fresh process)
+            Jg_g = torch.autograd.functional.jacobian(prior_at, zg, vectorize=True)
         else:
             Jg_g = torch.zeros(rg.numel(), P, dtype=dtype)
         return Jr_g, Jr_b, Jg_g
