@@ -173,12 +173,9 @@ def cmd_learn(a) -> int:
         raise DVSError(f"--noise-px must be > 0 pixels, found {a.noise_px}")
     ds = load_dataset(a.train)
     if a.joint_types is not None:
-        from durablevs.io.dataset import check_joint_types
+        from durablevs.core.joint_types import parse_joint_types
 
-        types = check_joint_types(a.joint_types, "--joint-types")
-        if len(types) != ds.n:
-            raise DVSError(f"--joint-types must have one letter per joint ({ds.n}), found {a.joint_types!r}")
-        ds.joint_types = types
+        ds.joint_types = parse_joint_types(a.joint_types, ds.n, "--joint-types")
     rc = 0
     method = a.method.lower()
     if method.startswith("nn"):

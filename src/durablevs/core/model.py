@@ -42,7 +42,6 @@ import numpy as np
 import torch
 from torch import nn
 
-from durablevs.core.errors import DVSError
 from durablevs.core.geometry import (
     dh_transform,
     make_T,
@@ -52,6 +51,7 @@ from durablevs.core.geometry import (
     so3_exp,
     transform_points,
 )
+from durablevs.core.joint_types import parse_joint_types
 
 Tensor = torch.Tensor
 DTYPE = torch.float64
@@ -65,13 +65,10 @@ GAUGE = "base-identity/theta1-d1-zero/last-row-zero/cam0-distance-1"
 
 def check_joint_types(joint_types, n: int) -> str | None:
     """``joint_types`` (str of n letters R/P, or None) -> the upper-case string, None when all revolute (the
-    default); DVSError naming ``joint_types`` otherwise."""
+    default); DVSError naming ``joint_types`` otherwise (``core.joint_types.parse_joint_types``)."""
     if joint_types is None:
         return None
-    s = str(joint_types).strip().upper()
-    if len(s) != n or set(s) - {"R", "P"}:
-        raise DVSError(f"joint_types must be {n} letters 'R' (revolute) / 'P' (prismatic), one per joint, "
-                       f"found {joint_types!r}")
+    s = parse_joint_types(joint_types, n)
     return s if "P" in s else None
 
 

@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from durablevs.core.errors import DVSError
+from durablevs.core.joint_types import parse_joint_types
 from durablevs.io.atomic import atomic_write
 
 OPTIONAL_KEYS = ("image_size", "intrinsics", "actions")
@@ -198,21 +199,12 @@ def load_dataset(path: str, require_pixels: bool = True, require_joints: bool = 
             raise DVSError(f"{path}: key '{key}' must be finite with positive {what}")
     if joint_types is not None:
         n = joints.shape[1] if joints is not None else (actions.shape[1] if actions is not None else None)
-        if n is not None and len(joint_types) != n:
-            raise DVSError(f"{path}: key 'joint_types' must have one letter per joint ({n}), found {joint_types!r}")
+        joint_types = parse_joint_types(joint_types, n, f"{path}: key 'joint_types'")
     return Dataset(joints, pixels, image_size, intrinsics, actions, arrays, joint_types)
 
 
-def check_joint_types(types, what: str = "joint_types") -> str:
-    """``types`` as a string of ``R``/``P`` letters, or DVSError naming ``what``."""
-    s = str(types).strip().upper()
-    if not s or set(s) - {"R", "P"}:
-        raise DVSError(f"{what} must be a string of 'R' (revolute) / 'P' (prismatic) letters, one per joint, "
-                       f"found {types!r}")
-    return s
-
-
 def _joint_types(z, path) -> str:
+    """The raw string of key 'joint_types' (checked by ``parse_joint_types`` once n is known)."""
     try:
         a = np.asarray(z["joint_types"])
     except Exception as e:
@@ -220,4 +212,4 @@ def _joint_types(z, path) -> str:
     if a.dtype.kind not in "US" or a.ndim != 0:
         raise DVSError(f"{path}: key 'joint_types' must be a string such as 'RRPR', found dtype {a.dtype} "
                        f"shape {a.shape}")
-    return check_joint_types(a.item() if a.dtype.kind == "U" else a.item().decode(), f"{path}: key 'joint_types'")
+    return a.item() if a.dtype.kind == "U" else a.item().decode()

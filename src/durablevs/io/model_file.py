@@ -23,6 +23,7 @@ from collections.abc import Callable
 import numpy as np
 
 from durablevs.core.errors import DVSError
+from durablevs.core.joint_types import parse_joint_types
 from durablevs.core.model import Cameras, DVSModel, FeatureStructure, Kinematics
 from durablevs.core.support import META_KEY as SUPPORT_KEY
 from durablevs.core.support import JointSupport
@@ -123,9 +124,8 @@ def model_from_dict(obj: dict, path: str = "<model>"):
     if min(n, m, c) < 1:
         raise DVSError(f"{path}: n, m, c must be >= 1, found {n}, {m}, {c}")
     types = obj.get("joint_types") if obj.get("version") != 1 else None
-    if types is not None and (not isinstance(types, str) or len(types) != n or set(types.upper()) - {"R", "P"}):
-        raise DVSError(f"{path}: \"joint_types\" must be a string of {n} letters R (revolute) / P (prismatic), "
-                       f"found {types!r}")
+    if types is not None:
+        types = parse_joint_types(types, n, f'{path}: "joint_types"')
     kin = Kinematics(_arr(params, "dh", (n, 4), path), _arr(params, "base_rotvec", (3,), path),
                      _arr(params, "base_trans", (3,), path), types)
     feat = FeatureStructure(_arr(params, "p_ee", (m, 3), path))
