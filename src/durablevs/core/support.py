@@ -22,6 +22,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.special import chdtri  # the chi-square quantile
 
 from durablevs.core.errors import DVSError
 
@@ -46,8 +47,6 @@ class JointSupport:
 
     def __post_init__(self):
         self.precision = np.linalg.inv(self.cov)
-        from scipy.special import chdtri  # chi-square quantile; scipy.special loads only when a support is built
-
         self.chi2_limit = float(chdtri(self.n, 1.0 - CHI2_QUANTILE))
         margin = RANGE_MARGIN * (self.hi - self.lo) + MIN_MARGIN
         self.box_lo, self.box_hi = self.lo - margin, self.hi + margin

@@ -279,6 +279,7 @@ def infer_joints(model, uv, q0=None, limits=None, *, n_starts: int = 16, cameras
     nobs = w.reshape(Tn, -1).sum(-1)
     g = check_guess(A, q0, Tn)
     sup = model_support(A)
+    tol = default_tolerance_px(A, tol_px)
     if method not in METHODS:
         raise DVSError(f"unknown inference method {method!r}; expected one of {', '.join(METHODS)}")
     if method != "numpy":
@@ -304,10 +305,9 @@ def infer_joints(model, uv, q0=None, limits=None, *, n_starts: int = 16, cameras
     else:
         pref = None if prefer is None else check_guess(A, prefer, Tn)
         q, res = multistart(A, tgt, w, lo, hi, n_starts, max_iter, seed, robust, prefer=pref, support=sup,
-                            tol=default_tolerance_px(A, tol_px))
+                            tol=tol)
         it = np.full(Tn, -1)
     res = np.where(nobs > 0, res, np.nan)
-    tol = default_tolerance_px(A, tol_px)
     ok, reason = explain(res, tol)
     ext, d2, note = support_check(sup, q)
     return JointsResult(q, res, None, np.asarray(it), ok, tol, reason, time.perf_counter() - t_start, ext, d2, note)
