@@ -23,7 +23,7 @@ import torch
 
 from durablevs.core.covariance import normal_matrix, parameter_covariance, prediction_std
 from durablevs.core.jacobians import stage_a_jacobians
-from durablevs.core.model import Params, fk
+from durablevs.core.model import Params, cameras, fk, structure
 from durablevs.core.support import JointSupport
 from durablevs.online.events import ChangeEvent
 from durablevs.online.hypotheses import CameraMoved, FeaturesMoved, Hypothesis
@@ -42,8 +42,7 @@ def module_columns(P: Params, q: np.ndarray, obs: np.ndarray, camera: int | None
     with torch.no_grad():
         T_ee = fk(torch.as_tensor(np.asarray(q, dtype=np.float64)), P.T_world_base, P.dh, P.joint_types)
         J, _ = stage_a_jacobians(T_ee, P.p_ee, P.K, P.T_cam_world, torch.as_tensor(obs.astype(np.float64)))
-        X = P.p_ee @ T_ee[:, :3, :3].transpose(-1, -2) + T_ee[:, None, :3, 3]
-        depth = (torch.einsum("cij,tmj->tcm", P.T_cam_world[:, :3, :3], X) + P.T_cam_world[None, :, None, 2, 3])
+        _, _, depth = cameras(structure(T_ee, P.p_ee), P.K, P.T_cam_world)
     if camera is not None:
         cols = [J["K"][:, :, camera]] if with_K else []
         Jm = torch.cat(cols + [J["T_cam_world"][:, :, camera]], -1)
@@ -68,11 +67,10 @@ def module_pixel_std(P: Params, q_fit: np.ndarray, px_fit: np.ndarray, q_pred: n
     Jp, depth = module_columns(P, q_pred, np.ones((Q, c, m), dtype=bool), camera, with_K, features)
     Jp = Jp.reshape(Q, c, m, 2, -1)
     sel = depth > 0.0
+    keep = np.zeros((c, m), dtype=bool)
     if camera is not None:
-        keep = np.zeros((c, m), dtype=bool)
         keep[camera] = True
     else:
-        keep = np.zeros((c, m), dtype=bool)
         keep[:, list(features)] = True
     sel &= keep[None]
     if not sel.any():
