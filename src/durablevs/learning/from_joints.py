@@ -24,7 +24,13 @@ from durablevs.core.model import GAUGE, DVSModel, cameras, structure
 from durablevs.core.residuals import intrinsics_prior_weights
 from durablevs.io.dataset import Dataset
 from durablevs.learning.stages import default_params, robust_pixel_cost, stage_a, stage_b, stage_c
-from durablevs.learning.starts import START_FLAGS, stage_a_candidates, start_degeneracy, starting_intrinsics
+from durablevs.learning.starts import (
+    START_FLAGS,
+    UNCONVERGED,
+    stage_a_candidates,
+    start_degeneracy,
+    starting_intrinsics,
+)
 from durablevs.learning.structure import snap_kinematic_structure
 from durablevs.solvers import RobustKernel, lbfgs_minimize, levenberg_marquardt
 
@@ -102,14 +108,15 @@ def learn_from_joints(ds: Dataset, method: str = "dvs", seed: int = 0, robust: s
         verdict_a = fit_verdict(uv_a.numpy(), px_a, noise_px)
         flags = start_degeneracy(init)
         if out_a.reason == "max_iter":  # a start far from the basin crawls: worth comparing with the others
-            flags["unconverged"] = f"stage a stopped at its {it_a} iterations without converging"
+            flags[UNCONVERGED] = f"stage a stopped at its {it_a} iterations without converging"
         log.info(f"  start {name}: stage-a residual scale {verdict_a.sigma_px:.3g} px"
                  + (f"; suspect: {', '.join(flags.values())}" if flags else ""))
         return {"name": name, "out_a": out_a, "init": init, "verdict_a": verdict_a, "flags": flags,
                 "seconds": time.perf_counter() - t}
 
     def finish(a):
-        """Stages b and c (and the structure snap) from a stage-a result: (P, stages, structure, held, cost)."""
+        """Stages b and c (and the structure snap) from a stage-a result: its model and predictions at q, stages,
+        structure, held, verdict and robust cost."""
         stages_k: list = []
         out_a, init = a["out_a"], a["init"]
         if method != "onlyfull":
@@ -153,8 +160,9 @@ def learn_from_joints(ds: Dataset, method: str = "dvs", seed: int = 0, robust: s
             held_k = structure_k.get("held", 0)
         model_k = DVSModel.from_params(P, gauge=GAUGE, image_size=ds.image_size)
         pred = model_k.predict_np(q)
-        return {"P": P, "stages": stages_k, "structure": structure_k, "held": held_k, "kin": kin,
-                "verdict": fit_verdict(pred, pixels, noise_px), "cost": robust_pixel_cost(pred, pixels, rk)}
+        return {"model": model_k, "pred": pred, "stages": stages_k, "structure": structure_k,
+                "held": held_k, "kin": kin, "verdict": fit_verdict(pred, pixels, noise_px),
+                "cost": robust_pixel_cost(pred, pixels, rk)}
 
     def rank(queue):
         """Best stage-a fit first: one that explains the pixels it used, used >= 90 % of what the widest start
@@ -173,8 +181,7 @@ def learn_from_joints(ds: Dataset, method: str = "dvs", seed: int = 0, robust: s
         first = run_a(*pending.pop(0))
         queue += [first] if first is not None else []
     pending = pending if alternatives else []
-    suspect = (not queue or bool(set(queue[0]["flags"]) & {*START_FLAGS, "unconverged"})
-               or not queue[0]["verdict_a"].explains)
+    suspect = not queue or bool(set(queue[0]["flags"]) & set(START_FLAGS)) or not queue[0]["verdict_a"].explains
     # a sound first start that fits stage a but not the joints: one more start, then the verdict stands
     max_starts = MAX_STARTS if suspect else 2
     if suspect:
@@ -201,11 +208,10 @@ def learn_from_joints(ds: Dataset, method: str = "dvs", seed: int = 0, robust: s
             pending = []
             rank(queue)
     assert best is not None
-    P, kin_structure, held, fit = best["P"], best["structure"], best["held"], best["verdict"]
+    model, kin_structure, held, fit = best["model"], best["structure"], best["held"], best["verdict"]
     stages.extend(best["stages"])
     start_info = {"used": best["name"], "candidates_tried": len(tried), "tried": tried}
-    model = DVSModel.from_params(P, gauge=GAUGE, image_size=ds.image_size)
-    err = error_stats(model.predict_np(q), ds.pixels)
+    err = error_stats(best["pred"], ds.pixels)
     sigma = pixel_sigma(model, q, ds.pixels, extra_dof=-held)
     secs = time.perf_counter() - t0
     model.meta = {"method": method, "seed": seed, "train_samples": int(ds.T), "train_error": err,

@@ -32,7 +32,8 @@ PLANAR_RATIO = 0.02  # s3 / s1: below, nearly on a plane
 MOTION_PLANAR_RATIO = 0.05  # s3 / s1 of the flange positions: the robot moves in a plane
 MIN_BASELINE_OVER_DEPTH = 0.1
 MIN_INLIER_SHARE = 0.8  # of the pair's correspondences; with detection noise a sound pose keeps > 95 %
-START_FLAGS = ("single_marker", "collinear", "planar", "inliers", "baseline")
+UNCONVERGED = "unconverged"  # not a property of the start: the learner's finding when stage a stops at max_iter
+START_FLAGS = ("single_marker", "collinear", "planar", "inliers", "baseline", UNCONVERGED)
 
 
 def starting_intrinsics(ds: Dataset) -> np.ndarray:
@@ -70,7 +71,8 @@ def start_degeneracy(init: StageAInit) -> dict[str, str]:
     """What makes a stage-a start suspect (empty: nothing): {finding: short phrase}. Findings: "single_marker",
     "collinear", "planar", "planar_motion", "inliers", "baseline". "planar_motion" is a property of the data
     (an arm whose axes are all parallel always has it), not of the start; it is reported, and
-    :data:`START_FLAGS` are the findings that make learning try the alternatives before the first start."""
+    :data:`START_FLAGS` are the findings that make learning try the alternatives before the first start (with
+    :data:`UNCONVERGED`, which the learner adds when stage a from this start stops at its iteration limit)."""
     flags = {}
     ok = init.sample_ok
     if int(init.feature_ok.sum()) <= 4:
