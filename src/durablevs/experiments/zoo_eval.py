@@ -9,17 +9,17 @@ Per family x camera count x cell seed (``run_cell``):
 * learning: ``learn`` on ``samples`` samples (0.4 px), tested on 100 held-out ones; ratio = mean test error of
   the learned model / floor, the floor being the mean |noisy - noise-free| pixel distance on the same test set
   (the generator is the truth). In-process learn seconds, and the fit verdict where ``LearnResult`` has one
-  (``fit.explains``, ``fit.reason``; read with getattr, None before it exists).
+  (``fit.explains``, ``fit.reason``; None for a result without one).
 * inference: ``targets`` targets from the training distribution (joints known), ``infer_joints`` with no
   starting guess on the target view's noise-free pixels; score = mean pixel distance between the TRUE cell's
   noise-free pixels at the inferred joints and at the target's joints, over the target's observed features
   (this measures the learned model and the choice among solutions). The same targets with 0.4 px of detection
   noise are reported beside it (``errors_noisy_px``): there the noise fitted by the n joints sets a floor of
-  about 0.4 * sqrt(2 n / observed coordinates) px per feature, 0.2-0.25 px on these cells.
+  about 0.4 * sqrt(2 n / observed coordinates) px per feature.
 * branch targets: up to ``branch_targets`` of those targets moved on purpose to ``ZooCell.other_branch(q)`` (the
   same flange pose, so the same image, with joints > 1 rad away); the solver is started there (q0 = the other
-  branch) and its answer is read for ``JointsResult.extrapolated`` (getattr; None before it exists): a solution
-  on a branch the training data never visited should be flagged.
+  branch) and its answer is read for ``JointsResult.extrapolated``: a solution on a branch the training data
+  never visited should be flagged.
 
 Per family (``run_shuffled``): ``shuffled`` datasets (the joints permuted across samples), learned in process;
 poor fit = ``fit.explains`` is False. The real ``dvs learn`` is run (``run_cli``) on ``cli_cells`` good cells
@@ -91,10 +91,6 @@ def _pixel_error(a, b, obs) -> float:
     return float(np.where(np.isfinite(e), e, np.inf).mean())
 
 
-def _infer(model, pixels, q0=None):
-    return infer_joints(model, pixels) if q0 is None else infer_joints(model, pixels, q0=q0)
-
-
 def _inference(cell, model, seed: int, targets: int, branch_targets: int) -> dict:
     out: dict = {"targets": 0, "errors_px": [], "branch_tried": 0, "branch_flagged": None, "branch_errors": []}
     if targets < 1:
@@ -103,8 +99,8 @@ def _inference(cell, model, seed: int, targets: int, branch_targets: int) -> dic
     true_px = tg.extra["true_pixels"]
     clean = np.where(tg.observed[..., None], true_px, np.nan)  # the target view, noise-free
     try:
-        res = _infer(model, clean)
-        res_noisy = _infer(model, tg.pixels)
+        res = infer_joints(model, clean)
+        res_noisy = infer_joints(model, tg.pixels)
     except Exception as ex:
         out["error"] = f"{type(ex).__name__}: {ex}"
         return out
@@ -113,8 +109,7 @@ def _inference(cell, model, seed: int, targets: int, branch_targets: int) -> dic
         at = cell.project(r.q)
         out[key] = [_pixel_error(at[t : t + 1], true_px[t : t + 1], tg.observed[t : t + 1]) for t in range(targets)]
     out["joint_change_max"] = [float(np.abs(res.q[t] - tg.joints[t]).max()) for t in range(targets)]
-    ext = getattr(res, "extrapolated", None)
-    out["in_support_flagged"] = None if ext is None else int(np.asarray(ext).sum())
+    out["in_support_flagged"] = int(np.asarray(res.extrapolated).sum())
     flags: list = []
     rng = np.random.default_rng(4000 + seed)
     for t in range(min(branch_targets, targets)):
@@ -125,15 +120,14 @@ def _inference(cell, model, seed: int, targets: int, branch_targets: int) -> dic
         if (np.isfinite(px2[..., 0]).sum(-1) >= 4).sum() < 1:
             continue
         try:
-            r2 = _infer(model, px2, q0=q2[None])
+            r2 = infer_joints(model, px2, q0=q2[None])
         except Exception:
             continue
         out["branch_tried"] += 1
-        ext = getattr(r2, "extrapolated", None)
-        flags.append(None if ext is None else bool(np.asarray(ext).reshape(-1)[0]))
+        flags.append(bool(np.asarray(r2.extrapolated).reshape(-1)[0]))
         true2 = cell.project(q2[None])
         out["branch_errors"].append(_pixel_error(cell.project(r2.q), true2, np.isfinite(px2[..., 0])))
-    if flags and all(f is not None for f in flags):
+    if flags:
         out["branch_flagged"] = int(sum(flags))
     return out
 
