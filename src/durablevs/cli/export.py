@@ -1,0 +1,51 @@
+"""``dvs export``: a learned model as a metric calibration a ROS user can load.
+
+    dvs export MODEL.json --marker-size METRES --out DIR [--base-height M] [--flange-from URDF] [--json]
+
+Writes, all or nothing, ``camera_<k>.yaml`` (ROS camera_info), ``extrinsics.yaml`` (each camera's optical frame
+in the robot base frame), ``robot.urdf`` (the learned chain, a flange frame and one frame per marker corner),
+``markers.yaml`` (the corners in the flange frame) and ``handeye_camera_<k>.yaml`` (easy_handeye style).
+``--marker-size`` is the measured edge of the printed markers' black square (not needed for a model with a
+prismatic joint, which is metric). See ``durablevs.io.export`` for the frames and docs/export.md.
+"""
+
+from __future__ import annotations
+
+from durablevs.core.errors import DVSError
+
+
+def register(sub) -> None:
+    p = sub.add_parser("export", help="metric calibration for ROS: camera_info, extrinsics, URDF, markers",
+                       description=__doc__.split("\n\n")[0])
+    p.add_argument("model", help="model file (.json) from dvs learn")
+    p.add_argument("--marker-size", type=float, default=None, metavar="METRES",
+                   help="edge of the printed markers' black square, metres (e.g. 0.04)")
+    p.add_argument("--out", required=True, metavar="DIR", help="output folder (created; replaced if an earlier export)")
+    p.add_argument("--base-height", type=float, default=0.0, metavar="M",
+                   help="height of the learned base origin above your base frame along joint 1's axis, metres")
+    p.add_argument("--flange-from", default=None, metavar="URDF",
+                   help="datasheet URDF whose tip link is the flange (its offset and roll; its joint limits)")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_export)
+
+
+def cmd_export(a) -> int:
+    import os
+
+    from durablevs.cli.common import emit_json
+    from durablevs.io.export import export_model
+    from durablevs.io.model_file import load_model
+
+    model = load_model(a.model)
+    if not hasattr(model, "params"):
+        raise DVSError(f"{a.model}: export needs a structured durablevs model, found a neural baseline")
+    cal = export_model(model, a.out, a.marker_size, a.base_height, a.flange_from)
+    files = sorted(f for f in os.listdir(a.out) if not f.startswith("."))
+    if a.json:
+        emit_json({"out": os.path.abspath(a.out), "files": files, "metres_per_model_unit": cal.scale,
+                   "marker_edge_model": cal.edge_model, "cameras": cal.c, "joints": cal.n, "notes": cal.notes})
+    else:
+        print(f"wrote {len(files)} files to {a.out} (1 model unit = {cal.scale:.6g} m): {', '.join(files)}")
+        for note in cal.notes:
+            print(f"  note: {note}")
+    return 0
