@@ -27,6 +27,7 @@ def register(sub) -> None:
                    help="datasheet URDF whose tip link is the flange (its offset and roll; its joint limits)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_export)
+    register_handeye(sub)
 
 
 def cmd_export(a) -> int:
@@ -48,4 +49,42 @@ def cmd_export(a) -> int:
         print(f"wrote {len(files)} files to {a.out} (1 model unit = {cal.scale:.6g} m): {', '.join(files)}")
         for note in cal.notes:
             print(f"  note: {note}")
+    return 0
+
+
+def register_handeye(sub) -> None:
+    p = sub.add_parser("handeye-eval", help="our metric export against OpenCV hand-eye calibration on zoo cells",
+                       description="Our export against cv2.calibrateRobotWorldHandEye (datasheet kinematics, "
+                       "per-sample PnP) on zoo cells: gauge-free errors in mm and degrees "
+                       "(durablevs.experiments.handeye_eval).")
+    p.add_argument("--families", nargs="+", default=["ur5", "iiwa7", "random6"])
+    p.add_argument("--cells", type=int, default=20)
+    p.add_argument("--samples", type=int, default=50)
+    p.add_argument("--out", default=None, help="results JSON (e.g. docs/handeye.json), written atomically")
+    p.add_argument("--md", default=None, help="markdown report (e.g. docs/export.md)")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_handeye_eval)
+
+
+def cmd_handeye_eval(a) -> int:
+    from durablevs.cli.common import check_out_dir, emit_json
+    from durablevs.experiments.handeye_eval import handeye_eval, save, write_markdown
+
+    if a.cells < 1 or a.samples < 5:
+        raise DVSError(f"--cells must be >= 1 and --samples >= 5, found {a.cells} and {a.samples}")
+    for path, flag in ((a.out, "--out"), (a.md, "--md")):
+        if path:
+            check_out_dir(path, flag)
+    r = handeye_eval(tuple(a.families), a.cells, a.samples)
+    if a.out:
+        save(r, a.out)
+    if a.md:
+        write_markdown(r, a.md)
+    if a.json:
+        emit_json({"summary": r["summary"], "checks": r["checks"]})
+    else:
+        for c in r["checks"]:
+            print(f"{c['family']:8s} {c['quantity']:22s} median {c['median']:.3f} (goal {c['goal']:g}); ours <= "
+                  f"OpenCV on {c['better_nominal']}/{c['cells']} (nominal K), {c['better_true']}/{c['cells']} "
+                  f"(true K): {'passed' if c['passed'] else 'MISSED'}")
     return 0

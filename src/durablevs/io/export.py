@@ -282,12 +282,13 @@ def read_urdf_chain(path: str) -> UrdfChain:
         if kind not in ("revolute", "continuous", "prismatic", "fixed"):
             raise DVSError(f"--flange-from {path}: joint {name!r} has type {kind!r}, expected a serial arm's "
                            "revolute / continuous / prismatic / fixed joints")
-        joints[chi.get("link")] = UrdfJoint(name, kind, par.get("link"), chi.get("link"), T, axis, lo, hi)
+        joints[str(chi.get("link"))] = UrdfJoint(name, kind, str(par.get("link")), str(chi.get("link")), T, axis,
+                                                 lo, hi)
     if not joints:
         raise DVSError(f"--flange-from {path}: the URDF has no joints")
 
-    def chain_to(link):
-        out = []
+    def chain_to(link: str) -> tuple[list, str]:
+        out: list = []
         while link in joints:
             out.append(joints[link])
             link = joints[link].parent
@@ -401,7 +402,8 @@ def read_camera_info(path: str) -> dict:
                 else:
                     out[key] = {}
             elif block is not None:
-                out[block][key] = int(val) if key in ("rows", "cols") else [float(x) for x in val.strip("[]").split(",") if x.strip()]
+                nums = [float(x) for x in val.strip("[]").split(",") if x.strip()]
+                out[block][key] = int(val) if key in ("rows", "cols") else nums
     for key, b in list(out.items()):
         if isinstance(b, dict):
             out[key] = np.asarray(b["data"], np.float64).reshape(b["rows"], b["cols"])
@@ -464,7 +466,7 @@ def urdf_text(cal: MetricCalibration, robot_name: str = "dvs_robot", prismatic_r
     axis z, so that it is Rz(theta0 + q) Tz(d), or Rz(theta0) Tz(d0 + q) when prismatic) and a fixed joint to
     ``link_<i+1>`` (Tx(a) Rx(alpha)). Revolute joints without known limits are ``continuous``; prismatic ones
     without known limits get +-``prismatic_range`` m. Then dvs_ee -> flange -> one frame per marker corner."""
-    L = [f'<?xml version="1.0"?>', f'<robot name="{robot_name}">',
+    L = ['<?xml version="1.0"?>', f'<robot name="{robot_name}">',
          "  <!-- written by dvs export: the learned kinematic chain in metres (see docs/export.md) -->"]
     for name in ["base_link", "dvs_base"]:
         L += _link(name)

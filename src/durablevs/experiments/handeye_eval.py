@@ -1,0 +1,387 @@
+"""Our metric export against classic hand-eye calibration (issue 17 item 5), on cells of ``durablevs.sim.zoo``.
+
+``dvs handeye-eval [--families ur5 iiwa7 random6] [--cells 20] [--samples 50] [--out docs/handeye.json]
+[--md docs/export.md] [--json]``
+
+Per cell (family x seed; 2 cameras, 3 markers with 4 cm edges, ``samples`` training samples with 0.4 px noise):
+
+* **ours**: ``learn`` on the pixels and joints, then ``io.export.metric_calibration(model, 0.04)`` (the metric
+  scale from the learned marker edge).
+* **OpenCV**: ``cv2.calibrateRobotWorldHandEye`` (Shah's method, OpenCV's default) per camera and per marker,
+  fed with the datasheet (true) kinematics of the zoo arm and a per-sample ``cv2.solvePnP`` (IPPE_SQUARE) of each
+  marker seen, with the nominal intrinsics (~2 % off, what the dataset holds) and, in a second run, the true
+  ones; distortion zero (the zoo renders none). A camera's pose is the view-count-weighted mean of its markers'
+  estimates (chordal mean of the rotations); each marker's pose on the flange is the mean of the cameras'.
+
+Gauge-free quantities only (the learned base is not the datasheet's: see ``io.export``), against the truth:
+
+* camera-to-camera: the error of the distance between the two optical centres (mm) and the angle of the
+  relative-rotation error (deg);
+* each camera: the error of its centre's distance from joint 1's axis (mm) and of the angle between its optical
+  axis and joint 1's axis (deg);
+* markers: every corner seen at 100 held-out joints, in each camera's frame (mm; per cell the median).
+
+A cell counts for "ours at least as good" when our value is <= OpenCV's (both runs). Numbers: ``docs/handeye.json``,
+rendered by :func:`section` into ``docs/export.md``.
+"""
+
+from __future__ import annotations
+
+import logging
+import statistics
+import time
+
+import cv2
+import numpy as np
+
+from durablevs.core.geometry import np_inv
+from durablevs.experiments.common import machine_info
+from durablevs.io.atomic import atomic_write, write_json_atomic
+from durablevs.io.export import metric_calibration
+from durablevs.io.jsonable import to_jsonable
+from durablevs.learning.learn import learn
+from durablevs.sim.zoo import chain_fk, make_zoo_cell
+
+log = logging.getLogger(__name__)
+
+FAMILIES = ("ur5", "iiwa7", "random6")
+MARKER = 0.04
+NOISE = 0.4
+TEST = 100
+MIN_VIEWS = 5  # a marker seen by a camera in fewer samples is not given to OpenCV for that camera
+GOALS = {"cam_cam_distance_mm": 2.0, "cam_cam_rotation_deg": 0.1, "marker_cam_mm": 1.0}
+BETTER_CELLS = 18  # of 20
+
+
+RANSAC_TRIALS = 100
+STOP_SHARE = 0.9  # RANSAC stops once this share of the samples are inliers
+INLIER_DEG = 10.0  # a PnP rotation within this of the hand-eye prediction is an inlier (PnP of a 4 cm marker
+# at 2 m is good to a few degrees)
+FLIP_PASSES = 2  # hand-eye solves after the first that re-pick each sample's PnP solution
+
+
+def _T(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, t
+    return T
+
+
+def _handeye(T_cam_marker: list, T_base_flange: list) -> tuple[np.ndarray, np.ndarray]:
+    """cv2.calibrateRobotWorldHandEye for a camera fixed in the base and a marker on the flange: lists of (4, 4)
+    -> (T_cam_base, T_flange_marker). AX = ZB with OpenCV's names: "world" = the marker, "cam" = the camera,
+    "base" = the flange, "gripper" = the robot base."""
+    R_mf, t_mf, R_cb, t_cb = cv2.calibrateRobotWorldHandEye(
+        [T[:3, :3].copy() for T in T_cam_marker], [T[:3, 3:4].copy() for T in T_cam_marker],
+        [T[:3, :3].copy() for T in T_base_flange], [T[:3, 3:4].copy() for T in T_base_flange])
+    return _T(R_cb, t_cb.ravel()), np_inv(_T(R_mf, t_mf.ravel()))
+
+
+def _pick(S: np.ndarray, T_cb: np.ndarray, T_bf: np.ndarray, T_fm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per sample, the index of the PnP solution nearest the prediction T_cb T_bf T_fm, and that angle (deg).
+    S (N, 2, 4, 4) the two solutions (the first repeated where IPPE gave one), T_bf (N, 4, 4)."""
+    R_pred = np.einsum("ij,njk,kl->nil", T_cb[:3, :3], T_bf[:, :3, :3], T_fm[:3, :3])
+    tr = np.einsum("nsji,nji->ns", S[:, :, :3, :3], R_pred)
+    ang = np.degrees(np.arccos(np.clip((tr - 1.0) / 2.0, -1.0, 1.0)))
+    j = ang.argmin(1)
+    return j, ang[np.arange(len(j)), j]
+
+
+def _ransac_pick(S: np.ndarray, T_bf: np.ndarray, rng, trials: int = RANSAC_TRIALS) -> np.ndarray:
+    """Per sample, the PnP solution (of IPPE's two) agreeing with the hand-eye solution of the most samples: each
+    trial solves from 3 random samples with random solution choices; inliers are within INLIER_DEG.
+    S (N, 2, 4, 4), T_bf (N, 4, 4) -> the chosen index per sample (N,)."""
+    N = len(S)
+    best, best_n = np.zeros(N, int), -1
+    for _ in range(trials):
+        idx = rng.choice(N, 3, replace=False)
+        try:
+            T_cb, T_fm = _handeye(list(S[idx, rng.integers(0, 2, 3)]), list(T_bf[idx]))
+        except cv2.error:
+            continue
+        j, ang = _pick(S, T_cb, T_bf, T_fm)
+        n = int((ang < INLIER_DEG).sum())
+        if n > best_n:
+            best, best_n = j, n
+        if best_n >= STOP_SHARE * N:
+            break
+    return best
+
+
+def _rotation_mean(Rs: list, w: list) -> np.ndarray:
+    """Weighted chordal L2 mean of rotations (3, 3): the rotation nearest the weighted sum (SVD)."""
+    M = sum(wi * R for wi, R in zip(w, Rs))
+    U, _, Vt = np.linalg.svd(M)
+    return U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+
+
+def _angle_deg(R: np.ndarray) -> float:
+    """The rotation angle of R (3, 3), degrees (from its trace; enough for errors well above 1e-6 deg)."""
+    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
+
+
+def opencv_handeye(cell, ds, K: np.ndarray) -> tuple[np.ndarray, dict, dict]:
+    """Classic calibration of every camera from ``ds`` (joints, pixels).
+
+    K (c, 4) intrinsics given to PnP. Returns (T_cam_base (c, 4, 4), NaN where a camera got no marker with
+    MIN_VIEWS views; T_flange_marker {k: (4, 4)}; info {"views": [[per marker] per camera]})."""
+    h = MARKER / 2
+    obj = np.array([[-h, h, 0], [h, h, 0], [h, -h, 0], [-h, -h, 0]], np.float64)  # ArUco / zoo corner order
+    T_base_flange = chain_fk(cell.arm.dh, cell.arm.types, ds.joints)
+    T_fm: dict = {}
+    out = np.full((cell.c, 4, 4), np.nan)
+    views = []
+    rng = np.random.default_rng(0)
+    cv2.setNumThreads(1)
+    for i in range(cell.c):
+        Km = np.array([[K[i, 0], 0, K[i, 2]], [0, K[i, 1], K[i, 3]], [0, 0, 1.0]])
+        est, wts, vi = [], [], []
+        for k in range(cell.m // 4):
+            px = ds.pixels[:, i, 4 * k : 4 * k + 4]
+            seen = np.isfinite(px).all((1, 2))
+            vi.append(int(seen.sum()))
+            if seen.sum() < MIN_VIEWS:
+                continue
+            sols, T_bf = [], []
+            for t in np.flatnonzero(seen):
+                nsol, rvs, tvs, rep = cv2.solvePnPGeneric(obj, px[t].astype(np.float64), Km, np.zeros(5),
+                                                          flags=cv2.SOLVEPNP_IPPE_SQUARE)
+                if nsol < 1:
+                    continue
+                order = np.argsort(np.ravel(rep))
+                sols.append([_T(cv2.Rodrigues(rvs[j])[0], tvs[j].ravel()) for j in order])
+                T_bf.append(T_base_flange[t])
+            if len(sols) < 3:
+                continue
+            S, Tb = np.array([x if len(x) == 2 else x * 2 for x in sols]), np.array(T_bf)
+            j = _ransac_pick(S, Tb, rng)
+            for _ in range(FLIP_PASSES + 1):
+                T_cb, T_fm_k = _handeye(list(S[np.arange(len(S)), j]), list(Tb))
+                # IPPE's two solutions of a small square: keep the one the kinematics predict (flip resolution)
+                j = _pick(S, T_cb, Tb, T_fm_k)[0]
+            R_cm = list(j)
+            est.append(T_cb)
+            wts.append(len(R_cm))
+            T_fm.setdefault(k, []).append((T_fm_k, len(R_cm)))
+        views.append(vi)
+        if est:
+            out[i] = np.eye(4)
+            out[i, :3, :3] = _rotation_mean([T[:3, :3] for T in est], wts)
+            out[i, :3, 3] = np.average([T[:3, 3] for T in est], axis=0, weights=wts)
+    markers = {}
+    for k, lst in T_fm.items():
+        T = np.eye(4)
+        T[:3, :3] = _rotation_mean([x[0][:3, :3] for x in lst], [x[1] for x in lst])
+        T[:3, 3] = np.average([x[0][:3, 3] for x in lst], axis=0, weights=[x[1] for x in lst])
+        markers[k] = T
+    return out, markers, {"views": views}
+
+
+def gauge_free(T_base_cam: np.ndarray) -> dict:
+    """T_base_cam (c, 4, 4) in a frame whose z is joint 1's axis (through the origin) -> the gauge-free numbers:
+    {"cam_cam_distance" (m), "R_c0_c1" (3, 3), "axis_distance" (c,) m, "axis_angle" (c,) deg}."""
+    t = T_base_cam[:, :3, 3]
+    zc = T_base_cam[:, :3, 2]
+    return {"cam_cam_distance": float(np.linalg.norm(t[1] - t[0])),
+            "R_c0_c1": T_base_cam[0, :3, :3].T @ T_base_cam[1, :3, :3],
+            "axis_distance": np.linalg.norm(t[:, :2], axis=1),
+            "axis_angle": np.degrees(np.arccos(np.clip(zc[:, 2], -1, 1)))}
+
+
+def _errors(est: dict, true: dict) -> dict:
+    return {"cam_cam_distance_mm": 1e3 * abs(est["cam_cam_distance"] - true["cam_cam_distance"]),
+            "cam_cam_rotation_deg": _angle_deg(est["R_c0_c1"].T @ true["R_c0_c1"]),
+            "axis_distance_mm": (1e3 * np.abs(est["axis_distance"] - true["axis_distance"])).tolist(),
+            "axis_angle_deg": np.abs(est["axis_angle"] - true["axis_angle"]).tolist()}
+
+
+def _corner_errors(p_est: np.ndarray, p_true: np.ndarray, seen: np.ndarray) -> float:
+    """Median corner distance (mm) over the seen (T, c, m) corners; NaN where p_est is missing counts as inf."""
+    e = np.linalg.norm(p_est - p_true, axis=-1)[seen]
+    return float(np.median(np.where(np.isfinite(e), e, np.inf)) * 1e3) if e.size else float("nan")
+
+
+def run_cell(family: str, seed: int, samples: int = 50) -> dict:
+    """One cell: ours and OpenCV (nominal and true intrinsics), errors of every gauge-free quantity."""
+    cell = make_zoo_cell(family, 2, seed, marker_size=MARKER)
+    ds = cell.dataset(samples, seed, NOISE)
+    tg = cell.dataset(TEST, 7000 + seed, 0.0)
+    row: dict = {"family": family, "seed": seed, "samples": samples}
+    T_base_cam_true = np_inv(cell.T_world_base) @ np_inv(cell.T_cam_world)
+    truth = gauge_free(T_base_cam_true)
+    T_wf = cell.T_world_base @ cell.fk(np.asarray(tg.joints))
+    p_world = np.einsum("tij,mj->tmi", T_wf[:, :3, :3], cell.p_flange) + T_wf[:, None, :3, 3]
+    p_cam_true = (np.einsum("cij,tmj->tcmi", cell.T_cam_world[:, :3, :3], p_world)
+                  + cell.T_cam_world[None, :, None, :3, 3])
+    seen = tg.observed
+    q_test = np.asarray(tg.joints)
+    t0 = time.perf_counter()
+    try:
+        res = learn(ds, seed=seed)
+    except Exception as ex:  # a failing cell is a row of the table
+        row["error"] = f"{type(ex).__name__}: {ex}"
+        return row
+    row["learn_s"] = time.perf_counter() - t0
+    cal = metric_calibration(res.model, MARKER)
+    # the scale's relative error: camera 0's distance from the learned base origin (on joint 1's axis at d_1)
+    row["scale_error_rel"] = float(np.linalg.norm(cal.T_base_cam[0, :3, 3]) /
+                                  np.linalg.norm(T_base_cam_true[0, :3, 3] - [0, 0, cell.arm.dh[0, 1]]) - 1.0)
+    K_learned = res.model.cameras.K.detach().numpy()
+    row["focal_error_rel"] = (K_learned[:, 0] / cell.K_true[:, 0] - 1.0).tolist()
+    row["nominal_focal_error_rel"] = (cell.intrinsics[:, 0] / cell.K_true[:, 0] - 1.0).tolist()
+    row["ours"] = _errors(gauge_free(cal.T_base_cam), truth)
+    row["ours"]["marker_cam_mm"] = _corner_errors(cal.corners_cam(q_test), p_cam_true, seen)
+    h = MARKER / 2
+    sq = np.array([[-h, h, 0], [h, h, 0], [h, -h, 0], [-h, -h, 0]], np.float64)
+    for name, K in (("opencv_nominal", cell.intrinsics), ("opencv_true", cell.K_true)):
+        T_cb, T_fm, info = opencv_handeye(cell, ds, K)
+        r: dict = {"views": info["views"]}
+        if not np.isfinite(T_cb).all():
+            r["error"] = "a camera got no marker with enough views"
+            row[name] = r
+            continue
+        r.update(_errors(gauge_free(np_inv(T_cb)), truth))
+        p_fl = np.full((cell.m, 3), np.nan)
+        for k, T in T_fm.items():
+            p_fl[4 * k : 4 * k + 4] = sq @ T[:3, :3].T + T[:3, 3]
+        T_bf = chain_fk(cell.arm.dh, cell.arm.types, q_test)
+        p_b = np.einsum("tij,mj->tmi", T_bf[:, :3, :3], p_fl) + T_bf[:, None, :3, 3]
+        p_c = np.einsum("cij,tmj->tcmi", T_cb[:, :3, :3], p_b) + T_cb[None, :, None, :3, 3]
+        r["marker_cam_mm"] = _corner_errors(p_c, p_cam_true, seen)
+        row[name] = r
+    return row
+
+
+def _scalar(r: dict, key: str) -> float:
+    v = r.get(key, float("nan"))
+    return float(max(v)) if isinstance(v, list) else float(v)
+
+
+KEYS = ("cam_cam_distance_mm", "cam_cam_rotation_deg", "axis_distance_mm", "axis_angle_deg", "marker_cam_mm")
+
+
+def summarize(rows: list[dict]) -> list[dict]:
+    """Per family (and "all"): median of every quantity for each method, and the cells where ours <= OpenCV's."""
+    out = []
+    groups = sorted({r["family"] for r in rows}, key=lambda f: FAMILIES.index(f) if f in FAMILIES else 99)
+    for fam in groups + ["all"]:
+        rs = [r for r in rows if fam in ("all", r["family"])]
+        s: dict = {"family": fam, "cells": len(rs), "failed": sum("ours" not in r for r in rs)}
+        for meth in ("ours", "opencv_nominal", "opencv_true"):
+            s[meth] = {}
+            for key in KEYS:
+                vals = [_scalar(r[meth], key) for r in rs if meth in r and key in r[meth]]
+                s[meth][key] = statistics.median(vals) if vals else float("nan")
+        for meth in ("opencv_nominal", "opencv_true"):
+            s[f"better_than_{meth}"] = {}
+            for key in KEYS:
+                s[f"better_than_{meth}"][key] = sum(
+                    1 for r in rs if "ours" in r and (key not in r.get(meth, {})
+                                                      or _scalar(r["ours"], key) <= _scalar(r[meth], key)))
+        out.append(s)
+    return out
+
+
+def checks(summary: list[dict]) -> list[dict]:
+    """The issue's "Must show" per family: medians within GOALS, ours <= OpenCV on >= 18 of 20 cells (both)."""
+    out = []
+    for s in summary:
+        if s["family"] == "all":
+            continue
+        need = int(np.ceil(BETTER_CELLS / 20 * s["cells"]))
+        for key, goal in GOALS.items():
+            med = s["ours"][key]
+            b1, b2 = s["better_than_opencv_nominal"][key], s["better_than_opencv_true"][key]
+            out.append({"family": s["family"], "quantity": key, "median": med, "goal": goal,
+                        "better_nominal": b1, "better_true": b2, "cells": s["cells"], "need": need,
+                        "passed": bool(med <= goal and b1 >= need and b2 >= need)})
+    return out
+
+
+def handeye_eval(families=FAMILIES, cells: int = 20, samples: int = 50) -> dict:
+    rows = []
+    t0 = time.perf_counter()
+    for fam in families:
+        for seed in range(cells):
+            rows.append(run_cell(fam, seed, samples))
+            r = rows[-1]
+            log.info("handeye %s seed %d: ours cam-cam %.2f mm / %.3f deg, markers %.2f mm; OpenCV %.2f mm",
+                     fam, seed, r.get("ours", {}).get("cam_cam_distance_mm", float("nan")),
+                     r.get("ours", {}).get("cam_cam_rotation_deg", float("nan")),
+                     r.get("ours", {}).get("marker_cam_mm", float("nan")),
+                     r.get("opencv_nominal", {}).get("cam_cam_distance_mm", float("nan")))
+    summary = summarize(rows)
+    return to_jsonable({"config": {"families": list(families), "cells": cells, "samples": samples,
+                                   "marker_size_m": MARKER, "noise_px": NOISE, "cameras": 2, "test_joints": TEST,
+                                   "opencv_method": "CALIB_ROBOT_WORLD_HAND_EYE_SHAH", "pnp": "SOLVEPNP_IPPE_SQUARE"},
+                        "rows": rows, "summary": summary, "checks": checks(summary),
+                        "seconds": time.perf_counter() - t0, "machine": machine_info()})
+
+
+def _f(x, fmt=".2f") -> str:
+    return "n/a" if x is None or (isinstance(x, float) and not np.isfinite(x)) else format(float(x), fmt)
+
+
+LABELS = {"cam_cam_distance_mm": "camera-camera distance (mm)", "cam_cam_rotation_deg": "camera-camera rotation (deg)",
+          "axis_distance_mm": "camera distance from joint 1's axis (mm, worse camera)",
+          "axis_angle_deg": "optical axis angle to joint 1's axis (deg, worse camera)",
+          "marker_cam_mm": "marker corners in camera frames, held-out joints (mm)"}
+
+
+def section(r: dict) -> str:
+    """docs/export.md's comparison section from ``docs/handeye.json``."""
+    cfg = r["config"]
+    L = ["## Comparison with OpenCV hand-eye calibration", "",
+         f"`dvs handeye-eval --out docs/handeye.json --md docs/export.md` ({cfg['cells']} zoo cells per family, "
+         f"{cfg['cameras']} cameras, 3 markers of {cfg['marker_size_m'] * 100:g} cm, {cfg['samples']} samples with "
+         f"{cfg['noise_px']} px noise; {cfg['test_joints']} held-out joints). OpenCV: "
+         "`calibrateRobotWorldHandEye` (Shah) with the datasheet (true) kinematics and a per-sample "
+         "`solvePnP` (IPPE_SQUARE) of each marker, once with the nominal intrinsics (~2 % off) and once with the "
+         "true ones. Ours: `dvs learn` then `dvs export --marker-size 0.04`. Medians over cells; `k/N` = cells "
+         "where ours is at least as good as OpenCV (nominal / true intrinsics).", ""]
+    L += ["| family | quantity | ours | OpenCV nominal K | OpenCV true K | ours <= nominal | ours <= true |",
+          "| --- | --- | --- | --- | --- | --- | --- |"]
+    for s in r["summary"]:
+        for key in KEYS:
+            fmt = ".3f" if "deg" in key else ".2f"
+            L.append(f"| {s['family']} | {LABELS[key]} | {_f(s['ours'][key], fmt)} | "
+                     f"{_f(s['opencv_nominal'][key], fmt)} | {_f(s['opencv_true'][key], fmt)} | "
+                     f"{s['better_than_opencv_nominal'][key]}/{s['cells']} | "
+                     f"{s['better_than_opencv_true'][key]}/{s['cells']} |")
+    L += ["", "Issue 17's goals (per family): median camera-camera distance error <= 2 mm, rotation <= 0.1 deg, "
+          "marker corners <= 1 mm, each at least as good as OpenCV on >= 18 of 20 cells, for both OpenCV runs.", "",
+          "| family | quantity | median | goal | ours <= nominal | ours <= true | passed |",
+          "| --- | --- | --- | --- | --- | --- | --- |"]
+    for c in r["checks"]:
+        fmt = ".3f" if "deg" in c["quantity"] else ".2f"
+        L.append(f"| {c['family']} | {c['quantity']} | {_f(c['median'], fmt)} | {c['goal']:g} | "
+                 f"{c['better_nominal']}/{c['cells']} | {c['better_true']}/{c['cells']} | "
+                 f"{'yes' if c['passed'] else '**no**'} |")
+    failed = sum(s["failed"] for s in r["summary"] if s["family"] == "all")
+    L += ["", f"Cells where learning failed: {failed}. Wall time {r['seconds'] / 60:.1f} min on a CPU shared with "
+          "other jobs (not a timing figure).", ""]
+    return "\n".join(L)
+
+
+PREAMBLE = """# Exporting a metric calibration
+
+`dvs export MODEL.json --marker-size METRES --out DIR [--base-height M] [--flange-from URDF]` turns a learned
+model into files a ROS user loads: `camera_<k>.yaml` (camera_info), `extrinsics.yaml`, `robot.urdf`,
+`markers.yaml` and `handeye_camera_<k>.yaml` (easy_handeye style). The frames, the scale and what images cannot
+fix are described in `durablevs.io.export` and in `docs/readme_export.md`.
+
+Checks (tests/io/test_export.py): the URDF loaded by pinocchio and by our URDF reader reproduces the model's
+flange pose and every marker corner within 1e-9 (model units times scale) at 100 random joints; PyBullet's pip
+build is float32 inside (it returns float32 link positions), so there the agreement is float32's (about 1e-7 m
+per metre of reach), checked at the same 100 joints. With a datasheet URDF (`--flange-from`) and
+`--base-height`, the export equals the datasheet chain within 1e-9 m.
+
+"""
+
+
+def write_markdown(r: dict, path: str) -> None:
+    text = PREAMBLE + section(r)
+    atomic_write(path, lambda f: f.write(text), "w", ".md")
+
+
+def save(r: dict, path: str) -> None:
+    write_json_atomic(path, r)
