@@ -62,6 +62,8 @@ def register_handeye(sub) -> None:
     p.add_argument("--samples", type=int, default=50)
     p.add_argument("--out", default=None, help="results JSON (e.g. docs/handeye.json), written atomically")
     p.add_argument("--md", default=None, help="markdown report (e.g. docs/export.md)")
+    p.add_argument("--render", default=None, metavar="JSON",
+                   help="only render --md from an earlier results file (e.g. docs/handeye.json); nothing is run")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_handeye_eval)
 
@@ -75,6 +77,20 @@ def cmd_handeye_eval(a) -> int:
     for path, flag in ((a.out, "--out"), (a.md, "--md")):
         if path:
             check_out_dir(path, flag)
+    if a.render:
+        import json
+
+        if not a.md:
+            raise DVSError("--render needs --md FILE to write")
+        try:
+            with open(a.render) as f:
+                r = json.load(f)
+            r["summary"], r["checks"]
+        except (OSError, ValueError, KeyError):
+            raise DVSError(f"--render {a.render}: not a handeye-eval results file") from None
+        write_markdown(r, a.md)
+        print(f"wrote {a.md} from {a.render}")
+        return 0
     r = handeye_eval(tuple(a.families), a.cells, a.samples)
     if a.out:
         save(r, a.out)

@@ -327,6 +327,25 @@ LABELS = {"cam_cam_distance_mm": "camera-camera distance (mm)", "cam_cam_rotatio
           "marker_cam_mm": "marker corners in camera frames, held-out joints (mm)"}
 
 
+def scale_note(rows: list[dict]) -> str:
+    """A paragraph on where our metric error comes from: the scale's error against the learned focal lengths'."""
+    rs = [r for r in rows if "scale_error_rel" in r and "focal_error_rel" in r]
+    if not rs:
+        return ""
+    sc = np.array([r["scale_error_rel"] for r in rs])
+    fo = np.array([r["focal_error_rel"][0] for r in rs])
+    nom = np.array([abs(r["nominal_focal_error_rel"][0]) for r in rs])
+    corr = float(np.corrcoef(sc, fo)[0, 1]) if len(rs) > 2 else float("nan")
+    return (f"Where our error comes from: the metric scale's relative error (camera 0's distance from the base) has "
+            f"median {np.median(np.abs(sc)) * 100:.2f} % (absolute value) over {len(rs)} cells; camera 0's learned "
+            f"focal length's relative error median {np.median(np.abs(fo)) * 100:.2f} % (the nominal one's: "
+            f"{np.median(nom) * 100:.2f} %); correlation between the signed scale and focal errors "
+            f"{_f(corr, '.2f')}. From images a camera's distance trades with its focal "
+            "length, so a focal error is a scale error of every camera distance (OpenCV's translations take their "
+            "metres from the datasheet kinematics instead, but its per-sample PnP of a 4 cm marker at 1-3 m is "
+            "good to a few degrees only).")
+
+
 def section(r: dict) -> str:
     """docs/export.md's comparison section from ``docs/handeye.json``."""
     cfg = r["config"]
@@ -356,6 +375,7 @@ def section(r: dict) -> str:
         L.append(f"| {c['family']} | {c['quantity']} | {_f(c['median'], fmt)} | {c['goal']:g} | "
                  f"{c['better_nominal']}/{c['cells']} | {c['better_true']}/{c['cells']} | "
                  f"{'yes' if c['passed'] else '**no**'} |")
+    L += ["", scale_note(r.get("rows", []))]
     failed = sum(s["failed"] for s in r["summary"] if s["family"] == "all")
     L += ["", f"Cells where learning failed: {failed}. Wall time {r['seconds'] / 60:.1f} min on a CPU shared with "
           "other jobs (not a timing figure).", ""]
