@@ -307,3 +307,19 @@ def test_cli_export(tmp_path):
     rc, _, err = run_dvs(["export", str(tmp_path / "m.json"), "--out", str(tmp_path / "cal2")])
     assert rc == 2 and err.count("\n") == 1 and "--marker-size" in err
     assert not (tmp_path / "cal2").exists()
+
+
+def test_cli_help_is_light_and_handeye_eval_bad_input(tmp_path):
+    import subprocess
+    import sys
+
+    code = ("import sys; from durablevs.cli.main import main\n"
+            "try:\n    main(['export', '--help'])\nexcept SystemExit:\n    pass\n"
+            "print(sorted({'numpy', 'torch', 'cv2', 'scipy'} & set(sys.modules)))")
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True)
+    assert out.stdout.strip().splitlines()[-1] == "[]"
+    rc, _, err = run_dvs(["handeye-eval", "--cells", "0"])
+    assert rc == 2 and err.count("\n") == 1
+    rc, _, err = run_dvs(["handeye-eval", "--render", str(tmp_path / "none.json"), "--md", str(tmp_path / "x.md")])
+    assert rc == 2 and "not a handeye-eval results file" in err and not (tmp_path / "x.md").exists()

@@ -230,6 +230,10 @@ def run_cell(family: str, seed: int, samples: int = 50) -> dict:
     row["nominal_focal_error_rel"] = (cell.intrinsics[:, 0] / cell.K_true[:, 0] - 1.0).tolist()
     row["ours"] = _errors(gauge_free(cal.T_base_cam), truth)
     row["ours"]["marker_cam_mm"] = _corner_errors(cal.corners_cam(q_test), p_cam_true, seen)
+    # diagnosis, not a method: the same model with the scale that makes camera 0's distance exact
+    oracle = metric_calibration(res.model, MARKER / (1.0 + row["scale_error_rel"]))
+    row["ours_oracle_scale"] = _errors(gauge_free(oracle.T_base_cam), truth)
+    row["ours_oracle_scale"]["marker_cam_mm"] = _corner_errors(oracle.corners_cam(q_test), p_cam_true, seen)
     h = MARKER / 2
     sq = np.array([[-h, h, 0], [h, h, 0], [h, -h, 0], [-h, -h, 0]], np.float64)
     for name, K in (("opencv_nominal", cell.intrinsics), ("opencv_true", cell.K_true)):
@@ -266,7 +270,7 @@ def summarize(rows: list[dict]) -> list[dict]:
     for fam in groups + ["all"]:
         rs = [r for r in rows if fam in ("all", r["family"])]
         s: dict = {"family": fam, "cells": len(rs), "failed": sum("ours" not in r for r in rs)}
-        for meth in ("ours", "opencv_nominal", "opencv_true"):
+        for meth in ("ours", "opencv_nominal", "opencv_true", "ours_oracle_scale"):
             s[meth] = {}
             for key in KEYS:
                 vals = [_scalar(r[meth], key) for r in rs if meth in r and key in r[meth]]
@@ -376,6 +380,16 @@ def section(r: dict) -> str:
                  f"{c['better_nominal']}/{c['cells']} | {c['better_true']}/{c['cells']} | "
                  f"{'yes' if c['passed'] else '**no**'} |")
     L += ["", scale_note(r.get("rows", []))]
+    allsum = [s for s in r["summary"] if s["family"] == "all"]
+    if allsum and "ours_oracle_scale" in allsum[0]:
+        o = allsum[0]["ours_oracle_scale"]
+        L += ["", "The same learned models with the scale that makes camera 0's distance exact (a diagnosis, not a "
+              f"method: it needs the truth), all cells: camera-camera distance {_f(o['cam_cam_distance_mm'])} mm, "
+              f"rotation {_f(o['cam_cam_rotation_deg'], '.3f')} deg (unchanged: rotations do not depend on the scale), "
+              f"marker corners {_f(o['marker_cam_mm'])} mm (medians). So the scale is not what keeps the marker "
+              "corners far from 1 mm: a camera turned by a small angle with its principal point moved to match "
+              "predicts the same pixels, and that turn moves the points in the camera frame sideways by the "
+              "angle times their depth (1-3 m here), as the camera-camera rotation error shows."]
     failed = sum(s["failed"] for s in r["summary"] if s["family"] == "all")
     L += ["", f"Cells where learning failed: {failed}. Wall time {r['seconds'] / 60:.1f} min on a CPU shared with "
           "other jobs (not a timing figure).", ""]
