@@ -13,6 +13,7 @@ from __future__ import annotations
 import os
 
 from durablevs.cli.common import check_out_dir
+from durablevs.cli.robot import add_robot_options
 from durablevs.core.errors import DVSError
 
 
@@ -41,6 +42,7 @@ def register(sub) -> None:
     p.add_argument("--images", default=None, help="folder for one PNG per sample and camera, and overlay.png")
     p.add_argument("--quiet", action="store_true", help="no progress line on stderr")
     p.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
+    add_robot_options(p)  # --robot URL --camera SPEC ...: a real cell (durablevs.cli.robot)
     p.set_defaults(func=run)
 
 
@@ -82,6 +84,10 @@ def _check(args) -> None:
 
 
 def run(args) -> int:
+    if args.robot is not None or args.camera is not None:
+        from durablevs.cli.robot import run_collect
+
+        return run_collect(args)
     _check(args)
     import numpy as np
 

@@ -29,6 +29,7 @@ def register(sub) -> None:
     p.add_argument("--out", default="dvs-demo", help="folder for the data, model and figures")
     p.add_argument("--synthetic", action="store_true", help="use a synthetic (non-rendered) cell")
     p.add_argument("--json", action="store_true")
+    p.add_argument("--robot", default=None, help="franka-sim: the Franka protocol end to end against franky-sim")
     p.set_defaults(func=cmd_demo)
 
 
@@ -54,6 +55,10 @@ def _have_pybullet() -> bool:
 def cmd_demo(a) -> int:
     from durablevs.cli.common import emit_json
 
+    if a.robot is not None:
+        from durablevs.cli.robot import run_demo
+
+        return run_demo(a)
     for flag, v, lo in (
         ("--samples", a.samples, 10),
         ("--test-samples", a.test_samples, 1),

@@ -31,6 +31,7 @@ hardware, wrap your arm's driver in a few lines and use ``OpenCVCameraRig`` for 
 
 from __future__ import annotations
 
+import time
 from collections.abc import Sequence
 from typing import Protocol, runtime_checkable
 
@@ -138,6 +139,7 @@ class OpenCVCameraRig:
             self._captures.append(cap)
             self._owned.append(cap)
         self.last_images: list | None = None
+        self.last_timestamps: list | None = None
 
     @property
     def n_cameras(self) -> int:
@@ -145,15 +147,17 @@ class OpenCVCameraRig:
 
     def read_images(self) -> list:
         """One image per camera (grabbed one after the other). Raises DVSError if a camera gives no frame."""
-        images = []
+        images, stamps = [], []
         for i, cap in enumerate(self._captures):
             for _ in range(self.flush):
                 cap.read()
             ok, img = cap.read()
+            stamps.append(time.time())
             if not ok or img is None:
                 raise DVSError(f"camera {i} returned no frame")
             images.append(img)
         self.last_images = images
+        self.last_timestamps = stamps  # (c,) seconds (time.time()) at which each image was read
         return images
 
     def detect(self, images) -> np.ndarray:
