@@ -5,7 +5,7 @@ PY ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 
-.PHONY: venv install install-dev demo test bench clean
+.PHONY: venv install install-dev demo test franka-sim bench clean
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -26,6 +26,10 @@ test: install-dev
 	$(BIN)/ruff check src tests examples
 	$(BIN)/mypy
 	$(BIN)/python -m pytest -q --durations=15
+
+# the Franka protocol end to end against franky-sim on loopback (exit 1 when a check of issue 17 fails)
+franka-sim: install-dev
+	$(BIN)/dvs demo --robot franka-sim --json
 
 bench: install
 	$(BIN)/dvs bench

@@ -109,7 +109,7 @@ def open_cell(a):
             from durablevs.sim.pybullet.cell import make_pybullet_cell
 
             sim = stack.enter_context(FrankySim())
-            driver = FrankaDriver(sim.host, realtime=False)
+            driver = FrankaDriver(str(sim.host), realtime=False)
             info.update(host=sim.host, simulator=sim)
         else:
             from durablevs.hardware.connect import open_driver
@@ -120,7 +120,7 @@ def open_cell(a):
         stack.callback(robot.close)
         if a.robot == SIM_ROBOT:
             pb = make_pybullet_cell("panda", n_cameras=a.cameras, seed=a.seed, n_markers=len(marker_ids(a)))
-            cameras = TwinRig(robot, pb)
+            cameras: object = TwinRig(robot, pb)
             info.update(image_size=pb.image_size.copy(), intrinsics=pb.nominal_intrinsics.copy())
         else:
             from durablevs.hardware.connect import open_cameras

@@ -104,7 +104,7 @@ def port_closed(host: str, port: int = 1337) -> bool:
 
 
 def versions() -> dict:
-    out = {}
+    out: dict[str, str | None] = {}
     for name in ("franky-control", "franky-sim"):
         try:
             out[name] = metadata.version(name)
@@ -129,6 +129,7 @@ def run_demo(samples: int = 50, test_samples: int = 20, targets: int = 3, camera
     try:
         sim.start()
         host, sim_pid = sim.host, sim.pid
+        assert host is not None  # start() raised otherwise
         stage(f"franky-sim up on {host} (pid {sim_pid}) after {time.perf_counter() - t0:.1f} s")
         driver = FrankaDriver(host, realtime=False)
         robot = SafeRobot(driver, SafetyLimits(max_step=max_step, speed_scale=speed, settle_s=settle_s))

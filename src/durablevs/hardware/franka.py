@@ -48,7 +48,7 @@ class FrankaDriver:
         self.joint_limits = (FR3_LIMITS if model == "fr3" else PANDA_LIMITS).copy()
         self._franky = import_franky() if robot is None else None
         if robot is None:
-            fr = self._franky
+            fr = import_franky()
             cfg = fr.RealtimeConfig.Enforce if realtime else fr.RealtimeConfig.Ignore
             try:
                 robot = fr.Robot(host, realtime_config=cfg)

@@ -192,7 +192,7 @@ class SafeRobot:
         if not self.confirmed:
             msg = (f"about to move the robot (speed {self.limits.speed_scale:.0%}, at most "
                    f"{self.limits.max_step:.2f} rad per joint per command). Is the workspace clear?")
-            if not self.confirm(msg):
+            if self.confirm is None or not self.confirm(msg):
                 raise DVSError("the first motion was not confirmed; nothing moved (pass --yes to skip the question)")
             self.confirmed = True
         self.driver.move_joints(q, self.limits.speed_scale)

@@ -54,8 +54,8 @@ class URDriver:
         return q
 
     def move_joints(self, q: np.ndarray, speed_scale: float) -> None:
-        q = [float(x) for x in np.asarray(q, dtype=np.float64).reshape(6)]
-        ok = self.control.moveJ(q, NOMINAL_SPEED * speed_scale, NOMINAL_ACCELERATION * speed_scale, False)
+        q_list = [float(x) for x in np.asarray(q, dtype=np.float64).reshape(6)]
+        ok = self.control.moveJ(q_list, NOMINAL_SPEED * speed_scale, NOMINAL_ACCELERATION * speed_scale, False)
         if not ok:
             raise DVSError("the UR controller refused moveJ (protective stop, not in remote control, or unreachable)")
 
