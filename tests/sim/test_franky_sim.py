@@ -8,6 +8,10 @@ writes a dataset with timestamps, and the simulator process is gone afterwards, 
 import importlib.util
 import json
 import os
+import signal
+import subprocess
+import sys
+import time
 
 import numpy as np
 import pytest
@@ -25,9 +29,9 @@ pytestmark = [
 ]
 
 
-def franky_sim_children() -> list[int]:
-    """Process ids of franky-sim servers whose parent is this process."""
-    me, out = os.getpid(), []
+def franky_sim_children(parent: int | None = None) -> list[int]:
+    """Process ids of franky-sim servers whose parent is ``parent`` (default: this process)."""
+    me, out = parent or os.getpid(), []
     for pid in filter(str.isdigit, os.listdir("/proc")):
         try:
             with open(f"/proc/{pid}/stat") as f:
@@ -67,9 +71,9 @@ def test_franky_reads_and_moves_the_simulated_arm_through_the_safety_layer():
         driver.close()
     assert sim.gone and port_closed(sim.host)
 
-    with pytest.raises(RuntimeError, match="boom"):  # an error inside the block still stops the server
+    with pytest.raises(KeyboardInterrupt):  # Ctrl-C (or any error) inside the block still stops the server
         with FrankySim() as sim2:
-            raise RuntimeError("boom")
+            raise KeyboardInterrupt
     assert sim2.gone and franky_sim_children() == []
 
 
@@ -102,3 +106,21 @@ def test_robot_options_are_checked_before_anything_starts(tmp_path, capsys):
     assert main(["servo", "--robot", "franka-sim", "--camera", "sim", "--model", "nope.json", "--target", "t.npz"]) == 2
     assert "--model nope.json: no such file" in capsys.readouterr().err
     assert franky_sim_children() == []
+
+
+def test_ctrl_c_during_dvs_collect_stops_the_robot_and_the_simulator(tmp_path):
+    out = tmp_path / "never.npz"
+    p = subprocess.Popen([sys.executable, "-m", "durablevs.cli", "collect", "--robot", "franka-sim", "--camera", "sim",
+                          "--samples", "50", "--yes", "--quiet", "--out", str(out)],
+                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    t_end, sims = time.monotonic() + 90, []
+    while not sims and time.monotonic() < t_end and p.poll() is None:
+        time.sleep(0.2)
+        sims = franky_sim_children(p.pid)
+    assert sims, "dvs collect did not start franky-sim"
+    time.sleep(4.0)  # connected and moving by now
+    p.send_signal(signal.SIGINT)
+    rc = p.wait(60)
+    err = p.stderr.read()
+    assert rc == 130 and "interrupted" in err, err
+    assert not os.path.exists(f"/proc/{sims[0]}") and not out.exists()
