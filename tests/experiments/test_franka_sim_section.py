@@ -27,6 +27,8 @@ def test_section_states_each_check_and_marks_misses():
     assert "1.90 mrad" in md and "| **no** |" in md  # the read-back miss is shown as one
     assert "3/3" in md and "0.30, 0.30, 0.30, 0.30, 0.30, 0.30, 1.90" in md
     assert "| **no** |" not in section(result(readback_max=8e-4))
+    base = {"test_error": {"learned_mean": 0.306, "true_geometry_mean": 0.268}, "servo": {"converged": 3, "targets": 3}}
+    assert "0.306 / 0.268 px = 1.142; 3/3 targets" in section(result(), base)
 
 
 def test_render_into_replaces_only_the_marked_block(tmp_path):

@@ -12,7 +12,8 @@ through franky, and stops the simulator whatever happens. ``section(json) -> str
 (``docs/franka_sim.json``) for ``docs/hardware.md``::
 
     dvs demo --robot franka-sim --json > docs/franka_sim.json
-    python -m durablevs.experiments.franka_sim_demo docs/franka_sim.json docs/hardware.md
+    dvs demo --env panda --json --out DIR > docs/panda_demo.json   # the same cell without franky
+    python -m durablevs.experiments.franka_sim_demo docs/franka_sim.json docs/hardware.md docs/panda_demo.json
 
 The pass marks (``CHECKS``) are the issue's: joints read back within 1e-3 rad of the commanded ones, a
 held-out error at most 1.1 times the true geometry's, every target reached within 0.5 px, the simulator
@@ -219,8 +220,9 @@ def demo_body(robot: SafeRobot, samples, test_samples, targets, cameras, seed, o
     }
 
 
-def section(d: dict) -> str:
-    """Markdown of a stored ``dvs demo --robot franka-sim --json`` result (``docs/franka_sim.json``)."""
+def section(d: dict, baseline: dict | None = None) -> str:
+    """Markdown of a stored ``dvs demo --robot franka-sim --json`` result (``docs/franka_sim.json``); with
+    ``baseline``, a stored ``dvs demo --env panda --json`` (the same PyBullet cell without franky) for comparison."""
     rb, te, sv = d["readback"], d["test_error"], d["servo"]
     ok = d["checks"]
     mark = {True: "yes", False: "**no**"}
@@ -245,27 +247,38 @@ def section(d: dict) -> str:
         "",
         f"Worst read-back error per joint (mrad): {per_joint}.",
     ]
+    if baseline is not None:
+        b, bs = baseline["test_error"], baseline["servo"]
+        lines += ["", f"The same PyBullet Panda cell without franky (`dvs demo --env panda --json --out DIR`, stored "
+                  f"in `docs/panda_demo.json`): held-out error learned / true geometry {b['learned_mean']:.3f} / "
+                  f"{b['true_geometry_mean']:.3f} px = {b['learned_mean'] / b['true_geometry_mean']:.3f}; "
+                  f"{bs['converged']}/{bs['targets']} targets within 0.5 px."]
     return "\n".join(lines) + "\n"
 
 
 BEGIN, END = "<!-- franka-sim:begin -->", "<!-- franka-sim:end -->"
 
 
-def render_into(json_path: str, md_path: str) -> None:
-    """Replace the block between ``BEGIN`` and ``END`` in ``md_path`` by ``section`` of ``json_path``."""
+def render_into(json_path: str, md_path: str, baseline_path: str | None = None) -> None:
+    """Replace the block between ``BEGIN`` and ``END`` in ``md_path`` by ``section`` of ``json_path`` (and of the
+    baseline result at ``baseline_path``, if given)."""
     with open(json_path) as f:
         d = json.load(f)
+    baseline = None
+    if baseline_path is not None:
+        with open(baseline_path) as f:
+            baseline = json.load(f)
     with open(md_path) as f:
         text = f.read()
     if BEGIN not in text or END not in text:
         raise DVSError(f"{md_path} has no '{BEGIN}' ... '{END}' block to fill")
     head, rest = text.split(BEGIN, 1)
     _, tail = rest.split(END, 1)
-    out = head + BEGIN + "\n" + section(d) + END + tail
+    out = head + BEGIN + "\n" + section(d, baseline) + END + tail
     atomic_write(md_path, lambda f: f.write(out), mode="w")
 
 
 if __name__ == "__main__":
-    if len(sys.argv) != 3:
-        sys.exit("usage: python -m durablevs.experiments.franka_sim_demo RESULT.json DOC.md")
-    render_into(sys.argv[1], sys.argv[2])
+    if len(sys.argv) not in (3, 4):
+        sys.exit("usage: python -m durablevs.experiments.franka_sim_demo RESULT.json DOC.md [BASELINE.json]")
+    render_into(*sys.argv[1:])
