@@ -28,6 +28,7 @@ COMMAND_MODULES = [  # in the order of the top-level help
     "durablevs.cli.demo",  # demo
     "durablevs.cli.markers",  # markers
     "durablevs.cli.export",  # export, handeye-eval
+    "durablevs.cli.robot",  # servo (collect --robot and demo --robot hook into collect and demo)
 ]
 COMMANDS = {  # command -> the module that registers it (a command missing here still works: all are loaded)
     "synth": "durablevs.cli.core",
@@ -46,6 +47,7 @@ COMMANDS = {  # command -> the module that registers it (a command missing here 
     "markers": "durablevs.cli.markers",
     "export": "durablevs.cli.export",
     "handeye-eval": "durablevs.cli.export",
+    "servo": "durablevs.cli.robot",
 }
 
 
