@@ -41,6 +41,11 @@ def register(sub) -> None:
     p.add_argument("--images", default=None, help="folder for one PNG per sample and camera, and overlay.png")
     p.add_argument("--quiet", action="store_true", help="no progress line on stderr")
     p.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
+    p.add_argument("--active", action="store_true",
+                   help="active collection: a few random samples, then learn / suggest (dvs suggest) until the "
+                        "predicted held-out error is within --tol of the noise floor or --samples are spent")
+    p.add_argument("--tol", type=float, default=0.10, help="with --active: the stopping rule's tolerance")
+    p.add_argument("--initial", type=int, default=6, help="with --active: random samples to start from")
     p.set_defaults(func=run)
 
 
@@ -64,6 +69,8 @@ def _check(args) -> None:
             raise DVSError(f"--urdf {args.urdf}: no such file")
     if args.samples < 1:
         raise DVSError(f"--samples must be >= 1, found {args.samples}")
+    if args.active and not (1 <= args.initial <= args.samples and args.tol >= 0):
+        raise DVSError(f"--active needs 1 <= --initial <= --samples and --tol >= 0, found {args.initial}, {args.tol}")
     if not 1 <= args.cameras <= 16:
         raise DVSError(f"--cameras must be between 1 and 16, found {args.cameras}")
     if not 1 <= args.markers <= 5:
@@ -105,6 +112,8 @@ def run(args) -> int:
         cell = PyBulletCell(env, **kw)
     with cell:
         progress = None if args.quiet else progress_printer(f"collect {env}")
+        if args.active:  # learn / suggest rounds (issue 19)
+            from durablevs.sim.pybullet.active import collect_active_arrays as collect_dataset  # noqa: F811
         arrays = collect_dataset(
             cell, args.samples, seed=args.seed, spread=args.spread, images_dir=args.images, progress=progress
         )

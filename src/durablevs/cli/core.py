@@ -90,6 +90,8 @@ def register(sub) -> None:
         "actions, free with joints",
     )
     p.add_argument("--json", action="store_true")
+    p.add_argument("--report", action="store_true",
+                   help="print the predicted accuracy (held-out error, weakly determined parameters) on stderr")
     p.set_defaults(func=cmd_learn)
 
     p = sub.add_parser("predict", help="predicted pixels at the joints of DATA")
@@ -164,6 +166,7 @@ def cmd_learn(a) -> int:
     from durablevs.cli.common import emit_json
     from durablevs.io.dataset import load_dataset, save_npz
     from durablevs.io.model_file import save_model
+    from durablevs.learning.accuracy import prediction_of, stored_prediction
     from durablevs.learning.learn import learn
 
     check_out_dir(a.out)
@@ -229,7 +232,10 @@ def cmd_learn(a) -> int:
             "model_written": written,
             "fit": None if res.fit is None else res.fit.to_dict(),
             "start": res.model.meta.get("start"),
+            "predicted": stored_prediction(res.model),
         }
+        if a.report and out["predicted"] is not None:
+            print(prediction_of(res.model).report(), file=sys.stderr)
     if a.json:
         emit_json(out)
     elif out.get("model_written", True):

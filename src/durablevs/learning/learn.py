@@ -19,10 +19,12 @@ from durablevs.core.metrics import DETECTION_NOISE_PX, fit_verdict
 from durablevs.core.model import DVSModel
 from durablevs.core.support import META_KEY, JointSupport
 from durablevs.io.dataset import Dataset
+from durablevs.learning.accuracy import record_prediction
 from durablevs.learning.deltas import learn_from_actions
 from durablevs.learning.from_joints import METHODS, LearnResult, learn_from_joints
 
 __all__ = ["METHODS", "LearnResult", "learn"]
+PREDICT_ACCURACY = True  # record learning.accuracy's prediction in meta["predicted"] (off: the old meta only)
 
 
 def learn(ds: Dataset, method: str = "dvs", seed: int = 0,
@@ -42,7 +44,8 @@ def learn(ds: Dataset, method: str = "dvs", seed: int = 0,
     ``model.meta["fit"]``) says whether the model explains the data against it (``core.metrics.fit_verdict``).
     Every method records the training joints' support in ``model.meta["joint_support"]`` (``with_support``)
     and the predicted pixel uncertainty of every module in ``model.meta["prediction_std_px"]``
-    (``with_uncertainty``).
+    (``with_uncertainty``), and the predicted held-out error with what ``dvs suggest`` needs in
+    ``model.meta["predicted"]`` (``learning.accuracy.record_prediction``).
     """
     if method not in METHODS:
         raise DVSError(f"unknown method {method!r}; expected one of {', '.join(METHODS)}")
@@ -86,4 +89,6 @@ def with_uncertainty(res: LearnResult, ds: Dataset, joints=None) -> LearnResult:
         return res
     obs = np.isfinite(ds.pixels).all(-1)
     res.model.meta["prediction_std_px"] = model_pixel_std(res.model.params(), q, obs, float(sigma))
+    if PREDICT_ACCURACY and q.shape[0] == obs.shape[0]:
+        record_prediction(res.model, q, obs)  # meta["predicted"]: held-out error, weak parameters (issue 19)
     return res

@@ -1,0 +1,86 @@
+"""dvs suggest | active-eval: next-best samples from a model's predicted accuracy, and its evaluation.
+
+    dvs suggest MODEL.json --pool N --k K --out NEXT.npz [--seed S] [--limits LO:HI,...] [--json]
+    dvs active-eval [--robots ur5 iiwa7 random6] [--cells 20] [--out docs/active.json] [--md docs/active.md]
+"""
+
+from __future__ import annotations
+
+from durablevs.cli.common import check_out_dir
+from durablevs.core.errors import DVSError
+
+
+def register(sub) -> None:
+    p = sub.add_parser("suggest", help="the next samples (joints) that most reduce a model's predicted error")
+    p.add_argument("model")
+    p.add_argument("--pool", type=int, default=500, help="safe candidates to choose from (default 500)")
+    p.add_argument("--k", type=int, default=5, help="number of samples to suggest (default 5)")
+    p.add_argument("--out", required=True, help="NEXT.npz with 'joints' (K, n)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--limits", default=None,
+                   help="joint limits, n pairs LO:HI separated by commas (radians / metres)")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_suggest)
+
+    p = sub.add_parser("active-eval", help="predicted vs measured held-out error; active vs random collection")
+    p.add_argument("--robots", nargs="+", default=["ur5", "iiwa7", "random6"])
+    p.add_argument("--cells", type=int, default=20)
+    p.add_argument("--jobs", type=int, default=1)
+    p.add_argument("--out", default=None, help="JSON results (written atomically)")
+    p.add_argument("--md", default=None, help="also render the markdown section (and its PNG figure) here")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_active_eval)
+
+
+def parse_limits(text: str | None, n: int):
+    """'lo:hi,lo:hi,...' (n pairs) -> (n, 2) array, None for None; DVSError naming --limits otherwise."""
+    import numpy as np
+
+    if text is None:
+        return None
+    try:
+        pairs = [tuple(float(v) for v in part.split(":")) for part in text.split(",")]
+    except ValueError:
+        raise DVSError(f"--limits must be {n} pairs LO:HI separated by commas, found {text!r}") from None
+    if len(pairs) != n or any(len(pr) != 2 or pr[0] > pr[1] for pr in pairs):
+        raise DVSError(f"--limits must be {n} pairs LO:HI (LO <= HI) separated by commas, found {text!r}")
+    return np.array(pairs)
+
+
+def cmd_suggest(a) -> int:
+    if a.pool < 1 or a.k < 1:
+        raise DVSError(f"--pool and --k must be >= 1, found {a.pool} and {a.k}")
+    check_out_dir(a.out)
+    from durablevs.cli.common import emit_json
+    from durablevs.io.dataset import save_npz
+    from durablevs.io.model_file import load_model
+    from durablevs.learning.suggest import suggest
+
+    model = load_model(a.model)
+    sug = suggest(model, a.k, a.pool, a.seed, limits=parse_limits(a.limits, model.n))
+    save_npz(a.out, joints=sug.joints)
+    out = {"out": a.out, **sug.to_dict(), "joints": sug.joints.tolist()}
+    if a.json:
+        emit_json(out)
+    else:
+        print(f"wrote {a.out}: {sug.reason}")
+    return 0
+
+
+def cmd_active_eval(a) -> int:
+    if a.cells < 1:
+        raise DVSError(f"--cells must be >= 1, found {a.cells}")
+    for path in (a.out, a.md):
+        if path:
+            check_out_dir(path)
+    from durablevs.cli.common import emit_json
+    from durablevs.experiments.active_eval import run, write_outputs
+
+    res = run(a.robots, a.cells, jobs=a.jobs)
+    write_outputs(res, a.out, a.md)
+    if a.json:
+        emit_json(res["summary"])
+    else:
+        for row in res["summary"]["robots"]:
+            print(row)
+    return 0

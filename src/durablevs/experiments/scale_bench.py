@@ -1,0 +1,219 @@
+"""``dvs bench --scale``: the cost of learning at large sample counts and large cells, and of a long online run.
+
+Index letters: T samples, c cameras, m features.
+
+Rows (each in its own spawned process, so that its peak memory is its own; one torch thread):
+
+* ``learn_T``: ``learn`` on a zoo cell (ur5, 2 cameras, 3 markers = 12 features, 0.4 px) with T = 10^3,
+  3 x 10^3, 10^4 samples: seconds, seconds per sample, peak resident memory (``resource.getrusage``
+  ru_maxrss, the whole process: interpreter and torch included) and its growth during learning, the held-out
+  ratio (as ``dvs zoo-eval``: mean error / floor on 100 held-out samples).
+* ``big_cell``: 8 cameras x 100 features (25 markers on five fanned rings) x 500 samples, a ur5 built from
+  ``sim.zoo`` parts (the zoo generator stops at 4 cameras / 6 markers): seconds, peak memory, ratio
+  (target <= 1.05).
+* ``online``: ``OnlineLearner`` fed ``observations`` samples of the unchanged 2-camera cell: resident memory
+  every 10 % (flat = bounded), ``observe`` median / p99 ms.
+
+Timings on a shared CPU are disturbed by other work; the JSON says what ran and where.
+"""
+
+from __future__ import annotations
+
+import logging
+import resource
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+from multiprocessing import get_context
+
+import numpy as np
+
+from durablevs.core.metrics import error_stats
+from durablevs.experiments.common import machine_info, progress_to_stderr
+from durablevs.io.atomic import write_json_atomic
+from durablevs.io.jsonable import to_jsonable
+from durablevs.learning.learn import learn
+from durablevs.online.learner import OnlineLearner
+from durablevs.sim.zoo import ZooCell, chain_fk, look_at_camera, make_arm, make_zoo_cell, marker_mount
+
+log = logging.getLogger(__name__)
+
+SAMPLES = (1000, 3000, 10000)
+NOISE = 0.4
+
+
+def rss_mb() -> float:
+    """Peak resident memory of this process so far, MB (Linux ru_maxrss is in kB)."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def current_rss_mb() -> float:
+    """Current resident memory, MB (``/proc/self/statm``; the peak where that is unavailable)."""
+    try:
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * resource.getpagesize() / 2**20
+    except OSError:
+        return rss_mb()
+
+
+def ratio(model, cell, seed: int) -> float:
+    te = cell.dataset(100, 2000 + seed, NOISE)
+    floor = error_stats(te.extra["true_pixels"], te.pixels)["mean"]
+    return float(error_stats(model.predict_np(te.joints), te.pixels)["mean"] / floor)
+
+
+def big_cell(seed: int = 0, cameras: int = 8, rings: int = 5) -> ZooCell:
+    """A ur5 with ``rings`` x 5 markers (fanned rings of different radius / height) and ``cameras`` cameras on
+    a ring around the workspace, 1280 x 720, f = 900 px."""
+    arm = make_arm("ur5", seed)
+    rng = np.random.default_rng(30_000 + seed)
+    corners, normals = [], []
+    for _ in range(rings):
+        p, nrm = marker_mount(5, "fanned", 0.03, rng)
+        corners.append(p)
+        normals.append(nrm)
+    p_flange, normals_flange = np.concatenate(corners), np.concatenate(normals)
+    T_world_base = np.eye(4)
+    q = np.clip(arm.home + rng.uniform(-1, 1, (200, arm.n)) * arm.spread, arm.limits[:, 0], arm.limits[:, 1])
+    T = T_world_base @ chain_fk(arm.dh, arm.types, q)
+    centre = T[:, :3, 3].mean(0)
+    radius = float(np.percentile(np.linalg.norm(T[:, :3, 3] - centre, axis=1), 95)) + 0.1
+    W, H = 1280.0, 720.0
+    f = 900.0
+    dist = f * radius / (0.85 * H / 2)
+    Ks, Ts = [], []
+    for k in range(cameras):
+        az = 2 * np.pi * k / cameras
+        el = np.radians(25 + 20 * (k % 2))
+        eye = centre + dist * np.array([np.cos(az) * np.cos(el), np.sin(az) * np.cos(el), np.sin(el)])
+        Ts.append(look_at_camera(eye, centre))
+        Ks.append([f, f, W / 2, H / 2])
+    K = np.array(Ks)
+    return ZooCell(arm, T_world_base, p_flange, normals_flange, K, K * (1 + rng.normal(0, 0.01, K.shape)),
+                   np.zeros((cameras, 5)), np.array(Ts), np.tile([W, H], (cameras, 1)),
+                   info={"seed": seed, "layout": f"{rings} fanned rings"})
+
+
+def learn_row(T: int, seed: int = 0, cell_kind: str = "zoo") -> dict:
+    cell = make_zoo_cell("ur5", 2, seed) if cell_kind == "zoo" else big_cell(seed)
+    ds = cell.dataset(T, 1000 + seed, NOISE)
+    before = rss_mb()
+    t = time.perf_counter()
+    res = learn(ds, seed=seed)
+    secs = time.perf_counter() - t
+    return {"row": "learn" if cell_kind == "zoo" else "big_cell", "samples": T, "cameras": cell.c,
+            "features": cell.m, "seconds": secs, "seconds_per_sample": secs / T, "peak_rss_mb": rss_mb(),
+            "rss_before_mb": before, "ratio": ratio(res.model, cell, seed),
+            "explains": None if res.fit is None else bool(res.fit.explains)}
+
+
+def online_row(observations: int = 10**6, seed: int = 0, chunk: int = 10_000) -> dict:
+    cell = make_zoo_cell("ur5", 2, seed)
+    res = learn(cell.dataset(50, 1000 + seed, NOISE), seed=seed)
+    ol = OnlineLearner(res.model)
+    rng = np.random.default_rng(7 + seed)
+    times = np.empty(observations)
+    mem: list = []
+    events = 0
+    t = 0
+    while t < observations:
+        k = min(chunk, observations - t)
+        q = cell.sample_joints(k, rng)
+        px = cell.render(q, NOISE, rng)
+        for i in range(k):
+            t0 = time.perf_counter()
+            ev = ol.observe(q[i], px[i])
+            times[t + i] = time.perf_counter() - t0
+            events += ev is not None
+        t += k
+        if t % max(observations // 10, 1) < chunk or t == observations:
+            mem.append([t, current_rss_mb()])
+    quiet = times  # nothing changes in this cell: every observation is a "nothing suspected" one
+    return {"row": "online", "observations": observations, "events": events, "alarms": len(ol.alarms),
+            "observe_ms_median": float(np.median(quiet) * 1e3), "observe_ms_p99": float(np.percentile(quiet, 99) * 1e3),
+            "rss_mb": mem, "rss_growth_mb_after_10pct": float(mem[-1][1] - mem[0][1]) if mem else None}
+
+
+def _task(kind: str, args: tuple) -> dict:
+    import torch
+
+    torch.set_num_threads(1)
+    if kind == "online":
+        return online_row(*args)
+    return learn_row(*args)
+
+
+def scale_bench(samples=SAMPLES, big_samples: int = 500, observations: int = 10**6, seed: int = 0) -> dict:
+    """All rows (see the module docstring), one process each, one after another."""
+    tasks = [("learn", (T, seed, "zoo")) for T in samples]
+    if big_samples:
+        tasks.append(("learn", (big_samples, seed, "big")))
+    if observations:
+        tasks.append(("online", (observations, seed)))
+    rows = []
+    for kind, args in tasks:
+        with ProcessPoolExecutor(max_workers=1, mp_context=get_context("spawn")) as ex:
+            try:
+                row = ex.submit(_task, kind, args).result()
+            except Exception as e:  # a row that breaks (memory) is a result
+                row = {"row": kind, "args": list(args), "error": f"{type(e).__name__}: {e}"[:300]}
+        log.info(f"scale: {row}")
+        rows.append(row)
+    lr = [r for r in rows if r.get("row") == "learn" and "seconds" in r]
+    per = [r["seconds_per_sample"] for r in lr]
+    summary = {
+        "time_per_sample_spread": float(max(per) / min(per)) if per else None,
+        "learn_10k_seconds": next((r["seconds"] for r in lr if r["samples"] == 10000), None),
+        "learn_10k_peak_rss_mb": next((r["peak_rss_mb"] for r in lr if r["samples"] == 10000), None),
+        "big_cell_ratio": next((r["ratio"] for r in rows if r.get("row") == "big_cell" and "ratio" in r), None),
+        "online_observe_ms_median": next((r["observe_ms_median"] for r in rows if r.get("row") == "online"
+                                          and "observe_ms_median" in r), None),
+        "targets": {"time_per_sample_spread": 1.5, "learn_10k_seconds": 60, "learn_10k_peak_rss_mb": 2048,
+                    "big_cell_ratio": 1.05, "online_observe_ms_median": 1.0},
+    }
+    return {"summary": summary, "rows": rows, "machine": machine_info(),
+            "config": {"samples": list(samples), "big_samples": big_samples, "observations": observations,
+                       "seed": seed, "command": "dvs bench --scale --json"}}
+
+
+def section(res: dict) -> str:
+    """Markdown of the scale bench JSON."""
+    s = res["summary"]
+    lines = ["## Scale", "", f"Command: `{res['config']['command']}` (one process per row, one torch thread; "
+             "timings on a shared CPU).", "", "| row | samples / observations | cameras x features | seconds | "
+             "s per sample | peak RSS MB | ratio to floor |", "| --- | --- | --- | --- | --- | --- | --- |"]
+    for r in res["rows"]:
+        if r.get("row") in ("learn", "big_cell") and "seconds" in r:
+            lines.append(f"| {r['row']} | {r['samples']} | {r['cameras']} x {r['features']} | {r['seconds']:.1f} | "
+                         f"{1e3 * r['seconds_per_sample']:.1f} ms | {r['peak_rss_mb']:.0f} | {r['ratio']:.3f} |")
+        elif r.get("row") == "online" and "observe_ms_median" in r:
+            lines.append(f"| online | {r['observations']} | 2 x 12 | observe median {r['observe_ms_median']:.3f} ms, "
+                         f"p99 {r['observe_ms_p99']:.3f} ms | | RSS {r['rss_mb'][0][1]:.0f} -> {r['rss_mb'][-1][1]:.0f}"
+                         " | |")
+        else:
+            lines.append(f"| {r.get('row')} | failed: {r.get('error', '')} | | | | | |")
+    lines += ["", f"Time per sample max / min: {s['time_per_sample_spread']} (target <= 1.5); 10^4 samples: "
+              f"{s['learn_10k_seconds']} s (<= 60), {s['learn_10k_peak_rss_mb']} MB (<= 2048); 8 x 100 x 500 "
+              f"ratio {s['big_cell_ratio']} (<= 1.05); observe median {s['online_observe_ms_median']} ms (<= 1).",
+              ""]
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    import argparse
+
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--samples", type=int, nargs="+", default=list(SAMPLES))
+    p.add_argument("--big-samples", type=int, default=500)
+    p.add_argument("--observations", type=int, default=10**6)
+    p.add_argument("--out", default=None)
+    a = p.parse_args(argv)
+    progress_to_stderr(log)
+    res = to_jsonable(scale_bench(a.samples, a.big_samples, a.observations))
+    if a.out:
+        write_json_atomic(a.out, res)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

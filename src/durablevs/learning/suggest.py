@@ -1,0 +1,265 @@
+"""Next-best samples: the joint configurations that most reduce a model's predicted held-out error, and active
+collection (learn, suggest, observe, repeat).
+
+Index letters: N candidates, K suggestions, Q workspace configurations, n joints, c cameras, m features,
+p parameters, R pixel coordinates of one candidate's predicted-visible features.
+
+Criterion: *expected error* (I-optimal / V-optimal design), not D-optimal. The goal is the held-out pixel error
+over the workspace (``learning.accuracy``: predicted ratio = mean_w sqrt(1 + s_w^2 / sigma^2)), which to first
+order is the mean predicted variance s_w^2 = tr(C M) / (2 N_vis), M = sum_w J_w^T J_w over the workspace's
+predicted-visible coordinates. D-optimality (max log det of the information) weighs every parameter direction
+alike, also the ones predictions do not depend on (the valleys where DH entries trade against each other or
+against the features), and its ranking depends on the parameters' units (pixels, radians, model units); the
+expected error is in pixels where the model will be used.
+
+Greedy sequential selection with rank-R updates: observing candidate x (Jacobian J_x (R, p) over the features
+it is predicted to show) changes C to C - C J_x^T G_x^-1 J_x C, G_x = sigma^2 I + J_x C J_x^T (Woodbury), so
+the workspace variance drops by gain_x = tr(G_x^-1 J_x C M C J_x^T). Pick the best, update C, repeat K times.
+
+Candidates (``candidate_pool``): Gaussian draws with the training joints' moments (``core.support``) widened by
+``SPREAD``, clipped to the support's widened range (training range + ``core.support.RANGE_MARGIN``) and to the
+joint ``limits``; kept when the model predicts >= ``MIN_FEATURES`` features in view in >= min(2, c) cameras and
+``accept(q)`` (a safety check, e.g. the end effector inside a box) allows it.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from durablevs.core.errors import DVSError
+from durablevs.hardware.collection import collect
+from durablevs.io.dataset import Dataset
+from durablevs.learning.accuracy import (
+    DEFAULT_TOL,
+    DRAWS,
+    META_KEY,
+    AccuracyState,
+    Prediction,
+    pixel_jacobians,
+    predict_accuracy,
+    predicted_ratio,
+    prediction_of,
+    record_prediction,
+    state_from_model,
+)
+from durablevs.learning.learn import learn
+
+log = logging.getLogger(__name__)
+
+SPREAD = 1.2  # candidate draws: the training covariance times SPREAD^2
+MIN_FEATURES = 4
+CHUNK = 64
+
+
+def candidate_pool(model, state: AccuracyState, pool: int, seed: int = 0, limits: np.ndarray | None = None,
+                   accept: Callable | None = None, min_features: int = MIN_FEATURES) -> tuple[np.ndarray, np.ndarray]:
+    """Up to ``pool`` safe candidates -> (q (N, n), vis (N, c, m) predicted in view). limits: (n, 2) joint
+    limits [lo, hi]; accept: ``accept(q (n,)) -> bool``."""
+    sup = state.support
+    n = sup.n
+    lo, hi = sup.box_lo.copy(), sup.box_hi.copy()
+    if limits is not None:
+        lim = np.asarray(limits, dtype=np.float64)
+        if lim.shape != (n, 2):
+            raise DVSError(f"limits must have shape ({n}, 2) [lo, hi] per joint, found {lim.shape}")
+        lo, hi = np.maximum(lo, lim[:, 0]), np.minimum(hi, lim[:, 1])
+        if (lo > hi).any():
+            raise DVSError("the joint limits do not overlap the training joints' range")
+    rng = np.random.default_rng(seed)
+    c = state.P.K.shape[0]
+    need = min(2, c)
+    out_q, out_v = [], []
+    for _ in range(20):
+        z = rng.multivariate_normal(sup.mean, sup.cov * SPREAD**2, size=max(2 * pool, 64), method="cholesky")
+        z = np.clip(z, lo, hi)
+        vis = state.view.visible(state.P, model.predict_np(z), z)
+        ok = (vis.sum(-1) >= min_features).sum(-1) >= need
+        if accept is not None:
+            ok &= np.array([bool(accept(x)) for x in z])
+        out_q.extend(z[ok])
+        out_v.extend(vis[ok])
+        if len(out_q) >= pool:
+            break
+    if not out_q:
+        raise DVSError("no safe candidate shows enough features in the model's predicted views; widen the limits")
+    return np.array(out_q[:pool]), np.array(out_v[:pool])
+
+
+def greedy_select(C: np.ndarray, M: np.ndarray, Jc: np.ndarray, sigma2: float,
+                  k: int) -> tuple[list[int], np.ndarray, np.ndarray]:
+    """Sequential greedy expected-error design. C (p, p) parameter covariance, M (p, p) workspace matrix
+    (sum of J_w^T J_w), Jc (N, R, p) candidate Jacobians (rows not observed zero), sigma2 the noise variance.
+    Each step picks the candidate with the largest gain tr(G^-1 J C M C J^T), G = sigma2 I + J C J^T, and
+    updates C <- C - C J^T G^-1 J C. Returns (chosen indices (K,), gains (K,) in px^2, the final C)."""
+    N, R = Jc.shape[:2]
+    eye = np.eye(R)
+    step = max(1, int(2e7 // max(R * R, 1)))  # candidates per batch: G, A are (step, R, R)
+
+    def gains_of(Cm: np.ndarray, idx: slice):
+        B = Jc[idx] @ Cm  # (b, R, p)
+        G = sigma2 * eye + B @ Jc[idx].transpose(0, 2, 1)
+        A = (B @ M) @ B.transpose(0, 2, 1)
+        return np.einsum("nrr->n", np.linalg.solve(G, A)), B, G
+
+    chosen: list[int] = []
+    gains: list[float] = []
+    for _ in range(min(k, N)):
+        gain = np.concatenate([gains_of(C, slice(s, s + step))[0] for s in range(0, N, step)])
+        gain[chosen] = -np.inf
+        i = int(np.argmax(gain))
+        chosen.append(i)
+        gains.append(float(gain[i]))
+        _, B, G = gains_of(C, slice(i, i + 1))
+        C = C - B[0].T @ np.linalg.solve(G[0], B[0])
+        C = 0.5 * (C + C.T)
+    return chosen, np.array(gains), C
+
+
+@dataclass
+class Suggestion:
+    """``joints`` (K, n) in the order chosen; ``gains`` (K,) the predicted workspace variance each removes
+    (px^2, summed over coordinates); predicted ratio before / after (assuming each suggested sample shows the
+    features predicted in view); ``pool`` candidates considered; ``reason``: one line."""
+
+    joints: np.ndarray
+    gains: np.ndarray
+    ratio_before: float
+    ratio_after: float
+    pool: int
+    reason: str = ""
+    extra: dict = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        return {"k": int(len(self.joints)), "pool": self.pool, "ratio_before": self.ratio_before,
+                "ratio_after": self.ratio_after, "gains": self.gains.tolist(), "reason": self.reason}
+
+
+def suggest(model, k: int = 5, pool: int = 500, seed: int = 0, state: AccuracyState | None = None,
+            limits: np.ndarray | None = None, accept: Callable | None = None, draws: int = DRAWS) -> Suggestion:
+    """The K configurations (greedy, expected-error criterion) that most reduce the predicted held-out error of
+    ``model`` (its ``meta["predicted"]``, written by learning, unless ``state`` is given)."""
+    if k < 1 or pool < 1:
+        raise DVSError(f"k and pool must be >= 1, found k={k}, pool={pool}")
+    state = state_from_model(model) if state is None else state
+    sigma2 = state.sigma**2
+    qw = state.workspace(draws, seed + 1)
+    Jw, visw = state.workspace_jacobians(qw, model)
+    Jw = Jw.reshape(-1, Jw.shape[-1])
+    n_vis = max(int(visw.sum()), 1)
+    M = Jw.T @ Jw
+    C = state.covariance
+    qc, visc = candidate_pool(model, state, pool, seed, limits, accept)
+    N = len(qc)
+    Jc = np.concatenate([pixel_jacobians(state.P, qc[s:s + CHUNK]) for s in range(0, N, CHUNK)])
+    Jc = (Jc * visc[..., None, None]).reshape(N, -1, Jc.shape[-1])  # (N, R_full, p), invisible rows zero
+
+    def ratio_of(Cm: np.ndarray) -> float:
+        s2 = ((Jw @ Cm) * Jw).sum(-1).reshape(-1, 2).sum(-1) / 2.0
+        return predicted_ratio(s2[visw.reshape(-1)], state.sigma)
+
+    before = ratio_of(C)
+    chosen, gains, C = greedy_select(C, M, Jc, sigma2, k)
+    gains = gains / n_vis
+    after = ratio_of(C)
+    reason = (f"{len(chosen)} of {N} safe candidates: predicted held-out ratio {before:.3f} -> {after:.3f} "
+              f"(expected-error criterion)")
+    return Suggestion(qc[chosen], gains, before, after, N, reason)
+
+
+@dataclass
+class ActiveResult:
+    """``dataset`` (all samples collected), ``model`` (the last one learned), ``prediction`` (its predicted
+    accuracy), ``rounds``: [{samples, predicted_ratio, explains}] per learning round, ``stopped``: the stopping
+    rule was met (else the sample budget ran out), ``reason``."""
+
+    dataset: Dataset
+    model: object
+    prediction: Prediction
+    rounds: list
+    stopped: bool
+    reason: str
+
+
+def collect_active(observe: Callable, initial: Dataset, k: int = 2, tol: float = DEFAULT_TOL,
+                   max_samples: int = 60, pool: int = 300, seed: int = 0, limits: np.ndarray | None = None,
+                   accept: Callable | None = None, min_samples: int = 0, learn_kw: dict | None = None,
+                   on_round: Callable | None = None) -> ActiveResult:
+    """Active collection: learn from ``initial`` (a few random samples, with joints), then repeat: suggest k
+    samples, ``observe(q (k, n)) -> pixels (k, c, m, 2)`` (move there and detect), learn again, until the
+    predicted held-out error is within ``tol`` of the noise floor (``Prediction.good_enough``; not before
+    ``min_samples``) or ``max_samples`` are spent. on_round(round dict, model) after each learning round."""
+    if initial.joints is None:
+        raise DVSError("active collection needs the initial samples' 'joints'")
+    ds = initial
+    rounds: list = []
+    while True:
+        res = learn(ds, seed=seed, **(learn_kw or {}))
+        if META_KEY not in res.model.meta:  # learning records it; a method that does not
+            record_prediction(res.model, ds.joints, np.isfinite(ds.pixels).all(-1), seed=seed)
+        pred = prediction_of(res.model)
+        explains = res.fit is None or bool(res.fit.explains)
+        r = {"samples": int(ds.T), "predicted_ratio": pred.ratio, "predicted_heldout_px": pred.heldout_px,
+             "explains": explains}
+        rounds.append(r)
+        if on_round is not None:
+            on_round(r, res.model)
+        log.info(f"active: {ds.T} samples, predicted ratio {pred.ratio:.3f}")
+        if explains and pred.good_enough(tol) and ds.T >= min_samples:
+            return ActiveResult(ds, res.model, pred, rounds, True,
+                                f"predicted held-out error {pred.ratio:.3f} x the floor after {ds.T} samples")
+        if ds.T >= max_samples:
+            return ActiveResult(ds, res.model, pred, rounds, False,
+                                f"sample budget {max_samples} spent; predicted ratio {pred.ratio:.3f}")
+        kk = min(k, max_samples - ds.T)
+        sug = suggest(res.model, kk, pool, seed + ds.T, limits=limits, accept=accept)
+        px = np.asarray(observe(sug.joints), dtype=np.float64)
+        if px.shape != (len(sug.joints),) + ds.pixels.shape[1:]:
+            raise DVSError(f"observe must return pixels of shape {(len(sug.joints),) + ds.pixels.shape[1:]}, "
+                           f"found {px.shape}")
+        ds = extended(ds, sug.joints, px)
+
+
+def collect_active_on_cell(cell, max_samples: int, initial: int = 6, k: int = 2, tol: float = DEFAULT_TOL,
+                           seed: int = 0, home=None, spread=0.3, on_sample: Callable | None = None,
+                           on_round: Callable | None = None, pool: int = 300) -> ActiveResult:
+    """``collect_active`` on a ``durablevs.hardware.interfaces.Cell``: ``initial`` random samples around home
+    (``hardware.collection.collect``), then suggested ones within ``cell.joint_limits`` (when it has them) until
+    the stopping rule or ``max_samples``. on_sample(t, q, pixels) for every kept sample (truth, images)."""
+    if not 1 <= initial <= max_samples:
+        raise DVSError(f"the initial random samples must be between 1 and the budget {max_samples}, found {initial}")
+    got = collect(cell, initial, home=home, spread=spread, seed=seed, on_sample=on_sample)
+    size = getattr(cell, "image_size", None)
+    K_nom = getattr(cell, "nominal_intrinsics", None)
+    ds = Dataset(got.joints, got.pixels, None if size is None else np.asarray(size, float),
+                 None if K_nom is None else np.asarray(K_nom, float), got.actions)
+    count = [initial]
+
+    def observe(q: np.ndarray) -> np.ndarray:
+        out = []
+        for x in q:
+            cell.command_joints(x)
+            pix = np.asarray(cell.observe(), dtype=np.float64)
+            if on_sample is not None:
+                on_sample(count[0], x, pix)
+            count[0] += 1
+            out.append(pix)
+        return np.stack(out)
+
+    lim = getattr(cell, "joint_limits", None)
+    return collect_active(observe, ds, k=k, tol=tol, max_samples=max_samples, pool=pool, seed=seed,
+                          limits=None if lim is None else np.asarray(lim, float), on_round=on_round)
+
+
+def extended(ds: Dataset, q: np.ndarray, pixels: np.ndarray) -> Dataset:
+    """ds with samples q (K, n), pixels (K, c, m, 2) appended (actions recomputed from the joints)."""
+    assert ds.joints is not None
+    qq = np.concatenate([ds.joints, q])
+    return replace(ds, joints=qq, pixels=np.concatenate([ds.pixels, pixels]), actions=np.diff(qq, axis=0),
+                   extra={})
+
+
+__all__ = ["ActiveResult", "Suggestion", "candidate_pool", "collect_active", "predict_accuracy", "suggest"]

@@ -1,0 +1,47 @@
+"""Active collection in a PyBullet cell (``dvs collect --active``): ``learning.suggest.collect_active_on_cell``
+with the same dataset arrays as ``sim.pybullet.collection.collect_dataset`` (and its truth keys).
+
+Index letters: T samples, n joints, c cameras, m features.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from durablevs.learning.suggest import collect_active_on_cell
+from durablevs.sim.pybullet.cell import PyBulletCell
+
+
+def collect_active_arrays(cell: PyBulletCell, samples: int, *, seed: int = 0, spread=None, initial: int = 6,
+                          tol: float = 0.10, images_dir: str | None = None, progress=None) -> dict:
+    """At most ``samples`` samples: ``initial`` random ones around home, then suggested ones until the predicted
+    held-out error is within ``tol`` of the floor. Keys of ``collect_dataset`` plus ``active_rounds`` (R, 2):
+    samples and predicted ratio of each learning round, ``active_stopped`` (1 when the rule was met).
+    images_dir is not supported here (None)."""
+    true_pixels, true_p = [], []
+
+    def on_sample(t, q, pix):
+        true_pixels.append(cell.true_pixels())
+        true_p.append(cell.marker_corners_world())
+        if progress:
+            progress(t + 1, samples, 0)
+
+    res = collect_active_on_cell(cell, samples, initial=initial, tol=tol, seed=seed, home=cell.home,
+                                 spread=cell.spread if spread is None else spread, on_sample=on_sample)
+    ds = res.dataset
+    assert ds.joints is not None
+    return {
+        "joints": ds.joints,
+        "pixels": ds.pixels,
+        "actions": np.diff(ds.joints, axis=0),
+        "image_size": cell.image_size.copy(),
+        "intrinsics": cell.nominal_intrinsics.copy(),
+        "true_pixels": np.stack(true_pixels),
+        "true_p_world": np.stack(true_p),
+        "true_intrinsics": cell.true_intrinsics.copy(),
+        "true_T_cam_world": cell.true_T_cam_world.copy(),
+        "marker_ids": np.asarray(cell.marker_ids, dtype=np.float64),
+        "redrawn": np.asarray(0.0),
+        "active_rounds": np.array([[r["samples"], r["predicted_ratio"]] for r in res.rounds], float),
+        "active_stopped": np.asarray(float(res.stopped)),
+    }

@@ -1,0 +1,132 @@
+"""Predicted accuracy (durablevs.learning.accuracy) and next-best samples (durablevs.learning.suggest) against
+known answers and against zoo cells (the independent generator), not against the model under test."""
+
+import numpy as np
+import pytest
+import torch
+
+from durablevs.core.errors import DVSError
+from durablevs.core.metrics import error_stats
+from durablevs.learning.accuracy import (
+    MEAN_RADIUS,
+    accuracy_state,
+    information,
+    parameter_names,
+    pixel_jacobians,
+    predict_accuracy,
+    predicted_ratio,
+    prediction_of,
+    state_from_model,
+)
+from durablevs.learning.learn import learn
+from durablevs.learning.suggest import candidate_pool, collect_active, greedy_select, suggest
+from durablevs.sim.zoo import make_zoo_cell
+
+
+@pytest.fixture(scope="module")
+def fitted():
+    torch.set_num_threads(1)
+    cell = make_zoo_cell("ur5", 2, 1)
+    tr = cell.dataset(20, 1001, 0.4)
+    te = cell.dataset(100, 2001, 0.4)
+    return cell, tr, te, learn(tr, seed=1).model
+
+
+def test_ratio_formula_known_values():
+    assert predicted_ratio(np.zeros(5), 0.4) == pytest.approx(1.0)
+    assert predicted_ratio(np.full(3, 0.16), 0.4) == pytest.approx(np.sqrt(2.0))
+    assert MEAN_RADIUS == pytest.approx(np.sqrt(np.pi / 2))
+    # Monte Carlo: the mean length of a 2-D error with covariance (sigma^2 + s^2) I is MEAN_RADIUS sqrt(sigma^2 + s^2)
+    rng = np.random.default_rng(0)
+    e = rng.normal(0, np.sqrt(0.16 + 0.09), (200_000, 2))
+    assert np.linalg.norm(e, axis=1).mean() == pytest.approx(MEAN_RADIUS * 0.5, rel=0.01)
+
+
+def test_jacobian_columns_match_finite_differences(fitted):
+    _, tr, _, model = fitted
+    P = model.params()
+    n, m, c = P.dh.shape[0], P.p_ee.shape[0], P.K.shape[0]
+    names = parameter_names(n, m, c)
+    q = tr.joints[:2]
+    J = pixel_jacobians(P, q)
+    assert J.shape == (2, c, m, 2, len(names))
+    for name, group, idx in (("camera1.fx", "K", (1, 0)), ("feature5.y", "p_ee", (5, 1)), ("joint2.a", "dh", (2, 2))):
+        h = 1e-6
+        up, dn = P.clone(), P.clone()
+        getattr(up, group)[idx] += h
+        getattr(dn, group)[idx] -= h
+        fd = (type(model).from_params(up).predict_np(q) - type(model).from_params(dn).predict_np(q)) / (2 * h)
+        col = J[..., names.index(name)]
+        ok = np.isfinite(fd)
+        np.testing.assert_allclose(col[ok], fd[ok], atol=1e-5 * max(1.0, np.abs(fd[ok]).max()))
+
+
+def test_information_is_independent_of_the_chunk_size(fitted):
+    _, tr, _, model = fitted
+    obs = np.isfinite(tr.pixels).all(-1)
+    P = model.params()
+    np.testing.assert_allclose(information(P, tr.joints, obs, chunk=3), information(P, tr.joints, obs, chunk=64),
+                               rtol=1e-10, atol=1e-8)
+
+
+def test_predicted_heldout_error_matches_the_zoo_measurement(fitted):
+    cell, tr, te, model = fitted
+    pred = prediction_of(model)  # recorded by learning
+    measured = error_stats(model.predict_np(te.joints), te.pixels)["mean"]
+    floor = error_stats(te.extra["true_pixels"], te.pixels)["mean"]
+    assert abs(pred.heldout_px - measured) / measured < 0.2
+    assert abs(pred.floor_px - floor) / floor < 0.2
+    assert 1.0 < pred.ratio < 1.3
+    # the view model predicts the truth's visibility on held-out joints
+    st = state_from_model(model)
+    vis = st.view.visible(st.P, model.predict_np(te.joints), te.joints)
+    assert (vis == te.observed).mean() > 0.9
+    assert "predicted held-out error" in pred.report()
+
+
+def test_fewer_samples_predict_a_larger_error_and_weak_parameters(fitted):
+    cell, tr, _, model = fitted
+    obs = np.isfinite(tr.pixels).all(-1)
+    full = predict_accuracy(model, accuracy_state(model, tr.joints, obs))
+    few = predict_accuracy(model, accuracy_state(model, tr.joints[:7], obs[:7]))
+    assert few.ratio > full.ratio
+    assert few.pixel_std_px > 1.3 * full.pixel_std_px
+    assert isinstance(few.weak, dict)
+    with pytest.raises(DVSError, match="noise"):
+        accuracy_state(model, tr.joints, obs, sigma=0.0)
+
+
+def test_greedy_selection_known_answer():
+    # two parameters, the workspace only cares about x0; candidate 1 measures x0, candidate 0 measures x1
+    C = np.eye(2)
+    M = np.diag([1.0, 0.0])
+    Jc = np.array([[[0.0, 1.0]], [[1.0, 0.0]], [[0.5, 0.5]]])
+    chosen, gains, C2 = greedy_select(C, M, Jc, 1.0, 1)
+    assert chosen == [1]
+    assert gains[0] == pytest.approx(0.5)  # var of x0: 1 -> 1 / (1 + 1)
+    np.testing.assert_allclose(C2, np.linalg.inv(np.linalg.inv(C) + Jc[1].T @ Jc[1]))
+
+
+def test_suggest_lowers_the_predicted_error_within_limits(fitted):
+    cell, tr, _, model = fitted
+    st = state_from_model(model)
+    lim = np.stack([tr.joints.min(0), tr.joints.max(0)], 1)
+    q, vis = candidate_pool(model, st, 50, seed=0, limits=lim)
+    assert ((q >= lim[:, 0]) & (q <= lim[:, 1])).all()
+    assert ((vis.sum(-1) >= 4).sum(-1) >= 2).all()
+    sug = suggest(model, k=3, pool=60, seed=0, limits=lim)
+    assert sug.joints.shape == (3, cell.n)
+    assert sug.ratio_after < sug.ratio_before
+    assert (np.diff(sug.gains) <= 1e-12).all()  # greedy gains do not grow
+    with pytest.raises(DVSError, match="limits"):
+        suggest(model, k=1, pool=10, limits=np.zeros((2, 2)))
+
+
+def test_collect_active_stops_by_the_rule_or_the_budget(fitted):
+    cell, tr, _, _ = fitted
+    rng = np.random.default_rng(0)
+    first = tr.__class__(tr.joints[:8], tr.pixels[:8], tr.image_size, tr.intrinsics, np.diff(tr.joints[:8], axis=0))
+    res = collect_active(lambda q: cell.render(q, 0.4, rng), first, k=2, tol=-1.0, max_samples=10, pool=40)
+    assert not res.stopped and res.dataset.T == 10 and [r["samples"] for r in res.rounds] == [8, 10]
+    res = collect_active(lambda q: cell.render(q, 0.4, rng), first, k=2, tol=10.0, max_samples=10, pool=40)
+    assert res.stopped and res.dataset.T == 8
