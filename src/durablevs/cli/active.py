@@ -84,3 +84,28 @@ def cmd_active_eval(a) -> int:
         for row in res["summary"]["robots"]:
             print(row)
     return 0
+
+
+def cmd_bench_scale(a) -> int:
+    """``dvs bench --scale [--json] [--out DIR] [--observations N]`` (DIR gets scale.json and scale.md)."""
+    import os
+
+    if a.observations < 0:
+        raise DVSError(f"--observations must be >= 0, found {a.observations}")
+    if a.out and not os.path.isdir(a.out):
+        raise DVSError(f"--out {a.out}: no such folder")
+    from durablevs.cli.common import emit_json
+    from durablevs.experiments.scale_bench import scale_bench, section
+    from durablevs.io.atomic import atomic_write, write_json_atomic
+    from durablevs.io.jsonable import to_jsonable
+
+    res = to_jsonable(scale_bench(observations=a.observations, seed=a.seed))
+    md = section(res)
+    if a.out:
+        write_json_atomic(os.path.join(a.out, "scale.json"), res)
+        atomic_write(os.path.join(a.out, "scale.md"), lambda f: f.write(md), "w", ".md")
+    if a.json:
+        emit_json(res)
+    else:
+        print(md)
+    return 0

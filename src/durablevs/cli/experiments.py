@@ -77,6 +77,9 @@ def register(sub) -> None:
         "L-BFGS) in the same run.",
     )
     _bench_args(p)
+    p.add_argument("--scale", action="store_true", help="the scale rows instead (issue 19: learning at 10^3-10^4 "
+                   "samples, 8 cameras x 100 features, 10^6 online observations); see experiments/scale_bench.py")
+    p.add_argument("--observations", type=int, default=10**6, help="with --scale: online observations")
     p.set_defaults(func=cmd_bench)
 
     p = sub.add_parser(
@@ -172,6 +175,10 @@ def cmd_zoo_eval(a) -> int:
 
 
 def cmd_bench(a) -> int:
+    if getattr(a, "scale", False):
+        from durablevs.cli.active import cmd_bench_scale
+
+        return cmd_bench_scale(a)
     from durablevs.experiments.bench import bench, bench_markdown
     from durablevs.experiments.paper import TABLE2
 

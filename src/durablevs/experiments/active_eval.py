@@ -21,7 +21,8 @@ Per cell (``run_cell``):
   its budget + 1 (censored; the count of those is reported).
 
 Per robot: predicted within 20 % of measured at 20 and 50 samples (count of cells), the same for the *excess*
-error (ratio - 1 predicted vs measured within a factor 2: a harder test, the floor dominates the error), the median samples needed, active / random.
+error (ratio - 1 predicted vs measured within a factor 2: a harder test, the floor dominates the error), the
+median samples needed, active / random.
 """
 
 from __future__ import annotations

@@ -173,7 +173,9 @@ def scale_bench(samples=SAMPLES, big_samples: int = 500, observations: int = 10*
     }
     return {"summary": summary, "rows": rows, "machine": machine_info(),
             "config": {"samples": list(samples), "big_samples": big_samples, "observations": observations,
-                       "seed": seed, "command": "dvs bench --scale --json"}}
+                       "seed": seed, "command": "python -m durablevs.experiments.scale_bench --samples "
+                       f"{' '.join(map(str, samples))} --big-samples {big_samples} --observations {observations}"
+                       f" (dvs bench --scale: the defaults {' '.join(map(str, SAMPLES))}, 500, 1000000)"}}
 
 
 def section(res: dict) -> str:

@@ -1,0 +1,43 @@
+"""dvs learn --report / --json (predicted accuracy) and dvs suggest, through the CLI entry point."""
+
+import json
+
+import numpy as np
+import pytest
+
+from durablevs.cli.main import main
+
+
+@pytest.fixture(scope="module")
+def model_file(tmp_path_factory):
+    d = tmp_path_factory.mktemp("suggest")
+    assert main(["synth", "--robot", "ur5", "--samples", "20", "--seed", "2", "--out", str(d / "tr.npz")]) == 0
+    return d
+
+
+def test_learn_report_and_json_carry_the_prediction(model_file, capsys):
+    d = model_file
+    capsys.readouterr()
+    assert main(["learn", str(d / "tr.npz"), "--out", str(d / "m.json"), "--json", "--report"]) == 0
+    cap = capsys.readouterr()
+    out = json.loads(cap.out)
+    assert 1.0 < out["predicted"]["ratio"] < 1.3
+    assert "information" not in out["predicted"]
+    assert "predicted held-out error" in cap.err
+    meta = json.load(open(d / "m.json"))["meta"]
+    assert np.asarray(meta["predicted"]["information"]).shape[0] == len(meta["predicted"]["free"])
+
+
+def test_suggest_writes_k_joint_rows_and_rejects_bad_limits(model_file, capsys):
+    d = model_file
+    if not (d / "m.json").exists():
+        assert main(["learn", str(d / "tr.npz"), "--out", str(d / "m.json")]) == 0
+    capsys.readouterr()
+    assert main(["suggest", str(d / "m.json"), "--pool", "40", "--k", "2", "--out", str(d / "next.npz"),
+                 "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["k"] == 2 and out["ratio_after"] < out["ratio_before"]
+    assert np.load(d / "next.npz")["joints"].shape == (2, 6)
+    assert main(["suggest", str(d / "m.json"), "--limits", "0:1,0:1", "--out", str(d / "x.npz")]) == 2
+    assert "--limits" in capsys.readouterr().err
+    assert not (d / "x.npz").exists()

@@ -1,0 +1,42 @@
+"""The active / scale evaluations' summaries and markdown from hand-made rows (no learning)."""
+
+from durablevs.experiments.active_eval import needed, section, summarize
+from durablevs.experiments.scale_bench import section as scale_section
+
+
+def _pt(T, ratio, pred):
+    return {"samples": T, "error": 0.5 * ratio, "ratio": ratio, "predicted_error": 0.5 * pred,
+            "predicted_ratio": pred}
+
+
+def test_summary_counts_and_section():
+    rows = [{"robot": "ur5", "seed": s, "floor": 0.5, "error": "",
+             "random": [_pt(6, 2.0, 1.3), _pt(12, 1.09, 1.07), _pt(20, 1.05, 1.04), _pt(50, 1.02, 1.6)],
+             "active": [_pt(6, 2.0, 1.3), _pt(8, 1.08, 1.06)]} for s in range(3)]
+    for r in rows:
+        r["needed_random"] = needed(r["random"], 50)
+        r["needed_active"] = needed(r["active"], 30)
+    s = summarize(rows)
+    assert s["needed_random_median"] == 12 and s["needed_active_median"] == 8
+    assert abs(s["active_over_random"] - 8 / 12) < 1e-12
+    assert s["at20"]["within20"] == 3 and s["at50"]["within20"] == 0  # 1.6 vs 1.02: 57 % off
+    assert needed([_pt(6, 1.5, 1.1)], 30) == 31  # censored
+    res = {"summary": {"robots": [s]}, "rows": rows,
+           "config": {"command": "dvs active-eval", "cameras": 2, "noise_px": 0.4, "test_samples": 100,
+                      "initial": 6}}
+    md = section(res)
+    assert "| ur5 | 3 | 3/3 | 0/3 |" in md and "0.67" in md
+
+
+def test_scale_section_renders_rows_and_failures():
+    res = {"config": {"command": "dvs bench --scale"},
+           "summary": {"time_per_sample_spread": 1.2, "learn_10k_seconds": 30.0, "learn_10k_peak_rss_mb": 900.0,
+                       "big_cell_ratio": 1.03, "online_observe_ms_median": 0.4},
+           "rows": [{"row": "learn", "samples": 1000, "cameras": 2, "features": 12, "seconds": 3.0,
+                     "seconds_per_sample": 0.003, "peak_rss_mb": 400.0, "ratio": 1.01},
+                    {"row": "online", "observations": 1000, "observe_ms_median": 0.4, "observe_ms_p99": 1.0,
+                     "rss_mb": [[100, 300.0], [1000, 301.0]]},
+                    {"row": "big_cell", "error": "MemoryError"}]}
+    md = scale_section(res)
+    assert "| learn | 1000 | 2 x 12 | 3.0 | 3.0 ms | 400 | 1.010 |" in md
+    assert "failed: MemoryError" in md and "300 -> 301" in md
