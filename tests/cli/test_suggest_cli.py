@@ -41,3 +41,15 @@ def test_suggest_writes_k_joint_rows_and_rejects_bad_limits(model_file, capsys):
     assert main(["suggest", str(d / "m.json"), "--limits", "0:1,0:1", "--out", str(d / "x.npz")]) == 2
     assert "--limits" in capsys.readouterr().err
     assert not (d / "x.npz").exists()
+
+
+def test_collect_active_in_pybullet_stops_at_the_budget(tmp_path, capsys):
+    pytest.importorskip("pybullet")
+    out = tmp_path / "a.npz"
+    assert main(["collect", "--env", "ur5", "--active", "--samples", "9", "--initial", "8", "--tol", "0",
+                 "--out", str(out), "--json", "--quiet"]) == 0
+    d = np.load(out)
+    assert d["joints"].shape == (9, 6) and d["pixels"].shape[0] == 9 and d["true_pixels"].shape[0] == 9
+    assert d["active_rounds"][:, 0].tolist() == [8.0, 9.0] and float(d["active_stopped"]) == 0.0
+    assert main(["collect", "--env", "ur5", "--active", "--samples", "4", "--initial", "6",
+                 "--out", str(tmp_path / "b.npz")]) == 2

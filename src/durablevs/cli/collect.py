@@ -11,6 +11,8 @@ The file holds the dataset keys of ``durablevs.io.dataset`` (``joints``, ``pixel
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
+from functools import partial
 
 from durablevs.cli.common import check_out_dir
 from durablevs.core.errors import DVSError
@@ -112,9 +114,12 @@ def run(args) -> int:
         cell = PyBulletCell(env, **kw)
     with cell:
         progress = None if args.quiet else progress_printer(f"collect {env}")
+        collect_fn: Callable[..., dict] = collect_dataset
         if args.active:  # learn / suggest rounds (issue 19)
-            from durablevs.sim.pybullet.active import collect_active_arrays as collect_dataset  # noqa: F811
-        arrays = collect_dataset(
+            from durablevs.sim.pybullet.active import collect_active_arrays
+
+            collect_fn = partial(collect_active_arrays, initial=args.initial, tol=args.tol)
+        arrays = collect_fn(
             cell, args.samples, seed=args.seed, spread=args.spread, images_dir=args.images, progress=progress
         )
     save_npz(args.out, **arrays)

@@ -27,6 +27,7 @@ median samples needed, active / random.
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import sys
@@ -53,7 +54,7 @@ TARGET = 1.1
 RANDOM_GRID = (6, 7, 8, 9, 10, 11, 12, 14, 16, 18, 20, 25, 30, 40, 50)
 ALWAYS = (20, 50)
 INITIAL = 6
-ACTIVE_MAX = 30
+ACTIVE_MAX = 20
 WITHIN = 0.2
 
 
@@ -63,6 +64,7 @@ def prefix(ds: Dataset, T: int) -> Dataset:
 
 
 def measure(model, te: Dataset) -> float:
+    assert te.pixels is not None
     e = error_stats(model.predict_np(te.joints), te.pixels)["mean"]
     return float(e) if np.isfinite(e) else float("inf")
 
@@ -157,14 +159,17 @@ def summarize(rows: list[dict]) -> dict:
     return out
 
 
-def run(robots=("ur5", "iiwa7", "random6"), cells: int = 20, jobs: int = 1) -> dict:
-    """The whole evaluation as one JSON-ready dict: {"summary", "rows", "config", "machine"}."""
+def run(robots=("ur5", "iiwa7", "random6"), cells: int = 20, jobs: int = 1, partial: str | None = None) -> dict:
+    """The whole evaluation as one JSON-ready dict: {"summary", "rows", "config", "machine"}. partial: a JSON
+    file rewritten (atomically) with the rows done so far after each cell."""
     t0 = time.perf_counter()
     tasks = [(r, s) for r in robots for s in range(cells)]
     rows: list[dict] = []
 
     def take(row):
         rows.append(row)
+        if partial:
+            write_json_atomic(partial, to_jsonable({"rows": rows}))
         log.info(f"[{len(rows)}/{len(tasks)}] {row['robot']} cell {row['seed']}: needed random "
                  f"{row['needed_random']}, active {row['needed_active']} ({row['seconds']:.0f} s) {row['error']}")
 
@@ -176,8 +181,14 @@ def run(robots=("ur5", "iiwa7", "random6"), cells: int = 20, jobs: int = 1) -> d
             for fu in as_completed([ex.submit(_task, *t) for t in tasks]):
                 take(fu.result())
     rows.sort(key=lambda r: (r["robot"], r["seed"]))
+    return assemble(rows, robots, cells, jobs, time.perf_counter() - t0)
+
+
+def assemble(rows: list[dict], robots, cells: int, jobs: int, seconds: float | None = None) -> dict:
+    """The result dict of ``run`` from its rows (also for the rows of an interrupted run's partial file)."""
+    robots = [rb for rb in robots if any(r["robot"] == rb for r in rows)]
     summary = {"robots": [summarize([r for r in rows if r["robot"] == rb]) for rb in robots],
-               "target_ratio": TARGET, "seconds": time.perf_counter() - t0}
+               "target_ratio": TARGET, "seconds": seconds}
     return {"summary": summary, "rows": rows,
             "config": {"robots": list(robots), "cells": cells, "cameras": 2, "noise_px": NOISE,
                        "random_grid": list(RANDOM_GRID), "initial": INITIAL, "active_max": ACTIVE_MAX,
@@ -264,9 +275,19 @@ def main(argv=None) -> int:
     p.add_argument("--jobs", type=int, default=1)
     p.add_argument("--out", default=None)
     p.add_argument("--md", default=None)
+    p.add_argument("--render", default=None, help="re-render --out / --md from this JSON (a run's output or the "
+                   "rows of an interrupted run's .partial file) instead of running")
     a = p.parse_args(argv)
     progress_to_stderr(log)
-    write_outputs(run(a.robots, a.cells, a.jobs), a.out, a.md)
+    if a.render:
+        with open(a.render) as f:
+            old = json.load(f)
+        cfg = old.get("config", {})
+        res = assemble(old["rows"], cfg.get("robots", a.robots), cfg.get("cells", a.cells), cfg.get("jobs", a.jobs),
+                       old.get("summary", {}).get("seconds"))
+        write_outputs(res, a.out, a.md)
+        return 0
+    write_outputs(run(a.robots, a.cells, a.jobs, partial=a.out + ".partial" if a.out else None), a.out, a.md)
     return 0
 
 

@@ -98,11 +98,12 @@ def learn_row(T: int, seed: int = 0, cell_kind: str = "zoo") -> dict:
     cell = make_zoo_cell("ur5", 2, seed) if cell_kind == "zoo" else big_cell(seed)
     ds = cell.dataset(T, 1000 + seed, NOISE)
     before = rss_mb()
-    t = time.perf_counter()
+    t, cpu = time.perf_counter(), time.process_time()
     res = learn(ds, seed=seed)
-    secs = time.perf_counter() - t
+    secs, cpu = time.perf_counter() - t, time.process_time() - cpu
     return {"row": "learn" if cell_kind == "zoo" else "big_cell", "samples": T, "cameras": cell.c,
-            "features": cell.m, "seconds": secs, "seconds_per_sample": secs / T, "peak_rss_mb": rss_mb(),
+            "features": cell.m, "seconds": secs, "seconds_per_sample": secs / T,
+            "cpu_seconds": cpu, "cpu_seconds_per_sample": cpu / T, "peak_rss_mb": rss_mb(),
             "rss_before_mb": before, "ratio": ratio(res.model, cell, seed),
             "explains": None if res.fit is None else bool(res.fit.explains)}
 
@@ -113,6 +114,7 @@ def online_row(observations: int = 10**6, seed: int = 0, chunk: int = 10_000) ->
     ol = OnlineLearner(res.model)
     rng = np.random.default_rng(7 + seed)
     times = np.empty(observations)
+    cpu = np.empty(observations)
     mem: list = []
     events = 0
     t = 0
@@ -121,9 +123,9 @@ def online_row(observations: int = 10**6, seed: int = 0, chunk: int = 10_000) ->
         q = cell.sample_joints(k, rng)
         px = cell.render(q, NOISE, rng)
         for i in range(k):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             ev = ol.observe(q[i], px[i])
-            times[t + i] = time.perf_counter() - t0
+            times[t + i], cpu[t + i] = time.perf_counter() - t0, time.process_time() - c0
             events += ev is not None
         t += k
         if t % max(observations // 10, 1) < chunk or t == observations:
@@ -131,6 +133,7 @@ def online_row(observations: int = 10**6, seed: int = 0, chunk: int = 10_000) ->
     quiet = times  # nothing changes in this cell: every observation is a "nothing suspected" one
     return {"row": "online", "observations": observations, "events": events, "alarms": len(ol.alarms),
             "observe_ms_median": float(np.median(quiet) * 1e3), "observe_ms_p99": float(np.percentile(quiet, 99) * 1e3),
+            "observe_cpu_ms_mean": float(cpu.mean() * 1e3),
             "rss_mb": mem, "rss_growth_mb_after_10pct": float(mem[-1][1] - mem[0][1]) if mem else None}
 
 
@@ -145,7 +148,7 @@ def _task(kind: str, args: tuple) -> dict:
 
 def scale_bench(samples=SAMPLES, big_samples: int = 500, observations: int = 10**6, seed: int = 0) -> dict:
     """All rows (see the module docstring), one process each, one after another."""
-    tasks = [("learn", (T, seed, "zoo")) for T in samples]
+    tasks: list[tuple[str, tuple]] = [("learn", (T, seed, "zoo")) for T in samples]
     if big_samples:
         tasks.append(("learn", (big_samples, seed, "big")))
     if observations:

@@ -192,14 +192,15 @@ def collect_active(observe: Callable, initial: Dataset, k: int = 2, tol: float =
     samples, ``observe(q (k, n)) -> pixels (k, c, m, 2)`` (move there and detect), learn again, until the
     predicted held-out error is within ``tol`` of the noise floor (``Prediction.good_enough``; not before
     ``min_samples``) or ``max_samples`` are spent. on_round(round dict, model) after each learning round."""
-    if initial.joints is None:
-        raise DVSError("active collection needs the initial samples' 'joints'")
+    if initial.joints is None or initial.pixels is None:
+        raise DVSError("active collection needs the initial samples' 'joints' and 'pixels'")
     ds = initial
     rounds: list = []
     while True:
+        assert ds.joints is not None and ds.pixels is not None
         res = learn(ds, seed=seed, **(learn_kw or {}))
         if META_KEY not in res.model.meta:  # learning records it; a method that does not
-            record_prediction(res.model, ds.joints, np.isfinite(ds.pixels).all(-1), seed=seed)
+            record_prediction(res.model, ds.joints, np.asarray(np.isfinite(ds.pixels).all(-1)), seed=seed)
         pred = prediction_of(res.model)
         explains = res.fit is None or bool(res.fit.explains)
         r = {"samples": int(ds.T), "predicted_ratio": pred.ratio, "predicted_heldout_px": pred.heldout_px,

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from durablevs.core.errors import DVSError
 from durablevs.learning.suggest import collect_active_on_cell
 from durablevs.sim.pybullet.cell import PyBulletCell
 
@@ -18,6 +19,8 @@ def collect_active_arrays(cell: PyBulletCell, samples: int, *, seed: int = 0, sp
     held-out error is within ``tol`` of the floor. Keys of ``collect_dataset`` plus ``active_rounds`` (R, 2):
     samples and predicted ratio of each learning round, ``active_stopped`` (1 when the rule was met).
     images_dir is not supported here (None)."""
+    if images_dir is not None:
+        raise DVSError("--images is not supported with --active (collect the images with a plain dvs collect)")
     true_pixels, true_p = [], []
 
     def on_sample(t, q, pix):
