@@ -38,5 +38,5 @@ def test_scale_section_renders_rows_and_failures():
                      "rss_mb": [[100, 300.0], [1000, 301.0]]},
                     {"row": "big_cell", "error": "MemoryError"}]}
     md = scale_section(res)
-    assert "| learn | 1000 | 2 x 12 | 3.0 | 3.0 ms | 400 | 1.010 |" in md
+    assert "| learn | 1000 | 2 x 12 | 3.0 | 3.0 ms (nan ms) | 400 | 1.010 |" in md
     assert "failed: MemoryError" in md and "300 -> 301" in md

@@ -19,6 +19,7 @@ Timings on a shared CPU are disturbed by other work; the JSON says what ran and 
 
 from __future__ import annotations
 
+import json
 import logging
 import resource
 import sys
@@ -30,7 +31,7 @@ import numpy as np
 
 from durablevs.core.metrics import error_stats
 from durablevs.experiments.common import machine_info, progress_to_stderr
-from durablevs.io.atomic import write_json_atomic
+from durablevs.io.atomic import atomic_write, write_json_atomic
 from durablevs.io.jsonable import to_jsonable
 from durablevs.learning.learn import learn
 from durablevs.online.learner import OnlineLearner
@@ -186,11 +187,14 @@ def section(res: dict) -> str:
     s = res["summary"]
     lines = ["## Scale", "", f"Command: `{res['config']['command']}` (one process per row, one torch thread; "
              "timings on a shared CPU).", "", "| row | samples / observations | cameras x features | seconds | "
-             "s per sample | peak RSS MB | ratio to floor |", "| --- | --- | --- | --- | --- | --- | --- |"]
+             "s per sample (CPU s per sample) | peak RSS MB | ratio to floor |",
+             "| --- | --- | --- | --- | --- | --- | --- |"]
     for r in res["rows"]:
         if r.get("row") in ("learn", "big_cell") and "seconds" in r:
+            cpu = 1e3 * (r.get("cpu_seconds_per_sample") or float("nan"))
             lines.append(f"| {r['row']} | {r['samples']} | {r['cameras']} x {r['features']} | {r['seconds']:.1f} | "
-                         f"{1e3 * r['seconds_per_sample']:.1f} ms | {r['peak_rss_mb']:.0f} | {r['ratio']:.3f} |")
+                         f"{1e3 * r['seconds_per_sample']:.1f} ms ({cpu:.1f} ms) | "
+                         f"{r['peak_rss_mb']:.0f} | {r['ratio']:.3f} |")
         elif r.get("row") == "online" and "observe_ms_median" in r:
             lines.append(f"| online | {r['observations']} | 2 x 12 | observe median {r['observe_ms_median']:.3f} ms, "
                          f"p99 {r['observe_ms_p99']:.3f} ms | | RSS {r['rss_mb'][0][1]:.0f} -> {r['rss_mb'][-1][1]:.0f}"
@@ -212,11 +216,19 @@ def main(argv=None) -> int:
     p.add_argument("--big-samples", type=int, default=500)
     p.add_argument("--observations", type=int, default=10**6)
     p.add_argument("--out", default=None)
+    p.add_argument("--md", default=None, help="also the markdown section (``section``) here")
+    p.add_argument("--render", default=None, help="only re-render --md from this JSON")
     a = p.parse_args(argv)
     progress_to_stderr(log)
-    res = to_jsonable(scale_bench(a.samples, a.big_samples, a.observations))
-    if a.out:
+    if a.render:
+        with open(a.render) as f:
+            res = json.load(f)
+    else:
+        res = to_jsonable(scale_bench(a.samples, a.big_samples, a.observations))
+    if a.out and not a.render:
         write_json_atomic(a.out, res)
+    if a.md:
+        atomic_write(a.md, lambda f: f.write(section(res)), "w", ".md")
     return 0
 
 
