@@ -253,7 +253,11 @@ def section(res: dict) -> str:
                      f"{a50['excess_within_factor2']}/{a50['cells']} | {s['needed_random_median']:g} | "
                      f"{s['needed_active_median']:g} | {s['active_over_random']:.2f} | "
                      f"{s['random_censored']} / {s['active_censored']} |")
-    lines += ["", "Targets (issue 19): predicted within 20 % on >= 18/20 cells per robot at 20 and 50 samples; "
+    med = [f"{s['robot']} {s[f'at{T}']['ratio_measured_median']:.3f} / {s[f'at{T}']['ratio_predicted_median']:.3f} "
+           f"at {T}" for s in res["summary"]["robots"] for T in ALWAYS]
+    lines += ["", "Median held-out ratio, measured / predicted: " + "; ".join(med) + ". Curves in the figure: median "
+              "measured ratio, a run's last value carried forward (active runs stop at the target).", "",
+              "Targets (issue 19): predicted within 20 % on >= 18/20 cells per robot at 20 and 50 samples; "
               "active / random <= 0.60.", "", "![active vs random](active.png)", ""]
     return "\n".join(lines)
 
@@ -285,6 +289,8 @@ def main(argv=None) -> int:
         cfg = old.get("config", {})
         res = assemble(old["rows"], cfg.get("robots", a.robots), cfg.get("cells", a.cells), cfg.get("jobs", a.jobs),
                        old.get("summary", {}).get("seconds"))
+        res["config"] = {**res["config"], **cfg}  # the command that produced the rows
+        res["machine"] = old.get("machine", res["machine"])
         write_outputs(res, a.out, a.md)
         return 0
     write_outputs(run(a.robots, a.cells, a.jobs, partial=a.out + ".partial" if a.out else None), a.out, a.md)
