@@ -201,10 +201,13 @@ def section(res: dict) -> str:
                          " | |")
         else:
             lines.append(f"| {r.get('row')} | failed: {r.get('error', '')} | | | | | |")
-    lines += ["", f"Time per sample max / min: {s['time_per_sample_spread']} (target <= 1.5); 10^4 samples: "
-              f"{s['learn_10k_seconds']} s (<= 60), {s['learn_10k_peak_rss_mb']} MB (<= 2048); 8 x 100 x 500 "
-              f"ratio {s['big_cell_ratio']} (<= 1.05); observe median {s['online_observe_ms_median']} ms (<= 1).",
-              ""]
+    fmt = lambda x, f="{:.3g}": "not measured" if x is None else f.format(x)  # noqa: E731
+    big = next((r for r in res["rows"] if r.get("row") == "big_cell" and "samples" in r), None)
+    lines += ["", f"Wall time per sample max / min over the learn rows: {fmt(s['time_per_sample_spread'])} (target "
+              f"<= 1.5); 10^4 samples: {fmt(s['learn_10k_seconds'])} s (<= 60), {fmt(s['learn_10k_peak_rss_mb'])} MB "
+              f"(<= 2048); 8 cameras x 100 features x {big['samples'] if big else '-'} samples: ratio "
+              f"{fmt(s['big_cell_ratio'])} (target <= 1.05 at 500 samples); online observe median "
+              f"{fmt(s['online_observe_ms_median'])} ms (<= 1, wall time on the shared CPU).", ""]
     return "\n".join(lines)
 
 
