@@ -29,6 +29,7 @@ COMMAND_MODULES = [  # in the order of the top-level help
     "durablevs.cli.markers",  # markers
     "durablevs.cli.export",  # export, handeye-eval
     "durablevs.cli.robot",  # servo (collect --robot and demo --robot hook into collect and demo)
+    "durablevs.cli.active",  # suggest, active-eval
 ]
 COMMANDS = {  # command -> the module that registers it (a command missing here still works: all are loaded)
     "synth": "durablevs.cli.core",
@@ -48,6 +49,8 @@ COMMANDS = {  # command -> the module that registers it (a command missing here 
     "export": "durablevs.cli.export",
     "handeye-eval": "durablevs.cli.export",
     "servo": "durablevs.cli.robot",
+    "suggest": "durablevs.cli.active",
+    "active-eval": "durablevs.cli.active",
 }
 
 
