@@ -1,4 +1,4 @@
-"""Rotations, rigid transforms, the DH link transform and the pinhole projection.
+"""Rotations, rigid transforms, the DH link transform, the pinhole projection and OpenCV lens distortion.
 
 Pure functions on float64 tensors with arbitrary leading batch axes ``...``.
 Conventions: ``T_a_b`` (..., 4, 4) maps points in frame b into frame a; rotation vectors
@@ -117,6 +117,85 @@ def project(K4: Tensor, p_cam: Tensor) -> tuple[Tensor, Tensor]:
 
 MIN_DEPTH = 1e-6
 """Smallest depth (in model units, z along the optical axis) at which a point counts as in front."""
+
+
+# --------------------------------------------------------------------------------------------
+# lens distortion (OpenCV plumb_bob / rational_polynomial)
+
+N_DIST = 8
+"""Distortion coefficients per camera, OpenCV's order: k1, k2, p1, p2, k3, k4, k5, k6 (plumb_bob is the first 5)."""
+DIST_MODELS = {  # model -> which of the 8 coefficients it frees
+    "none": (),
+    "radial": (0, 1),
+    "plumb_bob": (0, 1, 2, 3, 4),
+    "rational": (0, 1, 2, 3, 4, 5, 6, 7),
+}
+DIST_MODEL_ORDER = ("none", "radial", "plumb_bob", "rational")
+
+
+def dist_mask(model: str) -> np.ndarray:
+    """A distortion model name (``DIST_MODELS``) -> (8,) bool, the coefficients it frees."""
+    m = np.zeros(N_DIST, bool)
+    m[list(DIST_MODELS[model])] = True
+    return m
+
+
+def distortion_terms(x, y, d):
+    """OpenCV's distortion of normalised image points (Brown-Conrady with the rational radial factor; OpenCV
+    ``projectPoints`` docs, "Detailed Description" of calib3d) and its partial derivatives.
+
+    Pure arithmetic, so it works on numpy arrays and torch tensors alike (and autodiff goes through it).
+    x, y (...) normalised coordinates X/Z, Y/Z; d: 8 coefficients k1, k2, p1, p2, k3, k4, k5, k6, each a scalar
+    or an array broadcasting against x. With r2 = x^2 + y^2 and s = (1 + k1 r2 + k2 r4 + k3 r6) / (1 + k4 r2 +
+    k5 r4 + k6 r6):  xd = x s + 2 p1 x y + p2 (r2 + 2 x^2),  yd = y s + p1 (r2 + 2 y^2) + 2 p2 x y.
+    Returns (xd, yd, dxd_dx, dxd_dy, dyd_dx, dyd_dy, s, inv_den, num): the last three give the coefficient
+    partials (``distortion_coeff_partials``)."""
+    k1, k2, p1, p2, k3, k4, k5, k6 = d
+    x2, y2, xy = x * x, y * y, x * y
+    r2 = x2 + y2
+    r4 = r2 * r2
+    r6 = r4 * r2
+    num = 1.0 + k1 * r2 + k2 * r4 + k3 * r6
+    inv_den = 1.0 / (1.0 + k4 * r2 + k5 * r4 + k6 * r6)
+    s = num * inv_den
+    # ds/dr2 = (num' den - num den') / den^2
+    ds = ((k1 + 2.0 * k2 * r2 + 3.0 * k3 * r4) - s * (k4 + 2.0 * k5 * r2 + 3.0 * k6 * r4)) * inv_den
+    xd = x * s + 2.0 * p1 * xy + p2 * (r2 + 2.0 * x2)
+    yd = y * s + p1 * (r2 + 2.0 * y2) + 2.0 * p2 * xy
+    dxd_dx = s + 2.0 * x2 * ds + 2.0 * p1 * y + 6.0 * p2 * x
+    dxd_dy = 2.0 * xy * ds + 2.0 * p1 * x + 2.0 * p2 * y
+    dyd_dx = 2.0 * xy * ds + 2.0 * p1 * x + 2.0 * p2 * y
+    dyd_dy = s + 2.0 * y2 * ds + 6.0 * p1 * y + 2.0 * p2 * x
+    return xd, yd, dxd_dx, dxd_dy, dyd_dx, dyd_dy, s, inv_den, num
+
+
+def distortion_coeff_partials(x, y, inv_den, num):
+    """The partials of (xd, yd) w.r.t. the 8 coefficients: two lists of 8 arrays (k1, k2, p1, p2, k3, k4, k5, k6),
+    from ``distortion_terms``'s inv_den and num at the same x, y."""
+    x2, y2, xy = x * x, y * y, x * y
+    r2 = x2 + y2
+    r4 = r2 * r2
+    r6 = r4 * r2
+    a = inv_den
+    b = -num * inv_den * inv_den
+    zero = 0.0 * x
+    ds = [r2 * a, r4 * a, zero, zero, r6 * a, r2 * b, r4 * b, r6 * b]
+    gx = [x * v for v in ds]
+    gy = [y * v for v in ds]
+    gx[2], gx[3] = 2.0 * xy, r2 + 2.0 * x2
+    gy[2], gy[3] = r2 + 2.0 * y2, 2.0 * xy
+    return gx, gy
+
+
+def project_distorted(K4: Tensor, dist: Tensor, p_cam: Tensor) -> tuple[Tensor, Tensor]:
+    """``project`` through OpenCV distortion: K4 (..., 4), dist (..., 8) [k1, k2, p1, p2, k3, k4, k5, k6],
+    p_cam (..., 3) -> (uv (..., 2), in_front (...)). Equals ``cv2.projectPoints`` for points in front."""
+    z = p_cam[..., 2]
+    in_front = z > MIN_DEPTH
+    zs = torch.where(in_front, z, torch.full_like(z, MIN_DEPTH))
+    x, y = p_cam[..., 0] / zs, p_cam[..., 1] / zs
+    xd, yd = distortion_terms(x, y, dist.unbind(-1))[:2]
+    return torch.stack([K4[..., 0] * xd + K4[..., 2], K4[..., 1] * yd + K4[..., 3]], -1), in_front
 
 
 # --------------------------------------------------------------------------------------------

@@ -15,6 +15,11 @@ a world point X on the end-effector moves, per unit of
 for prismatic rows too (d_i = d_offset + q_i only changes where the frames are): ``joint_types`` only changes
 the frames.
 
+Distorted cameras (``dist`` (c, 8), OpenCV order k1, k2, p1, p2, k3, k4, k5, k6; ``core.geometry``): with
+(x, y) = Y[:2] / Z, (xd, yd) the distorted point and D = d(xd, yd)/d(x, y), d(u, v)/dY = diag(f) D
+[[1, 0, -x], [0, 1, -y]] / Z, d(u, v)/d(fx, fy, cx, cy) = [xd, 0, 1, 0; 0, yd, 0, 1] and d(u, v)/d dist =
+diag(f) d(xd, yd)/d dist. ``dist`` None is the pinhole.
+
 Each function returns Jacobians with the residual layout of ``core.residuals.pixel_residual``:
 (T, c*m*2, *tangent_shape), observed entries only (others zero). ``tests/core/test_jacobians.py`` checks every
 block against forward-mode autodiff of the residual functions.
@@ -24,7 +29,14 @@ from __future__ import annotations
 
 import torch
 
-from durablevs.core.geometry import MIN_DEPTH, make_T, skew, so3_exp
+from durablevs.core.geometry import (
+    MIN_DEPTH,
+    distortion_coeff_partials,
+    distortion_terms,
+    make_T,
+    skew,
+    so3_exp,
+)
 from durablevs.core.model import fk_frames
 
 Tensor = torch.Tensor
@@ -37,11 +49,12 @@ def _cross_mat(v: Tensor) -> Tensor:
     return torch.stack([torch.stack([z, -w, y], -1), torch.stack([w, z, -x], -1), torch.stack([-y, x, z], -1)], -2)
 
 
-def projection_jacobians(Y: Tensor, K: Tensor, obs: Tensor):
-    """Y (T, c, m, 3) camera-frame points, K (c, 4), obs (T, c, m) 0/1.
+def projection_jacobians(Y: Tensor, K: Tensor, obs: Tensor, dist: Tensor | None = None):
+    """Y (T, c, m, 3) camera-frame points, K (c, 4), obs (T, c, m) 0/1, dist (c, 8) or None (pinhole).
 
     Returns (A (T, c, m, 2, 3) d r / d Y, B (T, c, m, 2, 4) d r / d K), including the cheirality residual
-    f (1 - z)_+ + 1 used for observed points at or behind the camera (see core.residuals.pixel_residual).
+    f (1 - z)_+ + 1 used for observed points at or behind the camera (see core.residuals.pixel_residual);
+    with ``dist`` also C (T, c, m, 2, 8) d r / d dist (zero behind the camera).
     """
     x, y, z = Y[..., 0], Y[..., 1], Y[..., 2]
     front = z > MIN_DEPTH
@@ -49,14 +62,30 @@ def projection_jacobians(Y: Tensor, K: Tensor, obs: Tensor):
     fx, fy = K[:, 0][None, :, None], K[:, 1][None, :, None]
     zero = torch.zeros_like(x)
     one = torch.ones_like(x)
-    A = torch.stack([
-        torch.stack([fx / zs, zero, -fx * x / zs**2], -1),
-        torch.stack([zero, fy / zs, -fy * y / zs**2], -1),
-    ], -2)
-    B = torch.stack([
-        torch.stack([x / zs, zero, one, zero], -1),
-        torch.stack([zero, y / zs, zero, one], -1),
-    ], -2)
+    C = None
+    if dist is None:
+        A = torch.stack([
+            torch.stack([fx / zs, zero, -fx * x / zs**2], -1),
+            torch.stack([zero, fy / zs, -fy * y / zs**2], -1),
+        ], -2)
+        B = torch.stack([
+            torch.stack([x / zs, zero, one, zero], -1),
+            torch.stack([zero, y / zs, zero, one], -1),
+        ], -2)
+    else:
+        xn, yn = x / zs, y / zs
+        xd, yd, a00, a01, a10, a11, _, inv_den, num = distortion_terms(xn, yn, dist[None, :, None, :].unbind(-1))
+        A = torch.stack([
+            torch.stack([fx * a00 / zs, fx * a01 / zs, -fx * (a00 * xn + a01 * yn) / zs], -1),
+            torch.stack([fy * a10 / zs, fy * a11 / zs, -fy * (a10 * xn + a11 * yn) / zs], -1),
+        ], -2)
+        B = torch.stack([
+            torch.stack([xd, zero, one, zero], -1),
+            torch.stack([zero, yd, zero, one], -1),
+        ], -2)
+        gx, gy = distortion_coeff_partials(xn, yn, inv_den, num)
+        C = torch.stack([fx[..., None] * torch.stack(gx, -1), fy[..., None] * torch.stack(gy, -1)], -2)
+        C = torch.where(front[..., None, None], C, torch.zeros_like(C)) * obs[..., None, None]
     # behind the camera: r = f (1 - z)_+ + 1 on both coordinates
     lt1 = (z < 1.0).to(Y.dtype)
     Ab = torch.stack([torch.stack([zero, zero, -fx * lt1], -1), torch.stack([zero, zero, -fy * lt1], -1)], -2)
@@ -65,6 +94,8 @@ def projection_jacobians(Y: Tensor, K: Tensor, obs: Tensor):
     fr = front[..., None, None]
     A = torch.where(fr, A, Ab) * obs[..., None, None]
     B = torch.where(fr, B, Bb) * obs[..., None, None]
+    if C is not None:
+        return A, B, C
     return A, B
 
 
@@ -78,31 +109,48 @@ def _camera_blocks(Y, A, B, c):
     return JK.reshape(Tn, c * m * 2, c, 4), Jc.reshape(Tn, c * m * 2, c, 6)
 
 
-def stage_a_jacobians(T_world_ee: Tensor, p_ee: Tensor, K: Tensor, T_cam_world: Tensor, obs: Tensor):
+def _dist_block(C: Tensor, c: int) -> Tensor:
+    """C (T, c, m, 2, 8) -> d r / d dist (T, R, c, 8), each camera's residuals only."""
+    Tn, _, m = C.shape[:3]
+    return torch.einsum("tcmuk,cd->tcmudk", C, torch.eye(c, dtype=C.dtype)).reshape(Tn, c * m * 2, c, 8)
+
+
+def _projection(Y, K, obs, dist):
+    """(A, B, C or None) of ``projection_jacobians``."""
+    out = projection_jacobians(Y, K, obs, dist)
+    return (out[0], out[1], out[2]) if dist is not None else (out[0], out[1], None)
+
+
+def stage_a_jacobians(T_world_ee: Tensor, p_ee: Tensor, K: Tensor, T_cam_world: Tensor, obs: Tensor,
+                      dist: Tensor | None = None):
     """Jacobians of the stage-a residual (poses + cameras + structure -> pixels).
 
-    Returns dict with "K" (T, R, c, 4), "T_cam_world" (T, R, c, 6), "p_ee" (T, R, m, 3) and the block
-    "T_world_ee" (T, R, 6).
+    Returns dict with "K" (T, R, c, 4), "T_cam_world" (T, R, c, 6), "p_ee" (T, R, m, 3) (and "dist"
+    (T, R, c, 8) when ``dist`` (c, 8) is given) and the block "T_world_ee" (T, R, 6).
     """
     Tn, m, c = T_world_ee.shape[0], p_ee.shape[0], K.shape[0]
     R_ee = T_world_ee[:, :3, :3]
     X = p_ee @ R_ee.transpose(-1, -2) + T_world_ee[:, None, :3, 3]  # (T, m, 3)
     Rc = T_cam_world[:, :3, :3]
     Y = torch.einsum("cij,tmj->tcmi", Rc, X) + T_cam_world[None, :, None, :3, 3]
-    A, B = projection_jacobians(Y, K, obs)
+    A, B, C = _projection(Y, K, obs, dist)
     JK, Jc = _camera_blocks(Y, A, B, c)
     AR = torch.einsum("tcmui,cij->tcmuj", A, Rc)  # d r / d X
     ARR = torch.einsum("tcmuj,tjk->tcmuk", AR, R_ee)  # d r / d p (own feature)
     Jp = torch.einsum("tcmuk,mn->tcmunk", ARR, torch.eye(m, dtype=K.dtype)).reshape(Tn, c * m * 2, m, 3)
     dpose = torch.cat([torch.eye(3, dtype=K.dtype).expand(m, 3, 3), -_cross_mat(p_ee)], -1)  # (m, 3, 6)
     Jpose = torch.einsum("tcmuk,mkj->tcmuj", ARR, dpose).reshape(Tn, c * m * 2, 6)
-    return {"K": JK, "T_cam_world": Jc, "p_ee": Jp}, {"T_world_ee": Jpose}
+    out = {"K": JK, "T_cam_world": Jc, "p_ee": Jp}
+    if C is not None:
+        out["dist"] = _dist_block(C, c)
+    return out, {"T_world_ee": Jpose}
 
 
 def full_model_jacobians(q: Tensor, T_world_base: Tensor, dh: Tensor, p_ee: Tensor, K: Tensor, T_cam_world: Tensor,
-                         obs: Tensor, joint_types: str | None = None):
+                         obs: Tensor, joint_types: str | None = None, dist: Tensor | None = None):
     """Jacobians of the stage-c residual (joints -> pixels) w.r.t. T_world_base (se3_right), dh, p_ee, K,
-    T_cam_world. joint_types: n letters R/P (None: all revolute)."""
+    T_cam_world (and "dist" (T, R, c, 8) when ``dist`` (c, 8) is given). joint_types: n letters R/P (None: all
+    revolute)."""
     Tn, n = q.shape
     m, c = p_ee.shape[0], K.shape[0]
     F = fk_frames(q, T_world_base, dh, joint_types)  # (T, n+1, 4, 4)
@@ -111,7 +159,7 @@ def full_model_jacobians(q: Tensor, T_world_base: Tensor, dh: Tensor, p_ee: Tens
     X = p_ee @ R_ee.transpose(-1, -2) + T_ee[:, None, :3, 3]  # (T, m, 3)
     Rc = T_cam_world[:, :3, :3]
     Y = torch.einsum("cij,tmj->tcmi", Rc, X) + T_cam_world[None, :, None, :3, 3]
-    A, B = projection_jacobians(Y, K, obs)
+    A, B, C = _projection(Y, K, obs, dist)
     JK, Jc = _camera_blocks(Y, A, B, c)
     AR = torch.einsum("tcmui,cij->tcmuj", A, Rc)  # (T, c, m, 2, 3) d r / d X
     ARR = torch.einsum("tcmuj,tjk->tcmuk", AR, R_ee)
@@ -123,7 +171,10 @@ def full_model_jacobians(q: Tensor, T_world_base: Tensor, dh: Tensor, p_ee: Tens
     Xb = (X - T_world_base[:3, 3]) @ Rb  # (T, m, 3)
     dXb = torch.cat([torch.eye(3, dtype=K.dtype).expand(Tn, m, 3, 3), -_cross_mat(Xb)], -1)  # (T, m, 3, 6)
     Jb = torch.einsum("tcmuj,jk,tmkl->tcmul", AR, Rb, dXb).reshape(Tn, c * m * 2, 6)
-    return {"T_world_base": Jb, "dh": Jdh, "p_ee": Jp, "K": JK, "T_cam_world": Jc}
+    out = {"T_world_base": Jb, "dh": Jdh, "p_ee": Jp, "K": JK, "T_cam_world": Jc}
+    if C is not None:
+        out["dist"] = _dist_block(C, c)
+    return out
 
 
 def _dh_point_motion(F: Tensor, X: Tensor) -> Tensor:

@@ -11,7 +11,10 @@ Analytic Jacobians:
   prismatic joint (d_i = d_offset + q_i) dp/dq_i = z_{i-1}, and the joint adds nothing to the angular velocity;
 * pose: T <- T exp(delta), delta = [rho, phi] (``durablevs.core.geometry.se3_exp``):
   dp/drho = R, dp/dphi = -R [p_ee]_x;
-* pinhole: with P = K [R | t] (3, 4) and h = P p_h = (Z u, Z v, Z): d(u, v)/d p = (P[:2, :3] - (u, v) P[2, :3]) / Z.
+* pinhole: with P = K [R | t] (3, 4) and h = P p_h = (Z u, Z v, Z): d(u, v)/d p = (P[:2, :3] - (u, v) P[2, :3]) / Z;
+* distorted camera (OpenCV, ``core.geometry.distortion_terms``): with Y = [R | t] p_h, (x, y) = Y[:2] / Z and
+  D = d(xd, yd)/d(x, y): d(u, v)/d p = diag(fx, fy) D [[1, 0, -x], [0, 1, -y]] R / Z. A model whose cameras all
+  have zero distortion (``ModelArrays.dist`` None) takes the pinhole lines above, unchanged.
 
 A motion of the end effector is written as the 3x4 top of a twist matrix xi (p_dot = xi p_h, p_h = [p, 1]):
 for revolute joint i, xi_i = [[z]x, -[z]x o] with z, o the axis and origin of DH frame i-1; for a prismatic one
@@ -31,7 +34,7 @@ from functools import cached_property
 import numpy as np
 
 from durablevs.core.errors import DVSError
-from durablevs.core.geometry import MIN_DEPTH, np_inv
+from durablevs.core.geometry import MIN_DEPTH, distortion_terms, np_inv
 from durablevs.core.model import DVSModel, check_joint_types, prismatic_mask
 
 
@@ -72,9 +75,18 @@ class ModelArrays:
     image_size: np.ndarray | None = None
     noise_sigma_px: float | None = None
     joint_types: str | None = None
+    dist: np.ndarray | None = None  # (c, 8) OpenCV coefficients; None (or all zero): pinhole cameras
 
     def __post_init__(self):
         n = self.n
+        if self.dist is not None:
+            self.dist = np.asarray(self.dist, dtype=np.float64).reshape(self.c, 8)
+            if not self.dist.any():
+                self.dist = None
+        # distorted cameras: the coefficients as 8 (c, 1) arrays (broadcast over (B, c, m)) and [R | t]^T
+        self.dist_cols = None if self.dist is None else tuple(self.dist.T[:, :, None])
+        self.RtT = np.ascontiguousarray(np.swapaxes(self.T_cam_world[:, :3, :], -1, -2))  # (c, 4, 3)
+        self.Rc = self.T_cam_world[:, None, :3, :3].copy()  # (c, 1, 3, 3)
         self.joint_types = check_joint_types(self.joint_types, n)
         self.prismatic = prismatic_mask(self.joint_types, n)  # (n,) bool
         self.any_prismatic = bool(self.prismatic.any())
@@ -140,6 +152,8 @@ class ModelArrays:
         ``model``, ``image_size``, ``noise_sigma_px``). About 0.1 ms: prepare a model once for repeated queries."""
         Tb, dh, p_ee, K, T_cw = (x.detach().cpu().numpy().astype(np.float64) for x in P.astuple())
         kw.setdefault("joint_types", getattr(P, "joint_types", None))
+        d = getattr(P, "dist", None)
+        kw.setdefault("dist", None if d is None else d.detach().cpu().numpy().astype(np.float64))
         return cls(Tb, dh, p_ee, K, T_cw, **kw)
 
     @classmethod
@@ -155,7 +169,7 @@ class ModelArrays:
         """The DVSModel these arrays came from (built from the arrays when there is none)."""
         if self.model is None:
             self.model = DVSModel.from_arrays(self.T_world_base, self.dh, self.p_ee, self.K, self.T_cam_world,
-                                              joint_types=self.joint_types)
+                                              joint_types=self.joint_types, dist=self.dist)
         return self.model
 
 
@@ -275,6 +289,8 @@ class PixelResidual:
     def residual(self, T_world_ee: np.ndarray):
         A = self.A
         ph = feature_points(A, T_world_ee)  # (B, m, 4)
+        if A.dist is not None:
+            return self.residual_distorted(ph)
         h = ph[:, None] @ A.PT  # (B, c, m, 3)
         Z = h[..., 2:]
         if Z.min() > MIN_DEPTH:
@@ -288,11 +304,28 @@ class PixelResidual:
         r *= self.w2
         return r.reshape(T_world_ee.shape[0], -1), (ph, uv, Z, behind)
 
+    def residual_distorted(self, ph: np.ndarray):
+        """The residual of ``residual`` through distorted cameras; ph (B, m, 4) homogeneous world features."""
+        A = self.A
+        uv, Z, a = distorted_projection(A, ph)
+        behind = None
+        if Z.min() > MIN_DEPTH:
+            r = uv - self.tgt
+        else:
+            behind = Z <= MIN_DEPTH
+            r = np.where(behind, A.fxy * np.maximum(1.0 - Z, 0.0) + 1.0, uv - self.tgt)
+            pen = np.where((Z < 1.0)[..., None], -A.fxy[..., None] * A.R2, 0.0)
+            a = np.where(behind[..., None], pen, a)
+        r *= self.w2
+        return r.reshape(ph.shape[0], -1), (ph, uv, Z, a)
+
     def jacobian(self, cache, xiT: np.ndarray) -> np.ndarray:
         A = self.A
         ph, uv, Z, behind = cache
         B = ph.shape[0]
-        if behind is None:
+        if A.dist is not None:  # distorted cameras: the cache holds d(u, v)/d p_world itself
+            a = behind
+        elif behind is None:
             a = (A.P01 - uv[..., None] * A.P2) / Z[..., None]  # (B, c, m, 2, 3): d(u, v)/d p_world
         else:
             a = (A.P01 - uv[..., None] * A.P2) / np.where(behind, MIN_DEPTH, Z)[..., None]
@@ -321,16 +354,51 @@ def image_jacobian(A: ModelArrays, q: np.ndarray):
     F = frames_joint_major(A, q)
     ev = PixelResidual(A, np.zeros((B, A.c, A.m, 2)), np.ones((B, A.c, A.m)))
     ph = feature_points(A, F[-1])
+    uv, Z, front, cache = plain_projection(A, ph)
+    J = ev.jacobian(cache, joint_twist_columns(F, A.prismatic))
+    return uv, J.reshape(B, A.c, A.m, 2, n), front
+
+
+def plain_projection(A: ModelArrays, ph: np.ndarray):
+    """ph (B, m, 4) -> uv (B, c, m, 2) (depth clamped at MIN_DEPTH), Z (B, c, m, 1) clamped, in_front (B, c, m),
+    and the cache ``PixelResidual.jacobian`` takes for the plain projection's derivative."""
+    if A.dist is not None:
+        uv, Z, a = distorted_projection(A, ph)
+        return uv, np.maximum(Z, MIN_DEPTH), Z[..., 0] > MIN_DEPTH, (ph, uv, Z, a)
     h = ph[:, None] @ A.PT
     Z = np.maximum(h[..., 2:], MIN_DEPTH)
     uv = h[..., :2] / Z
-    J = ev.jacobian((ph, uv, Z, None), joint_twist_columns(F, A.prismatic))
-    return uv, J.reshape(B, A.c, A.m, 2, n), h[..., 2] > MIN_DEPTH
+    return uv, Z, h[..., 2] > MIN_DEPTH, (ph, uv, Z, None)
+
+
+def distorted_projection(A: ModelArrays, ph: np.ndarray, jac: bool = True):
+    """Through OpenCV distortion: ph (B, m, 4) -> uv (B, c, m, 2) (depth clamped at MIN_DEPTH), Z (B, c, m, 1)
+    (not clamped), and d(u, v)/d p_world (B, c, m, 2, 3) (None when ``jac`` is False)."""
+    Y = ph[:, None] @ A.RtT  # (B, c, m, 3) camera-frame points
+    Z = Y[..., 2:]
+    Zs = np.maximum(Z, MIN_DEPTH)
+    x, y = Y[..., 0] / Zs[..., 0], Y[..., 1] / Zs[..., 0]
+    xd, yd, a00, a01, a10, a11 = distortion_terms(x, y, A.dist_cols)[:6]
+    f = A.fxy  # (c, 1, 2)
+    uv = np.stack([xd, yd], -1) * f + A.K[:, None, 2:]
+    if not jac:
+        return uv, Z, None
+    # D [[1, 0, -x], [0, 1, -y]] / Z, then R, times the focal lengths
+    iz = 1.0 / Zs[..., 0]
+    row0 = np.stack([a00 * iz, a01 * iz, -(a00 * x + a01 * y) * iz], -1)
+    row1 = np.stack([a10 * iz, a11 * iz, -(a10 * x + a11 * y) * iz], -1)
+    a = np.stack([row0, row1], -2) @ A.Rc  # (B, c, m, 2, 3)
+    a *= f[..., None]
+    return uv, Z, a
 
 
 def pixels(A: ModelArrays, T_world_ee: np.ndarray):
     """T_world_ee (B, 4, 4) -> uv (B, c, m, 2) plain projection (depth clamped at MIN_DEPTH), in_front (B, c, m)."""
-    h = feature_points(A, np.asarray(T_world_ee, dtype=np.float64).reshape(-1, 4, 4))[:, None] @ A.PT
+    ph = feature_points(A, np.asarray(T_world_ee, dtype=np.float64).reshape(-1, 4, 4))
+    if A.dist is not None:
+        uv, Z, _ = distorted_projection(A, ph, jac=False)
+        return uv, Z[..., 0] > MIN_DEPTH
+    h = ph[:, None] @ A.PT
     return h[..., :2] / np.maximum(h[..., 2:], MIN_DEPTH), h[..., 2] > MIN_DEPTH
 
 
@@ -342,7 +410,11 @@ def predict(A: ModelArrays, q: np.ndarray):
     depth MIN_DEPTH (finite, meaningless, not the torch model's number): callers mask it with in_front.
     """
     q = np.asarray(q, dtype=np.float64).reshape(-1, A.n)
-    h = feature_points(A, frames_joint_major(A, q)[-1])[:, None] @ A.PT  # (B, c, m, 3) = (Z u, Z v, Z)
+    ph = feature_points(A, frames_joint_major(A, q)[-1])
+    if A.dist is not None:
+        uv, Zd, _ = distorted_projection(A, ph, jac=False)
+        return uv, Zd[..., 0] > MIN_DEPTH, Zd[..., 0]
+    h = ph[:, None] @ A.PT  # (B, c, m, 3) = (Z u, Z v, Z)
     Z = h[..., 2]
     return h[..., :2] / np.maximum(h[..., 2:], MIN_DEPTH), Z > MIN_DEPTH, Z
 
@@ -357,11 +429,9 @@ def pose_pixel_jacobian(A: ModelArrays, T_world_ee: np.ndarray):
     B = T.shape[0]
     ev = PixelResidual(A, np.zeros((B, A.c, A.m, 2)), np.ones((B, A.c, A.m)))
     ph = feature_points(A, T)
-    h = ph[:, None] @ A.PT
-    Z = np.maximum(h[..., 2:], MIN_DEPTH)
-    uv = h[..., :2] / Z
-    J = ev.jacobian((ph, uv, Z, None), pose_twists(T).reshape(B, 6, 12).transpose(0, 2, 1))
-    return uv, J.reshape(B, A.c, A.m, 2, 6), h[..., 2] > MIN_DEPTH
+    uv, Z, front, cache = plain_projection(A, ph)
+    J = ev.jacobian(cache, pose_twists(T).reshape(B, 6, 12).transpose(0, 2, 1))
+    return uv, J.reshape(B, A.c, A.m, 2, 6), front
 
 
 # ---------------------------------------------------------------------------------------------------

@@ -10,8 +10,14 @@ stage              function                                        parameters
 =================  ==============================================  ==============================
 Kinematics         ``fk(q, T_world_base, dh) -> T_world_ee``         base pose (6), DH table (n, 4)
 FeatureStructure   ``structure(T_world_ee, p_ee) -> p_world``       p_ee (m, 3)
-Cameras            ``cameras(p_world, K, T_cam_world) -> uv``       K (c, 4), T_cam_world (c, 6)
+Cameras            ``cameras(p_world, K, T_cam_world, dist) -> uv`` K (c, 4), T_cam_world (c, 6),
+                                                                   distortion (c, 8) (a buffer)
 =================  ==============================================  ==============================
+
+Lens distortion: each camera has OpenCV's 8 coefficients [k1, k2, p1, p2, k3, k4, k5, k6] and a model name
+(``none``, ``radial``, ``plumb_bob``, ``rational``: ``core.geometry.DIST_MODELS``, which of the 8 it frees).
+Every stage function takes ``dist`` (c, 8) or None; None (what ``DVSModel.params`` gives when every camera is
+``none``) takes the plain pinhole path, exactly as fast as a model without distortion.
 
 The DH table columns are ``[theta_offset, d, a, alpha]`` (standard DH, radians / model units). Each row is a
 revolute joint (``R``: theta = theta_offset + q, q in radians) or a prismatic one (``P``: d = d_offset + q, q in
@@ -43,14 +49,18 @@ import torch
 from torch import nn
 
 from durablevs.core.geometry import (
+    DIST_MODELS,
+    N_DIST,
     dh_transform,
     make_T,
     matrix_from_rotvec,
     project,
+    project_distorted,
     rotvec_from_matrix,
     so3_exp,
     transform_points,
 )
+from durablevs.core.errors import DVSError
 from durablevs.core.joint_types import parse_joint_types
 
 Tensor = torch.Tensor
@@ -113,22 +123,37 @@ def structure(T_world_ee: Tensor, p_ee: Tensor) -> Tensor:
     return transform_points(T_world_ee, p_ee)
 
 
-def cameras(p_world: Tensor, K: Tensor, T_cam_world: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+def cameras(p_world: Tensor, K: Tensor, T_cam_world: Tensor, dist: Tensor | None = None
+            ) -> tuple[Tensor, Tensor, Tensor]:
     """Project world points into every camera.
 
-    p_world (..., m, 3), K (c, 4) [fx, fy, cx, cy], T_cam_world (c, 4, 4)
-    -> uv (..., c, m, 2), in_front (..., c, m) bool, depth (..., c, m).
+    p_world (..., m, 3), K (c, 4) [fx, fy, cx, cy], T_cam_world (c, 4, 4), dist (c, 8) OpenCV coefficients
+    or None (pinhole) -> uv (..., c, m, 2), in_front (..., c, m) bool, depth (..., c, m).
     """
     p = p_world[..., None, :, :]  # (..., 1, m, 3)
     p_cam = p @ T_cam_world[:, :3, :3].transpose(-1, -2) + T_cam_world[:, None, :3, 3]  # (..., c, m, 3)
-    uv, front = project(K[:, None, :], p_cam)
+    if dist is None:
+        uv, front = project(K[:, None, :], p_cam)
+    else:
+        uv, front = project_distorted(K[:, None, :], dist[:, None, :], p_cam)
     return uv, front, p_cam[..., 2]
 
 
 def predict(q: Tensor, T_world_base: Tensor, dh: Tensor, p_ee: Tensor, K: Tensor, T_cam_world: Tensor,
-            joint_types: str | None = None):
-    """Full model: q (..., n) -> uv (..., c, m, 2), in_front (..., c, m), depth (..., c, m)."""
-    return cameras(structure(fk(q, T_world_base, dh, joint_types), p_ee), K, T_cam_world)
+            joint_types: str | None = None, dist: Tensor | None = None):
+    """Full model: q (..., n) -> uv (..., c, m, 2), in_front (..., c, m), depth (..., c, m).
+    dist (c, 8) or None (pinhole)."""
+    return cameras(structure(fk(q, T_world_base, dh, joint_types), p_ee), K, T_cam_world, dist)
+
+
+def check_dist_models(models, c: int) -> list[str]:
+    """Per-camera distortion model names (None: all ``none``) -> a list of c names; DVSError otherwise."""
+    if models is None:
+        return ["none"] * c
+    out = [str(x) for x in models]
+    if len(out) != c or any(x not in DIST_MODELS for x in out):
+        raise DVSError(f"distortion models must be {c} names out of {', '.join(DIST_MODELS)}, found {out}")
+    return out
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -184,13 +209,28 @@ class FeatureStructure(nn.Module):
 
 
 class Cameras(nn.Module):
-    """C_V: world points -> pixels in c pinhole cameras. Parameters K (c, 4), T_cam_world (rotvec + t)."""
+    """C_V: world points -> pixels in c cameras. Parameters K (c, 4), T_cam_world (rotvec + t); the buffer
+    ``distortion`` (c, 8) (OpenCV order k1, k2, p1, p2, k3, k4, k5, k6; zeros: pinhole) and ``dist_models``
+    (c names, ``core.geometry.DIST_MODELS``). A buffer, not a parameter: ``num_parameters`` stays the pinhole
+    count, the model file records the coefficients of the cameras that have them."""
 
-    def __init__(self, K, rotvec, trans):
+    def __init__(self, K, rotvec, trans, distortion=None, dist_models=None):
         super().__init__()
         self.K = _p(K)
         self.rotvec = _p(rotvec)
         self.trans = _p(trans)
+        c = self.K.shape[0]
+        d = np.zeros((c, N_DIST)) if distortion is None else np.asarray(distortion, dtype=np.float64)
+        if d.shape != (c, N_DIST):
+            raise DVSError(f"camera distortion must have shape ({c}, {N_DIST}), found {d.shape}")
+        self.register_buffer("distortion", torch.as_tensor(d, dtype=DTYPE).clone())
+        self.dist_models = check_dist_models(dist_models, c)
+        if distortion is not None and dist_models is None:  # coefficients without names: the smallest model
+            self.dist_models = [smallest_dist_model(row) for row in d]
+
+    def dist_or_none(self) -> Tensor | None:
+        """(c, 8) coefficients, or None when no camera has any (the pinhole fast path)."""
+        return self.distortion if bool(self.distortion.any()) else None
 
     @property
     def c(self) -> int:
@@ -201,7 +241,16 @@ class Cameras(nn.Module):
 
     def forward(self, p_world: Tensor):
         """p_world (..., m, 3) -> uv (..., c, m, 2), in_front (..., c, m), depth (..., c, m)."""
-        return cameras(p_world, self.K, self.T_cam_world())
+        return cameras(p_world, self.K, self.T_cam_world(), self.dist_or_none())
+
+
+def smallest_dist_model(d) -> str:
+    """(8,) coefficients -> the smallest model of ``DIST_MODEL_ORDER`` whose free set holds every nonzero one."""
+    nz = set(np.flatnonzero(np.asarray(d)).tolist())
+    for name in ("none", "radial", "plumb_bob", "rational"):
+        if nz <= set(DIST_MODELS[name]):
+            return name
+    return "rational"
 
 
 @dataclass
@@ -215,10 +264,14 @@ class Params:
     K: Tensor  # (c, 4)
     T_cam_world: Tensor  # (c, 4, 4)
     joint_types: str | None = None
+    dist: Tensor | None = None  # (c, 8) OpenCV coefficients, None: every camera a pinhole (not in ``astuple``)
+    dist_models: list | None = None  # c names (``core.geometry.DIST_MODELS``), None: all "none"
 
     def clone(self) -> Params:
         Tb, dh, p_ee, K, Tc = (x.detach().clone() for x in self.astuple())
-        return Params(Tb, dh, p_ee, K, Tc, self.joint_types)
+        return Params(Tb, dh, p_ee, K, Tc, self.joint_types,
+                      None if self.dist is None else self.dist.detach().clone(),
+                      None if self.dist_models is None else list(self.dist_models))
 
     def astuple(self):
         return (self.T_world_base, self.dh, self.p_ee, self.K, self.T_cam_world)
@@ -268,6 +321,8 @@ class DVSModel(nn.Module):
                 self.cameras.K.detach().clone(),
                 self.cameras.T_cam_world().clone(),
                 joint_types=self.kinematics.joint_types,
+                dist=None if (d := self.cameras.dist_or_none()) is None else d.clone(),
+                dist_models=None if set(self.cameras.dist_models) == {"none"} else list(self.cameras.dist_models),
             )
 
     @classmethod
@@ -276,13 +331,27 @@ class DVSModel(nn.Module):
         Tc = P.T_cam_world.detach().numpy()
         kin = Kinematics(P.dh.detach().numpy(), rotvec_from_matrix(Tb[:3, :3]), Tb[:3, 3], P.joint_types)
         feat = FeatureStructure(P.p_ee.detach().numpy())
-        cams = Cameras(P.K.detach().numpy(), rotvec_from_matrix(Tc[:, :3, :3]), Tc[:, :3, 3])
+        dist = getattr(P, "dist", None)
+        cams = Cameras(P.K.detach().numpy(), rotvec_from_matrix(Tc[:, :3, :3]), Tc[:, :3, 3],
+                       None if dist is None else dist.detach().numpy(), getattr(P, "dist_models", None))
         return cls(kin, feat, cams, gauge=gauge, image_size=image_size, meta=meta)
 
     @classmethod
-    def from_arrays(cls, T_world_base, dh, p_ee, K, T_cam_world, joint_types: str | None = None, **kw) -> DVSModel:
+    def from_arrays(cls, T_world_base, dh, p_ee, K, T_cam_world, joint_types: str | None = None, dist=None,
+                    dist_models=None, **kw) -> DVSModel:
+        """Plain arrays -> DVSModel; ``dist`` (c, 8) or (c, 5) OpenCV coefficients (None: pinhole)."""
         t = lambda x: torch.as_tensor(np.asarray(x, dtype=np.float64))  # noqa: E731
-        return cls.from_params(Params(t(T_world_base), t(dh), t(p_ee), t(K), t(T_cam_world), joint_types), **kw)
+        d = None if dist is None else t(pad_distortion(dist, np.shape(K)[0]))
+        return cls.from_params(Params(t(T_world_base), t(dh), t(p_ee), t(K), t(T_cam_world), joint_types, d,
+                                      dist_models), **kw)
+
+
+def pad_distortion(dist, c: int) -> np.ndarray:
+    """(c, 4|5|8) OpenCV coefficients (plumb_bob's 5, or rational's 8) -> (c, 8) with zeros appended."""
+    d = np.asarray(dist, dtype=np.float64)
+    if d.ndim != 2 or d.shape[0] != c or d.shape[1] not in (4, 5, 8):
+        raise DVSError(f"distortion must have shape ({c}, 5) or ({c}, 8), found {d.shape}")
+    return np.concatenate([d, np.zeros((c, N_DIST - d.shape[1]))], 1)
 
 
 def T_from_rotvec_np(rotvec, trans) -> np.ndarray:
