@@ -48,6 +48,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from durablevs.core.errors import DVSError
 from durablevs.core.geometry import (
     DIST_MODELS,
     N_DIST,
@@ -60,7 +61,6 @@ from durablevs.core.geometry import (
     so3_exp,
     transform_points,
 )
-from durablevs.core.errors import DVSError
 from durablevs.core.joint_types import parse_joint_types
 
 Tensor = torch.Tensor

@@ -12,6 +12,8 @@ intrinsics     (c, 4)              optional nominal [fx, fy, cx, cy] (factory va
 actions        (T-1, n)            optional commanded joint deltas
 joint_types    str of n letters    optional ``R`` revolute / ``P`` prismatic per joint (default all ``R``;
                                    prismatic joints in metres)
+distortion     (c, 5) or (c, 8)    optional nominal OpenCV distortion per camera (plumb_bob k1, k2, p1, p2, k3
+                                   / rational_polynomial adds k4, k5, k6): the prior centre of learning
 =============  ==================  ===========================================================
 """
 
@@ -27,7 +29,7 @@ from durablevs.core.errors import DVSError
 from durablevs.core.joint_types import parse_joint_types
 from durablevs.io.atomic import atomic_write
 
-OPTIONAL_KEYS = ("image_size", "intrinsics", "actions")
+OPTIONAL_KEYS = ("image_size", "intrinsics", "actions", "distortion")
 
 
 @dataclass
@@ -41,6 +43,15 @@ class Dataset:
     actions: np.ndarray | None = None  # (T-1, n)
     extra: dict = field(default_factory=dict)  # any other arrays found in the file (kept on save)
     joint_types: str | None = None  # n letters, 'R' revolute / 'P' prismatic; None = all revolute
+    distortion: np.ndarray | None = None  # (c, 5) or (c, 8) nominal OpenCV coefficients
+
+    @property
+    def distortion8(self) -> np.ndarray | None:
+        """The nominal distortion as (c, 8) (zeros appended to plumb_bob's 5), or None."""
+        if self.distortion is None:
+            return None
+        d = np.asarray(self.distortion, dtype=np.float64)
+        return np.concatenate([d, np.zeros((d.shape[0], 8 - d.shape[1]))], 1)
 
     @property
     def types(self) -> str:
@@ -88,6 +99,7 @@ class Dataset:
             None,
             {},
             self.joint_types,
+            self.distortion,
         )
 
     def save(self, path: str) -> None:
@@ -144,6 +156,7 @@ def load_dataset(path: str, require_pixels: bool = True, require_joints: bool = 
     image_size = arrays.pop("image_size", None)
     intrinsics = arrays.pop("intrinsics", None)
     actions = arrays.pop("actions", None)
+    distortion = arrays.pop("distortion", None)
 
     if joints is not None:
         _shape(joints, "joints", path, "(T, n)", 2)
@@ -197,10 +210,17 @@ def load_dataset(path: str, require_pixels: bool = True, require_joints: bool = 
         if not np.isfinite(a).all() or (a[:, :2] <= 0).any():
             what = "width/height" if w == 2 else "focal lengths"
             raise DVSError(f"{path}: key '{key}' must be finite with positive {what}")
+    if distortion is not None:
+        if distortion.ndim != 2 or distortion.shape[1] not in (5, 8) or (c is not None and distortion.shape[0] != c):
+            exp = c if c is not None else "c"
+            raise DVSError(f"{path}: key 'distortion' must have shape ({exp}, 5) or ({exp}, 8) (OpenCV plumb_bob "
+                           f"or rational_polynomial), found shape {distortion.shape}")
+        if not np.isfinite(distortion).all():
+            raise DVSError(f"{path}: key 'distortion' must be finite")
     if joint_types is not None:
         n = joints.shape[1] if joints is not None else (actions.shape[1] if actions is not None else None)
         joint_types = parse_joint_types(joint_types, n, f"{path}: key 'joint_types'")
-    return Dataset(joints, pixels, image_size, intrinsics, actions, arrays, joint_types)
+    return Dataset(joints, pixels, image_size, intrinsics, actions, arrays, joint_types, distortion)
 
 
 def _joint_types(z, path) -> str:

@@ -1,7 +1,9 @@
-"""Model files (.json): ``{"format": "durablevs-model", "version": 2, ...}``, written atomically.
+"""Model files (.json): ``{"format": "durablevs-model", "version": 3, ...}``, written atomically.
 
 Version 2 adds ``"joint_types"`` (n letters, ``R`` revolute / ``P`` prismatic); version 1 files (no such key)
-still load, as all-revolute arms. Unknown optional top-level keys are ignored (room for additions).
+still load, as all-revolute arms. Version 3 adds each camera's lens distortion: ``"distortion"`` {"models":
+c names out of none / radial / plumb_bob / rational, "coefficients": (c, 8) in OpenCV's order k1, k2, p1, p2,
+k3, k4, k5, k6}; files of versions 1 and 2 (no such key) load as pinhole cameras. Unknown optional top-level keys are ignored (room for additions).
 Holds n, m, c, the gauge, every parameter as plain lists (rotations as rotation vectors), the optional
 image sizes, free-form ``meta`` (learning method, residuals, the learned pixel-noise level) and the optional
 ``"joint_support"`` (the training joints' mean, covariance, min, max, count: ``core.support``; in memory it is
@@ -30,8 +32,8 @@ from durablevs.core.support import JointSupport
 from durablevs.io.atomic import write_json_atomic
 
 FORMAT = "durablevs-model"
-VERSION = 2
-READ_VERSIONS = (1, 2)  # version 1: no "joint_types" (all revolute)
+VERSION = 3
+READ_VERSIONS = (1, 2, 3)  # version 1: no "joint_types" (all revolute); 1 and 2: no "distortion" (pinholes)
 
 # kind -> from_dict(dict, path) -> model object with .predict_np(q (T, n)) -> (T, c, m, 2) and .to_dict();
 # filled by register_model_kind
@@ -71,6 +73,8 @@ def model_to_dict(model: DVSModel) -> dict:
             "cam_rotvec": lst(c.rotvec),
             "cam_trans": lst(c.trans),
         },
+        "distortion": {"models": list(c.dist_models), "coefficients": lst(c.distortion),
+                       "columns": ["k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6"]},
         "image_size": None if model.image_size is None else np.asarray(model.image_size).tolist(),
         "meta": {k: v for k, v in model.meta.items() if k != SUPPORT_KEY},
         **({SUPPORT_KEY: model.meta[SUPPORT_KEY]} if SUPPORT_KEY in model.meta else {}),
@@ -129,8 +133,18 @@ def model_from_dict(obj: dict, path: str = "<model>"):
     kin = Kinematics(_arr(params, "dh", (n, 4), path), _arr(params, "base_rotvec", (3,), path),
                      _arr(params, "base_trans", (3,), path), types)
     feat = FeatureStructure(_arr(params, "p_ee", (m, 3), path))
+    dist, dist_models = None, None
+    if obj.get("version") == 3 and obj.get("distortion") is not None:
+        dobj = obj["distortion"]
+        if not isinstance(dobj, dict) or "coefficients" not in dobj or "models" not in dobj:
+            raise DVSError(f'{path}: "distortion" must be an object with "models" and "coefficients"')
+        dist = json_array(dobj["coefficients"], (c, 8), path, 'distortion "coefficients"')
+        dist_models = dobj["models"]
+        if not isinstance(dist_models, list) or len(dist_models) != c or \
+                any(x not in ("none", "radial", "plumb_bob", "rational") for x in dist_models):
+            raise DVSError(f'{path}: distortion "models" must be {c} names out of none, radial, plumb_bob, rational')
     cams = Cameras(_arr(params, "intrinsics", (c, 4), path), _arr(params, "cam_rotvec", (c, 3), path),
-                   _arr(params, "cam_trans", (c, 3), path))
+                   _arr(params, "cam_trans", (c, 3), path), dist, dist_models)
     image_size = obj.get("image_size")
     if image_size is not None:
         image_size = np.asarray(image_size, dtype=np.float64)

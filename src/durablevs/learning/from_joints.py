@@ -10,6 +10,7 @@ paper's L-BFGS instead of Levenberg-Marquardt, from the same initialisations).
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from dataclasses import dataclass, field
@@ -19,11 +20,15 @@ import torch
 
 from durablevs.core.errors import DVSError
 from durablevs.core.gauge import to_base_gauge
+from durablevs.core.geometry import DIST_MODELS
 from durablevs.core.metrics import DETECTION_NOISE_PX, FitVerdict, error_stats, fit_verdict, pixel_sigma
-from durablevs.core.model import GAUGE, DVSModel, cameras, structure
+from durablevs.core.model import GAUGE, DVSModel, cameras, smallest_dist_model, structure
 from durablevs.core.residuals import intrinsics_prior_weights
 from durablevs.io.dataset import Dataset
-from durablevs.learning.stages import default_params, robust_pixel_cost, stage_a, stage_b, stage_c
+from durablevs.learning.distortion import META_KEY as DIST_KEY
+from durablevs.learning.distortion import MODES as DIST_MODES
+from durablevs.learning.distortion import choose_distortion, undistorted_pixels
+from durablevs.learning.stages import DistSpec, default_params, robust_pixel_cost, stage_a, stage_b, stage_c
 from durablevs.learning.starts import (
     START_FLAGS,
     UNCONVERGED,
@@ -59,8 +64,12 @@ def learn_from_joints(ds: Dataset, method: str = "dvs", seed: int = 0, robust: s
                       intrinsics_prior: tuple[float, float] | None = (0.03, 0.02),
                       marker_prior: float | None = 400.0, lbfgs_max_iter: int = 5000,
                       snap_structure: bool | None = None, noise_px: float = DETECTION_NOISE_PX,
-                      alternatives: bool = True) -> LearnResult:
+                      alternatives: bool = True, distortion: str = "auto") -> LearnResult:
     """Learn a DVSModel from a dataset with ``joints`` (T, n) and ``pixels`` (T, c, m, 2); see ``learn.learn``.
+
+    ``distortion``: "auto" (default: each camera's lens model chosen by BIC, ``learning.distortion``), or one of
+    none / radial / plumb_bob / rational for every camera. The dataset's nominal ``distortion`` is the prior
+    centre and undistorts the pixels the stage-a starts see; the report goes to ``model.meta["distortion"]``.
 
     ``noise_px``: the detector's per-coordinate pixel noise the verdict judges the fit against.
     ``alternatives``: try the other stage-a starts when the first looks degenerate or the fitted model does
@@ -91,6 +100,12 @@ def learn_from_joints(ds: Dataset, method: str = "dvs", seed: int = 0, robust: s
         log.info(f"  {ds.m} features are not groups of 4 marker corners: no square-marker prior")
         marker_prior = None
     kp = intrinsics_prior_weights(ds.intrinsics, ds.image_size, *intrinsics_prior) if intrinsics_prior else None
+    if distortion not in DIST_MODES:
+        raise DVSError(f"unknown distortion mode {distortion!r}; expected one of {', '.join(DIST_MODES)}")
+    c = ds.c
+    dist_nom = ds.distortion8  # (c, 8) or None: the prior centre
+    # stage a with the nominal distortion held (None: pinholes; refined with radial terms when they do not fit)
+    dist_a_fixed = DistSpec(dist_nom, ["none"] * c) if dist_nom is not None and dist_nom.any() else None
 
     def run_a(name, make):
         """Stage a from one start: (name, out_a, init, stage-a verdict, degeneracy flags, seconds), or None."""
@@ -100,19 +115,34 @@ def learn_from_joints(ds: Dataset, method: str = "dvs", seed: int = 0, robust: s
         except DVSError as e:
             log.info(f"  start {name}: {e}")
             return None
-        out_a, init, obs_a = stage_a(ds, solver, rk, it_a, marker_prior=marker_prior, init=init)
+        out_a, init, obs_a = stage_a(ds, solver, rk, it_a, marker_prior=marker_prior, init=init, dist=dist_a_fixed)
         va = out_a.values
+        dist_a = None if dist_a_fixed is None else dist_a_fixed.value
         with torch.no_grad():
-            uv_a, _, _ = cameras(structure(va["T_world_ee"], va["p_ee"]), va["K"], va["T_cam_world"])
+            uv_a, _, _ = cameras(structure(va["T_world_ee"], va["p_ee"]), va["K"], va["T_cam_world"], dist_a)
         px_a = np.where((obs_a.numpy() > 0)[..., None], pixels, np.nan)
         verdict_a = fit_verdict(uv_a.numpy(), px_a, noise_px)
+        models_a = ["none"] * c
+        if not verdict_a.explains and distortion != "none" and dist_a_fixed is None:
+            # a pinhole that does not explain the pixels: the same start with radial terms (k1, k2) free
+            init_r = dataclasses.replace(init, K=va["K"].numpy(), T_cam_world=va["T_cam_world"].numpy(),
+                                         p_ee=va["p_ee"].numpy(), T_world_ee=va["T_world_ee"].numpy(), log=[])
+            spec = DistSpec(np.zeros((c, 8)), ["radial"] * c)
+            out_r, _, obs_r = stage_a(ds, solver, rk, it_a, marker_prior=marker_prior, init=init_r, dist=spec)
+            vr = out_r.values
+            with torch.no_grad():
+                uv_r, _, _ = cameras(structure(vr["T_world_ee"], vr["p_ee"]), vr["K"], vr["T_cam_world"], vr["dist"])
+            verdict_r = fit_verdict(uv_r.numpy(), px_a, noise_px)
+            log.info(f"  start {name}: stage a with radial distortion: residual scale {verdict_r.sigma_px:.3g} px")
+            if verdict_r.sigma_px < verdict_a.sigma_px:
+                out_a, verdict_a, va, dist_a, models_a = out_r, verdict_r, vr, vr["dist"], ["radial"] * c
         flags = start_degeneracy(init)
         if out_a.reason == "max_iter":  # a start far from the basin crawls: worth comparing with the others
             flags[UNCONVERGED] = f"stage a stopped at its {it_a} iterations without converging"
         log.info(f"  start {name}: stage-a residual scale {verdict_a.sigma_px:.3g} px"
                  + (f"; suspect: {', '.join(flags.values())}" if flags else ""))
         return {"name": name, "out_a": out_a, "init": init, "verdict_a": verdict_a, "flags": flags,
-                "seconds": time.perf_counter() - t}
+                "seconds": time.perf_counter() - t, "dist_a": dist_a, "models_a": models_a}
 
     def finish(a):
         """Stages b and c (and the structure snap) from a stage-a result: its model and predictions at q, stages,
@@ -136,16 +166,32 @@ def learn_from_joints(ds: Dataset, method: str = "dvs", seed: int = 0, robust: s
             T_cam[:, :3, 3] /= s
             P = to_base_gauge(vb["T_world_base"].numpy(), vb["dh"].numpy(), p_ee_n, va["K"].numpy(), T_cam,
                               kin["joint_types"])
+            P.dist = None if a["dist_a"] is None else a["dist_a"].detach().clone()
         else:
             kin = {}
             P = default_params(ds.n, ds, init)
             if "P" in ds.types:
                 P.joint_types = ds.types
         out_c = None
+        dist_report = None
+        models0 = a["models_a"] if method != "onlyfull" else ["none"] * c
+        if dist_nom is not None and dist_nom.any() and distortion == "auto":  # the nominal's models, freed
+            models0 = [smallest_dist_model(row) for row in dist_nom]
         if method != "nofull":
             t = time.perf_counter()
-            out_c, P = stage_c(q, ds, P, solver, rk, it_c, k_prior=kp, marker_prior=marker_prior)
+            spec0 = None if set(models0) == {"none"} else DistSpec(
+                P.dist.numpy() if P.dist is not None else np.zeros((c, 8)), models0, dist_nom)
+            out_c, P = stage_c(q, ds, P, solver, rk, it_c, k_prior=kp, marker_prior=marker_prior, dist=spec0)
             record(stages_k, "c (full model)", out_c, t)
+            if distortion != "none" or P.dist is not None:
+                def fit_c(P_s, spec, it):
+                    t = time.perf_counter()
+                    out, P2 = stage_c(q, ds, P_s, solver, rk, it, k_prior=kp, marker_prior=marker_prior, dist=spec)
+                    record(stages_k, f"c (distortion {'/'.join(sorted(set(spec.models)))})", out, t)
+                    return P2
+
+                P, dist_report = choose_distortion(P, models0, q, pixels, fit_c, dist_nom, distortion,
+                                                   max_iter=min(it_c, 40))
         structure_k, held_k = None, 0
         if snap_structure and out_c is not None:
             def refit(P_s, dh_free):
@@ -160,7 +206,7 @@ def learn_from_joints(ds: Dataset, method: str = "dvs", seed: int = 0, robust: s
             held_k = structure_k.get("held", 0)
         model_k = DVSModel.from_params(P, gauge=GAUGE, image_size=ds.image_size)
         pred = model_k.predict_np(q)
-        return {"model": model_k, "pred": pred, "stages": stages_k, "structure": structure_k,
+        return {"model": model_k, "pred": pred, "stages": stages_k, "structure": structure_k, "dist": dist_report,
                 "held": held_k, "kin": kin, "verdict": fit_verdict(pred, pixels, noise_px),
                 "cost": robust_pixel_cost(pred, pixels, rk)}
 
@@ -173,7 +219,9 @@ def learn_from_joints(ds: Dataset, method: str = "dvs", seed: int = 0, robust: s
 
     # The common case runs one start; the alternatives run only when it looks degenerate (or fits stage a
     # badly), and again when the fitted model does not explain the data (see ``learning.starts``).
-    candidates = stage_a_candidates(ds.pixels, starting_intrinsics(ds))
+    K0 = starting_intrinsics(ds)
+    candidates = stage_a_candidates(ds.pixels if dist_a_fixed is None else undistorted_pixels(ds.pixels, K0, dist_nom),
+                                    K0)
     alternatives = alternatives and method in ("dvs", "nofull")
     queue: list = []
     pending = list(candidates)
@@ -212,7 +260,8 @@ def learn_from_joints(ds: Dataset, method: str = "dvs", seed: int = 0, robust: s
     stages.extend(best["stages"])
     start_info = {"used": best["name"], "candidates_tried": len(tried), "tried": tried}
     err = error_stats(best["pred"], ds.pixels)
-    sigma = pixel_sigma(model, q, ds.pixels, extra_dof=-held)
+    n_dist = 0 if best["dist"] is None else sum(len(DIST_MODELS[mo]) for mo in best["dist"]["models"])
+    sigma = pixel_sigma(model, q, ds.pixels, extra_dof=n_dist - held)
     secs = time.perf_counter() - t0
     model.meta = {"method": method, "seed": seed, "train_samples": int(ds.T), "train_error": err,
                   "noise_sigma_px": sigma, "seconds": secs, "stages": stages, "start": start_info,
@@ -223,6 +272,8 @@ def learn_from_joints(ds: Dataset, method: str = "dvs", seed: int = 0, robust: s
         model.meta["joint_types_poe_rms"] = best["kin"]["poe_rms_by_types"]
     if kin_structure is not None:
         model.meta["kinematic_structure"] = kin_structure
+    if best["dist"] is not None:
+        model.meta[DIST_KEY] = best["dist"]
     log.info(f"learned in {secs:.2f} s: train error mean {err['mean']:.3f} px, median {err['median']:.3f}, "
              f"p95 {err['p95']:.3f}; noise sigma {sigma:.3f} px; start {best['name']} of {len(tried)} tried")
     log.info(f"fit: {fit.reason}")

@@ -29,7 +29,7 @@ def learn(ds: Dataset, method: str = "dvs", seed: int = 0,
           robust: str = "huber", robust_scale: float = 3.0, max_iter: int = 100,
           intrinsics_prior: tuple[float, float] = (0.03, 0.02), marker_prior: float | None = 400.0,
           lbfgs_max_iter: int = 5000, snap_structure: bool | None = None,
-          noise_px: float = DETECTION_NOISE_PX, **from_actions) -> LearnResult:
+          noise_px: float = DETECTION_NOISE_PX, distortion: str = "auto", **from_actions) -> LearnResult:
     """Learn a DVSModel from a dataset with ``joints`` (T, n) and ``pixels`` (T, c, m, 2).
 
     ``snap_structure``: after stage c, hold the DH twists at multiples of 90 deg and small link lengths at 0
@@ -37,6 +37,10 @@ def learn(ds: Dataset, method: str = "dvs", seed: int = 0,
     ``model.meta["kinematic_structure"]``). Default: off with joints, on when learning from actions.
     A dataset with ``actions`` (T-1, n) and no joints goes to ``learning.deltas.learn_from_actions``;
     ``from_actions`` are its own options (``action_noise``, ``pixel_noise``, ``prefix``).
+
+    ``distortion``: each camera's lens model, "auto" (a BIC choice between none, radial, plumb_bob, rational;
+    ``learning.distortion``; report in ``model.meta["distortion"]``) or one model for every camera (learning
+    from joints; learning from actions keeps the pinhole).
 
     ``noise_px``: the per-coordinate pixel noise of the marker detector. The result's ``fit`` (also
     ``model.meta["fit"]``) says whether the model explains the data against it (``core.metrics.fit_verdict``).
@@ -62,7 +66,8 @@ def learn(ds: Dataset, method: str = "dvs", seed: int = 0,
                        "(the dataset has 'joints')")
     res = learn_from_joints(ds, method=method, seed=seed, robust=robust, robust_scale=robust_scale,
                             max_iter=max_iter, intrinsics_prior=intrinsics_prior, marker_prior=marker_prior,
-                            lbfgs_max_iter=lbfgs_max_iter, snap_structure=snap_structure, noise_px=noise_px)
+                            lbfgs_max_iter=lbfgs_max_iter, snap_structure=snap_structure, noise_px=noise_px,
+                            distortion=distortion)
     return with_uncertainty(with_support(res, ds.joints), ds, ds.joints)
 
 

@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from durablevs.core.gauge import dh_free_mask, to_base_gauge
-from durablevs.core.geometry import np_inv
+from durablevs.core.geometry import dist_mask, np_inv
 from durablevs.core.jacobians import full_model_jacobians, kinematics_points_jacobians, stage_a_jacobians
 from durablevs.core.model import Params, cameras, fk, predict, structure
 from durablevs.core.residuals import observation_tensors, pixel_residual, points_residual, square_marker_residual
@@ -46,13 +46,19 @@ CENTRE_PRIOR = 10.0
 # "analytic": hand-derived Jacobians for stages a and c (core/jacobians.py, the fast path);
 # "autodiff": torch.func.jacfwd of the same residuals (the reference; tests compare the two).
 JACOBIANS = "analytic"
+# Prior of the lens distortion coefficients around zero (or the dataset's nominal ones): pixels of residual per
+# unit of coefficient. A k1 of 0.1 costs 0.2 px against thousands of pixel residuals: only the data move it,
+# and it keeps the rational model's nearly degenerate k4..k6 from wandering.
+DIST_PRIOR_WEIGHT = 2.0
 
 
 def stage_a(ds: Dataset, solver, robust, max_iter=100, marker_prior: float | None = None,
-            init: StageAInit | None = None):
+            init: StageAInit | None = None, dist: DistSpec | None = None):
     """Cameras + structure + per-sample poses from pixels only. World = reference camera, scale = baseline.
 
-    ``init``: the start (default ``initialise_stage_a``; alternatives: ``starts.stage_a_candidates``)."""
+    ``init``: the start (default ``initialise_stage_a``; alternatives: ``starts.stage_a_candidates``).
+    ``dist``: the cameras' lens distortion (start, free mask, prior); None: pinholes. Its result is in
+    ``out.values["dist"]`` when free."""
     if init is None:
         init = initialise_stage_a(ds.pixels, starting_intrinsics(ds))
     for line in init.log:
@@ -81,6 +87,11 @@ def stage_a(ds: Dataset, solver, robust, max_iter=100, marker_prior: float | Non
         "T_cam_world": Var(torch.as_tensor(init.T_cam_world), "se3_left", free=cam_free),
         "p_ee": Var(torch.as_tensor(init.p_ee)),
     }
+    dist_fixed = None
+    if dist is not None and dist.any_free:
+        gl["dist"] = Var(dist.value.clone(), free=dist.free & torch.as_tensor(init.camera_ok)[:, None])
+    elif dist is not None:
+        dist_fixed = dist.fixed_value()
     bl = {"T_world_ee": Var(torch.as_tensor(init.T_world_ee), "se3_right")}
     s0 = float(scale_of({k: v.value for k, v in gl.items()}))
 
@@ -88,14 +99,17 @@ def stage_a(ds: Dataset, solver, robust, max_iter=100, marker_prior: float | Non
         rg = (SCALE_WEIGHT * (scale_of(v) - s0)).reshape(1)
         if marker_prior:
             rg = torch.cat([rg, square_marker_residual(v["p_ee"], marker_prior)])
+        if "dist" in v:
+            rg = torch.cat([rg, dist.prior(v["dist"])])  # type: ignore[union-attr]  # set with "dist"
         return rg
 
     def res(v):
-        uvp, front, depth = cameras(structure(v["T_world_ee"], v["p_ee"]), v["K"], v["T_cam_world"])
+        d = v.get("dist", dist_fixed)
+        uvp, front, depth = cameras(structure(v["T_world_ee"], v["p_ee"]), v["K"], v["T_cam_world"], d)
         return pixel_residual(uvp, front, depth, uv, obs, v["K"]), prior(v)
 
     def jac(v):
-        return stage_a_jacobians(v["T_world_ee"], v["p_ee"], v["K"], v["T_cam_world"], obs)
+        return stage_a_jacobians(v["T_world_ee"], v["p_ee"], v["K"], v["T_cam_world"], obs, v.get("dist", dist_fixed))
 
     fast = {"jac_fn": jac, "prior_fn": prior} if JACOBIANS == "analytic" else {}
     out = solver(res, gl, bl, robust=robust, max_iter=max_iter, ftol=1e-9, **fast)
@@ -155,12 +169,14 @@ def stage_b(q: np.ndarray, T_world_ee: np.ndarray, p_ee: np.ndarray, ok: np.ndar
 
 
 def stage_c(q: np.ndarray, ds: Dataset, P: Params, solver, robust, max_iter=100, free=None, k_prior=None,
-            marker_prior: float | None = None, dh_free: Tensor | None = None):
+            marker_prior: float | None = None, dh_free: Tensor | None = None, dist: DistSpec | None = None):
     """Full model from joints to pixels. ``free``: which groups to free (default all but the base).
 
     k_prior: optional (c, 4) weights of a Gaussian prior of K around the dataset's nominal intrinsics.
     dh_free: (n, 4) bool, the DH entries to free (default ``dh_free_mask``: all but the gauge).
-    The joint types are ``P.joint_types``; with a slide the model is metric and the scale is not held."""
+    dist: the lens distortion to fit (start, free mask, prior; ``DistSpec``); None: ``P.dist`` held (None:
+    pinholes). The joint types are ``P.joint_types``; with a slide the model is metric and the scale is not
+    held."""
     uv, obs = observation_tensors(ds.pixels)
     q_t = torch.as_tensor(q)
     n = q.shape[1]
@@ -175,8 +191,11 @@ def stage_c(q: np.ndarray, ds: Dataset, P: Params, solver, robust, max_iter=100,
         "T_cam_world": Var(P.T_cam_world.clone(), "se3_left",
                            free=None if "T_cam_world" in free else torch.zeros(P.K.shape[0], 6, dtype=torch.bool)),
     }
+    if dist is not None and dist.any_free:
+        gl["dist"] = Var(dist.value.clone(), free=dist.free)
     gl = {k: v for k, v in gl.items() if v.free is None or bool(v.free.any())}
-    fixed = {"T_world_base": P.T_world_base, "dh": P.dh, "p_ee": P.p_ee, "K": P.K, "T_cam_world": P.T_cam_world}
+    fixed = {"T_world_base": P.T_world_base, "dh": P.dh, "p_ee": P.p_ee, "K": P.K, "T_cam_world": P.T_cam_world,
+             "dist": dist.fixed_value() if dist is not None else P.dist}
     scale_free = "T_cam_world" in free and not jt  # a slide's metres fix the scale
     s0 = float(P.T_cam_world[0, :3, 3].norm())
     centre0 = -P.T_cam_world[0, :3, :3].T @ P.T_cam_world[0, :3, 3]
@@ -185,12 +204,14 @@ def stage_c(q: np.ndarray, ds: Dataset, P: Params, solver, robust, max_iter=100,
 
     def res(v):
         a = {**fixed, **v}
-        uvp, front, depth = predict(q_t, a["T_world_base"], a["dh"], a["p_ee"], a["K"], a["T_cam_world"], jt)
+        uvp, front, depth = predict(q_t, a["T_world_base"], a["dh"], a["p_ee"], a["K"], a["T_cam_world"], jt,
+                                    a["dist"])
         return pixel_residual(uvp, front, depth, uv, obs, a["K"]), prior(v)
 
     def jac(v):
         a = {**fixed, **v}
-        J = full_model_jacobians(q_t, a["T_world_base"], a["dh"], a["p_ee"], a["K"], a["T_cam_world"], obs, jt)
+        J = full_model_jacobians(q_t, a["T_world_base"], a["dh"], a["p_ee"], a["K"], a["T_cam_world"], obs, jt,
+                                 a["dist"])
         return {k: J[k] for k in v}, {}
 
     def prior(v):
@@ -200,6 +221,8 @@ def stage_c(q: np.ndarray, ds: Dataset, P: Params, solver, robust, max_iter=100,
             rg = torch.cat([rg, square_marker_residual(a["p_ee"], marker_prior)])
         if kp is not None:
             rg = torch.cat([rg, ((a["K"] - K_nom) * kp).reshape(-1)])
+        if "dist" in v:
+            rg = torch.cat([rg, dist.prior(v["dist"])])  # type: ignore[union-attr]  # set with "dist"
         if scale_free:
             # scale gauge: camera 0's optical centre stays at distance s0 from the world origin
             rg = torch.cat([rg, (SCALE_WEIGHT * (a["T_cam_world"][0, :3, 3].norm() - s0)).reshape(1)])
@@ -211,7 +234,32 @@ def stage_c(q: np.ndarray, ds: Dataset, P: Params, solver, robust, max_iter=100,
     fast = {"jac_fn": jac, "prior_fn": prior} if JACOBIANS == "analytic" else {}
     out = solver(res, gl, None, robust=robust, max_iter=max_iter, ftol=1e-9, **fast)
     vals = {**fixed, **out.values}
-    return out, Params(vals["T_world_base"], vals["dh"], vals["p_ee"], vals["K"], vals["T_cam_world"], jt)
+    models = dist.models if dist is not None else P.dist_models
+    return out, Params(vals["T_world_base"], vals["dh"], vals["p_ee"], vals["K"], vals["T_cam_world"], jt,
+                       vals["dist"], models)
+
+
+class DistSpec:
+    """Lens distortion in a stage: ``value`` (c, 8) the start, ``models`` c names (``core.geometry.DIST_MODELS``;
+    their masks are what is free), ``centre`` (c, 8) the prior's centre (zeros, or the dataset's nominal) and
+    ``weight`` the prior's weight (pixels of residual per unit of coefficient; weak: the data decide)."""
+
+    def __init__(self, value, models: list[str], centre=None, weight: float = DIST_PRIOR_WEIGHT):
+        self.value = torch.as_tensor(np.asarray(value, dtype=np.float64)).clone()
+        self.models = list(models)
+        self.free = torch.as_tensor(np.stack([dist_mask(mo) for mo in self.models]))
+        self.value = torch.where(self.free | (self.value != 0), self.value, torch.zeros_like(self.value))
+        self.centre = torch.zeros_like(self.value) if centre is None else torch.as_tensor(np.asarray(centre, float))
+        self.weight = weight
+        self.any_free = bool(self.free.any())
+
+    def fixed_value(self) -> Tensor | None:
+        """The value the stage uses when nothing is free: None (the pinhole path) when it is all zero."""
+        return self.value if bool(self.value.any()) else None
+
+    def prior(self, d: Tensor) -> Tensor:
+        """Residuals (c 8,) pulling the free coefficients to the centre."""
+        return (self.weight * (d - self.centre) * self.free).reshape(-1)
 
 
 def default_params(n: int, ds: Dataset, init) -> Params:

@@ -298,7 +298,7 @@ class ZooCell:
     normals_flange: np.ndarray  # (K, 3)
     K_true: np.ndarray  # (c, 4) [fx, fy, cx, cy]
     intrinsics: np.ndarray  # (c, 4) nominal (factory) values, ~2% off
-    distortion: np.ndarray  # (c, 5) OpenCV plumb_bob, zero for now
+    distortion: np.ndarray  # (c, 5) OpenCV plumb_bob (zero unless ``make_distorted_zoo_cell``)
     T_cam_world: np.ndarray  # (c, 4, 4)
     image_size: np.ndarray  # (c, 2) [width, height]
     max_view_angle: float = 75.0
@@ -353,6 +353,19 @@ class ZooCell:
                                self.distortion[i])[0]
         return uv.reshape(p_world.shape[:-1] + (2,))
 
+    def _unfolded(self, p_world: np.ndarray, i: int) -> np.ndarray:
+        """(T, m) bool: camera i's radial distortion r (1 + k1 r^2 + k2 r^4 + k3 r^6) still grows with r at the
+        point's radius and at every quarter of it (no fold back between the centre and the point)."""
+        T = self.T_cam_world[i]
+        Y = p_world @ T[:3, :3].T + T[:3, 3]
+        r2 = (Y[..., :2] ** 2).sum(-1) / np.maximum(Y[..., 2], 1e-9) ** 2
+        k1, k2, _, _, k3 = self.distortion[i][:5]
+        ok = np.ones(r2.shape, bool)
+        for f in (0.25, 0.5, 0.75, 1.0):
+            s = f * f * r2
+            ok &= 1 + 3 * k1 * s + 5 * k2 * s * s + 7 * k3 * s ** 3 > 0.2
+        return ok
+
     def project(self, q: np.ndarray) -> np.ndarray:
         """q (T, n) -> pixels (T, c, m, 2) of every feature, seen or not (NaN only behind a camera)."""
         p_world = self.features_world(q)
@@ -377,6 +390,8 @@ class ZooCell:
             depth = (p_world @ T[2, :3] + T[2, 3])  # (T, m)
             W, H = self.image_size[i]
             ok = (depth > 0.05) & (uv[..., 0] >= 0) & (uv[..., 0] <= W - 1) & (uv[..., 1] >= 0) & (uv[..., 1] <= H - 1)
+            if np.any(self.distortion[i]):  # beyond the radius where the lens folds back no real camera sees
+                ok &= self._unfolded(p_world, i)
             eye = -T[:3, :3].T @ T[:3, 3]
             ray = eye - centres  # (T, K, 3)
             facing = (ray * n_world).sum(-1) > cos_max * np.linalg.norm(ray, axis=-1)
@@ -470,7 +485,7 @@ def _workspace(arm: ArmSpec, T_world_base, p_flange, normals_flange, rng):
     return ctr, nrm
 
 
-def _place_cameras(cameras, ctr, nrm, distance, image_size, rng):
+def _place_cameras(cameras, ctr, nrm, distance, image_size, rng, focal=(500.0, 1300.0)):
     """Camera directions where many markers face, spread >= 25 deg apart; focal lengths that fit the workspace."""
     dirs = _sphere_directions()
     centre = ctr.reshape(-1, 3).mean(0)
@@ -489,11 +504,11 @@ def _place_cameras(cameras, ctr, nrm, distance, image_size, rng):
     Ks, Ts = [], []
     for d in chosen:
         dist = rng.uniform(*distance)
-        f = rng.uniform(500, 1300)
+        f = rng.uniform(*focal)
         f_fit = half * dist / radius
-        if f_fit < 500:
-            dist = min(distance[1], 500 * radius / half)
-            f = 500.0
+        if f_fit < focal[0]:
+            dist = min(distance[1], focal[0] * radius / half)
+            f = float(focal[0])
         else:
             f = min(f, f_fit)
         eye = centre + dist * dirs[d]
@@ -506,15 +521,15 @@ def _place_cameras(cameras, ctr, nrm, distance, image_size, rng):
 
 def make_zoo_cell(robot: str, cameras: int = 2, seed: int = 0, markers: int = 3, layout: str = "fanned",
                   distance: tuple = (0.6, 3.0), image_size=None, marker_size=None,
-                  intrinsics_error: float = 0.02) -> ZooCell:
+                  intrinsics_error: float = 0.02, focal: tuple = (500.0, 1300.0)) -> ZooCell:
     """A random cell of family ``robot`` with ``cameras`` (1-4) cameras and ``markers`` (1-6) square markers.
 
     Per seed: the arm (random families), base pose (yaw and offset), marker mount (size 3-6 cm unless
     ``marker_size``), image size (one of IMAGE_SIZES unless given), camera distances in ``distance`` metres
-    from the workspace centre (lengthened where even a 500 px focal length cannot fit the workspace), focal
-    lengths 500-1300 px, principal points within 2% of the centre. Nominal intrinsics are the true ones with
-    ``intrinsics_error`` relative error (focal) and 1% of the image size (principal point). Placements whose
-    cameras see too few samples are redrawn."""
+    from the workspace centre (lengthened where even a ``focal[0]`` px focal length cannot fit the workspace),
+    focal lengths in ``focal`` (default 500-1300 px), principal points within 2% of the centre. Nominal
+    intrinsics are the true ones with ``intrinsics_error`` relative error (focal) and 1% of the image size
+    (principal point). Placements whose cameras see too few samples are redrawn."""
     if not 1 <= int(cameras) <= 4:
         raise DVSError(f"cameras must be in 1..4, found {cameras}")
     if len(distance) != 2 or not 0 < distance[0] <= distance[1]:
@@ -530,7 +545,7 @@ def make_zoo_cell(robot: str, cameras: int = 2, seed: int = 0, markers: int = 3,
     ctr, nrm = _workspace(arm, T_world_base, p_flange, normals, rng)
     best = None
     for attempt in range(12):
-        K, Tc = _place_cameras(int(cameras), ctr, nrm, distance, wh, rng)
+        K, Tc = _place_cameras(int(cameras), ctr, nrm, distance, wh, rng, focal)
         err = rng.normal(0, intrinsics_error, (len(K), 2))
         Kn = K.copy()
         Kn[:, :2] *= 1 + err
@@ -546,6 +561,31 @@ def make_zoo_cell(robot: str, cameras: int = 2, seed: int = 0, markers: int = 3,
             break
     assert best is not None
     return best[1]
+
+
+DISTORTED_SIZES = ((1280, 720), (1200, 800))
+
+
+def make_distorted_zoo_cell(robot: str, cameras: int = 2, seed: int = 0, k1=(-0.4, 0.2), k2=(-0.2, 0.2),
+                            p_max: float = 0.002, k3=(0.0, 0.0), image_sizes=DISTORTED_SIZES,
+                            focal=(800.0, 1300.0), distance=(0.3, 1.0), **kw) -> ZooCell:
+    """A zoo cell whose cameras have OpenCV plumb_bob distortion (issue 16): per camera k1, k2 (and k3) uniform
+    in their ranges, p1, p2 uniform in [-p_max, p_max]; image size one of ``image_sizes``, focal lengths in
+    ``focal``, cameras ``distance`` metres from the workspace (near: the markers fill the image). The pixels go
+    through ``cv2.projectPoints`` with these coefficients (``ZooCell._project``), and features beyond the radius where the lens folds back are not seen. The default cells are unchanged
+    (these draws use their own random stream)."""
+    rng = np.random.default_rng(50_000 + seed)
+    wh = image_sizes[int(rng.integers(len(image_sizes)))]
+    cell = make_zoo_cell(robot, cameras, seed, image_size=wh, focal=focal, distance=distance, **kw)
+    c = cell.c
+    d = np.zeros((c, 5))
+    d[:, 0] = rng.uniform(*k1, c)
+    d[:, 1] = rng.uniform(*k2, c)
+    d[:, 2:4] = rng.uniform(-p_max, p_max, (c, 2))
+    d[:, 4] = rng.uniform(*k3, c)
+    cell.distortion = d
+    cell.info["distortion"] = d.tolist()
+    return cell
 
 
 def shuffled(ds: Dataset, seed: int = 0) -> Dataset:
