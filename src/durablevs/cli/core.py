@@ -70,6 +70,14 @@ def register(sub) -> None:
         "residual scale is <= 2x this and <= 10%% of the observations are off by > 5x this",
     )
     p.add_argument(
+        "--distortion",
+        choices=["auto", "none", "radial", "plumb_bob", "rational"],
+        default="auto",
+        help="each camera's lens model: auto (default) chooses per camera by BIC between none, radial (k1, k2), "
+        "plumb_bob (k1, k2, p1, p2, k3) and rational (8 coefficients); the dataset's 'distortion' is the prior "
+        "centre; the choice is in the model's meta.distortion",
+    )
+    p.add_argument(
         "--allow-poor-fit",
         action="store_true",
         help="write the model even when it does not explain the data (the exit status is still 3)",
@@ -156,7 +164,7 @@ def zoo_true_model(cell):
     from durablevs.core.model import DVSModel
 
     return DVSModel.from_arrays(cell.T_world_base, cell.arm.dh, cell.p_flange, cell.K_true, cell.T_cam_world,
-                                joint_types=cell.joint_types,
+                                joint_types=cell.joint_types, dist=cell.distortion if cell.distortion.any() else None,
                                 gauge="true", image_size=cell.image_size, meta={"source": f"zoo {cell.name}"})
 
 
@@ -193,6 +201,7 @@ def cmd_learn(a) -> int:
                 {
                     "marker_prior": a.marker_prior or None,
                     "intrinsics_prior": tuple(a.intrinsics_prior) if a.intrinsics_prior[0] > 0 else None,
+                    "distortion": a.distortion,
                 }
             )
         elif a.action_noise is not None:
@@ -225,6 +234,7 @@ def cmd_learn(a) -> int:
             "c": res.model.c,
             "joint_types": res.model.kinematics.types,
             "joint_types_source": res.model.meta.get("joint_types_source"),
+            "distortion": (res.model.meta.get("distortion") or {}).get("models"),
             "explains": explains,
             "model_written": written,
             "fit": None if res.fit is None else res.fit.to_dict(),

@@ -27,6 +27,7 @@ COMMAND_MODULES = [  # in the order of the top-level help
     "durablevs.cli.experiments",  # bench, reproduce, zoo-eval
     "durablevs.cli.demo",  # demo
     "durablevs.cli.markers",  # markers
+    "durablevs.cli.distortion",  # dist-eval
 ]
 COMMANDS = {  # command -> the module that registers it (a command missing here still works: all are loaded)
     "synth": "durablevs.cli.core",
@@ -42,6 +43,7 @@ COMMANDS = {  # command -> the module that registers it (a command missing here 
     "reproduce": "durablevs.cli.experiments",
     "zoo-eval": "durablevs.cli.experiments",
     "demo": "durablevs.cli.demo",
+    "dist-eval": "durablevs.cli.distortion",
     "markers": "durablevs.cli.markers",
 }
 

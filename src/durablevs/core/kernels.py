@@ -392,6 +392,27 @@ def distorted_projection(A: ModelArrays, ph: np.ndarray, jac: bool = True):
     return uv, Z, a
 
 
+def undistort_pixels(A: ModelArrays, uv: np.ndarray, iterations: int = 20) -> np.ndarray:
+    """uv (..., c, m, 2) pixels of distorted cameras -> the pixels the model's pinhole (same K, no distortion)
+    would see, NaN kept: the fixed-point iteration of OpenCV's ``undistortPoints`` on normalised coordinates,
+    vectorised. For the closed-form and PnP starts of inference (which are pinhole solvers); the residuals use
+    the distorted model itself. A model without distortion returns uv unchanged."""
+    if A.dist is None:
+        return uv
+    f, cc = A.K[:, None, :2], A.K[:, None, 2:]  # (c, 1, 2)
+    xd = (uv - cc) / f
+    x, y = xd[..., 0].copy(), xd[..., 1].copy()
+    k1, k2, p1, p2, k3, k4, k5, k6 = A.dist_cols
+    for _ in range(iterations):
+        r2 = x * x + y * y
+        r4 = r2 * r2
+        s = (1 + k1 * r2 + k2 * r4 + k3 * r4 * r2) / (1 + k4 * r2 + k5 * r4 + k6 * r4 * r2)
+        dx = 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+        dy = p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+        x, y = (xd[..., 0] - dx) / s, (xd[..., 1] - dy) / s
+    return np.stack([x, y], -1) * f + cc
+
+
 def pixels(A: ModelArrays, T_world_ee: np.ndarray):
     """T_world_ee (B, 4, 4) -> uv (B, c, m, 2) plain projection (depth clamped at MIN_DEPTH), in_front (B, c, m)."""
     ph = feature_points(A, np.asarray(T_world_ee, dtype=np.float64).reshape(-1, 4, 4))

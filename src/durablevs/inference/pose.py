@@ -22,7 +22,14 @@ from scipy.linalg import lapack
 
 from durablevs.core.errors import DVSError
 from durablevs.core.geometry import MIN_DEPTH, kabsch, triangulate_dlt
-from durablevs.core.kernels import ModelArrays, PixelResidual, pose_retract, pose_twists, rms_per_target
+from durablevs.core.kernels import (
+    ModelArrays,
+    PixelResidual,
+    pose_retract,
+    pose_twists,
+    rms_per_target,
+    undistort_pixels,
+)
 from durablevs.inference.results import PoseResult, default_tolerance_px, explain
 from durablevs.solvers.numpy_lm import levenberg_marquardt_np
 
@@ -233,7 +240,9 @@ def pose_gauss_newton(A: ModelArrays, target: np.ndarray, T0=None, max_iter: int
 def pose_candidates(A: ModelArrays, uv: np.ndarray) -> list:
     """Starting poses for one target uv (c, m, 2): the closed-form multi-camera pose (when enough features are
     seen), PnP in each camera with >= 4 features, and the Kabsch fit of features triangulated from >= 2 cameras
-    (when >= 3 are). Returns a list of T_world_ee (4, 4)."""
+    (when >= 3 are). Returns a list of T_world_ee (4, 4). Distorted cameras: these pinhole solvers see the
+    target undistorted (``core.kernels.undistort_pixels``); the refinement fits the distorted model."""
+    uv = undistort_pixels(A, uv)
     obs = np.isfinite(uv).all(-1)
     fit = pose_dlt(A, np.where(obs[..., None], uv, np.nan).reshape(-1))
     out = [fit[0]] if fit is not None and dlt_start_ok(A, fit[0], fit[1], obs.sum(1).tolist()) else []
@@ -256,7 +265,7 @@ def solve_poses(A: ModelArrays, tgt: np.ndarray, T0: np.ndarray | None = None, m
     """The search behind ``infer_pose`` on checked inputs: tgt (T, c, m, 2) full targets (NaN = don't care),
     T0 (T, 4, 4) or None -> T_world_ee (T, 4, 4), RMS px (T,) (NaN: no usable features), iterations (T,)."""
     Tn = tgt.shape[0]
-    if Tn == 1:  # the control-loop query: closed-form start and a plain Gauss-Newton, when that is safe
+    if Tn == 1 and A.dist is None:  # the control-loop query: closed-form start and plain Gauss-Newton (pinholes)
         fast = pose_gauss_newton(A, tgt[0], None if T0 is None else T0[0], max_iter)
         if fast is not None:
             return fast[0][None], np.array([fast[1]]), np.array([fast[2]])

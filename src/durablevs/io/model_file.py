@@ -3,7 +3,8 @@
 Version 2 adds ``"joint_types"`` (n letters, ``R`` revolute / ``P`` prismatic); version 1 files (no such key)
 still load, as all-revolute arms. Version 3 adds each camera's lens distortion: ``"distortion"`` {"models":
 c names out of none / radial / plumb_bob / rational, "coefficients": (c, 8) in OpenCV's order k1, k2, p1, p2,
-k3, k4, k5, k6}; files of versions 1 and 2 (no such key) load as pinhole cameras. Unknown optional top-level keys are ignored (room for additions).
+k3, k4, k5, k6}; files of versions 1 and 2 (no such key) load as pinhole cameras.
+Unknown optional top-level keys are ignored (room for additions).
 Holds n, m, c, the gauge, every parameter as plain lists (rotations as rotation vectors), the optional
 image sizes, free-form ``meta`` (learning method, residuals, the learned pixel-noise level) and the optional
 ``"joint_support"`` (the training joints' mean, covariance, min, max, count: ``core.support``; in memory it is

@@ -37,7 +37,8 @@ MODES = ("auto", "none", "radial", "plumb_bob", "rational")
 
 def undistorted_pixels(pixels: np.ndarray, K: np.ndarray, dist8: np.ndarray) -> np.ndarray:
     """pixels (T, c, m, 2) with NaN, K (c, 4), dist8 (c, 8) -> the pixels an ideal pinhole with the same K would
-    see (``cv2.undistortPointsIter``), NaN kept. For the starts only; the model fits the raw pixels."""
+    see (``cv2.undistortPoints`` with a termination criterion: OpenCV 4's
+    ``undistortPointsIter``), NaN kept. For the starts only; the model fits the raw pixels."""
     out = pixels.copy()
     crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-10)
     for k in range(pixels.shape[1]):
@@ -48,7 +49,7 @@ def undistorted_pixels(pixels: np.ndarray, K: np.ndarray, dist8: np.ndarray) -> 
             continue
         Km = np.array([[K[k, 0], 0, K[k, 2]], [0, K[k, 1], K[k, 3]], [0, 0, 1.0]])
         pts = pixels[:, k][ok].reshape(-1, 1, 2).astype(np.float64)
-        und = cv2.undistortPointsIter(pts, Km, dist8[k], None, Km, crit)
+        und = cv2.undistortPoints(pts, Km, dist8[k], None, None, Km, crit)  # OpenCV 5: criteria argument
         out[:, k][ok] = und.reshape(-1, 2)
     return out
 

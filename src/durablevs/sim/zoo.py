@@ -572,8 +572,9 @@ def make_distorted_zoo_cell(robot: str, cameras: int = 2, seed: int = 0, k1=(-0.
     """A zoo cell whose cameras have OpenCV plumb_bob distortion (issue 16): per camera k1, k2 (and k3) uniform
     in their ranges, p1, p2 uniform in [-p_max, p_max]; image size one of ``image_sizes``, focal lengths in
     ``focal``, cameras ``distance`` metres from the workspace (near: the markers fill the image). The pixels go
-    through ``cv2.projectPoints`` with these coefficients (``ZooCell._project``), and features beyond the radius where the lens folds back are not seen. The default cells are unchanged
-    (these draws use their own random stream)."""
+    through ``cv2.projectPoints`` with these coefficients (``ZooCell._project``), and features beyond the
+    radius where the lens folds back are not seen. The default cells are unchanged (these draws use their own
+    random stream)."""
     rng = np.random.default_rng(50_000 + seed)
     wh = image_sizes[int(rng.integers(len(image_sizes)))]
     cell = make_zoo_cell(robot, cameras, seed, image_size=wh, focal=focal, distance=distance, **kw)

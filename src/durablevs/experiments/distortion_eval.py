@@ -1,0 +1,169 @@
+"""The lens-distortion evaluation (issue 16, "Must show", distortion lines) on cells of the independent
+generator ``durablevs.sim.zoo`` (numpy DH chain + ``cv2.projectPoints`` with the cell's distortion).
+
+``dvs dist-eval [--families ur5 iiwa7 random6] [--cells 20] [--samples 50] [--undistorted-cells 20]
+[--json] [--out docs/distortion.json]`` (or ``python -m durablevs.experiments.distortion_eval ...``).
+
+* distorted cells (``zoo.make_distorted_zoo_cell``: k1 in [-0.4, 0.2], k2 in [-0.2, 0.2], |p1|, |p2| <= 0.002,
+  1280x720 or 1200x800, f 800-1300 px, 0.4 px noise): ``learn`` (distortion "auto", no nominal distortion in
+  the dataset: the priors are at zero) on ``samples`` samples, tested on 100 held-out ones; ratio = mean test
+  error / floor (the mean |noisy - noise-free| distance on the test set). Beside it the pinhole-only model
+  (``distortion="none"``) on the same cells. Pass: ratio <= 1.05.
+* undistorted cells (the default zoo cells, unchanged): was distortion selected for any camera? Pass: not.
+
+Rows run one after the other in this process (run with ``nice``); ``--out`` is written atomically;
+:func:`section` renders the JSON as markdown (``docs/distortion.md``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+
+import numpy as np
+
+from durablevs.core.metrics import error_stats
+from durablevs.experiments.common import machine_info
+from durablevs.io.atomic import atomic_write, write_json_atomic
+from durablevs.io.jsonable import to_jsonable
+from durablevs.learning.learn import learn
+from durablevs.sim.zoo import make_distorted_zoo_cell, make_zoo_cell
+
+log = logging.getLogger(__name__)
+PASS_RATIO = 1.05
+NOISE = 0.4
+TEST_SAMPLES = 100
+FAMILIES = ("ur5", "iiwa7", "random6")
+
+
+def _learned(tr, te, floor, mode: str) -> dict:
+    t = time.perf_counter()
+    try:
+        res = learn(tr, distortion=mode)
+    except Exception as ex:  # a failed cell is a row, not a crash
+        return {"mode": mode, "ratio": float("inf"), "error": f"{type(ex).__name__}: {ex}", "learn_s": 0.0}
+    secs = time.perf_counter() - t
+    e = error_stats(res.model.predict_np(te.joints), te.pixels)["mean"]
+    d = res.model.meta.get("distortion") or {}
+    return {"mode": mode, "test_error": e, "ratio": e / floor, "learn_s": secs,
+            "models": d.get("models", ["none"] * tr.c), "coefficients": d.get("coefficients"),
+            "bic": d.get("bic"), "fits": d.get("fits", 0)}
+
+
+def run_distorted(family: str, seed: int, samples: int = 50, pinhole: bool = True) -> dict:
+    cell = make_distorted_zoo_cell(family, 2, seed)
+    tr = cell.dataset(samples, 1000 + seed, NOISE)
+    te = cell.dataset(TEST_SAMPLES, 2000 + seed, NOISE)
+    floor = error_stats(te.extra["true_pixels"], te.pixels)["mean"]
+    row = {"family": family, "seed": seed, "true_distortion": cell.distortion.tolist(),
+           "image_size": cell.image_size[0].tolist(), "focal": cell.K_true[:, 0].tolist(), "floor": floor,
+           "learned": _learned(tr, te, floor, "auto")}
+    if pinhole:
+        row["pinhole"] = _learned(tr, te, floor, "none")
+    return row
+
+
+def run_undistorted(family: str, seed: int, samples: int = 50) -> dict:
+    cell = make_zoo_cell(family, 2, seed)
+    tr = cell.dataset(samples, 1000 + seed, NOISE)
+    te = cell.dataset(TEST_SAMPLES, 2000 + seed, NOISE)
+    floor = error_stats(te.extra["true_pixels"], te.pixels)["mean"]
+    r = _learned(tr, te, floor, "auto")
+    return {"family": family, "seed": seed, "floor": floor, "learned": r,
+            "selected": any(mo != "none" for mo in r.get("models", []))}
+
+
+def run(families=FAMILIES, cells: int = 20, undistorted_cells: int = 20, samples: int = 50,
+        first_seed: int = 0) -> dict:
+    out: dict = {"command": " ".join(["dvs", "dist-eval"] + sys.argv[1:]) if sys.argv else "", "families": {},
+                 "pass_ratio": PASS_RATIO, "samples": samples, "noise_px": NOISE, "machine": machine_info()}
+    for fam in families:
+        rows = []
+        for s in range(first_seed, first_seed + cells):
+            rows.append(run_distorted(fam, s, samples))
+            r = rows[-1]
+            print(f"[dist-eval] {fam} seed {s}: learned {r['learned']['ratio']:.3f} {r['learned'].get('models')} "
+                  f"pinhole {r['pinhole']['ratio']:.3f}", file=sys.stderr, flush=True)
+        und = []
+        for s in range(first_seed, first_seed + undistorted_cells):
+            und.append(run_undistorted(fam, s, samples))
+            print(f"[dist-eval] {fam} undistorted seed {s}: selected {und[-1]['selected']} "
+                  f"ratio {und[-1]['learned']['ratio']:.3f}", file=sys.stderr, flush=True)
+        ratios = [r["learned"]["ratio"] for r in rows]
+        out["families"][fam] = {
+            "distorted": rows, "undistorted": und,
+            "distorted_pass": int(sum(x <= PASS_RATIO for x in ratios)), "distorted_cells": len(rows),
+            "pinhole_pass": int(sum(r["pinhole"]["ratio"] <= PASS_RATIO for r in rows)),
+            "median_ratio": float(np.median(ratios)) if ratios else None,
+            "median_pinhole_ratio": float(np.median([r["pinhole"]["ratio"] for r in rows])) if rows else None,
+            "undistorted_not_selected": int(sum(not u["selected"] for u in und)), "undistorted_cells": len(und),
+        }
+    return out
+
+
+def _f(x, nd=3) -> str:
+    return "-" if x is None else (f"{x:.{nd}f}" if np.isfinite(x) else "inf")
+
+
+def section(d: dict) -> str:
+    """The markdown of a ``dvs dist-eval`` JSON (docs/distortion.md)."""
+    lines = ["## Lens distortion (issue 16)", "",
+             f"Command: `{d.get('command', 'dvs dist-eval')}`; {d.get('samples')} training samples, "
+             f"{d.get('noise_px')} px noise, 100 test samples; pass: learned / floor <= {d.get('pass_ratio')}.", "",
+             "| robot | distorted cells passing (learned, auto) | pinhole-only passing | median ratio learned | "
+             "median ratio pinhole | undistorted cells with no distortion selected |",
+             "| --- | --- | --- | --- | --- | --- |"]
+    for fam, f in d["families"].items():
+        lines.append(f"| {fam} | {f['distorted_pass']}/{f['distorted_cells']} | {f['pinhole_pass']}/"
+                     f"{f['distorted_cells']} | {_f(f['median_ratio'])} | {_f(f['median_pinhole_ratio'])} | "
+                     f"{f['undistorted_not_selected']}/{f['undistorted_cells']} |")
+    lines += ["", "Per distorted cell (k1, k2 of each camera; the models chosen by BIC):", "",
+              "| robot | seed | k1 | k2 | models chosen | learned / floor | pinhole / floor | learn s (auto) |",
+              "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for fam, f in d["families"].items():
+        for r in f["distorted"]:
+            td = np.asarray(r["true_distortion"])
+            lines.append(f"| {fam} | {r['seed']} | {', '.join(f'{x:.2f}' for x in td[:, 0])} | "
+                         f"{', '.join(f'{x:.2f}' for x in td[:, 1])} | {', '.join(r['learned'].get('models', []))} | "
+                         f"{_f(r['learned']['ratio'])} | {_f(r['pinhole']['ratio'])} | "
+                         f"{_f(r['learned']['learn_s'], 1)} |")
+    lines += ["", "Learning times were taken on a shared machine (other jobs running): indicative only.", ""]
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="dvs dist-eval", description=__doc__.split("\n")[0])
+    add_arguments(p)
+    a = p.parse_args(argv)
+    return run_from_args(a)
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--families", nargs="+", default=list(FAMILIES))
+    p.add_argument("--cells", type=int, default=20)
+    p.add_argument("--undistorted-cells", type=int, default=20)
+    p.add_argument("--samples", type=int, default=50)
+    p.add_argument("--first-seed", type=int, default=0)
+    p.add_argument("--json", action="store_true")
+    p.add_argument("--out", default=None, help="write the JSON here (and the markdown next to it, .md)")
+
+
+def run_from_args(a) -> int:
+    d = to_jsonable(run(a.families, a.cells, a.undistorted_cells, a.samples, a.first_seed))
+    if a.out:
+        write_json_atomic(a.out, d)
+        md = a.out[:-5] + ".md" if a.out.endswith(".json") else a.out + ".md"
+        text = section(d)
+        atomic_write(md, lambda f: f.write(text.encode()))
+    if a.json:
+        print(json.dumps(d))
+    else:
+        print(section(d))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,54 @@
+"""Learning chooses the lens model: a distorted zoo cell (cv2.projectPoints with plumb_bob coefficients) gets
+distortion and fits to the noise floor where the pinhole cannot; inference through the distorted model finds
+the joints of exact targets."""
+
+import numpy as np
+import pytest
+
+from durablevs.cli.core import zoo_true_model
+from durablevs.core import kernels
+from durablevs.core.errors import DVSError
+from durablevs.core.metrics import error_stats
+from durablevs.inference.joints import infer_joints
+from durablevs.inference.pose import infer_pose
+from durablevs.learning.distortion import bic, undistorted_pixels
+from durablevs.learning.learn import learn
+from durablevs.sim.zoo import make_distorted_zoo_cell
+
+
+def test_learning_selects_distortion_on_a_distorted_cell():
+    cell = make_distorted_zoo_cell("ur5", 2, 0)
+    tr, te = cell.dataset(40, 1, 0.4), cell.dataset(60, 2, 0.4)
+    floor = error_stats(te.extra["true_pixels"], te.pixels)["mean"]
+    res = learn(tr)
+    d = res.model.meta["distortion"]
+    assert all(mo != "none" for mo in d["models"]), d["models"]
+    assert set(d["bic"]) >= {"none", "radial"}
+    ratio = error_stats(res.model.predict_np(te.joints), te.pixels)["mean"] / floor
+    assert ratio < 1.1
+    # k1 of the camera with the stronger distortion is recovered to a few hundredths
+    k = int(np.argmax(np.abs(cell.distortion[:, 0])))
+    assert abs(d["coefficients"][k][0] - cell.distortion[k, 0]) < 0.05
+    with pytest.raises(DVSError, match="distortion mode"):
+        learn(tr, distortion="fisheye")
+
+
+def test_inference_and_undistortion_with_a_distorted_model():
+    cell = make_distorted_zoo_cell("iiwa7", 2, 1)
+    M = zoo_true_model(cell)
+    A = kernels.prepare(M)
+    q = cell.sample_joints(3, np.random.default_rng(0))
+    uv = cell.project(q)
+    assert np.nanmax(np.abs(kernels.predict(A, q)[0] - uv)) < 1e-9
+    # undistortion (numpy kernel and cv2) agree and give the model's pinhole projection
+    und = kernels.undistort_pixels(A, uv)
+    und_cv = undistorted_pixels(uv, A.K, A.dist)
+    A0 = kernels.ModelArrays(A.T_world_base, A.dh, A.p_ee, A.K, A.T_cam_world)
+    assert np.nanmax(np.abs(und - und_cv)) < 1e-6
+    assert np.nanmax(np.abs(und - kernels.predict(A0, q)[0])) < 1e-6
+    pose = infer_pose(A, uv[:1])
+    assert pose.rms_px[0] < 1e-6
+    res = infer_joints(A, uv[:1], q0=q[:1] + 0.05)
+    assert res.rms_px[0] < 1e-4 and np.nanmax(np.abs(kernels.predict(A, res.q)[0] - uv[:1])) < 1e-4
+    assert bic(np.array([10.0]), np.array([100.0]), "rational")[0] > bic(np.array([10.0]), np.array([100.0]),
+                                                                            "none")[0]
