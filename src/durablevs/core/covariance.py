@@ -29,8 +29,17 @@ import torch
 
 from durablevs.core.errors import DVSError
 from durablevs.core.gauge import dh_free_mask
+from durablevs.core.geometry import dist_mask
 from durablevs.core.jacobians import full_model_jacobians
 from durablevs.core.model import Params
+
+
+def dist_free_mask(P: Params) -> np.ndarray:
+    """(c, 8) bool: the distortion coefficients each camera's lens model frees (``P.dist_models``; without
+    names, the nonzero coefficients)."""
+    if P.dist_models is not None:
+        return np.stack([dist_mask(mo) for mo in P.dist_models])
+    return np.zeros((P.K.shape[0], 8), bool) if P.dist is None else (P.dist.numpy() != 0)
 
 EIG_FLOOR_REL = 1e-14  # eigenvalues below this fraction of the largest are treated as this (huge variance)
 GAUGE_RCOND = 1e-9  # model-level: directions with less relative information are the gauge, projected out
@@ -119,22 +128,26 @@ def model_pixel_std(P: Params, q: np.ndarray, obs: np.ndarray, sigma: float, q_p
     relative cut GAUGE_RCOND; predictions do not move along them). Priors of the fit are left out, so the
     numbers are upper bounds where a prior helped.
 
+    Distorted cameras (``P.dist``): the coefficients of each camera's lens model (``P.dist_models``) are
+    parameters too (a column group of 8 per camera, the ones outside the model held).
+
     Returns {"overall": RMS std over every prediction, "cameras": [c] RMS std of each camera's predictions,
     "markers": [m // 4] of each marker's 4 corners (features in groups of 4; [] otherwise)}, in px.
     """
     n, m, c = P.dh.shape[0], P.p_ee.shape[0], P.K.shape[0]
+    dist = getattr(P, "dist", None)
+    groups = ("T_world_base", "dh", "p_ee", "K", "T_cam_world") + (("dist",) if dist is not None else ())
 
     def jac(qq: np.ndarray) -> np.ndarray:  # (T, c*m*2, p) pixel Jacobian of every parameter, all features
         with torch.no_grad():
             J = full_model_jacobians(torch.as_tensor(np.asarray(qq, dtype=np.float64)), P.T_world_base, P.dh,
                                      P.p_ee, P.K, P.T_cam_world, torch.ones(len(qq), c, m, dtype=torch.float64),
-                                     P.joint_types)
-            return torch.cat([J[k].flatten(2) for k in ("T_world_base", "dh", "p_ee", "K", "T_cam_world")],
-                             -1).numpy()
+                                     P.joint_types, dist)
+            return torch.cat([J[k].flatten(2) for k in groups], -1).numpy()
 
     dh_free = dh_free_mask(n, P.joint_types, P.dh).numpy().reshape(-1)
     mask = np.concatenate([np.full(6, not base_fixed), dh_free, np.ones(3 * m, bool),
-                           np.ones(10 * c, bool)])
+                           np.ones(10 * c, bool)] + ([dist_free_mask(P).reshape(-1)] if dist is not None else []))
     J = jac(q)
     rows = np.repeat(np.asarray(obs, dtype=np.float64).reshape(len(q), -1), 2, axis=1)  # (T, c*m*2)
     H = normal_matrix(J[..., mask] * rows[..., None])

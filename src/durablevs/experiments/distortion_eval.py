@@ -76,32 +76,57 @@ def run_undistorted(family: str, seed: int, samples: int = 50) -> dict:
             "selected": any(mo != "none" for mo in r.get("models", []))}
 
 
-def run(families=FAMILIES, cells: int = 20, undistorted_cells: int = 20, samples: int = 50,
-        first_seed: int = 0) -> dict:
-    out: dict = {"command": " ".join(["dvs", "dist-eval"] + sys.argv[1:]) if sys.argv else "", "families": {},
-                 "pass_ratio": PASS_RATIO, "samples": samples, "noise_px": NOISE, "machine": machine_info()}
-    for fam in families:
-        rows = []
-        for s in range(first_seed, first_seed + cells):
-            rows.append(run_distorted(fam, s, samples))
-            r = rows[-1]
-            print(f"[dist-eval] {fam} seed {s}: learned {r['learned']['ratio']:.3f} {r['learned'].get('models')} "
-                  f"pinhole {r['pinhole']['ratio']:.3f}", file=sys.stderr, flush=True)
-        und = []
-        for s in range(first_seed, first_seed + undistorted_cells):
-            und.append(run_undistorted(fam, s, samples))
-            print(f"[dist-eval] {fam} undistorted seed {s}: selected {und[-1]['selected']} "
-                  f"ratio {und[-1]['learned']['ratio']:.3f}", file=sys.stderr, flush=True)
+def summarise(fams: dict) -> None:
+    """Fill each family's counts from its rows (in place)."""
+    for f in fams.values():
+        rows, und = f["distorted"], f["undistorted"]
         ratios = [r["learned"]["ratio"] for r in rows]
-        out["families"][fam] = {
-            "distorted": rows, "undistorted": und,
+        f.update({
             "distorted_pass": int(sum(x <= PASS_RATIO for x in ratios)), "distorted_cells": len(rows),
             "pinhole_pass": int(sum(r["pinhole"]["ratio"] <= PASS_RATIO for r in rows)),
             "median_ratio": float(np.median(ratios)) if ratios else None,
             "median_pinhole_ratio": float(np.median([r["pinhole"]["ratio"] for r in rows])) if rows else None,
             "undistorted_not_selected": int(sum(not u["selected"] for u in und)), "undistorted_cells": len(und),
-        }
+        })
+
+
+def run(families=FAMILIES, cells: int = 20, undistorted_cells: int = 20, samples: int = 50,
+        first_seed: int = 0, out_path: str | None = None) -> dict:
+    """Seed by seed over the families (so that a run cut short covers every family); the JSON is rewritten at
+    ``out_path`` after every cell (atomically), with the counts of the rows done so far."""
+    args = sys.argv[1:]
+    args = args[1:] if args[:1] == ["dist-eval"] else args
+    out: dict = {"command": " ".join(["dvs", "dist-eval"] + args), "families": {}, "pass_ratio": PASS_RATIO,
+                 "samples": samples, "noise_px": NOISE, "machine": machine_info(), "complete": False}
+    fams = out["families"]
+    for fam in families:
+        fams[fam] = {"distorted": [], "undistorted": []}
+    for s in range(first_seed, first_seed + max(cells, undistorted_cells)):
+        for fam in families:
+            if s < first_seed + cells:
+                r = run_distorted(fam, s, samples)
+                fams[fam]["distorted"].append(r)
+                print(f"[dist-eval] {fam} seed {s}: learned {r['learned']['ratio']:.3f} "
+                      f"{r['learned'].get('models')} pinhole {r['pinhole']['ratio']:.3f}", file=sys.stderr, flush=True)
+            if s < first_seed + undistorted_cells:
+                u = run_undistorted(fam, s, samples)
+                fams[fam]["undistorted"].append(u)
+                print(f"[dist-eval] {fam} undistorted seed {s}: selected {u['selected']} "
+                      f"ratio {u['learned']['ratio']:.3f}", file=sys.stderr, flush=True)
+            summarise(fams)
+            if out_path:
+                write_outputs(out_path, to_jsonable(out))
+    out["complete"] = True
+    summarise(fams)
     return out
+
+
+def write_outputs(path: str, d: dict) -> None:
+    """The JSON at ``path`` and its markdown (``section``) next to it (.md), both atomically."""
+    write_json_atomic(path, d)
+    md = path[:-5] + ".md" if path.endswith(".json") else path + ".md"
+    text = section(d)
+    atomic_write(md, lambda f: f.write(text.encode()))
 
 
 def _f(x, nd=3) -> str:
@@ -130,6 +155,8 @@ def section(d: dict) -> str:
                          f"{', '.join(f'{x:.2f}' for x in td[:, 1])} | {', '.join(r['learned'].get('models', []))} | "
                          f"{_f(r['learned']['ratio'])} | {_f(r['pinhole']['ratio'])} | "
                          f"{_f(r['learned']['learn_s'], 1)} |")
+    if not d.get("complete", True):
+        lines += ["", "**Partial run**: the counts above are over the cells finished when the run was stopped."]
     lines += ["", "Learning times were taken on a shared machine (other jobs running): indicative only.", ""]
     return "\n".join(lines)
 
@@ -152,12 +179,9 @@ def add_arguments(p) -> None:
 
 
 def run_from_args(a) -> int:
-    d = to_jsonable(run(a.families, a.cells, a.undistorted_cells, a.samples, a.first_seed))
+    d = to_jsonable(run(a.families, a.cells, a.undistorted_cells, a.samples, a.first_seed, a.out))
     if a.out:
-        write_json_atomic(a.out, d)
-        md = a.out[:-5] + ".md" if a.out.endswith(".json") else a.out + ".md"
-        text = section(d)
-        atomic_write(md, lambda f: f.write(text.encode()))
+        write_outputs(a.out, d)
     if a.json:
         print(json.dumps(d))
     else:

@@ -21,7 +21,7 @@ from collections.abc import Callable, Iterable
 import numpy as np
 import torch
 
-from durablevs.core.covariance import normal_matrix, parameter_covariance, prediction_std
+from durablevs.core.covariance import dist_free_mask, normal_matrix, parameter_covariance, prediction_std
 from durablevs.core.jacobians import stage_a_jacobians
 from durablevs.core.model import Params, cameras, fk, structure
 from durablevs.core.support import JointSupport
@@ -35,17 +35,23 @@ PERTURB_RAD = 0.3  # without a joint support: predictions checked this far (per 
 
 
 def module_columns(P: Params, q: np.ndarray, obs: np.ndarray, camera: int | None, with_K: bool,
-                   features) -> tuple[np.ndarray, np.ndarray]:
+                   features, with_dist: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """The pixel-residual Jacobian of one module at joints q (T, n), observed mask obs (T, c, m):
-    -> J (T, c*m*2, p) (camera k: [K_k (4, if with_K), T_cam_world_k (6)]; features: their p_ee (3 each)),
-    depth (T, c, m) camera-frame z."""
+    -> J (T, c*m*2, p) (camera k: [K_k (4, if with_K), T_cam_world_k (6), the coefficients of its lens model
+    (if with_dist and the camera has one, ``core.covariance.dist_free_mask``)]; features: their p_ee (3 each)),
+    depth (T, c, m) camera-frame z. Distorted cameras project through their distortion (``P.dist``)."""
+    dist = getattr(P, "dist", None)
     with torch.no_grad():
         T_ee = fk(torch.as_tensor(np.asarray(q, dtype=np.float64)), P.T_world_base, P.dh, P.joint_types)
-        J, _ = stage_a_jacobians(T_ee, P.p_ee, P.K, P.T_cam_world, torch.as_tensor(obs.astype(np.float64)))
-        _, _, depth = cameras(structure(T_ee, P.p_ee), P.K, P.T_cam_world)
+        J, _ = stage_a_jacobians(T_ee, P.p_ee, P.K, P.T_cam_world, torch.as_tensor(obs.astype(np.float64)), dist)
+        _, _, depth = cameras(structure(T_ee, P.p_ee), P.K, P.T_cam_world, dist)
     if camera is not None:
         cols = [J["K"][:, :, camera]] if with_K else []
-        Jm = torch.cat(cols + [J["T_cam_world"][:, :, camera]], -1)
+        cols.append(J["T_cam_world"][:, :, camera])
+        if with_dist and dist is not None:
+            free = torch.as_tensor(dist_free_mask(P)[camera])
+            cols.append(J["dist"][:, :, camera][..., free])
+        Jm = torch.cat(cols, -1)
     else:
         Jm = J["p_ee"][:, :, list(features)].flatten(-2)
     return Jm.numpy(), depth.numpy()
