@@ -12,6 +12,7 @@ what adopting it means (``kind``, ``module``, ``cameras``, ``features``, ``inval
 hypothesis             free                                  reported as
 =====================  ====================================  =================================
 CameraMoved            T_cam_world[k] (6), or + K[k] (10)    ``camera-moved`` / ``camera-changed``
+DistortionChanged      dist[k] (its lens model) + K[k] (4)   ``distortion-changed`` (distorted cameras only)
 FeaturesMoved          the features' p_ee (3 each)           ``features-moved``
 ToolChanged            one rigid transform of all p_ee (6)   ``tool-changed``
 KinematicsChanged      base pose (6) + DH table + d_n        ``kinematics-changed``
@@ -31,7 +32,7 @@ from torch.func import jacfwd
 
 from durablevs.core import kernels
 from durablevs.core.gauge import dh_free_mask
-from durablevs.core.geometry import se3_exp, transform_points
+from durablevs.core.geometry import dist_mask, se3_exp, transform_points
 from durablevs.core.kernels import ModelArrays
 from durablevs.core.model import Params, cameras, fk, predict, structure
 from durablevs.core.residuals import pixel_residual, square_marker_residual
@@ -88,7 +89,8 @@ def _pixel_residuals(v: dict, base: dict, s: Samples):
     if "dT" in v:
         T_ee = T_ee @ v["dT"]
     p_ee = a["p_ee"] if "T_tool" not in v else transform_points(v["T_tool"], a["p_ee"])
-    uvp, front, depth = cameras(structure(T_ee, p_ee), a["K"], a["T_cam_world"])
+    dist = v["dist"] if "dist" in v else base.get("dist")
+    uvp, front, depth = cameras(structure(T_ee, p_ee), a["K"], a["T_cam_world"], dist)
     return pixel_residual(uvp, front, depth, s.uv, s.obs_f, a["K"])
 
 
@@ -135,6 +137,7 @@ class Hypothesis:
         P0 = P if start is None else start
         base: dict = dict(zip(PARAM_NAMES, P.astuple()))
         base["joint_types"] = P.joint_types
+        base["dist"] = P.dist
         gl, p, prior = self.variables(P0, P, s, cfg, anchor)
         if p == 0:
             return Fit(P, 0)
@@ -149,10 +152,15 @@ class Hypothesis:
                effective_dof: bool = False, anchor: Params | None = None) -> Fit:
         """The fitted model: P with the solver's values ``v`` substituted (base: P's tensors by name)."""
         new = dict(base)
-        for kk in PARAM_NAMES:
+        for kk in PARAM_NAMES + ("dist",):
             if kk in v:
                 new[kk] = v[kk].detach()
-        return Fit(Params(*(new[kk] for kk in PARAM_NAMES), joint_types=P.joint_types), p)
+        return Fit(Params(*(new[kk] for kk in PARAM_NAMES), joint_types=P.joint_types, dist=new.get("dist"),
+                          dist_models=self.dist_models(P)), p)
+
+    def dist_models(self, P: Params) -> list | None:
+        """The cameras' lens models after this hypothesis (default: unchanged)."""
+        return P.dist_models
 
 
 @dataclass(frozen=True)
@@ -193,7 +201,7 @@ class CameraMoved(Hypothesis):
             return []
         Tc = P.T_cam_world.clone()
         Tc[k] = torch.as_tensor(T)
-        return [Params(P.T_world_base, P.dh, P.p_ee, P.K, Tc, P.joint_types)]
+        return [Params(P.T_world_base, P.dh, P.p_ee, P.K, Tc, P.joint_types, P.dist, P.dist_models)]
 
     def variables(self, P0, P, s, cfg, anchor):
         k, c = self.k, s.px.shape[1]
@@ -253,6 +261,51 @@ class FeaturesMoved(Hypothesis):
 
 
 @dataclass(frozen=True)
+class DistortionChanged(Hypothesis):
+    """Camera k's lens changed (refocused, a different lens, a zoom step): its distortion coefficients and its
+    intrinsics are free (the camera's lens model, or plumb_bob for a camera that had none: 5 + 4 parameters,
+    the intrinsics under the 10 % prior of ``CameraMoved``), its pose held."""
+
+    k: int
+
+    name = property(lambda self: f"camera {self.k} lens")
+    kind = "distortion-changed"
+    module = "camera"
+
+    @property
+    def group(self) -> tuple:
+        return ("camera", self.k)
+
+    def cameras(self) -> list:
+        return [self.k]
+
+    def invalidate(self, buffer: SampleBuffer, t0: int) -> None:
+        buffer.invalidate_before(t0, cameras=[self.k])
+
+    def model_name(self, P: Params) -> str:
+        mo = P.dist_models[self.k] if P.dist_models is not None else "none"
+        return mo if mo != "none" else "plumb_bob"
+
+    def dist_models(self, P: Params) -> list | None:
+        c = P.K.shape[0]
+        out = list(P.dist_models) if P.dist_models is not None else ["none"] * c
+        out[self.k] = self.model_name(P)
+        return out
+
+    def variables(self, P0, P, s, cfg, anchor):
+        k, c = self.k, s.px.shape[1]
+        fd = torch.zeros(c, 8, dtype=torch.bool)
+        fd[k] = torch.as_tensor(dist_mask(self.model_name(P)))
+        d0 = P0.dist.clone() if P0.dist is not None else torch.zeros(c, 8, dtype=torch.float64)
+        fK = torch.zeros(c, 4, dtype=torch.bool)
+        fK[k] = True
+        gl = {"dist": Var(d0, free=fd), "K": Var(P0.K.clone(), free=fK)}
+        K0 = P.K[k].clone()
+        wK = 1.0 / (0.1 * torch.cat([K0[:2], K0[:2]]))
+        return gl, int(fd.sum()) + 4, lambda v: (v["K"][k] - K0) * wK
+
+
+@dataclass(frozen=True)
 class ToolChanged(Hypothesis):
     """The tool changed: one rigid transform T_tool (6) of every feature in the end-effector frame."""
 
@@ -273,7 +326,8 @@ class ToolChanged(Hypothesis):
     def result(self, v, P, s, base, cfg, p, effective_dof=False, anchor=None):
         with torch.no_grad():
             p_ee = transform_points(v["T_tool"], P.p_ee)
-        return Fit(Params(base["T_world_base"], base["dh"], p_ee, base["K"], base["T_cam_world"], P.joint_types), p)
+        return Fit(Params(base["T_world_base"], base["dh"], p_ee, base["K"], base["T_cam_world"], P.joint_types,
+                          P.dist, P.dist_models), p)
 
 
 @dataclass(frozen=True)
@@ -374,7 +428,7 @@ class KinematicsChanged(Hypothesis):
         def f(d):
             dhd = dh + (S @ d[6:]).reshape(n, 4)
             uvp, front, depth = predict(s.q, Tb @ se3_exp(d[:6]), dhd, base["p_ee"], base["K"], base["T_cam_world"],
-                                        base.get("joint_types"))
+                                        base.get("joint_types"), base.get("dist"))
             return pixel_residual(uvp, front, depth, s.uv, s.obs_f, base["K"]).reshape(-1)
 
         J = jacfwd(f)(torch.zeros(6 + idx.numel(), dtype=torch.float64))
@@ -401,12 +455,14 @@ class Candidate:
     evidence: int = 0
 
 
-def candidates(obs: np.ndarray, anom: np.ndarray, T: int, kin_min_samples: int) -> list:
+def candidates(obs: np.ndarray, anom: np.ndarray, T: int, kin_min_samples: int, lens=None) -> list:
     """The hypotheses worth fitting, in a fixed order: each camera (pose, then pose + intrinsics), each marker,
     the tool, the kinematics (or, with fewer than ``kin_min_samples`` samples, its stand-in).
 
     obs (T, c, m) observed features; anom (c, G) detection groups anomalous in some sample: a camera or a
-    marker with no anomalous detection cannot explain anything and is not fitted."""
+    marker with no anomalous detection cannot explain anything and is not fitted. ``lens`` (c,) bool: the cameras
+    whose model has a lens distortion, which also get "the lens changed" (None: none; a pinhole model's
+    candidates are those of a model without distortion)."""
     c, m = obs.shape[1], obs.shape[2]
     out = []
     for k in range(c):
@@ -415,6 +471,8 @@ def candidates(obs: np.ndarray, anom: np.ndarray, T: int, kin_min_samples: int) 
         for with_K in (False, True):
             out.append(Candidate(CameraMoved(k, with_K),
                                  ok=(c == 1 or int(obs[:, [i for i in range(c) if i != k]].sum()) >= 4)))
+        if lens is not None and lens[k]:
+            out.append(Candidate(DistortionChanged(k)))
     grp = detection_groups(m)
     for g in range(int(grp.max()) + 1):
         idx = np.flatnonzero(grp == g)

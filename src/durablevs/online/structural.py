@@ -73,8 +73,10 @@ def propose_camera(P: Params, entries: list, k: int, K_nominal: np.ndarray | Non
         K_prior = None
     if T_ck is None:
         return None
+    dist = None if P.dist is None else torch.cat([P.dist, torch.zeros(1, 8, dtype=P.dist.dtype)])
+    models = None if P.dist_models is None else list(P.dist_models) + ["none"]
     P_ext = Params(P.T_world_base, P.dh, P.p_ee, torch.cat([P.K, torch.as_tensor(K_init)[None]]),
-                   torch.cat([P.T_cam_world, torch.as_tensor(T_ck)[None]]), P.joint_types)
+                   torch.cat([P.T_cam_world, torch.as_tensor(T_ck)[None]]), P.joint_types, dist, models)
     return Proposal(P_ext, entries, q, px, K_prior, "PnP" if K_nominal is not None else "DLT", int(obs.sum()))
 
 
@@ -95,5 +97,5 @@ def propose_features(P: Params, entries: list, m_new: int) -> Proposal | None:
             return None
         new.append(X)
     P_ext = Params(P.T_world_base, P.dh, torch.cat([P.p_ee, torch.as_tensor(np.array(new))]), P.K, P.T_cam_world,
-                   P.joint_types)
+                   P.joint_types, P.dist, P.dist_models)
     return Proposal(P_ext, entries, q, px)
