@@ -52,3 +52,24 @@ def test_inference_and_undistortion_with_a_distorted_model():
     assert res.rms_px[0] < 1e-4 and np.nanmax(np.abs(kernels.predict(A, res.q)[0] - uv[:1])) < 1e-4
     assert bic(np.array([10.0]), np.array([100.0]), "rational")[0] > bic(np.array([10.0]), np.array([100.0]),
                                                                             "none")[0]
+
+
+def test_online_distortion_changed_hypothesis_recovers_the_new_lens():
+    from durablevs.online.hypotheses import CameraMoved, DistortionChanged, FitSettings, candidates
+    from durablevs.solvers import RobustKernel
+
+    cell = make_distorted_zoo_cell("ur5", 2, 3)
+    P = zoo_true_model(cell).params()
+    cell.distortion = cell.distortion.copy()
+    cell.distortion[1, 0] += 0.1  # camera 1's lens changed: k1 by +0.1
+    q = cell.sample_joints(12, np.random.default_rng(1))
+    px = cell.render(q)
+    cfg = FitSettings(0.4, RobustKernel("huber", 3.0), None, (0.05, 0.05))
+    fit = DistortionChanged(1).fit(cfg, P, q, px, max_iter=20)
+    assert abs(float(fit.P.dist[1, 0]) - cell.distortion[1, 0]) < 0.01
+    assert fit.P.dist_models == P.dist_models
+    # the lens hypothesis is offered only for cameras that have a lens model
+    obs, anom = np.isfinite(px).all(-1), np.ones((2, 3), bool)
+    kinds = [type(h.hyp) for h in candidates(obs, anom, 20, 30)]
+    assert DistortionChanged not in kinds and CameraMoved in kinds
+    assert DistortionChanged in [type(h.hyp) for h in candidates(obs, anom, 20, 30, [True, True])]

@@ -31,6 +31,8 @@ hardware, wrap your arm's driver in a few lines and use ``OpenCVCameraRig`` for 
 
 from __future__ import annotations
 
+import os
+import re
 from collections.abc import Sequence
 from typing import Protocol, runtime_checkable
 
@@ -104,8 +106,72 @@ class Cell:
                 close()
 
 
+CAMERA_INFO_MODELS = {"plumb_bob": 5, "rational_polynomial": 8}  # ROS distortion_model -> coefficients
+
+
+def _yaml_scalar(text: str, key: str):
+    m = re.search(rf"^\s*{key}\s*:\s*([^\n#]+)", text, re.M)
+    return None if m is None else m.group(1).strip().strip("'\"")
+
+
+def _yaml_matrix(text: str, key: str, path: str) -> np.ndarray:
+    m = re.search(rf"^\s*{key}\s*:(.*?)\bdata\s*:\s*\[([^\]]*)\]", text, re.M | re.S)
+    if m is None:
+        raise DVSError(f"{path}: camera_info has no '{key}' with a 'data: [...]' list")
+    try:
+        return np.array([float(x) for x in m.group(2).replace("\n", " ").split(",") if x.strip()])
+    except ValueError:
+        raise DVSError(f"{path}: camera_info '{key}' data must be numbers") from None
+
+
+def read_camera_info(path: str) -> dict:
+    """A ROS ``camera_info`` YAML file (what ``camera_calibration`` writes and ``dvs export`` reads back) ->
+    {"intrinsics": (4,) [fx, fy, cx, cy] from ``camera_matrix``, "distortion": (5,) or (8,) OpenCV coefficients
+    from ``distortion_coefficients`` (``distortion_model`` plumb_bob or rational_polynomial; zeros for an
+    empty list), "image_size": (2,) [width, height] or None, "model": the distortion model name}. Only the keys
+    named here are read (a few lines of parsing: no YAML library needed); a missing or malformed one is a
+    one-line DVSError naming the file and key."""
+    path = os.fspath(path)
+    try:
+        with open(path) as f:
+            text = f.read()
+    except OSError as e:
+        raise DVSError(f"{path}: camera_info could not be read ({e.strerror})") from None
+    K = _yaml_matrix(text, "camera_matrix", path)
+    if K.size != 9 or not np.isfinite(K).all() or K[0] <= 0 or K[4] <= 0:
+        raise DVSError(f"{path}: camera_info 'camera_matrix' must hold 9 numbers (3x3, positive fx, fy)")
+    model = _yaml_scalar(text, "distortion_model") or "plumb_bob"
+    if model not in CAMERA_INFO_MODELS:
+        raise DVSError(f"{path}: camera_info distortion_model {model!r} is not supported "
+                       f"(expected {' or '.join(CAMERA_INFO_MODELS)})")
+    want = CAMERA_INFO_MODELS[model]
+    try:
+        d = _yaml_matrix(text, "distortion_coefficients", path)
+    except DVSError:
+        d = np.zeros(0)
+    if d.size == 0:
+        d = np.zeros(want)
+    if d.size not in (4, 5, 8) or d.size > want or not np.isfinite(d).all():
+        raise DVSError(f"{path}: camera_info 'distortion_coefficients' must hold {want} numbers for {model}, "
+                       f"found {d.size}")
+    d = np.concatenate([d, np.zeros(want - d.size)])
+    w, h = _yaml_scalar(text, "image_width"), _yaml_scalar(text, "image_height")
+    try:
+        size = None if w is None or h is None else np.array([float(w), float(h)])
+    except ValueError:
+        raise DVSError(f"{path}: camera_info image_width / image_height must be numbers") from None
+    return {"intrinsics": np.array([K[0], K[4], K[2], K[5]]), "distortion": d, "image_size": size, "model": model}
+
+
 class OpenCVCameraRig:
     """Real cameras read with ``cv2.VideoCapture``, markers found with the shared detector.
+
+    camera_info: optional, one ROS camera_info YAML path (or None) per camera: its intrinsics and distortion
+        become the nominal ``intrinsics`` (c, 4), ``distortion`` (c, 8) and ``image_size`` (c, 2) attributes
+        (None where no camera has one; a camera without a file gets NaN intrinsics and zero distortion), which
+        a dataset records as its prior (keys ``intrinsics``, ``distortion``, ``image_size``). The images are
+        never undistorted: the learned model holds each camera's distortion and the detections are of the raw
+        image, as the model predicts them.
 
     devices: one entry per camera: a device index (0, 1, ...), a file / URL / GStreamer string for
         ``cv2.VideoCapture``, or an already opened object with ``read() -> (ok, image)`` (used as is).
@@ -116,11 +182,23 @@ class OpenCVCameraRig:
     """
 
     def __init__(self, devices: Sequence, marker_ids: Sequence[int], dictionary: str = DEFAULT_DICTIONARY,
-                 flush: int = 0):
+                 flush: int = 0, camera_info: Sequence | None = None):
         import cv2
 
         if len(devices) < 1:
             raise DVSError("OpenCVCameraRig needs at least one camera device")
+        self.intrinsics = self.distortion = self.image_size = None
+        if camera_info is not None:
+            if len(camera_info) != len(devices):
+                raise DVSError(f"camera_info must have one path (or None) per camera: {len(devices)}, found "
+                               f"{len(camera_info)}")
+            infos = [None if p is None else read_camera_info(p) for p in camera_info]
+            if any(i is not None for i in infos):
+                self.intrinsics = np.array([i["intrinsics"] if i else np.full(4, np.nan) for i in infos])
+                self.distortion = np.array([np.r_[i["distortion"], np.zeros(8 - i["distortion"].size)] if i
+                                            else np.zeros(8) for i in infos])
+                if all(i is not None and i["image_size"] is not None for i in infos):
+                    self.image_size = np.array([i["image_size"] for i in infos])
         if len(marker_ids) < 1:
             raise DVSError("OpenCVCameraRig needs at least one marker id")
         self.marker_ids = [int(i) for i in marker_ids]
