@@ -37,6 +37,13 @@ def register(sub) -> None:
     p.add_argument("--width", type=int, default=640, help="image width (default 640)")
     p.add_argument("--height", type=int, default=480, help="image height (default 480)")
     p.add_argument("--fov", type=float, default=45.0, help="vertical field of view, degrees (default 45)")
+    p.add_argument(
+        "--distortion",
+        default=None,
+        metavar="K1,K2,P1,P2,K3",
+        help="render every camera through this OpenCV lens distortion (renders are warped with cv2.remap); the "
+        "dataset stores it as 'true_distortion' only, so learning finds the lens itself",
+    )
     p.add_argument("--out", required=True, help="output dataset .npz")
     p.add_argument("--images", default=None, help="folder for one PNG per sample and camera, and overlay.png")
     p.add_argument("--quiet", action="store_true", help="no progress line on stderr")
@@ -81,6 +88,19 @@ def _check(args) -> None:
         raise DVSError(f"--images {args.images} exists and is not a folder")
 
 
+def _distortion(text):
+    """--distortion 'k1,k2,p1,p2,k3' -> [5 floats] (or 8), None when not given; DVSError otherwise."""
+    if text is None:
+        return None
+    try:
+        d = [float(x) for x in text.split(",")]
+    except ValueError:
+        raise DVSError(f"--distortion must be numbers k1,k2,p1,p2,k3, found {text!r}") from None
+    if len(d) not in (5, 8):
+        raise DVSError(f"--distortion must be 5 numbers k1,k2,p1,p2,k3 (or 8: rational), found {len(d)}")
+    return d
+
+
 def run(args) -> int:
     _check(args)
     import numpy as np
@@ -98,6 +118,7 @@ def run(args) -> int:
         seed=args.seed,
         image_size=(args.width, args.height),
         fov_deg=args.fov,
+        distortion=_distortion(args.distortion),
     )
     if args.urdf:
         cell = PyBulletCell(urdf=args.urdf, ee_link=args.ee_link, **kw)

@@ -56,8 +56,20 @@ def _stats(e: np.ndarray) -> dict:
 
 
 def analytic_pixels(d: dict) -> np.ndarray:
-    """(T, c, m, 2) projection of the true corners with the true cameras, whatever the visibility."""
-    return np.stack([project_points(d["true_intrinsics"], d["true_T_cam_world"], p)[0] for p in d["true_p_world"]])
+    """(T, c, m, 2) projection of the true corners with the true cameras (through ``true_distortion`` when the
+    cameras have one: ``cv2.projectPoints``), whatever the visibility."""
+    uv = np.stack([project_points(d["true_intrinsics"], d["true_T_cam_world"], p)[0] for p in d["true_p_world"]])
+    dist = d.get("true_distortion")
+    if dist is None or not np.any(dist):
+        return uv
+    import cv2
+
+    P = np.asarray(d["true_p_world"], dtype=np.float64)
+    for i, (K4, T) in enumerate(zip(d["true_intrinsics"], d["true_T_cam_world"])):
+        Km = np.array([[K4[0], 0, K4[2]], [0, K4[1], K4[3]], [0, 0, 1.0]])
+        pr = cv2.projectPoints(P.reshape(-1, 3), cv2.Rodrigues(T[:3, :3])[0], T[:3, 3].copy(), Km, dist[i])[0]
+        uv[:, i] = np.where(np.isfinite(uv[:, i]), pr.reshape(P.shape[0], -1, 2), np.nan)
+    return uv
 
 
 def detection_metrics(datasets: list) -> dict:
@@ -131,10 +143,11 @@ def learning_metrics(train: dict, test: dict, folder: str, seed: int = 0) -> dic
 
 
 def evaluate_robot(
-    env: str, n_train: int, n_test: int, cameras: int, seed: int, learn: bool, keep: str | None, quiet: bool = False
+    env: str, n_train: int, n_test: int, cameras: int, seed: int, learn: bool, keep: str | None, quiet: bool = False,
+    distortion=None,
 ) -> dict:
     t0 = time.perf_counter()
-    with PyBulletCell(env, n_cameras=cameras, seed=seed) as cell:
+    with PyBulletCell(env, n_cameras=cameras, seed=seed, distortion=distortion) as cell:
         prog = None if quiet else progress_printer(f"{env} train")
         train = collect_dataset(cell, n_train, seed=1000 * seed + 1, progress=prog)
         prog = None if quiet else progress_printer(f"{env} test")
@@ -197,6 +210,8 @@ def main(argv=None) -> int:
     ap.add_argument("--cameras", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--no-learn", action="store_true", help="detection metrics only")
+    ap.add_argument("--distortion", default=None, metavar="K1,K2,P1,P2,K3",
+                    help="render every camera through this OpenCV distortion (issue 16); learning gets no nominal")
     ap.add_argument("--keep", default=None, help="keep the datasets and models in this folder")
     ap.add_argument("--quiet", action="store_true")
     ap.add_argument("--json", action="store_true")
@@ -211,7 +226,16 @@ def main(argv=None) -> int:
         if a.keep and not os.path.isdir(a.keep):
             raise DVSError(f"--keep {a.keep}: no such folder")
         t0 = time.perf_counter()
-        rows = [evaluate_robot(r, a.train, a.test, a.cameras, a.seed, not a.no_learn, a.keep, a.quiet) for r in robots]
+        dist = None
+        if a.distortion:
+            try:
+                dist = [float(x) for x in a.distortion.split(",")]
+            except ValueError:
+                raise DVSError(f"--distortion must be 5 numbers k1,k2,p1,p2,k3, found {a.distortion!r}") from None
+            if len(dist) not in (5, 8):
+                raise DVSError(f"--distortion must be 5 (or 8) numbers k1,k2,p1,p2,k3, found {len(dist)}")
+        rows = [evaluate_robot(r, a.train, a.test, a.cameras, a.seed, not a.no_learn, a.keep, a.quiet, dist)
+                for r in robots]
         total = time.perf_counter() - t0
     except DVSError as e:
         print(f"sim_eval: error: {e}", file=sys.stderr)

@@ -94,6 +94,12 @@ class PyBulletCell(PyBulletClient):
     max_facing_deg, min_side_px: when a marker counts as "in view" (``visibility``): angle between its
         outward normal and the ray to the camera, and shortest projected side.
     floor: draw a grey floor at z = 0 (off by default: TinyRenderer shades every floor pixel, 3x slower).
+    distortion: OpenCV lens distortion of the cameras, (5,) / (8,) for all or (c, 5) / (c, 8) per camera
+        (k1, k2, p1, p2, k3[, k4, k5, k6]); None: pinholes. A distorted camera renders a pinhole image larger
+        than its frame (the undistorted field of view, at s times the resolution, Gaussian-smoothed by s / 2)
+        and every output pixel is looked up through the exact model with ``cv2.remap`` (bilinear; the
+        segmentation nearest): its images are what a real lens gives, ``true_pixels`` are
+        ``cv2.projectPoints`` with the same coefficients.
     background, ambient: RGB of the empty background; ambient share of the light (the rest is diffuse).
     """
 
@@ -104,7 +110,7 @@ class PyBulletCell(PyBulletClient):
                  dictionary: str = DEFAULT_DICTIONARY, nominal_focal_error: float = 0.02,
                  nominal_pp_error: float = 3.0, seed: int = 0, supersample: int = 2,
                  max_facing_deg: float = 70.0, min_side_px: float = 8.0, floor: bool = False,
-                 background=(110, 110, 110), ambient: float = 0.7):
+                 background=(110, 110, 110), ambient: float = 0.7, distortion=None):
         p, pybullet_data = import_pybullet()
         self._p = p
         specs = robot_specs()
@@ -134,6 +140,7 @@ class PyBulletCell(PyBulletClient):
 
         self._cid = p.connect(p.DIRECT)
         try:
+            self._distortion_arg = distortion
             self._build(p, pybullet_data, spec, home, n_cameras, cameras, image_size, fov_deg, camera_distance,
                         n_markers, marker_ids, marker_size, layout, dictionary, nominal_focal_error,
                         nominal_pp_error, seed, floor)
@@ -230,6 +237,8 @@ class PyBulletCell(PyBulletClient):
         self._view = [view_matrix(T) for T in self.true_T_cam_world]
         self.image_size = np.array([[cam.width, cam.height] for cam in cameras], dtype=np.float64)
         self.nominal_intrinsics = datasheet_intrinsics(self.true_intrinsics, focal_err, pp_err, seed)
+        self.true_distortion = _distortion_table(self._distortion_arg, len(cameras))  # (c, 8)
+        self._warp = [None] * len(cameras)  # per distorted camera: (canvas projection, size, map_x, map_y)
 
         # markers: by default on a cube whose middle face looks at the cameras (at home)
         use_cube = layout is None
@@ -326,6 +335,11 @@ class PyBulletCell(PyBulletClient):
         for i, cam in enumerate(self.cameras):
             W, H = cam.width, cam.height
             K4 = self.true_intrinsics[i]
+            if self.true_distortion[i].any():
+                rgb, seg = self._render_distorted(i)
+                images.append(rgb)
+                segs.append((seg, 0, 0, 1))
+                continue
             rgb, seg = self._render_window(self._view[i], self._proj1[i], W, H)
             roi = None
             if s > 1:
@@ -347,6 +361,38 @@ class PyBulletCell(PyBulletClient):
             images_arr = np.stack(images)
         self._last = _Render(images_arr, segs, self.read_joints())
         return images_arr
+
+    def _render_distorted(self, i: int):
+        """Camera i through its lens: the pinhole canvas rendered once, then every output pixel looked up."""
+        import cv2
+
+        if self._warp[i] is None:
+            self._warp[i] = _warp_maps(self.true_intrinsics[i], self.true_distortion[i], self.cameras[i].width,
+                                       self.cameras[i].height, self.supersample)
+        proj, (Wc, Hc), mx, my, sigma = self._warp[i]
+        rgb, seg = self._render_window(self._view[i], proj, Wc, Hc)
+        rgb = cv2.GaussianBlur(rgb, (0, 0), sigma) if sigma > 0 else rgb
+        out = cv2.remap(rgb, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                        borderValue=tuple(int(x) for x in self.background))
+        seg_out = cv2.remap(seg.astype(np.float32), mx, my, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT,
+                            borderValue=-1.0)
+        return out, np.rint(seg_out).astype(np.int32)
+
+    def project_true(self, p_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """p_world (k, 3) -> uv (c, k, 2) through the true cameras (their distortion: ``cv2.projectPoints``),
+        depth (c, k)."""
+        import cv2
+
+        uv, z = project_points(self.true_intrinsics, self.true_T_cam_world, p_world)
+        for i in range(len(self.cameras)):
+            if self.true_distortion[i].any():
+                T = self.true_T_cam_world[i]
+                fx, fy, cx, cy = self.true_intrinsics[i]
+                Km = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
+                d = cv2.projectPoints(np.asarray(p_world, np.float64).reshape(-1, 3), cv2.Rodrigues(T[:3, :3])[0],
+                                      T[:3, 3].copy(), Km, self.true_distortion[i])[0].reshape(-1, 2)
+                uv[i] = np.where(np.isfinite(uv[i]), d, np.nan)
+        return uv, z
 
     def _render_window(self, view, proj, W: int, H: int):
         """One TinyRenderer call -> (H, W, 3) uint8 RGB with the background painted, (H, W) int32 object ids."""
@@ -417,7 +463,7 @@ class PyBulletCell(PyBulletClient):
                 return self.true_pixels(mask=mask)
             finally:
                 self.command_joints(keep)
-        uv, z = project_points(self.true_intrinsics, self.true_T_cam_world, self.marker_corners_world())
+        uv, z = self.project_true(self.marker_corners_world())
         uv[~(z > 0)] = np.nan
         if mask:
             vis = np.repeat(self.visibility(), CORNERS_PER_MARKER, axis=1)
@@ -438,7 +484,7 @@ class PyBulletCell(PyBulletClient):
         if self._last is None or not np.array_equal(self._last.q, self.read_joints()):
             self.render()
         p_world = self.marker_corners_world()
-        uv, z = project_points(self.true_intrinsics, self.true_T_cam_world, p_world)
+        uv, z = self.project_true(p_world)
         K = len(self.marker_ids)
         uvk = uv.reshape(len(self.cameras), K, 4, 2)
         normals = self.marker_normals_world()
@@ -484,6 +530,46 @@ class PyBulletCell(PyBulletClient):
 
 ROI_MARGIN_PX = 8
 """Pixels around the markers' projected quads that are rendered super-sampled too."""
+
+
+def _distortion_table(d, c: int) -> np.ndarray:
+    """The ``distortion`` argument -> (c, 8) OpenCV coefficients (zeros: a pinhole)."""
+    if d is None:
+        return np.zeros((c, 8))
+    a = np.asarray(d, dtype=np.float64)
+    if a.ndim == 1:
+        a = np.tile(a, (c, 1))
+    if a.ndim != 2 or a.shape[0] != c or a.shape[1] not in (4, 5, 8) or not np.isfinite(a).all():
+        raise DVSError(f"distortion must have shape (5,), (8,), ({c}, 5) or ({c}, 8), found {np.shape(d)}")
+    return np.concatenate([a, np.zeros((c, 8 - a.shape[1]))], 1)
+
+
+def _warp_maps(K4, dist8, W: int, H: int, s: int):
+    """The pinhole canvas that covers a distorted W x H frame and the lookup of every output pixel in it.
+
+    Each output pixel (u, v) is undistorted exactly (``cv2.undistortPoints``, iterated to 1e-12) to normalised
+    (x, y); the canvas is the pinhole with focal lengths s fx, s fy whose pixel grid holds all of them (plus
+    2 px), so output pixel (u, v) reads canvas pixel (s fx x + cx_c, s fy y + cy_c). Returns (the canvas's
+    OpenGL projection, (Wc, Hc), map_x, map_y (H, W) float32, the Gaussian sigma that smooths the canvas to
+    the output's resolution)."""
+    import cv2
+
+    fx, fy, cx, cy = (float(x) for x in K4)
+    u, v = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
+    Km = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12)
+    xy = cv2.undistortPoints(np.stack([u, v], -1).reshape(-1, 1, 2), Km, dist8, None, None, None,
+                             crit).reshape(H, W, 2)
+    sfx, sfy = s * fx, s * fy
+    x0, x1 = float(xy[..., 0].min()), float(xy[..., 0].max())
+    y0, y1 = float(xy[..., 1].min()), float(xy[..., 1].max())
+    cxc, cyc = -sfx * x0 + 2.0, -sfy * y0 + 2.0
+    Wc, Hc = int(np.ceil(sfx * (x1 - x0))) + 5, int(np.ceil(sfy * (y1 - y0))) + 5
+    Kc = [sfx, sfy, cxc, cyc]
+    proj = projection_from_intrinsics(Kc, Wc, Hc, 1)
+    mx = (sfx * xy[..., 0] + cxc).astype(np.float32)
+    my = (sfy * xy[..., 1] + cyc).astype(np.float32)
+    return proj, (Wc, Hc), mx, my, 0.5 * s if s > 1 else 0.0
 
 
 def _bounding_window(K4, T_cam_world, p_world, W: int, H: int, margin: int):

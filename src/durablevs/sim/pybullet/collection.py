@@ -24,7 +24,9 @@ def collect_dataset(cell: PyBulletCell, samples: int, *, seed: int = 0, spread=N
     Keys: ``joints`` (T, n), ``pixels`` (T, c, m, 2) detections (NaN = not found), ``actions`` (T-1, n),
     ``image_size`` (c, 2), ``intrinsics`` (c, 4) *nominal*; for evaluation ``true_pixels`` (T, c, m, 2)
     (analytic projection, NaN where the marker is not ``visibility()``-visible), ``true_p_world`` (T, m, 3),
-    ``true_intrinsics`` (c, 4), ``true_T_cam_world`` (c, 4, 4), ``marker_ids`` (K,).
+    ``true_intrinsics`` (c, 4), ``true_T_cam_world`` (c, 4, 4), ``marker_ids`` (K,), and with distorted
+    cameras ``true_distortion`` (c, 8) (not the dataset key ``distortion``: learning starts from no nominal
+    lens unless the caller adds one).
 
     Draws whose markers are lost in every camera, or that put a marker corner below ``floor_clearance``
     (z, metres), are redrawn. With ``images_dir`` every image is saved as ``sample{t:04d}_cam{i}.png`` and
@@ -63,6 +65,7 @@ def collect_dataset(cell: PyBulletCell, samples: int, *, seed: int = 0, spread=N
         "true_T_cam_world": cell.true_T_cam_world.copy(),
         "marker_ids": np.asarray(cell.marker_ids, dtype=np.float64),
         "redrawn": np.asarray(float(got.rejected)),
+        **({"true_distortion": cell.true_distortion.copy()} if cell.true_distortion.any() else {}),
     }
 
 
