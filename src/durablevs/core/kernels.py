@@ -399,6 +399,7 @@ def undistort_pixels(A: ModelArrays, uv: np.ndarray, iterations: int = 20) -> np
     the distorted model itself. A model without distortion returns uv unchanged."""
     if A.dist is None:
         return uv
+    assert A.dist_cols is not None
     f, cc = A.K[:, None, :2], A.K[:, None, 2:]  # (c, 1, 2)
     xd = (uv - cc) / f
     x, y = xd[..., 0].copy(), xd[..., 1].copy()

@@ -230,7 +230,8 @@ class Cameras(nn.Module):
 
     def dist_or_none(self) -> Tensor | None:
         """(c, 8) coefficients, or None when no camera has any (the pinhole fast path)."""
-        return self.distortion if bool(self.distortion.any()) else None
+        d = self.get_buffer("distortion")
+        return d if bool(d.any()) else None
 
     @property
     def c(self) -> int:

@@ -40,6 +40,7 @@ FAMILIES = ("ur5", "iiwa7", "random6")
 
 
 def _learned(tr, te, floor, mode: str) -> dict:
+    assert te.pixels is not None and tr.pixels is not None
     t = time.perf_counter()
     try:
         res = learn(tr, distortion=mode)
@@ -57,6 +58,7 @@ def run_distorted(family: str, seed: int, samples: int = 50, pinhole: bool = Tru
     cell = make_distorted_zoo_cell(family, 2, seed)
     tr = cell.dataset(samples, 1000 + seed, NOISE)
     te = cell.dataset(TEST_SAMPLES, 2000 + seed, NOISE)
+    assert te.pixels is not None
     floor = error_stats(te.extra["true_pixels"], te.pixels)["mean"]
     row = {"family": family, "seed": seed, "true_distortion": cell.distortion.tolist(),
            "image_size": cell.image_size[0].tolist(), "focal": cell.K_true[:, 0].tolist(), "floor": floor,
@@ -70,6 +72,7 @@ def run_undistorted(family: str, seed: int, samples: int = 50) -> dict:
     cell = make_zoo_cell(family, 2, seed)
     tr = cell.dataset(samples, 1000 + seed, NOISE)
     te = cell.dataset(TEST_SAMPLES, 2000 + seed, NOISE)
+    assert te.pixels is not None
     floor = error_stats(te.extra["true_pixels"], te.pixels)["mean"]
     r = _learned(tr, te, floor, "auto")
     return {"family": family, "seed": seed, "floor": floor, "learned": r,

@@ -197,8 +197,9 @@ class OpenCVCameraRig:
                 self.intrinsics = np.array([i["intrinsics"] if i else np.full(4, np.nan) for i in infos])
                 self.distortion = np.array([np.r_[i["distortion"], np.zeros(8 - i["distortion"].size)] if i
                                             else np.zeros(8) for i in infos])
-                if all(i is not None and i["image_size"] is not None for i in infos):
-                    self.image_size = np.array([i["image_size"] for i in infos])
+                sizes = [None if i is None else i["image_size"] for i in infos]
+                if all(sz is not None for sz in sizes):
+                    self.image_size = np.array(sizes)
         if len(marker_ids) < 1:
             raise DVSError("OpenCVCameraRig needs at least one marker id")
         self.marker_ids = [int(i) for i in marker_ids]

@@ -220,8 +220,8 @@ def learn_from_joints(ds: Dataset, method: str = "dvs", seed: int = 0, robust: s
     # The common case runs one start; the alternatives run only when it looks degenerate (or fits stage a
     # badly), and again when the fitted model does not explain the data (see ``learning.starts``).
     K0 = starting_intrinsics(ds)
-    candidates = stage_a_candidates(ds.pixels if dist_a_fixed is None else undistorted_pixels(ds.pixels, K0, dist_nom),
-                                    K0)
+    candidates = stage_a_candidates(pixels if dist_nom is None or dist_a_fixed is None
+                                    else undistorted_pixels(pixels, K0, dist_nom), K0)
     alternatives = alternatives and method in ("dvs", "nofull")
     queue: list = []
     pending = list(candidates)

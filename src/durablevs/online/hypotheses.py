@@ -155,8 +155,8 @@ class Hypothesis:
         for kk in PARAM_NAMES + ("dist",):
             if kk in v:
                 new[kk] = v[kk].detach()
-        return Fit(Params(*(new[kk] for kk in PARAM_NAMES), joint_types=P.joint_types, dist=new.get("dist"),
-                          dist_models=self.dist_models(P)), p)
+        return Fit(Params(new["T_world_base"], new["dh"], new["p_ee"], new["K"], new["T_cam_world"],
+                          joint_types=P.joint_types, dist=new.get("dist"), dist_models=self.dist_models(P)), p)
 
     def dist_models(self, P: Params) -> list | None:
         """The cameras' lens models after this hypothesis (default: unchanged)."""

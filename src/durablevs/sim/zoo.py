@@ -580,10 +580,10 @@ def make_distorted_zoo_cell(robot: str, cameras: int = 2, seed: int = 0, k1=(-0.
     cell = make_zoo_cell(robot, cameras, seed, image_size=wh, focal=focal, distance=distance, **kw)
     c = cell.c
     d = np.zeros((c, 5))
-    d[:, 0] = rng.uniform(*k1, c)
-    d[:, 1] = rng.uniform(*k2, c)
+    d[:, 0] = rng.uniform(k1[0], k1[1], c)
+    d[:, 1] = rng.uniform(k2[0], k2[1], c)
     d[:, 2:4] = rng.uniform(-p_max, p_max, (c, 2))
-    d[:, 4] = rng.uniform(*k3, c)
+    d[:, 4] = rng.uniform(k3[0], k3[1], c)
     cell.distortion = d
     cell.info["distortion"] = d.tolist()
     return cell

@@ -238,7 +238,8 @@ class PyBulletCell(PyBulletClient):
         self.image_size = np.array([[cam.width, cam.height] for cam in cameras], dtype=np.float64)
         self.nominal_intrinsics = datasheet_intrinsics(self.true_intrinsics, focal_err, pp_err, seed)
         self.true_distortion = _distortion_table(self._distortion_arg, len(cameras))  # (c, 8)
-        self._warp = [None] * len(cameras)  # per distorted camera: (canvas projection, size, map_x, map_y)
+        # per distorted camera: (canvas projection, (Wc, Hc), map_x, map_y, blur sigma), made on first use
+        self._warp: list[tuple | None] = [None] * len(cameras)
 
         # markers: by default on a cube whose middle face looks at the cameras (at home)
         use_cube = layout is None
@@ -369,7 +370,9 @@ class PyBulletCell(PyBulletClient):
         if self._warp[i] is None:
             self._warp[i] = _warp_maps(self.true_intrinsics[i], self.true_distortion[i], self.cameras[i].width,
                                        self.cameras[i].height, self.supersample)
-        proj, (Wc, Hc), mx, my, sigma = self._warp[i]
+        warp = self._warp[i]
+        assert warp is not None
+        proj, (Wc, Hc), mx, my, sigma = warp
         rgb, seg = self._render_window(self._view[i], proj, Wc, Hc)
         rgb = cv2.GaussianBlur(rgb, (0, 0), sigma) if sigma > 0 else rgb
         out = cv2.remap(rgb, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
