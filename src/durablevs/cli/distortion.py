@@ -23,6 +23,9 @@ def _args(p):
     p.add_argument("--first-seed", type=int, default=0)
     p.add_argument("--json", action="store_true")
     p.add_argument("--out", default=None, help="write the JSON here (and the markdown next to it, .md)")
+    p.add_argument("--zoo-check", nargs=2, metavar=("NEW", "OLD"), default=None,
+                   help="instead of the evaluation: compare a zoo-eval JSON of this code (NEW) with the committed "
+                   "one (OLD, docs/zoo.json); --out gets the comparison and its .md")
     return cmd_dist_eval
 
 

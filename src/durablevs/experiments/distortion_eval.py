@@ -164,6 +164,29 @@ def section(d: dict) -> str:
     return "\n".join(lines)
 
 
+def zoo_unchanged(new: dict, old: dict) -> dict:
+    """A ``dvs zoo-eval --out`` JSON of this code (``new``) against the committed one (``old``, docs/zoo.json):
+    per (family, cameras, seed) present in both, the two learned/floor ratios and their difference."""
+    key = lambda r: (r["family"], r["cameras"], r["seed"])  # noqa: E731
+    old_rows = {key(r): r for r in old.get("rows", [])}
+    rows = [{"family": r["family"], "cameras": r["cameras"], "seed": r["seed"], "ratio": r["ratio"],
+             "ratio_before": old_rows[key(r)]["ratio"], "difference": r["ratio"] - old_rows[key(r)]["ratio"]}
+            for r in new.get("rows", []) if key(r) in old_rows]
+    diffs = [abs(r["difference"]) for r in rows]
+    return {"rows": rows, "cells": len(rows), "max_abs_difference": max(diffs) if diffs else None}
+
+
+def zoo_section(z: dict) -> str:
+    """Markdown of ``zoo_unchanged``."""
+    lines = ["## Undistorted accuracy unchanged (zoo-eval subset)", "",
+             f"{z['cells']} zoo cells learned by this code (distortion auto) next to the committed docs/zoo.json; "
+             f"largest |ratio difference| {_f(z['max_abs_difference'], 4)}.", "",
+             "| robot | cameras | seed | learned / floor now | before |", "| --- | --- | --- | --- | --- |"]
+    lines += [f"| {r['family']} | {r['cameras']} | {r['seed']} | {_f(r['ratio'], 4)} | {_f(r['ratio_before'], 4)} |"
+              for r in z["rows"]]
+    return "\n".join(lines + [""])
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="dvs dist-eval", description=__doc__.split("\n")[0])
     add_arguments(p)
@@ -179,9 +202,25 @@ def add_arguments(p) -> None:
     p.add_argument("--first-seed", type=int, default=0)
     p.add_argument("--json", action="store_true")
     p.add_argument("--out", default=None, help="write the JSON here (and the markdown next to it, .md)")
+    p.add_argument("--zoo-check", nargs=2, metavar=("NEW", "OLD"), default=None,
+                   help="instead of the evaluation: compare a zoo-eval JSON of this code (NEW) with the committed "
+                   "one (OLD, docs/zoo.json); --out gets the comparison and its .md")
 
 
 def run_from_args(a) -> int:
+    if a.zoo_check:
+        with open(a.zoo_check[0]) as f:
+            new = json.load(f)
+        with open(a.zoo_check[1]) as f:
+            old = json.load(f)
+        z = zoo_unchanged(new, old)
+        if a.out:
+            write_json_atomic(a.out, to_jsonable(z))
+            md = a.out[:-5] + ".md" if a.out.endswith(".json") else a.out + ".md"
+            text = zoo_section(z)
+            atomic_write(md, lambda f: f.write(text.encode()))
+        print(json.dumps(to_jsonable(z)) if a.json else zoo_section(z))
+        return 0
     d = to_jsonable(run(a.families, a.cells, a.undistorted_cells, a.samples, a.first_seed, a.out))
     if a.out:
         write_outputs(a.out, d)
