@@ -336,7 +336,7 @@ def learn_from_actions(ds: Dataset, method: str = "dvs", seed: int = 0, robust: 
         marker_prior = None
     res0 = learn_from_joints(sub, method=method, seed=seed, robust=robust, robust_scale=robust_scale,
                              max_iter=max_iter, intrinsics_prior=intrinsics_prior, marker_prior=marker_prior,
-                             alternatives=False)
+                             alternatives=False, distortion="none")  # stage d has no lens model (yet)
     stages = list(res0.stages)
     P = res0.model.params()
     sig = pixel_noise if pixel_noise is not None else pixel_sigma(res0.model, q[:k], ds.pixels[:k])
