@@ -57,3 +57,12 @@ def test_dataset_distortion_key(tmp_path):
         save_npz(p, joints=q, pixels=px, distortion=bad)
         with pytest.raises(DVSError, match="'distortion'"):
             load_dataset(p)
+
+
+def test_cli_distortion_options_fail_in_one_line(tmp_path, capsys):
+    from durablevs.cli.main import main
+
+    assert main(["collect", "--env", "ur5", "--samples", "2", "--distortion", "-0.3,0.1", "--out",
+                 str(tmp_path / "d.npz")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--distortion" in err[0]
