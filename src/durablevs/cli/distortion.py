@@ -21,6 +21,7 @@ def _args(p):
     p.add_argument("--undistorted-cells", type=int, default=20)
     p.add_argument("--samples", type=int, default=50)
     p.add_argument("--first-seed", type=int, default=0)
+    p.add_argument("--no-pinhole", action="store_true", help="skip the pinhole-only fits of the distorted cells")
     p.add_argument("--json", action="store_true")
     p.add_argument("--out", default=None, help="write the JSON here (and the markdown next to it, .md)")
     p.add_argument("--zoo-check", nargs=2, metavar=("NEW", "OLD"), default=None,

@@ -86,15 +86,17 @@ def summarise(fams: dict) -> None:
         ratios = [r["learned"]["ratio"] for r in rows]
         f.update({
             "distorted_pass": int(sum(x <= PASS_RATIO for x in ratios)), "distorted_cells": len(rows),
-            "pinhole_pass": int(sum(r["pinhole"]["ratio"] <= PASS_RATIO for r in rows)),
+            "pinhole_pass": int(sum(r["pinhole"]["ratio"] <= PASS_RATIO for r in rows if "pinhole" in r)),
+            "pinhole_cells": int(sum("pinhole" in r for r in rows)),
             "median_ratio": float(np.median(ratios)) if ratios else None,
-            "median_pinhole_ratio": float(np.median([r["pinhole"]["ratio"] for r in rows])) if rows else None,
+            "median_pinhole_ratio": float(np.median([r["pinhole"]["ratio"] for r in rows if "pinhole" in r]))
+            if any("pinhole" in r for r in rows) else None,
             "undistorted_not_selected": int(sum(not u["selected"] for u in und)), "undistorted_cells": len(und),
         })
 
 
 def run(families=FAMILIES, cells: int = 20, undistorted_cells: int = 20, samples: int = 50,
-        first_seed: int = 0, out_path: str | None = None) -> dict:
+        first_seed: int = 0, out_path: str | None = None, pinhole: bool = True) -> dict:
     """Seed by seed over the families (so that a run cut short covers every family); the JSON is rewritten at
     ``out_path`` after every cell (atomically), with the counts of the rows done so far."""
     args = sys.argv[1:]
@@ -107,10 +109,11 @@ def run(families=FAMILIES, cells: int = 20, undistorted_cells: int = 20, samples
     for s in range(first_seed, first_seed + max(cells, undistorted_cells)):
         for fam in families:
             if s < first_seed + cells:
-                r = run_distorted(fam, s, samples)
+                r = run_distorted(fam, s, samples, pinhole)
                 fams[fam]["distorted"].append(r)
                 print(f"[dist-eval] {fam} seed {s}: learned {r['learned']['ratio']:.3f} "
-                      f"{r['learned'].get('models')} pinhole {r['pinhole']['ratio']:.3f}", file=sys.stderr, flush=True)
+                      f"{r['learned'].get('models')} pinhole {r.get('pinhole', {}).get('ratio', float('nan')):.3f}",
+                      file=sys.stderr, flush=True)
             if s < first_seed + undistorted_cells:
                 u = run_undistorted(fam, s, samples)
                 fams[fam]["undistorted"].append(u)
@@ -146,7 +149,8 @@ def section(d: dict) -> str:
              "| --- | --- | --- | --- | --- | --- |"]
     for fam, f in d["families"].items():
         lines.append(f"| {fam} | {f['distorted_pass']}/{f['distorted_cells']} | {f['pinhole_pass']}/"
-                     f"{f['distorted_cells']} | {_f(f['median_ratio'])} | {_f(f['median_pinhole_ratio'])} | "
+                     f"{f.get('pinhole_cells', f['distorted_cells'])} | {_f(f['median_ratio'])} | "
+                     f"{_f(f['median_pinhole_ratio'])} | "
                      f"{f['undistorted_not_selected']}/{f['undistorted_cells']} |")
     lines += ["", "Per distorted cell (k1, k2 of each camera; the models chosen by BIC):", "",
               "| robot | seed | k1 | k2 | models chosen | learned / floor | pinhole / floor | learn s (auto) |",
@@ -156,7 +160,7 @@ def section(d: dict) -> str:
             td = np.asarray(r["true_distortion"])
             lines.append(f"| {fam} | {r['seed']} | {', '.join(f'{x:.2f}' for x in td[:, 0])} | "
                          f"{', '.join(f'{x:.2f}' for x in td[:, 1])} | {', '.join(r['learned'].get('models', []))} | "
-                         f"{_f(r['learned']['ratio'])} | {_f(r['pinhole']['ratio'])} | "
+                         f"{_f(r['learned']['ratio'])} | {_f(r.get('pinhole', {}).get('ratio'))} | "
                          f"{_f(r['learned']['learn_s'], 1)} |")
     if not d.get("complete", True):
         lines += ["", "**Partial run**: the counts above are over the cells finished when the run was stopped."]
@@ -200,6 +204,7 @@ def add_arguments(p) -> None:
     p.add_argument("--undistorted-cells", type=int, default=20)
     p.add_argument("--samples", type=int, default=50)
     p.add_argument("--first-seed", type=int, default=0)
+    p.add_argument("--no-pinhole", action="store_true", help="skip the pinhole-only fits of the distorted cells")
     p.add_argument("--json", action="store_true")
     p.add_argument("--out", default=None, help="write the JSON here (and the markdown next to it, .md)")
     p.add_argument("--zoo-check", nargs=2, metavar=("NEW", "OLD"), default=None,
@@ -221,7 +226,8 @@ def run_from_args(a) -> int:
             atomic_write(md, lambda f: f.write(text.encode()))
         print(json.dumps(to_jsonable(z)) if a.json else zoo_section(z))
         return 0
-    d = to_jsonable(run(a.families, a.cells, a.undistorted_cells, a.samples, a.first_seed, a.out))
+    d = to_jsonable(run(a.families, a.cells, a.undistorted_cells, a.samples, a.first_seed, a.out,
+                        not getattr(a, "no_pinhole", False)))
     if a.out:
         write_outputs(a.out, d)
     if a.json:

@@ -144,6 +144,49 @@ def learn_from_joints(ds: Dataset, method: str = "dvs", seed: int = 0, robust: s
         return {"name": name, "out_a": out_a, "init": init, "verdict_a": verdict_a, "flags": flags,
                 "seconds": time.perf_counter() - t, "dist_a": dist_a, "models_a": models_a}
 
+    def after_stage_a(va, init, dist_a, kin, stages_k):
+        """Stage b from stage-a values ``va``, then the model in the base gauge (Params, with stage a's lens)."""
+        t = time.perf_counter()
+        out_b = stage_b(q, va["T_world_ee"].numpy(), va["p_ee"].numpy(), init.sample_ok, solver, it_b,
+                        joint_types=ds.joint_types, info=kin)
+        record(stages_k, "b (kinematics from poses)", out_b, t)
+        vb = out_b.values
+        G = vb["G"].numpy()
+        s = kin["scale"]  # stage-a units per metre (1 without slides)
+        p_ee_n = (va["p_ee"].numpy() / s) @ G[:3, :3].T + G[:3, 3]
+        T_cam = va["T_cam_world"].numpy().copy()
+        T_cam[:, :3, 3] /= s
+        P = to_base_gauge(vb["T_world_base"].numpy(), vb["dh"].numpy(), p_ee_n, va["K"].numpy(), T_cam,
+                          kin["joint_types"])
+        P.dist = None if dist_a is None else dist_a.detach().clone()
+        return P
+
+    def lens_restart(a, P, report, stages_k):
+        """The BIC chose a lens but stage a (and so stage b) saw pinholes: stage a again with the chosen lens
+        models (from their fitted coefficients), stages b and c from there; the better robust fit is kept."""
+        models = report["models"]
+        va, init = a["out_a"].values, a["init"]
+        init_r = dataclasses.replace(init, K=va["K"].numpy(), T_cam_world=va["T_cam_world"].numpy(),
+                                     p_ee=va["p_ee"].numpy(), T_world_ee=va["T_world_ee"].numpy(), log=[])
+        t = time.perf_counter()
+        out_r, _, _ = stage_a(ds, solver, rk, it_a, marker_prior=marker_prior, init=init_r,
+                              dist=DistSpec(np.asarray(report["coefficients"]), models, dist_nom))
+        record(stages_k, "a (again, with the chosen lens)", out_r, t)
+        kin_r: dict = {}
+        P_r = after_stage_a(out_r.values, init, out_r.values["dist"], kin_r, stages_k)
+        t = time.perf_counter()
+        out_c, P_r = stage_c(q, ds, P_r, solver, rk, it_c, k_prior=kp, marker_prior=marker_prior,
+                             dist=DistSpec(P_r.dist.numpy(), models, dist_nom))
+        record(stages_k, "c (full model, chosen lens)", out_c, t)
+        cost = lambda P_: robust_pixel_cost(DVSModel.from_params(P_).predict_np(q), pixels, rk)  # noqa: E731
+        c0, c1 = cost(P), cost(P_r)
+        report["restart"] = {"cost_before": c0, "cost_after": c1, "kept": bool(c1 < c0)}
+        log.info(f"  distortion: restart from stage a with the chosen lens: robust cost {c0:.4g} -> {c1:.4g}")
+        if c1 < c0:
+            report["coefficients"] = (P_r.dist.numpy() if P_r.dist is not None else np.zeros((c, 8))).tolist()
+            return P_r, kin_r
+        return P, None
+
     def finish(a):
         """Stages b and c (and the structure snap) from a stage-a result: its model and predictions at q, stages,
         structure, held, verdict and robust cost."""
@@ -153,20 +196,8 @@ def learn_from_joints(ds: Dataset, method: str = "dvs", seed: int = 0, robust: s
             record(stages_k, "a (cameras + structure + poses)", out_a, time.perf_counter() - a["seconds"])
             stages_k[-1]["start"] = a["name"]
             va = out_a.values
-            t = time.perf_counter()
             kin: dict = {}
-            out_b = stage_b(q, va["T_world_ee"].numpy(), va["p_ee"].numpy(), init.sample_ok, solver, it_b,
-                            joint_types=ds.joint_types, info=kin)
-            record(stages_k, "b (kinematics from poses)", out_b, t)
-            vb = out_b.values
-            G = vb["G"].numpy()
-            s = kin["scale"]  # stage-a units per metre (1 without slides)
-            p_ee_n = (va["p_ee"].numpy() / s) @ G[:3, :3].T + G[:3, 3]
-            T_cam = va["T_cam_world"].numpy().copy()
-            T_cam[:, :3, 3] /= s
-            P = to_base_gauge(vb["T_world_base"].numpy(), vb["dh"].numpy(), p_ee_n, va["K"].numpy(), T_cam,
-                              kin["joint_types"])
-            P.dist = None if a["dist_a"] is None else a["dist_a"].detach().clone()
+            P = after_stage_a(va, init, a["dist_a"], kin, stages_k)
         else:
             kin = {}
             P = default_params(ds.n, ds, init)
@@ -192,6 +223,9 @@ def learn_from_joints(ds: Dataset, method: str = "dvs", seed: int = 0, robust: s
 
                 P, dist_report = choose_distortion(P, models0, q, pixels, fit_c, dist_nom, distortion,
                                                    max_iter=min(it_c, 40))
+                if method != "onlyfull" and a["dist_a"] is None and set(dist_report["models"]) != {"none"}:
+                    P, kin_r = lens_restart(a, P, dist_report, stages_k)
+                    kin = kin_r if kin_r is not None else kin
         structure_k, held_k = None, 0
         if snap_structure and out_c is not None:
             def refit(P_s, dh_free):
