@@ -72,4 +72,4 @@ def test_online_distortion_changed_hypothesis_recovers_the_new_lens():
     obs, anom = np.isfinite(px).all(-1), np.ones((2, 3), bool)
     kinds = [type(h.hyp) for h in candidates(obs, anom, 20, 30)]
     assert DistortionChanged not in kinds and CameraMoved in kinds
-    assert DistortionChanged in [type(h.hyp) for h in candidates(obs, anom, 20, 30, [True, True])]
+    assert DistortionChanged in [type(h.hyp) for h in candidates(obs, anom, 20, 30, ["radial", "none"])]

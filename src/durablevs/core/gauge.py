@@ -59,12 +59,13 @@ def dh_free_mask(n: int, joint_types: str | None = None, dh=None) -> Tensor:
 
 
 def to_base_gauge(T_world_base: np.ndarray, dh: np.ndarray, p_ee: np.ndarray, K: np.ndarray,
-                  T_cam_world: np.ndarray, joint_types: str | None = None) -> Params:
+                  T_cam_world: np.ndarray, joint_types: str | None = None, dist=None, dist_models=None) -> Params:
     """Re-express a model so that world = base frame and |camera 0 centre| = 1 (the documented gauge; with a
     prismatic joint the model is metric and keeps its scale).
 
     T_world_base (4, 4), dh (n, 4), p_ee (m, 3), K (c, 4), T_cam_world (c, 4, 4), joint_types (n letters or
-    None) -> Params (float64 tensors)."""
+    None) -> Params (float64 tensors). ``dist`` (c, 8) tensor or None and ``dist_models`` (c names or None), the
+    cameras' lens, are carried as they are (a lens acts on normalised coordinates: no gauge)."""
     T_cam = np.einsum("cij,jk->cik", T_cam_world, T_world_base)
     metric = bool(joint_types) and "P" in str(joint_types)
     s = 1.0 if metric else 1.0 / max(np.linalg.norm(T_cam[0, :3, 3]), 1e-12)
@@ -73,4 +74,5 @@ def to_base_gauge(T_world_base: np.ndarray, dh: np.ndarray, p_ee: np.ndarray, K:
     T_cam = T_cam.copy()
     T_cam[:, :3, 3] *= s
     t = lambda x: torch.as_tensor(np.asarray(x, dtype=np.float64))  # noqa: E731
-    return Params(t(np.eye(4)), t(dh), t(p_ee * s), t(K), t(T_cam), joint_types if metric else None)
+    return Params(t(np.eye(4)), t(dh), t(p_ee * s), t(K), t(T_cam), joint_types if metric else None, dist,
+                  dist_models)

@@ -455,14 +455,14 @@ class Candidate:
     evidence: int = 0
 
 
-def candidates(obs: np.ndarray, anom: np.ndarray, T: int, kin_min_samples: int, lens=None) -> list:
+def candidates(obs: np.ndarray, anom: np.ndarray, T: int, kin_min_samples: int, dist_models=None) -> list:
     """The hypotheses worth fitting, in a fixed order: each camera (pose, then pose + intrinsics), each marker,
     the tool, the kinematics (or, with fewer than ``kin_min_samples`` samples, its stand-in).
 
     obs (T, c, m) observed features; anom (c, G) detection groups anomalous in some sample: a camera or a
-    marker with no anomalous detection cannot explain anything and is not fitted. ``lens`` (c,) bool: the cameras
-    whose model has a lens distortion, which also get "the lens changed" (None: none; a pinhole model's
-    candidates are those of a model without distortion)."""
+    marker with no anomalous detection cannot explain anything and is not fitted. ``dist_models`` (c names or
+    None): cameras whose lens model is not "none" also get "the lens changed" (None: no camera; a pinhole
+    model's candidates are those of a model without distortion)."""
     c, m = obs.shape[1], obs.shape[2]
     out = []
     for k in range(c):
@@ -471,7 +471,7 @@ def candidates(obs: np.ndarray, anom: np.ndarray, T: int, kin_min_samples: int, 
         for with_K in (False, True):
             out.append(Candidate(CameraMoved(k, with_K),
                                  ok=(c == 1 or int(obs[:, [i for i in range(c) if i != k]].sum()) >= 4)))
-        if lens is not None and lens[k]:
+        if dist_models is not None and dist_models[k] != "none":
             out.append(Candidate(DistortionChanged(k)))
     grp = detection_groups(m)
     for g in range(int(grp.max()) + 1):

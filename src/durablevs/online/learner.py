@@ -35,7 +35,6 @@ What happens to each sample
    =====================  ====================================  =================================
    nothing changed        -                                     (alarm dismissed)
    camera k moved         T_cam_world[k] (6), or + K[k] (10)    ``camera-moved`` / ``camera-changed``
-   camera k's lens        its distortion + K[k] (distorted only) ``distortion-changed``
    marker g moved         its 4 corners in p_ee (12)            ``features-moved``
    tool changed           one rigid transform of all p_ee (6)   ``tool-changed``
    kinematics changed     base pose (6) + DH table + d_n        ``kinematics-changed``
@@ -386,9 +385,7 @@ class OnlineLearner:
             return None
         cost0 = self._cost(z0)
         lam = math.log(max(2.0 * obs.sum(), 2.0))
-        lens = None if self.P.dist_models is None else [mo != "none" for mo in self.P.dist_models]
-        hyps = candidates(obs, anom0.any(0),  # type: ignore[arg-type]  # numpy stubs: any(axis) may be a scalar
-                          T, self.kin_min_samples, lens)
+        hyps = candidates(obs, anom0.any(0), T, self.kin_min_samples, self.P.dist_models)  # type: ignore[arg-type]
         for h in hyps:
             h.fit = self._fit_best(h.hyp, q, px)
             zh = h.fit.z if h.fit.z is not None else self._z(h.fit.P, q, px)
@@ -492,11 +489,6 @@ class OnlineLearner:
         """Back into the learned gauge (world = base, last DH row zero, |camera 0 centre| = 1)."""
         if self.gauge != GAUGE:
             return P
-        Q = self._regauge_pinhole(P)
-        Q.dist, Q.dist_models = P.dist, P.dist_models  # the lens is in normalised coordinates: no gauge
-        return Q
-
-    def _regauge_pinhole(self, P: Params) -> Params:
         dh = P.dh.detach().numpy().copy()
         p_ee = P.p_ee.detach().numpy().copy()
         n = dh.shape[0]
@@ -504,7 +496,8 @@ class OnlineLearner:
             # Rz(q_n) Tz(d_n) p = Rz(q_n) (p + d_n e_z): a slide along the last axis belongs to the structure
             p_ee[:, 2] += dh[n - 1, 1]
             dh[n - 1, 1] = 0.0
-        return to_base_gauge(P.T_world_base.numpy(), dh, p_ee, P.K.numpy(), P.T_cam_world.numpy(), P.joint_types)
+        return to_base_gauge(P.T_world_base.numpy(), dh, p_ee, P.K.numpy(), P.T_cam_world.numpy(), P.joint_types,
+                             P.dist, P.dist_models)
 
     def _fit_best(self, hyp: Hypothesis, q, px):
         """Fit hyp once, from the start that explains the samples best: the current model, the warm start of the

@@ -20,6 +20,10 @@ Families (``robot=``):
 * ``gantry``: three prismatic axes (mutually orthogonal) then 1-3 revolute wrist joints.
 
 Prismatic rows: d = d0 + q with q in metres; revolute rows: theta = theta0 + q.
+
+Why this module is long: the generator must stay independent of the model (its own chain, camera
+placement, visibility and lens checks), so it cannot share code with core; splitting it would scatter one
+self-contained truth.
 """
 
 from __future__ import annotations

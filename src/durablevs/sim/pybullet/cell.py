@@ -25,6 +25,10 @@ that anti-aliases the images), so analytic projections and detections agree with
 PyBullet is an optional dependency (``pip install durablevs[sim]``); it is imported only when a cell is made.
 Clients and camera conventions: ``sim.pybullet.client``; robots and marker layouts: ``sim.pybullet.robots``;
 dataset collection: ``sim.pybullet.collection``.
+
+Why this module is long: one cell owns its scene, its renderer (full frame, super-sampled marker windows,
+the lens warp) and the ground truth behind every image; the pieces share the camera state and are
+tested together.
 """
 
 from __future__ import annotations
