@@ -24,6 +24,8 @@ def _args(p):
     p.add_argument("--no-pinhole", action="store_true", help="skip the pinhole-only fits of the distorted cells")
     p.add_argument("--json", action="store_true")
     p.add_argument("--out", default=None, help="write the JSON here (and the markdown next to it, .md)")
+    p.add_argument("--render-pybullet", metavar="JSON", default=None,
+                   help="instead of the evaluation: render a sim_eval --distortion JSON as markdown (JSON's .md)")
     p.add_argument("--zoo-check", nargs=2, metavar=("NEW", "OLD"), default=None,
                    help="instead of the evaluation: compare a zoo-eval JSON of this code (NEW) with the committed "
                    "one (OLD, docs/zoo.json); --out gets the comparison and its .md")

@@ -191,6 +191,20 @@ def zoo_section(z: dict) -> str:
     return "\n".join(lines + [""])
 
 
+def pybullet_section(d: dict) -> str:
+    """Markdown of a ``python -m durablevs.experiments.sim_eval --distortion ... --json`` result (PyBullet cells
+    whose cameras render through a lens; learning from the detections with no nominal lens)."""
+    lines = ["## PyBullet cells with a distorted camera", "", f"Command: `{d.get('command', '')}`.", "",
+             "| robot | learned test error mean (px) | true geometry mean (px) | learned / true | detection rate | "
+             "false corners (> 5 px) |", "| --- | --- | --- | --- | --- | --- |"]
+    for r in d.get("rows", []):
+        lines.append(f"| {r['env']} | {_f(r.get('learned_test_error_px', {}).get('mean'))} | "
+                     f"{_f(r.get('true_geometry_error_px', {}).get('mean'))} | {_f(r.get('ratio_mean'))} | "
+                     f"{_f(r.get('detection_rate'))} | {r.get('false_corners')} |")
+    lines += ["", f"Pass (learned / true <= 1.1 on every robot): {d.get('learning_ok')}.", ""]
+    return "\n".join(lines)
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="dvs dist-eval", description=__doc__.split("\n")[0])
     add_arguments(p)
@@ -207,12 +221,21 @@ def add_arguments(p) -> None:
     p.add_argument("--no-pinhole", action="store_true", help="skip the pinhole-only fits of the distorted cells")
     p.add_argument("--json", action="store_true")
     p.add_argument("--out", default=None, help="write the JSON here (and the markdown next to it, .md)")
+    p.add_argument("--render-pybullet", metavar="JSON", default=None,
+                   help="instead of the evaluation: render a sim_eval --distortion JSON as markdown (JSON's .md)")
     p.add_argument("--zoo-check", nargs=2, metavar=("NEW", "OLD"), default=None,
                    help="instead of the evaluation: compare a zoo-eval JSON of this code (NEW) with the committed "
                    "one (OLD, docs/zoo.json); --out gets the comparison and its .md")
 
 
 def run_from_args(a) -> int:
+    if getattr(a, "render_pybullet", None):
+        with open(a.render_pybullet) as f:
+            text = pybullet_section(json.load(f))
+        md = a.render_pybullet[:-5] + ".md" if a.render_pybullet.endswith(".json") else a.render_pybullet + ".md"
+        atomic_write(md, lambda f: f.write(text.encode()))
+        print(text)
+        return 0
     if a.zoo_check:
         with open(a.zoo_check[0]) as f:
             new = json.load(f)
