@@ -38,8 +38,10 @@ def cmd_dist_eval(a) -> int:
     from durablevs.core.errors import DVSError
     from durablevs.experiments.distortion_eval import run_from_args
 
-    for flag, v in (("--cells", a.cells), ("--samples", a.samples)):
-        if v < 1:
-            raise DVSError(f"{flag} must be >= 1, found {v}")
+    if a.samples < 1:
+        raise DVSError(f"--samples must be >= 1, found {a.samples}")
+    for flag, v in (("--cells", a.cells), ("--undistorted-cells", a.undistorted_cells)):
+        if v < 0:
+            raise DVSError(f"{flag} must be >= 0, found {v}")
     torch.set_num_threads(1)
     return run_from_args(a)
