@@ -30,6 +30,7 @@ COMMAND_MODULES = [  # in the order of the top-level help
     "durablevs.cli.export",  # export, handeye-eval
     "durablevs.cli.robot",  # servo (collect --robot and demo --robot hook into collect and demo)
     "durablevs.cli.active",  # suggest, active-eval
+    "durablevs.cli.distortion",  # dist-eval
 ]
 COMMANDS = {  # command -> the module that registers it (a command missing here still works: all are loaded)
     "synth": "durablevs.cli.core",
@@ -45,6 +46,7 @@ COMMANDS = {  # command -> the module that registers it (a command missing here 
     "reproduce": "durablevs.cli.experiments",
     "zoo-eval": "durablevs.cli.experiments",
     "demo": "durablevs.cli.demo",
+    "dist-eval": "durablevs.cli.distortion",
     "markers": "durablevs.cli.markers",
     "export": "durablevs.cli.export",
     "handeye-eval": "durablevs.cli.export",

@@ -385,8 +385,7 @@ class OnlineLearner:
             return None
         cost0 = self._cost(z0)
         lam = math.log(max(2.0 * obs.sum(), 2.0))
-        hyps = candidates(obs, anom0.any(0),  # type: ignore[arg-type]  # numpy stubs: any(axis) may be a scalar
-                          T, self.kin_min_samples)
+        hyps = candidates(obs, anom0.any(0), T, self.kin_min_samples, self.P.dist_models)  # type: ignore[arg-type]
         for h in hyps:
             h.fit = self._fit_best(h.hyp, q, px)
             zh = h.fit.z if h.fit.z is not None else self._z(h.fit.P, q, px)
@@ -497,7 +496,8 @@ class OnlineLearner:
             # Rz(q_n) Tz(d_n) p = Rz(q_n) (p + d_n e_z): a slide along the last axis belongs to the structure
             p_ee[:, 2] += dh[n - 1, 1]
             dh[n - 1, 1] = 0.0
-        return to_base_gauge(P.T_world_base.numpy(), dh, p_ee, P.K.numpy(), P.T_cam_world.numpy(), P.joint_types)
+        return to_base_gauge(P.T_world_base.numpy(), dh, p_ee, P.K.numpy(), P.T_cam_world.numpy(), P.joint_types,
+                             P.dist, P.dist_models)
 
     def _fit_best(self, hyp: Hypothesis, q, px):
         """Fit hyp once, from the start that explains the samples best: the current model, the warm start of the
