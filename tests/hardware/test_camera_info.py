@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 
 from durablevs.core.errors import DVSError
-from durablevs.hardware.interfaces import OpenCVCameraRig, read_camera_info
+from durablevs.hardware.interfaces import OpenCVCameraRig
+from durablevs.io.camera_info import read_camera_info
 
 YAML = """image_width: 1280
 image_height: 720

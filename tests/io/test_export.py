@@ -18,11 +18,11 @@ from scipy.spatial.transform import Rotation
 from durablevs.core.errors import DVSError
 from durablevs.core.gauge import to_base_gauge
 from durablevs.core.model import GAUGE, DVSModel, fk, structure
+from durablevs.io.camera_info import read_camera_info
 from durablevs.io.export import (
     export_model,
     marker_edge,
     metric_calibration,
-    read_camera_info,
     read_urdf_chain,
     write_dir_atomic,
 )
@@ -188,12 +188,12 @@ def test_camera_info_round_trip_and_extrinsics_project_like_the_model(tmp_path):
     for k in range(model.c):
         ci = read_camera_info(str(tmp_path / "out" / f"camera_{k}.yaml"))
         fx, fy, cx, cy = model.cameras.K[k].detach().numpy()
-        assert ci["camera_name"] == f"camera_{k}" and ci["distortion_model"] == "plumb_bob"
-        assert (ci["image_width"], ci["image_height"]) == tuple(int(v) for v in cell.image_size[k])
+        assert ci["camera_name"] == f"camera_{k}" and ci["model"] == "plumb_bob"
+        assert tuple(ci["image_size"]) == tuple(float(v) for v in cell.image_size[k])
         assert np.array_equal(ci["camera_matrix"], [[fx, 0, cx], [0, fy, cy], [0, 0, 1]])
         assert np.array_equal(ci["projection_matrix"], [[fx, 0, cx, 0], [0, fy, cy, 0], [0, 0, 1, 0]])
         assert np.array_equal(ci["rectification_matrix"], np.eye(3))
-        assert np.array_equal(ci["distortion_coefficients"], np.zeros((1, 5)))
+        assert np.array_equal(ci["distortion"], np.zeros(5)) and ci["model"] == "plumb_bob"
     # the extrinsics file alone (parsed as text) + camera_info + the URDF's corners give the model's pixels
     text = open(tmp_path / "out" / "extrinsics.yaml").read().splitlines()
     tr = [json.loads(s.split(":", 1)[1]) for s in text if s.strip().startswith("translation")]

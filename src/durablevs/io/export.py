@@ -66,11 +66,14 @@ def marker_edge(p_ee: np.ndarray) -> tuple[float, np.ndarray]:
 
 
 def model_distortion(model: DVSModel, k: int) -> tuple[str, list[float]]:
-    """Camera k's lens distortion as (ROS distortion_model, coefficients): ("plumb_bob", 5 zeros) for a model
-    without distortion. The one place to read a model's distortion (the model has none yet: when it does,
-    return ("plumb_bob", its 5) or ("rational_polynomial", its 8) here)."""
-    del model, k
-    return "plumb_bob", [0.0] * 5
+    """Camera k's lens distortion as (ROS distortion_model, coefficients): ``rational_polynomial`` and its 8
+    OpenCV coefficients [k1, k2, p1, p2, k3, k4, k5, k6] for a rational lens, else ``plumb_bob`` and the first 5
+    (zeros for a camera without a lens model). ROS and OpenCV use the same order. The one place the export
+    reads a model's distortion; distortion is dimensionless, so the metric scale leaves it unchanged."""
+    d = [float(v) for v in model.cameras.distortion[k].detach().numpy()]
+    if model.cameras.dist_models[k] == "rational":
+        return "rational_polynomial", d[:8]
+    return "plumb_bob", d[:5]
 
 
 @dataclass
@@ -382,32 +385,6 @@ def camera_info_yaml(cal: MetricCalibration, k: int) -> str:
         "distortion_coefficients:", "  rows: 1", f"  cols: {len(coef)}", f"  data: {_list(coef)}",
         "rectification_matrix:", "  rows: 3", "  cols: 3", f"  data: {_list(np.eye(3))}",
         "projection_matrix:", "  rows: 3", "  cols: 4", f"  data: {_list(Pm)}", ""])
-
-
-def read_camera_info(path: str) -> dict:
-    """Read a camera_info YAML as written by :func:`camera_info_yaml` (flat keys and rows/cols/data blocks) ->
-    {"image_width", "image_height", "camera_name", "distortion_model", "camera_matrix" (3, 3), ...}."""
-    out: dict = {}
-    block = None
-    with open(path) as f:
-        for line in f:
-            if not line.strip() or line.lstrip().startswith("#"):
-                continue
-            key, _, val = line.strip().partition(":")
-            val = val.strip()
-            if not line.startswith(" "):
-                block = key if not val else None
-                if val:
-                    out[key] = int(val) if val.lstrip("-").isdigit() else val
-                else:
-                    out[key] = {}
-            elif block is not None:
-                nums = [float(x) for x in val.strip("[]").split(",") if x.strip()]
-                out[block][key] = int(val) if key in ("rows", "cols") else nums
-    for key, b in list(out.items()):
-        if isinstance(b, dict):
-            out[key] = np.asarray(b["data"], np.float64).reshape(b["rows"], b["cols"])
-    return out
 
 
 def extrinsics_yaml(cal: MetricCalibration, base_frame: str = "base_link") -> str:
