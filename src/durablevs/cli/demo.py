@@ -29,6 +29,8 @@ def register(sub) -> None:
     p.add_argument("--out", default="dvs-demo", help="folder for the data, model and figures")
     p.add_argument("--synthetic", action="store_true", help="use a synthetic (non-rendered) cell")
     p.add_argument("--json", action="store_true")
+    p.add_argument("--task", choices=["grasp", "insert"], default=None,
+                   help="one manipulation trial instead (filmstrip PNG and GIF in --out; see dvs task-eval)")
     p.set_defaults(func=cmd_demo)
 
 
@@ -53,6 +55,11 @@ def _have_pybullet() -> bool:
 
 def cmd_demo(a) -> int:
     from durablevs.cli.common import emit_json
+
+    if getattr(a, "task", None):
+        from durablevs.cli.tasks import run_demo
+
+        return run_demo(a)
 
     for flag, v, lo in (
         ("--samples", a.samples, 10),

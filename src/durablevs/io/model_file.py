@@ -6,6 +6,9 @@ Holds n, m, c, the gauge, every parameter as plain lists (rotations as rotation 
 image sizes, free-form ``meta`` (learning method, residuals, the learned pixel-noise level) and the optional
 ``"joint_support"`` (the training joints' mean, covariance, min, max, count: ``core.support``; in memory it is
 ``model.meta["joint_support"]``; absent in older files).
+Optional ``"groups"``: named feature groups (name -> feature indices, e.g. which features are the flange's,
+a learned object's, a fixture's: ``durablevs.control.skills``); in memory ``model.meta["groups"]``; absent in
+older files, which load without groups.
 Other model kinds (the neural baselines) use the same envelope with ``"kind"`` set; the module that
 defines a kind registers it with :func:`register_model_kind` (``durablevs.baselines`` registers ``"nn"``
 when imported), so this module knows no model class but DVSModel. A file of a kind not registered yet makes
@@ -31,7 +34,8 @@ from durablevs.io.atomic import write_json_atomic
 
 FORMAT = "durablevs-model"
 VERSION = 2
-READ_VERSIONS = (1, 2)  # version 1: no "joint_types" (all revolute)
+READ_VERSIONS = (1, 2)
+GROUPS_KEY = "groups"  # version 1: no "joint_types" (all revolute)
 
 # kind -> from_dict(dict, path) -> model object with .predict_np(q (T, n)) -> (T, c, m, 2) and .to_dict();
 # filled by register_model_kind
@@ -72,8 +76,9 @@ def model_to_dict(model: DVSModel) -> dict:
             "cam_trans": lst(c.trans),
         },
         "image_size": None if model.image_size is None else np.asarray(model.image_size).tolist(),
-        "meta": {k: v for k, v in model.meta.items() if k != SUPPORT_KEY},
+        "meta": {k: v for k, v in model.meta.items() if k not in (SUPPORT_KEY, GROUPS_KEY)},
         **({SUPPORT_KEY: model.meta[SUPPORT_KEY]} if SUPPORT_KEY in model.meta else {}),
+        **({GROUPS_KEY: model.meta[GROUPS_KEY]} if model.meta.get(GROUPS_KEY) else {}),
     }
 
 
@@ -140,7 +145,27 @@ def model_from_dict(obj: dict, path: str = "<model>"):
     if obj.get(SUPPORT_KEY) is not None:  # optional (files written before it was recorded have none)
         JointSupport.from_dict(obj[SUPPORT_KEY], n, f"{path}: joint_support")  # validates; kept as plain lists
         meta[SUPPORT_KEY] = obj[SUPPORT_KEY]
+    if obj.get(GROUPS_KEY) is not None:  # optional (older files have none)
+        meta[GROUPS_KEY] = read_groups(obj[GROUPS_KEY], m, f'{path}: "{GROUPS_KEY}"')
     return DVSModel(kin, feat, cams, gauge=str(obj.get("gauge", "")), image_size=image_size, meta=meta)
+
+
+def read_groups(groups, m: int, where: str) -> dict:
+    """Named feature groups from a file: name -> distinct feature indices in 0..m-1, no feature in two groups."""
+    if not isinstance(groups, dict):
+        raise DVSError(f"{where} must be an object of name -> feature indices")
+    seen: set = set()
+    out = {}
+    for k, v in groups.items():
+        try:
+            idx = [int(i) for i in v]
+        except (TypeError, ValueError):
+            raise DVSError(f"{where}['{k}'] must be a list of feature indices") from None
+        if len(set(idx)) != len(idx) or any(i < 0 or i >= m for i in idx) or seen & set(idx):
+            raise DVSError(f"{where}['{k}'] must hold distinct feature indices in 0..{m - 1}, each in one group")
+        seen |= set(idx)
+        out[str(k)] = idx
+    return out
 
 
 def load_model(path: str):
