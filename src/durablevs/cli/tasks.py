@@ -23,6 +23,7 @@ def register(sub) -> None:
     p.add_argument("--bump", action="store_true", help="move camera 0 by 3 deg / 5 cm before each trial")
     p.add_argument("--clearance", type=float, default=1.0, help="insert: diametral clearance of the hole, mm")
     p.add_argument("--no-baselines", action="store_true", help="only ours")
+    p.add_argument("--samples", type=int, default=40, help="samples of the flange learned first")
     p.add_argument("--model", default=None, help="reuse (or write, when missing) the learned model with groups")
     p.add_argument("--out", default=None, help="also write the full result (per trial) as JSON")
     p.add_argument("--json", action="store_true")
@@ -37,6 +38,8 @@ def cmd_task_eval(a) -> int:
 
     if a.trials < 1:
         raise DVSError(f"--trials must be >= 1, found {a.trials}")
+    if a.samples < 20:
+        raise DVSError(f"--samples must be >= 20, found {a.samples}")
     if not 0 < a.clearance < 10:
         raise DVSError(f"--clearance must be in (0, 10) mm, found {a.clearance}")
     if a.out:
@@ -50,7 +53,8 @@ def cmd_task_eval(a) -> int:
         logging.getLogger("durablevs").info(f"trial {k}/{n}: " + ", ".join(f"{m} {'ok' if v else 'FAIL'}"
                                                                           for m, v in ok.items()))
 
-    r = task_eval(a.task, a.trials, a.seed, a.bump, a.clearance * 1e-3, not a.no_baselines, progress, a.model)
+    r = task_eval(a.task, a.trials, a.seed, a.bump, a.clearance * 1e-3, not a.no_baselines, progress, a.model,
+                  a.samples)
     if a.out:
         import json
 

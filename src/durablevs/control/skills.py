@@ -78,7 +78,8 @@ def joints_for_group(model, uv_group: np.ndarray, q0: np.ndarray, limits=None) -
     """Joints (n,) whose predicted pixels of the group match uv_group (c, m, 2) (NaN elsewhere), warm-started
     from q0 (n,) and re-solved multi-start if that leaves over 2 px; and the RMS residual (px)."""
     res = infer_joints(model, uv_group[None], q0[None], limits, fallback_px=2.0, n_starts=16)
-    return res.q[0], float(res.rms_px[0])
+    rms = res.rms_px if res.rms_px is not None else np.full(1, np.nan)
+    return res.q[0], float(rms[0])
 
 
 class FlangeView:
@@ -133,9 +134,11 @@ def approach(robot, model, group: str, up_ee: np.ndarray, offsets_m: Sequence[fl
     q = robot.read_joints()
     A = kernels.prepare(model)
     view = FlangeView(robot, flange)
-    bias = np.zeros_like(q)  # joints reached by the last servo stage - joints inferred for it
     for d in offsets_m:
         shifted = offset_group(model, idx, -np.asarray(up_ee) * (d / unit_m)) if d else model
+        if d >= servo_down_to or not res.stages:
+            q = robot.read_joints()  # warm start where the robot is: the branch it is on
+        q_prev = q
         q, r = joints_for_group(shifted, uv_obj, q, limits)
         res.stages.append(q.copy())
         res.residuals.append(r)
@@ -143,9 +146,8 @@ def approach(robot, model, group: str, up_ee: np.ndarray, offsets_m: Sequence[fl
             uv_t = only(kernels.predict(A, q[None])[0][0], flange)
             out = servo(view, uv_t, DVSInference(model, limits), cfg)
             res.servo_errors.append(out.final_error)
-            bias = robot.read_joints() - q
-        else:  # the servoed stage's correction carried along
-            robot.move_joints(q + bias, speed=0.2)
+        else:  # the step between consecutive inferred stages (warm-started: the same branch), from where it is
+            robot.move_joints(robot.read_joints() + (q - q_prev), speed=0.2)
         if record is not None:
             record(robot)
     return res

@@ -74,6 +74,9 @@ GRASP_OFFSETS = (0.10, 0.04, 0.0)
 INSERT_OFFSETS = (0.12, 0.045, 0.035, 0.025, 0.015, 0.005, 0.0)
 INSERT_SERVO_DOWN_TO = 0.04  # below: 1 cm steps into the hole, inferred, not servoed
 LEARN_POSE = (np.array([0.46, 0.0, 0.36]), 0.0)  # where the object is held for its 5 views (hand position, yaw)
+# the 5 views of the held object: hand offset (m), yaw and tilts about world x, y (rad) from LEARN_POSE
+VIEWS = ((0.0, 0.0, 0.0, 0.0, 0.0, 0.0), (0.06, 0.12, -0.05, 0.5, 0.25, 0.0), (0.06, -0.12, -0.05, -0.5, -0.25, 0.0),
+         (-0.08, 0.05, 0.08, 0.3, 0.0, 0.3), (-0.04, -0.08, 0.1, -0.3, 0.0, -0.3))
 WATCH_POSE = np.array([0.30, 0.30, 0.42])  # where the hand waits while the cameras look at the table
 
 
@@ -142,12 +145,10 @@ def setup(task: str, seed: int = 0, clearance: float = 0.001, samples: int = 40,
         idx = cell.groups[name]
         T_hand_obj = T_hand_block() if task == "grasp" else T_hand_peg() @ T_peg_fixture_inserted()
         learner = OnlineLearner(model)
-        rng = np.random.default_rng(seed + 11)
-        q_view = _q_for(cell, np_T(R_hand_down(yaw), pos))
         kinds = []
-        for k in range(5):
-            q = q_view + (rng.uniform(-1, 1, cell.n_joints) * np.array([0.25, 0.15, 0.2, 0.15, 0.2, 0.2, 0.5])
-                          if k else 0.0)
+        for dx, dy, dz, yaw_k, tilt_x, tilt_y in VIEWS:
+            R = Rotation.from_euler("xy", [tilt_x, tilt_y]).as_matrix() @ R_hand_down(yaw + yaw_k)
+            q = _q_for(cell, np_T(R, pos + np.array([dx, dy, dz])))
             cell.command_joints(q)
             if task == "insert":
                 cell.set_body_pose(cell.peg, cell.T_world_ee() @ T_hand_peg())
@@ -296,7 +297,7 @@ def _stats(x) -> dict:
 
 
 def task_eval(task: str, trials: int = 10, seed: int = 0, bump: bool = False, clearance: float = 0.001,
-              baselines: bool = True, progress=None, model_path: str | None = None) -> dict:
+              baselines: bool = True, progress=None, model_path: str | None = None, samples: int = 40) -> dict:
     """Run ``trials`` placements of ``task`` for ours and (``baselines``) the two baselines -> the result dict of
     ``dvs task-eval`` (see the module docstring)."""
     if task not in ("grasp", "insert"):
@@ -304,7 +305,7 @@ def task_eval(task: str, trials: int = 10, seed: int = 0, bump: bool = False, cl
     if trials < 1:
         raise DVSError(f"--trials must be >= 1, found {trials}")
     t0 = time.perf_counter()
-    S = setup(task, seed, clearance, model_path=model_path)
+    S = setup(task, seed, clearance, samples=samples, model_path=model_path)
     cell = S["cell"]
     try:
         rows, bump_events = [], []

@@ -122,7 +122,7 @@ class ManipulationCell(PyBulletCell):
         p, pybullet_data = import_pybullet()
         self.task = task
         self.clearance = float(clearance)
-        self._body_of_marker = None
+        self._body_of_marker: list[int] | None = None
         obj_ids = BLOCK_IDS if task == "grasp" else FIXTURE_IDS
         obj_layout = block_markers() if task == "grasp" else fixture_markers()
         R = R_hand_down(0.0)
@@ -162,8 +162,8 @@ class ManipulationCell(PyBulletCell):
         for j in FINGER_JOINTS:
             p.changeDynamics(r, j, lateralFriction=FRICTION, spinningFriction=0.002, frictionAnchor=1,
                              physicsClientId=cid)
-        self.obj = None
-        self.peg = None
+        self.obj = -1  # the block (grasp) or the fixture (insert)
+        self.peg = -1
         if self.task == "grasp":
             self.obj = self._box(BLOCK_SIZE, 0.12, [0.75, 0.72, 0.6, 1])
             self._body_of_marker = [-1] * len(FLANGE_IDS) + [self.obj] * len(BLOCK_IDS)
