@@ -50,7 +50,7 @@ from durablevs.control.skills import (
 )
 from durablevs.core.errors import DVSError
 from durablevs.core.geometry import np_inv, np_T
-from durablevs.io.atomic import atomic_write
+from durablevs.io.atomic import atomic_write, write_json_atomic
 from durablevs.io.dataset import Dataset
 from durablevs.io.model_file import load_model, save_model
 from durablevs.learning.learn import learn
@@ -419,3 +419,21 @@ def section(doc: dict) -> str:
     for note in doc.get("notes", []):
         lines += ["", note]
     return "\n".join(lines) + "\n"
+
+
+def store_run(doc_path: str, result: dict, command: str, commit: str) -> dict:
+    """Add one ``task_eval`` result (without its per-trial rows) to the runs of docs/tasks.json, with the command
+    that made it and the commit it ran at; returns the document."""
+    import json
+
+    doc = {"runs": []}
+    if os.path.exists(doc_path):
+        with open(doc_path) as f:
+            doc = json.load(f)
+    row = {k: v for k, v in result.items() if k != "per_trial"}
+    row["command"], row["commit"] = command, commit
+    row["per_trial_success"] = {m: [bool(r[m]["success"]) for r in result["per_trial"]]
+                                for m in result["per_trial"][0]} if result.get("per_trial") else {}
+    doc["runs"].append(row)
+    write_json_atomic(doc_path, doc)
+    return doc
