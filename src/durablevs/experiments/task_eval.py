@@ -110,7 +110,9 @@ def pose_from_markers(uv: np.ndarray, K: np.ndarray, T_cam_world: np.ndarray, p_
     return np_T(Rotation.from_rotvec(x[:3]).as_matrix(), x[3:])
 
 
-def _q_for(cell, T_world_hand, q0=None):
+def _q_for(cell, T_world_hand):
+    """Joints (n,) that put the hand at T_world_hand (PyBullet's own inverse kinematics): only to choose where
+    data is collected and where the hand waits, never by the methods under test."""
     p = cell._p
     pos = T_world_hand[:3, 3].tolist()
     quat = Rotation.from_matrix(T_world_hand[:3, :3]).as_quat().tolist()
@@ -310,7 +312,6 @@ def task_eval(task: str, trials: int = 10, seed: int = 0, bump: bool = False, cl
     try:
         rows, bump_events = [], []
         for k in range(trials):
-            rng_k = np.random.default_rng([seed, 77, k])
             if bump:
                 cell.bump_camera(0, 3.0, 0.05, seed=seed * 1000 + k)
                 bump_events.append(_relearn_after_bump(S, np.random.default_rng([seed, 78, k])))
@@ -322,7 +323,6 @@ def task_eval(task: str, trials: int = 10, seed: int = 0, bump: bool = False, cl
                     T_obj0 = _reset(S, np.random.default_rng([seed, 77, k]))
                     row[name] = trial_calibrated(S, T_obj0, closed)
             rows.append(row)
-            del rng_k
             if progress is not None:
                 progress(k + 1, trials, {m: r["success"] for m, r in row.items()})
     finally:
