@@ -30,6 +30,8 @@ def register(sub) -> None:
     p.add_argument("--synthetic", action="store_true", help="use a synthetic (non-rendered) cell")
     p.add_argument("--json", action="store_true")
     p.add_argument("--robot", default=None, help="franka-sim: the Franka protocol end to end against franky-sim")
+    p.add_argument("--task", choices=["grasp", "insert"], default=None,
+                   help="one manipulation trial instead (filmstrip PNG and GIF in --out; see dvs task-eval)")
     p.set_defaults(func=cmd_demo)
 
 
@@ -56,9 +58,14 @@ def cmd_demo(a) -> int:
     from durablevs.cli.common import emit_json
 
     if a.robot is not None:
-        from durablevs.cli.robot import run_demo
+        from durablevs.cli.robot import run_demo as run_robot_demo
 
-        return run_demo(a)
+        return run_robot_demo(a)
+    if a.task:
+        from durablevs.cli.tasks import run_demo as run_task_demo
+
+        return run_task_demo(a)
+
     for flag, v, lo in (
         ("--samples", a.samples, 10),
         ("--test-samples", a.test_samples, 1),

@@ -31,6 +31,7 @@ COMMAND_MODULES = [  # in the order of the top-level help
     "durablevs.cli.robot",  # servo (collect --robot and demo --robot hook into collect and demo)
     "durablevs.cli.active",  # suggest, active-eval
     "durablevs.cli.distortion",  # dist-eval
+    "durablevs.cli.tasks",  # task-eval
 ]
 COMMANDS = {  # command -> the module that registers it (a command missing here still works: all are loaded)
     "synth": "durablevs.cli.core",
@@ -53,6 +54,7 @@ COMMANDS = {  # command -> the module that registers it (a command missing here 
     "servo": "durablevs.cli.robot",
     "suggest": "durablevs.cli.active",
     "active-eval": "durablevs.cli.active",
+    "task-eval": "durablevs.cli.tasks",
 }
 
 
