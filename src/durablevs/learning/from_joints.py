@@ -52,6 +52,7 @@ class LearnResult:
     train_error: dict = field(default_factory=dict)
     joints: np.ndarray | None = None
     fit: FitVerdict | None = None  # the goodness-of-fit verdict (``core.metrics.fit_verdict``), also meta["fit"]
+    outliers: np.ndarray | None = None  # (T, c, m) bool: observations excluded as wrong (``learning.outliers``)
 
 
 def learn_from_joints(ds: Dataset, method: str = "dvs", seed: int = 0, robust: str = "huber",

@@ -21,6 +21,7 @@ from durablevs.core.support import META_KEY, JointSupport
 from durablevs.io.dataset import Dataset
 from durablevs.learning.deltas import learn_from_actions
 from durablevs.learning.from_joints import METHODS, LearnResult, learn_from_joints
+from durablevs.learning.outliers import MAX_EXCLUDED_SHARE, exclude_outliers, masked
 
 __all__ = ["METHODS", "LearnResult", "learn"]
 
@@ -29,7 +30,8 @@ def learn(ds: Dataset, method: str = "dvs", seed: int = 0,
           robust: str = "huber", robust_scale: float = 3.0, max_iter: int = 100,
           intrinsics_prior: tuple[float, float] = (0.03, 0.02), marker_prior: float | None = 400.0,
           lbfgs_max_iter: int = 5000, snap_structure: bool | None = None,
-          noise_px: float = DETECTION_NOISE_PX, **from_actions) -> LearnResult:
+          noise_px: float = DETECTION_NOISE_PX, outliers: bool = True, rounds: list | None = None,
+          **from_actions) -> LearnResult:
     """Learn a DVSModel from a dataset with ``joints`` (T, n) and ``pixels`` (T, c, m, 2).
 
     ``snap_structure``: after stage c, hold the DH twists at multiples of 90 deg and small link lengths at 0
@@ -43,6 +45,11 @@ def learn(ds: Dataset, method: str = "dvs", seed: int = 0,
     Every method records the training joints' support in ``model.meta["joint_support"]`` (``with_support``)
     and the predicted pixel uncertainty of every module in ``model.meta["prediction_std_px"]``
     (``with_uncertainty``).
+
+    ``outliers`` (learning from joints): test every observation against the fit, exclude wrong detections and
+    refit (``learning.outliers``); the result's ``outliers`` (T, c, m) is the mask excluded (all False when
+    none), ``model.meta["outliers"]`` the counts per camera, and ``fit`` judges the observations kept.
+    ``rounds``: a list that receives each round's LearnResult (round 0 is the plain learner's).
     """
     if method not in METHODS:
         raise DVSError(f"unknown method {method!r}; expected one of {', '.join(METHODS)}")
@@ -60,9 +67,39 @@ def learn(ds: Dataset, method: str = "dvs", seed: int = 0,
     if from_actions:
         raise DVSError(f"options {', '.join(sorted(from_actions))} apply only when learning from 'actions' "
                        "(the dataset has 'joints')")
-    res = learn_from_joints(ds, method=method, seed=seed, robust=robust, robust_scale=robust_scale,
-                            max_iter=max_iter, intrinsics_prior=intrinsics_prior, marker_prior=marker_prior,
-                            lbfgs_max_iter=lbfgs_max_iter, snap_structure=snap_structure, noise_px=noise_px)
+    q = ds.joints
+    assert ds.pixels is not None
+
+    def fit(px: np.ndarray, rnd: int):
+        d = ds if rnd == 0 else Dataset(q, px, ds.image_size, ds.intrinsics, ds.actions, ds.extra, ds.joint_types)
+        r = learn_from_joints(d, method=method, seed=seed, robust=robust, robust_scale=robust_scale,
+                              max_iter=max_iter, intrinsics_prior=intrinsics_prior, marker_prior=marker_prior,
+                              lbfgs_max_iter=lbfgs_max_iter, snap_structure=snap_structure, noise_px=noise_px)
+        if rounds is not None:
+            rounds.append(r)
+        return r.model.predict_np(q), r
+
+    if not outliers:
+        res = fit(ds.pixels, 0)[1]
+        res.outliers = np.zeros(ds.observed.shape, bool)
+    else:
+        res, report = exclude_outliers(ds.pixels, fit)  # type: ignore[assignment]
+        assert isinstance(res, LearnResult)
+        res.outliers = report.mask
+        info = report.to_dict()
+        res.model.meta["outliers"] = info
+        if report.stopped == "too_many" and res.fit is not None:
+            res.fit.explains = False
+            res.fit.reason = (f"{res.fit.reason}; the outlier tests would exclude more than "
+                              f"{100 * MAX_EXCLUDED_SHARE:.0f}% of the observations")
+        elif info["excluded"] and res.fit is not None:
+            res.fit.reason += (f"; {info['excluded']} of {int(ds.observed.sum())} observations excluded as wrong "
+                               "detections")
+        if res.fit is not None:
+            res.model.meta["fit"] = res.fit.to_dict()
+        if info["excluded"]:
+            ds = Dataset(q, masked(ds.pixels, report.mask), ds.image_size, ds.intrinsics, ds.actions, ds.extra,
+                         ds.joint_types)
     return with_uncertainty(with_support(res, ds.joints), ds, ds.joints)
 
 
