@@ -27,6 +27,7 @@ COMMAND_MODULES = [  # in the order of the top-level help
     "durablevs.cli.experiments",  # bench, reproduce, zoo-eval
     "durablevs.cli.demo",  # demo
     "durablevs.cli.markers",  # markers
+    "durablevs.cli.robust",  # outlier-eval
 ]
 COMMANDS = {  # command -> the module that registers it (a command missing here still works: all are loaded)
     "synth": "durablevs.cli.core",
@@ -43,6 +44,7 @@ COMMANDS = {  # command -> the module that registers it (a command missing here 
     "zoo-eval": "durablevs.cli.experiments",
     "demo": "durablevs.cli.demo",
     "markers": "durablevs.cli.markers",
+    "outlier-eval": "durablevs.cli.robust",
 }
 
 

@@ -84,6 +84,7 @@ def servo_eval(
     model_path: str | None = None,
     out_dir: str | None = None,
     converged_px: float = 0.5,
+    wrap_cell=None,
 ) -> dict:
     """Run the servoing evaluation; returns the JSON-ready result dict (see ``format_table``).
 
@@ -95,16 +96,17 @@ def servo_eval(
     (first step with an error <= converged_px, over converged runs) and ``curve_median`` (median error per step
     over targets; a run that stopped keeps its final error). Also ``inference`` (joints inferred from the target
     pixels, re-projected with the true geometry: cold = multi-start preferring home, warm = from home) and, for
-    PyBullet cells, ``detector_noise_px``.
+    PyBullet cells, ``detector_noise_px``. ``wrap_cell``: optional ``cell -> cell`` applied to the cell of every
+    run (e.g. ``sim.dropout.DarkCamera``, a camera that goes dark).
     """
     cfg = config or ServoConfig()
     t_all = time.perf_counter()
     if env in SYNTH_ENVS:
         setup = _synthetic_setup(
-            SYNTH_ENVS[env], targets, seed, samples, train_noise, test_noise, calib_error, model_path
+            SYNTH_ENVS[env], targets, seed, samples, train_noise, test_noise, calib_error, model_path, wrap_cell
         )
     elif env in PYBULLET_ENVS:
-        setup = _pybullet_setup(env, targets, seed, samples, calib_error, model_path)
+        setup = _pybullet_setup(env, targets, seed, samples, calib_error, model_path, wrap_cell)
     else:
         raise DVSError(f"unknown env {env!r}")
     model = setup["model"]
@@ -184,7 +186,8 @@ def _controller(method: str, model, limits, cal):
     return CalibratedIBVS(cal)
 
 
-def _synthetic_setup(robot, K, seed, samples, train_noise, test_noise, calib_error, model_path) -> dict:
+def _synthetic_setup(robot, K, seed, samples, train_noise, test_noise, calib_error, model_path,
+                     wrap_cell=None) -> dict:
     cell = make_synthetic_cell(robot, 2, seed)
     if model_path:
         model = load_model(model_path)
@@ -204,15 +207,16 @@ def _synthetic_setup(robot, K, seed, samples, train_noise, test_noise, calib_err
 
     def run(k, method, cfg):
         rc = SyntheticRobotCell(cell, home, noise=test_noise, seed=seed * 1000 + k)
+        run_cell = rc if wrap_cell is None else wrap_cell(rc)
         return servo(
-            rc, uv[k], _controller(method, model, limits, cal), cfg, truth=rc.true_pixels, truth_target=true_uv[k]
+            run_cell, uv[k], _controller(method, model, limits, cal), cfg, truth=rc.true_pixels, truth_target=true_uv[k]
         )
 
     report = {"inference": inf, "robot": robot, "test_noise_px": test_noise}
     return {"model": model, "run": run, "K": K, "report": report}
 
 
-def _pybullet_setup(env, K, seed, samples, calib_error, model_path) -> dict:
+def _pybullet_setup(env, K, seed, samples, calib_error, model_path, wrap_cell=None) -> dict:
     cell = PyBulletCell(env, seed=seed)
     try:
         t = time.perf_counter()
@@ -260,8 +264,10 @@ def _pybullet_setup(env, K, seed, samples, calib_error, model_path) -> dict:
 
     def run(k, method, cfg):
         cell.command_joints(home)
+        run_cell = cell if wrap_cell is None else wrap_cell(cell)
         return servo(
-            cell, uv[k], _controller(method, model, limits, cal), cfg, truth=cell.true_pixels, truth_target=true_uv[k]
+            run_cell, uv[k], _controller(method, model, limits, cal), cfg, truth=cell.true_pixels,
+            truth_target=true_uv[k]
         )
 
     def close():
