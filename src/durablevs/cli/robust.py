@@ -1,6 +1,6 @@
 """dvs outlier-eval: wrong detections and camera dropout (issue 16, items 3-4).
 
-    dvs outlier-eval [--families ur5 iiwa7 random6] [--cells 20] [--samples 50] [--shuffled 2]
+    dvs outlier-eval [--families ur5 iiwa7 random6] [--cells 20] [--samples 50] [--plain-cells 5] [--shuffled 2]
                      [--servo-targets 50] [--jobs 2] [--keep-servo] [--keep-learning] [--json] [--out FILE.json]
 
 ``--out`` writes FILE.json and FILE.md (``experiments.outlier_eval.section``) atomically. Progress on stderr.
@@ -22,6 +22,7 @@ def register(sub) -> None:
     p.add_argument("--families", nargs="+", default=["ur5", "iiwa7", "random6"])
     p.add_argument("--cells", type=int, default=20, help="cells per family")
     p.add_argument("--samples", type=int, default=50, help="training samples per cell")
+    p.add_argument("--plain-cells", type=int, default=5, help="cells per family also learned by the plain learner")
     p.add_argument("--shuffled", type=int, default=2, help="shuffled-joint corrupted sets per family")
     p.add_argument("--servo-targets", type=int, default=50, help="servo targets (0: no servo part)")
     p.add_argument("--jobs", type=int, default=2, help="worker processes")

@@ -11,6 +11,13 @@ Features that leave a camera during the motion are simply missing: the error is 
 both now and in the target; what a controller does with fewer features is its own business (the laws of
 ``durablevs.control.laws`` fall back to the encoders, or dead reckoning, below ``min_features``).
 
+Camera dropout: a camera that returns no image (all NaN), or sees none of its target features (the markers
+left its view), is *dark* for that observation. The remaining cameras carry the loop: the controller still
+steps on what is seen, but a dark observation can neither end the loop by tolerance (the dark camera cannot
+confirm it) nor count as a stall (its error is over fewer features, not comparable with the best so far); a
+controller with no estimate (every camera dark, no encoders) is waited for. Only ``dropout_patience``
+consecutive dark observations end the loop ("lost").
+
 Pixels are (c, m, 2) float64 in the OpenCV convention, NaN (both coordinates) where a feature is not seen; joints
 are (n,) radians (metres for prismatic joints), absolute, in the robot's own joint space.
 """
@@ -61,7 +68,8 @@ class ServoConfig:
     this. patience: stop when the error has not improved by 1% on its best for this many observations
     (detections of rendered or real images jitter by a few hundredths of a pixel from pose to pose, so a
     tolerance below that is never met). min_features: fewer observed features than this and the DVS
-    controllers do not infer from the image.
+    controllers do not infer from the image. dropout_patience: consecutive observations with a dark camera (see
+    the module docstring) tolerated before the loop stops as "lost".
     """
 
     tol_px: float = 0.05
@@ -71,6 +79,7 @@ class ServoConfig:
     stall_step: float = 1e-7
     patience: int = 6
     min_features: int = 4
+    dropout_patience: int = 10
 
 
 @dataclass
@@ -85,6 +94,7 @@ class ServoResult:
     had no estimate, or no feature in common). max_step: the largest joint move of any command (radians).
     true_errors (k+1,): the same errors against the true pixels, when ``servo`` was given a ``truth`` function
     (evaluation only), else None. info: the controller's ``last`` dict after each command (empty if it has none).
+    dark_observations: observations with a dark camera (module docstring).
     """
 
     errors: np.ndarray
@@ -95,6 +105,7 @@ class ServoResult:
     max_step: float
     true_errors: np.ndarray | None = None
     info: list[dict] = field(default_factory=list)
+    dark_observations: int = 0
 
     @property
     def final_error(self) -> float:
@@ -112,6 +123,14 @@ def pixel_error(uv: np.ndarray, target: np.ndarray) -> float:
     d = np.linalg.norm(np.asarray(uv, dtype=np.float64) - np.asarray(target, dtype=np.float64), axis=-1)
     d = d[np.isfinite(d)]
     return float(d.mean()) if d.size else float("nan")
+
+
+def dark_cameras(uv: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """(c,) bool: cameras with target features (finite in ``target`` (c, m, 2)) none of which is seen in
+    ``uv`` (c, m, 2): no image, or the markers left the view."""
+    seen = np.isfinite(np.asarray(uv, dtype=np.float64)).all(-1)
+    wanted = np.isfinite(np.asarray(target, dtype=np.float64)).all(-1)
+    return wanted.any(-1) & ~(seen & wanted).any(-1)
 
 
 def bound_step(dq: np.ndarray, max_joint_step: float) -> np.ndarray:
@@ -153,6 +172,7 @@ def servo(cell, target_uv: np.ndarray, controller: Controller, config: ServoConf
     errors, joints, terr, info = [], [], [], []
     reason, steps, max_step = "max_steps", 0, 0.0
     best, since_best = float("inf"), 0
+    dark_run = dark_total = 0
     for k in range(cfg.max_steps + 1):
         if k:
             obs = np.asarray(cell.observe(), dtype=np.float64)
@@ -163,12 +183,20 @@ def servo(cell, target_uv: np.ndarray, controller: Controller, config: ServoConf
         if truth is not None:
             terr.append(pixel_error(truth(), truth_target if truth_target is not None else target))
         log.debug("servo: observation %d, error %.4f px", k, err)
-        if err <= cfg.tol_px:
+        dark = bool(dark_cameras(obs, target).any())
+        dark_run = dark_run + 1 if dark else 0
+        dark_total += int(dark)
+        if dark_run > cfg.dropout_patience:
+            reason = "lost"
+            break
+        if not dark and err <= cfg.tol_px:
             reason = "tolerance"
             break
         if k == cfg.max_steps:
             break
-        if err < IMPROVEMENT * best:
+        if dark:
+            pass  # neither progress nor a stall: the error is over fewer features
+        elif err < IMPROVEMENT * best:
             best, since_best = err, 0
         else:
             since_best += 1
@@ -178,6 +206,8 @@ def servo(cell, target_uv: np.ndarray, controller: Controller, config: ServoConf
         base = np.asarray(q_meas if q_meas is not None else q_cmd, dtype=np.float64)
         dq = controller.step(obs, q_meas, base)
         if dq is None or not np.all(np.isfinite(dq)):
+            if dark:  # nothing to estimate from while the cameras are dark: wait for the next observation
+                continue
             reason = "lost"
             break
         dq = bound_step(np.asarray(dq, dtype=np.float64).reshape(n), cfg.max_joint_step)
@@ -186,6 +216,8 @@ def servo(cell, target_uv: np.ndarray, controller: Controller, config: ServoConf
             q_new = np.clip(q_new, lo, hi)
         move = float(np.abs(q_new - base).max())
         if move < cfg.stall_step:
+            if dark:  # the remaining cameras are content; wait for the dark one to confirm
+                continue
             reason = "stalled"
             break
         cell.command_joints(q_new)
@@ -198,4 +230,5 @@ def servo(cell, target_uv: np.ndarray, controller: Controller, config: ServoConf
     log.debug("servo: %s after %d commands, final error %.4f px", reason, steps, errs[-1])
     return ServoResult(errors=errs, joints=np.array(joints, dtype=np.float64), steps=steps,
                        converged=bool(errs[-1] <= cfg.tol_px), reason=reason, max_step=max_step,
-                       true_errors=np.array(terr) if truth is not None else None, info=info)
+                       true_errors=np.array(terr) if truth is not None else None, info=info,
+                       dark_observations=dark_total)

@@ -8,8 +8,10 @@ Learning, per family x cell seed (zoo cells with 2 cameras and 3 fanned markers,
 0.4 px, ``experiments.zoo_eval.zoo_cell``): the training set is corrupted by ``sim.corrupt.corrupt`` (5 %
 displaced corners, ID swaps in 2 % of the samples, one marker's orientation misread, a half-hidden marker in 50 %
 of the samples, its hidden corners on the occluder edge); the test set (100 held-out samples) is not. Ratio =
-mean test error / the clean floor (mean |noisy - noise-free| on the same test set). The plain learner (round 0
-of ``learn``: no exclusion) and the robust one (``learn``, default) come from the same run.
+mean test error / the clean floor (mean |noisy - noise-free| on the same test set). Beside the robust learner
+(``learn``, default): its screening fit (round 0: first stage-a start, no exclusion) on every cell, and the
+plain learner (``learn(..., outliers=False)``: no exclusion, every start it wants; slow on such data) on the
+first ``plain_cells`` cells of each family.
 
 Outlier detection is scored against the injected mask (``Corrupted.wrong``): over the observations present in
 the corrupted training set, recall = excluded & wrong / wrong, precision = excluded & wrong / excluded. A
@@ -20,7 +22,8 @@ moved by more than 5 noise sigmas (2 px).
 Shuffled joints (``sim.zoo.shuffled`` of a corrupted set): the verdict must stay poor.
 
 Servo (``experiments.servo_eval``'s synthetic cells and loop): ``servo_targets`` targets, the same targets
-with and without camera 1 dark (all NaN) for 5 consecutive steps from step 2: converged count and final error.
+with and without camera 1 dark (all NaN) for 5 consecutive observations from the second one:
+converged count and final error.
 """
 
 from __future__ import annotations
@@ -66,7 +69,7 @@ def detection_scores(excluded: np.ndarray, wrong: np.ndarray, present: np.ndarra
             "precision": tp / int(e.sum()) if e.any() else None}
 
 
-def run_cell(family: str, seed: int, samples: int = 50) -> dict:
+def run_cell(family: str, seed: int, samples: int = 50, plain: bool = True) -> dict:
     """One learning cell (module docstring): a JSON-ready row."""
     cell = zoo_cell(family, 2, seed)
     tr = cell.dataset(samples, 1000 + seed, NOISE)
@@ -79,7 +82,8 @@ def run_cell(family: str, seed: int, samples: int = 50) -> dict:
     try:
         res = learn(cr.dataset, seed=seed, rounds=rounds)
     except Exception as ex:  # a failing cell is a row of the table
-        row.update(error=f"{type(ex).__name__}: {ex}", ratio=float("inf"), plain_ratio=float("inf"))
+        row.update(error=f"{type(ex).__name__}: {ex}", ratio=float("inf"), plain_ratio=None,
+                   first_start_ratio=float("inf"))
         return row
     row["learn_s"] = time.perf_counter() - t
 
@@ -87,10 +91,16 @@ def run_cell(family: str, seed: int, samples: int = 50) -> dict:
         e = error_stats(model.predict_np(te.joints), te.pixels)["mean"]
         return float(e / floor) if np.isfinite(e) else float("inf")
 
-    plain = rounds[0]
+    first = rounds[0]
     row.update(ratio=ratio(res.model), explains=bool(res.fit.explains), fit_reason=res.fit.reason,
-               plain_ratio=ratio(plain.model), plain_explains=bool(plain.fit.explains),
+               first_start_ratio=ratio(first.model), first_start_explains=bool(first.fit.explains),
                rounds=len(rounds) - 1, outliers=res.model.meta.get("outliers", {}))
+    row.update(plain_ratio=None, plain_explains=None)
+    if plain:  # the plain learner (no exclusion, every start it wants)
+        t = time.perf_counter()
+        p = learn(cr.dataset, seed=seed, outliers=False)
+        row.update(plain_ratio=ratio(p.model), plain_explains=bool(p.fit.explains),
+                   plain_learn_s=time.perf_counter() - t)
     present = cr.dataset.observed
     row["detection"] = detection_scores(res.outliers, cr.wrong, present)
     row["detection_by_kind"] = {k: detection_scores(res.outliers, cr.kinds[k], present) for k in KINDS}
@@ -121,7 +131,7 @@ def _task(kind: str, args: tuple) -> tuple[str, dict]:
     return kind, run_servo(*args)
 
 
-def run_servo(targets: int, seed: int = 0, env: str = "synth-ur5", dark_camera: int = 1, dark_from: int = 2,
+def run_servo(targets: int, seed: int = 0, env: str = "synth-ur5", dark_camera: int = 1, dark_from: int = 1,
               dark_steps: int = 5) -> dict:
     """The servo check (module docstring): ``experiments.servo_eval.servo_eval`` with the ``dvs`` law, without
     and with camera ``dark_camera`` returning no image for ``dark_steps`` observations from observation
@@ -142,7 +152,9 @@ def run_servo(targets: int, seed: int = 0, env: str = "synth-ur5", dark_camera: 
 def summarize(rows: list[dict]) -> dict:
     ok = [r for r in rows if not r["error"]]
     rat = np.array([r["ratio"] for r in rows], float)
-    prat = np.array([r["plain_ratio"] for r in rows], float)
+    prows = [r for r in ok if r.get("plain_ratio") is not None]
+    prat = np.array([r["plain_ratio"] for r in prows] or [np.nan], float)
+    frat = np.array([r["first_start_ratio"] for r in rows], float)
     tot = {k: sum(r["detection"][k] for r in ok) for k in ("wrong", "excluded", "true_positive")}
     det = {k: sum(r["detection_detectable"][k] for r in ok) for k in ("wrong", "excluded", "true_positive")}
     by_kind = {k: {"wrong": sum(r["detection_by_kind"][k]["wrong"] for r in ok),
@@ -153,8 +165,11 @@ def summarize(rows: list[dict]) -> dict:
         "family": rows[0]["family"], "cells": len(rows), "failed": len(rows) - len(ok),
         "passed": int((rat <= PASS_RATIO).sum()), "ratio_median": float(np.median(rat)),
         "ratio_max": float(rat.max()), "explains": int(sum(bool(r.get("explains")) for r in ok)),
-        "plain_passed": int((prat <= PASS_RATIO).sum()), "plain_ratio_median": float(np.median(prat)),
-        "plain_ratio_max": float(prat.max()), "plain_explains": int(sum(bool(r.get("plain_explains")) for r in ok)),
+        "plain_cells": len(prows), "plain_passed": int((prat <= PASS_RATIO).sum()),
+        "plain_ratio_median": float(np.median(prat)), "plain_ratio_max": float(prat.max()),
+        "plain_explains": int(sum(bool(r.get("plain_explains")) for r in prows)),
+        "first_start_passed": int((frat <= PASS_RATIO).sum()), "first_start_ratio_median": float(np.median(frat)),
+        "first_start_explains": int(sum(bool(r.get("first_start_explains")) for r in ok)),
         "recall": tot["true_positive"] / max(1, tot["wrong"]),
         "precision": tot["true_positive"] / max(1, tot["excluded"]),
         "recall_min_cell": float(min(rec)) if rec else None, "precision_min_cell": float(min(prec)) if prec else None,
@@ -167,10 +182,11 @@ def summarize(rows: list[dict]) -> dict:
 
 
 def outlier_eval(families=FAMILIES, cells: int = 20, samples: int = 50, shuffled_sets: int = 2,
-                 servo_targets: int = 50, jobs: int = 2) -> dict:
+                 servo_targets: int = 50, jobs: int = 2, plain_cells: int = 5) -> dict:
     """The whole evaluation (module docstring) as one JSON-ready dict."""
     t0 = time.perf_counter()
-    tasks: list[tuple[str, tuple]] = [("cell", (f, s, samples)) for f in families for s in range(cells)]
+    tasks: list[tuple[str, tuple]] = [("cell", (f, s, samples, s < plain_cells)) for f in families
+                                      for s in range(cells)]
     tasks += [("shuffled", (f, s, samples)) for f in families for s in range(shuffled_sets)]
     if servo_targets:
         tasks.insert(0, ("servo", (servo_targets,)))
@@ -180,7 +196,8 @@ def outlier_eval(families=FAMILIES, cells: int = 20, samples: int = 50, shuffled
         out[kind].append(row)
         if kind == "cell":
             log.info(f"[{sum(map(len, out.values()))}/{len(tasks)}] {row['family']} cell {row['seed']}: ratio "
-                     f"{row['ratio']:.3f} (plain {row['plain_ratio']:.3f}), detection {row.get('detection')} "
+                     f"{row['ratio']:.3f} (first start {row['first_start_ratio']:.3f}, plain {row['plain_ratio']}), "
+                     f"detection {row.get('detection')} "
                      f"{row['error'][:80]}")
         else:
             log.info(f"[{sum(map(len, out.values()))}/{len(tasks)}] {kind}: {str(row)[:300]}")
@@ -200,12 +217,17 @@ def outlier_eval(families=FAMILIES, cells: int = 20, samples: int = 50, shuffled
         "rows": rows,
         "config": {"families": list(families), "cells": cells, "samples": samples, "cameras": 2, "noise": NOISE,
                    "test_samples": TEST_SAMPLES, "shuffled_sets": shuffled_sets, "servo_targets": servo_targets,
+                   "plain_cells": plain_cells,
                    "pass_ratio": PASS_RATIO, "detectable_px": DETECTABLE_PX, "jobs": jobs,
                    "corruption": "sim.corrupt.corrupt defaults: displaced 0.05 (5-60 px), swaps 0.02, flip "
                    "(flip_share 0.10), half_hidden 0.5, occlusion edge"},
         "machine": machine_info(),
         "seconds": time.perf_counter() - t0,
     }
+
+
+def _f(x) -> str:
+    return "-" if x is None or not np.isfinite(x) else f"{x:.3f}"
 
 
 def _pct(x) -> str:
@@ -224,15 +246,18 @@ def section(r: dict) -> str:
          "Ratio = held-out error / clean floor; pass = ratio <= 1.05. Recall and precision are counted over the "
          "observations of the corrupted training set against the injected mask (a half-hidden marker contributes "
          "its two moved corners; its visible corners are correct).", "",
-         "| robot | cells | robust: passed | median / max ratio | explains | plain: passed | median / max ratio "
-         "| explains | recall | precision | cells with both >= 95% | recall (> 2 px) |",
+         "| robot | robust: passed | median / max ratio | explains | screening fit: passed | plain learner: "
+         "passed | median / max ratio | explains | recall | precision | cells with both >= 95% | recall (> 2 px) |",
          "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for s in r["summary"]:
-        L.append(f"| {s['family']} | {s['cells']} | {s['passed']}/{s['cells']} | {s['ratio_median']:.3f} / "
-                 f"{s['ratio_max']:.3f} | {s['explains']} | {s['plain_passed']}/{s['cells']} | "
-                 f"{s['plain_ratio_median']:.3f} / {s['plain_ratio_max']:.3f} | {s['plain_explains']} | "
-                 f"{_pct(s['recall'])} | {_pct(s['precision'])} | {s['cells_recall_precision_95']}/{s['cells']} | "
-                 f"{_pct(s['recall_detectable'])} |")
+        L.append(f"| {s['family']} | {s['passed']}/{s['cells']} | {_f(s['ratio_median'])} / "
+                 f"{_f(s['ratio_max'])} | {s['explains']}/{s['cells']} | {s['first_start_passed']}/{s['cells']} | "
+                 f"{s['plain_passed']}/{s['plain_cells']} | "
+                 f"{_f(s['plain_ratio_median'])} / {_f(s['plain_ratio_max'])} | {s['plain_explains']}/"
+                 f"{s['plain_cells']} | {_pct(s['recall'])} | {_pct(s['precision'])} | "
+                 f"{s['cells_recall_precision_95']}/{s['cells']} | {_pct(s['recall_detectable'])} |")
+    L += ["", "Screening fit: round 0 of the robust learner (first start, nothing excluded). Plain learner: "
+          f"`learn(..., outliers=False)` on the first {cfg.get('plain_cells')} cells of each family."]
     if r["summary"]:
         L += ["", "Recall by kind (all cells): " + "; ".join(
             f"{k} {sum(s['by_kind'][k]['found'] for s in r['summary'])}/"
@@ -247,8 +272,8 @@ def section(r: dict) -> str:
               "| run | converged | final error median / max (px) |", "|---|---|---|"]
         for k in ("clean", "dropout"):
             x = sv[k]
-            L.append(f"| {k} | {x['converged']}/{sv['targets']} | {x['final_px_median']:.3f} / "
-                     f"{x['final_px_max']:.3f} |")
+            L.append(f"| {k} | {x['converged']}/{sv['targets']} | {_f(x['final_px_median'])} / "
+                     f"{_f(x['final_px_max'])} |")
     return "\n".join(L) + "\n"
 
 
@@ -272,14 +297,14 @@ def run_from_args(a) -> int:
             old = json.load(f)
     r = outlier_eval(tuple(a.families), 0 if (a.keep_learning and old) else a.cells, a.samples,
                      0 if (a.keep_learning and old) else a.shuffled,
-                     0 if (a.keep_servo and old) else a.servo_targets, a.jobs)
+                     0 if (a.keep_servo and old) else a.servo_targets, a.jobs, a.plain_cells)
     if old is not None and a.keep_servo:
         r["servo"] = old.get("servo")
         r["config"]["servo_targets"] = old["config"]["servo_targets"]
     if old is not None and a.keep_learning:
         for k in ("summary", "shuffled", "rows"):
             r[k] = old[k]
-        for k in ("families", "cells", "samples", "shuffled_sets"):
+        for k in ("families", "cells", "samples", "shuffled_sets", "plain_cells"):
             r["config"][k] = old["config"][k]
         r["seconds"] += old["seconds"]
     if a.out:

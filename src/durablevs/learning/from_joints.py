@@ -196,7 +196,8 @@ def learn_from_joints(ds: Dataset, method: str = "dvs", seed: int = 0, robust: s
     while queue and len(tried) < max_starts:
         a = queue.pop(0)
         f = finish(a)
-        tried.append({"start": a["name"], "suspect": list(a["flags"].values()),
+        tried.append({"start": a["name"], "suspect": list(a["flags"].values()), "flags": sorted(a["flags"]),
+                      "stage_a_explains": a["verdict_a"].explains,
                       "stage_a_sigma_px": a["verdict_a"].sigma_px, "sigma_px": f["verdict"].sigma_px,
                       "explains": f["verdict"].explains, "cost": f["cost"]})
         log.info(f"  start {a['name']}: {f['verdict'].reason}")

@@ -22,6 +22,7 @@ from durablevs.io.dataset import Dataset
 from durablevs.learning.deltas import learn_from_actions
 from durablevs.learning.from_joints import METHODS, LearnResult, learn_from_joints
 from durablevs.learning.outliers import MAX_EXCLUDED_SHARE, exclude_outliers, masked
+from durablevs.learning.starts import START_FLAGS
 
 __all__ = ["METHODS", "LearnResult", "learn"]
 
@@ -49,7 +50,10 @@ def learn(ds: Dataset, method: str = "dvs", seed: int = 0,
     ``outliers`` (learning from joints): test every observation against the fit, exclude wrong detections and
     refit (``learning.outliers``); the result's ``outliers`` (T, c, m) is the mask excluded (all False when
     none), ``model.meta["outliers"]`` the counts per camera, and ``fit`` judges the observations kept.
-    ``rounds``: a list that receives each round's LearnResult (round 0 is the plain learner's).
+    ``rounds``: a list that receives each round's LearnResult. Round 0 is a screening fit from the first
+    stage-a start only (the alternative starts, slow on data with wrong detections, wait for the refits on the
+    data kept); when it excludes nothing and its start would have called for the alternatives, the plain
+    learner runs as it would without ``outliers``.
     """
     if method not in METHODS:
         raise DVSError(f"unknown method {method!r}; expected one of {', '.join(METHODS)}")
@@ -70,11 +74,13 @@ def learn(ds: Dataset, method: str = "dvs", seed: int = 0,
     q = ds.joints
     assert ds.pixels is not None
 
-    def fit(px: np.ndarray, rnd: int):
-        d = ds if rnd == 0 else Dataset(q, px, ds.image_size, ds.intrinsics, ds.actions, ds.extra, ds.joint_types)
+    def fit(px: np.ndarray, rnd: int, alternatives: bool = True):
+        d = ds if px is ds.pixels else Dataset(q, px, ds.image_size, ds.intrinsics, ds.actions, ds.extra,
+                                                ds.joint_types)
         r = learn_from_joints(d, method=method, seed=seed, robust=robust, robust_scale=robust_scale,
                               max_iter=max_iter, intrinsics_prior=intrinsics_prior, marker_prior=marker_prior,
-                              lbfgs_max_iter=lbfgs_max_iter, snap_structure=snap_structure, noise_px=noise_px)
+                              lbfgs_max_iter=lbfgs_max_iter, snap_structure=snap_structure, noise_px=noise_px,
+                              alternatives=alternatives)
         if rounds is not None:
             rounds.append(r)
         return r.model.predict_np(q), r
@@ -83,8 +89,10 @@ def learn(ds: Dataset, method: str = "dvs", seed: int = 0,
         res = fit(ds.pixels, 0)[1]
         res.outliers = np.zeros(ds.observed.shape, bool)
     else:
-        res, report = exclude_outliers(ds.pixels, fit)  # type: ignore[assignment]
+        res, report = exclude_outliers(ds.pixels, lambda px, rnd: fit(px, rnd, alternatives=rnd > 0))
         assert isinstance(res, LearnResult)
+        if not report.mask.any() and report.rounds == 0 and wanted_alternatives(res):
+            res = fit(ds.pixels, 0)[1]  # nothing excluded: exactly the plain learner
         res.outliers = report.mask
         info = report.to_dict()
         res.model.meta["outliers"] = info
@@ -101,6 +109,17 @@ def learn(ds: Dataset, method: str = "dvs", seed: int = 0,
             ds = Dataset(q, masked(ds.pixels, report.mask), ds.image_size, ds.intrinsics, ds.actions, ds.extra,
                          ds.joint_types)
     return with_uncertainty(with_support(res, ds.joints), ds, ds.joints)
+
+
+def wanted_alternatives(res: LearnResult) -> bool:
+    """Would ``learn_from_joints`` have tried other stage-a starts after the first one of ``res``? (its start
+    was suspect, its stage a did not explain the pixels, or the model does not explain the data)."""
+    tried = res.model.meta.get("start", {}).get("tried", [])
+    if not tried:
+        return False
+    t0 = tried[0]
+    return bool(set(t0.get("flags", [])) & set(START_FLAGS)) or not t0.get("stage_a_explains", True) or (
+        res.fit is not None and not res.fit.explains)
 
 
 def with_support(res: LearnResult, joints=None) -> LearnResult:
