@@ -54,6 +54,10 @@ def register(sub) -> None:
         help="relative sigmas of the prior on the nominal focal lengths / principal point (0 0: off)",
     )
     p.add_argument("--joints-out", help="write the joints used/inferred for the training samples")
+    p.add_argument("--outliers-out", metavar="F.npz",
+                   help="write the (T, c, m) mask of observations judged wrong detections (key 'outliers')")
+    p.add_argument("--keep-outliers", action="store_true",
+                   help="fit every observation: no per-observation / per-marker outlier tests and exclusion")
     p.add_argument(
         "--joint-types",
         metavar="TYPES",
@@ -161,6 +165,8 @@ def zoo_true_model(cell):
 
 
 def cmd_learn(a) -> int:
+    import numpy as np
+
     from durablevs.cli.common import emit_json
     from durablevs.io.dataset import load_dataset, save_npz
     from durablevs.io.model_file import save_model
@@ -169,6 +175,8 @@ def cmd_learn(a) -> int:
     check_out_dir(a.out)
     if a.joints_out:
         check_out_dir(a.joints_out, "--joints-out")
+    if a.outliers_out:
+        check_out_dir(a.outliers_out, "--outliers-out")
     if a.noise_px is not None and not a.noise_px > 0:
         raise DVSError(f"--noise-px must be > 0 pixels, found {a.noise_px}")
     ds = load_dataset(a.train)
@@ -199,6 +207,8 @@ def cmd_learn(a) -> int:
             kw["action_noise"] = a.action_noise  # checked by learn_from_actions
         if a.noise_px is not None:
             kw["noise_px"] = a.noise_px
+        if a.keep_outliers:
+            kw["outliers"] = False
         res = learn(ds, method=method, seed=a.seed, robust=a.robust, robust_scale=a.robust_scale, **kw)
         explains = res.fit is None or res.fit.explains
         written = explains or a.allow_poor_fit
@@ -213,6 +223,11 @@ def cmd_learn(a) -> int:
         joints = getattr(res, "joints", None)
         if a.joints_out and written:
             save_npz(a.joints_out, joints=ds.joints if joints is None else joints)
+        mask = getattr(res, "outliers", None)
+        if mask is None:
+            mask = np.zeros(ds.observed.shape, bool)
+        if a.outliers_out:
+            save_npz(a.outliers_out, outliers=mask)
         out = {
             "out": a.out,
             "method": method,
@@ -229,6 +244,8 @@ def cmd_learn(a) -> int:
             "model_written": written,
             "fit": None if res.fit is None else res.fit.to_dict(),
             "start": res.model.meta.get("start"),
+            "outliers": {"excluded": int(mask.sum()), "per_camera": [int(x) for x in mask.sum((0, 2))],
+                         **{k: v for k, v in res.model.meta.get("outliers", {}).items() if k != "per_camera"}},
         }
     if a.json:
         emit_json(out)
@@ -238,6 +255,8 @@ def cmd_learn(a) -> int:
             f"wrote {a.out}: final residual (train) mean {te.get('mean', float('nan')):.3f} px, "
             f"median {te.get('median', float('nan')):.3f} px, p95 {te.get('p95', float('nan')):.3f} px"
             + (f"; joint types {out['joint_types']} ({out['joint_types_source']})" if "joint_types" in out else "")
+            + (f"; {out['outliers']['excluded']} observations excluded as wrong detections (per camera "
+               f"{out['outliers']['per_camera']})" if out.get("outliers", {}).get("excluded") else "")
         )
     return rc
 

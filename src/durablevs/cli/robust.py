@@ -27,6 +27,7 @@ def register(sub) -> None:
     p.add_argument("--servo-targets", type=int, default=50, help="servo targets (0: no servo part)")
     p.add_argument("--jobs", type=int, default=2, help="worker processes")
     p.add_argument("--keep-servo", action="store_true", help="take the servo part from the existing --out file")
+    p.add_argument("--servo-json", help="with --keep-servo: the file to take the servo part from (default --out)")
     p.add_argument("--keep-learning", action="store_true",
                    help="take the learning part from the existing --out file")
     p.add_argument("--json", action="store_true", help="the result (rows left out) as one JSON object on stdout")

@@ -182,18 +182,38 @@ def summarize(rows: list[dict]) -> dict:
 
 
 def outlier_eval(families=FAMILIES, cells: int = 20, samples: int = 50, shuffled_sets: int = 2,
-                 servo_targets: int = 50, jobs: int = 2, plain_cells: int = 5) -> dict:
-    """The whole evaluation (module docstring) as one JSON-ready dict."""
+                 servo_targets: int = 50, jobs: int = 2, plain_cells: int = 5, partial=None) -> dict:
+    """The whole evaluation (module docstring) as one JSON-ready dict. Tasks run seed by seed across the
+    families; ``partial(result)``, when given, receives the result so far after every finished task."""
     t0 = time.perf_counter()
-    tasks: list[tuple[str, tuple]] = [("cell", (f, s, samples, s < plain_cells)) for f in families
-                                      for s in range(cells)]
-    tasks += [("shuffled", (f, s, samples)) for f in families for s in range(shuffled_sets)]
+    tasks: list[tuple[str, tuple]] = [("cell", (f, s, samples, s < plain_cells)) for s in range(cells)
+                                      for f in families]
+    tasks += [("shuffled", (f, s, samples)) for s in range(shuffled_sets) for f in families]
     if servo_targets:
         tasks.insert(0, ("servo", (servo_targets,)))
     out: dict = {"cell": [], "shuffled": [], "servo": []}
+    cfg = {"families": list(families), "cells": cells, "samples": samples, "cameras": 2, "noise": NOISE,
+           "test_samples": TEST_SAMPLES, "shuffled_sets": shuffled_sets, "servo_targets": servo_targets,
+           "plain_cells": plain_cells, "pass_ratio": PASS_RATIO, "detectable_px": DETECTABLE_PX, "jobs": jobs,
+           "corruption": "sim.corrupt.corrupt defaults: displaced 0.05 (5-60 px), swaps 0.02, flip "
+           "(flip_share 0.10), half_hidden 0.5, occlusion edge"}
+
+    def result() -> dict:
+        rows = sorted(out["cell"], key=lambda r: (r["family"], r["seed"]))
+        return {
+            "summary": [summarize(fr) for f in families if (fr := [r for r in rows if r["family"] == f])],
+            "shuffled": sorted(out["shuffled"], key=lambda r: (r["family"], r["seed"])),
+            "servo": out["servo"][0] if out["servo"] else None,
+            "rows": rows,
+            "config": {**cfg, "tasks": len(tasks), "tasks_done": sum(map(len, out.values()))},
+            "machine": machine_info(),
+            "seconds": time.perf_counter() - t0,
+        }
 
     def take(kind, row):
         out[kind].append(row)
+        if partial is not None:
+            partial(result())
         if kind == "cell":
             log.info(f"[{sum(map(len, out.values()))}/{len(tasks)}] {row['family']} cell {row['seed']}: ratio "
                      f"{row['ratio']:.3f} (first start {row['first_start_ratio']:.3f}, plain {row['plain_ratio']}), "
@@ -209,21 +229,7 @@ def outlier_eval(families=FAMILIES, cells: int = 20, samples: int = 50, shuffled
         with ProcessPoolExecutor(max_workers=jobs, mp_context=get_context("spawn")) as ex:
             for fu in as_completed([ex.submit(_task, kind, args) for kind, args in tasks]):
                 take(*fu.result())
-    rows = sorted(out["cell"], key=lambda r: (r["family"], r["seed"]))
-    return {
-        "summary": [summarize([r for r in rows if r["family"] == f]) for f in families if cells],
-        "shuffled": sorted(out["shuffled"], key=lambda r: (r["family"], r["seed"])),
-        "servo": out["servo"][0] if out["servo"] else None,
-        "rows": rows,
-        "config": {"families": list(families), "cells": cells, "samples": samples, "cameras": 2, "noise": NOISE,
-                   "test_samples": TEST_SAMPLES, "shuffled_sets": shuffled_sets, "servo_targets": servo_targets,
-                   "plain_cells": plain_cells,
-                   "pass_ratio": PASS_RATIO, "detectable_px": DETECTABLE_PX, "jobs": jobs,
-                   "corruption": "sim.corrupt.corrupt defaults: displaced 0.05 (5-60 px), swaps 0.02, flip "
-                   "(flip_share 0.10), half_hidden 0.5, occlusion edge"},
-        "machine": machine_info(),
-        "seconds": time.perf_counter() - t0,
-    }
+    return result()
 
 
 def _f(x) -> str:
@@ -240,7 +246,9 @@ def section(r: dict) -> str:
     L = ["## Wrong detections and camera dropout", "",
          f"`dvs outlier-eval --families {' '.join(cfg['families'])} --cells {cfg['cells']} --samples "
          f"{cfg['samples']} --servo-targets {cfg['servo_targets']} --out docs/outliers.json` "
-         f"({r['seconds'] / 60:.0f} min with {cfg['jobs']} workers on a shared 2-core machine).", "",
+         f"({r['seconds'] / 60:.0f} min with {cfg['jobs']} workers on a shared 2-core machine"
+         + (f"; stopped after {cfg['tasks_done']} of {cfg['tasks']} tasks: the cells below are those finished"
+            if cfg.get("tasks_done", 0) < cfg.get("tasks", 0) else "") + ").", "",
          f"Zoo cells, {cfg['cameras']} cameras, 3 markers, {cfg['samples']} training samples at {cfg['noise']} px, "
          f"corrupted by `sim.corrupt` ({cfg['corruption']}); {cfg['test_samples']} clean held-out samples. "
          "Ratio = held-out error / clean floor; pass = ratio <= 1.05. Recall and precision are counted over the "
@@ -295,23 +303,33 @@ def run_from_args(a) -> int:
     if (a.keep_servo or a.keep_learning) and a.out and os.path.exists(a.out):
         with open(a.out) as f:
             old = json.load(f)
+    servo_old = old
+    if a.keep_servo and a.servo_json:
+        with open(a.servo_json) as f:
+            servo_old = json.load(f)
+
+    def write(r: dict) -> None:
+        if a.out:
+            write_json_atomic(a.out, to_jsonable(r))
+            md = a.out[:-5] + ".md" if a.out.endswith(".json") else a.out + ".md"
+            text = section(to_jsonable(r))
+            atomic_write(md, lambda f: f.write(text.encode()))
+
     r = outlier_eval(tuple(a.families), 0 if (a.keep_learning and old) else a.cells, a.samples,
                      0 if (a.keep_learning and old) else a.shuffled,
-                     0 if (a.keep_servo and old) else a.servo_targets, a.jobs, a.plain_cells)
-    if old is not None and a.keep_servo:
-        r["servo"] = old.get("servo")
-        r["config"]["servo_targets"] = old["config"]["servo_targets"]
+                     0 if (a.keep_servo and servo_old) else a.servo_targets, a.jobs, a.plain_cells,
+                     partial=None if (a.keep_learning and old) else write)
+    if servo_old is not None and a.keep_servo:
+        r["servo"] = servo_old.get("servo")
+        r["config"]["servo_targets"] = servo_old["config"]["servo_targets"]
     if old is not None and a.keep_learning:
         for k in ("summary", "shuffled", "rows"):
             r[k] = old[k]
-        for k in ("families", "cells", "samples", "shuffled_sets", "plain_cells"):
-            r["config"][k] = old["config"][k]
+        for k in ("families", "cells", "samples", "shuffled_sets", "plain_cells", "tasks", "tasks_done"):
+            if k in old["config"]:
+                r["config"][k] = old["config"][k]
         r["seconds"] += old["seconds"]
-    if a.out:
-        write_json_atomic(a.out, to_jsonable(r))
-        md = a.out[:-5] + ".md" if a.out.endswith(".json") else a.out + ".md"
-        text = section(to_jsonable(r))
-        atomic_write(md, lambda f: f.write(text.encode()))
+    write(r)
     if a.json:
         print(json.dumps(to_jsonable({k: v for k, v in r.items() if k != "rows"})))
     else:

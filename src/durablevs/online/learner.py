@@ -1,6 +1,8 @@
 """Online recalibration: detect a change in the cell, say which module changed, re-learn only that module.
 
 Index letters: T samples, n joints, m features, c cameras, G detection groups (markers; 4 features each).
+Why this module is long: one class orchestrates screening, test, attribution, re-learning and structure, which
+share its state; the statistics, hypotheses and structural steps live in their own modules.
 
 An :class:`OnlineLearner` wraps a learned :class:`~durablevs.core.model.DVSModel` and is fed one sample at a time::
 
@@ -16,6 +18,7 @@ m features are the model's, the extra ones are new (new markers must have higher
 
 What happens to each sample
 ---------------------------
+0. **Screen** (:mod:`durablevs.online.screen`): sparse, non-persistent wrong detections are set to NaN first.
 1. **Test** (:mod:`durablevs.online.detector`). The known part of the sample gives normalised squared residuals
    ``z_f = |uv_pred - uv_obs|^2 / sigma^2`` for each observed feature f, chi-square with 2 degrees of
    freedom under "nothing changed". The statistic drops the worst feature (one wrong corner detection
@@ -116,6 +119,7 @@ from durablevs.online.hypotheses import (
     KinematicsChanged,
     candidates,
 )
+from durablevs.online.screen import DetectionScreen
 from durablevs.online.structural import propose_camera, propose_features
 from durablevs.solvers import RobustKernel
 
@@ -169,7 +173,7 @@ class OnlineLearner:
                  capacity: int = 500, refine_samples: int = 30, max_wait: int = 15, kin_min_samples: int = 3,
                  margin: float = 2 * math.log(100.0), robust_scale: float = 3.0, nominal_intrinsics=None,
                  image_size=None, history: Dataset | None = None, kin_prior: tuple[float, float] = (0.02, 0.02),
-                 marker_prior: float | None = 400.0):
+                 marker_prior: float | None = 400.0, screen: bool = True):
         if not isinstance(model, DVSModel):
             raise DVSError("online recalibration needs a durablevs structured model (kind 'dvs')")
         if not 0 < alpha < 1:
@@ -196,6 +200,7 @@ class OnlineLearner:
         self.nominal_K = self._nominal(nominal_intrinsics)
         self.new_image_size = None if image_size is None else np.asarray(image_size, float)
         self.buffer = SampleBuffer(capacity)
+        self.screen = DetectionScreen() if screen else None  # wrong detections out before the test
         self.t = 0
         self.version = 0
         self.events: list[ChangeEvent] = []
@@ -282,6 +287,8 @@ class OnlineLearner:
             raise DVSError("pixels must be finite or NaN (not observed)")
         px = px.copy()
         px[np.isnan(px).any(-1)] = np.nan
+        if self.screen is not None:  # online.screen: sparse, non-persistent outliers of consistent cameras
+            px[:self.c, :self.m][self.screen(self._z(self.P, q[None], px[None, :self.c, :self.m])[0])] = np.nan
         t = self.t
         self.t += 1
         self.buffer.append(t, q, px)
