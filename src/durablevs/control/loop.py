@@ -89,9 +89,10 @@ class ServoResult:
     errors (k+1,): mean pixel error of each observation against the target, over features seen in both (NaN: no
     feature in common). joints (k+1, n): the joints at each observation (the encoders, or on robots without
     encoders the joints commanded). steps: k, the commands sent. converged: the final error is within the
-    tolerance. reason: why the loop stopped, one of ``REASONS``: "tolerance" (converged), "max_steps",
-    "stalled" (no 1% progress for ``patience`` observations, or a vanishing command) or "lost" (the controller
-    had no estimate, or no feature in common). max_step: the largest joint move of any command (radians).
+    tolerance and no camera is dark. reason: why the loop stopped, one of ``REASONS``: "tolerance" (converged),
+    "max_steps", "stalled" (no 1% progress for ``patience`` observations, or a vanishing command) or "lost" (the
+    controller had no estimate, no feature in common, or a camera dark for more than ``dropout_patience``
+    observations). max_step: the largest joint move of any command (radians).
     true_errors (k+1,): the same errors against the true pixels, when ``servo`` was given a ``truth`` function
     (evaluation only), else None. info: the controller's ``last`` dict after each command (empty if it has none).
     dark_observations: observations with a dark camera (module docstring).
@@ -229,6 +230,6 @@ def servo(cell, target_uv: np.ndarray, controller: Controller, config: ServoConf
     errs = np.array(errors)
     log.debug("servo: %s after %d commands, final error %.4f px", reason, steps, errs[-1])
     return ServoResult(errors=errs, joints=np.array(joints, dtype=np.float64), steps=steps,
-                       converged=bool(errs[-1] <= cfg.tol_px), reason=reason, max_step=max_step,
+                       converged=bool(errs[-1] <= cfg.tol_px and dark_run == 0), reason=reason, max_step=max_step,
                        true_errors=np.array(terr) if truth is not None else None, info=info,
                        dark_observations=dark_total)
