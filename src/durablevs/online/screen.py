@@ -8,13 +8,15 @@ looks different from a real change: it is sparse within its camera (the camera's
 does not persist. The screen uses both:
 
 * a camera is *consistent* in this sample when the median of its features' normalised squared residuals z
-  (chi-square(2) when nothing changed: median 1.39) is at most ``CAMERA_MEDIAN_MAX``; a moved camera shifts
-  all its features and is never consistent, so nothing of it is excluded and the test sees the whole move;
+  (chi-square(2) when nothing changed: median 1.39) is at most ``CAMERA_MEDIAN_MAX`` (its 99 % point, which a
+  third of the features being wrong does not reach); a moved camera shifts all its features by more and is not
+  consistent, so nothing of it is excluded and the test sees the whole move;
 * in a consistent camera, a feature with z > ``Z_OUT`` (chi-square(2) tail 1e-5) is a wrong corner, and a
   marker with at least 3 of its 4 corners beyond ``Z_MARKER`` (tail 1e-2) a wrong marker (all 4 excluded);
-* a wrong marker flagged in two cameras of the same sample, or in the same camera in consecutive samples, is
-  not excluded: that is what a moved marker (or tool) looks like, and the change test must see it. (Single
-  wrong corners are always excluded: the test drops the worst feature anyway, and a real change moves more.)
+* a wrong marker flagged in two cameras of the same sample, or in the same camera in consecutive samples, and
+  seen normal by no other camera, is not excluded: that is what a moved marker (or tool) looks like, and the
+  change test must see it. (Single wrong corners are always excluded: the test drops the worst feature
+  anyway, and a real change moves more.)
 
 At most a share ``MAX_EXCLUDED`` of a camera's observed features is excluded per sample.
 """
@@ -28,7 +30,7 @@ from scipy import stats
 
 Z_OUT = float(stats.chi2.isf(1e-5, 2))  # 23.0
 Z_MARKER = float(stats.chi2.isf(1e-2, 2))  # 9.2
-CAMERA_MEDIAN_MAX = 4.0
+CAMERA_MEDIAN_MAX = float(stats.chi2.isf(1e-2, 2))  # 9.2: a third of a camera's features wrong keeps it below
 MAX_EXCLUDED = 0.5
 
 
@@ -71,8 +73,11 @@ class DetectionScreen:
                 flagged.setdefault((k, g), np.zeros(m, bool))[j] = True
         markers = [g for _, g in whole]
         for (k, g), sel in flagged.items():
-            if (k, g) in whole and (markers.count(g) >= 2 or (k, g) in self.previous):
-                continue  # persistent or seen by two cameras: a real change of that marker
+            normal_elsewhere = m % 4 == 0 and any(
+                fin[i, 4 * g:4 * g + 4].all() and (z[i, 4 * g:4 * g + 4] <= self.z_marker).all()
+                for i in range(c) if i != k)
+            if (k, g) in whole and not normal_elsewhere and (markers.count(g) >= 2 or (k, g) in self.previous):
+                continue  # persistent or seen by two cameras, and normal in none: a real change of that marker
             out[k] |= sel
         self.previous = whole
         n = int(out.sum())
