@@ -131,7 +131,7 @@ def dark_cameras(uv: np.ndarray, target: np.ndarray) -> np.ndarray:
     ``uv`` (c, m, 2): no image, or the markers left the view."""
     seen = np.isfinite(np.asarray(uv, dtype=np.float64)).all(-1)
     wanted = np.isfinite(np.asarray(target, dtype=np.float64)).all(-1)
-    return wanted.any(-1) & ~(seen & wanted).any(-1)
+    return np.asarray(wanted.any(-1) & ~(seen & wanted).any(-1))
 
 
 def bound_step(dq: np.ndarray, max_joint_step: float) -> np.ndarray:

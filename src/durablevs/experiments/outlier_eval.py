@@ -92,6 +92,7 @@ def run_cell(family: str, seed: int, samples: int = 50, plain: bool = True) -> d
         return float(e / floor) if np.isfinite(e) else float("inf")
 
     first = rounds[0]
+    assert res.fit is not None and first.fit is not None and res.outliers is not None
     row.update(ratio=ratio(res.model), explains=bool(res.fit.explains), fit_reason=res.fit.reason,
                first_start_ratio=ratio(first.model), first_start_explains=bool(first.fit.explains),
                rounds=len(rounds) - 1, outliers=res.model.meta.get("outliers", {}))
@@ -99,6 +100,7 @@ def run_cell(family: str, seed: int, samples: int = 50, plain: bool = True) -> d
     if plain:  # the plain learner (no exclusion, every start it wants)
         t = time.perf_counter()
         p = learn(cr.dataset, seed=seed, outliers=False)
+        assert p.fit is not None
         row.update(plain_ratio=ratio(p.model), plain_explains=bool(p.fit.explains),
                    plain_learn_s=time.perf_counter() - t)
     present = cr.dataset.observed
@@ -114,6 +116,7 @@ def run_shuffled(family: str, seed: int, samples: int = 50) -> dict:
     cr = corrupt(cell.dataset(samples, 1000 + seed, NOISE), seed)
     try:
         res = learn(shuffled(cr.dataset, seed), seed=seed)
+        assert res.fit is not None
         return {"family": family, "seed": seed, "explains": bool(res.fit.explains), "reason": res.fit.reason,
                 "error": ""}
     except Exception as ex:

@@ -89,8 +89,9 @@ def learn(ds: Dataset, method: str = "dvs", seed: int = 0,
         res = fit(ds.pixels, 0)[1]
         res.outliers = np.zeros(ds.observed.shape, bool)
     else:
-        res, report = exclude_outliers(ds.pixels, lambda px, rnd: fit(px, rnd, alternatives=rnd > 0))
-        assert isinstance(res, LearnResult)
+        res_x, report = exclude_outliers(ds.pixels, lambda px, rnd: fit(px, rnd, alternatives=rnd > 0))
+        assert isinstance(res_x, LearnResult)
+        res = res_x
         if not report.mask.any() and report.rounds == 0 and wanted_alternatives(res):
             res = fit(ds.pixels, 0)[1]  # nothing excluded: exactly the plain learner
         res.outliers = report.mask

@@ -60,7 +60,7 @@ class Corrupted:
 def _marker_seen(obs: np.ndarray) -> np.ndarray:
     """obs (T, c, m) -> (T, c, K): all 4 corners observed."""
     T, c, m = obs.shape
-    return obs.reshape(T, c, m // 4, 4).all(-1)
+    return np.asarray(obs.reshape(T, c, m // 4, 4).all(-1))
 
 
 def corrupt(ds: Dataset, seed: int = 0, displaced: float = 0.05, displace_px: tuple = (5.0, 60.0),
