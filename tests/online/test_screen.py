@@ -2,7 +2,6 @@
 
 import numpy as np
 
-from durablevs.experiments.online_eval import change_cell
 from durablevs.online import OnlineLearner
 from durablevs.online.screen import Z_OUT, DetectionScreen
 from durablevs.sim.corrupt import corrupt
@@ -43,7 +42,8 @@ def test_a_marker_wrong_in_both_cameras_or_twice_running_is_a_change():
     assert s(z)[0, 0:4].all()  # ... unless another camera sees it where it was
 
 
-def test_wrong_detections_raise_no_alarm_and_a_bumped_camera_is_still_found(cell, model):
+def test_wrong_detections_raise_fewer_alarms_and_no_relearning(cell, model):
+    # (a bumped camera with the screen on: test_online.py's camera-moved tests, the screen is on by default)
     stream = corrupt(cell.dataset(25, 5, NOISE), 2)
     screened, plain = OnlineLearner(model), OnlineLearner(model, screen=False)
     for t in range(stream.dataset.T):
@@ -52,8 +52,3 @@ def test_wrong_detections_raise_no_alarm_and_a_bumped_camera_is_still_found(cell
     assert screened.events == []  # no false re-learning
     assert len(plain.alarms) > 1.5 * len(screened.alarms)  # measured: 9 against 22
     assert screened.screen is not None and screened.screen.excluded >= 0.5 * stream.wrong.sum()  # 34 of 56 seen
-    changed, truth = change_cell(cell, "camera-moved", np.random.default_rng(8), move_deg=0.5, move_cm=1.0)
-    bumped = corrupt(changed.dataset(4, 9, NOISE), 3)
-    events = [screened.observe(bumped.dataset.joints[t], bumped.dataset.pixels[t]) for t in range(4)]
-    ev = [e for e in events if e is not None]
-    assert ev and ev[0].kind in ("camera-moved", "camera-changed") and ev[0].cameras == truth["cameras"]
