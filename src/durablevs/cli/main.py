@@ -32,6 +32,7 @@ COMMAND_MODULES = [  # in the order of the top-level help
     "durablevs.cli.active",  # suggest, active-eval
     "durablevs.cli.distortion",  # dist-eval
     "durablevs.cli.tasks",  # task-eval
+    "durablevs.cli.robust",  # outlier-eval
 ]
 COMMANDS = {  # command -> the module that registers it (a command missing here still works: all are loaded)
     "synth": "durablevs.cli.core",
@@ -55,6 +56,7 @@ COMMANDS = {  # command -> the module that registers it (a command missing here 
     "suggest": "durablevs.cli.active",
     "active-eval": "durablevs.cli.active",
     "task-eval": "durablevs.cli.tasks",
+    "outlier-eval": "durablevs.cli.robust",
 }
 
 

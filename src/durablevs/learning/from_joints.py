@@ -57,6 +57,7 @@ class LearnResult:
     train_error: dict = field(default_factory=dict)
     joints: np.ndarray | None = None
     fit: FitVerdict | None = None  # the goodness-of-fit verdict (``core.metrics.fit_verdict``), also meta["fit"]
+    outliers: np.ndarray | None = None  # (T, c, m) bool: observations excluded as wrong (``learning.outliers``)
 
 
 def learn_from_joints(ds: Dataset, method: str = "dvs", seed: int = 0, robust: str = "huber",
@@ -277,7 +278,8 @@ def learn_from_joints(ds: Dataset, method: str = "dvs", seed: int = 0, robust: s
     while queue and len(tried) < max_starts:
         a = queue.pop(0)
         f = finish(a)
-        tried.append({"start": a["name"], "suspect": list(a["flags"].values()),
+        tried.append({"start": a["name"], "suspect": list(a["flags"].values()), "flags": sorted(a["flags"]),
+                      "stage_a_explains": a["verdict_a"].explains,
                       "stage_a_sigma_px": a["verdict_a"].sigma_px, "sigma_px": f["verdict"].sigma_px,
                       "explains": f["verdict"].explains, "cost": f["cost"]})
         log.info(f"  start {a['name']}: {f['verdict'].reason}")

@@ -11,6 +11,8 @@ Import direction inside ``learning``: ``learn`` -> ``deltas`` -> ``from_joints``
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 
 from durablevs.core.covariance import model_pixel_std
@@ -22,6 +24,8 @@ from durablevs.io.dataset import Dataset
 from durablevs.learning.accuracy import record_prediction
 from durablevs.learning.deltas import learn_from_actions
 from durablevs.learning.from_joints import METHODS, LearnResult, learn_from_joints
+from durablevs.learning.outliers import MAX_EXCLUDED_SHARE, exclude_outliers, masked
+from durablevs.learning.starts import START_FLAGS
 
 __all__ = ["METHODS", "LearnResult", "learn"]
 PREDICT_ACCURACY = True  # record learning.accuracy's prediction in meta["predicted"] (off: the old meta only)
@@ -31,7 +35,8 @@ def learn(ds: Dataset, method: str = "dvs", seed: int = 0,
           robust: str = "huber", robust_scale: float = 3.0, max_iter: int = 100,
           intrinsics_prior: tuple[float, float] = (0.03, 0.02), marker_prior: float | None = 400.0,
           lbfgs_max_iter: int = 5000, snap_structure: bool | None = None,
-          noise_px: float = DETECTION_NOISE_PX, distortion: str = "auto", **from_actions) -> LearnResult:
+          noise_px: float = DETECTION_NOISE_PX, distortion: str = "auto", outliers: bool = True,
+          rounds: list | None = None, **from_actions) -> LearnResult:
     """Learn a DVSModel from a dataset with ``joints`` (T, n) and ``pixels`` (T, c, m, 2).
 
     ``snap_structure``: after stage c, hold the DH twists at multiples of 90 deg and small link lengths at 0
@@ -50,6 +55,14 @@ def learn(ds: Dataset, method: str = "dvs", seed: int = 0,
     and the predicted pixel uncertainty of every module in ``model.meta["prediction_std_px"]``
     (``with_uncertainty``), and the predicted held-out error with what ``dvs suggest`` needs in
     ``model.meta["predicted"]`` (``learning.accuracy.record_prediction``).
+
+    ``outliers`` (learning from joints): test every observation against the fit, exclude wrong detections and
+    refit (``learning.outliers``); the result's ``outliers`` (T, c, m) is the mask excluded (all False when
+    none), ``model.meta["outliers"]`` the counts per camera, and ``fit`` judges the observations kept.
+    ``rounds``: a list that receives each round's LearnResult. Round 0 is a screening fit from the first
+    stage-a start only (the alternative starts, slow on data with wrong detections, wait for the refits on the
+    data kept); when it excludes nothing and its start would have called for the alternatives, the plain
+    learner runs as it would without ``outliers``.
     """
     if method not in METHODS:
         raise DVSError(f"unknown method {method!r}; expected one of {', '.join(METHODS)}")
@@ -67,11 +80,54 @@ def learn(ds: Dataset, method: str = "dvs", seed: int = 0,
     if from_actions:
         raise DVSError(f"options {', '.join(sorted(from_actions))} apply only when learning from 'actions' "
                        "(the dataset has 'joints')")
-    res = learn_from_joints(ds, method=method, seed=seed, robust=robust, robust_scale=robust_scale,
-                            max_iter=max_iter, intrinsics_prior=intrinsics_prior, marker_prior=marker_prior,
-                            lbfgs_max_iter=lbfgs_max_iter, snap_structure=snap_structure, noise_px=noise_px,
-                            distortion=distortion)
+    q = ds.joints
+    assert ds.pixels is not None
+
+    def fit(px: np.ndarray, rnd: int, alternatives: bool = True):
+        d = ds if px is ds.pixels else replace(ds, pixels=px)
+        r = learn_from_joints(d, method=method, seed=seed, robust=robust, robust_scale=robust_scale,
+                              max_iter=max_iter, intrinsics_prior=intrinsics_prior, marker_prior=marker_prior,
+                              lbfgs_max_iter=lbfgs_max_iter, snap_structure=snap_structure, noise_px=noise_px,
+                              distortion=distortion, alternatives=alternatives)
+        if rounds is not None:
+            rounds.append(r)
+        return r.model.predict_np(q), r
+
+    if not outliers:
+        res = fit(ds.pixels, 0)[1]
+        res.outliers = np.zeros(ds.observed.shape, bool)
+    else:
+        res_x, report = exclude_outliers(ds.pixels, lambda px, rnd: fit(px, rnd, alternatives=rnd > 0))
+        assert isinstance(res_x, LearnResult)
+        res = res_x
+        if not report.mask.any() and report.rounds == 0 and wanted_alternatives(res):
+            res = fit(ds.pixels, 0)[1]  # nothing excluded: exactly the plain learner
+        res.outliers = report.mask
+        info = report.to_dict()
+        res.model.meta["outliers"] = info
+        if report.stopped == "too_many" and res.fit is not None:
+            res.fit.explains = False
+            res.fit.reason = (f"{res.fit.reason}; the outlier tests would exclude more than "
+                              f"{100 * MAX_EXCLUDED_SHARE:.0f}% of the observations")
+        elif info["excluded"] and res.fit is not None:
+            res.fit.reason += (f"; {info['excluded']} of {int(ds.observed.sum())} observations excluded as wrong "
+                               "detections")
+        if res.fit is not None:
+            res.model.meta["fit"] = res.fit.to_dict()
+        if info["excluded"]:
+            ds = replace(ds, pixels=masked(ds.pixels, report.mask))
     return with_uncertainty(with_support(res, ds.joints), ds, ds.joints)
+
+
+def wanted_alternatives(res: LearnResult) -> bool:
+    """Would ``learn_from_joints`` have tried other stage-a starts after the first one of ``res``? (its start
+    was suspect, its stage a did not explain the pixels, or the model does not explain the data)."""
+    tried = res.model.meta.get("start", {}).get("tried", [])
+    if not tried:
+        return False
+    t0 = tried[0]
+    return bool(set(t0.get("flags", [])) & set(START_FLAGS)) or not t0.get("stage_a_explains", True) or (
+        res.fit is not None and not res.fit.explains)
 
 
 def with_support(res: LearnResult, joints=None) -> LearnResult:
