@@ -2,7 +2,7 @@
 generator ``durablevs.sim.zoo`` (numpy DH chain + ``cv2.projectPoints`` with the cell's distortion).
 
 ``dvs dist-eval [--families ur5 iiwa7 random6] [--cells 20] [--samples 50] [--undistorted-cells 20]
-[--json] [--out docs/distortion.json]`` (or ``python -m durablevs.experiments.distortion_eval ...``).
+[--json] [--out docs/distortion.json]``.
 
 * distorted cells (``zoo.make_distorted_zoo_cell``: k1 in [-0.4, 0.2], k2 in [-0.2, 0.2], |p1|, |p2| <= 0.002,
   1280x720 or 1200x800, f 800-1300 px, 0.4 px noise): ``learn`` (distortion "auto", no nominal distortion in
@@ -17,7 +17,6 @@ Rows run one after the other in this process (run with ``nice``); ``--out`` is w
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 import sys
@@ -205,29 +204,6 @@ def pybullet_section(d: dict) -> str:
     return "\n".join(lines)
 
 
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="dvs dist-eval", description=__doc__.split("\n")[0])
-    add_arguments(p)
-    a = p.parse_args(argv)
-    return run_from_args(a)
-
-
-def add_arguments(p) -> None:
-    p.add_argument("--families", nargs="+", default=list(FAMILIES))
-    p.add_argument("--cells", type=int, default=20)
-    p.add_argument("--undistorted-cells", type=int, default=20)
-    p.add_argument("--samples", type=int, default=50)
-    p.add_argument("--first-seed", type=int, default=0)
-    p.add_argument("--no-pinhole", action="store_true", help="skip the pinhole-only fits of the distorted cells")
-    p.add_argument("--json", action="store_true")
-    p.add_argument("--out", default=None, help="write the JSON here (and the markdown next to it, .md)")
-    p.add_argument("--render-pybullet", metavar="JSON", default=None,
-                   help="instead of the evaluation: render a sim_eval --distortion JSON as markdown (JSON's .md)")
-    p.add_argument("--zoo-check", nargs=2, metavar=("NEW", "OLD"), default=None,
-                   help="instead of the evaluation: compare a zoo-eval JSON of this code (NEW) with the committed "
-                   "one (OLD, docs/zoo.json); --out gets the comparison and its .md")
-
-
 def run_from_args(a) -> int:
     if getattr(a, "render_pybullet", None):
         with open(a.render_pybullet) as f:
@@ -258,7 +234,3 @@ def run_from_args(a) -> int:
     else:
         print(section(d))
     return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -164,18 +164,11 @@ class Hypothesis:
 
 
 @dataclass(frozen=True)
-class CameraMoved(Hypothesis):
-    """Camera k moved (its pose, 6 parameters) or, ``with_K``, also changed its intrinsics (10, with a weak
-    prior at the current intrinsics, 10 %). ``added``: a camera just registered; its intrinsics prior is
-    ``K_prior`` = ((4,) nominal K, (4,) weights in pixels per unit). Started also from a PnP of its pixels."""
+class CameraHypothesis(Hypothesis):
+    """A change of camera ``k`` alone (its group, the cameras it touches, and the samples it invalidates); the
+    subclasses say what of the camera is free."""
 
     k: int
-    with_K: bool = False
-    added: bool = False
-    K_prior: tuple | None = field(default=None, compare=False, hash=False)
-
-    name = property(lambda self: f"camera {self.k} {'pose+intrinsics' if self.with_K else 'pose'}")
-    kind = property(lambda self: "camera-changed" if self.with_K else "camera-moved")
     module = "camera"
 
     @property
@@ -187,6 +180,21 @@ class CameraMoved(Hypothesis):
 
     def invalidate(self, buffer: SampleBuffer, t0: int) -> None:
         buffer.invalidate_before(t0, cameras=[self.k])
+
+
+@dataclass(frozen=True)
+class CameraMoved(CameraHypothesis):
+    """Camera k moved (its pose, 6 parameters) or, ``with_K``, also changed its intrinsics (10, with a weak
+    prior at the current intrinsics, 10 %). ``added``: a camera just registered; its intrinsics prior is
+    ``K_prior`` = ((4,) nominal K, (4,) weights in pixels per unit). Started also from a PnP of its pixels."""
+
+    k: int
+    with_K: bool = False
+    added: bool = False
+    K_prior: tuple | None = field(default=None, compare=False, hash=False)
+
+    name = property(lambda self: f"camera {self.k} {'pose+intrinsics' if self.with_K else 'pose'}")
+    kind = property(lambda self: "camera-changed" if self.with_K else "camera-moved")
 
     def starts(self, P: Params, q: np.ndarray, px: np.ndarray) -> list:
         """The model with camera k's pose from a PnP of its pixels against the model's 3-D features."""
@@ -261,7 +269,7 @@ class FeaturesMoved(Hypothesis):
 
 
 @dataclass(frozen=True)
-class DistortionChanged(Hypothesis):
+class DistortionChanged(CameraHypothesis):
     """Camera k's lens changed (refocused, a different lens, a zoom step): its distortion coefficients and its
     intrinsics are free (the camera's lens model, or plumb_bob for a camera that had none: 5 + 4 parameters,
     the intrinsics under the 10 % prior of ``CameraMoved``), its pose held."""
@@ -270,17 +278,6 @@ class DistortionChanged(Hypothesis):
 
     name = property(lambda self: f"camera {self.k} lens")
     kind = "distortion-changed"
-    module = "camera"
-
-    @property
-    def group(self) -> tuple:
-        return ("camera", self.k)
-
-    def cameras(self) -> list:
-        return [self.k]
-
-    def invalidate(self, buffer: SampleBuffer, t0: int) -> None:
-        buffer.invalidate_before(t0, cameras=[self.k])
 
     def model_name(self, P: Params) -> str:
         mo = P.dist_models[self.k] if P.dist_models is not None else "none"

@@ -11,6 +11,7 @@ import numpy as np
 from durablevs.core.errors import DVSError
 from durablevs.learning.suggest import collect_active_on_cell
 from durablevs.sim.pybullet.cell import PyBulletCell
+from durablevs.sim.pybullet.collection import cell_arrays
 
 
 def collect_active_arrays(cell: PyBulletCell, samples: int, *, seed: int = 0, spread=None, initial: int = 6,
@@ -32,19 +33,9 @@ def collect_active_arrays(cell: PyBulletCell, samples: int, *, seed: int = 0, sp
     res = collect_active_on_cell(cell, samples, initial=initial, tol=tol, seed=seed, home=cell.home,
                                  spread=cell.spread if spread is None else spread, on_sample=on_sample)
     ds = res.dataset
-    assert ds.joints is not None
+    assert ds.joints is not None and ds.pixels is not None
     return {
-        "joints": ds.joints,
-        "pixels": ds.pixels,
-        "actions": np.diff(ds.joints, axis=0),
-        "image_size": cell.image_size.copy(),
-        "intrinsics": cell.nominal_intrinsics.copy(),
-        "true_pixels": np.stack(true_pixels),
-        "true_p_world": np.stack(true_p),
-        "true_intrinsics": cell.true_intrinsics.copy(),
-        "true_T_cam_world": cell.true_T_cam_world.copy(),
-        "marker_ids": np.asarray(cell.marker_ids, dtype=np.float64),
-        "redrawn": np.asarray(0.0),
+        **cell_arrays(cell, ds.joints, ds.pixels, None, true_pixels, true_p, 0),
         "active_rounds": np.array([[r["samples"], r["predicted_ratio"]] for r in res.rounds], float),
         "active_stopped": np.asarray(float(res.stopped)),
     }

@@ -53,10 +53,18 @@ def collect_dataset(cell: PyBulletCell, samples: int, *, seed: int = 0, spread=N
     got = collect(cell, samples, home=cell.home if home is None else home,
                   spread=cell.spread if spread is None else spread, seed=seed, accept=accept,
                   on_sample=on_sample, progress=progress)
+    return cell_arrays(cell, got.joints, got.pixels, got.actions, true_pixels, true_p, got.rejected)
+
+
+def cell_arrays(cell: PyBulletCell, joints: np.ndarray, pixels: np.ndarray, actions: np.ndarray | None,
+                true_pixels: list, true_p: list, redrawn: int) -> dict:
+    """The dataset arrays of ``collect_dataset`` from what was collected: joints (T, n), pixels (T, c, m, 2),
+    actions (T-1, n), the per-sample truth (T lists of (c, m, 2) and (m, 3)) and the count of redrawn poses;
+    the cell adds its image size, nominal intrinsics and its true cameras / markers / lens."""
     return {
-        "joints": got.joints,
-        "pixels": got.pixels,
-        "actions": got.actions,
+        "joints": joints,
+        "pixels": pixels,
+        "actions": actions if actions is not None else np.diff(joints, axis=0),
         "image_size": cell.image_size.copy(),
         "intrinsics": cell.nominal_intrinsics.copy(),
         "true_pixels": np.stack(true_pixels),
@@ -64,7 +72,7 @@ def collect_dataset(cell: PyBulletCell, samples: int, *, seed: int = 0, spread=N
         "true_intrinsics": cell.true_intrinsics.copy(),
         "true_T_cam_world": cell.true_T_cam_world.copy(),
         "marker_ids": np.asarray(cell.marker_ids, dtype=np.float64),
-        "redrawn": np.asarray(float(got.rejected)),
+        "redrawn": np.asarray(float(redrawn)),
         **({"true_distortion": cell.true_distortion.copy()} if cell.true_distortion.any() else {}),
     }
 
