@@ -11,7 +11,7 @@ import pytest
 from durablevs.cli.main import main as dvs_main
 from durablevs.core.metrics import error_stats
 from durablevs.io.model_file import load_model
-from durablevs.learning.outliers import OBS_SIGMAS, exclude_outliers, flag_outliers
+from durablevs.learning.outliers import MIN_WRONG_PX, OBS_SIGMAS, exclude_outliers, flag_outliers
 from durablevs.sim.corrupt import corrupt
 from durablevs.sim.zoo import make_zoo_cell
 
@@ -20,19 +20,20 @@ def test_flags_are_exactly_the_planted_outliers_and_a_wrong_marker():
     rng = np.random.default_rng(0)
     T, c, m = 40, 2, 12
     pred = rng.uniform(0, 500, (T, c, m, 2))
-    px = pred + rng.normal(0, 0.5, pred.shape)
+    px = pred + rng.normal(0, 0.6, pred.shape)
     px[rng.random((T, c, m)) < 0.2] = np.nan
     obs = np.isfinite(px).all(-1)
     planted = np.zeros((T, c, m), bool)
     for t, k, j in np.argwhere(obs)[rng.choice(int(obs.sum()), 30, replace=False)]:
-        px[t, k, j] += 8.0  # 16 sigmas
+        px[t, k, j] += 8.0  # 13 sigmas
         planted[t, k, j] = True
-    # a wrong marker whose corners are each only 4 sigmas off (below the per-observation test)
+    # a wrong marker whose corners are each only 4.2 sigmas off (below the per-observation test, above the
+    # MIN_WRONG_PX floor)
     t, k = 5, 1
-    px[t, k, 4:8] = pred[t, k, 4:8] + 2.0 * np.array([1.0, 0.0])
+    px[t, k, 4:8] = pred[t, k, 4:8] + 2.5 * np.array([1.0, 0.0])
     obs = np.isfinite(px).all(-1)
     test = flag_outliers(pred, px)
-    assert np.allclose(test.sigma_px, 0.5, rtol=0.1)
+    assert np.allclose(test.sigma_px, 0.6, rtol=0.1)
     np.testing.assert_array_equal(test.by_observation, planted & obs)
     assert test.by_marker[t, k, 4:8].all() and test.by_marker.sum() == 4
     assert not test.mask[~obs].any()
@@ -96,3 +97,17 @@ def test_clean_data_excludes_nothing(tmp_path, capsys):
 def test_the_per_observation_threshold_is_rare_under_gaussian_noise():
     z = np.random.default_rng(2).normal(0, 1, (200_000, 2))
     assert np.mean(np.linalg.norm(z, axis=1) > OBS_SIGMAS) < 1e-4
+
+
+def test_a_heavy_tail_within_the_floor_is_not_called_wrong():
+    # a detector whose corners are 0.2 px good but now and then 1.5 px off: not wrong detections (7 sigmas, but
+    # within MIN_WRONG_PX), and excluding them would shrink the learned noise below the detector's
+    rng = np.random.default_rng(3)
+    pred = rng.uniform(0, 500, (40, 2, 12, 2))
+    px = pred + rng.normal(0, 0.2, pred.shape)
+    tail = rng.random((40, 2, 12)) < 0.05
+    px[tail] += np.array([1.5, 0.0])
+    test = flag_outliers(pred, px)
+    assert not test.mask.any()
+    px[0, 0, 0] += MIN_WRONG_PX + 0.5  # beyond the floor and 4.5 sigmas: wrong
+    assert flag_outliers(pred, px).mask[0, 0, 0]

@@ -13,7 +13,8 @@ do not remove it, and the goodness-of-fit verdict counts them against the model.
    minority of outliers, floored at ``MIN_SIGMA_PX``);
 3. per-observation test: a 2-D residual longer than ``OBS_SIGMAS`` sigmas is wrong. For Gaussian noise
    |r|^2 / sigma^2 is chi-square with 2 degrees of freedom, P(|r| > k sigma) = exp(-k^2 / 2): 4e-5 at 4.5, about
-   0.2 false flags in a 50-sample, 2-camera, 12-feature dataset;
+   0.2 false flags in a 50-sample, 2-camera, 12-feature dataset; and in both tests a residual must also be
+   longer than ``MIN_WRONG_PX`` (real detectors' tails are heavier than a Gaussian's);
 4. per-marker test: a marker (one sample, one camera) with at least ``MARKER_MIN_CORNERS`` of its 4 corners
    beyond ``MARKER_SIGMAS`` sigmas is a wrong marker (swapped id, misread orientation): all 4 are excluded;
 5. refit on the pixels with the excluded observations set to NaN, and test every observation again (an
@@ -40,6 +41,10 @@ OBS_SIGMAS = 4.5
 MARKER_SIGMAS = 3.0
 MARKER_MIN_CORNERS = 3
 MIN_SIGMA_PX = 0.05  # a floor of the robust scale (noise-free synthetic data would flag rounding)
+MIN_WRONG_PX = 2.0  # a detection within this many pixels of the prediction is never called wrong: real corner
+# detectors have heavier tails than a Gaussian (rendered ArUco corners: p95 0.6 px, max 5 px at a 0.3 px
+# scale), and excluding that tail shrinks the learned noise, which makes the online change test raise false
+# alarms; the wrong detections this module is for move corners by 5 px or more
 MAX_ROUNDS = 3
 MAX_EXCLUDED_SHARE = 0.30
 
@@ -66,17 +71,19 @@ def flag_outliers(pred: np.ndarray, pixels: np.ndarray, obs_sigmas: float = OBS_
     ok = np.isfinite(r).all(-1)  # (T, c, m) observed and predicted
     sigma = np.full(c, np.nan)
     z = np.zeros((T, c, m))
+    dist = np.where(ok, np.linalg.norm(np.nan_to_num(r), axis=-1), 0.0)  # (T, c, m) pixels
+    far = dist > MIN_WRONG_PX
     for k in range(c):
         rk = r[:, k][ok[:, k]]
         s = robust_scale(rk) if len(rk) else float("nan")
         sigma[k] = max(s, MIN_SIGMA_PX) if np.isfinite(s) else MIN_SIGMA_PX
         z[:, k] = np.where(ok[:, k], np.linalg.norm(np.nan_to_num(r[:, k]), axis=-1) / sigma[k], 0.0)
-    by_obs = ok & (z > obs_sigmas)
+    by_obs = ok & far & (z > obs_sigmas)
     by_marker = np.zeros_like(by_obs)
     if m % 4 == 0:
         zk = z.reshape(T, c, m // 4, 4)
         okk = ok.reshape(T, c, m // 4, 4)
-        bad = ((zk > marker_sigmas) & okk).sum(-1) >= marker_min_corners  # (T, c, K)
+        bad = ((zk > marker_sigmas) & okk & far.reshape(T, c, m // 4, 4)).sum(-1) >= marker_min_corners  # (T, c, K)
         by_marker = np.repeat(bad, 4, axis=-1) & ok
     return OutlierTest(by_obs | by_marker, sigma, by_obs, by_marker)
 
