@@ -38,7 +38,8 @@ def test_synth_learn_eval_predict_end_to_end(tmp_path):
     )
     r = _dvs("learn", tr, "--out", mod, "--json")
     out = json.loads(r.stdout)  # --json: exactly one JSON object on stdout
-    assert out["method"] == "dvs" and len(out["stages"]) == 3
+    assert out["method"] == "dvs" and [s["stage"][0] for s in out["stages"][:3]] == ["a", "b", "c"]
+    assert all(s["stage"].startswith("c (distortion ") for s in out["stages"][3:])  # the lens choice's fits
     assert "stage a" in r.stderr and "stage c" in r.stderr  # one progress line per stage
     ours = json.loads(_dvs("eval", mod, te, "--json").stdout)
     floor = json.loads(_dvs("eval", true, te, "--json").stdout)

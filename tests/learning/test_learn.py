@@ -85,7 +85,10 @@ def test_ablations_run_and_full_is_not_worse(method, ur5_cell, ur5_data, ur5_lea
 def test_lbfgs_reference_method_runs(ur5_data):
     res = learn(ur5_data[0].subset(np.arange(20)), method="lbfgs", lbfgs_max_iter=150)
     assert res.model.meta["method"] == "lbfgs"
-    assert [s["stage"][0] for s in res.stages] == ["a", "b", "c"]
+    # stages a, b, c, then the lens choice's fits (learning.distortion), each named "c (distortion MODEL)"
+    names = [s["stage"] for s in res.stages]
+    assert [n[0] for n in names[:3]] == ["a", "b", "c"]
+    assert all(n.startswith("c (distortion ") for n in names[3:])
     assert all(s["cost"] < s["initial_cost"] for s in res.stages)
     assert np.isfinite(res.train_error["mean"]) and res.train_error["mean"] < 5.0
 

@@ -11,15 +11,6 @@ import sys
 import tempfile
 import time
 
-from durablevs.experiments import (
-    active_eval,
-    distortion_eval,
-    franka_sim_demo,
-    handeye_eval,
-    outlier_eval,
-    scale_bench,
-    task_eval,
-)
 from durablevs.experiments.bench import bench, bench_markdown, plot_bench
 from durablevs.experiments.common import machine_info, probe_text
 from durablevs.experiments.learning_eval import learning, learning_markdown
@@ -35,6 +26,7 @@ from durablevs.experiments.table1 import (
     table1_markdown,
     table1_row,
 )
+from durablevs.experiments.topics import topic_sections
 from durablevs.experiments.zoo_eval import zoo_section
 from durablevs.io.atomic import write_json_atomic
 from durablevs.io.jsonable import to_jsonable
@@ -47,22 +39,6 @@ log = logging.getLogger(__name__)
 PARTS = ("table1", "table2", "learning", "online", "servo")
 ZOO_FILE = "zoo.json"  # the zoo evaluation's output next to results.json, rendered into the page when present
 ZOO_TIMING_FILE = "zoo_timing.json"  # the same, one process on a quiet machine, for the learning-time claims
-# Topic evaluations with a JSON of their own in docs/ (each a long run of its own command), rendered into the
-# page by their own section() when the file is present: (file, a title replacing the section's heading, renderer)
-TOPIC_FILES = (
-    ("distortion.json", None, distortion_eval.section),
-    ("distortion_run1.json", "### Lens distortion, run 1: the pinhole-only model beside it and the first undistorted "
-     "cells (the learner before its lens restart; the pinhole and undistorted paths are unchanged since)",
-     distortion_eval.section),
-    ("distortion_undistorted.json", "### Lens distortion: undistorted cells, seeds 10-19", distortion_eval.section),
-    ("distortion_pybullet.json", None, distortion_eval.pybullet_section),
-    ("outliers.json", None, outlier_eval.section),
-    ("handeye.json", None, handeye_eval.section),
-    ("franka_sim.json", "## The real Franka protocol against franky-sim", franka_sim_demo.section),
-    ("active.json", None, active_eval.section),
-    ("scale.json", None, scale_bench.section),
-    ("tasks.json", None, task_eval.section),
-)
 SUBCOMMAND_RUNS = {  # part -> (command, quick args, full args, figure written into --out)
     "online": (
         "online-eval",
@@ -199,23 +175,6 @@ def results_page(
     with open(page, "w") as f:
         f.write(page_markdown(store, quick_store, zoo, zoo_timing) + topic_sections(out))
     return {"page": page, "seconds": seconds}
-
-
-def topic_sections(out: str) -> str:
-    """The topic evaluations found in ``out`` (``TOPIC_FILES``), each rendered by its own ``section()``; a
-    section's top-level heading is demoted to the page's level."""
-    L = []
-    for name, title, render in TOPIC_FILES:
-        d = read_zoo(os.path.join(out, name))
-        if d is None:
-            continue
-        text = render(d).strip()
-        if text.startswith("# "):
-            text = "#" + text
-        if title and text.startswith("#"):  # the given title replaces the section's own heading
-            text = text.split("\n", 1)[1].lstrip() if "\n" in text else ""
-        L += ["", *([title, ""] if title else []), text, "", f"(from `docs/{name}`)"]
-    return "\n".join(L) + "\n" if L else ""
 
 
 def read_zoo(path: str) -> dict | None:
