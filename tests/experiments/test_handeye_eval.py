@@ -58,3 +58,47 @@ def test_summary_checks_and_section():
     text = section({"config": {"cells": 20, "cameras": 2, "marker_size_m": 0.04, "samples": 50, "noise_px": 0.4,
                                "test_joints": 100}, "summary": s, "checks": checks(s), "seconds": 60.0})
     assert "| ur5 | camera-camera distance (mm) | 1.00 | 5.00 | 5.00 | 19/20 | 19/20 |" in text
+
+
+def test_oracle_refinement_recovers_the_truth_on_exact_data():
+    """Stage c started at the truth on noise-free pixels (true K as the nominal one) stays at the truth."""
+    from durablevs.experiments.handeye_eval import KNOWN_K_PRIOR, held_out, known_k, model_errors, oracle_fit
+
+    cell = make_zoo_cell("ur5", 2, 1, marker_size=0.04)
+    ds = known_k(cell.dataset(15, 1, 0.0), cell)
+    model, info = oracle_fit(cell, ds, KNOWN_K_PRIOR)
+    e = model_errors(model, held_out(cell, 1))
+    assert e["cam_cam_distance_mm"] < 1e-3 and e["cam_cam_rotation_deg"] < 1e-4 and e["marker_cam_mm"] < 1e-3
+
+
+def test_crb_scales_with_the_noise_and_the_prior_bias_vanishes_at_the_truth():
+    from durablevs.experiments.handeye_eval import LEARN_PRIOR, crb_prediction, known_k
+
+    cell = make_zoo_cell("ur5", 2, 1, marker_size=0.04)
+    ds = cell.dataset(15, 1, 0.0)
+    a, b = crb_prediction(cell, ds, 0.4, LEARN_PRIOR, seed=1), crb_prediction(cell, known_k(ds, cell), 0.1,
+                                                                              LEARN_PRIOR, seed=1)
+    assert a["cam_cam_distance_sigma_mm"] > 0 and a["bias_cam_cam_distance_mm"] > 1e-3  # nominal K is 2 % off
+    # prior centred on the truth: only the DH-offset prior's tiny pull is left
+    assert b["bias_cam_cam_distance_mm"] < 1e-3 * a["bias_cam_cam_distance_mm"]
+    assert b["bias_marker_cam_mm"] < 1e-3 * a["bias_marker_cam_mm"]
+    # C = sigma^2 (J^T J + W)^+: a quarter of the noise, a quarter of the std (W differs by the 2 % K shift only)
+    assert b["cam_cam_distance_sigma_mm"] == pytest.approx(a["cam_cam_distance_sigma_mm"] / 4, rel=0.03)
+
+
+def test_diagnosis_summary_and_section():
+    from durablevs.experiments.handeye_eval import diagnosis_section, merge_diagnosis
+
+    e = lambda v: {"cam_cam_distance_mm": v, "cam_cam_rotation_deg": v / 10, "marker_cam_mm": 2 * v}  # noqa: E731
+    rows = [{"family": "ur5", "seed": s, "ours": e(1.0 + s)} for s in range(3)]
+    r = {"rows": rows}
+    for s in range(3):
+        merge_diagnosis(r, "ur5", s, {"base": {"oracle": e(1.0 + s if s else 3.0)},
+                                      "known_K": {"oracle": e(0.1), "ours": e(0.2)}})
+    ds = r["diagnosis_summary"]
+    assert ds["base"]["ours_at_oracle"]["cam_cam_distance_mm"] == 2 and ds["base"]["pairs"] == 3
+    assert ds["base"]["oracle"]["cam_cam_distance_mm"] == 3.0 and ds["base"]["ours"]["cam_cam_distance_mm"] == 2.0
+    assert ds["known_K"]["ours"]["marker_cam_mm"] == pytest.approx(0.4)
+    text = diagnosis_section(r)
+    assert "| known intrinsics | 3 | 0.10 / 0.20 | 0.010 / 0.020 | 0.20 / 0.40 | n/a |" in text
+    assert "distance 2/3" in text

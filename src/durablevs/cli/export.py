@@ -64,6 +64,14 @@ def register_handeye(sub) -> None:
     p.add_argument("--md", default=None, help="markdown report (e.g. docs/export.md)")
     p.add_argument("--render", default=None, metavar="JSON",
                    help="only render --md from an earlier results file (e.g. docs/handeye.json); nothing is run")
+    p.add_argument("--diagnose", type=int, default=0, metavar="N",
+                   help="add the oracle-refinement / CRB diagnosis of the first N cells per family to the results "
+                   "file --out (which must exist; nothing else is rerun) and re-render --md")
+    p.add_argument("--factors", nargs="*", default=None,
+                   help="with --diagnose: the factor settings for the oracle refinement (default all: base "
+                   "samples_200 noise_0.1 known_K no_K_prior all_three)")
+    p.add_argument("--crb-factors", nargs="*", default=["base", "known_K"],
+                   help="with --diagnose: the factor settings for the CRB prediction")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_handeye_eval)
 
@@ -90,6 +98,30 @@ def cmd_handeye_eval(a) -> int:
             raise DVSError(f"--render {a.render}: not a handeye-eval results file") from None
         write_markdown(r, a.md)
         print(f"wrote {a.md} from {a.render}")
+        return 0
+    if a.diagnose:
+        import json
+
+        from durablevs.experiments.handeye_eval import FACTORS, diagnose
+
+        factors = list(FACTORS) if a.factors is None else a.factors
+        for f in factors + a.crb_factors:
+            if f not in FACTORS:
+                raise DVSError(f"--factors/--crb-factors: unknown setting {f!r}; expected one of {', '.join(FACTORS)}")
+        if not a.out:
+            raise DVSError("--diagnose needs --out FILE, an earlier handeye-eval results file")
+        try:
+            with open(a.out) as f:
+                r = json.load(f)
+            r["rows"], r["config"]["families"]
+        except (OSError, ValueError, KeyError):
+            raise DVSError(f"--out {a.out}: not a handeye-eval results file") from None
+        diagnose(r, a.diagnose, factors, a.crb_factors)
+        save(r, a.out)
+        if a.md:
+            write_markdown(r, a.md)
+        if a.json:
+            emit_json(r["diagnosis_summary"])
         return 0
     r = handeye_eval(tuple(a.families), a.cells, a.samples)
     if a.out:

@@ -23,24 +23,41 @@ Gauge-free quantities only (the learned base is not the datasheet's: see ``io.ex
 
 A cell counts for "ours at least as good" when our value is <= OpenCV's (both runs). Numbers: ``docs/handeye.json``,
 rendered by :func:`section` into ``docs/export.md``.
+
+Diagnosis (is a miss the data's or the learner's?): :func:`oracle_fit` (the learner's stage c started from the
+true model), :func:`crb_prediction` (Gauss-Newton covariance and the priors' linearised bias, propagated through
+the export) and the factor settings of ``FACTORS`` (more samples, less noise, known or no intrinsics prior), run
+by :func:`diagnose` (``dvs handeye-eval --out docs/handeye.json --diagnose N``) and rendered by
+:func:`diagnosis_section`.
+
+Why this module is long: the OpenCV baseline (PnP flip resolution, RANSAC, pose averaging), our export's scoring
+and its diagnosis share the held-out truth and the gauge-free error definitions, so they stay in one module.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import statistics
 import time
 
 import cv2
 import numpy as np
+import torch
 
+from durablevs.core.covariance import parameter_covariance
+from durablevs.core.gauge import dh_free_mask, to_base_gauge
 from durablevs.core.geometry import np_inv
+from durablevs.core.model import GAUGE, DVSModel, Params
+from durablevs.core.residuals import intrinsics_prior_weights, square_marker_residual
 from durablevs.experiments.common import machine_info
 from durablevs.io.atomic import atomic_write, write_json_atomic
 from durablevs.io.export import metric_calibration
 from durablevs.io.jsonable import to_jsonable
 from durablevs.learning.learn import learn
+from durablevs.learning.stages import D_PRIOR, stage_c
 from durablevs.sim.zoo import chain_fk, make_zoo_cell
+from durablevs.solvers import RobustKernel, levenberg_marquardt
 
 log = logging.getLogger(__name__)
 
@@ -200,20 +217,198 @@ def _corner_errors(p_est: np.ndarray, p_true: np.ndarray, seen: np.ndarray) -> f
     return float(np.median(np.where(np.isfinite(e), e, np.inf)) * 1e3) if e.size else float("nan")
 
 
-def run_cell(family: str, seed: int, samples: int = 50) -> dict:
-    """One cell: ours and OpenCV (nominal and true intrinsics), errors of every gauge-free quantity."""
-    cell = make_zoo_cell(family, 2, seed, marker_size=MARKER)
-    ds = cell.dataset(samples, seed, NOISE)
+def held_out(cell, seed: int) -> dict:
+    """The truth a model is scored against: gauge-free numbers, the held-out joints (TEST, n), every corner in each
+    camera's frame there (TEST, c, m, 3) and which are seen (TEST, c, m)."""
     tg = cell.dataset(TEST, 7000 + seed, 0.0)
-    row: dict = {"family": family, "seed": seed, "samples": samples}
     T_base_cam_true = np_inv(cell.T_world_base) @ np_inv(cell.T_cam_world)
-    truth = gauge_free(T_base_cam_true)
     T_wf = cell.T_world_base @ cell.fk(np.asarray(tg.joints))
     p_world = np.einsum("tij,mj->tmi", T_wf[:, :3, :3], cell.p_flange) + T_wf[:, None, :3, 3]
     p_cam_true = (np.einsum("cij,tmj->tcmi", cell.T_cam_world[:, :3, :3], p_world)
                   + cell.T_cam_world[None, :, None, :3, 3])
-    seen = tg.observed
-    q_test = np.asarray(tg.joints)
+    return {"truth": gauge_free(T_base_cam_true), "T_base_cam": T_base_cam_true, "q": np.asarray(tg.joints),
+            "p_cam": p_cam_true, "seen": tg.observed}
+
+
+def model_errors(model: DVSModel, ho: dict, marker: float = MARKER) -> dict:
+    """A model's gauge-free errors (``_errors`` keys plus "marker_cam_mm") after ``metric_calibration(model,
+    marker)``; ``ho`` from :func:`held_out`."""
+    cal = metric_calibration(model, marker)
+    e = _errors(gauge_free(cal.T_base_cam), ho["truth"])
+    e["marker_cam_mm"] = _corner_errors(cal.corners_cam(ho["q"]), ho["p_cam"], ho["seen"])
+    return e
+
+
+# Known intrinsics: the prior of stage c around the true K with these relative sigmas (focal, principal point)
+KNOWN_K_PRIOR = (1e-5, 1e-5)
+LEARN_PRIOR = (0.03, 0.02)  # learn()'s default intrinsics prior
+LEARN_MARKER_PRIOR = 400.0  # learn()'s default square-marker prior
+
+
+def true_params(cell):
+    """The zoo cell's true model (as ``cli.core.zoo_true_model`` builds it) in the learner's gauge (world = base,
+    |camera 0 centre| = 1): Params."""
+    types = cell.joint_types if "P" in cell.joint_types else None
+    return to_base_gauge(cell.T_world_base, cell.arm.dh, cell.p_flange, cell.K_true, cell.T_cam_world, types)
+
+
+def known_k(ds, cell):
+    """The dataset with the true intrinsics as its nominal ones (for a prior tight at the truth)."""
+    return dataclasses.replace(ds, intrinsics=cell.K_true.copy())
+
+
+def oracle_fit(cell, ds, intrinsics_prior: tuple[float, float] | None = LEARN_PRIOR) -> tuple[DVSModel, dict]:
+    """The maximum-likelihood fit started from the truth: the learner's final full stage (stage c, LM over the
+    DH table, markers, K and cameras; the same Huber kernel, K prior around ``ds.intrinsics`` and square-marker
+    prior) from :func:`true_params` on ``ds``. Returns (model, {"cost", "initial_cost", "iterations"})."""
+    kp = intrinsics_prior_weights(ds.intrinsics, ds.image_size, *intrinsics_prior) if intrinsics_prior else None
+    out, P = stage_c(np.asarray(ds.joints), ds, true_params(cell), levenberg_marquardt, RobustKernel("huber", 3.0),
+                     100, k_prior=kp, marker_prior=LEARN_MARKER_PRIOR if ds.m % 4 == 0 else None)
+    return (DVSModel.from_params(P, gauge=GAUGE, image_size=ds.image_size),
+            {"cost": float(out.cost), "initial_cost": float(out.initial_cost), "iterations": int(out.iterations)})
+
+
+def _rotvec(R: np.ndarray) -> np.ndarray:
+    return cv2.Rodrigues(np.ascontiguousarray(R))[0].ravel()
+
+
+def _params_at(P0: Params, x: np.ndarray, dh_idx: np.ndarray) -> Params:
+    """P0 moved by x: the free DH entries (additive), p_ee and K (additive), each camera by a left turn and shift
+    (6 per camera: rotation vector, translation)."""
+    dh, p_ee, K, Tc = (v.detach().numpy().copy() for v in (P0.dh, P0.p_ee, P0.K, P0.T_cam_world))
+    k = len(dh_idx)
+    dh.reshape(-1)[dh_idx] += x[:k]
+    p_ee += x[k : k + p_ee.size].reshape(p_ee.shape)
+    k += p_ee.size
+    K += x[k : k + K.size].reshape(K.shape)
+    k += K.size
+    for i in range(len(Tc)):
+        d = x[k + 6 * i : k + 6 * i + 6]
+        D = _T(cv2.Rodrigues(np.ascontiguousarray(d[:3]))[0], d[3:])
+        Tc[i] = D @ Tc[i]
+    t = lambda a: torch.as_tensor(a)  # noqa: E731
+    return Params(P0.T_world_base.clone(), t(dh), t(p_ee), t(K), t(Tc), P0.joint_types)
+
+
+def crb_prediction(cell, ds, noise_px: float, intrinsics_prior: tuple[float, float] | None = LEARN_PRIOR,
+                   seed: int = 0, eps: float = 1e-6) -> dict:
+    """The Cramer-Rao / Gauss-Newton prediction of the exported errors at the truth: C = sigma^2 (J^T J + W)^+ of
+    the learner's free parameters (``true_params``; J the pixel Jacobian on ``ds``'s observed corners, W the
+    information of the K, square-marker and DH-offset priors; the scale gauge projected out),
+    propagated by central differences (step ``eps``) through ``metric_calibration`` to the gauge-free numbers.
+
+    Returns {"cam_cam_distance_mm": predicted median |error| from the noise (0.674 sigma),
+    "cam_cam_distance_sigma_mm", "cam_cam_rotation_rms_deg", "marker_cam_rms_mm": the median over seen held-out
+    corners of each corner's RMS 3-D error, and "bias_*": the same three quantities' shift caused by the priors
+    (the K prior is centred on the nominal intrinsics, not the true ones)}."""
+    P0 = true_params(cell)
+    ho = held_out(cell, seed)
+    dh_idx = np.flatnonzero(dh_free_mask(ds.n, P0.joint_types, P0.dh).numpy().reshape(-1))
+    p = len(dh_idx) + P0.p_ee.numel() + P0.K.numel() + 6 * P0.K.shape[0]
+    obs = np.repeat(ds.observed[..., None], 2, -1).reshape(-1)
+    q = np.asarray(ds.joints)
+    kp = intrinsics_prior_weights(ds.intrinsics, ds.image_size, *intrinsics_prior) if intrinsics_prior else None
+    K_nom = np.asarray(ds.intrinsics)
+    seen = ho["seen"]
+
+    def outputs(P: Params) -> tuple[np.ndarray, np.ndarray]:
+        model = DVSModel.from_params(P, gauge=GAUGE, image_size=ds.image_size)
+        px = np.nan_to_num(model.predict_np(q).reshape(-1)[obs])
+        cal = metric_calibration(model, MARKER)
+        g = gauge_free(cal.T_base_cam)
+        prior = [D_PRIOR["c"] * P.dh[1:-1, 1].numpy(), square_marker_residual(P.p_ee, LEARN_MARKER_PRIOR).numpy()]
+        if kp is not None:
+            prior.append(((P.K.numpy() - K_nom) * kp).reshape(-1))
+        return (np.concatenate([px, np.concatenate(prior)]),
+                np.concatenate([[g["cam_cam_distance"]], g["R_c0_c1"].reshape(-1),
+                                cal.corners_cam(ho["q"])[seen].reshape(-1)]))
+
+    n_px = int(obs.sum())
+    r0, f0 = outputs(P0)
+    Jr, Jf = np.zeros((r0.size, p)), np.zeros((f0.size, p))
+    for j in range(p):
+        e = np.zeros(p)
+        e[j] = eps
+        (rp, fp), (rm, fm) = outputs(_params_at(P0, e, dh_idx)), outputs(_params_at(P0, -e, dh_idx))
+        Jr[:, j], Jf[:, j] = (rp - rm) / (2 * eps), (fp - fm) / (2 * eps)
+    H = Jr.T @ Jr  # pixel rows and prior rows, both in pixels
+    # the scale gauge (every length times 1 + e; stage c pins it with a residual) is projected out explicitly: a
+    # relative pseudo-inverse cut would also drop the weak focal-length / distance trade this is about
+    g = np.concatenate([P0.dh.numpy().copy().reshape(-1) * np.tile([0, 1, 1, 0], ds.n).astype(bool),
+                        np.zeros(0)])[dh_idx]
+    g = np.concatenate([g, P0.p_ee.numpy().reshape(-1), np.zeros(P0.K.numel())]
+                       + [np.r_[np.zeros(3), t] for t in P0.T_cam_world[:, :3, 3].numpy()])
+    C1 = parameter_covariance(H, 1.0, gauge=g[:, None])
+    C = noise_px**2 * C1
+    # the priors' bias (the K prior pulls towards the nominal intrinsics): the linearised shift of the optimum on
+    # noise-free pixels, -(J^T J)^+ J^T r with r the prior residuals at the truth (the pixel residuals are 0 there)
+    r_prior = np.concatenate([np.zeros(n_px), r0[n_px:]])
+    bias = -C1 @ (Jr.T @ r_prior)
+    g_d = Jf[0]
+    sd = float(np.sqrt(g_d @ C @ g_d))
+    # relative rotation: the rotation vector of R0^T R(x), linearised from the matrix entries' derivatives
+    R0 = f0[1:10].reshape(3, 3)
+    dR = Jf[1:10].reshape(3, 3, p)
+    W = np.einsum("ji,jkp->ikp", R0, dR)  # R0^T dR: skew per parameter
+    Jrot = np.stack([W[2, 1] - W[1, 2], W[0, 2] - W[2, 0], W[1, 0] - W[0, 1]]) / 2
+    srot = float(np.degrees(np.sqrt(np.trace(Jrot @ C @ Jrot.T))))
+    Jc = Jf[10:].reshape(-1, 3, p)
+    corner_var = np.einsum("kip,pq,kiq->k", Jc, C, Jc)
+    corner_bias = np.linalg.norm(Jc @ bias, axis=1)
+    return {"cam_cam_distance_mm": 0.6745 * sd * 1e3, "cam_cam_distance_sigma_mm": sd * 1e3,
+            "cam_cam_rotation_rms_deg": srot,
+            "marker_cam_rms_mm": float(np.median(np.sqrt(np.maximum(corner_var, 0)))) * 1e3,
+            "bias_cam_cam_distance_mm": float(abs(g_d @ bias)) * 1e3,
+            "bias_cam_cam_rotation_deg": float(np.degrees(np.linalg.norm(Jrot @ bias))),
+            "bias_marker_cam_mm": float(np.median(corner_bias)) * 1e3, "parameters": p}
+
+
+# name -> (samples, noise px, intrinsics): "nominal" = the learner's prior around the dataset's nominal K,
+# "known" = a prior tight at the true K, "none" = no K prior (the data's own information)
+FACTORS = {"base": (50, NOISE, "nominal"), "samples_200": (200, NOISE, "nominal"), "noise_0.1": (50, 0.1, "nominal"),
+           "known_K": (50, NOISE, "known"), "no_K_prior": (50, NOISE, "none"), "all_three": (200, 0.1, "known")}
+
+
+def factor_data(cell, seed: int, name: str):
+    """The training dataset and the intrinsics prior (None: none) of factor setting ``name`` (FACTORS)."""
+    T, noise, kmode = FACTORS[name]
+    ds = cell.dataset(T, seed, noise)
+    if kmode == "known":
+        return known_k(ds, cell), KNOWN_K_PRIOR
+    return ds, (LEARN_PRIOR if kmode == "nominal" else None)
+
+
+def diagnose_cell(family: str, seed: int, factors=tuple(FACTORS), learned: bool = True) -> dict:
+    """Is the miss the data's or the learner's? Per factor setting (samples, noise px, known intrinsics; "base" is
+    the comparison's own data): the oracle refinement's errors and (``learned``) the learner's on the same data."""
+    cell = make_zoo_cell(family, 2, seed, marker_size=MARKER)
+    ho = held_out(cell, seed)
+    out: dict = {}
+    for name in factors:
+        T, noise, kmode = FACTORS[name]
+        ds, prior = factor_data(cell, seed, name)
+        r: dict = {"samples": T, "noise_px": noise, "intrinsics": kmode}
+        t0 = time.perf_counter()
+        model, info = oracle_fit(cell, ds, prior)
+        r["oracle"] = {**model_errors(model, ho), **info, "seconds": time.perf_counter() - t0}
+        if learned and name != "base":  # base: the comparison row's "ours"
+            t0 = time.perf_counter()
+            try:
+                res = learn(ds, seed=seed, intrinsics_prior=prior or (0.0, 0.0))
+                r["ours"] = {**model_errors(res.model, ho), "seconds": time.perf_counter() - t0}
+            except Exception as ex:  # a failing cell is a row of the table
+                r["ours"] = {"error": f"{type(ex).__name__}: {ex}"}
+        out[name] = r
+    return out
+
+
+def run_cell(family: str, seed: int, samples: int = 50) -> dict:
+    """One cell: ours and OpenCV (nominal and true intrinsics), errors of every gauge-free quantity."""
+    cell = make_zoo_cell(family, 2, seed, marker_size=MARKER)
+    ds = cell.dataset(samples, seed, NOISE)
+    row: dict = {"family": family, "seed": seed, "samples": samples}
+    ho = held_out(cell, seed)
+    truth, T_base_cam_true, q_test, p_cam_true, seen = ho["truth"], ho["T_base_cam"], ho["q"], ho["p_cam"], ho["seen"]
     t0 = time.perf_counter()
     try:
         res = learn(ds, seed=seed)
@@ -253,6 +448,125 @@ def run_cell(family: str, seed: int, samples: int = 50) -> dict:
         r["marker_cam_mm"] = _corner_errors(p_c, p_cam_true, seen)
         row[name] = r
     return row
+
+
+DIAG_KEYS = ("cam_cam_distance_mm", "cam_cam_rotation_deg", "marker_cam_mm")
+CRB_KEYS = {"cam_cam_distance_mm": ("cam_cam_distance_mm", "bias_cam_cam_distance_mm"),
+            "cam_cam_rotation_deg": ("cam_cam_rotation_rms_deg", "bias_cam_cam_rotation_deg"),
+            "marker_cam_mm": ("marker_cam_rms_mm", "bias_marker_cam_mm")}
+
+
+def crb_cell(family: str, seed: int, factors=("base",)) -> dict:
+    """:func:`crb_prediction` per factor setting of one cell: {factor: prediction}."""
+    cell = make_zoo_cell(family, 2, seed, marker_size=MARKER)
+    out = {}
+    for name in factors:
+        ds, prior = factor_data(cell, seed, name)
+        out[name] = crb_prediction(cell, ds, FACTORS[name][1], prior, seed=seed)
+    return out
+
+
+def merge_diagnosis(r: dict, family: str, seed: int, diag: dict | None = None, crb: dict | None = None) -> None:
+    """Attach a cell's :func:`diagnose_cell` (and :func:`crb_cell`) results to its row of ``r`` (in place), then
+    recompute ``r["diagnosis_summary"]``."""
+    row = next(x for x in r["rows"] if x["family"] == family and x["seed"] == seed)
+    d = row.setdefault("diagnosis", {})
+    for name, v in (diag or {}).items():
+        d.setdefault(name, {}).update(to_jsonable(v))
+    for name, v in (crb or {}).items():
+        T, noise, kmode = FACTORS[name]
+        d.setdefault(name, {"samples": T, "noise_px": noise, "intrinsics": kmode})["crb"] = to_jsonable(v)
+    r["diagnosis_summary"] = diagnosis_summary(r["rows"])
+
+
+def diagnosis_summary(rows: list[dict]) -> dict:
+    """Per factor setting: the cells diagnosed, the medians of the oracle refinement's errors (and the learner's
+    where run; for "base" the comparison's "ours" on the same cells), the CRB predictions' medians, and for "base"
+    the cells where ours is within 5 % (or 0.05 mm / 0.005 deg) of the oracle."""
+    out: dict = {}
+    for name in FACTORS:
+        rs = [x for x in rows if name in x.get("diagnosis", {})]
+        if not rs:
+            continue
+        s: dict = {"samples": FACTORS[name][0], "noise_px": FACTORS[name][1], "intrinsics": FACTORS[name][2]}
+        for who in ("oracle", "ours"):
+            src = [(x["ours"] if (who == "ours" and name == "base") else x["diagnosis"][name].get(who)) for x in rs]
+            src = [v for v in src if v and "error" not in v]
+            if src:
+                s[who] = {"cells": len(src), **{k: statistics.median(v[k] for v in src) for k in DIAG_KEYS}}
+        cr = [x["diagnosis"][name]["crb"] for x in rs if "crb" in x["diagnosis"][name]]
+        if cr:
+            s["crb"] = {"cells": len(cr), **{f"{k}_{part}": statistics.median(v[ck] for v in cr)
+                                             for k, cks in CRB_KEYS.items()
+                                             for part, ck in zip(("noise", "bias"), cks)}}
+        if name == "base":
+            pairs = [(x["ours"], x["diagnosis"]["base"]["oracle"]) for x in rs
+                     if "ours" in x and "oracle" in x["diagnosis"]["base"]]
+            tol = {"cam_cam_distance_mm": 0.05, "cam_cam_rotation_deg": 0.005, "marker_cam_mm": 0.05}
+            s["ours_at_oracle"] = {k: sum(abs(a[k] - b[k]) <= max(tol[k], 0.05 * b[k]) for a, b in pairs)
+                                   for k in DIAG_KEYS}
+            s["pairs"] = len(pairs)
+        out[name] = s
+    return out
+
+
+def diagnose(r: dict, cells: int, factors=tuple(FACTORS), crb_factors=("base", "known_K"),
+             learned: bool = False) -> dict:
+    """Diagnose the first ``cells`` seeds of every family of results ``r`` (in place; also returned): the oracle
+    refinement per factor setting (and the learner on the other settings when ``learned``), and the CRB
+    prediction per ``crb_factors``."""
+    for fam in r["config"]["families"]:
+        for seed in range(cells):
+            if not any(x["family"] == fam and x["seed"] == seed for x in r["rows"]):
+                continue
+            diag = diagnose_cell(fam, seed, factors, learned) if factors else None
+            merge_diagnosis(r, fam, seed, diag, crb_cell(fam, seed, crb_factors) if crb_factors else None)
+            log.info("diagnosed %s seed %d", fam, seed)
+    return r
+
+
+FACTOR_LABELS = {"base": "the comparison's data (50 samples, 0.4 px, K prior 3 %/2 % around the nominal K)",
+                 "samples_200": "200 samples", "noise_0.1": "0.1 px noise", "known_K": "known intrinsics",
+                 "no_K_prior": "no intrinsics prior", "all_three": "200 samples, 0.1 px, known intrinsics"}
+
+
+def diagnosis_section(r: dict) -> str:
+    """The "information limit or learner?" section from ``r["diagnosis_summary"]`` ("" when absent)."""
+    ds = r.get("diagnosis_summary")
+    if not ds:
+        return ""
+    L = ["## Is the miss the data's or the learner's?", "",
+         "Oracle refinement: the learner's final full stage (stage c: LM over the DH table, markers, intrinsics and "
+         "cameras with the same Huber kernel, intrinsics prior and square-marker prior) started from the true "
+         "model on the same training data, exported with the same marker edge: the maximum-likelihood (MAP) fit "
+         "the learner aims at. CRB: the Gauss-Newton covariance sigma^2 (J^T J + W)^+ at the truth propagated by "
+         "central differences through the export (noise part: predicted median |error| 0.674 sigma for the "
+         "distance, RMS for the rotation and per corner), and the priors' bias (the intrinsics prior is centred "
+         "on the nominal intrinsics, ~2 % off), linearised. Medians over the cells diagnosed (`diagnose_cell`, "
+         "`crb_cell` in `durablevs.experiments.handeye_eval`; `dvs handeye-eval --diagnose N`).", "",
+         "| data | cells | cam-cam distance (mm) oracle / ours | rotation (deg) oracle / ours | "
+         "marker corners (mm) oracle / ours | CRB noise / bias: distance (mm), rotation (deg), corners (mm) |",
+         "| --- | --- | --- | --- | --- | --- |"]
+    for name, s in ds.items():
+        o, u, c = s.get("oracle", {}), s.get("ours", {}), s.get("crb")
+        cells = o.get("cells", c["cells"] if c else 0)
+        cols = [f"{_f(o.get(k), '.3f' if 'deg' in k else '.2f')} / {_f(u.get(k), '.3f' if 'deg' in k else '.2f')}"
+                for k in DIAG_KEYS]
+        crb = ("n/a" if not c else
+               f"{_f(c['cam_cam_distance_mm_noise'])} / {_f(c['cam_cam_distance_mm_bias'])}, "
+               f"{_f(c['cam_cam_rotation_deg_noise'], '.3f')} / {_f(c['cam_cam_rotation_deg_bias'], '.3f')}, "
+               f"{_f(c['marker_cam_mm_noise'])} / {_f(c['marker_cam_mm_bias'])} ({c['cells']} cells)")
+        L.append(f"| {FACTOR_LABELS.get(name, name)} | {cells} | " + " | ".join(cols) + f" | {crb} |")
+    b = ds.get("base", {})
+    if "ours_at_oracle" in b:
+        a = b["ours_at_oracle"]
+        L += ["", f"Ours within 5 % of the oracle refinement (base data): distance {a['cam_cam_distance_mm']}/"
+              f"{b['pairs']}, rotation {a['cam_cam_rotation_deg']}/{b['pairs']}, corners {a['marker_cam_mm']}/"
+              f"{b['pairs']} cells."]
+    note = r.get("diagnosis_note")
+    if note:
+        L += ["", note]
+    return "\n".join(L + [""])
 
 
 def _scalar(r: dict, key: str) -> float:
@@ -390,6 +704,9 @@ def section(r: dict) -> str:
               "corners far from 1 mm: a camera turned by a small angle with its principal point moved to match "
               "predicts the same pixels, and that turn moves the points in the camera frame sideways by the "
               "angle times their depth (1-3 m here), as the camera-camera rotation error shows."]
+    diag = diagnosis_section(r)
+    if diag:
+        L += ["", diag]
     failed = sum(s["failed"] for s in r["summary"] if s["family"] == "all")
     L += ["", f"Cells where learning failed: {failed}. Wall time {r['seconds'] / 60:.1f} min on a CPU shared with "
           "other jobs (not a timing figure).", ""]
