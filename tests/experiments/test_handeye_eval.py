@@ -101,4 +101,4 @@ def test_diagnosis_summary_and_section():
     assert ds["known_K"]["ours"]["marker_cam_mm"] == pytest.approx(0.4)
     text = diagnosis_section(r)
     assert "| known intrinsics | 3 | 0.10 / 0.20 | 0.010 / 0.020 | 0.20 / 0.40 | n/a |" in text
-    assert "distance 2/3" in text
+    assert "distance 2/3" in text and "| known intrinsics | 3 |" in text

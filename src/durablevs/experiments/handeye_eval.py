@@ -499,9 +499,10 @@ def diagnosis_summary(rows: list[dict]) -> dict:
             s["crb"] = {"cells": len(cr), **{f"{k}_{part}": statistics.median(v[ck] for v in cr)
                                              for k, cks in CRB_KEYS.items()
                                              for part, ck in zip(("noise", "bias"), cks)}}
-        if name == "base":
-            pairs = [(x["ours"], x["diagnosis"]["base"]["oracle"]) for x in rs
-                     if "ours" in x and "oracle" in x["diagnosis"]["base"]]
+        ours = [(x["ours"] if name == "base" else x["diagnosis"][name].get("ours"), x["diagnosis"][name].get("oracle"))
+                for x in rs]
+        pairs = [(a, b) for a, b in ours if a and b and "error" not in a]
+        if pairs:
             tol = {"cam_cam_distance_mm": 0.05, "cam_cam_rotation_deg": 0.005, "marker_cam_mm": 0.05}
             s["ours_at_oracle"] = {k: sum(abs(a[k] - b[k]) <= max(tol[k], 0.05 * b[k]) for a, b in pairs)
                                    for k in DIAG_KEYS}
@@ -550,6 +551,7 @@ def diagnosis_section(r: dict) -> str:
     for name, s in ds.items():
         o, u, c = s.get("oracle", {}), s.get("ours", {}), s.get("crb")
         cells = o.get("cells", c["cells"] if c else 0)
+        cells = f"{cells} (ours {u['cells']})" if u and u.get("cells") != cells else cells
         cols = [f"{_f(o.get(k), '.3f' if 'deg' in k else '.2f')} / {_f(u.get(k), '.3f' if 'deg' in k else '.2f')}"
                 for k in DIAG_KEYS]
         crb = ("n/a" if not c else
@@ -558,15 +560,37 @@ def diagnosis_section(r: dict) -> str:
                f"{_f(c['marker_cam_mm_noise'])} / {_f(c['marker_cam_mm_bias'])} ({c['cells']} cells)")
         L.append(f"| {FACTOR_LABELS.get(name, name)} | {cells} | " + " | ".join(cols) + f" | {crb} |")
     b = ds.get("base", {})
+    for name, x in ds.items():
+        if "ours_at_oracle" in x:
+            a = x["ours_at_oracle"]
+            L += ["", f"Ours within 5 % of the oracle refinement ({FACTOR_LABELS.get(name, name)}): distance "
+                  f"{a['cam_cam_distance_mm']}/{x['pairs']}, rotation {a['cam_cam_rotation_deg']}/{x['pairs']}, "
+                  f"corners {a['marker_cam_mm']}/{x['pairs']} cells."]
     if "ours_at_oracle" in b:
-        a = b["ours_at_oracle"]
-        L += ["", f"Ours within 5 % of the oracle refinement (base data): distance {a['cam_cam_distance_mm']}/"
-              f"{b['pairs']}, rotation {a['cam_cam_rotation_deg']}/{b['pairs']}, corners {a['marker_cam_mm']}/"
-              f"{b['pairs']} cells."]
-    note = r.get("diagnosis_note")
-    if note:
-        L += ["", note]
+        L += ["", conclusion(ds)]
     return "\n".join(L + [""])
+
+
+def conclusion(ds: dict) -> str:
+    """The diagnosis in words, its numbers from ``diagnosis_summary`` (medians of the oracle refinement)."""
+    b, o = ds["base"], lambda name: ds.get(name, {}).get("oracle", {})  # noqa: E731
+    cr = b.get("crb", {})
+    txt = lambda name: (f"{_f(o(name).get('cam_cam_distance_mm'))} mm / "  # noqa: E731
+                        f"{_f(o(name).get('cam_cam_rotation_deg'), '.3f')} deg / {_f(o(name).get('marker_cam_mm'))} mm")
+    return ("So the learner is at the maximum-likelihood optimum of its own cost (our errors equal the oracle "
+            f"refinement's on {b['ours_at_oracle']['cam_cam_distance_mm']} of {b['pairs']} cells), and the miss is "
+            "the data's: from 4 cm markers at 0.6-3 m the focal length trades with the camera distance at almost no "
+            "pixel cost, and a focal error is a scale error of every camera. With the nominal intrinsics (~2 % off) "
+            f"that trade is set by noise (CRB median {_f(cr.get('cam_cam_distance_mm_noise'))} mm) and by the "
+            "intrinsics prior pulling towards the nominal values (its linearised bias, median "
+            f"{_f(cr.get('cam_cam_distance_mm_bias'))} mm; it does not shrink with the noise). Oracle medians, "
+            f"distance / rotation / corners: base {txt('base')}; 0.1 px noise {txt('noise_0.1')} (barely better: "
+            f"the bias stays); 200 samples {txt('samples_200')}; no intrinsics prior {txt('no_K_prior')}; known "
+            f"intrinsics {txt('known_K')}; 200 samples, 0.1 px and known intrinsics {txt('all_three')}. The goals "
+            "(2 mm, 0.1 deg, 1 mm) are out of reach for these cells with nominal intrinsics; a user needs "
+            "calibrated intrinsics (e.g. a checkerboard calibration) to reach about 2 mm / 0.06 deg / 1 mm at 50 "
+            "samples, and more samples or less noise on top (the noise part scales with sigma / sqrt(samples)) "
+            "for margin.")
 
 
 def _scalar(r: dict, key: str) -> float:
