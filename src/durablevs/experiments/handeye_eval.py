@@ -588,9 +588,9 @@ def conclusion(ds: dict) -> str:
             f"the bias stays); 200 samples {txt('samples_200')}; no intrinsics prior {txt('no_K_prior')}; known "
             f"intrinsics {txt('known_K')}; 200 samples, 0.1 px and known intrinsics {txt('all_three')}. The goals "
             "(2 mm, 0.1 deg, 1 mm) are out of reach for these cells with nominal intrinsics; a user needs "
-            "calibrated intrinsics (e.g. a checkerboard calibration) to reach about 2 mm / 0.06 deg / 1 mm at 50 "
-            "samples, and more samples or less noise on top (the noise part scales with sigma / sqrt(samples)) "
-            "for margin.")
+            "calibrated intrinsics (e.g. a checkerboard calibration: the known-intrinsics row, at the distance and "
+            "rotation goals at 50 samples) and more samples or less noise on top for the corners' 1 mm and for "
+            "margin (the noise part scales with sigma / sqrt(samples)).")
 
 
 def _scalar(r: dict, key: str) -> float:
