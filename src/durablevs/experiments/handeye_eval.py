@@ -743,7 +743,7 @@ PREAMBLE = """# Exporting a metric calibration
 `dvs export MODEL.json --marker-size METRES --out DIR [--base-height M] [--flange-from URDF]` turns a learned
 model into files a ROS user loads: `camera_<k>.yaml` (camera_info), `extrinsics.yaml`, `robot.urdf`,
 `markers.yaml` and `handeye_camera_<k>.yaml` (easy_handeye style). The frames, the scale and what images cannot
-fix are described in `durablevs.io.export` and in `docs/readme_export.md`.
+fix are described in `durablevs.io.export` and in the README ("Exporting a calibration for ROS").
 
 Checks (tests/io/test_export.py): the URDF loaded by pinocchio and by our URDF reader reproduces the model's
 flange pose and every marker corner within 1e-9 (model units times scale) at 100 random joints; PyBullet's pip
