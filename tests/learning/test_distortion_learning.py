@@ -11,9 +11,10 @@ from durablevs.core.errors import DVSError
 from durablevs.core.metrics import error_stats
 from durablevs.inference.joints import infer_joints
 from durablevs.inference.pose import infer_pose
+from durablevs.learning import distortion as dist_mod
 from durablevs.learning.distortion import bic, undistorted_pixels
 from durablevs.learning.learn import learn
-from durablevs.sim.zoo import make_distorted_zoo_cell
+from durablevs.sim.zoo import make_distorted_zoo_cell, make_zoo_cell
 
 
 def test_learning_selects_distortion_on_a_distorted_cell():
@@ -73,3 +74,22 @@ def test_online_distortion_changed_hypothesis_recovers_the_new_lens():
     kinds = [type(h.hyp) for h in candidates(obs, anom, 20, 30)]
     assert DistortionChanged not in kinds and CameraMoved in kinds
     assert DistortionChanged in [type(h.hyp) for h in candidates(obs, anom, 20, 30, ["radial", "none"])]
+
+
+def test_lens_gate_score_test_keeps_the_choice_of_the_converged_refit(monkeypatch):
+    """On an undistorted cell the one-step gate decides 'no lens' without the converged all-rational refit,
+    and the converged refit (GATE_STEPS = 0) decides the same, with the same model."""
+    cell = make_zoo_cell("ur5", 2, 0)
+    tr = cell.dataset(40, 1, 0.4)
+    fast = learn(tr)
+    d = fast.model.meta["distortion"]
+    assert d["models"] == ["none", "none"]
+    assert "gate_gain" in d and d["fits"] == 1
+    assert max(d["gate_gain"]) < dist_mod.GATE_MARGIN * min(
+        len(dist_mod.DIST_MODELS["radial"]) * np.log(n) for n in d["observations"])
+    monkeypatch.setattr(dist_mod, "GATE_STEPS", 0)
+    slow = learn(tr)
+    assert slow.model.meta["distortion"]["models"] == d["models"]
+    assert "gate_gain" not in slow.model.meta["distortion"]
+    assert np.allclose(slow.model.predict_np(tr.joints), fast.model.predict_np(tr.joints), atol=1e-9,
+                       equal_nan=True)

@@ -84,8 +84,19 @@ def limit_threads() -> None:
     torch.set_num_threads(int(os.environ.get("DVS_THREADS", "1")))
 
 
+def limit_blas_threads() -> None:
+    """One BLAS/OpenMP thread (or ``DVS_THREADS``) for numpy's OpenBLAS, set before numpy is imported: its
+    matrices here are small (p ~ 100), and a second thread on a shared CPU made one 90 x 90 ``eigh`` 20-100x
+    slower (spin-waits; measured on the 2-core development VM under load). An explicit OPENBLAS_NUM_THREADS /
+    OMP_NUM_THREADS in the environment wins."""
+    n = os.environ.get("DVS_THREADS", "1")
+    for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(var, n)
+
+
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
+    limit_blas_threads()
     setup_progress()
     try:
         parser = build_parser(argv)

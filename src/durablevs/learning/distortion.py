@@ -9,9 +9,11 @@ noise of unknown variance), BIC_k(M) = N_k ln(RSS_k(M) / N_k) + p_M ln N_k, p_M 
 frees. All cameras are fitted together (they share the kinematics), so RSS_k(M) is camera k's part of a joint
 fit in which every camera has model M; the chosen per-camera models are then fitted once more together.
 
-Cost on data that need no distortion (the common case): one more stage-c fit, warm-started, with every camera
-rational; when no camera gains enough over none for even the radial model's penalty, the search stops there
-and the pinhole model is kept (its cameras then cost exactly what a model without distortion costs).
+Cost on data that need no distortion (the common case): one LM iteration of stage c, warm-started, with
+every camera rational (a score test of zero distortion: ``GATE_STEPS``, ``GATE_MARGIN``); only when a camera's
+gain reaches half the radial model's penalty does the converged all-rational fit follow, and when no camera
+gains enough over none for even the radial model's penalty, the search stops there and the pinhole model is
+kept (its cameras then cost exactly what a model without distortion costs).
 
 With the dataset's nominal ``distortion`` (c, 5) or (c, 8) the prior is centred on it, stage c starts from it,
 and the nominal also undistorts the pixels that the stage-a starts see (:func:`undistorted_pixels`).
@@ -33,6 +35,13 @@ from durablevs.learning.stages import DistSpec
 log = logging.getLogger(__name__)
 META_KEY = "distortion"
 MODES = ("auto", "none", "radial", "plumb_bob", "rational")
+# The gate's score test: GATE_STEPS LM iterations from the pinhole fit with every camera rational (0: none,
+# always the converged refit). Its gain underestimates the converged refit's by up to ~4 (BIC units; the
+# rational coefficients' nearly collinear valley converges slowly) and overestimates it by up to ~1 on 16
+# undistorted zoo cells (ur5, iiwa7, random6; dvs dist-eval's cells, seeds 0-5), where the radial model's
+# penalty is ~14; a camera whose test gain reaches GATE_MARGIN x the penalty (~7) calls for the converged refit.
+GATE_STEPS = 1
+GATE_MARGIN = 0.5
 
 
 def undistorted_pixels(pixels: np.ndarray, K: np.ndarray, dist8: np.ndarray) -> np.ndarray:
@@ -98,19 +107,38 @@ def choose_distortion(P0: Params, start_models: list[str], q: np.ndarray, pixels
         fits[start_models[0]] = P0
     rss0, N = camera_rss(P0, q, pixels)
     report["observations"] = N.tolist()
+    threshold = len(DIST_MODELS["radial"]) * np.log(np.maximum(N, 1.0))
+
+    def gain_of(P_rat: Params) -> tuple[np.ndarray, np.ndarray]:
+        rss_r = camera_rss(P_rat, q, pixels)[0]
+        return N * np.log(np.maximum(rss0, 1e-300) / np.maximum(rss_r, 1e-300)), rss_r
+
+    def no_lens(rss_rat: np.ndarray, gate: str) -> tuple[Params, dict]:
+        report["rss"] = {"none": rss0.tolist(), "rational": rss_rat.tolist()}
+        report["bic"] = {"none": bic(rss0, N, "none").tolist(), "rational": bic(rss_rat, N, "rational").tolist()}
+        report["gate"] = gate
+        log.info("  distortion: none selected (no camera gains enough with the rational model)")
+        return _finish(P0, ["none"] * c, report)
+
+    pinhole_start = set(start_models) == {"none"} and "rational" not in fits
+    if pinhole_start and GATE_STEPS:
+        # the score test: a few Gauss-Newton steps from the pinhole optimum with all 8 coefficients free
+        # predict the full refit's gain (on data with no lens the problem is close to linear in them); only a
+        # gain above GATE_MARGIN x the threshold pays for the converged refit below
+        gain1, rss1 = gain_of(fit(P0, DistSpec(base, ["rational"] * c, cen), GATE_STEPS))
+        report["fits"] += 1
+        report["gate_gain"] = gain1.tolist()
+        if not (gain1 > GATE_MARGIN * threshold).any():
+            return no_lens(rss1, f"no camera gains {GATE_MARGIN:g} x the radial model's BIC penalty after "
+                                 f"{GATE_STEPS} Gauss-Newton step(s) with all 8 coefficients free")
     # the gate: every camera rational, warm from P0
     if "rational" not in fits:
         fits["rational"] = fit(P0, DistSpec(base, ["rational"] * c, cen), max_iter)
         report["fits"] += 1
-    rss_rat = camera_rss(fits["rational"], q, pixels)[0]
-    gain = N * np.log(np.maximum(rss0, 1e-300) / np.maximum(rss_rat, 1e-300))
-    need = gain > len(DIST_MODELS["radial"]) * np.log(np.maximum(N, 1.0))
+    gain, rss_rat = gain_of(fits["rational"])
+    need = gain > threshold
     if set(start_models) == {"none"} and not need.any():
-        report["rss"] = {"none": rss0.tolist(), "rational": rss_rat.tolist()}
-        report["bic"] = {"none": bic(rss0, N, "none").tolist(), "rational": bic(rss_rat, N, "rational").tolist()}
-        report["gate"] = "no camera gains the radial model's BIC penalty with all 8 coefficients free"
-        log.info("  distortion: none selected (no camera gains enough with the rational model)")
-        return _finish(P0, ["none"] * c, report)
+        return no_lens(rss_rat, "no camera gains the radial model's BIC penalty with all 8 coefficients free")
     for mo in DIST_MODEL_ORDER:
         if mo in fits:
             continue

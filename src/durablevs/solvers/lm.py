@@ -131,6 +131,9 @@ def levenberg_marquardt(
     robust = robust or RobustKernel("l2")
     gsel = {k: v.selector(False) for k, v in globals_.items()}
     bsel = {k: v.selector(True) for k, v in blocks.items()}
+    # the selectors' columns as indices: J @ S (S a 0/1 column selector) is the exact column gather J[..., idx]
+    gidx = {k: S.argmax(0) for k, S in gsel.items()}
+    bidx = {k: S.argmax(0) for k, S in bsel.items()}
     P = sum(S.shape[1] for S in gsel.values())
     K = sum(S.shape[1] for S in bsel.values())
     dtype = next(iter({**globals_, **blocks}.values())).value.dtype
@@ -193,8 +196,10 @@ def levenberg_marquardt(
         Tn_, R_ = r.shape
         Jgd, Jbd = jac_fn({k: v.value for k, v in {**globals_, **blocks}.items()})
         empty = torch.zeros(Tn_, R_, 0, dtype=dtype)
-        Jr_g = torch.cat([Jgd[k].reshape(Tn_, R_, -1) @ gsel[k] for k in globals_], -1) if P else empty
-        Jr_b = torch.cat([Jbd[k].reshape(Tn_, R_, -1) @ bsel[k] for k in blocks], -1) if K else empty
+        Jr_g = torch.cat([Jgd[k].reshape(Tn_, R_, -1).index_select(-1, gidx[k]) for k in globals_], -1) if P \
+            else empty
+        Jr_b = torch.cat([Jbd[k].reshape(Tn_, R_, -1).index_select(-1, bidx[k]) for k in blocks], -1) if K \
+            else empty
         if prior_fn is not None and rg.numel():
             # few rows: reverse mode, batched over the rows (jacfwd cost ~35 ms a call in a fresh process)
             Jg_g = torch.autograd.functional.jacobian(prior_at, zg, vectorize=True)
@@ -210,12 +215,16 @@ def levenberg_marquardt(
         rw = r * w
         Jg = Jr_g * w[..., None]  # (T, R, P)
         Jb = Jr_b * w[..., None]  # (T, R, K)
-        V = torch.einsum("tri,trj->ij", Jg, Jg) + Jg_g.T @ Jg_g
-        bg = torch.einsum("tri,tr->i", Jg, rw) + Jg_g.T @ rg
+        # the normal equations as plain matrix products (torch.einsum's contractions over (t, r) were ~1.4x
+        # slower): Jf (T R, P) the stacked rows
+        Jf = Jg.reshape(Tn * R, P)
+        V = Jf.T @ Jf + Jg_g.T @ Jg_g
+        bg = Jf.T @ rw.reshape(-1) + Jg_g.T @ rg
         if K:
-            U = torch.einsum("tri,trj->tij", Jb, Jb)
-            W = torch.einsum("tri,trj->tij", Jb, Jg)
-            bb = torch.einsum("tri,tr->ti", Jb, rw)
+            JbT = Jb.transpose(1, 2)  # (T, K, R)
+            U = JbT @ Jb
+            W = JbT @ Jg
+            bb = (JbT @ rw[..., None])[..., 0]
             gnorm = max(float(bg.abs().max()) if P else 0.0, float(bb.abs().max()))
         else:
             gnorm = float(bg.abs().max()) if P else 0.0
@@ -234,10 +243,10 @@ def levenberg_marquardt(
                 if P:
                     UiW = torch.cholesky_solve(W, Lu)  # (T, K, P)
                     Uib = torch.cholesky_solve(bb[..., None], Lu)[..., 0]
-                    S = V + torch.diag(lam * dV) - torch.einsum("tkp,tkq->pq", W, UiW)
-                    rhs = -bg + torch.einsum("tkp,tk->p", W, Uib)
+                    S = V + torch.diag(lam * dV) - W.reshape(Tn * K, P).T @ UiW.reshape(Tn * K, P)
+                    rhs = -bg + W.reshape(Tn * K, P).T @ Uib.reshape(-1)
                     dg = torch.linalg.solve(S, rhs)
-                    db = -(Uib + torch.einsum("tkp,p->tk", UiW, dg))
+                    db = -(Uib + UiW @ dg)
                 else:
                     dg = zg
                     db = -torch.cholesky_solve(bb[..., None], Lu)[..., 0]
@@ -247,7 +256,7 @@ def levenberg_marquardt(
             # predicted decrease of the (reweighted) quadratic model
             Jd = Jg @ dg if P else torch.zeros_like(rw)
             if K:
-                Jd = Jd + torch.einsum("trk,tk->tr", Jb, db)
+                Jd = Jd + (Jb @ db[..., None])[..., 0]
             Jgd = Jg_g @ dg
             pred = -(2 * (rw * Jd).sum() + (Jd * Jd).sum() + 2 * (rg * Jgd).sum() + (Jgd * Jgd).sum())
             new_vals = values_at(dg, zb, db if K else torch.zeros(Tn, 0, dtype=dtype)) if K else values_at(dg, zb)
