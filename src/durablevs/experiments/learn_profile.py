@@ -9,8 +9,7 @@ noise floor on 100 test samples), the distortion models chosen, the outliers exc
 ``--compare OLD_SRC NEW_SRC --rounds 3`` runs this file as a subprocess with ``PYTHONPATH`` set to each tree,
 alternately (old, new, old, new, ...), so both see the same machine load, and prints per cell the median
 seconds of each tree and whether the fingerprints agree (ratios to 1e-6). The file imports only what every
-tree since the zoo generator has, so an older checkout can be measured with it too (``io.atomic`` and ``sim.zoo`` are there since
-issue 15).
+tree since the zoo generator has (issue 15), so an older checkout can be measured with it too.
 """
 
 from __future__ import annotations
@@ -70,7 +69,7 @@ def profile_cells(cells: list[tuple[str, int, int]], repeats: int = 2, profile: 
 
                 pr.disable()
                 pstats.Stats(pr, stream=sys.stderr).sort_stats("cumulative").print_stats(40)
-        assert res is not None
+        assert res is not None and te.pixels is not None and te.joints is not None
         meta = res.model.meta
         ratio = (error_stats(res.model.predict_np(te.joints), te.pixels)["mean"]
                  / error_stats(te.extra["true_pixels"], te.pixels)["mean"])
