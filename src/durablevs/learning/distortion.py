@@ -85,12 +85,14 @@ def bic(rss: np.ndarray, N: np.ndarray, model: str) -> np.ndarray:
 
 def choose_distortion(P0: Params, start_models: list[str], q: np.ndarray, pixels: np.ndarray,
                       fit: Callable[[Params, DistSpec, int], Params], centre: np.ndarray | None = None,
-                      mode: str = "auto", max_iter: int = 40) -> tuple[Params, dict]:
+                      mode: str = "auto", max_iter: int = 40, score_test: bool = True) -> tuple[Params, dict]:
     """The per-camera BIC choice after a stage-c fit ``P0`` whose cameras have ``start_models`` (c names).
 
     ``fit(P, spec, max_iter) -> P'`` is stage c from P with the distortion ``spec`` (the caller binds the data,
     solver and priors). ``centre`` (c, 8) the prior's centre (the nominal distortion; None: zeros). ``mode``:
-    "auto" (the BIC choice), or one model name for every camera (fitted, no choice). Returns the chosen fit and
+    "auto" (the BIC choice), or one model name for every camera (fitted, no choice).
+    ``score_test``: the one-step gate before the all-rational refit (``GATE_STEPS``; for a Gauss-Newton
+    solver only: one L-BFGS iteration predicts nothing). Returns the chosen fit and
     the report for ``model.meta["distortion"]``: {"mode", "models" (c names), "coefficients" (c, 8),
     "bic" {model: (c,) or None}, "rss" {model: (c,)}, "observations" (c,), "fits" (stage-c fits made)}."""
     c = P0.K.shape[0]
@@ -121,7 +123,7 @@ def choose_distortion(P0: Params, start_models: list[str], q: np.ndarray, pixels
         return _finish(P0, ["none"] * c, report)
 
     pinhole_start = set(start_models) == {"none"} and "rational" not in fits
-    if pinhole_start and GATE_STEPS:
+    if pinhole_start and GATE_STEPS and score_test:
         # the score test: a few Gauss-Newton steps from the pinhole optimum with all 8 coefficients free
         # predict the full refit's gain (on data with no lens the problem is close to linear in them); only a
         # gain above GATE_MARGIN x the threshold pays for the converged refit below

@@ -223,7 +223,7 @@ def learn_from_joints(ds: Dataset, method: str = "dvs", seed: int = 0, robust: s
                     return P2
 
                 P, dist_report = choose_distortion(P, models0, q, pixels, fit_c, dist_nom, distortion,
-                                                   max_iter=min(it_c, 40))
+                                                   max_iter=min(it_c, 40), score_test=method != "lbfgs")
                 if method != "onlyfull" and a["dist_a"] is None and set(dist_report["models"]) != {"none"}:
                     P, kin_r = lens_restart(a, P, dist_report, stages_k)
                     kin = kin_r if kin_r is not None else kin
