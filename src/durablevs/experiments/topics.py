@@ -26,6 +26,8 @@ TOPIC_FILES = (
     ("distortion_undistorted.json", "### Lens distortion: undistorted cells, seeds 10-19", distortion_eval.section),
     ("distortion_pybullet.json", None, distortion_eval.pybullet_section),
     ("outliers.json", None, outlier_eval.section),
+    ("outliers_recheck.json", "### Wrong detections: a recheck on the final code (with the 2 px floor of "
+     "learning.outliers.MIN_WRONG_PX)", outlier_eval.section),
     ("handeye.json", None, handeye_eval.section),
     ("franka_sim.json", "## The real Franka protocol against franky-sim", franka_sim_demo.section),
     ("active.json", None, active_eval.section),
