@@ -476,10 +476,11 @@ def zoo_section(zoo: dict | None, zoo_timing: dict | None = None) -> list[str]:
             *[f"| {c['claim']} | {c['measured']} | {'yes' if c['holds'] else '**no**'} |"
               for c in zoo_checks(zoo_timing) if "time" in c["claim"] or "wall" in c["claim"]],
             "",
-            "| family | learn s median (in process, 10 cells) |",
-            "|---|---|",
-            *[f"| {f} | {statistics.median(r['learn_s'] for r in zoo_timing['rows'] if r['family'] == f):.2f} |"
-              for f in zoo_timing["config"]["families"]],
+            "| family | cells | learn s median (in process) |",
+            "|---|---|---|",
+            *[f"| {f} | {len(ts)} | {statistics.median(ts):.2f} |"
+              for f in zoo_timing["config"]["families"]
+              for ts in [[r["learn_s"] for r in zoo_timing["rows"] if r["family"] == f]] if ts],
             "",
         ]
     return L
