@@ -249,7 +249,8 @@ def section(r: dict) -> str:
     L = ["## Wrong detections and camera dropout", "",
          f"`dvs outlier-eval --families {' '.join(cfg['families'])} --cells {cfg['cells']} --samples "
          f"{cfg['samples']} --plain-cells {cfg.get('plain_cells')} --shuffled {cfg['shuffled_sets']} "
-         f"--servo-targets {cfg['servo_targets']} --out docs/outliers.json` (the servo part may come from a "
+         f"--servo-targets {cfg['servo_targets']} --out {cfg.get('out', 'docs/outliers.json')}` (the servo part "
+         "may come from a "
          "separate run, merged with `--keep-servo --servo-json FILE`) "
          f"({r['seconds'] / 60:.0f} min with {cfg['jobs']} workers on a shared 2-core machine"
          + (f"; stopped after {cfg['tasks_done']} of {cfg['tasks']} tasks: the cells below are those finished"
