@@ -80,7 +80,7 @@ def test_model_file_roundtrip(tmp_path, data):
     path = tmp_path / "nn.json"
     save_model(model, str(path))
     obj = json.loads(path.read_text())
-    assert obj["format"] == "durablevs-model" and obj["version"] == 3 and obj["kind"] == "nn"
+    assert obj["format"] == "durablevs-model" and obj["version"] == 4 and obj["kind"] == "nn"
     assert obj["hidden"] == [100, 50] and obj["activations"] == ["tanh", "relu"]
     assert "nn" in MODEL_KINDS
     back = load_model(str(path))

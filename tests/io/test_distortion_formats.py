@@ -26,7 +26,7 @@ def test_model_file_v3_round_trip_and_old_versions(tmp_path):
     path = str(tmp_path / "m.json")
     save_model(M, path)
     obj = json.load(open(path))
-    assert obj["version"] == 3 and obj["distortion"]["models"] == ["plumb_bob", "none"]
+    assert obj["version"] == 4 and obj["distortion"]["models"] == ["plumb_bob", "none"]
     M2 = load_model(path)
     q = np.random.default_rng(0).normal(size=(4, 3))
     assert np.allclose(M2.predict_np(q), M.predict_np(q), atol=1e-9, equal_nan=True)

@@ -69,7 +69,7 @@ def test_version_2_keeps_joint_types_and_version_1_loads_as_revolute(tmp_path):
     path = tmp_path / "m.json"
     save_model(model, str(path))
     obj = json.loads(path.read_text())
-    assert obj["version"] == VERSION == 3 and obj["joint_types"] == "RRPR"  # version 3: + distortion
+    assert obj["version"] == VERSION == 4 and obj["joint_types"] == "RRPR"  # 3: + distortion, 4: + mounts
     back = load_model(str(path))
     q = np.array([[0.1, -0.2, 0.15, 0.3]])
     assert back.joint_types == "RRPR"
@@ -88,6 +88,6 @@ def test_version_2_keeps_joint_types_and_version_1_loads_as_revolute(tmp_path):
     path.write_text(json.dumps({**obj, "joint_types": "RRP"}))
     with pytest.raises(DVSError, match="joint_types"):
         load_model(str(path))
-    path.write_text(json.dumps({**obj, "version": 4}))
-    with pytest.raises(DVSError, match="reads versions 1, 2, 3"):
+    path.write_text(json.dumps({**obj, "version": 5}))
+    with pytest.raises(DVSError, match="reads versions 1, 2, 3, 4"):
         load_model(str(path))

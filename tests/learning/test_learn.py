@@ -51,7 +51,7 @@ def test_model_file_roundtrip_identical_predictions(tmp_path, ur5_data, ur5_lear
     q = ur5_data[1].joints
     assert np.array_equal(ur5_learned.model.predict_np(q), m2.predict_np(q))
     d = model_to_dict(m2)
-    assert d["format"] == "durablevs-model" and d["version"] == 3 and d["joint_types"] == "R" * d["n"] and d["gauge"]
+    assert d["format"] == "durablevs-model" and d["version"] == 4 and d["joint_types"] == "R" * d["n"] and d["gauge"]
     d["parameters"]["dh"] = d["parameters"]["dh"][:-1]
     from durablevs.core.errors import DVSError
 

@@ -24,6 +24,14 @@ whole Jacobian is one matrix product (R, 12) @ (12, k): no per-joint or per-poin
 
 Kinematics without cameras (a datasheet arm): ``ModelArrays.kinematics_only(T_world_base, dh)``, then
 ``fk``, ``fk_frames`` and ``geometric_jacobian``.
+
+Mounts (``core.mounts``; ``ModelArrays.mounted``): a hand camera's row of ``T_cam_world`` is T_cam_ee and a world
+feature's row of ``p_ee`` a world point. Per pose the cameras' extrinsics are then ``camera_poses`` (B, c, 4, 4)
+and every projection takes per-sample camera constants (``camera_constants``) in place of the fixed ones. The
+Jacobian of a pair through a twist xi of the end effector is (feature moves) - (camera moves): for a hand camera
+on a world point, p_cam = T_cam_ee inv(T_world_ee) p and d p_cam = T_cam_world(q) (-xi p_h), so the twist product
+above takes the point with the sign ``core.mounts.motion_sign`` (+1, -1 or 0). A model without mounts takes the
+fixed-camera lines, unchanged.
 """
 
 from __future__ import annotations
@@ -36,6 +44,7 @@ import numpy as np
 from durablevs.core.errors import DVSError
 from durablevs.core.geometry import MIN_DEPTH, distortion_terms, np_inv
 from durablevs.core.model import DVSModel, check_joint_types, prismatic_mask
+from durablevs.core.mounts import hand_cameras, motion_sign, parse_camera_mount, parse_feature_mount, world_features
 
 
 def _skew_map() -> np.ndarray:
@@ -76,9 +85,17 @@ class ModelArrays:
     noise_sigma_px: float | None = None
     joint_types: str | None = None
     dist: np.ndarray | None = None  # (c, 8) OpenCV coefficients; None (or all zero): pinhole cameras
+    camera_mount: str | None = None  # c letters W/H (``core.mounts``): an H row of T_cam_world is T_cam_ee
+    feature_mount: str | None = None  # m letters E/W: a W row of p_ee is a world point
 
     def __post_init__(self):
         n = self.n
+        self.camera_mount = parse_camera_mount(self.camera_mount, self.c)
+        self.feature_mount = parse_feature_mount(self.feature_mount, self.m)
+        self.mounted = self.camera_mount is not None or self.feature_mount is not None
+        self.hand = hand_cameras(self.camera_mount, self.c)  # (c,) bool
+        self.world_feature = world_features(self.feature_mount, self.m)  # (m,) bool
+        self.motion = motion_sign(self.camera_mount, self.feature_mount, self.c, self.m)  # (c, m)
         if self.dist is not None:
             self.dist = np.asarray(self.dist, dtype=np.float64).reshape(self.c, 8)
             if not self.dist.any():
@@ -130,8 +147,9 @@ class ModelArrays:
 
     @cached_property
     def dlt(self) -> DLT | None:
-        """The constants of the closed-form multi-camera pose (``dlt_constants``), computed on first use."""
-        return dlt_constants(self.p_ee, self.P)
+        """The constants of the closed-form multi-camera pose (``dlt_constants``), computed on first use; None for
+        a model with mounts (its cameras are not all fixed on features that all ride on the end effector)."""
+        return None if self.mounted else dlt_constants(self.p_ee, self.P)
 
     @classmethod
     def from_model(cls, model) -> ModelArrays:
@@ -154,6 +172,8 @@ class ModelArrays:
         kw.setdefault("joint_types", getattr(P, "joint_types", None))
         d = getattr(P, "dist", None)
         kw.setdefault("dist", None if d is None else d.detach().cpu().numpy().astype(np.float64))
+        kw.setdefault("camera_mount", getattr(P, "camera_mount", None))
+        kw.setdefault("feature_mount", getattr(P, "feature_mount", None))
         return cls(Tb, dh, p_ee, K, T_cw, **kw)
 
     @classmethod
@@ -169,7 +189,8 @@ class ModelArrays:
         """The DVSModel these arrays came from (built from the arrays when there is none)."""
         if self.model is None:
             self.model = DVSModel.from_arrays(self.T_world_base, self.dh, self.p_ee, self.K, self.T_cam_world,
-                                              joint_types=self.joint_types, dist=self.dist)
+                                              joint_types=self.joint_types, dist=self.dist,
+                                              camera_mount=self.camera_mount, feature_mount=self.feature_mount)
         return self.model
 
 
@@ -243,8 +264,55 @@ def geometric_jacobian(A: ModelArrays, q: np.ndarray) -> tuple[np.ndarray, np.nd
 
 
 def feature_points(A: ModelArrays, T_world_ee: np.ndarray) -> np.ndarray:
-    """T_world_ee (B, 4, 4) -> homogeneous feature points in the world p_h (B, m, 4)."""
-    return A.p_ee_h @ np.swapaxes(T_world_ee, -1, -2)
+    """T_world_ee (B, 4, 4) -> homogeneous feature points in the world p_h (B, m, 4) (a world feature's row is
+    its fixed point)."""
+    ph = A.p_ee_h @ np.swapaxes(T_world_ee, -1, -2)
+    if A.feature_mount is not None:
+        ph[:, A.world_feature] = A.p_ee_h[A.world_feature]
+    return ph
+
+
+def camera_poses(A: ModelArrays, T_world_ee: np.ndarray) -> np.ndarray:
+    """Each camera's T_cam_world at each pose: T_world_ee (B, 4, 4) -> (B, c, 4, 4) (a hand camera's is
+    T_cam_ee inv(T_world_ee); a fixed camera's its own)."""
+    T = np.asarray(T_world_ee, dtype=np.float64).reshape(-1, 4, 4)
+    out = np.broadcast_to(A.T_cam_world, (T.shape[0], A.c, 4, 4)).copy()
+    if A.camera_mount is not None:
+        out[:, A.hand] = A.T_cam_world[A.hand][None] @ np_inv(T)[:, None]
+    return out
+
+
+@dataclass
+class CameraConstants:
+    """The projection constants of ``ModelArrays`` (fixed cameras: shared by every pose) or of one pose per row
+    (a model with hand cameras): PT (c, 4, 3) or (B, c, 4, 3) = (K [R | t])^T, P01 (.., c, 1, 2, 3), P2
+    (.., c, 1, 1, 3), RtT ([R | t]^T), Rc (.., c, 1, 3, 3), R2 (.., c, 1, 1, 3) (the optical axis)."""
+
+    PT: np.ndarray
+    P01: np.ndarray
+    P2: np.ndarray
+    RtT: np.ndarray
+    Rc: np.ndarray
+    R2: np.ndarray
+
+
+def camera_constants(A: ModelArrays, T_world_ee: np.ndarray) -> CameraConstants:
+    """The projection constants at poses T_world_ee (B, 4, 4): the fixed ones of ``A`` unless a camera rides on
+    the hand (then one set per pose, from ``camera_poses``)."""
+    if A.camera_mount is None:
+        return CameraConstants(A.PT, A.P01, A.P2, A.RtT, A.Rc, A.R2)
+    Tc = camera_poses(A, T_world_ee)  # (B, c, 4, 4)
+    P = A.K_mat @ Tc[..., :3, :]  # (B, c, 3, 4)
+    return CameraConstants(np.swapaxes(P, -1, -2), P[:, :, None, :2, :3], P[:, :, None, None, 2, :3],
+                           np.swapaxes(Tc[..., :3, :], -1, -2), Tc[:, :, None, :3, :3], Tc[:, :, None, None, 2, :3])
+
+
+def twist_points(A: ModelArrays, ph: np.ndarray) -> np.ndarray:
+    """ph (B, m, 4) world features -> the points the twist product takes per camera: (B, 1, m, 4) without mounts,
+    (B, c, m, 4) signed by ``motion_sign`` with them (module docstring)."""
+    if not A.mounted:
+        return ph[:, None]
+    return ph[:, None] * A.motion[None, :, :, None]
 
 
 def points_and_jacobian(A: ModelArrays, q: np.ndarray, jac: bool = True):
@@ -259,6 +327,8 @@ def points_and_jacobian(A: ModelArrays, q: np.ndarray, jac: bool = True):
     if not jac:
         return ph[..., :3], None
     J = joint_twists(F, A.prismatic)[:, :, None] @ ph[None, :, :, :, None]  # (n, B, m, 3, 1)
+    if A.feature_mount is not None:
+        J[:, :, A.world_feature] = 0.0  # a world feature does not move with the joints
     return ph[..., :3], np.ascontiguousarray(J[..., 0].transpose(1, 2, 3, 0))
 
 
@@ -289,9 +359,10 @@ class PixelResidual:
     def residual(self, T_world_ee: np.ndarray):
         A = self.A
         ph = feature_points(A, T_world_ee)  # (B, m, 4)
+        cams = camera_constants(A, T_world_ee)
         if A.dist is not None:
-            return self.residual_distorted(ph)
-        h = ph[:, None] @ A.PT  # (B, c, m, 3)
+            return self.residual_distorted(ph, cams)
+        h = ph[:, None] @ cams.PT  # (B, c, m, 3)
         Z = h[..., 2:]
         if Z.min() > MIN_DEPTH:
             uv = h[..., :2] / Z
@@ -302,36 +373,38 @@ class PixelResidual:
             uv = h[..., :2] / np.where(behind, MIN_DEPTH, Z)
             r = np.where(behind, A.fxy * np.maximum(1.0 - Z, 0.0) + 1.0, uv - self.tgt)
         r *= self.w2
-        return r.reshape(T_world_ee.shape[0], -1), (ph, uv, Z, behind)
+        return r.reshape(T_world_ee.shape[0], -1), (ph, uv, Z, behind, cams)
 
-    def residual_distorted(self, ph: np.ndarray):
-        """The residual of ``residual`` through distorted cameras; ph (B, m, 4) homogeneous world features."""
+    def residual_distorted(self, ph: np.ndarray, cams: CameraConstants | None = None):
+        """The residual of ``residual`` through distorted cameras; ph (B, m, 4) homogeneous world features,
+        ``cams`` the projection constants (default the fixed cameras')."""
         A = self.A
-        uv, Z, a = distorted_projection(A, ph)
+        cams = cams or CameraConstants(A.PT, A.P01, A.P2, A.RtT, A.Rc, A.R2)
+        uv, Z, a = distorted_projection(A, ph, cams=cams)
         behind = None
         if Z.min() > MIN_DEPTH:
             r = uv - self.tgt
         else:
             behind = Z <= MIN_DEPTH
             r = np.where(behind, A.fxy * np.maximum(1.0 - Z, 0.0) + 1.0, uv - self.tgt)
-            pen = np.where((Z < 1.0)[..., None], -A.fxy[..., None] * A.R2, 0.0)
+            pen = np.where((Z < 1.0)[..., None], -A.fxy[..., None] * cams.R2, 0.0)
             a = np.where(behind[..., None], pen, a)
         r *= self.w2
-        return r.reshape(ph.shape[0], -1), (ph, uv, Z, a)
+        return r.reshape(ph.shape[0], -1), (ph, uv, Z, a, cams)
 
     def jacobian(self, cache, xiT: np.ndarray) -> np.ndarray:
         A = self.A
-        ph, uv, Z, behind = cache
+        ph, uv, Z, behind, cams = cache
         B = ph.shape[0]
         if A.dist is not None:  # distorted cameras: the cache holds d(u, v)/d p_world itself
             a = behind
         elif behind is None:
-            a = (A.P01 - uv[..., None] * A.P2) / Z[..., None]  # (B, c, m, 2, 3): d(u, v)/d p_world
+            a = (cams.P01 - uv[..., None] * cams.P2) / Z[..., None]  # (B, c, m, 2, 3): d(u, v)/d p_world
         else:
-            a = (A.P01 - uv[..., None] * A.P2) / np.where(behind, MIN_DEPTH, Z)[..., None]
-            pen = np.where((Z < 1.0)[..., None], -A.fxy[..., None] * A.R2, 0.0)
+            a = (cams.P01 - uv[..., None] * cams.P2) / np.where(behind, MIN_DEPTH, Z)[..., None]
+            pen = np.where((Z < 1.0)[..., None], -A.fxy[..., None] * cams.R2, 0.0)
             a = np.where(behind[..., None], pen, a)
-        O = (a[..., None] * ph[:, None, :, None, None, :]).reshape(B, -1, 12)
+        O = (a[..., None] * twist_points(A, ph)[:, :, :, None, None, :]).reshape(B, -1, 12)
         J = O @ xiT
         J *= self.wJ
         return J
@@ -354,27 +427,35 @@ def image_jacobian(A: ModelArrays, q: np.ndarray):
     F = frames_joint_major(A, q)
     ev = PixelResidual(A, np.zeros((B, A.c, A.m, 2)), np.ones((B, A.c, A.m)))
     ph = feature_points(A, F[-1])
-    uv, Z, front, cache = plain_projection(A, ph)
+    uv, Z, front, cache = plain_projection(A, ph, camera_constants(A, F[-1]))
     J = ev.jacobian(cache, joint_twist_columns(F, A.prismatic))
     return uv, J.reshape(B, A.c, A.m, 2, n), front
 
 
-def plain_projection(A: ModelArrays, ph: np.ndarray):
+def plain_projection(A: ModelArrays, ph: np.ndarray, cams: CameraConstants | None = None):
     """ph (B, m, 4) -> uv (B, c, m, 2) (depth clamped at MIN_DEPTH), Z (B, c, m, 1) clamped, in_front (B, c, m),
-    and the cache ``PixelResidual.jacobian`` takes for the plain projection's derivative."""
+    and the cache ``PixelResidual.jacobian`` takes for the plain projection's derivative. ``cams``: the projection
+    constants of the poses (``camera_constants``; needed when a camera rides on the hand), default the fixed
+    cameras'."""
+    if cams is None:
+        if A.camera_mount is not None:
+            raise DVSError("plain_projection of a model with hand cameras needs the poses' camera constants")
+        cams = CameraConstants(A.PT, A.P01, A.P2, A.RtT, A.Rc, A.R2)
     if A.dist is not None:
-        uv, Z, a = distorted_projection(A, ph)
-        return uv, np.maximum(Z, MIN_DEPTH), Z[..., 0] > MIN_DEPTH, (ph, uv, Z, a)
-    h = ph[:, None] @ A.PT
+        uv, Z, a = distorted_projection(A, ph, cams=cams)
+        return uv, np.maximum(Z, MIN_DEPTH), Z[..., 0] > MIN_DEPTH, (ph, uv, Z, a, cams)
+    h = ph[:, None] @ cams.PT
     Z = np.maximum(h[..., 2:], MIN_DEPTH)
     uv = h[..., :2] / Z
-    return uv, Z, h[..., 2] > MIN_DEPTH, (ph, uv, Z, None)
+    return uv, Z, h[..., 2] > MIN_DEPTH, (ph, uv, Z, None, cams)
 
 
-def distorted_projection(A: ModelArrays, ph: np.ndarray, jac: bool = True):
+def distorted_projection(A: ModelArrays, ph: np.ndarray, jac: bool = True, cams: CameraConstants | None = None):
     """Through OpenCV distortion: ph (B, m, 4) -> uv (B, c, m, 2) (depth clamped at MIN_DEPTH), Z (B, c, m, 1)
-    (not clamped), and d(u, v)/d p_world (B, c, m, 2, 3) (None when ``jac`` is False)."""
-    Y = ph[:, None] @ A.RtT  # (B, c, m, 3) camera-frame points
+    (not clamped), and d(u, v)/d p_world (B, c, m, 2, 3) (None when ``jac`` is False). ``cams`` as
+    ``plain_projection``."""
+    RtT, Rc = (A.RtT, A.Rc) if cams is None else (cams.RtT, cams.Rc)
+    Y = ph[:, None] @ RtT  # (B, c, m, 3) camera-frame points
     Z = Y[..., 2:]
     Zs = np.maximum(Z, MIN_DEPTH)
     x, y = Y[..., 0] / Zs[..., 0], Y[..., 1] / Zs[..., 0]
@@ -387,7 +468,7 @@ def distorted_projection(A: ModelArrays, ph: np.ndarray, jac: bool = True):
     iz = 1.0 / Zs[..., 0]
     row0 = np.stack([a00 * iz, a01 * iz, -(a00 * x + a01 * y) * iz], -1)
     row1 = np.stack([a10 * iz, a11 * iz, -(a10 * x + a11 * y) * iz], -1)
-    a = np.stack([row0, row1], -2) @ A.Rc  # (B, c, m, 2, 3)
+    a = np.stack([row0, row1], -2) @ Rc  # (B, c, m, 2, 3)
     a *= f[..., None]
     return uv, Z, a
 
@@ -416,11 +497,13 @@ def undistort_pixels(A: ModelArrays, uv: np.ndarray, iterations: int = 20) -> np
 
 def pixels(A: ModelArrays, T_world_ee: np.ndarray):
     """T_world_ee (B, 4, 4) -> uv (B, c, m, 2) plain projection (depth clamped at MIN_DEPTH), in_front (B, c, m)."""
-    ph = feature_points(A, np.asarray(T_world_ee, dtype=np.float64).reshape(-1, 4, 4))
+    T = np.asarray(T_world_ee, dtype=np.float64).reshape(-1, 4, 4)
+    ph = feature_points(A, T)
+    cams = camera_constants(A, T)
     if A.dist is not None:
-        uv, Z, _ = distorted_projection(A, ph, jac=False)
+        uv, Z, _ = distorted_projection(A, ph, jac=False, cams=cams)
         return uv, Z[..., 0] > MIN_DEPTH
-    h = ph[:, None] @ A.PT
+    h = ph[:, None] @ cams.PT
     return h[..., :2] / np.maximum(h[..., 2:], MIN_DEPTH), h[..., 2] > MIN_DEPTH
 
 
@@ -432,11 +515,13 @@ def predict(A: ModelArrays, q: np.ndarray):
     depth MIN_DEPTH (finite, meaningless, not the torch model's number): callers mask it with in_front.
     """
     q = np.asarray(q, dtype=np.float64).reshape(-1, A.n)
-    ph = feature_points(A, frames_joint_major(A, q)[-1])
+    T = frames_joint_major(A, q)[-1]
+    ph = feature_points(A, T)
+    cams = camera_constants(A, T)
     if A.dist is not None:
-        uv, Zd, _ = distorted_projection(A, ph, jac=False)
+        uv, Zd, _ = distorted_projection(A, ph, jac=False, cams=cams)
         return uv, Zd[..., 0] > MIN_DEPTH, Zd[..., 0]
-    h = ph[:, None] @ A.PT  # (B, c, m, 3) = (Z u, Z v, Z)
+    h = ph[:, None] @ cams.PT  # (B, c, m, 3) = (Z u, Z v, Z)
     Z = h[..., 2]
     return h[..., :2] / np.maximum(h[..., 2:], MIN_DEPTH), Z > MIN_DEPTH, Z
 
@@ -451,7 +536,7 @@ def pose_pixel_jacobian(A: ModelArrays, T_world_ee: np.ndarray):
     B = T.shape[0]
     ev = PixelResidual(A, np.zeros((B, A.c, A.m, 2)), np.ones((B, A.c, A.m)))
     ph = feature_points(A, T)
-    uv, Z, front, cache = plain_projection(A, ph)
+    uv, Z, front, cache = plain_projection(A, ph, camera_constants(A, T))
     J = ev.jacobian(cache, pose_twists(T).reshape(B, 6, 12).transpose(0, 2, 1))
     return uv, J.reshape(B, A.c, A.m, 2, 6), front
 

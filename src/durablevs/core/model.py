@@ -38,6 +38,13 @@ few trades between the base, the first and last DH rows and the feature structur
   arms; with a prismatic joint the slide's metres set the scale instead).
 
 Prismatic rows add their own trades; see ``durablevs.core.gauge.dh_free_mask``.
+
+Mounts (issue 20, ``durablevs.core.mounts``): ``camera_mount`` (c letters, ``W`` world / ``H`` hand) and
+``feature_mount`` (m letters, ``E`` end effector / ``W`` world), None = the classic rig (every camera fixed, every
+feature on the end effector; the functions below then take exactly the old path). The arrays keep their shapes:
+row j of ``p_ee`` is in the world frame for a ``W`` feature, row k of ``T_cam_world`` is T_cam_ee for an ``H``
+camera. With a hand camera 0 the scale gauge is the distance from the world origin to the centroid of the
+world-fixed features (``GAUGE_HAND``).
 """
 
 from __future__ import annotations
@@ -62,11 +69,13 @@ from durablevs.core.geometry import (
     transform_points,
 )
 from durablevs.core.joint_types import parse_joint_types
+from durablevs.core.mounts import hand_cameras, parse_camera_mount, parse_feature_mount, world_features
 
 Tensor = torch.Tensor
 DTYPE = torch.float64
 
 GAUGE = "base-identity/theta1-d1-zero/last-row-zero/cam0-distance-1"
+GAUGE_HAND = "base-identity/theta1-d1-zero/last-row-zero/world-features-distance-1"  # camera 0 on the hand
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -118,9 +127,47 @@ def fk_frames(q: Tensor, T_world_base: Tensor, dh: Tensor, joint_types: str | No
     return torch.stack(out, -3)
 
 
-def structure(T_world_ee: Tensor, p_ee: Tensor) -> Tensor:
-    """Feature positions in the world. T_world_ee (..., 4, 4), p_ee (m, 3) -> p_world (..., m, 3)."""
-    return transform_points(T_world_ee, p_ee)
+def structure(T_world_ee: Tensor, p_ee: Tensor, feature_mount: str | None = None) -> Tensor:
+    """Feature positions in the world. T_world_ee (..., 4, 4), p_ee (m, 3) -> p_world (..., m, 3).
+    ``feature_mount`` (m letters E/W or None): the rows of a ``W`` feature are world points already."""
+    p = transform_points(T_world_ee, p_ee)
+    if feature_mount is None:
+        return p
+    wf = torch.as_tensor(world_features(feature_mount, p_ee.shape[0]))
+    return torch.where(wf[:, None], p_ee.expand_as(p), p)
+
+
+def rigid_inverse(T: Tensor) -> Tensor:
+    """T (..., 4, 4) rigid -> its inverse (..., 4, 4): [R^T, -R^T t]."""
+    Rt = T[..., :3, :3].transpose(-1, -2)
+    top = torch.cat([Rt, -(Rt @ T[..., :3, 3:])], -1)
+    return torch.cat([top, T[..., 3:, :]], -2)
+
+
+def camera_extrinsics(T_world_ee: Tensor, T_cam_mount: Tensor, camera_mount: str | None) -> Tensor:
+    """Each camera's T_cam_world at each pose: T_world_ee (..., 4, 4), T_cam_mount (c, 4, 4) (T_cam_world of a
+    ``W`` camera, T_cam_ee of an ``H`` one) -> (..., c, 4, 4)."""
+    c = T_cam_mount.shape[0]
+    T = T_cam_mount.expand(T_world_ee.shape[:-2] + (c, 4, 4))
+    if camera_mount is None:
+        return T
+    hc = torch.as_tensor(hand_cameras(camera_mount, c))
+    moving = T_cam_mount @ rigid_inverse(T_world_ee)[..., None, :, :]  # (..., c, 4, 4)
+    return torch.where(hc[:, None, None], moving, T)
+
+
+def cameras_mounted(T_world_ee: Tensor, p_ee: Tensor, K: Tensor, T_cam_mount: Tensor, dist: Tensor | None,
+                    camera_mount: str | None, feature_mount: str | None) -> tuple[Tensor, Tensor, Tensor]:
+    """The camera stage of a rig with mounts: T_world_ee (..., 4, 4), p_ee (m, 3), K (c, 4), T_cam_mount (c, 4, 4),
+    dist (c, 8) or None -> uv (..., c, m, 2), in_front (..., c, m), depth (..., c, m) (as ``cameras``)."""
+    p = structure(T_world_ee, p_ee, feature_mount)[..., None, :, :]  # (..., 1, m, 3)
+    T = camera_extrinsics(T_world_ee, T_cam_mount, camera_mount)  # (..., c, 4, 4)
+    p_cam = p @ T[..., :3, :3].transpose(-1, -2) + T[..., None, :3, 3]  # (..., c, m, 3)
+    if dist is None:
+        uv, front = project(K[:, None, :], p_cam)
+    else:
+        uv, front = project_distorted(K[:, None, :], dist[:, None, :], p_cam)
+    return uv, front, p_cam[..., 2]
 
 
 def cameras(p_world: Tensor, K: Tensor, T_cam_world: Tensor, dist: Tensor | None = None
@@ -140,10 +187,16 @@ def cameras(p_world: Tensor, K: Tensor, T_cam_world: Tensor, dist: Tensor | None
 
 
 def predict(q: Tensor, T_world_base: Tensor, dh: Tensor, p_ee: Tensor, K: Tensor, T_cam_world: Tensor,
-            joint_types: str | None = None, dist: Tensor | None = None):
+            joint_types: str | None = None, dist: Tensor | None = None, camera_mount: str | None = None,
+            feature_mount: str | None = None):
     """Full model: q (..., n) -> uv (..., c, m, 2), in_front (..., c, m), depth (..., c, m).
-    dist (c, 8) or None (pinhole)."""
-    return cameras(structure(fk(q, T_world_base, dh, joint_types), p_ee), K, T_cam_world, dist)
+    dist (c, 8) or None (pinhole); ``camera_mount`` / ``feature_mount`` (``core.mounts``; None: the classic rig).
+    With mounts, row k of T_cam_world is T_cam_ee for a hand camera and row j of p_ee a world point for a world
+    feature."""
+    T_world_ee = fk(q, T_world_base, dh, joint_types)
+    if camera_mount is None and feature_mount is None:
+        return cameras(structure(T_world_ee, p_ee), K, T_cam_world, dist)
+    return cameras_mounted(T_world_ee, p_ee, K, T_cam_world, dist, camera_mount, feature_mount)
 
 
 def check_dist_models(models, c: int) -> list[str]:
@@ -193,11 +246,13 @@ class Kinematics(nn.Module):
 
 
 class FeatureStructure(nn.Module):
-    """S_F: end-effector pose -> feature positions. Parameter p_ee (m, 3), features in the ee frame."""
+    """S_F: end-effector pose -> feature positions. Parameter p_ee (m, 3), features in the ee frame (a row whose
+    ``mount`` letter is ``W``: that feature in the world frame). ``mount``: m letters E/W, None = all ``E``."""
 
-    def __init__(self, p_ee):
+    def __init__(self, p_ee, mount: str | None = None):
         super().__init__()
         self.p_ee = _p(p_ee)
+        self.mount = parse_feature_mount(mount, self.p_ee.shape[0])
 
     @property
     def m(self) -> int:
@@ -205,7 +260,7 @@ class FeatureStructure(nn.Module):
 
     def forward(self, T_world_ee: Tensor) -> Tensor:
         """T_world_ee (..., 4, 4) -> p_world (..., m, 3)."""
-        return structure(T_world_ee, self.p_ee)
+        return structure(T_world_ee, self.p_ee, self.mount)
 
 
 class Cameras(nn.Module):
@@ -214,12 +269,14 @@ class Cameras(nn.Module):
     (c names, ``core.geometry.DIST_MODELS``). A buffer, not a parameter: ``num_parameters`` stays the pinhole
     count, the model file records the coefficients of the cameras that have them."""
 
-    def __init__(self, K, rotvec, trans, distortion=None, dist_models=None):
+    def __init__(self, K, rotvec, trans, distortion=None, dist_models=None, mount: str | None = None):
         super().__init__()
         self.K = _p(K)
         self.rotvec = _p(rotvec)
         self.trans = _p(trans)
         c = self.K.shape[0]
+        # c letters W/H (None: all fixed); for an H camera rotvec / trans hold T_cam_ee
+        self.mount = parse_camera_mount(mount, c)
         d = np.zeros((c, N_DIST)) if distortion is None else np.asarray(distortion, dtype=np.float64)
         if d.shape != (c, N_DIST):
             raise DVSError(f"camera distortion must have shape ({c}, {N_DIST}), found {d.shape}")
@@ -263,16 +320,24 @@ class Params:
     dh: Tensor  # (n, 4)
     p_ee: Tensor  # (m, 3)
     K: Tensor  # (c, 4)
-    T_cam_world: Tensor  # (c, 4, 4)
+    T_cam_world: Tensor  # (c, 4, 4); row k is T_cam_ee for a hand camera (``camera_mount``)
     joint_types: str | None = None
     dist: Tensor | None = None  # (c, 8) OpenCV coefficients, None: every camera a pinhole (not in ``astuple``)
     dist_models: list | None = None  # c names (``core.geometry.DIST_MODELS``), None: all "none"
+    camera_mount: str | None = None  # c letters W/H (``core.mounts``), None: every camera fixed in the world
+    feature_mount: str | None = None  # m letters E/W, None: every feature on the end effector
+
+    @property
+    def mounted(self) -> bool:
+        """True when some camera is on the hand or some feature in the world."""
+        return self.camera_mount is not None or self.feature_mount is not None
 
     def clone(self) -> Params:
         Tb, dh, p_ee, K, Tc = (x.detach().clone() for x in self.astuple())
         return Params(Tb, dh, p_ee, K, Tc, self.joint_types,
                       None if self.dist is None else self.dist.detach().clone(),
-                      None if self.dist_models is None else list(self.dist_models))
+                      None if self.dist_models is None else list(self.dist_models), self.camera_mount,
+                      self.feature_mount)
 
     def astuple(self):
         return (self.T_world_base, self.dh, self.p_ee, self.K, self.T_cam_world)
@@ -296,12 +361,21 @@ class DVSModel(nn.Module):
     m = property(lambda self: self.features.m)
     c = property(lambda self: self.cameras.c)
     joint_types = property(lambda self: self.kinematics.joint_types, doc="n letters R/P, or None (all revolute)")
+    camera_mount = property(lambda self: self.cameras.mount, doc="c letters W/H, or None (every camera fixed)")
+    feature_mount = property(lambda self: self.features.mount, doc="m letters E/W, or None (every feature on the ee)")
+    mounted = property(lambda self: self.cameras.mount is not None or self.features.mount is not None,
+                       doc="True when some camera is on the hand or some feature in the world")
 
     def num_parameters(self) -> int:
         return sum(p.numel() for p in self.parameters())
 
     def forward(self, q: Tensor):
-        uv, front, _ = self.cameras(self.features(self.kinematics(q)))
+        if not self.mounted:
+            uv, front, _ = self.cameras(self.features(self.kinematics(q)))
+            return uv, front
+        c = self.cameras
+        uv, front, _ = cameras_mounted(self.kinematics(q), self.features.p_ee, c.K, c.T_cam_world(), c.dist_or_none(),
+                                       c.mount, self.features.mount)
         return uv, front
 
     @torch.no_grad()
@@ -324,6 +398,8 @@ class DVSModel(nn.Module):
                 joint_types=self.kinematics.joint_types,
                 dist=None if (d := self.cameras.dist_or_none()) is None else d.clone(),
                 dist_models=None if set(self.cameras.dist_models) == {"none"} else list(self.cameras.dist_models),
+                camera_mount=self.cameras.mount,
+                feature_mount=self.features.mount,
             )
 
     @classmethod
@@ -331,20 +407,27 @@ class DVSModel(nn.Module):
         Tb = P.T_world_base.detach().numpy()
         Tc = P.T_cam_world.detach().numpy()
         kin = Kinematics(P.dh.detach().numpy(), rotvec_from_matrix(Tb[:3, :3]), Tb[:3, 3], P.joint_types)
-        feat = FeatureStructure(P.p_ee.detach().numpy())
+        feat = FeatureStructure(P.p_ee.detach().numpy(), getattr(P, "feature_mount", None))
         dist = getattr(P, "dist", None)
         cams = Cameras(P.K.detach().numpy(), rotvec_from_matrix(Tc[:, :3, :3]), Tc[:, :3, 3],
-                       None if dist is None else dist.detach().numpy(), getattr(P, "dist_models", None))
+                       None if dist is None else dist.detach().numpy(), getattr(P, "dist_models", None),
+                       getattr(P, "camera_mount", None))
         return cls(kin, feat, cams, gauge=gauge, image_size=image_size, meta=meta)
 
     @classmethod
     def from_arrays(cls, T_world_base, dh, p_ee, K, T_cam_world, joint_types: str | None = None, dist=None,
-                    dist_models=None, **kw) -> DVSModel:
-        """Plain arrays -> DVSModel; ``dist`` (c, 8) or (c, 5) OpenCV coefficients (None: pinhole)."""
+                    dist_models=None, camera_mount: str | None = None, feature_mount: str | None = None,
+                    **kw) -> DVSModel:
+        """Plain arrays -> DVSModel; ``dist`` (c, 8) or (c, 5) OpenCV coefficients (None: pinhole);
+        ``camera_mount`` / ``feature_mount`` as ``core.mounts`` (rows of T_cam_world / p_ee in the mount's frame)."""
         t = lambda x: torch.as_tensor(np.asarray(x, dtype=np.float64))  # noqa: E731
         d = None if dist is None else t(pad_distortion(dist, np.shape(K)[0]))
+        cm = parse_camera_mount(camera_mount, np.shape(K)[0])
+        fm = parse_feature_mount(feature_mount, np.shape(p_ee)[0])
+        if cm is not None and cm[0] == "H" and kw.get("gauge") is None:
+            kw["gauge"] = GAUGE_HAND
         return cls.from_params(Params(t(T_world_base), t(dh), t(p_ee), t(K), t(T_cam_world), joint_types, d,
-                                      dist_models), **kw)
+                                      dist_models, cm, fm), **kw)
 
 
 def pad_distortion(dist, c: int) -> np.ndarray:

@@ -14,6 +14,9 @@ joint_types    str of n letters    optional ``R`` revolute / ``P`` prismatic per
                                    prismatic joints in metres)
 distortion     (c, 5) or (c, 8)    optional nominal OpenCV distortion per camera (plumb_bob k1, k2, p1, p2, k3
                                    / rational_polynomial adds k4, k5, k6): the prior centre of learning
+camera_mount   str of c letters    optional ``W`` fixed in the world (default) / ``H`` carried by the end
+                                   effector (a wrist camera); ``core.mounts``
+feature_mount  str of m letters    optional ``E`` on the end effector (default) / ``W`` fixed in the world
 =============  ==================  ===========================================================
 """
 
@@ -27,6 +30,7 @@ import numpy as np
 
 from durablevs.core.errors import DVSError
 from durablevs.core.joint_types import parse_joint_types
+from durablevs.core.mounts import camera_letters, feature_letters, parse_camera_mount, parse_feature_mount
 from durablevs.io.atomic import atomic_write
 
 OPTIONAL_KEYS = ("image_size", "intrinsics", "actions", "distortion")
@@ -44,6 +48,23 @@ class Dataset:
     extra: dict = field(default_factory=dict)  # any other arrays found in the file (kept on save)
     joint_types: str | None = None  # n letters, 'R' revolute / 'P' prismatic; None = all revolute
     distortion: np.ndarray | None = None  # (c, 5) or (c, 8) nominal OpenCV coefficients
+    camera_mount: str | None = None  # c letters 'W' world / 'H' hand; None = every camera fixed in the world
+    feature_mount: str | None = None  # m letters 'E' end effector / 'W' world; None = every feature on the ee
+
+    @property
+    def camera_mounts(self) -> str:
+        """The c camera mount letters (all ``W`` when the file gives none)."""
+        return camera_letters(self.camera_mount, self.c)
+
+    @property
+    def feature_mounts(self) -> str:
+        """The m feature mount letters (all ``E`` when the file gives none)."""
+        return feature_letters(self.feature_mount, self.m)
+
+    @property
+    def mounted(self) -> bool:
+        """True when some camera rides on the hand or some feature is fixed in the world."""
+        return self.camera_mount is not None or self.feature_mount is not None
 
     @property
     def distortion8(self) -> np.ndarray | None:
@@ -100,6 +121,8 @@ class Dataset:
             {},
             self.joint_types,
             self.distortion,
+            self.camera_mount,
+            self.feature_mount,
         )
 
     def save(self, path: str) -> None:
@@ -110,6 +133,9 @@ class Dataset:
                 arrays[k] = v
         if self.joint_types is not None:
             arrays["joint_types"] = np.array(self.joint_types)
+        for key in ("camera_mount", "feature_mount"):
+            if getattr(self, key) is not None:
+                arrays[key] = np.array(getattr(self, key))
         save_npz(path, **arrays)
 
 
@@ -150,7 +176,9 @@ def load_dataset(path: str, require_pixels: bool = True, require_joints: bool = 
     except zipfile.BadZipFile:
         raise DVSError(f"{path}: damaged .npz archive") from None
     joint_types = _joint_types(z, path) if "joint_types" in keys else None
-    arrays = {k: _array(z, k, path) for k in keys - {"joint_types"}}
+    mounts = {k: _string(z, k, path, example) for k, example in (("camera_mount", "'HW'"), ("feature_mount", "'EEWW'"))
+              if k in keys}
+    arrays = {k: _array(z, k, path) for k in keys - {"joint_types", "camera_mount", "feature_mount"}}
     joints = arrays.pop("joints", None)
     pixels = arrays.pop("pixels", None)
     image_size = arrays.pop("image_size", None)
@@ -220,7 +248,24 @@ def load_dataset(path: str, require_pixels: bool = True, require_joints: bool = 
     if joint_types is not None:
         n = joints.shape[1] if joints is not None else (actions.shape[1] if actions is not None else None)
         joint_types = parse_joint_types(joint_types, n, f"{path}: key 'joint_types'")
-    return Dataset(joints, pixels, image_size, intrinsics, actions, arrays, joint_types, distortion)
+    m = None if pixels is None else pixels.shape[2]
+    camera_mount = parse_camera_mount(mounts["camera_mount"], c, f"{path}: key 'camera_mount'") \
+        if "camera_mount" in mounts else None
+    feature_mount = parse_feature_mount(mounts["feature_mount"], m, f"{path}: key 'feature_mount'") \
+        if "feature_mount" in mounts else None
+    return Dataset(joints, pixels, image_size, intrinsics, actions, arrays, joint_types, distortion, camera_mount,
+                   feature_mount)
+
+
+def _string(z, key, path, example: str) -> str:
+    """The raw string of key ``key`` (a 0-d str array), checked by its parser once the sizes are known."""
+    try:
+        a = np.asarray(z[key])
+    except Exception as e:
+        raise DVSError(f"{path}: key '{key}' could not be read ({e.__class__.__name__})") from None
+    if a.dtype.kind not in "US" or a.ndim != 0:
+        raise DVSError(f"{path}: key '{key}' must be a string such as {example}, found dtype {a.dtype} shape {a.shape}")
+    return a.item() if a.dtype.kind == "U" else a.item().decode()
 
 
 def _joint_types(z, path) -> str:

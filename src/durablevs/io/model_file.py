@@ -1,9 +1,12 @@
-"""Model files (.json): ``{"format": "durablevs-model", "version": 3, ...}``, written atomically.
+"""Model files (.json): ``{"format": "durablevs-model", "version": 4, ...}``, written atomically.
 
 Version 2 adds ``"joint_types"`` (n letters, ``R`` revolute / ``P`` prismatic); version 1 files (no such key)
 still load, as all-revolute arms. Version 3 adds each camera's lens distortion: ``"distortion"`` {"models":
 c names out of none / radial / plumb_bob / rational, "coefficients": (c, 8) in OpenCV's order k1, k2, p1, p2,
-k3, k4, k5, k6}; files of versions 1 and 2 (no such key) load as pinhole cameras.
+k3, k4, k5, k6}; files of versions 1 and 2 (no such key) load as pinhole cameras. Version 4 adds the mounts
+(``core.mounts``): ``"camera_mount"`` (c letters, ``W`` world / ``H`` hand: that camera's ``cam_rotvec`` /
+``cam_trans`` are then T_cam_ee) and ``"feature_mount"`` (m letters, ``E`` end effector / ``W`` world: that row of
+``p_ee`` is then a world point); older files load as the classic rig (every camera fixed, every feature on the ee).
 Unknown optional top-level keys are ignored (room for additions).
 Holds n, m, c, the gauge, every parameter as plain lists (rotations as rotation vectors), the optional
 image sizes, free-form ``meta`` (learning method, residuals, the learned pixel-noise level) and the optional
@@ -31,13 +34,15 @@ import numpy as np
 from durablevs.core.errors import DVSError
 from durablevs.core.joint_types import parse_joint_types
 from durablevs.core.model import Cameras, DVSModel, FeatureStructure, Kinematics
+from durablevs.core.mounts import camera_letters, feature_letters, parse_camera_mount, parse_feature_mount
 from durablevs.core.support import META_KEY as SUPPORT_KEY
 from durablevs.core.support import JointSupport
 from durablevs.io.atomic import write_json_atomic
 
 FORMAT = "durablevs-model"
-VERSION = 3
-READ_VERSIONS = (1, 2, 3)  # version 1: no "joint_types" (all revolute); 1 and 2: no "distortion" (pinholes)
+VERSION = 4
+# version 1: no "joint_types" (all revolute); 1 and 2: no "distortion" (pinholes); 1-3: no mounts (classic rig)
+READ_VERSIONS = (1, 2, 3, 4)
 GROUPS_KEY = "groups"  # optional top-level: named feature groups (flange, object, fixture)
 
 # kind -> from_dict(dict, path) -> model object with .predict_np(q (T, n)) -> (T, c, m, 2) and .to_dict();
@@ -68,6 +73,8 @@ def model_to_dict(model: DVSModel) -> dict:
         "c": model.c,
         "gauge": model.gauge,
         "joint_types": model.kinematics.types,
+        "camera_mount": camera_letters(c.mount, model.c),
+        "feature_mount": feature_letters(f.mount, model.m),
         "parameters": {
             "base_rotvec": lst(k.base_rotvec),
             "base_trans": lst(k.base_trans),
@@ -138,9 +145,12 @@ def model_from_dict(obj: dict, path: str = "<model>"):
         types = parse_joint_types(types, n, f'{path}: "joint_types"')
     kin = Kinematics(_arr(params, "dh", (n, 4), path), _arr(params, "base_rotvec", (3,), path),
                      _arr(params, "base_trans", (3,), path), types)
-    feat = FeatureStructure(_arr(params, "p_ee", (m, 3), path))
+    version = obj.get("version")
+    cmount = parse_camera_mount(obj.get("camera_mount"), c, f'{path}: "camera_mount"') if version == 4 else None
+    fmount = parse_feature_mount(obj.get("feature_mount"), m, f'{path}: "feature_mount"') if version == 4 else None
+    feat = FeatureStructure(_arr(params, "p_ee", (m, 3), path), fmount)
     dist, dist_models = None, None
-    if obj.get("version") == 3 and obj.get("distortion") is not None:
+    if version in (3, 4) and obj.get("distortion") is not None:
         dobj = obj["distortion"]
         if not isinstance(dobj, dict) or "coefficients" not in dobj or "models" not in dobj:
             raise DVSError(f'{path}: "distortion" must be an object with "models" and "coefficients"')
@@ -150,7 +160,7 @@ def model_from_dict(obj: dict, path: str = "<model>"):
                 any(x not in ("none", "radial", "plumb_bob", "rational") for x in dist_models):
             raise DVSError(f'{path}: distortion "models" must be {c} names out of none, radial, plumb_bob, rational')
     cams = Cameras(_arr(params, "intrinsics", (c, 4), path), _arr(params, "cam_rotvec", (c, 3), path),
-                   _arr(params, "cam_trans", (c, 3), path), dist, dist_models)
+                   _arr(params, "cam_trans", (c, 3), path), dist, dist_models, cmount)
     image_size = obj.get("image_size")
     if image_size is not None:
         image_size = np.asarray(image_size, dtype=np.float64)
