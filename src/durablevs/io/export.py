@@ -16,7 +16,12 @@ Frames (REP-103 / REP-105 names):
   the URDF's last two joint axes, and the URDF's tip link is placed relative to it).
 * ``camera_<k>_optical_frame``: OpenCV / REP-103 optical convention (z forward, x right, y down).
 * ``marker_<k>_corner_<j>``: corner j (ArUco order: top-left, top-right, bottom-right, bottom-left) of the
-  k-th marker in id order, fixed in the flange frame.
+  k-th marker in id order, fixed in the flange frame (a world-fixed marker, ``feature_mount`` ``W``: in
+  ``base_link``).
+
+Mounts (issue 20): a hand camera (``camera_mount`` ``H``) is exported as the pose of its optical frame in the
+``flange`` frame (``extrinsics.yaml`` parent_frame ``flange``; ``handeye_camera_<k>.yaml`` with
+``eye_on_hand: true``, the easy_handeye eye-in-hand result; a fixed link under ``flange`` in ``robot.urdf``).
 
 Scale: an all-revolute model is learned in arbitrary units (camera 0 at distance 1); the printed marker edge
 (``marker_size`` metres) over the learned edge gives metres per model unit (:func:`marker_edge`). A model with a
@@ -37,6 +42,7 @@ from scipy.spatial.transform import Rotation
 from durablevs.core.errors import DVSError
 from durablevs.core.geometry import np_dh, np_inv
 from durablevs.core.model import DVSModel, prismatic_mask
+from durablevs.core.mounts import camera_letters, feature_letters
 
 EXPORT_FILES = ("extrinsics.yaml", "robot.urdf", "markers.yaml")  # plus camera_<k>.yaml, handeye_camera_<k>.yaml
 EDGE_OUTLIER = 0.05  # a marker whose edge is > 5 % from the median edge is left out of the scale estimate
@@ -97,6 +103,18 @@ class MetricCalibration:
     distortion: list = field(default_factory=list)  # per camera (model name, coefficients)
     limits: np.ndarray | None = None
     notes: list = field(default_factory=list)
+    # mounts (``core.mounts``): c letters W/H and m letters E/W. A hand camera's row of T_base_cam is NaN and its
+    # pose is T_flange_cam (c, 4, 4) (NaN rows for fixed cameras); a world feature's row of p_flange is its point
+    # in base_link
+    camera_mount: str = ""
+    feature_mount: str = ""
+    T_flange_cam: np.ndarray | None = None
+
+    def __post_init__(self):
+        self.camera_mount = self.camera_mount or "W" * self.c
+        self.feature_mount = self.feature_mount or "E" * self.p_flange.shape[0]
+        if self.T_flange_cam is None:
+            self.T_flange_cam = np.full((self.c, 4, 4), np.nan)
 
     @property
     def n(self) -> int:
@@ -118,15 +136,28 @@ class MetricCalibration:
         return T @ self.T_ee_flange
 
     def corners_base(self, q: np.ndarray) -> np.ndarray:
-        """q (T, n) -> marker corners in base_link (T, m, 3), metres."""
+        """q (T, n) -> marker corners in base_link (T, m, 3), metres (world-fixed ones do not move)."""
         T = self.fk(q)
-        return np.einsum("tij,mj->tmi", T[:, :3, :3], self.p_flange) + T[:, None, :3, 3]
+        p = np.einsum("tij,mj->tmi", T[:, :3, :3], self.p_flange) + T[:, None, :3, 3]
+        world = np.array([x == "W" for x in self.feature_mount], dtype=bool)
+        p[:, world] = self.p_flange[world]
+        return p
+
+    def cameras_base(self, q: np.ndarray) -> np.ndarray:
+        """q (T, n) -> each camera's optical frame in base_link (T, c, 4, 4) (a hand camera moves with the flange)."""
+        T = self.fk(q)
+        out = np.broadcast_to(self.T_base_cam, (T.shape[0],) + self.T_base_cam.shape).copy()
+        assert self.T_flange_cam is not None
+        for k, mount in enumerate(self.camera_mount):
+            if mount == "H":
+                out[:, k] = T @ self.T_flange_cam[k]
+        return out
 
     def corners_cam(self, q: np.ndarray) -> np.ndarray:
         """q (T, n) -> marker corners in each camera's optical frame (T, c, m, 3), metres."""
         p = self.corners_base(q)
-        T_cam_base = np_inv(self.T_base_cam)
-        return np.einsum("cij,tmj->tcmi", T_cam_base[:, :3, :3], p) + T_cam_base[None, :, None, :3, 3]
+        T_cam_base = np_inv(self.cameras_base(q))
+        return np.einsum("tcij,tmj->tcmi", T_cam_base[..., :3, :3], p) + T_cam_base[:, :, None, :3, 3]
 
 
 def model_is_metric(model: DVSModel) -> bool:
@@ -186,12 +217,25 @@ def metric_calibration(model: DVSModel, marker_size: float | None = None, base_h
     else:
         notes.append("flange = dvs_ee: its offset along and roll about the last axis are not fixed by images; "
                      "give --flange-from URDF to use the datasheet flange")
+    # a hand camera's row of T_cam_world is T_cam_ee, so its T_world_cam row above is T_ee_cam (scaled alike)
+    cmount, fmount = camera_letters(model.camera_mount, model.c), feature_letters(model.feature_mount, model.m)
+    hand = np.array([x == "H" for x in cmount], dtype=bool)
+    world = np.array([x == "W" for x in fmount], dtype=bool)
     T_base_cam = T_base_dvs @ T_dvs_world @ T_world_cam
+    T_flange_cam = np_inv(T_ee_flange)[None] @ T_world_cam
+    T_base_cam[hand] = np.nan
+    T_flange_cam[~hand] = np.nan
     p_flange = (p_ee * scale - T_ee_flange[:3, 3]) @ T_ee_flange[:3, :3]
+    T_base_world = T_base_dvs @ T_dvs_world
+    p_flange[world] = p_ee[world] * scale @ T_base_world[:3, :3].T + T_base_world[:3, 3]
+    if hand.any():
+        notes.append("hand cameras (" + ", ".join(f"camera_{k}" for k in np.flatnonzero(hand)) + ") are exported "
+                     "in the flange frame (eye-in-hand)")
     K = P.K.numpy().astype(np.float64)
     return MetricCalibration(scale, edge, types, dh, T_base_dvs, T_ee_flange, T_base_cam, p_flange, K,
                              None if model.image_size is None else np.asarray(model.image_size, np.float64),
-                             [model_distortion(model, k) for k in range(model.c)], limits, notes)
+                             [model_distortion(model, k) for k in range(model.c)], limits, notes, cmount, fmount,
+                             T_flange_cam)
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -388,23 +432,28 @@ def camera_info_yaml(cal: MetricCalibration, k: int) -> str:
 
 
 def extrinsics_yaml(cal: MetricCalibration, base_frame: str = "base_link") -> str:
-    lines = ["# each camera's optical frame (REP-103: z forward, x right, y down) in the robot base frame",
-             "# translation [x, y, z] metres, rotation quaternion [x, y, z, w]; written by dvs export",
+    lines = ["# each camera's optical frame (REP-103: z forward, x right, y down) in the robot base frame (a camera",
+             "# on the hand: in the flange frame); translation [x, y, z] metres, rotation quaternion [x, y, z, w];",
+             "# written by dvs export",
              f"base_frame: {base_frame}", f"metres_per_model_unit: {_r(cal.scale)}", "cameras:"]
+    assert cal.T_flange_cam is not None
     for k in range(cal.c):
-        T = cal.T_base_cam[k]
-        lines += [f"  - name: camera_{k}", f"    parent_frame: {base_frame}",
+        hand = cal.camera_mount[k] == "H"
+        T = cal.T_flange_cam[k] if hand else cal.T_base_cam[k]
+        lines += [f"  - name: camera_{k}", f"    parent_frame: {'flange' if hand else base_frame}",
                   f"    child_frame: camera_{k}_optical_frame",
                   f"    translation: {_list(T[:3, 3])}", f"    rotation: {_list(_quat_xyzw(T[:3, :3]))}"]
     return "\n".join(lines) + "\n"
 
 
 def markers_yaml(cal: MetricCalibration) -> str:
-    lines = ["# marker corners in the flange frame, metres; corners per marker in ArUco order",
-             "# (top-left, top-right, bottom-right, bottom-left), markers in id order",
-             "frame: flange", "markers:"]
+    world = set(cal.feature_mount) == {"W"}
+    lines = ["# marker corners in the flange frame (world-fixed markers: in base_link), metres; corners per marker",
+             "# in ArUco order (top-left, top-right, bottom-right, bottom-left), markers in id order",
+             f"frame: {'base_link' if world else 'flange'}", "markers:"]
     for k in range(cal.p_flange.shape[0] // 4):
-        lines += [f"  - index: {k}", "    corners:"]
+        lines += [f"  - index: {k}", f"    frame: {'base_link' if cal.feature_mount[4 * k] == 'W' else 'flange'}",
+                  "    corners:"]
         lines += [f"      - {_list(cal.p_flange[4 * k + j])}" for j in range(4)]
     if cal.p_flange.shape[0] % 4:
         lines += ["features:"] + [f"  - {_list(p)}" for p in cal.p_flange]
@@ -412,12 +461,16 @@ def markers_yaml(cal: MetricCalibration) -> str:
 
 
 def handeye_yaml(cal: MetricCalibration, k: int, base_frame: str = "base_link") -> str:
-    """easy_handeye-style (eye on base): the pose of camera k's optical frame in the robot base frame."""
-    T = cal.T_base_cam[k]
+    """easy_handeye-style: eye on base, the pose of camera k's optical frame in the robot base frame; eye on hand
+    (a hand camera), its pose in the flange frame."""
+    assert cal.T_flange_cam is not None
+    hand = cal.camera_mount[k] == "H"
+    T = cal.T_flange_cam[k] if hand else cal.T_base_cam[k]
     x, y, z, w = _quat_xyzw(T[:3, :3])
     t = T[:3, 3]
     return "\n".join([
-        "eye_on_hand: false", f"robot_base_frame: {base_frame}", "robot_effector_frame: flange",
+        f"eye_on_hand: {'true' if hand else 'false'}", f"robot_base_frame: {base_frame}",
+        "robot_effector_frame: flange",
         f"tracking_base_frame: camera_{k}_optical_frame", "tracking_marker_frame: marker_0",
         "transformation:", f"  qw: {_r(w)}", f"  qx: {_r(x)}", f"  qy: {_r(y)}", f"  qz: {_r(z)}",
         f"  x: {_r(t[0])}", f"  y: {_r(t[1])}", f"  z: {_r(t[2])}", ""])
@@ -465,10 +518,16 @@ def urdf_text(cal: MetricCalibration, robot_name: str = "dvs_robot", prismatic_r
         L += _fixed(f"joint_{i + 1}_dh", mid, child, f'<origin xyz="{_r(a)} 0.0 0.0" rpy="{_r(al)} 0.0 0.0"/>')
         parent = child
     L += _link("flange") + _fixed("dvs_ee_to_flange", "dvs_ee", "flange", _origin(cal.T_ee_flange))
+    assert cal.T_flange_cam is not None
+    for k in range(cal.c):
+        if cal.camera_mount[k] == "H":  # a hand camera rides on the flange: its optical frame is part of the robot
+            name = f"camera_{k}_optical_frame"
+            L += _link(name) + _fixed(f"flange_to_{name}", "flange", name, _origin(cal.T_flange_cam[k]))
     for k in range(cal.p_flange.shape[0]):
         name = f"marker_{k // 4}_corner_{k % 4}" if cal.p_flange.shape[0] % 4 == 0 else f"feature_{k}"
+        parent = "base_link" if cal.feature_mount[k] == "W" else "flange"
         L += _link(name)
-        L += _fixed(f"flange_to_{name}", "flange", name,
+        L += _fixed(f"{parent}_to_{name}", parent, name,
                     f'<origin xyz="{" ".join(_r(v) for v in cal.p_flange[k])}" rpy="0.0 0.0 0.0"/>')
     return "\n".join(L + ["</robot>", ""])
 
