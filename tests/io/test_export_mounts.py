@@ -20,7 +20,7 @@ def _T(rotvec, t):
     return T
 
 
-def _square(centre, edge, R=np.eye(3)):
+def _square(centre, edge, R):
     h = edge / 2
     return centre + np.array([[-h, h, 0], [h, h, 0], [h, -h, 0], [-h, -h, 0]]) @ R.T
 
@@ -71,7 +71,8 @@ def test_export_hand_camera_and_world_markers(tmp_path):
     assert np.abs(cal.corners_base(q)[:, 4:] - cal.corners_base(q[:1])[:, 4:]).max() == 0.0
     assert np.isnan(cal.T_base_cam[0]).all() and np.isfinite(cal.T_flange_cam[0]).all()
     he = (tmp_path / "out" / "handeye_camera_0.yaml").read_text()
-    assert "eye_on_hand: true" in he and "eye_on_hand: false" in (tmp_path / "out" / "handeye_camera_1.yaml").read_text()
+    assert "eye_on_hand: true" in he
+    assert "eye_on_hand: false" in (tmp_path / "out" / "handeye_camera_1.yaml").read_text()
     text = (tmp_path / "out" / "extrinsics.yaml").read_text().splitlines()
     parents = [s.split(":", 1)[1].strip() for s in text if s.strip().startswith("parent_frame")]
     assert parents == ["flange", "base_link"]
