@@ -145,3 +145,38 @@ def test_files_round_trip(rig, tmp_path):
     np.savez(tmp_path / "bad2.npz", joints=rig["q"], pixels=px, feature_mount=np.arange(3))
     with pytest.raises(DVSError, match="feature_mount' must be a string"):
         load_dataset(tmp_path / "bad2.npz")
+
+
+@pytest.mark.parametrize("dist", [False, True])
+def test_full_model_jacobians_with_mounts_match_autodiff(rig, dist):
+    """Every parameter group of the stage-c residual of a mounted rig (hand cameras, world features): the analytic
+    blocks of ``core.jacobians.full_model_jacobians`` against forward-mode autodiff, float64."""
+    from torch.func import jacfwd
+
+    from durablevs.core.geometry import se3_exp
+    from durablevs.core.jacobians import full_model_jacobians
+    from durablevs.core.residuals import observation_tensors, pixel_residual
+
+    P = _model(rig, dist).params()
+    q = torch.as_tensor(rig["q"])
+    uv, obs = observation_tensors(_reference_pixels(rig, rig["q"]) + 0.3)
+    dh = P.dh + 0.01 * torch.as_tensor(np.random.default_rng(1).normal(size=P.dh.shape))
+    mounts = dict(camera_mount=CAM_MOUNT, feature_mount=FEAT_MOUNT)
+    J = full_model_jacobians(q, P.T_world_base, dh, P.p_ee, P.K, P.T_cam_world, obs, dist=P.dist, **mounts)
+
+    def r_of(Tb, d, p, K, Tc, dd=P.dist):
+        uvp, front, depth = predict(q, Tb, d, p, K, Tc, dist=dd, **mounts)
+        return pixel_residual(uvp, front, depth, uv, obs, K)
+
+    args = (P.T_world_base, dh, P.p_ee, P.K, P.T_cam_world)
+    checks = {
+        "dh": jacfwd(lambda x: r_of(args[0], x, *args[2:]))(dh),
+        "p_ee": jacfwd(lambda x: r_of(*args[:2], x, *args[3:]))(P.p_ee),
+        "K": jacfwd(lambda x: r_of(*args[:3], x, args[4]))(P.K),
+        "T_cam_world": jacfwd(lambda d: r_of(*args[:4], se3_exp(d) @ P.T_cam_world))(torch.zeros(C, 6)),
+        "T_world_base": jacfwd(lambda d: r_of(P.T_world_base @ se3_exp(d), *args[1:]))(torch.zeros(6)),
+    }
+    if dist:
+        checks["dist"] = jacfwd(lambda x: r_of(*args, dd=x))(P.dist)
+    for k, want in checks.items():
+        assert want.abs().max() > 0 and torch.allclose(J[k], want, atol=1e-7, rtol=1e-6), k

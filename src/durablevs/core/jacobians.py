@@ -20,6 +20,13 @@ Distorted cameras (``dist`` (c, 8), OpenCV order k1, k2, p1, p2, k3, k4, k5, k6;
 [[1, 0, -x], [0, 1, -y]] / Z, d(u, v)/d(fx, fy, cx, cy) = [xd, 0, 1, 0; 0, yd, 0, 1] and d(u, v)/d dist =
 diag(f) d(xd, yd)/d dist. ``dist`` None is the pinhole.
 
+Mounts (``core.mounts``; ``full_model_jacobians(..., camera_mount, feature_mount)``): a hand camera's row of
+T_cam_world is T_cam_ee, so per sample T_cam_world(t) = T_cam_ee inv(T_world_ee(t)), and its left perturbation
+moves the camera-frame point by rho + phi x Y exactly as a fixed camera's; a world feature's row of p_ee is its
+world point (dY/dp = R_cam_world(t)). A kinematic parameter (DH or base) moves the end effector; the pixel of a
+pair then moves by s (dY/dX) (motion of a point on the end effector at X), s = ``core.mounts.motion_sign`` (+1
+a fixed camera on an ee feature, -1 a hand camera on a world feature, 0 otherwise).
+
 Each function returns Jacobians with the residual layout of ``core.residuals.pixel_residual``:
 (T, c*m*2, *tangent_shape), observed entries only (others zero). ``tests/core/test_jacobians.py`` checks every
 block against forward-mode autodiff of the residual functions.
@@ -37,7 +44,8 @@ from durablevs.core.geometry import (
     skew,
     so3_exp,
 )
-from durablevs.core.model import fk_frames
+from durablevs.core.model import fk_frames, rigid_inverse
+from durablevs.core.mounts import hand_cameras, motion_sign, world_features
 
 Tensor = torch.Tensor
 
@@ -147,10 +155,14 @@ def stage_a_jacobians(T_world_ee: Tensor, p_ee: Tensor, K: Tensor, T_cam_world: 
 
 
 def full_model_jacobians(q: Tensor, T_world_base: Tensor, dh: Tensor, p_ee: Tensor, K: Tensor, T_cam_world: Tensor,
-                         obs: Tensor, joint_types: str | None = None, dist: Tensor | None = None):
+                         obs: Tensor, joint_types: str | None = None, dist: Tensor | None = None,
+                         camera_mount: str | None = None, feature_mount: str | None = None):
     """Jacobians of the stage-c residual (joints -> pixels) w.r.t. T_world_base (se3_right), dh, p_ee, K,
     T_cam_world (and "dist" (T, R, c, 8) when ``dist`` (c, 8) is given). joint_types: n letters R/P (None: all
-    revolute)."""
+    revolute); ``camera_mount`` / ``feature_mount``: the mounts (module docstring; None: the classic rig)."""
+    if camera_mount is not None or feature_mount is not None:
+        return mounted_model_jacobians(q, T_world_base, dh, p_ee, K, T_cam_world, obs, joint_types, dist,
+                                       camera_mount, feature_mount)
     Tn, n = q.shape
     m, c = p_ee.shape[0], K.shape[0]
     F = fk_frames(q, T_world_base, dh, joint_types)  # (T, n+1, 4, 4)
@@ -171,6 +183,44 @@ def full_model_jacobians(q: Tensor, T_world_base: Tensor, dh: Tensor, p_ee: Tens
     Xb = (X - T_world_base[:3, 3]) @ Rb  # (T, m, 3)
     dXb = torch.cat([torch.eye(3, dtype=K.dtype).expand(Tn, m, 3, 3), -_cross_mat(Xb)], -1)  # (T, m, 3, 6)
     Jb = torch.einsum("tcmuj,jk,tmkl->tcmul", AR, Rb, dXb).reshape(Tn, c * m * 2, 6)
+    out = {"T_world_base": Jb, "dh": Jdh, "p_ee": Jp, "K": JK, "T_cam_world": Jc}
+    if C is not None:
+        out["dist"] = _dist_block(C, c)
+    return out
+
+
+def mounted_model_jacobians(q: Tensor, T_world_base: Tensor, dh: Tensor, p_ee: Tensor, K: Tensor,
+                            T_cam_mount: Tensor, obs: Tensor, joint_types: str | None, dist: Tensor | None,
+                            camera_mount: str | None, feature_mount: str | None):
+    """``full_model_jacobians`` of a rig with mounts: T_cam_mount (c, 4, 4) rows T_cam_world (fixed cameras) or
+    T_cam_ee (hand cameras), p_ee rows ee or world points (module docstring). Same blocks and layout."""
+    Tn, n = q.shape
+    m, c = p_ee.shape[0], K.shape[0]
+    F = fk_frames(q, T_world_base, dh, joint_types)  # (T, n+1, 4, 4)
+    T_ee = F[:, -1]
+    R_ee = T_ee[:, :3, :3]
+    wf = torch.as_tensor(world_features(feature_mount, m))
+    X = p_ee @ R_ee.transpose(-1, -2) + T_ee[:, None, :3, 3]  # (T, m, 3) world points
+    X = torch.where(wf[:, None], p_ee.expand_as(X), X)
+    Tc = T_cam_mount.expand(Tn, c, 4, 4)
+    hc = torch.as_tensor(hand_cameras(camera_mount, c))
+    if bool(hc.any()):
+        Tc = torch.where(hc[:, None, None], T_cam_mount @ rigid_inverse(T_ee)[:, None], Tc)  # (T, c, 4, 4)
+    Rc = Tc[..., :3, :3]
+    Y = torch.einsum("tcij,tmj->tcmi", Rc, X) + Tc[:, :, None, :3, 3]
+    A, B, C = _projection(Y, K, obs, dist)
+    JK, Jc = _camera_blocks(Y, A, B, c)
+    AR = torch.einsum("tcmui,tcij->tcmuj", A, Rc)  # (T, c, m, 2, 3) d r / d X at the sample's camera pose
+    ARR = torch.where(wf[None, None, :, None, None], AR, torch.einsum("tcmuj,tjk->tcmuk", AR, R_ee))
+    Jp = torch.einsum("tcmuk,mn->tcmunk", ARR, torch.eye(m, dtype=K.dtype)).reshape(Tn, c * m * 2, m, 3)
+    s = torch.as_tensor(motion_sign(camera_mount, feature_mount, c, m), dtype=K.dtype)  # (c, m)
+    ARs = AR * s[None, :, :, None, None]
+    dX = _dh_point_motion(F, X)  # (T, m, n, 3, 4): motion of a point on the ee at X
+    Jdh = torch.einsum("tcmuj,tmnjk->tcmunk", ARs, dX).reshape(Tn, c * m * 2, n, 4)
+    Rb = T_world_base[:3, :3]
+    Xb = (X - T_world_base[:3, 3]) @ Rb  # (T, m, 3)
+    dXb = torch.cat([torch.eye(3, dtype=K.dtype).expand(Tn, m, 3, 3), -_cross_mat(Xb)], -1)  # (T, m, 3, 6)
+    Jb = torch.einsum("tcmuj,jk,tmkl->tcmul", ARs, Rb, dXb).reshape(Tn, c * m * 2, 6)
     out = {"T_world_base": Jb, "dh": Jdh, "p_ee": Jp, "K": JK, "T_cam_world": Jc}
     if C is not None:
         out["dist"] = _dist_block(C, c)
