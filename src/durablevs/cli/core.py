@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import sys
+from typing import Any
 
 from durablevs.cli.common import check_out_dir
 from durablevs.core.errors import DVSError
@@ -18,12 +19,18 @@ def register(sub) -> None:
         default="ur5",
         help="ur5, xarm6, iiwa7 (alias 7dof), random3..random7, planar, scara (RRPR), gantry (PPP + 1-3 R)",
     )
-    p.add_argument("--cameras", type=int, default=2, help="1-4")
+    p.add_argument("--cameras", type=int, default=None, help="1-4 (default 2; --rig fixed only)")
+    p.add_argument("--rig", default="fixed", choices=["fixed", "hand", "mixed"],
+                   help="fixed: cameras in the world, markers on the flange (sim/zoo.py); hand: one wrist camera "
+                   "and a marker board on the table; mixed: the wrist camera, flange markers and one fixed camera "
+                   "(sim/zoo_hand.py)")
     p.add_argument("--samples", type=int, default=50)
     p.add_argument("--seed", type=int, default=0, help="the cell (cameras, intrinsics) and, by default, the samples")
     p.add_argument("--sample-seed", type=int, default=None, help="another sample set from the same cell")
     p.add_argument("--noise", type=float, default=0.4, help="pixel noise sigma")
-    p.add_argument("--markers", type=int, default=3, help="1-6 square markers (4 corners each)")
+    p.add_argument("--markers", type=int, default=None,
+                   help="1-6 square markers (4 corners each; default 3); --rig hand/mixed: 1-8 board markers "
+                   "(default 4-8 at random)")
     p.add_argument("--layout", default="fanned", choices=["fanned", "cube"], help="the marker mount")
     p.add_argument("--out", required=True)
     p.add_argument("--test-out", help="also write held-out samples of the same cell here")
@@ -125,15 +132,25 @@ def cmd_synth(a) -> int:
     from durablevs.sim.zoo import make_zoo_cell
 
     for flag, v in (("--samples", a.samples), ("--markers", a.markers), ("--test-samples", a.test_samples)):
-        if v < 1:
+        if v is not None and v < 1:
             raise DVSError(f"{flag} must be >= 1, found {v}")
     if a.noise < 0:
         raise DVSError(f"--noise must be >= 0, found {a.noise}")
     for flag, path in (("--out", a.out), ("--test-out", a.test_out), ("--true-model-out", a.true_model_out)):
         if path:
             check_out_dir(path, flag)
-    cell = make_zoo_cell(a.robot, a.cameras, a.seed, markers=a.markers, layout=a.layout)
-    true_model = zoo_true_model(cell) if a.true_model_out else None  # before writing anything: it may refuse
+    cell: Any
+    if a.rig == "fixed":
+        cell = make_zoo_cell(a.robot, 2 if a.cameras is None else a.cameras, a.seed,
+                             markers=3 if a.markers is None else a.markers, layout=a.layout)
+        true_model = zoo_true_model(cell) if a.true_model_out else None  # before writing anything: it may refuse
+    else:
+        from durablevs.sim.zoo_hand import make_hand_cell
+
+        if a.cameras is not None:
+            raise DVSError(f"--cameras applies to --rig fixed only (--rig {a.rig} has its own cameras)")
+        cell = make_hand_cell(a.robot, a.seed, a.rig, markers=a.markers, layout=a.layout)
+        true_model = hand_true_model(cell) if a.true_model_out else None
     s = a.seed if a.sample_seed is None else a.sample_seed
     ds = cell.dataset(a.samples, s, a.noise)
     ds.save(a.out)
@@ -143,6 +160,7 @@ def cmd_synth(a) -> int:
         "n": cell.n,
         "m": cell.m,
         "c": cell.c,
+        "rig": a.rig,
         "joint_types": cell.joint_types,
         "samples": a.samples,
         "observed_fraction": float(ds.observed.mean()),
@@ -172,6 +190,21 @@ def zoo_true_model(cell):
     return DVSModel.from_arrays(cell.T_world_base, cell.arm.dh, cell.p_flange, cell.K_true, cell.T_cam_world,
                                 joint_types=cell.joint_types, dist=cell.distortion if cell.distortion.any() else None,
                                 gauge="true", image_size=cell.image_size, meta={"source": f"zoo {cell.name}"})
+
+
+def hand_true_model(cell):
+    """A zoo_hand cell's true parameters as a durablevs model (the mount convention; flange = end effector)."""
+    import inspect
+
+    from durablevs.core.model import DVSModel
+
+    if "camera_mount" not in inspect.signature(DVSModel.from_arrays).parameters:
+        raise DVSError("--true-model-out: this version's model has no camera mounts (--rig fixed only)")
+    A = cell.true_arrays()
+    return DVSModel.from_arrays(A["T_world_base"], A["dh"], A["p_ee"], A["K"], A["T_cam_world"],
+                                joint_types=A["joint_types"], camera_mount=A["camera_mount"],
+                                feature_mount=A["feature_mount"], gauge="true", image_size=cell.image_size,
+                                meta={"source": f"zoo_hand {cell.rig} {cell.name}"})
 
 
 def cmd_learn(a) -> int:
