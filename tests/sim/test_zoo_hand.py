@@ -227,3 +227,13 @@ def test_true_arrays_reproduce_project_through_the_model(robot, rig):
                                  joint_types=A["joint_types"], camera_mount=A["camera_mount"],
                                  feature_mount=A["feature_mount"], gauge="true")
     np.testing.assert_allclose(model.predict_np(q)[obs], px[obs], atol=1e-6)
+
+
+def test_stats_section_renders_the_measured_rows():
+    from durablevs.experiments.zoo_hand_stats import run, section
+
+    d = run(("ur5",), cells=1, samples=12)
+    assert [r["rig"] for r in d["rows"]] == ["hand", "mixed"]
+    assert all(r["board_markers_seen_min"] >= 2 for r in d["rows"])
+    text = section(d)
+    assert "| ur5 | hand |" in text and "| ur5 | mixed |" in text and d["command"] in text

@@ -26,8 +26,10 @@ camera does not focus on its own flange), inside the image, and the marker's nor
 (75 deg) of the ray to the camera. Joint samples keep the board in front of the hand camera 0.25-0.9 m away with
 >= 2 board markers fully seen (mixed: and >= 1 flange marker seen by the fixed camera). To see the board from
 many directions (hand-eye calibration needs rotations about different axes), half of the samples are drawn
-around viewpoints on a cone of up to ``view_cone`` degrees about the board normal, reached by a damped
-least-squares IK on the zoo chain from near home, then perturbed; the other half are plain draws around home.
+around viewpoints on a cone of up to ``view_cone`` degrees about the board normal (a quarter of them aimed
+8-18 cm off the board centre: the board at the edge of the image), reached by a damped least-squares IK on the
+zoo chain from near home, then perturbed; the other half are plain draws around home (half the zoo's joint
+spread).
 """
 
 from __future__ import annotations
@@ -149,6 +151,7 @@ class HandCell:
     min_board_markers: int = 2
     min_flange_markers: int = 1
     view_cone: float = 40.0
+    edge_share: float = 0.25
     info: dict = field(default_factory=dict)
 
     # -- sizes and mounts
@@ -308,6 +311,11 @@ class HandCell:
                                                                   + np.sin(phi)[:, None] * e2))
         dist = rng.uniform(0.3, 0.75, B)
         aim = self.board_centre + rng.normal(0, 0.03, (B, 3))
+        # hard cases: a share of the views aims 8-18 cm off the board centre, so the board sits at the image edge
+        edge = rng.random(B) < self.edge_share
+        psi = rng.uniform(0, 2 * PI, B)
+        shift = rng.uniform(0.08, 0.18, B)[:, None] * (np.cos(psi)[:, None] * e1 + np.sin(psi)[:, None] * e2)
+        aim[edge] += shift[edge]
         eye = aim + dist[:, None] * d
         axis = (aim - eye) / dist[:, None]
         q0 = self._random_draws(B, rng, 0.15)
