@@ -237,3 +237,26 @@ def test_stats_section_renders_the_measured_rows():
     assert all(r["board_markers_seen_min"] >= 2 for r in d["rows"])
     text = section(d)
     assert "| ur5 | hand |" in text and "| ur5 | mixed |" in text and d["command"] in text
+
+
+@pytest.mark.parametrize("robot", ["ur5", "random6"])
+def test_opencv_hand_eye_recovers_T_ee_cam_from_the_pixels(robot):
+    """An outside check of the frames: per-sample cv2.solvePnP of the board + cv2.calibrateHandEye (Tsai) on the
+    flange poses give back the cell's T_ee_cam (camera-to-gripper in OpenCV's words)."""
+    import cv2
+
+    cell = make_hand_cell(robot, 0)
+    q = cell.sample_joints(15, np.random.default_rng(0))
+    px = cell.project(q)
+    T_world_ee = cell.T_world_ee(q)
+    fx, fy, cx, cy = cell.K_true[0]
+    Km = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
+    R_target, t_target = [], []
+    for t in range(len(q)):
+        ok = np.isfinite(px[t, 0, :, 0])
+        _, rv, tv = cv2.solvePnP(cell.p_world[ok], px[t, 0, ok], Km, None)
+        R_target.append(cv2.Rodrigues(rv)[0])
+        t_target.append(tv.ravel())
+    R, t = cv2.calibrateHandEye(list(T_world_ee[:, :3, :3]), list(T_world_ee[:, :3, 3]), R_target, t_target)
+    np.testing.assert_allclose(R, cell.T_ee_cam[:3, :3], atol=1e-6)
+    np.testing.assert_allclose(t.ravel(), cell.T_ee_cam[:3, 3], atol=1e-6)
