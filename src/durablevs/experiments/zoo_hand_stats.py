@@ -63,7 +63,9 @@ def run(robots=("ur5", "iiwa7", "random6"), cells: int = 20, samples: int = 50) 
             for seed in range(cells):
                 rows.append(cell_stats(robot, rig, seed, samples))
             log.info("%s %s: %d cells", robot, rig, cells)
-    return {"command": COMMAND, "robots": list(robots), "cells": cells, "samples": samples, "rows": rows}
+    probe = make_hand_cell(robots[0], 0)
+    return {"command": COMMAND, "robots": list(robots), "cells": cells, "samples": samples,
+            "view_cone_deg": probe.view_cone, "edge_share": probe.edge_share, "rows": rows}
 
 
 def summary(d: dict) -> list[dict]:
@@ -98,9 +100,10 @@ def section(d: dict) -> str:
         "of the camera at home (`camera_mount` `H`, `feature_mount` `W...`). `mixed` adds markers on the flange "
         "and one fixed camera 0.6-2 m away (`HW`, `E...W...`: flange markers first); the fixed camera also sees "
         "the board where it is in view. Samples keep the board 0.25-0.9 m in front of the hand camera with at "
-        "least 2 markers fully in the image; half of them come from viewpoints on a 40 deg cone about the "
-        "board normal (a quarter of those with the board at the image edge), half from joint draws around home. "
-        "`HandCell.true_arrays()` gives the truth in the mount convention, `target_views` servo targets.",
+        f"least 2 markers fully in the image; half of them come from viewpoints on a {d['view_cone_deg']:.0f} deg "
+        f"cone about the board normal ({100 * d['edge_share']:.0f} % of those aimed 8-18 cm off the board centre: "
+        "the board at the image edge), half from joint draws around home. `HandCell.true_arrays()` gives the "
+        "truth in the mount convention, `HandCell.target_views` servo targets.",
         "",
         f"Measured over {d['cells']} cells per robot and rig, {d['samples']} samples each (`{d['command']}`):",
         "",

@@ -150,7 +150,7 @@ class HandCell:
     board_distance: tuple = (0.25, 0.9)
     min_board_markers: int = 2
     min_flange_markers: int = 1
-    view_cone: float = 40.0
+    view_cone: float = 45.0
     edge_share: float = 0.25
     info: dict = field(default_factory=dict)
 
@@ -466,14 +466,16 @@ def _place_fixed_camera(cell: HandCell, rng, distance, wh, focal):
 def make_hand_cell(robot: str, seed: int = 0, rig: str = "hand", markers: int | None = None,
                    flange_markers: int = 3, layout: str = "fanned", image_size=None, focal=(500.0, 1000.0),
                    distance=(0.3, 0.7), fixed_distance=(0.6, 2.0), intrinsics_error: float = 0.02,
-                   board_tilt: float = 0.0, marker_size: float | None = None) -> HandCell:
+                   board_tilt: float = 0.0, marker_size: float | None = None, view_cone: float = 45.0,
+                   edge_share: float = 0.25) -> HandCell:
     """An eye-in-hand (``rig="hand"``) or mixed (``rig="mixed"``) cell of zoo family ``robot`` (see the module
     docstring). Per seed: the arm (random families), the hand camera's mount, its intrinsics (focal in ``focal``
     px, one of IMAGE_SIZES unless ``image_size``, principal point within 2 % of the centre; nominal values
     ``intrinsics_error`` off), the board (``markers`` 4-8, random when None; side 3-6 cm unless
     ``marker_size``; ``board_tilt`` degrees out of plane per marker) ``distance`` m in front of the hand camera
     at home; mixed: ``flange_markers`` markers on zoo's ``marker_mount`` (``layout``) and one fixed camera
-    ``fixed_distance`` m from them. Cells whose joint samples are too rare are redrawn."""
+    ``fixed_distance`` m from them. Samples: ``view_cone`` and ``edge_share`` (see the module docstring). Cells whose
+    joint samples are too rare are redrawn."""
     if rig not in RIGS:
         raise DVSError(f"rig {rig!r}: expected one of {', '.join(RIGS)}")
     if markers is not None and not 1 <= int(markers) <= 8:
@@ -504,7 +506,8 @@ def make_hand_cell(robot: str, seed: int = 0, rig: str = "hand", markers: int | 
         p_world = p_board @ R_board.T + centre
         n_world = n_board @ R_board.T
         cell = HandCell(arm, np.eye(4), T_ee_cam, p_world, n_world, np.zeros((0, 3)), np.zeros((0, 3)), K[None],
-                        Kn[None], inv_T(T_world_cam)[None], wh[None].copy(), rig,
+                        Kn[None], inv_T(T_world_cam)[None], wh[None].copy(), rig, view_cone=view_cone,
+                        edge_share=edge_share,
                         info={"seed": seed, "rig": rig, "marker_size": size_b, "board_markers": nb,
                               "intrinsics_error": intrinsics_error})
         qs = cell._random_draws(200, np.random.default_rng(attempt))
