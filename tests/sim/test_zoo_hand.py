@@ -260,3 +260,28 @@ def test_opencv_hand_eye_recovers_T_ee_cam_from_the_pixels(robot):
     R, t = cv2.calibrateHandEye(list(T_world_ee[:, :3, :3]), list(T_world_ee[:, :3, 3]), R_target, t_target)
     np.testing.assert_allclose(R, cell.T_ee_cam[:3, :3], atol=1e-6)
     np.testing.assert_allclose(t.ravel(), cell.T_ee_cam[:3, 3], atol=1e-6)
+
+
+@pytest.mark.parametrize("rig", ["hand", "mixed"])
+def test_true_arrays_follow_the_mount_convention(rig):
+    """The convention written out in numpy from the arrays alone: a hand camera k sees a world feature j at
+    K T_cam_ee inv(T_world_ee(q)) p_world, a fixed camera sees a flange feature at K T_cam_world T_world_ee(q) p_ee."""
+    cell = make_hand_cell("iiwa7", 6, rig)
+    A = cell.true_arrays()
+    assert A["p_ee"].shape == (cell.m, 3) and A["T_cam_world"].shape == (cell.c, 4, 4) and A["K"].shape == (cell.c, 4)
+    q = cell.sample_joints(5, np.random.default_rng(0))
+    T_world_ee = A["T_world_base"] @ chain_fk(A["dh"], A["joint_types"], q)
+    px = cell.project(q)
+    for k, cm in enumerate(A["camera_mount"]):
+        for j, fm in enumerate(A["feature_mount"]):
+            p = np.r_[A["p_ee"][j], 1.0]
+            if cm == "H":
+                T = A["T_cam_world"][k] @ (inv_T(T_world_ee) if fm == "W" else np.eye(4))
+            else:
+                T = A["T_cam_world"][k] @ (T_world_ee if fm == "E" else np.eye(4))
+            pc = np.broadcast_to((T @ p)[..., :3], (len(q), 3))
+            fx, fy, cx, cy = A["K"][k]
+            uv = np.stack([fx * pc[..., 0] / pc[..., 2] + cx, fy * pc[..., 1] / pc[..., 2] + cy], -1)
+            obs = np.isfinite(px[:, k, j, 0])
+            np.testing.assert_allclose(px[:, k, j][obs], uv[obs], atol=1e-9)
+    assert np.isfinite(px[:, 0, cell.k:, 0]).any()
