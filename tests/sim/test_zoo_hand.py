@@ -4,27 +4,21 @@ viewpoint diversity, mounts and the truth in the mount convention."""
 from __future__ import annotations
 
 import ast
-import inspect
 import pathlib
 
 import numpy as np
 import pytest
+import torch
 from scipy.spatial.transform import Rotation
 
 from durablevs.core.errors import DVSError
-from durablevs.io.dataset import Dataset, load_dataset
+from durablevs.core.model import DVSModel, predict
+from durablevs.io.dataset import load_dataset
 from durablevs.sim import zoo_hand
 from durablevs.sim.zoo import chain_fk
 from durablevs.sim.zoo_hand import HandCell, inv_T, make_hand_cell
 
 ALLOWED = {"durablevs.io.dataset", "durablevs.core.errors", "durablevs.sim.zoo"}
-HAS_MOUNT_FIELDS = "camera_mount" in getattr(Dataset, "__dataclass_fields__", {})
-
-
-def _mounts(ds) -> tuple[str, str]:
-    if HAS_MOUNT_FIELDS:
-        return ds.camera_mount, ds.feature_mount
-    return str(ds.extra["camera_mount"]), str(ds.extra["feature_mount"])
 
 
 def test_zoo_hand_imports_nothing_of_the_model():
@@ -47,7 +41,8 @@ def test_shapes_mounts_and_every_sample_sees_two_board_markers(robot, rig):
     c = 1 if rig == "hand" else 2
     assert ds.pixels.shape == (20, c, cell.m, 2) and ds.joints.shape == (20, cell.n)
     assert ds.intrinsics.shape == (c, 4) and ds.image_size.shape == (c, 2)
-    assert _mounts(ds) == (cell.camera_mount, cell.feature_mount)
+    assert (ds.camera_mount, ds.feature_mount) == (cell.camera_mount, cell.feature_mount)
+    assert (ds.camera_mounts, ds.feature_mounts) == (cell.camera_mount, cell.feature_mount)
     assert cell.camera_mount == ("H" if rig == "hand" else "HW")
     nb = cell.info["board_markers"]
     assert 4 <= nb <= 8
@@ -171,8 +166,6 @@ def test_dataset_round_trip_and_determinism(tmp_path):
     np.testing.assert_array_equal(ds.pixels, again.pixels)
     path = str(tmp_path / "d.npz")
     ds.save(path)
-    if not HAS_MOUNT_FIELDS:
-        pytest.xfail("the Dataset has no camera_mount field yet (the lead's 'mounts:' commit): string keys do not load")
     back = load_dataset(path)
     np.testing.assert_array_equal(back.pixels, ds.pixels)
     assert (back.camera_mount, back.feature_mount) == (cell.camera_mount, cell.feature_mount)
@@ -197,23 +190,9 @@ def test_bad_rig_and_markers_are_one_line_errors():
         make_hand_cell("random9")
 
 
-def _core_has_mounts() -> bool:
-    try:
-        from durablevs.core import model
-    except ImportError:  # pragma: no cover
-        return False
-    return "camera_mount" in inspect.signature(model.predict).parameters
-
-
-@pytest.mark.skipif(not _core_has_mounts(), reason="core.model.predict has no camera_mount yet (the lead's "
-                    "'mounts:' commit)")
 @pytest.mark.parametrize("robot,rig", [("ur5", "hand"), ("iiwa7", "mixed"), ("random6", "mixed")])
 def test_true_arrays_reproduce_project_through_the_model(robot, rig):
     """Two independent implementations (core.model in torch; this module's numpy chain + cv2) of one cell."""
-    import torch
-
-    from durablevs.core.model import DVSModel, predict
-
     cell = make_hand_cell(robot, 5, rig)
     q = cell.sample_joints(10, np.random.default_rng(1))
     A = cell.true_arrays()

@@ -194,12 +194,8 @@ def zoo_true_model(cell):
 
 def hand_true_model(cell):
     """A zoo_hand cell's true parameters as a durablevs model (the mount convention; flange = end effector)."""
-    import inspect
-
     from durablevs.core.model import DVSModel
 
-    if "camera_mount" not in inspect.signature(DVSModel.from_arrays).parameters:
-        raise DVSError("--true-model-out: this version's model has no camera mounts (--rig fixed only)")
     A = cell.true_arrays()
     return DVSModel.from_arrays(A["T_world_base"], A["dh"], A["p_ee"], A["K"], A["T_cam_world"],
                                 joint_types=A["joint_types"], camera_mount=A["camera_mount"],

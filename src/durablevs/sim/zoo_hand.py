@@ -353,8 +353,8 @@ class HandCell:
         px = true_px + rng.normal(0.0, noise, true_px.shape) if noise > 0 else true_px.copy()
         types = self.joint_types if "P" in self.joint_types else None
         extra = {"true_pixels": true_px, "noise_sigma": np.array(float(noise))}
-        ds = Dataset(q, px, self.image_size.copy(), self.intrinsics.copy(), np.diff(q, axis=0), extra, types)
-        return with_mounts(ds, self.camera_mount, self.feature_mount)
+        return Dataset(q, px, self.image_size.copy(), self.intrinsics.copy(), np.diff(q, axis=0), extra, types,
+                       camera_mount=self.camera_mount, feature_mount=self.feature_mount)
 
     def target_views(self, K: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
         """K joint targets (K, n) from the sampling distribution and their noise-free pixels (K, c, m, 2)."""
@@ -384,17 +384,6 @@ class HandCell:
         x = x - (x @ z) * z
         x /= np.linalg.norm(x)
         return d @ np.stack([x, np.cross(z, x), z], 1)
-
-
-def with_mounts(ds: Dataset, camera_mount: str, feature_mount: str) -> Dataset:
-    """``ds`` with the mounts set: the Dataset fields where this version has them, else string arrays in extra."""
-    if hasattr(ds, "camera_mount") and hasattr(ds, "feature_mount"):
-        ds.camera_mount = camera_mount  # type: ignore[attr-defined]
-        ds.feature_mount = feature_mount  # type: ignore[attr-defined]
-    else:
-        ds.extra["camera_mount"] = np.array(camera_mount)
-        ds.extra["feature_mount"] = np.array(feature_mount)
-    return ds
 
 
 def ik_look_at(arm: ArmSpec, T_world_base: np.ndarray, T_ee_cam: np.ndarray, eye: np.ndarray, axis: np.ndarray,
