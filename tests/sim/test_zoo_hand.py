@@ -11,6 +11,7 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
+from durablevs.core import kernels
 from durablevs.core.errors import DVSError
 from durablevs.core.model import DVSModel, predict
 from durablevs.io.dataset import load_dataset
@@ -192,7 +193,8 @@ def test_bad_rig_and_markers_are_one_line_errors():
 
 @pytest.mark.parametrize("robot,rig", [("ur5", "hand"), ("iiwa7", "mixed"), ("random6", "mixed")])
 def test_true_arrays_reproduce_project_through_the_model(robot, rig):
-    """Two independent implementations (core.model in torch; this module's numpy chain + cv2) of one cell."""
+    """Independent implementations of one cell: core.model (torch) and core.kernels (numpy) against this
+    module's numpy chain + cv2."""
     cell = make_hand_cell(robot, 5, rig)
     q = cell.sample_joints(10, np.random.default_rng(1))
     A = cell.true_arrays()
@@ -206,6 +208,11 @@ def test_true_arrays_reproduce_project_through_the_model(robot, rig):
                                  joint_types=A["joint_types"], camera_mount=A["camera_mount"],
                                  feature_mount=A["feature_mount"], gauge="true")
     np.testing.assert_allclose(model.predict_np(q)[obs], px[obs], atol=1e-6)
+    KA = kernels.ModelArrays(A["T_world_base"], A["dh"], A["p_ee"], A["K"], A["T_cam_world"],
+                             joint_types=A["joint_types"], camera_mount=A["camera_mount"],
+                             feature_mount=A["feature_mount"])
+    np.testing.assert_allclose(kernels.predict(KA, q)[0][obs], px[obs], atol=1e-6)
+    np.testing.assert_allclose(kernels.pixels(KA, cell.T_world_ee(q))[0][obs], px[obs], atol=1e-6)
 
 
 def test_stats_section_renders_the_measured_rows():
