@@ -57,6 +57,9 @@ def register_handeye(sub) -> None:
                        description="Our export against cv2.calibrateRobotWorldHandEye (datasheet kinematics, "
                        "per-sample PnP) on zoo cells: gauge-free errors in mm and degrees "
                        "(durablevs.experiments.handeye_eval).")
+    p.add_argument("--rig", choices=["base", "hand", "mixed"], default="base",
+                   help="base: fixed cameras on flange markers (default); hand / mixed: a wrist camera on a world "
+                   "board (and a fixed camera) against cv2.calibrateHandEye (durablevs.experiments.handeye_hand_eval)")
     p.add_argument("--families", nargs="+", default=["ur5", "iiwa7", "random6"])
     p.add_argument("--cells", type=int, default=20)
     p.add_argument("--samples", type=int, default=50)
@@ -76,6 +79,27 @@ def register_handeye(sub) -> None:
     p.set_defaults(func=cmd_handeye_eval)
 
 
+def handeye_hand(a) -> int:
+    """``dvs handeye-eval --rig hand|mixed``: the eye-in-hand comparison."""
+    from durablevs.cli.common import emit_json
+    from durablevs.experiments.handeye_hand_eval import handeye_hand_eval, save, section
+
+    if a.render or a.diagnose:
+        raise DVSError("--render / --diagnose apply to --rig base only")
+    r = handeye_hand_eval(tuple(a.families), a.cells, a.samples, a.rig)
+    if a.out:
+        save(r, a.out)
+    if a.md:
+        from durablevs.io.atomic import atomic_write
+
+        atomic_write(a.md, lambda f: f.write(section(r)), "w", ".md")
+    if a.json:
+        emit_json({"summary": r["summary"]})
+    else:
+        print(section(r))
+    return 0
+
+
 def cmd_handeye_eval(a) -> int:
     from durablevs.cli.common import check_out_dir, emit_json
     from durablevs.experiments.handeye_eval import handeye_eval, save, write_markdown
@@ -85,6 +109,8 @@ def cmd_handeye_eval(a) -> int:
     for path, flag in ((a.out, "--out"), (a.md, "--md")):
         if path:
             check_out_dir(path, flag)
+    if a.rig != "base":
+        return handeye_hand(a)
     if a.render:
         import json
 
