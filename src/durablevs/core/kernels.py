@@ -32,6 +32,10 @@ Jacobian of a pair through a twist xi of the end effector is (feature moves) - (
 on a world point, p_cam = T_cam_ee inv(T_world_ee) p and d p_cam = T_cam_world(q) (-xi p_h), so the twist product
 above takes the point with the sign ``core.mounts.motion_sign`` (+1, -1 or 0). A model without mounts takes the
 fixed-camera lines, unchanged.
+
+Why this module is long: it is the one numpy kernel of every query (inference, control, online detection,
+benchmark); kinematics, projection (pinhole, distorted, mounted), their Jacobians and the closed-form pose's
+constants share the precomputed arrays of ``ModelArrays`` and must stay in step.
 """
 
 from __future__ import annotations
