@@ -63,6 +63,8 @@ def register(sub) -> None:
 def _check(args) -> None:
     from durablevs.sim.pybullet.robots import ROBOTS
 
+    if args.camera_mount is not None or args.world_markers is not None:
+        raise DVSError("--camera-mount / --world-markers describe a real cell: they go with --robot URL --camera SPEC")
     if args.urdf is None:
         env = args.env or "ur5"
         if env not in ROBOTS:

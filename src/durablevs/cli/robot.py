@@ -37,6 +37,13 @@ def add_robot_options(p, collect: bool = True) -> None:
     p.add_argument("--workspace", default=None, help="flange box xmin,xmax,ymin,ymax,zmin,zmax in metres (base)")
     p.add_argument("--settle", type=float, default=0.5, help="seconds waited after each motion (default 0.5)")
     p.add_argument("--xarm-joints", type=int, default=6, help="xarm://: number of joints, 5, 6 or 7 (default 6)")
+    if collect:
+        p.add_argument("--camera-mount", default=None, metavar="LETTERS",
+                       help="with --robot: one letter per --camera, W fixed in the world (default) or H on the hand "
+                       "(a wrist camera), e.g. H or HW")
+        p.add_argument("--world-markers", default=None, metavar="IDS",
+                       help="with --robot: the --marker-ids fixed in the world (a board on the table), e.g. 10-17; "
+                       "the others ride on the end effector")
     if not collect:
         p.add_argument("--cameras", type=int, default=2, help="franka-sim: number of simulated cameras")
         p.add_argument("--markers", type=int, default=3, help="number of markers K when --marker-ids is not given")
@@ -80,6 +87,31 @@ def check_robot_args(a) -> None:
         from durablevs.hardware.safety import parse_workspace
 
         parse_workspace(a.workspace)
+
+
+def collect_mounts(a) -> tuple[str | None, str | None]:
+    """(camera_mount, feature_mount) of ``dvs collect --robot`` from --camera-mount and --world-markers (checked
+    before anything connects); None for the defaults."""
+    from durablevs.core.mounts import parse_camera_mount, parse_feature_mount
+
+    cm, fm = None, None
+    if getattr(a, "camera_mount", None):
+        if a.robot == SIM_ROBOT:
+            raise DVSError(f"--camera-mount: {SIM_ROBOT} renders fixed cameras only")
+        from durablevs.hardware.connect import parse_camera_spec
+
+        cm = parse_camera_mount(a.camera_mount, len(parse_camera_spec(a.camera)), "--camera-mount")
+    if getattr(a, "world_markers", None):
+        from durablevs.vision.markers import parse_ids
+
+        ids = marker_ids(a)
+        world = {int(i) for i in parse_ids(a.world_markers)}
+        if world - set(ids):
+            raise DVSError(f"--world-markers {a.world_markers}: ids {sorted(world - set(ids))} are not in "
+                           f"--marker-ids {ids}")
+        fm = parse_feature_mount("".join(("W" if i in world else "E") * 4 for i in ids), 4 * len(ids),
+                                 "--world-markers")
+    return cm, fm
 
 
 def marker_ids(a) -> list[int]:
@@ -143,6 +175,7 @@ def run_collect(a) -> int:
     check_robot_args(a)
     if a.samples < 2:
         raise DVSError(f"--samples must be >= 2, found {a.samples}")
+    cmount, fmount = collect_mounts(a)
     check_out_dir(a.out)
     if os.path.isdir(a.out):
         raise DVSError(f"--out {a.out} is a folder; expected a file name such as data.npz")
@@ -166,6 +199,9 @@ def run_collect(a) -> int:
         if k in info:
             out[k] = info[k]
     out["marker_ids"] = np.asarray(marker_ids(a), dtype=np.float64)
+    for key, mount in (("camera_mount", cmount), ("feature_mount", fmount)):
+        if mount is not None:
+            out[key] = np.array(mount)
     save_npz(a.out, **out)
     obs = np.isfinite(arrays["pixels"]).all(-1)
     summary = {"out": a.out, "robot": a.robot, "samples": int(obs.shape[0]), "cameras": int(obs.shape[1]),
