@@ -20,6 +20,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from durablevs.io.atomic import atomic_write, write_json_atomic
+from durablevs.sim import zoo_hand
 from durablevs.sim.zoo_hand import make_hand_cell
 
 log = logging.getLogger(__name__)
@@ -63,9 +64,20 @@ def run(robots=("ur5", "iiwa7", "random6"), cells: int = 20, samples: int = 50) 
             for seed in range(cells):
                 rows.append(cell_stats(robot, rig, seed, samples))
             log.info("%s %s: %d cells", robot, rig, cells)
-    probe = make_hand_cell(robots[0], 0)
     return {"command": COMMAND, "robots": list(robots), "cells": cells, "samples": samples,
-            "view_cone_deg": probe.view_cone, "edge_share": probe.edge_share, "rows": rows}
+            "generator": generator(robots[0]), "rows": rows}
+
+
+def generator(robot: str = "ur5") -> dict:
+    """The generator's ranges (sim/zoo_hand.py constants and HandCell defaults)."""
+    probe = make_hand_cell(robot, 0)
+    names = ("CAMERA_OFFSET", "CAMERA_TILT", "HAND_FOCAL", "BOARD_MARKERS", "MARKER_SIZE", "BOARD_SIDE",
+             "HOME_DISTANCE", "FIXED_DISTANCE", "EDGE_SHIFT")
+    out = {k.lower(): getattr(zoo_hand, k) for k in names}
+    out.update(view_cone_deg=probe.view_cone, edge_share=probe.edge_share, max_view_angle_deg=probe.max_view_angle,
+               board_distance=list(probe.board_distance), min_board_markers=probe.min_board_markers,
+               min_depth=probe.min_depth)
+    return {k: list(v) if isinstance(v, tuple) else v for k, v in out.items()}
 
 
 def summary(d: dict) -> list[dict]:
@@ -92,18 +104,31 @@ def summary(d: dict) -> list[dict]:
 
 def section(d: dict) -> str:
     """The README paragraph about the synthetic eye-in-hand / mixed cells, with the measured table."""
+    g = d["generator"]
+
+    def cm(r) -> str:
+        return f"{100 * r[0]:.0f}-{100 * r[1]:.0f} cm"
+
+    def m(r) -> str:
+        return f"{r[0]:g}-{r[1]:g} m"
+
     lines = [
         "**Synthetic eye-in-hand cells** (`durablevs.sim.zoo_hand`, `dvs synth --rig hand|mixed`). Like the zoo, "
         "they are generated without the model: the zoo's numpy DH chain and `cv2.projectPoints`. `hand`: one "
-        "camera on the flange (3-10 cm off, optical axis within 20 deg of the tool axis, 500-1000 px focal length) "
-        "and a board of 4-8 square markers (3-6 cm, one plane, 25 x 25 cm) fixed in the world 0.3-0.7 m ahead "
-        "of the camera at home (`camera_mount` `H`, `feature_mount` `W...`). `mixed` adds markers on the flange "
-        "and one fixed camera 0.6-2 m away (`HW`, `E...W...`: flange markers first); the fixed camera also sees "
-        "the board where it is in view. Samples keep the board 0.25-0.9 m in front of the hand camera with at "
-        f"least 2 markers fully in the image; half of them come from viewpoints on a {d['view_cone_deg']:.0f} deg "
-        f"cone about the board normal ({100 * d['edge_share']:.0f} % of those aimed 8-18 cm off the board centre: "
-        "the board at the image edge), half from joint draws around home. `HandCell.true_arrays()` gives the "
-        "truth in the mount convention, `HandCell.target_views` servo targets.",
+        f"camera on the flange ({cm(g['camera_offset'])} off, optical axis within {g['camera_tilt']:g} deg of the "
+        f"tool axis, {g['hand_focal'][0]:.0f}-{g['hand_focal'][1]:.0f} px focal length) and a board of "
+        f"{g['board_markers'][0]}-{g['board_markers'][1]} square markers ({cm(g['marker_size'])}, one plane, "
+        f"{100 * g['board_side']:.0f} x {100 * g['board_side']:.0f} cm) fixed in the world "
+        f"{m(g['home_distance'])} ahead of the camera at home (`camera_mount` `H`, `feature_mount` `W...`). "
+        f"`mixed` adds markers on the flange and one fixed camera {m(g['fixed_distance'])} away (`HW`, "
+        "`E...W...`: flange markers first); the fixed camera also sees the board where it is in view. Samples keep "
+        f"the board {m(g['board_distance'])} in front of the hand camera with at least {g['min_board_markers']} "
+        f"markers fully in the image (a marker counts when its 4 corners are in the image, more than "
+        f"{g['min_depth']:g} m ahead and it faces the camera within {g['max_view_angle_deg']:g} deg); half of them "
+        f"come from viewpoints on a {g['view_cone_deg']:g} deg cone about the board normal "
+        f"({100 * g['edge_share']:.0f} % of those aimed {cm(g['edge_shift'])} off the board centre: the board at "
+        "the image edge), half from joint draws around home. `HandCell.true_arrays()` gives the truth in the mount "
+        "convention, `HandCell.target_views` servo targets.",
         "",
         f"Measured over {d['cells']} cells per robot and rig, {d['samples']} samples each (`{d['command']}`):",
         "",

@@ -46,6 +46,16 @@ from durablevs.sim.zoo import IMAGE_SIZES, LAYOUTS, ArmSpec, chain_fk, look_at_c
 
 PI = np.pi
 RIGS = ("hand", "mixed")
+# the generator's ranges (metres, degrees, pixels), recorded by experiments/zoo_hand_stats.py
+CAMERA_OFFSET = (0.03, 0.10)  # hand camera centre from the flange origin
+CAMERA_TILT = 20.0  # max angle between the optical axis and the tool axis
+HAND_FOCAL = (500.0, 1000.0)
+BOARD_MARKERS = (4, 8)
+MARKER_SIZE = (0.03, 0.06)
+BOARD_SIDE = 0.25
+HOME_DISTANCE = (0.3, 0.7)  # board centre from the hand camera at home
+FIXED_DISTANCE = (0.6, 2.0)  # fixed camera from the flange markers
+EDGE_SHIFT = (0.08, 0.18)  # aim offset of the edge views from the board centre
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -71,7 +81,7 @@ def sphere_directions(k: int = 400) -> np.ndarray:
     return np.stack([r * np.cos(phi), r * np.sin(phi), zc], 1)
 
 
-def hand_camera_mount(rng, offset=(0.03, 0.10), max_tilt: float = 20.0) -> np.ndarray:
+def hand_camera_mount(rng, offset=CAMERA_OFFSET, max_tilt: float = CAMERA_TILT) -> np.ndarray:
     """T_ee_cam (4, 4): the camera centre 3-10 cm from the flange origin (mostly forward along the tool axis,
     some sideways), optical axis within ``max_tilt`` deg of the tool axis (flange z), random roll."""
     r = rng.uniform(*offset)
@@ -87,7 +97,7 @@ def hand_camera_mount(rng, offset=(0.03, 0.10), max_tilt: float = 20.0) -> np.nd
     return T
 
 
-def board_markers(markers: int, size: float, rng, board: float = 0.25, tilt: float = 0.0):
+def board_markers(markers: int, size: float, rng, board: float = BOARD_SIDE, tilt: float = 0.0):
     """``markers`` square markers of side ``size`` placed without overlap on a ``board`` x ``board`` plane (its
     frame: z = the board normal, towards the viewer): corners p_board (4 K, 3) in ArUco order (top-left,
     top-right, bottom-right, bottom-left seen from the front) and normals (K, 3). ``tilt`` > 0 tilts each marker
@@ -314,7 +324,7 @@ class HandCell:
         # hard cases: a share of the views aims 8-18 cm off the board centre, so the board sits at the image edge
         edge = rng.random(B) < self.edge_share
         psi = rng.uniform(0, 2 * PI, B)
-        shift = rng.uniform(0.08, 0.18, B)[:, None] * (np.cos(psi)[:, None] * e1 + np.sin(psi)[:, None] * e2)
+        shift = rng.uniform(*EDGE_SHIFT, B)[:, None] * (np.cos(psi)[:, None] * e1 + np.sin(psi)[:, None] * e2)
         aim[edge] += shift[edge]
         eye = aim + dist[:, None] * d
         axis = (aim - eye) / dist[:, None]
@@ -453,8 +463,8 @@ def _place_fixed_camera(cell: HandCell, rng, distance, wh, focal):
 
 
 def make_hand_cell(robot: str, seed: int = 0, rig: str = "hand", markers: int | None = None,
-                   flange_markers: int = 3, layout: str = "fanned", image_size=None, focal=(500.0, 1000.0),
-                   distance=(0.3, 0.7), fixed_distance=(0.6, 2.0), intrinsics_error: float = 0.02,
+                   flange_markers: int = 3, layout: str = "fanned", image_size=None, focal=HAND_FOCAL,
+                   distance=HOME_DISTANCE, fixed_distance=FIXED_DISTANCE, intrinsics_error: float = 0.02,
                    board_tilt: float = 0.0, marker_size: float | None = None, view_cone: float = 45.0,
                    edge_share: float = 0.25) -> HandCell:
     """An eye-in-hand (``rig="hand"``) or mixed (``rig="mixed"``) cell of zoo family ``robot`` (see the module
@@ -476,8 +486,8 @@ def make_hand_cell(robot: str, seed: int = 0, rig: str = "hand", markers: int | 
     arm = make_arm(robot, seed)
     rng = np.random.default_rng(60_000 + seed)
     wh = np.asarray(image_size if image_size is not None else IMAGE_SIZES[rng.integers(len(IMAGE_SIZES))], float)
-    nb = int(markers) if markers is not None else int(rng.integers(4, 9))
-    size = float(marker_size) if marker_size is not None else rng.uniform(0.03, 0.06)
+    nb = int(markers) if markers is not None else int(rng.integers(BOARD_MARKERS[0], BOARD_MARKERS[1] + 1))
+    size = float(marker_size) if marker_size is not None else rng.uniform(*MARKER_SIZE)
     best = None
     for attempt in range(20):
         T_ee_cam = hand_camera_mount(rng)
@@ -502,7 +512,7 @@ def make_hand_cell(robot: str, seed: int = 0, rig: str = "hand", markers: int | 
         qs = cell._random_draws(200, np.random.default_rng(attempt))
         share = float(cell.accepted(qs).mean())
         if rig == "mixed":
-            p_fl, n_fl = marker_mount(int(flange_markers), layout, rng.uniform(0.03, 0.06), rng)
+            p_fl, n_fl = marker_mount(int(flange_markers), layout, rng.uniform(*MARKER_SIZE), rng)
             cell.p_flange, cell.normals_flange = p_fl, n_fl
             try:
                 Kf, Knf, Tf = _place_fixed_camera(cell, rng, fixed_distance, wh, (500.0, 1300.0))
