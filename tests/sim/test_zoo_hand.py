@@ -158,6 +158,21 @@ def test_samples_obey_the_distance_rule_and_see_the_board_from_many_directions(r
     R_cam_world = T_cam_world[:, :3, :3]
     rv = Rotation.from_matrix(R_cam_world @ R_cam_world[0].T).as_rotvec()  # relative to the first sample
     assert (np.degrees(rv.std(0)) > 5).all()
+    # hard cases: in some views the board centre projects into the outer quarter of the image
+    fx, fy, cx, cy = cell.K_true[0]
+    W, H = cell.image_size[0]
+    u, v = fx * ctr[:, 0] / ctr[:, 2] + cx, fy * ctr[:, 1] / ctr[:, 2] + cy
+    edge = (np.abs(u - W / 2) > 0.25 * W) | (np.abs(v - H / 2) > 0.25 * H)
+    assert 0.05 <= edge.mean() <= 0.8
+
+
+def test_a_tilted_board_is_not_planar_and_still_sampled():
+    cell = make_hand_cell("ur5", 1, board_tilt=15.0)
+    off = (cell.p_world - cell.board_centre) @ cell.board_normal
+    assert np.abs(off).max() > 1e-3
+    angles = np.degrees(np.arccos(np.clip(cell.normals_world @ cell.board_normal, -1, 1)))
+    assert 1 < angles.max() <= 30  # each marker within 15 deg of the plane normal, the mean normal between
+    assert cell.accepted(cell.sample_joints(10, np.random.default_rng(0))).all()
 
 
 def test_dataset_round_trip_and_determinism(tmp_path):
