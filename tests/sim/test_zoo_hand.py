@@ -188,6 +188,13 @@ def test_dataset_round_trip_and_determinism(tmp_path):
     np.testing.assert_array_equal(back.extra["true_pixels"], ds.extra["true_pixels"])
 
 
+def test_one_sample_and_two_markers_work():
+    cell = make_hand_cell("random6", 2, markers=2)
+    ds = cell.dataset(1, seed=0)
+    assert ds.pixels.shape == (1, 1, 8, 2) and ds.actions.shape == (0, cell.n)
+    assert np.isfinite(ds.pixels).all()
+
+
 def test_target_views_are_accepted_samples_with_their_pixels():
     cell = make_hand_cell("ur5", 3)
     q, px = cell.target_views(5, seed=0)
@@ -200,8 +207,9 @@ def test_target_views_are_accepted_samples_with_their_pixels():
 def test_bad_rig_and_markers_are_one_line_errors():
     with pytest.raises(DVSError, match="rig"):
         make_hand_cell("ur5", rig="eye")
-    with pytest.raises(DVSError, match="markers"):
-        make_hand_cell("ur5", markers=9)
+    for bad in (1, 9):
+        with pytest.raises(DVSError, match="markers"):
+            make_hand_cell("ur5", markers=bad)
     with pytest.raises(DVSError, match="robot"):
         make_hand_cell("random9")
 

@@ -29,7 +29,7 @@ def register(sub) -> None:
     p.add_argument("--sample-seed", type=int, default=None, help="another sample set from the same cell")
     p.add_argument("--noise", type=float, default=0.4, help="pixel noise sigma")
     p.add_argument("--markers", type=int, default=None,
-                   help="1-6 square markers (4 corners each; default 3); --rig hand/mixed: 1-8 board markers "
+                   help="1-6 square markers (4 corners each; default 3); --rig hand/mixed: 2-8 board markers "
                    "(default 4-8 at random)")
     p.add_argument("--layout", default="fanned", choices=["fanned", "cube"], help="the marker mount")
     p.add_argument("--out", required=True)

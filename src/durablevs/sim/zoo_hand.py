@@ -339,7 +339,9 @@ class HandCell:
         want_v = int(round(T * viewpoint_share))
         got_v: list[np.ndarray] = []
         got_r: list[np.ndarray] = []
-        for _ in range(200):
+        for it in range(200):
+            if it == 20 and not got_v and not got_r:
+                break  # nothing passes at all: give up early
             if len(got_v) < want_v:
                 q = self._viewpoint_draws(64, rng)
                 got_v.extend(q[self.accepted(q)])
@@ -477,8 +479,8 @@ def make_hand_cell(robot: str, seed: int = 0, rig: str = "hand", markers: int | 
     joint samples are too rare are redrawn."""
     if rig not in RIGS:
         raise DVSError(f"rig {rig!r}: expected one of {', '.join(RIGS)}")
-    if markers is not None and not 1 <= int(markers) <= 8:
-        raise DVSError(f"markers must be in 1..8 (board markers), found {markers}")
+    if markers is not None and not 2 <= int(markers) <= 8:
+        raise DVSError(f"markers must be in 2..8 (board markers; samples need 2 in view), found {markers}")
     if rig == "mixed" and not 1 <= int(flange_markers) <= 6:
         raise DVSError(f"flange_markers must be in 1..6, found {flange_markers}")
     if layout not in LAYOUTS:
