@@ -214,7 +214,7 @@ def test_bad_rig_and_markers_are_one_line_errors():
         make_hand_cell("random9")
 
 
-@pytest.mark.parametrize("robot,rig", [("ur5", "hand"), ("iiwa7", "mixed"), ("random6", "mixed")])
+@pytest.mark.parametrize("robot,rig", [("ur5", "hand"), ("iiwa7", "mixed"), ("random6", "mixed"), ("scara", "mixed")])
 def test_true_arrays_reproduce_project_through_the_model(robot, rig):
     """Independent implementations of one cell: core.model (torch) and core.kernels (numpy) against this
     module's numpy chain + cv2."""
