@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import logging
 
+import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
@@ -52,9 +53,36 @@ def cell_stats(robot: str, rig: str, seed: int, samples: int) -> dict:
            "board_distance_m": [float(np.linalg.norm(ctr, axis=1).min()), float(np.linalg.norm(ctr, axis=1).max())],
            "board_markers_seen_min": int(board_seen.min()), "board_markers_seen_median": float(np.median(board_seen)),
            "edge_share": float(edge.mean()), "observed_share": seen.mean((0, 2)).tolist()}
+    assert ds.pixels is not None and ds.intrinsics is not None
+    for key, K in (("true", cell.K_true[0]), ("nominal", ds.intrinsics[0])):
+        out[f"opencv_handeye_{key}_K"] = opencv_handeye_error(cell, q, ds.pixels[:, 0], K)
     if cell.c > 1:
         out["fixed_sees_board_share"] = float(seen[:, 1, cell.k:].any(-1).mean())
     return out
+
+
+def opencv_handeye_error(cell, q: np.ndarray, px: np.ndarray, K: np.ndarray) -> dict:
+    """The classic pipeline on the hand camera's pixels px (T, m, 2): per-sample ``cv2.solvePnP`` of the board
+    with intrinsics K (4,) (no distortion), then ``cv2.calibrateHandEye`` (Tsai) with the true flange poses.
+    Returns its T_ee_cam error: rotation (deg) and translation (mm)."""
+    fx, fy, cx, cy = K
+    Km = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
+    T_world_ee = cell.T_world_ee(q)
+    R_t, t_t, R_g, t_g = [], [], [], []
+    for i in range(len(q)):
+        ok = np.isfinite(px[i, cell.k:, 0])
+        if ok.sum() < 8:
+            continue
+        good, rv, tv = cv2.solvePnP(cell.p_world[ok], px[i, cell.k:][ok], Km, None)
+        if good:
+            R_t.append(cv2.Rodrigues(rv)[0])
+            t_t.append(tv.ravel())
+            R_g.append(T_world_ee[i, :3, :3])
+            t_g.append(T_world_ee[i, :3, 3])
+    R, t = cv2.calibrateHandEye(R_g, t_g, R_t, t_t)
+    dR = Rotation.from_matrix(R.T @ cell.T_ee_cam[:3, :3]).magnitude()
+    dt = np.linalg.norm(t.ravel() - cell.T_ee_cam[:3, 3])
+    return {"rotation_deg": float(np.degrees(dR)), "translation_mm": float(1000 * dt)}
 
 
 def run(robots=("ur5", "iiwa7", "random6"), cells: int = 20, samples: int = 50) -> dict:
@@ -97,6 +125,12 @@ def summary(d: dict) -> list[dict]:
                         "edge_share_median": float(np.median([r["edge_share"] for r in rs])),
                         "distance_range_m": [float(min(r["board_distance_m"][0] for r in rs)),
                                              float(max(r["board_distance_m"][1] for r in rs))],
+                        "opencv_handeye_true_K_median": {
+                            k: float(np.median([r["opencv_handeye_true_K"][k] for r in rs]))
+                            for k in ("rotation_deg", "translation_mm")},
+                        "opencv_handeye_nominal_K_median": {
+                            k: float(np.median([r["opencv_handeye_nominal_K"][k] for r in rs]))
+                            for k in ("rotation_deg", "translation_mm")},
                         "fixed_sees_board_share_median": (float(np.median([r["fixed_sees_board_share"] for r in rs]))
                                                           if rig == "mixed" else None)})
     return out
@@ -133,9 +167,13 @@ def section(d: dict) -> str:
         f"Measured over {d['cells']} cells per robot and rig, {d['samples']} samples each (`{d['command']}`):",
         "",
         "| robot | rig | view span, narrower axis (median / worst) | rotation std, least axis | markers seen "
-        "(min / median) | board at the edge | board distance | fixed camera sees the board |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+        "(min / median) | board at the edge | board distance | fixed camera sees the board | OpenCV hand-eye, "
+        "true K / nominal K |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
+    def he(e) -> str:
+        return f"{e['rotation_deg']:.2f} deg, {e['translation_mm']:.1f} mm"
+
     for s in summary(d):
         fb = "-" if s["fixed_sees_board_share_median"] is None else f"{100 * s['fixed_sees_board_share_median']:.0f} %"
         lines.append(
@@ -143,7 +181,12 @@ def section(d: dict) -> str:
             f"{s['view_span_min_axis_worst_deg']:.0f} deg | {s['rotation_std_min_axis_median_deg']:.1f} deg | "
             f"{s['board_markers_seen_min']} / {s['board_markers_seen_median']:.0f} | "
             f"{100 * s['edge_share_median']:.0f} % | {s['distance_range_m'][0]:.2f}-{s['distance_range_m'][1]:.2f} m | "
-            f"{fb} |")
+            f"{fb} | {he(s['opencv_handeye_true_K_median'])} / {he(s['opencv_handeye_nominal_K_median'])} |")
+    lines += ["", "The last column is the classic pipeline on the same pixels (median over the cells): per-sample "
+              "`cv2.solvePnP` of the board, then `cv2.calibrateHandEye` (Tsai) with the true flange poses; its "
+              "T_ee_cam error (rotation, translation) with the true intrinsics and with the nominal ones (~2 % off) "
+              "a dataset holds. It says the views are diverse enough for hand-eye calibration, and what a "
+              "calibrated pipeline loses to the nominal intrinsics."]
     return "\n".join(lines) + "\n"
 
 
