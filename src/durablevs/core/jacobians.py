@@ -270,3 +270,44 @@ def poe_points_jacobians(dq: Tensor, w: Tensor, p: Tensor, M: Tensor, pts: Tenso
     dM = torch.cat([eye.expand(k, 3, 3), -_cross_mat(pts)], -1)  # (k, 3, 6)
     JM = torch.einsum("tij,kjl->tkil", Rtot, dM).reshape(Tn, 3 * k, 6)
     return {"w": Jw, "p": Jp, "M": JM}
+
+
+def mounted_model_jacobians(q: Tensor, T_world_base: Tensor, dh: Tensor, p_ee: Tensor, K: Tensor, T_cam: Tensor,
+                            obs: Tensor, hand: Tensor, world: Tensor, joint_types: str | None = None,
+                            dist: Tensor | None = None):
+    """Jacobians of the stage-c residual of a rig with mounts (``core.mounts``) w.r.t. dh, p_ee, K, T_cam
+    (se3_left) and "dist" (when ``dist`` (c, 8) is given); the base is held. hand (c,) bool: row k of T_cam is
+    T_cam_ee (else T_cam_world); world (m,) bool: row j of p_ee is a world point (else an ee point).
+
+    A hand camera's extrinsics are T_cam_ee inv(T_world_ee): a change of the chain that moves the end effector by
+    a world twist moves a world point in that camera as an ee-attached point at the same place moves the other
+    way, so the DH block is the classic one times (feature moves) - (camera moves) (+1, -1 or 0 per pair)."""
+    Tn, n = q.shape
+    m, c = p_ee.shape[0], K.shape[0]
+    F = fk_frames(q, T_world_base, dh, joint_types)  # (T, n+1, 4, 4)
+    T_ee = F[:, -1]
+    R_ee = T_ee[:, :3, :3]
+    wf = world.to(torch.bool)
+    hc = hand.to(torch.bool)
+    X = torch.where(wf[None, :, None], p_ee[None].expand(Tn, m, 3), p_ee @ R_ee.transpose(-1, -2) + T_ee[:, None, :3, 3])
+    R_ew = R_ee.transpose(-1, -2)  # (T, 3, 3)
+    t_ew = -(R_ew @ T_ee[:, :3, 3:])[..., 0]  # (T, 3)
+    Rc_h = T_cam[None, :, :3, :3] @ R_ew[:, None]  # (T, c, 3, 3)
+    tc_h = (T_cam[None, :, :3, :3] @ t_ew[:, None, :, None])[..., 0] + T_cam[None, :, :3, 3]
+    Rc = torch.where(hc[None, :, None, None], Rc_h, T_cam[None, :, :3, :3].expand(Tn, c, 3, 3))
+    tc = torch.where(hc[None, :, None], tc_h, T_cam[None, :, :3, 3].expand(Tn, c, 3))
+    Y = torch.einsum("tcij,tmj->tcmi", Rc, X) + tc[:, :, None, :]
+    A, B, C = _projection(Y, K, obs, dist)
+    JK, Jc = _camera_blocks(Y, A, B, c)
+    AR = torch.einsum("tcmui,tcij->tcmuj", A, Rc)  # d r / d X (T, c, m, 2, 3)
+    Rp = torch.where(wf[None, :, None, None], torch.eye(3, dtype=K.dtype).expand(Tn, m, 3, 3),
+                     R_ee[:, None].expand(Tn, m, 3, 3))
+    ARR = torch.einsum("tcmuj,tmjk->tcmuk", AR, Rp)
+    Jp = torch.einsum("tcmuk,mn->tcmunk", ARR, torch.eye(m, dtype=K.dtype)).reshape(Tn, c * m * 2, m, 3)
+    sign = (~wf)[None, :].to(K.dtype) - hc[:, None].to(K.dtype)  # (c, m)
+    dX = _dh_point_motion(F, X)  # (T, m, n, 3, 4)
+    Jdh = torch.einsum("tcmuj,tmnjk,cm->tcmunk", AR, dX, sign).reshape(Tn, c * m * 2, n, 4)
+    out = {"dh": Jdh, "p_ee": Jp, "K": JK, "T_cam_world": Jc}
+    if C is not None:
+        out["dist"] = _dist_block(C, c)
+    return out
