@@ -142,7 +142,7 @@ def model_pixel_std(P: Params, q: np.ndarray, obs: np.ndarray, sigma: float, q_p
         with torch.no_grad():
             J = full_model_jacobians(torch.as_tensor(np.asarray(qq, dtype=np.float64)), P.T_world_base, P.dh,
                                      P.p_ee, P.K, P.T_cam_world, torch.ones(len(qq), c, m, dtype=torch.float64),
-                                     P.joint_types, dist)
+                                     P.joint_types, dist, P.camera_mount, P.feature_mount)
             return torch.cat([J[k].flatten(2) for k in groups], -1).numpy()
 
     dh_free = dh_free_mask(n, P.joint_types, P.dh).numpy().reshape(-1)

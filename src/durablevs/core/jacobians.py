@@ -38,6 +38,7 @@ from durablevs.core.geometry import (
     so3_exp,
 )
 from durablevs.core.model import fk_frames
+from durablevs.core.mounts import hand_cameras, world_features
 
 Tensor = torch.Tensor
 
@@ -147,12 +148,18 @@ def stage_a_jacobians(T_world_ee: Tensor, p_ee: Tensor, K: Tensor, T_cam_world: 
 
 
 def full_model_jacobians(q: Tensor, T_world_base: Tensor, dh: Tensor, p_ee: Tensor, K: Tensor, T_cam_world: Tensor,
-                         obs: Tensor, joint_types: str | None = None, dist: Tensor | None = None):
+                         obs: Tensor, joint_types: str | None = None, dist: Tensor | None = None,
+                         camera_mount: str | None = None, feature_mount: str | None = None):
     """Jacobians of the stage-c residual (joints -> pixels) w.r.t. T_world_base (se3_right), dh, p_ee, K,
     T_cam_world (and "dist" (T, R, c, 8) when ``dist`` (c, 8) is given). joint_types: n letters R/P (None: all
-    revolute)."""
+    revolute). ``camera_mount`` / ``feature_mount`` (``core.mounts``): a rig with mounts takes
+    :func:`mounted_model_jacobians`."""
     Tn, n = q.shape
     m, c = p_ee.shape[0], K.shape[0]
+    if camera_mount is not None or feature_mount is not None:
+        return mounted_model_jacobians(q, T_world_base, dh, p_ee, K, T_cam_world, obs,
+                                       torch.as_tensor(hand_cameras(camera_mount, c)),
+                                       torch.as_tensor(world_features(feature_mount, m)), joint_types, dist)
     F = fk_frames(q, T_world_base, dh, joint_types)  # (T, n+1, 4, 4)
     T_ee = F[:, -1]
     R_ee = T_ee[:, :3, :3]
@@ -275,8 +282,9 @@ def poe_points_jacobians(dq: Tensor, w: Tensor, p: Tensor, M: Tensor, pts: Tenso
 def mounted_model_jacobians(q: Tensor, T_world_base: Tensor, dh: Tensor, p_ee: Tensor, K: Tensor, T_cam: Tensor,
                             obs: Tensor, hand: Tensor, world: Tensor, joint_types: str | None = None,
                             dist: Tensor | None = None):
-    """Jacobians of the stage-c residual of a rig with mounts (``core.mounts``) w.r.t. dh, p_ee, K, T_cam
-    (se3_left) and "dist" (when ``dist`` (c, 8) is given); the base is held. hand (c,) bool: row k of T_cam is
+    """Jacobians of the stage-c residual of a rig with mounts (``core.mounts``) w.r.t. T_world_base (se3_right),
+    dh, p_ee, K, T_cam (se3_left) and "dist" (when ``dist`` (c, 8) is given), the layout of
+    ``full_model_jacobians``. hand (c,) bool: row k of T_cam is
     T_cam_ee (else T_cam_world); world (m,) bool: row j of p_ee is a world point (else an ee point).
 
     A hand camera's extrinsics are T_cam_ee inv(T_world_ee): a change of the chain that moves the end effector by
@@ -289,7 +297,8 @@ def mounted_model_jacobians(q: Tensor, T_world_base: Tensor, dh: Tensor, p_ee: T
     R_ee = T_ee[:, :3, :3]
     wf = world.to(torch.bool)
     hc = hand.to(torch.bool)
-    X = torch.where(wf[None, :, None], p_ee[None].expand(Tn, m, 3), p_ee @ R_ee.transpose(-1, -2) + T_ee[:, None, :3, 3])
+    X_ee = p_ee @ R_ee.transpose(-1, -2) + T_ee[:, None, :3, 3]
+    X = torch.where(wf[None, :, None], p_ee[None].expand(Tn, m, 3), X_ee)  # (T, m, 3) world points
     R_ew = R_ee.transpose(-1, -2)  # (T, 3, 3)
     t_ew = -(R_ew @ T_ee[:, :3, 3:])[..., 0]  # (T, 3)
     Rc_h = T_cam[None, :, :3, :3] @ R_ew[:, None]  # (T, c, 3, 3)
@@ -307,7 +316,12 @@ def mounted_model_jacobians(q: Tensor, T_world_base: Tensor, dh: Tensor, p_ee: T
     sign = (~wf)[None, :].to(K.dtype) - hc[:, None].to(K.dtype)  # (c, m)
     dX = _dh_point_motion(F, X)  # (T, m, n, 3, 4)
     Jdh = torch.einsum("tcmuj,tmnjk,cm->tcmunk", AR, dX, sign).reshape(Tn, c * m * 2, n, 4)
-    out = {"dh": Jdh, "p_ee": Jp, "K": JK, "T_cam_world": Jc}
+    # base (right perturbation): the whole chain moves as a world twist, the same sign rule
+    Rb = T_world_base[:3, :3]
+    Xb = (X - T_world_base[:3, 3]) @ Rb  # (T, m, 3)
+    dXb = torch.cat([torch.eye(3, dtype=K.dtype).expand(Tn, m, 3, 3), -_cross_mat(Xb)], -1)  # (T, m, 3, 6)
+    Jb = torch.einsum("tcmuj,jk,tmkl,cm->tcmul", AR, Rb, dXb, sign).reshape(Tn, c * m * 2, 6)
+    out = {"T_world_base": Jb, "dh": Jdh, "p_ee": Jp, "K": JK, "T_cam_world": Jc}
     if C is not None:
         out["dist"] = _dist_block(C, c)
     return out

@@ -80,7 +80,8 @@ def pixel_jacobians(P: Params, q: np.ndarray) -> np.ndarray:
     m, c = P.p_ee.shape[0], P.K.shape[0]
     with torch.no_grad():
         J = full_model_jacobians(torch.as_tensor(q), P.T_world_base, P.dh, P.p_ee, P.K, P.T_cam_world,
-                                 torch.ones(len(q), c, m, dtype=torch.float64), P.joint_types)
+                                 torch.ones(len(q), c, m, dtype=torch.float64), P.joint_types,
+                                 camera_mount=P.camera_mount, feature_mount=P.feature_mount)
         return torch.cat([J[k].flatten(2) for k in GROUPS], -1).numpy().reshape(len(q), c, m, 2, -1)
 
 

@@ -41,10 +41,10 @@ def plane_normal(x: np.ndarray, obs: np.ndarray, r: int) -> tuple[np.ndarray, in
         H, _ = cv2.findHomography(x[r][both], x[t][both], 0)
         if H is None:
             continue
-        _, Rs, ts, ns = cv2.decomposeHomographyMat(H, np.eye(3))
+        _, _, ts, ns = cv2.decomposeHomographyMat(H, np.eye(3))
         xr = np.concatenate([x[r][both], np.ones((int(both.sum()), 1))], 1)
         views = []
-        for R, tt, nn in zip(Rs, ts, ns):
+        for tt, nn in zip(ts, ns):
             nn = nn.reshape(3)
             if (xr @ nn > 0).all() and np.linalg.norm(tt) > 1e-3:  # the points in front of view r
                 views.append(nn / np.linalg.norm(nn))

@@ -68,7 +68,7 @@ def camera_rss(P: Params, q: np.ndarray, pixels: np.ndarray) -> tuple[np.ndarray
     number of observed coordinates (c,). A feature predicted behind its camera counts as a 100 px error."""
     with torch.no_grad():
         uv, front, _ = predict(torch.as_tensor(q), P.T_world_base, P.dh, P.p_ee, P.K, P.T_cam_world, P.joint_types,
-                               P.dist)
+                               P.dist, P.camera_mount, P.feature_mount)
     uv = uv.numpy()
     obs = np.isfinite(pixels).all(-1)
     e2 = ((uv - np.nan_to_num(pixels)) ** 2).sum(-1)

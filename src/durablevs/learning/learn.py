@@ -24,6 +24,7 @@ from durablevs.io.dataset import Dataset
 from durablevs.learning.accuracy import record_prediction
 from durablevs.learning.deltas import learn_from_actions
 from durablevs.learning.from_joints import METHODS, LearnResult, learn_from_joints
+from durablevs.learning.mounted import is_mounted, learn_mounted
 from durablevs.learning.outliers import MAX_EXCLUDED_SHARE, exclude_outliers, masked
 from durablevs.learning.starts import START_FLAGS
 
@@ -85,10 +86,11 @@ def learn(ds: Dataset, method: str = "dvs", seed: int = 0,
 
     def fit(px: np.ndarray, rnd: int, alternatives: bool = True):
         d = ds if px is ds.pixels else replace(ds, pixels=px)
-        r = learn_from_joints(d, method=method, seed=seed, robust=robust, robust_scale=robust_scale,
-                              max_iter=max_iter, intrinsics_prior=intrinsics_prior, marker_prior=marker_prior,
-                              lbfgs_max_iter=lbfgs_max_iter, snap_structure=snap_structure, noise_px=noise_px,
-                              distortion=distortion, alternatives=alternatives)
+        learner = learn_mounted if is_mounted(d) else learn_from_joints
+        r = learner(d, method=method, seed=seed, robust=robust, robust_scale=robust_scale,
+                    max_iter=max_iter, intrinsics_prior=intrinsics_prior, marker_prior=marker_prior,
+                    lbfgs_max_iter=lbfgs_max_iter, snap_structure=snap_structure, noise_px=noise_px,
+                    distortion=distortion, alternatives=alternatives)
         if rounds is not None:
             rounds.append(r)
         return r.model.predict_np(q), r

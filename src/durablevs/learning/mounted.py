@@ -39,18 +39,36 @@ from scipy.spatial.transform import Rotation
 
 from durablevs.core.errors import DVSError
 from durablevs.core.gauge import dh_free_mask
+from durablevs.core.geometry import DIST_MODELS, np_inv
 from durablevs.core.jacobians import mounted_model_jacobians
-from durablevs.core.geometry import np_inv, project, project_distorted
-from durablevs.core.metrics import DETECTION_NOISE_PX, fit_verdict
-from durablevs.core.model import Params, cameras, fk, structure
-from durablevs.core.residuals import intrinsics_prior_weights, observation_tensors, pixel_residual
-from durablevs.core.residuals import square_marker_residual
+from durablevs.core.metrics import DETECTION_NOISE_PX, error_stats, fit_verdict, pixel_sigma
+from durablevs.core.model import (
+    GAUGE,
+    GAUGE_HAND,
+    DVSModel,
+    Params,
+    cameras,
+    fk,
+    predict,
+    smallest_dist_model,
+    structure,
+)
+from durablevs.core.residuals import (
+    intrinsics_prior_weights,
+    observation_tensors,
+    pixel_residual,
+    square_marker_residual,
+)
 from durablevs.io.dataset import Dataset
-from durablevs.learning.board_start import initialise_planar
 from durablevs.learning import stages
+from durablevs.learning.board_start import initialise_planar
+from durablevs.learning.distortion import META_KEY as DIST_KEY
+from durablevs.learning.distortion import MODES as DIST_MODES
+from durablevs.learning.distortion import choose_distortion
+from durablevs.learning.from_joints import LearnResult, learn_from_joints
 from durablevs.learning.stages import D_PRIOR, SCALE_WEIGHT, DistSpec, stage_a, stage_b
 from durablevs.learning.starts import stage_a_candidates, starting_intrinsics
-from durablevs.solvers import Var
+from durablevs.solvers import RobustKernel, Var, levenberg_marquardt
 
 log = logging.getLogger(__name__)
 Tensor = torch.Tensor
@@ -90,21 +108,10 @@ def is_mounted(ds: Dataset) -> bool:
 
 def mounted_predict(q: Tensor, T_world_base: Tensor, dh: Tensor, p_ee: Tensor, K: Tensor, T_cam_world: Tensor,
                     mounts: Mounts, joint_types: str | None = None, dist: Tensor | None = None):
-    """The mounted model: q (T, n) -> uv (T, c, m, 2), in_front (T, c, m), depth (T, c, m). Rows of ``p_ee``
-    (m, 3) are ee-frame points (``E``) or world points (``W``); rows of ``T_cam_world`` (c, 4, 4) are T_cam_world
-    (``W``) or T_cam_ee (``H``)."""
-    T_we = fk(q, T_world_base, dh, joint_types)  # (T, 4, 4)
-    world = torch.as_tensor(mounts.world)
-    hand = torch.as_tensor(mounts.hand)
-    P = torch.where(world[None, :, None], p_ee[None].expand(q.shape[0], -1, -1), structure(T_we, p_ee))
-    T_ew = torch.linalg.inv(T_we)  # (T, 4, 4)
-    Tc = torch.where(hand[None, :, None, None], T_cam_world[None] @ T_ew[:, None], T_cam_world[None])  # (T,c,4,4)
-    Y = torch.einsum("tcij,tmj->tcmi", Tc[..., :3, :3], P) + Tc[:, :, None, :3, 3]
-    if dist is None:
-        uv, front = project(K[None, :, None, :], Y)
-    else:
-        uv, front = project_distorted(K[None, :, None, :], dist[None, :, None, :], Y)
-    return uv, front, Y[..., 2]
+    """The mounted model (``core.model.predict`` with the mounts): q (T, n) -> uv (T, c, m, 2), in_front
+    (T, c, m), depth (T, c, m)."""
+    return predict(q, T_world_base, dh, p_ee, K, T_cam_world, joint_types, dist, mounts.camera_mount,
+                   mounts.feature_mount)
 
 
 def predict_np(P: Params, q: np.ndarray, mounts: Mounts) -> np.ndarray:
@@ -274,7 +281,7 @@ def to_mounted_gauge(P: Params, mounts: Mounts) -> Params:
     dh[:, 1:3] *= s
     Tc[:, :3, 3] *= s
     return Params(P.T_world_base.clone(), dh, P.p_ee * s, P.K.clone(), Tc, P.joint_types,
-                  None if P.dist is None else P.dist.clone(), P.dist_models)
+                  None if P.dist is None else P.dist.clone(), P.dist_models, mounts.camera_mount, mounts.feature_mount)
 
 
 def stage_c_mounted(q: np.ndarray, ds: Dataset, P: Params, mounts: Mounts, solver, robust, max_iter: int = 100,
@@ -330,7 +337,7 @@ def stage_c_mounted(q: np.ndarray, ds: Dataset, P: Params, mounts: Mounts, solve
     vals = out.values
     models = dist.models if dist is not None else P.dist_models
     return out, Params(P.T_world_base.clone(), vals["dh"], vals["p_ee"], vals["K"], vals["T_cam_world"], jt,
-                       vals.get("dist", d_fixed), models)
+                       vals.get("dist", d_fixed), models, mounts.camera_mount, mounts.feature_mount)
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -400,7 +407,8 @@ def mounted_start(ds: Dataset, mounts: Mounts, solver, rk, learn_plain, max_iter
         info["hand_start"] = {"name": hp.name, "stage_a_sigma_px": hp.verdict.sigma_px,
                               "stage_a_explains": hp.verdict.explains}
     t = lambda x: torch.as_tensor(np.asarray(x, dtype=np.float64))  # noqa: E731
-    P = Params(t(np.eye(4)), t(dh), t(p), t(K), t(Tc), jt, t(dist) if dist.any() else None, None)
+    P = Params(t(np.eye(4)), t(dh), t(p), t(K), t(Tc), jt, t(dist) if dist.any() else None, None,
+               mounts.camera_mount, mounts.feature_mount)
     return to_mounted_gauge(P, mounts), info
 
 
@@ -435,3 +443,72 @@ def k_prior_of(ds: Dataset, intrinsics_prior) -> np.ndarray | None:
     if not intrinsics_prior or ds.intrinsics is None:
         return None
     return intrinsics_prior_weights(ds.intrinsics, ds.image_size, *intrinsics_prior)
+
+
+def learn_mounted(ds: Dataset, method: str = "dvs", seed: int = 0, robust: str = "huber", robust_scale: float = 3.0,
+                  max_iter: int = 100, intrinsics_prior: tuple[float, float] | None = (0.03, 0.02),
+                  marker_prior: float | None = 400.0, noise_px: float = DETECTION_NOISE_PX,
+                  distortion: str = "auto", alternatives: bool = True, **plain) -> LearnResult:
+    """Learn a DVSModel of a rig with mounts (see the module docstring) from ``joints`` (T, n) and ``pixels``
+    (T, c, m, 2): the mounted start, stage c, the per-camera lens choice (``learning.distortion``), the fit
+    verdict; ``model.meta`` as ``learn_from_joints`` writes it, plus "mounts" (how the start was made).
+    ``plain``: options for the fixed-camera part only (``lbfgs_max_iter``, ``snap_structure``). Method ``dvs``
+    only (the others are the paper's ablations of the classic rig)."""
+    if method != "dvs":
+        raise DVSError(f"method {method!r} is not available for rigs with hand cameras or world features; use dvs")
+    if distortion not in DIST_MODES:
+        raise DVSError(f"unknown distortion mode {distortion!r}; expected one of {', '.join(DIST_MODES)}")
+    torch.manual_seed(seed)
+    t0 = time.perf_counter()
+    rk = RobustKernel(robust, robust_scale)
+    solver = levenberg_marquardt
+    q = ds.joints
+    assert q is not None and ds.pixels is not None
+    pixels: np.ndarray = ds.pixels
+    if int(ds.observed.any(1).any(1).sum()) < 3:  # type: ignore[call-overload]  # numpy stubs: any(1) may be a scalar
+        raise DVSError("fewer than 3 samples observe any feature; nothing to learn from")
+    mounts = Mounts.of(ds)
+    kp = k_prior_of(ds, intrinsics_prior)
+
+    def learn_plain(sub: Dataset) -> LearnResult:
+        return learn_from_joints(sub, method=method, seed=seed, robust=robust, robust_scale=robust_scale,
+                                 max_iter=max_iter, intrinsics_prior=intrinsics_prior, marker_prior=marker_prior,
+                                 noise_px=noise_px, alternatives=alternatives, distortion=distortion,
+                                 **{k: v for k, v in plain.items() if k in ("lbfgs_max_iter", "snap_structure")})
+
+    P, stages_, info = learn_mounted_params(ds, solver, rk, learn_plain, max_iter, kp, marker_prior, noise_px)
+    dist_nom = ds.distortion8
+    c = ds.c
+    models0 = [smallest_dist_model(row) for row in dist_nom] if dist_nom is not None and dist_nom.any() \
+        else ["none"] * c
+    if P.dist is not None:  # the fixed part chose a lens: keep its models as the start
+        models0 = [smallest_dist_model(row) for row in P.dist.numpy()]
+    dist_report = None
+    if distortion != "none" or P.dist is not None:
+        def fit_c(P_s, spec, it):
+            t = time.perf_counter()
+            out, P2 = stage_c_mounted(q, ds, P_s, mounts, solver, rk, it, k_prior=kp, marker_prior=marker_prior,
+                                      dist=spec)
+            stages_.append({"stage": f"c (distortion {'/'.join(sorted(set(spec.models)))})", "cost": out.cost,
+                            "iterations": out.iterations, "seconds": time.perf_counter() - t, "stop": out.reason})
+            return P2
+
+        P, dist_report = choose_distortion(P, models0, q, pixels, fit_c, dist_nom, distortion,
+                                           max_iter=min(max_iter, 40))
+    model = DVSModel.from_params(P, gauge=GAUGE_HAND if mounts.hand[0] else GAUGE, image_size=ds.image_size)
+    pred = model.predict_np(q)
+    fit = fit_verdict(pred, pixels, noise_px)
+    err = error_stats(pred, pixels)
+    n_dist = 0 if dist_report is None else sum(len(DIST_MODELS[mo]) for mo in dist_report["models"])
+    sigma = pixel_sigma(model, q, pixels, extra_dof=n_dist)
+    secs = time.perf_counter() - t0
+    model.meta = {"method": method, "seed": seed, "train_samples": int(ds.T), "train_error": err,
+                  "noise_sigma_px": sigma, "seconds": secs, "stages": stages_,
+                  "start": {"used": "mounted", "candidates_tried": 1, "tried": []}, "fit": fit.to_dict(),
+                  "joint_types": model.kinematics.types,
+                  "joint_types_source": "dataset" if ds.joint_types is not None else "detected",
+                  "mounts": {"camera_mount": mounts.camera_mount, "feature_mount": mounts.feature_mount, **info}}
+    if dist_report is not None:
+        model.meta[DIST_KEY] = dist_report
+    log.info(f"learned (mounted rig) in {secs:.2f} s: train error mean {err['mean']:.3f} px; {fit.reason}")
+    return LearnResult(model, stages_, secs, err, fit=fit)
