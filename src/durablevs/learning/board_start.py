@@ -107,10 +107,10 @@ def initialise_planar(pixels: np.ndarray, K0: np.ndarray) -> StageAInit:
     n_w = n  # the plane in the world (= reference camera) frame: n . X = 1
     for j in np.flatnonzero(~np.isfinite(X[:, 0])):
         pts = []
-        for t in np.flatnonzero(ok & obs[:, j]):
-            Rt, tt = poses[t, :3, :3], poses[t, :3, 3]
+        for t_j in np.flatnonzero(ok & obs[:, j]):
+            Rt, tt = poses[t_j, :3, :3], poses[t_j, :3, 3]
             ctr = -Rt.T @ tt
-            d = Rt.T @ np.array([x[t, j, 0], x[t, j, 1], 1.0])
+            d = Rt.T @ np.array([x[t_j, j, 0], x[t_j, j, 1], 1.0])
             lam = (1 - n_w @ ctr) / (n_w @ d)
             if lam > 0:
                 pts.append(ctr + lam * d)

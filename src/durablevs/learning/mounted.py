@@ -41,7 +41,7 @@ from durablevs.core.errors import DVSError
 from durablevs.core.gauge import dh_free_mask
 from durablevs.core.geometry import DIST_MODELS, np_inv
 from durablevs.core.jacobians import mounted_model_jacobians
-from durablevs.core.metrics import DETECTION_NOISE_PX, error_stats, fit_verdict, pixel_sigma
+from durablevs.core.metrics import DETECTION_NOISE_PX, FitVerdict, error_stats, fit_verdict, pixel_sigma
 from durablevs.core.model import (
     GAUGE,
     GAUGE_HAND,
@@ -141,7 +141,7 @@ class HandPoses:
     T_camk_cam0: np.ndarray
     K: np.ndarray
     dist: np.ndarray | None
-    verdict: object
+    verdict: FitVerdict
     name: str
     feature_ok: np.ndarray
 
@@ -151,6 +151,7 @@ def hand_stage_a(ds: Dataset, hand: np.ndarray, world: np.ndarray, solver, rk, m
     """Stage a (cameras + structure + poses) on the pixels of the hand cameras ``hand`` (c,) bool of the world
     features ``world`` (m,) bool: the usual starts in order, the first whose stage a explains the pixels (else
     the best)."""
+    assert ds.pixels is not None
     px = ds.pixels[:, hand][:, :, world]
     K0 = starting_intrinsics(ds)[hand]
     sub = Dataset(ds.joints, px, None if ds.image_size is None else ds.image_size[hand], K0)
@@ -289,6 +290,7 @@ def stage_c_mounted(q: np.ndarray, ds: Dataset, P: Params, mounts: Mounts, solve
     """Stage c of a mounted rig: the DH table (gauge mask), every feature (ee or world frame), K, every camera
     pose (T_cam_world or T_cam_ee) and the lens ``dist`` from joints to pixels, with the mounted gauge's scale
     held (``scale_of``) unless the arm has a slide. Returns (out, Params)."""
+    assert ds.pixels is not None
     uv, obs = observation_tensors(ds.pixels)
     q_t = torch.as_tensor(q)
     n = q.shape[1]
@@ -307,11 +309,12 @@ def stage_c_mounted(q: np.ndarray, ds: Dataset, P: Params, mounts: Mounts, solve
     kp = None if k_prior is None else torch.as_tensor(k_prior)
     K_nom = None if k_prior is None else torch.as_tensor(ds.intrinsics)
     use_marker = bool(marker_prior) and P.p_ee.shape[0] % 4 == 0
+    mp = float(marker_prior or 0.0)
 
     def prior(v):
         rg = D_PRIOR["c"] * v["dh"][1:-1, 1]
         if use_marker:
-            rg = torch.cat([rg, square_marker_residual(v["p_ee"], marker_prior)])
+            rg = torch.cat([rg, square_marker_residual(v["p_ee"], mp)])
         if kp is not None:
             rg = torch.cat([rg, ((v["K"] - K_nom) * kp).reshape(-1)])
         if "dist" in v:
@@ -346,6 +349,7 @@ def stage_c_mounted(q: np.ndarray, ds: Dataset, P: Params, mounts: Mounts, solve
 
 def _sub(ds: Dataset, cams: np.ndarray, feats: np.ndarray) -> Dataset:
     """The fixed-camera / ee-feature part of ``ds`` as a plain dataset."""
+    assert ds.pixels is not None
     return Dataset(ds.joints, ds.pixels[:, cams][:, :, feats], None if ds.image_size is None else ds.image_size[cams],
                    None if ds.intrinsics is None else ds.intrinsics[cams], None, {}, ds.joint_types,
                    None if ds.distortion is None else ds.distortion[cams])
@@ -357,6 +361,7 @@ def mounted_start(ds: Dataset, mounts: Mounts, solver, rk, learn_plain, max_iter
     dict describing it. ``learn_plain(sub_dataset) -> LearnResult`` learns the fixed-camera / ee-feature part
     (``learning.from_joints.learn_from_joints`` with the caller's options)."""
     q = ds.joints
+    assert q is not None
     hand, world = mounts.hand, mounts.world
     obs = ds.observed
     has_hw = bool(obs[:, hand][:, :, world].any())
@@ -426,16 +431,17 @@ def learn_mounted_params(ds: Dataset, solver, rk, learn_plain, max_iter: int = 1
     """Start and stage c of a mounted rig: (Params, stages, start info)."""
     mounts = Mounts.of(ds)
     q = ds.joints
-    stages = []
+    assert q is not None
+    done: list = []
     t0 = time.perf_counter()
     P, info = mounted_start(ds, mounts, solver, rk, learn_plain, max_iter, marker_prior, noise_px)
-    stages.append({"stage": "mounted start (stage a, b / hand-eye)", "seconds": time.perf_counter() - t0})
+    done.append({"stage": "mounted start (stage a, b / hand-eye)", "seconds": time.perf_counter() - t0})
     t = time.perf_counter()
     out, P = stage_c_mounted(q, ds, P, mounts, solver, rk, max_iter, k_prior=k_prior, marker_prior=marker_prior)
-    stages.append({"stage": "c (full mounted model)", "cost": out.cost, "initial_cost": out.initial_cost,
+    done.append({"stage": "c (full mounted model)", "cost": out.cost, "initial_cost": out.initial_cost,
                    "iterations": out.iterations, "seconds": time.perf_counter() - t, "stop": out.reason})
     log.info(f"stage c (mounted): cost {out.initial_cost:.4g} -> {out.cost:.4g} in {out.iterations} iterations")
-    return P, stages, info
+    return P, done, info
 
 
 def k_prior_of(ds: Dataset, intrinsics_prior) -> np.ndarray | None:
