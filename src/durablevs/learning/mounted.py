@@ -158,7 +158,8 @@ def hand_stage_a(ds: Dataset, hand: np.ndarray, world: np.ndarray, solver, rk, m
     if marker_prior and int(world.sum()) % 4:
         marker_prior = None
     best = None
-    starts = [("planar board", partial(initialise_planar, px, K0))] + stage_a_candidates(px, K0)
+    planar = [("planar board", partial(initialise_planar, px, K0))]  # camera 0 only: last with more hand cameras
+    starts = planar + stage_a_candidates(px, K0) if px.shape[1] == 1 else stage_a_candidates(px, K0) + planar
     for name, make in starts:
         try:
             init = make()
@@ -355,6 +356,44 @@ def _sub(ds: Dataset, cams: np.ndarray, feats: np.ndarray) -> Dataset:
                    None if ds.distortion is None else ds.distortion[cams])
 
 
+def place_features(q: np.ndarray, dh: np.ndarray, jt: str | None, p: np.ndarray, placed: np.ndarray, K: np.ndarray,
+                   T_cam: np.ndarray, mounts: Mounts, pixels: np.ndarray) -> np.ndarray:
+    """p (m, 3) with the features the start did not place (``placed`` (m,) False) put where their rays meet, in
+    the feature's own frame (world for ``W``, ee for ``E``), over every camera and sample that observe them:
+    the least-squares point of the rays; rays too close to parallel (one fixed camera on a world feature sees it
+    at one pixel: its depth is not observable) give the point on the first ray at the median depth of that
+    camera's placed features. q (T, n), dh (n, 4), K (c, 4), T_cam (c, 4, 4) (T_cam_world / T_cam_ee),
+    pixels (T, c, m, 2) with NaN."""
+    with torch.no_grad():
+        T_we = fk(torch.as_tensor(q), torch.eye(4, dtype=torch.float64), torch.as_tensor(dh), jt).numpy()
+    hand = mounts.hand
+    T_cw = np.where(hand[None, :, None, None], T_cam[None] @ np_inv(T_we)[:, None], T_cam[None])  # (T, c, 4, 4)
+    out = p.copy()
+    obs = np.isfinite(pixels).all(-1)
+    for j in np.flatnonzero(~placed):
+        T_cf = T_cw if mounts.world[j] else T_cw @ T_we[:, None]  # camera <- the feature's frame
+        ts, ks = np.nonzero(obs[:, :, j])
+        if len(ts) == 0:
+            continue
+        R, tr = T_cf[ts, ks, :3, :3], T_cf[ts, ks, :3, 3]
+        ctr = -np.einsum("nji,nj->ni", R, tr)
+        x = (pixels[ts, ks, j] - K[ks, 2:]) / K[ks, :2]
+        d = np.einsum("nji,nj->ni", R, np.concatenate([x, np.ones((len(ts), 1))], 1))
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        Pm = np.eye(3) - d[:, :, None] * d[:, None, :]
+        A, b = Pm.sum(0), np.einsum("nij,nj->i", Pm, ctr)
+        ev = np.linalg.eigvalsh(A)
+        if ev[0] > 1e-3 * len(ts):
+            out[j] = np.linalg.solve(A, b)
+            continue
+        t0, k0 = ts[0], ks[0]
+        ref = placed & obs[t0, k0]
+        Pf = np.where(mounts.world[:, None], out, out @ T_we[t0, :3, :3].T + T_we[t0, :3, 3])[ref]  # world points
+        depth = (Pf @ T_cw[t0, k0, :3, :3].T + T_cw[t0, k0, :3, 3])[:, 2] if ref.any() else np.array([1.0])
+        out[j] = ctr[0] + float(np.median(depth)) * d[0] / max(float(d[0] @ R[0, 2]), 1e-6)
+    return out
+
+
 def mounted_start(ds: Dataset, mounts: Mounts, solver, rk, learn_plain, max_iter: int = 100,
                   marker_prior: float | None = None, noise_px: float = DETECTION_NOISE_PX):
     """The start of stage c for a mounted rig (see the module docstring): Params in the mounted gauge and a
@@ -407,6 +446,13 @@ def mounted_start(ds: Dataset, mounts: Mounts, solver, rk, learn_plain, max_iter
         Tk[:, :3, 3] /= s
         Tc[hand] = Tk @ np_inv(G)
         info["stage_b"] = {"cost": out_b.cost, "iterations": out_b.iterations, "poe_rms": kin.get("poe_rms")}
+    placed = np.zeros(m, bool)
+    placed[~world] = has_fe & obs[:, ~hand][:, :, ~world].any((0, 1))
+    if hp is not None:
+        placed[np.flatnonzero(world)[hp.feature_ok]] = True
+    if not placed.all():
+        p = place_features(q, dh, jt, p, placed, K, Tc, mounts, ds.pixels)
+        info["placed_by_rays"] = int((~placed).sum())
     if hp is not None:
         K[hand] = hp.K
         info["hand_start"] = {"name": hp.name, "stage_a_sigma_px": hp.verdict.sigma_px,
@@ -415,15 +461,6 @@ def mounted_start(ds: Dataset, mounts: Mounts, solver, rk, learn_plain, max_iter
     P = Params(t(np.eye(4)), t(dh), t(p), t(K), t(Tc), jt, t(dist) if dist.any() else None, None,
                mounts.camera_mount, mounts.feature_mount)
     return to_mounted_gauge(P, mounts), info
-
-
-def mounted_sigma(pred: np.ndarray, pixels: np.ndarray, n_params: int, extra_dof: int = 0) -> float:
-    """Learned pixel noise (``core.metrics.pixel_sigma`` for a mounted model): RMS per coordinate of the
-    residuals with the free parameters (all but the 13 of the gauge) removed."""
-    obs = np.isfinite(pixels).all(-1)
-    r = (pred - pixels)[obs]
-    dof = max(1, 2 * int(obs.sum()) - (n_params - 13) - extra_dof)
-    return float(np.sqrt(np.nansum(r ** 2) / dof))
 
 
 def learn_mounted_params(ds: Dataset, solver, rk, learn_plain, max_iter: int = 100, k_prior=None,
