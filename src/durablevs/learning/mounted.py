@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from functools import partial
 
@@ -64,10 +65,11 @@ from durablevs.learning import stages
 from durablevs.learning.board_start import initialise_planar
 from durablevs.learning.distortion import META_KEY as DIST_KEY
 from durablevs.learning.distortion import MODES as DIST_MODES
-from durablevs.learning.distortion import choose_distortion
+from durablevs.learning.distortion import choose_distortion, undistorted_pixels
 from durablevs.learning.from_joints import LearnResult, learn_from_joints
 from durablevs.learning.stages import D_PRIOR, SCALE_WEIGHT, DistSpec, stage_a, stage_b
 from durablevs.learning.starts import stage_a_candidates, starting_intrinsics
+from durablevs.learning.triangulation_start import StageAInit
 from durablevs.solvers import RobustKernel, Var, levenberg_marquardt
 
 log = logging.getLogger(__name__)
@@ -154,11 +156,15 @@ def hand_stage_a(ds: Dataset, hand: np.ndarray, world: np.ndarray, solver, rk, m
     assert ds.pixels is not None
     px = ds.pixels[:, hand][:, :, world]
     K0 = starting_intrinsics(ds)[hand]
+    dist_nom = ds.distortion8
+    if dist_nom is not None and dist_nom[hand].any():  # the start sees the pixels an ideal pinhole would
+        px = undistorted_pixels(px, K0, dist_nom[hand])
     sub = Dataset(ds.joints, px, None if ds.image_size is None else ds.image_size[hand], K0)
     if marker_prior and int(world.sum()) % 4:
         marker_prior = None
     best = None
-    planar = [("planar board", partial(initialise_planar, px, K0))]  # camera 0 only: last with more hand cameras
+    # the planar start registers camera 0 only: first with one hand camera, last with more
+    planar: list[tuple[str, Callable[[], StageAInit]]] = [("planar board", partial(initialise_planar, px, K0))]
     starts = planar + stage_a_candidates(px, K0) if px.shape[1] == 1 else stage_a_candidates(px, K0) + planar
     for name, make in starts:
         try:
@@ -451,10 +457,12 @@ def mounted_start(ds: Dataset, mounts: Mounts, solver, rk, learn_plain, max_iter
     if hp is not None:
         placed[np.flatnonzero(world)[hp.feature_ok]] = True
     if not placed.all():
-        p = place_features(q, dh, jt, p, placed, K, Tc, mounts, ds.pixels)
+        p = place_features(q, dh, jt, p, placed, K, Tc, mounts, np.asarray(ds.pixels))
         info["placed_by_rays"] = int((~placed).sum())
     if hp is not None:
         K[hand] = hp.K
+        if ds.distortion8 is not None:
+            dist[hand] = ds.distortion8[hand]  # the nominal lens (the prior's centre) as the start
         info["hand_start"] = {"name": hp.name, "stage_a_sigma_px": hp.verdict.sigma_px,
                               "stage_a_explains": hp.verdict.explains}
     t = lambda x: torch.as_tensor(np.asarray(x, dtype=np.float64))  # noqa: E731
