@@ -33,6 +33,7 @@ COMMAND_MODULES = [  # in the order of the top-level help
     "durablevs.cli.distortion",  # dist-eval
     "durablevs.cli.tasks",  # task-eval
     "durablevs.cli.robust",  # outlier-eval
+    "durablevs.cli.hand_servo",  # hand-servo-eval
 ]
 COMMANDS = {  # command -> the module that registers it (a command missing here still works: all are loaded)
     "synth": "durablevs.cli.core",
@@ -57,6 +58,7 @@ COMMANDS = {  # command -> the module that registers it (a command missing here 
     "active-eval": "durablevs.cli.active",
     "task-eval": "durablevs.cli.tasks",
     "outlier-eval": "durablevs.cli.robust",
+    "hand-servo-eval": "durablevs.cli.hand_servo",
 }
 
 

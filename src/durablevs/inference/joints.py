@@ -27,12 +27,12 @@ from durablevs.core.errors import DVSError
 from durablevs.core.kernels import (
     ModelArrays,
     PixelResidual,
-    feature_points,
     frames_joint_major,
     joint_twist_columns,
     joint_twists,
     rms_per_target,
 )
+from durablevs.core.mounts import world_features
 from durablevs.core.support import JointSupport, model_support
 from durablevs.inference.pose import full_targets, solve_poses
 from durablevs.inference.reference import REFERENCE_METHODS, torch_joints_solve
@@ -120,16 +120,46 @@ def support_check(sup: JointSupport | None, q: np.ndarray) -> tuple[np.ndarray, 
 # joints from pose
 
 
-class PointResidual:
-    """3-D residuals of the features against target positions p_target (B, m, 3), as a function of the joints
-    q (B, n): ``residual(q)`` -> r (B, 3m), cache; ``jacobian(q, cache)`` -> J (B, 3m, n)."""
+def pose_points(A: ModelArrays, T_world_ee: np.ndarray) -> tuple[np.ndarray | None, np.ndarray]:
+    """The points that pin an end-effector pose, for inverse kinematics: T_world_ee (B, 4, 4) -> x_ee (B, m, 3)
+    points fixed in the end-effector frame (None: the features p_ee themselves, a model without world features)
+    and p_target (B, m, 3) where the pose puts them in the world.
 
-    def __init__(self, A: ModelArrays, p_target: np.ndarray):
+    A flange feature is itself (x_ee = p_ee, p_target = T p_ee); a world feature (a mounted model's ``W`` rows,
+    ``durablevs.core.mounts``) is the point the end effector sees it at (x_ee = inv(T) p_world,
+    p_target = p_world): its distance weighs the pose as the scene a wrist camera sees does."""
+    T = np.asarray(T_world_ee, dtype=np.float64)
+    R, t = T[:, :3, :3], T[:, None, :3, 3]
+    p_moved = A.p_ee @ np.swapaxes(R, -1, -2) + t
+    world = world_features(A.feature_mount, A.m)
+    if not world.any():
+        return None, p_moved
+    p_seen = (A.p_ee - t) @ R  # inv(T) p: R^T (p - t), per row
+    x_ee = np.where(world[:, None], p_seen, A.p_ee)
+    return x_ee, np.where(world[:, None], A.p_ee, p_moved)
+
+
+def repeat_points(x_ee: np.ndarray | None, S: int, idx=None) -> np.ndarray | None:
+    """x_ee (T, m, 3) or None (``pose_points``) -> each target's points S times (T S, m, 3), rows ``idx``."""
+    if x_ee is None:
+        return None
+    x = np.repeat(x_ee, S, 0)
+    return x if idx is None else x[idx]
+
+
+class PointResidual:
+    """3-D residuals of points fixed in the end effector against target positions p_target (B, m, 3), as a
+    function of the joints q (B, n): ``residual(q)`` -> r (B, 3m), cache; ``jacobian(q, cache)`` -> J (B, 3m, n).
+    x_ee (B, m, 3) the points in the end-effector frame (default the model's features ``p_ee``)."""
+
+    def __init__(self, A: ModelArrays, p_target: np.ndarray, x_ee: np.ndarray | None = None):
         self.A, self.pt = A, p_target
+        x = A.p_ee if x_ee is None else x_ee
+        self.xh = np.concatenate([x, np.ones(x.shape[:-1] + (1,))], -1)  # (m, 4) or (B, m, 4)
 
     def residual(self, q):
         F = frames_joint_major(self.A, q)
-        ph = feature_points(self.A, F[-1])
+        ph = self.xh @ np.swapaxes(F[-1], -1, -2)
         return (ph[..., :3] - self.pt).reshape(q.shape[0], -1), (F, ph)
 
     def jacobian(self, q, cache):
@@ -139,10 +169,11 @@ class PointResidual:
         return J.reshape(n, B, -1).transpose(1, 2, 0)
 
 
-def solve_joints_points(A: ModelArrays, p_target: np.ndarray, q0: np.ndarray, lo, hi, max_iter=50, reg=0.0):
-    """p_target (B, m, 3) world feature targets, q0 (B, n) starts -> q (B, n), RMS point distance (B,) in model
-    units, iterations (B,)."""
-    ev = PointResidual(A, p_target)
+def solve_joints_points(A: ModelArrays, p_target: np.ndarray, q0: np.ndarray, lo, hi, max_iter=50, reg=0.0,
+                        x_ee: np.ndarray | None = None):
+    """p_target (B, m, 3) world targets of the points x_ee (B, m, 3) (default the features p_ee) fixed in the
+    end effector, q0 (B, n) starts -> q (B, n), RMS point distance (B,) in model units, iterations (B,)."""
+    ev = PointResidual(A, p_target, x_ee)
     q, r, _, it = levenberg_marquardt_np(ev.residual, ev.jacobian, q0, _add, lo=lo, hi=hi,
                                          x_ref=q0.copy() if reg else None, reg=reg, max_iter=max_iter, xtol=1e-9)
     return q, np.sqrt((r * r).sum(-1) / A.m), it
@@ -153,7 +184,8 @@ def infer_joints_from_pose(model, T_world_ee, q0=None, limits=None, *, n_starts:
     """Inverse kinematics under the learned model: joints whose end-effector pose is ``T_world_ee`` (T, 4, 4).
 
     The residual is the 3-D distance of the m features (``p_ee``) from where the target pose puts them, so
-    position and orientation are weighted by the geometry of the features themselves. With q0 (T, n) (or
+    position and orientation are weighted by the geometry of the features themselves (a mounted model's world
+    features: where the end effector at the target pose sees them, ``pose_points``). With q0 (T, n) (or
     (n,)): one solve from there, which returns the solution nearest the guess; without: ``n_starts`` random
     starts per target and the best residual. limits (n, 2) optional. tol: the RMS 3-D residual (model units)
     up to which a pose counts as reached (default 1e-3 x the features' RMS distance from their centroid).
@@ -168,18 +200,19 @@ def infer_joints_from_pose(model, T_world_ee, q0=None, limits=None, *, n_starts:
         raise DVSError(f"target poses must have shape (T, 4, 4), found {Tt.shape}")
     Tn = Tt.shape[0]
     lo, hi = check_limits(A, limits)
-    p_t = A.p_ee @ np.swapaxes(Tt[:, :3, :3], -1, -2) + Tt[:, None, :3, 3]
+    x_ee, p_t = pose_points(A, Tt)
     g = check_guess(A, q0, Tn)
     if g is not None:
         if lo is not None:
             g = np.clip(g, lo, hi)
-        q, res, it = solve_joints_points(A, p_t, g, lo, hi, max_iter, reg=1e-9)
+        q, res, it = solve_joints_points(A, p_t, g, lo, hi, max_iter, reg=1e-9, x_ee=x_ee)
     else:
         S = int(n_starts)
         if S < 1:
             raise DVSError(f"n_starts must be >= 1, found {n_starts}")
         starts = random_starts(A, Tn * S, lo, hi, np.random.default_rng(seed))
-        q, res, it = solve_joints_points(A, np.repeat(p_t, S, 0), starts, lo, hi, max_iter)
+        q, res, it = solve_joints_points(A, np.repeat(p_t, S, 0), starts, lo, hi, max_iter,
+                                         x_ee=repeat_points(x_ee, S))
         best = np.argmin(res.reshape(Tn, S), 1)
         sel = np.arange(Tn) * S + best
         q, res, it = q[sel], res[sel], it[sel]
@@ -342,8 +375,9 @@ def multistart(A: ModelArrays, tgt, w, lo, hi, n_starts, max_iter, seed, robust,
     have = np.isfinite(pres)
     if have.any():
         idx = np.nonzero(np.repeat(have, S))[0]
-        p_t = A.p_ee @ np.swapaxes(T_pose[:, :3, :3], -1, -2) + T_pose[:, None, :3, 3]
-        qi, _, _ = solve_joints_points(A, np.repeat(p_t, S, 0)[idx], starts[idx], lo, hi, 60)
+        x_ee, p_t = pose_points(A, T_pose)
+        qi, _, _ = solve_joints_points(A, np.repeat(p_t, S, 0)[idx], starts[idx], lo, hi, 60,
+                                       x_ee=repeat_points(x_ee, S, idx))
         starts[idx] = qi
     if prefer is not None:  # the preferred joints are a start too (a warm solve from there)
         p0 = prefer if lo is None else np.clip(prefer, lo, hi)

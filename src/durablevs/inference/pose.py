@@ -8,6 +8,12 @@ Three ways in, cheapest first: the closed-form multi-camera pose (``pose_dlt``: 
 features (``pose_candidates``); then Gauss-Newton on the pixel residual, single-query (``pose_gauss_newton``, the
 control-loop call) or batched and damped (``refine_poses``, ``durablevs.solvers.numpy_lm``).
 
+Mounted models (hand cameras, world features; ``durablevs.core.mounts``): there is no closed-form multi-camera
+pose (``ModelArrays.dlt`` is None) and no single-query Gauss-Newton (it reads fixed camera matrices); a hand
+camera's PnP start comes from the world features it sees (T_cam_world, then T_world_ee = inv(T_cam_world)
+T_cam_ee), a fixed camera's from the flange features, triangulation from flange features in fixed cameras only;
+every start is refined on all cameras together by ``refine_poses``.
+
 Residual conventions (as every query, see ``durablevs.core.kernels.PixelResidual``): NaN target pixels are
 "don't care"; an observed feature at or behind its camera gets the cheirality residual.
 """
@@ -21,7 +27,7 @@ import numpy as np
 from scipy.linalg import lapack
 
 from durablevs.core.errors import DVSError
-from durablevs.core.geometry import MIN_DEPTH, kabsch, triangulate_dlt
+from durablevs.core.geometry import MIN_DEPTH, kabsch, np_inv, triangulate_dlt
 from durablevs.core.kernels import (
     ModelArrays,
     PixelResidual,
@@ -30,6 +36,7 @@ from durablevs.core.kernels import (
     rms_per_target,
     undistort_pixels,
 )
+from durablevs.core.mounts import hand_cameras, world_features
 from durablevs.inference.results import PoseResult, default_tolerance_px, explain
 from durablevs.solvers.numpy_lm import levenberg_marquardt_np
 
@@ -141,8 +148,13 @@ def dlt_start_ok(A: ModelArrays, T: np.ndarray, sv: np.ndarray, counts: list) ->
 
 def pnp_in_camera(A: ModelArrays, uv: np.ndarray, obs: np.ndarray, i: int):
     """PnP from the features camera i sees in uv (c, m, 2) (obs (c, m) observed): OpenCV's IPPE when they are
-    coplanar, SQPnP otherwise. Returns T_world_ee (4, 4), or None with fewer than 4 features or no solution."""
-    idx = np.flatnonzero(obs[i])
+    coplanar, SQPnP otherwise. A fixed camera uses the end-effector features (their pose in the camera is
+    T_cam_ee: T_world_ee = T_world_cam T_cam_ee); a hand camera the world features (T_cam_world, then
+    T_world_ee = inv(T_cam_world) T_cam_ee with the camera's hand-eye transform T_cam_ee). Returns T_world_ee
+    (4, 4), or None with fewer than 4 such features or no solution."""
+    hand = bool(hand_cameras(A.camera_mount, A.c)[i])
+    moving = world_features(A.feature_mount, A.m) == hand  # the features whose pixel moves with the joints
+    idx = np.flatnonzero(obs[i] & moving)
     if len(idx) < 4:
         return None
     P3, p2 = A.p_ee[idx], np.ascontiguousarray(uv[i, idx])
@@ -156,10 +168,12 @@ def pnp_in_camera(A: ModelArrays, uv: np.ndarray, obs: np.ndarray, i: int):
             break
     if not ok:
         return None
-    T_cam_ee = np.eye(4)
-    T_cam_ee[:3, :3] = cv2.Rodrigues(rvec)[0]
-    T_cam_ee[:3, 3] = tvec.reshape(3)
-    return A.T_world_cam[i] @ T_cam_ee
+    T_cam_obj = np.eye(4)  # the features' frame in the camera: the end effector (fixed camera) or the world
+    T_cam_obj[:3, :3] = cv2.Rodrigues(rvec)[0]
+    T_cam_obj[:3, 3] = tvec.reshape(3)
+    if hand:  # A.T_cam_world[i] holds T_cam_ee for a hand camera
+        return np_inv(T_cam_obj) @ A.T_cam_world[i]
+    return A.T_world_cam[i] @ T_cam_obj
 
 
 def pose_gauss_newton(A: ModelArrays, target: np.ndarray, T0=None, max_iter: int = 20, tol_px: float = POSE_TOL_PX):
@@ -250,7 +264,8 @@ def pose_candidates(A: ModelArrays, uv: np.ndarray) -> list:
         T_ = pnp_in_camera(A, uv, obs, i)
         if T_ is not None:
             out.append(T_)
-    # triangulation (linear, DLT) of features seen in >= 2 cameras
+    # triangulation (linear, DLT) of flange features seen in >= 2 fixed cameras
+    obs = obs & ~hand_cameras(A.camera_mount, A.c)[:, None] & ~world_features(A.feature_mount, A.m)[None, :]
     both = obs.sum(0) >= 2
     if both.sum() >= 3 and A.c >= 2:
         P = A.P  # K [R | t] per camera (c, 3, 4)
@@ -265,7 +280,7 @@ def solve_poses(A: ModelArrays, tgt: np.ndarray, T0: np.ndarray | None = None, m
     """The search behind ``infer_pose`` on checked inputs: tgt (T, c, m, 2) full targets (NaN = don't care),
     T0 (T, 4, 4) or None -> T_world_ee (T, 4, 4), RMS px (T,) (NaN: no usable features), iterations (T,)."""
     Tn = tgt.shape[0]
-    if Tn == 1 and A.dist is None:  # the control-loop query: closed-form start and plain Gauss-Newton (pinholes)
+    if Tn == 1 and A.dist is None and not A.mounted:  # the control-loop query: closed form, plain Gauss-Newton
         fast = pose_gauss_newton(A, tgt[0], None if T0 is None else T0[0], max_iter)
         if fast is not None:
             return fast[0][None], np.array([fast[1]]), np.array([fast[2]])

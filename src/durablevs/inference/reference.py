@@ -46,7 +46,8 @@ def torch_joints_solve(A: ModelArrays, tgt: np.ndarray, q0: np.ndarray, lo, hi, 
 
     def residual(v):
         q = v["q"]
-        uv, front, depth = predict(q, P.T_world_base, P.dh, P.p_ee, P.K, P.T_cam_world)
+        uv, front, depth = predict(q, P.T_world_base, P.dh, P.p_ee, P.K, P.T_cam_world,
+                                   camera_mount=P.camera_mount, feature_mount=P.feature_mount)
         parts = [pixel_residual(uv, front, depth, obs_uv, obs, P.K), sreg * (q - q_ref)]
         if lo_t is not None:  # exterior penalty: the generic solvers have no bounds (the numpy path projects)
             parts.append(1e4 * (torch.relu(q - hi_t) + torch.relu(lo_t - q)))

@@ -56,7 +56,8 @@ class TrackResult:
 
 def _arrays(model: DVSModel):
     P = model.params()
-    return P.T_world_base, P.dh, P.p_ee, P.K, P.T_cam_world
+    return P.T_world_base, P.dh, P.p_ee, P.K, P.T_cam_world, {"camera_mount": P.camera_mount,
+                                                              "feature_mount": P.feature_mount}
 
 
 def solve_ik(model, uv: np.ndarray, starts: np.ndarray, prior: np.ndarray | None = None,
@@ -78,7 +79,7 @@ def solve_ik(model, uv: np.ndarray, starts: np.ndarray, prior: np.ndarray | None
         return _solve_ik_np(model, uv, obs1, starts, prior, prior_weight, rk, max_iter)
     if method != "torch":
         raise DVSError(f"unknown inverse-kinematics method {method!r}; expected numpy or torch")
-    Tb, dh, p_ee, K, Tc = _arrays(model)
+    Tb, dh, p_ee, K, Tc, mounts = _arrays(model)
     jt = model.joint_types
     tgt = torch.as_tensor(np.nan_to_num(uv))[None].expand(S, *uv.shape)
     ob = torch.as_tensor(obs1.astype(np.float64))[None].expand(S, *obs1.shape)
@@ -86,7 +87,7 @@ def solve_ik(model, uv: np.ndarray, starts: np.ndarray, prior: np.ndarray | None
     pad = n % 2  # the kernel acts on pairs of residuals
 
     def res(v):
-        uvp, front, depth = predict(v["q"], Tb, dh, p_ee, K, Tc, jt)
+        uvp, front, depth = predict(v["q"], Tb, dh, p_ee, K, Tc, jt, **mounts)
         r = pixel_residual(uvp, front, depth, tgt, ob, K)
         if pr is not None:
             rp = prior_weight * (v["q"] - pr)
@@ -99,7 +100,7 @@ def solve_ik(model, uv: np.ndarray, starts: np.ndarray, prior: np.ndarray | None
     levenberg_marquardt(res, {}, blocks, robust=rk, max_iter=max_iter, ftol=ftol)
     q = blocks["q"].value
     with torch.no_grad():
-        uvp, front, depth = predict(q, Tb, dh, p_ee, K, Tc, jt)
+        uvp, front, depth = predict(q, Tb, dh, p_ee, K, Tc, jt, **mounts)
         r = pixel_residual(uvp, front, depth, tgt, ob, K)
         sse = (r * r).sum(1).numpy()
         psse = np.zeros(S) if pr is None else ((prior_weight * (q - pr)) ** 2).sum(1).numpy()

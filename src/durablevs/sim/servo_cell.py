@@ -7,7 +7,8 @@ Index letters: n joints, m features, c cameras.
 (``durablevs.control.servo``) runs on synthetic cells, PyBullet cells and real robots. ``synthetic_calibration``
 and ``pybullet_calibration`` give ``durablevs.control.ibvs.CalibratedIBVS`` what a careful user would have
 measured: the datasheet kinematics, the marker geometry as designed, and the true cameras with
-``perturb_cameras`` error.
+``perturb_cameras`` error. ``ProjectedRobotCell`` does the same for any pixel function ``project(q)`` (the
+independent generators of ``durablevs.sim.zoo`` / ``zoo_hand``, e.g. a wrist camera's cell).
 """
 
 from __future__ import annotations
@@ -63,6 +64,41 @@ class SyntheticRobotCell:
 
     def true_pixels(self) -> np.ndarray:
         return self.cell.render(self.q[None], model=self._model)[0]
+
+
+class ProjectedRobotCell:
+    """A ``durablevs.hardware.interfaces.Cell`` on a pixel function: ``project(q (T, n)) -> (T, c, m, 2)`` (NaN
+    where not seen), perfect position control within ``limits`` (n, 2), encoders, observations with N(0, noise^2)
+    pixel noise per coordinate. q0 (n,) the starting joints. ``true_pixels()`` is the noise-free observation."""
+
+    def __init__(self, project, q0, limits, noise: float = 0.0, seed: int = 0):
+        self.project = project
+        self.q = np.asarray(q0, dtype=np.float64).reshape(-1).copy()
+        self.n_joints = self.q.shape[0]
+        self.joint_limits = np.asarray(limits, dtype=np.float64).reshape(self.n_joints, 2).copy()
+        self.noise = float(noise)
+        self._rng = np.random.default_rng(seed)
+        self.commands = 0
+
+    def read_joints(self) -> np.ndarray:
+        return self.q.copy()
+
+    def command_joints(self, q) -> None:
+        q = np.asarray(q, dtype=np.float64).reshape(-1)
+        if q.shape != (self.n_joints,) or not np.isfinite(q).all():
+            raise DVSError(f"joints must be {self.n_joints} finite numbers, found {q}")
+        lo, hi = self.joint_limits[:, 0], self.joint_limits[:, 1]
+        if ((q < lo - 1e-9) | (q > hi + 1e-9)).any():
+            raise DVSError(f"commanded joints {np.round(q, 4).tolist()} outside the joint limits")
+        self.q = q.copy()
+        self.commands += 1
+
+    def true_pixels(self) -> np.ndarray:
+        return np.asarray(self.project(self.q[None]), dtype=np.float64)[0]
+
+    def observe(self) -> np.ndarray:
+        uv = self.true_pixels()
+        return uv + self._rng.normal(0.0, self.noise, uv.shape) if self.noise > 0 else uv
 
 
 def synthetic_calibration(cell: SyntheticCell, focal: float = 0.01, trans: float = 0.005, rot_deg: float = 0.5,
