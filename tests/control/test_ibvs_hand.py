@@ -80,3 +80,32 @@ def test_baseline_checks_its_inputs(hand):
         ctrl.start(hand.project(hand.arm.home[None])[0], None, None)
     with pytest.raises(DVSError, match="T_cam"):
         MountedCalibration(cal.K, cal.T_cam[:, :3], cal.kinematics, cal.p)
+
+
+def test_damped_image_step_is_gauss_newton_without_damping(hand):
+    """Known answer: undamped, full gain, from a small offset the step undoes the offset (to second order)."""
+    from durablevs.control.laws import damped_image_step
+    from durablevs.control.model_queries import prepare
+
+    A = prepare(DVSModel.from_arrays(**hand.true_arrays()))
+    home = hand.arm.home
+    target, obs = hand.project(home[None])[0], hand.project((home + 0.001)[None])[0]
+    seen = np.isfinite(target).all(-1)
+    np.testing.assert_allclose(damped_image_step(A, home + 0.001, obs, target, seen, 1.0, 0.0), -0.001, rtol=0.03)
+    damped = damped_image_step(A, home + 0.001, obs, target, seen, 1.0, 1e14)
+    assert np.abs(damped).max() < 1e-9  # (nearly) infinite damping: (nearly) no move
+
+
+def test_image_fine_law_settles_on_a_noisy_view(hand):
+    home, lim = hand.arm.home, hand.arm.limits
+    q_t = np.clip(home + np.array([0.1, -0.08, 0.1, 0.1, -0.1, 0.2]), lim[:, 0], lim[:, 1])
+    truth = hand.project(q_t[None])[0]
+    target = truth + np.random.default_rng(0).normal(0, 0.4, truth.shape)
+    model = DVSModel.from_arrays(**hand.true_arrays(), meta={"noise_sigma_px": 0.4})
+    rc = ProjectedRobotCell(hand.project, home, lim, noise=0.4, seed=2)
+    ctrl = DVSInference(model, limits=lim, fine_law="image")
+    r = servo(rc, target, ctrl, ServoConfig(max_steps=40), truth=rc.true_pixels, truth_target=truth)
+    assert r.final_true_error < 0.5
+    assert any(i.get("law") == "image" for i in r.info)
+    with pytest.raises(DVSError, match="fine_law"):
+        DVSInference(model, fine_law="jacobian")

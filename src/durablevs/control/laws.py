@@ -25,6 +25,8 @@ from durablevs.control import model_queries
 from durablevs.control.loop import pixel_error
 from durablevs.core.errors import DVSError
 
+FINE_LAWS = ("average", "image")
+
 
 class _ImageJointEstimate:
     """The current joints from the image, shared by both laws: the model's arrays, the joint limits of the
@@ -70,14 +72,29 @@ class DVSInference(_ImageJointEstimate):
     fallback_px: if the target's inference warm-started from the current joints leaves an RMS residual above
     this, it is redone multi-start (``n_starts``) and the candidate nearest the current joints among the good
     ones is kept. After ``start``: ``q_target`` (n,) and ``target_residual`` (RMS px) of the target's inference.
+
+    fine_law "image" (with encoders; default "average", the above): within ``image_px`` (observed error, default
+    3 x fine_px) of the target the step is a damped Gauss-Newton step on the pixel error with the model's image
+    Jacobian J at the encoders, dq = -fine_gain (J^T J + (sigma / linear_rad)^2 I)^-1 J^T (s - s*) (sigma the
+    learned pixel noise, else 1 px). Its fixed point is the target image itself, and the damping keeps the joint
+    directions one image barely determines (near a singular configuration of the arm, or a wrist camera on a
+    small board: sigma / s_i >> linear_rad for a singular value s_i of J) from being driven by the noise of
+    per-image joint estimates; far from the target the inference law runs as above.
     """
 
     name = "dvs"
 
     def __init__(self, model, limits=None, gain: float = 1.0, fallback_px: float = 2.0, n_starts: int = 16,
                  min_features: int = 4, fine_gain: float = 0.5, fine_px: float | None = None, average: int = 8,
-                 robust: float | str | None = "auto"):
+                 robust: float | str | None = "auto", fine_law: str = "average", image_px: float | None = None,
+                 linear_rad: float = 0.05):
         sigma = model_queries.learned_pixel_noise(model)  # the pixel noise it was learned with
+        if fine_law not in FINE_LAWS:
+            raise DVSError(f"fine_law must be one of {', '.join(FINE_LAWS)}, found {fine_law!r}")
+        if not linear_rad > 0:
+            raise DVSError(f"linear_rad must be > 0 radians, found {linear_rad}")
+        self.fine_law = fine_law
+        self.damping = (float(sigma or 1.0) / float(linear_rad)) ** 2  # px^2 / rad^2
         if robust == "auto":  # Huber at 1.5 sigma: detections have heavier tails than a Gaussian
             robust = 1.5 * float(sigma) if sigma else None
         super().__init__(model, limits, min_features, robust)
@@ -88,6 +105,7 @@ class DVSInference(_ImageJointEstimate):
         if fine_px is None:  # a few times the pixel noise the model was learned with
             fine_px = 3.0 * float(sigma) if sigma else 1.0
         self.fine_px = float(fine_px)
+        self.image_px = 3.0 * self.fine_px if image_px is None else float(image_px)
         self.fallback_px = fallback_px
         self.n_starts = int(n_starts)
         self.q_target = None
@@ -107,6 +125,12 @@ class DVSInference(_ImageJointEstimate):
     def step(self, obs, q_meas, q_base):
         common = np.isfinite(obs).all(-1) & np.isfinite(self.target).all(-1)
         use_common = int(common.sum()) >= self.min_features
+        if (self.fine_law == "image" and q_meas is not None and use_common
+                and pixel_error(obs, self.target) <= self.image_px):
+            dq = damped_image_step(self.A, q_meas, obs, self.target, common, self.fine_gain, self.damping)
+            self.q_est, self._last_dq = np.asarray(q_meas, dtype=np.float64), dq
+            self.last = {"q_est": self.q_est.copy(), "gain": self.fine_gain, "law": "image"}
+            return dq
         # both ends inferred from the same features: the model's error on a feature subset then cancels at the
         # fixed point (a marker seen only in the target, or only now, would otherwise offset it)
         q_cur = self.estimate(np.where(common[..., None], obs, np.nan) if use_common else obs, q_meas, q_base)
@@ -136,6 +160,17 @@ class DVSInference(_ImageJointEstimate):
         self._last_dq = dq
         self.last = {"q_est": q_cur.copy(), "gain": gain}
         return dq
+
+
+def damped_image_step(A, q: np.ndarray, obs: np.ndarray, target: np.ndarray, seen: np.ndarray, gain: float,
+                      damping: float) -> np.ndarray:
+    """One damped Gauss-Newton step on the pixel error: dq (n,) = -gain (J^T J + damping I)^-1 J^T (s - s*) with
+    J the model's image Jacobian at q (n,), over the features ``seen`` (c, m) in obs and target (c, m, 2);
+    damping in px^2 / rad^2. A: ``model_queries.prepare(model)``."""
+    J = model_queries.image_jacobian(A, q)[seen].reshape(-1, q.shape[0])
+    e = (obs - target)[seen].reshape(-1)
+    H = J.T @ J + damping * np.eye(q.shape[0])
+    return -gain * np.linalg.solve(H, J.T @ e)
 
 
 class DVSGradient(_ImageJointEstimate):

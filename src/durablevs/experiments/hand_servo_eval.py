@@ -10,7 +10,7 @@ the wrist camera sees it at random reachable joints, with ``noise`` px detector 
   camera) with the TRUE model (``DVSModel.from_arrays(**cell.true_arrays())``), re-projected by the cell itself
   and compared with the target's true pixels (median, p95 over targets of each target's median feature error);
 * servoing from home to each target view: ``dvs`` (the paper's inference law, ``DVSInference``, on the true model;
-  with a learned model ``dvs-learned``) and ``ibvs-hand`` (calibrated eye-in-hand IBVS, ``EyeInHandIBVS``: the
+  with a learned model ``dvs-learned``; near the target its damped image step, ``fine_law="image"``) and ``ibvs-hand`` (calibrated eye-in-hand IBVS, ``EyeInHandIBVS``: the
   datasheet kinematics, the board where it was measured, intrinsics 1% and the hand-eye transform 5 mm / 0.5 deg
   off the truth, ``perturb_cameras``). The robot is the cell's true chain (perfect position control), the
   pixels the cell's ``project`` with ``noise`` px Gaussian noise per coordinate.
@@ -42,6 +42,7 @@ log = logging.getLogger(__name__)
 
 ROBOTS = ("ur5", "iiwa7", "random6")
 BASELINE = "ibvs-hand"
+OURS = {"fine_law": "image"}  # DVSInference options: near the target, the damped image step (laws.DVSInference)
 
 
 def stats(x) -> dict:
@@ -144,7 +145,8 @@ def hand_servo_eval(robots=ROBOTS, targets: int = 50, *, cells: int = 5, seed: i
             for k in range(k_cell):
                 for name in names:
                     rc = ProjectedRobotCell(cell.project, home, limits, noise, seed=cs * 1000 + k)
-                    ctrl = EyeInHandIBVS(cal) if name == BASELINE else DVSInference(models[name], limits=limits)
+                    ctrl = (EyeInHandIBVS(cal) if name == BASELINE
+                            else DVSInference(models[name], limits=limits, **OURS))
                     try:
                         r = servo(rc, uv_t[k], ctrl, cfg, truth=rc.true_pixels, truth_target=uv_true[k])
                     except DVSError as e:  # a target the method cannot start on: not converged
@@ -172,6 +174,7 @@ def hand_servo_eval(robots=ROBOTS, targets: int = 50, *, cells: int = 5, seed: i
         "converged_px": float(converged_px),
         "cells_per_robot": int(cells),
         "seed": int(seed),
+        "ours": dict(OURS),
         "config": {"tol_px": cfg.tol_px, "max_steps": cfg.max_steps, "max_joint_step": cfg.max_joint_step,
                    "patience": cfg.patience},
         "calibration_error": {"focal": calib_error[0], "trans_m": calib_error[1], "rot_deg": calib_error[2]},
