@@ -109,3 +109,27 @@ def test_image_fine_law_settles_on_a_noisy_view(hand):
     assert any(i.get("law") == "image" for i in r.info)
     with pytest.raises(DVSError, match="fine_law"):
         DVSInference(model, fine_law="jacobian")
+
+
+def test_damped_image_step_keeps_to_the_joint_limits(hand):
+    from durablevs.control.laws import damped_image_step
+    from durablevs.control.model_queries import prepare
+
+    A = prepare(DVSModel.from_arrays(**hand.true_arrays()))
+    q = hand.arm.home.copy()
+    lim = np.stack([q - 1.0, q + 1.0], 1)
+    lim[4, 1] = q[4]  # joint 5 at its upper bound
+    target = hand.project((q + 0.01)[None])[0]  # the view wants every joint up by 0.01
+    obs = hand.project(q[None])[0]
+    seen = np.isfinite(target).all(-1)
+    free = damped_image_step(A, q, obs, target, seen, 1.0, 0.0)
+    assert free[4] > 0.005
+    dq = damped_image_step(A, q, obs, target, seen, 1.0, 0.0, lim)
+    assert dq[4] == 0.0 and np.all(q + dq <= lim[:, 1] + 1e-12)
+    # the others explain what they can: the pixel error left is smaller than with joint 5 clipped afterwards
+    from durablevs.control.model_queries import image_jacobian
+
+    J = image_jacobian(A, q)[seen].reshape(-1, 6)
+    e = (obs - target)[seen].reshape(-1)
+    clipped = np.where(np.arange(6) == 4, 0.0, free)
+    assert np.linalg.norm(e + J @ dq) < np.linalg.norm(e + J @ clipped)

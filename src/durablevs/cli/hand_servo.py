@@ -1,6 +1,6 @@
 """``dvs hand-servo-eval``: servoing a wrist camera back to where it saw the board (issue 20).
 
-    dvs hand-servo-eval [--robots ur5 iiwa7 random6] [--targets 50] [--cells 5] [--json] [--out F.json]
+    dvs hand-servo-eval [--robots ur5 iiwa7 random6] [--targets 50] [--cells 5] [--learned] [--json] [--out F.json]
 
 Per robot: joints inferred from the hand camera's target views with the true model (re-projected by the cell),
 then servoing from home to each view with ours (``dvs``, the true model) and calibrated eye-in-hand IBVS
@@ -32,6 +32,9 @@ def register(sub) -> None:
     p.add_argument("--converged-px", type=float, default=0.5,
                    help="converged: final true error at most this, px (default 0.5)")
     p.add_argument("--max-steps", type=int, default=60, help="most commands per run (default 60)")
+    p.add_argument("--learned", action="store_true",
+                   help="also learn a model per cell (dvs learn on --samples samples) and servo with it (dvs-learned)")
+    p.add_argument("--samples", type=int, default=50, help="training samples per cell with --learned (default 50)")
     p.add_argument("--out", default=None, help="write the JSON result here (e.g. docs/eye_in_hand_servo.json)")
     p.add_argument("--md", default=None, help="write the markdown section here")
     p.add_argument("--quiet", action="store_true")
@@ -46,7 +49,8 @@ def cmd_hand_servo_eval(a) -> int:
     from durablevs.io.atomic import atomic_write, write_json_atomic
     from durablevs.io.jsonable import to_jsonable
 
-    for flag, v in (("--targets", a.targets), ("--cells", a.cells), ("--max-steps", a.max_steps)):
+    for flag, v in (("--targets", a.targets), ("--cells", a.cells), ("--max-steps", a.max_steps),
+                    ("--samples", a.samples)):
         if v < 1:
             raise DVSError(f"{flag} must be >= 1, found {v}")
     if a.noise < 0 or a.converged_px <= 0:
@@ -56,9 +60,11 @@ def cmd_hand_servo_eval(a) -> int:
             check_out_dir(path, flag)
     quiet_progress(a.quiet)
     res = hand_servo_eval(a.robots, a.targets, cells=a.cells, seed=a.seed, noise=a.noise,
-                          converged_px=a.converged_px, config=ServoConfig(max_steps=a.max_steps), rig=a.rig)
+                          converged_px=a.converged_px, config=ServoConfig(max_steps=a.max_steps), rig=a.rig,
+                          learned=a.learned, samples=a.samples)
     res["command"] = ("dvs hand-servo-eval --robots " + " ".join(a.robots) + f" --targets {a.targets} --cells "
-                      f"{a.cells} --rig {a.rig} --seed {a.seed} --noise {a.noise} --max-steps {a.max_steps}")
+                      f"{a.cells} --rig {a.rig} --seed {a.seed} --noise {a.noise} --max-steps {a.max_steps}"
+                      + (f" --learned --samples {a.samples}" if a.learned else ""))
     res = to_jsonable(res)
     md = section(res)
     if a.out is not None:

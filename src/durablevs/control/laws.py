@@ -127,7 +127,8 @@ class DVSInference(_ImageJointEstimate):
         use_common = int(common.sum()) >= self.min_features
         if (self.fine_law == "image" and q_meas is not None and use_common
                 and pixel_error(obs, self.target) <= self.image_px):
-            dq = damped_image_step(self.A, q_meas, obs, self.target, common, self.fine_gain, self.damping)
+            dq = damped_image_step(self.A, q_meas, obs, self.target, common, self.fine_gain, self.damping,
+                                   self.limits)
             self.q_est, self._last_dq = np.asarray(q_meas, dtype=np.float64), dq
             self.last = {"q_est": self.q_est.copy(), "gain": self.fine_gain, "law": "image"}
             return dq
@@ -163,14 +164,34 @@ class DVSInference(_ImageJointEstimate):
 
 
 def damped_image_step(A, q: np.ndarray, obs: np.ndarray, target: np.ndarray, seen: np.ndarray, gain: float,
-                      damping: float) -> np.ndarray:
+                      damping: float, limits: np.ndarray | None = None) -> np.ndarray:
     """One damped Gauss-Newton step on the pixel error: dq (n,) = -gain (J^T J + damping I)^-1 J^T (s - s*) with
     J the model's image Jacobian at q (n,), over the features ``seen`` (c, m) in obs and target (c, m, 2);
-    damping in px^2 / rad^2. A: ``model_queries.prepare(model)``."""
-    J = model_queries.image_jacobian(A, q)[seen].reshape(-1, q.shape[0])
-    e = (obs - target)[seen].reshape(-1)
-    H = J.T @ J + damping * np.eye(q.shape[0])
-    return -gain * np.linalg.solve(H, J.T @ e)
+    damping in px^2 / rad^2. With ``limits`` (n, 2) a joint the step would push past its bound stops there and
+    the others are solved again for the pixel error left (an active set, at most n rounds): the loop's clip to
+    the limits would otherwise bend the step off the direction that was solved for. A:
+    ``model_queries.prepare(model)``."""
+    n = q.shape[0]
+    J = model_queries.image_jacobian(A, q)[seen].reshape(-1, n)
+    e = gain * (obs - target)[seen].reshape(-1)
+    dq = np.zeros(n)
+    free = np.ones(n, dtype=bool)
+    for _ in range(n):
+        Jf = J[:, free]
+        step = -np.linalg.solve(Jf.T @ Jf + damping * np.eye(int(free.sum())), Jf.T @ (e + J @ dq))
+        trial = dq.copy()
+        trial[free] = step
+        if limits is None:
+            return trial
+        lo, hi = limits[:, 0] - q, limits[:, 1] - q  # the moves each joint has room for
+        over = free & ((trial < lo) | (trial > hi))
+        if not over.any():
+            return trial
+        dq[over] = np.clip(trial, lo, hi)[over]  # pinned at the bound; the rest re-solved for what is left
+        free &= ~over
+        if not free.any():
+            break
+    return dq
 
 
 class DVSGradient(_ImageJointEstimate):

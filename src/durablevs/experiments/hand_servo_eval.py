@@ -10,7 +10,8 @@ the wrist camera sees it at random reachable joints, with ``noise`` px detector 
   camera) with the TRUE model (``DVSModel.from_arrays(**cell.true_arrays())``), re-projected by the cell itself
   and compared with the target's true pixels (median, p95 over targets of each target's median feature error);
 * servoing from home to each target view: ``dvs`` (the paper's inference law, ``DVSInference``, on the true model;
-  with a learned model ``dvs-learned``; near the target its damped image step, ``fine_law="image"``) and ``ibvs-hand`` (calibrated eye-in-hand IBVS, ``EyeInHandIBVS``: the
+  with a learned model ``dvs-learned``; near the target its damped image step, ``fine_law="image"``)
+  and ``ibvs-hand`` (calibrated eye-in-hand IBVS, ``EyeInHandIBVS``: the
   datasheet kinematics, the board where it was measured, intrinsics 1% and the hand-eye transform 5 mm / 0.5 deg
   off the truth, ``perturb_cameras``). The robot is the cell's true chain (perfect position control), the
   pixels the cell's ``project`` with ``noise`` px Gaussian noise per coordinate.
@@ -24,6 +25,7 @@ from __future__ import annotations
 
 import logging
 import time
+from typing import Any
 
 import numpy as np
 
@@ -35,6 +37,7 @@ from durablevs.core.errors import DVSError
 from durablevs.core.model import DVSModel
 from durablevs.experiments.servo_eval import paired_comparison
 from durablevs.inference.joints import infer_joints
+from durablevs.learning.learn import learn
 from durablevs.sim.servo_cell import ProjectedRobotCell
 from durablevs.sim.zoo_hand import make_hand_cell
 
@@ -42,7 +45,7 @@ log = logging.getLogger(__name__)
 
 ROBOTS = ("ur5", "iiwa7", "random6")
 BASELINE = "ibvs-hand"
-OURS = {"fine_law": "image"}  # DVSInference options: near the target, the damped image step (laws.DVSInference)
+OURS: dict[str, Any] = {"fine_law": "image", "fine_gain": 0.3}  # DVSInference: near the target, damped image steps
 
 
 def stats(x) -> dict:
@@ -105,11 +108,12 @@ def _method_summary(runs: list, converged_px: float, max_steps: int) -> dict:
 
 def hand_servo_eval(robots=ROBOTS, targets: int = 50, *, cells: int = 5, seed: int = 0, noise: float = 0.4,
                     converged_px: float = 0.5, config: ServoConfig | None = None, rig: str = "hand",
-                    calib_error=(0.01, 0.005, 0.5), learned_models: dict | None = None) -> dict:
+                    calib_error=(0.01, 0.005, 0.5), learned: bool = False, samples: int = 50) -> dict:
     """Run the evaluation; returns the JSON-ready dict ``section`` renders (module docstring).
 
-    targets: per robot, spread over ``cells`` cells (seeds seed .. seed + cells - 1). learned_models: optional
-    {(robot, cell seed): DVSModel} learned elsewhere, servoed as ``dvs-learned``."""
+    targets: per robot, spread over ``cells`` cells (seeds seed .. seed + cells - 1). learned: also learn a model
+    per cell from ``samples`` samples of the cell (``HandCell.dataset``, ``noise`` px; ``learning.learn``) and
+    report its inference and servoing as ``dvs-learned``."""
     cfg = config or ServoConfig(max_steps=60)
     if targets < 1 or cells < 1:
         raise DVSError(f"targets and cells must be >= 1, found {targets} and {cells}")
@@ -121,6 +125,8 @@ def hand_servo_eval(robots=ROBOTS, targets: int = 50, *, cells: int = 5, seed: i
         inf_noisy: list[float] = []
         inf_exact: list[float] = []
         inf_rms: list[float] = []
+        inf_learned: list[float] = []
+        learn_s: list[float] = []
         runs: dict = {}
         for ci, k_cell in enumerate(per_cell):
             if not k_cell:
@@ -139,8 +145,14 @@ def hand_servo_eval(robots=ROBOTS, targets: int = 50, *, cells: int = 5, seed: i
                     inf_rms.extend(sol.rms_px.tolist())
             cal = hand_calibration(cell, calib_error[0], calib_error[1], calib_error[2], seed=cs)
             models = {"dvs": model}
-            if learned_models and (robot, cs) in learned_models:
-                models["dvs-learned"] = learned_models[(robot, cs)]
+            if learned:
+                t_l = time.perf_counter()
+                fit = learn(cell.dataset(samples, 1000 + cs, noise))
+                models["dvs-learned"] = fit.model
+                learn_s.append(time.perf_counter() - t_l)
+                sol = infer_joints(fit.model, uv_t, limits=limits, prefer=home)
+                inf_learned.extend(target_median_errors(cell.project, sol.q, uv_true).tolist())
+                log.info(f"{robot} cell {cs}: learned from {samples} samples in {learn_s[-1]:.0f} s")
             names = [*models, BASELINE]
             for k in range(k_cell):
                 for name in names:
@@ -160,7 +172,9 @@ def hand_servo_eval(robots=ROBOTS, targets: int = 50, *, cells: int = 5, seed: i
             "cells": [seed + i for i, k in enumerate(per_cell) if k],
             "targets": int(targets),
             "inference": {"noisy_views_px": stats(inf_noisy), "exact_views_px": stats(inf_exact),
-                          "model_residual_px": stats(inf_rms)},
+                          "model_residual_px": stats(inf_rms),
+                          **({"learned_noisy_views_px": stats(inf_learned)} if learned else {})},
+            **({"learn_seconds": stats(learn_s)} if learned else {}),
             "methods": methods,
             "paired": paired_comparison(methods, baseline=BASELINE),
             "seconds": time.perf_counter() - t_r,
@@ -171,6 +185,8 @@ def hand_servo_eval(robots=ROBOTS, targets: int = 50, *, cells: int = 5, seed: i
     out.update({
         "rig": rig,
         "noise_px": float(noise),
+        "learned": bool(learned),
+        "train_samples": int(samples) if learned else None,
         "converged_px": float(converged_px),
         "cells_per_robot": int(cells),
         "seed": int(seed),
@@ -201,7 +217,9 @@ def section(result: dict) -> str:
         f"eye-in-hand IBVS (datasheet kinematics, intrinsics {100 * ce['focal']:.0f}% and the hand-eye transform "
         f"{1000 * ce['trans_m']:.0f} mm / {ce['rot_deg']} deg off). Converged: final true error (noise-free "
         f"pixels at the final joints vs the target's) <= {r0['converged_px']} px. "
-        f"Command: `{r0.get('command', 'dvs hand-servo-eval')}` ({r0['seconds'] / 60:.0f} min on a shared CPU).",
+        + (f"`dvs-learned`: the same law on a model learned from {r0['train_samples']} samples of each cell "
+           f"({r0['noise_px']} px). " if r0.get("learned") else "")
+        + f"Command: `{r0.get('command', 'dvs hand-servo-eval')}` ({r0['seconds'] / 60:.0f} min on a shared CPU).",
         "",
         "| robot | inferred joints, noisy views (px) | exact views (px) | method | converged "
         "| final true error median / p95 (px) | at or below the baseline |",
@@ -215,8 +233,14 @@ def section(result: dict) -> str:
             pc = r["paired"].get(name)
             below = f"{100 * pc['at_or_below_baseline']:.0f}%" if pc else "-"
             nv = inf["noisy_views_px"]
-            head = (f"| {robot} | {_f(nv['median'])} / {_f(nv['p95'])} | {_f(inf['exact_views_px']['median'], 4)} |"
-                    if first else "| | | |")
+            if name == "dvs-learned" and "learned_noisy_views_px" in inf:
+                lv = inf["learned_noisy_views_px"]
+                head = f"| | learned model: {_f(lv['median'])} / {_f(lv['p95'])} | |"
+            elif first:
+                head = (f"| {robot} | {_f(nv['median'])} / {_f(nv['p95'])} | "
+                        f"{_f(inf['exact_views_px']['median'], 4)} |")
+            else:
+                head = "| | | |"
             lines.append(f"{head} {name} | {m['converged_count']}/{r['targets']} | {_f(f['median'])} / "
                          f"{_f(f['p95'])} | {below} |")
             first = False
