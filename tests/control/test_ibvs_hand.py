@@ -109,6 +109,11 @@ def test_image_fine_law_settles_on_a_noisy_view(hand):
     assert any(i.get("law") == "image" for i in r.info)
     with pytest.raises(DVSError, match="fine_law"):
         DVSInference(model, fine_law="jacobian")
+    assert DVSInference(model).fine_law == "image"  # "auto": a mounted model gets the image law near the target
+
+
+def test_fixed_camera_models_keep_the_averaging_law(ur5_cell):
+    assert DVSInference(ur5_cell.true_model()).fine_law == "average"
 
 
 def test_damped_image_step_keeps_to_the_joint_limits(hand):

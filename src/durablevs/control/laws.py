@@ -73,12 +73,13 @@ class DVSInference(_ImageJointEstimate):
     this, it is redone multi-start (``n_starts``) and the candidate nearest the current joints among the good
     ones is kept. After ``start``: ``q_target`` (n,) and ``target_residual`` (RMS px) of the target's inference.
 
-    fine_law "image" (with encoders; default "average", the above): within ``image_px`` (observed error, default
-    3 x fine_px) of the target the step is a damped Gauss-Newton step on the pixel error with the model's image
-    Jacobian J at the encoders, dq = -fine_gain (J^T J + (sigma / linear_rad)^2 I)^-1 J^T (s - s*) (sigma the
-    learned pixel noise, else 1 px). Its fixed point is the target image itself, and the damping keeps the joint
-    directions one image barely determines (near a singular configuration of the arm, or a wrist camera on a
-    small board: sigma / s_i >> linear_rad for a singular value s_i of J) from being driven by the noise of
+    fine_law "image" (with encoders; "average": the above; "auto", the default: "image" for a model with mounts,
+    a wrist camera or world markers, ``durablevs.core.mounts``, else "average"): within ``image_px`` (observed
+    error, default 3 x fine_px) of the target the step is a damped Gauss-Newton step on the pixel error with the
+    model's image Jacobian J at the encoders, dq = -fine_gain (J^T J + (sigma / linear_rad)^2 I)^-1 J^T (s - s*)
+    (sigma the learned pixel noise, else 1 px). Its fixed point is the target image itself, and the damping keeps
+    the joint directions one image barely determines (near a singular configuration of the arm, or a wrist camera
+    on a small board: sigma / s_i >> linear_rad for a singular value s_i of J) from being driven by the noise of
     per-image joint estimates; far from the target the inference law runs as above.
     """
 
@@ -86,18 +87,18 @@ class DVSInference(_ImageJointEstimate):
 
     def __init__(self, model, limits=None, gain: float = 1.0, fallback_px: float = 2.0, n_starts: int = 16,
                  min_features: int = 4, fine_gain: float = 0.5, fine_px: float | None = None, average: int = 8,
-                 robust: float | str | None = "auto", fine_law: str = "average", image_px: float | None = None,
+                 robust: float | str | None = "auto", fine_law: str = "auto", image_px: float | None = None,
                  linear_rad: float = 0.05):
         sigma = model_queries.learned_pixel_noise(model)  # the pixel noise it was learned with
-        if fine_law not in FINE_LAWS:
-            raise DVSError(f"fine_law must be one of {', '.join(FINE_LAWS)}, found {fine_law!r}")
+        if fine_law not in FINE_LAWS + ("auto",):
+            raise DVSError(f"fine_law must be auto, {' or '.join(FINE_LAWS)}, found {fine_law!r}")
         if not linear_rad > 0:
             raise DVSError(f"linear_rad must be > 0 radians, found {linear_rad}")
-        self.fine_law = fine_law
         self.damping = (float(sigma or 1.0) / float(linear_rad)) ** 2  # px^2 / rad^2
         if robust == "auto":  # Huber at 1.5 sigma: detections have heavier tails than a Gaussian
             robust = 1.5 * float(sigma) if sigma else None
         super().__init__(model, limits, min_features, robust)
+        self.fine_law = fine_law if fine_law != "auto" else ("image" if self.A.mounted else "average")
         self.average = int(average)
         self._bias, self._bias_key = [], None
         self.gain = float(gain)
