@@ -32,6 +32,9 @@ def register(sub) -> None:
     p.add_argument("--converged-px", type=float, default=0.5,
                    help="converged: final true error at most this, px (default 0.5)")
     p.add_argument("--max-steps", type=int, default=60, help="most commands per run (default 60)")
+    p.add_argument("--patience", type=int, default=15,
+                   help="stop after this many observations without 1%% progress (default 15: a large base rotation "
+                   "first moves the board away in the image)")
     p.add_argument("--learned", action="store_true",
                    help="also learn a model per cell (dvs learn on --samples samples) and servo with it (dvs-learned)")
     p.add_argument("--samples", type=int, default=50, help="training samples per cell with --learned (default 50)")
@@ -50,7 +53,7 @@ def cmd_hand_servo_eval(a) -> int:
     from durablevs.io.jsonable import to_jsonable
 
     for flag, v in (("--targets", a.targets), ("--cells", a.cells), ("--max-steps", a.max_steps),
-                    ("--samples", a.samples)):
+                    ("--samples", a.samples), ("--patience", a.patience)):
         if v < 1:
             raise DVSError(f"{flag} must be >= 1, found {v}")
     if a.noise < 0 or a.converged_px <= 0:
@@ -59,11 +62,12 @@ def cmd_hand_servo_eval(a) -> int:
         if path is not None:
             check_out_dir(path, flag)
     quiet_progress(a.quiet)
+    cfg = ServoConfig(max_steps=a.max_steps, patience=a.patience)
     res = hand_servo_eval(a.robots, a.targets, cells=a.cells, seed=a.seed, noise=a.noise,
-                          converged_px=a.converged_px, config=ServoConfig(max_steps=a.max_steps), rig=a.rig,
-                          learned=a.learned, samples=a.samples)
+                          converged_px=a.converged_px, config=cfg, rig=a.rig, learned=a.learned, samples=a.samples)
     res["command"] = ("dvs hand-servo-eval --robots " + " ".join(a.robots) + f" --targets {a.targets} --cells "
-                      f"{a.cells} --rig {a.rig} --seed {a.seed} --noise {a.noise} --max-steps {a.max_steps}"
+                      f"{a.cells} --rig {a.rig} --seed {a.seed} --noise {a.noise} --max-steps {a.max_steps} --patience "
+                      f"{a.patience}"
                       + (f" --learned --samples {a.samples}" if a.learned else ""))
     res = to_jsonable(res)
     md = section(res)

@@ -114,7 +114,7 @@ def hand_servo_eval(robots=ROBOTS, targets: int = 50, *, cells: int = 5, seed: i
     targets: per robot, spread over ``cells`` cells (seeds seed .. seed + cells - 1). learned: also learn a model
     per cell from ``samples`` samples of the cell (``HandCell.dataset``, ``noise`` px; ``learning.learn``) and
     report its inference and servoing as ``dvs-learned``."""
-    cfg = config or ServoConfig(max_steps=60)
+    cfg = config or ServoConfig(max_steps=60, patience=15)
     if targets < 1 or cells < 1:
         raise DVSError(f"targets and cells must be >= 1, found {targets} and {cells}")
     t_all = time.perf_counter()
