@@ -2,10 +2,17 @@
 
     dvs collect --env ur5|xarm6|panda [--urdf FILE --ee-link LINK] --samples T --cameras C --seed S
                 --out F.npz [--images DIR] [--markers K] [--json]
+    dvs collect --env xarm6|panda --hand-camera [--fixed-cameras K] [--board-markers N] --samples T
+                --out F.npz [--images DIR]
 
 The file holds the dataset keys of ``durablevs.io.dataset`` (``joints``, ``pixels``, ``image_size``, nominal
 ``intrinsics``, ``actions``) and, for evaluation, ``true_pixels``, ``true_p_world``, ``true_intrinsics``,
 ``true_T_cam_world`` and ``marker_ids``. It is written only when collection succeeded (atomically).
+
+``--hand-camera``: camera 0 rides on the flange and looks at a board of ArUco markers on the table
+(``durablevs.sim.pybullet.wrist``); ``--fixed-cameras K`` adds K fixed cameras and ``--markers`` markers on the
+flange (a mixed rig). The file then also holds ``camera_mount``, ``feature_mount`` and the true hand-eye
+transform and board (``true_T_ee_cam``, ``true_p_ee``, ``board_corners_world``, ``true_T_world_ee``).
 """
 
 from __future__ import annotations
@@ -56,6 +63,14 @@ def register(sub) -> None:
                    help="active collection: a few random samples, then learn / suggest (dvs suggest) until the "
                         "predicted held-out error is within --tol of the noise floor or --samples are spent")
     p.add_argument("--tol", type=float, default=0.10, help="with --active: the stopping rule's tolerance")
+    p.add_argument("--hand-camera", action="store_true",
+                   help="a wrist camera on the flange looking at a marker board on the table (camera 0); --cameras "
+                        "is then not used (see --fixed-cameras)")
+    p.add_argument("--fixed-cameras", type=int, default=0,
+                   help="with --hand-camera: fixed cameras as well, watching --markers markers on the flange "
+                        "(default 0: the hand camera only)")
+    p.add_argument("--board-markers", type=int, default=6, help="with --hand-camera: markers on the board (4-8, "
+                                                                  "default 6)")
     p.add_argument("--initial", type=int, default=6, help="with --active: random samples to start from")
     p.set_defaults(func=run)
 
@@ -80,6 +95,16 @@ def _check(args) -> None:
             raise DVSError(f"--urdf {args.urdf}: no such file")
     if args.samples < 1:
         raise DVSError(f"--samples must be >= 1, found {args.samples}")
+    if args.hand_camera:
+        if args.urdf is not None or args.active:
+            raise DVSError("--hand-camera works with --env ur5|xarm6|panda and a plain collection (no --urdf, "
+                           "no --active)")
+        if not 0 <= args.fixed_cameras <= 8:
+            raise DVSError(f"--fixed-cameras must be between 0 and 8, found {args.fixed_cameras}")
+        if not 1 <= args.board_markers <= 16:
+            raise DVSError(f"--board-markers must be between 1 and 16, found {args.board_markers}")
+    elif args.fixed_cameras or args.board_markers != 6:
+        raise DVSError("--fixed-cameras and --board-markers go with --hand-camera")
     if args.active and not (1 <= args.initial <= args.samples and args.tol >= 0):
         raise DVSError(f"--active needs 1 <= --initial <= --samples and --tol >= 0, found {args.initial}, {args.tol}")
     if not 1 <= args.cameras <= 16:
@@ -135,14 +160,24 @@ def run(args) -> int:
         fov_deg=args.fov,
         distortion=_distortion(args.distortion),
     )
-    if args.urdf:
+    if args.hand_camera:
+        from durablevs.sim.pybullet.wrist import WristCameraCell, collect_wrist_dataset
+
+        kw.pop("n_cameras")
+        kw.pop("n_markers")
+        kw["ee_markers"] = args.markers if args.fixed_cameras else 0
+        cell: PyBulletCell = WristCameraCell(env, fixed_cameras=args.fixed_cameras,
+                                             board_markers=args.board_markers, **kw)
+    elif args.urdf:
         cell = PyBulletCell(urdf=args.urdf, ee_link=args.ee_link, **kw)
     else:
         cell = PyBulletCell(env, **kw)
     with cell:
         progress = None if args.quiet else progress_printer(f"collect {env}")
         collect_fn: Callable[..., dict] = collect_dataset
-        if args.active:  # learn / suggest rounds (issue 19)
+        if args.hand_camera:
+            collect_fn = collect_wrist_dataset
+        elif args.active:  # learn / suggest rounds (issue 19)
             from durablevs.sim.pybullet.active import collect_active_arrays
 
             collect_fn = partial(collect_active_arrays, initial=args.initial, tol=args.tol)
@@ -163,6 +198,11 @@ def run(args) -> int:
         "detection_rate_in_view": float((obs & vis).sum() / max(vis.sum(), 1)),
         "redrawn": int(arrays["redrawn"]),
     }
+    if args.hand_camera:
+        summary["camera_mount"] = str(arrays["camera_mount"])
+        summary["feature_mount"] = str(arrays["feature_mount"])
+        board = obs[:, 0, 4 * (args.markers if args.fixed_cameras else 0):].reshape(obs.shape[0], -1, 4).all(-1)
+        summary["board_markers_seen_min"] = int(board.sum(1).min())
     if args.json:
         emit_json(summary)
     else:
