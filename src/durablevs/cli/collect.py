@@ -73,6 +73,48 @@ def register(sub) -> None:
                                                                   "default 6)")
     p.add_argument("--initial", type=int, default=6, help="with --active: random samples to start from")
     p.set_defaults(func=run)
+    register_wrist_eval(sub)
+
+
+def register_wrist_eval(sub) -> None:
+    p = sub.add_parser("wrist-eval", help="wrist-camera PyBullet cells: detection noise, coverage, learned / true "
+                                          "geometry (durablevs.experiments.wrist_eval)")
+    p.add_argument("--envs", nargs="+", default=["xarm6", "panda"], help="robots (default xarm6 panda)")
+    p.add_argument("--fixed-cameras", type=int, default=0, help="fixed cameras beside the hand camera (default 0)")
+    p.add_argument("--samples", type=int, default=50)
+    p.add_argument("--test-samples", type=int, default=20)
+    p.add_argument("--seeds", type=int, nargs="+", default=[0])
+    p.add_argument("--no-learn", action="store_true", help="only the data (detection noise, coverage)")
+    p.add_argument("--json", action="store_true")
+    p.add_argument("--out", default=None, help="write the result JSON here (atomically)")
+    p.set_defaults(func=run_wrist_eval)
+
+
+def run_wrist_eval(a) -> int:
+    from durablevs.sim.pybullet.robots import ROBOTS
+
+    bad = [e for e in a.envs if e not in ROBOTS]
+    if bad:
+        raise DVSError(f"--envs must be among {', '.join(ROBOTS)}, found {', '.join(bad)}")
+    if a.samples < 10 or a.test_samples < 1 or not 0 <= a.fixed_cameras <= 8:
+        raise DVSError(f"need --samples >= 10, --test-samples >= 1 and --fixed-cameras 0..8, found {a.samples}, "
+                       f"{a.test_samples}, {a.fixed_cameras}")
+    if a.out is not None:
+        check_out_dir(a.out)
+    from durablevs.cli.common import emit_json
+    from durablevs.experiments.wrist_eval import run as run_eval
+    from durablevs.experiments.wrist_eval import section
+    from durablevs.io.atomic import write_json_atomic
+    from durablevs.io.jsonable import to_jsonable
+
+    res = run_eval(a.envs, a.seeds, a.samples, a.test_samples, a.fixed_cameras, not a.no_learn)
+    if a.out is not None:
+        write_json_atomic(a.out, to_jsonable(res))
+    if a.json:
+        emit_json(to_jsonable(res))
+    else:
+        print(section(res))
+    return 0
 
 
 def _check(args) -> None:

@@ -40,6 +40,7 @@ COMMANDS = {  # command -> the module that registers it (a command missing here 
     "predict": "durablevs.cli.core",
     "eval": "durablevs.cli.core",
     "collect": "durablevs.cli.collect",
+    "wrist-eval": "durablevs.cli.collect",
     "infer": "durablevs.cli.servo",
     "servo-eval": "durablevs.cli.servo",
     "update": "durablevs.cli.online",

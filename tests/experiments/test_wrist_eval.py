@@ -1,0 +1,80 @@
+"""The wrist-camera evaluation: its projection reproduces the cell's truth, its ratios are gauge-free."""
+
+import numpy as np
+import pytest
+
+pytest.importorskip("pybullet")
+
+from durablevs.core.geometry import np_T  # noqa: E402
+from durablevs.experiments import wrist_eval as we  # noqa: E402
+from durablevs.sim.pybullet.wrist import WristCameraCell, collect_wrist_dataset  # noqa: E402
+
+pytestmark = pytest.mark.sim
+
+
+@pytest.fixture(scope="module")
+def mixed():
+    cell = WristCameraCell("xarm6", fixed_cameras=1, image_size=(160, 120))
+    yield cell, collect_wrist_dataset(cell, 3, seed=1)
+    cell.close()
+
+
+def _true_fk(cell):
+    return lambda q: np.stack([we._true_fk(cell, x) for x in q])
+
+
+def test_mounted_projection_of_the_truth_is_the_cells_true_pixels(mixed):
+    cell, d = mixed
+    tp = cell.true_params()
+    uv = we.mounted_pixels(d["true_T_world_ee"], tp["true_p_ee"], tp["true_intrinsics"], tp["true_T_cam_world"],
+                           cell.camera_mount, cell.feature_mount)
+    ok = np.isfinite(d["true_pixels"]).all(-1)
+    assert ok[:, 0].sum() >= 8 and ok[:, 1].sum() >= 4  # the hand camera sees the board, the fixed one the flange
+    assert np.abs(uv[ok] - d["true_pixels"][ok]).max() < 1e-4
+
+
+def test_geometry_ratios_are_one_for_the_truth_in_any_scale_and_catch_a_longer_lever(mixed):
+    cell, _ = mixed
+    tp = cell.true_params()
+    fk = _true_fk(cell)
+    args = (cell.camera_mount, cell.feature_mount, cell.home)
+    true = we.geometry(fk, tp["true_p_ee"], tp["true_intrinsics"], tp["true_T_cam_world"], *args)
+    assert true["side"] == pytest.approx(0.05) and true["cam_to_last_axis"] == pytest.approx(0.075, abs=1e-6)
+    s = 3.0  # the same rig in other units, with a world moved and turned
+    T_w = np_T(np.array([[0, -1, 0], [1, 0, 0], [0, 0, 1.0]]), np.array([0.2, -0.1, 0.3]))
+
+    def fk_s(q):
+        T = T_w @ fk(q)
+        T[:, :3, 3] *= s
+        return T
+
+    Tc = tp["true_T_cam_world"].copy()
+    Tc[:, :3, 3] *= s
+    p = tp["true_p_ee"].copy()
+    w = np.array([ch == "W" for ch in cell.feature_mount])
+    p[w] = p[w] @ T_w[:3, :3].T + T_w[:3, 3]
+    p *= s
+    Tc[1] = tp["true_T_cam_world"][1] @ np.linalg.inv(T_w)  # the fixed camera sees the moved world
+    Tc[1][:3, 3] *= s
+    r = we.geometry_ratios(we.geometry(fk_s, p, tp["true_intrinsics"], Tc, *args), true)
+    for k in ("board_pairs_worst", "cam_to_board", "cam_to_last_axis", "board_to_first_axis", "focal_worst"):
+        assert r[k] == pytest.approx(1.0, abs=1e-6), k
+    assert r["scale_m_per_unit"] == pytest.approx(1 / s)
+    # the camera 1 cm further out on its bracket: the lever ratio says so
+    Tc2 = tp["true_T_cam_world"].copy()
+    T_ee_cam = tp["true_T_ee_cam"].copy()
+    T_ee_cam[0, 3] += 0.01
+    Tc2[0] = np.linalg.inv(T_ee_cam)
+    r2 = we.geometry_ratios(we.geometry(fk, tp["true_p_ee"], tp["true_intrinsics"], Tc2, *args), true)
+    assert r2["cam_to_last_axis"] == pytest.approx(0.085 / 0.075, rel=1e-3)
+
+
+def test_data_stats_and_section(mixed):
+    _, d = mixed
+    st = we.data_stats(d)
+    assert st["board_markers_seen"]["min"] >= 2 and st["detection_error_px"]["median"] < 1.0
+    res = {"command": we.COMMAND, "pass_ratio": we.PASS_RATIO, "passed": 0, "learned_cells": 1,
+           "rows": [{"env": "xarm6", "camera_mount": "HW", "samples": 3, "data": st,
+                     "learned": {"error": "RuntimeError: no hand-camera learner", "pass": False}}]}
+    md = we.section(res)
+    assert "| xarm6 | HW | 3 |" in md and "not learned" in md
