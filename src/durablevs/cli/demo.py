@@ -2,9 +2,11 @@
 
     dvs demo [--env xarm6] [--cameras 2] [--samples 50] [--test-samples 20] [--targets 3] [--seed 0]
              [--out dvs-demo] [--synthetic] [--json]
+    dvs demo --hand-camera [--env xarm6|panda] [--samples 50] [--test-samples 20] [--targets 3] [--out dvs-demo]
 
 With PyBullet (``pip install durablevs[sim]``) the cell is rendered and the markers are detected with
 OpenCV's ArUco detector; without it (or with ``--synthetic``) the demo runs on a synthetic cell.
+``--hand-camera``: a wrist camera on the flange looking at a marker board (``durablevs.experiments.wrist_demo``).
 """
 
 from __future__ import annotations
@@ -32,6 +34,9 @@ def register(sub) -> None:
     p.add_argument("--robot", default=None, help="franka-sim: the Franka protocol end to end against franky-sim")
     p.add_argument("--task", choices=["grasp", "insert"], default=None,
                    help="one manipulation trial instead (filmstrip PNG and GIF in --out; see dvs task-eval)")
+    p.add_argument("--hand-camera", action="store_true",
+                   help="a wrist camera on the flange looking at a marker board on the table (PyBullet): collect, "
+                        "learn, servo to target views; hand_camera.png in --out")
     p.set_defaults(func=cmd_demo)
 
 
@@ -65,6 +70,8 @@ def cmd_demo(a) -> int:
         from durablevs.cli.tasks import run_demo as run_task_demo
 
         return run_task_demo(a)
+    if a.hand_camera:
+        return _hand_camera_demo(a)
 
     for flag, v, lo in (
         ("--samples", a.samples, 10),
@@ -97,6 +104,37 @@ def cmd_demo(a) -> int:
             f"servo: {summary['servo']['converged']}/{summary['servo']['targets']} targets reached, "
             f"median final error {summary['servo']['median_final_px']:.3f} px; figures in {summary['out']}"
         )
+    return 0
+
+
+def _hand_camera_demo(a) -> int:
+    from durablevs.cli.common import emit_json
+    from durablevs.experiments.wrist_demo import check_args, run_demo
+
+    check_args(a)
+    if a.synthetic or not _have_pybullet():
+        raise DVSError("dvs demo --hand-camera renders a PyBullet cell: pip install 'durablevs[sim]' (no --synthetic)")
+    try:
+        import matplotlib  # noqa: F401
+    except ImportError:
+        raise DVSError("dvs demo draws figures with matplotlib: pip install 'durablevs[sim]'") from None
+    stage = _Stage()
+    summary = run_demo(a, stage)
+    summary["out"] = os.path.abspath(a.out)
+    summary["seconds"] = time.perf_counter() - stage.t0
+    stage(f"done. Files in {summary['out']}:")
+    for f in summary["files"]:
+        log.info(f"  {os.path.join(summary['out'], f)}")
+    if a.json:
+        emit_json(summary)
+    else:
+        t = summary["test_error"]
+        learned = f"learned {t['learned_mean']:.3f} px" if "learned_mean" in t else "no learned model"
+        sv = summary.get("servo")
+        servo_txt = (f"servo: {sv['converged']}/{sv['targets']} target views reached, median final error "
+                     f"{sv['median_final_px']:.3f} px" if sv else "no servo")
+        print(f"hand camera: test error {learned}, true geometry {t['true_geometry_mean']:.3f} px; {servo_txt}; "
+              f"figures in {summary['out']}")
     return 0
 
 

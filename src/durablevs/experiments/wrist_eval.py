@@ -174,37 +174,52 @@ def mounted_dataset(d: dict) -> Dataset:
 
 def learn_geometry(cell: WristCameraCell, tr: dict, te: dict) -> dict:
     """Learn on ``tr`` and measure the geometry and the held-out error on ``te`` (see the module docstring)."""
-    from durablevs.core.kernels import ModelArrays, fk
     from durablevs.learning.learn import learn
 
     t = time.perf_counter()
     res = learn(mounted_dataset(tr))
-    secs = time.perf_counter() - t
-    model = res.model
+    out = measure_geometry(cell, res.model, tr, te)
+    out["learn_s"] = time.perf_counter() - t
+    out["fit"] = str(getattr(res, "fit", ""))[:200]
+    return out
+
+
+def learned_pixels(model, joints: np.ndarray, camera_mount: str, feature_mount: str) -> np.ndarray:
+    """(T, c, m, 2) pixels of a learned model at joints (T, n) through ``mounted_pixels``."""
+    from durablevs.core.kernels import ModelArrays, fk
+
+    P = model.params()
+    A = ModelArrays.from_model(model)
+    return mounted_pixels(fk(A, np.asarray(joints, dtype=np.float64)), P.p_ee.numpy(), P.K.numpy(),
+                          P.T_cam_world.numpy(), camera_mount, feature_mount,
+                          None if P.dist is None else P.dist.numpy())
+
+
+def measure_geometry(cell: WristCameraCell, model, tr: dict, te: dict) -> dict:
+    """Held-out error over the floor on ``te`` and learned / true geometry ratios of a learned ``model``."""
+    from durablevs.core.kernels import ModelArrays, fk
+
     cm = getattr(model, "camera_mount", None) or "W" * tr["pixels"].shape[1]
     fm = getattr(model, "feature_mount", None) or "E" * tr["pixels"].shape[2]
     if cm != str(tr["camera_mount"]) or fm != str(tr["feature_mount"]):
         raise DVSError(f"the learned model's mounts {cm!r} / {fm!r} are not the data's")
     P = model.params()
     A = ModelArrays.from_model(model)
-    p_ee, K, Tc = P.p_ee.numpy(), P.K.numpy(), P.T_cam_world.numpy()
-    dist = None if P.dist is None else P.dist.numpy()
 
     def fk_learned(q):
         return fk(A, np.asarray(q, dtype=np.float64))
 
-    pred = mounted_pixels(fk_learned(te["joints"]), p_ee, K, Tc, cm, fm, dist)
-    ours = error_stats(pred, te["pixels"])
+    ours = error_stats(learned_pixels(model, te["joints"], cm, fm), te["pixels"])
     floor = error_stats(te["true_pixels"], te["pixels"])
-    learned = geometry(fk_learned, p_ee, K, Tc, cm, fm, cell.home)
+    learned = geometry(fk_learned, P.p_ee.numpy(), P.K.numpy(), P.T_cam_world.numpy(), cm, fm, cell.home)
     truth = cell.true_params()
     true = geometry(lambda q: np.stack([_true_fk(cell, x) for x in q]), truth["true_p_ee"], truth["true_intrinsics"],
                     truth["true_T_cam_world"], cm, fm, cell.home)
     ratios = geometry_ratios(learned, true)
     ratios["heldout_over_floor"] = float(ours["mean"] / floor["mean"])
     worst = max(v for k, v in ratios.items() if k not in ("scale_m_per_unit",) and not k.startswith("true_"))
-    return {"learn_s": secs, "heldout_px": ours["mean"], "floor_px": floor["mean"], "ratios": ratios,
-            "worst_ratio": worst, "pass": bool(worst <= PASS_RATIO), "fit": str(getattr(res, "fit", ""))[:200]}
+    return {"heldout_px": ours["mean"], "floor_px": floor["mean"], "ratios": ratios, "worst_ratio": worst,
+            "pass": bool(worst <= PASS_RATIO)}
 
 
 def _true_fk(cell: WristCameraCell, q: np.ndarray) -> np.ndarray:
