@@ -19,8 +19,8 @@ def mixed():
     cell.close()
 
 
-def _true_fk(cell):
-    return lambda q: np.stack([we._true_fk(cell, x) for x in q])
+def true_fk(cell):
+    return lambda q: np.stack([we.true_fk(cell, x) for x in q])
 
 
 def test_mounted_projection_of_the_truth_is_the_cells_true_pixels(mixed):
@@ -36,7 +36,7 @@ def test_mounted_projection_of_the_truth_is_the_cells_true_pixels(mixed):
 def test_geometry_ratios_are_one_for_the_truth_in_any_scale_and_catch_a_longer_lever(mixed):
     cell, _ = mixed
     tp = cell.true_params()
-    fk = _true_fk(cell)
+    fk = true_fk(cell)
     args = (cell.camera_mount, cell.feature_mount, cell.home)
     true = we.geometry(fk, tp["true_p_ee"], tp["true_intrinsics"], tp["true_T_cam_world"], *args)
     assert true["side"] == pytest.approx(0.05) and true["cam_to_last_axis"] == pytest.approx(0.075, abs=1e-6)

@@ -23,10 +23,16 @@ import time
 
 import numpy as np
 
+from durablevs.control import DVSInference, ServoConfig, servo
 from durablevs.core.errors import DVSError
 from durablevs.core.metrics import error_stats
 from durablevs.experiments.wrist_eval import learned_pixels, measure_geometry, mounted_dataset
+from durablevs.hardware.collection import progress_printer
+from durablevs.io.dataset import save_npz
+from durablevs.io.model_file import save_model
+from durablevs.learning.learn import learn
 from durablevs.sim.pybullet.collection import overlay
+from durablevs.sim.pybullet.robots import ROBOTS
 from durablevs.sim.pybullet.wrist import CORNERS_PER_MARKER, WristCameraCell, collect_wrist_dataset
 
 TARGET_MIN_MARKERS = 3
@@ -36,9 +42,6 @@ TARGET_MIN_MARKERS = 3
 def run_demo(a, stage) -> dict:
     """The demo; ``a`` the parsed ``dvs demo`` arguments, ``stage(msg)`` the progress lines. Returns the summary."""
     import cv2
-
-    from durablevs.hardware.collection import progress_printer
-    from durablevs.io.dataset import save_npz
 
     env = {"iiwa7": "panda"}.get(a.env, a.env)
     os.makedirs(a.out, exist_ok=True)
@@ -65,8 +68,6 @@ def run_demo(a, stage) -> dict:
         stage(f"learning from {a.samples} samples of the hand camera ({tr['camera_mount']}, "
               f"{tr['pixels'].shape[2]} board corners)")
         try:
-            from durablevs.learning.learn import learn
-
             t = time.perf_counter()
             res = learn(mounted_dataset(tr))
             model = res.model
@@ -83,8 +84,6 @@ def run_demo(a, stage) -> dict:
             stage(f"learning did not run: {summary['learn_error']}")
         if model is not None:
             try:
-                from durablevs.io.model_file import save_model
-
                 save_model(model, os.path.join(a.out, "model.json"))
                 files.append("model.json")
             except Exception as ex:
@@ -100,8 +99,6 @@ def run_demo(a, stage) -> dict:
 
 def _servo_targets(cell: WristCameraCell, model, a, stage, summary: dict) -> list:
     """Servo from home to ``a.targets`` target views of the board; the results (``ServoResult``) that ran."""
-    from durablevs.control import DVSInference, ServoConfig, servo
-
     rng = np.random.default_rng(a.seed + 7)
     results = []
     for k in range(a.targets):
@@ -208,8 +205,6 @@ def _figure(out: str, frame, tr: dict, te: dict, pred, results, board_learned, t
 
 def check_args(a) -> None:
     """The demo's bounds (DVSError, one line)."""
-    from durablevs.sim.pybullet.robots import ROBOTS
-
     env = {"iiwa7": "panda"}.get(a.env, a.env)
     if env not in ROBOTS:
         raise DVSError(f"--env must be one of {', '.join(ROBOTS)} with --hand-camera, found '{a.env}'")

@@ -31,15 +31,19 @@ import numpy as np
 
 from durablevs.core.errors import DVSError
 from durablevs.core.geometry import np_inv
+from durablevs.core.kernels import ModelArrays, fk
 from durablevs.core.metrics import error_stats
+from durablevs.experiments.common import machine_info
 from durablevs.io.dataset import Dataset
+from durablevs.learning.learn import learn
 from durablevs.sim.pybullet.wrist import WristCameraCell, collect_wrist_dataset
 from durablevs.vision.markers import CORNERS_PER_MARKER
 
 log = logging.getLogger(__name__)
 PASS_RATIO = 1.1
 ENVS = ("xarm6", "panda")
-COMMAND = "dvs wrist-eval --envs xarm6 panda --samples 50 --test-samples 20 --out docs/eye_in_hand_pybullet.json"
+COMMAND = ("dvs wrist-eval --envs xarm6 panda --seeds 0 --samples 50 --test-samples 20 "
+           "--out docs/eye_in_hand_pybullet.json")
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -174,8 +178,6 @@ def mounted_dataset(d: dict) -> Dataset:
 
 def learn_geometry(cell: WristCameraCell, tr: dict, te: dict) -> dict:
     """Learn on ``tr`` and measure the geometry and the held-out error on ``te`` (see the module docstring)."""
-    from durablevs.learning.learn import learn
-
     t = time.perf_counter()
     res = learn(mounted_dataset(tr))
     out = measure_geometry(cell, res.model, tr, te)
@@ -186,8 +188,6 @@ def learn_geometry(cell: WristCameraCell, tr: dict, te: dict) -> dict:
 
 def learned_pixels(model, joints: np.ndarray, camera_mount: str, feature_mount: str) -> np.ndarray:
     """(T, c, m, 2) pixels of a learned model at joints (T, n) through ``mounted_pixels``."""
-    from durablevs.core.kernels import ModelArrays, fk
-
     P = model.params()
     A = ModelArrays.from_model(model)
     return mounted_pixels(fk(A, np.asarray(joints, dtype=np.float64)), P.p_ee.numpy(), P.K.numpy(),
@@ -197,8 +197,6 @@ def learned_pixels(model, joints: np.ndarray, camera_mount: str, feature_mount: 
 
 def measure_geometry(cell: WristCameraCell, model, tr: dict, te: dict) -> dict:
     """Held-out error over the floor on ``te`` and learned / true geometry ratios of a learned ``model``."""
-    from durablevs.core.kernels import ModelArrays, fk
-
     cm = getattr(model, "camera_mount", None) or "W" * tr["pixels"].shape[1]
     fm = getattr(model, "feature_mount", None) or "E" * tr["pixels"].shape[2]
     if cm != str(tr["camera_mount"]) or fm != str(tr["feature_mount"]):
@@ -213,7 +211,7 @@ def measure_geometry(cell: WristCameraCell, model, tr: dict, te: dict) -> dict:
     floor = error_stats(te["true_pixels"], te["pixels"])
     learned = geometry(fk_learned, P.p_ee.numpy(), P.K.numpy(), P.T_cam_world.numpy(), cm, fm, cell.home)
     truth = cell.true_params()
-    true = geometry(lambda q: np.stack([_true_fk(cell, x) for x in q]), truth["true_p_ee"], truth["true_intrinsics"],
+    true = geometry(lambda q: np.stack([true_fk(cell, x) for x in q]), truth["true_p_ee"], truth["true_intrinsics"],
                     truth["true_T_cam_world"], cm, fm, cell.home)
     ratios = geometry_ratios(learned, true)
     ratios["heldout_over_floor"] = float(ours["mean"] / floor["mean"])
@@ -222,7 +220,8 @@ def measure_geometry(cell: WristCameraCell, model, tr: dict, te: dict) -> dict:
             "pass": bool(worst <= PASS_RATIO)}
 
 
-def _true_fk(cell: WristCameraCell, q: np.ndarray) -> np.ndarray:
+def true_fk(cell: WristCameraCell, q: np.ndarray) -> np.ndarray:
+    """T_world_ee (4, 4) of the cell at joints q (n,), its state left as it was."""
     keep = cell.read_joints()
     cell.command_joints(q)
     try:
@@ -257,11 +256,12 @@ def run_cell(env: str, seed: int = 0, samples: int = 50, test_samples: int = 20,
 
 def run(envs=ENVS, seeds=(0,), samples: int = 50, test_samples: int = 20, fixed_cameras: int = 0,
         learn_too: bool = True) -> dict:
-    from durablevs.experiments.common import machine_info
-
     rows = [run_cell(e, s, samples, test_samples, fixed_cameras, learn_too) for e in envs for s in seeds]
     learned = [r["learned"] for r in rows if "learned" in r]
-    return {"command": COMMAND, "pass_ratio": PASS_RATIO, "rows": rows,
+    command = (f"dvs wrist-eval --envs {' '.join(envs)} --seeds {' '.join(str(s) for s in seeds)} --samples {samples} "
+               f"--test-samples {test_samples}" + (f" --fixed-cameras {fixed_cameras}" if fixed_cameras else "")
+               + ("" if learn_too else " --no-learn") + " --out docs/eye_in_hand_pybullet.json")
+    return {"command": command, "pass_ratio": PASS_RATIO, "rows": rows,
             "passed": sum(bool(x.get("pass")) for x in learned), "learned_cells": len(learned),
             "machine": machine_info()}
 

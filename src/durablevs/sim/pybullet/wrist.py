@@ -28,6 +28,7 @@ import numpy as np
 
 from durablevs.core.errors import DVSError
 from durablevs.core.geometry import np_inv, np_T
+from durablevs.hardware.collection import collect
 from durablevs.sim.pybullet.cell import PyBulletCell, default_cameras
 from durablevs.sim.pybullet.client import (
     CameraSpec,
@@ -37,6 +38,7 @@ from durablevs.sim.pybullet.client import (
     project_points,
     view_matrix,
 )
+from durablevs.sim.pybullet.collection import cell_arrays, overlay
 from durablevs.sim.pybullet.robots import cube_axes, cube_layout, robot_specs
 from durablevs.vision.markers import CORNERS_PER_MARKER, dictionary_bits
 
@@ -341,9 +343,6 @@ def collect_wrist_dataset(cell: WristCameraCell, samples: int, *, seed: int = 0,
     import os
 
     import cv2
-
-    from durablevs.hardware.collection import collect
-    from durablevs.sim.pybullet.collection import cell_arrays, overlay
 
     k = CORNERS_PER_MARKER * cell.n_ee_markers
     true_pixels, true_p, T_ee = [], [], []
