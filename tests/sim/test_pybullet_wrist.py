@@ -120,7 +120,7 @@ def test_dvs_collect_hand_camera_writes_a_valid_dataset(tmp_path, capsys):
     assert str(z["camera_mount"]) == "H" and str(z["feature_mount"]) == "W" * 16
     d = load_dataset(str(out))
     assert d.joints.shape == (2, 7) and d.pixels.shape == (2, 1, 16, 2)
-    assert getattr(d, "camera_mounts", "H") == "H" and getattr(d, "feature_mounts", "W" * 16) == "W" * 16
+    assert d.camera_mounts == "H" and d.feature_mounts == "W" * 16 and d.mounted
 
 
 @pytest.mark.parametrize("argv", [

@@ -33,6 +33,7 @@ from durablevs.core.errors import DVSError
 from durablevs.core.geometry import np_inv
 from durablevs.core.kernels import ModelArrays, fk
 from durablevs.core.metrics import error_stats
+from durablevs.core.mounts import parse_camera_mount, parse_feature_mount
 from durablevs.experiments.common import machine_info
 from durablevs.io.dataset import Dataset
 from durablevs.learning.learn import learn
@@ -169,11 +170,11 @@ def geometry_ratios(learned: dict, true: dict) -> dict:
 
 
 def mounted_dataset(d: dict) -> Dataset:
-    """The training Dataset of a wrist collection, with its mounts (the Dataset's fields where it has them)."""
-    ds = Dataset(d["joints"], d["pixels"], d["image_size"], d["intrinsics"], d["actions"])
-    for key in ("camera_mount", "feature_mount"):
-        setattr(ds, key, str(d[key]))
-    return ds
+    """The training Dataset of a wrist collection (``collect_wrist_dataset`` keys), with its mounts."""
+    c, m = d["pixels"].shape[1:3]
+    return Dataset(d["joints"], d["pixels"], d["image_size"], d["intrinsics"], d["actions"],
+                   camera_mount=parse_camera_mount(str(d["camera_mount"]), c, "camera_mount"),
+                   feature_mount=parse_feature_mount(str(d["feature_mount"]), m, "feature_mount"))
 
 
 def learn_geometry(cell: WristCameraCell, tr: dict, te: dict) -> dict:
