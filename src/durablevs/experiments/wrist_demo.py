@@ -10,9 +10,9 @@ table). The demo learns the model from the wrist camera's detections alone, repo
 the true geometry's and the learned / true geometry (``experiments.wrist_eval.measure_geometry``), then brings the
 wrist camera to ``targets`` target views: the board seen from a random reachable pose, reached from home by the
 servo loop with the learned model (``control.servo`` with ``DVSInference``). Files in ``--out``: ``train.npz``,
-``model.json`` (when the model file can record the mounts), ``detections.png`` (the first training frame with
-its detections) and ``hand_camera.png`` (four panels: that frame, the held-out errors, the servo errors per step,
-the learned board over the true one). A step the installed learner or servo cannot do yet is reported, not
+``model.json``, ``detections.png`` (the training view that shows most of the board, with its detections) and
+``hand_camera.png`` (four panels: that view, the held-out errors, the servo errors per step, the learned board
+over the true one). A step the installed learner or servo cannot do is reported, not
 raised: the summary says what ran.
 """
 
@@ -57,7 +57,8 @@ def run_demo(a, stage) -> dict:
         keys = ("joints", "pixels", "image_size", "intrinsics", "actions", "camera_mount", "feature_mount")
         save_npz(os.path.join(a.out, "train.npz"), **{k: tr[k] for k in keys})
         files.append("train.npz")
-        cell.command_joints(tr["joints"][0])
+        best = int(np.isfinite(tr["pixels"][:, 0]).all(-1).sum(1).argmax())  # the view that shows most of the board
+        cell.command_joints(tr["joints"][best])
         frame = cell.render()[0]
         cv2.imwrite(os.path.join(a.out, "detections.png"),
                     overlay(cell.last_images, cell.detect(cell.last_images), cell.true_pixels()))
@@ -93,7 +94,7 @@ def run_demo(a, stage) -> dict:
         if model is not None:
             w = np.array([ch == "W" for ch in str(tr["feature_mount"])])
             board_learned = model.params().p_ee.numpy()[w]
-        files.append(_figure(a.out, frame, tr, te, pred, results, board_learned, cell.true_params()))
+        files.append(_figure(a.out, frame, tr["pixels"][best, 0], te, pred, results, board_learned, cell.true_params()))
     return summary
 
 
@@ -143,7 +144,9 @@ def similarity_align(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
     return s * A @ R.T + md
 
 
-def _figure(out: str, frame, tr: dict, te: dict, pred, results, board_learned, truth: dict) -> str:
+def _figure(out: str, frame, px, te: dict, pred, results, board_learned, truth: dict) -> str:
+    """hand_camera.png: frame (H, W, 3) with its detections px (m, 2), the held-out errors of pred (T, c, m, 2)
+    against te, the servo errors, the learned board (4 K_w, 3) similarity-aligned onto the true one."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -152,10 +155,9 @@ def _figure(out: str, frame, tr: dict, te: dict, pred, results, board_learned, t
     fig, ax = plt.subplots(2, 2, figsize=(11, 8.5))
     a0, a1, a2, a3 = ax.ravel()
     a0.imshow(frame)
-    px = tr["pixels"][0, 0]
     ok = np.isfinite(px).all(-1)
     a0.plot(px[ok, 0], px[ok, 1], "o", mfc="none", mec="lime", ms=6)
-    a0.set_title("hand camera, first training view (detections)")
+    a0.set_title("hand camera: a training view and its detections")
     a0.axis("off")
     obs = np.isfinite(te["pixels"]).all(-1)
     e_true = np.linalg.norm(te["true_pixels"] - te["pixels"], axis=-1)[obs]
