@@ -22,13 +22,15 @@ def test_demo_hand_camera_bad_input_is_one_line(tmp_path, capsys, argv):
 @pytest.mark.slow
 def test_demo_hand_camera_runs_end_to_end(tmp_path, capsys):
     out = tmp_path / "demo"
-    rc = main(["demo", "--hand-camera", "--samples", "16", "--test-samples", "3", "--targets", "1",
+    rc = main(["demo", "--hand-camera", "--samples", "24", "--test-samples", "3", "--targets", "1",
                "--out", str(out), "--json"])
     assert rc == 0
     summary = json.loads(capsys.readouterr().out)
     assert summary["hand_camera"] and "hand_camera.png" in summary["files"] and (out / "hand_camera.png").exists()
     assert summary["test_error"]["true_geometry_mean"] < 1.0
+    assert summary["geometry"]["worst_ratio"] <= 1.1, summary["geometry"]  # learned / true geometry
+    assert summary["servo"]["converged"] == summary["servo"]["targets"] == 1
     from durablevs.io.dataset import load_dataset
 
     d = load_dataset(str(out / "train.npz"))
-    assert d.camera_mounts == "H" and d.T == 16
+    assert d.camera_mounts == "H" and d.T == 24
