@@ -74,7 +74,7 @@ def test_data_stats_and_section(mixed):
     st = we.data_stats(d)
     assert st["board_markers_seen"]["min"] >= 2 and st["detection_error_px"]["median"] < 1.0
     res = {"command": we.COMMAND, "pass_ratio": we.PASS_RATIO, "passed": 0, "learned_cells": 1,
-           "rows": [{"env": "xarm6", "camera_mount": "HW", "samples": 3, "data": st,
+           "rows": [{"env": "xarm6", "seed": 4, "camera_mount": "HW", "samples": 3, "data": st,
                      "learned": {"error": "RuntimeError: no hand-camera learner", "pass": False}}]}
     md = we.section(res)
-    assert "| xarm6 | HW | 3 |" in md and "not learned" in md
+    assert "| xarm6 | 4 | HW | 3 |" in md and "not learned" in md

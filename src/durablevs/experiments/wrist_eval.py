@@ -283,13 +283,14 @@ def section(res: dict) -> str:
            f"Command: `{res['command']}` (numbers from `docs/eye_in_hand_pybullet.json`). The hand camera rides on "
            "the flange, a board of ArUco markers lies on the table; images by TinyRenderer, corners by OpenCV's "
            "ArUco detector.", "",
-           "| robot | rig | samples | detection error median / p95 (px) | rate in view | board markers seen | "
+           "| robot | seed | rig | samples | detection error median / p95 (px) | rate in view | board markers seen | "
            "camera to board (m) | view angle (deg) | redrawn |",
-           "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+           "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for r in res["rows"]:
         d = r["data"]
         b = d["board_markers_seen"]
-        out.append(f"| {r['env']} | {r['camera_mount']} | {r['samples']} | {d['detection_error_px']['median']:.3f} / "
+        out.append(f"| {r['env']} | {r.get('seed', 0)} | {r['camera_mount']} | {r['samples']} | "
+                   f"{d['detection_error_px']['median']:.3f} / "
                    f"{d['detection_error_px']['p95']:.3f} | {d['detection_rate_in_view']:.1%} | {b['min']}-{b['max']} "
                    f"of {b['of']} | {d['camera_to_board_m']['min']:.2f}-{d['camera_to_board_m']['max']:.2f} | "
                    f"{d['view_angle_deg']['min']:.0f}-{d['view_angle_deg']['max']:.0f} | {d['redrawn']} |")
@@ -297,18 +298,24 @@ def section(res: dict) -> str:
     if learned:
         out += ["", f"Learned / true geometry (scale fixed by the printed marker side; max(r, 1/r); pass <= "
                     f"{res['pass_ratio']}): {res['passed']}/{res['learned_cells']} cells pass.", "",
-                "| robot | held-out / floor | board distances median / worst | camera to board | camera to last "
+                "| robot | seed | held-out / floor | board distances median / worst | camera to board | camera to last "
                 "axis | board to first axis | focal | worst | pass |",
-                "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+                "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
         for r in learned:
             lr = r["learned"]
             if "error" in lr:
-                out.append(f"| {r['env']} | not learned: {lr['error'][:120]} | | | | | | | no |")
+                out.append(f"| {r['env']} | {r.get('seed', 0)} | not learned: {lr['error'][:120]} | | | | | | | no |")
                 continue
             x = lr["ratios"]
-            out.append(f"| {r['env']} | {x['heldout_over_floor']:.3f} ({lr['heldout_px']:.3f} / {lr['floor_px']:.3f} "
+            out.append(f"| {r['env']} | {r.get('seed', 0)} | {x['heldout_over_floor']:.3f} "
+                       f"({lr['heldout_px']:.3f} / {lr['floor_px']:.3f} "
                        f"px) | {x['board_pairs_median']:.3f} / {x['board_pairs_worst']:.3f} | "
                        f"{x['cam_to_board']:.3f} | "
                        f"{x['cam_to_last_axis']:.3f} | {x['board_to_first_axis']:.3f} | {x['focal_worst']:.3f} | "
                        f"{lr['worst_ratio']:.3f} | {'yes' if lr['pass'] else 'no'} |")
+        secs = [r["learned"]["learn_s"] for r in learned if "learn_s" in r["learned"]]
+        if secs:
+            out += ["", f"Learning took {min(secs):.0f}-{max(secs):.0f} s per cell (collection included in "
+                        f"neither; timings on a shared, loaded machine). Held-out / floor: the learned model's mean "
+                        "error on the held-out views over the true geometry's on the same detections."]
     return "\n".join(out) + "\n"
