@@ -65,10 +65,21 @@ def data_stats(d: dict) -> dict:
     dist = np.linalg.norm(T_world_cam[:, :3, 3] - centre, axis=1)
     ang = np.degrees(np.arccos(np.clip(-T_world_cam[:, 2, 2], -1, 1)))  # optical axis vs the board's normal -z
     rate = float((np.isfinite(px).all(-1) & vis).sum() / max(vis.sum(), 1))
+    # the detector's systematic part: how far detected corners sit outside (+) or inside (-) the true square,
+    # radially from the true marker centre (a shrunken square is a scale bias no noise model averages away)
+    T_, c_ = px.shape[:2]
+    quad_d = px.reshape(T_, c_, -1, CORNERS_PER_MARKER, 2)
+    quad_t = tp.reshape(quad_d.shape)
+    centre_t = quad_t.mean(3, keepdims=True)
+    r_t = np.linalg.norm(quad_t - centre_t, axis=-1)
+    r_d = np.linalg.norm(quad_d - centre_t, axis=-1)
+    ok = np.isfinite(r_t) & np.isfinite(r_d)
     return {
         "detection_error_px": {"mean": float(e.mean()), "median": float(np.median(e)),
                                "p95": float(np.percentile(e, 95)), "max": float(e.max()), "count": int(e.size)},
         "detection_rate_in_view": rate,
+        "radial_bias_px": float((r_d - r_t)[ok].mean()),
+        "radial_bias_relative": float(((r_d - r_t) / r_t)[ok].mean()),
         "board_markers_seen": {"min": int(seen.sum(1).min()), "median": float(np.median(seen.sum(1))),
                                "max": int(seen.sum(1).max()), "of": int(seen.shape[1])},
         "redrawn": int(d["redrawn"]),
@@ -283,15 +294,18 @@ def section(res: dict) -> str:
            f"Command: `{res['command']}` (numbers from `docs/eye_in_hand_pybullet.json`). The hand camera rides on "
            "the flange, a board of ArUco markers lies on the table; images by TinyRenderer, corners by OpenCV's "
            "ArUco detector.", "",
-           "| robot | seed | rig | samples | detection error median / p95 (px) | rate in view | board markers seen | "
-           "camera to board (m) | view angle (deg) | redrawn |",
-           "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+           "| robot | seed | rig | samples | detection error median / p95 (px) | radial bias (px, %) | rate in view | "
+           "board markers seen | camera to board (m) | view angle (deg) | redrawn |",
+           "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for r in res["rows"]:
         d = r["data"]
         b = d["board_markers_seen"]
+        bias = (f"{d['radial_bias_px']:+.3f}, {100 * d['radial_bias_relative']:+.2f}" if "radial_bias_px" in d
+                else "-")
         out.append(f"| {r['env']} | {r.get('seed', 0)} | {r['camera_mount']} | {r['samples']} | "
                    f"{d['detection_error_px']['median']:.3f} / "
-                   f"{d['detection_error_px']['p95']:.3f} | {d['detection_rate_in_view']:.1%} | {b['min']}-{b['max']} "
+                   f"{d['detection_error_px']['p95']:.3f} | {bias} | {d['detection_rate_in_view']:.1%} | "
+                   f"{b['min']}-{b['max']} "
                    f"of {b['of']} | {d['camera_to_board_m']['min']:.2f}-{d['camera_to_board_m']['max']:.2f} | "
                    f"{d['view_angle_deg']['min']:.0f}-{d['view_angle_deg']['max']:.0f} | {d['redrawn']} |")
     learned = [r for r in res["rows"] if "learned" in r]
