@@ -78,3 +78,29 @@ def test_data_stats_and_section(mixed):
                      "learned": {"error": "RuntimeError: no hand-camera learner", "pass": False}}]}
     md = we.section(res)
     assert "| xarm6 | 4 | HW | 3 |" in md and "not learned" in md
+
+
+def test_evaluation_projection_agrees_with_the_mounted_model():
+    """``mounted_pixels`` (cv2.projectPoints, the evaluation's) and the model's own mounted predict agree on a
+    random mixed rig (hand camera + fixed camera, ee + world features, a lens on the hand camera)."""
+    from durablevs.core.geometry import look_at
+    from durablevs.core.model import DVSModel
+
+    rng = np.random.default_rng(3)
+    dh = np.column_stack([rng.uniform(-1, 1, 6), rng.uniform(0, 0.3, 6), rng.uniform(0, 0.4, 6),
+                          rng.choice([-np.pi / 2, 0, np.pi / 2], 6)])
+    learned = we.learned_pixels  # the same path the evaluation takes for a learned model
+    T_cam_ee = np.linalg.inv(np_T(np.eye(3), np.array([0.05, 0.0, 0.0])))
+    p_ee = np.concatenate([rng.normal(0, 0.03, (4, 3)) + [0, 0, 0.1], rng.normal(0, 0.1, (8, 3)) + [0.5, 0, -0.3]])
+    K = np.array([[600.0, 600, 320, 240], [500, 510, 300, 250]])
+    dist = np.zeros((2, 8))
+    dist[0, :2] = [-0.1, 0.02]
+    T_fixed = look_at(np.array([1.5, 1.0, 1.0]), np.zeros(3), np.array([0, 0, 1.0]))
+    model = DVSModel.from_arrays(np.eye(4), dh, p_ee, K, np.stack([T_cam_ee, T_fixed]), dist=dist,
+                                 camera_mount="HW", feature_mount="E" * 4 + "W" * 8)
+    q = rng.uniform(-0.5, 0.5, (5, 6))
+    ours = learned(model, q, "HW", "E" * 4 + "W" * 8)
+    theirs = model.predict_np(q)
+    ok = np.isfinite(ours).all(-1) & np.isfinite(theirs).all(-1)
+    assert ok.sum() > 20
+    np.testing.assert_allclose(ours[ok], theirs[ok], atol=1e-6)
