@@ -107,7 +107,8 @@ def run_wrist_eval(a) -> int:
     from durablevs.io.atomic import write_json_atomic
     from durablevs.io.jsonable import to_jsonable
 
-    res = run_eval(a.envs, a.seeds, a.samples, a.test_samples, a.fixed_cameras, not a.no_learn)
+    res = run_eval(a.envs, a.seeds, a.samples, a.test_samples, a.fixed_cameras, not a.no_learn,
+                   a.out if a.out is not None else "FILE")
     if a.out is not None:
         write_json_atomic(a.out, to_jsonable(res))
     if a.json:

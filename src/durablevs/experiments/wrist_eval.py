@@ -267,12 +267,12 @@ def run_cell(env: str, seed: int = 0, samples: int = 50, test_samples: int = 20,
 
 
 def run(envs=ENVS, seeds=(0,), samples: int = 50, test_samples: int = 20, fixed_cameras: int = 0,
-        learn_too: bool = True) -> dict:
+        learn_too: bool = True, out: str = "docs/eye_in_hand_pybullet.json") -> dict:
     rows = [run_cell(e, s, samples, test_samples, fixed_cameras, learn_too) for e in envs for s in seeds]
     learned = [r["learned"] for r in rows if "learned" in r]
     command = (f"dvs wrist-eval --envs {' '.join(envs)} --seeds {' '.join(str(s) for s in seeds)} --samples {samples} "
                f"--test-samples {test_samples}" + (f" --fixed-cameras {fixed_cameras}" if fixed_cameras else "")
-               + ("" if learn_too else " --no-learn") + " --out docs/eye_in_hand_pybullet.json")
+               + ("" if learn_too else " --no-learn") + f" --out {out}")
     return {"command": command, "pass_ratio": PASS_RATIO, "rows": rows,
             "passed": sum(bool(x.get("pass")) for x in learned), "learned_cells": len(learned),
             "machine": machine_info()}
@@ -291,7 +291,7 @@ def _row_line(r: dict) -> str:
 def section(res: dict) -> str:
     """Markdown of a ``run`` result (docs/eye_in_hand_pybullet.json)."""
     out = ["### Wrist-camera PyBullet cells", "",
-           f"Command: `{res['command']}` (numbers from `docs/eye_in_hand_pybullet.json`). The hand camera rides on "
+           f"Command: `{res['command']}`. The hand camera rides on "
            "the flange, a board of ArUco markers lies on the table; images by TinyRenderer, corners by OpenCV's "
            "ArUco detector.", "",
            "| robot | seed | rig | samples | detection error median / p95 (px) | radial bias (px, %) | rate in view | "
