@@ -104,3 +104,12 @@ def test_evaluation_projection_agrees_with_the_mounted_model():
     ok = np.isfinite(ours).all(-1) & np.isfinite(theirs).all(-1)
     assert ok.sum() > 20
     np.testing.assert_allclose(ours[ok], theirs[ok], atol=1e-6)
+
+
+def test_demo_section_renders_the_committed_runs():
+    import json
+    import os
+
+    path = os.path.join(os.path.dirname(__file__), "..", "..", "docs", "eye_in_hand_pybullet_demo.json")
+    md = we.demo_section(json.load(open(path)))
+    assert "dvs demo --hand-camera --env xarm6" in md and md.count("\n| `dvs demo") == 2

@@ -333,3 +333,20 @@ def section(res: dict) -> str:
                         f"neither; timings on a shared, loaded machine). Held-out / floor: the learned model's mean "
                         "error on the held-out views over the true geometry's on the same detections."]
     return "\n".join(out) + "\n"
+
+
+def demo_section(res: dict) -> str:
+    """Markdown of docs/eye_in_hand_pybullet_demo.json (``dvs demo --hand-camera`` runs, timed)."""
+    out = ["### `dvs demo --hand-camera`", "", res["what"] + ".", "",
+           "| command | wall (s) | learning (s) | held-out learned / true geometry (px) | worst geometry ratio | "
+           "target views reached | median final error (px) |",
+           "| --- | --- | --- | --- | --- | --- | --- |"]
+    for r in res["runs"]:
+        s = r["summary"]
+        t, sv = s["test_error"], s.get("servo", {})
+        geo = s.get("geometry", {})
+        out.append(f"| `{r['command']}` | {r['wall_s']:.0f} | {s.get('learn_seconds', float('nan')):.1f} | "
+                   f"{t.get('learned_mean', float('nan')):.3f} / {t['true_geometry_mean']:.3f} | "
+                   f"{geo.get('worst_ratio', float('nan')):.3f} | {sv.get('converged', 0)}/{sv.get('targets', 0)} | "
+                   f"{sv.get('median_final_px', float('nan')):.3f} |")
+    return "\n".join(out) + "\n"
