@@ -4,27 +4,22 @@ viewpoint diversity, mounts and the truth in the mount convention."""
 from __future__ import annotations
 
 import ast
-import inspect
 import pathlib
 
 import numpy as np
 import pytest
+import torch
 from scipy.spatial.transform import Rotation
 
+from durablevs.core import kernels
 from durablevs.core.errors import DVSError
-from durablevs.io.dataset import Dataset, load_dataset
+from durablevs.core.model import DVSModel, predict
+from durablevs.io.dataset import load_dataset
 from durablevs.sim import zoo_hand
 from durablevs.sim.zoo import chain_fk
 from durablevs.sim.zoo_hand import HandCell, inv_T, make_hand_cell
 
 ALLOWED = {"durablevs.io.dataset", "durablevs.core.errors", "durablevs.sim.zoo"}
-HAS_MOUNT_FIELDS = "camera_mount" in getattr(Dataset, "__dataclass_fields__", {})
-
-
-def _mounts(ds) -> tuple[str, str]:
-    if HAS_MOUNT_FIELDS:
-        return ds.camera_mount, ds.feature_mount
-    return str(ds.extra["camera_mount"]), str(ds.extra["feature_mount"])
 
 
 def test_zoo_hand_imports_nothing_of_the_model():
@@ -47,7 +42,8 @@ def test_shapes_mounts_and_every_sample_sees_two_board_markers(robot, rig):
     c = 1 if rig == "hand" else 2
     assert ds.pixels.shape == (20, c, cell.m, 2) and ds.joints.shape == (20, cell.n)
     assert ds.intrinsics.shape == (c, 4) and ds.image_size.shape == (c, 2)
-    assert _mounts(ds) == (cell.camera_mount, cell.feature_mount)
+    assert (ds.camera_mount, ds.feature_mount) == (cell.camera_mount, cell.feature_mount)
+    assert (ds.camera_mounts, ds.feature_mounts) == (cell.camera_mount, cell.feature_mount)
     assert cell.camera_mount == ("H" if rig == "hand" else "HW")
     nb = cell.info["board_markers"]
     assert 4 <= nb <= 8
@@ -162,6 +158,21 @@ def test_samples_obey_the_distance_rule_and_see_the_board_from_many_directions(r
     R_cam_world = T_cam_world[:, :3, :3]
     rv = Rotation.from_matrix(R_cam_world @ R_cam_world[0].T).as_rotvec()  # relative to the first sample
     assert (np.degrees(rv.std(0)) > 5).all()
+    # hard cases: in some views the board centre projects into the outer quarter of the image
+    fx, fy, cx, cy = cell.K_true[0]
+    W, H = cell.image_size[0]
+    u, v = fx * ctr[:, 0] / ctr[:, 2] + cx, fy * ctr[:, 1] / ctr[:, 2] + cy
+    edge = (np.abs(u - W / 2) > 0.25 * W) | (np.abs(v - H / 2) > 0.25 * H)
+    assert 0.05 <= edge.mean() <= 0.8
+
+
+def test_a_tilted_board_is_not_planar_and_still_sampled():
+    cell = make_hand_cell("ur5", 1, board_tilt=15.0)
+    off = (cell.p_world - cell.board_centre) @ cell.board_normal
+    assert np.abs(off).max() > 1e-3
+    angles = np.degrees(np.arccos(np.clip(cell.normals_world @ cell.board_normal, -1, 1)))
+    assert 1 < angles.max() <= 30  # each marker within 15 deg of the plane normal, the mean normal between
+    assert cell.accepted(cell.sample_joints(10, np.random.default_rng(0))).all()
 
 
 def test_dataset_round_trip_and_determinism(tmp_path):
@@ -171,12 +182,17 @@ def test_dataset_round_trip_and_determinism(tmp_path):
     np.testing.assert_array_equal(ds.pixels, again.pixels)
     path = str(tmp_path / "d.npz")
     ds.save(path)
-    if not HAS_MOUNT_FIELDS:
-        pytest.xfail("the Dataset has no camera_mount field yet (the lead's 'mounts:' commit): string keys do not load")
     back = load_dataset(path)
     np.testing.assert_array_equal(back.pixels, ds.pixels)
     assert (back.camera_mount, back.feature_mount) == (cell.camera_mount, cell.feature_mount)
     np.testing.assert_array_equal(back.extra["true_pixels"], ds.extra["true_pixels"])
+
+
+def test_one_sample_and_two_markers_work():
+    cell = make_hand_cell("random6", 2, markers=2)
+    ds = cell.dataset(1, seed=0)
+    assert ds.pixels.shape == (1, 1, 8, 2) and ds.actions.shape == (0, cell.n)
+    assert np.isfinite(ds.pixels).all()
 
 
 def test_target_views_are_accepted_samples_with_their_pixels():
@@ -191,29 +207,17 @@ def test_target_views_are_accepted_samples_with_their_pixels():
 def test_bad_rig_and_markers_are_one_line_errors():
     with pytest.raises(DVSError, match="rig"):
         make_hand_cell("ur5", rig="eye")
-    with pytest.raises(DVSError, match="markers"):
-        make_hand_cell("ur5", markers=9)
+    for bad in (1, 9):
+        with pytest.raises(DVSError, match="markers"):
+            make_hand_cell("ur5", markers=bad)
     with pytest.raises(DVSError, match="robot"):
         make_hand_cell("random9")
 
 
-def _core_has_mounts() -> bool:
-    try:
-        from durablevs.core import model
-    except ImportError:  # pragma: no cover
-        return False
-    return "camera_mount" in inspect.signature(model.predict).parameters
-
-
-@pytest.mark.skipif(not _core_has_mounts(), reason="core.model.predict has no camera_mount yet (the lead's "
-                    "'mounts:' commit)")
-@pytest.mark.parametrize("robot,rig", [("ur5", "hand"), ("iiwa7", "mixed"), ("random6", "mixed")])
+@pytest.mark.parametrize("robot,rig", [("ur5", "hand"), ("iiwa7", "mixed"), ("random6", "mixed"), ("scara", "mixed")])
 def test_true_arrays_reproduce_project_through_the_model(robot, rig):
-    """Two independent implementations (core.model in torch; this module's numpy chain + cv2) of one cell."""
-    import torch
-
-    from durablevs.core.model import DVSModel, predict
-
+    """Independent implementations of one cell: core.model (torch) and core.kernels (numpy) against this
+    module's numpy chain + cv2."""
     cell = make_hand_cell(robot, 5, rig)
     q = cell.sample_joints(10, np.random.default_rng(1))
     A = cell.true_arrays()
@@ -227,3 +231,66 @@ def test_true_arrays_reproduce_project_through_the_model(robot, rig):
                                  joint_types=A["joint_types"], camera_mount=A["camera_mount"],
                                  feature_mount=A["feature_mount"], gauge="true")
     np.testing.assert_allclose(model.predict_np(q)[obs], px[obs], atol=1e-6)
+    KA = kernels.ModelArrays(A["T_world_base"], A["dh"], A["p_ee"], A["K"], A["T_cam_world"],
+                             joint_types=A["joint_types"], camera_mount=A["camera_mount"],
+                             feature_mount=A["feature_mount"])
+    np.testing.assert_allclose(kernels.predict(KA, q)[0][obs], px[obs], atol=1e-6)
+    np.testing.assert_allclose(kernels.pixels(KA, cell.T_world_ee(q))[0][obs], px[obs], atol=1e-6)
+
+
+def test_stats_section_renders_the_measured_rows():
+    from durablevs.experiments.zoo_hand_stats import run, section
+
+    d = run(("ur5",), cells=1, samples=12)
+    assert [r["rig"] for r in d["rows"]] == ["hand", "mixed"]
+    assert all(r["board_markers_seen_min"] >= 2 for r in d["rows"])
+    text = section(d)
+    assert "| ur5 | hand |" in text and "| ur5 | mixed |" in text and d["command"] in text
+
+
+@pytest.mark.parametrize("robot", ["ur5", "random6"])
+def test_opencv_hand_eye_recovers_T_ee_cam_from_the_pixels(robot):
+    """An outside check of the frames: per-sample cv2.solvePnP of the board + cv2.calibrateHandEye (Tsai) on the
+    flange poses give back the cell's T_ee_cam (camera-to-gripper in OpenCV's words)."""
+    import cv2
+
+    cell = make_hand_cell(robot, 0)
+    q = cell.sample_joints(15, np.random.default_rng(0))
+    px = cell.project(q)
+    T_world_ee = cell.T_world_ee(q)
+    fx, fy, cx, cy = cell.K_true[0]
+    Km = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
+    R_target, t_target = [], []
+    for t in range(len(q)):
+        ok = np.isfinite(px[t, 0, :, 0])
+        _, rv, tv = cv2.solvePnP(cell.p_world[ok], px[t, 0, ok], Km, None)
+        R_target.append(cv2.Rodrigues(rv)[0])
+        t_target.append(tv.ravel())
+    R, t = cv2.calibrateHandEye(list(T_world_ee[:, :3, :3]), list(T_world_ee[:, :3, 3]), R_target, t_target)
+    np.testing.assert_allclose(R, cell.T_ee_cam[:3, :3], atol=1e-6)
+    np.testing.assert_allclose(t.ravel(), cell.T_ee_cam[:3, 3], atol=1e-6)
+
+
+@pytest.mark.parametrize("rig", ["hand", "mixed"])
+def test_true_arrays_follow_the_mount_convention(rig):
+    """The convention written out in numpy from the arrays alone: a hand camera k sees a world feature j at
+    K T_cam_ee inv(T_world_ee(q)) p_world, a fixed camera sees a flange feature at K T_cam_world T_world_ee(q) p_ee."""
+    cell = make_hand_cell("iiwa7", 6, rig)
+    A = cell.true_arrays()
+    assert A["p_ee"].shape == (cell.m, 3) and A["T_cam_world"].shape == (cell.c, 4, 4) and A["K"].shape == (cell.c, 4)
+    q = cell.sample_joints(5, np.random.default_rng(0))
+    T_world_ee = A["T_world_base"] @ chain_fk(A["dh"], A["joint_types"], q)
+    px = cell.project(q)
+    for k, cm in enumerate(A["camera_mount"]):
+        for j, fm in enumerate(A["feature_mount"]):
+            p = np.r_[A["p_ee"][j], 1.0]
+            if cm == "H":
+                T = A["T_cam_world"][k] @ (inv_T(T_world_ee) if fm == "W" else np.eye(4))
+            else:
+                T = A["T_cam_world"][k] @ (T_world_ee if fm == "E" else np.eye(4))
+            pc = np.broadcast_to((T @ p)[..., :3], (len(q), 3))
+            fx, fy, cx, cy = A["K"][k]
+            uv = np.stack([fx * pc[..., 0] / pc[..., 2] + cx, fy * pc[..., 1] / pc[..., 2] + cy], -1)
+            obs = np.isfinite(px[:, k, j, 0])
+            np.testing.assert_allclose(px[:, k, j][obs], uv[obs], atol=1e-9)
+    assert np.isfinite(px[:, 0, cell.k:, 0]).any()

@@ -34,6 +34,7 @@ COMMAND_MODULES = [  # in the order of the top-level help
     "durablevs.cli.tasks",  # task-eval
     "durablevs.cli.robust",  # outlier-eval
     "durablevs.cli.hand_servo",  # hand-servo-eval
+    "durablevs.cli.hand_eval",  # hand-eval
 ]
 COMMANDS = {  # command -> the module that registers it (a command missing here still works: all are loaded)
     "synth": "durablevs.cli.core",
@@ -60,6 +61,7 @@ COMMANDS = {  # command -> the module that registers it (a command missing here 
     "task-eval": "durablevs.cli.tasks",
     "outlier-eval": "durablevs.cli.robust",
     "hand-servo-eval": "durablevs.cli.hand_servo",
+    "hand-eval": "durablevs.cli.hand_eval",
 }
 
 

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from functools import partial
 
@@ -41,7 +42,7 @@ from durablevs.core.errors import DVSError
 from durablevs.core.gauge import dh_free_mask
 from durablevs.core.geometry import DIST_MODELS, np_inv
 from durablevs.core.jacobians import mounted_model_jacobians
-from durablevs.core.metrics import DETECTION_NOISE_PX, error_stats, fit_verdict, pixel_sigma
+from durablevs.core.metrics import DETECTION_NOISE_PX, FitVerdict, error_stats, fit_verdict, pixel_sigma
 from durablevs.core.model import (
     GAUGE,
     GAUGE_HAND,
@@ -64,10 +65,11 @@ from durablevs.learning import stages
 from durablevs.learning.board_start import initialise_planar
 from durablevs.learning.distortion import META_KEY as DIST_KEY
 from durablevs.learning.distortion import MODES as DIST_MODES
-from durablevs.learning.distortion import choose_distortion
+from durablevs.learning.distortion import choose_distortion, undistorted_pixels
 from durablevs.learning.from_joints import LearnResult, learn_from_joints
 from durablevs.learning.stages import D_PRIOR, SCALE_WEIGHT, DistSpec, stage_a, stage_b
 from durablevs.learning.starts import stage_a_candidates, starting_intrinsics
+from durablevs.learning.triangulation_start import StageAInit
 from durablevs.solvers import RobustKernel, Var, levenberg_marquardt
 
 log = logging.getLogger(__name__)
@@ -141,7 +143,7 @@ class HandPoses:
     T_camk_cam0: np.ndarray
     K: np.ndarray
     dist: np.ndarray | None
-    verdict: object
+    verdict: FitVerdict
     name: str
     feature_ok: np.ndarray
 
@@ -151,13 +153,19 @@ def hand_stage_a(ds: Dataset, hand: np.ndarray, world: np.ndarray, solver, rk, m
     """Stage a (cameras + structure + poses) on the pixels of the hand cameras ``hand`` (c,) bool of the world
     features ``world`` (m,) bool: the usual starts in order, the first whose stage a explains the pixels (else
     the best)."""
+    assert ds.pixels is not None
     px = ds.pixels[:, hand][:, :, world]
     K0 = starting_intrinsics(ds)[hand]
+    dist_nom = ds.distortion8
+    if dist_nom is not None and dist_nom[hand].any():  # the start sees the pixels an ideal pinhole would
+        px = undistorted_pixels(px, K0, dist_nom[hand])
     sub = Dataset(ds.joints, px, None if ds.image_size is None else ds.image_size[hand], K0)
     if marker_prior and int(world.sum()) % 4:
         marker_prior = None
     best = None
-    starts = [("planar board", partial(initialise_planar, px, K0))] + stage_a_candidates(px, K0)
+    # the planar start registers camera 0 only: first with one hand camera, last with more
+    planar: list[tuple[str, Callable[[], StageAInit]]] = [("planar board", partial(initialise_planar, px, K0))]
+    starts = planar + stage_a_candidates(px, K0) if px.shape[1] == 1 else stage_a_candidates(px, K0) + planar
     for name, make in starts:
         try:
             init = make()
@@ -289,6 +297,7 @@ def stage_c_mounted(q: np.ndarray, ds: Dataset, P: Params, mounts: Mounts, solve
     """Stage c of a mounted rig: the DH table (gauge mask), every feature (ee or world frame), K, every camera
     pose (T_cam_world or T_cam_ee) and the lens ``dist`` from joints to pixels, with the mounted gauge's scale
     held (``scale_of``) unless the arm has a slide. Returns (out, Params)."""
+    assert ds.pixels is not None
     uv, obs = observation_tensors(ds.pixels)
     q_t = torch.as_tensor(q)
     n = q.shape[1]
@@ -307,11 +316,12 @@ def stage_c_mounted(q: np.ndarray, ds: Dataset, P: Params, mounts: Mounts, solve
     kp = None if k_prior is None else torch.as_tensor(k_prior)
     K_nom = None if k_prior is None else torch.as_tensor(ds.intrinsics)
     use_marker = bool(marker_prior) and P.p_ee.shape[0] % 4 == 0
+    mp = float(marker_prior or 0.0)
 
     def prior(v):
         rg = D_PRIOR["c"] * v["dh"][1:-1, 1]
         if use_marker:
-            rg = torch.cat([rg, square_marker_residual(v["p_ee"], marker_prior)])
+            rg = torch.cat([rg, square_marker_residual(v["p_ee"], mp)])
         if kp is not None:
             rg = torch.cat([rg, ((v["K"] - K_nom) * kp).reshape(-1)])
         if "dist" in v:
@@ -346,9 +356,48 @@ def stage_c_mounted(q: np.ndarray, ds: Dataset, P: Params, mounts: Mounts, solve
 
 def _sub(ds: Dataset, cams: np.ndarray, feats: np.ndarray) -> Dataset:
     """The fixed-camera / ee-feature part of ``ds`` as a plain dataset."""
+    assert ds.pixels is not None
     return Dataset(ds.joints, ds.pixels[:, cams][:, :, feats], None if ds.image_size is None else ds.image_size[cams],
                    None if ds.intrinsics is None else ds.intrinsics[cams], None, {}, ds.joint_types,
                    None if ds.distortion is None else ds.distortion[cams])
+
+
+def place_features(q: np.ndarray, dh: np.ndarray, jt: str | None, p: np.ndarray, placed: np.ndarray, K: np.ndarray,
+                   T_cam: np.ndarray, mounts: Mounts, pixels: np.ndarray) -> np.ndarray:
+    """p (m, 3) with the features the start did not place (``placed`` (m,) False) put where their rays meet, in
+    the feature's own frame (world for ``W``, ee for ``E``), over every camera and sample that observe them:
+    the least-squares point of the rays; rays too close to parallel (one fixed camera on a world feature sees it
+    at one pixel: its depth is not observable) give the point on the first ray at the median depth of that
+    camera's placed features. q (T, n), dh (n, 4), K (c, 4), T_cam (c, 4, 4) (T_cam_world / T_cam_ee),
+    pixels (T, c, m, 2) with NaN."""
+    with torch.no_grad():
+        T_we = fk(torch.as_tensor(q), torch.eye(4, dtype=torch.float64), torch.as_tensor(dh), jt).numpy()
+    hand = mounts.hand
+    T_cw = np.where(hand[None, :, None, None], T_cam[None] @ np_inv(T_we)[:, None], T_cam[None])  # (T, c, 4, 4)
+    out = p.copy()
+    obs = np.isfinite(pixels).all(-1)
+    for j in np.flatnonzero(~placed):
+        T_cf = T_cw if mounts.world[j] else T_cw @ T_we[:, None]  # camera <- the feature's frame
+        ts, ks = np.nonzero(obs[:, :, j])
+        if len(ts) == 0:
+            continue
+        R, tr = T_cf[ts, ks, :3, :3], T_cf[ts, ks, :3, 3]
+        ctr = -np.einsum("nji,nj->ni", R, tr)
+        x = (pixels[ts, ks, j] - K[ks, 2:]) / K[ks, :2]
+        d = np.einsum("nji,nj->ni", R, np.concatenate([x, np.ones((len(ts), 1))], 1))
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        Pm = np.eye(3) - d[:, :, None] * d[:, None, :]
+        A, b = Pm.sum(0), np.einsum("nij,nj->i", Pm, ctr)
+        ev = np.linalg.eigvalsh(A)
+        if ev[0] > 1e-3 * len(ts):
+            out[j] = np.linalg.solve(A, b)
+            continue
+        t0, k0 = ts[0], ks[0]
+        ref = placed & obs[t0, k0]
+        Pf = np.where(mounts.world[:, None], out, out @ T_we[t0, :3, :3].T + T_we[t0, :3, 3])[ref]  # world points
+        depth = (Pf @ T_cw[t0, k0, :3, :3].T + T_cw[t0, k0, :3, 3])[:, 2] if ref.any() else np.array([1.0])
+        out[j] = ctr[0] + float(np.median(depth)) * d[0] / max(float(d[0] @ R[0, 2]), 1e-6)
+    return out
 
 
 def mounted_start(ds: Dataset, mounts: Mounts, solver, rk, learn_plain, max_iter: int = 100,
@@ -357,6 +406,7 @@ def mounted_start(ds: Dataset, mounts: Mounts, solver, rk, learn_plain, max_iter
     dict describing it. ``learn_plain(sub_dataset) -> LearnResult`` learns the fixed-camera / ee-feature part
     (``learning.from_joints.learn_from_joints`` with the caller's options)."""
     q = ds.joints
+    assert q is not None
     hand, world = mounts.hand, mounts.world
     obs = ds.observed
     has_hw = bool(obs[:, hand][:, :, world].any())
@@ -402,8 +452,17 @@ def mounted_start(ds: Dataset, mounts: Mounts, solver, rk, learn_plain, max_iter
         Tk[:, :3, 3] /= s
         Tc[hand] = Tk @ np_inv(G)
         info["stage_b"] = {"cost": out_b.cost, "iterations": out_b.iterations, "poe_rms": kin.get("poe_rms")}
+    placed = np.zeros(m, bool)
+    placed[~world] = has_fe & obs[:, ~hand][:, :, ~world].any((0, 1))
+    if hp is not None:
+        placed[np.flatnonzero(world)[hp.feature_ok]] = True
+    if not placed.all():
+        p = place_features(q, dh, jt, p, placed, K, Tc, mounts, np.asarray(ds.pixels))
+        info["placed_by_rays"] = int((~placed).sum())
     if hp is not None:
         K[hand] = hp.K
+        if ds.distortion8 is not None:
+            dist[hand] = ds.distortion8[hand]  # the nominal lens (the prior's centre) as the start
         info["hand_start"] = {"name": hp.name, "stage_a_sigma_px": hp.verdict.sigma_px,
                               "stage_a_explains": hp.verdict.explains}
     t = lambda x: torch.as_tensor(np.asarray(x, dtype=np.float64))  # noqa: E731
@@ -412,30 +471,22 @@ def mounted_start(ds: Dataset, mounts: Mounts, solver, rk, learn_plain, max_iter
     return to_mounted_gauge(P, mounts), info
 
 
-def mounted_sigma(pred: np.ndarray, pixels: np.ndarray, n_params: int, extra_dof: int = 0) -> float:
-    """Learned pixel noise (``core.metrics.pixel_sigma`` for a mounted model): RMS per coordinate of the
-    residuals with the free parameters (all but the 13 of the gauge) removed."""
-    obs = np.isfinite(pixels).all(-1)
-    r = (pred - pixels)[obs]
-    dof = max(1, 2 * int(obs.sum()) - (n_params - 13) - extra_dof)
-    return float(np.sqrt(np.nansum(r ** 2) / dof))
-
-
 def learn_mounted_params(ds: Dataset, solver, rk, learn_plain, max_iter: int = 100, k_prior=None,
                          marker_prior: float | None = 400.0, noise_px: float = DETECTION_NOISE_PX):
     """Start and stage c of a mounted rig: (Params, stages, start info)."""
     mounts = Mounts.of(ds)
     q = ds.joints
-    stages = []
+    assert q is not None
+    done: list = []
     t0 = time.perf_counter()
     P, info = mounted_start(ds, mounts, solver, rk, learn_plain, max_iter, marker_prior, noise_px)
-    stages.append({"stage": "mounted start (stage a, b / hand-eye)", "seconds": time.perf_counter() - t0})
+    done.append({"stage": "mounted start (stage a, b / hand-eye)", "seconds": time.perf_counter() - t0})
     t = time.perf_counter()
     out, P = stage_c_mounted(q, ds, P, mounts, solver, rk, max_iter, k_prior=k_prior, marker_prior=marker_prior)
-    stages.append({"stage": "c (full mounted model)", "cost": out.cost, "initial_cost": out.initial_cost,
+    done.append({"stage": "c (full mounted model)", "cost": out.cost, "initial_cost": out.initial_cost,
                    "iterations": out.iterations, "seconds": time.perf_counter() - t, "stop": out.reason})
     log.info(f"stage c (mounted): cost {out.initial_cost:.4g} -> {out.cost:.4g} in {out.iterations} iterations")
-    return P, stages, info
+    return P, done, info
 
 
 def k_prior_of(ds: Dataset, intrinsics_prior) -> np.ndarray | None:

@@ -26,8 +26,10 @@ camera does not focus on its own flange), inside the image, and the marker's nor
 (75 deg) of the ray to the camera. Joint samples keep the board in front of the hand camera 0.25-0.9 m away with
 >= 2 board markers fully seen (mixed: and >= 1 flange marker seen by the fixed camera). To see the board from
 many directions (hand-eye calibration needs rotations about different axes), half of the samples are drawn
-around viewpoints on a cone of up to ``view_cone`` degrees about the board normal, reached by a damped
-least-squares IK on the zoo chain from near home, then perturbed; the other half are plain draws around home.
+around viewpoints on a cone of up to ``view_cone`` degrees about the board normal (a quarter of them aimed
+8-18 cm off the board centre: the board at the edge of the image), reached by a damped least-squares IK on the
+zoo chain from near home, then perturbed; the other half are plain draws around home (half the zoo's joint
+spread).
 """
 
 from __future__ import annotations
@@ -44,6 +46,16 @@ from durablevs.sim.zoo import IMAGE_SIZES, LAYOUTS, ArmSpec, chain_fk, look_at_c
 
 PI = np.pi
 RIGS = ("hand", "mixed")
+# the generator's ranges (metres, degrees, pixels), recorded by experiments/zoo_hand_stats.py
+CAMERA_OFFSET = (0.03, 0.10)  # hand camera centre from the flange origin
+CAMERA_TILT = 20.0  # max angle between the optical axis and the tool axis
+HAND_FOCAL = (500.0, 1000.0)
+BOARD_MARKERS = (4, 8)
+MARKER_SIZE = (0.03, 0.06)
+BOARD_SIDE = 0.25
+HOME_DISTANCE = (0.3, 0.7)  # board centre from the hand camera at home
+FIXED_DISTANCE = (0.6, 2.0)  # fixed camera from the flange markers
+EDGE_SHIFT = (0.08, 0.18)  # aim offset of the edge views from the board centre
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -69,7 +81,7 @@ def sphere_directions(k: int = 400) -> np.ndarray:
     return np.stack([r * np.cos(phi), r * np.sin(phi), zc], 1)
 
 
-def hand_camera_mount(rng, offset=(0.03, 0.10), max_tilt: float = 20.0) -> np.ndarray:
+def hand_camera_mount(rng, offset=CAMERA_OFFSET, max_tilt: float = CAMERA_TILT) -> np.ndarray:
     """T_ee_cam (4, 4): the camera centre 3-10 cm from the flange origin (mostly forward along the tool axis,
     some sideways), optical axis within ``max_tilt`` deg of the tool axis (flange z), random roll."""
     r = rng.uniform(*offset)
@@ -85,7 +97,7 @@ def hand_camera_mount(rng, offset=(0.03, 0.10), max_tilt: float = 20.0) -> np.nd
     return T
 
 
-def board_markers(markers: int, size: float, rng, board: float = 0.25, tilt: float = 0.0):
+def board_markers(markers: int, size: float, rng, board: float = BOARD_SIDE, tilt: float = 0.0):
     """``markers`` square markers of side ``size`` placed without overlap on a ``board`` x ``board`` plane (its
     frame: z = the board normal, towards the viewer): corners p_board (4 K, 3) in ArUco order (top-left,
     top-right, bottom-right, bottom-left seen from the front) and normals (K, 3). ``tilt`` > 0 tilts each marker
@@ -148,7 +160,8 @@ class HandCell:
     board_distance: tuple = (0.25, 0.9)
     min_board_markers: int = 2
     min_flange_markers: int = 1
-    view_cone: float = 40.0
+    view_cone: float = 45.0
+    edge_share: float = 0.25
     info: dict = field(default_factory=dict)
 
     # -- sizes and mounts
@@ -308,6 +321,11 @@ class HandCell:
                                                                   + np.sin(phi)[:, None] * e2))
         dist = rng.uniform(0.3, 0.75, B)
         aim = self.board_centre + rng.normal(0, 0.03, (B, 3))
+        # hard cases: a share of the views aims 8-18 cm off the board centre, so the board sits at the image edge
+        edge = rng.random(B) < self.edge_share
+        psi = rng.uniform(0, 2 * PI, B)
+        shift = rng.uniform(*EDGE_SHIFT, B)[:, None] * (np.cos(psi)[:, None] * e1 + np.sin(psi)[:, None] * e2)
+        aim[edge] += shift[edge]
         eye = aim + dist[:, None] * d
         axis = (aim - eye) / dist[:, None]
         q0 = self._random_draws(B, rng, 0.15)
@@ -321,7 +339,9 @@ class HandCell:
         want_v = int(round(T * viewpoint_share))
         got_v: list[np.ndarray] = []
         got_r: list[np.ndarray] = []
-        for _ in range(200):
+        for it in range(200):
+            if it == 20 and not got_v and not got_r:
+                break  # nothing passes at all: give up early
             if len(got_v) < want_v:
                 q = self._viewpoint_draws(64, rng)
                 got_v.extend(q[self.accepted(q)])
@@ -345,8 +365,8 @@ class HandCell:
         px = true_px + rng.normal(0.0, noise, true_px.shape) if noise > 0 else true_px.copy()
         types = self.joint_types if "P" in self.joint_types else None
         extra = {"true_pixels": true_px, "noise_sigma": np.array(float(noise))}
-        ds = Dataset(q, px, self.image_size.copy(), self.intrinsics.copy(), np.diff(q, axis=0), extra, types)
-        return with_mounts(ds, self.camera_mount, self.feature_mount)
+        return Dataset(q, px, self.image_size.copy(), self.intrinsics.copy(), np.diff(q, axis=0), extra, types,
+                       camera_mount=self.camera_mount, feature_mount=self.feature_mount)
 
     def target_views(self, K: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
         """K joint targets (K, n) from the sampling distribution and their noise-free pixels (K, c, m, 2)."""
@@ -376,17 +396,6 @@ class HandCell:
         x = x - (x @ z) * z
         x /= np.linalg.norm(x)
         return d @ np.stack([x, np.cross(z, x), z], 1)
-
-
-def with_mounts(ds: Dataset, camera_mount: str, feature_mount: str) -> Dataset:
-    """``ds`` with the mounts set: the Dataset fields where this version has them, else string arrays in extra."""
-    if hasattr(ds, "camera_mount") and hasattr(ds, "feature_mount"):
-        ds.camera_mount = camera_mount  # type: ignore[attr-defined]
-        ds.feature_mount = feature_mount  # type: ignore[attr-defined]
-    else:
-        ds.extra["camera_mount"] = np.array(camera_mount)
-        ds.extra["feature_mount"] = np.array(feature_mount)
-    return ds
 
 
 def ik_look_at(arm: ArmSpec, T_world_base: np.ndarray, T_ee_cam: np.ndarray, eye: np.ndarray, axis: np.ndarray,
@@ -456,20 +465,22 @@ def _place_fixed_camera(cell: HandCell, rng, distance, wh, focal):
 
 
 def make_hand_cell(robot: str, seed: int = 0, rig: str = "hand", markers: int | None = None,
-                   flange_markers: int = 3, layout: str = "fanned", image_size=None, focal=(500.0, 1000.0),
-                   distance=(0.3, 0.7), fixed_distance=(0.6, 2.0), intrinsics_error: float = 0.02,
-                   board_tilt: float = 0.0, marker_size: float | None = None) -> HandCell:
+                   flange_markers: int = 3, layout: str = "fanned", image_size=None, focal=HAND_FOCAL,
+                   distance=HOME_DISTANCE, fixed_distance=FIXED_DISTANCE, intrinsics_error: float = 0.02,
+                   board_tilt: float = 0.0, marker_size: float | None = None, view_cone: float = 45.0,
+                   edge_share: float = 0.25) -> HandCell:
     """An eye-in-hand (``rig="hand"``) or mixed (``rig="mixed"``) cell of zoo family ``robot`` (see the module
     docstring). Per seed: the arm (random families), the hand camera's mount, its intrinsics (focal in ``focal``
     px, one of IMAGE_SIZES unless ``image_size``, principal point within 2 % of the centre; nominal values
     ``intrinsics_error`` off), the board (``markers`` 4-8, random when None; side 3-6 cm unless
     ``marker_size``; ``board_tilt`` degrees out of plane per marker) ``distance`` m in front of the hand camera
     at home; mixed: ``flange_markers`` markers on zoo's ``marker_mount`` (``layout``) and one fixed camera
-    ``fixed_distance`` m from them. Cells whose joint samples are too rare are redrawn."""
+    ``fixed_distance`` m from them. Samples: ``view_cone`` and ``edge_share`` (see the module docstring). Cells whose
+    joint samples are too rare are redrawn."""
     if rig not in RIGS:
         raise DVSError(f"rig {rig!r}: expected one of {', '.join(RIGS)}")
-    if markers is not None and not 1 <= int(markers) <= 8:
-        raise DVSError(f"markers must be in 1..8 (board markers), found {markers}")
+    if markers is not None and not 2 <= int(markers) <= 8:
+        raise DVSError(f"markers must be in 2..8 (board markers; samples need 2 in view), found {markers}")
     if rig == "mixed" and not 1 <= int(flange_markers) <= 6:
         raise DVSError(f"flange_markers must be in 1..6, found {flange_markers}")
     if layout not in LAYOUTS:
@@ -477,8 +488,8 @@ def make_hand_cell(robot: str, seed: int = 0, rig: str = "hand", markers: int | 
     arm = make_arm(robot, seed)
     rng = np.random.default_rng(60_000 + seed)
     wh = np.asarray(image_size if image_size is not None else IMAGE_SIZES[rng.integers(len(IMAGE_SIZES))], float)
-    nb = int(markers) if markers is not None else int(rng.integers(4, 9))
-    size = float(marker_size) if marker_size is not None else rng.uniform(0.03, 0.06)
+    nb = int(markers) if markers is not None else int(rng.integers(BOARD_MARKERS[0], BOARD_MARKERS[1] + 1))
+    size = float(marker_size) if marker_size is not None else rng.uniform(*MARKER_SIZE)
     best = None
     for attempt in range(20):
         T_ee_cam = hand_camera_mount(rng)
@@ -496,13 +507,14 @@ def make_hand_cell(robot: str, seed: int = 0, rig: str = "hand", markers: int | 
         p_world = p_board @ R_board.T + centre
         n_world = n_board @ R_board.T
         cell = HandCell(arm, np.eye(4), T_ee_cam, p_world, n_world, np.zeros((0, 3)), np.zeros((0, 3)), K[None],
-                        Kn[None], inv_T(T_world_cam)[None], wh[None].copy(), rig,
+                        Kn[None], inv_T(T_world_cam)[None], wh[None].copy(), rig, view_cone=view_cone,
+                        edge_share=edge_share,
                         info={"seed": seed, "rig": rig, "marker_size": size_b, "board_markers": nb,
                               "intrinsics_error": intrinsics_error})
         qs = cell._random_draws(200, np.random.default_rng(attempt))
         share = float(cell.accepted(qs).mean())
         if rig == "mixed":
-            p_fl, n_fl = marker_mount(int(flange_markers), layout, rng.uniform(0.03, 0.06), rng)
+            p_fl, n_fl = marker_mount(int(flange_markers), layout, rng.uniform(*MARKER_SIZE), rng)
             cell.p_flange, cell.normals_flange = p_fl, n_fl
             try:
                 Kf, Knf, Tf = _place_fixed_camera(cell, rng, fixed_distance, wh, (500.0, 1300.0))
