@@ -18,7 +18,7 @@ from durablevs.experiments.hand_eval import hand_eye_error
 from durablevs.io.model_file import load_model
 from durablevs.learning.board_start import initialise_planar
 from durablevs.learning.learn import learn
-from durablevs.learning.mounted import hand_eye
+from durablevs.learning.mounted import Mounts, hand_eye, place_features
 from durablevs.sim.zoo import shuffled
 from durablevs.sim.zoo_hand import make_hand_cell
 
@@ -130,3 +130,23 @@ def test_dvs_learn_writes_a_hand_model_and_refuses_shuffled(hand_fit, tmp_path):
     assert dvs_main(["learn", str(tmp_path / "s.npz"), "--out", str(tmp_path / "s.json"), "--keep-outliers",
                      "--distortion", "none"]) == 3
     assert not (tmp_path / "s.json").exists()
+
+
+def test_place_features_triangulates_world_markers_of_fixed_cameras():
+    """A world feature seen by two fixed cameras lands where it is; seen by one (a constant pixel), on its ray."""
+    rng = np.random.default_rng(4)
+    T, n = 6, 3
+    q, dh = rng.normal(size=(T, n)), rng.normal(0, 0.3, (n, 4))
+    K = np.array([[600.0, 600.0, 320.0, 240.0]] * 2)
+    Tc = np.stack([_random_T(rng, 0.1) for _ in range(2)])
+    Tc[:, 2, 3] += 3.0
+    p_true = rng.normal(0, 0.3, (2, 3))
+    mounts = Mounts(np.array([False, False]), np.array([True, True]))
+    Y = np.einsum("kij,mj->kmi", Tc[:, :3, :3], p_true) + Tc[:, None, :3, 3]
+    uv = Y[..., :2] / Y[..., 2:] * K[:, None, :2] + K[:, None, 2:]  # (c, m, 2)
+    px = np.broadcast_to(uv, (T, 2, 2, 2)).copy()
+    px[:, 1, 1] = np.nan  # feature 1: camera 0 only
+    out = place_features(q, dh, None, np.zeros((2, 3)), np.array([False, False]), K, Tc, mounts, px)
+    assert np.allclose(out[0], p_true[0], atol=1e-9)
+    Y1 = Tc[0, :3, :3] @ out[1] + Tc[0, :3, 3]
+    assert np.allclose(Y1[:2] / Y1[2] * K[0, :2] + K[0, 2:], uv[0, 1], atol=1e-6)
