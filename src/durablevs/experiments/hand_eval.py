@@ -72,6 +72,7 @@ def run_cell(robot: str, rig: str, seed: int, samples: int = 50) -> dict:
     cell = make_hand_cell(robot, seed, rig)
     tr = cell.dataset(samples, 1000 + seed, NOISE)
     te = cell.dataset(TEST_SAMPLES, 2000 + seed, NOISE)
+    assert te.joints is not None and te.pixels is not None
     floor = error_stats(te.extra["true_pixels"], te.pixels)["mean"]
     row: dict = {"robot": robot, "rig": rig, "seed": seed, "n": cell.n, "m": cell.m, "c": cell.c,
                  "samples": samples, "floor": floor, "error": ""}
