@@ -80,3 +80,61 @@ def test_baseline_checks_its_inputs(hand):
         ctrl.start(hand.project(hand.arm.home[None])[0], None, None)
     with pytest.raises(DVSError, match="T_cam"):
         MountedCalibration(cal.K, cal.T_cam[:, :3], cal.kinematics, cal.p)
+
+
+def test_damped_image_step_is_gauss_newton_without_damping(hand):
+    """Known answer: undamped, full gain, from a small offset the step undoes the offset (to second order)."""
+    from durablevs.control.laws import damped_image_step
+    from durablevs.control.model_queries import prepare
+
+    A = prepare(DVSModel.from_arrays(**hand.true_arrays()))
+    home = hand.arm.home
+    target, obs = hand.project(home[None])[0], hand.project((home + 0.001)[None])[0]
+    seen = np.isfinite(target).all(-1)
+    np.testing.assert_allclose(damped_image_step(A, home + 0.001, obs, target, seen, 1.0, 0.0), -0.001, rtol=0.03)
+    damped = damped_image_step(A, home + 0.001, obs, target, seen, 1.0, 1e14)
+    assert np.abs(damped).max() < 1e-9  # (nearly) infinite damping: (nearly) no move
+
+
+def test_image_fine_law_settles_on_a_noisy_view(hand):
+    home, lim = hand.arm.home, hand.arm.limits
+    q_t = np.clip(home + np.array([0.1, -0.08, 0.1, 0.1, -0.1, 0.2]), lim[:, 0], lim[:, 1])
+    truth = hand.project(q_t[None])[0]
+    target = truth + np.random.default_rng(0).normal(0, 0.4, truth.shape)
+    model = DVSModel.from_arrays(**hand.true_arrays(), meta={"noise_sigma_px": 0.4})
+    rc = ProjectedRobotCell(hand.project, home, lim, noise=0.4, seed=2)
+    ctrl = DVSInference(model, limits=lim, fine_law="image")
+    r = servo(rc, target, ctrl, ServoConfig(max_steps=40), truth=rc.true_pixels, truth_target=truth)
+    assert r.final_true_error < 0.5
+    assert any(i.get("law") == "image" for i in r.info)
+    with pytest.raises(DVSError, match="fine_law"):
+        DVSInference(model, fine_law="jacobian")
+    assert DVSInference(model).fine_law == "image"  # "auto": a mounted model gets the image law near the target
+
+
+def test_fixed_camera_models_keep_the_averaging_law(ur5_cell):
+    assert DVSInference(ur5_cell.true_model()).fine_law == "average"
+
+
+def test_damped_image_step_keeps_to_the_joint_limits(hand):
+    from durablevs.control.laws import damped_image_step
+    from durablevs.control.model_queries import prepare
+
+    A = prepare(DVSModel.from_arrays(**hand.true_arrays()))
+    q = hand.arm.home.copy()
+    lim = np.stack([q - 1.0, q + 1.0], 1)
+    lim[4, 1] = q[4]  # joint 5 at its upper bound
+    target = hand.project((q + 0.01)[None])[0]  # the view wants every joint up by 0.01
+    obs = hand.project(q[None])[0]
+    seen = np.isfinite(target).all(-1)
+    free = damped_image_step(A, q, obs, target, seen, 1.0, 0.0)
+    assert free[4] > 0.005
+    dq = damped_image_step(A, q, obs, target, seen, 1.0, 0.0, lim)
+    assert dq[4] == 0.0 and np.all(q + dq <= lim[:, 1] + 1e-12)
+    # the others explain what they can: the pixel error left is smaller than with joint 5 clipped afterwards
+    from durablevs.control.model_queries import image_jacobian
+
+    J = image_jacobian(A, q)[seen].reshape(-1, 6)
+    e = (obs - target)[seen].reshape(-1)
+    clipped = np.where(np.arange(6) == 4, 0.0, free)
+    assert np.linalg.norm(e + J @ dq) < np.linalg.norm(e + J @ clipped)
