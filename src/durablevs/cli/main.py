@@ -23,7 +23,7 @@ COMMAND_MODULES = [  # in the order of the top-level help
     "durablevs.cli.core",  # synth, learn, predict, eval
     "durablevs.cli.collect",  # collect (PyBullet cells)
     "durablevs.cli.servo",  # infer, servo-eval
-    "durablevs.cli.online",  # update, online-eval
+    "durablevs.cli.online",  # update, online-eval, hand-online-eval
     "durablevs.cli.experiments",  # bench, reproduce, zoo-eval
     "durablevs.cli.demo",  # demo
     "durablevs.cli.markers",  # markers
@@ -44,6 +44,7 @@ COMMANDS = {  # command -> the module that registers it (a command missing here 
     "servo-eval": "durablevs.cli.servo",
     "update": "durablevs.cli.online",
     "online-eval": "durablevs.cli.online",
+    "hand-online-eval": "durablevs.cli.online",
     "bench": "durablevs.cli.experiments",
     "reproduce": "durablevs.cli.experiments",
     "zoo-eval": "durablevs.cli.experiments",

@@ -1,5 +1,6 @@
-"""dvs update | online-eval: online recalibration of a learned model (see durablevs.online) and its evaluation
-on synthetic cells (see durablevs.experiments.online_eval)."""
+"""dvs update | online-eval | hand-online-eval: online recalibration of a learned model (see durablevs.online) and
+its evaluation on synthetic cells (see durablevs.experiments.online_eval) and on eye-in-hand / mixed cells
+(durablevs.experiments.hand_online_eval)."""
 
 from __future__ import annotations
 
@@ -41,6 +42,21 @@ def register(sub) -> None:
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_online_eval)
 
+    p = sub.add_parser("hand-online-eval", help="online: a moved wrist camera, world marker or fixed camera "
+                                                "(eye-in-hand and mixed zoo cells)")
+    p.add_argument("--robots", nargs="+", default=["ur5", "iiwa7", "random6"])
+    p.add_argument("--cells", type=int, default=3, help="cells per robot")
+    p.add_argument("--scenarios", nargs="+", default=None, help="default: all (see hand_online_eval.SCENARIOS)")
+    p.add_argument("--samples", type=int, default=10, help="samples streamed after the change")
+    p.add_argument("--unchanged-samples", type=int, default=200)
+    p.add_argument("--noise", type=float, default=0.4)
+    p.add_argument("--move-deg", type=float, default=3.0)
+    p.add_argument("--move-mm", type=float, default=5.0)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", help="JSON file of the result (e.g. docs/eye_in_hand_online.json)")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_hand_online_eval)
+
 
 # ---------------------------------------------------------------------------------------------------
 # dvs update
@@ -66,6 +82,7 @@ def cmd_update(a) -> int:
     if ds.c < model.c or ds.m < model.m:
         raise DVSError(f"{a.new}: key 'pixels' must have at least the model's {model.c} cameras and {model.m} features "
                        f"(T, >= {model.c}, >= {model.m}, 2), found {ds.pixels.shape}")
+    check_mounts(model, ds, a.new)
     learner = OnlineLearner(model, alpha=a.alpha, sigma_px=a.sigma, nominal_intrinsics=ds.intrinsics,
                             image_size=ds.image_size)
     for t in range(ds.T):
@@ -108,6 +125,21 @@ def cmd_update(a) -> int:
                   f"{after['mean']:.3f} px after (all {new.c} cameras, {new.m} features), {since['mean']:.3f} px after "
                   f"over the samples from {since['from_sample']} on; wrote {a.out}")
     return 0
+
+
+def check_mounts(model, ds, path: str) -> None:
+    """NEW's mounts (when the file gives them) must be the model's for the model's cameras and features; cameras
+    and features the model does not have yet join fixed in the world / on the end effector (DVSError otherwise)."""
+    from durablevs.core.mounts import camera_letters, feature_letters
+
+    cm, fm = camera_letters(model.camera_mount, model.c), feature_letters(model.feature_mount, model.m)
+    if ds.camera_mount is not None and (ds.camera_mounts[:model.c] != cm or set(ds.camera_mounts[model.c:]) - {"W"}):
+        raise DVSError(f"{path}: key 'camera_mount' must start with the model's {cm!r} (added cameras: 'W'), "
+                       f"found {ds.camera_mounts!r}")
+    if ds.feature_mount is not None and (ds.feature_mounts[:model.m] != fm
+                                         or set(ds.feature_mounts[model.m:]) - {"E"}):
+        raise DVSError(f"{path}: key 'feature_mount' must start with the model's {fm!r} (added features: 'E'), "
+                       f"found {ds.feature_mounts!r}")
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -153,4 +185,38 @@ def cmd_online_eval(a) -> int:
         write_outputs(res, a.out)
     if a.json:
         emit_json({"summaries": res["summaries"]})
+    return 0
+
+
+# ---------------------------------------------------------------------------------------------------
+# dvs hand-online-eval
+
+
+def cmd_hand_online_eval(a) -> int:
+    import torch
+
+    from durablevs.experiments.hand_online_eval import SCENARIOS as HAND_SCENARIOS
+    from durablevs.experiments.hand_online_eval import HandOnlineConfig, hand_online_eval, section, write_json
+
+    setup_progress()
+    torch.set_num_threads(int(os.environ.get("DVS_THREADS", "1")))
+    cfg = HandOnlineConfig(robots=tuple(a.robots), cells=a.cells,
+                           scenarios=tuple(a.scenarios) if a.scenarios else HAND_SCENARIOS, samples=a.samples,
+                           unchanged_samples=a.unchanged_samples, noise=a.noise, move_deg=a.move_deg,
+                           move_mm=a.move_mm, seed=a.seed)
+    if a.out:
+        check_out_dir(a.out)
+    quiet = logging.getLogger("durablevs.online")
+    level = quiet.level
+    quiet.setLevel(logging.WARNING)
+    try:
+        res = hand_online_eval(cfg)
+    finally:
+        quiet.setLevel(level)
+    if a.out:
+        write_json(res, a.out)
+    if a.json:
+        emit_json({"summary": res["summary"], "out": a.out})
+    else:
+        print(section(res))
     return 0

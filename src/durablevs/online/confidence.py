@@ -15,18 +15,21 @@ its std at other configurations is many times the noise.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from collections.abc import Callable, Iterable
 
 import numpy as np
 import torch
+from torch.func import jacfwd
 
 from durablevs.core.covariance import dist_free_mask, normal_matrix, parameter_covariance, prediction_std
+from durablevs.core.geometry import se3_exp
 from durablevs.core.jacobians import stage_a_jacobians
 from durablevs.core.model import Params, cameras, fk, structure
 from durablevs.core.support import JointSupport
 from durablevs.online.events import ChangeEvent
-from durablevs.online.hypotheses import CameraMoved, FeaturesMoved, Hypothesis
+from durablevs.online.hypotheses import CameraMoved, FeaturesMoved, Hypothesis, mounted_cameras, mounts
 
 log = logging.getLogger("durablevs.online.learner")
 
@@ -41,6 +44,9 @@ def module_columns(P: Params, q: np.ndarray, obs: np.ndarray, camera: int | None
     (if with_dist and the camera has one, ``core.covariance.dist_free_mask``)]; features: their p_ee (3 each)),
     depth (T, c, m) camera-frame z. Distorted cameras project through their distortion (``P.dist``)."""
     dist = getattr(P, "dist", None)
+    hand, world = mounts(P)
+    if hand.any() or world.any():
+        return _mounted_columns(P, q, obs, camera, with_K, features, hand, world)
     with torch.no_grad():
         T_ee = fk(torch.as_tensor(np.asarray(q, dtype=np.float64)), P.T_world_base, P.dh, P.joint_types)
         J, _ = stage_a_jacobians(T_ee, P.p_ee, P.K, P.T_cam_world, torch.as_tensor(obs.astype(np.float64)), dist)
@@ -55,6 +61,43 @@ def module_columns(P: Params, q: np.ndarray, obs: np.ndarray, camera: int | None
     else:
         Jm = J["p_ee"][:, :, list(features)].flatten(-2)
     return Jm.numpy(), depth.numpy()
+
+
+def _mounted_columns(P: Params, q: np.ndarray, obs: np.ndarray, camera: int | None, with_K: bool, features,
+                     hand: np.ndarray, world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``module_columns`` of a mounted model, by forward-mode autodiff through ``hypotheses.mounted_cameras``
+    (the analytic stage-a blocks assume fixed cameras and end-effector features). The camera's pose columns
+    are a left perturbation of its row of T_cam_world (T_cam_ee for a hand camera); the covariance of the
+    predictions does not depend on that choice. The lens is held (as ``module_columns`` without with_dist)."""
+    dist = P.dist
+    qt = torch.as_tensor(np.asarray(q, dtype=np.float64))
+    w = torch.as_tensor(obs.astype(np.float64))[..., None]  # (T, c, m, 1)
+    with torch.no_grad():
+        T_ee = fk(qt, P.T_world_base, P.dh, P.joint_types)
+    if camera is not None:
+        nK = 4 if with_K else 0
+
+        def f(d):
+            K = P.K.clone()
+            if with_K:
+                K = torch.cat([K[:camera], (K[camera] + d[:4])[None], K[camera + 1:]])
+            Tk = se3_exp(d[nK:nK + 6]) @ P.T_cam_world[camera]
+            Tc = torch.cat([P.T_cam_world[:camera], Tk[None], P.T_cam_world[camera + 1:]])
+            return mounted_cameras(T_ee, P.p_ee, K, Tc, dist, hand, world)[0] * w
+
+        p = nK + 6
+    else:
+        idx = torch.as_tensor(list(features))
+
+        def f(d):
+            p_ee = P.p_ee.index_add(0, idx, d.reshape(-1, 3))
+            return mounted_cameras(T_ee, p_ee, P.K, P.T_cam_world, dist, hand, world)[0] * w
+
+        p = 3 * len(idx)
+    J = jacfwd(f)(torch.zeros(p, dtype=torch.float64))  # (T, c, m, 2, p)
+    with torch.no_grad():
+        depth = mounted_cameras(T_ee, P.p_ee, P.K, P.T_cam_world, dist, hand, world)[2]
+    return J.reshape(J.shape[0], -1, p).numpy(), depth.numpy()
 
 
 def module_pixel_std(P: Params, q_fit: np.ndarray, px_fit: np.ndarray, q_pred: np.ndarray, sigma: float, *,
@@ -130,5 +173,5 @@ def recheck(ev: ChangeEvent, hyp: Hypothesis, t: int, std: float, sigma: float) 
     ev.confident, ev.confident_at = True, t
     log.info(f"t={t}: the {ev.kind} module is determined now (predicted pixel std {std:.2g} px)")
     if isinstance(hyp, CameraMoved) and not hyp.with_K:
-        hyp = CameraMoved(hyp.k, True, added=hyp.added, K_prior=hyp.K_prior)
+        hyp = dataclasses.replace(hyp, with_K=True)  # the same class (a hand camera stays one)
     return hyp, True

@@ -14,6 +14,9 @@ from durablevs.inference.joints import infer_joints
 from durablevs.online.events import ChangeEvent
 from durablevs.online.learner import OnlineLearner
 
+CAMERA_KINDS = ("camera-moved", "camera-changed", "hand-camera-moved", "hand-camera-changed")
+FEATURE_KINDS = ("features-moved", "world-marker-moved", "tool-changed")
+
 
 class OnlineController:
     """Runs an OnlineLearner inside ``durablevs.control.servo``: wraps any of its controllers.
@@ -47,8 +50,8 @@ class OnlineController:
     def _rebuild(self, q_meas, obs, q_base) -> None:
         model = self.learner.model
         if self.remap_target and self._target0 is not None:
-            cams = sorted({k for e in self.events for k in e.cameras if e.kind in ("camera-moved", "camera-changed")})
-            feats = sorted({j for e in self.events for j in e.features if e.kind in ("features-moved", "tool-changed")})
+            cams = sorted({k for e in self.events for k in e.cameras if e.kind in CAMERA_KINDS})
+            feats = sorted({j for e in self.events for j in e.features if e.kind in FEATURE_KINDS})
             cams = [k for k in cams if k < self._target0.shape[0]]
             feats = [j for j in feats if j < self._target0.shape[1]]
             if cams or feats:

@@ -9,10 +9,12 @@ from dataclasses import asdict, dataclass, field
 class ChangeEvent:
     """A change of the model. ``t``: index (0-based count of ``observe`` calls) of the sample that produced it.
 
-    kind: camera-moved | camera-changed (pose + intrinsics) | features-moved | tool-changed |
-    kinematics-changed | camera-added | features-added | unexplained (alarms that no module explains; the
-    model is kept). module: camera | features | kinematics | None. ``detected_at``: the first alarm of this
-    episode. ``residual_*_px``: RMS pixel residual over the ``samples_used`` samples, old and new model.
+    kind: camera-moved | camera-changed (pose + intrinsics) | hand-camera-moved | hand-camera-changed (a hand
+    camera's mount on the flange, T_cam_ee, + intrinsics) | features-moved | world-marker-moved (a marker fixed in
+    the world) | tool-changed | kinematics-changed | camera-added | features-added | unexplained (alarms that no
+    module explains; the model is kept). module: camera | features | kinematics | None. ``detected_at``: the
+    first alarm of this episode. ``residual_*_px``: RMS pixel residual over the ``samples_used`` samples, old
+    and new model.
     ``scores``: penalised cost J of every hypothesis at the decision (lower is better).
     ``pixel_std_px``: for a structural update (camera-added, features-added), the predicted pixel standard
     deviation of the new module's predictions (RMS over the configurations seen; ``online.confidence``);

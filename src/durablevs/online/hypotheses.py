@@ -12,18 +12,28 @@ what adopting it means (``kind``, ``module``, ``cameras``, ``features``, ``inval
 hypothesis             free                                  reported as
 =====================  ====================================  =================================
 CameraMoved            T_cam_world[k] (6), or + K[k] (10)    ``camera-moved`` / ``camera-changed``
+HandCameraMoved        T_cam_ee[k] (6), or + K[k] (10)       ``hand-camera-moved`` / ``hand-camera-changed``
 DistortionChanged      dist[k] (its lens model) + K[k] (4)   ``distortion-changed`` (distorted cameras only)
 FeaturesMoved          the features' p_ee (3 each)           ``features-moved``
+WorldMarkerMoved       a world marker's p_world (3 each)     ``world-marker-moved``
 ToolChanged            one rigid transform of all p_ee (6)   ``tool-changed``
 KinematicsChanged      base pose (6) + DH table + d_n        ``kinematics-changed``
 EndEffectorElsewhere   one pose offset per sample (6 T)      (a stand-in; never adopted)
 =====================  ====================================  =================================
+
+Mounted models (``core.mounts``: hand cameras ``H``, world features ``W``) keep the parameter arrays; the mount
+says the frame of a row: ``T_cam_world[k]`` of a hand camera is its T_cam_ee (so ``CameraMoved`` is for fixed
+cameras and ``HandCameraMoved`` for hand cameras: the same free row, another meaning and start), ``p_ee[j]`` of
+a world feature is its world position (``FeaturesMoved`` for features on the end effector, ``WorldMarkerMoved``
+for world markers). Every fit goes through the mount-aware projection ``mounted_cameras`` (a hand camera sees a
+world feature at K T_cam_ee inv(T_world_ee) p_world), so no fit assumes fixed cameras.
 
 Hypotheses are immutable and compare by value, so they key warm starts and the modules being refined.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -32,9 +42,10 @@ from torch.func import jacfwd
 
 from durablevs.core import kernels
 from durablevs.core.gauge import dh_free_mask
-from durablevs.core.geometry import dist_mask, se3_exp, transform_points
+from durablevs.core.geometry import dist_mask, invert_T, se3_exp, transform_points
 from durablevs.core.kernels import ModelArrays
-from durablevs.core.model import Params, cameras, fk, predict, structure
+from durablevs.core.model import Params, cameras, cameras_mounted, fk, structure
+from durablevs.core.mounts import hand_cameras, motion_sign, world_features
 from durablevs.core.residuals import pixel_residual, square_marker_residual
 from durablevs.online.detector import SampleBuffer, detection_groups, pixel_z
 from durablevs.solvers import RobustKernel, Var, levenberg_marquardt
@@ -81,16 +92,67 @@ class Samples:
                    obs, px)
 
 
+def mounts(P: Params) -> tuple[np.ndarray, np.ndarray]:
+    """P's mounts: hand (c,) bool (cameras on the end effector), world (m,) bool (features fixed in the world)."""
+    return (hand_cameras(P.camera_mount, P.K.shape[0]),  # type: ignore[attr-defined]
+            world_features(P.feature_mount, P.p_ee.shape[0]))  # type: ignore[attr-defined]
+
+
+def mounted_cameras(T_world_ee: torch.Tensor, p_ee: torch.Tensor, K: torch.Tensor, T_cam_world: torch.Tensor,
+                    dist: torch.Tensor | None, hand: np.ndarray, world: np.ndarray):
+    """The mount-aware camera stage (``core.model.cameras_mounted``) with the mounts as masks: T_world_ee
+    (T, 4, 4), p_ee (m, 3) (rows of world features: p_world), K (c, 4), T_cam_world (c, 4, 4) (rows of hand
+    cameras: T_cam_ee), dist (c, 8) or None, hand (c,) bool, world (m,) bool -> uv (T, c, m, 2), in_front
+    (T, c, m), depth (T, c, m). A hand camera's pose in the world at a sample is T_cam_ee inv(T_world_ee)."""
+    if not hand.any() and not world.any():
+        return cameras(structure(T_world_ee, p_ee), K, T_cam_world, dist)
+    return cameras_mounted(T_world_ee, p_ee, K, T_cam_world, dist, "".join("H" if h else "W" for h in hand),
+                           "".join("W" if w else "E" for w in world))
+
+
+def anchor_points(P: Params, q: np.ndarray, k: int) -> np.ndarray:
+    """The model's features in the frame camera k is fixed in (the world for a fixed camera, the end effector
+    for a hand camera) at joints q (T, n) -> (T, m, 3): a PnP against them gives camera k's row of T_cam_world."""
+    hand, world = mounts(P)
+    with torch.no_grad():
+        T_ee = fk(torch.as_tensor(q), P.T_world_base, P.dh, P.joint_types)
+        X = structure(T_ee, P.p_ee)
+        if world.any():
+            X = torch.where(torch.as_tensor(world)[:, None], P.p_ee.expand_as(X), X)
+        if hand[k]:
+            X = transform_points(invert_T(T_ee), X)
+    return X.numpy()
+
+
+def _tool_points(T_tool: torch.Tensor, p_ee: torch.Tensor, world: np.ndarray) -> torch.Tensor:
+    """The end-effector features moved rigidly by T_tool (4, 4); world features stay."""
+    moved = transform_points(T_tool, p_ee)
+    return torch.where(torch.as_tensor(world)[:, None], p_ee, moved) if world.any() else moved
+
+
+def gauge_length(P: Params) -> float:
+    """The model's unit of length as the learned gauge fixes it: camera 0's distance from the world origin, or,
+    when camera 0 is a hand camera, the distance from the world origin to the centroid of the world features
+    (1.0 when neither is defined)."""
+    hand, world = mounts(P)
+    if hand[0]:
+        L = float(P.p_ee[torch.as_tensor(world)].mean(0).norm()) if world.any() else 0.0
+    else:
+        Tc0 = P.T_cam_world[0].detach()
+        L = float((Tc0[:3, :3].T @ Tc0[:3, 3]).norm())
+    return L if L > 0 and np.isfinite(L) else 1.0
+
+
 def _pixel_residuals(v: dict, base: dict, s: Samples):
     """Pixel residuals of the model ``base`` with the free values ``v`` substituted; ``dT`` (T, 4, 4) offsets
-    the end-effector per sample, ``T_tool`` (4, 4) moves every feature rigidly."""
+    the end-effector per sample, ``T_tool`` (4, 4) moves every end-effector feature rigidly."""
     a = {**base, **{kk: vv for kk, vv in v.items() if kk in base}}
     T_ee = fk(s.q, a["T_world_base"], a["dh"], base.get("joint_types"))
     if "dT" in v:
         T_ee = T_ee @ v["dT"]
-    p_ee = a["p_ee"] if "T_tool" not in v else transform_points(v["T_tool"], a["p_ee"])
+    p_ee = a["p_ee"] if "T_tool" not in v else _tool_points(v["T_tool"], a["p_ee"], base["world"])
     dist = v["dist"] if "dist" in v else base.get("dist")
-    uvp, front, depth = cameras(structure(T_ee, p_ee), a["K"], a["T_cam_world"], dist)
+    uvp, front, depth = mounted_cameras(T_ee, p_ee, a["K"], a["T_cam_world"], dist, base["hand"], base["world"])
     return pixel_residual(uvp, front, depth, s.uv, s.obs_f, a["K"])
 
 
@@ -138,6 +200,7 @@ class Hypothesis:
         base: dict = dict(zip(PARAM_NAMES, P.astuple()))
         base["joint_types"] = P.joint_types
         base["dist"] = P.dist
+        base["hand"], base["world"] = mounts(P)
         gl, p, prior = self.variables(P0, P, s, cfg, anchor)
         if p == 0:
             return Fit(P, 0)
@@ -151,12 +214,8 @@ class Hypothesis:
     def result(self, v: dict, P: Params, s: Samples, base: dict, cfg: FitSettings, p: float,
                effective_dof: bool = False, anchor: Params | None = None) -> Fit:
         """The fitted model: P with the solver's values ``v`` substituted (base: P's tensors by name)."""
-        new = dict(base)
-        for kk in PARAM_NAMES + ("dist",):
-            if kk in v:
-                new[kk] = v[kk].detach()
-        return Fit(Params(new["T_world_base"], new["dh"], new["p_ee"], new["K"], new["T_cam_world"],
-                          joint_types=P.joint_types, dist=new.get("dist"), dist_models=self.dist_models(P)), p)
+        new = {kk: v[kk].detach() for kk in PARAM_NAMES + ("dist",) if kk in v}
+        return Fit(dataclasses.replace(P, **new, dist_models=self.dist_models(P)), p)
 
     def dist_models(self, P: Params) -> list | None:
         """The cameras' lens models after this hypothesis (default: unchanged)."""
@@ -186,7 +245,8 @@ class CameraHypothesis(Hypothesis):
 class CameraMoved(CameraHypothesis):
     """Camera k moved (its pose, 6 parameters) or, ``with_K``, also changed its intrinsics (10, with a weak
     prior at the current intrinsics, 10 %). ``added``: a camera just registered; its intrinsics prior is
-    ``K_prior`` = ((4,) nominal K, (4,) weights in pixels per unit). Started also from a PnP of its pixels."""
+    ``K_prior`` = ((4,) nominal K, (4,) weights in pixels per unit). Started also from a PnP of its pixels.
+    For a fixed camera (mount ``W``); a hand camera's change is :class:`HandCameraMoved`."""
 
     k: int
     with_K: bool = False
@@ -202,14 +262,13 @@ class CameraMoved(CameraHypothesis):
         obs = np.isfinite(px[:, k]).all(-1)
         if obs.sum() < 6:
             return []
-        with torch.no_grad():
-            Xw = structure(fk(torch.as_tensor(q), P.T_world_base, P.dh, P.joint_types), P.p_ee).numpy()
-        T = pnp(Xw[obs], px[:, k][obs], P.K[k].numpy())
+        X = anchor_points(P, q, k)  # world points for a fixed camera, end-effector points for a hand camera
+        T = pnp(X[obs], px[:, k][obs], P.K[k].numpy())
         if T is None:
             return []
         Tc = P.T_cam_world.clone()
         Tc[k] = torch.as_tensor(T)
-        return [Params(P.T_world_base, P.dh, P.p_ee, P.K, Tc, P.joint_types, P.dist, P.dist_models)]
+        return [dataclasses.replace(P, T_cam_world=Tc)]
 
     def variables(self, P0, P, s, cfg, anchor):
         k, c = self.k, s.px.shape[1]
@@ -229,6 +288,16 @@ class CameraMoved(CameraHypothesis):
                 K0, wK = (torch.as_tensor(np.asarray(x, float)) for x in self.K_prior)
             prior = lambda v: (v["K"][k] - K0) * wK  # noqa: E731  (pixels of residual, as learn.py)
         return gl, p, prior
+
+
+@dataclass(frozen=True)
+class HandCameraMoved(CameraMoved):
+    """Hand camera k moved on its mount (the flange): its T_cam_ee (6, the camera's row of ``T_cam_world``) or,
+    ``with_K``, also its intrinsics (10, under the 10 % prior of ``CameraMoved``). Started also from a PnP of
+    its pixels against the model's features in the end-effector frame (``anchor_points``)."""
+
+    name = property(lambda self: f"hand camera {self.k} {'mount+intrinsics' if self.with_K else 'mount'}")
+    kind = property(lambda self: "hand-camera-changed" if self.with_K else "hand-camera-moved")
 
 
 @dataclass(frozen=True)
@@ -269,6 +338,15 @@ class FeaturesMoved(Hypothesis):
 
 
 @dataclass(frozen=True)
+class WorldMarkerMoved(FeaturesMoved):
+    """A marker fixed in the world (its corners ``idx``, group g) moved: their world positions (the rows of
+    p_ee of world features, 3 each) are free, under the square-marker prior as ``FeaturesMoved``."""
+
+    name = property(lambda self: f"world marker {self.g}")
+    kind = "world-marker-moved"
+
+
+@dataclass(frozen=True)
 class DistortionChanged(CameraHypothesis):
     """Camera k's lens changed (refocused, a different lens, a zoom step): its distortion coefficients and its
     intrinsics are free (the camera's lens model, or plumb_bob for a camera that had none: 5 + 4 parameters,
@@ -304,7 +382,8 @@ class DistortionChanged(CameraHypothesis):
 
 @dataclass(frozen=True)
 class ToolChanged(Hypothesis):
-    """The tool changed: one rigid transform T_tool (6) of every feature in the end-effector frame."""
+    """The tool changed: one rigid transform T_tool (6) of every feature in the end-effector frame (features fixed
+    in the world stay)."""
 
     name = "tool"
     kind = "tool-changed"
@@ -322,9 +401,8 @@ class ToolChanged(Hypothesis):
 
     def result(self, v, P, s, base, cfg, p, effective_dof=False, anchor=None):
         with torch.no_grad():
-            p_ee = transform_points(v["T_tool"], P.p_ee)
-        return Fit(Params(base["T_world_base"], base["dh"], p_ee, base["K"], base["T_cam_world"], P.joint_types,
-                          P.dist, P.dist_models), p)
+            p_ee = _tool_points(v["T_tool"], P.p_ee, base["world"])
+        return Fit(dataclasses.replace(P, p_ee=p_ee), p)
 
 
 @dataclass(frozen=True)
@@ -342,8 +420,9 @@ class EndEffectorElsewhere(Hypothesis):
         return ("kinematics",)
 
     def variables(self, P0, P, s, cfg, anchor):
-        T = s.px.shape[0]
-        seen = s.obs.reshape(T, -1).sum(1) >= 3
+        T, c, m = s.obs.shape
+        moves = motion_sign(P.camera_mount, P.feature_mount, c, m) != 0  # type: ignore[attr-defined]
+        seen = (s.obs & moves[None]).reshape(T, -1).sum(1) >= 3  # pixels that depend on the end-effector pose
         fr = torch.zeros(T, 6, dtype=torch.bool)
         fr[torch.as_tensor(seen)] = True
         return {"dT": Var(torch.eye(4, dtype=torch.float64).repeat(T, 1, 1), "se3_right", free=fr)}, \
@@ -360,7 +439,7 @@ class EndEffectorElsewhere(Hypothesis):
 class KinematicsChanged(Hypothesis):
     """The kinematics changed: base pose (6) + the DH table's free entries + d_n, with a Gaussian prior tying
     them to ``anchor`` (default: the model before the change), sigmas ``FitSettings.kin_prior`` (length
-    relative to camera 0's distance from the world origin, angle in radians)."""
+    relative to the model's unit length, ``gauge_length``, angle in radians)."""
 
     name = "kinematics"
     kind = "kinematics-changed"
@@ -372,9 +451,7 @@ class KinematicsChanged(Hypothesis):
 
     @staticmethod
     def _scales(A: Params, cfg: FitSettings) -> tuple[float, float]:
-        Tc0 = A.T_cam_world[0].detach()
-        L = float((Tc0[:3, :3].T @ Tc0[:3, 3]).norm()) or 1.0
-        return cfg.kin_prior[0] * L, cfg.kin_prior[1]
+        return cfg.kin_prior[0] * gauge_length(A), cfg.kin_prior[1]
 
     @staticmethod
     def free_mask(n: int, joint_types: str | None = None, dh=None) -> torch.Tensor:
@@ -424,8 +501,9 @@ class KinematicsChanged(Hypothesis):
 
         def f(d):
             dhd = dh + (S @ d[6:]).reshape(n, 4)
-            uvp, front, depth = predict(s.q, Tb @ se3_exp(d[:6]), dhd, base["p_ee"], base["K"], base["T_cam_world"],
-                                        base.get("joint_types"), base.get("dist"))
+            T_ee = fk(s.q, Tb @ se3_exp(d[:6]), dhd, base.get("joint_types"))
+            uvp, front, depth = mounted_cameras(T_ee, base["p_ee"], base["K"], base["T_cam_world"], base.get("dist"),
+                                                base["hand"], base["world"])
             return pixel_residual(uvp, front, depth, s.uv, s.obs_f, base["K"]).reshape(-1)
 
         J = jacfwd(f)(torch.zeros(6 + idx.numel(), dtype=torch.float64))
@@ -452,21 +530,26 @@ class Candidate:
     evidence: int = 0
 
 
-def candidates(obs: np.ndarray, anom: np.ndarray, T: int, kin_min_samples: int, dist_models=None) -> list:
+def candidates(obs: np.ndarray, anom: np.ndarray, T: int, kin_min_samples: int, dist_models=None,
+               camera_mount: str | None = None, feature_mount: str | None = None) -> list:
     """The hypotheses worth fitting, in a fixed order: each camera (pose, then pose + intrinsics), each marker,
     the tool, the kinematics (or, with fewer than ``kin_min_samples`` samples, its stand-in).
 
     obs (T, c, m) observed features; anom (c, G) detection groups anomalous in some sample: a camera or a
     marker with no anomalous detection cannot explain anything and is not fitted. ``dist_models`` (c names or
     None): cameras whose lens model is not "none" also get "the lens changed" (None: no camera; a pinhole
-    model's candidates are those of a model without distortion)."""
+    model's candidates are those of a model without distortion). ``camera_mount`` / ``feature_mount``
+    (``core.mounts``, None: all default): a hand camera's change is ``HandCameraMoved``, a world marker's
+    ``WorldMarkerMoved``; the tool is a candidate only when some feature rides on the end effector."""
     c, m = obs.shape[1], obs.shape[2]
+    hand, world = hand_cameras(camera_mount, c), world_features(feature_mount, m)
     out = []
     for k in range(c):
         if not obs[:, k].any() or not anom[k].any():
             continue
+        cls = HandCameraMoved if hand[k] else CameraMoved
         for with_K in (False, True):
-            out.append(Candidate(CameraMoved(k, with_K),
+            out.append(Candidate(cls(k, with_K),
                                  ok=(c == 1 or int(obs[:, [i for i in range(c) if i != k]].sum()) >= 4)))
         if dist_models is not None and dist_models[k] != "none":
             out.append(Candidate(DistortionChanged(k)))
@@ -475,8 +558,10 @@ def candidates(obs: np.ndarray, anom: np.ndarray, T: int, kin_min_samples: int, 
         idx = np.flatnonzero(grp == g)
         if not obs[:, :, idx].any() or not anom[:, g].any():
             continue
-        out.append(Candidate(FeaturesMoved(tuple(int(i) for i in idx), g)))
+        mcls = WorldMarkerMoved if world[idx].all() else FeaturesMoved
+        out.append(Candidate(mcls(tuple(int(i) for i in idx), g)))
     enough = T >= kin_min_samples
-    out.append(Candidate(ToolChanged(), decidable=enough))
+    if not world.all():
+        out.append(Candidate(ToolChanged(), decidable=enough))
     out.append(Candidate(KinematicsChanged()) if enough else Candidate(EndEffectorElsewhere(), decidable=False))
     return out

@@ -38,7 +38,9 @@ What happens to each sample
    =====================  ====================================  =================================
    nothing changed        -                                     (alarm dismissed)
    camera k moved         T_cam_world[k] (6), or + K[k] (10)    ``camera-moved`` / ``camera-changed``
+   hand camera k moved    T_cam_ee[k] (6), or + K[k] (10)       ``hand-camera-moved`` / ``hand-camera-changed``
    marker g moved         its 4 corners in p_ee (12)            ``features-moved``
+   world marker g moved   its 4 corners in the world (12)       ``world-marker-moved``
    tool changed           one rigid transform of all p_ee (6)   ``tool-changed``
    kinematics changed     base pose (6) + DH table + d_n        ``kinematics-changed``
    =====================  ====================================  =================================
@@ -81,6 +83,7 @@ suspected and up to about a second while a change is being attributed.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 from collections import deque
@@ -88,6 +91,7 @@ from dataclasses import dataclass
 from functools import partial
 
 import numpy as np
+import torch
 from scipy import stats
 
 from durablevs.core.errors import DVSError
@@ -118,12 +122,38 @@ from durablevs.online.hypotheses import (
     Hypothesis,
     KinematicsChanged,
     candidates,
+    gauge_length,
+    mounts,
 )
 from durablevs.online.screen import DetectionScreen
 from durablevs.online.structural import propose_camera, propose_features
 from durablevs.solvers import RobustKernel
 
 log = logging.getLogger(__name__)
+
+
+def mounted_base_gauge(P: Params) -> Params:
+    """A mounted model (``core.mounts``) back into the learned gauge: world = base (fixed cameras' T_cam_world and
+    world features re-expressed in the base frame; hand cameras' T_cam_ee and end-effector features unchanged),
+    and, unless a prismatic joint makes it metric, the unit length of ``hypotheses.gauge_length`` (camera 0's
+    distance, or for a hand camera 0 the world features' centroid distance) scaled to 1."""
+    hand, world = mounts(P)
+    Tb = P.T_world_base.detach().numpy()
+    Tc = P.T_cam_world.detach().numpy().copy()
+    p = P.p_ee.detach().numpy().copy()
+    Tc[~hand] = np.einsum("cij,jk->cik", Tc[~hand], Tb)
+    Tb_inv = np.linalg.inv(Tb)
+    p[world] = p[world] @ Tb_inv[:3, :3].T + Tb_inv[:3, 3]
+    t = lambda x: torch.as_tensor(np.asarray(x, dtype=np.float64))  # noqa: E731
+    out = dataclasses.replace(P, T_world_base=t(np.eye(4)), p_ee=t(p.copy()), T_cam_world=t(Tc.copy()))
+    metric = bool(P.joint_types) and "P" in str(P.joint_types)
+    if metric:
+        return out
+    s = 1.0 / gauge_length(out)
+    dh = P.dh.detach().numpy().copy()
+    dh[:, 1:3] *= s
+    Tc[:, :3, 3] *= s
+    return dataclasses.replace(out, dh=t(dh), p_ee=t(p * s), T_cam_world=t(Tc), joint_types=None)
 
 
 @dataclass
@@ -392,7 +422,8 @@ class OnlineLearner:
             return None
         cost0 = self._cost(z0)
         lam = math.log(max(2.0 * obs.sum(), 2.0))
-        hyps = candidates(obs, anom0.any(0), T, self.kin_min_samples, self.P.dist_models)  # type: ignore[arg-type]
+        hyps = candidates(obs, anom0.any(0), T, self.kin_min_samples, self.P.dist_models,  # type: ignore[arg-type]
+                          self.P.camera_mount, self.P.feature_mount)
         for h in hyps:
             h.fit = self._fit_best(h.hyp, q, px)
             zh = h.fit.z if h.fit.z is not None else self._z(h.fit.P, q, px)
@@ -498,13 +529,20 @@ class OnlineLearner:
             return P
         dh = P.dh.detach().numpy().copy()
         p_ee = P.p_ee.detach().numpy().copy()
+        Tc = P.T_cam_world.detach().numpy().copy()
+        hand, world = mounts(P)
         n = dh.shape[0]
         if abs(dh[n - 1, 1]) > 0 and not dh[n - 1, [0, 2, 3]].any():
             # Rz(q_n) Tz(d_n) p = Rz(q_n) (p + d_n e_z): a slide along the last axis belongs to the structure
-            p_ee[:, 2] += dh[n - 1, 1]
+            # (the end-effector features; a hand camera's T_cam_ee takes Tz(-d_n))
+            p_ee[~world, 2] += dh[n - 1, 1]
+            Tc[hand, :3, 3] -= dh[n - 1, 1] * Tc[hand, :3, 2]
             dh[n - 1, 1] = 0.0
-        return to_base_gauge(P.T_world_base.numpy(), dh, p_ee, P.K.numpy(), P.T_cam_world.numpy(), P.joint_types,
-                             P.dist, P.dist_models)
+        if not hand.any() and not world.any():
+            return to_base_gauge(P.T_world_base.numpy(), dh, p_ee, P.K.numpy(), Tc, P.joint_types, P.dist,
+                                 P.dist_models)
+        return mounted_base_gauge(dataclasses.replace(P, dh=torch.as_tensor(dh), p_ee=torch.as_tensor(p_ee),
+                                                      T_cam_world=torch.as_tensor(Tc)))
 
     def _fit_best(self, hyp: Hypothesis, q, px):
         """Fit hyp once, from the start that explains the samples best: the current model, the warm start of the

@@ -7,10 +7,14 @@ learner refines them (``CameraMoved`` / ``FeaturesMoved`` fits) and adopts them 
   joints, with nominal intrinsics; without them, by a DLT (``durablevs.vision.camera_dlt.dlt_camera``).
 * A new feature is triangulated from the two of its views, in the model's cameras at the model's end-effector
   poses, with the widest angle between the rays (``durablevs.vision.moving_views.triangulate_body_point``).
+
+In a mounted model (``core.mounts``) an added camera is fixed in the world and added features ride on the end
+effector; they are located against / triangulated in the model's fixed cameras.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -18,15 +22,29 @@ import torch
 
 from durablevs.core.model import Params, fk, structure
 from durablevs.online.detector import SampleBuffer
+from durablevs.online.hypotheses import mounts
 from durablevs.vision.camera_dlt import dlt_camera
 from durablevs.vision.moving_views import triangulate_body_point
 from durablevs.vision.pnp import pnp
 
 
 def world_points(P: Params, q: np.ndarray) -> np.ndarray:
-    """q (T, n) -> the model's feature positions in the world, (T, m, 3)."""
+    """q (T, n) -> the model's feature positions in the world, (T, m, 3) (world features where they are)."""
     with torch.no_grad():
-        return structure(fk(torch.as_tensor(q), P.T_world_base, P.dh, P.joint_types), P.p_ee).numpy()
+        X = structure(fk(torch.as_tensor(q), P.T_world_base, P.dh, P.joint_types), P.p_ee).numpy()
+    world = mounts(P)[1]
+    return np.where(world[None, :, None], P.p_ee.numpy()[None], X) if world.any() else X
+
+
+def _extended(P: Params, **kw) -> Params:
+    """P with new rows (kw: the extended arrays); an added camera is fixed in the world (``W``) and added features
+    ride on the end effector (``E``), so the mount strings grow by default letters."""
+    cm, fm = P.camera_mount, P.feature_mount  # type: ignore[attr-defined]
+    if cm is not None and "K" in kw:
+        cm = cm + "W" * (kw["K"].shape[0] - len(cm))
+    if fm is not None and "p_ee" in kw:
+        fm = fm + "E" * (kw["p_ee"].shape[0] - len(fm))
+    return dataclasses.replace(P, camera_mount=cm, feature_mount=fm, **kw)
 
 
 @dataclass
@@ -75,8 +93,9 @@ def propose_camera(P: Params, entries: list, k: int, K_nominal: np.ndarray | Non
         return None
     dist = None if P.dist is None else torch.cat([P.dist, torch.zeros(1, 8, dtype=P.dist.dtype)])
     models = None if P.dist_models is None else list(P.dist_models) + ["none"]
-    P_ext = Params(P.T_world_base, P.dh, P.p_ee, torch.cat([P.K, torch.as_tensor(K_init)[None]]),
-                   torch.cat([P.T_cam_world, torch.as_tensor(T_ck)[None]]), P.joint_types, dist, models)
+    P_ext = _extended(P, K=torch.cat([P.K, torch.as_tensor(K_init)[None]]),
+                      T_cam_world=torch.cat([P.T_cam_world, torch.as_tensor(T_ck)[None]]), dist=dist,
+                      dist_models=models)
     return Proposal(P_ext, entries, q, px, K_prior, "PnP" if K_nominal is not None else "DLT", int(obs.sum()))
 
 
@@ -88,14 +107,14 @@ def propose_features(P: Params, entries: list, m_new: int) -> Proposal | None:
     q, px = SampleBuffer.stack(entries, c, m_new)
     with torch.no_grad():
         T_world_ee = fk(torch.as_tensor(q), P.T_world_base, P.dh, P.joint_types).numpy()
-    Tc = P.T_cam_world.numpy()
-    K = P.K.numpy()
+    fixed = ~mounts(P)[0]  # triangulated in the fixed cameras (a hand camera sees an ee feature at one pixel)
+    Tc = P.T_cam_world.numpy()[fixed]
+    K = P.K.numpy()[fixed]
     new = []
     for j in range(m, m_new):
-        X = triangulate_body_point(px[:, :, j], T_world_ee, Tc, K)
+        X = triangulate_body_point(px[:, fixed, j], T_world_ee, Tc, K)
         if X is None:
             return None
         new.append(X)
-    P_ext = Params(P.T_world_base, P.dh, torch.cat([P.p_ee, torch.as_tensor(np.array(new))]), P.K, P.T_cam_world,
-                   P.joint_types, P.dist, P.dist_models)
+    P_ext = _extended(P, p_ee=torch.cat([P.p_ee, torch.as_tensor(np.array(new))]))
     return Proposal(P_ext, entries, q, px)

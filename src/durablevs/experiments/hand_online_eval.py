@@ -1,0 +1,293 @@
+"""Online change detection for eye-in-hand and mixed rigs (``dvs hand-online-eval``, issue 20 item 4).
+
+Index letters: T samples, n joints, m features, c cameras. Cells come from ``durablevs.sim.zoo_hand`` (numpy DH +
+``cv2.projectPoints``, independent of the model). Scenarios (``SCENARIOS``), each a change of the cell's truth:
+
+* ``hand-camera-moved`` (rig ``hand``) and ``hand-camera-moved-mixed`` (rig ``mixed``): the hand camera's mount
+  on the flange turned ``move_deg`` about the camera's centre and shifted ``move_mm`` (T_ee_cam changed);
+  expected: module ``camera``, kind ``hand-camera-moved`` / ``hand-camera-changed``, camera 0.
+* ``world-marker-moved`` (rig ``hand``): one board marker turned ``move_deg`` about its centre and shifted
+  ``move_mm``; expected: module ``features``, kind ``world-marker-moved``, its 4 corners.
+* ``fixed-camera-bumped`` (rig ``mixed``): the fixed camera (camera 1) turned ``move_deg`` about its centre and
+  shifted ``move_mm``; expected: module ``camera``, kind ``camera-moved`` / ``camera-changed``, camera 1.
+* ``unchanged`` (both rigs): ``unchanged_samples`` samples of the same cell; alarms and changes counted.
+
+Each trial starts an :class:`~durablevs.online.OnlineLearner` from the cell's TRUE model (``true_arrays()``, put
+into the learned gauge; the learned noise level is the data's), with ``history`` samples of the unchanged cell in
+its buffer (as ``online_eval``), streams ``samples`` samples of the changed cell one at a time and records the
+held-out error after each. The floor is ``online_eval``'s: the mean pixel error of the changed cell's true model
+(here its noise-free ``project``) on the same held-out noisy samples; "repaired" = held-out error <= 1.5 x floor.
+A change is "detected" at its first alarm and "attributed" at its first event (1-based sample counts).
+
+``hand_online_eval(config)`` -> result dict; ``section(result)`` -> markdown (``docs/eye_in_hand_online.md``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import time
+
+import numpy as np
+
+from durablevs.core.errors import DVSError
+from durablevs.core.geometry import matrix_from_rotvec, np_inv, np_T
+from durablevs.core.model import DVSModel
+from durablevs.io.atomic import write_json_atomic
+from durablevs.online import OnlineLearner
+from durablevs.online.learner import mounted_base_gauge
+from durablevs.sim.zoo_hand import make_hand_cell
+
+log = logging.getLogger(__name__)
+
+SCENARIOS = ("hand-camera-moved", "hand-camera-moved-mixed", "world-marker-moved", "fixed-camera-bumped",
+             "unchanged")
+RIG = {"hand-camera-moved": "hand", "hand-camera-moved-mixed": "mixed", "world-marker-moved": "hand",
+       "fixed-camera-bumped": "mixed"}
+KINDS = {"hand-camera-moved": ("hand-camera-moved", "hand-camera-changed"),
+         "hand-camera-moved-mixed": ("hand-camera-moved", "hand-camera-changed"),
+         "world-marker-moved": ("world-marker-moved",),
+         "fixed-camera-bumped": ("camera-moved", "camera-changed")}
+CHECKPOINTS = (1, 2, 3, 5, 10)
+
+
+@dataclasses.dataclass
+class HandOnlineConfig:
+    """The settings of ``dvs hand-online-eval``: ``robots`` (zoo families), ``cells`` per robot, ``samples``
+    streamed after the change, ``history`` samples of the unchanged cell in the buffer, ``test_samples`` held out,
+    ``noise`` px, the change's size (``move_deg``, ``move_mm``), ``unchanged_samples`` per unchanged trial."""
+
+    robots: tuple = ("ur5", "iiwa7", "random6")
+    cells: int = 3
+    scenarios: tuple = SCENARIOS
+    samples: int = 10
+    history: int = 30
+    test_samples: int = 100
+    noise: float = 0.4
+    move_deg: float = 3.0
+    move_mm: float = 5.0
+    unchanged_samples: int = 200
+    alpha: float = 1e-3
+    seed: int = 0
+
+
+def _turned(T: np.ndarray, rng, deg: float, mm: float) -> np.ndarray:
+    """A pose T_a_cam (4, 4) turned ``deg`` about a random axis through its own origin and shifted ``mm`` in a random
+    direction of frame a."""
+    ax = rng.normal(size=3)
+    ax /= np.linalg.norm(ax)
+    dt = rng.normal(size=3)
+    dt *= mm / 1000.0 / np.linalg.norm(dt)
+    return np_T(matrix_from_rotvec(ax * np.radians(deg)) @ T[:3, :3], T[:3, 3] + dt)
+
+
+def change_hand_cell(cell, scenario: str, rng, move_deg: float = 3.0, move_mm: float = 5.0):
+    """The changed cell (a copy) and the truth: (cell', {"module", "cameras" | "features", "kinds"})."""
+    if scenario == "unchanged":
+        return cell, {"module": None}
+    if scenario in ("hand-camera-moved", "hand-camera-moved-mixed"):
+        new = dataclasses.replace(cell, T_ee_cam=_turned(cell.T_ee_cam, rng, move_deg, move_mm))
+        return new, {"module": "camera", "cameras": [0], "kinds": list(KINDS[scenario])}
+    if scenario == "fixed-camera-bumped":
+        if cell.c < 2:
+            raise DVSError("fixed-camera-bumped needs a mixed cell (a fixed camera 1)")
+        Tc = cell.T_cam_world.copy()
+        Tc[1] = np_inv(_turned(np_inv(Tc[1]), rng, move_deg, move_mm))
+        return dataclasses.replace(cell, T_cam_world=Tc), {"module": "camera", "cameras": [1],
+                                                           "kinds": list(KINDS[scenario])}
+    if scenario == "world-marker-moved":
+        g = int(rng.integers(cell.p_world.shape[0] // 4))
+        p = cell.p_world.copy()
+        corners = p[4 * g:4 * g + 4]
+        ctr = corners.mean(0)
+        T = _turned(np_T(np.eye(3), ctr), rng, move_deg, move_mm)
+        p[4 * g:4 * g + 4] = (corners - ctr) @ T[:3, :3].T + T[:3, 3]
+        nrm = cell.normals_world.copy()
+        nrm[g] = T[:3, :3] @ nrm[g]
+        j0 = cell.k + 4 * g  # the marker's first feature index (flange markers come first)
+        return (dataclasses.replace(cell, p_world=p, normals_world=nrm),
+                {"module": "features", "features": list(range(j0, j0 + 4)), "kinds": list(KINDS[scenario])})
+    raise DVSError(f"unknown scenario {scenario!r}; expected one of {', '.join(SCENARIOS)}")
+
+
+def true_model(cell, noise: float) -> DVSModel:
+    """The cell's true model (``true_arrays()``) in the learned gauge, with the data's noise level in its meta."""
+    a = cell.true_arrays()
+    m0 = DVSModel.from_arrays(a["T_world_base"], a["dh"], a["p_ee"], a["K"], a["T_cam_world"],
+                              a["joint_types"] if "P" in a["joint_types"] else None,
+                              camera_mount=a["camera_mount"], feature_mount=a["feature_mount"])
+    P = mounted_base_gauge(m0.params())
+    return DVSModel.from_params(P, gauge=m0.gauge, image_size=cell.image_size.copy(),
+                                meta={"noise_sigma_px": float(noise)})
+
+
+def _mean_error(model: DVSModel, q: np.ndarray, px: np.ndarray) -> float:
+    pred = model.predict_np(q)
+    d = np.linalg.norm(pred - px, axis=-1)
+    ok = np.isfinite(d)
+    return float(d[ok].mean()) if ok.any() else float("nan")
+
+
+def _correct(ev: dict | None, truth: dict) -> bool:
+    if ev is None or truth["module"] is None or ev["module"] != truth["module"] or ev["kind"] not in truth["kinds"]:
+        return False
+    if "cameras" in truth and sorted(ev["cameras"]) != truth["cameras"]:
+        return False
+    return not ("features" in truth and sorted(ev["features"]) != truth["features"])
+
+
+def run_trial(robot: str, ci: int, scenario: str, rig: str, a: HandOnlineConfig) -> dict:
+    """One trial: cell ``ci`` of ``robot`` (rig ``rig``), changed as ``scenario``, streamed one sample at a time."""
+    cell = make_hand_cell(robot, ci, rig=rig)
+    ts = 1000 * (a.seed + 1) + 17 * ci + 3 + 101 * SCENARIOS.index(scenario)
+    rng = np.random.default_rng(ts)
+    changed, truth = change_hand_cell(cell, scenario, rng, a.move_deg, a.move_mm)
+    model = true_model(cell, a.noise)
+    history = cell.dataset(a.history, ts + 5, a.noise)
+    S = a.unchanged_samples if scenario == "unchanged" else a.samples
+    stream = changed.dataset(S, ts + 7, a.noise)
+    out = {"robot": robot, "cell": ci, "rig": rig, "scenario": scenario, "truth": truth, "samples": S,
+           "camera_mount": cell.camera_mount, "m": cell.m}
+    learner = OnlineLearner(model, alpha=a.alpha, history=history)
+    t0 = time.perf_counter()
+    errs = []
+    track = scenario != "unchanged"
+    if track:
+        test = changed.dataset(a.test_samples, ts + 13, a.noise)
+        floor = float(np.nanmean(np.linalg.norm(changed.project(test.joints) - test.pixels, axis=-1)))
+        out["floor"] = floor
+        errs.append(_mean_error(learner.model, test.joints, test.pixels) / floor)
+        if scenario == "fixed-camera-bumped":  # does the fixed camera see world (board) markers in the stream?
+            out["fixed_sees_board"] = float(np.isfinite(stream.pixels[:, 1, cell.k:, 0]).any(-1).mean())
+    first = None
+    for t in range(S):
+        ev = learner.observe(stream.joints[t], stream.pixels[t])
+        if ev is not None and first is None:
+            first = ev
+        if track:
+            errs.append(_mean_error(learner.model, test.joints, test.pixels) / floor)
+    out["seconds"] = time.perf_counter() - t0
+    out["alarms"] = list(learner.alarms)
+    out["events"] = [e.to_dict() for e in learner.events]
+    if not track:
+        return out
+    fe = None if first is None else first.to_dict()
+    out["ratios"] = errs
+    out["first_event"] = fe
+    out["detection_delay"] = None if not learner.alarms else int(learner.alarms[0]) + 1
+    out["event_delay"] = None if fe is None else int(fe["t"]) + 1
+    out["correct"] = _correct(fe, truth)
+    out["repaired_within_3"] = bool(out["correct"] and len(errs) > 3 and errs[3] <= 1.5)
+    return out
+
+
+def summarise(trials: list) -> dict:
+    """Trials of one (robot, scenario) -> counts and medians."""
+    t0 = trials[0]
+    out = {"robot": t0["robot"], "scenario": t0["scenario"], "rig": t0["rig"], "trials": len(trials)}
+    if t0["scenario"] == "unchanged":
+        out["samples"] = int(sum(t["samples"] for t in trials))
+        out["alarms"] = int(sum(len(t["alarms"]) for t in trials))
+        out["changes"] = int(sum(len(t["events"]) for t in trials))
+        return out
+    d = [t["detection_delay"] for t in trials]
+    e = [t["event_delay"] for t in trials]
+    out["detected_in_1"] = int(sum(x == 1 for x in d))
+    out["detected"] = int(sum(x is not None for x in d))
+    out["attributed"] = int(sum(t["correct"] for t in trials))
+    out["attributed_within_3"] = int(sum(t["correct"] and t["event_delay"] <= 3 for t in trials))
+    out["event_delay_median"] = float(np.median([x for x in e if x is not None])) if any(x is not None for x in e) \
+        else None
+    out["repaired_within_3"] = int(sum(t["repaired_within_3"] for t in trials))
+    R = np.array([t["ratios"] for t in trials], float)
+    out["ratio_median"] = {str(k): float(np.median(R[:, k])) for k in CHECKPOINTS if k < R.shape[1]}
+    out["ratio_max"] = {str(k): float(np.max(R[:, k])) for k in CHECKPOINTS if k < R.shape[1]}
+    out["ratio_before"] = float(np.median(R[:, 0]))
+    out["floor_px_median"] = float(np.median([t["floor"] for t in trials]))
+    out["extra_events"] = int(sum(max(len(t["events"]) - 1, 0) for t in trials))
+    if "fixed_sees_board" in t0:
+        out["fixed_sees_board"] = int(sum(t["fixed_sees_board"] > 0 for t in trials))
+    out["wrong"] = [(t["cell"], t["first_event"]["kind"] if t["first_event"] else None) for t in trials
+                    if not t["correct"]]
+    return out
+
+
+def hand_online_eval(a: HandOnlineConfig) -> dict:
+    """Every (robot, scenario) for ``a.cells`` cells -> {"config", "summary": [...], "trials": [...], "seconds"}."""
+    if a.cells < 1 or a.samples < 3:
+        raise DVSError(f"--cells must be >= 1 and --samples >= 3, found {a.cells} and {a.samples}")
+    for s in a.scenarios:
+        if s not in SCENARIOS:
+            raise DVSError(f"unknown scenario {s!r}; expected one of {', '.join(SCENARIOS)}")
+    t0 = time.perf_counter()
+    trials, summary = [], []
+    for robot in a.robots:
+        for s in a.scenarios:
+            rigs = ("hand", "mixed") if s == "unchanged" else (RIG[s],)
+            for rig in rigs:
+                tr = []
+                for ci in range(a.cells):
+                    r = run_trial(robot, ci, s, rig, a)
+                    fe = r.get("first_event")
+                    log.info(f"{robot} cell {ci} {s} ({rig}): alarm at {r.get('detection_delay')}, event "
+                             f"{fe['kind'] if fe else None} {fe['cameras'] if fe else ''} at {r.get('event_delay')}, "
+                             f"correct {r.get('correct')}, ratio after 3 "
+                             f"{r['ratios'][3] if 'ratios' in r else float('nan'):.2f}, {len(r['alarms'])} alarms "
+                             f"({r['seconds']:.1f} s)")
+                    tr.append(r)
+                summary.append(summarise(tr))
+                trials += tr
+    return {"config": dataclasses.asdict(a), "summary": summary, "trials": trials,
+            "seconds": time.perf_counter() - t0}
+
+
+def write_json(res: dict, path: str) -> None:
+    """The result as JSON, written atomically (plain floats)."""
+    write_json_atomic(path, json.loads(json.dumps(res, default=float)))
+
+
+def _f(x, fmt=".2f") -> str:
+    return "-" if x is None else format(x, fmt)
+
+
+def section(r: dict) -> str:
+    """The markdown of a ``hand_online_eval`` result."""
+    cfg = r["config"]
+    L = ["## Online change detection with a wrist camera", "",
+         f"`dvs hand-online-eval --robots {' '.join(cfg['robots'])} --cells {cfg['cells']} --samples "
+         f"{cfg['samples']} --out docs/eye_in_hand_online.json` ({r['seconds'] / 60:.0f} min on a shared 2-core "
+         "machine).", "",
+         f"`sim.zoo_hand` cells ({cfg['cells']} per robot), {cfg['noise']} px noise. Each trial starts the online "
+         f"learner from the cell's true model (in the learned gauge) with {cfg['history']} samples of the unchanged "
+         f"cell in its buffer, changes the cell by {cfg['move_deg']:g} deg / {cfg['move_mm']:g} mm, and streams "
+         f"{cfg['samples']} samples of the changed cell one at a time. Floor = the changed cell's true model on "
+         f"{cfg['test_samples']} held-out noisy samples (as `dvs online-eval`); ratio = the learner's model's "
+         "held-out error / floor. Detected = first alarm at that sample; attributed = the first event names the "
+         "right module, kind and camera / marker; repaired = attributed and ratio <= 1.5 after 3 samples.", "",
+         "| robot | change | rig | detected in 1 sample | attributed (by 3) | event at (median) | repaired "
+         "<= 1.5x by 3 | ratio after 1 / 2 / 3 / 10 (median) | max after 3 | further events |",
+         "|---|---|---|---|---|---|---|---|---|---|"]
+    for s in r["summary"]:
+        if s["scenario"] == "unchanged":
+            continue
+        rm = s["ratio_median"]
+        L.append(f"| {s['robot']} | {s['scenario']} | {s['rig']} | {s['detected_in_1']}/{s['trials']} | "
+                 f"{s['attributed']}/{s['trials']} ({s['attributed_within_3']}) | {_f(s['event_delay_median'], 'g')} | "
+                 f"{s['repaired_within_3']}/{s['trials']} | {_f(rm.get('1'))} / {_f(rm.get('2'))} / "
+                 f"{_f(rm.get('3'))} / {_f(rm.get('10'))} | {_f(s['ratio_max'].get('3'))} | {s['extra_events']} |")
+    un = [s for s in r["summary"] if s["scenario"] == "unchanged"]
+    if un:
+        L += ["", "Unchanged cells (false alarms): "
+              + "; ".join(f"{s['robot']} {s['rig']}: {s['alarms']} alarms, {s['changes']} changes in "
+                          f"{s['samples']} samples" for s in un) + "."]
+    fb = [s for s in r["summary"] if "fixed_sees_board" in s]
+    if fb:
+        L += ["", "Fixed-camera bumps: the fixed camera saw board markers in "
+              + ", ".join(f"{s['fixed_sees_board']}/{s['trials']} ({s['robot']})" for s in fb)
+              + " of the trials' streams."]
+    miss = [f"{s['robot']} {s['scenario']}: cells {[w[0] for w in s['wrong']]}" for s in r["summary"]
+            if s.get("wrong")]
+    if miss:
+        L += ["", "Misattributed or undetected: " + "; ".join(miss) + "."]
+    return "\n".join(L) + "\n"
