@@ -97,7 +97,7 @@ from scipy import stats
 from durablevs.core.errors import DVSError
 from durablevs.core.gauge import to_base_gauge
 from durablevs.core.kernels import ModelArrays
-from durablevs.core.model import GAUGE, DVSModel, Params
+from durablevs.core.model import GAUGE, GAUGE_HAND, DVSModel, Params
 from durablevs.core.support import META_KEY as SUPPORT_KEY
 from durablevs.core.support import model_support
 from durablevs.io.dataset import Dataset
@@ -524,8 +524,9 @@ class OnlineLearner:
         self.active = keep
 
     def _regauge(self, P: Params) -> Params:
-        """Back into the learned gauge (world = base, last DH row zero, |camera 0 centre| = 1)."""
-        if self.gauge != GAUGE:
+        """Back into the learned gauge (world = base, last DH row zero, |camera 0 centre| = 1; with a hand camera
+        0, ``GAUGE_HAND``: the world features' centroid at distance 1)."""
+        if self.gauge not in (GAUGE, GAUGE_HAND):
             return P
         dh = P.dh.detach().numpy().copy()
         p_ee = P.p_ee.detach().numpy().copy()
