@@ -291,3 +291,45 @@ def section(r: dict) -> str:
     if miss:
         L += ["", "Misattributed or undetected: " + "; ".join(miss) + "."]
     return "\n".join(L) + "\n"
+
+
+def readme_section(r: dict) -> str:
+    """The README paragraph (``docs/readme_honline.md``): what the online learner tells you for a wrist camera,
+    with the numbers of a ``hand_online_eval`` result."""
+    cfg = r["config"]
+    rows = [s for s in r["summary"] if s["scenario"] != "unchanged"]
+
+    def tot(scen, key):
+        ss = [s for s in rows if s["scenario"] == scen]
+        return sum(s[key] for s in ss), sum(s["trials"] for s in ss)
+
+    hc = [tot(s, "repaired_within_3") for s in ("hand-camera-moved", "hand-camera-moved-mixed")]
+    wm, fb = tot("world-marker-moved", "attributed"), tot("fixed-camera-bumped", "detected_in_1")
+    fba = tot("fixed-camera-bumped", "attributed_within_3")
+    un = [s for s in r["summary"] if s["scenario"] == "unchanged"]
+    L = ["### Online: a wrist camera that moved, a marker that moved", "",
+         "With a wrist camera (`camera_mount` `H`) and markers on the table (`feature_mount` `W`), `dvs update` "
+         "and `OnlineLearner` weigh two more ways the cell can change: **the hand camera moved on its mount** "
+         "(its flange-to-camera transform T_cam_ee is re-learned, with its intrinsics as a competing hypothesis; "
+         "reported as `hand-camera-moved` / `hand-camera-changed`, module `camera`) and **a marker on the table "
+         "moved** (its 4 corners are re-learned in the world frame; `world-marker-moved`, module `features`). "
+         "A camera fixed in the world keeps its `camera-moved` meaning (its T_cam_world). Everything else is "
+         "held as data while one module is re-learned, so the arm's kinematics and the other cameras keep their "
+         "calibration.", "",
+         "What it tells you: the event's `kind`, `module`, `cameras` / `features`, the sample of the first "
+         "alarm, the RMS residual before and after, and `confident` (whether the re-learned module is "
+         "determined by the samples seen). A wrist camera alone cannot tell, from one sample, a bumped mount "
+         "from an arm that is somewhere else (both move every pixel the same way), so it needs a second sample; "
+         "a fixed camera that sees the flange or the table, or a wrist camera that sees the table while a "
+         "fixed camera is bumped, gives a reference that decides in one.", "",
+         f"Measured (`dvs hand-online-eval --robots {' '.join(cfg['robots'])} --cells {cfg['cells']}`, "
+         f"`sim.zoo_hand` cells, {cfg['noise']} px noise, {cfg['move_deg']:g} deg / {cfg['move_mm']:g} mm changes, "
+         "learner started from the true model): "
+         f"a wrist camera moved on its mount was detected, attributed and repaired to <= 1.5x the noise floor "
+         f"within 3 samples in {hc[0][0]}/{hc[0][1]} wrist-only cells and {hc[1][0]}/{hc[1][1]} mixed cells; "
+         f"a moved table marker was attributed in {wm[0]}/{wm[1]}; a bumped fixed camera in a mixed rig was "
+         f"detected at the first sample in {fb[0]}/{fb[1]} and attributed within 3 in {fba[0]}/{fba[1]}; "
+         + "unchanged cells: " + ", ".join(f"{s['alarms']} alarms / {s['changes']} changes in {s['samples']} "
+                                           f"samples ({s['robot']}, {s['rig']})" for s in un)
+         + ". Details: `docs/eye_in_hand_online.md`."]
+    return "\n".join(L) + "\n"
