@@ -13,8 +13,9 @@ does not persist. The screen uses both:
   consistent, so nothing of it is excluded and the test sees the whole move;
 * in a consistent camera, a feature with z > ``Z_OUT`` (chi-square(2) tail 1e-5) is a wrong corner, and a
   marker with at least 3 of its 4 corners beyond ``Z_MARKER`` (tail 1e-2) a wrong marker (all 4 excluded);
-* a wrong marker flagged in two cameras of the same sample, or in the same camera in consecutive samples, and
-  seen normal by no other camera, is not excluded: that is what a moved marker (or tool) looks like, and the
+* a wrong marker flagged in two cameras of the same sample, or in the same camera in consecutive sightings (the
+  samples in between did not show it to that camera: a wrist camera sweeps past a table marker), and seen normal
+  by no other camera, is not excluded: that is what a moved marker (or tool) looks like, and the
   change test must see it. (Single wrong corners are always excluded: the test drops the worst feature
   anyway, and a real change moves more.)
 
@@ -44,7 +45,7 @@ class DetectionScreen:
     camera_median_max: float = CAMERA_MEDIAN_MAX
     excluded: int = 0
     history: list = field(default_factory=list)
-    previous: set = field(default_factory=set)  # (camera, marker) flagged in the previous sample
+    previous: set = field(default_factory=set)  # (camera, marker) flagged the last time that camera saw it
 
     def __call__(self, z: np.ndarray) -> np.ndarray:
         """z (c, m) normalised squared residuals of one sample (NaN: unobserved) -> (c, m) bool, the
@@ -79,7 +80,11 @@ class DetectionScreen:
             if (k, g) in whole and not normal_elsewhere and (markers.count(g) >= 2 or (k, g) in self.previous):
                 continue  # persistent or seen by two cameras, and normal in none: a real change of that marker
             out[k] |= sel
-        self.previous = whole
+        if m % 4 == 0:  # a marker the camera did not see keeps its state: sightings, not samples, are consecutive
+            seen = {(k, g) for k in range(c) for g in range(m // 4) if fin[k, 4 * g:4 * g + 4].any()}
+            self.previous = (self.previous - seen) | whole
+        else:
+            self.previous = whole
         n = int(out.sum())
         self.excluded += n
         self.history.append(n)
