@@ -27,6 +27,8 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import os
+import sys
 import time
 
 import numpy as np
@@ -34,7 +36,7 @@ import numpy as np
 from durablevs.core.errors import DVSError
 from durablevs.core.geometry import matrix_from_rotvec, np_inv, np_T
 from durablevs.core.model import DVSModel
-from durablevs.io.atomic import write_json_atomic
+from durablevs.io.atomic import atomic_write, write_json_atomic
 from durablevs.online import OnlineLearner
 from durablevs.online.learner import mounted_base_gauge
 from durablevs.sim.zoo_hand import make_hand_cell
@@ -200,6 +202,8 @@ def summarise(trials: list) -> dict:
     out["event_delay_median"] = float(np.median([x for x in e if x is not None])) if any(x is not None for x in e) \
         else None
     out["repaired_within_3"] = int(sum(t["repaired_within_3"] for t in trials))
+    out["repaired_within_5"] = int(sum(t["correct"] and len(t["ratios"]) > 5 and t["ratios"][5] <= 1.5
+                                       for t in trials))
     R = np.array([t["ratios"] for t in trials], float)
     out["ratio_median"] = {str(k): float(np.median(R[:, k])) for k in CHECKPOINTS if k < R.shape[1]}
     out["ratio_max"] = {str(k): float(np.max(R[:, k])) for k in CHECKPOINTS if k < R.shape[1]}
@@ -266,15 +270,16 @@ def section(r: dict) -> str:
          "held-out error / floor. Detected = first alarm at that sample; attributed = the first event names the "
          "right module, kind and camera / marker; repaired = attributed and ratio <= 1.5 after 3 samples.", "",
          "| robot | change | rig | detected in 1 sample | attributed (by 3) | event at (median) | repaired "
-         "<= 1.5x by 3 | ratio after 1 / 2 / 3 / 10 (median) | max after 3 | further events |",
-         "|---|---|---|---|---|---|---|---|---|---|"]
+         "<= 1.5x by 3 | by 5 | ratio after 1 / 2 / 3 / 10 (median) | max after 3 | further events |",
+         "|---|---|---|---|---|---|---|---|---|---|---|"]
     for s in r["summary"]:
         if s["scenario"] == "unchanged":
             continue
         rm = s["ratio_median"]
         L.append(f"| {s['robot']} | {s['scenario']} | {s['rig']} | {s['detected_in_1']}/{s['trials']} | "
                  f"{s['attributed']}/{s['trials']} ({s['attributed_within_3']}) | {_f(s['event_delay_median'], 'g')} | "
-                 f"{s['repaired_within_3']}/{s['trials']} | {_f(rm.get('1'))} / {_f(rm.get('2'))} / "
+                 f"{s['repaired_within_3']}/{s['trials']} | {s.get('repaired_within_5', '-')}/{s['trials']} | "
+                 f"{_f(rm.get('1'))} / {_f(rm.get('2'))} / "
                  f"{_f(rm.get('3'))} / {_f(rm.get('10'))} | {_f(s['ratio_max'].get('3'))} | {s['extra_events']} |")
     un = [s for s in r["summary"] if s["scenario"] == "unchanged"]
     if un:
@@ -304,6 +309,15 @@ def readme_section(r: dict) -> str:
         return sum(s[key] for s in ss), sum(s["trials"] for s in ss)
 
     hc = [tot(s, "repaired_within_3") for s in ("hand-camera-moved", "hand-camera-moved-mixed")]
+    hc5 = [tot(s, "repaired_within_5") for s in ("hand-camera-moved", "hand-camera-moved-mixed")]
+    delay = {s["scenario"]: [] for s in rows}
+    for s in rows:
+        delay[s["scenario"]].append(s["event_delay_median"])
+
+    def dl(scen):
+        v = [x for x in delay.get(scen, []) if x is not None]
+        return f"{min(v):g}-{max(v):g}" if v and min(v) != max(v) else (f"{v[0]:g}" if v else "-")
+
     wm, fb = tot("world-marker-moved", "attributed"), tot("fixed-camera-bumped", "detected_in_1")
     fba = tot("fixed-camera-bumped", "attributed_within_3")
     un = [s for s in r["summary"] if s["scenario"] == "unchanged"]
@@ -326,10 +340,35 @@ def readme_section(r: dict) -> str:
          f"`sim.zoo_hand` cells, {cfg['noise']} px noise, {cfg['move_deg']:g} deg / {cfg['move_mm']:g} mm changes, "
          "learner started from the true model): "
          f"a wrist camera moved on its mount was detected, attributed and repaired to <= 1.5x the noise floor "
-         f"within 3 samples in {hc[0][0]}/{hc[0][1]} wrist-only cells and {hc[1][0]}/{hc[1][1]} mixed cells; "
-         f"a moved table marker was attributed in {wm[0]}/{wm[1]}; a bumped fixed camera in a mixed rig was "
+         f"within 3 samples in {hc[0][0]}/{hc[0][1]} wrist-only cells and {hc[1][0]}/{hc[1][1]} mixed cells "
+         f"(within 5: {hc5[0][0]}/{hc5[0][1]} and {hc5[1][0]}/{hc5[1][1]}; the event came at sample "
+         f"{dl('hand-camera-moved')} wrist-only, {dl('hand-camera-moved-mixed')} mixed, median per robot); "
+         f"a moved table marker was attributed in {wm[0]}/{wm[1]} (at sample {dl('world-marker-moved')}: its "
+         "first sighting is set aside as a possibly wrong detection); a bumped fixed camera in a mixed rig was "
          f"detected at the first sample in {fb[0]}/{fb[1]} and attributed within 3 in {fba[0]}/{fba[1]}; "
          + "unchanged cells: " + ", ".join(f"{s['alarms']} alarms / {s['changes']} changes in {s['samples']} "
                                            f"samples ({s['robot']}, {s['rig']})" for s in un)
          + ". Details: `docs/eye_in_hand_online.md`."]
     return "\n".join(L) + "\n"
+
+
+def resummarise(r: dict) -> dict:
+    """The result with its summary recomputed from its trials (grouped by robot, scenario, rig, in order)."""
+    groups: dict = {}
+    for t in r["trials"]:
+        groups.setdefault((t["robot"], t["scenario"], t["rig"]), []).append(t)
+    return {**r, "summary": [summarise(v) for v in groups.values()]}
+
+
+def render(path: str) -> None:
+    """``python -m durablevs.experiments.hand_online_eval docs/eye_in_hand_online.json``: writes
+    ``docs/eye_in_hand_online.md`` (``section``) and ``docs/readme_honline.md`` (``readme_section``) next to it."""
+    with open(path) as f:
+        r = resummarise(json.load(f))
+    d = os.path.dirname(os.path.abspath(path))
+    atomic_write(os.path.join(d, "eye_in_hand_online.md"), lambda f: f.write(section(r)), "w", ".md")
+    atomic_write(os.path.join(d, "readme_honline.md"), lambda f: f.write(readme_section(r)), "w", ".md")
+
+
+if __name__ == "__main__":
+    render(sys.argv[1])
