@@ -53,6 +53,8 @@ def register(sub) -> None:
     p.add_argument("--move-deg", type=float, default=3.0)
     p.add_argument("--move-mm", type=float, default=5.0)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--start", default="true", help="true (the cell's true model) | learned (learn on --train)")
+    p.add_argument("--train", type=int, default=50, help="--start learned: training samples")
     p.add_argument("--out", help="JSON file of the result (e.g. docs/eye_in_hand_online.json)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_hand_online_eval)
@@ -203,7 +205,7 @@ def cmd_hand_online_eval(a) -> int:
     cfg = HandOnlineConfig(robots=tuple(a.robots), cells=a.cells,
                            scenarios=tuple(a.scenarios) if a.scenarios else HAND_SCENARIOS, samples=a.samples,
                            unchanged_samples=a.unchanged_samples, noise=a.noise, move_deg=a.move_deg,
-                           move_mm=a.move_mm, seed=a.seed)
+                           move_mm=a.move_mm, seed=a.seed, start=a.start, train=a.train)
     if a.out:
         check_out_dir(a.out)
     quiet = logging.getLogger("durablevs.online")
@@ -214,6 +216,7 @@ def cmd_hand_online_eval(a) -> int:
     finally:
         quiet.setLevel(level)
     if a.out:
+        res["out"] = a.out
         write_json(res, a.out)
     if a.json:
         emit_json({"summary": res["summary"], "out": a.out})

@@ -37,6 +37,7 @@ from durablevs.core.errors import DVSError
 from durablevs.core.geometry import matrix_from_rotvec, np_inv, np_T
 from durablevs.core.model import DVSModel
 from durablevs.io.atomic import atomic_write, write_json_atomic
+from durablevs.learning.learn import learn
 from durablevs.online import OnlineLearner
 from durablevs.online.learner import mounted_base_gauge
 from durablevs.sim.zoo_hand import make_hand_cell
@@ -58,7 +59,9 @@ CHECKPOINTS = (1, 2, 3, 5, 10)
 class HandOnlineConfig:
     """The settings of ``dvs hand-online-eval``: ``robots`` (zoo families), ``cells`` per robot, ``samples``
     streamed after the change, ``history`` samples of the unchanged cell in the buffer, ``test_samples`` held out,
-    ``noise`` px, the change's size (``move_deg``, ``move_mm``), ``unchanged_samples`` per unchanged trial."""
+    ``noise`` px, the change's size (``move_deg``, ``move_mm``), ``unchanged_samples`` per unchanged trial;
+    ``start``: "true" (the cell's true model) or "learned" (``learn`` on ``train`` samples of the unchanged cell,
+    which are then the buffer's history)."""
 
     robots: tuple = ("ur5", "iiwa7", "random6")
     cells: int = 3
@@ -72,6 +75,8 @@ class HandOnlineConfig:
     unchanged_samples: int = 200
     alpha: float = 1e-3
     seed: int = 0
+    start: str = "true"
+    train: int = 50
 
 
 def _turned(T: np.ndarray, rng, deg: float, mm: float) -> np.ndarray:
@@ -145,8 +150,12 @@ def run_trial(robot: str, ci: int, scenario: str, rig: str, a: HandOnlineConfig)
     ts = 1000 * (a.seed + 1) + 17 * ci + 3 + 101 * SCENARIOS.index(scenario)
     rng = np.random.default_rng(ts)
     changed, truth = change_hand_cell(cell, scenario, rng, a.move_deg, a.move_mm)
-    model = true_model(cell, a.noise)
-    history = cell.dataset(a.history, ts + 5, a.noise)
+    if a.start == "learned":
+        history = cell.dataset(a.train, ts + 5, a.noise)
+        model = learn(history).model
+    else:
+        model = true_model(cell, a.noise)
+        history = cell.dataset(a.history, ts + 5, a.noise)
     S = a.unchanged_samples if scenario == "unchanged" else a.samples
     stream = changed.dataset(S, ts + 7, a.noise)
     out = {"robot": robot, "cell": ci, "rig": rig, "scenario": scenario, "truth": truth, "samples": S,
@@ -219,6 +228,8 @@ def summarise(trials: list) -> dict:
 
 def hand_online_eval(a: HandOnlineConfig) -> dict:
     """Every (robot, scenario) for ``a.cells`` cells -> {"config", "summary": [...], "trials": [...], "seconds"}."""
+    if a.start not in ("true", "learned"):
+        raise DVSError(f"--start must be true or learned, found {a.start!r}")
     if a.cells < 1 or a.samples < 3:
         raise DVSError(f"--cells must be >= 1 and --samples >= 3, found {a.cells} and {a.samples}")
     for s in a.scenarios:
@@ -258,13 +269,18 @@ def _f(x, fmt=".2f") -> str:
 def section(r: dict) -> str:
     """The markdown of a ``hand_online_eval`` result."""
     cfg = r["config"]
-    L = ["## Online change detection with a wrist camera", "",
+    learned = cfg.get("start") == "learned"
+    L = ["## Online change detection with a wrist camera" + (" (learned models)" if learned else ""), "",
          f"`dvs hand-online-eval --robots {' '.join(cfg['robots'])} --cells {cfg['cells']} --samples "
-         f"{cfg['samples']} --out docs/eye_in_hand_online.json` ({r['seconds'] / 60:.0f} min on a shared 2-core "
+         f"{cfg['samples']}{' --start learned' if learned else ''} "
+         f"--out {r.get('out', 'docs/eye_in_hand_online.json')}` ({r['seconds'] / 60:.0f} min on a shared 2-core "
          "machine).", "",
          f"`sim.zoo_hand` cells ({cfg['cells']} per robot), {cfg['noise']} px noise. Each trial starts the online "
-         f"learner from the cell's true model (in the learned gauge) with {cfg['history']} samples of the unchanged "
-         f"cell in its buffer, changes the cell by {cfg['move_deg']:g} deg / {cfg['move_mm']:g} mm, and streams "
+         + (f"learner from the model learned on {cfg['train']} samples of the unchanged cell (also its buffer)"
+            if cfg.get("start") == "learned" else
+            f"learner from the cell's true model (in the learned gauge) with {cfg['history']} samples of the "
+            "unchanged cell in its buffer")
+         + f", changes the cell by {cfg['move_deg']:g} deg / {cfg['move_mm']:g} mm, and streams "
          f"{cfg['samples']} samples of the changed cell one at a time. Floor = the changed cell's true model on "
          f"{cfg['test_samples']} held-out noisy samples (as `dvs online-eval`); ratio = the learner's model's "
          "held-out error / floor. Detected = first alarm at that sample; attributed = the first event names the "
