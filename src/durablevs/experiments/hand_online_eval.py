@@ -144,15 +144,24 @@ def _correct(ev: dict | None, truth: dict) -> bool:
     return not ("features" in truth and sorted(ev["features"]) != truth["features"])
 
 
-def run_trial(robot: str, ci: int, scenario: str, rig: str, a: HandOnlineConfig) -> dict:
-    """One trial: cell ``ci`` of ``robot`` (rig ``rig``), changed as ``scenario``, streamed one sample at a time."""
+def run_trial(robot: str, ci: int, scenario: str, rig: str, a: HandOnlineConfig, cache: dict | None = None) -> dict:
+    """One trial: cell ``ci`` of ``robot`` (rig ``rig``), changed as ``scenario``, streamed one sample at a time.
+    ``cache``: learned models (and their training sets) by (robot, cell, rig), shared by the scenarios."""
     cell = make_hand_cell(robot, ci, rig=rig)
     ts = 1000 * (a.seed + 1) + 17 * ci + 3 + 101 * SCENARIOS.index(scenario)
     rng = np.random.default_rng(ts)
     changed, truth = change_hand_cell(cell, scenario, rng, a.move_deg, a.move_mm)
     if a.start == "learned":
-        history = cell.dataset(a.train, ts + 5, a.noise)
-        model = learn(history).model
+        key = (robot, ci, rig)
+        if cache is None or key not in cache:
+            train = cell.dataset(a.train, 500_000 + 17 * ci, a.noise)
+            t1 = time.perf_counter()
+            got = (learn(train).model, train)
+            log.info(f"{robot} cell {ci} ({rig}): learned from {a.train} samples ({time.perf_counter() - t1:.0f} s)")
+            if cache is None:
+                cache = {}
+            cache[key] = got
+        model, history = cache[key]
     else:
         model = true_model(cell, a.noise)
         history = cell.dataset(a.history, ts + 5, a.noise)
@@ -237,13 +246,14 @@ def hand_online_eval(a: HandOnlineConfig) -> dict:
             raise DVSError(f"unknown scenario {s!r}; expected one of {', '.join(SCENARIOS)}")
     t0 = time.perf_counter()
     trials, summary = [], []
+    cache: dict = {}
     for robot in a.robots:
         for s in a.scenarios:
             rigs = ("hand", "mixed") if s == "unchanged" else (RIG[s],)
             for rig in rigs:
                 tr = []
                 for ci in range(a.cells):
-                    r = run_trial(robot, ci, s, rig, a)
+                    r = run_trial(robot, ci, s, rig, a, cache)
                     fe = r.get("first_event")
                     log.info(f"{robot} cell {ci} {s} ({rig}): alarm at {r.get('detection_delay')}, event "
                              f"{fe['kind'] if fe else None} {fe['cameras'] if fe else ''} at {r.get('event_delay')}, "
