@@ -6,8 +6,9 @@ Index letters: T samples, n joints, m features, c cameras. Cells come from ``dur
 * ``hand-camera-moved`` (rig ``hand``) and ``hand-camera-moved-mixed`` (rig ``mixed``): the hand camera's mount
   on the flange turned ``move_deg`` about the camera's centre and shifted ``move_mm`` (T_ee_cam changed);
   expected: module ``camera``, kind ``hand-camera-moved`` / ``hand-camera-changed``, camera 0.
-* ``world-marker-moved`` (rig ``hand``): one board marker turned ``move_deg`` about its centre and shifted
-  ``move_mm``; expected: module ``features``, kind ``world-marker-moved``, its 4 corners.
+* ``world-marker-moved`` (rig ``hand``) and ``world-marker-moved-mixed`` (rig ``mixed``, where the fixed camera
+  may see the board too): one board marker turned ``move_deg`` about its centre and shifted ``move_mm``;
+  expected: module ``features``, kind ``world-marker-moved``, its 4 corners.
 * ``fixed-camera-bumped`` (rig ``mixed``): the fixed camera (camera 1) turned ``move_deg`` about its centre and
   shifted ``move_mm``; expected: module ``camera``, kind ``camera-moved`` / ``camera-changed``, camera 1.
 * ``unchanged`` (both rigs): ``unchanged_samples`` samples of the same cell; alarms and changes counted.
@@ -45,12 +46,12 @@ from durablevs.sim.zoo_hand import make_hand_cell
 log = logging.getLogger(__name__)
 
 SCENARIOS = ("hand-camera-moved", "hand-camera-moved-mixed", "world-marker-moved", "fixed-camera-bumped",
-             "unchanged")
+             "unchanged", "world-marker-moved-mixed")
 RIG = {"hand-camera-moved": "hand", "hand-camera-moved-mixed": "mixed", "world-marker-moved": "hand",
-       "fixed-camera-bumped": "mixed"}
+       "fixed-camera-bumped": "mixed", "world-marker-moved-mixed": "mixed"}
 KINDS = {"hand-camera-moved": ("hand-camera-moved", "hand-camera-changed"),
          "hand-camera-moved-mixed": ("hand-camera-moved", "hand-camera-changed"),
-         "world-marker-moved": ("world-marker-moved",),
+         "world-marker-moved": ("world-marker-moved",), "world-marker-moved-mixed": ("world-marker-moved",),
          "fixed-camera-bumped": ("camera-moved", "camera-changed")}
 CHECKPOINTS = (1, 2, 3, 5, 10)
 
@@ -103,7 +104,7 @@ def change_hand_cell(cell, scenario: str, rng, move_deg: float = 3.0, move_mm: f
         Tc[1] = np_inv(_turned(np_inv(Tc[1]), rng, move_deg, move_mm))
         return dataclasses.replace(cell, T_cam_world=Tc), {"module": "camera", "cameras": [1],
                                                            "kinds": list(KINDS[scenario])}
-    if scenario == "world-marker-moved":
+    if scenario in ("world-marker-moved", "world-marker-moved-mixed"):
         g = int(rng.integers(cell.p_world.shape[0] // 4))
         p = cell.p_world.copy()
         corners = p[4 * g:4 * g + 4]
@@ -178,6 +179,8 @@ def run_trial(robot: str, ci: int, scenario: str, rig: str, a: HandOnlineConfig,
         floor = float(np.nanmean(np.linalg.norm(changed.project(test.joints) - test.pixels, axis=-1)))
         out["floor"] = floor
         errs.append(_mean_error(learner.model, test.joints, test.pixels) / floor)
+        if "features" in truth:  # the samples that show the moved marker (to any camera)
+            out["marker_seen"] = np.isfinite(stream.pixels[:, :, truth["features"], 0]).any((1, 2)).tolist()
         if scenario == "fixed-camera-bumped":  # does the fixed camera see world (board) markers in the stream?
             out["fixed_sees_board"] = float(np.isfinite(stream.pixels[:, 1, cell.k:, 0]).any(-1).mean())
     first = None
@@ -228,6 +231,10 @@ def summarise(trials: list) -> dict:
     out["ratio_before"] = float(np.median(R[:, 0]))
     out["floor_px_median"] = float(np.median([t["floor"] for t in trials]))
     out["extra_events"] = int(sum(max(len(t["events"]) - 1, 0) for t in trials))
+    if "marker_seen" in t0:  # the moved marker's sightings up to and including its event
+        sg = [int(np.sum(t["marker_seen"][:t["event_delay"]])) for t in trials if t["event_delay"] is not None]
+        out["sightings_at_event_median"] = float(np.median(sg)) if sg else None
+        out["sightings_at_event_max"] = int(max(sg)) if sg else None
     if "fixed_sees_board" in t0:
         out["fixed_sees_board"] = int(sum(t["fixed_sees_board"] > 0 for t in trials))
     out["wrong"] = [(t["cell"], t["first_event"]["kind"] if t["first_event"] else None) for t in trials
@@ -312,6 +319,14 @@ def section(r: dict) -> str:
         L += ["", "Unchanged cells (false alarms): "
               + "; ".join(f"{s['robot']} {s['rig']}: {s['alarms']} alarms, {s['changes']} changes in "
                           f"{s['samples']} samples" for s in un) + "."]
+    sg = [s for s in r["summary"] if s.get("sightings_at_event_median") is not None]
+    if sg:
+        L += ["", "Moved world markers: the event came at the marker's "
+              + ", ".join(f"{s['sightings_at_event_median']:g} (max {s['sightings_at_event_max']}, {s['robot']})"
+                          for s in sg)
+              + " sighting (median): a marker seen by one camera only is set aside as a possibly wrong detection "
+                "at its first sighting (`online.screen`), and one anomalous marker is no evidence of a change until "
+                "it is seen anomalous again."]
     fb = [s for s in r["summary"] if "fixed_sees_board" in s]
     if fb:
         L += ["", "Fixed-camera bumps: the fixed camera saw board markers in "
@@ -322,6 +337,15 @@ def section(r: dict) -> str:
     if miss:
         L += ["", "Misattributed or undetected: " + "; ".join(miss) + "."]
     return "\n".join(L) + "\n"
+
+
+def _sightings(rows: list) -> str:
+    """The median sightings at the event of the moved-marker rows, as "2nd-3rd" ('' when not recorded)."""
+    v = [s["sightings_at_event_median"] for s in rows if s.get("sightings_at_event_median") is not None]
+    if not v:
+        return ""
+    nth = lambda x: f"{x:g}" + ({1: "st", 2: "nd", 3: "rd"}.get(int(x), "th") if x == int(x) else "")  # noqa: E731
+    return nth(min(v)) if min(v) == max(v) else f"{nth(min(v))}-{nth(max(v))}"
 
 
 def readme_section(r: dict) -> str:
@@ -345,6 +369,7 @@ def readme_section(r: dict) -> str:
         return f"{min(v):g}-{max(v):g}" if v and min(v) != max(v) else (f"{v[0]:g}" if v else "-")
 
     wm, fb = tot("world-marker-moved", "attributed"), tot("fixed-camera-bumped", "detected_in_1")
+    wm2 = tot("world-marker-moved-mixed", "attributed")
     fba = tot("fixed-camera-bumped", "attributed_within_3")
     un = [s for s in r["summary"] if s["scenario"] == "unchanged"]
     L = ["### Online: a wrist camera that moved, a marker that moved", "",
@@ -369,8 +394,11 @@ def readme_section(r: dict) -> str:
          f"within 3 samples in {hc[0][0]}/{hc[0][1]} wrist-only cells and {hc[1][0]}/{hc[1][1]} mixed cells "
          f"(within 5: {hc5[0][0]}/{hc5[0][1]} and {hc5[1][0]}/{hc5[1][1]}; the event came at sample "
          f"{dl('hand-camera-moved')} wrist-only, {dl('hand-camera-moved-mixed')} mixed, median per robot); "
-         f"a moved table marker was attributed in {wm[0]}/{wm[1]} (at sample {dl('world-marker-moved')}: its "
-         "first sighting is set aside as a possibly wrong detection); a bumped fixed camera in a mixed rig was "
+         f"a moved table marker was attributed in {wm[0]}/{wm[1]} (at sample {dl('world-marker-moved')}"
+         + (f", its {sight} sighting" if (sight := _sightings(rows)) else "")
+         + ": its first sighting is set aside as a possibly wrong detection)"
+         + (f", in mixed rigs in {wm2[0]}/{wm2[1]} (at sample {dl('world-marker-moved-mixed')})" if wm2[1] else "")
+         + "; a bumped fixed camera in a mixed rig was "
          f"detected at the first sample in {fb[0]}/{fb[1]} and attributed within 3 in {fba[0]}/{fba[1]}; "
          + "unchanged cells: " + ", ".join(f"{s['alarms']} alarms / {s['changes']} changes in {s['samples']} "
                                            f"samples ({s['robot']}, {s['rig']})" for s in un)
