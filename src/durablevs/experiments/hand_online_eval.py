@@ -348,9 +348,9 @@ def _sightings(rows: list) -> str:
     return nth(min(v)) if min(v) == max(v) else f"{nth(min(v))}-{nth(max(v))}"
 
 
-def readme_section(r: dict) -> str:
+def readme_section(r: dict, learned: dict | None = None) -> str:
     """The README paragraph (``docs/readme_honline.md``): what the online learner tells you for a wrist camera,
-    with the numbers of a ``hand_online_eval`` result."""
+    with the numbers of a ``hand_online_eval`` result (``learned``: a ``--start learned`` result, one sentence)."""
     cfg = r["config"]
     rows = [s for s in r["summary"] if s["scenario"] != "unchanged"]
 
@@ -402,7 +402,20 @@ def readme_section(r: dict) -> str:
          f"detected at the first sample in {fb[0]}/{fb[1]} and attributed within 3 in {fba[0]}/{fba[1]}; "
          + "unchanged cells: " + ", ".join(f"{s['alarms']} alarms / {s['changes']} changes in {s['samples']} "
                                            f"samples ({s['robot']}, {s['rig']})" for s in un)
-         + ". Details: `docs/eye_in_hand_online.md`."]
+         + "."]
+    if learned is not None:
+        lc = learned["config"]
+        lr = [s for s in learned["summary"] if s["scenario"] in ("hand-camera-moved", "hand-camera-moved-mixed")]
+        ok3 = sum(s["repaired_within_3"] for s in lr)
+        ok5 = sum(s["repaired_within_5"] for s in lr)
+        n = sum(s["trials"] for s in lr)
+        att = sum(s["attributed"] for s in learned["summary"] if s["scenario"] != "unchanged")
+        na = sum(s["trials"] for s in learned["summary"] if s["scenario"] != "unchanged")
+        ch = sum(s["changes"] for s in learned["summary"] if s["scenario"] == "unchanged")
+        L[-1] += (f" Started from models learned on {lc['train']} samples (`--start learned`, {lc['cells']} cells per "
+                  f"robot): the wrist camera's move repaired within 3 samples in {ok3}/{n} (within 5: {ok5}/{n}), "
+                  f"every change attributed in {att}/{na}, {ch} changes declared in the unchanged cells.")
+    L[-1] += " Details: `docs/eye_in_hand_online.md`."
     return "\n".join(L) + "\n"
 
 
@@ -414,15 +427,21 @@ def resummarise(r: dict) -> dict:
     return {**r, "summary": [summarise(v) for v in groups.values()]}
 
 
-def render(path: str) -> None:
-    """``python -m durablevs.experiments.hand_online_eval docs/eye_in_hand_online.json``: writes
-    ``docs/eye_in_hand_online.md`` (``section``) and ``docs/readme_honline.md`` (``readme_section``) next to it."""
+def render(path: str, learned_path: str | None = None) -> None:
+    """``python -m durablevs.experiments.hand_online_eval docs/eye_in_hand_online.json
+    [docs/eye_in_hand_online_learned.json]``: writes ``docs/eye_in_hand_online.md`` (``section`` of each) and
+    ``docs/readme_honline.md`` (``readme_section``) next to the first."""
     with open(path) as f:
         r = resummarise(json.load(f))
+    rl = None
+    if learned_path:
+        with open(learned_path) as f:
+            rl = resummarise(json.load(f))
     d = os.path.dirname(os.path.abspath(path))
-    atomic_write(os.path.join(d, "eye_in_hand_online.md"), lambda f: f.write(section(r)), "w", ".md")
-    atomic_write(os.path.join(d, "readme_honline.md"), lambda f: f.write(readme_section(r)), "w", ".md")
+    md = section(r) + ("" if rl is None else "\n" + section(rl))
+    atomic_write(os.path.join(d, "eye_in_hand_online.md"), lambda f: f.write(md), "w", ".md")
+    atomic_write(os.path.join(d, "readme_honline.md"), lambda f: f.write(readme_section(r, rl)), "w", ".md")
 
 
 if __name__ == "__main__":
-    render(sys.argv[1])
+    render(sys.argv[1], sys.argv[2] if len(sys.argv) > 2 else None)

@@ -71,6 +71,13 @@ What happens to each sample
    model's cameras at the model's end-effector poses, with the widest angle between the rays, then refined on
    every view.
 
+Mounted rigs (``core.mounts``: wrist cameras ``H``, world-fixed markers ``W``): every fit, test and confidence
+check follows the mounts; a wrist camera's change is "hand camera k moved" (its T_cam_ee re-learned), a world
+marker's "world marker g moved" (its corners re-learned in the world frame), the tool moves only the features on
+the end effector. A wrist camera alone needs two samples to tell a bumped mount from "the end-effector is
+elsewhere" (one sample of either moves every pixel alike); a second camera that sees the end effector or the
+table (a fixed camera seeing a world marker has constant pixels) decides in one.
+
 The sample buffer is bounded (``capacity`` samples, oldest dropped first); ``buffer_dataset()`` returns its
 valid content as a :class:`~durablevs.io.dataset.Dataset` (e.g. for a full ``dvs learn``). Models in the learned
 gauge (``model.GAUGE``) are put back into that gauge after every update (world = base, last DH row zero,
