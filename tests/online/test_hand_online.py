@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 import torch
 
-from durablevs.core.model import fk, predict
+from durablevs.core.geometry import matrix_from_rotvec
+from durablevs.core.model import DVSModel, fk, predict
 from durablevs.experiments.hand_online_eval import change_hand_cell, section, summarise, true_model
 from durablevs.io.model_file import load_model, save_model
 from durablevs.online import OnlineLearner
@@ -17,7 +18,9 @@ from durablevs.online.confidence import module_columns
 from durablevs.online.hypotheses import (
     CameraMoved,
     FeaturesMoved,
+    FitSettings,
     HandCameraMoved,
+    ToolChanged,
     WorldMarkerMoved,
     candidates,
     gauge_length,
@@ -26,6 +29,7 @@ from durablevs.online.hypotheses import (
 )
 from durablevs.online.learner import mounted_base_gauge
 from durablevs.sim.zoo_hand import make_hand_cell
+from durablevs.solvers import RobustKernel
 
 NOISE = 0.4
 
@@ -191,3 +195,19 @@ def test_dvs_update_on_a_mounted_model(tmp_path, hand_cell, capsys):
     bad.save(str(npath))
     assert main(["update", str(mpath), str(npath), "--out", str(out)]) == 2
     assert "feature_mount" in capsys.readouterr().err
+
+
+def test_tool_change_moves_only_the_end_effector_features(mixed_cell):
+    # the flange markers turned 10 deg and shifted 2 cm as one body; the board stays: ToolChanged recovers it
+    T = np.eye(4)
+    T[:3, :3] = matrix_from_rotvec(np.radians(10.0) * np.array([0.6, 0.0, 0.8]))
+    T[:3, 3] = [0.02, 0.0, 0.0]
+    changed = dataclasses.replace(mixed_cell, p_flange=mixed_cell.p_flange @ T[:3, :3].T + T[:3, 3])
+    model = true_model(mixed_cell, NOISE)
+    ds = changed.dataset(4, 8, NOISE)
+    cfg = FitSettings(NOISE, RobustKernel("huber", 3 * NOISE), None, (0.02, 0.02))
+    fit = ToolChanged().fit(cfg, model.params(), ds.joints, ds.pixels)
+    world = mounts(fit.P)[1]
+    assert torch.equal(fit.P.p_ee[torch.as_tensor(world)], model.params().p_ee[torch.as_tensor(world)])
+    new = DVSModel.from_params(fit.P, gauge=model.gauge)
+    assert _true_error(new, changed) < 0.3 < 1.0 < _true_error(model, changed)
