@@ -411,10 +411,15 @@ def readme_section(r: dict, learned: dict | None = None) -> str:
         n = sum(s["trials"] for s in lr)
         att = sum(s["attributed"] for s in learned["summary"] if s["scenario"] != "unchanged")
         na = sum(s["trials"] for s in learned["summary"] if s["scenario"] != "unchanged")
-        ch = sum(s["changes"] for s in learned["summary"] if s["scenario"] == "unchanged")
+        ns = sum(s["samples"] for s in learned["summary"] if s["scenario"] == "unchanged")
+        false = [e for t in learned["trials"] if t["scenario"] == "unchanged" for e in t["events"]]
+        ch = f"{len(false)} change{'s' if len(false) != 1 else ''} declared in {ns} unchanged samples" + (
+            " (" + "; ".join(f"{e['kind']}, residual {e['residual_before_px']:.2f} -> {e['residual_after_px']:.2f} px"
+                             for e in false) + ": a re-fit of the learned model, no real change)"
+            if false else "")
         L[-1] += (f" Started from models learned on {lc['train']} samples (`--start learned`, {lc['cells']} cells per "
                   f"robot): the wrist camera's move repaired within 3 samples in {ok3}/{n} (within 5: {ok5}/{n}), "
-                  f"every change attributed in {att}/{na}, {ch} changes declared in the unchanged cells.")
+                  f"every change attributed in {att}/{na}, {ch}.")
     L[-1] += " Details: `docs/eye_in_hand_online.md`."
     return "\n".join(L) + "\n"
 
