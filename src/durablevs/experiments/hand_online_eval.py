@@ -322,8 +322,8 @@ def section(r: dict) -> str:
     sg = [s for s in r["summary"] if s.get("sightings_at_event_median") is not None]
     if sg:
         L += ["", "Moved world markers: the event came at the marker's "
-              + ", ".join(f"{s['sightings_at_event_median']:g} (max {s['sightings_at_event_max']}, {s['robot']})"
-                          for s in sg)
+              + ", ".join(f"{s['sightings_at_event_median']:g} (max {s['sightings_at_event_max']}, {s['robot']} "
+                          f"{s['rig']})" for s in sg)
               + " sighting (median): a marker seen by one camera only is set aside as a possibly wrong detection "
                 "at its first sighting (`online.screen`), and one anomalous marker is no evidence of a change until "
                 "it is seen anomalous again."]
@@ -370,6 +370,7 @@ def readme_section(r: dict, learned: dict | None = None) -> str:
 
     wm, fb = tot("world-marker-moved", "attributed"), tot("fixed-camera-bumped", "detected_in_1")
     wm2 = tot("world-marker-moved-mixed", "attributed")
+    wm_rows = [s for s in rows if s["scenario"] == "world-marker-moved"]
     fba = tot("fixed-camera-bumped", "attributed_within_3")
     un = [s for s in r["summary"] if s["scenario"] == "unchanged"]
     L = ["### Online: a wrist camera that moved, a marker that moved", "",
@@ -395,7 +396,7 @@ def readme_section(r: dict, learned: dict | None = None) -> str:
          f"(within 5: {hc5[0][0]}/{hc5[0][1]} and {hc5[1][0]}/{hc5[1][1]}; the event came at sample "
          f"{dl('hand-camera-moved')} wrist-only, {dl('hand-camera-moved-mixed')} mixed, median per robot); "
          f"a moved table marker was attributed in {wm[0]}/{wm[1]} (at sample {dl('world-marker-moved')}"
-         + (f", its {sight} sighting" if (sight := _sightings(rows)) else "")
+         + (f", its {sight} sighting" if (sight := _sightings(wm_rows)) else "")
          + ": its first sighting is set aside as a possibly wrong detection)"
          + (f", in mixed rigs in {wm2[0]}/{wm2[1]} (at sample {dl('world-marker-moved-mixed')})" if wm2[1] else "")
          + "; a bumped fixed camera in a mixed rig was "
