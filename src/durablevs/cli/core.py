@@ -29,7 +29,7 @@ def register(sub) -> None:
     p.add_argument("--sample-seed", type=int, default=None, help="another sample set from the same cell")
     p.add_argument("--noise", type=float, default=0.4, help="pixel noise sigma")
     p.add_argument("--markers", type=int, default=None,
-                   help="1-6 square markers (4 corners each; default 3); --rig hand/mixed: 1-8 board markers "
+                   help="1-6 square markers (4 corners each; default 3); --rig hand/mixed: 2-8 board markers "
                    "(default 4-8 at random)")
     p.add_argument("--layout", default="fanned", choices=["fanned", "cube"], help="the marker mount")
     p.add_argument("--out", required=True)
@@ -194,12 +194,8 @@ def zoo_true_model(cell):
 
 def hand_true_model(cell):
     """A zoo_hand cell's true parameters as a durablevs model (the mount convention; flange = end effector)."""
-    import inspect
-
     from durablevs.core.model import DVSModel
 
-    if "camera_mount" not in inspect.signature(DVSModel.from_arrays).parameters:
-        raise DVSError("--true-model-out: this version's model has no camera mounts (--rig fixed only)")
     A = cell.true_arrays()
     return DVSModel.from_arrays(A["T_world_base"], A["dh"], A["p_ee"], A["K"], A["T_cam_world"],
                                 joint_types=A["joint_types"], camera_mount=A["camera_mount"],

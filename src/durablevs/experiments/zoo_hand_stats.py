@@ -16,10 +16,12 @@ from __future__ import annotations
 import argparse
 import logging
 
+import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
 from durablevs.io.atomic import atomic_write, write_json_atomic
+from durablevs.sim import zoo_hand
 from durablevs.sim.zoo_hand import make_hand_cell
 
 log = logging.getLogger(__name__)
@@ -51,9 +53,36 @@ def cell_stats(robot: str, rig: str, seed: int, samples: int) -> dict:
            "board_distance_m": [float(np.linalg.norm(ctr, axis=1).min()), float(np.linalg.norm(ctr, axis=1).max())],
            "board_markers_seen_min": int(board_seen.min()), "board_markers_seen_median": float(np.median(board_seen)),
            "edge_share": float(edge.mean()), "observed_share": seen.mean((0, 2)).tolist()}
+    assert ds.pixels is not None and ds.intrinsics is not None
+    for key, K in (("true", cell.K_true[0]), ("nominal", ds.intrinsics[0])):
+        out[f"opencv_handeye_{key}_K"] = opencv_handeye_error(cell, q, ds.pixels[:, 0], K)
     if cell.c > 1:
         out["fixed_sees_board_share"] = float(seen[:, 1, cell.k:].any(-1).mean())
     return out
+
+
+def opencv_handeye_error(cell, q: np.ndarray, px: np.ndarray, K: np.ndarray) -> dict:
+    """The classic pipeline on the hand camera's pixels px (T, m, 2): per-sample ``cv2.solvePnP`` of the board
+    with intrinsics K (4,) (no distortion), then ``cv2.calibrateHandEye`` (Tsai) with the true flange poses.
+    Returns its T_ee_cam error: rotation (deg) and translation (mm)."""
+    fx, fy, cx, cy = K
+    Km = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
+    T_world_ee = cell.T_world_ee(q)
+    R_t, t_t, R_g, t_g = [], [], [], []
+    for i in range(len(q)):
+        ok = np.isfinite(px[i, cell.k:, 0])
+        if ok.sum() < 8:
+            continue
+        good, rv, tv = cv2.solvePnP(cell.p_world[ok], px[i, cell.k:][ok], Km, None)
+        if good:
+            R_t.append(cv2.Rodrigues(rv)[0])
+            t_t.append(tv.ravel())
+            R_g.append(T_world_ee[i, :3, :3])
+            t_g.append(T_world_ee[i, :3, 3])
+    R, t = cv2.calibrateHandEye(R_g, t_g, R_t, t_t)
+    dR = Rotation.from_matrix(R.T @ cell.T_ee_cam[:3, :3]).magnitude()
+    dt = np.linalg.norm(t.ravel() - cell.T_ee_cam[:3, 3])
+    return {"rotation_deg": float(np.degrees(dR)), "translation_mm": float(1000 * dt)}
 
 
 def run(robots=("ur5", "iiwa7", "random6"), cells: int = 20, samples: int = 50) -> dict:
@@ -63,9 +92,20 @@ def run(robots=("ur5", "iiwa7", "random6"), cells: int = 20, samples: int = 50) 
             for seed in range(cells):
                 rows.append(cell_stats(robot, rig, seed, samples))
             log.info("%s %s: %d cells", robot, rig, cells)
-    probe = make_hand_cell(robots[0], 0)
     return {"command": COMMAND, "robots": list(robots), "cells": cells, "samples": samples,
-            "view_cone_deg": probe.view_cone, "edge_share": probe.edge_share, "rows": rows}
+            "generator": generator(robots[0]), "rows": rows}
+
+
+def generator(robot: str = "ur5") -> dict:
+    """The generator's ranges (sim/zoo_hand.py constants and HandCell defaults)."""
+    probe = make_hand_cell(robot, 0)
+    names = ("CAMERA_OFFSET", "CAMERA_TILT", "HAND_FOCAL", "BOARD_MARKERS", "MARKER_SIZE", "BOARD_SIDE",
+             "HOME_DISTANCE", "FIXED_DISTANCE", "EDGE_SHIFT")
+    out = {k.lower(): getattr(zoo_hand, k) for k in names}
+    out.update(view_cone_deg=probe.view_cone, edge_share=probe.edge_share, max_view_angle_deg=probe.max_view_angle,
+               board_distance=list(probe.board_distance), min_board_markers=probe.min_board_markers,
+               min_depth=probe.min_depth)
+    return {k: list(v) if isinstance(v, tuple) else v for k, v in out.items()}
 
 
 def summary(d: dict) -> list[dict]:
@@ -85,6 +125,12 @@ def summary(d: dict) -> list[dict]:
                         "edge_share_median": float(np.median([r["edge_share"] for r in rs])),
                         "distance_range_m": [float(min(r["board_distance_m"][0] for r in rs)),
                                              float(max(r["board_distance_m"][1] for r in rs))],
+                        "opencv_handeye_true_K_median": {
+                            k: float(np.median([r["opencv_handeye_true_K"][k] for r in rs]))
+                            for k in ("rotation_deg", "translation_mm")},
+                        "opencv_handeye_nominal_K_median": {
+                            k: float(np.median([r["opencv_handeye_nominal_K"][k] for r in rs]))
+                            for k in ("rotation_deg", "translation_mm")},
                         "fixed_sees_board_share_median": (float(np.median([r["fixed_sees_board_share"] for r in rs]))
                                                           if rig == "mixed" else None)})
     return out
@@ -92,25 +138,42 @@ def summary(d: dict) -> list[dict]:
 
 def section(d: dict) -> str:
     """The README paragraph about the synthetic eye-in-hand / mixed cells, with the measured table."""
+    g = d["generator"]
+
+    def cm(r) -> str:
+        return f"{100 * r[0]:.0f}-{100 * r[1]:.0f} cm"
+
+    def m(r) -> str:
+        return f"{r[0]:g}-{r[1]:g} m"
+
     lines = [
         "**Synthetic eye-in-hand cells** (`durablevs.sim.zoo_hand`, `dvs synth --rig hand|mixed`). Like the zoo, "
         "they are generated without the model: the zoo's numpy DH chain and `cv2.projectPoints`. `hand`: one "
-        "camera on the flange (3-10 cm off, optical axis within 20 deg of the tool axis, 500-1000 px focal length) "
-        "and a board of 4-8 square markers (3-6 cm, one plane, 25 x 25 cm) fixed in the world 0.3-0.7 m ahead "
-        "of the camera at home (`camera_mount` `H`, `feature_mount` `W...`). `mixed` adds markers on the flange "
-        "and one fixed camera 0.6-2 m away (`HW`, `E...W...`: flange markers first); the fixed camera also sees "
-        "the board where it is in view. Samples keep the board 0.25-0.9 m in front of the hand camera with at "
-        f"least 2 markers fully in the image; half of them come from viewpoints on a {d['view_cone_deg']:.0f} deg "
-        f"cone about the board normal ({100 * d['edge_share']:.0f} % of those aimed 8-18 cm off the board centre: "
-        "the board at the image edge), half from joint draws around home. `HandCell.true_arrays()` gives the "
-        "truth in the mount convention, `HandCell.target_views` servo targets.",
+        f"camera on the flange ({cm(g['camera_offset'])} off, optical axis within {g['camera_tilt']:g} deg of the "
+        f"tool axis, {g['hand_focal'][0]:.0f}-{g['hand_focal'][1]:.0f} px focal length) and a board of "
+        f"{g['board_markers'][0]}-{g['board_markers'][1]} square markers ({cm(g['marker_size'])}, one plane, "
+        f"{100 * g['board_side']:.0f} x {100 * g['board_side']:.0f} cm) fixed in the world "
+        f"{m(g['home_distance'])} ahead of the camera at home (`camera_mount` `H`, `feature_mount` `W...`). "
+        f"`mixed` adds markers on the flange and one fixed camera {m(g['fixed_distance'])} away (`HW`, "
+        "`E...W...`: flange markers first); the fixed camera also sees the board where it is in view. Samples keep "
+        f"the board {m(g['board_distance'])} in front of the hand camera with at least {g['min_board_markers']} "
+        f"markers fully in the image (a marker counts when its 4 corners are in the image, more than "
+        f"{g['min_depth']:g} m ahead and it faces the camera within {g['max_view_angle_deg']:g} deg); half of them "
+        f"come from viewpoints on a {g['view_cone_deg']:g} deg cone about the board normal "
+        f"({100 * g['edge_share']:.0f} % of those aimed {cm(g['edge_shift'])} off the board centre: the board at "
+        "the image edge), half from joint draws around home. `HandCell.true_arrays()` gives the truth in the mount "
+        "convention, `HandCell.target_views` servo targets.",
         "",
         f"Measured over {d['cells']} cells per robot and rig, {d['samples']} samples each (`{d['command']}`):",
         "",
         "| robot | rig | view span, narrower axis (median / worst) | rotation std, least axis | markers seen "
-        "(min / median) | board at the edge | board distance | fixed camera sees the board |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+        "(min / median) | board at the edge | board distance | fixed camera sees the board | OpenCV hand-eye, "
+        "true K / nominal K |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
+    def he(e) -> str:
+        return f"{e['rotation_deg']:.2f} deg, {e['translation_mm']:.1f} mm"
+
     for s in summary(d):
         fb = "-" if s["fixed_sees_board_share_median"] is None else f"{100 * s['fixed_sees_board_share_median']:.0f} %"
         lines.append(
@@ -118,7 +181,12 @@ def section(d: dict) -> str:
             f"{s['view_span_min_axis_worst_deg']:.0f} deg | {s['rotation_std_min_axis_median_deg']:.1f} deg | "
             f"{s['board_markers_seen_min']} / {s['board_markers_seen_median']:.0f} | "
             f"{100 * s['edge_share_median']:.0f} % | {s['distance_range_m'][0]:.2f}-{s['distance_range_m'][1]:.2f} m | "
-            f"{fb} |")
+            f"{fb} | {he(s['opencv_handeye_true_K_median'])} / {he(s['opencv_handeye_nominal_K_median'])} |")
+    lines += ["", "The last column is the classic pipeline on the same pixels (median over the cells): per-sample "
+              "`cv2.solvePnP` of the board, then `cv2.calibrateHandEye` (Tsai) with the true flange poses; its "
+              "T_ee_cam error (rotation, translation) with the true intrinsics and with the nominal ones (~2 % off) "
+              "a dataset holds. It says the views are diverse enough for hand-eye calibration, and what a "
+              "calibrated pipeline loses to the nominal intrinsics."]
     return "\n".join(lines) + "\n"
 
 
