@@ -414,10 +414,13 @@ def readme_section(r: dict, learned: dict | None = None) -> str:
         na = sum(s["trials"] for s in learned["summary"] if s["scenario"] != "unchanged")
         ns = sum(s["samples"] for s in learned["summary"] if s["scenario"] == "unchanged")
         false = [e for t in learned["trials"] if t["scenario"] == "unchanged" for e in t["events"]]
-        ch = f"{len(false)} change{'s' if len(false) != 1 else ''} declared in {ns} unchanged samples" + (
-            " (" + "; ".join(f"{e['kind']}, residual {e['residual_before_px']:.2f} -> {e['residual_after_px']:.2f} px"
-                             for e in false) + ": a re-fit of the learned model, no real change)"
-            if false else "")
+        ch = f"{len(false)} change{'s' if len(false) != 1 else ''} declared in {ns} unchanged samples"
+        if false:
+            kinds = sorted({e["kind"] for e in false})
+            b = [e["residual_before_px"] for e in false]
+            a = [e["residual_after_px"] for e in false]
+            ch += (f" ({', '.join(kinds)}: RMS residual {min(b):.2f}-{max(b):.2f} -> {min(a):.2f}-{max(a):.2f} px; "
+                   "the learned model re-fitted where it predicted worse than the noise, the cell did not change)")
         L[-1] += (f" Started from models learned on {lc['train']} samples (`--start learned`, {lc['cells']} cells per "
                   f"robot): the wrist camera's move repaired within 3 samples in {ok3}/{n} (within 5: {ok5}/{n}), "
                   f"every change attributed in {att}/{na}, {ch}.")
