@@ -26,6 +26,8 @@ from durablevs.experiments.table1 import (
     table1_markdown,
     table1_row,
 )
+from durablevs.experiments.eye_in_hand_doc import PAGE as EYE_IN_HAND_PAGE
+from durablevs.experiments.eye_in_hand_doc import write_page as write_eye_in_hand_page
 from durablevs.experiments.topics import topic_sections
 from durablevs.experiments.zoo_eval import zoo_section
 from durablevs.io.atomic import write_json_atomic
@@ -173,7 +175,10 @@ def results_page(
     zoo, zoo_timing = (read_zoo(os.path.join(out, name)) for name in (ZOO_FILE, ZOO_TIMING_FILE))
     page = os.path.join(out, "results.md")
     with open(page, "w") as f:
-        f.write(page_markdown(store, quick_store, zoo, zoo_timing) + topic_sections(out))
+        f.write(page_markdown(store, quick_store, zoo, zoo_timing) + topic_sections(out) +
+                f"\n## Eye-in-hand and mixed rigs\n\nWrist cameras, world-fixed markers and mixed rigs have a page of "
+                f"their own: [{EYE_IN_HAND_PAGE}]({EYE_IN_HAND_PAGE}).\n")
+    write_eye_in_hand_page(out)
     return {"page": page, "seconds": seconds}
 
 

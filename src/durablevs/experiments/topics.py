@@ -47,11 +47,11 @@ def read_json(path: str) -> dict | None:
         return None
 
 
-def topic_sections(out: str) -> str:
-    """The topic evaluations found in ``out`` (``TOPIC_FILES``), each rendered by its own ``section()``; a
-    section's top-level heading is demoted to the page's level."""
+def topic_sections(out: str, files=TOPIC_FILES) -> str:
+    """The topic evaluations found in ``out`` (``files``, default ``TOPIC_FILES``), each rendered by its own
+    ``section()``; a section's top-level heading is demoted to the page's level."""
     L = []
-    for name, title, render in TOPIC_FILES:
+    for name, title, render in files:
         d = read_json(os.path.join(out, name))
         if d is None:
             continue
