@@ -13,6 +13,8 @@ import time
 
 from durablevs.experiments.bench import bench, bench_markdown, plot_bench
 from durablevs.experiments.common import machine_info, probe_text
+from durablevs.experiments.eye_in_hand_doc import PAGE as EYE_IN_HAND_PAGE
+from durablevs.experiments.eye_in_hand_doc import write_page as write_eye_in_hand_page
 from durablevs.experiments.learning_eval import learning, learning_markdown
 from durablevs.experiments.paper import TABLE2
 from durablevs.experiments.table1 import (
@@ -26,8 +28,6 @@ from durablevs.experiments.table1 import (
     table1_markdown,
     table1_row,
 )
-from durablevs.experiments.eye_in_hand_doc import PAGE as EYE_IN_HAND_PAGE
-from durablevs.experiments.eye_in_hand_doc import write_page as write_eye_in_hand_page
 from durablevs.experiments.topics import topic_sections
 from durablevs.experiments.zoo_eval import zoo_section
 from durablevs.io.atomic import write_json_atomic
