@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 
 from durablevs.core.errors import DVSError
-from durablevs.learning.triangulation_start import StageAInit
+from durablevs.learning.triangulation_start import StageAInit, fill_unplaced
 
 PLANAR_RMS = 0.02  # s3 / s1 of the recovered points above which the target is not treated as planar
 NORMAL_AGREE_DEG = 8.0  # candidate normals of two views within this angle count as the same plane
@@ -132,5 +132,5 @@ def initialise_planar(pixels: np.ndarray, K0: np.ndarray) -> StageAInit:
     lines = [f"planar start: reference view {r}, plane normal agreed by {support} views, {int(ok.sum())}/{Tn} "
              f"views registered, {int(feature_ok.sum())}/{m} features"]
     # the features are in the world (= reference camera) frame and each pose maps them into camera 0
-    return StageAInit(T_cam_world, K0.copy(), np.nan_to_num(X), poses, ok, camera_ok, feature_ok, 0, lines,
+    return StageAInit(T_cam_world, K0.copy(), fill_unplaced(X, feature_ok), poses, ok, camera_ok, feature_ok, 0, lines,
                       {"planar_support": support})

@@ -70,7 +70,7 @@ from durablevs.core.errors import DVSError
 from durablevs.core.geometry import kabsch, np_inv, np_T, triangulate_dlt
 from durablevs.core.model import cameras, structure
 from durablevs.core.residuals import pixel_residual
-from durablevs.learning.triangulation_start import StageAInit
+from durablevs.learning.triangulation_start import StageAInit, fill_unplaced
 from durablevs.solvers import RobustKernel, Var, levenberg_marquardt
 from durablevs.vision.pnp import MIN_PNP, camera_matrix, pnp
 from durablevs.vision.triangulation import normalise
@@ -533,9 +533,7 @@ def initialise_by_sfm(pixels: np.ndarray, K_nominal: np.ndarray) -> StageAInit:
         poses[add] = np.einsum("ij,tjk->tik", np_inv(T_k_ref), Tk[add])
         ok |= add
     feature_ok = R0.feature_ok.copy()
-    F = R0.p_obj.copy()
-    if feature_ok.any():
-        F[~feature_ok] = F[feature_ok].mean(0)
+    F = fill_unplaced(R0.p_obj, feature_ok)
     poses[~ok] = np.eye(4)
     log.append(f"structure: {feature_ok.sum()}/{m} features, poses: {ok.sum()}/{Tn} samples, "
                f"cameras: {cam_ok.sum()}/{c}")

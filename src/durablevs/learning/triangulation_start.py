@@ -32,6 +32,33 @@ from durablevs.vision.triangulation import in_front, normalise, triangulate_pair
 MIN_PAIR = 8  # correspondences for a robust essential matrix
 
 
+def fill_unplaced(F: np.ndarray, feature_ok: np.ndarray) -> np.ndarray:
+    """Stand-in positions for the features a start could not place: F (m, 3) (NaN or anything where
+    ``feature_ok`` (m,) is False) -> (m, 3). An unplaced corner goes to the centroid of the placed features plus its
+    corner's offset in a small square (the median edge of the markers whose 4 corners were placed, else a tenth of
+    the structure's radius): a marker never collapses to one point, where the square-marker prior
+    (``core.residuals.square_marker_residual``) divides by its zero diagonal and the whole fit turns NaN."""
+    F = np.array(F, dtype=np.float64)
+    ok = np.asarray(feature_ok, bool)
+    if not ok.any() or ok.all():
+        return np.nan_to_num(F) if not ok.any() else F
+    ctr = F[ok].mean(0)
+    m = F.shape[0]
+    edge = 0.0
+    if m % 4 == 0:
+        full = ok.reshape(-1, 4).all(1)
+        if full.any():
+            c = F.reshape(-1, 4, 3)[full]
+            edge = float(np.median(np.linalg.norm(c[:, 2] - c[:, 0], axis=-1))) / np.sqrt(2.0)
+    if not edge > 0:
+        edge = 0.1 * float(np.sqrt(((F[ok] - ctr) ** 2).sum(-1).mean())) or 1e-3
+    h = edge / 2
+    square = np.array([[-h, h, 0.0], [h, h, 0.0], [h, -h, 0.0], [-h, -h, 0.0]])
+    for j in np.flatnonzero(~ok):
+        F[j] = ctr + square[j % 4]
+    return F
+
+
 @dataclass
 class StageAInit:
     T_cam_world: np.ndarray  # (c, 4, 4), world = reference camera frame
@@ -252,8 +279,7 @@ def initialise_by_triangulation(pixels: np.ndarray, K_nominal: np.ndarray,
                 changed = True
     sample_ok = np.isfinite(poses[:, 0, 0])
     feature_ok = np.isfinite(F).all(-1)
-    if feature_ok.any():
-        F[~feature_ok] = F[feature_ok].mean(0)
+    F = fill_unplaced(F, feature_ok)
     poses[~sample_ok] = np.eye(4)
     T_cam[~cam_ok] = np.eye(4)
     log.append(f"structure: {feature_ok.sum()}/{m} features, poses: {sample_ok.sum()}/{Tn} samples, "
