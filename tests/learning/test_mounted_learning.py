@@ -122,7 +122,9 @@ def test_mixed_rig_smoke():
 def test_dvs_learn_writes_a_hand_model_and_refuses_shuffled(hand_fit, tmp_path):
     cell, tr, te, _ = hand_fit
     tr.save(str(tmp_path / "h.npz"))
-    shuffled(tr, 0).save(str(tmp_path / "s.npz"))
+    sh = shuffled(tr, 0)
+    assert sh.camera_mount == "H" and sh.feature_mount == tr.feature_mount  # the mounted learner refuses it
+    sh.save(str(tmp_path / "s.npz"))
     assert dvs_main(["learn", str(tmp_path / "h.npz"), "--out", str(tmp_path / "h.json")]) == 0
     model = load_model(str(tmp_path / "h.json"))
     assert model.camera_mount == "H" and model.feature_mount == "W" * cell.m

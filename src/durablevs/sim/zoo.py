@@ -602,4 +602,4 @@ def shuffled(ds: Dataset, seed: int = 0) -> Dataset:
     while ds.T > 1 and (perm == np.arange(ds.T)).mean() > 0.2:
         perm = rng.permutation(ds.T)
     return Dataset(ds.joints[perm].copy(), None if ds.pixels is None else ds.pixels.copy(), ds.image_size,
-                   ds.intrinsics, None, {}, ds.joint_types)
+                   ds.intrinsics, None, {}, ds.joint_types, ds.distortion, ds.camera_mount, ds.feature_mount)
