@@ -456,6 +456,9 @@ def mounted_start(ds: Dataset, mounts: Mounts, solver, rk, learn_plain, max_iter
     placed[~world] = has_fe & obs[:, ~hand][:, :, ~world].any((0, 1))
     if hp is not None:
         placed[np.flatnonzero(world)[hp.feature_ok]] = True
+    if m % 4 == 0:  # a marker whose corners came back as one point (a start that did not recover it): its rays
+        size = np.ptp(p.reshape(-1, 4, 3), axis=1).max(-1)  # (m/4,) corner spread
+        placed &= np.repeat(size > 1e-9 * max(float(np.abs(p).max()), 1e-12), 4)
     if not placed.all():
         p = place_features(q, dh, jt, p, placed, K, Tc, mounts, np.asarray(ds.pixels))
         info["placed_by_rays"] = int((~placed).sum())
