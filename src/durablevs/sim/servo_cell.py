@@ -23,6 +23,17 @@ from durablevs.sim.pybullet.client import URDFKinematics
 from durablevs.sim.synthetic import SyntheticCell
 
 
+def checked_command(q, joint_limits: np.ndarray) -> np.ndarray:
+    """A commanded joint vector q (n,) as a float64 copy; one-line DVSError when it is not n finite numbers within
+    ``joint_limits`` (n, 2)."""
+    n = joint_limits.shape[0]
+    q = np.array(q, dtype=np.float64).reshape(-1)
+    if q.shape != (n,) or not np.isfinite(q).all():
+        raise DVSError(f"joints must be {n} finite numbers, found {q}")
+    if ((q < joint_limits[:, 0] - 1e-9) | (q > joint_limits[:, 1] + 1e-9)).any():
+        raise DVSError(f"commanded joints {np.round(q, 4).tolist()} outside the joint limits")
+    return q
+
 class SyntheticRobotCell:
     """A ``durablevs.hardware.interfaces.Cell`` on a ``SyntheticCell``: perfect position control within the joint
     limits, encoders (unless ``encoders=False``), observations (c, m, 2) from ``SyntheticCell.render`` with
@@ -50,13 +61,7 @@ class SyntheticRobotCell:
         return self.q.copy() if self.encoders else None
 
     def command_joints(self, q) -> None:
-        q = np.asarray(q, dtype=np.float64).reshape(-1)
-        if q.shape != (self.n_joints,) or not np.isfinite(q).all():
-            raise DVSError(f"joints must be {self.n_joints} finite numbers, found {q}")
-        lo, hi = self.joint_limits[:, 0], self.joint_limits[:, 1]
-        if ((q < lo - 1e-9) | (q > hi + 1e-9)).any():
-            raise DVSError(f"commanded joints {np.round(q, 4).tolist()} outside the joint limits")
-        self.q = q.copy()
+        self.q = checked_command(q, self.joint_limits)
         self.commands += 1
 
     def observe(self) -> np.ndarray:
@@ -84,13 +89,7 @@ class ProjectedRobotCell:
         return self.q.copy()
 
     def command_joints(self, q) -> None:
-        q = np.asarray(q, dtype=np.float64).reshape(-1)
-        if q.shape != (self.n_joints,) or not np.isfinite(q).all():
-            raise DVSError(f"joints must be {self.n_joints} finite numbers, found {q}")
-        lo, hi = self.joint_limits[:, 0], self.joint_limits[:, 1]
-        if ((q < lo - 1e-9) | (q > hi + 1e-9)).any():
-            raise DVSError(f"commanded joints {np.round(q, 4).tolist()} outside the joint limits")
-        self.q = q.copy()
+        self.q = checked_command(q, self.joint_limits)
         self.commands += 1
 
     def true_pixels(self) -> np.ndarray:

@@ -37,6 +37,7 @@ from durablevs.core.geometry import np_inv, np_T
 from durablevs.sim.pybullet.cell import PyBulletCell
 from durablevs.sim.pybullet.client import CameraSpec, R_to_quat_xyzw, import_pybullet, quat_xyzw_to_R, view_matrix
 from durablevs.sim.pybullet.robots import cube_layout
+from durablevs.sim.pybullet.world_markers import WorldMarkers
 
 PANDA_URDF = "franka_panda/panda.urdf"
 FINGER_JOINTS = (9, 10)
@@ -109,7 +110,7 @@ def default_task_cameras(width: int = 640, height: int = 480, fov_deg: float = 4
             for y in (0.32, -0.32)]
 
 
-class ManipulationCell(PyBulletCell):
+class ManipulationCell(WorldMarkers, PyBulletCell):
     """The manipulation cell of one task (see the module docstring). ``clearance``: the hole's diametral
     clearance over the peg (metres, insert only). Physics: ``move_joints``, ``set_gripper``, ``settle``."""
 
@@ -254,20 +255,6 @@ class ManipulationCell(PyBulletCell):
             self._hold(np.asarray(q, dtype=np.float64).reshape(-1))
             self.sync_markers()
 
-    def marker_corners_world(self, q=None) -> np.ndarray:
-        if q is not None:
-            return super().marker_corners_world(q)
-        T = self.T_world_marker()
-        return (np.einsum("kij,lj->kli", T[:, :3, :3], self._corners_local) + T[:, None, :3, 3]).reshape(-1, 3)
-
-    def marker_normals_world(self) -> np.ndarray:
-        return -self.T_world_marker()[:, :3, 2]
-
-    def _marker_quads_world(self) -> np.ndarray:
-        h = self._quad_half
-        local = np.array([[-h, -h, 0.0], [h, -h, 0.0], [h, h, 0.0], [-h, h, 0.0]])
-        T = self.T_world_marker()
-        return (np.einsum("kij,lj->kli", T[:, :3, :3], local) + T[:, None, :3, 3]).reshape(-1, 3)
 
     # ----------------------------------------------------------------- physics
     def _hold(self, q: np.ndarray) -> None:

@@ -40,6 +40,7 @@ from durablevs.sim.pybullet.client import (
 )
 from durablevs.sim.pybullet.collection import cell_arrays, overlay
 from durablevs.sim.pybullet.robots import cube_axes, cube_layout, robot_specs
+from durablevs.sim.pybullet.world_markers import WorldMarkers
 from durablevs.vision.markers import CORNERS_PER_MARKER, dictionary_bits
 
 BOARD_IDS = tuple(range(10, 18))
@@ -100,7 +101,7 @@ def board_layout(centre, n_markers: int = 6, marker_size: float = 0.05, pitch: f
     return np.stack(out)
 
 
-class WristCameraCell(PyBulletCell):
+class WristCameraCell(WorldMarkers, PyBulletCell):
     """A PyBullet cell whose camera 0 is a wrist camera looking at a marker board on the table (module docstring).
 
     Parameters (the rest as ``PyBulletCell``)
@@ -245,20 +246,6 @@ class WristCameraCell(PyBulletCell):
         self._view[0] = view_matrix(T_cam_world)
         self._last = None
 
-    def marker_corners_world(self, q=None) -> np.ndarray:
-        if q is not None:
-            return super().marker_corners_world(q)
-        T = self.T_world_marker()
-        return (np.einsum("kij,lj->kli", T[:, :3, :3], self._corners_local) + T[:, None, :3, 3]).reshape(-1, 3)
-
-    def marker_normals_world(self) -> np.ndarray:
-        return -self.T_world_marker()[:, :3, 2]
-
-    def _marker_quads_world(self) -> np.ndarray:
-        h = self._quad_half
-        local = np.array([[-h, -h, 0.0], [h, -h, 0.0], [h, h, 0.0], [-h, h, 0.0]])
-        T = self.T_world_marker()
-        return (np.einsum("kij,lj->kli", T[:, :3, :3], local) + T[:, None, :3, 3]).reshape(-1, 3)
 
     # ----------------------------------------------------------------- truth and sampling
     def true_params(self) -> dict:
