@@ -32,8 +32,6 @@ def collect_dataset(cell: PyBulletCell, samples: int, *, seed: int = 0, spread=N
     (z, metres), are redrawn. With ``images_dir`` every image is saved as ``sample{t:04d}_cam{i}.png`` and
     the detections of sample 0 are drawn over its images in ``overlay.png`` (green: detected, red: true).
     """
-    import cv2
-
     true_pixels, true_p = [], []
 
     def accept(q, pix):
@@ -43,10 +41,7 @@ def collect_dataset(cell: PyBulletCell, samples: int, *, seed: int = 0, spread=N
         true_pixels.append(cell.true_pixels())
         true_p.append(cell.marker_corners_world())
         if images_dir is not None:
-            for i, im in enumerate(cell.last_images):
-                cv2.imwrite(os.path.join(images_dir, f"sample{t:04d}_cam{i}.png"), im[..., ::-1])
-            if t == 0:
-                cv2.imwrite(os.path.join(images_dir, "overlay.png"), overlay(cell.last_images, pix, true_pixels[-1]))
+            save_sample_images(images_dir, t, cell.last_images, pix, true_pixels[-1])
 
     if images_dir is not None and not os.path.isdir(images_dir):
         os.makedirs(images_dir)
@@ -54,6 +49,17 @@ def collect_dataset(cell: PyBulletCell, samples: int, *, seed: int = 0, spread=N
                   spread=cell.spread if spread is None else spread, seed=seed, accept=accept,
                   on_sample=on_sample, progress=progress)
     return cell_arrays(cell, got.joints, got.pixels, got.actions, true_pixels, true_p, got.rejected)
+
+
+def save_sample_images(images_dir: str, t: int, images: list, pix: np.ndarray, true_pixels: np.ndarray) -> None:
+    """Sample t's images (RGB (H, W, 3) per camera) as ``sample{t:04d}_cam{i}.png`` in ``images_dir``; for sample
+    0 also ``overlay.png``, its detections ``pix`` (c, m, 2) over the images (green: detected, red: true)."""
+    import cv2
+
+    for i, im in enumerate(images):
+        cv2.imwrite(os.path.join(images_dir, f"sample{t:04d}_cam{i}.png"), im[..., ::-1])
+    if t == 0:
+        cv2.imwrite(os.path.join(images_dir, "overlay.png"), overlay(images, pix, true_pixels))
 
 
 def cell_arrays(cell: PyBulletCell, joints: np.ndarray, pixels: np.ndarray, actions: np.ndarray | None,

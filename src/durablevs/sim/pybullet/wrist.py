@@ -38,7 +38,7 @@ from durablevs.sim.pybullet.client import (
     project_points,
     view_matrix,
 )
-from durablevs.sim.pybullet.collection import cell_arrays, overlay
+from durablevs.sim.pybullet.collection import cell_arrays, save_sample_images
 from durablevs.sim.pybullet.robots import cube_axes, cube_layout, robot_specs
 from durablevs.sim.pybullet.world_markers import WorldMarkers
 from durablevs.vision.markers import CORNERS_PER_MARKER, dictionary_bits
@@ -329,8 +329,6 @@ def collect_wrist_dataset(cell: WristCameraCell, samples: int, *, seed: int = 0,
     """
     import os
 
-    import cv2
-
     k = CORNERS_PER_MARKER * cell.n_ee_markers
     true_pixels, true_p, T_ee = [], [], []
 
@@ -346,10 +344,7 @@ def collect_wrist_dataset(cell: WristCameraCell, samples: int, *, seed: int = 0,
         true_p.append(cell.marker_corners_world())
         T_ee.append(cell.T_world_ee())
         if images_dir is not None:
-            for i, im in enumerate(cell.last_images):
-                cv2.imwrite(os.path.join(images_dir, f"sample{t:04d}_cam{i}.png"), im[..., ::-1])
-            if t == 0:
-                cv2.imwrite(os.path.join(images_dir, "overlay.png"), overlay(cell.last_images, pix, true_pixels[-1]))
+            save_sample_images(images_dir, t, cell.last_images, pix, true_pixels[-1])
 
     if images_dir is not None and not os.path.isdir(images_dir):
         os.makedirs(images_dir)
