@@ -113,6 +113,23 @@ def camera_twist_transform(T_cam_world: np.ndarray, o_world: np.ndarray) -> np.n
     return cV
 
 
+def camera_rows(s: np.ndarray, s_star: np.ndarray, T_cam_world: np.ndarray, p_world: np.ndarray,
+                o_world: np.ndarray, J_world: np.ndarray, interaction: str) -> tuple[np.ndarray, np.ndarray]:
+    """One camera's IBVS rows for its k features seen now and in the target: s, s_star (k, 2) normalised
+    coordinates now and in the target, T_cam_world (4, 4) the calibrated camera, p_world (k, 3) the calibrated
+    feature positions, o_world (3,) the end-effector origin and J_world (6, n) its Jacobian -> (L cV J (2 k, n),
+    s - s* (2 k,)); L at the depth Z of each point in the camera (at least MIN_DEPTH_M), at s (``current``), at s*
+    (``desired``) or their average (``mean``). The caller signs the rows by who moves."""
+    R, t = T_cam_world[:3, :3], T_cam_world[:3, 3]
+    Z = np.maximum((p_world @ R.T + t)[:, 2], MIN_DEPTH_M)
+    cVJ = camera_twist_transform(T_cam_world, o_world) @ J_world  # (6, n)
+    xs = s if interaction != "desired" else s_star
+    L = point_interaction(xs[:, 0], xs[:, 1], Z)
+    if interaction == "mean":
+        L = 0.5 * (L + point_interaction(s_star[:, 0], s_star[:, 1], Z))
+    return L @ cVJ, (s - s_star).reshape(-1)
+
+
 class CalibratedIBVS:
     """Eye-to-hand IBVS of point features, as ViSP does it (``vpServo::EYETOHAND_L_cVf_fVe_eJe``).
 
@@ -157,16 +174,10 @@ class CalibratedIBVS:
             idx = np.nonzero(ok[i])[0]
             if not len(idx):
                 continue
-            R, t = cal.T_cam_world[i, :3, :3], cal.T_cam_world[i, :3, 3]
-            Z = (p_world[idx] @ R.T + t)[:, 2]
-            Z = np.maximum(Z, MIN_DEPTH_M)
-            cVJ = camera_twist_transform(cal.T_cam_world[i], T_world_ee[:3, 3]) @ J_world
-            xs = s[i, idx] if self.interaction != "desired" else self.s_star[i, idx]
-            L = point_interaction(xs[:, 0], xs[:, 1], Z)
-            if self.interaction == "mean":
-                L = 0.5 * (L + point_interaction(self.s_star[i, idx, 0], self.s_star[i, idx, 1], Z))
-            rows.append(-(L @ cVJ))  # (2 k, n)
-            errs.append((s[i, idx] - self.s_star[i, idx]).reshape(-1))
+            LcVJ, err = camera_rows(s[i, idx], self.s_star[i, idx], cal.T_cam_world[i], p_world[idx],
+                                    T_world_ee[:3, 3], J_world, self.interaction)
+            rows.append(-LcVJ)  # (2 k, n): a fixed camera watching a moving target
+            errs.append(err)
         Jt = np.concatenate(rows)
         e = np.concatenate(errs)
         dq = -self.gain * (np.linalg.pinv(Jt, rcond=1e-8) @ e)

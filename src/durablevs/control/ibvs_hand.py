@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from durablevs.control.ibvs import INTERACTIONS, MIN_DEPTH_M, PoseJacobian, camera_twist_transform, point_interaction
+from durablevs.control.ibvs import INTERACTIONS, PoseJacobian, camera_rows
 from durablevs.core.errors import DVSError
 from durablevs.core.geometry import np_inv
 from durablevs.core.mounts import hand_cameras, motion_sign, parse_camera_mount, parse_feature_mount
@@ -119,16 +119,11 @@ class EyeInHandIBVS:
             idx = np.nonzero(ok[i])[0]
             if not len(idx):
                 continue
-            R, t = T_cw[i, :3, :3], T_cw[i, :3, 3]
-            Z = np.maximum((p_world[idx] @ R.T + t)[:, 2], MIN_DEPTH_M)
-            cVJ = camera_twist_transform(T_cw[i], T_world_ee[:3, 3]) @ J_world  # (6, n)
-            xs = s[i, idx] if self.interaction != "desired" else self.s_star[i, idx]
-            L = point_interaction(xs[:, 0], xs[:, 1], Z)
-            if self.interaction == "mean":
-                L = 0.5 * (L + point_interaction(self.s_star[i, idx, 0], self.s_star[i, idx, 1], Z))
+            LcVJ, err = camera_rows(s[i, idx], self.s_star[i, idx], T_cw[i], p_world[idx], T_world_ee[:3, 3],
+                                    J_world, self.interaction)
             sign = np.repeat(self.sign[i, idx], 2)[:, None]  # per row: +1 feature moves, -1 camera moves
-            rows.append(-sign * (L @ cVJ))  # (2 k, n)
-            errs.append((s[i, idx] - self.s_star[i, idx]).reshape(-1))
+            rows.append(-sign * LcVJ)  # (2 k, n)
+            errs.append(err)
         Jt = np.concatenate(rows)
         e = np.concatenate(errs)
         dq = -self.gain * (np.linalg.pinv(Jt, rcond=1e-8) @ e)
