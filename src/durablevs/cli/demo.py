@@ -81,10 +81,7 @@ def cmd_demo(a) -> int:
     ):
         if v < lo:
             raise DVSError(f"{flag} must be >= {lo}, found {v}")
-    try:
-        import matplotlib  # noqa: F401
-    except ImportError:
-        raise DVSError("dvs demo draws figures with matplotlib: pip install 'durablevs[sim]'") from None
+    _require_matplotlib()
     os.makedirs(a.out, exist_ok=True)
     stage = _Stage()
     use_pb = not a.synthetic and _have_pybullet()
@@ -92,9 +89,7 @@ def cmd_demo(a) -> int:
         stage("PyBullet is not installed (pip install 'durablevs[sim]'): running on a synthetic cell")
     summary = _run(a, stage, use_pb)
     summary["out"] = os.path.abspath(a.out)
-    stage(f"done. Files in {summary['out']}:")
-    for f in summary["files"]:
-        log.info(f"  {os.path.join(summary['out'], f)}")
+    _list_files(stage, summary)
     if a.json:
         emit_json(summary)
     else:
@@ -107,6 +102,20 @@ def cmd_demo(a) -> int:
     return 0
 
 
+def _require_matplotlib() -> None:
+    try:
+        import matplotlib  # noqa: F401
+    except ImportError:
+        raise DVSError("dvs demo draws figures with matplotlib: pip install 'durablevs[sim]'") from None
+
+
+def _list_files(stage, summary: dict) -> None:
+    """The demo's closing lines: the folder and every file written there."""
+    stage(f"done. Files in {summary['out']}:")
+    for f in summary["files"]:
+        log.info(f"  {os.path.join(summary['out'], f)}")
+
+
 def _hand_camera_demo(a) -> int:
     from durablevs.cli.common import emit_json
     from durablevs.experiments.wrist_demo import check_args, run_demo
@@ -114,17 +123,12 @@ def _hand_camera_demo(a) -> int:
     check_args(a)
     if a.synthetic or not _have_pybullet():
         raise DVSError("dvs demo --hand-camera renders a PyBullet cell: pip install 'durablevs[sim]' (no --synthetic)")
-    try:
-        import matplotlib  # noqa: F401
-    except ImportError:
-        raise DVSError("dvs demo draws figures with matplotlib: pip install 'durablevs[sim]'") from None
+    _require_matplotlib()
     stage = _Stage()
     summary = run_demo(a, stage)
     summary["out"] = os.path.abspath(a.out)
     summary["seconds"] = time.perf_counter() - stage.t0
-    stage(f"done. Files in {summary['out']}:")
-    for f in summary["files"]:
-        log.info(f"  {os.path.join(summary['out'], f)}")
+    _list_files(stage, summary)
     if a.json:
         emit_json(summary)
     else:
