@@ -134,6 +134,7 @@ class ModelArrays:
         self.P2 = P[:, None, None, 2, :3].copy()  # (c, 1, 1, 3)
         self.fxy = self.K[:, None, :2].copy()  # (c, 1, 2)
         self.R2 = self.T_cam_world[:, None, None, 2, :3].copy()  # (c, 1, 1, 3)
+        self.fixed_cams = CameraConstants(self.PT, self.P01, self.P2, self.RtT, self.Rc, self.R2)  # of every pose
         self.P_stacked = P.reshape(-1, 4)  # (3c, 4)
         self.T_world_cam = np_inv(self.T_cam_world) if self.c else np.zeros((0, 4, 4))  # (c, 4, 4)
         Ek = np.zeros((6, 4, 4))
@@ -304,7 +305,7 @@ def camera_constants(A: ModelArrays, T_world_ee: np.ndarray) -> CameraConstants:
     """The projection constants at poses T_world_ee (B, 4, 4): the fixed ones of ``A`` unless a camera rides on
     the hand (then one set per pose, from ``camera_poses``)."""
     if A.camera_mount is None:
-        return CameraConstants(A.PT, A.P01, A.P2, A.RtT, A.Rc, A.R2)
+        return A.fixed_cams
     Tc = camera_poses(A, T_world_ee)  # (B, c, 4, 4)
     P = A.K_mat @ Tc[..., :3, :]  # (B, c, 3, 4)
     return CameraConstants(np.swapaxes(P, -1, -2), P[:, :, None, :2, :3], P[:, :, None, None, 2, :3],
@@ -383,7 +384,7 @@ class PixelResidual:
         """The residual of ``residual`` through distorted cameras; ph (B, m, 4) homogeneous world features,
         ``cams`` the projection constants (default the fixed cameras')."""
         A = self.A
-        cams = cams or CameraConstants(A.PT, A.P01, A.P2, A.RtT, A.Rc, A.R2)
+        cams = cams or A.fixed_cams
         uv, Z, a = distorted_projection(A, ph, cams=cams)
         behind = None
         if Z.min() > MIN_DEPTH:
@@ -444,7 +445,7 @@ def plain_projection(A: ModelArrays, ph: np.ndarray, cams: CameraConstants | Non
     if cams is None:
         if A.camera_mount is not None:
             raise DVSError("plain_projection of a model with hand cameras needs the poses' camera constants")
-        cams = CameraConstants(A.PT, A.P01, A.P2, A.RtT, A.Rc, A.R2)
+        cams = A.fixed_cams
     if A.dist is not None:
         uv, Z, a = distorted_projection(A, ph, cams=cams)
         return uv, np.maximum(Z, MIN_DEPTH), Z[..., 0] > MIN_DEPTH, (ph, uv, Z, a, cams)

@@ -37,6 +37,7 @@ import numpy as np
 
 from durablevs.core.geometry import np_dh, np_inv
 from durablevs.core.model import DVSModel
+from durablevs.core.mounts import world_features
 from durablevs.experiments.common import machine_info
 from durablevs.io.atomic import write_json_atomic
 from durablevs.io.export import MetricCalibration, metric_calibration
@@ -69,7 +70,7 @@ def _rotation_mean(Rs: list) -> np.ndarray:
 def opencv_eye_in_hand(cell, ds, K: np.ndarray) -> tuple[np.ndarray, np.ndarray, dict]:
     """Classic eye-in-hand calibration of camera 0 from ``ds``: K (4,) [fx, fy, cx, cy] given to PnP. Returns
     (T_flange_cam (4, 4), T_base_board (4, 4) (the board frame = the frame of ``cell.p_world``), info)."""
-    world = np.array([x == "W" for x in cell.feature_mount])
+    world = world_features(cell.feature_mount, cell.m)
     board = cell.p_world  # (l, 3) the printed board's geometry, known to the baseline
     Km = np.array([[K[0], 0, K[2]], [0, K[1], K[3]], [0, 0, 1.0]])
     T_base_flange = cell.T_world_base @ chain_fk(cell.arm.dh, cell.arm.types, ds.joints)
@@ -123,7 +124,7 @@ def held_out(cell, seed: int) -> dict:
     """HELD_OUT joints from the training distribution, the board corners in the hand camera's frame (T, l, 3) and
     which of them the camera sees (T, l)."""
     q = cell.sample_joints(HELD_OUT, np.random.default_rng(9_000_000 + seed))
-    world = np.array([x == "W" for x in cell.feature_mount])
+    world = world_features(cell.feature_mount, cell.m)
     T_cam_world = cell.camera_poses(q)[:, 0]
     p = np.einsum("tij,lj->tli", T_cam_world[:, :3, :3], cell.p_world) + T_cam_world[:, None, :3, 3]
     seen = np.isfinite(cell.project(q)[:, 0, world]).all(-1)
@@ -145,7 +146,7 @@ def ours_numbers(cal: MetricCalibration, ho: dict) -> dict:
     for i in range(cal.n - 1):
         T_last = T_last @ L[i]
     d, a = last_axis_numbers(T_last, cal.cameras_base(q0)[0, 0])
-    world = np.array([x == "W" for x in cal.feature_mount])
+    world = world_features(cal.feature_mount, cal.p_flange.shape[0])
     return {"axis_distance": d, "axis_angle": a, "corner_mm": _corner_mm(cal.corners_cam(ho["q"])[:, 0][:, world], ho)}
 
 

@@ -42,7 +42,7 @@ from scipy.spatial.transform import Rotation
 from durablevs.core.errors import DVSError
 from durablevs.core.geometry import np_dh, np_inv
 from durablevs.core.model import DVSModel, prismatic_mask
-from durablevs.core.mounts import camera_letters, feature_letters
+from durablevs.core.mounts import camera_letters, feature_letters, hand_cameras, world_features
 
 EXPORT_FILES = ("extrinsics.yaml", "robot.urdf", "markers.yaml")  # plus camera_<k>.yaml, handeye_camera_<k>.yaml
 EDGE_OUTLIER = 0.05  # a marker whose edge is > 5 % from the median edge is left out of the scale estimate
@@ -139,7 +139,7 @@ class MetricCalibration:
         """q (T, n) -> marker corners in base_link (T, m, 3), metres (world-fixed ones do not move)."""
         T = self.fk(q)
         p = np.einsum("tij,mj->tmi", T[:, :3, :3], self.p_flange) + T[:, None, :3, 3]
-        world = np.array([x == "W" for x in self.feature_mount], dtype=bool)
+        world = world_features(self.feature_mount, self.p_flange.shape[0])
         p[:, world] = self.p_flange[world]
         return p
 
@@ -148,9 +148,8 @@ class MetricCalibration:
         T = self.fk(q)
         out = np.broadcast_to(self.T_base_cam, (T.shape[0],) + self.T_base_cam.shape).copy()
         assert self.T_flange_cam is not None
-        for k, mount in enumerate(self.camera_mount):
-            if mount == "H":
-                out[:, k] = T @ self.T_flange_cam[k]
+        hand = hand_cameras(self.camera_mount, self.c)
+        out[:, hand] = T[:, None] @ self.T_flange_cam[hand][None]
         return out
 
     def corners_cam(self, q: np.ndarray) -> np.ndarray:
@@ -219,8 +218,7 @@ def metric_calibration(model: DVSModel, marker_size: float | None = None, base_h
                      "give --flange-from URDF to use the datasheet flange")
     # a hand camera's row of T_cam_world is T_cam_ee, so its T_world_cam row above is T_ee_cam (scaled alike)
     cmount, fmount = camera_letters(model.camera_mount, model.c), feature_letters(model.feature_mount, model.m)
-    hand = np.array([x == "H" for x in cmount], dtype=bool)
-    world = np.array([x == "W" for x in fmount], dtype=bool)
+    hand, world = hand_cameras(cmount, model.c), world_features(fmount, model.m)
     T_base_cam = T_base_dvs @ T_dvs_world @ T_world_cam
     T_flange_cam = np_inv(T_ee_flange)[None] @ T_world_cam
     T_base_cam[hand] = np.nan

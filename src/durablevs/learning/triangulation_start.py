@@ -40,8 +40,10 @@ def fill_unplaced(F: np.ndarray, feature_ok: np.ndarray) -> np.ndarray:
     (``core.residuals.square_marker_residual``) divides by its zero diagonal and the whole fit turns NaN."""
     F = np.array(F, dtype=np.float64)
     ok = np.asarray(feature_ok, bool)
-    if not ok.any() or ok.all():
-        return np.nan_to_num(F) if not ok.any() else F
+    if ok.all():
+        return F
+    if not ok.any():
+        return np.nan_to_num(F)
     ctr = F[ok].mean(0)
     m = F.shape[0]
     edge = 0.0
