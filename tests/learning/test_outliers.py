@@ -58,6 +58,25 @@ def test_exclusion_refits_until_stable_and_stops_when_everything_is_wrong():
     assert rep.stopped in ("too_many", "stable") and rep.mask.sum() <= 0.3 * px[..., 0].size
 
 
+def test_exclusion_stops_when_a_refit_is_still_far_off():
+    rng = np.random.default_rng(2)
+    truth = rng.uniform(0, 100, (30, 1, 8, 2))
+    px = truth + rng.normal(0, 0.3, truth.shape)
+    px[::5, 0, 0] += 40.0  # a few planted outliers, so that round 1 has something to exclude
+    fits = []
+
+    def far_fit(p, rnd):  # a fit about 6 px off everywhere and 60 px off on a new 5 % each time
+        fits.append(rnd)
+        r = np.random.default_rng(rnd)
+        return truth + r.normal(0, 6.0, truth.shape) + 60.0 * (r.random(truth.shape[:-1]) < 0.05)[..., None], rnd
+
+    res, rep = exclude_outliers(px, far_fit, hopeless_px=4.0)
+    assert rep.stopped == "hopeless" and fits == [0, 1] and res == 1 == rep.rounds
+    fits.clear()
+    res, rep = exclude_outliers(px, far_fit)  # no limit: the masks keep changing, the rounds go on
+    assert rep.stopped == "max_rounds" and len(fits) == 4
+
+
 @pytest.fixture(scope="module")
 def corrupted(tmp_path_factory):
     cell = make_zoo_cell("ur5", 2, 0)

@@ -17,7 +17,7 @@ import numpy as np
 
 from durablevs.core.covariance import model_pixel_std
 from durablevs.core.errors import DVSError
-from durablevs.core.metrics import DETECTION_NOISE_PX, fit_verdict
+from durablevs.core.metrics import DETECTION_NOISE_PX, SCALE_FACTOR, fit_verdict
 from durablevs.core.model import DVSModel
 from durablevs.core.support import META_KEY, JointSupport
 from durablevs.io.dataset import Dataset
@@ -25,7 +25,7 @@ from durablevs.learning.accuracy import record_prediction
 from durablevs.learning.deltas import learn_from_actions
 from durablevs.learning.from_joints import METHODS, LearnResult, learn_from_joints
 from durablevs.learning.mounted import is_mounted, learn_mounted
-from durablevs.learning.outliers import MAX_EXCLUDED_SHARE, exclude_outliers, masked
+from durablevs.learning.outliers import HOPELESS_FACTOR, MAX_EXCLUDED_SHARE, exclude_outliers, masked
 from durablevs.learning.starts import START_FLAGS
 
 __all__ = ["METHODS", "LearnResult", "learn"]
@@ -99,7 +99,8 @@ def learn(ds: Dataset, method: str = "dvs", seed: int = 0,
         res = fit(ds.pixels, 0)[1]
         res.outliers = np.zeros(ds.observed.shape, bool)
     else:
-        res_x, report = exclude_outliers(ds.pixels, lambda px, rnd: fit(px, rnd, alternatives=rnd > 0))
+        res_x, report = exclude_outliers(ds.pixels, lambda px, rnd: fit(px, rnd, alternatives=rnd > 0),
+                                         hopeless_px=HOPELESS_FACTOR * SCALE_FACTOR * noise_px)
         assert isinstance(res_x, LearnResult)
         res = res_x
         if not report.mask.any() and report.rounds == 0 and wanted_alternatives(res):

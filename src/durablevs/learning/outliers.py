@@ -22,7 +22,11 @@ do not remove it, and the goodness-of-fit verdict counts them against the model.
 
 A model that is wrong everywhere (shuffled joints) has a large robust scale, so it flags few observations and
 its verdict stays poor; if the tests would exclude more than ``MAX_EXCLUDED_SHARE`` of the observations the
-exclusion stops and the verdict says so: beyond that the model, not the detector, is what is wrong.
+exclusion stops and the verdict says so: beyond that the model, not the detector, is what is wrong. Exclusion
+also stops ("hopeless") when a refit (round 1 on, the learner's alternative starts included) still leaves a
+camera's robust scale above ``hopeless_px``: removing the tails beyond ``OBS_SIGMAS`` sigmas of a fit that far
+off cannot bring it to the detector's noise, and each further round would refit the whole learner for nothing
+(shuffled joints: 4 fits -> 2).
 """
 
 from __future__ import annotations
@@ -47,6 +51,7 @@ MIN_WRONG_PX = 2.0  # a detection within this many pixels of the prediction is n
 # alarms; the wrong detections this module is for move corners by 5 px or more
 MAX_ROUNDS = 3
 MAX_EXCLUDED_SHARE = 0.30
+HOPELESS_FACTOR = 4.0  # learning.learn stops the rounds at this many times the verdict's largest robust scale
 
 
 @dataclass
@@ -91,7 +96,7 @@ def flag_outliers(pred: np.ndarray, pixels: np.ndarray, obs_sigmas: float = OBS_
 @dataclass
 class OutlierReport:
     """What exclusion did: ``mask`` (T, c, m) the observations excluded; ``rounds`` refits; ``sigma_px`` per
-    camera at the last test; ``stopped`` why it stopped ("stable", "max_rounds", "too_many")."""
+    camera at the last test; ``stopped`` why it stopped ("stable", "max_rounds", "too_many", "hopeless")."""
 
     mask: np.ndarray
     rounds: int
@@ -115,10 +120,12 @@ def masked(pixels: np.ndarray, mask: np.ndarray) -> np.ndarray:
 
 
 def exclude_outliers(pixels: np.ndarray, fit: Callable[[np.ndarray, int], tuple[np.ndarray, object]],
-                     max_rounds: int = MAX_ROUNDS) -> tuple[object, OutlierReport]:
+                     max_rounds: int = MAX_ROUNDS, hopeless_px: float = float("inf")
+                     ) -> tuple[object, OutlierReport]:
     """Iterate fit / test / exclude / refit (module docstring). ``pixels`` (T, c, m, 2) the raw observations;
     ``fit(pixels_used, round) -> (pred (T, c, m, 2), result)`` fits a model to ``pixels_used`` (round 0: the
-    raw ones) and predicts every observation. Returns the last accepted fit's result and the report."""
+    raw ones) and predicts every observation. ``hopeless_px``: stop after a refit that leaves a camera's robust
+    scale above this (pixels). Returns the last accepted fit's result and the report."""
     obs = np.isfinite(pixels).all(-1)
     n_obs = max(1, int(obs.sum()))
     pred, res = fit(pixels, 0)
@@ -135,6 +142,11 @@ def exclude_outliers(pixels: np.ndarray, fit: Callable[[np.ndarray, int], tuple[
             stopped = "too_many"
             log.info(f"  outliers: the tests would exclude {int(test.mask.sum())} of {n_obs} observations "
                      f"(> {100 * MAX_EXCLUDED_SHARE:.0f}%): the model, not the detections, is wrong; kept the fit")
+            break
+        if rnd > 1 and max(sigma) > hopeless_px:
+            stopped = "hopeless"
+            log.info(f"  outliers: robust scale {max(sigma):.3g} px after refitting (> {hopeless_px:.3g} px): "
+                     "no exclusion of tails can explain the rest; kept the fit")
             break
         if np.array_equal(test.mask, mask):
             stopped = "stable"
