@@ -437,6 +437,18 @@ def zoo_markdown(r: dict) -> str:
     return "\n".join(L)
 
 
+def _walls(r: dict, family: str, shuffled: bool) -> str:
+    """The `dvs learn` wall seconds of ``family``'s CLI runs in ``r`` (good or shuffled ones), e.g. "1.61, 1.64"."""
+    w = [f"{x['wall_s']:.2f}" + ("" if x["exit_status"] == (3 if shuffled else 0) else f" (exit {x['exit_status']})")
+         for x in r["cli"]["runs"] if x["family"] == family and x["shuffled"] == shuffled]
+    return ", ".join(w) or "-"
+
+
+def _machine_line(m: dict) -> str:
+    return (f"{m.get('cpu', '?')}, {m.get('cpus', '?')} logical CPUs, {m.get('platform', '?')}, torch "
+            f"{m.get('torch', '?')}, load average {m.get('load_average', '?')} at the start")
+
+
 def zoo_section(zoo: dict | None, zoo_timing: dict | None = None) -> list[str]:
     """The results page's section (markdown lines) for a full zoo run and a quiet timing run (either may be None)."""
     L: list[str] = []
@@ -476,11 +488,17 @@ def zoo_section(zoo: dict | None, zoo_timing: dict | None = None) -> list[str]:
             *[f"| {c['claim']} | {c['measured']} | {'yes' if c['holds'] else '**no**'} |"
               for c in zoo_checks(zoo_timing) if "time" in c["claim"] or "wall" in c["claim"]],
             "",
-            "| family | cells | learn s median (in process) |",
-            "|---|---|---|",
-            *[f"| {f} | {len(ts)} | {statistics.median(ts):.2f} |"
+            "| family | cells | learn s median (in process) | max | `dvs learn` wall s (good cells) | "
+            "`dvs learn` wall s to exit 3 (shuffled) |",
+            "|---|---|---|---|---|---|",
+            *[f"| {f} | {len(ts)} | {statistics.median(ts):.2f} | {max(ts):.2f} | {_walls(zoo_timing, f, False)} | "
+              f"{_walls(zoo_timing, f, True)} |"
               for f in zoo_timing["config"]["families"]
               for ts in [[r["learn_s"] for r in zoo_timing["rows"] if r["family"] == f]] if ts],
+            "",
+            f"Machine: {_machine_line(zoo_timing.get('machine', {}))}. Wall times depend on the machine: the "
+            "same command on the slower VM of the earlier sessions gave a 1.11 s median in process (the version of "
+            "this file in git history before 2026-12-24).",
             "",
         ]
     return L
