@@ -180,18 +180,19 @@ def _run(a, log, use_pb: bool) -> dict:
         true_corners = cell.marker_corners_world(tr["joints"][0]) if hasattr(cell, "marker_corners_world") else None
         true_T_ee = cell.T_world_ee()
     else:
-        from durablevs.sim.servo_cell import SyntheticRobotCell
-        from durablevs.sim.synthetic import make_synthetic_cell as make_synth
+        from durablevs.sim.servo_cell import ProjectedRobotCell
+        from durablevs.sim.zoo import make_zoo_cell
 
         robot = {"panda": "iiwa7"}.get(a.env, a.env)
-        log(f"synthetic cell: {robot}, {a.cameras} cameras, 0.4 px detection noise")
-        sc = make_synth(robot, a.cameras, a.seed)
-        train = sc.dataset(a.samples, a.seed, 0.4)
-        tds = sc.dataset(a.test_samples, a.seed + 1000, 0.4)
+        log(f"synthetic cell: {robot}, {a.cameras} cameras, 0.4 px detection noise (sim.zoo: numpy DH chain + "
+            "cv2.projectPoints)")
+        zc = make_zoo_cell(robot, a.cameras, a.seed)
+        train = zc.dataset(a.samples, a.seed, 0.4)
+        tds = zc.dataset(a.test_samples, a.seed + 1000, 0.4)
         test_q, test_px, test_true = tds.joints, tds.pixels, tds.extra["true_pixels"]
-        limits = sc.robot.limits
-        home = sc.robot.home
-        cell = SyntheticRobotCell(sc, q0=home, noise=0.4, seed=a.seed)
+        limits, home = zc.arm.limits, zc.arm.home
+        cell = ProjectedRobotCell(zc.render, q0=home, limits=limits, noise=0.4, seed=a.seed)
+        synthetic_targets = zc.sample_joints(a.targets, np.random.default_rng(a.seed + 7))
         true_corners, true_T_ee = None, None
     save_npz(
         os.path.join(a.out, "train.npz"),
@@ -211,12 +212,17 @@ def _run(a, log, use_pb: bool) -> dict:
     floor = error_stats(test_true, test_px)
     log(f"held-out error: learned model {ours['mean']:.3f} px, true geometry {floor['mean']:.3f} px (mean)")
 
-    # servo to random reachable targets
+    # servo to random reachable targets. A rendered target is one detection of the target pose; a synthetic one
+    # is the noise-free pixels of a pose from the training distribution, and convergence is judged on the true
+    # pixels at the end (the observed error cannot go below the 0.4 px observation noise: about 0.5 px mean)
     rng = np.random.default_rng(a.seed + 7)
     results = []
     for k in range(a.targets):
         target = None
-        for _ in range(50):
+        if not use_pb:
+            cell.command_joints(synthetic_targets[k])
+            target = cell.true_pixels()
+        for _ in range(50 if use_pb else 0):
             qt = home + rng.uniform(-1, 1, len(home)) * 0.3
             qt = np.clip(qt, limits[:, 0], limits[:, 1])
             cell.command_joints(qt)
@@ -227,14 +233,18 @@ def _run(a, log, use_pb: bool) -> dict:
         if target is None:
             continue
         cell.command_joints(home)
-        r = servo(cell, target, DVSInference(model, limits=limits), ServoConfig(tol_px=0.1, max_steps=20))
+        truth = None if use_pb else cell.true_pixels
+        r = servo(cell, target, DVSInference(model, limits=limits), ServoConfig(tol_px=0.1, max_steps=20),
+                  truth=truth)
         results.append(r)
+        true_part = "" if use_pb else f" (true pixels: {r.final_true_error:.3f} px)"
         log(
-            f"servo to target {k + 1}/{a.targets}: {r.errors[0]:.1f} px -> {r.final_error:.3f} px in {r.steps} steps "
-            f"({r.reason})"
+            f"servo to target {k + 1}/{a.targets}: {r.errors[0]:.1f} px -> {r.final_error:.3f} px{true_part} in "
+            f"{r.steps} steps ({r.reason})"
         )
     files += _figures(a.out, model, res, pred, test_px, test_true, results, true_corners, true_T_ee)
-    finals = np.array([r.final_error for r in results]) if results else np.array([np.nan])
+    finals = np.array([r.final_error if use_pb else r.final_true_error for r in results]) if results else \
+        np.array([np.nan])
     return {
         "env": a.env if use_pb else f"synth-{a.env}",
         "rendered": use_pb,
@@ -247,7 +257,8 @@ def _run(a, log, use_pb: bool) -> dict:
         },
         "servo": {
             "targets": len(results),
-            "converged": int(sum(r.final_error <= 0.5 for r in results)),
+            "converged": int(sum(f <= 0.5 for f in finals)),
+            "judged_on": "detected pixels" if use_pb else "true pixels",
             "median_final_px": float(np.nanmedian(finals)),
             "steps": [r.steps for r in results],
         },
