@@ -20,14 +20,10 @@ from durablevs.experiments import (
 # page by their own section() when the file is present: (file, a title replacing the section's heading, renderer)
 TOPIC_FILES = (
     ("distortion.json", None, distortion_eval.section),
-    ("distortion_run1.json", "### Lens distortion, run 1: the pinhole-only model beside it and the first undistorted "
-     "cells (the learner before its lens restart; the pinhole and undistorted paths are unchanged since)",
-     distortion_eval.section),
-    ("distortion_undistorted.json", "### Lens distortion: undistorted cells, seeds 10-19", distortion_eval.section),
+    ("distortion_run1.json", "### Lens distortion, run 1 (superseded by the run above; kept as the evidence for the "
+     "lens restart in distortion_design.md): the learner before its lens restart", distortion_eval.section),
     ("distortion_pybullet.json", None, distortion_eval.pybullet_section),
     ("outliers.json", None, outlier_eval.section),
-    ("outliers_recheck.json", "### Wrong detections: a recheck on the final code (with the 2 px floor of "
-     "learning.outliers.MIN_WRONG_PX)", outlier_eval.section),
     ("handeye.json", None, handeye_eval.section),
     ("franka_sim.json", "## The real Franka protocol against franky-sim", franka_sim_demo.section),
     ("active.json", None, active_eval.section),
