@@ -32,3 +32,18 @@ def test_distorted_render_detections_match_the_lens_model():
         assert np.linalg.norm(uv[0, 0] - (K4[:2] * p_cam[0, :2] + K4[2:])) > 10.0
     with pytest.raises(DVSError, match="distortion"):
         PyBulletCell("ur5", n_cameras=1, distortion=np.zeros((2, 5)))
+
+
+def test_a_lens_that_folds_inside_the_image_is_refused_with_its_numbers():
+    from durablevs.sim.pybullet.cell import check_lens_unfolded, radial_fold
+
+    r, rd = radial_fold([-0.3, 0, 0, 0, 0, 0, 0, 0])  # r (1 - 0.3 r^2) peaks at r^2 = 1 / 0.9
+    assert abs(r - 1 / np.sqrt(0.9)) < 1e-3 and abs(rd - 2 / 3 / np.sqrt(0.9)) < 1e-6
+    assert radial_fold([0.1, 0, 0, 0, 0, 0, 0, 0])[0] == float("inf")
+    K = lambda f: [f, f, 639.5, 359.5]  # noqa: E731
+    check_lens_unfolded(K(1200.0), [-0.3, 0, 0, 0, 0], 1280, 720)  # the corner at 0.61 < 0.70: fine
+    with pytest.raises(DVSError, match=r"camera 1: lens -0.3,0,0,0,0 folds back .* 1280x720 .* f = 869 px; "
+                                       r"use f >= 1044 px"):
+        check_lens_unfolded(K(869.0), [-0.3, 0, 0, 0, 0], 1280, 720, camera=1)
+    with pytest.raises(DVSError, match="folds back"):  # the cell refuses it before rendering anything
+        PyBulletCell("ur5", n_cameras=1, image_size=(1280, 720), fov_deg=45.0, distortion=[-0.3, 0, 0, 0, 0])

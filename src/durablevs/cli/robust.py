@@ -2,6 +2,9 @@
 
     dvs outlier-eval [--families ur5 iiwa7 random6] [--cells 20] [--samples 50] [--plain-cells 5] [--shuffled 2]
                      [--servo-targets 50] [--jobs 2] [--keep-servo] [--keep-learning] [--json] [--out FILE.json]
+    dvs outlier-eval --online [--families ...] [--cells 6] [--stream 40] [--jobs 1] [--json] [--out FILE.json]
+
+``--online``: the online learner on corrupted streams instead (``experiments.outlier_online``).
 
 ``--out`` writes FILE.json and FILE.md (``experiments.outlier_eval.section``) atomically. Progress on stderr.
 """
@@ -30,14 +33,21 @@ def register(sub) -> None:
     p.add_argument("--servo-json", help="with --keep-servo: the file to take the servo part from (default --out)")
     p.add_argument("--keep-learning", action="store_true",
                    help="take the learning part from the existing --out file")
+    p.add_argument("--online", action="store_true",
+                   help="instead: learn from clean samples, then stream corrupted samples of the unchanged cell and "
+                   "of a cell whose camera is bumped half way through the online learner (experiments.outlier_online)")
+    p.add_argument("--stream", type=int, default=40, help="with --online: samples per stream")
     p.add_argument("--json", action="store_true", help="the result (rows left out) as one JSON object on stdout")
     p.add_argument("--out", help="write the whole result to this JSON file and its markdown beside it")
     p.set_defaults(func=cmd_outlier_eval)
 
 
 def cmd_outlier_eval(a) -> int:
-    from durablevs.experiments.outlier_eval import run_from_args
-
     if a.out:
         check_out_dir(a.out, "--out")
+    if a.online:
+        from durablevs.experiments.outlier_online import run_from_args as online
+        return online(a)
+    from durablevs.experiments.outlier_eval import run_from_args
+
     return run_from_args(a)

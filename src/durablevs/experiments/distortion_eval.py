@@ -190,16 +190,62 @@ def zoo_section(z: dict) -> str:
     return "\n".join(lines + [""])
 
 
+def _command_lens(command: str) -> str | None:
+    """The ``--distortion`` value of a sim_eval command line (runs stored before the rows named their lens)."""
+    for tok in command.split():
+        if tok.startswith("--distortion="):
+            return tok.split("=", 1)[1]
+    toks = command.split()
+    return toks[toks.index("--distortion") + 1] if "--distortion" in toks[:-1] else None
+
+
+def _lens_text(coeffs) -> str:
+    """(5,) or (8,) OpenCV coefficients -> 'k1 = -0.3' style text of the non-zero ones."""
+    names = ("k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6")
+    parts = [f"{n} = {float(x):.3g}" for n, x in zip(names, coeffs) if float(x) != 0.0]
+    return ", ".join(parts) or "none"
+
+
 def pybullet_section(d: dict) -> str:
     """Markdown of a ``python -m durablevs.experiments.sim_eval --distortion ... --json`` result (PyBullet cells
-    whose cameras render through a lens; learning from the detections with no nominal lens)."""
+    whose cameras render through a lens; learning from the detections with no nominal lens). Rows that name
+    their lens (``true_distortion``, ``image_size``, ``true_focal_px``, the learner's ``lens_models`` and
+    ``lens_coefficients``, ``lens_shift_px``) get a second table; older runs name it from the command line."""
+    rows = d.get("rows", [])
+    r0 = rows[0] if rows else {}
+    if "true_distortion" in r0:
+        W, H = r0.get("image_size", ["?", "?"])
+        f = r0.get("true_focal_px", [None])[0]
+        lens = (f"{_lens_text(r0['true_distortion'][0])} on every camera, {W}x{H} images, f = "
+                f"{_f(f, 0)} px (the exact model is monotonic over the whole image: "
+                "`sim.pybullet.cell.check_lens_unfolded`)")
+    else:
+        cmd = _command_lens(d.get("command", ""))
+        lens = (f"{_lens_text([float(x) for x in cmd.split(',')])} on every camera (from the command), "
+                "640x480 images, f = 579 px" if cmd else "not recorded")
     lines = ["## PyBullet cells with a distorted camera", "", f"Command: `{d.get('command', '')}`.", "",
-             "| robot | learned test error mean (px) | true geometry mean (px) | learned / true | detection rate | "
-             "false corners (> 5 px) |", "| --- | --- | --- | --- | --- | --- |"]
-    for r in d.get("rows", []):
-        lines.append(f"| {r['env']} | {_f(r.get('learned_test_error_px', {}).get('mean'))} | "
+             f"Lens: {lens}. Learned with `dvs learn` (lens choice `--distortion auto`, no nominal lens in the "
+             "dataset); tested with `dvs eval` on held-out samples against the detections, beside the true "
+             "geometry (true cameras and lens) on the same detections.", "",
+             "| robot | samples (train + test) | learned test error mean (px) | true geometry mean (px) | "
+             "learned / true | detection rate | false corners (> 5 px) |",
+             "| --- | --- | --- | --- | --- | --- | --- |"]
+    for r in rows:
+        lines.append(f"| {r['env']} | {r.get('train')} + {r.get('test')} | "
+                     f"{_f(r.get('learned_test_error_px', {}).get('mean'))} | "
                      f"{_f(r.get('true_geometry_error_px', {}).get('mean'))} | {_f(r.get('ratio_mean'))} | "
                      f"{_f(r.get('detection_rate'))} | {r.get('false_corners')} |")
+    if any("lens_models" in r or "lens_shift_px" in r for r in rows):
+        lines += ["", "| robot | lens chosen per camera | learned k1 / k2 per camera | lens shift of the detected "
+                  "corners mean / max (px) | farthest detection (normalised radius) |", "| --- | --- | --- | --- | --- |"]
+        for r in rows:
+            co = r.get("lens_coefficients") or []
+            k12 = ", ".join(f"{_f(c[0])} / {_f(c[1])}" for c in co) if co else "-"
+            sh = r.get("lens_shift_px") or {}
+            lines.append(f"| {r['env']} | {', '.join(r.get('lens_models') or ['-'])} | {k12} | "
+                         f"{_f(sh.get('mean'), 1)} / {_f(sh.get('max'), 1)} | {_f(sh.get('max_normalised_radius'))} |")
+        lines += ["", "Lens shift: |distorted - pinhole projection| of the true corners where a corner was detected, "
+                  "what a pinhole model would get wrong."]
     lines += ["", f"Pass (learned / true <= 1.1 on every robot): {d.get('learning_ok')}.", ""]
     return "\n".join(lines)
 

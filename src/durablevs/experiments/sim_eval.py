@@ -2,6 +2,7 @@
 
     python -m durablevs.experiments.sim_eval [--robots ur5,xarm6,panda] [--train 50] [--test 100]
                                              [--cameras 2] [--seed 0] [--no-learn] [--json] [--keep DIR]
+                                             [--distortion K1,K2,P1,P2,K3] [--resolution WxH] [--focal PX]
 
 For each robot: one cell (c cameras, nominal intrinsics a few % off), ``--train`` + ``--test`` samples of
 random joint actions around home, rendered and detected. Reported:
@@ -14,6 +15,12 @@ random joint actions around home, rendered and detected. Reported:
 * learning: ``dvs learn TRAIN.npz`` then ``dvs eval MODEL TEST.npz`` (the CLI, in a subprocess), the learned
   model's test error against the detections, next to the true geometry's error against the same detections
   (the floor set by detector noise), and their ratio (target <= 1.1).
+
+With ``--distortion`` every camera renders through that OpenCV lens (issue 16); the rows then also give the lens
+the learner chose per camera (``dvs learn --distortion auto``, its coefficients beside the true ones) and how far
+the lens moves the detected corners from a pinhole's projection. ``--resolution`` / ``--focal`` set the cameras'
+image size and focal length (default 640x480 and a 45 deg vertical field of view, f = 579 px); a lens that folds
+back inside the image with that focal length is refused (``sim.pybullet.cell.check_lens_unfolded``).
 
 Prints a markdown table on stdout (``--json``: one JSON object instead). Progress goes to stderr.
 """
@@ -121,6 +128,17 @@ def _dvs(args: list, timeout: float = 1800.0) -> dict:
         raise DVSError(f"dvs {args[0]} printed no JSON object") from None
 
 
+def lens_shift_px(d: dict) -> dict:
+    """How far the true lens moves the detected corners: |distorted - pinhole projection| of the true corners (px)
+    where a corner was detected, and the largest normalised (distorted) radius of a detection."""
+    pin = np.stack([project_points(d["true_intrinsics"], d["true_T_cam_world"], p)[0] for p in d["true_p_world"]])
+    det = np.isfinite(d["pixels"]).all(-1)
+    K4 = np.asarray(d["true_intrinsics"], dtype=np.float64)  # (c, 4)
+    r = np.linalg.norm((d["pixels"] - K4[None, :, None, 2:]) / K4[None, :, None, :2], axis=-1)[det]
+    return {**_stats(np.linalg.norm(analytic_pixels(d) - pin, axis=-1)[det]),
+            "max_normalised_radius": float(r.max()) if r.size else float("nan")}
+
+
 def learning_metrics(train: dict, test: dict, folder: str, seed: int = 0) -> dict:
     """Learn from ``train`` with ``dvs learn``, evaluate on ``test`` with ``dvs eval``; compare with the truth."""
     tr, te, model = (os.path.join(folder, x) for x in ("train.npz", "test.npz", "model.json"))
@@ -133,7 +151,13 @@ def learning_metrics(train: dict, test: dict, folder: str, seed: int = 0) -> dic
     obs = np.isfinite(test["pixels"]).all(-1)
     true_err = np.linalg.norm(test["pixels"] - analytic_pixels(test), axis=-1)[obs]
     truth = _stats(true_err)
+    lens = {}
+    if learned.get("distortion") is not None:
+        with open(model) as f:
+            coeffs = (json.load(f).get("distortion") or {}).get("coefficients")
+        lens = {"lens_models": learned["distortion"], "lens_coefficients": coeffs}
     return {
+        **lens,
         "learned_test_error_px": {k: float(ev[k]) for k in ("mean", "median", "p95") if k in ev},
         "true_geometry_error_px": {k: truth[k] for k in ("mean", "median", "p95")},
         "ratio_mean": float(ev["mean"]) / truth["mean"],
@@ -144,15 +168,21 @@ def learning_metrics(train: dict, test: dict, folder: str, seed: int = 0) -> dic
 
 def evaluate_robot(
     env: str, n_train: int, n_test: int, cameras: int, seed: int, learn: bool, keep: str | None, quiet: bool = False,
-    distortion=None,
+    distortion=None, image_size=(640, 480), focal: float | None = None,
 ) -> dict:
     t0 = time.perf_counter()
-    with PyBulletCell(env, n_cameras=cameras, seed=seed, distortion=distortion) as cell:
+    W, H = (int(x) for x in image_size)
+    fov = 45.0 if focal is None else float(np.degrees(2.0 * np.arctan(0.5 * H / focal)))
+    with PyBulletCell(env, n_cameras=cameras, seed=seed, distortion=distortion, image_size=(W, H),
+                      fov_deg=fov) as cell:
         prog = None if quiet else progress_printer(f"{env} train")
         train = collect_dataset(cell, n_train, seed=1000 * seed + 1, progress=prog)
         prog = None if quiet else progress_printer(f"{env} test")
         test = collect_dataset(cell, n_test, seed=1000 * seed + 2, progress=prog)
         n = cell.n_joints
+        lens = {"true_distortion": cell.true_distortion[:, :5].tolist() if not cell.true_distortion[:, 5:].any()
+                else cell.true_distortion.tolist(), "image_size": [W, H],
+                "true_focal_px": cell.true_intrinsics[:, 0].tolist()} if cell.true_distortion.any() else {}
     row = {
         "env": env,
         "n": n,
@@ -163,7 +193,12 @@ def evaluate_robot(
         "collect_seconds": time.perf_counter() - t0,
         "observed_fraction": float(np.isfinite(np.concatenate([train["pixels"], test["pixels"]])).all(-1).mean()),
         **detection_metrics([train, test]),
+        **lens,
     }
+    if lens:
+        row["lens_shift_px"] = lens_shift_px({k: np.concatenate([train[k], test[k]]) for k in
+                                              ("pixels", "true_p_world")} | {k: train[k] for k in
+                                              ("true_intrinsics", "true_T_cam_world", "true_distortion")})
     if keep:
         folder = os.path.join(keep, env)
         os.makedirs(folder, exist_ok=True)
@@ -212,6 +247,9 @@ def main(argv=None) -> int:
     ap.add_argument("--no-learn", action="store_true", help="detection metrics only")
     ap.add_argument("--distortion", default=None, metavar="K1,K2,P1,P2,K3",
                     help="render every camera through this OpenCV distortion (issue 16); learning gets no nominal")
+    ap.add_argument("--resolution", default=None, metavar="WxH", help="camera image size (default 640x480)")
+    ap.add_argument("--focal", type=float, default=None, metavar="PX",
+                    help="camera focal length in pixels (default: a 45 deg vertical field of view)")
     ap.add_argument("--keep", default=None, help="keep the datasets and models in this folder")
     ap.add_argument("--quiet", action="store_true")
     ap.add_argument("--json", action="store_true")
@@ -234,7 +272,18 @@ def main(argv=None) -> int:
                 raise DVSError(f"--distortion must be 5 numbers k1,k2,p1,p2,k3, found {a.distortion!r}") from None
             if len(dist) not in (5, 8):
                 raise DVSError(f"--distortion must be 5 (or 8) numbers k1,k2,p1,p2,k3, found {len(dist)}")
-        rows = [evaluate_robot(r, a.train, a.test, a.cameras, a.seed, not a.no_learn, a.keep, a.quiet, dist)
+        size = (640, 480)
+        if a.resolution:
+            try:
+                size = tuple(int(x) for x in a.resolution.lower().split("x"))
+            except ValueError:
+                size = ()
+            if len(size) != 2 or min(size) < 16:
+                raise DVSError(f"--resolution must be WxH with both >= 16, e.g. 1280x720, found {a.resolution!r}")
+        if a.focal is not None and not (np.isfinite(a.focal) and a.focal > 0):
+            raise DVSError(f"--focal must be a positive number of pixels, found {a.focal}")
+        rows = [evaluate_robot(r, a.train, a.test, a.cameras, a.seed, not a.no_learn, a.keep, a.quiet, dist,
+                               size, a.focal)
                 for r in robots]
         total = time.perf_counter() - t0
     except DVSError as e:

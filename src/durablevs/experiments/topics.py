@@ -12,6 +12,7 @@ from durablevs.experiments import (
     franka_sim_demo,
     handeye_eval,
     outlier_eval,
+    outlier_online,
     scale_bench,
     task_eval,
 )
@@ -25,9 +26,13 @@ TOPIC_FILES = (
      distortion_eval.section),
     ("distortion_undistorted.json", "### Lens distortion: undistorted cells, seeds 10-19", distortion_eval.section),
     ("distortion_pybullet.json", None, distortion_eval.pybullet_section),
+    ("distortion_pybullet_k1k2.json", "### PyBullet cells with a distorted camera: the earlier run with k1 = -0.3 "
+     "and k2 = 0.1 at 640x480 (k1 alone nearly folds back at those corners with f = 579 px)",
+     distortion_eval.pybullet_section),
     ("outliers.json", None, outlier_eval.section),
     ("outliers_recheck.json", "### Wrong detections: a recheck on the final code (with the 2 px floor of "
      "learning.outliers.MIN_WRONG_PX)", outlier_eval.section),
+    ("outliers_online.json", None, outlier_online.section),
     ("handeye.json", None, handeye_eval.section),
     ("franka_sim.json", "## The real Franka protocol against franky-sim", franka_sim_demo.section),
     ("active.json", None, active_eval.section),

@@ -242,6 +242,8 @@ class PyBulletCell(PyBulletClient):
         self.image_size = np.array([[cam.width, cam.height] for cam in cameras], dtype=np.float64)
         self.nominal_intrinsics = datasheet_intrinsics(self.true_intrinsics, focal_err, pp_err, seed)
         self.true_distortion = _distortion_table(self._distortion_arg, len(cameras))  # (c, 8)
+        for i, cam in enumerate(cameras):
+            check_lens_unfolded(self.true_intrinsics[i], self.true_distortion[i], cam.width, cam.height, i)
         # per distorted camera: (canvas projection, (Wc, Hc), map_x, map_y, blur sigma), made on first use
         self._warp: list[tuple | None] = [None] * len(cameras)
 
@@ -551,6 +553,43 @@ def _distortion_table(d, c: int) -> np.ndarray:
     return np.concatenate([a, np.zeros((c, 8 - a.shape[1]))], 1)
 
 
+def radial_fold(dist8) -> tuple[float, float]:
+    """Where the exact radial model r_d = r (1 + k1 r^2 + k2 r^4 + k3 r^6) / (1 + k4 r^2 + k5 r^4 + k6 r^6) of
+    ``dist8`` (8,) first turns back: (r, r_d) in normalised units at its first maximum, (inf, inf) when it
+    keeps rising up to r = 10 (84 deg off the axis, beyond any lens this cell renders)."""
+    k1, k2, _, _, k3, k4, k5, k6 = (float(x) for x in np.asarray(dist8, dtype=np.float64).reshape(8))
+    r = np.linspace(0.0, 10.0, 200001)
+    r2 = r * r
+    den = 1.0 + r2 * (k4 + r2 * (k5 + r2 * k6))
+    rd = r * (1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))) / np.where(den > 0, den, np.nan)
+    bad = ~(np.diff(rd) > 0)  # falling, or a pole of the rational denominator
+    if not bad.any():
+        return float("inf"), float("inf")
+    j = int(np.argmax(bad))
+    return float(r[j]), float(rd[j])
+
+
+def check_lens_unfolded(K4, dist8, W: int, H: int, camera: int = 0) -> None:
+    """Refuse (DVSError, one line with the numbers) a lens and focal length whose exact model folds back inside
+    the W x H image: some image pixel would then be the image of two rays, and the warp of a render through
+    the model would be wrong there. The test is on the radial part (the tangential terms this project uses,
+    |p| <= 0.002, move the fold by far less than a pixel); ``_warp_maps`` also checks its inverse pixel by pixel."""
+    d = np.asarray(dist8, dtype=np.float64).reshape(-1)
+    if not d.any():
+        return
+    fx, fy, cx, cy = (float(x) for x in K4)
+    xs = np.array([0.0, W - 1.0]) - cx
+    ys = np.array([0.0, H - 1.0]) - cy
+    r_img = float(np.sqrt(np.max(xs**2) / fx**2 + np.max(ys**2) / fy**2))  # the farthest image corner
+    r_fold, rd_fold = radial_fold(np.concatenate([d, np.zeros(8 - d.size)]))
+    if r_img >= rd_fold:
+        f_min = float(np.sqrt(np.max(xs**2) + np.max(ys**2)) / rd_fold)
+        coeffs = ",".join(f"{x:g}" for x in (d[:5] if not d[5:].any() else d))
+        raise DVSError(f"camera {camera}: lens {coeffs} folds back at normalised radius {rd_fold:.3f} "
+                       f"(r = {r_fold:.3f}), inside the {W}x{H} image, whose corner is at {r_img:.3f} with "
+                       f"f = {fx:.0f} px; use f >= {f_min:.0f} px, a smaller image or a milder lens")
+
+
 def _warp_maps(K4, dist8, W: int, H: int, s: int):
     """The pinhole canvas that covers a distorted W x H frame and the lookup of every output pixel in it.
 
@@ -567,6 +606,13 @@ def _warp_maps(K4, dist8, W: int, H: int, s: int):
     crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12)
     xy = cv2.undistortPoints(np.stack([u, v], -1).reshape(-1, 1, 2), Km, dist8, None, None, None,
                              crit).reshape(H, W, 2)
+    # the inverse must be exact everywhere (no second branch of a nearly folding lens): project it back
+    back = cv2.projectPoints(np.concatenate([xy.reshape(-1, 2), np.ones((H * W, 1))], 1), np.zeros(3), np.zeros(3),
+                             Km, np.asarray(dist8, dtype=np.float64))[0].reshape(H, W, 2)
+    miss = float(np.abs(back - np.stack([u, v], -1)).max())
+    if not miss < 1e-3:
+        raise DVSError(f"the lens {','.join(f'{x:g}' for x in np.asarray(dist8)[:5])}... with f = {fx:.0f} px has no exact inverse "
+                       f"over the {W}x{H} image (round trip off by {miss:.3g} px); use a longer focal length")
     sfx, sfy = s * fx, s * fy
     x0, x1 = float(xy[..., 0].min()), float(xy[..., 0].max())
     y0, y1 = float(xy[..., 1].min()), float(xy[..., 1].max())
