@@ -237,7 +237,8 @@ def pybullet_section(d: dict) -> str:
                      f"{_f(r.get('detection_rate'))} | {r.get('false_corners')} |")
     if any("lens_models" in r or "lens_shift_px" in r for r in rows):
         lines += ["", "| robot | lens chosen per camera | learned k1 / k2 per camera | lens shift of the detected "
-                  "corners mean / max (px) | farthest detection (normalised radius) |", "| --- | --- | --- | --- | --- |"]
+                  "corners mean / max (px) | farthest detection (normalised radius) |",
+                  "| --- | --- | --- | --- | --- |"]
         for r in rows:
             co = r.get("lens_coefficients") or []
             k12 = ", ".join(f"{_f(c[0])} / {_f(c[1])}" for c in co) if co else "-"

@@ -611,8 +611,9 @@ def _warp_maps(K4, dist8, W: int, H: int, s: int):
                              Km, np.asarray(dist8, dtype=np.float64))[0].reshape(H, W, 2)
     miss = float(np.abs(back - np.stack([u, v], -1)).max())
     if not miss < 1e-3:
-        raise DVSError(f"the lens {','.join(f'{x:g}' for x in np.asarray(dist8)[:5])}... with f = {fx:.0f} px has no exact inverse "
-                       f"over the {W}x{H} image (round trip off by {miss:.3g} px); use a longer focal length")
+        coeffs = ",".join(f"{x:g}" for x in np.asarray(dist8)[:5])
+        raise DVSError(f"the lens {coeffs}... with f = {fx:.0f} px has no exact inverse over the {W}x{H} image "
+                       f"(round trip off by {miss:.3g} px); use a longer focal length")
     sfx, sfy = s * fx, s * fy
     x0, x1 = float(xy[..., 0].min()), float(xy[..., 0].max())
     y0, y1 = float(xy[..., 1].min()), float(xy[..., 1].max())
