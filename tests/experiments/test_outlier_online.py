@@ -58,4 +58,4 @@ def test_summary_and_section_state_the_targets():
                     "noise": 0.4, "stream": 40, "corruption": "defaults", "unchanged_ratio": 1.05, "bump_deg": 3.0,
                     "bump_mm": 5.0, "repaired_ratio": 1.5, "tasks": 2, "tasks_done": 2}}
     text = oo.section(r)
-    assert "| ur5 | 2 | 6 | 1 |" in text and "1/2" in text and "no_false_relearn FAIL" in text
+    assert "| ur5 | 2 | 6 | 1 |" in text and "| 1/2 | 2 / 2 | 0 | 0 |" in text and "1/2" in text and "no_false_relearn FAIL" in text

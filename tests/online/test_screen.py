@@ -52,3 +52,16 @@ def test_wrong_detections_raise_fewer_alarms_and_no_relearning(cell, model):
     assert screened.events == []  # no false re-learning
     assert len(plain.alarms) > 1.5 * len(screened.alarms)  # measured: 9 against 22
     assert screened.screen is not None and screened.screen.excluded >= 0.5 * stream.wrong.sum()  # 34 of 56 seen
+
+
+def test_a_camera_with_half_its_features_wrong_still_fits():
+    # two markers seen, one misread (all 4 corners off): the lower median is a good feature, so the wrong marker
+    # is excluded; a camera with more than half of its features off is a change and keeps everything
+    rng = np.random.default_rng(2)
+    z = _z(rng)
+    z[0, 8:12] = np.nan  # camera 0 sees markers 0 and 1
+    z[0, 0:4] = 900.0
+    z[1] = np.nan  # no other camera to vouch for marker 0
+    assert DetectionScreen()(z)[0, 0:4].all()
+    z[0, 4] = 900.0  # 5 of 8 off
+    assert not DetectionScreen()(z).any()

@@ -18,9 +18,11 @@ swapped in 2 % of the samples, one marker's orientation misread, a marker half h
   present, and the correct ones it excluded.
 * **bump**: the same length, camera ``k`` (alternating with the seed) turned by ``bump_deg`` about a random axis
   through its centre and moved by ``bump_mm`` from the middle sample on, with the same corruption. Is
-  ``camera-moved`` of camera k found (target: every cell), how many samples after the bump is it adopted, any
-  other change (a false one), and the held-out error of the final model on the bumped cell over that cell's
-  clean floor (mean |noisy - noise-free|; target <= 1.5).
+  ``camera-moved`` of camera k found (target: every cell), how many samples after the bump is it adopted, how
+  often that camera is re-learned again after the bump (a later alarm while its one-sample fit converges starts
+  a new attribution), any other change (a false one: another module, or before the bump), and the held-out
+  error of the final model on the bumped cell over that cell's clean floor (mean |noisy - noise-free|; target
+  <= 1.5).
 """
 
 from __future__ import annotations
@@ -175,7 +177,8 @@ def run_cell(family: str, seed: int, stream: int = 40) -> dict:
                    "found": first is not None,
                    "found_after": None if first is None else int(first.t - half + 1),
                    "first_alarm_after": None if first is None else int(first.detected_at - half + 1),
-                   "false_changes": len(changes) - (1 if first is not None else 0),
+                   "adoptions": len(hit),  # the bumped camera re-learned again while its fit converges
+                   "false_changes": len(changes) - len(hit),
                    "model_before_on_bumped_px": held_out(model, te_b), "floor_px": floor_b,
                    "test_after_px": held_out(lb.model, te_b),
                    "ratio": held_out(lb.model, te_b) / floor_b,
@@ -213,6 +216,7 @@ def summarize(rows: list[dict]) -> dict:
         "bump_found_after_median": float(np.median(after)) if after else None,
         "bump_found_after_max": int(max(after)) if after else None,
         "bump_false_changes": int(sum(x["false_changes"] for x in b)),
+        "bump_adoptions_max": int(max((x.get("adoptions", 0) for x in b), default=0)),
         "unexplained_bump": int(sum(e["kind"] == "unexplained" for x in b for e in x["events"])),
         "bump_ratio_median": float(np.median([x["ratio"] for x in b])) if b else float("nan"),
         "bump_ratio_max": float(max((x["ratio"] for x in b), default=np.nan)),
@@ -291,11 +295,13 @@ def section(r: dict) -> str:
          "change is a false re-learn; ratio = clean held-out error after / before the stream (target <= "
          f"{cfg['unchanged_ratio']}). Screen = wrong observations `online.screen` excluded / present. *Bump*: "
          f"one camera turned {cfg['bump_deg']:g} deg and moved {cfg['bump_mm']:g} mm from the middle sample on; "
-         "found = `camera-moved` of that camera; after = samples from the bump to the adoption; ratio = "
+         "found = `camera-moved` of that camera; after = samples from the bump to the adoption (1: the first "
+         "sample after it); adoptions = how often that camera was re-learned after the bump (a later alarm while "
+         "its first fit converges starts a new attribution); false = any other change; ratio = "
          f"held-out error on the bumped cell / its clean floor (target <= {cfg['repaired_ratio']}).", "",
          "| robot | cells | unchanged: alarms | false re-learns | ratio median / max | screen caught | "
-         "correct excluded | bump: found | after median / max | false changes | ratio median / max |",
-         "|---|---|---|---|---|---|---|---|---|---|---|"]
+         "correct excluded | bump: found | after median / max | adoptions max | false changes | ratio median / max |",
+         "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for s in r["summary"]:
         n = s["cells"] - s["failed"]
         L.append(f"| {s['family']} | {n} | {s['alarms_unchanged']} | {s['false_relearns']} | "
@@ -303,7 +309,8 @@ def section(r: dict) -> str:
                  f"{s['screen_caught']}/{s['screen_wrong']} ({_pct(s['screen_recall'])}) | {s['screen_false']} | "
                  f"{s['bump_found']}/{n} | {_f(s['bump_found_after_median'], 0)} / "
                  f"{s['bump_found_after_max'] if s['bump_found_after_max'] is not None else '-'} | "
-                 f"{s['bump_false_changes']} | {_f(s['bump_ratio_median'])} / {_f(s['bump_ratio_max'])} |")
+                 f"{s.get('bump_adoptions_max', '-')} | {s['bump_false_changes']} | "
+                 f"{_f(s['bump_ratio_median'])} / {_f(s['bump_ratio_max'])} |")
     rows = [x for x in r["rows"] if not x["error"]]
     if rows:
         kinds = {k: [sum(x["unchanged"]["screen"]["caught_by_kind"][k][i] for x in rows) for i in (0, 1)]

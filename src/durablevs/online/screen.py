@@ -7,10 +7,12 @@ start an attribution whose hypotheses (camera moved, marker moved) it can only d
 looks different from a real change: it is sparse within its camera (the camera's other features fit), and it
 does not persist. The screen uses both:
 
-* a camera is *consistent* in this sample when the median of its features' normalised squared residuals z
-  (chi-square(2) when nothing changed: median 1.39) is at most ``CAMERA_MEDIAN_MAX`` (its 99 % point, which a
-  third of the features being wrong does not reach); a moved camera shifts all its features by more and is not
-  consistent, so nothing of it is excluded and the test sees the whole move;
+* a camera is *consistent* in this sample when the lower median of its features' normalised squared residuals z
+  (the ceil(N / 2)-th smallest of N; chi-square(2) when nothing changed: median 1.39) is at most
+  ``CAMERA_MEDIAN_MAX`` (its 99 % point), i.e. at least half of its features fit: a camera that sees two markers,
+  one of them misread, or three with six wrong corners among them, still counts (the plain median, the mean of
+  the two middle values, let one wrong value in and called such a camera moved); a moved camera shifts all its
+  features by more and is not consistent, so nothing of it is excluded and the test sees the whole move;
 * in a consistent camera, a feature with z > ``Z_OUT`` (chi-square(2) tail 1e-5) is a wrong corner, and a
   marker with at least 3 of its 4 corners beyond ``Z_MARKER`` (tail 1e-2) a wrong marker (all 4 excluded);
 * a wrong marker flagged in two cameras of the same sample, or in the same camera in consecutive sightings (the
@@ -58,7 +60,8 @@ class DetectionScreen:
         for k in range(c):
             if fin[k].sum() < 4:
                 continue
-            if float(np.median(z[k][fin[k]])) > self.camera_median_max:
+            zs = np.sort(z[k][fin[k]])
+            if float(zs[(len(zs) - 1) // 2]) > self.camera_median_max:  # the lower median
                 continue  # the camera as a whole does not fit: a change, not a wrong detection
             zk = np.where(fin[k], z[k], 0.0)
             bad = zk > self.z_out
