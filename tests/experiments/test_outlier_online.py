@@ -42,7 +42,8 @@ def _row(family, seed, *, relearns=0, ratio=1.0, found=True, bump_ratio=1.2):
     sc = {"wrong": 10, "excluded": 8, "caught": 7, "false_exclusions": 1, "recall": 0.7, "precision": 7 / 8,
           "caught_by_kind": {k: [1, 2] for k in KINDS}}
     return {"family": family, "seed": seed, "error": "",
-            "unchanged": {"alarms": 3, "false_relearns": relearns, "events": [], "ratio": ratio, "screen": sc},
+            "unchanged": {"alarms": 3, "false_relearns": relearns, "events": [], "ratio": ratio, "screen": sc,
+                          "clean_control": {"alarms": 1, "false_relearns": relearns}},
             "bump": {"found": found, "found_after": 2 if found else None, "false_changes": 0, "ratio": bump_ratio,
                      "events": [{"kind": "unexplained"}], "screen": sc}}
 
@@ -51,11 +52,11 @@ def test_summary_and_section_state_the_targets():
     rows = [_row("ur5", 0), _row("ur5", 1, relearns=1, ratio=1.2, found=False, bump_ratio=3.0)]
     s = oo.summarize(rows)
     assert (s["false_relearns"], s["cells_unchanged_ok"], s["bump_found"], s["cells_repaired"]) == (1, 1, 1, 1)
-    assert s["screen_caught"] == 14 and s["unexplained_bump"] == 2
+    assert s["screen_caught"] == 14 and s["unexplained_bump"] == 2 and s["false_relearns_also_clean"] == 1
     r = {"summary": [s], "rows": rows, "seconds": 60.0,
          "checks": {"no_false_relearn": False, "bump_found_everywhere": False},
          "config": {"command": "dvs outlier-eval --online --cells 2", "jobs": 1, "cameras": 2, "train": 50,
                     "noise": 0.4, "stream": 40, "corruption": "defaults", "unchanged_ratio": 1.05, "bump_deg": 3.0,
                     "bump_mm": 5.0, "repaired_ratio": 1.5, "tasks": 2, "tasks_done": 2}}
     text = oo.section(r)
-    assert "| ur5 | 2 | 6 | 1 |" in text and "| 1/2 | 2 / 2 | 0 | 0 |" in text and "1/2" in text and "no_false_relearn FAIL" in text
+    assert "| ur5 | 2 | 6 | 1 |" in text and "| 1/2 | 2 / 2 | 0 | 0 |" in text and "no_false_relearn FAIL" in text

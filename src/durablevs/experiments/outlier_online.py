@@ -12,7 +12,8 @@ stream's nominal intrinsics and image sizes; ``observe`` per sample, ``finalize`
 ``sim.corrupt.corrupt`` with the issue's rates (5 % of the corners displaced by 5-60 px, two markers' ids
 swapped in 2 % of the samples, one marker's orientation misread, a marker half hidden in 50 % of the samples):
 
-* **unchanged**: ``stream`` samples of the same cell. Any model change is a false re-learn (target: none). The
+* **unchanged**: ``stream`` samples of the same cell, and the same samples uncorrupted as a control (what the
+  learner does without wrong detections). Any model change is a false re-learn (target: none). The
   held-out error (100 clean samples, noise 0.4 px) of the model after the stream over the one before it
   (target <= 1.05). The screen's catch: the wrong observations it excluded (``online.screen``) over those
   present, and the correct ones it excluded.
@@ -142,8 +143,10 @@ def run_cell(family: str, seed: int, stream: int = 40) -> dict:
     before = held_out(model, te)
     row.update(floor=floor, clean_ratio=before / floor)
 
-    # 1. the unchanged cell
-    cr = corrupt(cell.dataset(stream, 3000 + seed, NOISE), seed)
+    # 1. the unchanged cell; the same samples uncorrupted as a control (what the learner does without wrong detections)
+    clean = cell.dataset(stream, 3000 + seed, NOISE)
+    lc, _ = stream_through(model, clean)
+    cr = corrupt(clean, seed)
     t0 = time.perf_counter()
     lr, scr = stream_through(model, cr.dataset)
     after = held_out(lr.model, te)
@@ -155,7 +158,9 @@ def run_cell(family: str, seed: int, stream: int = 40) -> dict:
     row["unchanged"] = {"samples": stream, "injected": cr.info, "alarms": len(lr.alarms),
                         "false_relearns": len(_changes(lr)), "events": _events(lr),
                         "test_before_px": before, "test_after_px": after, "ratio": after / before,
-                        "screen": sc, "seconds": time.perf_counter() - t0}
+                        "screen": sc, "seconds": time.perf_counter() - t0,
+                        "clean_control": {"alarms": len(lc.alarms), "false_relearns": len(_changes(lc)),
+                                          "events": _events(lc), "ratio": held_out(lc.model, te) / before}}
 
     # 2. a camera bumped half way
     k = seed % cell.c
@@ -205,6 +210,10 @@ def summarize(rows: list[dict]) -> dict:
         "alarms_unchanged": int(sum(x["alarms"] for x in u)),
         "false_relearns": int(sum(x["false_relearns"] for x in u)),
         "unexplained_unchanged": int(sum(e["kind"] == "unexplained" for x in u for e in x["events"])),
+        "clean_control_alarms": int(sum(x.get("clean_control", {}).get("alarms", 0) for x in u)),
+        "clean_control_false_relearns": int(sum(x.get("clean_control", {}).get("false_relearns", 0) for x in u)),
+        "false_relearns_also_clean": int(sum(x["false_relearns"] > 0 and x.get("clean_control", {}).get(
+            "false_relearns", 0) > 0 for x in u)),
         "cells_without_false_relearn": int(sum(x["false_relearns"] == 0 for x in u)),
         "unchanged_ratio_max": float(max((x["ratio"] for x in u), default=np.nan)),
         "unchanged_ratio_median": float(np.median([x["ratio"] for x in u])) if u else float("nan"),
@@ -317,6 +326,12 @@ def section(r: dict) -> str:
                  for k in KINDS}
         L += ["", "Screen catch by kind (unchanged streams, all cells): "
               + "; ".join(f"{k} {a}/{b}" for k, (a, b) in kinds.items()) + "."]
+        L += ["", "Control: the same unchanged streams without the corruption: "
+              f"{sum(s.get('clean_control_alarms', 0) for s in r['summary'])} alarms, "
+              f"{sum(s.get('clean_control_false_relearns', 0) for s in r['summary'])} false re-learns; of the cells "
+              "with a false re-learn under corruption, "
+              f"{sum(s.get('false_relearns_also_clean', 0) for s in r['summary'])} re-learn falsely without it too "
+              "(the learned model, not the wrong detections)."]
         L += ["", "`unexplained` reports (alarms no module explains; the model is kept, so no re-learn): "
               f"{sum(s.get('unexplained_unchanged', 0) for s in r['summary'])} on the unchanged streams, "
               f"{sum(s.get('unexplained_bump', 0) for s in r['summary'])} on the bumped ones."]
