@@ -14,6 +14,7 @@ def test_a_run_that_names_its_lens():
     text = pybullet_section({"rows": [row], "learning_ok": True, "command": "sim_eval --focal 1200"})
     assert "k1 = -0.3 on every camera, 1280x720 images, f = 1200 px" in text
     assert "| ur5 | radial, plumb_bob | -0.290 / 0.010, -0.310 / 0.020 | 3.0 / 16.5 | 0.340 |" in text
+    assert "(the image corner is at 0.611)" in text
 
 
 def test_an_older_run_names_its_lens_from_the_command():

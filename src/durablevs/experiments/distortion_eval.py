@@ -245,8 +245,13 @@ def pybullet_section(d: dict) -> str:
             sh = r.get("lens_shift_px") or {}
             lines.append(f"| {r['env']} | {', '.join(r.get('lens_models') or ['-'])} | {k12} | "
                          f"{_f(sh.get('mean'), 1)} / {_f(sh.get('max'), 1)} | {_f(sh.get('max_normalised_radius'))} |")
-        lines += ["", "Lens shift: |distorted - pinhole projection| of the true corners where a corner was detected, "
-                  "what a pinhole model would get wrong."]
+        corner = ""
+        if "image_size" in r0 and r0.get("true_focal_px"):
+            W, H = r0["image_size"]
+            corner = f" (the image corner is at {_f(float(np.hypot(W - 1, H - 1)) / 2 / r0['true_focal_px'][0])})"
+        lines += ["", "Lens shift: |distorted - pinhole projection| of the true corners with the true camera, where "
+                  "a corner was detected. Farthest detection: the largest distance of a detected corner from the "
+                  f"principal point, in focal lengths{corner}."]
     lines += ["", f"Pass (learned / true <= 1.1 on every robot): {d.get('learning_ok')}.", ""]
     return "\n".join(lines)
 
