@@ -60,3 +60,11 @@ def test_summary_and_section_state_the_targets():
                     "bump_mm": 5.0, "repaired_ratio": 1.5, "tasks": 2, "tasks_done": 2}}
     text = oo.section(r)
     assert "| ur5 | 2 | 6 | 1 |" in text and "| 1/2 | 2 / 2 | 0 | 0 |" in text and "no_false_relearn FAIL" in text
+
+
+def test_the_cli_refuses_a_stream_too_short_to_bump_in_one_line(capsys):
+    from durablevs.cli.main import main
+
+    assert main(["outlier-eval", "--online", "--stream", "2"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--stream must be >= 4" in err[0]
