@@ -105,3 +105,117 @@ def test_settle_waits_until_the_joints_stop_changing():
     r.command_joints([0.1, 0.0, 0.0])
     # readings 1e-3, 1e-4, 1e-5, 1e-6: the change drops to 9e-6 <= 2e-5 at the third reading after settle_s
     assert sleeps == [0.2, 0.05, 0.05, 0.05]
+
+
+class Offset(FakeDriver):
+    """An arm that stops ``offset`` (n,) radians away from every command (a joint controller's steady error)."""
+
+    settle_corrections = 3
+
+    def __init__(self, offset, **kw):
+        super().__init__(len(offset), **kw)
+        self.offset = np.asarray(offset, dtype=float)
+
+    def move_joints(self, q, speed_scale):
+        super().move_joints(q, speed_scale)
+        self.q = np.array(q, dtype=float) + self.offset
+
+
+def test_readback_residual_is_recommanded_and_compared_with_the_asked_joints():
+    d = Offset([0.0, -1e-4, -1.8e-3])  # stops short of every command
+    r = SafeRobot(d, SafetyLimits(settle_s=0, rest_tol=None), sleep=lambda s: None)
+    assert r.corrections == 3  # the driver's settle_corrections
+    asked = np.array([0.1, 0.2, 0.3])
+    r.command_joints(asked)
+    # one correction: joint 3 (1.8 mrad short) is re-commanded to asked - offset, going on the way it came;
+    # joint 2 (0.1 mrad, under correct_tol) keeps its command
+    assert len(d.moves) == 2 and r.corrected == 1 and r.commands == 2
+    np.testing.assert_allclose(d.moves[1], [0.1, 0.2, 0.3 + 1.8e-3])
+    np.testing.assert_allclose(r.read_joints(), [0.1, 0.2 - 1e-4, 0.3], atol=1e-12)
+    assert r.readback_error == pytest.approx(1e-4)  # against the asked joints, not the corrected command
+
+
+def test_a_correction_against_the_approach_goes_past_and_comes_back_forward():
+    d = Offset([0.0, 0.0, 1.8e-3])  # overshoots: the correction goes back
+    r = SafeRobot(d, SafetyLimits(settle_s=0, rest_tol=None), sleep=lambda s: None)
+    r.command_joints([0.1, -0.2, 0.3])
+    # joint 3 came from below: it goes correct_backoff (5 mrad) below its new command, then up into it
+    assert len(d.moves) == 3 and r.corrected == 1 and r.commands == 3
+    np.testing.assert_allclose(d.moves[1], [0.1, -0.2, 0.3 - 1.8e-3 - 5e-3])
+    np.testing.assert_allclose(d.moves[2], [0.1, -0.2, 0.3 - 1.8e-3])
+    assert r.readback_error <= 1e-12
+
+    class Hysteresis(FakeDriver):  # stops 1.8 mrad past the command in the direction it arrived from
+        def move_joints(self, q, speed_scale):
+            way = np.sign(np.asarray(q) - self.q)
+            super().move_joints(q, speed_scale)
+            self.q = self.q + 1.8e-3 * way
+
+    d = Hysteresis(3)
+    r = SafeRobot(d, SafetyLimits(settle_s=0, rest_tol=None, corrections=3), sleep=lambda s: None)
+    r.command_joints([0.1, -0.2, 0.3])
+    assert r.readback_error <= 1e-12 and r.corrected == 1
+    d = Hysteresis(3)  # straight re-commands (no back-off) flip the offset every time
+    r = SafeRobot(d, SafetyLimits(settle_s=0, rest_tol=None, corrections=3, correct_backoff=None), sleep=lambda s: None)
+    r.command_joints([0.1, -0.2, 0.3])
+    assert r.corrected == 3 and len(d.moves) == 4 and r.readback_error == pytest.approx(3.6e-3)
+
+
+def test_readback_corrections_are_bounded_checked_and_off_by_default():
+    lim = SafetyLimits(settle_s=0, rest_tol=None, margin=0.0)
+    d = Offset([0.0, 0.0, 0.05])  # a residual over correct_max (0.02) is not chased
+    r = SafeRobot(d, lim, sleep=lambda s: None)
+    r.command_joints([0.0, 0.0, 0.1])
+    assert len(d.moves) == 1 and r.readback_error == pytest.approx(0.05)
+
+    class Drifting(Offset):  # every command lands 1 mrad further short: corrections stop after three
+        def move_joints(self, q, speed_scale):
+            super().move_joints(q, speed_scale)
+            self.offset = self.offset - 1e-3
+
+    d = Drifting([0.0, 0.0, -1e-3])
+    r = SafeRobot(d, lim, sleep=lambda s: None)
+    r.command_joints([0.0, 0.0, 0.1])
+    assert len(d.moves) == 4 and r.corrected == 3
+
+    d = Offset([0.0, 0.0, -1e-3], q0=[0.0, 0.0, 1.9])  # at the upper limit, the correction (limit + 1 mrad) is not sent
+    r = SafeRobot(d, lim, sleep=lambda s: None)
+    r.command_joints([0.0, 0.0, 2.0])
+    assert len(d.moves) == 1 and r.readback_error == pytest.approx(1e-3)
+
+    d = Offset([0.0, 0.0, -1e-3])  # moves through move_to: only its last command is corrected
+    r = SafeRobot(d, SafetyLimits(max_step=0.3, settle_s=0, rest_tol=None), sleep=lambda s: None)
+    r.move_to([0.0, 0.0, 1.0])
+    assert r.corrected == 1 and len(d.moves) == 5
+    np.testing.assert_allclose(r.read_joints(), [0.0, 0.0, 1.0], atol=1e-12)
+
+    plain = FakeDriver(3)  # a driver without settle_corrections gets none unless asked
+    assert SafeRobot(plain, lim).corrections == 0
+    assert SafeRobot(plain, SafetyLimits(corrections=2)).corrections == 2
+    for kw, words in ((dict(corrections=11), "corrections"), (dict(correct_tol=0.05), "correct_tol"),
+                      (dict(correct_backoff=0), "correct_backoff")):
+        with pytest.raises(DVSError, match=words):
+            SafetyLimits(**kw)
+
+
+def test_more_rest_readings_tell_a_joint_turning_round_from_one_at_rest():
+    class Turning(FakeDriver):
+        """After a move joint 1 reads 1.0, 1.005 (turning round), 0.9, 0.5, 0.500001, 0.5 mrad past the target."""
+
+        def move_joints(self, q, speed_scale):
+            super().move_joints(q, speed_scale)
+            self.trace = [1e-3, 1.005e-3, 0.9e-3, 0.5e-3, 0.500001e-3, 0.5e-3]
+
+        def read_joints(self):
+            off = self.trace.pop(0) if len(getattr(self, "trace", [])) > 1 else getattr(self, "trace", [0.0])[0]
+            return self.q + np.array([off, 0.0, 0.0])
+
+    for readings, waits in ((2, 1), (3, 5)):
+        sleeps = []
+        r = SafeRobot(Turning(3), SafetyLimits(settle_s=0.2, rest_tol=2e-5, rest_dt=0.1, rest_readings=readings),
+                      sleep=sleeps.append)
+        r.driver.trace = [0.0]
+        r.command_joints([0.1, 0.0, 0.0], correct=False)
+        assert sleeps == [0.2] + [0.1] * waits
+    with pytest.raises(DVSError, match="rest_readings"):
+        SafetyLimits(rest_readings=1)

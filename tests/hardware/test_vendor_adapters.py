@@ -168,3 +168,18 @@ def test_franka_joint_motion_and_speed_with_a_fake_robot():
     motion, factor = fake.motions[-1]
     assert isinstance(motion, franky.JointMotion) and factor == pytest.approx(0.3)
     np.testing.assert_allclose(d.read_joints(), q)
+
+    class WristOff(FakeFranky):  # joint 7 stops 1.8 mrad past every target, as franky-sim's does
+        def move(self, motion):
+            super().move(motion)
+            self.current_joint_positions = self.current_joint_positions + [0, 0, 0, 0, 0, 0, 1.8e-3]
+
+    fake = WristOff()
+    r = SafeRobot(FrankaDriver("sim", robot=fake), SafetyLimits(settle_s=0, rest_tol=None), sleep=lambda s: None)
+    asked = fake.current_joint_positions + 0.05
+    r.command_joints(asked)
+    # the adapter asks SafeRobot for read-back corrections: joint 7 goes back past its new command, then forward
+    assert len(fake.motions) == 3 and r.corrected == 1
+    np.testing.assert_allclose(fake.motions[1][0].target.position, asked - [0, 0, 0, 0, 0, 0, 6.8e-3])
+    np.testing.assert_allclose(fake.motions[2][0].target.position, asked - [0, 0, 0, 0, 0, 0, 1.8e-3])
+    np.testing.assert_allclose(r.read_joints(), asked, atol=1e-12)

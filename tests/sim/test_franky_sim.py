@@ -55,14 +55,17 @@ def test_franky_reads_and_moves_the_simulated_arm_through_the_safety_layer():
     with sim:
         assert sim.host.startswith("127.") and not sim.gone
         driver = FrankaDriver(sim.host, realtime=False)
-        robot = SafeRobot(driver, SafetyLimits(max_step=0.3, speed_scale=0.8, settle_s=0.5))
+        robot = SafeRobot(driver, SafetyLimits(max_step=0.3, speed_scale=0.8, settle_s=0.2, rest_tol=5e-5,
+                                               rest_dt=0.1, rest_readings=4))
         q0 = robot.read_joints()
         np.testing.assert_allclose(q0, [0, 0, 0, -1.57, 0, 1.57, 0.785], atol=1e-3)  # franky-sim's start pose
-        target = q0 + np.array([0.1, -0.1, 0.1, 0.1, -0.1, 0.1, 0.0])
+        target = q0 + np.array([0.1, -0.1, 0.1, 0.1, -0.1, 0.1, -0.2])
         robot.command_joints(target)
         err = np.abs(robot.read_joints() - target)
-        assert err[:6].max() <= 1e-3, err  # joint 7: see docs/hardware.md (franky-sim's wrist creeps)
-        assert err.max() <= 3e-3, err
+        # every joint within 1e-3 rad of the asked one: franky-sim's wrist mostly stops ~1.8 mrad off, and the
+        # Franka adapter's read-back corrections (docs/hardware.md) re-command the residual
+        assert err.max() <= 1e-3 and robot.readback_error <= 1e-3, err
+        assert robot.corrections == 3 and robot.corrected <= 3 and robot.commands <= 1 + 2 * robot.corrected
         p = driver.flange_position(target)
         assert 0.3 < p[0] < 0.8 and abs(p[1]) < 0.2 and 0.3 < p[2] < 0.9  # in front of the base, above it
         with pytest.raises(DVSError, match="more than max_step"):

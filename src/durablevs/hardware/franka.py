@@ -8,9 +8,23 @@ joints from ``current_joint_positions``, flange positions from franky's own robo
 franky speaks the libfranka network protocol, so the same class drives a real arm (FCI enabled, real-time
 kernel) and franky-sim on a loopback address (``realtime=False``). franky is imported here, at construction:
 ``durablevs`` imports without it.
+
+``settle_corrections = 3``: ``SafeRobot`` reads the joints back after each command has settled and re-commands
+the residual of the joints that stopped more than ``SafetyLimits.correct_tol`` from the asked ones, at most three
+times, each correction checked like a command. franky's motion ends exactly on the target (``q_d`` equals it);
+what the arm does after that is its joint controller's. On franky-sim that matters for joint 7: its PD
+(kp 2000, kd 200 at 1 kHz, with franky-sim's torque computed outside MuJoCo's implicit integration) against
+joint 7's ~0.076 kg m^2 (armature included) gives kd dt / I = 2.6 > 2, a discretely unstable velocity loop.
+The wrist ends every real motion in a period-2 limit cycle at the 12 Nm torque limit whose centre sits
++-1.77 mrad from the held target; the cycle survives small moves, so one re-command of target - residual puts
+its centre on the target (measured: 1.77 -> < 0.05 mrad). The joint impedance cannot be changed instead:
+franky-sim acknowledges ``set_joint_impedance`` without applying it. On a real arm a correction is sent only
+where a joint stops more than ``correct_tol`` (0.25 mrad by default) from the asked position.
 """
 
 from __future__ import annotations
+
+import time
 
 import numpy as np
 
@@ -37,14 +51,21 @@ class FrankaDriver:
 
     model: "fr3" or "panda" (joint limits). realtime: False for a simulator or a kernel without real-time
     scheduling (libfranka refuses to start otherwise). robot: an already connected ``franky.Robot`` (or a
-    stand-in with its attributes, for tests) instead of connecting to ``host``.
+    stand-in with its attributes, for tests) instead of connecting to ``host``. read_window_s: ``read_joints``
+    averages the reported joints over this many seconds. sleep, clock: the clock (tests pass fakes).
     """
 
     n_joints = 7
+    settle_corrections = 3
 
-    def __init__(self, host: str, *, model: str = "fr3", realtime: bool = True, robot=None):
+    def __init__(self, host: str, *, model: str = "fr3", realtime: bool = True, robot=None,
+                 read_window_s: float = 0.02, sleep=time.sleep, clock=time.monotonic):
         if model not in ("fr3", "panda"):
             raise DVSError(f"Franka model must be 'fr3' or 'panda', found '{model}'")
+        if not 0 <= read_window_s <= 1:
+            raise DVSError(f"read_window_s must be in [0, 1] seconds, found {read_window_s}")
+        self.read_window_s = float(read_window_s)
+        self.sleep, self.clock = sleep, clock
         self.joint_limits = (FR3_LIMITS if model == "fr3" else PANDA_LIMITS).copy()
         self._franky = import_franky() if robot is None else None
         if robot is None:
@@ -58,6 +79,17 @@ class FrankaDriver:
         self.host = host
 
     def read_joints(self) -> np.ndarray:
+        """(7,) the mean of the joint positions franky reports over ``read_window_s`` seconds (one reading with
+        0): the 1 kHz state averaged over a few periods, so that a joint vibrating in place (franky-sim's wrist,
+        encoder noise) reads at the centre of its motion."""
+        qs = [self._read_once()]
+        t_end = self.clock() + self.read_window_s
+        while self.clock() < t_end:
+            self.sleep(0.001)
+            qs.append(self._read_once())
+        return np.mean(qs, axis=0)
+
+    def _read_once(self) -> np.ndarray:
         return np.asarray(self.robot.current_joint_positions, dtype=np.float64).reshape(7)
 
     def _move(self, q: np.ndarray) -> None:

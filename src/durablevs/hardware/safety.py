@@ -17,12 +17,19 @@ collection and servoing talk to. Before each command it checks, in this order, a
    ``--yes``).
 
 It then moves at ``speed_scale`` of the vendor's nominal speed, waits ``settle_s`` seconds and then until
-the joints stop changing (``rest_tol``) so that a sample is taken at rest, and checks the driver's alarm
-(``fault()``). ``move_to`` reaches a far target in several such commands.
+the joints stop changing (``rest_tol``, ``rest_readings``) so that a sample is taken at rest, and checks the
+driver's alarm (``fault()``). With ``corrections`` (or a driver that asks for them, ``settle_corrections``: the
+Franka adapter), it then reads the joints back and re-commands the residual of the joints that stopped more than
+``correct_tol`` away from the asked ones, at most that many times, each correction ending with a move the way
+the command went (``correct_residual``); each is checked like a command (a correction that would break a limit
+is not sent) and a residual over ``correct_max`` is not chased. ``readback_error`` compares the joints read at
+the end with the joints *asked for*. ``move_to`` reaches a far target in several such commands (only the last
+one is corrected).
 """
 
 from __future__ import annotations
 
+import logging
 import sys
 import time
 from collections.abc import Callable
@@ -33,9 +40,15 @@ import numpy as np
 
 from durablevs.core.errors import DVSError
 
+log = logging.getLogger(__name__)
+
 
 class Driver(Protocol):
-    """What a vendor adapter provides (radians, metres, the arm's own joint order from base to flange)."""
+    """What a vendor adapter provides (radians, metres, the arm's own joint order from base to flange).
+
+    A driver may also set ``settle_corrections`` (int): the read-back corrections ``SafeRobot`` makes after
+    each command when ``SafetyLimits.corrections`` is None (0 for a driver without the attribute).
+    """
 
     n_joints: int
     joint_limits: np.ndarray  # (n, 2) datasheet [lower, upper]
@@ -74,9 +87,18 @@ class SafetyLimits:
     workspace: (3, 2) [[xmin, xmax], [ymin, ymax], [zmin, zmax]] metres in the robot base frame for the flange,
         or None (no box).
     settle_s: seconds waited after a motion before the command returns (samples are taken at rest).
-    rest_tol, rest_dt, rest_max_s: after ``settle_s``, wait on until two joint readings ``rest_dt`` seconds apart
-        differ by at most ``rest_tol`` radians (None: no such wait), at most ``rest_max_s`` seconds.
+    rest_tol, rest_dt, rest_max_s, rest_readings: after ``settle_s``, wait on until ``rest_readings`` joint
+        readings ``rest_dt`` seconds apart lie within ``rest_tol`` radians of each other (None: no such wait), at
+        most ``rest_max_s`` seconds. More than two readings tell a joint at rest from one turning round.
     margin: radians kept from the datasheet limits when ``joint_limits`` is None.
+    corrections: after a command has settled, at most this many re-commands of the read-back residual (None:
+        the driver's ``settle_corrections``, 0 when it has none).
+    correct_tol: radians; a joint read back further than this from the asked joint is corrected (the others
+        keep their command).
+    correct_max: radians; a residual larger than this is not chased (something stopped the arm: the error
+        stays in ``readback_error``).
+    correct_backoff: radians; a correction against the direction the joint came from goes this far past its
+        target first and comes back forward (``SafeRobot.correct_residual``); None: straight to it.
     """
 
     joint_limits: np.ndarray | None = None
@@ -87,7 +109,12 @@ class SafetyLimits:
     rest_tol: float | None = 2e-5
     rest_dt: float = 0.05
     rest_max_s: float = 3.0
+    rest_readings: int = 2
     margin: float = 0.05
+    corrections: int | None = None
+    correct_tol: float = 2.5e-4
+    correct_max: float = 0.02
+    correct_backoff: float | None = 5e-3
 
     def __post_init__(self) -> None:
         if not 0 < self.max_step <= 3.2:
@@ -96,8 +123,17 @@ class SafetyLimits:
             raise DVSError(f"speed_scale must be in (0, 1], found {self.speed_scale}")
         if not 0 <= self.settle_s <= 30:
             raise DVSError(f"settle_s must be in [0, 30] seconds, found {self.settle_s}")
+        if not 2 <= self.rest_readings <= 100:
+            raise DVSError(f"rest_readings must be in [2, 100], found {self.rest_readings}")
         if self.margin < 0:
             raise DVSError(f"margin must be >= 0 radians, found {self.margin}")
+        if self.corrections is not None and not 0 <= self.corrections <= 10:
+            raise DVSError(f"corrections must be in [0, 10] (or None: the driver's), found {self.corrections}")
+        if self.correct_backoff is not None and not 0 < self.correct_backoff <= 0.05:
+            raise DVSError(f"correct_backoff must be in (0, 0.05] radians, found {self.correct_backoff}")
+        if not 0 < self.correct_tol < self.correct_max:
+            raise DVSError(f"correct_tol and correct_max must satisfy 0 < correct_tol < correct_max (radians), "
+                           f"found {self.correct_tol}, {self.correct_max}")
         if self.workspace is not None:
             box = np.asarray(self.workspace, dtype=np.float64)
             if box.shape != (3, 2) or not np.isfinite(box).all() or not (box[:, 0] < box[:, 1]).all():
@@ -123,7 +159,8 @@ class SafeRobot:
     confirm: ``confirm(message) -> bool`` asked once before the first motion (None: no question, as with
         ``--yes``). A False answer raises DVSError and nothing moves.
     sleep: the clock's sleep (tests pass a fake).
-    ``readback_error`` is the largest |joints read after a command - joints commanded| seen so far (radians).
+    ``readback_error`` is the largest |joints read after a command - joints asked for| seen so far (radians),
+    after the corrections; ``commands`` counts every motion sent, ``corrected`` the corrections among them.
     """
 
     def __init__(self, driver: Driver, limits: SafetyLimits | None = None, *, confirm: Callable | None = None,
@@ -145,7 +182,10 @@ class SafeRobot:
         self.sleep = sleep
         self.confirmed = confirm is None
         self.commands = 0
+        self.corrected = 0
         self.readback_error = 0.0
+        c = self.limits.corrections
+        self.corrections = int(getattr(driver, "settle_corrections", 0) if c is None else c)
 
     def read_joints(self) -> np.ndarray:
         q = np.asarray(self.driver.read_joints(), dtype=np.float64).reshape(-1)
@@ -186,8 +226,9 @@ class SafeRobot:
                            f"{self.limits.max_step:.4f}; nothing moved")
         return q
 
-    def command_joints(self, q) -> None:
-        """Check, confirm before the first motion, move, settle, check the alarm."""
+    def command_joints(self, q, correct: bool = True) -> None:
+        """Check, confirm before the first motion, move, settle, check the alarm; then (``correct``) read back and
+        re-command the residual at most ``corrections`` times (see ``correct_residual``)."""
         q = self.check(q)
         if not self.confirmed:
             msg = (f"about to move the robot (speed {self.limits.speed_scale:.0%}, at most "
@@ -195,35 +236,73 @@ class SafeRobot:
             if self.confirm is None or not self.confirm(msg):
                 raise DVSError("the first motion was not confirmed; nothing moved (pass --yes to skip the question)")
             self.confirmed = True
+        approach = np.sign(q - self.read_joints())
+        self._move(q)
+        q_read = self.correct_residual(q, approach) if correct else self.read_joints()
+        self.readback_error = max(self.readback_error, float(np.abs(q_read - q).max()))
+
+    def _move(self, q: np.ndarray) -> None:
+        """Send one checked command, settle, check the alarm."""
         self.driver.move_joints(q, self.limits.speed_scale)
         self.commands += 1
         self.settle()
         why = self.driver.fault()
         if why:
             raise DVSError(f"robot alarm: {why}")
-        self.readback_error = max(self.readback_error, float(np.abs(self.read_joints() - q).max()))
+
+    def correct_residual(self, q: np.ndarray, approach: np.ndarray | None = None) -> np.ndarray:
+        """After a command to q (n,) has settled: while some joint reads back more than ``correct_tol`` from q
+        (and none more than ``correct_max``), command those joints to (their last command - their residual), at
+        most ``corrections`` times. Each correction ends moving the way the command did (``approach`` (n,): the
+        sign of each joint's move, 0 for either way): a joint whose correction goes back first goes
+        ``correct_backoff`` radians past its new command and then comes forward to it, so that an offset that
+        depends on the direction of approach (a wrist limit cycle, backlash) is the one that was measured. Every
+        command is checked (limits, box, step) and settled like any other; a correction that fails a check is not
+        sent. The joints read at the end (n,)."""
+        L = self.limits
+        q_read, cmd = self.read_joints(), q
+        d = np.zeros_like(q) if approach is None else np.asarray(approach, dtype=np.float64)
+        for _ in range(self.corrections):
+            r = q_read - q
+            off = np.abs(r) > L.correct_tol
+            if not off.any() or np.abs(r).max() > L.correct_max:
+                break
+            new = np.where(off, cmd - r, cmd)
+            back = off & (d != 0) & (np.sign(new - cmd) == -d) & (L.correct_backoff is not None)
+            pre = np.where(back, new - d * (L.correct_backoff or 0.0), new)
+            try:
+                steps = [self.check_target(c) for c in ((pre, new) if back.any() else (new,))]
+            except DVSError as e:
+                log.info(f"read-back correction not sent: {e}")
+                break
+            for c in steps:
+                self._move(self.check(c))
+            cmd = new
+            self.corrected += 1
+            q_read = self.read_joints()
+        return q_read
 
     def settle(self) -> None:
-        """Wait ``settle_s``, then (with ``rest_tol``) until two readings ``rest_dt`` apart differ by at most
-        ``rest_tol`` radians on every joint, for at most ``rest_max_s`` more seconds."""
+        """Wait ``settle_s``, then (with ``rest_tol``) until the last ``rest_readings`` readings, ``rest_dt``
+        apart, lie within ``rest_tol`` radians of each other on every joint, for at most ``rest_max_s`` more
+        seconds."""
         L = self.limits
         if L.settle_s > 0:
             self.sleep(L.settle_s)
         if L.rest_tol is None:
             return
-        waited, q = 0.0, self.read_joints()
+        waited, qs = 0.0, [self.read_joints()]
         while waited < L.rest_max_s:
             self.sleep(L.rest_dt)
             waited += L.rest_dt
-            q_new = self.read_joints()
-            if np.abs(q_new - q).max() <= L.rest_tol:
+            qs = (qs + [self.read_joints()])[-L.rest_readings:]
+            if len(qs) == L.rest_readings and np.ptp(np.stack(qs), axis=0).max() <= L.rest_tol:
                 return
-            q = q_new
 
     def move_to(self, q, max_commands: int = 1000) -> None:
         """Reach q in checked commands of at most 0.95 ``max_step`` per joint, each one from the joints read
         after the previous (so the arm's tracking error never adds up to a step over the limit). The
-        intermediate joints are checked like the target (limits, box)."""
+        intermediate joints are checked like the target (limits, box); only the last command is corrected."""
         q = self.check_target(q)
         step = 0.95 * self.limits.max_step
         for _ in range(max_commands):
@@ -233,7 +312,7 @@ class SafeRobot:
             if far <= step:
                 self.command_joints(q)
                 return
-            self.command_joints(cur + d * (step / far))
+            self.command_joints(cur + d * (step / far), correct=False)
         raise DVSError(f"the robot did not reach the target in {max_commands} commands")
 
     def stop(self) -> None:
