@@ -146,7 +146,7 @@ def _run(a, log, use_pb: bool) -> dict:
     import numpy as np
 
     from durablevs.control import DVSInference, ServoConfig, servo
-    from durablevs.core.metrics import error_stats
+    from durablevs.experiments.franka_sim_demo import held_out_errors
     from durablevs.io.dataset import Dataset, save_npz
     from durablevs.io.model_file import save_model
     from durablevs.learning.learn import learn
@@ -168,6 +168,7 @@ def _run(a, log, use_pb: bool) -> dict:
         te = collect_dataset(cell, a.test_samples, seed=a.seed + 1000, progress=prog)
         train = Dataset(tr["joints"], tr["pixels"], tr["image_size"], tr["intrinsics"])
         test_q, test_px, test_true = te["joints"], te["pixels"], te["true_pixels"]
+        test_true_all = np.stack([cell.true_pixels(q, mask=False) for q in test_q])  # unmasked: every detection
         limits = cell.joint_limits
         home = cell.home
         # figure 1: detections on the first training frame
@@ -189,6 +190,7 @@ def _run(a, log, use_pb: bool) -> dict:
         train = sc.dataset(a.samples, a.seed, 0.4)
         tds = sc.dataset(a.test_samples, a.seed + 1000, 0.4)
         test_q, test_px, test_true = tds.joints, tds.pixels, tds.extra["true_pixels"]
+        test_true_all = test_true
         limits = sc.robot.limits
         home = sc.robot.home
         cell = SyntheticRobotCell(sc, q0=home, noise=0.4, seed=a.seed)
@@ -207,9 +209,9 @@ def _run(a, log, use_pb: bool) -> dict:
     save_model(model, os.path.join(a.out, "model.json"))
     files.append("model.json")
     pred = model.predict_np(test_q)
-    ours = error_stats(pred, test_px)
-    floor = error_stats(test_true, test_px)
-    log(f"held-out error: learned model {ours['mean']:.3f} px, true geometry {floor['mean']:.3f} px (mean)")
+    err = held_out_errors(pred, test_px, test_true_all, test_true)  # both on the same detections
+    log(f"held-out error: learned model {err['learned_mean']:.3f} px, true geometry {err['true_geometry_mean']:.3f} px "
+        "(mean, same detections)")
 
     # servo to random reachable targets
     rng = np.random.default_rng(a.seed + 7)
@@ -239,12 +241,10 @@ def _run(a, log, use_pb: bool) -> dict:
         "env": a.env if use_pb else f"synth-{a.env}",
         "rendered": use_pb,
         "learn_seconds": res.seconds,
-        "test_error": {
-            "learned_mean": ours["mean"],
-            "learned_median": ours["median"],
-            "learned_p95": ours["p95"],
-            "true_geometry_mean": floor["mean"],
-        },
+        "command": f"dvs demo --env {a.env} --cameras {a.cameras} --samples {a.samples} --test-samples "
+                   f"{a.test_samples} --targets {a.targets} --seed {a.seed}{' --synthetic' if a.synthetic else ''} "
+                   "--json --out DIR",
+        "test_error": err,
         "servo": {
             "targets": len(results),
             "converged": int(sum(r.final_error <= 0.5 for r in results)),

@@ -35,6 +35,7 @@ from durablevs.control.laws import DVSInference
 from durablevs.control.loop import ServoConfig, servo
 from durablevs.core.errors import DVSError
 from durablevs.core.metrics import error_stats
+from durablevs.experiments.common import machine_info
 from durablevs.hardware.collection import progress_printer
 from durablevs.hardware.franka import FrankaDriver
 from durablevs.hardware.safety import SafeRobot, SafetyLimits
@@ -114,14 +115,43 @@ def versions() -> dict:
     return out
 
 
+def held_out_errors(pred: np.ndarray, pixels: np.ndarray, true_all: np.ndarray, true_visible: np.ndarray) -> dict:
+    """Held-out pixel errors of the learned model and of the true geometry, scored on the same detections.
+
+    pred: (T, c, m, 2) the learned model's prediction; pixels: (T, c, m, 2) detections (NaN = not found);
+    true_all: (T, c, m, 2) the true cameras' projection of every corner (``PyBulletCell.true_pixels(q,
+    mask=False)``); true_visible: the same, NaN where the cell's ``visibility()`` calls the marker hidden (grazing,
+    too small, partly covered), as ``collect_dataset`` stores it. ``ratio`` = learned / true over every detection;
+    ``visible_ratio`` the same over the detections whose marker is ``visibility()``-visible; ``unpaired_ratio``
+    the learned error over every detection / the true geometry's over the visible ones only, which is not a
+    like-for-like figure (the demos reported it before; kept to show the difference).
+    """
+    ours, floor = error_stats(pred, pixels), error_stats(true_all, pixels)
+    vis = np.isfinite(true_visible).all(-1)
+    pixels_vis = np.where(vis[..., None], pixels, np.nan)
+    ours_v, floor_v = error_stats(pred, pixels_vis), error_stats(true_visible, pixels_vis)
+    return {
+        "learned_mean": ours["mean"], "learned_median": ours["median"], "learned_p95": ours["p95"],
+        "true_geometry_mean": floor["mean"], "ratio": ours["mean"] / floor["mean"], "features": ours["count"],
+        "learned_visible_mean": ours_v["mean"], "true_geometry_visible_mean": floor_v["mean"],
+        "visible_ratio": ours_v["mean"] / floor_v["mean"], "visible_features": ours_v["count"],
+        "unpaired_ratio": ours["mean"] / floor_v["mean"],
+    }
+
+
 def run_demo(samples: int = 50, test_samples: int = 20, targets: int = 3, cameras: int = 2, seed: int = 0,
-             speed: float = 1.0, settle_s: float = 0.2, max_step: float = 0.8, online: bool = True,
-             progress: bool = True, stage=log.info) -> dict:
+             speed: float = 1.0, settle_s: float = 0.2, max_step: float = 0.8, rest_tol: float = 5e-5,
+             rest_dt: float = 0.1, rest_readings: int = 4, online: bool = True, progress: bool = True,
+             stage=log.info) -> dict:
     """Start franky-sim, collect, learn, servo through franky; the summary dict (``CHECKS`` in ``checks``).
 
     speed: the safety speed scale (franky's relative dynamics factor). settle_s: wait after each motion.
-    max_step: radians per joint per command. online: servo with the online controller around the inference
-    law. The simulator is stopped before this returns or raises.
+    max_step: radians per joint per command. rest_tol, rest_dt, rest_readings: at rest when rest_readings
+    readings rest_dt seconds apart lie within rest_tol radians (``SafetyLimits``): four readings over 0.3 s, so
+    that franky-sim's wrist limit cycle, whose centre can wander for a second or two after a motion and turn
+    round (see ``durablevs.hardware.franka``), is read once it has settled. Each command's read-back is
+    corrected (``FrankaDriver.settle_corrections``). online: servo with the online controller around the
+    inference law. The simulator is stopped before this returns or raises.
     """
     t0 = time.perf_counter()
     sim = FrankySim()
@@ -133,7 +163,8 @@ def run_demo(samples: int = 50, test_samples: int = 20, targets: int = 3, camera
         assert host is not None  # start() raised otherwise
         stage(f"franky-sim up on {host} (pid {sim_pid}) after {time.perf_counter() - t0:.1f} s")
         driver = FrankaDriver(host, realtime=False)
-        robot = SafeRobot(driver, SafetyLimits(max_step=max_step, speed_scale=speed, settle_s=settle_s))
+        robot = SafeRobot(driver, SafetyLimits(max_step=max_step, speed_scale=speed, settle_s=settle_s,
+                                               rest_tol=rest_tol, rest_dt=rest_dt, rest_readings=rest_readings))
         try:
             summary = demo_body(robot, samples, test_samples, targets, cameras, seed, online, progress, stage)
         finally:
@@ -144,7 +175,9 @@ def run_demo(samples: int = 50, test_samples: int = 20, targets: int = 3, camera
         sim.close()
     gone = sim.gone and (host is None or port_closed(host))
     summary.update({"robot": "franka-sim", "host": host, "versions": versions(), "simulator_gone": bool(gone),
-                    "seconds": time.perf_counter() - t0})
+                    "seconds": time.perf_counter() - t0, "machine": machine_info()})
+    summary["config"] = {"command": demo_command(samples, test_samples, targets, cameras, seed), "seed": seed,
+                         "online": online}
     summary["checks"] = {
         "readback": summary["readback"]["max_rad"] <= READBACK_TOL_RAD,
         "test_error_ratio": summary["test_error"]["ratio"] <= ERROR_RATIO_MAX,
@@ -153,6 +186,16 @@ def run_demo(samples: int = 50, test_samples: int = 20, targets: int = 3, camera
     }
     summary["passed"] = all(summary["checks"].values())
     return summary
+
+
+def demo_command(samples: int, test_samples: int, targets: int, cameras: int, seed: int) -> str:
+    """The ``dvs demo --robot franka-sim`` command line of these settings (defaults left out)."""
+    cmd = "dvs demo --robot franka-sim"
+    for flag, v, default in (("--samples", samples, 50), ("--test-samples", test_samples, 20),
+                             ("--targets", targets, 3), ("--cameras", cameras, 2), ("--seed", seed, 0)):
+        if v != default:
+            cmd += f" {flag} {v}"
+    return cmd + " --json"
 
 
 def demo_body(robot: SafeRobot, samples, test_samples, targets, cameras, seed, online, progress, stage) -> dict:
@@ -170,9 +213,10 @@ def demo_body(robot: SafeRobot, samples, test_samples, targets, cameras, seed, o
         stage(f"learning from {train.T} samples")
         res = learn(train)
         model = res.model
-        ours = error_stats(model.predict_np(te["joints"]), te["pixels"])
-        floor = error_stats(te["true_pixels"], te["pixels"])
-        stage(f"held-out error: learned {ours['mean']:.3f} px, true geometry {floor['mean']:.3f} px")
+        true_all = np.stack([pb.true_pixels(q, mask=False) for q in te["joints"]])
+        err = held_out_errors(model.predict_np(te["joints"]), te["pixels"], true_all, te["true_pixels"])
+        stage(f"held-out error on the same {err['features']} detections: learned {err['learned_mean']:.3f} px, true "
+              f"geometry {err['true_geometry_mean']:.3f} px")
         limits = cell.joint_limits
         rng = np.random.default_rng(seed + 7)
         cfg = ServoConfig(tol_px=0.1, max_steps=20, max_joint_step=0.9 * robot.limits.max_step)
@@ -203,9 +247,15 @@ def demo_body(robot: SafeRobot, samples, test_samples, targets, cameras, seed, o
         "test_samples": int(te["joints"].shape[0]),
         "cameras": int(cameras),
         "safety": {"max_step_rad": robot.limits.max_step, "speed_scale": robot.limits.speed_scale,
-                   "settle_s": robot.limits.settle_s},
+                   "settle_s": robot.limits.settle_s, "rest_tol_rad": robot.limits.rest_tol,
+                   "rest_dt_s": robot.limits.rest_dt, "rest_readings": robot.limits.rest_readings,
+                   "read_window_s": getattr(robot.driver, "read_window_s", None), "corrections": robot.corrections,
+                   "correct_tol_rad": robot.limits.correct_tol, "correct_max_rad": robot.limits.correct_max,
+                   "correct_backoff_rad": robot.limits.correct_backoff},
         "readback": {
             "commands": int(robot.commands),
+            "asked": int(rb.shape[0]),
+            "corrections": int(robot.corrected),
             "max_rad": float(rb.max()),
             "median_rad": float(np.median(rb.max(1))),
             "p95_rad": float(np.percentile(rb.max(1), 95)),
@@ -213,45 +263,61 @@ def demo_body(robot: SafeRobot, samples, test_samples, targets, cameras, seed, o
             "within_tol_fraction": float((rb.max(1) <= READBACK_TOL_RAD).mean()),
         },
         "learn_seconds": float(res.seconds),
-        "test_error": {"learned_mean": ours["mean"], "true_geometry_mean": floor["mean"],
-                       "ratio": ours["mean"] / floor["mean"]},
+        "test_error": err,
         "servo": {"targets": len(finals), "within_tol": int(sum(f <= TARGET_TOL_PX for f in finals)),
                   "final_px": finals, "steps": steps, "reasons": reasons, "online": bool(online)},
     }
 
 
-def section(d: dict, baseline: dict | None = None) -> str:
+def section(d: dict, baseline: dict | None = None, reruns: tuple = ()) -> str:
     """Markdown of a stored ``dvs demo --robot franka-sim --json`` result (``docs/franka_sim.json``); with
-    ``baseline``, a stored ``dvs demo --env panda --json`` (the same PyBullet cell without franky) for comparison."""
+    ``baseline``, a stored ``dvs demo --env panda --json`` (the same PyBullet cell without franky) for comparison;
+    ``reruns``: further results of the same command, one line each (the spread between runs)."""
     rb, te, sv = d["readback"], d["test_error"], d["servo"]
     ok = d["checks"]
     mark = {True: "yes", False: "**no**"}
     per_joint = ", ".join(f"{1e3 * x:.2f}" for x in rb["max_rad_per_joint"])
     lines = [
-        f"Measured with `dvs demo --robot franka-sim --json` (stored in `docs/franka_sim.json`; franky-control "
+        f"Measured with `{d['config']['command']}` (stored in `docs/franka_sim.json`; franky-control "
         f"{d['versions'].get('franky-control')}, franky-sim {d['versions'].get('franky-sim')}, {d['samples']} "
         f"training and {d['test_samples']} held-out samples, {d['cameras']} cameras, {d['seconds']:.0f} s wall "
-        "on a shared CPU).",
+        f"on a shared CPU, load average {d['machine'].get('load_average', ['?'])[0]}).",
         "",
         "| check | target | measured | met |",
         "| --- | --- | --- | --- |",
-        f"| joints read back vs commanded, worst of {rb['commands']} commands | <= {1e3 * READBACK_TOL_RAD:.1f} mrad | "
+        f"| joints read back vs the joints asked for, worst of {rb['asked']} asked positions ({rb['commands']} "
+        f"commands, {rb['corrections']} of them read-back corrections) | <= {1e3 * READBACK_TOL_RAD:.1f} mrad | "
         f"{1e3 * rb['max_rad']:.2f} mrad (median {1e3 * rb['median_rad']:.2f}, p95 {1e3 * rb['p95_rad']:.2f}; "
-        f"{100 * rb['within_tol_fraction']:.0f}% of commands within) | {mark[ok['readback']]} |",
-        f"| held-out error, learned / true geometry | <= {ERROR_RATIO_MAX} | {te['learned_mean']:.3f} / "
-        f"{te['true_geometry_mean']:.3f} px = {te['ratio']:.3f} | {mark[ok['test_error_ratio']]} |",
+        f"{100 * rb['within_tol_fraction']:.0f}% within) | {mark[ok['readback']]} |",
+        f"| held-out error on the same {te['features']} detections, learned / true geometry | <= {ERROR_RATIO_MAX} | "
+        f"{te['learned_mean']:.3f} / {te['true_geometry_mean']:.3f} px = {te['ratio']:.3f} | "
+        f"{mark[ok['test_error_ratio']]} |",
         f"| targets reached within {TARGET_TOL_PX} px | 3/3 | {sv['within_tol']}/{sv['targets']} (final "
         f"{', '.join(f'{x:.3f}' for x in sv['final_px'])} px; steps {sv['steps']}) | {mark[ok['targets']]} |",
         f"| simulator process gone afterwards | yes | {'yes' if d['simulator_gone'] else 'no'} | "
         f"{mark[ok['simulator_gone']]} |",
         "",
         f"Worst read-back error per joint (mrad): {per_joint}.",
+        "",
+        f"Held-out error on the {te['visible_features']} detections whose marker the cell calls visible: learned "
+        f"{te['learned_visible_mean']:.3f} / true {te['true_geometry_visible_mean']:.3f} px = "
+        f"{te['visible_ratio']:.3f}. The figure reported before this change, every detection for the learned "
+        f"model over the visible ones only for the true geometry, is {te['unpaired_ratio']:.3f}.",
     ]
+    for k, r in enumerate(reruns, 2):
+        t, v = r["test_error"], r["servo"]
+        lines += ["", f"Run {k} of the same command: read-back worst {1e3 * r['readback']['max_rad']:.2f} mrad "
+                  f"({r['readback']['corrections']} corrections over {r['readback']['asked']} asked positions); "
+                  f"learned / true {t['ratio']:.3f}; {v['within_tol']}/{v['targets']} targets; simulator gone: "
+                  f"{'yes' if r['simulator_gone'] else 'no'}; {r['seconds']:.0f} s; all checks: "
+                  f"{'yes' if r['passed'] else 'no'}."]
     if baseline is not None:
         b, bs = baseline["test_error"], baseline["servo"]
-        lines += ["", f"The same PyBullet Panda cell without franky (`dvs demo --env panda --json --out DIR`, stored "
-                  f"in `docs/panda_demo.json`): held-out error learned / true geometry {b['learned_mean']:.3f} / "
-                  f"{b['true_geometry_mean']:.3f} px = {b['learned_mean'] / b['true_geometry_mean']:.3f}; "
+        cmd = baseline.get("command", "dvs demo --env panda")
+        lines += ["", f"The same PyBullet Panda cell without franky (`{cmd}`, "
+                  f"stored in `docs/panda_demo.json`): held-out error on the same detections, learned / true geometry "
+                  f"{b['learned_mean']:.3f} / {b['true_geometry_mean']:.3f} px = {b['ratio']:.3f} (visible "
+                  f"markers only: {b['visible_ratio']:.3f}; unpaired, as before: {b['unpaired_ratio']:.3f}); "
                   f"{bs['converged']}/{bs['targets']} targets within 0.5 px."]
     return "\n".join(lines) + "\n"
 
@@ -259,26 +325,29 @@ def section(d: dict, baseline: dict | None = None) -> str:
 BEGIN, END = "<!-- franka-sim:begin -->", "<!-- franka-sim:end -->"
 
 
-def render_into(json_path: str, md_path: str, baseline_path: str | None = None) -> None:
-    """Replace the block between ``BEGIN`` and ``END`` in ``md_path`` by ``section`` of ``json_path`` (and of the
-    baseline result at ``baseline_path``, if given)."""
-    with open(json_path) as f:
-        d = json.load(f)
-    baseline = None
-    if baseline_path is not None:
-        with open(baseline_path) as f:
-            baseline = json.load(f)
+def render_into(json_path: str, md_path: str, baseline_path: str | None = None, *rerun_paths: str) -> None:
+    """Replace the block between ``BEGIN`` and ``END`` in ``md_path`` by ``section`` of ``json_path`` (with the
+    baseline result at ``baseline_path`` and the reruns at ``rerun_paths``, if given)."""
+
+    def load(path):
+        with open(path) as f:
+            return json.load(f)
+
+    d = load(json_path)
+    baseline = None if baseline_path is None else load(baseline_path)
+    reruns = tuple(load(p) for p in rerun_paths)
     with open(md_path) as f:
         text = f.read()
     if BEGIN not in text or END not in text:
         raise DVSError(f"{md_path} has no '{BEGIN}' ... '{END}' block to fill")
     head, rest = text.split(BEGIN, 1)
     _, tail = rest.split(END, 1)
-    out = head + BEGIN + "\n" + section(d, baseline) + END + tail
+    out = head + BEGIN + "\n" + section(d, baseline, reruns) + END + tail
     atomic_write(md_path, lambda f: f.write(out), mode="w")
 
 
 if __name__ == "__main__":
-    if len(sys.argv) not in (3, 4):
-        sys.exit("usage: python -m durablevs.experiments.franka_sim_demo RESULT.json DOC.md [BASELINE.json]")
+    if len(sys.argv) < 3:
+        sys.exit("usage: python -m durablevs.experiments.franka_sim_demo RESULT.json DOC.md [BASELINE.json "
+                 "[RERUN.json ...]]")
     render_into(*sys.argv[1:])
