@@ -11,15 +11,17 @@ kernel) and franky-sim on a loopback address (``realtime=False``). franky is imp
 
 ``settle_corrections = 3``: ``SafeRobot`` reads the joints back after each command has settled and re-commands
 the residual of the joints that stopped more than ``SafetyLimits.correct_tol`` from the asked ones, at most three
-times, each correction checked like a command. franky's motion ends exactly on the target (``q_d`` equals it);
-what the arm does after that is its joint controller's. On franky-sim that matters for joint 7: its PD
-(kp 2000, kd 200 at 1 kHz, with franky-sim's torque computed outside MuJoCo's implicit integration) against
-joint 7's ~0.076 kg m^2 (armature included) gives kd dt / I = 2.6 > 2, a discretely unstable velocity loop.
-The wrist ends every real motion in a period-2 limit cycle at the 12 Nm torque limit whose centre sits
-+-1.77 mrad from the held target; the cycle survives small moves, so one re-command of target - residual puts
-its centre on the target (measured: 1.77 -> < 0.05 mrad). The joint impedance cannot be changed instead:
-franky-sim acknowledges ``set_joint_impedance`` without applying it. On a real arm a correction is sent only
-where a joint stops more than ``correct_tol`` (0.25 mrad by default) from the asked position.
+times, each correction ending with a move the way the command went and checked like a command
+(``SafeRobot.correct_residual``). ``read_joints`` averages ``read_window_s`` (20 ms) of franky's 1 kHz states.
+franky's motion ends exactly on the target (``q_d`` equals it); what the arm does after that is its joint
+controller's. On franky-sim that matters for joint 7: its PD (kp 2000, kd 200 at 1 kHz, the torque computed
+outside MuJoCo's implicit integration) against joint 7's ~0.076 kg m^2 (armature included) gives kd dt / I = 2.6
+> 2, a discretely unstable velocity loop. After a motion the wrist sits in a period-2 limit cycle at the 12 N m
+torque limit whose centre is about +-1.77 mrad from the held target; the averaged reading finds the centre and
+the correction moves it onto the target. The joint impedance cannot be changed instead: franky-sim acknowledges
+``set_joint_impedance`` without applying it. On a real arm a correction is sent only where a joint stops more
+than ``correct_tol`` (0.25 mrad by default) from the asked position. The measurements: docs/hardware.md and
+``durablevs.experiments.franky_wrist``.
 """
 
 from __future__ import annotations
