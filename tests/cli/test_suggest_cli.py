@@ -43,6 +43,25 @@ def test_suggest_writes_k_joint_rows_and_rejects_bad_limits(model_file, capsys):
     assert not (d / "x.npz").exists()
 
 
+def test_suggest_over_a_home_box_and_bad_boxes(model_file, capsys):
+    d = model_file
+    if not (d / "m.json").exists():
+        assert main(["learn", str(d / "tr.npz"), "--out", str(d / "m.json")]) == 0
+    q = np.load(d / "tr.npz")["joints"]
+    home = q.mean(0)
+    args = ["suggest", str(d / "m.json"), "--pool", "40", "--k", "2", "--home", ",".join(f"{v:.6f}" for v in home),
+            "--spread", "0.2"]
+    assert main(args + ["--out", str(d / "box.npz")]) == 0
+    j = np.load(d / "box.npz")["joints"]
+    assert j.shape == (2, 6) and (np.abs(j - home) <= 0.2 + 1e-5).all()
+    capsys.readouterr()
+    assert main(args[:-4] + ["--home", "0,0", "--spread", "0.2", "--out", str(d / "y.npz")]) == 2
+    assert "--home" in capsys.readouterr().err
+    assert main(args[:-4] + ["--spread", "0.2", "--out", str(d / "y.npz")]) == 2
+    assert "go together" in capsys.readouterr().err
+    assert not (d / "y.npz").exists()
+
+
 def test_collect_active_in_pybullet_stops_at_the_budget(tmp_path, capsys):
     pytest.importorskip("pybullet")
     out = tmp_path / "a.npz"

@@ -1,6 +1,6 @@
 """The active / scale evaluations' summaries and markdown from hand-made rows (no learning)."""
 
-from durablevs.experiments.active_eval import needed, section, summarize
+from durablevs.experiments.active_eval import merged, needed, section, summarize
 from durablevs.experiments.scale_bench import section as scale_section
 
 
@@ -25,7 +25,26 @@ def test_summary_counts_and_section():
            "config": {"command": "dvs active-eval", "cameras": 2, "noise_px": 0.4, "test_samples": 100,
                       "initial": 6}}
     md = section(res)
-    assert "| ur5 | 3 | 3/3 | 0/3 |" in md and "0.67" in md
+    assert "| ur5 | 3/3 | 0/3 |" in md  # predicted within 20 % at 20 and 50
+    assert "| ur5 | 3 | 12 | 8 | 0.67 | 0.67 | 3 / 0 | 0 / 0 |" in md
+    assert s["needed_random_early_median"] == 12 and s["needed_active_early_median"] == 8
+
+
+def test_parts_run_apart_are_joined_per_cell():
+    pred = {"rows": [{"robot": "ur5", "seed": s, "floor": 0.5, "error": "", "seconds": 1.0,
+                      "predicted": [_pt(20, 1.05, 1.04), _pt(50, 1.02, 1.6)]} for s in range(2)],
+            "config": {"robots": ["ur5"], "cells": 2, "parts": ["predicted"], "command": "A"}}
+    act = {"rows": [{"robot": "ur5", "seed": s, "floor": 0.5, "error": "", "seconds": 2.0,
+                     "random": [_pt(12, 1.09, 1.07)], "active": [_pt(8, 1.08, 1.06)], "needed_random": 12,
+                     "needed_active": 8 + s} for s in range(2)],
+           "config": {"robots": ["ur5"], "cells": 2, "parts": ["active"], "command": "B"}}
+    res = merged([pred, act])
+    s = res["summary"]["robots"][0]
+    assert s["at20"]["within20"] == 2 and s["at50"]["within20"] == 0
+    assert s["active_cells"] == 2 and s["needed_active_median"] == 8.5
+    assert res["config"]["command"] == "A; B" and len(res["rows"]) == 2
+    pred_only = summarize(pred["rows"])
+    assert pred_only["active_cells"] == 0 and "needed_random_median" not in pred_only
 
 
 def test_scale_section_renders_rows_and_failures():

@@ -19,7 +19,7 @@ from durablevs.learning.accuracy import (
     state_from_model,
 )
 from durablevs.learning.learn import learn
-from durablevs.learning.suggest import candidate_pool, collect_active, greedy_select, suggest
+from durablevs.learning.suggest import Region, candidate_pool, collect_active, greedy_select, spread_design, suggest
 from durablevs.sim.zoo import make_zoo_cell
 
 
@@ -130,3 +130,37 @@ def test_collect_active_stops_by_the_rule_or_the_budget(fitted):
     assert not res.stopped and res.dataset.T == 10 and [r["samples"] for r in res.rounds] == [8, 10]
     res = collect_active(lambda q: cell.render(q, 0.4, rng), first, k=2, tol=10.0, max_samples=10, pool=40)
     assert res.stopped and res.dataset.T == 8
+
+
+def test_region_draws_stay_in_the_box_and_in_view(fitted):
+    cell, _, _, model = fitted
+    st = state_from_model(model)
+    lim = cell.arm.limits.copy()
+    lim[0] = [cell.arm.home[0] - 0.1, cell.arm.home[0] + 0.05]  # a limit inside the box clips it
+    region = Region(cell.arm.home, cell.arm.spread, lim)
+    q = region.draw(model, st, 80, np.random.default_rng(0))
+    assert len(q) == 80
+    assert (np.abs(q - cell.arm.home) <= cell.arm.spread + 1e-12).all()
+    assert (q[:, 0] >= lim[0, 0]).all() and (q[:, 0] <= lim[0, 1]).all()
+    vis = st.view.visible(st.P, model.predict_np(q), q)
+    assert ((vis.sum(-1) >= 4).sum(-1) >= 2).all()
+    sug = suggest(model, k=2, pool=60, seed=0, region=region)
+    assert sug.ratio_after < sug.ratio_before
+    assert (np.abs(sug.joints - cell.arm.home) <= cell.arm.spread + 1e-12).all()
+    with pytest.raises(DVSError, match="limits"):
+        Region(cell.arm.home, cell.arm.spread, np.zeros((2, 2)))
+
+
+def test_spread_design_spreads_and_skips_unseen():
+    region = Region(np.zeros(2), np.ones(2))
+    q = spread_design(region, 4, lambda x: True, seed=0, draws=400)
+    assert np.linalg.norm(q[0]) < 0.2  # the draw nearest home first
+    assert (np.abs(q[1:]) > 0.6).any(-1).all()  # then far from it: towards the corners
+    d = np.linalg.norm(q[:, None] - q[None], axis=-1) + 9 * np.eye(4)
+    rnd = np.random.default_rng(1).uniform(-1, 1, (200, 4, 2))
+    d_rnd = (np.linalg.norm(rnd[:, :, None] - rnd[:, None], axis=-1) + 9 * np.eye(4)).min((1, 2))
+    assert d.min() > np.quantile(d_rnd, 0.95)  # farther apart than 95 % of random draws of 4
+    q2 = spread_design(region, 3, lambda x: bool(x[0] > 0), seed=0)
+    assert (q2[:, 0] > 0).all()
+    with pytest.raises(DVSError, match="seen"):
+        spread_design(region, 3, lambda x: False, seed=0, draws=20)

@@ -1,7 +1,9 @@
 """dvs suggest | active-eval: next-best samples from a model's predicted accuracy, and its evaluation.
 
-    dvs suggest MODEL.json --pool N --k K --out NEXT.npz [--seed S] [--limits LO:HI,...] [--json]
-    dvs active-eval [--robots ur5 iiwa7 random6] [--cells 20] [--out docs/active.json] [--md docs/active.md]
+    dvs suggest MODEL.json --pool N --k K --out NEXT.npz [--seed S] [--limits LO:HI,...]
+                [--home Q1,...,Qn --spread S] [--json]
+    dvs active-eval [--robots ur5 iiwa7 random6] [--cells 20] [--first 0] [--parts predicted active]
+                    [--out docs/active.json] [--md docs/active.md] [--render A.json ...]
 """
 
 from __future__ import annotations
@@ -19,15 +21,25 @@ def register(sub) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--limits", default=None,
                    help="joint limits, n pairs LO:HI separated by commas (radians / metres)")
+    p.add_argument("--home", default=None, help="with --spread: where the model will be used, n joint values "
+                   "separated by commas; candidates and the criterion's workspace are then uniform in home +- "
+                   "spread (default: around the training joints)")
+    p.add_argument("--spread", default=None, help="with --home: half-width, one value or n separated by commas")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_suggest)
 
     p = sub.add_parser("active-eval", help="predicted vs measured held-out error; active vs random collection")
     p.add_argument("--robots", nargs="+", default=["ur5", "iiwa7", "random6"])
     p.add_argument("--cells", type=int, default=20)
+    p.add_argument("--first", type=int, default=0, help="first cell seed")
+    p.add_argument("--parts", nargs="+", default=["predicted", "active"], choices=["predicted", "active"],
+                   help="predicted: predicted vs measured error at 20 and 50 samples; active: samples to 1.1x the "
+                   "floor, random vs active (default both)")
     p.add_argument("--jobs", type=int, default=1)
-    p.add_argument("--out", default=None, help="JSON results (written atomically)")
+    p.add_argument("--out", default=None, help="JSON results (written atomically; rows so far in OUT.partial)")
     p.add_argument("--md", default=None, help="also render the markdown section (and its PNG figure) here")
+    p.add_argument("--render", nargs="+", default=None, help="re-render --out / --md from these JSONs (a run's "
+                   "output or an interrupted run's .partial file; several: their rows joined per cell)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_active_eval)
 
@@ -47,6 +59,27 @@ def parse_limits(text: str | None, n: int):
     return np.array(pairs)
 
 
+def parse_region(home: str | None, spread: str | None, n: int, limits):
+    """--home / --spread -> learning.suggest.Region (None when neither is given); DVSError naming the flag."""
+    if home is None and spread is None:
+        return None
+    if home is None or spread is None:
+        raise DVSError("--home and --spread go together")
+    import numpy as np
+
+    from durablevs.learning.suggest import Region
+
+    try:
+        h = np.array([float(v) for v in home.split(",")])
+        s = np.array([float(v) for v in spread.split(",")])
+    except ValueError:
+        raise DVSError(f"--home and --spread must be numbers separated by commas, found {home!r}, {spread!r}") \
+            from None
+    if h.shape != (n,) or s.shape not in ((1,), (n,)) or (s < 0).any():
+        raise DVSError(f"--home must be {n} values and --spread 1 or {n} values >= 0, found {len(h)} and {len(s)}")
+    return Region(h, s, limits)
+
+
 def cmd_suggest(a) -> int:
     if a.pool < 1 or a.k < 1:
         raise DVSError(f"--pool and --k must be >= 1, found {a.pool} and {a.k}")
@@ -57,7 +90,9 @@ def cmd_suggest(a) -> int:
     from durablevs.learning.suggest import suggest
 
     model = load_model(a.model)
-    sug = suggest(model, a.k, a.pool, a.seed, limits=parse_limits(a.limits, model.n))
+    limits = parse_limits(a.limits, model.n)
+    sug = suggest(model, a.k, a.pool, a.seed, limits=limits,
+                  region=parse_region(a.home, a.spread, model.n, limits))
     save_npz(a.out, joints=sug.joints)
     out = {"out": a.out, **sug.to_dict(), "joints": sug.joints.tolist()}
     if a.json:
@@ -74,9 +109,12 @@ def cmd_active_eval(a) -> int:
         if path:
             check_out_dir(path)
     from durablevs.cli.common import emit_json
-    from durablevs.experiments.active_eval import run, write_outputs
+    from durablevs.experiments.active_eval import execute, run, write_outputs
 
-    res = run(a.robots, a.cells, jobs=a.jobs)
+    if a.render:
+        return int(execute(a))
+    res = run(a.robots, a.cells, jobs=a.jobs, partial=a.out + ".partial" if a.out else None, parts=a.parts,
+              first=a.first)
     write_outputs(res, a.out, a.md)
     if a.json:
         emit_json(res["summary"])

@@ -71,7 +71,8 @@ def register(sub) -> None:
                         "(default 0: the hand camera only)")
     p.add_argument("--board-markers", type=int, default=6, help="with --hand-camera: markers on the board (4-8, "
                                                                   "default 6)")
-    p.add_argument("--initial", type=int, default=6, help="with --active: random samples to start from")
+    p.add_argument("--initial", type=int, default=6,
+                   help="with --active: samples to start from (spread over the box around home)")
     p.set_defaults(func=run)
     register_wrist_eval(sub)
 

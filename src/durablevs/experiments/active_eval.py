@@ -1,22 +1,29 @@
 """The active-learning evaluation (issue 19, "Must show"): predicted vs measured held-out error, and samples
 needed by active collection vs random actions around home.
 
-``dvs active-eval [--robots ur5 iiwa7 random6] [--cells 20] [--jobs 1] [--out docs/active.json]
-[--md docs/active.md]`` (or ``python -m durablevs.experiments.active_eval ...``).
+``dvs active-eval [--robots ur5 iiwa7 random6] [--cells 20] [--parts predicted active] [--jobs 1]
+[--out docs/active.json] [--md docs/active.md]`` (or ``python -m durablevs.experiments.active_eval ...``).
 
 Cells: ``experiments.zoo_eval.zoo_cell`` (independent numpy DH + ``cv2.projectPoints`` generator, 2 cameras,
 3 markers, 0.4 px noise). Held-out error and floor exactly as ``zoo_eval.run_cell``: mean pixel distance of the
-model's predictions to the noisy pixels of 100 held-out samples (drawn like the training ones), over their
-observed features; floor = the same mean for the noise-free truth; ratio = error / floor.
+model's predictions to the noisy pixels of 100 held-out samples (drawn like the training ones: uniform in the
+cell's box home +- spread, kept where >= 2 cameras see >= 4 features), over their observed features; floor =
+the same mean for the noise-free truth; ratio = error / floor. The held-out set is drawn before either curve
+is run and is the same for both.
 
-Per cell (``run_cell``):
+Per cell (``run_cell``), two parts:
 
-* random: the first T samples of one random sequence around home (``ZooCell.dataset``) for T in
-  ``RANDOM_GRID`` (stopping once the measured ratio <= ``TARGET`` except that 20 and 50 are always learned);
-  for each, the measured and the predicted (``learning.accuracy``) held-out error;
-* active: the first ``INITIAL`` samples of the same sequence, then ``learning.suggest.collect_active`` with one
-  suggestion per round (the truth renders each suggested configuration with 0.4 px noise), until the measured
-  ratio <= ``TARGET`` or ``ACTIVE_MAX`` samples;
+* ``predicted``: learn the first T of one random sequence around home (``ZooCell.dataset``) for T in
+  ``PREDICT_AT``; for each, the measured and the predicted (``learning.accuracy``) held-out error.
+* ``active``: the random curve, the first T samples of the same sequence for T in ``RANDOM_GRID`` (every count
+  up to 30, then by 5), stopping at the first T whose measured ratio <= ``TARGET`` (a point of ``predicted``
+  is reused, not learned again); the active curve, ``INITIAL`` configurations spread out over the same box
+  (``learning.suggest.spread_design``: no model; a configuration the cameras do not see is skipped, as the
+  random sequence skips it), then ``learning.suggest.collect_active`` with one suggestion per round over the
+  same box (``Region(home, spread, limits)``: the candidates and the criterion's workspace are draws of the
+  box the model predicts in view; the truth renders each suggested configuration with 0.4 px noise), until
+  the measured ratio <= ``TARGET`` or ``ACTIVE_MAX`` samples. What the active side knows of the cell: home,
+  spread and limits (what random collection around home is given), and the samples it collected.
 * samples needed = the first T whose measured ratio <= ``TARGET``; a run that never gets there counts as
   its budget + 1 (censored; the count of those is reported).
 
@@ -46,16 +53,20 @@ from durablevs.io.dataset import Dataset
 from durablevs.io.jsonable import to_jsonable
 from durablevs.learning.accuracy import prediction_of
 from durablevs.learning.learn import learn
-from durablevs.learning.suggest import collect_active
+from durablevs.learning.suggest import Region, collect_active, spread_design
 
 log = logging.getLogger(__name__)
 
 TARGET = 1.1
-RANDOM_GRID = (6, 7, 8, 9, 10, 11, 12, 14, 16, 18, 20, 25, 30, 40, 50)
-ALWAYS = (20, 50)
+EARLY = 1.3  # a diagnostic: samples to a model in the right basin (ratio <= EARLY), then on to TARGET
+RANDOM_GRID = tuple(range(6, 31)) + (35, 40, 45, 50)
+PREDICT_AT = (20, 50)
+ALWAYS = PREDICT_AT  # the name of earlier versions
 INITIAL = 6
-ACTIVE_MAX = 20
+ACTIVE_MAX = 30
+POOL = 300
 WITHIN = 0.2
+PARTS = ("predicted", "active")
 
 
 def prefix(ds: Dataset, T: int) -> Dataset:
@@ -80,67 +91,103 @@ def point(model, te: Dataset, floor: float, T: int) -> dict:
     return {"samples": T, "error": e, "ratio": e / floor, "predicted_error": pe, "predicted_ratio": pr}
 
 
-def needed(curve: list[dict], budget: int) -> int:
-    hit = [c["samples"] for c in curve if c["ratio"] <= TARGET]
+def learned_point(ds: Dataset, te: Dataset, floor: float, T: int, seed: int) -> dict:
+    """Learn the first T samples of ds and measure them (a failure is a point with an infinite error)."""
+    try:
+        return point(learn(prefix(ds, T), seed=seed).model, te, floor, T)
+    except Exception as ex:
+        return {"samples": T, "error": float("inf"), "ratio": float("inf"), "predicted_error": float("nan"),
+                "predicted_ratio": float("nan"), "failed": f"{type(ex).__name__}: {ex}"[:200]}
+
+
+def needed(curve: list[dict], budget: int, target: float = TARGET) -> int:
+    """The first sample count of ``curve`` whose measured ratio <= target; budget + 1 when none."""
+    hit = [c["samples"] for c in curve if c["ratio"] <= target]
     return int(min(hit)) if hit else budget + 1
 
 
-def run_cell(robot: str, seed: int) -> dict:
-    """One cell: both curves (see the module docstring)."""
+def region_of(cell) -> Region:
+    """What random collection around home is given: home, spread, joint limits."""
+    return Region(cell.arm.home, cell.arm.spread, cell.arm.limits)
+
+
+def seen(cell, q: np.ndarray) -> bool:
+    """q (n,): do >= min(2, c) cameras see >= 4 features there (the rule the random samples are kept by)?"""
+    return bool(cell._cameras_seeing(q[None], 4)[0] >= min(2, cell.c))
+
+
+def run_cell(robot: str, seed: int, parts=PARTS) -> dict:
+    """One cell: the parts asked for (see the module docstring)."""
     t0 = time.perf_counter()
     cell = zoo_cell(robot, 2, seed)
-    te = cell.dataset(TEST_SAMPLES, 2000 + seed, NOISE)
+    te = cell.dataset(TEST_SAMPLES, 2000 + seed, NOISE)  # fixed before either curve
     floor = float(error_stats(te.extra["true_pixels"], te.pixels)["mean"])
     seq = cell.dataset(max(RANDOM_GRID), 1000 + seed, NOISE)
+    row: dict = {"robot": robot, "seed": seed, "floor": floor, "error": ""}
+    pred = [learned_point(seq, te, floor, T, seed) for T in PREDICT_AT] if "predicted" in parts else []
+    row["predicted"] = pred
+    row["seconds_predicted"] = time.perf_counter() - t0
+    if "active" not in parts:
+        row["seconds"] = row["seconds_predicted"]
+        return row
+    t1 = time.perf_counter()
+    done = {p["samples"]: p for p in pred}
     rnd: list[dict] = []
-    reached = False
     for T in RANDOM_GRID:
-        if reached and T not in ALWAYS:
-            continue
-        try:
-            res = learn(prefix(seq, T), seed=seed)
-            rnd.append(point(res.model, te, floor, T))
-        except Exception as ex:
-            rnd.append({"samples": T, "error": float("inf"), "ratio": float("inf"), "predicted_error": float("nan"),
-                        "predicted_ratio": float("nan"), "failed": f"{type(ex).__name__}: {ex}"[:200]})
-        reached = reached or rnd[-1]["ratio"] <= TARGET
+        rnd.append(done[T] if T in done else learned_point(seq, te, floor, T, seed))
+        if rnd[-1]["ratio"] <= TARGET:
+            break
+    row["seconds_random"] = time.perf_counter() - t1
+    t2 = time.perf_counter()
     act: list[dict] = []
     rng = np.random.default_rng(5000 + seed)
+    region = region_of(cell)
 
     def on_round(r, model):
         act.append(point(model, te, floor, r["samples"]))
         if act[-1]["ratio"] <= TARGET:
             raise StopActive
 
-    err = ""
     try:
-        collect_active(lambda q: cell.render(q, NOISE, rng), prefix(seq, INITIAL), k=1, tol=-1.0,
-                       max_samples=ACTIVE_MAX, seed=seed, on_round=on_round)
+        q0 = spread_design(region, INITIAL, lambda q: seen(cell, q), seed=7000 + seed)
+        init = replace(seq, joints=q0, pixels=cell.render(q0, NOISE, rng), actions=np.diff(q0, axis=0), extra={})
+        collect_active(lambda q: cell.render(q, NOISE, rng), init, k=1, tol=-1.0, max_samples=ACTIVE_MAX,
+                       pool=POOL, seed=seed, on_round=on_round, region=region)
     except StopActive:
         pass
     except Exception as ex:  # a failing run is a result of the table
-        err = f"{type(ex).__name__}: {ex}"[:200]
-    return {"robot": robot, "seed": seed, "floor": floor, "random": rnd, "active": act, "error": err,
-            "needed_random": needed(rnd, max(RANDOM_GRID)), "needed_active": needed(act, ACTIVE_MAX),
-            "seconds": time.perf_counter() - t0}
+        row["error"] = f"{type(ex).__name__}: {ex}"[:200]
+    row.update(random=rnd, active=act, needed_random=needed(rnd, max(RANDOM_GRID)),
+               needed_active=needed(act, ACTIVE_MAX), seconds_active=time.perf_counter() - t2,
+               seconds=time.perf_counter() - t0)
+    return row
 
 
 class StopActive(Exception):
     """Raised by the evaluation's round callback once the measured target is met (the truth is the judge)."""
 
 
-def _task(robot: str, seed: int) -> dict:
+def _task(robot: str, seed: int, parts=PARTS) -> dict:
     import torch
 
     torch.set_num_threads(1)
-    return run_cell(robot, seed)
+    return run_cell(robot, seed, parts)
+
+
+def prediction_points(row: dict) -> list[dict]:
+    """A row's points at ``PREDICT_AT`` (rows of earlier versions kept them in ``random``)."""
+    pts = row.get("predicted")
+    if pts is None:
+        pts = [p for p in row.get("random", []) if p["samples"] in PREDICT_AT]
+    return pts
 
 
 def summarize(rows: list[dict]) -> dict:
-    """Per robot: prediction checks at 20 and 50 samples and the samples-needed comparison."""
+    """Per robot: prediction checks at ``PREDICT_AT`` samples and the samples-needed comparison (over the rows
+    that ran each part)."""
     out: dict = {"robot": rows[0]["robot"], "cells": len(rows)}
-    for T in ALWAYS:
-        pts = [p for r in rows for p in r["random"] if p["samples"] == T]
+    for T in PREDICT_AT:
+        pts = [p for r in rows for p in prediction_points(r) if p["samples"] == T]
         rel = [abs(p["predicted_error"] - p["error"]) / p["error"] for p in pts]
         exc = [abs(p["predicted_ratio"] - p["ratio"]) / max(p["ratio"] - 1.0, 1e-9) for p in pts]
         out[f"at{T}"] = {"cells": len(pts), "within20": int(sum(x <= WITHIN for x in rel)),
@@ -150,50 +197,77 @@ def summarize(rows: list[dict]) -> dict:
                          "ratio_measured_median": float(np.median([p["ratio"] for p in pts])) if pts else None,
                          "ratio_predicted_median": float(np.median([p["predicted_ratio"] for p in pts]))
                          if pts else None}
-    nr = [r["needed_random"] for r in rows]
-    na = [r["needed_active"] for r in rows]
-    out.update(needed_random_median=float(np.median(nr)), needed_active_median=float(np.median(na)),
-               active_over_random=float(np.median(na) / np.median(nr)),
-               random_censored=int(sum(x > max(RANDOM_GRID) for x in nr)),
-               active_censored=int(sum(x > ACTIVE_MAX for x in na)), failed=int(sum(bool(r["error"]) for r in rows)))
+    act = [r for r in rows if "needed_active" in r]
+    out["active_cells"] = len(act)
+    if act:
+        nr = [r["needed_random"] for r in act]
+        na = [r["needed_active"] for r in act]
+        out.update(needed_random_median=float(np.median(nr)), needed_active_median=float(np.median(na)),
+                   active_over_random=float(np.median(na) / np.median(nr)),
+                   active_over_random_per_cell_median=float(np.median(np.asarray(na) / np.asarray(nr))),
+                   active_fewer=int(sum(a < b for a, b in zip(na, nr))),
+                   active_more=int(sum(a > b for a, b in zip(na, nr))),
+                   random_censored=int(sum(x > max(RANDOM_GRID) for x in nr)),
+                   needed_random_early_median=float(np.median([needed(r["random"], max(RANDOM_GRID), EARLY)
+                                                               for r in act])),
+                   needed_active_early_median=float(np.median([needed(r["active"], ACTIVE_MAX, EARLY)
+                                                               for r in act])),
+                   active_censored=int(sum(x > ACTIVE_MAX for x in na)))
+    out["failed"] = int(sum(bool(r.get("error")) for r in rows))
     return out
 
 
-def run(robots=("ur5", "iiwa7", "random6"), cells: int = 20, jobs: int = 1, partial: str | None = None) -> dict:
-    """The whole evaluation as one JSON-ready dict: {"summary", "rows", "config", "machine"}. partial: a JSON
-    file rewritten (atomically) with the rows done so far after each cell."""
+def run(robots=("ur5", "iiwa7", "random6"), cells: int = 20, jobs: int = 1, partial: str | None = None,
+        parts=PARTS, first: int = 0) -> dict:
+    """The whole evaluation as one JSON-ready dict: {"summary", "rows", "config", "machine"}. Cells are the
+    seeds first .. first + cells - 1, the robots interleaved (an interrupted run has the same number per
+    robot, give or take one). partial: a JSON file rewritten (atomically) with the rows done so far."""
     t0 = time.perf_counter()
-    tasks = [(r, s) for r in robots for s in range(cells)]
+    tasks = [(r, s) for s in range(first, first + cells) for r in robots]
     rows: list[dict] = []
 
     def take(row):
         rows.append(row)
         if partial:
-            write_json_atomic(partial, to_jsonable({"rows": rows}))
+            write_json_atomic(partial, to_jsonable({"rows": rows, "config": config(robots, cells, jobs, parts,
+                                                                                   first)}))
         log.info(f"[{len(rows)}/{len(tasks)}] {row['robot']} cell {row['seed']}: needed random "
-                 f"{row['needed_random']}, active {row['needed_active']} ({row['seconds']:.0f} s) {row['error']}")
+                 f"{row.get('needed_random')}, active {row.get('needed_active')} ({row['seconds']:.0f} s) "
+                 f"{row['error']}")
 
     if jobs <= 1:
         for t in tasks:
-            take(_task(*t))
+            take(_task(*t, parts))
     else:
         with ProcessPoolExecutor(max_workers=jobs, mp_context=get_context("spawn")) as ex:
-            for fu in as_completed([ex.submit(_task, *t) for t in tasks]):
+            for fu in as_completed([ex.submit(_task, *t, parts) for t in tasks]):
                 take(fu.result())
-    rows.sort(key=lambda r: (r["robot"], r["seed"]))
-    return assemble(rows, robots, cells, jobs, time.perf_counter() - t0)
+    return assemble(rows, robots, cells, jobs, time.perf_counter() - t0, parts, first)
 
 
-def assemble(rows: list[dict], robots, cells: int, jobs: int, seconds: float | None = None) -> dict:
+def config(robots, cells: int, jobs: int, parts=PARTS, first: int = 0) -> dict:
+    cmd = f"dvs active-eval --robots {' '.join(robots)} --cells {cells} --jobs {jobs}"
+    if tuple(parts) != PARTS:
+        cmd += f" --parts {' '.join(parts)}"
+    if first:
+        cmd += f" --first {first}"
+    return {"robots": list(robots), "cells": cells, "first": first, "parts": list(parts), "cameras": 2,
+            "noise_px": NOISE, "predict_at": list(PREDICT_AT), "random_grid": list(RANDOM_GRID),
+            "initial": INITIAL, "initial_design": "spread_design (farthest point in the home box, no model)",
+            "active_max": ACTIVE_MAX, "suggest_per_round": 1, "pool": POOL,
+            "region": "home +- spread within the joint limits (candidates and criterion workspace)",
+            "test_samples": TEST_SAMPLES, "within": WITHIN, "target_ratio": TARGET, "command": cmd}
+
+
+def assemble(rows: list[dict], robots, cells: int, jobs: int, seconds: float | None = None, parts=PARTS,
+             first: int = 0) -> dict:
     """The result dict of ``run`` from its rows (also for the rows of an interrupted run's partial file)."""
+    rows = sorted(rows, key=lambda r: (r["robot"], r["seed"]))
     robots = [rb for rb in robots if any(r["robot"] == rb for r in rows)]
     summary = {"robots": [summarize([r for r in rows if r["robot"] == rb]) for rb in robots],
-               "target_ratio": TARGET, "seconds": seconds}
-    return {"summary": summary, "rows": rows,
-            "config": {"robots": list(robots), "cells": cells, "cameras": 2, "noise_px": NOISE,
-                       "random_grid": list(RANDOM_GRID), "initial": INITIAL, "active_max": ACTIVE_MAX,
-                       "suggest_per_round": 1, "test_samples": TEST_SAMPLES, "within": WITHIN,
-                       "command": f"dvs active-eval --robots {' '.join(robots)} --cells {cells} --jobs {jobs}"},
+               "target_ratio": TARGET, "seconds": seconds,
+               "cell_seconds_median": float(np.median([r["seconds"] for r in rows])) if rows else None}
+    return {"summary": summary, "rows": rows, "config": config(robots, cells, jobs, parts, first),
             "machine": machine_info()}
 
 
@@ -211,54 +285,91 @@ def curves(rows: list[dict], key: str, grid) -> list:
     return out
 
 
+def reached(rows: list[dict], key: str, grid) -> list:
+    """Fraction of cells whose ``needed_<key>`` is <= each sample count of ``grid``."""
+    need = np.array([r[f"needed_{key}"] for r in rows], float)
+    return [float((need <= T).mean()) for T in grid]
+
+
 def figure(res: dict, path: str) -> None:
-    """Both curves per robot (median measured ratio vs samples), a PNG written atomically."""
+    """Per robot: the fraction of cells at <= 1.1x the floor vs samples (top) and the median measured ratio
+    (bottom), random and active; a PNG written atomically."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    robots = res["config"]["robots"]
-    grid = list(range(INITIAL, max(RANDOM_GRID) + 1))
-    fig, axes = plt.subplots(1, len(robots), figsize=(4 * len(robots), 3.2), squeeze=False)
-    for ax, rb in zip(axes[0], robots):
-        rows = [r for r in res["rows"] if r["robot"] == rb]
-        ax.plot(grid, curves(rows, "random", grid), label="random around home")
-        ax.plot(grid, curves(rows, "active", grid), label="active (dvs suggest)")
-        ax.axhline(TARGET, color="k", lw=0.8, ls="--")
-        ax.set_ylim(0.95, 1.6)
-        ax.set_title(rb)
-        ax.set_xlabel("samples")
-        ax.set_ylabel("held-out error / floor (median)")
-        ax.legend(fontsize=7)
+    robots = [s["robot"] for s in res["summary"]["robots"] if s.get("active_cells")]
+    grid = list(range(min(RANDOM_GRID), 31))
+    fig, axes = plt.subplots(2, max(len(robots), 1), figsize=(4 * max(len(robots), 1), 6), squeeze=False)
+    for j, rb in enumerate(robots):
+        rows = [r for r in res["rows"] if r["robot"] == rb and "needed_active" in r]
+        for key, label in (("random", "random around home"), ("active", "active (spread start + dvs suggest)")):
+            axes[0, j].step(grid, reached(rows, key, grid), where="post", label=label)
+            axes[1, j].plot(grid, curves(rows, key, grid), label=label)
+        axes[0, j].set_title(f"{rb} ({len(rows)} cells)")
+        axes[0, j].set_ylabel(f"cells at <= {TARGET}x the floor")
+        axes[0, j].set_ylim(0, 1.02)
+        axes[1, j].axhline(TARGET, color="k", lw=0.8, ls="--")
+        axes[1, j].set_ylim(0.95, 1.6)
+        axes[1, j].set_ylabel("held-out error / floor (median)")
+        for i in range(2):
+            axes[i, j].set_xlabel("samples")
+            axes[i, j].legend(fontsize=7)
     fig.tight_layout()
     atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=100), "wb", ".png")
     plt.close(fig)
 
 
+FIGURE = "figures/active_curves.png"  # relative to the markdown's folder
+
+
 def section(res: dict) -> str:
     """The markdown section of docs/active.md from the JSON of ``run``."""
     cfg = res["config"]
+    summ = res["summary"]["robots"]
     lines = ["## Predicted accuracy and active collection", "",
              f"Command: `{cfg['command']}` (zoo cells, {cfg['cameras']} cameras, {cfg['noise_px']} px noise, "
-             f"{cfg['test_samples']} held-out samples; held-out error and floor as in `dvs zoo-eval`). "
-             f"Active: {cfg['initial']} random samples, then one `dvs suggest` sample per round.", "",
-             "| robot | cells | pred. within 20 % @20 | @50 | excess within 2x @20 | @50 | samples to 1.1x: random | "
-             "active | active / random | censored r / a |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
-    for s in res["summary"]["robots"]:
-        a20, a50 = s["at20"], s["at50"]
-        lines.append(f"| {s['robot']} | {s['cells']} | {a20['within20']}/{a20['cells']} | {a50['within20']}/"
-                     f"{a50['cells']} | {a20['excess_within_factor2']}/{a20['cells']} | "
-                     f"{a50['excess_within_factor2']}/{a50['cells']} | {s['needed_random_median']:g} | "
-                     f"{s['needed_active_median']:g} | {s['active_over_random']:.2f} | "
-                     f"{s['random_censored']} / {s['active_censored']} |")
-    med = [f"{s['robot']} {s[f'at{T}']['ratio_measured_median']:.3f} / {s[f'at{T}']['ratio_predicted_median']:.3f} "
-           f"at {T}" for s in res["summary"]["robots"] for T in ALWAYS]
-    lines += ["", "Median held-out ratio, measured / predicted: " + "; ".join(med) + ". Curves in the figure: median "
-              "measured ratio, a run's last value carried forward (active runs stop at the target).", "",
-              "Targets (issue 19): predicted within 20 % on >= 18/20 cells per robot at 20 and 50 samples; "
-              "active / random <= 0.60.", "", "![active vs random](active.png)", ""]
+             f"{cfg['test_samples']} held-out samples drawn before either curve; held-out error and floor as in "
+             "`dvs zoo-eval`).", ""]
+    if any(s[f"at{T}"]["cells"] for s in summ for T in PREDICT_AT):
+        lines += ["Predicted held-out error (`learning.accuracy`, from the Gauss-Newton covariance) vs measured, "
+                  "random samples around home:", "",
+                  "| robot | within 20 % @20 | @50 | median rel. error @20 | @50 | max @20 | @50 | "
+                  "excess within 2x @20 | @50 | ratio meas. / pred. @20 | @50 |",
+                  "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+        for s in summ:
+            a, b = s["at20"], s["at50"]
+            if not a["cells"]:
+                continue
+            lines.append(
+                f"| {s['robot']} | {a['within20']}/{a['cells']} | {b['within20']}/{b['cells']} | "
+                f"{a['rel_error_median']:.3f} | {b['rel_error_median']:.3f} | {a['rel_error_max']:.3f} | "
+                f"{b['rel_error_max']:.3f} | {a['excess_within_factor2']}/{a['cells']} | "
+                f"{b['excess_within_factor2']}/{b['cells']} | {a['ratio_measured_median']:.3f} / "
+                f"{a['ratio_predicted_median']:.3f} | {b['ratio_measured_median']:.3f} / "
+                f"{b['ratio_predicted_median']:.3f} |")
+        lines.append("")
+    act = [s for s in summ if s.get("active_cells")]
+    if act:
+        lines += [f"Samples to reach {TARGET}x the floor (first sample count at or below it; random: the first T "
+                  f"of one random sequence around home; active: {cfg['initial']} configurations spread over the "
+                  "home box without a model, then one `dvs suggest` sample per round, candidates and criterion "
+                  "over the same box):", "",
+                  "| robot | cells | random (median) | active (median) | active / random | per-cell ratio "
+                  "(median) | active fewer / more | censored r / a |",
+                  "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+        for s in act:
+            lines.append(f"| {s['robot']} | {s['active_cells']} | {s['needed_random_median']:g} | "
+                         f"{s['needed_active_median']:g} | {s['active_over_random']:.2f} | "
+                         f"{s['active_over_random_per_cell_median']:.2f} | {s['active_fewer']} / "
+                         f"{s['active_more']} | {s['random_censored']} / {s['active_censored']} |")
+        early = "; ".join(f"{s['robot']} {s['needed_random_early_median']:g} / {s['needed_active_early_median']:g}"
+                          for s in act)
+        lines += ["", f"Samples to {EARLY}x the floor (median, random / active): {early}.", "",
+                  f"![active vs random]({FIGURE})", ""]
+    lines += ["Targets (issue 19): predicted within 20 % on >= 18/20 cells per robot at 20 and 50 samples; "
+              "active / random <= 0.60.", ""]
     return "\n".join(lines)
 
 
@@ -266,7 +377,10 @@ def write_outputs(res: dict, out: str | None, md: str | None) -> None:
     if out:
         write_json_atomic(out, to_jsonable(res))
     if md:
-        figure(res, os.path.join(os.path.dirname(os.path.abspath(md)), "active.png"))
+        if any(s.get("active_cells") for s in res["summary"]["robots"]):
+            fig = os.path.join(os.path.dirname(os.path.abspath(md)), FIGURE)
+            os.makedirs(os.path.dirname(fig), exist_ok=True)
+            figure(res, fig)
         atomic_write(md, lambda f: f.write(section(res)), "w", ".md")
 
 
@@ -274,26 +388,69 @@ def main(argv=None) -> int:
     import argparse
 
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--robots", nargs="+", default=["ur5", "iiwa7", "random6"])
-    p.add_argument("--cells", type=int, default=20)
-    p.add_argument("--jobs", type=int, default=1)
-    p.add_argument("--out", default=None)
-    p.add_argument("--md", default=None)
-    p.add_argument("--render", default=None, help="re-render --out / --md from this JSON (a run's output or the "
-                   "rows of an interrupted run's .partial file) instead of running")
+    add_arguments(p)
     a = p.parse_args(argv)
     progress_to_stderr(log)
+    return execute(a)
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--robots", nargs="+", default=["ur5", "iiwa7", "random6"])
+    p.add_argument("--cells", type=int, default=20)
+    p.add_argument("--first", type=int, default=0, help="first cell seed")
+    p.add_argument("--parts", nargs="+", default=list(PARTS), choices=list(PARTS))
+    p.add_argument("--jobs", type=int, default=1)
+    p.add_argument("--out", default=None, help="JSON results (written atomically; rows so far in OUT.partial)")
+    p.add_argument("--md", default=None, help="also render the markdown section (and its PNG figure) here")
+    p.add_argument("--render", nargs="+", default=None, help="re-render --out / --md from these JSONs (a run's "
+                   "output or an interrupted run's .partial file; several: their rows joined per cell) instead of "
+                   "running")
+
+
+def merged(results: list[dict]) -> dict:
+    """Several results of ``run`` (e.g. one per part) as one: rows joined per (robot, seed) (a later result's
+    keys added to an earlier one's), the commands listed, the cells the smallest count."""
+    rows: dict = {}
+    for res in results:
+        for r in res["rows"]:
+            rows.setdefault((r["robot"], r["seed"]), {}).update(r)
+    cfgs = [res.get("config", {}) for res in results]
+    robots = list(dict.fromkeys(rb for c in cfgs for rb in c.get("robots", [])))
+    parts = [p for p in PARTS if any(p in c.get("parts", PARTS) for c in cfgs)]
+    cells = min(int(c.get("cells", 0)) for c in cfgs)
+    secs = [res.get("summary", {}).get("seconds") for res in results]
+    out = assemble(list(rows.values()), robots, cells, 1,
+                   float(sum(x for x in secs if x)) if any(secs) else None, parts)
+    out["config"] = {**out["config"], "command": "; ".join(c.get("command", "") for c in cfgs),
+                     "merged_from": [c.get("command", "") for c in cfgs]}
+    out["machine"] = results[-1].get("machine", out["machine"])
+    return out
+
+
+def execute(a) -> int:
+    """Run (or re-render) with the parsed arguments of ``add_arguments``; returns 0."""
     if a.render:
-        with open(a.render) as f:
-            old = json.load(f)
-        cfg = old.get("config", {})
-        res = assemble(old["rows"], cfg.get("robots", a.robots), cfg.get("cells", a.cells), cfg.get("jobs", a.jobs),
-                       old.get("summary", {}).get("seconds"))
-        res["config"] = {**res["config"], **cfg}  # the command that produced the rows
-        res["machine"] = old.get("machine", res["machine"])
+        olds = []
+        for path in a.render:
+            with open(path) as f:
+                olds.append(json.load(f))
+        if len(olds) == 1:
+            old = olds[0]
+            cfg = old.get("config", {})
+            res = assemble(old["rows"], cfg.get("robots", a.robots), cfg.get("cells", a.cells), 1,
+                           old.get("summary", {}).get("seconds"), cfg.get("parts", PARTS), cfg.get("first", 0))
+            res["config"] = {**res["config"], **cfg}  # the command that produced the rows
+            res["machine"] = old.get("machine", res["machine"])
+        else:
+            res = merged(olds)
         write_outputs(res, a.out, a.md)
         return 0
-    write_outputs(run(a.robots, a.cells, a.jobs, partial=a.out + ".partial" if a.out else None), a.out, a.md)
+    if a.cells < 1:
+        from durablevs.core.errors import DVSError
+
+        raise DVSError(f"--cells must be >= 1, found {a.cells}")
+    write_outputs(run(a.robots, a.cells, a.jobs, partial=a.out + ".partial" if a.out else None, parts=a.parts,
+                      first=a.first), a.out, a.md)
     return 0
 
 

@@ -19,7 +19,16 @@ the workspace variance drops by gain_x = tr(G_x^-1 J_x C M C J_x^T). Pick the be
 Candidates (``candidate_pool``): Gaussian draws with the training joints' moments (``core.support``) widened by
 ``SPREAD``, clipped to the support's widened range (training range + ``core.support.RANGE_MARGIN``) and to the
 joint ``limits``; kept when the model predicts >= ``MIN_FEATURES`` features in view in >= min(2, c) cameras and
-``accept(q)`` (a safety check, e.g. the end effector inside a box) allows it.
+``accept(q)`` (a safety check, e.g. the end effector inside a box) allows it. With a ``Region`` (home, spread,
+limits: where the model will be used, the box random collection around home draws from) both the candidates
+and the criterion's workspace are uniform draws of that box that the model predicts in view: the criterion
+then weighs the configurations the model will be asked about, not the ones it has already seen (after a few
+samples the training joints' support is a small, poorly placed part of the box).
+
+Active collection (``collect_active_on_cell``) starts from ``spread_design``: a few configurations spread over
+the box without a model (greedy farthest point, the first the one nearest home), then learns, suggests one
+sample, observes, learns again (``collect_active``). On the zoo cells (``dvs active-eval``) a spread start
+reaches a given error in fewer samples than a random one, and the suggestions in fewer than either.
 """
 
 from __future__ import annotations
@@ -89,6 +98,79 @@ def candidate_pool(model, state: AccuracyState, pool: int, seed: int = 0, limits
     return np.array(out_q[:pool]), np.array(out_v[:pool])
 
 
+@dataclass
+class Region:
+    """Where the model will be used and samples may be taken: joints uniform in home +- spread (n,) (the box that
+    random collection around home draws from), clipped to ``limits`` (n, 2) [lo, hi] when given. ``draw`` keeps
+    the configurations where the model predicts >= ``min_features`` features in view in >= min(2, c) cameras
+    (the held-out samples of a cell are the ones its cameras see)."""
+
+    home: np.ndarray
+    spread: np.ndarray
+    limits: np.ndarray | None = None
+    min_features: int = MIN_FEATURES
+
+    def __post_init__(self):
+        self.home = np.asarray(self.home, dtype=np.float64).reshape(-1)
+        self.spread = np.broadcast_to(np.asarray(self.spread, dtype=np.float64), self.home.shape).copy()
+        if self.limits is not None:
+            self.limits = np.asarray(self.limits, dtype=np.float64)
+            if self.limits.shape != (len(self.home), 2):
+                raise DVSError(f"limits must have shape ({len(self.home)}, 2) [lo, hi] per joint, found "
+                               f"{self.limits.shape}")
+
+    def draw(self, model, state: AccuracyState, count: int, rng: np.random.Generator,
+             accept: Callable | None = None) -> np.ndarray:
+        """(<= count, n) configurations of the region predicted in view (DVSError when none is)."""
+        n = len(self.home)
+        if state.P.dh.shape[0] != n:
+            raise DVSError(f"the region has {n} joints, the model {state.P.dh.shape[0]}")
+        need = min(2, state.P.K.shape[0])
+        out: list = []
+        for _ in range(20):
+            z = self.home + rng.uniform(-1.0, 1.0, (max(2 * count, 64), n)) * self.spread
+            if self.limits is not None:
+                z = np.clip(z, self.limits[:, 0], self.limits[:, 1])
+            vis = state.view.visible(state.P, model.predict_np(z), z)
+            ok = (vis.sum(-1) >= self.min_features).sum(-1) >= need
+            if accept is not None:
+                ok &= np.array([bool(accept(x)) for x in z])
+            out.extend(z[ok])
+            if len(out) >= count:
+                break
+        if not out:
+            raise DVSError("no configuration of the region shows enough features in the model's predicted views")
+        return np.array(out[:count])
+
+
+def spread_design(region: Region, count: int, seen: Callable, seed: int = 0, draws: int = 400) -> np.ndarray:
+    """A model-free start: ``count`` configurations of the region spread out in joint space (greedy farthest
+    point, distances in units of each joint's spread, the first one the draw nearest home), over ``draws``
+    uniform draws; ``seen(q (n,)) -> bool`` says whether the cameras see the features there (move and detect;
+    a configuration where they do not is skipped, as random collection skips it). -> (count, n); DVSError when
+    fewer than count draws are seen."""
+    rng = np.random.default_rng(seed)
+    n = len(region.home)
+    z = region.home + rng.uniform(-1.0, 1.0, (draws, n)) * region.spread
+    if region.limits is not None:
+        z = np.clip(z, region.limits[:, 0], region.limits[:, 1])
+    u = (z - region.home) / np.where(region.spread > 0, region.spread, 1.0)
+    left = np.ones(draws, bool)
+    dist = -np.linalg.norm(u, axis=1)  # first pick: the draw nearest home (the largest -distance)
+    chosen: list[int] = []
+    while len(chosen) < count and left.any():
+        i = int(np.argmax(np.where(left, dist, -np.inf)))
+        left[i] = False
+        if not seen(z[i]):
+            continue
+        d_i = np.linalg.norm(u - u[i], axis=1)
+        dist = d_i if not chosen else np.minimum(dist, d_i)
+        chosen.append(i)
+    if len(chosen) < count:
+        raise DVSError(f"only {len(chosen)} of {draws} configurations of the region are seen; need {count}")
+    return z[chosen]
+
+
 def greedy_select(C: np.ndarray, M: np.ndarray, Jc: np.ndarray, sigma2: float,
                   k: int) -> tuple[list[int], np.ndarray, np.ndarray]:
     """Sequential greedy expected-error design. C (p, p) parameter covariance, M (p, p) workspace matrix
@@ -139,20 +221,29 @@ class Suggestion:
 
 
 def suggest(model, k: int = 5, pool: int = 500, seed: int = 0, state: AccuracyState | None = None,
-            limits: np.ndarray | None = None, accept: Callable | None = None, draws: int = DRAWS) -> Suggestion:
+            limits: np.ndarray | None = None, accept: Callable | None = None, draws: int = DRAWS,
+            region: Region | None = None) -> Suggestion:
     """The K configurations (greedy, expected-error criterion) that most reduce the predicted held-out error of
-    ``model`` (its ``meta["predicted"]``, written by learning, unless ``state`` is given)."""
+    ``model`` (its ``meta["predicted"]``, written by learning, unless ``state`` is given). region: where the
+    model will be used and the robot may go (``Region``); default: around the training joints."""
     if k < 1 or pool < 1:
         raise DVSError(f"k and pool must be >= 1, found k={k}, pool={pool}")
     state = state_from_model(model) if state is None else state
     sigma2 = state.sigma**2
-    qw = state.workspace(draws, seed + 1)
+    if region is None:
+        qw = state.workspace(draws, seed + 1)
+    else:
+        qw = region.draw(model, state, draws, np.random.default_rng(seed + 1))
     Jw, visw = state.workspace_jacobians(qw, model)
     Jw = Jw.reshape(-1, Jw.shape[-1])
     n_vis = max(int(visw.sum()), 1)
     M = Jw.T @ Jw
     C = state.covariance
-    qc, visc = candidate_pool(model, state, pool, seed, limits, accept)
+    if region is None:
+        qc, visc = candidate_pool(model, state, pool, seed, limits, accept)
+    else:
+        qc = region.draw(model, state, pool, np.random.default_rng(seed), accept)
+        visc = state.view.visible(state.P, model.predict_np(qc), qc)
     N = len(qc)
     Jc = np.concatenate([pixel_jacobians(state.P, qc[s:s + CHUNK]) for s in range(0, N, CHUNK)])
     Jc = (Jc * visc[..., None, None]).reshape(N, -1, Jc.shape[-1])  # (N, R_full, p), invisible rows zero
@@ -187,7 +278,7 @@ class ActiveResult:
 def collect_active(observe: Callable, initial: Dataset, k: int = 2, tol: float = DEFAULT_TOL,
                    max_samples: int = 60, pool: int = 300, seed: int = 0, limits: np.ndarray | None = None,
                    accept: Callable | None = None, min_samples: int = 0, learn_kw: dict | None = None,
-                   on_round: Callable | None = None) -> ActiveResult:
+                   on_round: Callable | None = None, region: Region | None = None) -> ActiveResult:
     """Active collection: learn from ``initial`` (a few random samples, with joints), then repeat: suggest k
     samples, ``observe(q (k, n)) -> pixels (k, c, m, 2)`` (move there and detect), learn again, until the
     predicted held-out error is within ``tol`` of the noise floor (``Prediction.good_enough``; not before
@@ -216,7 +307,7 @@ def collect_active(observe: Callable, initial: Dataset, k: int = 2, tol: float =
             return ActiveResult(ds, res.model, pred, rounds, False,
                                 f"sample budget {max_samples} spent; predicted ratio {pred.ratio:.3f}")
         kk = min(k, max_samples - ds.T)
-        sug = suggest(res.model, kk, pool, seed + ds.T, limits=limits, accept=accept)
+        sug = suggest(res.model, kk, pool, seed + ds.T, limits=limits, accept=accept, region=region)
         px = np.asarray(observe(sug.joints), dtype=np.float64)
         if px.shape != (len(sug.joints),) + ds.pixels.shape[1:]:
             raise DVSError(f"observe must return pixels of shape {(len(sug.joints),) + ds.pixels.shape[1:]}, "
@@ -224,20 +315,29 @@ def collect_active(observe: Callable, initial: Dataset, k: int = 2, tol: float =
         ds = extended(ds, sug.joints, px)
 
 
-def collect_active_on_cell(cell, max_samples: int, initial: int = 6, k: int = 2, tol: float = DEFAULT_TOL,
+def collect_active_on_cell(cell, max_samples: int, initial: int = 6, k: int = 1, tol: float = DEFAULT_TOL,
                            seed: int = 0, home=None, spread=0.3, on_sample: Callable | None = None,
-                           on_round: Callable | None = None, pool: int = 300) -> ActiveResult:
-    """``collect_active`` on a ``durablevs.hardware.interfaces.Cell``: ``initial`` random samples around home
-    (``hardware.collection.collect``), then suggested ones within ``cell.joint_limits`` (when it has them) until
-    the stopping rule or ``max_samples``. on_sample(t, q, pixels) for every kept sample (truth, images)."""
+                           on_round: Callable | None = None, pool: int = 300, start: str = "spread",
+                           max_tries: int = 200) -> ActiveResult:
+    """``collect_active`` on a ``durablevs.hardware.interfaces.Cell``: ``initial`` configurations around home
+    (start "spread": ``spread_design`` over home +- spread, a configuration where fewer than min(2, c) cameras
+    see >= MIN_FEATURES features skipped; "random": ``hardware.collection.collect``), then suggested ones over
+    the same box (``Region``, within ``cell.joint_limits`` when it has them) until the stopping rule or
+    ``max_samples``. on_sample(t, q, pixels) for every kept sample (truth, images)."""
     if not 1 <= initial <= max_samples:
         raise DVSError(f"the initial random samples must be between 1 and the budget {max_samples}, found {initial}")
-    got = collect(cell, initial, home=home, spread=spread, seed=seed, on_sample=on_sample)
+    if start not in ("spread", "random"):
+        raise DVSError(f"start must be 'spread' or 'random', found {start!r}")
+    n = int(cell.n_joints)
+    home = getattr(cell, "home", None) if home is None else home
+    home = cell.read_joints() if home is None else home
+    if home is None:
+        raise DVSError("no home configuration: pass home=(n,) joints (the robot has no encoders to read it from)")
+    lim = getattr(cell, "joint_limits", None)
+    region = Region(np.asarray(home, float).reshape(n), spread, None if lim is None else np.asarray(lim, float))
     size = getattr(cell, "image_size", None)
     K_nom = getattr(cell, "nominal_intrinsics", None)
-    ds = Dataset(got.joints, got.pixels, None if size is None else np.asarray(size, float),
-                 None if K_nom is None else np.asarray(K_nom, float), got.actions)
-    count = [initial]
+    count = [0]
 
     def observe(q: np.ndarray) -> np.ndarray:
         out = []
@@ -250,9 +350,31 @@ def collect_active_on_cell(cell, max_samples: int, initial: int = 6, k: int = 2,
             out.append(pix)
         return np.stack(out)
 
-    lim = getattr(cell, "joint_limits", None)
+    if start == "random":
+        got = collect(cell, initial, home=region.home, spread=region.spread, seed=seed, on_sample=on_sample)
+        q0, px0 = got.joints, got.pixels
+        count[0] = initial
+    else:
+        kept: dict = {}
+
+        def seen(q: np.ndarray) -> bool:
+            cell.command_joints(q)
+            pix = np.asarray(cell.observe(), dtype=np.float64)
+            seen_cams = (np.isfinite(pix).all(-1).sum(-1) >= MIN_FEATURES).sum()
+            if seen_cams < min(2, pix.shape[0]):
+                return False
+            if on_sample is not None:  # the robot is there now (a simulator's truth is read in on_sample)
+                on_sample(len(kept), q, pix)
+            kept[q.tobytes()] = pix
+            return True
+
+        q0 = spread_design(region, initial, seen, seed=seed, draws=max(max_tries, 4 * initial))
+        px0 = np.stack([kept[q.tobytes()] for q in q0])
+        count[0] = initial
+    ds = Dataset(q0, px0, None if size is None else np.asarray(size, float),
+                 None if K_nom is None else np.asarray(K_nom, float), np.diff(q0, axis=0))
     return collect_active(observe, ds, k=k, tol=tol, max_samples=max_samples, pool=pool, seed=seed,
-                          limits=None if lim is None else np.asarray(lim, float), on_round=on_round)
+                          limits=region.limits, on_round=on_round, region=region)
 
 
 def extended(ds: Dataset, q: np.ndarray, pixels: np.ndarray) -> Dataset:

@@ -16,9 +16,10 @@ from durablevs.sim.pybullet.collection import cell_arrays
 
 def collect_active_arrays(cell: PyBulletCell, samples: int, *, seed: int = 0, spread=None, initial: int = 6,
                           tol: float = 0.10, images_dir: str | None = None, progress=None) -> dict:
-    """At most ``samples`` samples: ``initial`` random ones around home, then suggested ones until the predicted
-    held-out error is within ``tol`` of the floor. Keys of ``collect_dataset`` plus ``active_rounds`` (R, 2):
-    samples and predicted ratio of each learning round, ``active_stopped`` (1 when the rule was met).
+    """At most ``samples`` samples: ``initial`` ones spread over home +- spread (``learning.suggest.spread_design``),
+    then suggested ones over the same box until the predicted held-out error is within ``tol`` of the floor. Keys
+    of ``collect_dataset`` plus ``active_rounds`` (R, 2): samples and predicted ratio of each learning round,
+    ``active_stopped`` (1 when the rule was met).
     images_dir is not supported here (None)."""
     if images_dir is not None:
         raise DVSError("--images is not supported with --active (collect the images with a plain dvs collect)")
