@@ -34,7 +34,7 @@ def test_parts_run_apart_are_joined_per_cell():
     pred = {"rows": [{"robot": "ur5", "seed": s, "floor": 0.5, "error": "", "seconds": 1.0,
                       "predicted": [_pt(20, 1.05, 1.04), _pt(50, 1.02, 1.6)]} for s in range(2)],
             "config": {"robots": ["ur5"], "cells": 2, "parts": ["predicted"], "command": "A"}}
-    act = {"rows": [{"robot": "ur5", "seed": s, "floor": 0.5, "error": "", "seconds": 2.0,
+    act = {"rows": [{"robot": "ur5", "seed": s, "floor": 0.5, "error": "", "seconds": 2.0, "predicted": [],
                      "random": [_pt(12, 1.09, 1.07)], "active": [_pt(8, 1.08, 1.06)], "needed_random": 12,
                      "needed_active": 8 + s} for s in range(2)],
            "config": {"robots": ["ur5"], "cells": 2, "parts": ["active"], "command": "B"}}
@@ -43,6 +43,7 @@ def test_parts_run_apart_are_joined_per_cell():
     assert s["at20"]["within20"] == 2 and s["at50"]["within20"] == 0
     assert s["active_cells"] == 2 and s["needed_active_median"] == 8.5
     assert res["config"]["command"] == "A; B" and len(res["rows"]) == 2
+    assert res["rows"][0]["seconds"] == 3.0 and len(res["rows"][0]["predicted"]) == 2
     pred_only = summarize(pred["rows"])
     assert pred_only["active_cells"] == 0 and "needed_random_median" not in pred_only
 

@@ -300,7 +300,8 @@ def figure(res: dict, path: str) -> None:
     import matplotlib.pyplot as plt
 
     robots = [s["robot"] for s in res["summary"]["robots"] if s.get("active_cells")]
-    grid = list(range(min(RANDOM_GRID), 31))
+    done = [r[f"needed_{k}"] for r in res["rows"] if "needed_active" in r for k in ("random", "active")]
+    grid = list(range(min(RANDOM_GRID), min(max(done, default=30) + 2, 31) + 1))
     fig, axes = plt.subplots(2, max(len(robots), 1), figsize=(4 * max(len(robots), 1), 6), squeeze=False)
     for j, rb in enumerate(robots):
         rows = [r for r in res["rows"] if r["robot"] == rb and "needed_active" in r]
@@ -312,7 +313,7 @@ def figure(res: dict, path: str) -> None:
         axes[0, j].set_ylim(0, 1.02)
         axes[1, j].axhline(TARGET, color="k", lw=0.8, ls="--")
         axes[1, j].set_ylim(0.95, 1.6)
-        axes[1, j].set_ylabel("held-out error / floor (median)")
+        axes[1, j].set_ylabel("held-out error / floor (median; a run stays at its last)")
         for i in range(2):
             axes[i, j].set_xlabel("samples")
             axes[i, j].legend(fontsize=7)
@@ -409,11 +410,16 @@ def add_arguments(p) -> None:
 
 def merged(results: list[dict]) -> dict:
     """Several results of ``run`` (e.g. one per part) as one: rows joined per (robot, seed) (a later result's
-    keys added to an earlier one's), the commands listed, the cells the smallest count."""
+    keys added to an earlier one's, empty ones not replacing), the commands listed, the cells the smallest
+    count; the seconds of the cells summed over the runs."""
     rows: dict = {}
     for res in results:
         for r in res["rows"]:
-            rows.setdefault((r["robot"], r["seed"]), {}).update(r)
+            row = rows.setdefault((r["robot"], r["seed"]), {})
+            before = row.get("seconds", 0.0)
+            row.update({k: v for k, v in r.items() if k not in row or (v != [] and v != "")})  # a part not run
+            #   leaves an empty list, which does not replace the other run's
+            row["seconds"] = before + r.get("seconds", 0.0)
     cfgs = [res.get("config", {}) for res in results]
     robots = list(dict.fromkeys(rb for c in cfgs for rb in c.get("robots", [])))
     parts = [p for p in PARTS if any(p in c.get("parts", PARTS) for c in cfgs)]
