@@ -164,3 +164,19 @@ def test_spread_design_spreads_and_skips_unseen():
     assert (q2[:, 0] > 0).all()
     with pytest.raises(DVSError, match="seen"):
         spread_design(region, 3, lambda x: False, seed=0, draws=20)
+
+
+def test_heldout_draws_cover_the_box_the_training_joints_came_from():
+    from durablevs.core.support import JointSupport
+    from durablevs.learning.accuracy import heldout_draws
+
+    rng = np.random.default_rng(0)
+    ends = []
+    for _ in range(300):  # 10 uniform draws on [-1, 1]: min / max fall short; the widened ends do not, on average
+        q = rng.uniform(-1.0, 1.0, (10, 2))
+        sup = JointSupport.from_joints(q)
+        w = heldout_draws(sup, 4000, rng)
+        ends.append([w[:, 0].min(), w[:, 0].max(), q[:, 0].min(), q[:, 0].max()])
+    lo, hi, qlo, qhi = np.mean(ends, 0)
+    assert abs(lo + 1.0) < 0.03 and abs(hi - 1.0) < 0.03
+    assert qlo > -0.9 and qhi < 0.9  # what the training range alone would give (E = -+9/11)

@@ -51,7 +51,7 @@ from durablevs.experiments.zoo_eval import NOISE, TEST_SAMPLES, zoo_cell
 from durablevs.io.atomic import atomic_write, write_json_atomic
 from durablevs.io.dataset import Dataset
 from durablevs.io.jsonable import to_jsonable
-from durablevs.learning.accuracy import prediction_of
+from durablevs.learning.accuracy import DRAWS, predict_accuracy, prediction_of, state_from_model
 from durablevs.learning.learn import learn
 from durablevs.learning.suggest import Region, collect_active, spread_design
 
@@ -80,21 +80,31 @@ def measure(model, te: Dataset) -> float:
     return float(e) if np.isfinite(e) else float("inf")
 
 
-def point(model, te: Dataset, floor: float, T: int) -> dict:
-    """One curve point: samples, measured error and ratio, predicted error and ratio."""
+def point(model, te: Dataset, floor: float, T: int, region: Region | None = None) -> dict:
+    """One curve point: samples, measured error and ratio, predicted error and ratio (``learning.accuracy``, over
+    the training joints' support, as ``dvs learn`` records it); with a region also the prediction over the
+    region's box (``predicted_error_region``, ``predicted_ratio_region``: the held-out distribution itself)."""
     e = measure(model, te)
     try:
         p = prediction_of(model)
         pe, pr = p.heldout_px, p.ratio
     except Exception:
         pe = pr = float("nan")
-    return {"samples": T, "error": e, "ratio": e / floor, "predicted_error": pe, "predicted_ratio": pr}
+    out = {"samples": T, "error": e, "ratio": e / floor, "predicted_error": pe, "predicted_ratio": pr}
+    if region is not None:
+        try:
+            st = state_from_model(model)
+            pb = predict_accuracy(model, st, q_work=region.draw(model, st, DRAWS, np.random.default_rng(T)))
+            out.update(predicted_error_region=pb.heldout_px, predicted_ratio_region=pb.ratio)
+        except Exception:
+            out.update(predicted_error_region=float("nan"), predicted_ratio_region=float("nan"))
+    return out
 
 
-def learned_point(ds: Dataset, te: Dataset, floor: float, T: int, seed: int) -> dict:
+def learned_point(ds: Dataset, te: Dataset, floor: float, T: int, seed: int, region: Region | None = None) -> dict:
     """Learn the first T samples of ds and measure them (a failure is a point with an infinite error)."""
     try:
-        return point(learn(prefix(ds, T), seed=seed).model, te, floor, T)
+        return point(learn(prefix(ds, T), seed=seed).model, te, floor, T, region)
     except Exception as ex:
         return {"samples": T, "error": float("inf"), "ratio": float("inf"), "predicted_error": float("nan"),
                 "predicted_ratio": float("nan"), "failed": f"{type(ex).__name__}: {ex}"[:200]}
@@ -124,7 +134,8 @@ def run_cell(robot: str, seed: int, parts=PARTS) -> dict:
     floor = float(error_stats(te.extra["true_pixels"], te.pixels)["mean"])
     seq = cell.dataset(max(RANDOM_GRID), 1000 + seed, NOISE)
     row: dict = {"robot": robot, "seed": seed, "floor": floor, "error": ""}
-    pred = [learned_point(seq, te, floor, T, seed) for T in PREDICT_AT] if "predicted" in parts else []
+    region = region_of(cell)
+    pred = [learned_point(seq, te, floor, T, seed, region) for T in PREDICT_AT] if "predicted" in parts else []
     row["predicted"] = pred
     row["seconds_predicted"] = time.perf_counter() - t0
     if "active" not in parts:
@@ -141,7 +152,6 @@ def run_cell(robot: str, seed: int, parts=PARTS) -> dict:
     t2 = time.perf_counter()
     act: list[dict] = []
     rng = np.random.default_rng(5000 + seed)
-    region = region_of(cell)
 
     def on_round(r, model):
         act.append(point(model, te, floor, r["samples"]))
@@ -190,6 +200,10 @@ def summarize(rows: list[dict]) -> dict:
         pts = [p for r in rows for p in prediction_points(r) if p["samples"] == T]
         rel = [abs(p["predicted_error"] - p["error"]) / p["error"] for p in pts]
         exc = [abs(p["predicted_ratio"] - p["ratio"]) / max(p["ratio"] - 1.0, 1e-9) for p in pts]
+        relb = [abs(p["predicted_error_region"] - p["error"]) / p["error"] for p in pts
+                if "predicted_error_region" in p]
+        excb = [abs(p["predicted_ratio_region"] - p["ratio"]) / max(p["ratio"] - 1.0, 1e-9) for p in pts
+                if "predicted_ratio_region" in p]
         out[f"at{T}"] = {"cells": len(pts), "within20": int(sum(x <= WITHIN for x in rel)),
                          "rel_error_median": float(np.median(rel)) if rel else None,
                          "rel_error_max": float(np.max(rel)) if rel else None,
@@ -197,6 +211,16 @@ def summarize(rows: list[dict]) -> dict:
                          "ratio_measured_median": float(np.median([p["ratio"] for p in pts])) if pts else None,
                          "ratio_predicted_median": float(np.median([p["predicted_ratio"] for p in pts]))
                          if pts else None}
+        if relb:  # the prediction over the held-out box (home +- spread) instead of the training support
+            out[f"at{T}"].update(region_within20=int(sum(x <= WITHIN for x in relb)),
+                                 region_excess_within_factor2=int(sum(x <= 1.0 for x in excb)),
+                                 region_ratio_predicted_median=float(np.median(
+                                     [p["predicted_ratio_region"] for p in pts if "predicted_ratio_region" in p])),
+                                 excess_ratio_median=float(np.median(
+                                     [(p["predicted_ratio"] - 1) / max(p["ratio"] - 1, 1e-9) for p in pts])),
+                                 region_excess_ratio_median=float(np.median(
+                                     [(p["predicted_ratio_region"] - 1) / max(p["ratio"] - 1, 1e-9) for p in pts
+                                      if "predicted_ratio_region" in p])))
     act = [r for r in rows if "needed_active" in r]
     out["active_cells"] = len(act)
     if act:
@@ -350,6 +374,23 @@ def section(res: dict) -> str:
                 f"{b['excess_within_factor2']}/{b['cells']} | {a['ratio_measured_median']:.3f} / "
                 f"{a['ratio_predicted_median']:.3f} | {b['ratio_measured_median']:.3f} / "
                 f"{b['ratio_predicted_median']:.3f} |")
+        box = [s for s in summ if "region_within20" in s["at20"]]
+        if box:
+            lines += ["", "The same prediction over the held-out distribution itself (uniform in home +- spread, "
+                      "what `dvs suggest --home --spread` weighs) instead of the training joints' range (what "
+                      "`dvs learn` records, `learning.accuracy.heldout_draws`): predicted excess / measured "
+                      "excess, (pred. ratio - 1) / (meas. ratio - 1), median:", "",
+                      "| robot | training range @20 | box @20 | training range @50 | box @50 | box within 20 % @20 "
+                      "| @50 | box excess within 2x @20 | @50 |",
+                      "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+            for s in box:
+                a, b = s["at20"], s["at50"]
+                lines.append(f"| {s['robot']} | {a['excess_ratio_median']:.2f} | "
+                             f"{a['region_excess_ratio_median']:.2f} | {b['excess_ratio_median']:.2f} | "
+                             f"{b['region_excess_ratio_median']:.2f} | "
+                             f"{a['region_within20']}/{a['cells']} | {b['region_within20']}/{b['cells']} | "
+                             f"{a['region_excess_within_factor2']}/{a['cells']} | "
+                             f"{b['region_excess_within_factor2']}/{b['cells']} |")
         lines.append("")
     act = [s for s in summ if s.get("active_cells")]
     if act:

@@ -20,8 +20,9 @@ sigma^2 I + J_w C J_w^T; with s_w^2 = tr(J_w C J_w^T) / 2 its mean length is ~ s
 
     held-out error = mean_w sqrt(pi / 2) sqrt(sigma^2 + s_w^2),  ratio = mean_w sqrt(1 + s_w^2 / sigma^2)
 
-over workspace configurations w drawn from the training joints' support (``core.support.JointSupport.draw``)
-and the features predicted in view there (``ViewModel``). It counts only the variance of the parameters: a
+over workspace configurations w drawn like new samples (``heldout_draws``: uniform over the training joints'
+range, widened by the expected shortfall of T draws' min and max) and the features predicted in view there
+(``ViewModel``). It counts only the variance of the parameters: a
 model stuck in a wrong minimum or missing a physical effect is not seen by it (the fit verdict is).
 
 Weakly determined parameters: knowing parameter i exactly would lower C by C e_i e_i^T C / C_ii (Gaussian
@@ -176,6 +177,17 @@ class ViewModel:
                    np.asarray(d.get("sign", []), float), float(d.get("cos_min", -1.0)))
 
 
+def heldout_draws(support: JointSupport, count: int, rng: np.random.Generator) -> np.ndarray:
+    """(count, n) configurations drawn like new samples of the training distribution: uniform per joint (as
+    ``hardware.collection.collect`` draws around home) over the training range widened by range / (T - 1) at
+    each end, the unbiased estimate of a uniform distribution's ends from T draws (their min and max fall short
+    by that much on average). Correlations between joints are not kept (a trajectory's joints are predicted over
+    their whole box: conservative)."""
+    T = max(int(support.count), 2)
+    w = (support.hi - support.lo) / (T - 1)
+    return rng.uniform(support.lo - w, support.hi + w, (count, support.n))
+
+
 def predicted_ratio(std2: np.ndarray, sigma: float) -> float:
     """std2 (...,) predicted variance per coordinate s^2 of each predicted-visible feature -> the predicted
     held-out ratio mean sqrt(1 + s^2 / sigma^2) (see the module docstring)."""
@@ -201,8 +213,8 @@ class AccuracyState:
         return covariance_from_information(self.H, self.mask, self.sigma)
 
     def workspace(self, draws: int = DRAWS, seed: int = 0) -> np.ndarray:
-        """(draws, n) configurations drawn from the training joints' support."""
-        return self.support.draw(draws, np.random.default_rng(seed))
+        """(draws, n) configurations drawn like new samples (``heldout_draws``)."""
+        return heldout_draws(self.support, draws, np.random.default_rng(seed))
 
     def workspace_jacobians(self, q_work: np.ndarray, model) -> tuple[np.ndarray, np.ndarray]:
         """q_work (Q, n) -> (J (Q, c, m, 2, p) with rows of features out of view zeroed, vis (Q, c, m))."""
