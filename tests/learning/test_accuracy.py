@@ -154,8 +154,8 @@ def test_region_draws_stay_in_the_box_and_in_view(fitted):
 def test_spread_design_spreads_and_skips_unseen():
     region = Region(np.zeros(2), np.ones(2))
     q = spread_design(region, 4, lambda x: True, seed=0, draws=400)
-    assert np.linalg.norm(q[0]) < 0.2  # the draw nearest home first
-    assert (np.abs(q[1:]) > 0.6).any(-1).all()  # then far from it: towards the corners
+    assert np.abs(q).max(-1).min() > 0.6  # all towards the edges of the box
+    assert np.linalg.norm(q[0]) > 1.2  # the draw farthest from home first (a corner)
     d = np.linalg.norm(q[:, None] - q[None], axis=-1) + 9 * np.eye(4)
     rnd = np.random.default_rng(1).uniform(-1, 1, (200, 4, 2))
     d_rnd = (np.linalg.norm(rnd[:, :, None] - rnd[:, None], axis=-1) + 9 * np.eye(4)).min((1, 2))

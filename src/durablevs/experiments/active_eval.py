@@ -237,6 +237,15 @@ def summarize(rows: list[dict]) -> dict:
                    needed_active_early_median=float(np.median([needed(r["active"], ACTIVE_MAX, EARLY)
                                                                for r in act])),
                    active_censored=int(sum(x > ACTIVE_MAX for x in na)))
+        # a diagnostic: where the active runs stand (measured and predicted, variance only) at the sample
+        # counts the 0.6 target would need, over the cells not yet at the target there
+        at: dict = {}
+        for T in range(7, 12):
+            pts = [p for r in act for p in r["active"] if p["samples"] == T]
+            if pts:
+                at[str(T)] = {"cells": len(pts), "ratio_median": float(np.median([p["ratio"] for p in pts])),
+                              "predicted_ratio_median": float(np.median([p["predicted_ratio"] for p in pts]))}
+        out["active_at"] = at
     out["failed"] = int(sum(bool(r.get("error")) for r in rows))
     return out
 
@@ -317,7 +326,7 @@ def reached(rows: list[dict], key: str, grid) -> list:
 
 def figure(res: dict, path: str) -> None:
     """Per robot: the fraction of cells at <= 1.1x the floor vs samples (top) and the median measured ratio
-    (bottom), random and active; a PNG written atomically."""
+    (bottom; a run that reached the target stays at its last value), random and active; a PNG written atomically."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -337,7 +346,7 @@ def figure(res: dict, path: str) -> None:
         axes[0, j].set_ylim(0, 1.02)
         axes[1, j].axhline(TARGET, color="k", lw=0.8, ls="--")
         axes[1, j].set_ylim(0.95, 1.6)
-        axes[1, j].set_ylabel("held-out error / floor (median; a run stays at its last)")
+        axes[1, j].set_ylabel("held-out error / floor, median")
         for i in range(2):
             axes[i, j].set_xlabel("samples")
             axes[i, j].legend(fontsize=7)
@@ -408,7 +417,13 @@ def section(res: dict) -> str:
                          f"{s['active_more']} | {s['random_censored']} / {s['active_censored']} |")
         early = "; ".join(f"{s['robot']} {s['needed_random_early_median']:g} / {s['needed_active_early_median']:g}"
                           for s in act)
+        stand = "; ".join(f"{s['robot']} at {T}: {v['ratio_median']:.3f} / {v['predicted_ratio_median']:.3f} "
+                          f"({v['cells']} cells)" for s in act for T, v in s.get("active_at", {}).items()
+                          if int(T) == int(0.6 * s["needed_random_median"]))
         lines += ["", f"Samples to {EARLY}x the floor (median, random / active): {early}.", "",
+                  "Active runs at the sample count the 0.6 target needs (0.6 x the random median, rounded down), "
+                  "over the cells not yet at the target, median measured / predicted ratio (the prediction counts "
+                  f"the parameters' variance only): {stand}.", "",
                   f"![active vs random]({FIGURE})", ""]
     lines += ["Targets (issue 19): predicted within 20 % on >= 18/20 cells per robot at 20 and 50 samples; "
               "active / random <= 0.60.", ""]

@@ -26,7 +26,7 @@ then weighs the configurations the model will be asked about, not the ones it ha
 samples the training joints' support is a small, poorly placed part of the box).
 
 Active collection (``collect_active_on_cell``) starts from ``spread_design``: a few configurations spread over
-the box without a model (greedy farthest point, the first the one nearest home), then learns, suggests one
+the box without a model (greedy farthest point, starting from the draw farthest from home), then learns, suggests one
 sample, observes, learns again (``collect_active``). On the zoo cells (``dvs active-eval``) a spread start
 reaches a given error in fewer samples than a random one, and the suggestions in fewer than either.
 """
@@ -145,10 +145,11 @@ class Region:
 
 def spread_design(region: Region, count: int, seen: Callable, seed: int = 0, draws: int = 400) -> np.ndarray:
     """A model-free start: ``count`` configurations of the region spread out in joint space (greedy farthest
-    point, distances in units of each joint's spread, the first one the draw nearest home), over ``draws``
-    uniform draws; ``seen(q (n,)) -> bool`` says whether the cameras see the features there (move and detect;
-    a configuration where they do not is skipped, as random collection skips it). -> (count, n); DVSError when
-    fewer than count draws are seen."""
+    point over ``draws`` uniform draws, distances in units of each joint's spread, the first one the draw
+    farthest from home: the start leans on the box's edges, where a sample says most about the kinematics; the
+    order they are visited in does not matter to learning). ``seen(q (n,)) -> bool`` says whether the cameras
+    see the features there (move and detect; a configuration where they do not is skipped, as random collection
+    skips it). -> (count, n); DVSError when fewer than count draws are seen."""
     rng = np.random.default_rng(seed)
     n = len(region.home)
     z = region.home + rng.uniform(-1.0, 1.0, (draws, n)) * region.spread
@@ -156,7 +157,7 @@ def spread_design(region: Region, count: int, seen: Callable, seed: int = 0, dra
         z = np.clip(z, region.limits[:, 0], region.limits[:, 1])
     u = (z - region.home) / np.where(region.spread > 0, region.spread, 1.0)
     left = np.ones(draws, bool)
-    dist = -np.linalg.norm(u, axis=1)  # first pick: the draw nearest home (the largest -distance)
+    dist = np.linalg.norm(u, axis=1)  # first pick: the draw farthest from home
     chosen: list[int] = []
     while len(chosen) < count and left.any():
         i = int(np.argmax(np.where(left, dist, -np.inf)))
