@@ -19,7 +19,7 @@ from durablevs.learning.accuracy import (
     state_from_model,
 )
 from durablevs.learning.learn import learn
-from durablevs.learning.suggest import candidate_pool, collect_active, greedy_select, suggest
+from durablevs.learning.suggest import Region, candidate_pool, collect_active, greedy_select, spread_design, suggest
 from durablevs.sim.zoo import make_zoo_cell
 
 
@@ -130,3 +130,53 @@ def test_collect_active_stops_by_the_rule_or_the_budget(fitted):
     assert not res.stopped and res.dataset.T == 10 and [r["samples"] for r in res.rounds] == [8, 10]
     res = collect_active(lambda q: cell.render(q, 0.4, rng), first, k=2, tol=10.0, max_samples=10, pool=40)
     assert res.stopped and res.dataset.T == 8
+
+
+def test_region_draws_stay_in_the_box_and_in_view(fitted):
+    cell, _, _, model = fitted
+    st = state_from_model(model)
+    lim = cell.arm.limits.copy()
+    lim[0] = [cell.arm.home[0] - 0.1, cell.arm.home[0] + 0.05]  # a limit inside the box clips it
+    region = Region(cell.arm.home, cell.arm.spread, lim)
+    q = region.draw(model, st, 80, np.random.default_rng(0))
+    assert len(q) == 80
+    assert (np.abs(q - cell.arm.home) <= cell.arm.spread + 1e-12).all()
+    assert (q[:, 0] >= lim[0, 0]).all() and (q[:, 0] <= lim[0, 1]).all()
+    vis = st.view.visible(st.P, model.predict_np(q), q)
+    assert ((vis.sum(-1) >= 4).sum(-1) >= 2).all()
+    sug = suggest(model, k=2, pool=60, seed=0, region=region)
+    assert sug.ratio_after < sug.ratio_before
+    assert (np.abs(sug.joints - cell.arm.home) <= cell.arm.spread + 1e-12).all()
+    with pytest.raises(DVSError, match="limits"):
+        Region(cell.arm.home, cell.arm.spread, np.zeros((2, 2)))
+
+
+def test_spread_design_spreads_and_skips_unseen():
+    region = Region(np.zeros(2), np.ones(2))
+    q = spread_design(region, 4, lambda x: True, seed=0, draws=400)
+    assert np.abs(q).max(-1).min() > 0.6  # all towards the edges of the box
+    assert np.linalg.norm(q[0]) > 1.2  # the draw farthest from home first (a corner)
+    d = np.linalg.norm(q[:, None] - q[None], axis=-1) + 9 * np.eye(4)
+    rnd = np.random.default_rng(1).uniform(-1, 1, (200, 4, 2))
+    d_rnd = (np.linalg.norm(rnd[:, :, None] - rnd[:, None], axis=-1) + 9 * np.eye(4)).min((1, 2))
+    assert d.min() > np.quantile(d_rnd, 0.95)  # farther apart than 95 % of random draws of 4
+    q2 = spread_design(region, 3, lambda x: bool(x[0] > 0), seed=0)
+    assert (q2[:, 0] > 0).all()
+    with pytest.raises(DVSError, match="seen"):
+        spread_design(region, 3, lambda x: False, seed=0, draws=20)
+
+
+def test_heldout_draws_cover_the_box_the_training_joints_came_from():
+    from durablevs.core.support import JointSupport
+    from durablevs.learning.accuracy import heldout_draws
+
+    rng = np.random.default_rng(0)
+    ends = []
+    for _ in range(300):  # 10 uniform draws on [-1, 1]: min / max fall short; the widened ends do not, on average
+        q = rng.uniform(-1.0, 1.0, (10, 2))
+        sup = JointSupport.from_joints(q)
+        w = heldout_draws(sup, 4000, rng)
+        ends.append([w[:, 0].min(), w[:, 0].max(), q[:, 0].min(), q[:, 0].max()])
+    lo, hi, qlo, qhi = np.mean(ends, 0)
+    assert abs(lo + 1.0) < 0.03 and abs(hi - 1.0) < 0.03
+    assert qlo > -0.9 and qhi < 0.9  # what the training range alone would give (E = -+9/11)
