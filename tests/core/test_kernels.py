@@ -164,4 +164,5 @@ def test_predict_matches_the_torch_model_behind_the_camera_too(ur5_cell):
     assert np.isnan(ref[~front]).all() and np.isfinite(uv).all()
     np.testing.assert_allclose(uv[front], ref[front], rtol=0, atol=1e-9)
     # from a DVSModel (prepare) and from its Params: the same arrays
-    np.testing.assert_allclose(predict(prepare(model), q)[0], uv, rtol=0, atol=1e-12)
+    # (behind the camera the pixels reach 1e7-1e8: relative round-off of the two paths' arrays, not absolute)
+    np.testing.assert_allclose(predict(prepare(model), q)[0], uv, rtol=1e-12, atol=1e-12)
