@@ -43,6 +43,7 @@ def dist_free_mask(P: Params) -> np.ndarray:
 
 EIG_FLOOR_REL = 1e-14  # eigenvalues below this fraction of the largest are treated as this (huge variance)
 GAUGE_RCOND = 1e-9  # model-level: directions with less relative information are the gauge, projected out
+CHUNK_ELEMENTS = 1 << 22  # float64 entries of one chunk of per-sample Jacobians in ``model_pixel_std`` (~32 MB)
 
 
 def normal_matrix(J: np.ndarray, sigma: float = 1.0) -> np.ndarray:
@@ -148,13 +149,22 @@ def model_pixel_std(P: Params, q: np.ndarray, obs: np.ndarray, sigma: float, q_p
     dh_free = dh_free_mask(n, P.joint_types, P.dh).numpy().reshape(-1)
     mask = np.concatenate([np.full(6, not base_fixed), dh_free, np.ones(3 * m, bool),
                            np.ones(10 * c, bool)] + ([dist_free_mask(P).reshape(-1)] if dist is not None else []))
-    J = jac(q)
+    # a chunk of samples at a time (the Jacobians of all samples are (T, c*m*2, p): 1 GB at 10^4 samples)
+    step = max(1, CHUNK_ELEMENTS // (c * m * 2 * mask.size))
     rows = np.repeat(np.asarray(obs, dtype=np.float64).reshape(len(q), -1), 2, axis=1)  # (T, c*m*2)
-    H = normal_matrix(J[..., mask] * rows[..., None])
+    H = np.zeros((int(mask.sum()), int(mask.sum())))
+    J = None
+    for lo in range(0, len(q), step):
+        J = jac(q[lo:lo + step])
+        H += normal_matrix(J[..., mask] * rows[lo:lo + step, :, None])
     C = np.zeros((mask.size, mask.size))
     C[np.ix_(mask, mask)] = float(sigma) ** 2 * np.linalg.pinv(H, rcond=GAUGE_RCOND, hermitian=True)
-    Jp = (J if q_pred is None else jac(q_pred)).reshape(-1, c, m, 2, mask.size)
-    std = prediction_std(Jp, C)  # (Q, c, m)
+    qp = q if q_pred is None else q_pred
+    if q_pred is None and J is not None and len(q) <= step:  # one chunk: its Jacobians are those of the predictions
+        std = prediction_std(J.reshape(-1, c, m, 2, mask.size), C)
+    else:
+        std = np.concatenate([prediction_std(jac(qp[lo:lo + step]).reshape(-1, c, m, 2, mask.size), C)
+                              for lo in range(0, len(qp), step)]) if len(qp) else np.zeros((0, c, m))
     rms = lambda a: float(np.sqrt(np.mean(a**2))) if a.size else float("nan")  # noqa: E731
     markers = [rms(std[:, :, 4 * g:4 * g + 4]) for g in range(m // 4)] if m % 4 == 0 else []
     return {"overall": rms(std), "cameras": [rms(std[:, k]) for k in range(c)], "markers": markers}

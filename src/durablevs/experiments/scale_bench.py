@@ -109,31 +109,46 @@ def learn_row(T: int, seed: int = 0, cell_kind: str = "zoo") -> dict:
             "explains": None if res.fit is None else bool(res.fit.explains)}
 
 
-def online_row(observations: int = 10**6, seed: int = 0, chunk: int = 10_000) -> dict:
+def online_row(observations: int = 10**6, seed: int = 0, chunk: int = 10_000, max_seconds: float = 0.0) -> dict:
+    """``max_seconds`` > 0: stop after the chunk that passes this wall time (``observations`` then says how many
+    were fed, ``requested`` how many were asked for)."""
     cell = make_zoo_cell("ur5", 2, seed)
     res = learn(cell.dataset(50, 1000 + seed, NOISE), seed=seed)
     ol = OnlineLearner(res.model)
     rng = np.random.default_rng(7 + seed)
     times = np.empty(observations)
     cpu = np.empty(observations)
+    normal = np.zeros(observations, bool)  # the learner's state was "normal" before and after the observation
     mem: list = []
     events = 0
     t = 0
+    start = time.perf_counter()
     while t < observations:
         k = min(chunk, observations - t)
         q = cell.sample_joints(k, rng)
         px = cell.render(q, NOISE, rng)
         for i in range(k):
+            before = ol.state == "normal"
             t0, c0 = time.perf_counter(), time.process_time()
             ev = ol.observe(q[i], px[i])
             times[t + i], cpu[t + i] = time.perf_counter() - t0, time.process_time() - c0
+            normal[t + i] = before and ol.state == "normal"
             events += ev is not None
         t += k
         if t % max(observations // 10, 1) < chunk or t == observations:
             mem.append([t, current_rss_mb()])
-    quiet = times  # nothing changes in this cell: every observation is a "nothing suspected" one
-    return {"row": "online", "observations": observations, "events": events, "alarms": len(ol.alarms),
+        if max_seconds and time.perf_counter() - start > max_seconds and t < observations:
+            mem.append([t, current_rss_mb()])
+            break
+    requested, observations = observations, t
+    times, cpu, normal = times[:t], cpu[:t], normal[:t]
+    quiet = times[normal]  # nothing changes in this cell; "suspect" spans are the false alarms' attributions
+    return {"row": "online", "observations": observations, "requested": requested,
+            "seconds_per_observation": (time.perf_counter() - start) / max(observations, 1), "events": events,
+            "alarms": len(ol.alarms), "normal_observations": int(normal.sum()),
             "observe_ms_median": float(np.median(quiet) * 1e3), "observe_ms_p99": float(np.percentile(quiet, 99) * 1e3),
+            "observe_ms_median_all": float(np.median(times) * 1e3), "observe_ms_mean_all": float(times.mean() * 1e3),
+            "observe_cpu_ms_median": float(np.median(cpu[normal]) * 1e3),
             "observe_cpu_ms_mean": float(cpu.mean() * 1e3),
             "rss_mb": mem, "rss_growth_mb_after_10pct": float(mem[-1][1] - mem[0][1]) if mem else None}
 
@@ -147,39 +162,65 @@ def _task(kind: str, args: tuple) -> dict:
     return learn_row(*args)
 
 
-def scale_bench(samples=SAMPLES, big_samples: int = 500, observations: int = 10**6, seed: int = 0) -> dict:
-    """All rows (see the module docstring), one process each, one after another."""
+def _summary(rows: list) -> dict:
+    lr = [r for r in rows if r.get("row") == "learn" and "seconds" in r]
+    per = [r["seconds_per_sample"] for r in lr]
+    cpu = [r["cpu_seconds_per_sample"] for r in lr]
+    return {
+        "time_per_sample_spread": float(max(per) / min(per)) if per else None,
+        "cpu_time_per_sample_spread": float(max(cpu) / min(cpu)) if cpu else None,
+        "learn_10k_seconds": next((r["seconds"] for r in lr if r["samples"] == 10000), None),
+        "learn_10k_cpu_seconds": next((r["cpu_seconds"] for r in lr if r["samples"] == 10000), None),
+        "learn_10k_peak_rss_mb": next((r["peak_rss_mb"] for r in lr if r["samples"] == 10000), None),
+        "big_cell_ratio": next((r["ratio"] for r in rows if r.get("row") == "big_cell" and "ratio" in r), None),
+        "big_cell_samples": next((r["samples"] for r in rows if r.get("row") == "big_cell" and "ratio" in r), None),
+        "online_observations": next((r["observations"] for r in rows if r.get("row") == "online"
+                                     and "observe_ms_median" in r), None),
+        "online_observe_ms_median": next((r["observe_ms_median"] for r in rows if r.get("row") == "online"
+                                          and "observe_ms_median" in r), None),
+        "online_rss_growth_mb": next((r["rss_growth_mb_after_10pct"] for r in rows if r.get("row") == "online"
+                                      and "observe_ms_median" in r), None),
+        "targets": {"time_per_sample_spread": 1.5, "learn_10k_seconds": 60, "learn_10k_peak_rss_mb": 2048,
+                    "big_cell_ratio": 1.05, "online_observe_ms_median": 1.0},
+    }
+
+
+def scale_bench(samples=SAMPLES, big_samples: int = 500, observations: int = 10**6, seed: int = 0,
+                command: str | None = None, out: str | None = None, online_seconds: float = 0.0) -> dict:
+    """All rows (see the module docstring), one process each, one after another: the learn rows, the online
+    row, the big cell. ``out``: the JSON so far is written there after every row (``complete`` False until
+    the last)."""
     tasks: list[tuple[str, tuple]] = [("learn", (T, seed, "zoo")) for T in samples]
+    if observations:
+        tasks.append(("online", (observations, seed, 10_000, online_seconds)))
     if big_samples:
         tasks.append(("learn", (big_samples, seed, "big")))
-    if observations:
-        tasks.append(("online", (observations, seed)))
-    rows = []
-    for kind, args in tasks:
+    command = command or ("python -m durablevs.experiments.scale_bench --samples "
+                          f"{' '.join(map(str, samples))} --big-samples {big_samples} --observations {observations}")
+    config = {"samples": list(samples), "big_samples": big_samples, "observations": observations, "seed": seed,
+              "online_seconds": online_seconds,
+              "command": command, "defaults": f"dvs bench --scale: --samples {' '.join(map(str, SAMPLES))} "
+              "--big-samples 500 --observations 1000000"}
+    rows: list = []
+
+    def result(complete: bool) -> dict:
+        return {"summary": _summary(rows), "rows": rows, "machine": machine_info(), "config": config,
+                "complete": complete}
+
+    for i, (kind, args) in enumerate(tasks):
+        t0 = time.perf_counter()
         with ProcessPoolExecutor(max_workers=1, mp_context=get_context("spawn")) as ex:
             try:
                 row = ex.submit(_task, kind, args).result()
             except Exception as e:  # a row that breaks (memory) is a result
                 row = {"row": kind, "args": list(args), "error": f"{type(e).__name__}: {e}"[:300]}
+        row["row_wall_seconds"] = time.perf_counter() - t0
+        row["load_average_after"] = machine_info().get("load_average")
         log.info(f"scale: {row}")
         rows.append(row)
-    lr = [r for r in rows if r.get("row") == "learn" and "seconds" in r]
-    per = [r["seconds_per_sample"] for r in lr]
-    summary = {
-        "time_per_sample_spread": float(max(per) / min(per)) if per else None,
-        "learn_10k_seconds": next((r["seconds"] for r in lr if r["samples"] == 10000), None),
-        "learn_10k_peak_rss_mb": next((r["peak_rss_mb"] for r in lr if r["samples"] == 10000), None),
-        "big_cell_ratio": next((r["ratio"] for r in rows if r.get("row") == "big_cell" and "ratio" in r), None),
-        "online_observe_ms_median": next((r["observe_ms_median"] for r in rows if r.get("row") == "online"
-                                          and "observe_ms_median" in r), None),
-        "targets": {"time_per_sample_spread": 1.5, "learn_10k_seconds": 60, "learn_10k_peak_rss_mb": 2048,
-                    "big_cell_ratio": 1.05, "online_observe_ms_median": 1.0},
-    }
-    return {"summary": summary, "rows": rows, "machine": machine_info(),
-            "config": {"samples": list(samples), "big_samples": big_samples, "observations": observations,
-                       "seed": seed, "command": "python -m durablevs.experiments.scale_bench --samples "
-                       f"{' '.join(map(str, samples))} --big-samples {big_samples} --observations {observations}"
-                       f" (dvs bench --scale: the defaults {' '.join(map(str, SAMPLES))}, 500, 1000000)"}}
+        if out and i < len(tasks) - 1:
+            write_json_atomic(out, to_jsonable(result(False)))
+    return result(True)
 
 
 def section(res: dict) -> str:
@@ -215,9 +256,11 @@ def main(argv=None) -> int:
     import argparse
 
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--samples", type=int, nargs="+", default=list(SAMPLES))
+    p.add_argument("--samples", type=int, nargs="*", default=list(SAMPLES))
     p.add_argument("--big-samples", type=int, default=500)
     p.add_argument("--observations", type=int, default=10**6)
+    p.add_argument("--online-seconds", type=float, default=0.0,
+                   help="stop the online row after this wall time (0: feed all --observations)")
     p.add_argument("--out", default=None)
     p.add_argument("--md", default=None, help="also the markdown section (``section``) here")
     p.add_argument("--render", default=None, help="only re-render --md from this JSON")
@@ -227,7 +270,9 @@ def main(argv=None) -> int:
         with open(a.render) as f:
             res = json.load(f)
     else:
-        res = to_jsonable(scale_bench(a.samples, a.big_samples, a.observations))
+        cmd = "python -m durablevs.experiments.scale_bench " + " ".join(sys.argv[1:] if argv is None else argv)
+        res = to_jsonable(scale_bench(a.samples, a.big_samples, a.observations, command=cmd, out=a.out,
+                                      online_seconds=a.online_seconds))
     if a.out and not a.render:
         write_json_atomic(a.out, res)
     if a.md:

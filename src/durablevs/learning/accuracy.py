@@ -308,9 +308,17 @@ def predict_accuracy(model, state: AccuracyState, draws: int = DRAWS, seed: int 
     """The predicted accuracy of ``model`` over ``q_work`` (Q, n) (default: ``draws`` configurations from the
     training support)."""
     q_work = state.workspace(draws, seed) if q_work is None else np.asarray(q_work, float)
-    J, vis = state.workspace_jacobians(q_work, model)
     C = state.covariance
-    s = prediction_std(J, C)  # (Q, c, m)
+    # a chunk of draws at a time (the Jacobians of all draws, (Q, c, m, 2, p), are 1 GB at 8 cameras x 100
+    # features): the stds s (Q, c, m), the view mask and M = sum of J^T J over the visible coordinates
+    s_parts, vis_parts, M = [], [], np.zeros_like(C)
+    for lo in range(0, len(q_work), CHUNK):
+        J, v = state.workspace_jacobians(q_work[lo:lo + CHUNK], model)
+        s_parts.append(prediction_std(J, C))
+        vis_parts.append(v)
+        Jv = J[v].reshape(-1, J.shape[-1])
+        M += Jv.T @ Jv
+    s, vis = np.concatenate(s_parts), np.concatenate(vis_parts)
     s2 = s[vis] ** 2
     ratio = predicted_ratio(s2, state.sigma)
     floor = MEAN_RADIUS * state.sigma
@@ -320,8 +328,7 @@ def predict_accuracy(model, state: AccuracyState, draws: int = DRAWS, seed: int 
     marks = [rms(s[:, :, 4 * g:4 * g + 4][vis[:, :, 4 * g:4 * g + 4]]) for g in range(m // 4)] if m % 4 == 0 else []
     # the value of knowing each parameter: conditioning on x_i lowers C by C e_i e_i^T C / C_ii, so the
     # workspace prediction variance drops by (C M C)_ii / C_ii, M = sum of J^T J over the visible coordinates
-    Jv = J[vis].reshape(-1, J.shape[-1])
-    CM = C @ (Jv.T @ Jv)
+    CM = C @ M
     d = np.diag(C)
     gain = np.where(d > 0, np.einsum("ij,ji->i", CM, C) / np.where(d > 0, d, 1.0), 0.0)
     eff = np.sqrt(np.maximum(gain, 0.0) / max(2 * int(vis.sum()), 1))  # px per coordinate

@@ -337,9 +337,9 @@ def stage_c_mounted(q: np.ndarray, ds: Dataset, P: Params, mounts: Mounts, solve
 
     hand_t, world_t = torch.as_tensor(mounts.hand), torch.as_tensor(mounts.world)
 
-    def jac(v):
-        J = mounted_model_jacobians(q_t, P.T_world_base, v["dh"], v["p_ee"], v["K"], v["T_cam_world"], obs, hand_t,
-                                    world_t, jt, v.get("dist", d_fixed))
+    def jac(v, rows=slice(None)):  # rows: the solver's chunk of samples
+        J = mounted_model_jacobians(q_t[rows], P.T_world_base, v["dh"], v["p_ee"], v["K"], v["T_cam_world"],
+                                    obs[rows], hand_t, world_t, jt, v.get("dist", d_fixed))
         return {k: J[k] for k in v}, {}
 
     fast = {"jac_fn": jac, "prior_fn": prior} if stages.JACOBIANS == "analytic" else {}

@@ -182,9 +182,9 @@ def _fit(q, T_obs, pts, types, n_starts, max_iter, outlier_factor) -> PoeFit:
             def res(v, dq_t=dq_t, sel=sel):
                 return points_residual(poe_fk(dq_t, v["w"], v["p"], v["M"], pm), T_obs_t, pts_t) * sel, None
 
-            def jac(v, dq_t=dq_t, sel=sel):
-                J = poe_points_jacobians(dq_t, v["w"], v["p"], v["M"], pts_t, pm)
-                return {k: J[k] * sel.reshape(-1, *([1] * (J[k].dim() - 1))) for k in J}, {}
+            def jac(v, rows=slice(None), dq_t=dq_t, sel=sel):  # rows: the solver's chunk of samples
+                J = poe_points_jacobians(dq_t[rows], v["w"], v["p"], v["M"], pts_t, pm)
+                return {k: J[k] * sel[rows].reshape(-1, *([1] * (J[k].dim() - 1))) for k in J}, {}
 
             out = levenberg_marquardt(res, gl, max_iter=max_iter, group=3, jac_fn=jac)
             with torch.no_grad():

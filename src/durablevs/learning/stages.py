@@ -108,8 +108,9 @@ def stage_a(ds: Dataset, solver, robust, max_iter=100, marker_prior: float | Non
         uvp, front, depth = cameras(structure(v["T_world_ee"], v["p_ee"]), v["K"], v["T_cam_world"], d)
         return pixel_residual(uvp, front, depth, uv, obs, v["K"]), prior(v)
 
-    def jac(v):
-        return stage_a_jacobians(v["T_world_ee"], v["p_ee"], v["K"], v["T_cam_world"], obs, v.get("dist", dist_fixed))
+    def jac(v, rows=slice(None)):  # rows: the samples of v's blocks (the solver's chunk)
+        return stage_a_jacobians(v["T_world_ee"], v["p_ee"], v["K"], v["T_cam_world"], obs[rows],
+                                 v.get("dist", dist_fixed))
 
     fast = {"jac_fn": jac, "prior_fn": prior} if JACOBIANS == "analytic" else {}
     out = solver(res, gl, bl, robust=robust, max_iter=max_iter, ftol=1e-9, **fast)
@@ -160,8 +161,8 @@ def stage_b(q: np.ndarray, T_world_ee: np.ndarray, p_ee: np.ndarray, ok: np.ndar
     def res(v):
         return points_residual(fk(q_t, v["T_world_base"], v["dh"], jt) @ v["G"], T_obs, pts_t), prior(v)
 
-    def jac(v):
-        return kinematics_points_jacobians(q_t, v["T_world_base"], v["dh"], v["G"], pts_t, jt), {}
+    def jac(v, rows=slice(None)):
+        return kinematics_points_jacobians(q_t[rows], v["T_world_base"], v["dh"], v["G"], pts_t, jt), {}
 
     fast = {"jac_fn": jac, "prior_fn": prior} if JACOBIANS == "analytic" else {}
     out = solver(res, gl, None, group=3, max_iter=max_iter, ftol=1e-6, **fast)
@@ -208,10 +209,10 @@ def stage_c(q: np.ndarray, ds: Dataset, P: Params, solver, robust, max_iter=100,
                                     a["dist"])
         return pixel_residual(uvp, front, depth, uv, obs, a["K"]), prior(v)
 
-    def jac(v):
+    def jac(v, rows=slice(None)):
         a = {**fixed, **v}
-        J = full_model_jacobians(q_t, a["T_world_base"], a["dh"], a["p_ee"], a["K"], a["T_cam_world"], obs, jt,
-                                 a["dist"])
+        J = full_model_jacobians(q_t[rows], a["T_world_base"], a["dh"], a["p_ee"], a["K"], a["T_cam_world"],
+                                 obs[rows], jt, a["dist"])
         return {k: J[k] for k in v}, {}
 
     def prior(v):

@@ -167,6 +167,7 @@ def initialise_by_triangulation(pixels: np.ndarray, K_nominal: np.ndarray,
     def retriangulate():
         Xw[:] = np.nan
         regs = np.flatnonzero(cam_ok)
+        centre = {k: np_inv(T_cam[k])[:3, 3] for k in regs}  # optical centres (once, not per point)
         for t in range(Tn):
             for j in range(m):
                 cams = [k for k in regs if obs[t, k, j]]
@@ -177,7 +178,7 @@ def initialise_by_triangulation(pixels: np.ndarray, K_nominal: np.ndarray,
                 for ii in range(len(cams)):
                     for jj in range(ii + 1, len(cams)):
                         ci, cj = cams[ii], cams[jj]
-                        base = np.linalg.norm(np_inv(T_cam[ci])[:3, 3] - np_inv(T_cam[cj])[:3, 3])
+                        base = np.linalg.norm(centre[ci] - centre[cj])
                         if base > bi:
                             best, bi = (ci, cj), base
                 ci, cj = best
@@ -211,19 +212,26 @@ def initialise_by_triangulation(pixels: np.ndarray, K_nominal: np.ndarray,
     changed = True
     while changed:
         changed = False
-        # Kabsch chaining, most-shared first
+        # Kabsch chaining, most-shared first (ties: the latest sample). The shared counts change only when a
+        # feature joins the structure, so they are kept per sample and recounted then: linear in T, where
+        # recounting every sample at every step was quadratic (20 s of a 3000-sample start)
+        known = np.isfinite(F).all(-1)
+        shared_known = (tri & known).sum(1)  # (T,)
+        unposed = np.isnan(poses[:, 0, 0])
+        order = np.arange(Tn)
         while True:
-            known = np.isfinite(F).all(-1)
-            cand = [(int((tri[t] & known).sum()), t) for t in range(Tn) if np.isnan(poses[t, 0, 0])]
-            cand = [ct for ct in cand if ct[0] >= 3]
-            if not cand:
+            key = np.where(unposed & (shared_known >= 3), shared_known * Tn + order, -1)  # (count, t) as one int
+            t = int(np.argmax(key))
+            if key[t] < 0:
                 break
-            _, t = max(cand)
             sh = tri[t] & known
             poses[t] = kabsch(F[sh], Xw[t, sh])
+            unposed[t] = np.isnan(poses[t, 0, 0])
             new = tri[t] & ~known
             if new.any():
                 F[new] = (Xw[t, new] - poses[t][:3, 3]) @ poses[t][:3, :3]
+                known = np.isfinite(F).all(-1)
+                shared_known = (tri & known).sum(1)
             changed = True
         known = np.isfinite(F).all(-1)
         # PnP for samples without enough triangulated features

@@ -22,6 +22,7 @@ Damping follows Marquardt (diagonal of J^T J with a floor) and Nielsen's update 
 
 from __future__ import annotations
 
+import inspect
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -33,6 +34,8 @@ from durablevs.core.geometry import make_T, se3_exp, skew
 from durablevs.solvers.robust import RobustKernel
 
 Tensor = torch.Tensor
+# float64 entries of one chunk of per-sample Jacobians (t, R, P + K) on the fast path (~32 MB)
+CHUNK_ELEMENTS = 1 << 22
 
 
 @dataclass
@@ -132,8 +135,9 @@ def levenberg_marquardt(
     gsel = {k: v.selector(False) for k, v in globals_.items()}
     bsel = {k: v.selector(True) for k, v in blocks.items()}
     # the selectors' columns as indices: J @ S (S a 0/1 column selector) is the exact column gather J[..., idx]
-    gidx = {k: S.argmax(0) for k, S in gsel.items()}
-    bidx = {k: S.argmax(0) for k, S in bsel.items()}
+    # (None: every coordinate free, no gather needed)
+    gidx = {k: None if S.shape[0] == S.shape[1] else S.argmax(0) for k, S in gsel.items()}
+    bidx = {k: None if S.shape[0] == S.shape[1] else S.argmax(0) for k, S in bsel.items()}
     P = sum(S.shape[1] for S in gsel.values())
     K = sum(S.shape[1] for S in bsel.values())
     dtype = next(iter({**globals_, **blocks}.values())).value.dtype
@@ -189,42 +193,72 @@ def levenberg_marquardt(
         rgv = prior_fn(vals)
         return torch.zeros(0, dtype=dtype) if rgv is None else rgv
 
-    def jacobians():
+    # fast path: the per-sample Jacobians are built and reduced onto the normal equations a chunk of samples
+    # at a time (jac_fn taking ``rows``), so no (T, R, P) array is held; the reference path is one chunk
+    chunked = jac_fn is not None and "rows" in inspect.signature(jac_fn).parameters
+
+    def chunk_jacobians(rows: slice):
+        """(Jr_g (t, R, P), Jr_b (t, R, K)) of the samples ``rows`` (all samples without ``chunked``)."""
         if jac_fn is None:
-            (Jr_g, Jr_b), (Jg_g, _) = jacfwd(fun, argnums=(0, 1))(zg, zb)
-            return Jr_g, Jr_b, Jg_g
-        Tn_, R_ = r.shape
-        Jgd, Jbd = jac_fn({k: v.value for k, v in {**globals_, **blocks}.items()})
-        empty = torch.zeros(Tn_, R_, 0, dtype=dtype)
-        Jr_g = torch.cat([Jgd[k].reshape(Tn_, R_, -1).index_select(-1, gidx[k]) for k in globals_], -1) if P \
-            else empty
-        Jr_b = torch.cat([Jbd[k].reshape(Tn_, R_, -1).index_select(-1, bidx[k]) for k in blocks], -1) if K \
-            else empty
+            Jr_g, Jr_b = jacfwd(lambda dg, db: fun(dg, db)[0], argnums=(0, 1))(zg, zb)
+            return Jr_g, Jr_b
+        if chunked:
+            vals = {k: v.value for k, v in globals_.items()} | {k: v.value[rows] for k, v in blocks.items()}
+            Jgd, Jbd = jac_fn(vals, rows=rows)
+        else:
+            Jgd, Jbd = jac_fn({k: v.value for k, v in {**globals_, **blocks}.items()})
+        Tc = int(r[rows].shape[0])
+        R_ = r.shape[1]
+        def gather(J, idx):
+            J = J.reshape(Tc, R_, -1)
+            return J if idx is None else J.index_select(-1, idx)
+
+        empty = torch.zeros(Tc, R_, 0, dtype=dtype)
+        Jr_g = torch.cat([gather(Jgd[k], gidx[k]) for k in globals_], -1) if P else empty
+        Jr_b = torch.cat([gather(Jbd[k], bidx[k]) for k in blocks], -1) if K else empty
+        return Jr_g, Jr_b
+
+    def prior_jacobian():
+        if jac_fn is None:
+            return jacfwd(lambda dg: fun(dg, zb)[1])(zg)
         if prior_fn is not None and rg.numel():
             # few rows: reverse mode, batched over the rows (jacfwd cost ~35 ms a call in a fresh process)
-            Jg_g = torch.autograd.functional.jacobian(prior_at, zg, vectorize=True)
-        else:
-            Jg_g = torch.zeros(rg.numel(), P, dtype=dtype)
-        return Jr_g, Jr_b, Jg_g
+            return torch.autograd.functional.jacobian(prior_at, zg, vectorize=True)
+        return torch.zeros(rg.numel(), P, dtype=dtype)
 
     for it in range(1, max_iter + 1):
-        Jr_g, Jr_b, Jg_g = jacobians()
         Tn, R = r.shape
         # IRLS weights per 2-D residual
         w = robust.weight(e).repeat_interleave(group, dim=1).sqrt()  # (T, R)
         rw = r * w
-        Jg = Jr_g * w[..., None]  # (T, R, P)
-        Jb = Jr_b * w[..., None]  # (T, R, K)
-        # the normal equations as plain matrix products (torch.einsum's contractions over (t, r) were ~1.4x
-        # slower): Jf (T R, P) the stacked rows
-        Jf = Jg.reshape(Tn * R, P)
-        V = Jf.T @ Jf + Jg_g.T @ Jg_g
-        bg = Jf.T @ rw.reshape(-1) + Jg_g.T @ rg
+        step_rows = Tn if not chunked else max(1, CHUNK_ELEMENTS // max(1, R * (P + K)))
+        # the normal equations of the data, sum over chunks of plain matrix products (torch.einsum's
+        # contractions over (t, r) were ~1.4x slower): Vd (P, P), bd (P,), and per sample U (T, K, K),
+        # W (T, K, P), bb (T, K)
+        Vd = torch.zeros(P, P, dtype=dtype)
+        bd = torch.zeros(P, dtype=dtype)
+        U = torch.empty(Tn, K, K, dtype=dtype)
+        W = torch.empty(Tn, K, P, dtype=dtype)
+        bb = torch.empty(Tn, K, dtype=dtype)
+        for lo in range(0, Tn, step_rows):
+            rows = slice(lo, min(Tn, lo + step_rows))
+            Jr_g, Jr_b = chunk_jacobians(rows)
+            wc, rwc = w[rows, :, None], rw[rows]
+            Jg = Jr_g * wc  # (t, R, P)
+            Jf = Jg.reshape(Jg.shape[0] * R, P)  # the stacked rows
+            Vd += Jf.T @ Jf
+            bd += Jf.T @ rwc.reshape(-1)
+            if K:
+                Jb = Jr_b * wc  # (t, R, K)
+                JbT = Jb.transpose(1, 2)  # (t, K, R)
+                U[rows] = JbT @ Jb
+                W[rows] = JbT @ Jg
+                bb[rows] = (JbT @ rwc[..., None])[..., 0]
+            del Jr_g, Jr_b, Jg, Jf
+        Jg_g = prior_jacobian()
+        V = Vd + Jg_g.T @ Jg_g
+        bg = bd + Jg_g.T @ rg
         if K:
-            JbT = Jb.transpose(1, 2)  # (T, K, R)
-            U = JbT @ Jb
-            W = JbT @ Jg
-            bb = (JbT @ rw[..., None])[..., 0]
             gnorm = max(float(bg.abs().max()) if P else 0.0, float(bb.abs().max()))
         else:
             gnorm = float(bg.abs().max()) if P else 0.0
@@ -253,12 +287,16 @@ def levenberg_marquardt(
             else:
                 dg = torch.linalg.solve(V + torch.diag(lam * dV), -bg)
                 db = None
-            # predicted decrease of the (reweighted) quadratic model
-            Jd = Jg @ dg if P else torch.zeros_like(rw)
+            # predicted decrease of the (reweighted) quadratic model, from the normal equations: with J d the
+            # change of the weighted data residuals, rw . J d = bd . dg + sum_t bb_t . db_t and |J d|^2 =
+            # dg Vd dg + sum_t (2 db_t W_t dg + db_t U_t db_t)
+            lin = bd @ dg
+            quad = dg @ (Vd @ dg)
             if K:
-                Jd = Jd + (Jb @ db[..., None])[..., 0]
+                lin = lin + (bb * db).sum()
+                quad = quad + (db * (2 * (W @ dg) + (U @ db[..., None])[..., 0])).sum()
             Jgd = Jg_g @ dg
-            pred = -(2 * (rw * Jd).sum() + (Jd * Jd).sum() + 2 * (rg * Jgd).sum() + (Jgd * Jgd).sum())
+            pred = -(2 * lin + quad + 2 * (rg * Jgd).sum() + (Jgd * Jgd).sum())
             new_vals = values_at(dg, zb, db if K else torch.zeros(Tn, 0, dtype=dtype)) if K else values_at(dg, zb)
             r_new, rg_new = evaluate(new_vals)
             cost_new, e_new = robust_cost(r_new, rg_new)
