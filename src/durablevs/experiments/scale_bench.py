@@ -102,11 +102,15 @@ def learn_row(T: int, seed: int = 0, cell_kind: str = "zoo") -> dict:
     t, cpu = time.perf_counter(), time.process_time()
     res = learn(ds, seed=seed)
     secs, cpu = time.perf_counter() - t, time.process_time() - cpu
+    out_meta = res.model.meta.get("outliers") or {}
     return {"row": "learn" if cell_kind == "zoo" else "big_cell", "samples": T, "cameras": cell.c,
             "features": cell.m, "seconds": secs, "seconds_per_sample": secs / T,
             "cpu_seconds": cpu, "cpu_seconds_per_sample": cpu / T, "peak_rss_mb": rss_mb(),
             "rss_before_mb": before, "ratio": ratio(res.model, cell, seed),
-            "explains": None if res.fit is None else bool(res.fit.explains)}
+            "explains": None if res.fit is None else bool(res.fit.explains),
+            # each outlier round refits the learner from its start: the time is per round x rounds
+            "outlier_rounds": out_meta.get("rounds"), "outliers_excluded": out_meta.get("excluded"),
+            "observed_coordinates": int(2 * np.isfinite(ds.pixels).all(-1).sum())}
 
 
 def online_row(observations: int = 10**6, seed: int = 0, chunk: int = 10_000, max_seconds: float = 0.0) -> dict:
@@ -223,11 +227,60 @@ def scale_bench(samples=SAMPLES, big_samples: int = 500, observations: int = 10*
     return result(True)
 
 
+FLAT_MB = 50.0  # "memory flat": resident memory grows by at most this after the first 10 % of the online run
+
+
+def targets(res: dict) -> list[tuple[str, str, bool]]:
+    """(target, measured, met) of each "Must show" line of the scale item, from a bench JSON (older JSONs
+    without some summary keys: those are "not measured", a miss)."""
+    s, rows = res["summary"], res["rows"]
+    na = "not measured"
+    learn = {r["samples"]: r for r in rows if r.get("row") == "learn" and "seconds" in r}
+    out = []
+    have = sorted(learn)
+    spread, cspread = s.get("time_per_sample_spread"), s.get("cpu_time_per_sample_spread")
+    full = all(T in learn for T in SAMPLES)
+    out.append(("learning time per sample, max / min over T = " + ", ".join(map(str, SAMPLES)) + " (wall; <= 1.5)",
+                na if spread is None else f"{spread:.2f} over T = {', '.join(map(str, have))}"
+                + ("" if cspread is None else f" (CPU time: {cspread:.2f})"),
+                spread is not None and full and spread <= 1.5))
+    r = learn.get(10000)
+    out.append(("10^4 samples: learning <= 60 s", na if r is None else f"{r['seconds']:.1f} s wall"
+                + (f", {r['cpu_seconds']:.1f} s CPU" if "cpu_seconds" in r else ""),
+                r is not None and r["seconds"] <= 60))
+    out.append(("10^4 samples: peak memory <= 2048 MB", na if r is None else f"{r['peak_rss_mb']:.0f} MB",
+                r is not None and r["peak_rss_mb"] <= 2048))
+    big = next((b for b in rows if b.get("row") == "big_cell" and "ratio" in b), None)
+    out.append(("8 cameras x 100 features x 500 samples: held-out error <= 1.05 x the floor",
+                na if big is None else f"{big['ratio']:.3f} at {big['samples']} samples",
+                big is not None and big["samples"] >= 500 and big["ratio"] <= 1.05))
+    on = next((o for o in rows if o.get("row") == "online" and "observe_ms_median" in o), None)
+    if on is None:
+        out += [("online, 10^6 observations: memory flat", na, False),
+                ("online: observe median <= 1 ms while nothing is suspected", na, False)]
+        return out
+    mem = on.get("rss_mb") or []
+    growth = on.get("rss_growth_mb_after_10pct")
+    n = on["observations"]
+    out.append((f"online, 10^6 observations: memory flat (grows <= {FLAT_MB:.0f} MB after the first 10 %)",
+                f"{n} observations: RSS {mem[0][1]:.0f} -> {mem[-1][1]:.0f} MB" if mem else f"{n} observations",
+                n >= 10**6 and growth is not None and growth <= FLAT_MB))
+    med = on["observe_ms_median"]
+    quiet = on.get("normal_observations")
+    out.append(("online: observe median <= 1 ms while nothing is suspected",
+                f"{med:.3f} ms wall" + ("" if quiet is None else f" over the {quiet} observations in the normal state")
+                + (f" ({on['observe_cpu_ms_median']:.3f} ms CPU)" if "observe_cpu_ms_median" in on else ""),
+                med <= 1.0))
+    return out
+
+
 def section(res: dict) -> str:
-    """Markdown of the scale bench JSON."""
-    s = res["summary"]
+    """Markdown of the scale bench JSON: its rows, then each target of the issue with its measured value."""
+    mach = res.get("machine") or {}
+    where = ", ".join(f"{k} {mach[k]}" for k in ("cpu", "cpus", "load_average") if k in mach)
     lines = ["## Scale", "", f"Command: `{res['config']['command']}` (one process per row, one torch thread; "
-             "timings on a shared CPU).", "", "| row | samples / observations | cameras x features | seconds | "
+             f"timings on a shared CPU{': ' + where if where else ''}).", "",
+             "| row | samples / observations | cameras x features | seconds | "
              "s per sample (CPU s per sample) | peak RSS MB | ratio to floor |",
              "| --- | --- | --- | --- | --- | --- | --- |"]
     for r in res["rows"]:
@@ -237,19 +290,36 @@ def section(res: dict) -> str:
                          f"{1e3 * r['seconds_per_sample']:.1f} ms ({cpu:.1f} ms) | "
                          f"{r['peak_rss_mb']:.0f} | {r['ratio']:.3f} |")
         elif r.get("row") == "online" and "observe_ms_median" in r:
-            lines.append(f"| online | {r['observations']} | 2 x 12 | observe median {r['observe_ms_median']:.3f} ms, "
+            asked = r.get("requested", r["observations"])
+            n = f"{r['observations']}" + (f" (of {asked} asked)" if asked != r["observations"] else "")
+            lines.append(f"| online | {n} | 2 x 12 | observe median {r['observe_ms_median']:.3f} ms, "
                          f"p99 {r['observe_ms_p99']:.3f} ms | | RSS {r['rss_mb'][0][1]:.0f} -> {r['rss_mb'][-1][1]:.0f}"
                          " | |")
         else:
             lines.append(f"| {r.get('row')} | failed: {r.get('error', '')} | | | | | |")
-    fmt = lambda x, f="{:.3g}": "not measured" if x is None else f.format(x)  # noqa: E731
-    big = next((r for r in res["rows"] if r.get("row") == "big_cell" and "samples" in r), None)
-    lines += ["", f"Wall time per sample max / min over the learn rows: {fmt(s['time_per_sample_spread'])} (target "
-              f"<= 1.5); 10^4 samples: {fmt(s['learn_10k_seconds'])} s (<= 60), {fmt(s['learn_10k_peak_rss_mb'])} MB "
-              f"(<= 2048); 8 cameras x 100 features x {big['samples'] if big else '-'} samples: ratio "
-              f"{fmt(s['big_cell_ratio'])} (target <= 1.05 at 500 samples); online observe median "
-              f"{fmt(s['online_observe_ms_median'])} ms (<= 1, wall time on the shared CPU).", ""]
+    lines += ["", "Against the targets of issue 19 (misses in bold):", "", "| target | measured | met |",
+              "| --- | --- | --- |"]
+    for what, measured, ok in targets(res):
+        lines.append(f"| {what} | {measured} | {'yes' if ok else '**no**'} |")
+    lines.append("")
     return "\n".join(lines)
+
+
+def merge(paths: list[str]) -> dict:
+    """Bench JSONs of separate commands (e.g. the learn rows and the online row run side by side) -> one result:
+    their rows in order, the summary over all rows, each command and machine kept."""
+    parts = []
+    for path in paths:
+        with open(path) as f:
+            parts.append(json.load(f))
+    rows = [r for p in parts for r in p["rows"]]
+    config = {**parts[0]["config"], "command": "; ".join(p["config"]["command"] for p in parts),
+              "parts": [p["config"] for p in parts], "samples": [T for p in parts for T in p["config"]["samples"]],
+              "big_samples": max(p["config"]["big_samples"] for p in parts),
+              "observations": max(p["config"]["observations"] for p in parts)}
+    return {"summary": _summary(rows), "rows": rows, "machine": parts[0]["machine"],
+            "machines": [p["machine"] for p in parts], "config": config,
+            "complete": all(p.get("complete", True) for p in parts)}
 
 
 def main(argv=None) -> int:
@@ -264,9 +334,15 @@ def main(argv=None) -> int:
     p.add_argument("--out", default=None)
     p.add_argument("--md", default=None, help="also the markdown section (``section``) here")
     p.add_argument("--render", default=None, help="only re-render --md from this JSON")
+    p.add_argument("--merge", nargs="+", default=None,
+                   help="join these bench JSONs (rows run by separate commands) into --out, and --md")
     a = p.parse_args(argv)
     progress_to_stderr(log)
-    if a.render:
+    if a.merge:
+        res = merge(a.merge)
+        if a.out:
+            write_json_atomic(a.out, res)
+    elif a.render:
         with open(a.render) as f:
             res = json.load(f)
     else:
