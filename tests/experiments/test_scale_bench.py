@@ -32,6 +32,11 @@ def test_targets_met_and_missed():
     assert [met for _, _, met in targets(bad)] == [False] * 6
     md = section(bad)
     assert md.count("| **no** |") == 6 and "0.030 at 30 samples" not in md and "1.020 at 30 samples" in md
+    # a row with an outlier refit: its time is two fits
+    rows = [{**_learn(1000, 0.004), "outlier_rounds": 0, "outliers_excluded": 0, "observed_coordinates": 48000},
+            {**_learn(10000, 0.008), "outlier_rounds": 1, "outliers_excluded": 1, "observed_coordinates": 480000}]
+    md = section(_res(rows))
+    assert "1000 2.00, 10000 2.00" in md and "T = 10000: 1 (1 of 240000 observations excluded)" in md
     # rows not run are misses, not passes
     assert [met for _, _, met in targets(_res([_learn(1000, 0.004)]))] == [False] * 6
 
@@ -50,3 +55,11 @@ def test_merge_joins_parts(tmp_path):
     assert [r["row"] for r in m["rows"]] == ["learn", "learn", "online"]
     assert m["summary"]["online_observe_ms_median"] == 0.3 and m["summary"]["learn_10k_seconds"] == 40.0
     assert "; " in m["config"]["command"] and m["config"]["observations"] == 10**6 and m["complete"]
+    # a row run again by a later part replaces the earlier one, in the earlier one's place
+    c = {**_res([_learn(1000, 0.002)]), "complete": True}
+    c["config"].update(samples=[1000], big_samples=0, observations=0)
+    (tmp_path / "c.json").write_text(json.dumps(c))
+    m = merge(paths + [str(tmp_path / "c.json")])
+    assert [(r["row"], r["samples"] if "samples" in r else None) for r in m["rows"]] == \
+        [("learn", 1000), ("learn", 10000), ("online", None)]
+    assert m["rows"][0]["seconds_per_sample"] == 0.002 and m["config"]["replaced"][0]["by_part"] == 2

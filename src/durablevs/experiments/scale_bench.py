@@ -230,6 +230,14 @@ def scale_bench(samples=SAMPLES, big_samples: int = 500, observations: int = 10*
 FLAT_MB = 50.0  # "memory flat": resident memory grows by at most this after the first 10 % of the online run
 
 
+def _per_fit(learn: dict) -> str:
+    """"; CPU ms per sample per fit: T a, ..." where the rows know their outlier rounds, else ""."""
+    parts = [f"{T} {1e3 * r['cpu_seconds_per_sample'] / (r['outlier_rounds'] + 1):.2f}"
+             for T, r in sorted(learn.items())
+             if r.get("outlier_rounds") is not None and "cpu_seconds_per_sample" in r]
+    return f"; CPU ms per sample and fit (outlier refits counted): {', '.join(parts)}" if parts else ""
+
+
 def targets(res: dict) -> list[tuple[str, str, bool]]:
     """(target, measured, met) of each "Must show" line of the scale item, from a bench JSON (older JSONs
     without some summary keys: those are "not measured", a miss)."""
@@ -242,7 +250,7 @@ def targets(res: dict) -> list[tuple[str, str, bool]]:
     full = all(T in learn for T in SAMPLES)
     out.append(("learning time per sample, max / min over T = " + ", ".join(map(str, SAMPLES)) + " (wall; <= 1.5)",
                 na if spread is None else f"{spread:.2f} over T = {', '.join(map(str, have))}"
-                + ("" if cspread is None else f" (CPU time: {cspread:.2f})"),
+                + ("" if cspread is None else f" (CPU time: {cspread:.2f})") + _per_fit(learn),
                 spread is not None and full and spread <= 1.5))
     r = learn.get(10000)
     out.append(("10^4 samples: learning <= 60 s", na if r is None else f"{r['seconds']:.1f} s wall"
@@ -297,6 +305,12 @@ def section(res: dict) -> str:
                          " | |")
         else:
             lines.append(f"| {r.get('row')} | failed: {r.get('error', '')} | | | | | |")
+    per_fit = [f"T = {r['samples']}: {r['outlier_rounds']} ({r['outliers_excluded']} of "
+               f"{r['observed_coordinates'] // 2} observations excluded)" for r in res["rows"]
+               if r.get("row") in ("learn", "big_cell") and r.get("outlier_rounds") is not None]
+    if per_fit:
+        lines += ["", "Outlier rounds (each refits the learner from its start, so a row's time is its rounds + 1 "
+                  "fits): " + "; ".join(per_fit) + "."]
     lines += ["", "Against the targets of issue 19 (misses in bold):", "", "| target | measured | met |",
               "| --- | --- | --- |"]
     for what, measured, ok in targets(res):
@@ -307,16 +321,25 @@ def section(res: dict) -> str:
 
 def merge(paths: list[str]) -> dict:
     """Bench JSONs of separate commands (e.g. the learn rows and the online row run side by side) -> one result:
-    their rows in order, the summary over all rows, each command and machine kept."""
+    their rows in order, where two parts have the same row (kind and size) the later part's, the summary over
+    the rows kept, each command and machine kept (``config["replaced"]``: the rows a later part replaced)."""
     parts = []
     for path in paths:
         with open(path) as f:
             parts.append(json.load(f))
-    rows = [r for p in parts for r in p["rows"]]
+    kept: dict = {}
+    replaced = []
+    for i, p in enumerate(parts):
+        for r in p["rows"]:
+            key = (r.get("row"), r.get("samples", r.get("observations")))
+            if key in kept:
+                replaced.append({"row": key[0], "size": key[1], "part": kept[key][0], "by_part": i})
+            kept[key] = (i, r)
+    rows = [r for _, r in kept.values()]
     config = {**parts[0]["config"], "command": "; ".join(p["config"]["command"] for p in parts),
               "parts": [p["config"] for p in parts], "samples": [T for p in parts for T in p["config"]["samples"]],
               "big_samples": max(p["config"]["big_samples"] for p in parts),
-              "observations": max(p["config"]["observations"] for p in parts)}
+              "observations": max(p["config"]["observations"] for p in parts), "replaced": replaced}
     return {"summary": _summary(rows), "rows": rows, "machine": parts[0]["machine"],
             "machines": [p["machine"] for p in parts], "config": config,
             "complete": all(p.get("complete", True) for p in parts)}
@@ -335,7 +358,8 @@ def main(argv=None) -> int:
     p.add_argument("--md", default=None, help="also the markdown section (``section``) here")
     p.add_argument("--render", default=None, help="only re-render --md from this JSON")
     p.add_argument("--merge", nargs="+", default=None,
-                   help="join these bench JSONs (rows run by separate commands) into --out, and --md")
+                   help="join these bench JSONs (rows run by separate commands; a row in two: the later file's) "
+                   "into --out, and --md")
     a = p.parse_args(argv)
     progress_to_stderr(log)
     if a.merge:
