@@ -120,9 +120,11 @@ def online_row(observations: int = 10**6, seed: int = 0, chunk: int = 10_000, ma
     res = learn(cell.dataset(50, 1000 + seed, NOISE), seed=seed)
     ol = OnlineLearner(res.model)
     rng = np.random.default_rng(7 + seed)
-    times = np.empty(observations)
-    cpu = np.empty(observations)
-    normal = np.zeros(observations, bool)  # the learner's state was "normal" before and after the observation
+    # written now, so that their pages are resident from the start (np.empty's pages join the resident memory as
+    # they are first written: 17 MB of growth over 10^6 observations that is the bench's, not the learner's)
+    times = np.full(observations, np.nan)
+    cpu = np.full(observations, np.nan)
+    normal = np.ones(observations, bool)  # the learner's state was "normal" before and after the observation
     mem: list = []
     events = 0
     t = 0
@@ -337,7 +339,8 @@ def merge(paths: list[str]) -> dict:
             kept[key] = (i, r)
     rows = [r for _, r in kept.values()]
     config = {**parts[0]["config"], "command": "; ".join(p["config"]["command"] for p in parts),
-              "parts": [p["config"] for p in parts], "samples": [T for p in parts for T in p["config"]["samples"]],
+              "parts": [p["config"] for p in parts],
+              "samples": sorted({T for p in parts for T in p["config"]["samples"]}),
               "big_samples": max(p["config"]["big_samples"] for p in parts),
               "observations": max(p["config"]["observations"] for p in parts), "replaced": replaced}
     return {"summary": _summary(rows), "rows": rows, "machine": parts[0]["machine"],
