@@ -102,38 +102,59 @@ def learn_row(T: int, seed: int = 0, cell_kind: str = "zoo") -> dict:
     t, cpu = time.perf_counter(), time.process_time()
     res = learn(ds, seed=seed)
     secs, cpu = time.perf_counter() - t, time.process_time() - cpu
+    out_meta = res.model.meta.get("outliers") or {}
     return {"row": "learn" if cell_kind == "zoo" else "big_cell", "samples": T, "cameras": cell.c,
             "features": cell.m, "seconds": secs, "seconds_per_sample": secs / T,
             "cpu_seconds": cpu, "cpu_seconds_per_sample": cpu / T, "peak_rss_mb": rss_mb(),
             "rss_before_mb": before, "ratio": ratio(res.model, cell, seed),
-            "explains": None if res.fit is None else bool(res.fit.explains)}
+            "explains": None if res.fit is None else bool(res.fit.explains),
+            # each outlier round refits the learner from its start: the time is per round x rounds
+            "outlier_rounds": out_meta.get("rounds"), "outliers_excluded": out_meta.get("excluded"),
+            "observed_coordinates": int(2 * np.isfinite(ds.pixels).all(-1).sum())}
 
 
-def online_row(observations: int = 10**6, seed: int = 0, chunk: int = 10_000) -> dict:
+def online_row(observations: int = 10**6, seed: int = 0, chunk: int = 10_000, max_seconds: float = 0.0) -> dict:
+    """``max_seconds`` > 0: stop after the chunk that passes this wall time (``observations`` then says how many
+    were fed, ``requested`` how many were asked for)."""
     cell = make_zoo_cell("ur5", 2, seed)
     res = learn(cell.dataset(50, 1000 + seed, NOISE), seed=seed)
     ol = OnlineLearner(res.model)
     rng = np.random.default_rng(7 + seed)
-    times = np.empty(observations)
-    cpu = np.empty(observations)
+    # written now, so that their pages are resident from the start (np.empty's pages join the resident memory as
+    # they are first written: 17 MB of growth over 10^6 observations that is the bench's, not the learner's)
+    times = np.full(observations, np.nan)
+    cpu = np.full(observations, np.nan)
+    normal = np.ones(observations, bool)  # the learner's state was "normal" before and after the observation
     mem: list = []
     events = 0
     t = 0
+    start = time.perf_counter()
     while t < observations:
         k = min(chunk, observations - t)
         q = cell.sample_joints(k, rng)
         px = cell.render(q, NOISE, rng)
         for i in range(k):
+            before = ol.state == "normal"
             t0, c0 = time.perf_counter(), time.process_time()
             ev = ol.observe(q[i], px[i])
             times[t + i], cpu[t + i] = time.perf_counter() - t0, time.process_time() - c0
+            normal[t + i] = before and ol.state == "normal"
             events += ev is not None
         t += k
         if t % max(observations // 10, 1) < chunk or t == observations:
             mem.append([t, current_rss_mb()])
-    quiet = times  # nothing changes in this cell: every observation is a "nothing suspected" one
-    return {"row": "online", "observations": observations, "events": events, "alarms": len(ol.alarms),
+        if max_seconds and time.perf_counter() - start > max_seconds and t < observations:
+            mem.append([t, current_rss_mb()])
+            break
+    requested, observations = observations, t
+    times, cpu, normal = times[:t], cpu[:t], normal[:t]
+    quiet = times[normal]  # nothing changes in this cell; "suspect" spans are the false alarms' attributions
+    return {"row": "online", "observations": observations, "requested": requested,
+            "seconds_per_observation": (time.perf_counter() - start) / max(observations, 1), "events": events,
+            "alarms": len(ol.alarms), "normal_observations": int(normal.sum()),
             "observe_ms_median": float(np.median(quiet) * 1e3), "observe_ms_p99": float(np.percentile(quiet, 99) * 1e3),
+            "observe_ms_median_all": float(np.median(times) * 1e3), "observe_ms_mean_all": float(times.mean() * 1e3),
+            "observe_cpu_ms_median": float(np.median(cpu[normal]) * 1e3),
             "observe_cpu_ms_mean": float(cpu.mean() * 1e3),
             "rss_mb": mem, "rss_growth_mb_after_10pct": float(mem[-1][1] - mem[0][1]) if mem else None}
 
@@ -147,46 +168,129 @@ def _task(kind: str, args: tuple) -> dict:
     return learn_row(*args)
 
 
-def scale_bench(samples=SAMPLES, big_samples: int = 500, observations: int = 10**6, seed: int = 0) -> dict:
-    """All rows (see the module docstring), one process each, one after another."""
+def _summary(rows: list) -> dict:
+    lr = [r for r in rows if r.get("row") == "learn" and "seconds" in r]
+    per = [r["seconds_per_sample"] for r in lr]
+    cpu = [r["cpu_seconds_per_sample"] for r in lr]
+    return {
+        "time_per_sample_spread": float(max(per) / min(per)) if per else None,
+        "cpu_time_per_sample_spread": float(max(cpu) / min(cpu)) if cpu else None,
+        "learn_10k_seconds": next((r["seconds"] for r in lr if r["samples"] == 10000), None),
+        "learn_10k_cpu_seconds": next((r["cpu_seconds"] for r in lr if r["samples"] == 10000), None),
+        "learn_10k_peak_rss_mb": next((r["peak_rss_mb"] for r in lr if r["samples"] == 10000), None),
+        "big_cell_ratio": next((r["ratio"] for r in rows if r.get("row") == "big_cell" and "ratio" in r), None),
+        "big_cell_samples": next((r["samples"] for r in rows if r.get("row") == "big_cell" and "ratio" in r), None),
+        "online_observations": next((r["observations"] for r in rows if r.get("row") == "online"
+                                     and "observe_ms_median" in r), None),
+        "online_observe_ms_median": next((r["observe_ms_median"] for r in rows if r.get("row") == "online"
+                                          and "observe_ms_median" in r), None),
+        "online_rss_growth_mb": next((r["rss_growth_mb_after_10pct"] for r in rows if r.get("row") == "online"
+                                      and "observe_ms_median" in r), None),
+        "targets": {"time_per_sample_spread": 1.5, "learn_10k_seconds": 60, "learn_10k_peak_rss_mb": 2048,
+                    "big_cell_ratio": 1.05, "online_observe_ms_median": 1.0},
+    }
+
+
+def scale_bench(samples=SAMPLES, big_samples: int = 500, observations: int = 10**6, seed: int = 0,
+                command: str | None = None, out: str | None = None, online_seconds: float = 0.0) -> dict:
+    """All rows (see the module docstring), one process each, one after another: the learn rows, the online
+    row, the big cell. ``out``: the JSON so far is written there after every row (``complete`` False until
+    the last)."""
     tasks: list[tuple[str, tuple]] = [("learn", (T, seed, "zoo")) for T in samples]
+    if observations:
+        tasks.append(("online", (observations, seed, 10_000, online_seconds)))
     if big_samples:
         tasks.append(("learn", (big_samples, seed, "big")))
-    if observations:
-        tasks.append(("online", (observations, seed)))
-    rows = []
-    for kind, args in tasks:
+    command = command or ("python -m durablevs.experiments.scale_bench --samples "
+                          f"{' '.join(map(str, samples))} --big-samples {big_samples} --observations {observations}")
+    config = {"samples": list(samples), "big_samples": big_samples, "observations": observations, "seed": seed,
+              "online_seconds": online_seconds,
+              "command": command, "defaults": f"dvs bench --scale: --samples {' '.join(map(str, SAMPLES))} "
+              "--big-samples 500 --observations 1000000"}
+    rows: list = []
+
+    def result(complete: bool) -> dict:
+        return {"summary": _summary(rows), "rows": rows, "machine": machine_info(), "config": config,
+                "complete": complete}
+
+    for i, (kind, args) in enumerate(tasks):
+        t0 = time.perf_counter()
         with ProcessPoolExecutor(max_workers=1, mp_context=get_context("spawn")) as ex:
             try:
                 row = ex.submit(_task, kind, args).result()
             except Exception as e:  # a row that breaks (memory) is a result
                 row = {"row": kind, "args": list(args), "error": f"{type(e).__name__}: {e}"[:300]}
+        row["row_wall_seconds"] = time.perf_counter() - t0
+        row["load_average_after"] = machine_info().get("load_average")
         log.info(f"scale: {row}")
         rows.append(row)
-    lr = [r for r in rows if r.get("row") == "learn" and "seconds" in r]
-    per = [r["seconds_per_sample"] for r in lr]
-    summary = {
-        "time_per_sample_spread": float(max(per) / min(per)) if per else None,
-        "learn_10k_seconds": next((r["seconds"] for r in lr if r["samples"] == 10000), None),
-        "learn_10k_peak_rss_mb": next((r["peak_rss_mb"] for r in lr if r["samples"] == 10000), None),
-        "big_cell_ratio": next((r["ratio"] for r in rows if r.get("row") == "big_cell" and "ratio" in r), None),
-        "online_observe_ms_median": next((r["observe_ms_median"] for r in rows if r.get("row") == "online"
-                                          and "observe_ms_median" in r), None),
-        "targets": {"time_per_sample_spread": 1.5, "learn_10k_seconds": 60, "learn_10k_peak_rss_mb": 2048,
-                    "big_cell_ratio": 1.05, "online_observe_ms_median": 1.0},
-    }
-    return {"summary": summary, "rows": rows, "machine": machine_info(),
-            "config": {"samples": list(samples), "big_samples": big_samples, "observations": observations,
-                       "seed": seed, "command": "python -m durablevs.experiments.scale_bench --samples "
-                       f"{' '.join(map(str, samples))} --big-samples {big_samples} --observations {observations}"
-                       f" (dvs bench --scale: the defaults {' '.join(map(str, SAMPLES))}, 500, 1000000)"}}
+        if out and i < len(tasks) - 1:
+            write_json_atomic(out, to_jsonable(result(False)))
+    return result(True)
+
+
+FLAT_MB = 50.0  # "memory flat": resident memory grows by at most this after the first 10 % of the online run
+
+
+def _per_fit(learn: dict) -> str:
+    """"; CPU ms per sample per fit: T a, ..." where the rows know their outlier rounds, else ""."""
+    parts = [f"{T} {1e3 * r['cpu_seconds_per_sample'] / (r['outlier_rounds'] + 1):.2f}"
+             for T, r in sorted(learn.items())
+             if r.get("outlier_rounds") is not None and "cpu_seconds_per_sample" in r]
+    return f"; CPU ms per sample and fit (outlier refits counted): {', '.join(parts)}" if parts else ""
+
+
+def targets(res: dict) -> list[tuple[str, str, bool]]:
+    """(target, measured, met) of each "Must show" line of the scale item, from a bench JSON (older JSONs
+    without some summary keys: those are "not measured", a miss)."""
+    s, rows = res["summary"], res["rows"]
+    na = "not measured"
+    learn = {r["samples"]: r for r in rows if r.get("row") == "learn" and "seconds" in r}
+    out = []
+    have = sorted(learn)
+    spread, cspread = s.get("time_per_sample_spread"), s.get("cpu_time_per_sample_spread")
+    full = all(T in learn for T in SAMPLES)
+    out.append(("learning time per sample, max / min over T = " + ", ".join(map(str, SAMPLES)) + " (wall; <= 1.5)",
+                na if spread is None else f"{spread:.2f} over T = {', '.join(map(str, have))}"
+                + ("" if cspread is None else f" (CPU time: {cspread:.2f})") + _per_fit(learn),
+                spread is not None and full and spread <= 1.5))
+    r = learn.get(10000)
+    out.append(("10^4 samples: learning <= 60 s", na if r is None else f"{r['seconds']:.1f} s wall"
+                + (f", {r['cpu_seconds']:.1f} s CPU" if "cpu_seconds" in r else ""),
+                r is not None and r["seconds"] <= 60))
+    out.append(("10^4 samples: peak memory <= 2048 MB", na if r is None else f"{r['peak_rss_mb']:.0f} MB",
+                r is not None and r["peak_rss_mb"] <= 2048))
+    big = next((b for b in rows if b.get("row") == "big_cell" and "ratio" in b), None)
+    out.append(("8 cameras x 100 features x 500 samples: held-out error <= 1.05 x the floor",
+                na if big is None else f"{big['ratio']:.3f} at {big['samples']} samples",
+                big is not None and big["samples"] >= 500 and big["ratio"] <= 1.05))
+    on = next((o for o in rows if o.get("row") == "online" and "observe_ms_median" in o), None)
+    if on is None:
+        out += [("online, 10^6 observations: memory flat", na, False),
+                ("online: observe median <= 1 ms while nothing is suspected", na, False)]
+        return out
+    mem = on.get("rss_mb") or []
+    growth = on.get("rss_growth_mb_after_10pct")
+    n = on["observations"]
+    out.append((f"online, 10^6 observations: memory flat (grows <= {FLAT_MB:.0f} MB after the first 10 %)",
+                f"{n} observations: RSS {mem[0][1]:.0f} -> {mem[-1][1]:.0f} MB" if mem else f"{n} observations",
+                n >= 10**6 and growth is not None and growth <= FLAT_MB))
+    med = on["observe_ms_median"]
+    quiet = on.get("normal_observations")
+    out.append(("online: observe median <= 1 ms while nothing is suspected",
+                f"{med:.3f} ms wall" + ("" if quiet is None else f" over the {quiet} observations in the normal state")
+                + (f" ({on['observe_cpu_ms_median']:.3f} ms CPU)" if "observe_cpu_ms_median" in on else ""),
+                med <= 1.0))
+    return out
 
 
 def section(res: dict) -> str:
-    """Markdown of the scale bench JSON."""
-    s = res["summary"]
+    """Markdown of the scale bench JSON: its rows, then each target of the issue with its measured value."""
+    mach = res.get("machine") or {}
+    where = ", ".join(f"{k} {mach[k]}" for k in ("cpu", "cpus", "load_average") if k in mach)
     lines = ["## Scale", "", f"Command: `{res['config']['command']}` (one process per row, one torch thread; "
-             "timings on a shared CPU).", "", "| row | samples / observations | cameras x features | seconds | "
+             f"timings on a shared CPU{': ' + where if where else ''}).", "",
+             "| row | samples / observations | cameras x features | seconds | "
              "s per sample (CPU s per sample) | peak RSS MB | ratio to floor |",
              "| --- | --- | --- | --- | --- | --- | --- |"]
     for r in res["rows"]:
@@ -196,38 +300,82 @@ def section(res: dict) -> str:
                          f"{1e3 * r['seconds_per_sample']:.1f} ms ({cpu:.1f} ms) | "
                          f"{r['peak_rss_mb']:.0f} | {r['ratio']:.3f} |")
         elif r.get("row") == "online" and "observe_ms_median" in r:
-            lines.append(f"| online | {r['observations']} | 2 x 12 | observe median {r['observe_ms_median']:.3f} ms, "
+            asked = r.get("requested", r["observations"])
+            n = f"{r['observations']}" + (f" (of {asked} asked)" if asked != r["observations"] else "")
+            lines.append(f"| online | {n} | 2 x 12 | observe median {r['observe_ms_median']:.3f} ms, "
                          f"p99 {r['observe_ms_p99']:.3f} ms | | RSS {r['rss_mb'][0][1]:.0f} -> {r['rss_mb'][-1][1]:.0f}"
                          " | |")
         else:
             lines.append(f"| {r.get('row')} | failed: {r.get('error', '')} | | | | | |")
-    fmt = lambda x, f="{:.3g}": "not measured" if x is None else f.format(x)  # noqa: E731
-    big = next((r for r in res["rows"] if r.get("row") == "big_cell" and "samples" in r), None)
-    lines += ["", f"Wall time per sample max / min over the learn rows: {fmt(s['time_per_sample_spread'])} (target "
-              f"<= 1.5); 10^4 samples: {fmt(s['learn_10k_seconds'])} s (<= 60), {fmt(s['learn_10k_peak_rss_mb'])} MB "
-              f"(<= 2048); 8 cameras x 100 features x {big['samples'] if big else '-'} samples: ratio "
-              f"{fmt(s['big_cell_ratio'])} (target <= 1.05 at 500 samples); online observe median "
-              f"{fmt(s['online_observe_ms_median'])} ms (<= 1, wall time on the shared CPU).", ""]
+    per_fit = [f"T = {r['samples']}: {r['outlier_rounds']} ({r['outliers_excluded']} of "
+               f"{r['observed_coordinates'] // 2} observations excluded)" for r in res["rows"]
+               if r.get("row") in ("learn", "big_cell") and r.get("outlier_rounds") is not None]
+    if per_fit:
+        lines += ["", "Outlier rounds (each refits the learner from its start, so a row's time is its rounds + 1 "
+                  "fits): " + "; ".join(per_fit) + "."]
+    lines += ["", "Against the targets of issue 19 (misses in bold):", "", "| target | measured | met |",
+              "| --- | --- | --- |"]
+    for what, measured, ok in targets(res):
+        lines.append(f"| {what} | {measured} | {'yes' if ok else '**no**'} |")
+    lines.append("")
     return "\n".join(lines)
+
+
+def merge(paths: list[str]) -> dict:
+    """Bench JSONs of separate commands (e.g. the learn rows and the online row run side by side) -> one result:
+    their rows in order, where two parts have the same row (kind and size) the later part's, the summary over
+    the rows kept, each command and machine kept (``config["replaced"]``: the rows a later part replaced)."""
+    parts = []
+    for path in paths:
+        with open(path) as f:
+            parts.append(json.load(f))
+    kept: dict = {}
+    replaced = []
+    for i, p in enumerate(parts):
+        for r in p["rows"]:
+            key = (r.get("row"), r.get("samples", r.get("observations")))
+            if key in kept:
+                replaced.append({"row": key[0], "size": key[1], "part": kept[key][0], "by_part": i})
+            kept[key] = (i, r)
+    rows = [r for _, r in kept.values()]
+    config = {**parts[0]["config"], "command": "; ".join(p["config"]["command"] for p in parts),
+              "parts": [p["config"] for p in parts],
+              "samples": sorted({T for p in parts for T in p["config"]["samples"]}),
+              "big_samples": max(p["config"]["big_samples"] for p in parts),
+              "observations": max(p["config"]["observations"] for p in parts), "replaced": replaced}
+    return {"summary": _summary(rows), "rows": rows, "machine": parts[0]["machine"],
+            "machines": [p["machine"] for p in parts], "config": config,
+            "complete": all(p.get("complete", True) for p in parts)}
 
 
 def main(argv=None) -> int:
     import argparse
 
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--samples", type=int, nargs="+", default=list(SAMPLES))
+    p.add_argument("--samples", type=int, nargs="*", default=list(SAMPLES))
     p.add_argument("--big-samples", type=int, default=500)
     p.add_argument("--observations", type=int, default=10**6)
+    p.add_argument("--online-seconds", type=float, default=0.0,
+                   help="stop the online row after this wall time (0: feed all --observations)")
     p.add_argument("--out", default=None)
     p.add_argument("--md", default=None, help="also the markdown section (``section``) here")
     p.add_argument("--render", default=None, help="only re-render --md from this JSON")
+    p.add_argument("--merge", nargs="+", default=None,
+                   help="join these bench JSONs (rows run by separate commands; a row in two: the later file's) "
+                   "into --out, and --md")
     a = p.parse_args(argv)
     progress_to_stderr(log)
-    if a.render:
+    if a.merge:
+        res = merge(a.merge)
+        if a.out:
+            write_json_atomic(a.out, res)
+    elif a.render:
         with open(a.render) as f:
             res = json.load(f)
     else:
-        res = to_jsonable(scale_bench(a.samples, a.big_samples, a.observations))
+        cmd = "python -m durablevs.experiments.scale_bench " + " ".join(sys.argv[1:] if argv is None else argv)
+        res = to_jsonable(scale_bench(a.samples, a.big_samples, a.observations, command=cmd, out=a.out,
+                                      online_seconds=a.online_seconds))
     if a.out and not a.render:
         write_json_atomic(a.out, res)
     if a.md:
