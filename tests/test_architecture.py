@@ -16,8 +16,8 @@ MAX_LINES = 600
 LONG_REASON = "Why this module is long:"  # a module over MAX_LINES says why in its docstring, after this phrase
 # imports that may sit inside a function: heavy or optional third-party dependencies (the CLI answers --help
 # without torch; pybullet / matplotlib / vendor SDKs are extras), and the CLI's command modules
-LAZY_OK = {"torch", "pybullet", "pybullet_data", "matplotlib", "franky", "rtde_control", "rtde_receive", "xarm",
-           "scipy", "cv2", "numpy"}
+LAZY_OK = {"torch", "pybullet", "pybullet_data", "matplotlib", "franky", "franky_sim", "mujoco", "rtde_control",
+           "rtde_receive", "xarm", "scipy", "cv2", "numpy"}
 
 
 def _modules(src: pathlib.Path = SRC) -> dict[str, pathlib.Path]:

@@ -45,6 +45,7 @@ from multiprocessing import get_context
 
 import numpy as np
 
+from durablevs.core.errors import DVSError
 from durablevs.core.metrics import error_stats
 from durablevs.experiments.common import machine_info, progress_to_stderr
 from durablevs.experiments.zoo_eval import NOISE, TEST_SAMPLES, zoo_cell
@@ -508,8 +509,6 @@ def execute(a) -> int:
         write_outputs(res, a.out, a.md)
         return 0
     if a.cells < 1:
-        from durablevs.core.errors import DVSError
-
         raise DVSError(f"--cells must be >= 1, found {a.cells}")
     write_outputs(run(a.robots, a.cells, a.jobs, partial=a.out + ".partial" if a.out else None, parts=a.parts,
                       first=a.first), a.out, a.md)

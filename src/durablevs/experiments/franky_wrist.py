@@ -28,7 +28,10 @@ import numpy as np
 
 from durablevs.core.errors import DVSError
 from durablevs.experiments.common import machine_info
+from durablevs.hardware.franka import FrankaDriver
+from durablevs.hardware.safety import SafeRobot, SafetyLimits
 from durablevs.io.atomic import atomic_write
+from durablevs.sim.franky_sim import FrankySim
 
 TOL_RAD = 1e-3
 KD7 = (200.0, 150.0, 100.0)
@@ -85,10 +88,6 @@ def gain_rows(moves: int = 6, seed: int = 0) -> list[dict]:
 
 def strategy_rows(poses: int, seed: int = 11, progress=None) -> list[dict]:
     """Part 2: over the protocol, each of STRATEGIES on the same ``poses`` random poses."""
-    from durablevs.hardware.franka import FrankaDriver
-    from durablevs.hardware.safety import SafeRobot, SafetyLimits
-    from durablevs.sim.franky_sim import FrankySim
-
     rows = []
     for name, (window, kw, what) in STRATEGIES.items():
         with FrankySim() as sim:

@@ -17,6 +17,11 @@ import sys
 
 import numpy as np
 
+import durablevs
+from durablevs.io.atomic import write_json_atomic
+from durablevs.learning.learn import learn
+from durablevs.sim.zoo import make_distorted_zoo_cell, make_zoo_cell
+
 CELLS = [("ur5", 2, 0), ("ur5", 3, 1), ("iiwa7", 2, 0), ("iiwa7", 3, 2), ("planar", 2, 0), ("scara", 3, 0),
          ("dist-ur5", 2, 0), ("outl-iiwa7", 2, 1)]
 FIELDS = ("T_world_base", "dh", "p_ee", "K", "T_cam_world", "dist")
@@ -24,10 +29,6 @@ FIELDS = ("T_world_base", "dh", "p_ee", "K", "T_cam_world", "dist")
 
 def learn_cells(path: str) -> None:
     import torch
-
-    import durablevs
-    from durablevs.learning.learn import learn
-    from durablevs.sim.zoo import make_distorted_zoo_cell, make_zoo_cell
 
     torch.set_num_threads(1)
     arrays, meta = {}, {"durablevs": durablevs.__file__}
@@ -87,8 +88,6 @@ def main(argv=None) -> int:
     if a.compare:
         res = compare(*a.compare)
         if a.out:
-            from durablevs.io.atomic import write_json_atomic
-
             write_json_atomic(a.out, res)
         print(json.dumps(res["summary"]))
     return 0
