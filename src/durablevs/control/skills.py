@@ -114,13 +114,17 @@ class SkillResult:
 
 def approach(robot, model, group: str, up_ee: np.ndarray, offsets_m: Sequence[float], unit_m: float,
              config: ServoConfig | None = None, result: SkillResult | None = None, record=None,
-             servo_down_to: float = 0.0) -> SkillResult:
+             servo_down_to: float = 0.0, finish_on_joints: bool = False) -> SkillResult:
     """Servo the gripper onto the object seen by ``group`` in stages: for each offset d (metres, last 0), infer
     the joints that put the group (shifted by d along up_ee (3,), in the ee frame) where the object is seen,
     and servo the flange features to their predicted pixels there (stages with d >= servo_down_to), or only
     move there (the stages below: short steps along the approach axis, e.g. into a hole, where a joint-space
-    move over several centimetres would leave the straight line by millimetres). The object is observed once,
-    before."""
+    move over several centimetres would leave the straight line by millimetres). ``finish_on_joints``: after
+    each servoed stage, also move to that stage's inferred joints (the joint readings close the last loop), and
+    go to each later stage's inferred joints as such, not by their difference from the last stage. The flange's
+    markers sit ~25 cm from a held peg's tip, so a servo that matches their pixels to 0.3 px can leave the tip
+    millimetres off; the inferred joints come from the object's own features and put it within ~0.5 mm (see
+    docs/tasks.md). The object is observed once, before."""
     groups = groups_of(model)
     flange, idx = groups["flange"], groups[group]
     res = result or SkillResult()
@@ -146,6 +150,10 @@ def approach(robot, model, group: str, up_ee: np.ndarray, offsets_m: Sequence[fl
             uv_t = only(kernels.predict(A, q[None])[0][0], flange)
             out = servo(view, uv_t, DVSInference(model, limits), cfg)
             res.servo_errors.append(out.final_error)
+            if finish_on_joints:
+                robot.move_joints(q, speed=0.2)
+        elif finish_on_joints:
+            robot.move_joints(q, speed=0.2)
         else:  # the step between consecutive inferred stages (warm-started: the same branch), from where it is
             robot.move_joints(robot.read_joints() + (q - q_prev), speed=0.2)
         if record is not None:

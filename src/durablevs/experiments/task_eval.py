@@ -215,7 +215,8 @@ def trial_dvs(S: dict, T_obj0: np.ndarray, record=None) -> dict:
     cell, model = S["cell"], S["model"]
     offs = GRASP_OFFSETS if S["task"] == "grasp" else INSERT_OFFSETS
     res = approach(cell, model, S["name"], S["up_ee"], offs, S["unit_m"], result=SkillResult(), record=record,
-                   servo_down_to=0.0 if S["task"] == "grasp" else INSERT_SERVO_DOWN_TO)
+                   servo_down_to=0.0 if S["task"] == "grasp" else INSERT_SERVO_DOWN_TO,
+                   finish_on_joints=S["task"] == "insert")
     if res.reason:
         return {"success": False, "reason": res.reason, "error_mm": float("nan")}
     out = _outcome(S, T_obj0)
