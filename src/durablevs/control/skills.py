@@ -110,6 +110,8 @@ class SkillResult:
     residuals: list = field(default_factory=list)
     reason: str = ""
     frames: list = field(default_factory=list)
+    search_tries: int = 0
+    contacts: list = field(default_factory=list)
 
 
 def approach(robot, model, group: str, up_ee: np.ndarray, offsets_m: Sequence[float], unit_m: float,
@@ -138,8 +140,12 @@ def approach(robot, model, group: str, up_ee: np.ndarray, offsets_m: Sequence[fl
     q = robot.read_joints()
     A = kernels.prepare(model)
     view = FlangeView(robot, flange)
+    up = np.asarray(up_ee, dtype=np.float64)
+    stepped = [d for d in offsets_m if d < servo_down_to]
     for d in offsets_m:
-        shifted = offset_group(model, idx, -np.asarray(up_ee) * (d / unit_m)) if d else model
+        if d < servo_down_to and finish_on_joints:
+            break
+        shifted = offset_group(model, idx, -up * (d / unit_m)) if d else model
         if d >= servo_down_to or not res.stages:
             q = robot.read_joints()  # warm start where the robot is: the branch it is on
         q_prev = q
@@ -152,13 +158,69 @@ def approach(robot, model, group: str, up_ee: np.ndarray, offsets_m: Sequence[fl
             res.servo_errors.append(out.final_error)
             if finish_on_joints:
                 robot.move_joints(q, speed=0.2)
-        elif finish_on_joints:
-            robot.move_joints(q, speed=0.2)
         else:  # the step between consecutive inferred stages (warm-started: the same branch), from where it is
             robot.move_joints(robot.read_joints() + (q - q_prev), speed=0.2)
         if record is not None:
             record(robot)
+    if finish_on_joints and stepped:
+        _step_in(robot, model, idx, uv_obj, up, stepped, unit_m, limits, res, record)
     return res
+
+
+SEARCH_TRIES = 12  # most lateral retries of the spiral search
+SEARCH_STEP_M = 0.00025  # the spiral's radius after k tries: SEARCH_STEP_M * sqrt(k) (12 tries: 0.87 mm)
+CONTACT_NM = 3.0  # a guarded step stops once any joint's torque departs from its start by more (N m): a contact
+
+
+def spiral_offsets(tries: int = SEARCH_TRIES, step: float = SEARCH_STEP_M) -> np.ndarray:
+    """(tries + 1, 2) lateral offsets (metres) of a spiral search: none first, then radius step * sqrt(k) at
+    golden-angle turns (points spread evenly over the disc)."""
+    k = np.arange(tries + 1, dtype=np.float64)
+    a = k * np.pi * (3.0 - np.sqrt(5.0))
+    return np.stack([np.cos(a), np.sin(a)], 1) * (step * np.sqrt(k))[:, None]
+
+
+def _step_in(robot, model, idx, uv_obj, up, offsets_m, unit_m, limits, res, record) -> None:
+    """The steps along the approach axis (offsets_m, metres, decreasing) to each stage's inferred joints. With a
+    robot that reads its joint torques (``joint_torques() -> (n,)``) and moves guarded
+    (``move_joints(q, speed, guard_nm=...) -> stopped``), each step stops where a joint's torque departs from
+    its start by more than CONTACT_NM: a contact; then back to the first step, shift the group sideways by the
+    next offset of a spiral (``spiral_offsets``: at most SEARCH_TRIES, within 0.9 mm), and go down again."""
+    p = model.features.p_ee.detach().numpy()[list(idx)]
+    down, _ = marker_axes(p)
+    e1 = down - up * (down @ up)
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(up, e1)
+    guarded = getattr(robot, "joint_torques", None) is not None
+    spiral = spiral_offsets() if guarded else np.zeros((1, 2))
+    res.search_tries = 0
+    for k, (a, b) in enumerate(spiral):
+        lateral = (e1 * a + e2 * b) / unit_m
+        contact = False
+        for d in offsets_m:
+            shifted = offset_group(model, idx, -up * (d / unit_m) + lateral)
+            q, r = joints_for_group(shifted, uv_obj, robot.read_joints(), limits)
+            res.stages.append(q.copy())
+            res.residuals.append(r)
+            if guarded:
+                contact = bool(robot.move_joints(q, speed=0.1, guard_nm=CONTACT_NM))
+            else:
+                robot.move_joints(q, speed=0.2)
+            if record is not None and k == 0:
+                record(robot)
+            if contact:
+                res.contacts.append((k, float(d)))
+                break
+        res.search_tries = k
+        if not contact:
+            if record is not None and k > 0:
+                record(robot)
+            return
+        # back to the first step (above the hole), for the next try
+        shifted = offset_group(model, idx, -up * (offsets_m[0] / unit_m) + lateral)
+        q, _ = joints_for_group(shifted, uv_obj, robot.read_joints(), limits)
+        robot.move_joints(q, speed=0.2)
+    res.reason = "no way in found by the search"
 
 
 def lift(robot, model, up_ee: np.ndarray, height_m: float, unit_m: float, limits=None) -> np.ndarray:

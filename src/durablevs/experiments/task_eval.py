@@ -217,9 +217,10 @@ def trial_dvs(S: dict, T_obj0: np.ndarray, record=None) -> dict:
     res = approach(cell, model, S["name"], S["up_ee"], offs, S["unit_m"], result=SkillResult(), record=record,
                    servo_down_to=0.0 if S["task"] == "grasp" else INSERT_SERVO_DOWN_TO,
                    finish_on_joints=S["task"] == "insert")
-    if res.reason:
+    if res.reason == "object not seen":
         return {"success": False, "reason": res.reason, "error_mm": float("nan")}
     out = _outcome(S, T_obj0)
+    out["search_tries"] = res.search_tries
     if S["task"] == "grasp":
         up_now = S["up_ee"]
         out["success"] = _finish_grasp(S, T_obj0, lambda: lift(cell, model, up_now, 0.10, S["unit_m"],

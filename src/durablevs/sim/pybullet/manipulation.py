@@ -267,19 +267,31 @@ class ManipulationCell(WorldMarkers, PyBulletCell):
             self._p.stepSimulation(physicsClientId=self._cid)
         self.sync_markers()
 
-    def move_joints(self, q, speed: float = 0.6, settle: int = 30) -> None:
+    def move_joints(self, q, speed: float = 0.6, settle: int = 30, guard_nm: float | None = None) -> bool:
         """Move to q (n,) under physics: joint targets interpolated at ``speed`` rad/s (largest joint), then
-        ``settle`` steps. What the arm carries moves with it (friction), what it hits stops it."""
+        ``settle`` steps. What the arm carries moves with it (friction), what it hits stops it. ``guard_nm``: a
+        guarded move, stopped where it is (targets held there) once any joint's torque differs by more (N m)
+        from its value 8 steps into the move (past the start's transient), checked every 8 steps. Returns whether it stopped so."""
         q = np.asarray(q, dtype=np.float64).reshape(-1)
         if q.shape != (self.n_joints,) or not np.isfinite(q).all():
             raise DVSError(f"joints must be finite with shape ({self.n_joints},), found {q.shape}")
         q = np.clip(q, self.joint_limits[:, 0], self.joint_limits[:, 1])
         q0 = self.read_joints()
+        tau0 = None
         steps = max(int(np.ceil(np.abs(q - q0).max() / (speed * TIME_STEP))), 1)
         for k in range(1, steps + 1):
             self._hold(q0 + (q - q0) * k / steps)
             self._p.stepSimulation(physicsClientId=self._cid)
+            if guard_nm is None or k % 8:
+                continue
+            if tau0 is None:  # the reference: once moving (not the start's transient)
+                tau0 = self.joint_torques()
+            elif np.abs(self.joint_torques() - tau0).max() > guard_nm:
+                self._hold(self.read_joints())
+                self.settle(settle)
+                return True
         self.settle(settle)
+        return False
 
     def set_gripper(self, closed: bool, steps: int = 120) -> None:
         """Close (force-limited, FINGER_FORCE per finger) or open the gear-coupled fingers, then step."""
@@ -292,6 +304,11 @@ class ManipulationCell(WorldMarkers, PyBulletCell):
                                     targetPositions=[target, target], forces=[FINGER_FORCE] * 2,
                                     physicsClientId=self._cid)
         self.settle(steps)
+
+    def joint_torques(self) -> np.ndarray:
+        """(n,) the arm's motor torques (N m) now, as a Panda's joint torque sensors read them."""
+        st = self._p.getJointStates(self._robot, self._joints, physicsClientId=self._cid)
+        return np.array([s[3] for s in st], dtype=np.float64)
 
     def finger_contacts(self, body: int) -> int:
         """How many of the two fingers touch ``body``."""
