@@ -5,7 +5,18 @@ import json
 import numpy as np
 import pytest
 
-from durablevs.control.skills import groups_of, marker_axes, metres_per_unit, offset_group, only
+from durablevs.control.skills import (
+    CONTACT_NM,
+    SEARCH_TRIES,
+    SkillResult,
+    _step_in,
+    groups_of,
+    marker_axes,
+    metres_per_unit,
+    offset_group,
+    only,
+    spiral_offsets,
+)
 from durablevs.core import kernels
 from durablevs.core.errors import DVSError
 from durablevs.core.model import DVSModel
@@ -76,3 +87,57 @@ def test_groups_are_kept_in_the_model_file_and_older_files_load(tmp_path):
     path.write_text(json.dumps(obj))
     with pytest.raises(DVSError, match="groups"):
         load_model(str(path))
+
+
+def test_spiral_offsets_start_in_place_and_spread_over_a_bounded_disc():
+    s = spiral_offsets(12, 0.00025)
+    assert s.shape == (13, 2) and np.allclose(s[0], 0.0)
+    r = np.linalg.norm(s, axis=1)
+    assert np.all(np.diff(r) > 0) and r[-1] == pytest.approx(0.00025 * np.sqrt(12)) and r[-1] < 0.0009
+    d = np.linalg.norm(s[:, None] - s[None], axis=-1) + np.eye(13)
+    assert d.min() > 0.0001  # no two tries at the same place
+
+
+class _Arm:
+    """A 3-joint arm that reports a contact on its first ``blocked`` guarded moves (None: it cannot sense)."""
+
+    def __init__(self, blocked):
+        self.q = np.array([0.1, -0.4, 0.7])
+        self.blocked, self.moves = blocked, []
+        if blocked is None:
+            self.joint_torques = None  # type: ignore[method-assign]
+
+    def joint_torques(self):
+        return np.zeros(3)
+
+    def read_joints(self):
+        return self.q.copy()
+
+    def move_joints(self, q, speed=0.2, guard_nm=None):
+        self.q = np.asarray(q, dtype=np.float64).copy()
+        self.moves.append(guard_nm)
+        if guard_nm is not None and self.blocked:
+            self.blocked -= 1
+            return True
+        return False
+
+
+def _search(blocked):
+    p_ee = np.concatenate([_square([0, 0, 0.1], [1, 0, 0], [0, 1, 0], 0.05),
+                           _square([0.1, 0, 0.2], [1, 0, 0], [0, 1, 0], 0.05)])
+    m = _model(p_ee)
+    uv = only(kernels.predict(kernels.prepare(m), np.array([[0.12, -0.38, 0.72]]))[0][0], range(4, 8))
+    arm = _Arm(blocked)
+    res = SkillResult()
+    _step_in(arm, m, list(range(4, 8)), uv, np.array([0.0, 0.0, -1.0]), [0.02, 0.01, 0.0], 1.0, None, res, None)
+    return arm, res
+
+
+def test_step_in_searches_sideways_after_a_contact_and_gives_up_after_its_tries():
+    arm, res = _search(3)  # blocked three times: the fourth try goes all the way
+    assert res.search_tries == 3 and res.reason == "" and [k for k, _ in res.contacts] == [0, 1, 2]
+    assert all(g == CONTACT_NM for g in arm.moves if g is not None)
+    arm, res = _search(10 ** 6)
+    assert res.search_tries == SEARCH_TRIES and res.reason == "no way in found by the search"
+    arm, res = _search(None)  # no torque sensing: the steps only, unguarded, no search
+    assert res.search_tries == 0 and arm.moves == [None, None, None] and not res.contacts

@@ -19,14 +19,17 @@ from durablevs.sim.pybullet.manipulation import (  # noqa: E402
 pytestmark = pytest.mark.sim
 
 
-def _go(cell, T_world_hand, speed=0.6):
-    p = cell._p
+def _ik(cell, T_world_hand):
     from scipy.spatial.transform import Rotation
 
-    q = p.calculateInverseKinematics(cell._robot, cell._ee, T_world_hand[:3, 3].tolist(),
-                                     Rotation.from_matrix(T_world_hand[:3, :3]).as_quat().tolist(),
-                                     maxNumIterations=200, residualThreshold=1e-7, physicsClientId=cell._cid)
-    cell.move_joints(np.asarray(q[:7]), speed=speed)
+    q = cell._p.calculateInverseKinematics(cell._robot, cell._ee, T_world_hand[:3, 3].tolist(),
+                                           Rotation.from_matrix(T_world_hand[:3, :3]).as_quat().tolist(),
+                                           maxNumIterations=200, residualThreshold=1e-7, physicsClientId=cell._cid)
+    return np.asarray(q[:7])
+
+
+def _go(cell, T_world_hand, speed=0.6):
+    cell.move_joints(_ik(cell, T_world_hand), speed=speed)
 
 
 def _grasp(cell, T_obj, dy):
@@ -92,3 +95,22 @@ def test_an_aligned_peg_goes_in_and_one_6_mm_off_does_not():
         T_fix = cell.place_object(rng)
         assert _insert(cell, T_fix, 0.006) < 0.02  # short of the 2 cm that count as inserted
         assert np.allclose(T_fix[:3, :3] @ [0, 0, 1], [0, 0, 1], atol=1e-6)
+
+
+def test_a_guarded_move_stops_on_the_fixture_and_a_free_one_does_not():
+    with ManipulationCell("insert", clearance=0.001, seed=0) as cell:
+        cell.put_in_hand(cell.peg, T_hand_peg())
+        T_fix = cell.place_object(np.random.default_rng(5))
+        T = T_fix @ np_inv(T_hand_peg() @ T_peg_fixture_inserted())
+        T[:3, 3] += T[:3, :3] @ np.array([0.006, 0.0, 0.0])  # 6 mm off: the peg lands on the top
+        above = T.copy()
+        above[2, 3] += 0.035  # the peg's bottom 5 mm above the top
+        _go(cell, above)
+        q_free = cell.read_joints()
+        assert cell.joint_torques().shape == (7,)
+        T[2, 3] += 0.02  # the peg's bottom 1 cm below the top
+        q_down = _ik(cell, T)
+        assert not cell.move_joints(q_free + 1e-4, speed=0.1, guard_nm=3.0)  # nothing touched
+        assert cell.move_joints(q_down, speed=0.1, guard_nm=3.0)
+        T_fix_peg = np_inv(T_fix) @ cell.body_pose(cell.peg)
+        assert -0.003 < T_fix_peg[2, 3] - PEG_SIZE[2] / 2.0 < 0.002  # stopped with the peg at the top

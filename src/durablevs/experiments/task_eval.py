@@ -12,8 +12,9 @@ Each trial puts the block (or fixture) at a random pose on the table (the same p
 
 * ``dvs`` (ours): ``durablevs.control.skills.approach`` (joints inferred from the object's features alone, with
   the group shifted along its approach axis by 10 / 4 / 0 cm (grasp) or 12 / 4.5 cm (insert), servo on the
-  flange's features at each stage; insert then goes 1 cm at a time into the hole, inferred, not servoed), then
-  close and lift 10 cm (grasp);
+  flange's features at each stage; insert then moves to the 4.5 cm stage's inferred joints and goes 1 cm at a
+  time into the hole to each stage's inferred joints, guarded by the joint torques, with a spiral search on
+  contact: ``skills._step_in``), then close and lift 10 cm (grasp);
 * ``calibrated`` (baseline): the object's pose from its markers (multi-camera PnP with the calibrated cameras and
   the object's designed marker positions), the designed grasp, inverse kinematics with the datasheet (URDF)
   kinematics, and at each stage calibrated IBVS on the flange's features (``control.ibvs``), cameras with 1 %

@@ -271,7 +271,8 @@ class ManipulationCell(WorldMarkers, PyBulletCell):
         """Move to q (n,) under physics: joint targets interpolated at ``speed`` rad/s (largest joint), then
         ``settle`` steps. What the arm carries moves with it (friction), what it hits stops it. ``guard_nm``: a
         guarded move, stopped where it is (targets held there) once any joint's torque differs by more (N m)
-        from its value 8 steps into the move (past the start's transient), checked every 8 steps. Returns whether it stopped so."""
+        from its value 8 steps into the move (past the start's transient), checked every 8 steps. Returns
+        whether it stopped so."""
         q = np.asarray(q, dtype=np.float64).reshape(-1)
         if q.shape != (self.n_joints,) or not np.isfinite(q).all():
             raise DVSError(f"joints must be finite with shape ({self.n_joints},), found {q.shape}")
