@@ -402,14 +402,15 @@ def _of(v, n) -> str:
 
 def section(doc: dict) -> str:
     """docs/tasks.json -> the markdown of docs/tasks.md: one row per stored run (its command, ours, the
-    calibrated baseline, open loop, ours' final error, wall time)."""
+    calibrated baseline, open loop, ours' final error, wall time, the commit it ran at)."""
     lines = [
         "# Grasp and insert by servoing (`dvs task-eval`)",
         "",
         doc.get("intro", ""),
         "",
-        "| command | task | trials | ours | calibrated IBVS | open loop | final error median / p95 (mm) | wall (s) |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+        "| command | task | trials | ours | calibrated IBVS | open loop | final error median / p95 (mm) | wall (s) "
+        "| commit |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for r in doc.get("runs", []):
         fe = r["final_error_mm"]
@@ -418,7 +419,7 @@ def section(doc: dict) -> str:
         n = r["trials"]
         lines.append(f"| `{r['command']}` | {task} | {n} | {_of(r['successes'], n)} | "
                      f"{_of(r['baseline_successes'], n)} | {_of(r['open_loop_successes'], n)} | "
-                     f"{fe['median']:.1f} / {fe['p95']:.1f} | {r['seconds']:.0f} |")
+                     f"{fe['median']:.1f} / {fe['p95']:.1f} | {r['seconds']:.0f} | {r.get('commit', '-')} |")
     for note in doc.get("notes", []):
         lines += ["", note]
     return "\n".join(lines) + "\n"
