@@ -12,8 +12,9 @@ Each trial puts the block (or fixture) at a random pose on the table (the same p
 
 * ``dvs`` (ours): ``durablevs.control.skills.approach`` (joints inferred from the object's features alone, with
   the group shifted along its approach axis by 10 / 4 / 0 cm (grasp) or 12 / 4.5 cm (insert), servo on the
-  flange's features at each stage; insert then goes 1 cm at a time into the hole, inferred, not servoed), then
-  close and lift 10 cm (grasp);
+  flange's features at each stage; insert then moves to the 4.5 cm stage's inferred joints and goes 1 cm at a
+  time into the hole to each stage's inferred joints, guarded by the joint torques, with a spiral search on
+  contact: ``skills._step_in``), then close and lift 10 cm (grasp);
 * ``calibrated`` (baseline): the object's pose from its markers (multi-camera PnP with the calibrated cameras and
   the object's designed marker positions), the designed grasp, inverse kinematics with the datasheet (URDF)
   kinematics, and at each stage calibrated IBVS on the flange's features (``control.ibvs``), cameras with 1 %
@@ -215,10 +216,12 @@ def trial_dvs(S: dict, T_obj0: np.ndarray, record=None) -> dict:
     cell, model = S["cell"], S["model"]
     offs = GRASP_OFFSETS if S["task"] == "grasp" else INSERT_OFFSETS
     res = approach(cell, model, S["name"], S["up_ee"], offs, S["unit_m"], result=SkillResult(), record=record,
-                   servo_down_to=0.0 if S["task"] == "grasp" else INSERT_SERVO_DOWN_TO)
-    if res.reason:
+                   servo_down_to=0.0 if S["task"] == "grasp" else INSERT_SERVO_DOWN_TO,
+                   finish_on_joints=S["task"] == "insert")
+    if res.reason == "object not seen":
         return {"success": False, "reason": res.reason, "error_mm": float("nan")}
     out = _outcome(S, T_obj0)
+    out["search_tries"] = res.search_tries
     if S["task"] == "grasp":
         up_now = S["up_ee"]
         out["success"] = _finish_grasp(S, T_obj0, lambda: lift(cell, model, up_now, 0.10, S["unit_m"],
@@ -399,14 +402,15 @@ def _of(v, n) -> str:
 
 def section(doc: dict) -> str:
     """docs/tasks.json -> the markdown of docs/tasks.md: one row per stored run (its command, ours, the
-    calibrated baseline, open loop, ours' final error, wall time)."""
+    calibrated baseline, open loop, ours' final error, wall time, the commit it ran at)."""
     lines = [
         "# Grasp and insert by servoing (`dvs task-eval`)",
         "",
         doc.get("intro", ""),
         "",
-        "| command | task | trials | ours | calibrated IBVS | open loop | final error median / p95 (mm) | wall (s) |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+        "| command | task | trials | ours | calibrated IBVS | open loop | final error median / p95 (mm) | wall (s) "
+        "| commit |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for r in doc.get("runs", []):
         fe = r["final_error_mm"]
@@ -415,7 +419,7 @@ def section(doc: dict) -> str:
         n = r["trials"]
         lines.append(f"| `{r['command']}` | {task} | {n} | {_of(r['successes'], n)} | "
                      f"{_of(r['baseline_successes'], n)} | {_of(r['open_loop_successes'], n)} | "
-                     f"{fe['median']:.1f} / {fe['p95']:.1f} | {r['seconds']:.0f} |")
+                     f"{fe['median']:.1f} / {fe['p95']:.1f} | {r['seconds']:.0f} | {r.get('commit', '-')} |")
     for note in doc.get("notes", []):
         lines += ["", note]
     return "\n".join(lines) + "\n"
