@@ -12,6 +12,35 @@ from collections.abc import Callable
 import numpy as np
 import torch
 
+from durablevs.core.errors import DVSError
+from durablevs.io.atomic import atomic_write, write_json_atomic
+from durablevs.io.jsonable import to_jsonable
+
+
+def fill_block(md_path: str, begin: str, end: str, text: str) -> None:
+    """Replace what lies between the markers ``begin`` and ``end`` in ``md_path`` by ``text`` (atomically).
+    Raises DVSError when the file lacks either marker."""
+    with open(md_path) as f:
+        old = f.read()
+    if begin not in old or end not in old:
+        raise DVSError(f"{md_path} has no '{begin}' ... '{end}' block to fill")
+    head, rest = old.split(begin, 1)
+    _, tail = rest.split(end, 1)
+    out = head + begin + "\n" + text + end + tail
+    atomic_write(md_path, lambda f: f.write(out), mode="w")
+
+
+def write_json_and_md(path: str | None, result: dict, section: Callable[[dict], str]) -> None:
+    """Write ``result`` to ``path`` (JSON, atomically) and its ``section`` markdown next to it (.md); nothing
+    when ``path`` is None."""
+    if not path:
+        return
+    r = to_jsonable(result)
+    write_json_atomic(path, r)
+    md = path[:-5] + ".md" if path.endswith(".json") else path + ".md"
+    text = section(r)
+    atomic_write(md, lambda f: f.write(text.encode()))
+
 
 def progress_to_stderr(logger: logging.Logger) -> None:
     """An evaluation script's own progress lines (``logger``, INFO) to stderr as plain lines; the library's

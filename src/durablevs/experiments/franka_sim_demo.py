@@ -33,13 +33,11 @@ import numpy as np
 
 from durablevs.control.laws import DVSInference
 from durablevs.control.loop import ServoConfig, servo
-from durablevs.core.errors import DVSError
 from durablevs.core.metrics import error_stats
-from durablevs.experiments.common import machine_info
+from durablevs.experiments.common import fill_block, machine_info
 from durablevs.hardware.collection import progress_printer
 from durablevs.hardware.franka import FrankaDriver
 from durablevs.hardware.safety import SafeRobot, SafetyLimits
-from durablevs.io.atomic import atomic_write
 from durablevs.io.dataset import Dataset
 from durablevs.learning.learn import learn
 from durablevs.online.controller import OnlineController
@@ -336,14 +334,7 @@ def render_into(json_path: str, md_path: str, baseline_path: str | None = None, 
     d = load(json_path)
     baseline = None if baseline_path is None else load(baseline_path)
     reruns = tuple(load(p) for p in rerun_paths)
-    with open(md_path) as f:
-        text = f.read()
-    if BEGIN not in text or END not in text:
-        raise DVSError(f"{md_path} has no '{BEGIN}' ... '{END}' block to fill")
-    head, rest = text.split(BEGIN, 1)
-    _, tail = rest.split(END, 1)
-    out = head + BEGIN + "\n" + section(d, baseline, reruns) + END + tail
-    atomic_write(md_path, lambda f: f.write(out), mode="w")
+    fill_block(md_path, BEGIN, END, section(d, baseline, reruns))
 
 
 if __name__ == "__main__":

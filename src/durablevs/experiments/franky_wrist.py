@@ -27,10 +27,9 @@ import time
 import numpy as np
 
 from durablevs.core.errors import DVSError
-from durablevs.experiments.common import machine_info
+from durablevs.experiments.common import fill_block, machine_info
 from durablevs.hardware.franka import FrankaDriver
 from durablevs.hardware.safety import SafeRobot, SafetyLimits
-from durablevs.io.atomic import atomic_write
 from durablevs.sim.franky_sim import FrankySim
 
 TOL_RAD = 1e-3
@@ -151,14 +150,7 @@ def render_into(json_path: str, md_path: str) -> None:
     """Replace the block between ``BEGIN`` and ``END`` in ``md_path`` by ``section`` of ``json_path``."""
     with open(json_path) as f:
         d = json.load(f)
-    with open(md_path) as f:
-        text = f.read()
-    if BEGIN not in text or END not in text:
-        raise DVSError(f"{md_path} has no '{BEGIN}' ... '{END}' block to fill")
-    head, rest = text.split(BEGIN, 1)
-    _, tail = rest.split(END, 1)
-    out = head + BEGIN + "\n" + section(d) + END + tail
-    atomic_write(md_path, lambda f: f.write(out), mode="w")
+    fill_block(md_path, BEGIN, END, section(d))
 
 
 def main(argv=None) -> int:

@@ -41,10 +41,9 @@ import numpy as np
 from durablevs.cli.main import main as dvs_main
 from durablevs.core.errors import DVSError
 from durablevs.core.metrics import error_stats
-from durablevs.experiments.common import machine_info, progress_to_stderr
+from durablevs.experiments.common import machine_info, progress_to_stderr, write_json_and_md
 from durablevs.experiments.servo_eval import servo_eval
 from durablevs.experiments.zoo_eval import zoo_cell
-from durablevs.io.atomic import atomic_write, write_json_atomic
 from durablevs.io.jsonable import to_jsonable
 from durablevs.learning.learn import learn
 from durablevs.sim.corrupt import KINDS, corrupt
@@ -315,11 +314,7 @@ def run_from_args(a) -> int:
             servo_old = json.load(f)
 
     def write(r: dict) -> None:
-        if a.out:
-            write_json_atomic(a.out, to_jsonable(r))
-            md = a.out[:-5] + ".md" if a.out.endswith(".json") else a.out + ".md"
-            text = section(to_jsonable(r))
-            atomic_write(md, lambda f: f.write(text.encode()))
+        write_json_and_md(a.out, r, section)
 
     r = outlier_eval(tuple(a.families), 0 if (a.keep_learning and old) else a.cells, a.samples,
                      0 if (a.keep_learning and old) else a.shuffled,

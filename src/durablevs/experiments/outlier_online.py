@@ -43,9 +43,8 @@ from durablevs.cli.main import main as dvs_main
 from durablevs.core.errors import DVSError
 from durablevs.core.geometry import matrix_from_rotvec, np_inv, np_T
 from durablevs.core.metrics import error_stats
-from durablevs.experiments.common import machine_info, progress_to_stderr
+from durablevs.experiments.common import machine_info, progress_to_stderr, write_json_and_md
 from durablevs.experiments.zoo_eval import zoo_cell
-from durablevs.io.atomic import atomic_write, write_json_atomic
 from durablevs.io.dataset import Dataset
 from durablevs.io.jsonable import to_jsonable
 from durablevs.learning.learn import learn
@@ -353,11 +352,7 @@ def run_from_args(a) -> int:
         raise DVSError(f"--stream must be >= 4 samples (half before the bump, half after), found {a.stream}")
 
     def write(r: dict) -> None:
-        if a.out:
-            write_json_atomic(a.out, to_jsonable(r))
-            md = a.out[:-5] + ".md" if a.out.endswith(".json") else a.out + ".md"
-            text = section(to_jsonable(r))
-            atomic_write(md, lambda f: f.write(text.encode()))
+        write_json_and_md(a.out, r, section)
 
     r = outlier_online_eval(tuple(a.families), a.cells, a.stream, a.jobs, partial=write)
     write(r)

@@ -79,7 +79,7 @@ def diag(trials: int, seed: int = 0, model_path: str | None = None) -> dict:
         for k in range(trials):
             row: dict = {"trial": k}
             for finish in (False, True):
-                T_obj0 = te._reset(S, np.random.default_rng([seed, 77, k]))
+                T_obj0 = te.reset_placement(S, np.random.default_rng([seed, 77, k]))
                 T_hp = np_inv(cell.T_world_ee()) @ cell.body_pose(cell.peg)
                 row["peg_in_hand_error_mm"] = _r((T_hp[:3, 3] - T_hand_peg()[:3, 3]) * 1e3)
                 row["peg_in_hand_tilt_deg"] = float(np.degrees(np.linalg.norm(

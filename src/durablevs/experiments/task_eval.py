@@ -180,7 +180,7 @@ def setup(task: str, seed: int = 0, clearance: float = 0.001, samples: int = 40,
             "setup_s": time.perf_counter() - t0}
 
 
-def _reset(S: dict, rng: np.random.Generator) -> np.ndarray:
+def reset_placement(S: dict, rng: np.random.Generator) -> np.ndarray:
     cell = S["cell"]
     cell.command_joints(S["home"])
     cell.set_gripper(False, steps=0)
@@ -319,11 +319,11 @@ def task_eval(task: str, trials: int = 10, seed: int = 0, bump: bool = False, cl
                 cell.bump_camera(0, 3.0, 0.05, seed=seed * 1000 + k)
                 bump_events.append(_relearn_after_bump(S, np.random.default_rng([seed, 78, k])))
             row = {}
-            T_obj0 = _reset(S, np.random.default_rng([seed, 77, k]))
+            T_obj0 = reset_placement(S, np.random.default_rng([seed, 77, k]))
             row["dvs"] = trial_dvs(S, T_obj0)
             if baselines:
                 for name, closed in (("calibrated", True), ("open_loop", False)):
-                    T_obj0 = _reset(S, np.random.default_rng([seed, 77, k]))
+                    T_obj0 = reset_placement(S, np.random.default_rng([seed, 77, k]))
                     row[name] = trial_calibrated(S, T_obj0, closed)
             rows.append(row)
             if progress is not None:
@@ -369,7 +369,7 @@ def demo_trial(task: str, out_dir: str, seed: int = 0, model_path: str | None = 
         frames.append(np.concatenate(list(c.render()), axis=1))
 
     try:
-        T_obj0 = _reset(S, np.random.default_rng([seed, 77, 0]))
+        T_obj0 = reset_placement(S, np.random.default_rng([seed, 77, 0]))
         record(cell)
         out = trial_dvs(S, T_obj0, record=record)
     finally:
