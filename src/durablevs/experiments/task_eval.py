@@ -273,13 +273,17 @@ def trial_calibrated(S: dict, T_obj0: np.ndarray, closed_loop: bool) -> dict:
     return out
 
 
-def _relearn_after_bump(S: dict, rng: np.random.Generator) -> list:
-    """Feed 8 observations of the flange near home to the online learner; returns the events' kinds."""
+BUMP_SAMPLES = 16  # observations of the flange near home after a bump (8 until 2026-12-24: insert with the bump 39/50)
+
+
+def _relearn_after_bump(S: dict, rng: np.random.Generator, samples: int = BUMP_SAMPLES) -> list:
+    """Feed ``samples`` observations of the flange near home to the online learner (it finds the moved camera
+    and re-learns it on them); returns the events' kinds."""
     cell, learner = S["cell"], S["learner"]
     m = S["model"].m
     flange = S["model"].meta[GROUPS_KEY]["flange"]
     kinds = []
-    for _ in range(8):
+    for _ in range(samples):
         q = S["q_mid"] + rng.uniform(-1, 1, cell.n_joints) * 0.2
         cell.command_joints(q)
         px = np.full((cell.n_cameras, m, 2), np.nan)
