@@ -79,23 +79,37 @@ def candidate_pool(model, state: AccuracyState, pool: int, seed: int = 0, limits
         if (lo > hi).any():
             raise DVSError("the joint limits do not overlap the training joints' range")
     rng = np.random.default_rng(seed)
-    c = state.P.K.shape[0]
-    need = min(2, c)
-    out_q, out_v = [], []
+
+    def propose(size: int) -> np.ndarray:
+        return np.clip(rng.multivariate_normal(sup.mean, sup.cov * SPREAD**2, size=size, method="cholesky"), lo, hi)
+
+    return draws_in_view(model, state, propose, pool, min_features, accept,
+                         "no safe candidate shows enough features in the model's predicted views; widen the limits")
+
+
+def draws_in_view(model, state: AccuracyState, propose: Callable[[int], np.ndarray], count: int,
+                  min_features: int = MIN_FEATURES, accept: Callable | None = None,
+                  none_seen: str = "no configuration shows enough features in the model's predicted views"
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """Rejection sampling of configurations the model predicts in view: ``propose(size) -> (size, n)`` draws,
+    kept when >= ``min_features`` features are predicted in view in >= min(2, c) cameras and ``accept(q (n,))``
+    allows it, at most 20 rounds -> (q (<= count, n), vis (<= count, c, m)); DVSError ``none_seen`` when none."""
+    need = min(2, state.P.K.shape[0])
+    out_q: list = []
+    out_v: list = []
     for _ in range(20):
-        z = rng.multivariate_normal(sup.mean, sup.cov * SPREAD**2, size=max(2 * pool, 64), method="cholesky")
-        z = np.clip(z, lo, hi)
+        z = propose(max(2 * count, 64))
         vis = state.view.visible(state.P, model.predict_np(z), z)
         ok = (vis.sum(-1) >= min_features).sum(-1) >= need
         if accept is not None:
             ok &= np.array([bool(accept(x)) for x in z])
         out_q.extend(z[ok])
         out_v.extend(vis[ok])
-        if len(out_q) >= pool:
+        if len(out_q) >= count:
             break
     if not out_q:
-        raise DVSError("no safe candidate shows enough features in the model's predicted views; widen the limits")
-    return np.array(out_q[:pool]), np.array(out_v[:pool])
+        raise DVSError(none_seen)
+    return np.array(out_q[:count]), np.array(out_v[:count])
 
 
 @dataclass
@@ -122,25 +136,21 @@ class Region:
     def draw(self, model, state: AccuracyState, count: int, rng: np.random.Generator,
              accept: Callable | None = None) -> np.ndarray:
         """(<= count, n) configurations of the region predicted in view (DVSError when none is)."""
+        return self.draw_in_view(model, state, count, rng, accept)[0]
+
+    def draw_in_view(self, model, state: AccuracyState, count: int, rng: np.random.Generator,
+                     accept: Callable | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """``draw`` with the predicted view: (q (<= count, n), vis (<= count, c, m))."""
         n = len(self.home)
         if state.P.dh.shape[0] != n:
             raise DVSError(f"the region has {n} joints, the model {state.P.dh.shape[0]}")
-        need = min(2, state.P.K.shape[0])
-        out: list = []
-        for _ in range(20):
-            z = self.home + rng.uniform(-1.0, 1.0, (max(2 * count, 64), n)) * self.spread
-            if self.limits is not None:
-                z = np.clip(z, self.limits[:, 0], self.limits[:, 1])
-            vis = state.view.visible(state.P, model.predict_np(z), z)
-            ok = (vis.sum(-1) >= self.min_features).sum(-1) >= need
-            if accept is not None:
-                ok &= np.array([bool(accept(x)) for x in z])
-            out.extend(z[ok])
-            if len(out) >= count:
-                break
-        if not out:
-            raise DVSError("no configuration of the region shows enough features in the model's predicted views")
-        return np.array(out[:count])
+
+        def propose(size: int) -> np.ndarray:
+            z = self.home + rng.uniform(-1.0, 1.0, (size, n)) * self.spread
+            return z if self.limits is None else np.clip(z, self.limits[:, 0], self.limits[:, 1])
+
+        return draws_in_view(model, state, propose, count, self.min_features, accept,
+                             "no configuration of the region shows enough features in the model's predicted views")
 
 
 def spread_design(region: Region, count: int, seen: Callable, seed: int = 0, draws: int = 400) -> np.ndarray:
@@ -243,8 +253,7 @@ def suggest(model, k: int = 5, pool: int = 500, seed: int = 0, state: AccuracySt
     if region is None:
         qc, visc = candidate_pool(model, state, pool, seed, limits, accept)
     else:
-        qc = region.draw(model, state, pool, np.random.default_rng(seed), accept)
-        visc = state.view.visible(state.P, model.predict_np(qc), qc)
+        qc, visc = region.draw_in_view(model, state, pool, np.random.default_rng(seed), accept)
     N = len(qc)
     Jc = np.concatenate([pixel_jacobians(state.P, qc[s:s + CHUNK]) for s in range(0, N, CHUNK)])
     Jc = (Jc * visc[..., None, None]).reshape(N, -1, Jc.shape[-1])  # (N, R_full, p), invisible rows zero
