@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import platform
@@ -40,6 +41,13 @@ def write_json_and_md(path: str | None, result: dict, section: Callable[[dict], 
     md = path[:-5] + ".md" if path.endswith(".json") else path + ".md"
     text = section(r)
     atomic_write(md, lambda f: f.write(text.encode()))
+
+
+def print_result(result: dict, as_json: bool, section: Callable[[dict], str]) -> None:
+    """The end of an eval command: ``result`` without its per-cell ``rows`` as one JSON line (``as_json``) or
+    its ``section`` markdown, on stdout."""
+    r = to_jsonable(result)
+    print(json.dumps({k: v for k, v in r.items() if k != "rows"}) if as_json else section(r))
 
 
 def progress_to_stderr(logger: logging.Logger) -> None:

@@ -41,10 +41,9 @@ import numpy as np
 from durablevs.cli.main import main as dvs_main
 from durablevs.core.errors import DVSError
 from durablevs.core.metrics import error_stats
-from durablevs.experiments.common import machine_info, progress_to_stderr, write_json_and_md
+from durablevs.experiments.common import machine_info, print_result, progress_to_stderr, write_json_and_md
 from durablevs.experiments.servo_eval import servo_eval
 from durablevs.experiments.zoo_eval import zoo_cell
-from durablevs.io.jsonable import to_jsonable
 from durablevs.learning.learn import learn
 from durablevs.sim.corrupt import KINDS, corrupt
 from durablevs.sim.dropout import DarkCamera
@@ -331,10 +330,7 @@ def run_from_args(a) -> int:
                 r["config"][k] = old["config"][k]
         r["seconds"] += old["seconds"]
     write(r)
-    if a.json:
-        print(json.dumps(to_jsonable({k: v for k, v in r.items() if k != "rows"})))
-    else:
-        print(section(to_jsonable(r)))
+    print_result(r, a.json, section)
     return 0
 
 

@@ -29,7 +29,6 @@ swapped in 2 % of the samples, one marker's orientation misread, a marker half h
 from __future__ import annotations
 
 import dataclasses
-import json
 import logging
 import sys
 import time
@@ -43,10 +42,9 @@ from durablevs.cli.main import main as dvs_main
 from durablevs.core.errors import DVSError
 from durablevs.core.geometry import matrix_from_rotvec, np_inv, np_T
 from durablevs.core.metrics import error_stats
-from durablevs.experiments.common import machine_info, progress_to_stderr, write_json_and_md
+from durablevs.experiments.common import machine_info, print_result, progress_to_stderr, write_json_and_md
 from durablevs.experiments.zoo_eval import zoo_cell
 from durablevs.io.dataset import Dataset
-from durablevs.io.jsonable import to_jsonable
 from durablevs.learning.learn import learn
 from durablevs.online import OnlineLearner
 from durablevs.online.screen import DetectionScreen
@@ -356,10 +354,7 @@ def run_from_args(a) -> int:
 
     r = outlier_online_eval(tuple(a.families), a.cells, a.stream, a.jobs, partial=write)
     write(r)
-    if a.json:
-        print(json.dumps(to_jsonable({k: v for k, v in r.items() if k != "rows"})))
-    else:
-        print(section(to_jsonable(r)))
+    print_result(r, a.json, section)
     return 0
 
 
