@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from durablevs.core.errors import DVSError
-from durablevs.experiments.franka_sim_demo import BEGIN, END, held_out_errors, render_into, section
+from durablevs.core.metrics import held_out_errors
+from durablevs.experiments.franka_sim_demo import BEGIN, END, render_into, section
 
 
 def result(readback_max=1.9e-3):

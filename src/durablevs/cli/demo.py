@@ -146,7 +146,7 @@ def _run(a, log, use_pb: bool) -> dict:
     import numpy as np
 
     from durablevs.control import DVSInference, ServoConfig, servo
-    from durablevs.experiments.franka_sim_demo import held_out_errors
+    from durablevs.core.metrics import held_out_errors
     from durablevs.io.dataset import Dataset, save_npz
     from durablevs.io.model_file import save_model
     from durablevs.learning.learn import learn

@@ -33,7 +33,7 @@ import numpy as np
 
 from durablevs.control.laws import DVSInference
 from durablevs.control.loop import ServoConfig, servo
-from durablevs.core.metrics import error_stats
+from durablevs.core.metrics import held_out_errors
 from durablevs.experiments.common import fill_block, machine_info
 from durablevs.hardware.collection import progress_printer
 from durablevs.hardware.franka import FrankaDriver
@@ -111,30 +111,6 @@ def versions() -> dict:
         except metadata.PackageNotFoundError:
             out[name] = None
     return out
-
-
-def held_out_errors(pred: np.ndarray, pixels: np.ndarray, true_all: np.ndarray, true_visible: np.ndarray) -> dict:
-    """Held-out pixel errors of the learned model and of the true geometry, scored on the same detections.
-
-    pred: (T, c, m, 2) the learned model's prediction; pixels: (T, c, m, 2) detections (NaN = not found);
-    true_all: (T, c, m, 2) the true cameras' projection of every corner (``PyBulletCell.true_pixels(q,
-    mask=False)``); true_visible: the same, NaN where the cell's ``visibility()`` calls the marker hidden (grazing,
-    too small, partly covered), as ``collect_dataset`` stores it. ``ratio`` = learned / true over every detection;
-    ``visible_ratio`` the same over the detections whose marker is ``visibility()``-visible; ``unpaired_ratio``
-    the learned error over every detection / the true geometry's over the visible ones only, which is not a
-    like-for-like figure (the demos reported it before; kept to show the difference).
-    """
-    ours, floor = error_stats(pred, pixels), error_stats(true_all, pixels)
-    vis = np.isfinite(true_visible).all(-1)
-    pixels_vis = np.where(vis[..., None], pixels, np.nan)
-    ours_v, floor_v = error_stats(pred, pixels_vis), error_stats(true_visible, pixels_vis)
-    return {
-        "learned_mean": ours["mean"], "learned_median": ours["median"], "learned_p95": ours["p95"],
-        "true_geometry_mean": floor["mean"], "ratio": ours["mean"] / floor["mean"], "features": ours["count"],
-        "learned_visible_mean": ours_v["mean"], "true_geometry_visible_mean": floor_v["mean"],
-        "visible_ratio": ours_v["mean"] / floor_v["mean"], "visible_features": ours_v["count"],
-        "unpaired_ratio": ours["mean"] / floor_v["mean"],
-    }
 
 
 def run_demo(samples: int = 50, test_samples: int = 20, targets: int = 3, cameras: int = 2, seed: int = 0,
