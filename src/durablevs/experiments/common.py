@@ -14,8 +14,19 @@ import numpy as np
 import torch
 
 from durablevs.core.errors import DVSError
+from durablevs.core.geometry import matrix_from_rotvec, np_T
 from durablevs.io.atomic import atomic_write, write_json_atomic
 from durablevs.io.jsonable import to_jsonable
+
+
+def turned_pose(T: np.ndarray, rng: np.random.Generator, deg: float, shift_m: float) -> np.ndarray:
+    """A pose T_a_b (4, 4) turned by ``deg`` about a random axis through its own origin and shifted by ``shift_m``
+    metres in a random direction of frame a (a bumped camera or mount; draws the axis, then the direction)."""
+    ax = rng.normal(size=3)
+    ax /= np.linalg.norm(ax)
+    dt = rng.normal(size=3)
+    dt *= shift_m / np.linalg.norm(dt)
+    return np_T(matrix_from_rotvec(ax * np.radians(deg)) @ T[:3, :3], T[:3, 3] + dt)
 
 
 def fill_block(md_path: str, begin: str, end: str, text: str) -> None:

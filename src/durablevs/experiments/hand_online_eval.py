@@ -35,8 +35,9 @@ import time
 import numpy as np
 
 from durablevs.core.errors import DVSError
-from durablevs.core.geometry import matrix_from_rotvec, np_inv, np_T
+from durablevs.core.geometry import np_inv, np_T
 from durablevs.core.model import DVSModel
+from durablevs.experiments.common import turned_pose
 from durablevs.io.atomic import atomic_write, write_json_atomic
 from durablevs.learning.learn import learn
 from durablevs.online import OnlineLearner
@@ -80,28 +81,18 @@ class HandOnlineConfig:
     train: int = 50
 
 
-def _turned(T: np.ndarray, rng, deg: float, mm: float) -> np.ndarray:
-    """A pose T_a_cam (4, 4) turned ``deg`` about a random axis through its own origin and shifted ``mm`` in a random
-    direction of frame a."""
-    ax = rng.normal(size=3)
-    ax /= np.linalg.norm(ax)
-    dt = rng.normal(size=3)
-    dt *= mm / 1000.0 / np.linalg.norm(dt)
-    return np_T(matrix_from_rotvec(ax * np.radians(deg)) @ T[:3, :3], T[:3, 3] + dt)
-
-
 def change_hand_cell(cell, scenario: str, rng, move_deg: float = 3.0, move_mm: float = 5.0):
     """The changed cell (a copy) and the truth: (cell', {"module", "cameras" | "features", "kinds"})."""
     if scenario == "unchanged":
         return cell, {"module": None}
     if scenario in ("hand-camera-moved", "hand-camera-moved-mixed"):
-        new = dataclasses.replace(cell, T_ee_cam=_turned(cell.T_ee_cam, rng, move_deg, move_mm))
+        new = dataclasses.replace(cell, T_ee_cam=turned_pose(cell.T_ee_cam, rng, move_deg, move_mm / 1000.0))
         return new, {"module": "camera", "cameras": [0], "kinds": list(KINDS[scenario])}
     if scenario == "fixed-camera-bumped":
         if cell.c < 2:
             raise DVSError("fixed-camera-bumped needs a mixed cell (a fixed camera 1)")
         Tc = cell.T_cam_world.copy()
-        Tc[1] = np_inv(_turned(np_inv(Tc[1]), rng, move_deg, move_mm))
+        Tc[1] = np_inv(turned_pose(np_inv(Tc[1]), rng, move_deg, move_mm / 1000.0))
         return dataclasses.replace(cell, T_cam_world=Tc), {"module": "camera", "cameras": [1],
                                                            "kinds": list(KINDS[scenario])}
     if scenario in ("world-marker-moved", "world-marker-moved-mixed"):
@@ -109,7 +100,7 @@ def change_hand_cell(cell, scenario: str, rng, move_deg: float = 3.0, move_mm: f
         p = cell.p_world.copy()
         corners = p[4 * g:4 * g + 4]
         ctr = corners.mean(0)
-        T = _turned(np_T(np.eye(3), ctr), rng, move_deg, move_mm)
+        T = turned_pose(np_T(np.eye(3), ctr), rng, move_deg, move_mm / 1000.0)
         p[4 * g:4 * g + 4] = (corners - ctr) @ T[:3, :3].T + T[:3, 3]
         nrm = cell.normals_world.copy()
         nrm[g] = T[:3, :3] @ nrm[g]

@@ -22,9 +22,10 @@ import numpy as np
 
 from durablevs.control import DVSInference, ServoConfig, servo
 from durablevs.core.errors import DVSError
-from durablevs.core.geometry import matrix_from_rotvec, np_inv, np_T
+from durablevs.core.geometry import np_inv
 from durablevs.core.metrics import error_stats
 from durablevs.experiments.choices import SCENARIOS
+from durablevs.experiments.common import turned_pose
 from durablevs.io.model_file import load_model, save_model
 from durablevs.learning.learn import learn
 from durablevs.online import OnlineController, OnlineLearner
@@ -76,14 +77,8 @@ def change_cell(cell, scenario: str, rng, move_deg=3.0, move_cm=5.0, link_sigma_
         return cell, {"module": None}
     if scenario == "camera-moved":
         k = int(rng.integers(cell.c))
-        ax = rng.normal(size=3)
-        ax /= np.linalg.norm(ax)
-        dt = rng.normal(size=3)
-        dt *= move_cm / 100.0 / np.linalg.norm(dt)
-        T_world_cam = np_inv(cell.T_cam_world[k])
-        R = matrix_from_rotvec(ax * np.radians(move_deg)) @ T_world_cam[:3, :3]  # turned about its own centre
-        Tc = cell.T_cam_world.copy()
-        Tc[k] = np_inv(np_T(R, T_world_cam[:3, 3] + dt))
+        Tc = cell.T_cam_world.copy()  # turned about its own centre
+        Tc[k] = np_inv(turned_pose(np_inv(Tc[k]), rng, move_deg, move_cm / 100.0))
         return dataclasses.replace(cell, T_cam_world=Tc), {"module": "camera", "cameras": [k]}
     if scenario == "camera-added":
         other = make_synthetic_cell(cell.robot.name, 3, int(rng.integers(1 << 30)))

@@ -40,9 +40,15 @@ import numpy as np
 
 from durablevs.cli.main import main as dvs_main
 from durablevs.core.errors import DVSError
-from durablevs.core.geometry import matrix_from_rotvec, np_inv, np_T
+from durablevs.core.geometry import np_inv
 from durablevs.core.metrics import error_stats
-from durablevs.experiments.common import machine_info, print_result, progress_to_stderr, write_json_and_md
+from durablevs.experiments.common import (
+    machine_info,
+    print_result,
+    progress_to_stderr,
+    turned_pose,
+    write_json_and_md,
+)
 from durablevs.experiments.zoo_eval import zoo_cell
 from durablevs.io.dataset import Dataset
 from durablevs.learning.learn import learn
@@ -75,14 +81,8 @@ class RecordingScreen(DetectionScreen):
 
 def bumped(cell, k: int, rng, deg: float = BUMP_DEG, mm: float = BUMP_MM):
     """The zoo cell with camera k turned by ``deg`` about a random axis through its centre and moved by ``mm``."""
-    ax = rng.normal(size=3)
-    ax /= np.linalg.norm(ax)
-    dt = rng.normal(size=3)
-    dt *= mm / 1000.0 / np.linalg.norm(dt)
-    T_world_cam = np_inv(cell.T_cam_world[k])
-    R = matrix_from_rotvec(ax * np.radians(deg)) @ T_world_cam[:3, :3]
     Tc = cell.T_cam_world.copy()
-    Tc[k] = np_inv(np_T(R, T_world_cam[:3, 3] + dt))
+    Tc[k] = np_inv(turned_pose(np_inv(Tc[k]), rng, deg, mm / 1000.0))
     return dataclasses.replace(cell, T_cam_world=Tc)
 
 
