@@ -197,10 +197,12 @@ def levenberg_marquardt(
     # at a time (jac_fn taking ``rows``), so no (T, R, P) array is held; the reference path is one chunk
     chunked = jac_fn is not None and "rows" in inspect.signature(jac_fn).parameters
 
+    ref: dict = {}  # the reference path's prior Jacobian, from the same jacfwd as the data's
+
     def chunk_jacobians(rows: slice):
         """(Jr_g (t, R, P), Jr_b (t, R, K)) of the samples ``rows`` (all samples without ``chunked``)."""
         if jac_fn is None:
-            Jr_g, Jr_b = jacfwd(lambda dg, db: fun(dg, db)[0], argnums=(0, 1))(zg, zb)
+            (Jr_g, Jr_b), (ref["Jg_g"], _) = jacfwd(fun, argnums=(0, 1))(zg, zb)
             return Jr_g, Jr_b
         if chunked:
             vals = {k: v.value for k, v in globals_.items()} | {k: v.value[rows] for k, v in blocks.items()}
@@ -220,7 +222,7 @@ def levenberg_marquardt(
 
     def prior_jacobian():
         if jac_fn is None:
-            return jacfwd(lambda dg: fun(dg, zb)[1])(zg)
+            return ref.pop("Jg_g") if "Jg_g" in ref else jacfwd(lambda dg: fun(dg, zb)[1])(zg)
         if prior_fn is not None and rg.numel():
             # few rows: reverse mode, batched over the rows (jacfwd cost ~35 ms a call in a fresh process)
             return torch.autograd.functional.jacobian(prior_at, zg, vectorize=True)
@@ -231,7 +233,7 @@ def levenberg_marquardt(
         # IRLS weights per 2-D residual
         w = robust.weight(e).repeat_interleave(group, dim=1).sqrt()  # (T, R)
         rw = r * w
-        step_rows = Tn if not chunked else max(1, CHUNK_ELEMENTS // max(1, R * (P + K)))
+        step_rows = max(1, Tn) if not chunked else max(1, CHUNK_ELEMENTS // max(1, R * (P + K)))
         # the normal equations of the data, sum over chunks of plain matrix products (torch.einsum's
         # contractions over (t, r) were ~1.4x slower): Vd (P, P), bd (P,), and per sample U (T, K, K),
         # W (T, K, P), bb (T, K)
