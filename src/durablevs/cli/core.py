@@ -60,6 +60,13 @@ def register(sub) -> None:
         metavar=("FOCAL", "CENTRE"),
         help="relative sigmas of the prior on the nominal focal lengths / principal point (0 0: off)",
     )
+    p.add_argument("--camera-info", metavar="YAML[,YAML]",
+                   help="one ROS camera_info per camera (comma-separated, the dataset's camera order), e.g. from a "
+                   "checkerboard calibration: its intrinsics and distortion become the prior centre (replacing the "
+                   "dataset's nominal ones) with the sigmas of --camera-info-sigma; learning from joints")
+    p.add_argument("--camera-info-sigma", type=float, nargs=2, default=None, metavar=("FOCAL", "CENTRE"),
+                   help="with --camera-info: relative sigmas of the focal lengths / principal point (relative to "
+                   "the image size) around the camera_info's (default 0.003 0.003); replaces --intrinsics-prior")
     p.add_argument("--joints-out", help="write the joints used/inferred for the training samples")
     p.add_argument("--outliers-out", metavar="F.npz",
                    help="write the (T, c, m) mask of observations judged wrong detections (key 'outliers')")
@@ -203,6 +210,27 @@ def hand_true_model(cell):
                                 meta={"source": f"zoo_hand {cell.rig} {cell.name}"})
 
 
+def camera_info_prior(a, ds):
+    """``dvs learn --camera-info``: None without it, else ((focal, centre) sigmas, the dataset with the files'
+    intrinsics and distortion as its nominal ones: the prior centre)."""
+    from durablevs.io.camera_info import CAMERA_INFO_SIGMA, read_camera_info, with_camera_info
+
+    if a.camera_info is None:
+        if a.camera_info_sigma is not None:
+            raise DVSError("--camera-info-sigma needs --camera-info")
+        return None
+    sigma = CAMERA_INFO_SIGMA if a.camera_info_sigma is None else tuple(a.camera_info_sigma)
+    if not all(s > 0 for s in sigma):
+        raise DVSError(f"--camera-info-sigma must be two relative sigmas > 0 (e.g. 0.003 0.003), found "
+                       f"{' '.join(f'{s:g}' for s in sigma)}")
+    if ds.joints is None:
+        raise DVSError(f"--camera-info applies to learning from joints; {a.train} has no 'joints'")
+    paths = a.camera_info.split(",")
+    if not all(p.strip() for p in paths):
+        raise DVSError(f"--camera-info: an empty file name in {a.camera_info!r}; expected YAML[,YAML], one per camera")
+    return sigma, with_camera_info(ds, [read_camera_info(p) for p in paths], paths)
+
+
 def cmd_learn(a) -> int:
     import numpy as np
 
@@ -220,6 +248,9 @@ def cmd_learn(a) -> int:
     if a.noise_px is not None and not a.noise_px > 0:
         raise DVSError(f"--noise-px must be > 0 pixels, found {a.noise_px}")
     ds = load_dataset(a.train)
+    k_sigma = camera_info_prior(a, ds)
+    if k_sigma is not None:
+        ds = k_sigma[1]
     if a.joint_types is not None:
         from durablevs.core.joint_types import parse_joint_types
 
@@ -240,7 +271,8 @@ def cmd_learn(a) -> int:
             kw.update(
                 {
                     "marker_prior": a.marker_prior or None,
-                    "intrinsics_prior": tuple(a.intrinsics_prior) if a.intrinsics_prior[0] > 0 else None,
+                    "intrinsics_prior": (k_sigma[0] if k_sigma is not None else tuple(a.intrinsics_prior)
+                                         if a.intrinsics_prior[0] > 0 else None),
                     "distortion": a.distortion,
                 }
             )
@@ -251,6 +283,9 @@ def cmd_learn(a) -> int:
         if a.keep_outliers:
             kw["outliers"] = False
         res = learn(ds, method=method, seed=a.seed, robust=a.robust, robust_scale=a.robust_scale, **kw)
+        if k_sigma is not None:
+            res.model.meta["intrinsics_prior"] = {"source": "camera_info", "files": a.camera_info.split(","),
+                                                  "sigma_focal": k_sigma[0][0], "sigma_centre": k_sigma[0][1]}
         explains = res.fit is None or res.fit.explains
         written = explains or a.allow_poor_fit
         if written:
@@ -282,6 +317,7 @@ def cmd_learn(a) -> int:
             "joint_types": res.model.kinematics.types,
             "joint_types_source": res.model.meta.get("joint_types_source"),
             "distortion": (res.model.meta.get("distortion") or {}).get("models"),
+            "intrinsics_prior": res.model.meta.get("intrinsics_prior"),
             "explains": explains,
             "model_written": written,
             "fit": None if res.fit is None else res.fit.to_dict(),

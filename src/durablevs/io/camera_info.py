@@ -76,3 +76,38 @@ def read_camera_info(path: str) -> dict:
         if M.size == shape[0] * shape[1]:
             out[key] = M.reshape(shape)
     return out
+
+
+# A checkerboard calibration's intrinsics as the prior of learning: relative sigmas of the focal lengths and of the
+# principal point (relative to the image size, as ``core.residuals.intrinsics_prior_weights`` reads them)
+CAMERA_INFO_SIGMA = (0.003, 0.003)
+
+
+def with_camera_info(ds, infos: list, names: list[str] | None = None):
+    """The dataset ``ds`` with its nominal intrinsics (c, 4) and distortion (c, 5) or (c, 8) replaced by one
+    camera_info per camera (``infos``: :func:`read_camera_info` dicts, camera k's at k; ``names`` the files, for
+    the messages): the prior centre of learning (``dvs learn --camera-info``; the sigmas are the caller's,
+    e.g. :data:`CAMERA_INFO_SIGMA`). A dataset without ``image_size`` takes the files'. One-line DVSError when
+    the count differs from the dataset's cameras or a file's image size differs from the dataset's."""
+    import dataclasses
+
+    names = names or [f"camera_info {k}" for k in range(len(infos))]
+    if len(infos) != ds.c:
+        raise DVSError(f"--camera-info: {len(infos)} file(s) for {ds.c} camera(s); give one camera_info per camera, "
+                       "comma-separated, in the dataset's camera order")
+    size = None if ds.image_size is None else np.asarray(ds.image_size, np.float64).copy()
+    for k, (info, name) in enumerate(zip(infos, names)):
+        s = info.get("image_size")
+        if s is None or not np.any(s):
+            continue
+        if size is not None and not np.allclose(size[k], s):
+            raise DVSError(f"{name}: camera_info image {s[0]:g}x{s[1]:g} but the dataset's camera {k} is "
+                           f"{size[k][0]:g}x{size[k][1]:g}")
+    if size is None and all(i.get("image_size") is not None and np.all(i["image_size"] > 0) for i in infos):
+        size = np.array([i["image_size"] for i in infos], np.float64)
+    K = np.array([i["intrinsics"] for i in infos], np.float64)
+    width = max(len(i["distortion"]) for i in infos)
+    if ds.distortion is not None:
+        width = max(width, np.asarray(ds.distortion).shape[1])
+    D = np.array([np.concatenate([i["distortion"], np.zeros(width - len(i["distortion"]))]) for i in infos])
+    return dataclasses.replace(ds, intrinsics=K, distortion=D, image_size=size)
