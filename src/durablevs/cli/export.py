@@ -75,6 +75,15 @@ def register_handeye(sub) -> None:
                    "samples_200 noise_0.1 known_K no_K_prior all_three)")
     p.add_argument("--crb-factors", nargs="*", default=["base", "known_K"],
                    help="with --diagnose: the factor settings for the CRB prediction")
+    p.add_argument("--diagnose-learned", action="store_true",
+                   help="with --diagnose: also learn on each factor setting (ours beside the oracle)")
+    p.add_argument("--add-camera-info", action="store_true",
+                   help="add ours with a camera_info prior (a checkerboard calibration: the true intrinsics off by "
+                   "0.3 %% focal, 0.5 px principal point) to every cell of the results file --out (which must exist; "
+                   "saved after each cell, a rerun goes on) and re-render --md")
+    p.add_argument("--diagnosis-from", default=None, metavar="JSON",
+                   help="carry each cell's diagnosis over from an earlier results file where the cell's 'ours' is "
+                   "the same (the same data and learner)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_handeye_eval)
 
@@ -125,6 +134,25 @@ def cmd_handeye_eval(a) -> int:
         write_markdown(r, a.md)
         print(f"wrote {a.md} from {a.render}")
         return 0
+    if a.add_camera_info:
+        import json
+        import sys
+
+        from durablevs.experiments.handeye_eval import add_camera_info_variant
+
+        if not a.out:
+            raise DVSError("--add-camera-info needs --out FILE, an earlier handeye-eval results file")
+        try:
+            with open(a.out) as f:
+                r = json.load(f)
+            r["rows"], r["config"]["families"]
+        except (OSError, ValueError, KeyError, TypeError):
+            raise DVSError(f"--out {a.out}: not a handeye-eval results file") from None
+        add_camera_info_variant(r, a.out, "dvs " + " ".join(sys.argv[1:]))
+        save(r, a.out)
+        if a.md:
+            write_markdown(r, a.md)
+        return 0
     if a.diagnose:
         import json
 
@@ -142,14 +170,30 @@ def cmd_handeye_eval(a) -> int:
             r["rows"], r["config"]["families"]
         except (OSError, ValueError, KeyError):
             raise DVSError(f"--out {a.out}: not a handeye-eval results file") from None
-        diagnose(r, a.diagnose, factors, a.crb_factors)
+        diagnose(r, a.diagnose, factors, a.crb_factors, learned=a.diagnose_learned)
+        import sys
+
+        r["config"]["commands_added"] = r["config"].get("commands_added", []) + ["dvs " + " ".join(sys.argv[1:])]
         save(r, a.out)
         if a.md:
             write_markdown(r, a.md)
         if a.json:
             emit_json(r["diagnosis_summary"])
         return 0
-    r = handeye_eval(tuple(a.families), a.cells, a.samples)
+    import sys
+
+    previous = None
+    if a.diagnosis_from:
+        import json
+
+        try:
+            with open(a.diagnosis_from) as f:
+                previous = json.load(f)
+            previous["rows"]
+        except (OSError, ValueError, KeyError, TypeError):
+            raise DVSError(f"--diagnosis-from {a.diagnosis_from}: not a handeye-eval results file") from None
+    r = handeye_eval(tuple(a.families), a.cells, a.samples, previous,
+                     command="dvs " + " ".join(sys.argv[1:]))
     if a.out:
         save(r, a.out)
     if a.md:

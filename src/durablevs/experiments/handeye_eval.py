@@ -7,6 +7,10 @@ Per cell (family x seed; 2 cameras, 3 markers with 4 cm edges, ``samples`` train
 
 * **ours**: ``learn`` on the pixels and joints, then ``io.export.metric_calibration(model, 0.04)`` (the metric
   scale from the learned marker edge).
+* **ours + camera_info** (``dvs handeye-eval --add-camera-info`` adds it to a results file): the same with what a
+  ROS user has from a checkerboard calibration, ``dvs learn --camera-info``: the intrinsics prior centred on a
+  camera_info made from the true intrinsics with each camera's focal lengths off by N(0, 0.3 %) and its principal
+  point by N(0, 0.5 px) (:func:`camera_info_intrinsics`, seeded), sigmas ``io.camera_info.CAMERA_INFO_SIGMA``.
 * **OpenCV**: ``cv2.calibrateRobotWorldHandEye`` (Shah's method, OpenCV's default) per camera and per marker,
   fed with the datasheet (true) kinematics of the zoo arm and a per-sample ``cv2.solvePnP`` (IPPE_SQUARE) of each
   marker seen, with the nominal intrinsics (~2 % off, what the dataset holds) and, in a second run, the true
@@ -21,7 +25,8 @@ Gauge-free quantities only (the learned base is not the datasheet's: see ``io.ex
   axis and joint 1's axis (deg);
 * markers: every corner seen at 100 held-out joints, in each camera's frame (mm; per cell the median).
 
-A cell counts for "ours at least as good" when our value is <= OpenCV's (both runs). Numbers: ``docs/handeye.json``,
+A cell counts for "ours at least as good" when our value is <= OpenCV's (both runs), per variant of ours.
+Numbers: ``docs/handeye.json``,
 rendered by :func:`section` into ``docs/export.md``.
 
 Diagnosis (is a miss the data's or the learner's?): :func:`oracle_fit` (the learner's stage c started from the
@@ -52,6 +57,7 @@ from durablevs.core.model import GAUGE, DVSModel, Params
 from durablevs.core.residuals import intrinsics_prior_weights, square_marker_residual
 from durablevs.experiments.common import machine_info
 from durablevs.io.atomic import atomic_write, write_json_atomic
+from durablevs.io.camera_info import CAMERA_INFO_SIGMA, with_camera_info
 from durablevs.io.export import metric_calibration
 from durablevs.io.jsonable import to_jsonable
 from durablevs.learning.learn import learn
@@ -68,6 +74,14 @@ TEST = 100
 MIN_VIEWS = 5  # a marker seen by a camera in fewer samples is not given to OpenCV for that camera
 GOALS = {"cam_cam_distance_mm": 2.0, "cam_cam_rotation_deg": 0.1, "marker_cam_mm": 1.0}
 BETTER_CELLS = 18  # of 20
+# what a user's checkerboard calibration (a ROS camera_info) gets wrong: each camera's focal lengths by one common
+# relative error (fx, fy together: the aspect ratio is far better determined), sigma CI_FOCAL_REL, and the
+# principal point by CI_CENTRE_PX per coordinate; drawn per cell from CI_SEED and the cell's seed
+CI_FOCAL_REL = 0.003
+CI_CENTRE_PX = 0.5
+CI_SEED = 17
+OURS = ("ours", "ours_camera_info")  # ours with the nominal intrinsics; with a camera_info prior (--camera-info)
+OPENCV = ("opencv_nominal", "opencv_true")  # OpenCV with the nominal / true intrinsics
 
 
 RANSAC_TRIALS = 100
@@ -257,6 +271,26 @@ def known_k(ds, cell):
     return dataclasses.replace(ds, intrinsics=cell.K_true.copy())
 
 
+def camera_info_intrinsics(cell, seed: int, focal_rel: float = CI_FOCAL_REL) -> np.ndarray:
+    """(c, 4) the intrinsics of a checkerboard calibration of the cell's cameras: the truth with each camera's
+    focal lengths off by one relative error ~ N(0, focal_rel) and each principal point coordinate by
+    N(0, CI_CENTRE_PX) pixels (seeded by CI_SEED and ``seed``: the same draws for every focal_rel)."""
+    rng = np.random.default_rng([CI_SEED, seed])
+    K = np.asarray(cell.K_true, np.float64).copy()
+    K[:, :2] *= 1.0 + focal_rel * rng.standard_normal((len(K), 1))
+    K[:, 2:] += CI_CENTRE_PX * rng.standard_normal((len(K), 2))
+    return K
+
+
+def camera_info_data(ds, cell, seed: int, focal_rel: float = CI_FOCAL_REL):
+    """The dataset as ``dvs learn --camera-info`` makes it from camera_info files holding
+    :func:`camera_info_intrinsics` and zero distortion (plumb_bob; the zoo renders none)."""
+    K = camera_info_intrinsics(cell, seed, focal_rel)
+    infos = [{"intrinsics": K[k], "distortion": np.zeros(5), "image_size": np.asarray(ds.image_size)[k],
+              "model": "plumb_bob"} for k in range(len(K))]
+    return with_camera_info(ds, infos)
+
+
 def oracle_fit(cell, ds, intrinsics_prior: tuple[float, float] | None = LEARN_PRIOR) -> tuple[DVSModel, dict]:
     """The maximum-likelihood fit started from the truth: the learner's final full stage (stage c, LM over the
     DH table, markers, K and cameras; the same Huber kernel, K prior around ``ds.intrinsics`` and square-marker
@@ -364,9 +398,16 @@ def crb_prediction(cell, ds, noise_px: float, intrinsics_prior: tuple[float, flo
 
 
 # name -> (samples, noise px, intrinsics): "nominal" = the learner's prior around the dataset's nominal K,
-# "known" = a prior tight at the true K, "none" = no K prior (the data's own information)
+# "known" = a prior tight at the true K, "none" = no K prior (the data's own information), "camera_info" = the
+# CAMERA_INFO_SIGMA prior around a checkerboard calibration's K (camera_info_intrinsics); "camera_info_0.1": a
+# better calibration, focal lengths off by 0.1 % (the same draws scaled) and a 0.1 % focal prior
 FACTORS = {"base": (50, NOISE, "nominal"), "samples_200": (200, NOISE, "nominal"), "noise_0.1": (50, 0.1, "nominal"),
-           "known_K": (50, NOISE, "known"), "no_K_prior": (50, NOISE, "none"), "all_three": (200, 0.1, "known")}
+           "known_K": (50, NOISE, "known"), "no_K_prior": (50, NOISE, "none"), "all_three": (200, 0.1, "known"),
+           "camera_info": (50, NOISE, "camera_info"), "camera_info_200": (200, NOISE, "camera_info"),
+           "camera_info_0.1": (50, NOISE, "camera_info_0.1")}
+# camera_info intrinsics mode -> (the focal lengths' relative error sigma, the prior's sigmas)
+CI_MODES = {"camera_info": (CI_FOCAL_REL, CAMERA_INFO_SIGMA), "camera_info_0.1": (0.001, (0.001, CAMERA_INFO_SIGMA[1]))}
+FACTOR_ROW = {"base": "ours", "camera_info": "ours_camera_info"}  # settings whose learner is a comparison column
 
 
 def factor_data(cell, seed: int, name: str):
@@ -375,6 +416,9 @@ def factor_data(cell, seed: int, name: str):
     ds = cell.dataset(T, seed, noise)
     if kmode == "known":
         return known_k(ds, cell), KNOWN_K_PRIOR
+    if kmode in CI_MODES:
+        rel, sigma = CI_MODES[kmode]
+        return camera_info_data(ds, cell, seed, rel), sigma
     return ds, (LEARN_PRIOR if kmode == "nominal" else None)
 
 
@@ -391,7 +435,7 @@ def diagnose_cell(family: str, seed: int, factors=tuple(FACTORS), learned: bool 
         t0 = time.perf_counter()
         model, info = oracle_fit(cell, ds, prior)
         r["oracle"] = {**model_errors(model, ho), **info, "seconds": time.perf_counter() - t0}
-        if learned and name != "base":  # base: the comparison row's "ours"
+        if learned and name not in FACTOR_ROW:  # base, camera_info: the comparison row's columns
             t0 = time.perf_counter()
             try:
                 res = learn(ds, seed=seed, intrinsics_prior=prior or (0.0, 0.0))
@@ -400,6 +444,73 @@ def diagnose_cell(family: str, seed: int, factors=tuple(FACTORS), learned: bool 
                 r["ours"] = {"error": f"{type(ex).__name__}: {ex}"}
         out[name] = r
     return out
+
+
+def variant_errors(cell, ds, seed: int, ho: dict) -> dict:
+    """The row entries of ours with a camera_info prior (``dvs learn --camera-info``: the CAMERA_INFO_SIGMA prior
+    around :func:`camera_info_intrinsics`) on the cell's training data ``ds``: "ours_camera_info" (the errors,
+    or {"error"} when learning fails) and the camera_info's own focal (relative) and principal point (px) errors."""
+    ds_ci = camera_info_data(ds, cell, seed)
+    out: dict = {"camera_info_focal_error_rel": (ds_ci.intrinsics[:, 0] / cell.K_true[:, 0] - 1.0).tolist(),
+                 "camera_info_centre_error_px": (ds_ci.intrinsics[:, 2:] - cell.K_true[:, 2:]).tolist()}
+    t0 = time.perf_counter()
+    try:
+        res = learn(ds_ci, seed=seed, intrinsics_prior=CAMERA_INFO_SIGMA)
+    except Exception as ex:  # a failing cell is a row of the table
+        out["ours_camera_info"] = {"error": f"{type(ex).__name__}: {ex}"}
+        return out
+    out["ours_camera_info"] = {**model_errors(res.model, ho), "learn_s": time.perf_counter() - t0,
+                               "focal_error_rel": (res.model.cameras.K.detach().numpy()[:, 0]
+                                                   / cell.K_true[:, 0] - 1.0).tolist()}
+    # diagnosis, not a method: the same model with the scale that makes camera 0's distance exact (the most a
+    # better metric scale, e.g. from a datasheet's link lengths, could give)
+    cal = metric_calibration(res.model, MARKER)
+    scale_err = float(np.linalg.norm(cal.T_base_cam[0, :3, 3]) /
+                      np.linalg.norm(ho["T_base_cam"][0, :3, 3] - [0, 0, cell.arm.dh[0, 1]]) - 1.0)
+    out["ours_camera_info"]["scale_error_rel"] = scale_err
+    out["ours_camera_info_oracle_scale"] = model_errors(res.model, ho, MARKER / (1.0 + scale_err))
+    return out
+
+
+def add_camera_info_variant(r: dict, save_to: str | None = None, command: str = "") -> dict:
+    """Add the camera_info variant (:func:`variant_errors`) to every row of results ``r`` that lacks it (in
+    place; also returned), then recompute summary and checks; ``save_to``: write ``r`` there after every cell
+    (an interrupted run keeps its cells and a rerun goes on from them)."""
+    cfg = r["config"]
+    cfg.setdefault("command", "dvs handeye-eval --out docs/handeye.json --md docs/export.md")
+    cfg["camera_info"] = camera_info_config()
+    done = [c for c in cfg.get("commands_added", []) if c]
+    if command and command not in done:
+        cfg["commands_added"] = done + [command]
+    for row in r["rows"]:
+        if "ours_camera_info_oracle_scale" in row or "ours" not in row:
+            continue
+        t0 = time.perf_counter()
+        cell = make_zoo_cell(row["family"], 2, row["seed"], marker_size=MARKER)
+        ds = cell.dataset(row["samples"], row["seed"], NOISE)
+        row.update(to_jsonable(variant_errors(cell, ds, row["seed"], held_out(cell, row["seed"]))))
+        cfg["variant_seconds"] = cfg.get("variant_seconds", 0.0) + time.perf_counter() - t0
+        v = row["ours_camera_info"]
+        log.info("camera_info %s seed %d: %.2f mm / %.3f deg / %.2f mm", row["family"], row["seed"],
+                 v.get("cam_cam_distance_mm", float("nan")), v.get("cam_cam_rotation_deg", float("nan")),
+                 v.get("marker_cam_mm", float("nan")))
+        _resummarize(r)
+        if save_to:
+            save(r, save_to)
+    _resummarize(r)
+    return r
+
+
+def _resummarize(r: dict) -> None:
+    summary = summarize(r["rows"])
+    r["summary"], r["checks"] = to_jsonable(summary), to_jsonable(checks(summary))
+    if any("diagnosis" in x for x in r["rows"]):
+        r["diagnosis_summary"] = to_jsonable(diagnosis_summary(r["rows"]))
+
+
+def camera_info_config() -> dict:
+    return {"focal_error_rel_sigma": CI_FOCAL_REL, "centre_error_px_sigma": CI_CENTRE_PX, "seed": CI_SEED,
+            "prior_sigma_focal_rel": CAMERA_INFO_SIGMA[0], "prior_sigma_centre_rel_image": CAMERA_INFO_SIGMA[1]}
 
 
 def run_cell(family: str, seed: int, samples: int = 50) -> dict:
@@ -425,6 +536,7 @@ def run_cell(family: str, seed: int, samples: int = 50) -> dict:
     row["nominal_focal_error_rel"] = (cell.intrinsics[:, 0] / cell.K_true[:, 0] - 1.0).tolist()
     row["ours"] = _errors(gauge_free(cal.T_base_cam), truth)
     row["ours"]["marker_cam_mm"] = _corner_errors(cal.corners_cam(q_test), p_cam_true, seen)
+    row.update(variant_errors(cell, ds, seed, ho))
     # diagnosis, not a method: the same model with the scale that makes camera 0's distance exact
     oracle = metric_calibration(res.model, MARKER / (1.0 + row["scale_error_rel"]))
     row["ours_oracle_scale"] = _errors(gauge_free(oracle.T_base_cam), truth)
@@ -490,7 +602,8 @@ def diagnosis_summary(rows: list[dict]) -> dict:
             continue
         s: dict = {"samples": FACTORS[name][0], "noise_px": FACTORS[name][1], "intrinsics": FACTORS[name][2]}
         for who in ("oracle", "ours"):
-            src = [(x["ours"] if (who == "ours" and name == "base") else x["diagnosis"][name].get(who)) for x in rs]
+            src = [x.get(FACTOR_ROW[name]) if (who == "ours" and name in FACTOR_ROW)
+                   else x["diagnosis"][name].get(who) for x in rs]
             src = [v for v in src if v and "error" not in v]
             if src:
                 s[who] = {"cells": len(src), **{k: statistics.median(v[k] for v in src) for k in DIAG_KEYS}}
@@ -499,8 +612,8 @@ def diagnosis_summary(rows: list[dict]) -> dict:
             s["crb"] = {"cells": len(cr), **{f"{k}_{part}": statistics.median(v[ck] for v in cr)
                                              for k, cks in CRB_KEYS.items()
                                              for part, ck in zip(("noise", "bias"), cks)}}
-        ours = [(x["ours"] if name == "base" else x["diagnosis"][name].get("ours"), x["diagnosis"][name].get("oracle"))
-                for x in rs]
+        ours = [(x.get(FACTOR_ROW[name]) if name in FACTOR_ROW else x["diagnosis"][name].get("ours"),
+                 x["diagnosis"][name].get("oracle")) for x in rs]
         pairs = [(a, b) for a, b in ours if a and b and "error" not in a]
         if pairs:
             tol = {"cam_cam_distance_mm": 0.05, "cam_cam_rotation_deg": 0.005, "marker_cam_mm": 0.05}
@@ -528,7 +641,10 @@ def diagnose(r: dict, cells: int, factors=tuple(FACTORS), crb_factors=("base", "
 
 FACTOR_LABELS = {"base": "the comparison's data (50 samples, 0.4 px, K prior 3 %/2 % around the nominal K)",
                  "samples_200": "200 samples", "noise_0.1": "0.1 px noise", "known_K": "known intrinsics",
-                 "no_K_prior": "no intrinsics prior", "all_three": "200 samples, 0.1 px, known intrinsics"}
+                 "no_K_prior": "no intrinsics prior", "all_three": "200 samples, 0.1 px, known intrinsics",
+                 "camera_info": "camera_info prior (K off by 0.3 % / 0.5 px, prior 0.3 % / 0.3 %)",
+                 "camera_info_200": "camera_info prior, 200 samples",
+                 "camera_info_0.1": "camera_info prior, K off by 0.1 % / 0.5 px, prior 0.1 % / 0.3 %"}
 
 
 def diagnosis_section(r: dict) -> str:
@@ -543,7 +659,7 @@ def diagnosis_section(r: dict) -> str:
          "the learner aims at. CRB: the Gauss-Newton covariance sigma^2 (J^T J + W)^+ at the truth propagated by "
          "central differences through the export (noise part: predicted median |error| 0.674 sigma for the "
          "distance, RMS for the rotation and per corner), and the priors' bias (the intrinsics prior is centred "
-         "on the nominal intrinsics, ~2 % off), linearised. Medians over the cells diagnosed (`diagnose_cell`, "
+         "on the nominal intrinsics, ~2 % off, or on the camera_info's), linearised. Medians over the cells diagnosed (`diagnose_cell`, "
          "`crb_cell` in `durablevs.experiments.handeye_eval`; `dvs handeye-eval --diagnose N`).", "",
          "| data | cells | cam-cam distance (mm) oracle / ours | rotation (deg) oracle / ours | "
          "marker corners (mm) oracle / ours | CRB noise / bias: distance (mm), rotation (deg), corners (mm) |",
@@ -568,7 +684,37 @@ def diagnosis_section(r: dict) -> str:
                   f"corners {a['marker_cam_mm']}/{x['pairs']} cells."]
     if "ours_at_oracle" in b:
         L += ["", conclusion(ds)]
+    if "camera_info" in ds:
+        L += ["", camera_info_conclusion(ds)]
     return "\n".join(L + [""])
+
+
+def camera_info_conclusion(ds: dict) -> str:
+    """What limits ours with a camera_info prior, in words, from ``diagnosis_summary`` (medians)."""
+    def txt(name: str, who: str = "oracle") -> str:
+        o = ds.get(name, {}).get(who, {})
+        return (f"{_f(o.get('cam_cam_distance_mm'))} mm / {_f(o.get('cam_cam_rotation_deg'), '.3f')} deg / "
+                f"{_f(o.get('marker_cam_mm'))} mm")
+
+    ci, ci1 = ds["camera_info"], ds.get("camera_info_0.1", {})
+    cr, cr1 = ci.get("crb", {}), ci1.get("crb", {})
+    return ("With a camera_info prior the learner is again at the optimum of its cost (ours within 5 % of the "
+            f"oracle refinement on {ci.get('ours_at_oracle', {}).get('cam_cam_distance_mm', 'n/a')} of "
+            f"{ci.get('pairs', 'n/a')} cells diagnosed). What limits it is the camera_info's own error: its focal "
+            "lengths (0.3 %) pass into the camera distances through the focal-distance trade, and its principal "
+            "point (0.5 px) turns the camera by about 0.5 / f rad, which moves the corners sideways by that times "
+            "their depth: biases that more samples do not remove (CRB: noise "
+            f"{_f(cr.get('cam_cam_distance_mm_noise'))} mm, bias "
+            f"{_f(cr.get('cam_cam_distance_mm_bias'))} mm for the camera-camera distance; corners noise "
+            f"{_f(cr.get('marker_cam_mm_noise'))} mm, bias {_f(cr.get('marker_cam_mm_bias'))} mm). Oracle medians, "
+            f"distance / rotation / corners: camera_info prior {txt('camera_info')}; with 200 samples "
+            f"{txt('camera_info_200')} (ours {txt('camera_info_200', 'ours')}); with a 0.1 % calibration "
+            f"{txt('camera_info_0.1')} (ours {txt('camera_info_0.1', 'ours')}; CRB bias of the distance "
+            f"{_f(cr1.get('cam_cam_distance_mm_bias'))} mm, of the corners {_f(cr1.get('marker_cam_mm_bias'))} mm); "
+            f"known intrinsics {txt('known_K')}; 200 samples, 0.1 px and known intrinsics {txt('all_three')}. So a "
+            "checkerboard calibration brings the rotation to its goal, and the distance and corners to about 3 "
+            "mm; the 2 mm and 1 mm goals need intrinsics better than a 0.1 % / 0.5 px calibration together with "
+            "more samples or less noise.")
 
 
 def conclusion(ds: dict) -> str:
@@ -595,8 +741,12 @@ def conclusion(ds: dict) -> str:
 
 
 def _scalar(r: dict, key: str) -> float:
-    v = r.get(key, float("nan"))
-    return float(max(v)) if isinstance(v, list) else float(v)
+    """r[key] as one number (a list: its largest); NaN when absent or None (a results file's null)."""
+    v = r.get(key)
+    if isinstance(v, list):
+        v = [x for x in v if x is not None]
+        v = max(v) if v else None
+    return float("nan") if v is None else float(v)
 
 
 KEYS = ("cam_cam_distance_mm", "cam_cam_rotation_deg", "axis_distance_mm", "axis_angle_deg", "marker_cam_mm")
@@ -609,55 +759,94 @@ def summarize(rows: list[dict]) -> list[dict]:
     for fam in groups + ["all"]:
         rs = [r for r in rows if fam in ("all", r["family"])]
         s: dict = {"family": fam, "cells": len(rs), "failed": sum("ours" not in r for r in rs)}
-        for meth in ("ours", "opencv_nominal", "opencv_true", "ours_oracle_scale"):
+        for meth in OURS + OPENCV + ("ours_oracle_scale", "ours_camera_info_oracle_scale"):
             s[meth] = {}
             for key in KEYS:
                 vals = [_scalar(r[meth], key) for r in rs if meth in r and key in r[meth]]
                 s[meth][key] = statistics.median(vals) if vals else float("nan")
-        for meth in ("opencv_nominal", "opencv_true"):
-            s[f"better_than_{meth}"] = {}
-            for key in KEYS:
-                s[f"better_than_{meth}"][key] = sum(
-                    1 for r in rs if "ours" in r and (key not in r.get(meth, {})
-                                                      or _scalar(r["ours"], key) <= _scalar(r[meth], key)))
+        s["variant_cells"] = {v: sum(v in r and "error" not in r[v] for r in rs) for v in OURS}
+        s["failed_variants"] = {v: sum(v in r and "error" in r[v] for r in rs) for v in OURS}
+        # "better_than_M": cells where ours (nominal K) <= OpenCV run M; "better": the same per variant of ours
+        s["better"] = {v: {meth: {key: sum(1 for r in rs if v in r and key in r[v] and (
+            key not in r.get(meth, {}) or _scalar(r[v], key) <= _scalar(r[meth], key))) for key in KEYS}
+            for meth in OPENCV} for v in OURS}
+        for meth in OPENCV:
+            s[f"better_than_{meth}"] = s["better"]["ours"][meth]
         out.append(s)
     return out
 
 
 def checks(summary: list[dict]) -> list[dict]:
-    """The issue's "Must show" per family: medians within GOALS, ours <= OpenCV on >= 18 of 20 cells (both)."""
+    """The issue's "Must show" per variant of ours (OURS) and family: medians within GOALS, ours <= OpenCV on
+    >= 18 of 20 cells against both OpenCV runs (nominal and true intrinsics)."""
     out = []
-    for s in summary:
-        if s["family"] == "all":
-            continue
-        need = int(np.ceil(BETTER_CELLS / 20 * s["cells"]))
-        for key, goal in GOALS.items():
-            med = s["ours"][key]
-            b1, b2 = s["better_than_opencv_nominal"][key], s["better_than_opencv_true"][key]
-            out.append({"family": s["family"], "quantity": key, "median": med, "goal": goal,
-                        "better_nominal": b1, "better_true": b2, "cells": s["cells"], "need": need,
-                        "passed": bool(med <= goal and b1 >= need and b2 >= need)})
+    for v in OURS:
+        for s in summary:
+            if s["family"] == "all" or v not in s or not s.get("variant_cells", {}).get(v, 1):
+                continue
+            need = int(np.ceil(BETTER_CELLS / 20 * s["cells"]))
+            bt = s.get("better", {}).get(v) or {m: s[f"better_than_{m}"] for m in OPENCV}
+            for key, goal in GOALS.items():
+                med = s[v][key]
+                b1, b2 = bt["opencv_nominal"][key], bt["opencv_true"][key]
+                out.append({"variant": v, "family": s["family"], "quantity": key, "median": med, "goal": goal,
+                            "better_nominal": b1, "better_true": b2,
+                            "cells": s["cells"], "need": need,
+                            "passed": bool(med <= goal and b1 >= need and b2 >= need)})
     return out
 
 
-def handeye_eval(families=FAMILIES, cells: int = 20, samples: int = 50) -> dict:
+def carry_diagnosis(rows: list[dict], previous: dict) -> dict:
+    """Copy the "diagnosis" of each cell of an earlier results file ``previous`` into ``rows`` (in place) where the
+    cell's "ours" errors are the same (1e-9 relative: the same data and learner, so the same oracle refinement
+    and CRB); returns {"cells": copied, "ours_identical": cells whose "ours" matched, "compared": cells in both}."""
+    old = {(x["family"], x["seed"]): x for x in previous.get("rows", [])}
+    n = same = copied = 0
+    for row in rows:
+        x = old.get((row["family"], row["seed"]))
+        if x is None or "ours" not in x or "ours" not in row:
+            continue
+        n += 1
+        ok = all(np.allclose(np.asarray(row["ours"][k], float), np.asarray(x["ours"][k], float), rtol=1e-9, atol=0)
+                 for k in KEYS)
+        same += ok
+        if ok and "diagnosis" in x:
+            row["diagnosis"] = x["diagnosis"]
+            copied += 1
+    return {"cells": copied, "ours_identical": same, "compared": n}
+
+
+def handeye_eval(families=FAMILIES, cells: int = 20, samples: int = 50, previous: dict | None = None,
+                 command: str = "") -> dict:
+    """Every cell (``run_cell``) of ``families`` x seeds 0..cells-1: rows, summary (``summarize``) and checks.
+    ``previous``: an earlier results file whose per-cell diagnosis is carried over (``carry_diagnosis``)."""
     rows = []
     t0 = time.perf_counter()
     for fam in families:
         for seed in range(cells):
             rows.append(run_cell(fam, seed, samples))
             r = rows[-1]
-            log.info("handeye %s seed %d: ours cam-cam %.2f mm / %.3f deg, markers %.2f mm; OpenCV %.2f mm",
+            log.info("handeye %s seed %d: ours cam-cam %.2f mm / %.3f deg, markers %.2f mm; with camera_info "
+                     "%.2f mm / %.3f deg / %.2f mm; OpenCV %.2f mm",
                      fam, seed, r.get("ours", {}).get("cam_cam_distance_mm", float("nan")),
                      r.get("ours", {}).get("cam_cam_rotation_deg", float("nan")),
                      r.get("ours", {}).get("marker_cam_mm", float("nan")),
+                     r.get("ours_camera_info", {}).get("cam_cam_distance_mm", float("nan")),
+                     r.get("ours_camera_info", {}).get("cam_cam_rotation_deg", float("nan")),
+                     r.get("ours_camera_info", {}).get("marker_cam_mm", float("nan")),
                      r.get("opencv_nominal", {}).get("cam_cam_distance_mm", float("nan")))
     summary = summarize(rows)
-    return to_jsonable({"config": {"families": list(families), "cells": cells, "samples": samples,
-                                   "marker_size_m": MARKER, "noise_px": NOISE, "cameras": 2, "test_joints": TEST,
-                                   "opencv_method": "CALIB_ROBOT_WORLD_HAND_EYE_SHAH", "pnp": "SOLVEPNP_IPPE_SQUARE"},
-                        "rows": rows, "summary": summary, "checks": checks(summary),
-                        "seconds": time.perf_counter() - t0, "machine": machine_info()})
+    out = {"config": {"command": command, "families": list(families), "cells": cells, "samples": samples,
+                      "marker_size_m": MARKER, "noise_px": NOISE, "cameras": 2, "test_joints": TEST,
+                      "opencv_method": "CALIB_ROBOT_WORLD_HAND_EYE_SHAH", "pnp": "SOLVEPNP_IPPE_SQUARE",
+                      "camera_info": camera_info_config()},
+           "rows": rows, "summary": summary, "checks": checks(summary),
+           "seconds": time.perf_counter() - t0, "machine": machine_info()}
+    if previous is not None:
+        out["config"]["diagnosis_carried"] = carry_diagnosis(rows, previous)
+        if any("diagnosis" in x for x in rows):
+            out["diagnosis_summary"] = diagnosis_summary(rows)
+    return to_jsonable(out)
 
 
 def _f(x, fmt=".2f") -> str:
@@ -689,53 +878,125 @@ def scale_note(rows: list[dict]) -> str:
             "good to a few degrees only).")
 
 
+VARIANT_LABELS = {"ours": "ours, nominal K (no user data)",
+                  "ours_camera_info": "ours + camera_info prior (a checkerboard calibration)"}
+
+
+def _variants(r: dict) -> list[str]:
+    """The variants of ours with results in ``r`` (rows with that key)."""
+    return [v for v in OURS if any(v in x for x in r.get("rows", []))] or ["ours"]
+
+
+def _n(s: dict, v: str) -> int:
+    """The cells of summary ``s`` that variant ``v`` was measured on (without error)."""
+    return s.get("variant_cells", {}).get(v, s["cells"] - s.get("failed", 0))
+
+
 def section(r: dict) -> str:
-    """docs/export.md's comparison section from ``docs/handeye.json``."""
+    """docs/export.md's comparison section from ``docs/handeye.json``: medians per method, the cells where each
+    variant of ours is at least as good as each OpenCV run, the issue's goals per variant (misses in bold)."""
     cfg = r["config"]
+    vs = _variants(r)
+    ci = cfg.get("camera_info", camera_info_config())
     L = ["## Comparison with OpenCV hand-eye calibration", "",
          f"`dvs handeye-eval --out docs/handeye.json --md docs/export.md` ({cfg['cells']} zoo cells per family, "
          f"{cfg['cameras']} cameras, 3 markers of {cfg['marker_size_m'] * 100:g} cm, {cfg['samples']} samples with "
          f"{cfg['noise_px']} px noise; {cfg['test_joints']} held-out joints). OpenCV: "
          "`calibrateRobotWorldHandEye` (Shah) with the datasheet (true) kinematics and a per-sample "
          "`solvePnP` (IPPE_SQUARE) of each marker, once with the nominal intrinsics (~2 % off) and once with the "
-         "true ones. Ours: `dvs learn` then `dvs export --marker-size 0.04`. Medians over cells; `k/N` = cells "
-         "where ours is at least as good as OpenCV (nominal / true intrinsics).", ""]
-    L += ["| family | quantity | ours | OpenCV nominal K | OpenCV true K | ours <= nominal | ours <= true |",
-          "| --- | --- | --- | --- | --- | --- | --- |"]
+         "true ones. Ours: `dvs learn` then `dvs export --marker-size 0.04`, from the images and joints alone "
+         "(nominal intrinsics as the prior centre, 3 % / 2 %)"
+         + ("" if "ours_camera_info" not in vs else
+            f", and with what a ROS user has from a checkerboard calibration: `dvs learn --camera-info "
+            f"camera_0.yaml,camera_1.yaml` with the camera_info's intrinsics as the prior centre and sigmas "
+            f"{ci['prior_sigma_focal_rel'] * 100:g} % (focal) / {ci['prior_sigma_centre_rel_image'] * 100:g} % of "
+            f"the image (principal point), the camera_info made from the true intrinsics with each camera's "
+            f"focal lengths off by N(0, {ci['focal_error_rel_sigma'] * 100:g} %) and its principal point by "
+            f"N(0, {ci['centre_error_px_sigma']:g} px) per coordinate (seeded; `dvs handeye-eval --add-camera-info`)")
+         + ". Medians over cells; `k/N` = cells where that variant of ours is at least as good as OpenCV "
+         "(nominal / true intrinsics).", ""]
+    head = " | ".join(VARIANT_LABELS[v] for v in vs)
+    L += [f"| family | quantity | {head} | OpenCV nominal K | OpenCV true K | "
+          + " | ".join(f"{'ours' if v == 'ours' else 'ours + camera_info'} <= {o} K" for v in vs
+                       for o in ("nominal", "true")) + " |",
+          "|" + " --- |" * (2 + len(vs) + len(OPENCV) + len(OPENCV) * len(vs))]
     for s in r["summary"]:
+        better = s.get("better", {})
         for key in KEYS:
             fmt = ".3f" if "deg" in key else ".2f"
-            L.append(f"| {s['family']} | {LABELS[key]} | {_f(s['ours'][key], fmt)} | "
-                     f"{_f(s['opencv_nominal'][key], fmt)} | {_f(s['opencv_true'][key], fmt)} | "
-                     f"{s['better_than_opencv_nominal'][key]}/{s['cells']} | "
-                     f"{s['better_than_opencv_true'][key]}/{s['cells']} |")
+            cols = [_f(s.get(v, {}).get(key), fmt) for v in vs] + [_f(s[m][key], fmt) for m in OPENCV]
+            for v in vs:
+                bt = better.get(v) or {m: s[f"better_than_{m}"] for m in OPENCV}
+                cols += [f"{bt[m][key]}/{_n(s, v)}" for m in OPENCV]
+            L.append(f"| {s['family']} | {LABELS[key]} | " + " | ".join(cols) + " |")
     L += ["", "Issue 17's goals (per family): median camera-camera distance error <= 2 mm, rotation <= 0.1 deg, "
-          "marker corners <= 1 mm, each at least as good as OpenCV on >= 18 of 20 cells, for both OpenCV runs.", "",
-          "| family | quantity | median | goal | ours <= nominal | ours <= true | passed |",
-          "| --- | --- | --- | --- | --- | --- | --- |"]
-    for c in r["checks"]:
-        fmt = ".3f" if "deg" in c["quantity"] else ".2f"
-        L.append(f"| {c['family']} | {c['quantity']} | {_f(c['median'], fmt)} | {c['goal']:g} | "
-                 f"{c['better_nominal']}/{c['cells']} | {c['better_true']}/{c['cells']} | "
-                 f"{'yes' if c['passed'] else '**no**'} |")
+          "marker corners <= 1 mm, each at least as good as OpenCV on >= 18 of 20 cells, for both OpenCV runs."]
+    for v in vs:
+        cs = [c for c in r["checks"] if c.get("variant", "ours") == v]
+        L += ["", f"Goals for {VARIANT_LABELS[v]}: {sum(c['passed'] for c in cs)} of {len(cs)} met.", "",
+              "| family | quantity | median | goal | <= OpenCV nominal K | <= OpenCV true K | passed |",
+              "| --- | --- | --- | --- | --- | --- | --- |"]
+        for c in cs:
+            fmt = ".3f" if "deg" in c["quantity"] else ".2f"
+            med = _f(c["median"], fmt)
+            med = med if c["median"] is not None and c["median"] <= c["goal"] else f"**{med}**"
+            b = [f"{c[k]}/{c['cells']}" if c[k] >= c["need"] else f"**{c[k]}/{c['cells']}**"
+                 for k in ("better_nominal", "better_true")]
+            L.append(f"| {c['family']} | {c['quantity']} | {med} | {c['goal']:g} | {b[0]} | {b[1]} | "
+                     f"{'yes' if c['passed'] else '**no**'} |")
     L += ["", scale_note(r.get("rows", []))]
+    cin = camera_info_note(r)
+    if cin:
+        oc = allsum_of(r).get("ours_camera_info_oracle_scale", {})
+        if oc and oc.get("cam_cam_distance_mm") is not None:
+            cin += (" The same models with the scale that makes camera 0's distance exact (the most a better "
+                    "metric scale, e.g. from the datasheet's link lengths, could give; a diagnosis): camera-camera "
+                    f"distance {_f(oc['cam_cam_distance_mm'])} mm, marker corners {_f(oc['marker_cam_mm'])} mm.")
+        L += ["", cin]
     allsum = [s for s in r["summary"] if s["family"] == "all"]
     if allsum and "ours_oracle_scale" in allsum[0]:
         o = allsum[0]["ours_oracle_scale"]
-        L += ["", "The same learned models with the scale that makes camera 0's distance exact (a diagnosis, not a "
-              f"method: it needs the truth), all cells: camera-camera distance {_f(o['cam_cam_distance_mm'])} mm, "
-              f"rotation {_f(o['cam_cam_rotation_deg'], '.3f')} deg (unchanged: rotations do not depend on the scale), "
-              f"marker corners {_f(o['marker_cam_mm'])} mm (medians). So the scale is not what keeps the marker "
-              "corners far from 1 mm: a camera turned by a small angle with its principal point moved to match "
-              "predicts the same pixels, and that turn moves the points in the camera frame sideways by the "
-              "angle times their depth (1-3 m here), as the camera-camera rotation error shows."]
+        L += ["", "The same learned models (nominal K) with the scale that makes camera 0's distance exact (a "
+              "diagnosis, not a method: it needs the truth), all cells: camera-camera distance "
+              f"{_f(o['cam_cam_distance_mm'])} mm, rotation {_f(o['cam_cam_rotation_deg'], '.3f')} deg (unchanged: "
+              f"rotations do not depend on the scale), marker corners {_f(o['marker_cam_mm'])} mm (medians). So the "
+              "scale is not what keeps the marker corners far from 1 mm: a camera turned by a small angle with its "
+              "principal point moved to match predicts the same pixels, and that turn moves the points in the "
+              "camera frame sideways by the angle times their depth (1-3 m here), as the camera-camera rotation "
+              "error shows."]
     diag = diagnosis_section(r)
     if diag:
         L += ["", diag]
     failed = sum(s["failed"] for s in r["summary"] if s["family"] == "all")
-    L += ["", f"Cells where learning failed: {failed}. Wall time {r['seconds'] / 60:.1f} min on a CPU shared with "
-          "other jobs (not a timing figure).", ""]
+    fv = next((s.get("failed_variants", {}) for s in r["summary"] if s["family"] == "all"), {})
+    wall = f"Wall time {r['seconds'] / 60:.1f} min"
+    if cfg.get("variant_seconds"):
+        wall += f" (the camera_info variant, added later: {cfg['variant_seconds'] / 60:.1f} min)"
+    L += ["", f"Cells where learning failed: {failed}"
+          + "".join(f"; {VARIANT_LABELS[v]}: {fv[v]}" for v in vs if v != "ours" and v in fv)
+          + f". {wall} on a CPU shared with other jobs (not a timing figure).", ""]
     return "\n".join(L)
+
+
+def allsum_of(r: dict) -> dict:
+    """The "all" row of ``r["summary"]`` ({} when absent)."""
+    return next((s for s in r.get("summary", []) if s["family"] == "all"), {})
+
+
+def camera_info_note(r: dict) -> str:
+    """A paragraph on the camera_info variant: the focal errors it was given and kept, against its scale."""
+    rs = [x for x in r.get("rows", []) if "focal_error_rel" in x.get("ours_camera_info", {})]
+    if not rs:
+        return ""
+    given = np.abs([x["camera_info_focal_error_rel"] for x in rs]).ravel()
+    kept = np.abs([x["ours_camera_info"]["focal_error_rel"] for x in rs]).ravel()
+    cc = np.array([x["ours_camera_info"]["cam_cam_distance_mm"] for x in rs])
+    ad = np.array([_scalar(x["ours_camera_info"], "axis_distance_mm") for x in rs])
+    return (f"With the camera_info prior ({len(rs)} cells): the camera_info's focal lengths are off by median "
+            f"{np.median(given) * 100:.2f} % (absolute), the learned ones by {np.median(kept) * 100:.2f} %; a "
+            f"camera's distance follows its focal length (the trade above), so at 1-3 m that is a few mm: camera "
+            f"distance from joint 1's axis median {_f(float(np.median(ad)))} mm (worse camera), camera-camera "
+            f"distance {_f(float(np.median(cc)))} mm.")
 
 
 PREAMBLE = """# Exporting a metric calibration
