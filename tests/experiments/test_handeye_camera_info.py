@@ -42,7 +42,8 @@ def test_each_variant_gets_its_goals_and_misses_are_marked():
                 "axis_angle_deg": [v / 10, 0.0], "marker_cam_mm": v / 2}
 
     rows = [{"family": "ur5", "seed": s, "ours": e(3.0), "ours_camera_info": e(1.0), "opencv_nominal": e(5.0),
-             "opencv_true": e(2.0 if s < 3 else 5.0)} for s in range(20)]
+             "opencv_true": e(2.0 if s < 3 else 5.0), "opencv_camera_info": e(0.5 if s < 5 else 5.0)}
+            for s in range(20)]
     s = summarize(rows)
     c = {(x["variant"], x["quantity"]): x for x in checks(s)}
     assert not c[("ours", "cam_cam_distance_mm")]["passed"]  # 3 mm > 2 mm
@@ -50,7 +51,10 @@ def test_each_variant_gets_its_goals_and_misses_are_marked():
     assert c[("ours", "marker_cam_mm")]["better_true"] == 17
     text = section({"config": {"cells": 20, "cameras": 2, "marker_size_m": 0.04, "samples": 50, "noise_px": 0.4,
                                "test_joints": 100}, "rows": rows, "summary": s, "checks": checks(s), "seconds": 60.0})
-    assert "| ur5 | camera-camera distance (mm) | 3.00 | 1.00 | 5.00 | 5.00 | 20/20 | 17/20 | 20/20 | 20/20 |" in text
-    assert "| ur5 | cam_cam_distance_mm | **3.00** | 2 | 20/20 | **17/20** | **no** |" in text
-    assert "| ur5 | cam_cam_distance_mm | 1.00 | 2 | 20/20 | 20/20 | yes |" in text
+    assert "| ur5 | camera-camera distance (mm) | 3.00 | 1.00 | 5.00 | 5.00 | 5.00 |" in text
+    # ours and ours + camera_info against OpenCV nominal / true / camera_info K
+    assert "| ur5 | camera-camera distance (mm) | 20/20 | 17/20 | 15/20 | 20/20 | 20/20 | 15/20 |" in text
+    # the camera_info column is reported, not a goal: 15/20 there does not fail the variant
+    assert "| ur5 | cam_cam_distance_mm | **3.00** | 2 | 20/20 | **17/20** | 15/20 | **no** |" in text
+    assert "| ur5 | cam_cam_distance_mm | 1.00 | 2 | 20/20 | 20/20 | 15/20 | yes |" in text
     assert "Goals for ours + camera_info prior (a checkerboard calibration): 3 of 3 met." in text

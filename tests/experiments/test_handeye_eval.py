@@ -57,7 +57,8 @@ def test_summary_checks_and_section():
     assert not {x["quantity"]: x for x in checks(summarize(rows))}["cam_cam_distance_mm"]["passed"]
     text = section({"config": {"cells": 20, "cameras": 2, "marker_size_m": 0.04, "samples": 50, "noise_px": 0.4,
                                "test_joints": 100}, "summary": s, "checks": checks(s), "seconds": 60.0})
-    assert "| ur5 | camera-camera distance (mm) | 1.00 | 5.00 | 5.00 | 19/20 | 19/20 |" in text
+    assert "| ur5 | camera-camera distance (mm) | 1.00 | 5.00 | 5.00 |" in text  # medians: ours, OpenCV x 2
+    assert "| ur5 | camera-camera distance (mm) | 19/20 | 19/20 |" in text  # ours <= OpenCV nominal / true K
 
 
 def test_oracle_refinement_recovers_the_truth_on_exact_data():

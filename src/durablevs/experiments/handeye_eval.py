@@ -81,7 +81,8 @@ CI_FOCAL_REL = 0.003
 CI_CENTRE_PX = 0.5
 CI_SEED = 17
 OURS = ("ours", "ours_camera_info")  # ours with the nominal intrinsics; with a camera_info prior (--camera-info)
-OPENCV = ("opencv_nominal", "opencv_true")  # OpenCV with the nominal / true intrinsics
+OPENCV = ("opencv_nominal", "opencv_true", "opencv_camera_info")  # OpenCV with the nominal / true / camera_info K
+CHECK_AGAINST = ("opencv_nominal", "opencv_true")  # the issue's "at least as good as OpenCV" runs
 
 
 RANSAC_TRIALS = 100
@@ -449,10 +450,13 @@ def diagnose_cell(family: str, seed: int, factors=tuple(FACTORS), learned: bool 
 def variant_errors(cell, ds, seed: int, ho: dict) -> dict:
     """The row entries of ours with a camera_info prior (``dvs learn --camera-info``: the CAMERA_INFO_SIGMA prior
     around :func:`camera_info_intrinsics`) on the cell's training data ``ds``: "ours_camera_info" (the errors,
-    or {"error"} when learning fails) and the camera_info's own focal (relative) and principal point (px) errors."""
+    or {"error"} when learning fails), "opencv_camera_info" (OpenCV given the same camera_info intrinsics) and the
+    camera_info's own focal (relative) and principal point (px) errors."""
     ds_ci = camera_info_data(ds, cell, seed)
     out: dict = {"camera_info_focal_error_rel": (ds_ci.intrinsics[:, 0] / cell.K_true[:, 0] - 1.0).tolist(),
-                 "camera_info_centre_error_px": (ds_ci.intrinsics[:, 2:] - cell.K_true[:, 2:]).tolist()}
+                 "camera_info_centre_error_px": (ds_ci.intrinsics[:, 2:] - cell.K_true[:, 2:]).tolist(),
+                 # what the same user would feed OpenCV: the camera_info's intrinsics
+                 "opencv_camera_info": opencv_errors(cell, ds, ds_ci.intrinsics, ho)}
     t0 = time.perf_counter()
     try:
         res = learn(ds_ci, seed=seed, intrinsics_prior=CAMERA_INFO_SIGMA)
@@ -479,11 +483,10 @@ def add_camera_info_variant(r: dict, save_to: str | None = None, command: str = 
     cfg = r["config"]
     cfg.setdefault("command", "dvs handeye-eval --out docs/handeye.json --md docs/export.md")
     cfg["camera_info"] = camera_info_config()
-    done = [c for c in cfg.get("commands_added", []) if c]
-    if command and command not in done:
-        cfg["commands_added"] = done + [command]
+    if command:  # every run, in order (a rerun that finds every cell done only re-renders)
+        cfg["commands_added"] = cfg.get("commands_added", []) + [command]
     for row in r["rows"]:
-        if "ours_camera_info_oracle_scale" in row or "ours" not in row:
+        if "opencv_camera_info" in row or "ours" not in row:
             continue
         t0 = time.perf_counter()
         cell = make_zoo_cell(row["family"], 2, row["seed"], marker_size=MARKER)
@@ -541,25 +544,30 @@ def run_cell(family: str, seed: int, samples: int = 50) -> dict:
     oracle = metric_calibration(res.model, MARKER / (1.0 + row["scale_error_rel"]))
     row["ours_oracle_scale"] = _errors(gauge_free(oracle.T_base_cam), truth)
     row["ours_oracle_scale"]["marker_cam_mm"] = _corner_errors(oracle.corners_cam(q_test), p_cam_true, seen)
+    for name, K in (("opencv_nominal", cell.intrinsics), ("opencv_true", cell.K_true)):
+        row[name] = opencv_errors(cell, ds, K, ho)
+    return row
+
+
+def opencv_errors(cell, ds, K: np.ndarray, ho: dict) -> dict:
+    """OpenCV's hand-eye (:func:`opencv_handeye`, intrinsics K (c, 4)) on ``ds``, scored like ours against the
+    held-out truth ``ho``: the ``_errors`` keys, "marker_cam_mm" and "views" (or {"error", "views"})."""
     h = MARKER / 2
     sq = np.array([[-h, h, 0], [h, h, 0], [h, -h, 0], [-h, -h, 0]], np.float64)
-    for name, K in (("opencv_nominal", cell.intrinsics), ("opencv_true", cell.K_true)):
-        T_cb, T_fm, info = opencv_handeye(cell, ds, K)
-        r: dict = {"views": info["views"]}
-        if not np.isfinite(T_cb).all():
-            r["error"] = "a camera got no marker with enough views"
-            row[name] = r
-            continue
-        r.update(_errors(gauge_free(np_inv(T_cb)), truth))
-        p_fl = np.full((cell.m, 3), np.nan)
-        for k, T in T_fm.items():
-            p_fl[4 * k : 4 * k + 4] = sq @ T[:3, :3].T + T[:3, 3]
-        T_bf = chain_fk(cell.arm.dh, cell.arm.types, q_test)
-        p_b = np.einsum("tij,mj->tmi", T_bf[:, :3, :3], p_fl) + T_bf[:, None, :3, 3]
-        p_c = np.einsum("cij,tmj->tcmi", T_cb[:, :3, :3], p_b) + T_cb[None, :, None, :3, 3]
-        r["marker_cam_mm"] = _corner_errors(p_c, p_cam_true, seen)
-        row[name] = r
-    return row
+    T_cb, T_fm, info = opencv_handeye(cell, ds, K)
+    r: dict = {"views": info["views"]}
+    if not np.isfinite(T_cb).all():
+        r["error"] = "a camera got no marker with enough views"
+        return r
+    r.update(_errors(gauge_free(np_inv(T_cb)), ho["truth"]))
+    p_fl = np.full((cell.m, 3), np.nan)
+    for k, T in T_fm.items():
+        p_fl[4 * k : 4 * k + 4] = sq @ T[:3, :3].T + T[:3, 3]
+    T_bf = chain_fk(cell.arm.dh, cell.arm.types, ho["q"])
+    p_b = np.einsum("tij,mj->tmi", T_bf[:, :3, :3], p_fl) + T_bf[:, None, :3, 3]
+    p_c = np.einsum("cij,tmj->tcmi", T_cb[:, :3, :3], p_b) + T_cb[None, :, None, :3, 3]
+    r["marker_cam_mm"] = _corner_errors(p_c, ho["p_cam"], ho["seen"])
+    return r
 
 
 DIAG_KEYS = ("cam_cam_distance_mm", "cam_cam_rotation_deg", "marker_cam_mm")
@@ -659,7 +667,8 @@ def diagnosis_section(r: dict) -> str:
          "the learner aims at. CRB: the Gauss-Newton covariance sigma^2 (J^T J + W)^+ at the truth propagated by "
          "central differences through the export (noise part: predicted median |error| 0.674 sigma for the "
          "distance, RMS for the rotation and per corner), and the priors' bias (the intrinsics prior is centred "
-         "on the nominal intrinsics, ~2 % off, or on the camera_info's), linearised. Medians over the cells diagnosed (`diagnose_cell`, "
+         "on the nominal intrinsics, ~2 % off, or on the camera_info's), linearised. Medians over the cells "
+         "diagnosed (`diagnose_cell`, "
          "`crb_cell` in `durablevs.experiments.handeye_eval`; `dvs handeye-eval --diagnose N`).", "",
          "| data | cells | cam-cam distance (mm) oracle / ours | rotation (deg) oracle / ours | "
          "marker corners (mm) oracle / ours | CRB noise / bias: distance (mm), rotation (deg), corners (mm) |",
@@ -778,19 +787,21 @@ def summarize(rows: list[dict]) -> list[dict]:
 
 def checks(summary: list[dict]) -> list[dict]:
     """The issue's "Must show" per variant of ours (OURS) and family: medians within GOALS, ours <= OpenCV on
-    >= 18 of 20 cells against both OpenCV runs (nominal and true intrinsics)."""
+    >= 18 of 20 cells against both runs of CHECK_AGAINST (nominal and true intrinsics); "better_camera_info" (ours
+    <= OpenCV given the camera_info's intrinsics, where measured) is reported, not checked."""
     out = []
     for v in OURS:
         for s in summary:
             if s["family"] == "all" or v not in s or not s.get("variant_cells", {}).get(v, 1):
                 continue
             need = int(np.ceil(BETTER_CELLS / 20 * s["cells"]))
-            bt = s.get("better", {}).get(v) or {m: s[f"better_than_{m}"] for m in OPENCV}
+            bt = s.get("better", {}).get(v) or {m: s[f"better_than_{m}"] for m in CHECK_AGAINST}
             for key, goal in GOALS.items():
                 med = s[v][key]
                 b1, b2 = bt["opencv_nominal"][key], bt["opencv_true"][key]
                 out.append({"variant": v, "family": s["family"], "quantity": key, "median": med, "goal": goal,
                             "better_nominal": b1, "better_true": b2,
+                            "better_camera_info": bt.get("opencv_camera_info", {}).get(key),
                             "cells": s["cells"], "need": need,
                             "passed": bool(med <= goal and b1 >= need and b2 >= need)})
     return out
@@ -880,6 +891,9 @@ def scale_note(rows: list[dict]) -> str:
 
 VARIANT_LABELS = {"ours": "ours, nominal K (no user data)",
                   "ours_camera_info": "ours + camera_info prior (a checkerboard calibration)"}
+SHORT = {"ours": "ours", "ours_camera_info": "ours + camera_info"}
+OPENCV_LABELS = {"opencv_nominal": "OpenCV nominal K", "opencv_true": "OpenCV true K",
+                 "opencv_camera_info": "OpenCV camera_info K"}
 
 
 def _variants(r: dict) -> list[str]:
@@ -913,37 +927,48 @@ def section(r: dict) -> str:
             f"the image (principal point), the camera_info made from the true intrinsics with each camera's "
             f"focal lengths off by N(0, {ci['focal_error_rel_sigma'] * 100:g} %) and its principal point by "
             f"N(0, {ci['centre_error_px_sigma']:g} px) per coordinate (seeded; `dvs handeye-eval --add-camera-info`)")
-         + ". Medians over cells; `k/N` = cells where that variant of ours is at least as good as OpenCV "
-         "(nominal / true intrinsics).", ""]
-    head = " | ".join(VARIANT_LABELS[v] for v in vs)
-    L += [f"| family | quantity | {head} | OpenCV nominal K | OpenCV true K | "
-          + " | ".join(f"{'ours' if v == 'ours' else 'ours + camera_info'} <= {o} K" for v in vs
-                       for o in ("nominal", "true")) + " |",
-          "|" + " --- |" * (2 + len(vs) + len(OPENCV) + len(OPENCV) * len(vs))]
+         + ("" if "ours_camera_info" not in vs else "; OpenCV is also given the same camera_info's intrinsics")
+         + ". Medians over cells; `k/N` = cells where that variant of ours is at least as good as that OpenCV "
+         "run.", ""]
+    cvs = [m for m in OPENCV if any(m in x for x in r.get("rows", []))] or list(CHECK_AGAINST)
+    L += ["| family | quantity | " + " | ".join(VARIANT_LABELS[v] for v in vs) + " | "
+          + " | ".join(OPENCV_LABELS[m] for m in cvs) + " |", "|" + " --- |" * (2 + len(vs) + len(cvs))]
+    for s in r["summary"]:
+        for key in KEYS:
+            fmt = ".3f" if "deg" in key else ".2f"
+            cols = [_f(s.get(v, {}).get(key), fmt) for v in vs] + [_f(s.get(m, {}).get(key), fmt) for m in cvs]
+            L.append(f"| {s['family']} | {LABELS[key]} | " + " | ".join(cols) + " |")
+    pairs = [(v, m) for v in vs for m in cvs]
+    L += ["", "Cells where each variant of ours is at least as good as each OpenCV run:", "",
+          "| family | quantity | " + " | ".join(f"{SHORT[v]} <= {OPENCV_LABELS[m]}" for v, m in pairs) + " |",
+          "|" + " --- |" * (2 + len(pairs))]
     for s in r["summary"]:
         better = s.get("better", {})
         for key in KEYS:
-            fmt = ".3f" if "deg" in key else ".2f"
-            cols = [_f(s.get(v, {}).get(key), fmt) for v in vs] + [_f(s[m][key], fmt) for m in OPENCV]
-            for v in vs:
-                bt = better.get(v) or {m: s[f"better_than_{m}"] for m in OPENCV}
-                cols += [f"{bt[m][key]}/{_n(s, v)}" for m in OPENCV]
+            cols = []
+            for v, m in pairs:
+                bt = better.get(v) or {c: s[f"better_than_{c}"] for c in CHECK_AGAINST}
+                cols.append(f"{bt[m][key]}/{_n(s, v)}" if m in bt else "n/a")
             L.append(f"| {s['family']} | {LABELS[key]} | " + " | ".join(cols) + " |")
     L += ["", "Issue 17's goals (per family): median camera-camera distance error <= 2 mm, rotation <= 0.1 deg, "
           "marker corners <= 1 mm, each at least as good as OpenCV on >= 18 of 20 cells, for both OpenCV runs."]
     for v in vs:
         cs = [c for c in r["checks"] if c.get("variant", "ours") == v]
+        third = any(c.get("better_camera_info") is not None for c in cs)
         L += ["", f"Goals for {VARIANT_LABELS[v]}: {sum(c['passed'] for c in cs)} of {len(cs)} met.", "",
-              "| family | quantity | median | goal | <= OpenCV nominal K | <= OpenCV true K | passed |",
-              "| --- | --- | --- | --- | --- | --- | --- |"]
+              "| family | quantity | median | goal | <= OpenCV nominal K | <= OpenCV true K | "
+              + ("<= OpenCV camera_info K (not a goal) | " if third else "") + "passed |",
+              "|" + " --- |" * (7 + third)]
         for c in cs:
             fmt = ".3f" if "deg" in c["quantity"] else ".2f"
             med = _f(c["median"], fmt)
             med = med if c["median"] is not None and c["median"] <= c["goal"] else f"**{med}**"
             b = [f"{c[k]}/{c['cells']}" if c[k] >= c["need"] else f"**{c[k]}/{c['cells']}**"
                  for k in ("better_nominal", "better_true")]
-            L.append(f"| {c['family']} | {c['quantity']} | {med} | {c['goal']:g} | {b[0]} | {b[1]} | "
-                     f"{'yes' if c['passed'] else '**no**'} |")
+            if third:
+                b.append(f"{c.get('better_camera_info')}/{c['cells']}")
+            L.append(f"| {c['family']} | {c['quantity']} | {med} | {c['goal']:g} | " + " | ".join(b)
+                     + f" | {'yes' if c['passed'] else '**no**'} |")
     L += ["", scale_note(r.get("rows", []))]
     cin = camera_info_note(r)
     if cin:
@@ -971,7 +996,7 @@ def section(r: dict) -> str:
     fv = next((s.get("failed_variants", {}) for s in r["summary"] if s["family"] == "all"), {})
     wall = f"Wall time {r['seconds'] / 60:.1f} min"
     if cfg.get("variant_seconds"):
-        wall += f" (the camera_info variant, added later: {cfg['variant_seconds'] / 60:.1f} min)"
+        wall += f" (the camera_info variant's runs, added later, together: {cfg['variant_seconds'] / 60:.1f} min)"
     L += ["", f"Cells where learning failed: {failed}"
           + "".join(f"; {VARIANT_LABELS[v]}: {fv[v]}" for v in vs if v != "ours" and v in fv)
           + f". {wall} on a CPU shared with other jobs (not a timing figure).", ""]
