@@ -81,6 +81,7 @@ def test_bad_camera_info_is_one_line_and_no_model(cell_files, tmp_path, capsys):
         (["--camera-info", f"{yamls[0]},"], "an empty file name"),
         (["--camera-info", ",".join(yamls), "--camera-info-sigma", "0", "0.003"], "--camera-info-sigma must be"),
         (["--camera-info-sigma", "0.003", "0.003"], "--camera-info-sigma needs --camera-info"),
+        (["--camera-info", ",".join(yamls), "--method", "nn1"], "applies to the structured learner"),
     ]
     for args, msg in cases:
         out = tmp_path / "m.json"

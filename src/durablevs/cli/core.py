@@ -260,6 +260,9 @@ def cmd_learn(a) -> int:
     if method.startswith("nn"):
         from durablevs.baselines.nn import learn_nn
 
+        if k_sigma is not None:
+            raise DVSError(f"--camera-info applies to the structured learner; --method {a.method} has no intrinsics")
+
         model, info = learn_nn(ds, method, seed=a.seed)
         save_model(model, a.out)
         out = {"out": a.out, "method": method, **info}
