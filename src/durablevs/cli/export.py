@@ -81,9 +81,6 @@ def register_handeye(sub) -> None:
                    help="add ours with a camera_info prior (a checkerboard calibration: the true intrinsics off by "
                    "0.3 %% focal, 0.5 px principal point) to every cell of the results file --out (which must exist; "
                    "saved after each cell, a rerun goes on) and re-render --md")
-    p.add_argument("--diagnosis-from", default=None, metavar="JSON",
-                   help="carry each cell's diagnosis over from an earlier results file where the cell's 'ours' is "
-                   "the same (the same data and learner)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_handeye_eval)
 
@@ -182,18 +179,7 @@ def cmd_handeye_eval(a) -> int:
         return 0
     import sys
 
-    previous = None
-    if a.diagnosis_from:
-        import json
-
-        try:
-            with open(a.diagnosis_from) as f:
-                previous = json.load(f)
-            previous["rows"]
-        except (OSError, ValueError, KeyError, TypeError):
-            raise DVSError(f"--diagnosis-from {a.diagnosis_from}: not a handeye-eval results file") from None
-    r = handeye_eval(tuple(a.families), a.cells, a.samples, previous,
-                     command="dvs " + " ".join(sys.argv[1:]))
+    r = handeye_eval(tuple(a.families), a.cells, a.samples, command="dvs " + " ".join(sys.argv[1:]))
     if a.out:
         save(r, a.out)
     if a.md:
@@ -202,7 +188,7 @@ def cmd_handeye_eval(a) -> int:
         emit_json({"summary": r["summary"], "checks": r["checks"]})
     else:
         for c in r["checks"]:
-            print(f"{c['family']:8s} {c['quantity']:22s} median {c['median']:.3f} (goal {c['goal']:g}); ours <= "
-                  f"OpenCV on {c['better_nominal']}/{c['cells']} (nominal K), {c['better_true']}/{c['cells']} "
-                  f"(true K): {'passed' if c['passed'] else 'MISSED'}")
+            print(f"{c.get('variant', 'ours'):16s} {c['family']:8s} {c['quantity']:22s} median {c['median']:.3f} "
+                  f"(goal {c['goal']:g}); <= OpenCV on {c['better_nominal']}/{c['cells']} (nominal K), "
+                  f"{c['better_true']}/{c['cells']} (true K): {'passed' if c['passed'] else 'MISSED'}")
     return 0

@@ -807,30 +807,8 @@ def checks(summary: list[dict]) -> list[dict]:
     return out
 
 
-def carry_diagnosis(rows: list[dict], previous: dict) -> dict:
-    """Copy the "diagnosis" of each cell of an earlier results file ``previous`` into ``rows`` (in place) where the
-    cell's "ours" errors are the same (1e-9 relative: the same data and learner, so the same oracle refinement
-    and CRB); returns {"cells": copied, "ours_identical": cells whose "ours" matched, "compared": cells in both}."""
-    old = {(x["family"], x["seed"]): x for x in previous.get("rows", [])}
-    n = same = copied = 0
-    for row in rows:
-        x = old.get((row["family"], row["seed"]))
-        if x is None or "ours" not in x or "ours" not in row:
-            continue
-        n += 1
-        ok = all(np.allclose(np.asarray(row["ours"][k], float), np.asarray(x["ours"][k], float), rtol=1e-9, atol=0)
-                 for k in KEYS)
-        same += ok
-        if ok and "diagnosis" in x:
-            row["diagnosis"] = x["diagnosis"]
-            copied += 1
-    return {"cells": copied, "ours_identical": same, "compared": n}
-
-
-def handeye_eval(families=FAMILIES, cells: int = 20, samples: int = 50, previous: dict | None = None,
-                 command: str = "") -> dict:
-    """Every cell (``run_cell``) of ``families`` x seeds 0..cells-1: rows, summary (``summarize``) and checks.
-    ``previous``: an earlier results file whose per-cell diagnosis is carried over (``carry_diagnosis``)."""
+def handeye_eval(families=FAMILIES, cells: int = 20, samples: int = 50, command: str = "") -> dict:
+    """Every cell (``run_cell``) of ``families`` x seeds 0..cells-1: rows, summary (``summarize``) and checks."""
     rows = []
     t0 = time.perf_counter()
     for fam in families:
@@ -853,10 +831,6 @@ def handeye_eval(families=FAMILIES, cells: int = 20, samples: int = 50, previous
                       "camera_info": camera_info_config()},
            "rows": rows, "summary": summary, "checks": checks(summary),
            "seconds": time.perf_counter() - t0, "machine": machine_info()}
-    if previous is not None:
-        out["config"]["diagnosis_carried"] = carry_diagnosis(rows, previous)
-        if any("diagnosis" in x for x in rows):
-            out["diagnosis_summary"] = diagnosis_summary(rows)
     return to_jsonable(out)
 
 
