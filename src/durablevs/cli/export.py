@@ -75,6 +75,12 @@ def register_handeye(sub) -> None:
                    "samples_200 noise_0.1 known_K no_K_prior all_three)")
     p.add_argument("--crb-factors", nargs="*", default=["base", "known_K"],
                    help="with --diagnose: the factor settings for the CRB prediction")
+    p.add_argument("--diagnose-learned", action="store_true",
+                   help="with --diagnose: also learn on each factor setting (ours beside the oracle)")
+    p.add_argument("--add-camera-info", action="store_true",
+                   help="add ours with a camera_info prior (a checkerboard calibration: the true intrinsics off by "
+                   "0.3 %% focal, 0.5 px principal point) to every cell of the results file --out (which must exist; "
+                   "saved after each cell, a rerun goes on) and re-render --md")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_handeye_eval)
 
@@ -125,6 +131,25 @@ def cmd_handeye_eval(a) -> int:
         write_markdown(r, a.md)
         print(f"wrote {a.md} from {a.render}")
         return 0
+    if a.add_camera_info:
+        import json
+        import sys
+
+        from durablevs.experiments.handeye_eval import add_camera_info_variant
+
+        if not a.out:
+            raise DVSError("--add-camera-info needs --out FILE, an earlier handeye-eval results file")
+        try:
+            with open(a.out) as f:
+                r = json.load(f)
+            r["rows"], r["config"]["families"]
+        except (OSError, ValueError, KeyError, TypeError):
+            raise DVSError(f"--out {a.out}: not a handeye-eval results file") from None
+        add_camera_info_variant(r, a.out, "dvs " + " ".join(sys.argv[1:]))
+        save(r, a.out)
+        if a.md:
+            write_markdown(r, a.md)
+        return 0
     if a.diagnose:
         import json
 
@@ -142,14 +167,19 @@ def cmd_handeye_eval(a) -> int:
             r["rows"], r["config"]["families"]
         except (OSError, ValueError, KeyError):
             raise DVSError(f"--out {a.out}: not a handeye-eval results file") from None
-        diagnose(r, a.diagnose, factors, a.crb_factors)
+        diagnose(r, a.diagnose, factors, a.crb_factors, learned=a.diagnose_learned)
+        import sys
+
+        r["config"]["commands_added"] = r["config"].get("commands_added", []) + ["dvs " + " ".join(sys.argv[1:])]
         save(r, a.out)
         if a.md:
             write_markdown(r, a.md)
         if a.json:
             emit_json(r["diagnosis_summary"])
         return 0
-    r = handeye_eval(tuple(a.families), a.cells, a.samples)
+    import sys
+
+    r = handeye_eval(tuple(a.families), a.cells, a.samples, command="dvs " + " ".join(sys.argv[1:]))
     if a.out:
         save(r, a.out)
     if a.md:
@@ -158,7 +188,7 @@ def cmd_handeye_eval(a) -> int:
         emit_json({"summary": r["summary"], "checks": r["checks"]})
     else:
         for c in r["checks"]:
-            print(f"{c['family']:8s} {c['quantity']:22s} median {c['median']:.3f} (goal {c['goal']:g}); ours <= "
-                  f"OpenCV on {c['better_nominal']}/{c['cells']} (nominal K), {c['better_true']}/{c['cells']} "
-                  f"(true K): {'passed' if c['passed'] else 'MISSED'}")
+            print(f"{c.get('variant', 'ours'):16s} {c['family']:8s} {c['quantity']:22s} median {c['median']:.3f} "
+                  f"(goal {c['goal']:g}); <= OpenCV on {c['better_nominal']}/{c['cells']} (nominal K), "
+                  f"{c['better_true']}/{c['cells']} (true K): {'passed' if c['passed'] else 'MISSED'}")
     return 0
