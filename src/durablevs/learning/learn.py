@@ -26,10 +26,13 @@ from durablevs.learning.deltas import learn_from_actions
 from durablevs.learning.from_joints import METHODS, LearnResult, learn_from_joints
 from durablevs.learning.mounted import is_mounted, learn_mounted
 from durablevs.learning.outliers import HOPELESS_FACTOR, MAX_EXCLUDED_SHARE, exclude_outliers, masked
+from durablevs.learning.refine import refine, warm_refusal
 from durablevs.learning.starts import START_FLAGS
 
 __all__ = ["METHODS", "LearnResult", "learn"]
 PREDICT_ACCURACY = True  # record learning.accuracy's prediction in meta["predicted"] (off: the old meta only)
+WARM_REFITS = True  # outlier refits start from the previous round's model (``learning.refine``; off: the whole
+# learner every round, as before issue 19 item 3)
 
 
 def learn(ds: Dataset, method: str = "dvs", seed: int = 0,
@@ -63,7 +66,10 @@ def learn(ds: Dataset, method: str = "dvs", seed: int = 0,
     ``rounds``: a list that receives each round's LearnResult. Round 0 is a screening fit from the first
     stage-a start only (the alternative starts, slow on data with wrong detections, wait for the refits on the
     data kept); when it excludes nothing and its start would have called for the alternatives, the plain
-    learner runs as it would without ``outliers``.
+    learner runs as it would without ``outliers``. A refit after an exclusion is warm (``learning.refine``:
+    stage c from the previous round's model with its lens models and priors, on the pixels kept) when the
+    previous fit is sound (``learning.refine.warm_refusal``) and the refit explains the data; otherwise the
+    whole learner runs with its alternative starts. ``model.meta["outliers"]["refits"]`` says which ran.
     """
     if method not in METHODS:
         raise DVSError(f"unknown method {method!r}; expected one of {', '.join(METHODS)}")
@@ -95,14 +101,40 @@ def learn(ds: Dataset, method: str = "dvs", seed: int = 0,
             rounds.append(r)
         return r.model.predict_np(q), r
 
+    refits: list = []  # per outlier refit: {"round", "path": "warm" / "full", "reason"}
+    last: list = []  # the previous round's accepted fit
+
+    def round_fit(px: np.ndarray, rnd: int):
+        """Round 0: the screening fit. A refit: warm (``learning.refine``: stage c from the previous round's
+        model, its lens and priors) when the previous fit is sound and the refit explains the pixels kept,
+        else the whole learner with its alternative starts."""
+        why = None if rnd == 0 or not WARM_REFITS else (warm_refusal(last[-1], method, snap_structure) or "")
+        if why == "":
+            r = refine(replace(ds, pixels=px), last[-1], robust=robust, robust_scale=robust_scale,
+                       max_iter=max_iter, intrinsics_prior=intrinsics_prior, marker_prior=marker_prior,
+                       noise_px=noise_px)
+            assert r.fit is not None
+            if r.fit.explains:
+                refits.append({"round": rnd, "path": "warm", "reason": ""})
+                last.append(r)
+                if rounds is not None:
+                    rounds.append(r)
+                return r.model.predict_np(q), r
+            why = f"the warm refit does not explain the data ({r.fit.reason})"
+        if rnd:
+            refits.append({"round": rnd, "path": "full", "reason": why or "warm refits off"})
+        pred, r = fit(px, rnd, alternatives=rnd > 0)
+        last.append(r)
+        return pred, r
+
     if not outliers:
         res = fit(ds.pixels, 0)[1]
         res.outliers = np.zeros(ds.observed.shape, bool)
     else:
-        res_x, report = exclude_outliers(ds.pixels, lambda px, rnd: fit(px, rnd, alternatives=rnd > 0),
-                                         hopeless_px=HOPELESS_FACTOR * SCALE_FACTOR * noise_px)
+        res_x, report = exclude_outliers(ds.pixels, round_fit, hopeless_px=HOPELESS_FACTOR * SCALE_FACTOR * noise_px)
         assert isinstance(res_x, LearnResult)
         res = res_x
+        report.refits = refits
         if not report.mask.any() and report.rounds == 0 and wanted_alternatives(res):
             res = fit(ds.pixels, 0)[1]  # nothing excluded: exactly the plain learner
         res.outliers = report.mask

@@ -18,7 +18,9 @@ do not remove it, and the goodness-of-fit verdict counts them against the model.
 4. per-marker test: a marker (one sample, one camera) with at least ``MARKER_MIN_CORNERS`` of its 4 corners
    beyond ``MARKER_SIGMAS`` sigmas is a wrong marker (swapped id, misread orientation): all 4 are excluded;
 5. refit on the pixels with the excluded observations set to NaN, and test every observation again (an
-   excluded one may come back) until the mask stops changing (at most ``MAX_ROUNDS`` refits).
+   excluded one may come back) until the mask stops changing (at most ``MAX_ROUNDS`` refits). The refit is
+   the caller's: ``learning.learn`` refits warm (stage c from the previous round's model, ``learning.refine``)
+   and runs the whole learner only when that does not explain the data or the previous fit was poor.
 
 A model that is wrong everywhere (shuffled joints) has a large robust scale, so it flags few observations and
 its verdict stays poor; if the tests would exclude more than ``MAX_EXCLUDED_SHARE`` of the observations the
@@ -103,11 +105,14 @@ class OutlierReport:
     sigma_px: list
     stopped: str
     history: list = field(default_factory=list)  # excluded count after each test
+    # per refit, filled by the caller (``learning.learn``): {"round", "path": "warm" / "full", "reason"}
+    refits: list = field(default_factory=list)
 
     def to_dict(self) -> dict:
         per_cam = self.mask.sum((0, 2))
         return {"excluded": int(self.mask.sum()), "per_camera": [int(x) for x in per_cam],
-                "rounds": self.rounds, "sigma_px": self.sigma_px,
+                "rounds": self.rounds, "sigma_px": self.sigma_px, "refits": self.refits,
+                "warm": sum(r.get("path") == "warm" for r in self.refits),
                 "stopped": self.stopped, "history": self.history, "obs_sigmas": OBS_SIGMAS,
                 "marker_sigmas": MARKER_SIGMAS, "max_excluded_share": MAX_EXCLUDED_SHARE}
 
