@@ -103,7 +103,7 @@ def test_no_warm_refit_from_a_poor_fit_or_another_method(both):
     res = both[True][0]
     good = LearnResult(res.model, fit=_verdict(0.45))
     assert warm_refusal(good, "dvs", None) is None
-    assert "previous fit poor" in str(warm_refusal(LearnResult(res.model, fit=_verdict(30.0)), "dvs", None))
+    assert str(warm_refusal(LearnResult(res.model, fit=_verdict(30.0)), "dvs", None)).startswith("previous fit poor")
     assert warm_refusal(good, "lbfgs", None) == "method lbfgs"
     assert warm_refusal(good, "dvs", True) == "kinematic structure snapped"
     assert warm_refusal(LearnResult(res.model), "dvs", None) == "no verdict of the previous fit"

@@ -100,16 +100,23 @@ def learn_row(T: int, seed: int = 0, cell_kind: str = "zoo") -> dict:
     ds = cell.dataset(T, 1000 + seed, NOISE)
     before = rss_mb()
     t, cpu = time.perf_counter(), time.process_time()
-    res = learn(ds, seed=seed)
+    rounds: list = []
+    res = learn(ds, seed=seed, rounds=rounds)
     secs, cpu = time.perf_counter() - t, time.process_time() - cpu
     out_meta = res.model.meta.get("outliers") or {}
+    # each round's fit (round 0: the screening fit; an outlier refit: warm or the whole learner) and its stages
+    fits = [{"round": i, "warm": bool((r.model.meta.get("refit") or {}).get("warm")), "seconds": r.seconds,
+             "stages": [{k: st.get(k) for k in ("stage", "iterations", "seconds")} for st in r.stages]}
+            for i, r in enumerate(rounds)]
     return {"row": "learn" if cell_kind == "zoo" else "big_cell", "samples": T, "cameras": cell.c,
             "features": cell.m, "seconds": secs, "seconds_per_sample": secs / T,
             "cpu_seconds": cpu, "cpu_seconds_per_sample": cpu / T, "peak_rss_mb": rss_mb(),
             "rss_before_mb": before, "ratio": ratio(res.model, cell, seed),
             "explains": None if res.fit is None else bool(res.fit.explains),
-            # each outlier round refits the learner from its start: the time is per round x rounds
+            # an outlier round refits warm (stage c from the previous model) or, when that does not explain the
+            # data, the whole learner from its start
             "outlier_rounds": out_meta.get("rounds"), "outliers_excluded": out_meta.get("excluded"),
+            "warm_refits": out_meta.get("warm"), "fits": fits,
             "observed_coordinates": int(2 * np.isfinite(ds.pixels).all(-1).sum())}
 
 
@@ -168,11 +175,29 @@ def _task(kind: str, args: tuple) -> dict:
     return learn_row(*args)
 
 
-def _summary(rows: list) -> dict:
+CLAIM = "cpu"  # the learning-time figure the targets judge by default (``--claim``): CPU seconds of the learning
+# process (the machine is shared; its wall time counts the others' work), or "wall"
+CLAIMS = {"cpu": "CPU seconds of the learning process (time.process_time; one torch thread)",
+          "wall": "wall seconds (time.perf_counter)"}
+
+
+def _summary(rows: list, claim: str | None = None) -> dict:
+    """The bench's summary over ``rows``. ``claim``: the learning-time figure the 60 s and 1.5x targets judge,
+    "cpu" or "wall" (None: wall, unnamed, as the JSONs before ``time_claim`` were judged)."""
     lr = [r for r in rows if r.get("row") == "learn" and "seconds" in r]
+    lr = [r for r in lr if r["samples"] in SAMPLES] or lr  # the spread of the target's T when they ran
     per = [r["seconds_per_sample"] for r in lr]
-    cpu = [r["cpu_seconds_per_sample"] for r in lr]
+    cpu = [r["cpu_seconds_per_sample"] for r in lr if "cpu_seconds_per_sample" in r]
+    claimed = {}
+    if claim is not None:
+        spread = cpu if claim == "cpu" else per
+        key = "cpu_seconds" if claim == "cpu" else "seconds"
+        claimed = {"time_claim": claim, "time_claim_is": CLAIMS[claim],
+                   "claim_time_per_sample_spread": float(max(spread) / min(spread))
+                   if spread and len(spread) == len(lr) else None,
+                   "claim_learn_10k_seconds": next((r.get(key) for r in lr if r["samples"] == 10000), None)}
     return {
+        **claimed,
         "time_per_sample_spread": float(max(per) / min(per)) if per else None,
         "cpu_time_per_sample_spread": float(max(cpu) / min(cpu)) if cpu else None,
         "learn_10k_seconds": next((r["seconds"] for r in lr if r["samples"] == 10000), None),
@@ -192,10 +217,13 @@ def _summary(rows: list) -> dict:
 
 
 def scale_bench(samples=SAMPLES, big_samples: int = 500, observations: int = 10**6, seed: int = 0,
-                command: str | None = None, out: str | None = None, online_seconds: float = 0.0) -> dict:
+                command: str | None = None, out: str | None = None, online_seconds: float = 0.0,
+                claim: str = CLAIM) -> dict:
     """All rows (see the module docstring), one process each, one after another: the learn rows, the online
     row, the big cell. ``out``: the JSON so far is written there after every row (``complete`` False until
-    the last)."""
+    the last). ``claim``: the learning-time figure the targets judge ("cpu" or "wall", ``CLAIMS``)."""
+    if claim not in CLAIMS:
+        raise ValueError(f"claim: expected one of {', '.join(CLAIMS)}, found {claim!r}")
     tasks: list[tuple[str, tuple]] = [("learn", (T, seed, "zoo")) for T in samples]
     if observations:
         tasks.append(("online", (observations, seed, 10_000, online_seconds)))
@@ -204,13 +232,13 @@ def scale_bench(samples=SAMPLES, big_samples: int = 500, observations: int = 10*
     command = command or ("python -m durablevs.experiments.scale_bench --samples "
                           f"{' '.join(map(str, samples))} --big-samples {big_samples} --observations {observations}")
     config = {"samples": list(samples), "big_samples": big_samples, "observations": observations, "seed": seed,
-              "online_seconds": online_seconds,
+              "online_seconds": online_seconds, "claim": claim,
               "command": command, "defaults": f"dvs bench --scale: --samples {' '.join(map(str, SAMPLES))} "
               "--big-samples 500 --observations 1000000"}
     rows: list = []
 
     def result(complete: bool) -> dict:
-        return {"summary": _summary(rows), "rows": rows, "machine": machine_info(), "config": config,
+        return {"summary": _summary(rows, claim), "rows": rows, "machine": machine_info(), "config": config,
                 "complete": complete}
 
     for i, (kind, args) in enumerate(tasks):
@@ -221,6 +249,7 @@ def scale_bench(samples=SAMPLES, big_samples: int = 500, observations: int = 10*
             except Exception as e:  # a row that breaks (memory) is a result
                 row = {"row": kind, "args": list(args), "error": f"{type(e).__name__}: {e}"[:300]}
         row["row_wall_seconds"] = time.perf_counter() - t0
+        row["command"] = command
         row["load_average_after"] = machine_info().get("load_average")
         log.info(f"scale: {row}")
         rows.append(row)
@@ -233,11 +262,12 @@ FLAT_MB = 50.0  # "memory flat": resident memory grows by at most this after the
 
 
 def _per_fit(learn: dict) -> str:
-    """"; CPU ms per sample per fit: T a, ..." where the rows know their outlier rounds, else ""."""
-    parts = [f"{T} {1e3 * r['cpu_seconds_per_sample'] / (r['outlier_rounds'] + 1):.2f}"
+    """"; CPU ms per sample per whole fit: T a, ..." where the rows know their outlier rounds, else "" (a warm
+    refit, ``warm_refits``, is not a whole fit: it is not counted)."""
+    parts = [f"{T} {1e3 * r['cpu_seconds_per_sample'] / (r['outlier_rounds'] - (r.get('warm_refits') or 0) + 1):.2f}"
              for T, r in sorted(learn.items())
              if r.get("outlier_rounds") is not None and "cpu_seconds_per_sample" in r]
-    return f"; CPU ms per sample and fit (outlier refits counted): {', '.join(parts)}" if parts else ""
+    return f"; CPU ms per sample and whole fit (full outlier refits counted): {', '.join(parts)}" if parts else ""
 
 
 def targets(res: dict) -> list[tuple[str, str, bool]]:
@@ -249,15 +279,22 @@ def targets(res: dict) -> list[tuple[str, str, bool]]:
     out = []
     have = sorted(learn)
     spread, cspread = s.get("time_per_sample_spread"), s.get("cpu_time_per_sample_spread")
+    claim = s.get("time_claim") or "wall"  # JSONs before time_claim were judged on wall time
+    judged = s.get("claim_time_per_sample_spread") if "time_claim" in s else spread
     full = all(T in learn for T in SAMPLES)
-    out.append(("learning time per sample, max / min over T = " + ", ".join(map(str, SAMPLES)) + " (wall; <= 1.5)",
-                na if spread is None else f"{spread:.2f} over T = {', '.join(map(str, have))}"
-                + ("" if cspread is None else f" (CPU time: {cspread:.2f})") + _per_fit(learn),
-                spread is not None and full and spread <= 1.5))
+    figures = f"wall {spread:.2f}" if spread is not None else ""
+    figures += "" if cspread is None else f"{', ' if figures else ''}CPU {cspread:.2f}"
+    out.append(("learning time per sample, max / min over T = " + ", ".join(map(str, SAMPLES))
+                + f" ({claim} time, the claim; <= 1.5)",
+                na if judged is None else f"{judged:.2f} over T = {', '.join(map(str, have))} ({figures})"
+                + _per_fit(learn),
+                judged is not None and full and judged <= 1.5))
     r = learn.get(10000)
-    out.append(("10^4 samples: learning <= 60 s", na if r is None else f"{r['seconds']:.1f} s wall"
+    secs = None if r is None else (r.get("cpu_seconds") if claim == "cpu" else r["seconds"])
+    out.append((f"10^4 samples: learning <= 60 s ({claim} time, the claim)",
+                na if r is None else f"{r['seconds']:.1f} s wall"
                 + (f", {r['cpu_seconds']:.1f} s CPU" if "cpu_seconds" in r else ""),
-                r is not None and r["seconds"] <= 60))
+                secs is not None and secs <= 60))
     out.append(("10^4 samples: peak memory <= 2048 MB", na if r is None else f"{r['peak_rss_mb']:.0f} MB",
                 r is not None and r["peak_rss_mb"] <= 2048))
     big = next((b for b in rows if b.get("row") == "big_cell" and "ratio" in b), None)
@@ -308,11 +345,23 @@ def section(res: dict) -> str:
         else:
             lines.append(f"| {r.get('row')} | failed: {r.get('error', '')} | | | | | |")
     per_fit = [f"T = {r['samples']}: {r['outlier_rounds']} ({r['outliers_excluded']} of "
-               f"{r['observed_coordinates'] // 2} observations excluded)" for r in res["rows"]
+               f"{r['observed_coordinates'] // 2} observations excluded"
+               + (f"; {r['warm_refits']} refit warm" if r.get("warm_refits") is not None else "") + ")"
+               for r in res["rows"]
                if r.get("row") in ("learn", "big_cell") and r.get("outlier_rounds") is not None]
     if per_fit:
-        lines += ["", "Outlier rounds (each refits the learner from its start, so a row's time is its rounds + 1 "
-                  "fits): " + "; ".join(per_fit) + "."]
+        lines += ["", "Outlier rounds (a refit is warm, stage c from the previous round's model, unless that does "
+                  "not explain the data; JSONs before the warm refits refit the whole learner): "
+                  + "; ".join(per_fit) + "."]
+    iters = [f"T = {r['samples']}: " + ", ".join(f"{st['stage'].split(' ')[0]} {st['iterations']}"
+                                                 for st in r["fits"][0]["stages"] if st.get("iterations") is not None)
+             for r in res["rows"] if r.get("row") in ("learn", "big_cell") and r.get("fits")]
+    if iters:
+        lines += ["", "LM iterations of each stage of the screening fit (round 0): " + "; ".join(iters) + "."]
+    claim = res["summary"].get("time_claim")
+    lines += ["", "Learning-time targets judged on "
+              + (f"{CLAIMS[claim]}, the figure the JSON names as the claim (`summary.time_claim`)"
+                 if claim in CLAIMS else "wall seconds (the JSON names no claim)") + "."]
     lines += ["", "Against the targets of issue 19 (misses in bold):", "", "| target | measured | met |",
               "| --- | --- | --- |"]
     for what, measured, ok in targets(res):
@@ -321,31 +370,75 @@ def section(res: dict) -> str:
     return "\n".join(lines)
 
 
-def merge(paths: list[str]) -> dict:
-    """Bench JSONs of separate commands (e.g. the learn rows and the online row run side by side) -> one result:
-    their rows in order, where two parts have the same row (kind and size) the later part's, the summary over
-    the rows kept, each command and machine kept (``config["replaced"]``: the rows a later part replaced)."""
-    parts = []
+def _row_key(r: dict) -> tuple:
+    return (r.get("row"), r.get("samples", r.get("observations")))
+
+
+def _produces(cfg: dict, r: dict) -> bool:
+    """Would the bench command of config ``cfg`` write row ``r``? (kind and size)."""
+    kind, size = _row_key(r)
+    if kind == "learn":
+        return size in cfg.get("samples", [])
+    if kind == "big_cell":
+        return cfg.get("big_samples") == size
+    return kind == "online" and bool(cfg.get("observations"))
+
+
+def _parts_of(p: dict) -> tuple[list[dict], list[tuple[int, dict]]]:
+    """A bench JSON -> (the configs of its commands, [(command index, row)] in its row order): a merged JSON's
+    rows go back to the part that wrote them (the row's ``command``, else the last part that writes a row of its
+    kind and size: the merge's rule)."""
+    cfg = p["config"]
+    subs = cfg.get("parts")
+    if not subs:
+        return [cfg], [(0, {**r, "command": r.get("command", cfg["command"])}) for r in p["rows"]]
+    out = []
+    for r in p["rows"]:
+        i = next((k for k in reversed(range(len(subs))) if r.get("command") == subs[k]["command"]), None)
+        if i is None:
+            i = next((k for k in reversed(range(len(subs))) if _produces(subs[k], r)), len(subs) - 1)
+        out.append((i, {**r, "command": subs[i]["command"]}))
+    return list(subs), out
+
+
+def merge(paths: list[str], results: list[dict] | None = None) -> dict:
+    """Bench JSONs of separate commands (e.g. the learn rows and the online row run side by side; a merged JSON
+    counts as its parts) and ``results`` (bench results in memory, after the files) -> one result: their rows in
+    order, where two parts have the same row (kind and size) the later part's, in the earlier one's place; the
+    summary over the rows kept; each row's ``command``; ``config["command"]`` the commands whose rows are kept,
+    ``config["parts"]`` every part's config (``rows_kept``: how many of its rows are kept), ``config["replaced"]``
+    the rows a later part replaced (indices into ``parts``); the claim (``time_claim``) of the last part that
+    names one."""
+    loaded = []
     for path in paths:
         with open(path) as f:
-            parts.append(json.load(f))
+            loaded.append(json.load(f))
+    whole = loaded + list(results or [])
+    parts: list[dict] = []
     kept: dict = {}
     replaced = []
-    for i, p in enumerate(parts):
-        for r in p["rows"]:
-            key = (r.get("row"), r.get("samples", r.get("observations")))
+    for p in whole:
+        subs, rows_p = _parts_of(p)
+        base = len(parts)
+        parts += subs
+        for k, r in rows_p:
+            key = _row_key(r)
             if key in kept:
-                replaced.append({"row": key[0], "size": key[1], "part": kept[key][0], "by_part": i})
-            kept[key] = (i, r)
+                replaced.append({"row": key[0], "size": key[1], "part": kept[key][0], "by_part": base + k})
+            kept[key] = (base + k, r)
     rows = [r for _, r in kept.values()]
-    config = {**parts[0]["config"], "command": "; ".join(p["config"]["command"] for p in parts),
-              "parts": [p["config"] for p in parts],
-              "samples": sorted({T for p in parts for T in p["config"]["samples"]}),
-              "big_samples": max(p["config"]["big_samples"] for p in parts),
-              "observations": max(p["config"]["observations"] for p in parts), "replaced": replaced}
-    return {"summary": _summary(rows), "rows": rows, "machine": parts[0]["machine"],
-            "machines": [p["machine"] for p in parts], "config": config,
-            "complete": all(p.get("complete", True) for p in parts)}
+    used = sorted({i for i, _ in kept.values()})
+    cfgs = [parts[i] for i in used]
+    claim = next((c["claim"] for c in reversed([p["config"] for p in whole]) if c.get("claim")), None)
+    every = [{**{k: v for k, v in c.items() if k not in ("parts", "replaced", "rows_kept")},
+              "rows_kept": sum(1 for i, _ in kept.values() if i == k)} for k, c in enumerate(parts)]
+    config = {**cfgs[-1], "command": "; ".join(c["command"] for c in cfgs), "parts": every,
+              "samples": sorted({T for c in cfgs for T in c.get("samples", [])}),
+              "big_samples": max(c.get("big_samples", 0) for c in cfgs),
+              "observations": max(c.get("observations", 0) for c in cfgs), "replaced": replaced, "claim": claim}
+    return {"summary": _summary(rows, claim), "rows": rows, "machine": whole[-1]["machine"],
+            "machines": [p["machine"] for p in whole], "config": config,
+            "complete": all(p.get("complete", True) for p in whole)}
 
 
 def main(argv=None) -> int:
@@ -362,20 +455,39 @@ def main(argv=None) -> int:
     p.add_argument("--render", default=None, help="only re-render --md from this JSON")
     p.add_argument("--merge", nargs="+", default=None,
                    help="join these bench JSONs (rows run by separate commands; a row in two: the later file's) "
-                   "into --out, and --md")
+                   "into --out, and --md; with --run also the rows this command runs, last")
+    p.add_argument("--run", action="store_true",
+                   help="with --merge: run the rows asked first (one command: e.g. the learn rows joined into "
+                   "docs/scale.json with --merge docs/scale.json --out docs/scale.json)")
+    p.add_argument("--claim", choices=sorted(CLAIMS), default=CLAIM,
+                   help="the learning-time figure the 60 s and 1.5x targets judge (default %(default)s)")
     a = p.parse_args(argv)
     progress_to_stderr(log)
-    if a.merge:
-        res = merge(a.merge)
-        if a.out:
-            write_json_atomic(a.out, res)
-    elif a.render:
+    argv_ = sys.argv[1:] if argv is None else list(argv)
+    if a.render:
         with open(a.render) as f:
             res = json.load(f)
+    elif a.merge and not a.run:
+        res = merge(a.merge)
     else:
-        cmd = "python -m durablevs.experiments.scale_bench " + " ".join(sys.argv[1:] if argv is None else argv)
-        res = to_jsonable(scale_bench(a.samples, a.big_samples, a.observations, command=cmd, out=a.out,
-                                      online_seconds=a.online_seconds))
+        # the command that wrote the rows (without the merge's own options: it names what ran)
+        own, skip = [], False
+        for x in argv_:
+            if x in ("--merge", "--out", "--md"):
+                skip = True
+                continue
+            if skip and not x.startswith("--"):
+                continue
+            skip = False
+            if x != "--run":
+                own.append(x)
+        cmd = "python -m durablevs.experiments.scale_bench " + " ".join(own)
+        progress = None if a.merge else a.out
+        res = to_jsonable(scale_bench(a.samples, a.big_samples, a.observations, command=cmd, out=progress,
+                                      online_seconds=a.online_seconds, claim=a.claim))
+        if a.merge:
+            res = merge(a.merge, [res])
+            res["config"]["merge_command"] = "python -m durablevs.experiments.scale_bench " + " ".join(argv_)
     if a.out and not a.render:
         write_json_atomic(a.out, res)
     if a.md:

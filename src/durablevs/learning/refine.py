@@ -4,7 +4,8 @@ stage and every start).
 
 Index letters: T samples, n joints, m features, c cameras.
 
-The refit keeps what the previous fit chose: its kernel, its priors (intrinsics around the nominal, the
+A refit is warm only from a previous fit that explains its data (``warm_refusal``). It keeps what the previous
+fit chose: its kernel, its priors (intrinsics around the nominal, the
 square-marker prior, the DH-offset prior, the scale gauge) and its lens models (``model.meta["distortion"]``,
 coefficients free as they were, the prior centred on the dataset's nominal distortion); only the parameters
 move, from the previous model's values. Plain rigs refine with ``learning.stages.stage_c``, rigs with mounts
@@ -39,8 +40,9 @@ log = logging.getLogger(__name__)
 def warm_refusal(prev: LearnResult, method: str, snap_structure: bool | None) -> str | None:
     """Why a warm refit from ``prev`` would not stand for the whole learner (None: it may): a method other
     than dvs (its stages differ), a held kinematic structure (its refit is a structure test of its own), or a
-    previous fit that is itself poor: a camera's robust residual scale above the verdict's bound (a model
-    wrong beyond its tails, e.g. shuffled joints: the whole learner and its alternative starts decide)."""
+    previous fit that is itself poor: its verdict does not explain the data it was fitted to (shuffled joints;
+    a screening fit through many wrong detections, whose lens choice and basin the wrong detections may have
+    made: the whole learner and its alternative starts decide again on the pixels kept)."""
     if method != "dvs":
         return f"method {method}"
     meta = getattr(prev.model, "meta", None) or {}
@@ -49,9 +51,8 @@ def warm_refusal(prev: LearnResult, method: str, snap_structure: bool | None) ->
     fit = prev.fit
     if fit is None:
         return "no verdict of the previous fit"
-    worst = max([pc["sigma_px"] for pc in fit.per_camera if pc.get("sigma_px") is not None] + [fit.sigma_px])
-    if not worst <= fit.max_sigma_px:
-        return f"previous fit poor (robust scale {worst:.3g} px > {fit.max_sigma_px:.3g} px)"
+    if not fit.explains:
+        return f"previous fit poor ({fit.reason})"
     return None
 
 
