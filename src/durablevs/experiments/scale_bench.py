@@ -14,7 +14,12 @@ Rows (each in its own spawned process, so that its peak memory is its own; one t
 * ``online``: ``OnlineLearner`` fed ``observations`` samples of the unchanged 2-camera cell: resident memory
   every 10 % (flat = bounded), ``observe`` median / p99 ms.
 
-Timings on a shared CPU are disturbed by other work; the JSON says what ran and where.
+Timings on a shared CPU are disturbed by other work; the JSON says what ran and where, and which figure the
+learning-time targets (60 s at 10^4, a spread of time per sample <= 1.5x) are judged on: ``summary.time_claim``
+(``--claim``, default CPU seconds of the learning process; JSONs without it were judged on wall seconds). Each
+learn row records its rounds' fits and their stages (an outlier refit is warm, ``learning.refine``, unless it
+does not explain the data). ``--run --merge docs/scale.json --out docs/scale.json`` runs the rows asked and
+joins them into the stored JSON in one command.
 """
 
 from __future__ import annotations
