@@ -103,6 +103,7 @@ def big_cell(seed: int = 0, cameras: int = 8, rings: int = 5) -> ZooCell:
 def learn_row(T: int, seed: int = 0, cell_kind: str = "zoo") -> dict:
     cell = make_zoo_cell("ur5", 2, seed) if cell_kind == "zoo" else big_cell(seed)
     ds = cell.dataset(T, 1000 + seed, NOISE)
+    assert ds.pixels is not None
     before = rss_mb()
     t, cpu = time.perf_counter(), time.process_time()
     rounds: list = []
