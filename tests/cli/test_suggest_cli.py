@@ -54,7 +54,12 @@ def test_suggest_over_a_home_box_and_bad_boxes(model_file, capsys):
     assert main(args + ["--out", str(d / "box.npz")]) == 0
     j = np.load(d / "box.npz")["joints"]
     assert j.shape == (2, 6) and (np.abs(j - home) <= 0.2 + 1e-5).all()
+    assert main(args + ["--horizon", "4", "--out", str(d / "plan.npz")]) == 0  # 2 of a plan of 4, still in the box
+    j = np.load(d / "plan.npz")["joints"]
+    assert j.shape == (2, 6) and (np.abs(j - home) <= 0.2 + 1e-5).all()
     capsys.readouterr()
+    assert main(args + ["--horizon", "0", "--out", str(d / "y.npz")]) == 2
+    assert "--horizon" in capsys.readouterr().err
     assert main(args[:-4] + ["--home", "0,0", "--spread", "0.2", "--out", str(d / "y.npz")]) == 2
     assert "--home" in capsys.readouterr().err
     assert main(args[:-4] + ["--spread", "0.2", "--out", str(d / "y.npz")]) == 2

@@ -60,3 +60,18 @@ def test_scale_section_renders_rows_and_failures():
     md = scale_section(res)
     assert "| learn | 1000 | 2 x 12 | 3.0 | 3.0 ms (nan ms) | 400 | 1.010 |" in md
     assert "failed: MemoryError" in md and "300 -> 301" in md
+
+
+def test_bound_section_sets_the_bound_against_the_random_median():
+    from durablevs.experiments.active_bound import section
+
+    bound = {"config": {"command": "python -m durablevs.experiments.active_bound --robots ur5 --cells 2",
+                        "pool": 400, "t_min": 6},
+             "summary": {"robots": [{"robot": "ur5", "cells": 2, "needed_bound_median": 9.0, "censored": 0},
+                                    {"robot": "iiwa7", "cells": 2, "needed_bound_median": 10.0, "censored": 0}],
+                         "target_ratio": 1.1}}
+    act = {"summary": {"robots": [{"robot": "ur5", "active_cells": 2, "needed_random_median": 15.0}]}}
+    text = section(bound, act)
+    assert "| ur5 | 2 | 9 | 15 | 0.60 | 9.0 |" in text
+    assert "| iiwa7 | 2 | 10 | | | |" in text  # no active-eval row for it
+    assert "| ur5 | 2 | 9 | | | |" in section(bound)

@@ -16,10 +16,19 @@ from durablevs.learning.accuracy import (
     predict_accuracy,
     predicted_ratio,
     prediction_of,
+    prior_information,
     state_from_model,
 )
 from durablevs.learning.learn import learn
-from durablevs.learning.suggest import Region, candidate_pool, collect_active, greedy_select, spread_design, suggest
+from durablevs.learning.suggest import (
+    Region,
+    candidate_pool,
+    collect_active,
+    greedy_select,
+    plan_select,
+    spread_design,
+    suggest,
+)
 from durablevs.sim.zoo import make_zoo_cell
 
 
@@ -105,6 +114,55 @@ def test_greedy_selection_known_answer():
     assert chosen == [1]
     assert gains[0] == pytest.approx(0.5)  # var of x0: 1 -> 1 / (1 + 1)
     np.testing.assert_allclose(C2, np.linalg.inv(np.linalg.inv(C) + Jc[1].T @ Jc[1]))
+
+
+def test_plan_select_finds_the_pair_greedy_misses():
+    # x0, x1 both matter; candidate 0 measures x0 + x1 (the best single sample), 1 and 2 measure x0 and x1 alone
+    # (the best pair: tr C after = 2 / (1 + 9) = 0.2, against 0.266 for greedy's pair {0, 1})
+    C, M = np.eye(2), np.eye(2)
+    Jc = np.array([[[3.0, 3.0]], [[3.0, 0.0]], [[0.0, 3.0]]])
+
+    def after(idx):
+        return np.trace(np.linalg.inv(np.linalg.inv(C) + sum(Jc[i].T @ Jc[i] for i in idx)) @ M)
+
+    greedy = greedy_select(C, M, Jc, 1.0, 2)[0]
+    assert greedy[0] == 0 and after(greedy) == pytest.approx(0.2660550458715596)
+    chosen, values, C2 = plan_select(C, M, Jc, 1.0, 2, 2)
+    assert sorted(chosen) == [1, 2] and after(chosen) == pytest.approx(0.2)
+    np.testing.assert_allclose(C2, np.linalg.inv(np.linalg.inv(C) + Jc[1].T @ Jc[1] + Jc[2].T @ Jc[2]), atol=1e-12)
+    assert (values > 0).all()
+    first, _, _ = plan_select(C, M, Jc, 1.0, 1, 2)  # one sample now, planned as part of the best pair
+    assert first[0] in (1, 2)
+    assert plan_select(C, M, Jc, 1.0, 1, 1)[0] == greedy[:1]  # horizon 1: the greedy pick
+
+
+def test_prior_information_of_the_marker_and_intrinsics_priors(fitted):
+    _, tr, _, model = fitted
+    P = model.params()
+    n, m, c = P.dh.shape[0], P.p_ee.shape[0], P.K.shape[0]
+    H = prior_information(P, tr.image_size)
+    f = slice(6 + 4 * n, 6 + 4 * n + 3 * m)
+    k = slice(f.stop, f.stop + 4 * c)
+    # the square-marker prior fixes 5 of each marker's 12 coordinates (scale, pose and the square's size free)
+    assert np.linalg.matrix_rank(H[f, f], tol=1e-6 * np.abs(H[f, f]).max()) == 5 * (m // 4)
+    K = P.K.numpy()
+    w = np.concatenate([1.0 / (0.03 * K[:, :2]), 1.0 / (0.02 * tr.image_size)], 1)
+    np.testing.assert_allclose(np.diag(H[k, k]), w.reshape(-1) ** 2)
+    rest = np.ones(len(H), bool)
+    rest[f] = rest[k] = False
+    assert not H[rest].any()
+    assert not prior_information(P, tr.image_size, marker_prior=None, intrinsics_prior=None).any()
+
+
+def test_suggest_plans_ahead_within_the_region(fitted):
+    cell, tr, _, model = fitted
+    region = Region(cell.arm.home, cell.arm.spread, cell.arm.limits)
+    plain = suggest(model, k=1, pool=40, seed=0, region=region)
+    ahead = suggest(model, k=1, pool=40, seed=0, region=region, horizon=3, priors=True)
+    assert ahead.joints.shape == (1, cell.n)
+    assert (np.abs(ahead.joints - region.home) <= region.spread + 1e-12).all()
+    assert ahead.ratio_after < ahead.ratio_before
+    assert ahead.ratio_before <= plain.ratio_before  # the priors' information only lowers the variance
 
 
 def test_suggest_lowers_the_predicted_error_within_limits(fitted):

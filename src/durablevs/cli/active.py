@@ -1,7 +1,7 @@
 """dvs suggest | active-eval: next-best samples from a model's predicted accuracy, and its evaluation.
 
     dvs suggest MODEL.json --pool N --k K --out NEXT.npz [--seed S] [--limits LO:HI,...]
-                [--home Q1,...,Qn --spread S] [--json]
+                [--home Q1,...,Qn --spread S] [--horizon H] [--json]
     dvs active-eval [--robots ur5 iiwa7 random6] [--cells 20] [--first 0] [--parts predicted active]
                     [--out docs/active.json] [--md docs/active.md] [--render A.json ...]
 """
@@ -25,6 +25,8 @@ def register(sub) -> None:
                    "separated by commas; candidates and the criterion's workspace are then uniform in home +- "
                    "spread (default: around the training joints)")
     p.add_argument("--spread", default=None, help="with --home: half-width, one value or n separated by commas")
+    p.add_argument("--horizon", type=int, default=1, help="plan the next max(K, H) samples together (greedy, then "
+                   "exchange) and suggest the K most valuable of them (default 1: greedy picks)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_suggest)
 
@@ -81,8 +83,8 @@ def parse_region(home: str | None, spread: str | None, n: int, limits):
 
 
 def cmd_suggest(a) -> int:
-    if a.pool < 1 or a.k < 1:
-        raise DVSError(f"--pool and --k must be >= 1, found {a.pool} and {a.k}")
+    if a.pool < 1 or a.k < 1 or a.horizon < 1:
+        raise DVSError(f"--pool, --k and --horizon must be >= 1, found {a.pool}, {a.k} and {a.horizon}")
     check_out_dir(a.out)
     from durablevs.cli.common import emit_json
     from durablevs.io.dataset import save_npz
@@ -92,7 +94,7 @@ def cmd_suggest(a) -> int:
     model = load_model(a.model)
     limits = parse_limits(a.limits, model.n)
     sug = suggest(model, a.k, a.pool, a.seed, limits=limits,
-                  region=parse_region(a.home, a.spread, model.n, limits))
+                  region=parse_region(a.home, a.spread, model.n, limits), horizon=a.horizon)
     save_npz(a.out, joints=sug.joints)
     out = {"out": a.out, **sug.to_dict(), "joints": sug.joints.tolist()}
     if a.json:

@@ -54,7 +54,7 @@ from durablevs.io.dataset import Dataset
 from durablevs.io.jsonable import to_jsonable
 from durablevs.learning.accuracy import DRAWS, predict_accuracy, prediction_of, state_from_model
 from durablevs.learning.learn import learn
-from durablevs.learning.suggest import Region, collect_active, spread_design
+from durablevs.learning.suggest import HORIZON, Region, collect_active, spread_design
 
 log = logging.getLogger(__name__)
 
@@ -163,7 +163,7 @@ def run_cell(robot: str, seed: int, parts=PARTS) -> dict:
         q0 = spread_design(region, INITIAL, lambda q: seen(cell, q), seed=7000 + seed)
         init = replace(seq, joints=q0, pixels=cell.render(q0, NOISE, rng), actions=np.diff(q0, axis=0), extra={})
         collect_active(lambda q: cell.render(q, NOISE, rng), init, k=1, tol=-1.0, max_samples=ACTIVE_MAX,
-                       pool=POOL, seed=seed, on_round=on_round, region=region)
+                       pool=POOL, seed=seed, on_round=on_round, region=region, horizon=HORIZON)
     except StopActive:
         pass
     except Exception as ex:  # a failing run is a result of the table
@@ -289,6 +289,7 @@ def config(robots, cells: int, jobs: int, parts=PARTS, first: int = 0) -> dict:
             "noise_px": NOISE, "predict_at": list(PREDICT_AT), "random_grid": list(RANDOM_GRID),
             "initial": INITIAL, "initial_design": "spread_design (farthest point in the home box, no model)",
             "active_max": ACTIVE_MAX, "suggest_per_round": 1, "pool": POOL,
+            "plan_horizon": HORIZON,
             "region": "home +- spread within the joint limits (candidates and criterion workspace)",
             "test_samples": TEST_SAMPLES, "within": WITHIN, "target_ratio": TARGET, "command": cmd}
 

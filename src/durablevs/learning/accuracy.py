@@ -46,6 +46,7 @@ from durablevs.core.errors import DVSError
 from durablevs.core.gauge import dh_free_mask
 from durablevs.core.jacobians import full_model_jacobians
 from durablevs.core.model import Params, fk
+from durablevs.core.residuals import intrinsics_prior_weights, square_marker_residual
 from durablevs.core.support import JointSupport, model_support
 
 META_KEY = "predicted"  # model.meta key
@@ -110,6 +111,30 @@ def covariance_from_information(H: np.ndarray, mask: np.ndarray, sigma: float) -
     C[np.ix_(mask, mask)] = float(sigma) ** 2 * np.linalg.pinv(H[np.ix_(mask, mask)], rcond=GAUGE_RCOND,
                                                                hermitian=True)
     return C
+
+
+def prior_information(P: Params, image_size=None, marker_prior: float | None = 400.0,
+                      intrinsics_prior: tuple[float, float] | None = (0.03, 0.02)) -> np.ndarray:
+    """(p, p) the information of learning's priors (``learning.learn``'s defaults: the square-marker prior,
+    ``core.residuals.square_marker_residual``, and the pull of K to the nominal intrinsics, weights of
+    ``core.residuals.intrinsics_prior_weights`` with the model's K as the nominal), in the units of
+    ``information`` (the priors' residuals are pixel-like). image_size (c, 2) or None."""
+    n, m, c = P.dh.shape[0], P.p_ee.shape[0], P.K.shape[0]
+    p = len(parameter_names(n, m, c))
+    H = np.zeros((p, p))
+    o_f = 6 + 4 * n
+    if marker_prior and m and m % 4 == 0:
+        Jm = torch.autograd.functional.jacobian(lambda x: square_marker_residual(x.reshape(m, 3), marker_prior),
+                                                P.p_ee.detach().clone().reshape(-1)).numpy()
+        H[o_f:o_f + 3 * m, o_f:o_f + 3 * m] += Jm.T @ Jm
+    if intrinsics_prior:
+        K = P.K.detach().numpy()
+        w = intrinsics_prior_weights(K, None if image_size is None else np.asarray(image_size, float),
+                                     *intrinsics_prior)
+        if w is not None:
+            o_k = o_f + 3 * m
+            H[np.arange(o_k, o_k + 4 * c), np.arange(o_k, o_k + 4 * c)] += w.reshape(-1) ** 2
+    return H
 
 
 @dataclass

@@ -16,6 +16,14 @@ Greedy sequential selection with rank-R updates: observing candidate x (Jacobian
 it is predicted to show) changes C to C - C J_x^T G_x^-1 J_x C, G_x = sigma^2 I + J_x C J_x^T (Woodbury), so
 the workspace variance drops by gain_x = tr(G_x^-1 J_x C M C J_x^T). Pick the best, update C, repeat K times.
 
+Planning ahead (``plan_select``, ``horizon``): greedy picks are myopic, the best single sample is not the best
+first sample of a good set (a sample that measures two things at once loses to two that measure one each).
+Active collection plans the next ``HORIZON`` samples together (greedy, then exchange sweeps: each planned
+sample replaced by the candidate that adds most to the others while tr(C M) drops) and takes the most
+valuable of the plan (the one whose removal would cost the plan most); the next round plans again with the
+model learned from it. With the model known in advance, a design optimized as a whole needs ~1 sample fewer
+than greedy picks after a model-free start (``experiments.active_bound``).
+
 Candidates (``candidate_pool``): Gaussian draws with the training joints' moments (``core.support``) widened by
 ``SPREAD``, clipped to the support's widened range (training range + ``core.support.RANGE_MARGIN``) and to the
 joint ``limits``; kept when the model predicts >= ``MIN_FEATURES`` features in view in >= min(2, c) cameras and
@@ -48,10 +56,12 @@ from durablevs.learning.accuracy import (
     META_KEY,
     AccuracyState,
     Prediction,
+    covariance_from_information,
     pixel_jacobians,
     predict_accuracy,
     predicted_ratio,
     prediction_of,
+    prior_information,
     record_prediction,
     state_from_model,
 )
@@ -62,6 +72,7 @@ log = logging.getLogger(__name__)
 SPREAD = 1.2  # candidate draws: the training covariance times SPREAD^2
 MIN_FEATURES = 4
 CHUNK = 64
+HORIZON = 4  # active collection plans this many samples ahead (plan_select); dvs active-eval measured it
 
 
 def candidate_pool(model, state: AccuracyState, pool: int, seed: int = 0, limits: np.ndarray | None = None,
@@ -212,6 +223,63 @@ def greedy_select(C: np.ndarray, M: np.ndarray, Jc: np.ndarray, sigma2: float,
     return chosen, np.array(gains), C
 
 
+def _update(C: np.ndarray, J: np.ndarray, sigma2: float) -> np.ndarray:
+    """C (p, p) after observing one sample with Jacobian J (R, p) (Woodbury, rank R)."""
+    B = J @ C
+    G = sigma2 * np.eye(len(J)) + B @ J.T
+    C = C - B.T @ np.linalg.solve(G, B)
+    return 0.5 * (C + C.T)
+
+
+def plan_select(C: np.ndarray, M: np.ndarray, Jc: np.ndarray, sigma2: float, k: int, horizon: int = 1,
+                sweeps: int = 3) -> tuple[list[int], np.ndarray, np.ndarray]:
+    """Expected-error design of the next ``horizon`` samples together, returning the k of them to take now.
+    C, M, Jc, sigma2 as in ``greedy_select``. The plan of H = max(k, horizon) candidates starts from the
+    greedy one and is improved by exchange sweeps (each planned sample in turn replaced by the candidate that
+    adds most to the others, kept when the plan's workspace variance tr(C M) drops; at most ``sweeps``
+    passes, stopping at the first without a change). Greedy picks are myopic: the first is the best single
+    sample, not the best first sample of a good set of H (with few samples learned, the sets differ).
+    Returns (the k chosen indices, most valuable first: the ones whose removal from the plan would cost most,
+    their values in px^2, the C after observing the chosen)."""
+    H = min(max(k, horizon), Jc.shape[0])
+    plan, _, _ = greedy_select(C, M, Jc, sigma2, H)
+    if H > 1:
+        for _ in range(sweeps):
+            changed = False
+            for i in range(H):
+                rest = plan[:i] + plan[i + 1:]
+                Cr = C
+                for j in rest:
+                    Cr = _update(Cr, Jc[j], sigma2)
+                masked = Jc.copy()
+                masked[rest] = 0.0  # a candidate already planned adds nothing
+                best, _, _ = greedy_select(Cr, M, masked, sigma2, 1)
+                if best[0] != plan[i]:
+                    old = np.trace(_update(Cr, Jc[plan[i]], sigma2) @ M)
+                    new = np.trace(_update(Cr, Jc[best[0]], sigma2) @ M)
+                    if new < old * (1.0 - 1e-9):
+                        plan[i] = best[0]
+                        changed = True
+            if not changed:
+                break
+    Cp = C
+    for j in plan:
+        Cp = _update(Cp, Jc[j], sigma2)
+    total = np.trace(Cp @ M)
+    value = []
+    for i in range(H):  # what the plan loses without sample i
+        Cr = C
+        for j in plan[:i] + plan[i + 1:]:
+            Cr = _update(Cr, Jc[j], sigma2)
+        value.append(np.trace(Cr @ M) - total)
+    order = np.argsort(value)[::-1][:k]
+    chosen = [plan[i] for i in order]
+    Cc = C
+    for j in chosen:
+        Cc = _update(Cc, Jc[j], sigma2)
+    return chosen, np.array([value[i] for i in order]), Cc
+
+
 @dataclass
 class Suggestion:
     """``joints`` (K, n) in the order chosen; ``gains`` (K,) the predicted workspace variance each removes
@@ -233,12 +301,15 @@ class Suggestion:
 
 def suggest(model, k: int = 5, pool: int = 500, seed: int = 0, state: AccuracyState | None = None,
             limits: np.ndarray | None = None, accept: Callable | None = None, draws: int = DRAWS,
-            region: Region | None = None) -> Suggestion:
+            region: Region | None = None, horizon: int = 1, priors: bool = False) -> Suggestion:
     """The K configurations (greedy, expected-error criterion) that most reduce the predicted held-out error of
     ``model`` (its ``meta["predicted"]``, written by learning, unless ``state`` is given). region: where the
-    model will be used and the robot may go (``Region``); default: around the training joints."""
-    if k < 1 or pool < 1:
-        raise DVSError(f"k and pool must be >= 1, found k={k}, pool={pool}")
+    model will be used and the robot may go (``Region``); default: around the training joints. horizon: plan
+    the next max(k, horizon) samples together and return the k most valuable (``plan_select``); 1: greedy.
+    priors: add the information of learning's priors (``learning.accuracy.prior_information``) to the
+    samples' (the stored prediction counts the samples only)."""
+    if k < 1 or pool < 1 or horizon < 1:
+        raise DVSError(f"k, pool and horizon must be >= 1, found k={k}, pool={pool}, horizon={horizon}")
     state = state_from_model(model) if state is None else state
     sigma2 = state.sigma**2
     if region is None:
@@ -249,7 +320,11 @@ def suggest(model, k: int = 5, pool: int = 500, seed: int = 0, state: AccuracySt
     Jw = Jw.reshape(-1, Jw.shape[-1])
     n_vis = max(int(visw.sum()), 1)
     M = Jw.T @ Jw
-    C = state.covariance
+    if priors:
+        C = covariance_from_information(state.H + prior_information(state.P, model.image_size), state.mask,
+                                        state.sigma)
+    else:
+        C = state.covariance
     if region is None:
         qc, visc = candidate_pool(model, state, pool, seed, limits, accept)
     else:
@@ -263,7 +338,10 @@ def suggest(model, k: int = 5, pool: int = 500, seed: int = 0, state: AccuracySt
         return predicted_ratio(s2[visw.reshape(-1)], state.sigma)
 
     before = ratio_of(C)
-    chosen, gains, C = greedy_select(C, M, Jc, sigma2, k)
+    if horizon > 1:
+        chosen, gains, C = plan_select(C, M, Jc, sigma2, k, horizon)
+    else:
+        chosen, gains, C = greedy_select(C, M, Jc, sigma2, k)
     gains = gains / n_vis
     after = ratio_of(C)
     reason = (f"{len(chosen)} of {N} safe candidates: predicted held-out ratio {before:.3f} -> {after:.3f} "
@@ -288,7 +366,8 @@ class ActiveResult:
 def collect_active(observe: Callable, initial: Dataset, k: int = 2, tol: float = DEFAULT_TOL,
                    max_samples: int = 60, pool: int = 300, seed: int = 0, limits: np.ndarray | None = None,
                    accept: Callable | None = None, min_samples: int = 0, learn_kw: dict | None = None,
-                   on_round: Callable | None = None, region: Region | None = None) -> ActiveResult:
+                   on_round: Callable | None = None, region: Region | None = None,
+                   horizon: int = HORIZON) -> ActiveResult:
     """Active collection: learn from ``initial`` (a few random samples, with joints), then repeat: suggest k
     samples, ``observe(q (k, n)) -> pixels (k, c, m, 2)`` (move there and detect), learn again, until the
     predicted held-out error is within ``tol`` of the noise floor (``Prediction.good_enough``; not before
@@ -317,7 +396,8 @@ def collect_active(observe: Callable, initial: Dataset, k: int = 2, tol: float =
             return ActiveResult(ds, res.model, pred, rounds, False,
                                 f"sample budget {max_samples} spent; predicted ratio {pred.ratio:.3f}")
         kk = min(k, max_samples - ds.T)
-        sug = suggest(res.model, kk, pool, seed + ds.T, limits=limits, accept=accept, region=region)
+        sug = suggest(res.model, kk, pool, seed + ds.T, limits=limits, accept=accept, region=region,
+                      horizon=min(horizon, max_samples - ds.T))
         px = np.asarray(observe(sug.joints), dtype=np.float64)
         if px.shape != (len(sug.joints),) + ds.pixels.shape[1:]:
             raise DVSError(f"observe must return pixels of shape {(len(sug.joints),) + ds.pixels.shape[1:]}, "
@@ -328,7 +408,7 @@ def collect_active(observe: Callable, initial: Dataset, k: int = 2, tol: float =
 def collect_active_on_cell(cell, max_samples: int, initial: int = 6, k: int = 1, tol: float = DEFAULT_TOL,
                            seed: int = 0, home=None, spread=0.3, on_sample: Callable | None = None,
                            on_round: Callable | None = None, pool: int = 300, start: str = "spread",
-                           max_tries: int = 200) -> ActiveResult:
+                           max_tries: int = 200, horizon: int = HORIZON) -> ActiveResult:
     """``collect_active`` on a ``durablevs.hardware.interfaces.Cell``: ``initial`` configurations around home
     (start "spread": ``spread_design`` over home +- spread, a configuration where fewer than min(2, c) cameras
     see >= MIN_FEATURES features skipped; "random": ``hardware.collection.collect``), then suggested ones over
@@ -384,7 +464,7 @@ def collect_active_on_cell(cell, max_samples: int, initial: int = 6, k: int = 1,
     ds = Dataset(q0, px0, None if size is None else np.asarray(size, float),
                  None if K_nom is None else np.asarray(K_nom, float), np.diff(q0, axis=0))
     return collect_active(observe, ds, k=k, tol=tol, max_samples=max_samples, pool=pool, seed=seed,
-                          limits=region.limits, on_round=on_round, region=region)
+                          limits=region.limits, on_round=on_round, region=region, horizon=horizon)
 
 
 def extended(ds: Dataset, q: np.ndarray, pixels: np.ndarray) -> Dataset:
