@@ -75,3 +75,18 @@ def test_bound_section_sets_the_bound_against_the_random_median():
     assert "| ur5 | 2 | 9 | 15 | 0.60 | 9.0 |" in text
     assert "| iiwa7 | 2 | 10 | | | |" in text  # no active-eval row for it
     assert "| ur5 | 2 | 9 | | | |" in section(bound)
+
+
+def test_merged_keeps_the_active_runs_plan_horizon():
+    pred = {"rows": [{"robot": "ur5", "seed": 0, "floor": 0.5, "error": "", "seconds": 1.0,
+                      "predicted": [_pt(20, 1.05, 1.04), _pt(50, 1.02, 1.6)]}],
+            "config": {"robots": ["ur5"], "cells": 1, "parts": ["predicted"], "command": "A"}}
+    act = {"rows": [{"robot": "ur5", "seed": 0, "floor": 0.5, "error": "", "seconds": 2.0, "predicted": [],
+                     "random": [_pt(12, 1.09, 1.07)], "active": [_pt(8, 1.08, 1.06)], "needed_random": 12,
+                     "needed_active": 8}],
+           "config": {"robots": ["ur5"], "cells": 1, "parts": ["active"], "command": "B"}}
+    assert merged([pred, act])["config"]["plan_horizon"] == 1  # a run before planning ahead
+    act["config"]["plan_horizon"] = 4
+    res = merged([pred, act])
+    assert res["config"]["plan_horizon"] == 4
+    assert "most valuable of the next 4" in section(res)

@@ -118,12 +118,15 @@ def run_cell(robot: str, seed: int) -> dict:
             "needed_bound": needed(curve, T_MAX), "seconds": time.perf_counter() - t0}
 
 
-def run(robots=("ur5", "iiwa7", "random6"), cells: int = 20) -> dict:
+def run(robots=("ur5", "iiwa7", "random6"), cells: int = 20, partial: str | None = None) -> dict:
+    """The whole bound as one JSON-ready dict; partial: a JSON file rewritten with the rows done so far."""
     rows = []
     for s in range(cells):
         for rb in robots:
             torch.set_num_threads(1)
             rows.append(run_cell(rb, s))
+            if partial:
+                write_json_atomic(partial, to_jsonable({"rows": rows}))
             log.info(f"{rb} cell {s}: needed with the design known in advance {rows[-1]['needed_bound']} "
                      f"({rows[-1]['seconds']:.0f} s)")
     summ = []
@@ -190,7 +193,7 @@ def execute(a) -> int:
         with open(a.render) as f:
             res = json.load(f)
     else:
-        res = to_jsonable(run(a.robots, a.cells))
+        res = to_jsonable(run(a.robots, a.cells, a.out + ".partial" if a.out else None))
         if a.out:
             write_json_atomic(a.out, res)
     if a.md:

@@ -21,7 +21,8 @@ Per cell (``run_cell``), two parts:
   (``learning.suggest.spread_design``: no model; a configuration the cameras do not see is skipped, as the
   random sequence skips it), then ``learning.suggest.collect_active`` with one suggestion per round over the
   same box (``Region(home, spread, limits)``: the candidates and the criterion's workspace are draws of the
-  box the model predicts in view; the truth renders each suggested configuration with 0.4 px noise), until
+  box the model predicts in view; each round plans the next ``learning.suggest.HORIZON`` samples together
+  and takes the most valuable; the truth renders each suggested configuration with 0.4 px noise), until
   the measured ratio <= ``TARGET`` or ``ACTIVE_MAX`` samples. What the active side knows of the cell: home,
   spread and limits (what random collection around home is given), and the samples it collected.
 * samples needed = the first T whose measured ratio <= ``TARGET``; a run that never gets there counts as
@@ -407,8 +408,10 @@ def section(res: dict) -> str:
     if act:
         lines += [f"Samples to reach {TARGET}x the floor (first sample count at or below it; random: the first T "
                   f"of one random sequence around home; active: {cfg['initial']} configurations spread over the "
-                  "home box without a model, then one `dvs suggest` sample per round, candidates and criterion "
-                  "over the same box):", "",
+                  "home box without a model, then one `dvs suggest` sample per round"
+                  + (f", the most valuable of the next {cfg['plan_horizon']} planned together"
+                     if cfg.get("plan_horizon", 1) > 1 else "")
+                  + ", candidates and criterion over the same box):", "",
                   "| robot | cells | random (median) | active (median) | active / random | per-cell ratio "
                   "(median) | active fewer / more | censored r / a |",
                   "| --- | --- | --- | --- | --- | --- | --- | --- |"]
@@ -487,6 +490,9 @@ def merged(results: list[dict]) -> dict:
                    float(sum(x for x in secs if x)) if any(secs) else None, parts)
     out["config"] = {**out["config"], "command": "; ".join(c.get("command", "") for c in cfgs),
                      "merged_from": [c.get("command", "") for c in cfgs]}
+    runs = [c for c in cfgs if "active" in c.get("parts", PARTS)]
+    if runs:  # the active part's own horizon (runs before planning ahead suggested greedily: 1)
+        out["config"]["plan_horizon"] = runs[-1].get("plan_horizon", 1)
     out["machine"] = results[-1].get("machine", out["machine"])
     return out
 
