@@ -70,11 +70,16 @@ def test_bound_section_sets_the_bound_against_the_random_median():
              "summary": {"robots": [{"robot": "ur5", "cells": 2, "needed_bound_median": 9.0, "censored": 0},
                                     {"robot": "iiwa7", "cells": 2, "needed_bound_median": 10.0, "censored": 0}],
                          "target_ratio": 1.1}}
-    act = {"summary": {"robots": [{"robot": "ur5", "active_cells": 2, "needed_random_median": 15.0}]}}
+    act = {"summary": {"robots": [{"robot": "ur5", "active_cells": 2, "needed_random_median": 15.0,
+                                   "needed_active_median": 10.5}]}}
     text = section(bound, act)
-    assert "| ur5 | 2 | 9 | 15 | 0.60 | 9.0 |" in text
-    assert "| iiwa7 | 2 | 10 | | | |" in text  # no active-eval row for it
-    assert "| ur5 | 2 | 9 | | | |" in section(bound)
+    assert "| ur5 | 2 | 9 | 10.5 | 15 | 0.60 | 0.70 | 9.0 |" in text
+    assert "| iiwa7 | 2 | 10 | | | | | |" in text  # no active-eval row for it
+    assert "| ur5 | 2 | 9 | | | | | |" in section(bound)
+    from durablevs.experiments.active_bound import reference
+
+    bound["reference"] = reference(act, "docs/active.json")  # what --active stores in the JSON
+    assert section(bound) == text
 
 
 def test_merged_keeps_the_active_runs_plan_horizon():

@@ -146,15 +146,22 @@ def run(robots=("ur5", "iiwa7", "random6"), cells: int = 20, partial: str | None
             "machine": machine_info()}
 
 
+def reference(active: dict, source: str = "") -> dict:
+    """The medians of a ``dvs active-eval`` JSON the bound is set against: {"source", "robots": {robot:
+    {"needed_random_median", "needed_active_median"}}}."""
+    return {"source": source,
+            "robots": {s["robot"]: {k: s[k] for k in ("needed_random_median", "needed_active_median")}
+                       for s in active["summary"]["robots"] if s.get("active_cells")}}
+
+
 def section(res: dict, active: dict | None = None) -> str:
-    """The markdown section of docs/active_bound.md from the JSON of ``run``; with ``active`` (the JSON of
-    ``dvs active-eval``, its active part) also the random and active medians of the same cells."""
+    """The markdown section of docs/active_bound.md from the JSON of ``run``, with the random and active
+    medians of the same cells from its ``reference`` (``--active``) or from ``active`` (a JSON of
+    ``dvs active-eval``)."""
     cfg = res["config"]
-    need = {}
+    need = dict(res.get("reference", {}).get("robots", {}))  # stored by --active with --out
     if active:
-        for s in active["summary"]["robots"]:
-            if s.get("active_cells"):
-                need[s["robot"]] = s
+        need.update(reference(active)["robots"])
     lines = ["## Active collection: the bound of a design chosen with the model known", "",
              f"Command: `{cfg['command']}` (the cells, held-out sets and floors of `dvs active-eval`; the model "
              "learned from 50 random samples stands in for the unknown one; for each T a T-sample design over "
@@ -163,16 +170,18 @@ def section(res: dict, active: dict | None = None) -> str:
              f"measured as the active curve is; needed = the first T >= {cfg['t_min']} at <= "
              f"{res['summary']['target_ratio']}x the floor). No method can know the model before its samples: "
              "the row says what the design alone can do.", "",
-             "| robot | cells | known-model design (median) | random (median) | known / random | 0.6 x random |",
-             "| --- | --- | --- | --- | --- | --- |"]
+             "| robot | cells | known-model design (median) | active (median) | random (median) | known / random | "
+             "active / random | 0.6 x random |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- |"]
     for s in res["summary"]["robots"]:
         a = need.get(s["robot"])
         if a:
+            r = a["needed_random_median"]
             lines.append(f"| {s['robot']} | {s['cells']} | {s['needed_bound_median']:g} | "
-                         f"{a['needed_random_median']:g} | {s['needed_bound_median'] / a['needed_random_median']:.2f} "
-                         f"| {0.6 * a['needed_random_median']:.1f} |")
+                         f"{a['needed_active_median']:g} | {r:g} | {s['needed_bound_median'] / r:.2f} | "
+                         f"{a['needed_active_median'] / r:.2f} | {0.6 * r:.1f} |")
         else:
-            lines.append(f"| {s['robot']} | {s['cells']} | {s['needed_bound_median']:g} | | | |")
+            lines.append(f"| {s['robot']} | {s['cells']} | {s['needed_bound_median']:g} | | | | | |")
     lines.append("")
     return "\n".join(lines)
 
@@ -182,8 +191,9 @@ def add_arguments(p) -> None:
     p.add_argument("--cells", type=int, default=20)
     p.add_argument("--out", default=None, help="JSON results (written atomically)")
     p.add_argument("--md", default=None, help="also render the markdown section here")
-    p.add_argument("--active", default=None, help="with --md: the JSON of dvs active-eval for the random medians")
-    p.add_argument("--render", default=None, help="re-render --md from this JSON of a run instead of running")
+    p.add_argument("--active", default=None, help="the JSON of dvs active-eval whose random and active medians the "
+                   "bound is set against (stored in --out)")
+    p.add_argument("--render", default=None, help="re-render --out / --md from this JSON of a run instead of running")
 
 
 def execute(a) -> int:
@@ -196,12 +206,13 @@ def execute(a) -> int:
         res = to_jsonable(run(a.robots, a.cells, a.out + ".partial" if a.out else None))
         if a.out:
             write_json_atomic(a.out, res)
+    if a.active:  # the random and active medians to set the bound against, kept in the JSON
+        with open(a.active) as f:
+            res["reference"] = reference(json.load(f), a.active)
+        if a.out:
+            write_json_atomic(a.out, res)
     if a.md:
-        active = None
-        if a.active:
-            with open(a.active) as f:
-                active = json.load(f)
-        text = section(res, active)
+        text = section(res)
         atomic_write(a.md, lambda f: f.write(text), "w", ".md")
     if not a.out and not a.md:
         print(res["summary"])

@@ -21,8 +21,9 @@ first sample of a good set (a sample that measures two things at once loses to t
 Active collection plans the next ``HORIZON`` samples together (greedy, then exchange sweeps: each planned
 sample replaced by the candidate that adds most to the others while tr(C M) drops) and takes the most
 valuable of the plan (the one whose removal would cost the plan most); the next round plans again with the
-model learned from it. With the model known in advance, a design optimized as a whole needs ~1 sample fewer
-than greedy picks after a model-free start (``experiments.active_bound``).
+model learned from it. On the zoo cells (``dvs active-eval``, docs/active.md) planning 4 ahead needs 0.5-1
+sample fewer than greedy picks (median to 1.1x the floor); a design optimized as a whole with the model known
+in advance (``experiments.active_bound``, docs/active_bound.md) needs 0-1 fewer again.
 
 Candidates (``candidate_pool``): Gaussian draws with the training joints' moments (``core.support``) widened by
 ``SPREAD``, clipped to the support's widened range (training range + ``core.support.RANGE_MARGIN``) and to the
