@@ -284,8 +284,9 @@ def plan_select(C: np.ndarray, M: np.ndarray, Jc: np.ndarray, sigma2: float, k: 
 @dataclass
 class Suggestion:
     """``joints`` (K, n) in the order chosen; ``gains`` (K,) the predicted workspace variance each removes
-    (px^2, summed over coordinates); predicted ratio before / after (assuming each suggested sample shows the
-    features predicted in view); ``pool`` candidates considered; ``reason``: one line."""
+    (px^2, summed over coordinates; planned ahead: what the plan would lose without it); predicted ratio
+    before / after (assuming each suggested sample shows the features predicted in view); ``pool`` candidates
+    considered; ``reason``: one line."""
 
     joints: np.ndarray
     gains: np.ndarray
