@@ -60,3 +60,38 @@ def test_scale_section_renders_rows_and_failures():
     md = scale_section(res)
     assert "| learn | 1000 | 2 x 12 | 3.0 | 3.0 ms (nan ms) | 400 | 1.010 |" in md
     assert "failed: MemoryError" in md and "300 -> 301" in md
+
+
+def test_bound_section_sets_the_bound_against_the_random_median():
+    from durablevs.experiments.active_bound import section
+
+    bound = {"config": {"command": "python -m durablevs.experiments.active_bound --robots ur5 --cells 2",
+                        "pool": 400, "t_min": 6},
+             "summary": {"robots": [{"robot": "ur5", "cells": 2, "needed_bound_median": 9.0, "censored": 0},
+                                    {"robot": "iiwa7", "cells": 2, "needed_bound_median": 10.0, "censored": 0}],
+                         "target_ratio": 1.1}}
+    act = {"summary": {"robots": [{"robot": "ur5", "active_cells": 2, "needed_random_median": 15.0,
+                                   "needed_active_median": 10.5}]}}
+    text = section(bound, act)
+    assert "| ur5 | 2 | 9 | 10.5 | 15 | 0.60 | 0.70 | 9.0 |" in text
+    assert "| iiwa7 | 2 | 10 | | | | | |" in text  # no active-eval row for it
+    assert "| ur5 | 2 | 9 | | | | | |" in section(bound)
+    from durablevs.experiments.active_bound import reference
+
+    bound["reference"] = reference(act, "docs/active.json")  # what --active stores in the JSON
+    assert section(bound) == text
+
+
+def test_merged_keeps_the_active_runs_plan_horizon():
+    pred = {"rows": [{"robot": "ur5", "seed": 0, "floor": 0.5, "error": "", "seconds": 1.0,
+                      "predicted": [_pt(20, 1.05, 1.04), _pt(50, 1.02, 1.6)]}],
+            "config": {"robots": ["ur5"], "cells": 1, "parts": ["predicted"], "command": "A"}}
+    act = {"rows": [{"robot": "ur5", "seed": 0, "floor": 0.5, "error": "", "seconds": 2.0, "predicted": [],
+                     "random": [_pt(12, 1.09, 1.07)], "active": [_pt(8, 1.08, 1.06)], "needed_random": 12,
+                     "needed_active": 8}],
+           "config": {"robots": ["ur5"], "cells": 1, "parts": ["active"], "command": "B"}}
+    assert merged([pred, act])["config"]["plan_horizon"] == 1  # a run before planning ahead
+    act["config"]["plan_horizon"] = 4
+    res = merged([pred, act])
+    assert res["config"]["plan_horizon"] == 4
+    assert "most valuable of the next 4" in section(res)
