@@ -7,6 +7,7 @@ import json
 import os
 
 from durablevs.experiments import (
+    active_bound,
     active_eval,
     distortion_eval,
     franka_sim_demo,
@@ -34,6 +35,7 @@ TOPIC_FILES = (
     ("franka_sim.json", "## The real Franka protocol against franky-sim", franka_sim_demo.section),
     ("franky_wrist.json", None, franky_wrist.section),
     ("active.json", None, active_eval.section),
+    ("active_bound.json", None, active_bound.section),
     ("scale.json", None, scale_bench.section),
     ("tasks.json", None, task_eval.section),
 )
