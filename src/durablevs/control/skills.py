@@ -180,19 +180,22 @@ def spiral_offsets(tries: int = SEARCH_TRIES, step: float = SEARCH_STEP_M) -> np
     return np.stack([np.cos(a), np.sin(a)], 1) * (step * np.sqrt(k))[:, None]
 
 
-def _step_in(robot, model, idx, uv_obj, up, offsets_m, unit_m, limits, res, record) -> None:
+def _step_in(robot, model, idx, uv_obj, up, offsets_m, unit_m, limits, res, record,
+             spiral: np.ndarray | None = None) -> None:
     """The steps along the approach axis (offsets_m, metres, decreasing) to each stage's inferred joints. With a
     robot that reads its joint torques (``joint_torques() -> (n,)``) and moves guarded
     (``move_joints(q, speed, guard_nm=...) -> stopped``), each step stops where a joint's torque departs from
     its start by more than CONTACT_NM: a contact; then back to the first step, shift the group sideways by the
-    next offset of a spiral (``spiral_offsets``: at most SEARCH_TRIES, within 0.9 mm), and go down again."""
+    next offset of a spiral (``spiral``, (k, 2) metres, none first; default ``spiral_offsets()``: at most
+    SEARCH_TRIES, within 0.9 mm), and go down again."""
     p = model.features.p_ee.detach().numpy()[list(idx)]
     down, _ = marker_axes(p)
     e1 = down - up * (down @ up)
     e1 /= np.linalg.norm(e1)
     e2 = np.cross(up, e1)
     guarded = getattr(robot, "joint_torques", None) is not None
-    spiral = spiral_offsets() if guarded else np.zeros((1, 2))
+    spiral = (spiral_offsets() if spiral is None else np.asarray(spiral, dtype=np.float64)) if guarded \
+        else np.zeros((1, 2))
     res.search_tries = 0
     for k, (a, b) in enumerate(spiral):
         lateral = (e1 * a + e2 * b) / unit_m

@@ -27,6 +27,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from durablevs.control import skills
+from durablevs.core import kernels
 from durablevs.core.geometry import np_inv
 from durablevs.experiments import task_eval as te
 from durablevs.io.atomic import write_json_atomic
@@ -122,18 +123,99 @@ def diag(trials: int, seed: int = 0, model_path: str | None = None) -> dict:
     return out
 
 
+def _peg_in_hand(cell, bot: np.ndarray) -> dict:
+    """The held peg against its designed pose in the hand now: its tilt (deg) and its end's offset (mm, hand
+    frame)."""
+    T_hp = np_inv(cell.T_world_ee()) @ cell.body_pose(cell.peg)
+    tilt = np.degrees(np.linalg.norm(Rotation.from_matrix(T_hand_peg()[:3, :3].T @ T_hp[:3, :3]).as_rotvec()))
+    return {"tilt_deg": round(float(tilt), 2), "end_offset_mm": _r(((T_hp @ bot)[:3] - (T_hand_peg() @ bot)[:3]) * 1e3)}
+
+
+def bump_diag(trials: int, seed: int = 1, model_path: str | None = None) -> dict:
+    """``--bump``: the bumped trials of ``dvs task-eval --task insert --bump`` (camera 0 moved before each,
+    cumulatively, and re-learned online as there), each split with the cell's truth: per camera, the RMS
+    pixel error of the fixture's features predicted at the true goal joints (the hand where the peg is
+    INSERT_DEPTH in the hole; PyBullet's inverse kinematics) against where they are seen (camera 0 is the
+    re-learned one); the peg end's distance from the hole's axis at the inferred final joints (true kinematics);
+    the peg in the hand (tilt, end offset) before the first guarded step into the hole and at the end; and the
+    outcome of ours' trial (success, search tries, final distance from the axis)."""
+    S = te.setup("insert", seed, 0.001, model_path=model_path)
+    cell, cal = S["cell"], S["cal"]
+    bot = np.array([0.0, 0.0, -PEG_SIZE[2] / 2.0, 1.0])
+    rows = []
+    try:
+        fx = S["model"].meta[skills.GROUPS_KEY]["fixture"]
+        for k in range(trials):
+            cell.bump_camera(0, 3.0, 0.05, seed=seed * 1000 + k)
+            events = te._relearn_after_bump(S, np.random.default_rng([seed, 78, k]))
+            model = S["model"]
+            T_obj0 = te.reset_placement(S, np.random.default_rng([seed, 77, k]))
+            obs = cell.observe()
+            q_true = te._q_for(cell, T_obj0 @ np_inv(T_hand_peg() @ T_peg_fixture_inserted()))
+            pred = kernels.predict(kernels.prepare(model), q_true[None])[0][0]
+            err = np.linalg.norm(pred[:, fx] - obs[:, fx], axis=-1)
+            q_inf, _ = skills.joints_for_group(model, skills.only(obs, fx), cell.read_joints(), cell.joint_limits)
+            end = np_inv(T_obj0) @ cal.kinematics.pose(q_inf) @ T_hand_peg() @ bot
+            seen: list = []
+            move = cell.move_joints
+
+            def watched(q, speed=0.6, settle=30, guard_nm=None, move=move, seen=seen):
+                if guard_nm is not None and not seen:
+                    seen.append(_peg_in_hand(cell, bot))
+                return move(q, speed, settle, guard_nm)
+
+            cell.move_joints = watched
+            try:
+                out = te.trial_dvs(S, T_obj0)
+            finally:
+                del cell.move_joints
+            rows.append({"trial": k, "events": events,
+                         "fixture_px_error_at_true_goal": [round(float(np.sqrt(np.nanmean(e ** 2))), 2) for e in err],
+                         "end_from_axis_at_inferred_joints_mm": round(float(np.linalg.norm(end[:2]) * 1e3), 2),
+                         "peg_in_hand_before_descent": seen[0] if seen else None,
+                         "peg_in_hand_at_end": _peg_in_hand(cell, bot),
+                         "success": bool(out["success"]), "search_tries": int(out.get("search_tries", 0)),
+                         "final_from_axis_mm": round(float(out["error_mm"]), 2)})
+            print(json.dumps(rows[-1]), flush=True)
+    finally:
+        cell.close()
+        if hasattr(cal.kinematics, "close"):
+            cal.kinematics.close()
+
+    def med(key, ok):
+        v = [r[key] if not isinstance(r[key], list) else r[key][0] for r in rows if r["success"] == ok]
+        return float(np.median(v)) if v else float("nan")
+
+    def med_tilt(ok):
+        v = [r["peg_in_hand_before_descent"]["tilt_deg"] for r in rows
+             if r["success"] == ok and r["peg_in_hand_before_descent"]]
+        return float(np.median(v)) if v else float("nan")
+
+    summary = {"failed_trials": [r["trial"] for r in rows if not r["success"]]}
+    for ok, name in ((True, "succeeded"), (False, "failed")):
+        summary[name] = {"camera0_fixture_px_error": med("fixture_px_error_at_true_goal", ok),
+                         "camera1_fixture_px_error": float(np.median([r["fixture_px_error_at_true_goal"][1]
+                                                                      for r in rows if r["success"] == ok]
+                                                                     or [np.nan])),
+                         "end_from_axis_at_inferred_joints_mm": med("end_from_axis_at_inferred_joints_mm", ok),
+                         "peg_tilt_before_descent_deg": med_tilt(ok)}
+    return {"bump_trials": rows, "summary": summary}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m durablevs.experiments.task_diag")
     ap.add_argument("--trials", type=int, default=6)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--model", default=None)
     ap.add_argument("--out", default=None)
+    ap.add_argument("--bump", action="store_true", help="the bumped trials instead (bump_diag)")
     a = ap.parse_args(argv)
     t0 = time.perf_counter()
-    r = diag(a.trials, a.seed, a.model)
+    r = (bump_diag if a.bump else diag)(a.trials, a.seed, a.model)
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
     doc = {"config": {"command": "python -m durablevs.experiments.task_diag --trials "
-                                 f"{a.trials} --seed {a.seed}" + (" --model M.json" if a.model else ""),
+                                 f"{a.trials} --seed {a.seed}" + (" --bump" if a.bump else "")
+                                 + (" --model M.json" if a.model else ""),
                       "machine": f"{platform.machine()}, 2 shared cores", "commit": commit,
                       "seconds": round(time.perf_counter() - t0, 1)}, **r}
     if a.out:

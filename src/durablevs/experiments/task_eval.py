@@ -24,8 +24,9 @@ Each trial puts the block (or fixture) at a random pose on the table (the same p
 Success: grasp, the block is >= 8 cm above where it lay and still between both fingers 2 s after the lift;
 insert, the peg's bottom is >= 2 cm below the fixture's top, inside the hole. ``final_error_mm``: the hand's
 position error against the designed grasp (grasp, before closing) or the peg's distance from the hole's axis
-(insert), ours. ``--bump``: before each trial camera 0 is moved by 3 deg / 5 cm; ours feeds 8 observations of the
-flange near home to the online learner first (which re-learns the camera), the baselines keep their calibration.
+(insert), ours. ``--bump``: before each trial camera 0 is moved by 3 deg / 5 cm; ours feeds BUMP_SAMPLES observations
+of the flange near home to the online learner first (which re-learns the camera), the baselines keep their
+calibration; once a camera was re-learned, ours' insert searches wider (``_insert_after_relearn``).
 """
 
 from __future__ import annotations
@@ -38,6 +39,7 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
+from durablevs.control import skills
 from durablevs.control.ibvs import CalibratedIBVS
 from durablevs.control.loop import ServoConfig, servo
 from durablevs.control.skills import (
@@ -48,6 +50,7 @@ from durablevs.control.skills import (
     lift,
     marker_axes,
     metres_per_unit,
+    only,
 )
 from durablevs.core.errors import DVSError
 from durablevs.core.geometry import np_inv, np_T
@@ -74,6 +77,9 @@ log = logging.getLogger(__name__)
 GRASP_OFFSETS = (0.10, 0.04, 0.0)
 INSERT_OFFSETS = (0.12, 0.045, 0.035, 0.025, 0.015, 0.005, 0.0)
 INSERT_SERVO_DOWN_TO = 0.04  # below: 1 cm steps into the hole, inferred, not servoed
+# insert after a camera was re-learned (``_insert_after_relearn``): a spiral search of RELEARN_SEARCH_TRIES out to
+# RELEARN_SEARCH_STEP_M * sqrt(tries) = 1.75 mm (without: skills.SEARCH_TRIES = 12 out to 0.87 mm)
+RELEARN_SEARCH_TRIES, RELEARN_SEARCH_STEP_M = 24, 0.000357
 LEARN_POSE = (np.array([0.46, 0.0, 0.36]), 0.0)  # where the object is held for its 5 views (hand position, yaw)
 # the 5 views of the held object: hand offset (m), yaw and tilts about world x, y (rad) from LEARN_POSE
 VIEWS = ((0.0, 0.0, 0.0, 0.0, 0.0, 0.0), (0.06, 0.12, -0.05, 0.5, 0.25, 0.0), (0.06, -0.12, -0.05, -0.5, -0.25, 0.0),
@@ -212,12 +218,38 @@ def _finish_grasp(S: dict, T_obj0: np.ndarray, lift_fn) -> bool:
     return bool(dz >= 0.08 and cell.finger_contacts(cell.obj) == 2)
 
 
+def _insert_after_relearn(S: dict, record=None) -> SkillResult:
+    """Insert once a camera was re-learned (``--bump``): ``approach`` as without, on the re-gauged model's unit
+    (the re-learning keeps camera 0 at distance 1, so the metres per unit change with its move), and a longer
+    spiral search into the hole (RELEARN_SEARCH_TRIES out to 1.75 mm instead of 12 out to 0.87 mm): the peg
+    tilts in the fingers on the way (about 1.5 deg, its end 1-2 mm off, see docs/task_diag_bump.json) and the
+    re-learned camera adds its error to that, so more pegs land on the rim and need a wider search."""
+    cell, model = S["cell"], S["model"]
+    groups = model.meta[GROUPS_KEY]
+    idx, flange = groups[S["name"]], groups["flange"]
+    uv_obj = only(cell.observe(), idx)  # what approach sees first (the hand is away)
+    unit = metres_per_unit(model, flange, MARKER_SIZE)
+    up = np.asarray(S["up_ee"], dtype=np.float64)
+    servoed = [d for d in INSERT_OFFSETS if d >= INSERT_SERVO_DOWN_TO]
+    stepped = [d for d in INSERT_OFFSETS if d < INSERT_SERVO_DOWN_TO]
+    res = approach(cell, model, S["name"], up, servoed, unit, result=SkillResult(), record=record,
+                   servo_down_to=INSERT_SERVO_DOWN_TO, finish_on_joints=True)
+    if res.reason:
+        return res
+    skills._step_in(cell, model, idx, uv_obj, up, stepped, unit, cell.joint_limits, res, record,
+                    spiral=skills.spiral_offsets(RELEARN_SEARCH_TRIES, RELEARN_SEARCH_STEP_M))
+    return res
+
+
 def trial_dvs(S: dict, T_obj0: np.ndarray, record=None) -> dict:
     cell, model = S["cell"], S["model"]
     offs = GRASP_OFFSETS if S["task"] == "grasp" else INSERT_OFFSETS
-    res = approach(cell, model, S["name"], S["up_ee"], offs, S["unit_m"], result=SkillResult(), record=record,
-                   servo_down_to=0.0 if S["task"] == "grasp" else INSERT_SERVO_DOWN_TO,
-                   finish_on_joints=S["task"] == "insert")
+    if S["task"] == "insert" and S.get("relearned"):
+        res = _insert_after_relearn(S, record)
+    else:
+        res = approach(cell, model, S["name"], S["up_ee"], offs, S["unit_m"], result=SkillResult(), record=record,
+                       servo_down_to=0.0 if S["task"] == "grasp" else INSERT_SERVO_DOWN_TO,
+                       finish_on_joints=S["task"] == "insert")
     if res.reason == "object not seen":
         return {"success": False, "reason": res.reason, "error_mm": float("nan")}
     out = _outcome(S, T_obj0)
@@ -278,7 +310,7 @@ BUMP_SAMPLES = 16  # observations of the flange near home after a bump (8 until 
 
 def _relearn_after_bump(S: dict, rng: np.random.Generator, samples: int = BUMP_SAMPLES) -> list:
     """Feed ``samples`` observations of the flange near home to the online learner (it finds the moved camera
-    and re-learns it on them); returns the events' kinds."""
+    and re-learns it on them); returns the events' kinds. The cameras re-learned go to ``S["relearned"]``."""
     cell, learner = S["cell"], S["learner"]
     m = S["model"].m
     flange = S["model"].meta[GROUPS_KEY]["flange"]
@@ -291,6 +323,7 @@ def _relearn_after_bump(S: dict, rng: np.random.Generator, samples: int = BUMP_S
         ev = learner.observe(cell.read_joints(), px)
         if ev is not None:
             kinds.append(ev.kind)
+            S.setdefault("relearned", set()).update(int(c) for c in ev.cameras)
     groups = S["model"].meta[GROUPS_KEY]
     S["model"] = learner.model
     S["model"].meta[GROUPS_KEY] = groups
