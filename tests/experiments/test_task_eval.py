@@ -2,12 +2,17 @@
 features-added), grasp it by servoing, lift it and hold it; the docs section renders the stored result."""
 
 import json
+from types import SimpleNamespace
 
+import numpy as np
 import pytest
+import torch
 
 pytest.importorskip("pybullet")
 
 from durablevs.cli.main import main  # noqa: E402
+from durablevs.control import skills  # noqa: E402
+from durablevs.experiments import task_eval as te  # noqa: E402
 from durablevs.experiments.task_eval import section  # noqa: E402
 from durablevs.io.model_file import load_model  # noqa: E402
 
@@ -45,3 +50,74 @@ def test_one_insert_trial_end_to_end(tmp_path, capsys):
 def test_task_eval_rejects_bad_input(capsys):
     assert main(["task-eval", "--task", "grasp", "--trials", "0"]) == 2
     assert "--trials" in capsys.readouterr().err
+
+
+class _Contact:
+    """A robot whose guarded steps all stop on a contact (a peg that never finds the hole)."""
+
+    n_joints = 7
+
+    def __init__(self):
+        self.guarded = 0
+
+    def read_joints(self):
+        return np.zeros(7)
+
+    def joint_torques(self):
+        return np.zeros(7)
+
+    def move_joints(self, q, speed=0.6, guard_nm=None):
+        self.guarded += guard_nm is not None
+        return guard_nm is not None
+
+
+def _square_model():
+    corners = np.array([[0.0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]])
+    return SimpleNamespace(features=SimpleNamespace(p_ee=torch.as_tensor(corners)))
+
+
+def test_step_in_takes_the_given_spiral(monkeypatch):
+    # the search retries once per spiral offset after the first (none), then gives up; the default spiral has
+    # SEARCH_TRIES, the wider one of the re-learned insert RELEARN_SEARCH_TRIES
+    laterals = []
+    monkeypatch.setattr(skills, "offset_group", lambda model, idx, off: laterals.append(off) or model)
+    monkeypatch.setattr(skills, "joints_for_group", lambda model, uv, q0, limits: (q0, 0.0))
+    for spiral, tries in ((None, skills.SEARCH_TRIES),
+                          (skills.spiral_offsets(te.RELEARN_SEARCH_TRIES, te.RELEARN_SEARCH_STEP_M),
+                           te.RELEARN_SEARCH_TRIES)):
+        robot, res = _Contact(), skills.SkillResult()
+        skills._step_in(robot, _square_model(), [0, 1, 2, 3], None, np.array([0.0, 0, 1]), [0.005, 0.0], 1.0,
+                        None, res, None, spiral=spiral)
+        assert res.search_tries == tries and robot.guarded == tries + 1
+        assert res.reason == "no way in found by the search"
+    radius = np.linalg.norm(skills.spiral_offsets(te.RELEARN_SEARCH_TRIES, te.RELEARN_SEARCH_STEP_M), axis=1)
+    assert radius.max() > 1.7e-3 and np.linalg.norm(skills.spiral_offsets(), axis=1).max() < 0.9e-3
+
+
+def test_relearn_after_bump_names_the_relearned_camera(monkeypatch):
+    # the cameras of the learner's events are kept in S["relearned"]: the insert then takes the wider search
+    class Learner:
+        model = SimpleNamespace(m=12, meta={})
+
+        def observe(self, q, px):
+            return SimpleNamespace(kind="camera-moved", cameras=[0])
+
+    cell = SimpleNamespace(n_joints=7, n_cameras=2, command_joints=lambda q: None, read_joints=lambda: np.zeros(7),
+                           observe=lambda: np.zeros((2, 12, 2)))
+    model = SimpleNamespace(m=12, meta={"groups": {"flange": list(range(12))}})
+    S = {"cell": cell, "learner": Learner(), "model": model, "q_mid": np.zeros(7), "home": np.zeros(7)}
+    kinds = te._relearn_after_bump(S, np.random.default_rng(0), samples=2)
+    assert kinds == ["camera-moved"] * 2 and S["relearned"] == {0}
+    called = []
+    monkeypatch.setattr(te, "_insert_after_relearn", lambda S, record=None: called.append(1) or skills.SkillResult(
+        reason="object not seen"))
+    S["task"] = "insert"
+    assert te.trial_dvs(S, np.eye(4))["reason"] == "object not seen" and called == [1]
+
+
+def test_section_marks_superseded_rows():
+    row = {"command": "dvs task-eval --task insert --trials 1", "task": "insert", "clearance_mm": 1.0, "bump": True,
+           "trials": 1, "successes": 0, "baseline_successes": None, "open_loop_successes": None,
+           "final_error_mm": {"median": 1.0, "p95": 1.0}, "seconds": 3.0, "commit": "aaaaaaa"}
+    md = section({"runs": [dict(row, superseded_by="bbbbbbb"), dict(row, commit="bbbbbbb")]})
+    assert "| aaaaaaa (superseded by bbbbbbb) |" in md and "| bbbbbbb |" in md

@@ -439,7 +439,8 @@ def _of(v, n) -> str:
 
 def section(doc: dict) -> str:
     """docs/tasks.json -> the markdown of docs/tasks.md: one row per stored run (its command, ours, the
-    calibrated baseline, open loop, ours' final error, wall time, the commit it ran at)."""
+    calibrated baseline, open loop, ours' final error, wall time, the commit it ran at, and the commit whose
+    run superseded it, ``superseded_by``)."""
     lines = [
         "# Grasp and insert by servoing (`dvs task-eval`)",
         "",
@@ -456,7 +457,8 @@ def section(doc: dict) -> str:
         n = r["trials"]
         lines.append(f"| `{r['command']}` | {task} | {n} | {_of(r['successes'], n)} | "
                      f"{_of(r['baseline_successes'], n)} | {_of(r['open_loop_successes'], n)} | "
-                     f"{fe['median']:.1f} / {fe['p95']:.1f} | {r['seconds']:.0f} | {r.get('commit', '-')} |")
+                     f"{fe['median']:.1f} / {fe['p95']:.1f} | {r['seconds']:.0f} | {r.get('commit', '-')}"
+                     + (f" (superseded by {r['superseded_by']})" if r.get("superseded_by") else "") + " |")
     for note in doc.get("notes", []):
         lines += ["", note]
     return "\n".join(lines) + "\n"
