@@ -94,20 +94,32 @@ def test_step_in_takes_the_given_spiral(monkeypatch):
     assert radius.max() > 1.7e-3 and np.linalg.norm(skills.spiral_offsets(), axis=1).max() < 0.9e-3
 
 
-def test_relearn_after_bump_names_the_relearned_camera(monkeypatch):
-    # the cameras of the learner's events are kept in S["relearned"]: the insert then takes the wider search
+def test_relearn_after_bump_observes_until_the_last_change_has_its_samples(monkeypatch):
+    # the cameras of the learner's events are kept in S["relearned"] (the insert then takes the wider search);
+    # a change taken late in the batch gets `samples` observations after its alarm, one pending is decided first
     class Learner:
         model = SimpleNamespace(m=12, meta={})
 
+        def __init__(self, change_at, suspect_until=-1):
+            self.t, self.change_at, self.suspect_until = 0, change_at, suspect_until
+
+        state = property(lambda self: "suspect" if self.t <= self.suspect_until else "active")
+
         def observe(self, q, px):
-            return SimpleNamespace(kind="camera-moved", cameras=[0])
+            self.t += 1
+            if self.t - 1 in self.change_at:
+                return SimpleNamespace(kind="camera-moved", cameras=[0], detected_at=self.t - 1)
+            return None
 
     cell = SimpleNamespace(n_joints=7, n_cameras=2, command_joints=lambda q: None, read_joints=lambda: np.zeros(7),
                            observe=lambda: np.zeros((2, 12, 2)))
-    model = SimpleNamespace(m=12, meta={"groups": {"flange": list(range(12))}})
-    S = {"cell": cell, "learner": Learner(), "model": model, "q_mid": np.zeros(7), "home": np.zeros(7)}
-    kinds = te._relearn_after_bump(S, np.random.default_rng(0), samples=2)
-    assert kinds == ["camera-moved"] * 2 and S["relearned"] == {0}
+    for learner, n in ((Learner({0}), 4), (Learner({0, 3}), 7), (Learner({0}, suspect_until=5), 6),
+                       (Learner({0, 3}), 5)):
+        model = SimpleNamespace(m=12, meta={"groups": {"flange": list(range(12))}})
+        S = {"cell": cell, "learner": learner, "model": model, "q_mid": np.zeros(7), "home": np.zeros(7)}
+        extra = 1 if n == 5 else 24
+        kinds = te._relearn_after_bump(S, np.random.default_rng(0), samples=4, extra=extra)
+        assert learner.t == n and kinds == ["camera-moved"] * len(learner.change_at) and S["relearned"] == {0}
     called = []
     monkeypatch.setattr(te, "_insert_after_relearn", lambda S, record=None: called.append(1) or skills.SkillResult(
         reason="object not seen"))

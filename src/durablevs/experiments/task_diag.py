@@ -124,8 +124,9 @@ def diag(trials: int, seed: int = 0, model_path: str | None = None) -> dict:
 
 
 def _peg_in_hand(cell, bot: np.ndarray) -> dict:
-    """The held peg against its designed pose in the hand now: its tilt (deg) and its end's offset (mm, hand
-    frame)."""
+    """The held peg against its designed pose in the hand now: ``tilt_deg``, the angle of the rotation between
+    them (about any axis, the peg's own included: a square peg turned about its axis by more than ~2.9 deg does
+    not fit the 1 mm-clearance hole), and its end's offset (mm, hand frame)."""
     T_hp = np_inv(cell.T_world_ee()) @ cell.body_pose(cell.peg)
     tilt = np.degrees(np.linalg.norm(Rotation.from_matrix(T_hand_peg()[:3, :3].T @ T_hp[:3, :3]).as_rotvec()))
     return {"tilt_deg": round(float(tilt), 2), "end_offset_mm": _r(((T_hp @ bot)[:3] - (T_hand_peg() @ bot)[:3]) * 1e3)}

@@ -221,9 +221,10 @@ def _finish_grasp(S: dict, T_obj0: np.ndarray, lift_fn) -> bool:
 def _insert_after_relearn(S: dict, record=None) -> SkillResult:
     """Insert once a camera was re-learned (``--bump``): ``approach`` as without, on the re-gauged model's unit
     (the re-learning keeps camera 0 at distance 1, so the metres per unit change with its move), and a longer
-    spiral search into the hole (RELEARN_SEARCH_TRIES out to 1.75 mm instead of 12 out to 0.87 mm): the peg
-    tilts in the fingers on the way (about 1.5 deg, its end 1-2 mm off, see docs/task_diag_bump.json) and the
-    re-learned camera adds its error to that, so more pegs land on the rim and need a wider search."""
+    spiral search into the hole (RELEARN_SEARCH_TRIES out to 1.75 mm instead of 12 out to 0.87 mm): the
+    re-learned camera puts the peg's end up to 1.8 mm off the hole's axis at the inferred joints (0.5 mm
+    median; docs/task_diag_bump.json), beyond the 0.87 mm spiral. It does not undo the other failure there:
+    the peg turning in the fingers on the way (3-4 deg), which no lateral search can fix."""
     cell, model = S["cell"], S["model"]
     groups = model.meta[GROUPS_KEY]
     idx, flange = groups[S["name"]], groups["flange"]
@@ -306,16 +307,26 @@ def trial_calibrated(S: dict, T_obj0: np.ndarray, closed_loop: bool) -> dict:
 
 
 BUMP_SAMPLES = 16  # observations of the flange near home after a bump (8 until 2026-12-24: insert with the bump 39/50)
+BUMP_EXTRA = 24  # at most this many more, while the last re-learning has used fewer than BUMP_SAMPLES
 
 
-def _relearn_after_bump(S: dict, rng: np.random.Generator, samples: int = BUMP_SAMPLES) -> list:
+def _relearn_after_bump(S: dict, rng: np.random.Generator, samples: int = BUMP_SAMPLES,
+                        extra: int = BUMP_EXTRA) -> list:
     """Feed ``samples`` observations of the flange near home to the online learner (it finds the moved camera
-    and re-learns it on them); returns the events' kinds. The cameras re-learned go to ``S["relearned"]``."""
+    and re-learns it on them); returns the events' kinds. The cameras re-learned go to ``S["relearned"]``.
+
+    A re-learned camera is refined on the samples since its change only; when the learner takes a second change
+    late in the batch (its refinement of the first raised an alarm) or is still deciding one, that camera rests
+    on a few samples (docs/task_diag_bump.json: two changes in one batch left camera 0 1.7-2.4 px off at the
+    fixture, against 0.2-0.9 px after one). So observation goes on, up to ``extra`` more, until the last change
+    has ``samples`` samples since its first alarm and nothing is pending."""
     cell, learner = S["cell"], S["learner"]
     m = S["model"].m
     flange = S["model"].meta[GROUPS_KEY]["flange"]
-    kinds = []
-    for _ in range(samples):
+    kinds, last = [], None
+    for k in range(samples + extra):
+        if k >= samples and learner.state != "suspect" and (last is None or learner.t - last.detected_at >= samples):
+            break
         q = S["q_mid"] + rng.uniform(-1, 1, cell.n_joints) * 0.2
         cell.command_joints(q)
         px = np.full((cell.n_cameras, m, 2), np.nan)
@@ -323,6 +334,7 @@ def _relearn_after_bump(S: dict, rng: np.random.Generator, samples: int = BUMP_S
         ev = learner.observe(cell.read_joints(), px)
         if ev is not None:
             kinds.append(ev.kind)
+            last = ev
             S.setdefault("relearned", set()).update(int(c) for c in ev.cameras)
     groups = S["model"].meta[GROUPS_KEY]
     S["model"] = learner.model
