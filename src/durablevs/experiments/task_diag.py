@@ -137,8 +137,8 @@ def bump_diag(trials: int, seed: int = 1, model_path: str | None = None) -> dict
     cumulatively, and re-learned online as there), each split with the cell's truth: per camera, the RMS
     pixel error of the fixture's features predicted at the true goal joints (the hand where the peg is
     INSERT_DEPTH in the hole; PyBullet's inverse kinematics) against where they are seen (camera 0 is the
-    re-learned one); the peg end's distance from the hole's axis at the inferred final joints (true kinematics);
-    the peg in the hand (tilt, end offset) before the first guarded step into the hole and at the end; and the
+    re-learned one), with the re-learning's observations and the learner's state after them; the peg end's
+    distance from the hole's axis at the inferred final joints (true kinematics); the peg in the hand (tilt, end offset) before the first guarded step into the hole and at the end; and the
     outcome of ours' trial (success, search tries, final distance from the axis)."""
     S = te.setup("insert", seed, 0.001, model_path=model_path)
     cell, cal = S["cell"], S["cal"]
@@ -148,7 +148,9 @@ def bump_diag(trials: int, seed: int = 1, model_path: str | None = None) -> dict
         fx = S["model"].meta[skills.GROUPS_KEY]["fixture"]
         for k in range(trials):
             cell.bump_camera(0, 3.0, 0.05, seed=seed * 1000 + k)
+            t0 = S["learner"].t
             events = te._relearn_after_bump(S, np.random.default_rng([seed, 78, k]))
+            batch = {"samples": S["learner"].t - t0, "learner_state_after": S["learner"].state}
             model = S["model"]
             T_obj0 = te.reset_placement(S, np.random.default_rng([seed, 77, k]))
             obs = cell.observe()
@@ -170,7 +172,7 @@ def bump_diag(trials: int, seed: int = 1, model_path: str | None = None) -> dict
                 out = te.trial_dvs(S, T_obj0)
             finally:
                 del cell.move_joints
-            rows.append({"trial": k, "events": events,
+            rows.append({"trial": k, "events": events, **batch,
                          "fixture_px_error_at_true_goal": [round(float(np.sqrt(np.nanmean(e ** 2))), 2) for e in err],
                          "end_from_axis_at_inferred_joints_mm": round(float(np.linalg.norm(end[:2]) * 1e3), 2),
                          "peg_in_hand_before_descent": seen[0] if seen else None,
