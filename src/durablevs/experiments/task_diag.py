@@ -138,8 +138,9 @@ def bump_diag(trials: int, seed: int = 1, model_path: str | None = None) -> dict
     pixel error of the fixture's features predicted at the true goal joints (the hand where the peg is
     INSERT_DEPTH in the hole; PyBullet's inverse kinematics) against where they are seen (camera 0 is the
     re-learned one), with the re-learning's observations and the learner's state after them; the peg end's
-    distance from the hole's axis at the inferred final joints (true kinematics); the peg in the hand (tilt, end offset) before the first guarded step into the hole and at the end; and the
-    outcome of ours' trial (success, search tries, final distance from the axis)."""
+    distance from the hole's axis at the inferred final joints (true kinematics); the peg in the hand (tilt,
+    end offset) before the first guarded step into the hole and at the end; and the outcome of ours' trial
+    (success, search tries, final distance from the axis)."""
     S = te.setup("insert", seed, 0.001, model_path=model_path)
     cell, cal = S["cell"], S["cal"]
     bot = np.array([0.0, 0.0, -PEG_SIZE[2] / 2.0, 1.0])
