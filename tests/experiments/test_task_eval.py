@@ -44,7 +44,7 @@ def test_one_insert_trial_end_to_end(tmp_path, capsys):
     r = json.loads(capsys.readouterr().out)
     assert r["successes"] == 1 and r["clearance_mm"] == 1.0 and r["final_error_mm"]["median"] < 1.0
     ours = json.loads((tmp_path / "r.json").read_text())["per_trial"][0]["dvs"]
-    assert ours["depth_mm"] >= 20.0 and 0 <= ours["search_tries"] <= 12
+    assert ours["depth_mm"] >= 20.0 and 0 <= ours["search_tries"] <= te.INSERT_SEARCH_TRIES
 
 
 def test_task_eval_rejects_bad_input(capsys):
@@ -78,25 +78,25 @@ def _square_model():
 
 def test_step_in_takes_the_given_spiral(monkeypatch):
     # the search retries once per spiral offset after the first (none), then gives up; the default spiral has
-    # SEARCH_TRIES, the wider one of the re-learned insert RELEARN_SEARCH_TRIES
+    # SEARCH_TRIES, the wider one of the insert INSERT_SEARCH_TRIES
     laterals = []
     monkeypatch.setattr(skills, "offset_group", lambda model, idx, off: laterals.append(off) or model)
     monkeypatch.setattr(skills, "joints_for_group", lambda model, uv, q0, limits: (q0, 0.0))
     for spiral, tries in ((None, skills.SEARCH_TRIES),
-                          (skills.spiral_offsets(te.RELEARN_SEARCH_TRIES, te.RELEARN_SEARCH_STEP_M),
-                           te.RELEARN_SEARCH_TRIES)):
+                          (skills.spiral_offsets(te.INSERT_SEARCH_TRIES, te.INSERT_SEARCH_STEP_M),
+                           te.INSERT_SEARCH_TRIES)):
         robot, res = _Contact(), skills.SkillResult()
         skills._step_in(robot, _square_model(), [0, 1, 2, 3], None, np.array([0.0, 0, 1]), [0.005, 0.0], 1.0,
                         None, res, None, spiral=spiral)
         assert res.search_tries == tries and robot.guarded == tries + 1
         assert res.reason == "no way in found by the search"
-    radius = np.linalg.norm(skills.spiral_offsets(te.RELEARN_SEARCH_TRIES, te.RELEARN_SEARCH_STEP_M), axis=1)
+    radius = np.linalg.norm(skills.spiral_offsets(te.INSERT_SEARCH_TRIES, te.INSERT_SEARCH_STEP_M), axis=1)
     assert radius.max() > 1.7e-3 and np.linalg.norm(skills.spiral_offsets(), axis=1).max() < 0.9e-3
 
 
 def test_relearn_after_bump_observes_until_the_last_change_has_its_samples(monkeypatch):
-    # the cameras of the learner's events are kept in S["relearned"] (the insert then takes the wider search);
-    # a change taken late in the batch gets `samples` observations after its alarm, one pending is decided first
+    # the cameras of the learner's events are kept in S["relearned"]; a change taken late in the batch gets
+    # `samples` observations after its alarm, one pending is decided first; an insert trial goes through _insert
     class Learner:
         model = SimpleNamespace(m=12, meta={})
 
@@ -121,7 +121,7 @@ def test_relearn_after_bump_observes_until_the_last_change_has_its_samples(monke
         kinds = te._relearn_after_bump(S, np.random.default_rng(0), samples=4, extra=extra)
         assert learner.t == n and kinds == ["camera-moved"] * len(learner.change_at) and S["relearned"] == {0}
     called = []
-    monkeypatch.setattr(te, "_insert_after_relearn", lambda S, record=None: called.append(1) or skills.SkillResult(
+    monkeypatch.setattr(te, "_insert", lambda S, record=None: called.append(1) or skills.SkillResult(
         reason="object not seen"))
     S["task"] = "insert"
     assert te.trial_dvs(S, np.eye(4))["reason"] == "object not seen" and called == [1]

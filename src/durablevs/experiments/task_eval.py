@@ -26,7 +26,7 @@ insert, the peg's bottom is >= 2 cm below the fixture's top, inside the hole. ``
 position error against the designed grasp (grasp, before closing) or the peg's distance from the hole's axis
 (insert), ours. ``--bump``: before each trial camera 0 is moved by 3 deg / 5 cm; ours feeds BUMP_SAMPLES observations
 of the flange near home to the online learner first (which re-learns the camera), the baselines keep their
-calibration; once a camera was re-learned, ours' insert searches wider (``_insert_after_relearn``).
+calibration.
 """
 
 from __future__ import annotations
@@ -77,9 +77,9 @@ log = logging.getLogger(__name__)
 GRASP_OFFSETS = (0.10, 0.04, 0.0)
 INSERT_OFFSETS = (0.12, 0.045, 0.035, 0.025, 0.015, 0.005, 0.0)
 INSERT_SERVO_DOWN_TO = 0.04  # below: 1 cm steps into the hole, inferred, not servoed
-# insert after a camera was re-learned (``_insert_after_relearn``): a spiral search of RELEARN_SEARCH_TRIES out to
-# RELEARN_SEARCH_STEP_M * sqrt(tries) = 1.75 mm (without: skills.SEARCH_TRIES = 12 out to 0.87 mm)
-RELEARN_SEARCH_TRIES, RELEARN_SEARCH_STEP_M = 24, 0.000357
+# insert (``_insert``): a spiral search of INSERT_SEARCH_TRIES out to INSERT_SEARCH_STEP_M * sqrt(tries) = 1.75 mm
+# (skills' default: SEARCH_TRIES = 12 out to 0.87 mm; after a re-learned camera only, at c653ea8 and d759657)
+INSERT_SEARCH_TRIES, INSERT_SEARCH_STEP_M = 24, 0.000357
 LEARN_POSE = (np.array([0.46, 0.0, 0.36]), 0.0)  # where the object is held for its 5 views (hand position, yaw)
 # the 5 views of the held object: hand offset (m), yaw and tilts about world x, y (rad) from LEARN_POSE
 VIEWS = ((0.0, 0.0, 0.0, 0.0, 0.0, 0.0), (0.06, 0.12, -0.05, 0.5, 0.25, 0.0), (0.06, -0.12, -0.05, -0.5, -0.25, 0.0),
@@ -218,13 +218,13 @@ def _finish_grasp(S: dict, T_obj0: np.ndarray, lift_fn) -> bool:
     return bool(dz >= 0.08 and cell.finger_contacts(cell.obj) == 2)
 
 
-def _insert_after_relearn(S: dict, record=None) -> SkillResult:
-    """Insert once a camera was re-learned (``--bump``): ``approach`` as without, on the re-gauged model's unit
-    (the re-learning keeps camera 0 at distance 1, so the metres per unit change with its move), and a longer
-    spiral search into the hole (RELEARN_SEARCH_TRIES out to 1.75 mm instead of 12 out to 0.87 mm): the
-    re-learned camera puts the peg's end up to 1.8 mm off the hole's axis at the inferred joints (0.5 mm
-    median; docs/task_diag_bump.json), beyond the 0.87 mm spiral. It does not undo the other failure there:
-    the peg turning in the fingers on the way (3-4 deg), which no lateral search can fix."""
+def _insert(S: dict, record=None) -> SkillResult:
+    """Ours' insert: ``approach`` with the steps into the hole (``skills._step_in``) on a longer spiral search
+    (INSERT_SEARCH_TRIES out to 1.75 mm, not skills' 12 out to 0.87 mm), on the unit of the model as it is now (a
+    re-learned camera 0 re-gauges it: the learner keeps camera 0 at distance 1). After a bump the re-learned camera
+    puts the peg's end up to 0.9 mm off the hole's axis at the inferred joints, and the peg shifts in the fingers
+    on contact (docs/task_diag_bump.json); placements that needed 17 and 22 tries went in. What no lateral search
+    fixes: the square peg turned in the fingers by more than ~2.9 deg (it then does not fit the hole)."""
     cell, model = S["cell"], S["model"]
     groups = model.meta[GROUPS_KEY]
     idx, flange = groups[S["name"]], groups["flange"]
@@ -238,15 +238,15 @@ def _insert_after_relearn(S: dict, record=None) -> SkillResult:
     if res.reason:
         return res
     skills._step_in(cell, model, idx, uv_obj, up, stepped, unit, cell.joint_limits, res, record,
-                    spiral=skills.spiral_offsets(RELEARN_SEARCH_TRIES, RELEARN_SEARCH_STEP_M))
+                    spiral=skills.spiral_offsets(INSERT_SEARCH_TRIES, INSERT_SEARCH_STEP_M))
     return res
 
 
 def trial_dvs(S: dict, T_obj0: np.ndarray, record=None) -> dict:
     cell, model = S["cell"], S["model"]
     offs = GRASP_OFFSETS if S["task"] == "grasp" else INSERT_OFFSETS
-    if S["task"] == "insert" and S.get("relearned"):
-        res = _insert_after_relearn(S, record)
+    if S["task"] == "insert":
+        res = _insert(S, record)
     else:
         res = approach(cell, model, S["name"], S["up_ee"], offs, S["unit_m"], result=SkillResult(), record=record,
                        servo_down_to=0.0 if S["task"] == "grasp" else INSERT_SERVO_DOWN_TO,
