@@ -14,7 +14,7 @@ Each trial puts the block (or fixture) at a random pose on the table (the same p
   the group shifted along its approach axis by 10 / 4 / 0 cm (grasp) or 12 / 4.5 cm (insert), servo on the
   flange's features at each stage; insert then moves to the 4.5 cm stage's inferred joints and goes 1 cm at a
   time into the hole to each stage's inferred joints, guarded by the joint torques, with a spiral search on
-  contact: ``skills._step_in``), then close and lift 10 cm (grasp);
+  contact: ``skills._step_in``, 24 tries out to 1.75 mm, ``_insert``), then close and lift 10 cm (grasp);
 * ``calibrated`` (baseline): the object's pose from its markers (multi-camera PnP with the calibrated cameras and
   the object's designed marker positions), the designed grasp, inverse kinematics with the datasheet (URDF)
   kinematics, and at each stage calibrated IBVS on the flange's features (``control.ibvs``), cameras with 1 %
@@ -25,8 +25,8 @@ Success: grasp, the block is >= 8 cm above where it lay and still between both f
 insert, the peg's bottom is >= 2 cm below the fixture's top, inside the hole. ``final_error_mm``: the hand's
 position error against the designed grasp (grasp, before closing) or the peg's distance from the hole's axis
 (insert), ours. ``--bump``: before each trial camera 0 is moved by 3 deg / 5 cm; ours feeds BUMP_SAMPLES observations
-of the flange near home to the online learner first (which re-learns the camera), the baselines keep their
-calibration.
+of the flange near home to the online learner first (which re-learns the camera; more while its last change has
+fewer than that since its alarm), the baselines keep their calibration.
 """
 
 from __future__ import annotations
