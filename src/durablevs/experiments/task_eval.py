@@ -14,7 +14,7 @@ Each trial puts the block (or fixture) at a random pose on the table (the same p
   the group shifted along its approach axis by 10 / 4 / 0 cm (grasp) or 12 / 4.5 cm (insert), servo on the
   flange's features at each stage; insert then moves to the 4.5 cm stage's inferred joints and goes 1 cm at a
   time into the hole to each stage's inferred joints, guarded by the joint torques, with a spiral search on
-  contact: ``skills._step_in``), then close and lift 10 cm (grasp);
+  contact: ``skills._step_in``, 24 tries out to 1.75 mm, ``_insert``), then close and lift 10 cm (grasp);
 * ``calibrated`` (baseline): the object's pose from its markers (multi-camera PnP with the calibrated cameras and
   the object's designed marker positions), the designed grasp, inverse kinematics with the datasheet (URDF)
   kinematics, and at each stage calibrated IBVS on the flange's features (``control.ibvs``), cameras with 1 %
@@ -24,8 +24,9 @@ Each trial puts the block (or fixture) at a random pose on the table (the same p
 Success: grasp, the block is >= 8 cm above where it lay and still between both fingers 2 s after the lift;
 insert, the peg's bottom is >= 2 cm below the fixture's top, inside the hole. ``final_error_mm``: the hand's
 position error against the designed grasp (grasp, before closing) or the peg's distance from the hole's axis
-(insert), ours. ``--bump``: before each trial camera 0 is moved by 3 deg / 5 cm; ours feeds 8 observations of the
-flange near home to the online learner first (which re-learns the camera), the baselines keep their calibration.
+(insert), ours. ``--bump``: before each trial camera 0 is moved by 3 deg / 5 cm; ours feeds BUMP_SAMPLES observations
+of the flange near home to the online learner first (which re-learns the camera; more while its last change has
+fewer than that since its alarm), the baselines keep their calibration.
 """
 
 from __future__ import annotations
@@ -38,6 +39,7 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
+from durablevs.control import skills
 from durablevs.control.ibvs import CalibratedIBVS
 from durablevs.control.loop import ServoConfig, servo
 from durablevs.control.skills import (
@@ -48,6 +50,7 @@ from durablevs.control.skills import (
     lift,
     marker_axes,
     metres_per_unit,
+    only,
 )
 from durablevs.core.errors import DVSError
 from durablevs.core.geometry import np_inv, np_T
@@ -74,6 +77,9 @@ log = logging.getLogger(__name__)
 GRASP_OFFSETS = (0.10, 0.04, 0.0)
 INSERT_OFFSETS = (0.12, 0.045, 0.035, 0.025, 0.015, 0.005, 0.0)
 INSERT_SERVO_DOWN_TO = 0.04  # below: 1 cm steps into the hole, inferred, not servoed
+# insert (``_insert``): a spiral search of INSERT_SEARCH_TRIES out to INSERT_SEARCH_STEP_M * sqrt(tries) = 1.75 mm
+# (skills' default: SEARCH_TRIES = 12 out to 0.87 mm; after a re-learned camera only, at c653ea8 and d759657)
+INSERT_SEARCH_TRIES, INSERT_SEARCH_STEP_M = 24, 0.000357
 LEARN_POSE = (np.array([0.46, 0.0, 0.36]), 0.0)  # where the object is held for its 5 views (hand position, yaw)
 # the 5 views of the held object: hand offset (m), yaw and tilts about world x, y (rad) from LEARN_POSE
 VIEWS = ((0.0, 0.0, 0.0, 0.0, 0.0, 0.0), (0.06, 0.12, -0.05, 0.5, 0.25, 0.0), (0.06, -0.12, -0.05, -0.5, -0.25, 0.0),
@@ -212,12 +218,39 @@ def _finish_grasp(S: dict, T_obj0: np.ndarray, lift_fn) -> bool:
     return bool(dz >= 0.08 and cell.finger_contacts(cell.obj) == 2)
 
 
+def _insert(S: dict, record=None) -> SkillResult:
+    """Ours' insert: ``approach`` with the steps into the hole (``skills._step_in``) on a longer spiral search
+    (INSERT_SEARCH_TRIES out to 1.75 mm, not skills' 12 out to 0.87 mm), on the unit of the model as it is now (a
+    re-learned camera 0 re-gauges it: the learner keeps camera 0 at distance 1). After a bump the re-learned camera
+    puts the peg's end up to 0.9 mm off the hole's axis at the inferred joints, and the peg shifts in the fingers
+    on contact (docs/task_diag_bump.json); placements that needed 17 and 22 tries went in. What no lateral search
+    fixes: the square peg turned in the fingers by more than ~2.9 deg (it then does not fit the hole)."""
+    cell, model = S["cell"], S["model"]
+    groups = model.meta[GROUPS_KEY]
+    idx, flange = groups[S["name"]], groups["flange"]
+    uv_obj = only(cell.observe(), idx)  # what approach sees first (the hand is away)
+    unit = metres_per_unit(model, flange, MARKER_SIZE)
+    up = np.asarray(S["up_ee"], dtype=np.float64)
+    servoed = [d for d in INSERT_OFFSETS if d >= INSERT_SERVO_DOWN_TO]
+    stepped = [d for d in INSERT_OFFSETS if d < INSERT_SERVO_DOWN_TO]
+    res = approach(cell, model, S["name"], up, servoed, unit, result=SkillResult(), record=record,
+                   servo_down_to=INSERT_SERVO_DOWN_TO, finish_on_joints=True)
+    if res.reason:
+        return res
+    skills._step_in(cell, model, idx, uv_obj, up, stepped, unit, cell.joint_limits, res, record,
+                    spiral=skills.spiral_offsets(INSERT_SEARCH_TRIES, INSERT_SEARCH_STEP_M))
+    return res
+
+
 def trial_dvs(S: dict, T_obj0: np.ndarray, record=None) -> dict:
     cell, model = S["cell"], S["model"]
     offs = GRASP_OFFSETS if S["task"] == "grasp" else INSERT_OFFSETS
-    res = approach(cell, model, S["name"], S["up_ee"], offs, S["unit_m"], result=SkillResult(), record=record,
-                   servo_down_to=0.0 if S["task"] == "grasp" else INSERT_SERVO_DOWN_TO,
-                   finish_on_joints=S["task"] == "insert")
+    if S["task"] == "insert":
+        res = _insert(S, record)
+    else:
+        res = approach(cell, model, S["name"], S["up_ee"], offs, S["unit_m"], result=SkillResult(), record=record,
+                       servo_down_to=0.0 if S["task"] == "grasp" else INSERT_SERVO_DOWN_TO,
+                       finish_on_joints=S["task"] == "insert")
     if res.reason == "object not seen":
         return {"success": False, "reason": res.reason, "error_mm": float("nan")}
     out = _outcome(S, T_obj0)
@@ -274,16 +307,26 @@ def trial_calibrated(S: dict, T_obj0: np.ndarray, closed_loop: bool) -> dict:
 
 
 BUMP_SAMPLES = 16  # observations of the flange near home after a bump (8 until 2026-12-24: insert with the bump 39/50)
+BUMP_EXTRA = 24  # at most this many more, while the last re-learning has used fewer than BUMP_SAMPLES
 
 
-def _relearn_after_bump(S: dict, rng: np.random.Generator, samples: int = BUMP_SAMPLES) -> list:
+def _relearn_after_bump(S: dict, rng: np.random.Generator, samples: int = BUMP_SAMPLES,
+                        extra: int = BUMP_EXTRA) -> list:
     """Feed ``samples`` observations of the flange near home to the online learner (it finds the moved camera
-    and re-learns it on them); returns the events' kinds."""
+    and re-learns it on them); returns the events' kinds. The cameras re-learned go to ``S["relearned"]``.
+
+    A re-learned camera is refined on the samples since its change only; when the learner takes a second change
+    late in the batch (its refinement of the first raised an alarm) or is still deciding one, that camera rests
+    on a few samples (docs/task_diag_bump.json: two changes in one batch left camera 0 1.7-2.4 px off at the
+    fixture, against 0.2-0.9 px after one). So observation goes on, up to ``extra`` more, until the last change
+    has ``samples`` samples since its first alarm and nothing is pending."""
     cell, learner = S["cell"], S["learner"]
     m = S["model"].m
     flange = S["model"].meta[GROUPS_KEY]["flange"]
-    kinds = []
-    for _ in range(samples):
+    kinds, last = [], None
+    for k in range(samples + extra):
+        if k >= samples and learner.state != "suspect" and (last is None or learner.t - last.detected_at >= samples):
+            break
         q = S["q_mid"] + rng.uniform(-1, 1, cell.n_joints) * 0.2
         cell.command_joints(q)
         px = np.full((cell.n_cameras, m, 2), np.nan)
@@ -291,6 +334,8 @@ def _relearn_after_bump(S: dict, rng: np.random.Generator, samples: int = BUMP_S
         ev = learner.observe(cell.read_joints(), px)
         if ev is not None:
             kinds.append(ev.kind)
+            last = ev
+            S.setdefault("relearned", set()).update(int(c) for c in ev.cameras)
     groups = S["model"].meta[GROUPS_KEY]
     S["model"] = learner.model
     S["model"].meta[GROUPS_KEY] = groups
@@ -406,7 +451,8 @@ def _of(v, n) -> str:
 
 def section(doc: dict) -> str:
     """docs/tasks.json -> the markdown of docs/tasks.md: one row per stored run (its command, ours, the
-    calibrated baseline, open loop, ours' final error, wall time, the commit it ran at)."""
+    calibrated baseline, open loop, ours' final error, wall time, the commit it ran at, and the commit whose
+    run superseded it, ``superseded_by``)."""
     lines = [
         "# Grasp and insert by servoing (`dvs task-eval`)",
         "",
@@ -423,7 +469,8 @@ def section(doc: dict) -> str:
         n = r["trials"]
         lines.append(f"| `{r['command']}` | {task} | {n} | {_of(r['successes'], n)} | "
                      f"{_of(r['baseline_successes'], n)} | {_of(r['open_loop_successes'], n)} | "
-                     f"{fe['median']:.1f} / {fe['p95']:.1f} | {r['seconds']:.0f} | {r.get('commit', '-')} |")
+                     f"{fe['median']:.1f} / {fe['p95']:.1f} | {r['seconds']:.0f} | {r.get('commit', '-')}"
+                     + (f" (superseded by {r['superseded_by']})" if r.get("superseded_by") else "") + " |")
     for note in doc.get("notes", []):
         lines += ["", note]
     return "\n".join(lines) + "\n"
