@@ -9,13 +9,13 @@ from durablevs.control.skills import (
     CONTACT_NM,
     SEARCH_TRIES,
     SkillResult,
-    _step_in,
     groups_of,
     marker_axes,
     metres_per_unit,
     offset_group,
     only,
     spiral_offsets,
+    step_in,
 )
 from durablevs.core import kernels
 from durablevs.core.errors import DVSError
@@ -129,7 +129,7 @@ def _search(blocked):
     uv = only(kernels.predict(kernels.prepare(m), np.array([[0.12, -0.38, 0.72]]))[0][0], range(4, 8))
     arm = _Arm(blocked)
     res = SkillResult()
-    _step_in(arm, m, list(range(4, 8)), uv, np.array([0.0, 0.0, -1.0]), [0.02, 0.01, 0.0], 1.0, None, res, None)
+    step_in(arm, m, list(range(4, 8)), uv, np.array([0.0, 0.0, -1.0]), [0.02, 0.01, 0.0], 1.0, None, res, None)
     return arm, res
 
 

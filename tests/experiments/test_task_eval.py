@@ -86,7 +86,7 @@ def test_step_in_takes_the_given_spiral(monkeypatch):
                           (skills.spiral_offsets(te.INSERT_SEARCH_TRIES, te.INSERT_SEARCH_STEP_M),
                            te.INSERT_SEARCH_TRIES)):
         robot, res = _Contact(), skills.SkillResult()
-        skills._step_in(robot, _square_model(), [0, 1, 2, 3], None, np.array([0.0, 0, 1]), [0.005, 0.0], 1.0,
+        skills.step_in(robot, _square_model(), [0, 1, 2, 3], None, np.array([0.0, 0, 1]), [0.005, 0.0], 1.0,
                         None, res, None, spiral=spiral)
         assert res.search_tries == tries and robot.guarded == tries + 1
         assert res.reason == "no way in found by the search"
@@ -118,7 +118,7 @@ def test_relearn_after_bump_observes_until_the_last_change_has_its_samples(monke
         model = SimpleNamespace(m=12, meta={"groups": {"flange": list(range(12))}})
         S = {"cell": cell, "learner": learner, "model": model, "q_mid": np.zeros(7), "home": np.zeros(7)}
         extra = 1 if n == 5 else 24
-        kinds = te._relearn_after_bump(S, np.random.default_rng(0), samples=4, extra=extra)
+        kinds = te.relearn_after_bump(S, np.random.default_rng(0), samples=4, extra=extra)
         assert learner.t == n and kinds == ["camera-moved"] * len(learner.change_at) and S["relearned"] == {0}
     called = []
     monkeypatch.setattr(te, "_insert", lambda S, record=None: called.append(1) or skills.SkillResult(

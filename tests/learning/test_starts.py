@@ -28,16 +28,20 @@ def test_candidates_cover_every_pair_the_homography_and_sfm():
 def test_all_parallel_axes_arm_whose_essential_matrix_start_fails():
     """Zoo planar arm, 2 cameras, seed 24: the essential-matrix start of the only pair lands in a wrong basin
     (learned before this start logic: held-out error 2.0x the floor). It is flagged as degenerate, the
-    alternatives are tried, and the model kept explains the data and predicts at the floor."""
+    alternatives are tried, and the model kept explains the data and predicts at the floor. With the outlier
+    tests on (the default), the poor screening fit's excluded markers are refitted by the whole learner, which
+    starts from the pair again on the pixels kept and lands in the right basin; the warm refit with everything
+    back keeps it: at the floor too."""
     cell = make_zoo_cell("planar", 2, 24)
     tr, te = cell.dataset(50, 24, 0.4), cell.dataset(100, 10**6 + 24, 0.4)
     first = initialise_by_triangulation(tr.pixels, starting_intrinsics(tr))
     assert set(start_degeneracy(first)) - {"planar_motion"}  # suspect on its own terms, not only the motion
-    res = learn(tr)
-    assert res.fit is not None and res.fit.explains and res.fit.sigma_px < 0.5
-    assert res.model.meta["start"]["used"] != "triangulation 0-1"
     floor = error_stats(cell.render(te.joints), te.pixels)["mean"]
-    assert error_stats(res.model.predict_np(te.joints), te.pixels)["mean"] < 1.05 * floor
+    plain = learn(tr, outliers=False)
+    assert plain.model.meta["start"]["used"] != "triangulation 0-1"
+    for res in (plain, learn(tr)):
+        assert res.fit is not None and res.fit.explains and res.fit.sigma_px < 0.5
+        assert error_stats(res.model.predict_np(te.joints), te.pixels)["mean"] < 1.05 * floor
 
 
 def test_start_degeneracy_finds_a_collinear_structure():

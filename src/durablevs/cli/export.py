@@ -106,6 +106,23 @@ def handeye_hand(a) -> int:
     return 0
 
 
+def _handeye_results(path: str, flag: str, keys: tuple[str, ...]) -> dict:
+    """An earlier handeye-eval results file, with ``keys`` present (and the families in its config); else one
+    line naming the option."""
+    import json
+
+    try:
+        with open(path) as f:
+            r = json.load(f)
+        for k in keys:
+            r[k]
+        if "config" in keys:
+            r["config"]["families"]
+    except (OSError, ValueError, KeyError, TypeError):
+        raise DVSError(f"{flag} {path}: not a handeye-eval results file") from None
+    return r
+
+
 def cmd_handeye_eval(a) -> int:
     from durablevs.cli.common import check_out_dir, emit_json
     from durablevs.experiments.handeye_eval import handeye_eval, save, write_markdown
@@ -118,41 +135,26 @@ def cmd_handeye_eval(a) -> int:
     if a.rig != "base":
         return handeye_hand(a)
     if a.render:
-        import json
-
         if not a.md:
             raise DVSError("--render needs --md FILE to write")
-        try:
-            with open(a.render) as f:
-                r = json.load(f)
-            r["summary"], r["checks"]
-        except (OSError, ValueError, KeyError):
-            raise DVSError(f"--render {a.render}: not a handeye-eval results file") from None
+        r = _handeye_results(a.render, "--render", ("summary", "checks"))
         write_markdown(r, a.md)
         print(f"wrote {a.md} from {a.render}")
         return 0
     if a.add_camera_info:
-        import json
         import sys
 
         from durablevs.experiments.handeye_eval import add_camera_info_variant
 
         if not a.out:
             raise DVSError("--add-camera-info needs --out FILE, an earlier handeye-eval results file")
-        try:
-            with open(a.out) as f:
-                r = json.load(f)
-            r["rows"], r["config"]["families"]
-        except (OSError, ValueError, KeyError, TypeError):
-            raise DVSError(f"--out {a.out}: not a handeye-eval results file") from None
+        r = _handeye_results(a.out, "--out", ("rows", "config"))
         add_camera_info_variant(r, a.out, "dvs " + " ".join(sys.argv[1:]))
         save(r, a.out)
         if a.md:
             write_markdown(r, a.md)
         return 0
     if a.diagnose:
-        import json
-
         from durablevs.experiments.handeye_eval import FACTORS, diagnose
 
         factors = list(FACTORS) if a.factors is None else a.factors
@@ -161,12 +163,7 @@ def cmd_handeye_eval(a) -> int:
                 raise DVSError(f"--factors/--crb-factors: unknown setting {f!r}; expected one of {', '.join(FACTORS)}")
         if not a.out:
             raise DVSError("--diagnose needs --out FILE, an earlier handeye-eval results file")
-        try:
-            with open(a.out) as f:
-                r = json.load(f)
-            r["rows"], r["config"]["families"]
-        except (OSError, ValueError, KeyError):
-            raise DVSError(f"--out {a.out}: not a handeye-eval results file") from None
+        r = _handeye_results(a.out, "--out", ("rows", "config"))
         diagnose(r, a.diagnose, factors, a.crb_factors, learned=a.diagnose_learned)
         import sys
 

@@ -163,7 +163,7 @@ def approach(robot, model, group: str, up_ee: np.ndarray, offsets_m: Sequence[fl
         if record is not None:
             record(robot)
     if finish_on_joints and stepped:
-        _step_in(robot, model, idx, uv_obj, up, stepped, unit_m, limits, res, record)
+        step_in(robot, model, idx, uv_obj, up, stepped, unit_m, limits, res, record)
     return res
 
 
@@ -180,7 +180,7 @@ def spiral_offsets(tries: int = SEARCH_TRIES, step: float = SEARCH_STEP_M) -> np
     return np.stack([np.cos(a), np.sin(a)], 1) * (step * np.sqrt(k))[:, None]
 
 
-def _step_in(robot, model, idx, uv_obj, up, offsets_m, unit_m, limits, res, record,
+def step_in(robot, model, idx, uv_obj, up, offsets_m, unit_m, limits, res, record,
              spiral: np.ndarray | None = None) -> None:
     """The steps along the approach axis (offsets_m, metres, decreasing) to each stage's inferred joints. With a
     robot that reads its joint torques (``joint_torques() -> (n,)``) and moves guarded

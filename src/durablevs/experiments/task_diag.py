@@ -150,12 +150,12 @@ def bump_diag(trials: int, seed: int = 1, model_path: str | None = None) -> dict
         for k in range(trials):
             cell.bump_camera(0, 3.0, 0.05, seed=seed * 1000 + k)
             t0 = S["learner"].t
-            events = te._relearn_after_bump(S, np.random.default_rng([seed, 78, k]))
+            events = te.relearn_after_bump(S, np.random.default_rng([seed, 78, k]))
             batch = {"samples": S["learner"].t - t0, "learner_state_after": S["learner"].state}
             model = S["model"]
             T_obj0 = te.reset_placement(S, np.random.default_rng([seed, 77, k]))
             obs = cell.observe()
-            q_true = te._q_for(cell, T_obj0 @ np_inv(T_hand_peg() @ T_peg_fixture_inserted()))
+            q_true = te.q_for(cell, T_obj0 @ np_inv(T_hand_peg() @ T_peg_fixture_inserted()))
             pred = kernels.predict(kernels.prepare(model), q_true[None])[0][0]
             err = np.linalg.norm(pred[:, fx] - obs[:, fx], axis=-1)
             q_inf, _ = skills.joints_for_group(model, skills.only(obs, fx), cell.read_joints(), cell.joint_limits)

@@ -14,7 +14,7 @@ Each trial puts the block (or fixture) at a random pose on the table (the same p
   the group shifted along its approach axis by 10 / 4 / 0 cm (grasp) or 12 / 4.5 cm (insert), servo on the
   flange's features at each stage; insert then moves to the 4.5 cm stage's inferred joints and goes 1 cm at a
   time into the hole to each stage's inferred joints, guarded by the joint torques, with a spiral search on
-  contact: ``skills._step_in``, 24 tries out to 1.75 mm, ``_insert``), then close and lift 10 cm (grasp);
+  contact: ``skills.step_in``, 24 tries out to 1.75 mm, ``_insert``), then close and lift 10 cm (grasp);
 * ``calibrated`` (baseline): the object's pose from its markers (multi-camera PnP with the calibrated cameras and
   the object's designed marker positions), the designed grasp, inverse kinematics with the datasheet (URDF)
   kinematics, and at each stage calibrated IBVS on the flange's features (``control.ibvs``), cameras with 1 %
@@ -117,7 +117,7 @@ def pose_from_markers(uv: np.ndarray, K: np.ndarray, T_cam_world: np.ndarray, p_
     return np_T(Rotation.from_rotvec(x[:3]).as_matrix(), x[3:])
 
 
-def _q_for(cell, T_world_hand):
+def q_for(cell, T_world_hand):
     """Joints (n,) that put the hand at T_world_hand (PyBullet's own inverse kinematics): only to choose where
     data is collected and where the hand waits, never by the methods under test."""
     p = cell._p
@@ -135,7 +135,7 @@ def setup(task: str, seed: int = 0, clearance: float = 0.001, samples: int = 40,
     cell = ManipulationCell(task, clearance=clearance, seed=seed)
     try:
         pos, yaw = LEARN_POSE
-        q_mid = _q_for(cell, np_T(R_hand_down(yaw), np.array([0.47, 0.0, 0.30])))
+        q_mid = q_for(cell, np_T(R_hand_down(yaw), np.array([0.47, 0.0, 0.30])))
         cell.home = q_mid.copy()
         cell.command_joints(q_mid)
         flange = cell.groups["flange"]
@@ -157,7 +157,7 @@ def setup(task: str, seed: int = 0, clearance: float = 0.001, samples: int = 40,
         kinds = []
         for dx, dy, dz, yaw_k, tilt_x, tilt_y in VIEWS:
             R = Rotation.from_euler("xy", [tilt_x, tilt_y]).as_matrix() @ R_hand_down(yaw + yaw_k)
-            q = _q_for(cell, np_T(R, pos + np.array([dx, dy, dz])))
+            q = q_for(cell, np_T(R, pos + np.array([dx, dy, dz])))
             cell.command_joints(q)
             if task == "insert":
                 cell.set_body_pose(cell.peg, cell.T_world_ee() @ T_hand_peg())
@@ -177,7 +177,7 @@ def setup(task: str, seed: int = 0, clearance: float = 0.001, samples: int = 40,
         unit = metres_per_unit(model, flange, MARKER_SIZE)
         cell.command_joints(q_mid)
         cal = pybullet_calibration(cell, seed=seed)
-        q_watch = _q_for(cell, np_T(R_hand_down(0.0), WATCH_POSE))
+        q_watch = q_for(cell, np_T(R_hand_down(0.0), WATCH_POSE))
     except BaseException:
         cell.close()
         raise
@@ -219,7 +219,7 @@ def _finish_grasp(S: dict, T_obj0: np.ndarray, lift_fn) -> bool:
 
 
 def _insert(S: dict, record=None) -> SkillResult:
-    """Ours' insert: ``approach`` with the steps into the hole (``skills._step_in``) on a longer spiral search
+    """Ours' insert: ``approach`` with the steps into the hole (``skills.step_in``) on a longer spiral search
     (INSERT_SEARCH_TRIES out to 1.75 mm, not skills' 12 out to 0.87 mm), on the unit of the model as it is now (a
     re-learned camera 0 re-gauges it: the learner keeps camera 0 at distance 1). After a bump the re-learned camera
     puts the peg's end up to 0.9 mm off the hole's axis at the inferred joints, and the peg shifts in the fingers
@@ -237,7 +237,7 @@ def _insert(S: dict, record=None) -> SkillResult:
                    servo_down_to=INSERT_SERVO_DOWN_TO, finish_on_joints=True)
     if res.reason:
         return res
-    skills._step_in(cell, model, idx, uv_obj, up, stepped, unit, cell.joint_limits, res, record,
+    skills.step_in(cell, model, idx, uv_obj, up, stepped, unit, cell.joint_limits, res, record,
                     spiral=skills.spiral_offsets(INSERT_SEARCH_TRIES, INSERT_SEARCH_STEP_M))
     return res
 
@@ -310,7 +310,7 @@ BUMP_SAMPLES = 16  # observations of the flange near home after a bump (8 until 
 BUMP_EXTRA = 24  # at most this many more, while the last re-learning has used fewer than BUMP_SAMPLES
 
 
-def _relearn_after_bump(S: dict, rng: np.random.Generator, samples: int = BUMP_SAMPLES,
+def relearn_after_bump(S: dict, rng: np.random.Generator, samples: int = BUMP_SAMPLES,
                         extra: int = BUMP_EXTRA) -> list:
     """Feed ``samples`` observations of the flange near home to the online learner (it finds the moved camera
     and re-learns it on them); returns the events' kinds. The cameras re-learned go to ``S["relearned"]``.
@@ -366,7 +366,7 @@ def task_eval(task: str, trials: int = 10, seed: int = 0, bump: bool = False, cl
         for k in range(trials):
             if bump:
                 cell.bump_camera(0, 3.0, 0.05, seed=seed * 1000 + k)
-                bump_events.append(_relearn_after_bump(S, np.random.default_rng([seed, 78, k])))
+                bump_events.append(relearn_after_bump(S, np.random.default_rng([seed, 78, k])))
             row = {}
             T_obj0 = reset_placement(S, np.random.default_rng([seed, 77, k]))
             row["dvs"] = trial_dvs(S, T_obj0)
