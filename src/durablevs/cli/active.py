@@ -3,6 +3,7 @@
     dvs suggest MODEL.json --pool N --k K --out NEXT.npz [--seed S] [--limits LO:HI,...]
                 [--home Q1,...,Qn --spread S] [--horizon H] [--json]
     dvs active-eval [--robots ur5 iiwa7 random6] [--cells 20] [--first 0] [--parts predicted active]
+                    [--fits both|warm|fresh]
                     [--out docs/active.json] [--md docs/active.md] [--render A.json ...]
 """
 
@@ -38,6 +39,9 @@ def register(sub) -> None:
                    help="predicted: predicted vs measured error at 20 and 50 samples; active: samples to 1.1x the "
                    "floor, random vs active (default both)")
     p.add_argument("--jobs", type=int, default=1)
+    p.add_argument("--fits", default="both", choices=["both", "warm", "fresh"], help="how an active round after "
+                   "the first learns: both (warm from the previous round's model and afresh, the better fit kept), "
+                   "warm (afresh when the warm fit does not explain the data), fresh (default both)")
     p.add_argument("--out", default=None, help="JSON results (written atomically; rows so far in OUT.partial)")
     p.add_argument("--md", default=None, help="also render the markdown section (and its PNG figure) here")
     p.add_argument("--render", nargs="+", default=None, help="re-render --out / --md from these JSONs (a run's "
@@ -116,7 +120,7 @@ def cmd_active_eval(a) -> int:
     if a.render:
         return int(execute(a))
     res = run(a.robots, a.cells, jobs=a.jobs, partial=a.out + ".partial" if a.out else None, parts=a.parts,
-              first=a.first)
+              first=a.first, fits=a.fits)
     write_outputs(res, a.out, a.md)
     if a.json:
         emit_json(res["summary"])

@@ -55,7 +55,7 @@ from durablevs.io.dataset import Dataset
 from durablevs.io.jsonable import to_jsonable
 from durablevs.learning.accuracy import DRAWS, predict_accuracy, prediction_of, state_from_model
 from durablevs.learning.learn import learn
-from durablevs.learning.suggest import HORIZON, Region, collect_active, spread_design
+from durablevs.learning.suggest import HORIZON, ROUND_FITS, Region, collect_active, spread_design
 
 log = logging.getLogger(__name__)
 
@@ -69,6 +69,7 @@ ACTIVE_MAX = 30
 POOL = 300
 WITHIN = 0.2
 PARTS = ("predicted", "active")
+FITS = "both"  # how an active round after the first learns (``learning.suggest.round_learn``)
 
 
 def prefix(ds: Dataset, T: int) -> Dataset:
@@ -128,8 +129,9 @@ def seen(cell, q: np.ndarray) -> bool:
     return bool(cell._cameras_seeing(q[None], 4)[0] >= min(2, cell.c))
 
 
-def run_cell(robot: str, seed: int, parts=PARTS) -> dict:
-    """One cell: the parts asked for (see the module docstring)."""
+def run_cell(robot: str, seed: int, parts=PARTS, fits: str = FITS) -> dict:
+    """One cell: the parts asked for (see the module docstring); fits: the active rounds' learners
+    (``collect_active``'s)."""
     t0 = time.perf_counter()
     cell = zoo_cell(robot, 2, seed)
     te = cell.dataset(TEST_SAMPLES, 2000 + seed, NOISE)  # fixed before either curve
@@ -156,7 +158,8 @@ def run_cell(robot: str, seed: int, parts=PARTS) -> dict:
     rng = np.random.default_rng(5000 + seed)
 
     def on_round(r, model):
-        act.append(point(model, te, floor, r["samples"]))
+        act.append({**point(model, te, floor, r["samples"]),
+                    **{k: r[k] for k in ("learner", "warm_cost", "fresh_cost") if k in r}})
         if act[-1]["ratio"] <= TARGET:
             raise StopActive
 
@@ -164,7 +167,7 @@ def run_cell(robot: str, seed: int, parts=PARTS) -> dict:
         q0 = spread_design(region, INITIAL, lambda q: seen(cell, q), seed=7000 + seed)
         init = replace(seq, joints=q0, pixels=cell.render(q0, NOISE, rng), actions=np.diff(q0, axis=0), extra={})
         collect_active(lambda q: cell.render(q, NOISE, rng), init, k=1, tol=-1.0, max_samples=ACTIVE_MAX,
-                       pool=POOL, seed=seed, on_round=on_round, region=region, horizon=HORIZON)
+                       pool=POOL, seed=seed, on_round=on_round, region=region, horizon=HORIZON, fits=fits)
     except StopActive:
         pass
     except Exception as ex:  # a failing run is a result of the table
@@ -179,11 +182,11 @@ class StopActive(Exception):
     """Raised by the evaluation's round callback once the measured target is met (the truth is the judge)."""
 
 
-def _task(robot: str, seed: int, parts=PARTS) -> dict:
+def _task(robot: str, seed: int, parts=PARTS, fits: str = FITS) -> dict:
     import torch
 
     torch.set_num_threads(1)
-    return run_cell(robot, seed, parts)
+    return run_cell(robot, seed, parts, fits)
 
 
 def prediction_points(row: dict) -> list[dict]:
@@ -253,7 +256,7 @@ def summarize(rows: list[dict]) -> dict:
 
 
 def run(robots=("ur5", "iiwa7", "random6"), cells: int = 20, jobs: int = 1, partial: str | None = None,
-        parts=PARTS, first: int = 0) -> dict:
+        parts=PARTS, first: int = 0, fits: str = FITS) -> dict:
     """The whole evaluation as one JSON-ready dict: {"summary", "rows", "config", "machine"}. Cells are the
     seeds first .. first + cells - 1, the robots interleaved (an interrupted run has the same number per
     robot, give or take one). partial: a JSON file rewritten (atomically) with the rows done so far."""
@@ -265,45 +268,47 @@ def run(robots=("ur5", "iiwa7", "random6"), cells: int = 20, jobs: int = 1, part
         rows.append(row)
         if partial:
             write_json_atomic(partial, to_jsonable({"rows": rows, "config": config(robots, cells, jobs, parts,
-                                                                                   first)}))
+                                                                                   first, fits)}))
         log.info(f"[{len(rows)}/{len(tasks)}] {row['robot']} cell {row['seed']}: needed random "
                  f"{row.get('needed_random')}, active {row.get('needed_active')} ({row['seconds']:.0f} s) "
                  f"{row['error']}")
 
     if jobs <= 1:
         for t in tasks:
-            take(_task(*t, parts))
+            take(_task(*t, parts, fits))
     else:
         with ProcessPoolExecutor(max_workers=jobs, mp_context=get_context("spawn")) as ex:
-            for fu in as_completed([ex.submit(_task, *t, parts) for t in tasks]):
+            for fu in as_completed([ex.submit(_task, *t, parts, fits) for t in tasks]):
                 take(fu.result())
-    return assemble(rows, robots, cells, jobs, time.perf_counter() - t0, parts, first)
+    return assemble(rows, robots, cells, jobs, time.perf_counter() - t0, parts, first, fits)
 
 
-def config(robots, cells: int, jobs: int, parts=PARTS, first: int = 0) -> dict:
+def config(robots, cells: int, jobs: int, parts=PARTS, first: int = 0, fits: str = FITS) -> dict:
     cmd = f"dvs active-eval --robots {' '.join(robots)} --cells {cells} --jobs {jobs}"
     if tuple(parts) != PARTS:
         cmd += f" --parts {' '.join(parts)}"
     if first:
         cmd += f" --first {first}"
+    if fits != FITS and "active" in parts:
+        cmd += f" --fits {fits}"
     return {"robots": list(robots), "cells": cells, "first": first, "parts": list(parts), "cameras": 2,
             "noise_px": NOISE, "predict_at": list(PREDICT_AT), "random_grid": list(RANDOM_GRID),
             "initial": INITIAL, "initial_design": "spread_design (farthest point in the home box, no model)",
             "active_max": ACTIVE_MAX, "suggest_per_round": 1, "pool": POOL,
-            "plan_horizon": HORIZON,
+            "plan_horizon": HORIZON, "round_fits": fits,
             "region": "home +- spread within the joint limits (candidates and criterion workspace)",
             "test_samples": TEST_SAMPLES, "within": WITHIN, "target_ratio": TARGET, "command": cmd}
 
 
 def assemble(rows: list[dict], robots, cells: int, jobs: int, seconds: float | None = None, parts=PARTS,
-             first: int = 0) -> dict:
+             first: int = 0, fits: str = FITS) -> dict:
     """The result dict of ``run`` from its rows (also for the rows of an interrupted run's partial file)."""
     rows = sorted(rows, key=lambda r: (r["robot"], r["seed"]))
     robots = [rb for rb in robots if any(r["robot"] == rb for r in rows)]
     summary = {"robots": [summarize([r for r in rows if r["robot"] == rb]) for rb in robots],
                "target_ratio": TARGET, "seconds": seconds,
                "cell_seconds_median": float(np.median([r["seconds"] for r in rows])) if rows else None}
-    return {"summary": summary, "rows": rows, "config": config(robots, cells, jobs, parts, first),
+    return {"summary": summary, "rows": rows, "config": config(robots, cells, jobs, parts, first, fits),
             "machine": machine_info()}
 
 
@@ -411,7 +416,12 @@ def section(res: dict) -> str:
                   "home box without a model, then one `dvs suggest` sample per round"
                   + (f", the most valuable of the next {cfg['plan_horizon']} planned together"
                      if cfg.get("plan_horizon", 1) > 1 else "")
-                  + ", candidates and criterion over the same box):", "",
+                  + ", candidates and criterion over the same box"
+                  + {"both": "; each round after the first learns warm from the previous round's model and "
+                             "afresh and keeps the better fit", "warm": "; each round after the first learns warm "
+                             "from the previous round's model (afresh when that does not explain the data)"}.get(
+                      cfg.get("round_fits", "fresh"), "")
+                  + "):", "",
                   "| robot | cells | random (median) | active (median) | active / random | per-cell ratio "
                   "(median) | active fewer / more | censored r / a |",
                   "| --- | --- | --- | --- | --- | --- | --- | --- |"]
@@ -462,6 +472,9 @@ def add_arguments(p) -> None:
     p.add_argument("--first", type=int, default=0, help="first cell seed")
     p.add_argument("--parts", nargs="+", default=list(PARTS), choices=list(PARTS))
     p.add_argument("--jobs", type=int, default=1)
+    p.add_argument("--fits", default=FITS, choices=list(ROUND_FITS), help="how an active round after the first "
+                   "learns: both (warm from the previous round's model and fresh, the better fit), warm (fresh "
+                   "when the warm fit does not explain the data), fresh (default: %(default)s)")
     p.add_argument("--out", default=None, help="JSON results (written atomically; rows so far in OUT.partial)")
     p.add_argument("--md", default=None, help="also render the markdown section (and its PNG figure) here")
     p.add_argument("--render", nargs="+", default=None, help="re-render --out / --md from these JSONs (a run's "
@@ -493,6 +506,7 @@ def merged(results: list[dict]) -> dict:
     runs = [c for c in cfgs if "active" in c.get("parts", PARTS)]
     if runs:  # the active part's own horizon (runs before planning ahead suggested greedily: 1)
         out["config"]["plan_horizon"] = runs[-1].get("plan_horizon", 1)
+        out["config"]["round_fits"] = runs[-1].get("round_fits", "fresh")  # runs before warm rounds: fresh
     out["machine"] = results[-1].get("machine", out["machine"])
     return out
 
@@ -510,6 +524,8 @@ def execute(a) -> int:
             res = assemble(old["rows"], cfg.get("robots", a.robots), cfg.get("cells", a.cells), 1,
                            old.get("summary", {}).get("seconds"), cfg.get("parts", PARTS), cfg.get("first", 0))
             res["config"] = {**res["config"], **cfg}  # the command that produced the rows
+            if "active" in res["config"].get("parts", PARTS):
+                res["config"].setdefault("round_fits", "fresh")  # runs before warm rounds learned afresh
             res["machine"] = old.get("machine", res["machine"])
         else:
             res = merged(olds)
@@ -518,7 +534,7 @@ def execute(a) -> int:
     if a.cells < 1:
         raise DVSError(f"--cells must be >= 1, found {a.cells}")
     write_outputs(run(a.robots, a.cells, a.jobs, partial=a.out + ".partial" if a.out else None, parts=a.parts,
-                      first=a.first), a.out, a.md)
+                      first=a.first, fits=a.fits), a.out, a.md)
     return 0
 
 

@@ -38,6 +38,14 @@ Active collection (``collect_active_on_cell``) starts from ``spread_design``: a 
 the box without a model (greedy farthest point, starting from the draw farthest from home), then learns, suggests one
 sample, observes, learns again (``collect_active``). On the zoo cells (``dvs active-eval``) a spread start
 reaches a given error in fewer samples than a random one, and the suggestions in fewer than either.
+
+Learning rounds (``round_learn``): with 7-8 samples the fresh learner's stage a sometimes lands in a wrong basin
+that fits the few samples (a round at 2-4x the floor followed by one at 50-130x held out). A round after the
+first therefore also refines the previous round's model on the grown dataset (``learning.refine``: stage c; the
+model maps joints to pixels and has no per-sample parameters, so a new sample needs only its joints) and keeps
+the fit that explains the data, between two that do the one of lower robust cost on the same pixels; the warm
+refit costs a few stage-c iterations, the fresh learner is kept because a poor early model's basin must not
+hold every later round.
 """
 
 from __future__ import annotations
@@ -66,13 +74,15 @@ from durablevs.learning.accuracy import (
     record_prediction,
     state_from_model,
 )
-from durablevs.learning.learn import learn
+from durablevs.learning.learn import learn, with_support, with_uncertainty
+from durablevs.learning.refine import refine, warm_refusal
 
 log = logging.getLogger(__name__)
 
 SPREAD = 1.2  # candidate draws: the training covariance times SPREAD^2
 MIN_FEATURES = 4
 CHUNK = 64
+ROUND_FITS = ("both", "warm", "fresh")  # collect_active's learners per round (see ``round_learn``)
 HORIZON = 4  # active collection plans this many samples ahead (plan_select); dvs active-eval measured it
 
 
@@ -365,32 +375,102 @@ class ActiveResult:
     reason: str
 
 
+def robust_cost(model, ds: Dataset, robust: str = "huber", robust_scale: float = 3.0) -> float:
+    """The robust cost sum_o rho(|pred_o - pixels_o|) of ``model`` on ``ds`` over the observed features (the
+    learner's kernel, ``solvers.RobustKernel``; no priors): the same number for any two models of one dataset.
+    A prediction behind a camera counts as a residual of 10^3 px."""
+    import torch
+
+    from durablevs.solvers import RobustKernel
+
+    assert ds.joints is not None and ds.pixels is not None
+    obs = np.isfinite(ds.pixels).all(-1)
+    e = np.linalg.norm(model.predict_np(ds.joints) - ds.pixels, axis=-1)[obs]
+    e = np.where(np.isfinite(e), e, 1e3)
+    return float(RobustKernel(robust, robust_scale).rho(torch.as_tensor(e)).sum())
+
+
+def round_learn(ds: Dataset, prev, seed: int = 0, learn_kw: dict | None = None, how: str = "both"):
+    """One learning round of active collection on ``ds`` (the previous round's samples plus the new ones),
+    ``prev`` the previous round's LearnResult (None: the first round). Returns (LearnResult, info).
+
+    ``how``: "fresh": ``learn`` afresh (every stage, every start); "warm": stage c from ``prev``'s model on
+    the grown dataset (``learning.refine``: the model maps joints to pixels, it has no per-sample parameters,
+    so a new sample needs nothing but its joints), the fresh learner when the warm fit is refused
+    (``warm_refusal``) or does not explain the data; "both": both, and the one that explains the data, between
+    two that do (or two that do not) the one of lower robust cost (``robust_cost``) on the same pixels. A few
+    samples can hold the fresh learner's stage a in a wrong basin that a round later fits the data as well as
+    the right one; the previous round's model starts stage c in the right one.
+    info: {"learner": "warm" / "fresh", "warm_cost", "fresh_cost" (None where not run), "reason"}."""
+    kw = dict(learn_kw or {})
+    info: dict = {"learner": "fresh", "warm_cost": None, "fresh_cost": None, "reason": ""}
+    robust, scale = kw.get("robust", "huber"), kw.get("robust_scale", 3.0)
+    warm = None
+    if prev is not None and how != "fresh":
+        why = warm_refusal(prev, kw.get("method", "dvs"), kw.get("snap_structure"))
+        if why is None:
+            try:
+                opts = {o: kw[o] for o in ("robust", "robust_scale", "max_iter", "intrinsics_prior", "marker_prior",
+                                           "noise_px") if o in kw}
+                warm = refine(ds, prev, **opts)
+                warm = with_uncertainty(with_support(warm, ds.joints), ds, ds.joints)
+                info["warm_cost"] = robust_cost(warm.model, ds, robust, scale)
+            except Exception as ex:  # a failed warm fit leaves the fresh learner
+                warm, why = None, f"warm refit failed: {type(ex).__name__}: {ex}"[:200]
+        info["reason"] = why or ""
+    warm_ok = warm is not None and warm.fit is not None and bool(warm.fit.explains)
+    if warm is not None and how == "warm" and warm_ok:
+        info.update(learner="warm", reason="the warm refit explains the data")
+        return warm, info
+    fresh = learn(ds, seed=seed, **kw)
+    info["fresh_cost"] = robust_cost(fresh.model, ds, robust, scale)
+    if warm is None:
+        return fresh, info
+    fresh_ok = fresh.fit is None or bool(fresh.fit.explains)
+    if how == "warm":
+        info["reason"] = "the warm refit does not explain the data"
+        return fresh, info
+    if (warm_ok, -info["warm_cost"]) > (fresh_ok, -info["fresh_cost"]):
+        info.update(learner="warm", reason=("only the warm fit explains the data" if warm_ok and not fresh_ok else
+                                            "lower robust cost"))
+        return warm, info
+    info["reason"] = ("only the fresh fit explains the data" if fresh_ok and not warm_ok else
+                      "lower or equal robust cost")
+    return fresh, info
+
+
 def collect_active(observe: Callable, initial: Dataset, k: int = 2, tol: float = DEFAULT_TOL,
                    max_samples: int = 60, pool: int = 300, seed: int = 0, limits: np.ndarray | None = None,
                    accept: Callable | None = None, min_samples: int = 0, learn_kw: dict | None = None,
                    on_round: Callable | None = None, region: Region | None = None,
-                   horizon: int = HORIZON) -> ActiveResult:
+                   horizon: int = HORIZON, fits: str = "both") -> ActiveResult:
     """Active collection: learn from ``initial`` (a few random samples, with joints), then repeat: suggest k
     samples, ``observe(q (k, n)) -> pixels (k, c, m, 2)`` (move there and detect), learn again, until the
     predicted held-out error is within ``tol`` of the noise floor (``Prediction.good_enough``; not before
-    ``min_samples``) or ``max_samples`` are spent. on_round(round dict, model) after each learning round."""
+    ``min_samples``) or ``max_samples`` are spent. on_round(round dict, model) after each learning round.
+    fits: how a round after the first learns (``round_learn``: "both" warm from the previous round's model and
+    fresh, the better fit taken; "warm"; "fresh"); each round's dict says which was taken ("learner")."""
     if initial.joints is None or initial.pixels is None:
         raise DVSError("active collection needs the initial samples' 'joints' and 'pixels'")
+    if fits not in ROUND_FITS:
+        raise DVSError(f"fits must be one of {', '.join(ROUND_FITS)}, found {fits!r}")
     ds = initial
     rounds: list = []
+    prev = None
     while True:
         assert ds.joints is not None and ds.pixels is not None
-        res = learn(ds, seed=seed, **(learn_kw or {}))
+        res, how = round_learn(ds, prev, seed, learn_kw, fits)
+        prev = res
         if META_KEY not in res.model.meta:  # learning records it; a method that does not
             record_prediction(res.model, ds.joints, np.asarray(np.isfinite(ds.pixels).all(-1)), seed=seed)
         pred = prediction_of(res.model)
         explains = res.fit is None or bool(res.fit.explains)
         r = {"samples": int(ds.T), "predicted_ratio": pred.ratio, "predicted_heldout_px": pred.heldout_px,
-             "explains": explains}
+             "explains": explains, **how}
         rounds.append(r)
         if on_round is not None:
             on_round(r, res.model)
-        log.info(f"active: {ds.T} samples, predicted ratio {pred.ratio:.3f}")
+        log.info(f"active: {ds.T} samples, predicted ratio {pred.ratio:.3f} ({how['learner']} fit)")
         if explains and pred.good_enough(tol) and ds.T >= min_samples:
             return ActiveResult(ds, res.model, pred, rounds, True,
                                 f"predicted held-out error {pred.ratio:.3f} x the floor after {ds.T} samples")
