@@ -99,3 +99,19 @@ def test_collect_active_records_the_learner_of_each_round(wrong_basin):
     assert rounds[1]["warm_cost"] < rounds[1]["fresh_cost"] and rounds[1]["explains"]
     with pytest.raises(DVSError, match="fits must be one of"):
         collect_active(observe, init, fits="cold")
+
+
+def test_the_evaluation_counts_the_warm_rounds_kept():
+    from durablevs.experiments.active_eval import section, summarize
+
+    pt = {"ratio": 1.0, "predicted_ratio": 1.0}
+    rows = [{"robot": "ur5", "seed": s, "predicted": [], "random": [{**pt, "samples": 9}], "needed_random": 9,
+             "needed_active": 8, "active": [{**pt, "samples": 6, "learner": "fresh"},
+                                            {**pt, "samples": 7, "learner": "warm"},
+                                            {**pt, "samples": 8, "learner": "fresh" if s else "warm"}]}
+            for s in range(2)]
+    s = summarize(rows)
+    assert (s["rounds_after_first"], s["rounds_warm"]) == (4, 3)
+    cfg = {"command": "c", "cameras": 2, "noise_px": 0.4, "test_samples": 1, "initial": 6, "round_fits": "both"}
+    md = section({"config": cfg, "summary": {"robots": [s]}})
+    assert "ur5 3 of 4" in md and "learns warm from the previous round's model and afresh" in md

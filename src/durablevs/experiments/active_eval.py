@@ -251,6 +251,10 @@ def summarize(rows: list[dict]) -> dict:
                 at[str(T)] = {"cells": len(pts), "ratio_median": float(np.median([p["ratio"] for p in pts])),
                               "predicted_ratio_median": float(np.median([p["predicted_ratio"] for p in pts]))}
         out["active_at"] = at
+        later = [p for r in act for p in r["active"] if "learner" in p and p["samples"] > INITIAL]
+        if later:  # the rounds after the first: which learner's fit was kept (``learning.suggest.round_learn``)
+            out["rounds_after_first"] = len(later)
+            out["rounds_warm"] = int(sum(p["learner"] == "warm" for p in later))
     out["failed"] = int(sum(bool(r.get("error")) for r in rows))
     return out
 
@@ -435,7 +439,13 @@ def section(res: dict) -> str:
         stand = "; ".join(f"{s['robot']} at {T}: {v['ratio_median']:.3f} / {v['predicted_ratio_median']:.3f} "
                           f"({v['cells']} cells)" for s in act for T, v in s.get("active_at", {}).items()
                           if int(T) == int(0.6 * s["needed_random_median"]))
-        lines += ["", f"Samples to {EARLY}x the floor (median, random / active): {early}.", "",
+        kept = "; ".join(f"{s['robot']} {s['rounds_warm']} of {s['rounds_after_first']}" for s in act
+                         if s.get("rounds_after_first"))
+        lines += ["", f"Samples to {EARLY}x the floor (median, random / active): {early}.", ""]
+        if kept:
+            lines += [f"Active rounds after the first whose warm fit was kept (lower robust cost on the same data "
+                      f"than the fresh learner's, or the only one that explains it): {kept}.", ""]
+        lines += [
                   "Active runs at the sample count the 0.6 target needs (0.6 x the random median, rounded down), "
                   "over the cells not yet at the target, median measured / predicted ratio (the prediction counts "
                   f"the parameters' variance only): {stand}.", "",
