@@ -2,7 +2,8 @@
 needed by active collection vs random actions around home.
 
 ``dvs active-eval [--robots ur5 iiwa7 random6] [--cells 20] [--parts predicted active] [--jobs 1]
-[--out docs/active.json] [--md docs/active.md]`` (or ``python -m durablevs.experiments.active_eval ...``).
+[--fits both|warm|fresh] [--out docs/active.json] [--md docs/active.md]`` (or ``python -m
+durablevs.experiments.active_eval ...``).
 
 Cells: ``experiments.zoo_eval.zoo_cell`` (independent numpy DH + ``cv2.projectPoints`` generator, 2 cameras,
 3 markers, 0.4 px noise). Held-out error and floor exactly as ``zoo_eval.run_cell``: mean pixel distance of the
@@ -22,7 +23,9 @@ Per cell (``run_cell``), two parts:
   random sequence skips it), then ``learning.suggest.collect_active`` with one suggestion per round over the
   same box (``Region(home, spread, limits)``: the candidates and the criterion's workspace are draws of the
   box the model predicts in view; each round plans the next ``learning.suggest.HORIZON`` samples together
-  and takes the most valuable; the truth renders each suggested configuration with 0.4 px noise), until
+  and takes the most valuable; each round after the first learns warm from the previous round's model and
+  afresh and keeps the better fit, ``--fits`` / ``learning.suggest.round_learn``; the truth renders each
+  suggested configuration with 0.4 px noise), until
   the measured ratio <= ``TARGET`` or ``ACTIVE_MAX`` samples. What the active side knows of the cell: home,
   spread and limits (what random collection around home is given), and the samples it collected.
 * samples needed = the first T whose measured ratio <= ``TARGET``; a run that never gets there counts as
