@@ -55,6 +55,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 
 import numpy as np
+import torch
 
 from durablevs.core.errors import DVSError
 from durablevs.hardware.collection import collect
@@ -76,6 +77,7 @@ from durablevs.learning.accuracy import (
 )
 from durablevs.learning.learn import learn, with_support, with_uncertainty
 from durablevs.learning.refine import refine, warm_refusal
+from durablevs.solvers import RobustKernel
 
 log = logging.getLogger(__name__)
 
@@ -379,10 +381,6 @@ def robust_cost(model, ds: Dataset, robust: str = "huber", robust_scale: float =
     """The robust cost sum_o rho(|pred_o - pixels_o|) of ``model`` on ``ds`` over the observed features (the
     learner's kernel, ``solvers.RobustKernel``; no priors): the same number for any two models of one dataset.
     A prediction behind a camera counts as a residual of 10^3 px."""
-    import torch
-
-    from durablevs.solvers import RobustKernel
-
     assert ds.joints is not None and ds.pixels is not None
     obs = np.isfinite(ds.pixels).all(-1)
     e = np.linalg.norm(model.predict_np(ds.joints) - ds.pixels, axis=-1)[obs]
