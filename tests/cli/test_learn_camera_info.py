@@ -89,3 +89,33 @@ def test_bad_camera_info_is_one_line_and_no_model(cell_files, tmp_path, capsys):
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and msg in err[0], (args, err)
         assert not out.exists()
+
+
+def test_learning_from_actions_takes_the_priors_and_refuses_a_lens(cell_files, tmp_path, capsys, monkeypatch):
+    """A dataset with actions and no joints: --intrinsics-prior and --marker-prior reach learn_from_actions
+    (they were dropped before), and a lens model it cannot fit is one line, not silently the pinhole."""
+    from dataclasses import replace
+
+    import durablevs.learning.learn as learn_mod
+    from durablevs.io.dataset import load_dataset
+
+    train, _, _ = cell_files
+    ds = load_dataset(train)
+    assert ds.actions is not None
+    actions_only = str(tmp_path / "actions.npz")
+    replace(ds, joints=None).save(actions_only)
+    seen = {}
+
+    def fake(d, **kw):
+        seen.update(kw)
+        raise learn_mod.DVSError("stop here")
+
+    monkeypatch.setattr(learn_mod, "learn_from_actions", fake)
+    out = tmp_path / "m.json"
+    assert main(["learn", actions_only, "--out", str(out), "--intrinsics-prior", "0.01", "0.004",
+                 "--marker-prior", "50"]) == 2
+    assert seen["intrinsics_prior"] == (0.01, 0.004) and seen["marker_prior"] == 50
+    capsys.readouterr()
+    assert main(["learn", actions_only, "--out", str(out), "--distortion", "radial"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "fits the pinhole model only" in err[0] and not out.exists()

@@ -279,8 +279,14 @@ def cmd_learn(a) -> int:
                     "distortion": a.distortion,
                 }
             )
-        elif a.action_noise is not None:
-            kw["action_noise"] = a.action_noise  # checked by learn_from_actions
+        else:
+            if a.distortion not in ("auto", "none"):
+                raise DVSError(f"--distortion {a.distortion}: learning from actions ({a.train} has no 'joints') "
+                               "fits the pinhole model only; give auto or none")
+            kw.update({"marker_prior": a.marker_prior or None,
+                       "intrinsics_prior": tuple(a.intrinsics_prior) if a.intrinsics_prior[0] > 0 else None})
+            if a.action_noise is not None:
+                kw["action_noise"] = a.action_noise  # checked by learn_from_actions
         if a.noise_px is not None:
             kw["noise_px"] = a.noise_px
         if a.keep_outliers:

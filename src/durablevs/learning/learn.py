@@ -79,7 +79,7 @@ def learn(ds: Dataset, method: str = "dvs", seed: int = 0,
         if snap_structure is not None:
             from_actions["snap_structure"] = snap_structure
         res = learn_from_actions(ds, method=method, seed=seed, robust=robust, robust_scale=robust_scale,
-                                 **from_actions)
+                                 intrinsics_prior=intrinsics_prior, marker_prior=marker_prior, **from_actions)
         assert res.joints is not None and ds.pixels is not None
         res.fit = fit_verdict(res.model.predict_np(res.joints), ds.pixels, noise_px)
         res.model.meta["fit"] = res.fit.to_dict()
