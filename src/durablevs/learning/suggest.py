@@ -206,6 +206,21 @@ def spread_design(region: Region, count: int, seen: Callable, seed: int = 0, dra
     return z[chosen]
 
 
+def _update(C: np.ndarray, J: np.ndarray, sigma2: float) -> np.ndarray:
+    """C (p, p) after observing one sample with Jacobian J (R, p) (Woodbury, rank R)."""
+    B = J @ C
+    G = sigma2 * np.eye(len(J)) + B @ J.T
+    C = C - B.T @ np.linalg.solve(G, B)
+    return 0.5 * (C + C.T)
+
+
+def _observed(C: np.ndarray, Jc: np.ndarray, idx, sigma2: float) -> np.ndarray:
+    """C (p, p) after observing the candidates ``idx`` of Jc (N, R, p) in turn (``_update``)."""
+    for j in idx:
+        C = _update(C, Jc[j], sigma2)
+    return C
+
+
 def greedy_select(C: np.ndarray, M: np.ndarray, Jc: np.ndarray, sigma2: float,
                   k: int) -> tuple[list[int], np.ndarray, np.ndarray]:
     """Sequential greedy expected-error design. C (p, p) parameter covariance, M (p, p) workspace matrix
@@ -216,32 +231,22 @@ def greedy_select(C: np.ndarray, M: np.ndarray, Jc: np.ndarray, sigma2: float,
     eye = np.eye(R)
     step = max(1, int(2e7 // max(R * R, 1)))  # candidates per batch: G, A are (step, R, R)
 
-    def gains_of(Cm: np.ndarray, idx: slice):
+    def gains_of(Cm: np.ndarray, idx: slice) -> np.ndarray:
         B = Jc[idx] @ Cm  # (b, R, p)
         G = sigma2 * eye + B @ Jc[idx].transpose(0, 2, 1)
         A = (B @ M) @ B.transpose(0, 2, 1)
-        return np.einsum("nrr->n", np.linalg.solve(G, A)), B, G
+        return np.einsum("nrr->n", np.linalg.solve(G, A))
 
     chosen: list[int] = []
     gains: list[float] = []
     for _ in range(min(k, N)):
-        gain = np.concatenate([gains_of(C, slice(s, s + step))[0] for s in range(0, N, step)])
+        gain = np.concatenate([gains_of(C, slice(s, s + step)) for s in range(0, N, step)])
         gain[chosen] = -np.inf
         i = int(np.argmax(gain))
         chosen.append(i)
         gains.append(float(gain[i]))
-        _, B, G = gains_of(C, slice(i, i + 1))
-        C = C - B[0].T @ np.linalg.solve(G[0], B[0])
-        C = 0.5 * (C + C.T)
+        C = _update(C, Jc[i], sigma2)
     return chosen, np.array(gains), C
-
-
-def _update(C: np.ndarray, J: np.ndarray, sigma2: float) -> np.ndarray:
-    """C (p, p) after observing one sample with Jacobian J (R, p) (Woodbury, rank R)."""
-    B = J @ C
-    G = sigma2 * np.eye(len(J)) + B @ J.T
-    C = C - B.T @ np.linalg.solve(G, B)
-    return 0.5 * (C + C.T)
 
 
 def plan_select(C: np.ndarray, M: np.ndarray, Jc: np.ndarray, sigma2: float, k: int, horizon: int = 1,
@@ -261,9 +266,7 @@ def plan_select(C: np.ndarray, M: np.ndarray, Jc: np.ndarray, sigma2: float, k: 
             changed = False
             for i in range(H):
                 rest = plan[:i] + plan[i + 1:]
-                Cr = C
-                for j in rest:
-                    Cr = _update(Cr, Jc[j], sigma2)
+                Cr = _observed(C, Jc, rest, sigma2)
                 masked = Jc.copy()
                 masked[rest] = 0.0  # a candidate already planned adds nothing
                 best, _, _ = greedy_select(Cr, M, masked, sigma2, 1)
@@ -275,22 +278,12 @@ def plan_select(C: np.ndarray, M: np.ndarray, Jc: np.ndarray, sigma2: float, k: 
                         changed = True
             if not changed:
                 break
-    Cp = C
-    for j in plan:
-        Cp = _update(Cp, Jc[j], sigma2)
-    total = np.trace(Cp @ M)
-    value = []
-    for i in range(H):  # what the plan loses without sample i
-        Cr = C
-        for j in plan[:i] + plan[i + 1:]:
-            Cr = _update(Cr, Jc[j], sigma2)
-        value.append(np.trace(Cr @ M) - total)
+    total = np.trace(_observed(C, Jc, plan, sigma2) @ M)
+    # what the plan loses without sample i
+    value = [np.trace(_observed(C, Jc, plan[:i] + plan[i + 1:], sigma2) @ M) - total for i in range(H)]
     order = np.argsort(value)[::-1][:k]
     chosen = [plan[i] for i in order]
-    Cc = C
-    for j in chosen:
-        Cc = _update(Cc, Jc[j], sigma2)
-    return chosen, np.array([value[i] for i in order]), Cc
+    return chosen, np.array([value[i] for i in order]), _observed(C, Jc, chosen, sigma2)
 
 
 @dataclass
