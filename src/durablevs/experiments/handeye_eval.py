@@ -248,10 +248,21 @@ def held_out(cell, seed: int) -> dict:
 def model_errors(model: DVSModel, ho: dict, marker: float = MARKER) -> dict:
     """A model's gauge-free errors (``_errors`` keys plus "marker_cam_mm") after ``metric_calibration(model,
     marker)``; ``ho`` from :func:`held_out`."""
-    cal = metric_calibration(model, marker)
+    return calibration_errors(metric_calibration(model, marker), ho)
+
+
+def calibration_errors(cal, ho: dict) -> dict:
+    """An exported calibration's gauge-free errors (``_errors`` keys plus "marker_cam_mm") against ``ho``."""
     e = _errors(gauge_free(cal.T_base_cam), ho["truth"])
     e["marker_cam_mm"] = _corner_errors(cal.corners_cam(ho["q"]), ho["p_cam"], ho["seen"])
     return e
+
+
+def scale_error(cal, cell, ho: dict) -> float:
+    """The metric scale's relative error: camera 0's distance from the learned base origin (on joint 1's axis at
+    d_1) against the truth's."""
+    return float(np.linalg.norm(cal.T_base_cam[0, :3, 3]) /
+                 np.linalg.norm(ho["T_base_cam"][0, :3, 3] - [0, 0, cell.arm.dh[0, 1]]) - 1.0)
 
 
 # Known intrinsics: the prior of stage c around the true K with these relative sigmas (focal, principal point)
@@ -468,9 +479,7 @@ def variant_errors(cell, ds, seed: int, ho: dict) -> dict:
                                                    / cell.K_true[:, 0] - 1.0).tolist()}
     # diagnosis, not a method: the same model with the scale that makes camera 0's distance exact (the most a
     # better metric scale, e.g. from a datasheet's link lengths, could give)
-    cal = metric_calibration(res.model, MARKER)
-    scale_err = float(np.linalg.norm(cal.T_base_cam[0, :3, 3]) /
-                      np.linalg.norm(ho["T_base_cam"][0, :3, 3] - [0, 0, cell.arm.dh[0, 1]]) - 1.0)
+    scale_err = scale_error(metric_calibration(res.model, MARKER), cell, ho)
     out["ours_camera_info"]["scale_error_rel"] = scale_err
     out["ours_camera_info_oracle_scale"] = model_errors(res.model, ho, MARKER / (1.0 + scale_err))
     return out
@@ -522,7 +531,6 @@ def run_cell(family: str, seed: int, samples: int = 50) -> dict:
     ds = cell.dataset(samples, seed, NOISE)
     row: dict = {"family": family, "seed": seed, "samples": samples}
     ho = held_out(cell, seed)
-    truth, T_base_cam_true, q_test, p_cam_true, seen = ho["truth"], ho["T_base_cam"], ho["q"], ho["p_cam"], ho["seen"]
     t0 = time.perf_counter()
     try:
         res = learn(ds, seed=seed)
@@ -531,19 +539,14 @@ def run_cell(family: str, seed: int, samples: int = 50) -> dict:
         return row
     row["learn_s"] = time.perf_counter() - t0
     cal = metric_calibration(res.model, MARKER)
-    # the scale's relative error: camera 0's distance from the learned base origin (on joint 1's axis at d_1)
-    row["scale_error_rel"] = float(np.linalg.norm(cal.T_base_cam[0, :3, 3]) /
-                                  np.linalg.norm(T_base_cam_true[0, :3, 3] - [0, 0, cell.arm.dh[0, 1]]) - 1.0)
+    row["scale_error_rel"] = scale_error(cal, cell, ho)
     K_learned = res.model.cameras.K.detach().numpy()
     row["focal_error_rel"] = (K_learned[:, 0] / cell.K_true[:, 0] - 1.0).tolist()
     row["nominal_focal_error_rel"] = (cell.intrinsics[:, 0] / cell.K_true[:, 0] - 1.0).tolist()
-    row["ours"] = _errors(gauge_free(cal.T_base_cam), truth)
-    row["ours"]["marker_cam_mm"] = _corner_errors(cal.corners_cam(q_test), p_cam_true, seen)
+    row["ours"] = calibration_errors(cal, ho)
     row.update(variant_errors(cell, ds, seed, ho))
     # diagnosis, not a method: the same model with the scale that makes camera 0's distance exact
-    oracle = metric_calibration(res.model, MARKER / (1.0 + row["scale_error_rel"]))
-    row["ours_oracle_scale"] = _errors(gauge_free(oracle.T_base_cam), truth)
-    row["ours_oracle_scale"]["marker_cam_mm"] = _corner_errors(oracle.corners_cam(q_test), p_cam_true, seen)
+    row["ours_oracle_scale"] = model_errors(res.model, ho, MARKER / (1.0 + row["scale_error_rel"]))
     for name, K in (("opencv_nominal", cell.intrinsics), ("opencv_true", cell.K_true)):
         row[name] = opencv_errors(cell, ds, K, ho)
     return row
