@@ -212,7 +212,7 @@ def hand_true_model(cell):
 
 def camera_info_prior(a, ds):
     """``dvs learn --camera-info``: None without it, else ((focal, centre) sigmas, the dataset with the files'
-    intrinsics and distortion as its nominal ones: the prior centre)."""
+    intrinsics and distortion as its nominal ones: the prior centre, the files)."""
     from durablevs.io.camera_info import CAMERA_INFO_SIGMA, read_camera_info, with_camera_info
 
     if a.camera_info is None:
@@ -228,7 +228,7 @@ def camera_info_prior(a, ds):
     paths = a.camera_info.split(",")
     if not all(p.strip() for p in paths):
         raise DVSError(f"--camera-info: an empty file name in {a.camera_info!r}; expected YAML[,YAML], one per camera")
-    return sigma, with_camera_info(ds, [read_camera_info(p) for p in paths], paths)
+    return sigma, with_camera_info(ds, [read_camera_info(p) for p in paths], paths), paths
 
 
 def cmd_learn(a) -> int:
@@ -270,21 +270,16 @@ def cmd_learn(a) -> int:
         kw = {} if a.structure == "auto" else {"snap_structure": a.structure == "snap"}
         if ds.joints is not None and a.action_noise is not None:
             raise DVSError(f"--action-noise applies to learning from actions; {a.train} has 'joints'")
+        # the priors, for learning from joints and from actions alike (camera_info: joints only, checked above)
+        kw["marker_prior"] = a.marker_prior or None
+        kw["intrinsics_prior"] = (k_sigma[0] if k_sigma is not None else tuple(a.intrinsics_prior)
+                                  if a.intrinsics_prior[0] > 0 else None)
         if ds.joints is not None:
-            kw.update(
-                {
-                    "marker_prior": a.marker_prior or None,
-                    "intrinsics_prior": (k_sigma[0] if k_sigma is not None else tuple(a.intrinsics_prior)
-                                         if a.intrinsics_prior[0] > 0 else None),
-                    "distortion": a.distortion,
-                }
-            )
+            kw["distortion"] = a.distortion
         else:
             if a.distortion not in ("auto", "none"):
                 raise DVSError(f"--distortion {a.distortion}: learning from actions ({a.train} has no 'joints') "
                                "fits the pinhole model only; give auto or none")
-            kw.update({"marker_prior": a.marker_prior or None,
-                       "intrinsics_prior": tuple(a.intrinsics_prior) if a.intrinsics_prior[0] > 0 else None})
             if a.action_noise is not None:
                 kw["action_noise"] = a.action_noise  # checked by learn_from_actions
         if a.noise_px is not None:
@@ -293,7 +288,7 @@ def cmd_learn(a) -> int:
             kw["outliers"] = False
         res = learn(ds, method=method, seed=a.seed, robust=a.robust, robust_scale=a.robust_scale, **kw)
         if k_sigma is not None:
-            res.model.meta["intrinsics_prior"] = {"source": "camera_info", "files": a.camera_info.split(","),
+            res.model.meta["intrinsics_prior"] = {"source": "camera_info", "files": k_sigma[2],
                                                   "sigma_focal": k_sigma[0][0], "sigma_centre": k_sigma[0][1]}
         explains = res.fit is None or res.fit.explains
         written = explains or a.allow_poor_fit
