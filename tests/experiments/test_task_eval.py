@@ -96,7 +96,7 @@ def test_step_in_takes_the_given_spiral(monkeypatch):
 
 def test_relearn_after_bump_observes_until_the_last_change_has_its_samples(monkeypatch):
     # the cameras of the learner's events are kept in S["relearned"]; a change taken late in the batch gets
-    # `samples` observations after its alarm, one pending is decided first; an insert trial goes through _insert
+    # `samples` observations after its alarm, one pending is decided first; an insert trial takes the insert's spiral
     class Learner:
         model = SimpleNamespace(m=12, meta={})
 
@@ -121,10 +121,15 @@ def test_relearn_after_bump_observes_until_the_last_change_has_its_samples(monke
         kinds = te.relearn_after_bump(S, np.random.default_rng(0), samples=4, extra=extra)
         assert learner.t == n and kinds == ["camera-moved"] * len(learner.change_at) and S["relearned"] == {0}
     called = []
-    monkeypatch.setattr(te, "_insert", lambda S, record=None: called.append(1) or skills.SkillResult(
+    monkeypatch.setattr(te, "metres_per_unit", lambda model, flange, size: 0.5)
+    monkeypatch.setattr(te, "approach", lambda *a, **kw: called.append((a, kw)) or skills.SkillResult(
         reason="object not seen"))
-    S["task"] = "insert"
-    assert te.trial_dvs(S, np.eye(4))["reason"] == "object not seen" and called == [1]
+    S.update(task="insert", name="fixture", up_ee=np.array([0.0, 0.0, 1.0]), unit_m=1.0)
+    assert te.trial_dvs(S, np.eye(4))["reason"] == "object not seen" and len(called) == 1
+    (args, kw), = called
+    # the insert's longer spiral, on the model's unit as it is now (not the setup's), finishing on joints
+    assert args[5] == 0.5 and kw["finish_on_joints"] and kw["servo_down_to"] == te.INSERT_SERVO_DOWN_TO
+    np.testing.assert_array_equal(kw["spiral"], skills.spiral_offsets(te.INSERT_SEARCH_TRIES, te.INSERT_SEARCH_STEP_M))
 
 
 def test_section_marks_superseded_rows():

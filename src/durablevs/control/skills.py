@@ -116,7 +116,8 @@ class SkillResult:
 
 def approach(robot, model, group: str, up_ee: np.ndarray, offsets_m: Sequence[float], unit_m: float,
              config: ServoConfig | None = None, result: SkillResult | None = None, record=None,
-             servo_down_to: float = 0.0, finish_on_joints: bool = False) -> SkillResult:
+             servo_down_to: float = 0.0, finish_on_joints: bool = False,
+             spiral: np.ndarray | None = None) -> SkillResult:
     """Servo the gripper onto the object seen by ``group`` in stages: for each offset d (metres, last 0), infer
     the joints that put the group (shifted by d along up_ee (3,), in the ee frame) where the object is seen,
     and servo the flange features to their predicted pixels there (stages with d >= servo_down_to), or only
@@ -126,7 +127,8 @@ def approach(robot, model, group: str, up_ee: np.ndarray, offsets_m: Sequence[fl
     go to each later stage's inferred joints as such, not by their difference from the last stage. The flange's
     markers sit ~25 cm from a held peg's tip, so a servo that matches their pixels to 0.3 px can leave the tip
     millimetres off; the inferred joints come from the object's own features and put it within ~0.5 mm (see
-    docs/tasks.md). The object is observed once, before."""
+    docs/tasks.md). The object is observed once, before. ``spiral``: the lateral search of the steps below
+    servo_down_to (``step_in``; default ``spiral_offsets()``)."""
     groups = groups_of(model)
     flange, idx = groups["flange"], groups[group]
     res = result or SkillResult()
@@ -163,7 +165,7 @@ def approach(robot, model, group: str, up_ee: np.ndarray, offsets_m: Sequence[fl
         if record is not None:
             record(robot)
     if finish_on_joints and stepped:
-        step_in(robot, model, idx, uv_obj, up, stepped, unit_m, limits, res, record)
+        step_in(robot, model, idx, uv_obj, up, stepped, unit_m, limits, res, record, spiral=spiral)
     return res
 
 

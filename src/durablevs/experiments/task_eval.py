@@ -14,7 +14,7 @@ Each trial puts the block (or fixture) at a random pose on the table (the same p
   the group shifted along its approach axis by 10 / 4 / 0 cm (grasp) or 12 / 4.5 cm (insert), servo on the
   flange's features at each stage; insert then moves to the 4.5 cm stage's inferred joints and goes 1 cm at a
   time into the hole to each stage's inferred joints, guarded by the joint torques, with a spiral search on
-  contact: ``skills.step_in``, 24 tries out to 1.75 mm, ``_insert``), then close and lift 10 cm (grasp);
+  contact: ``skills.step_in``, 24 tries out to 1.75 mm for insert), then close and lift 10 cm (grasp);
 * ``calibrated`` (baseline): the object's pose from its markers (multi-camera PnP with the calibrated cameras and
   the object's designed marker positions), the designed grasp, inverse kinematics with the datasheet (URDF)
   kinematics, and at each stage calibrated IBVS on the flange's features (``control.ibvs``), cameras with 1 %
@@ -39,7 +39,6 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
-from durablevs.control import skills
 from durablevs.control.ibvs import CalibratedIBVS
 from durablevs.control.loop import ServoConfig, servo
 from durablevs.control.skills import (
@@ -50,7 +49,7 @@ from durablevs.control.skills import (
     lift,
     marker_axes,
     metres_per_unit,
-    only,
+    spiral_offsets,
 )
 from durablevs.core.errors import DVSError
 from durablevs.core.geometry import np_inv, np_T
@@ -77,7 +76,7 @@ log = logging.getLogger(__name__)
 GRASP_OFFSETS = (0.10, 0.04, 0.0)
 INSERT_OFFSETS = (0.12, 0.045, 0.035, 0.025, 0.015, 0.005, 0.0)
 INSERT_SERVO_DOWN_TO = 0.04  # below: 1 cm steps into the hole, inferred, not servoed
-# insert (``_insert``): a spiral search of INSERT_SEARCH_TRIES out to INSERT_SEARCH_STEP_M * sqrt(tries) = 1.75 mm
+# insert (``trial_dvs``): a spiral search of INSERT_SEARCH_TRIES out to INSERT_SEARCH_STEP_M * sqrt(tries) = 1.75 mm
 # (skills' default: SEARCH_TRIES = 12 out to 0.87 mm; after a re-learned camera only, at c653ea8 and d759657)
 INSERT_SEARCH_TRIES, INSERT_SEARCH_STEP_M = 24, 0.000357
 LEARN_POSE = (np.array([0.46, 0.0, 0.36]), 0.0)  # where the object is held for its 5 views (hand position, yaw)
@@ -218,39 +217,22 @@ def _finish_grasp(S: dict, T_obj0: np.ndarray, lift_fn) -> bool:
     return bool(dz >= 0.08 and cell.finger_contacts(cell.obj) == 2)
 
 
-def _insert(S: dict, record=None) -> SkillResult:
-    """Ours' insert: ``approach`` with the steps into the hole (``skills.step_in``) on a longer spiral search
-    (INSERT_SEARCH_TRIES out to 1.75 mm, not skills' 12 out to 0.87 mm), on the unit of the model as it is now (a
-    re-learned camera 0 re-gauges it: the learner keeps camera 0 at distance 1). After a bump the re-learned camera
-    puts the peg's end up to 0.9 mm off the hole's axis at the inferred joints, and the peg shifts in the fingers
-    on contact (docs/task_diag_bump.json); placements that needed 17 and 22 tries went in. What no lateral search
-    fixes: the square peg turned in the fingers by more than ~2.9 deg (it then does not fit the hole)."""
-    cell, model = S["cell"], S["model"]
-    groups = model.meta[GROUPS_KEY]
-    idx, flange = groups[S["name"]], groups["flange"]
-    uv_obj = only(cell.observe(), idx)  # what approach sees first (the hand is away)
-    unit = metres_per_unit(model, flange, MARKER_SIZE)
-    up = np.asarray(S["up_ee"], dtype=np.float64)
-    servoed = [d for d in INSERT_OFFSETS if d >= INSERT_SERVO_DOWN_TO]
-    stepped = [d for d in INSERT_OFFSETS if d < INSERT_SERVO_DOWN_TO]
-    res = approach(cell, model, S["name"], up, servoed, unit, result=SkillResult(), record=record,
-                   servo_down_to=INSERT_SERVO_DOWN_TO, finish_on_joints=True)
-    if res.reason:
-        return res
-    skills.step_in(cell, model, idx, uv_obj, up, stepped, unit, cell.joint_limits, res, record,
-                    spiral=skills.spiral_offsets(INSERT_SEARCH_TRIES, INSERT_SEARCH_STEP_M))
-    return res
-
-
 def trial_dvs(S: dict, T_obj0: np.ndarray, record=None) -> dict:
     cell, model = S["cell"], S["model"]
-    offs = GRASP_OFFSETS if S["task"] == "grasp" else INSERT_OFFSETS
     if S["task"] == "insert":
-        res = _insert(S, record)
+        # the steps into the hole on a longer spiral search (INSERT_SEARCH_TRIES out to 1.75 mm, not skills' 12
+        # out to 0.87 mm), on the unit of the model as it is now (a re-learned camera 0 re-gauges it: the learner
+        # keeps camera 0 at distance 1). After a bump the re-learned camera puts the peg's end up to 0.9 mm off the
+        # hole's axis at the inferred joints, and the peg shifts in the fingers on contact
+        # (docs/task_diag_bump.json); placements that needed 17 and 22 tries went in. What no lateral search
+        # fixes: the square peg turned in the fingers by more than ~2.9 deg (it then does not fit the hole).
+        unit = metres_per_unit(model, model.meta[GROUPS_KEY]["flange"], MARKER_SIZE)
+        res = approach(cell, model, S["name"], S["up_ee"], INSERT_OFFSETS, unit, result=SkillResult(),
+                       record=record, servo_down_to=INSERT_SERVO_DOWN_TO, finish_on_joints=True,
+                       spiral=spiral_offsets(INSERT_SEARCH_TRIES, INSERT_SEARCH_STEP_M))
     else:
-        res = approach(cell, model, S["name"], S["up_ee"], offs, S["unit_m"], result=SkillResult(), record=record,
-                       servo_down_to=0.0 if S["task"] == "grasp" else INSERT_SERVO_DOWN_TO,
-                       finish_on_joints=S["task"] == "insert")
+        res = approach(cell, model, S["name"], S["up_ee"], GRASP_OFFSETS, S["unit_m"], result=SkillResult(),
+                       record=record)
     if res.reason == "object not seen":
         return {"success": False, "reason": res.reason, "error_mm": float("nan")}
     out = _outcome(S, T_obj0)
